@@ -1,0 +1,82 @@
+"""Command-line interface: ``drumjax predict CONFIG.toml --out DIR``.
+
+Input errors print one line to stderr and exit with status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _predict(args) -> int:
+    import numpy as np
+    import pandas as pd
+
+    from ._io import atomic_output_dir, write_json
+    from .config import load_model
+    from .model import forward_summary
+    from .plots import plot_bed, plt
+
+    model, cfg = load_model(args.config)
+    flow, geo = model.flow, model.geometry
+    summary = {k: float(v) for k, v in forward_summary(model).items()}
+    bad = [k for k, v in summary.items() if not np.isfinite(v)]
+    if bad:
+        raise RuntimeError(f"model produced non-finite outputs for {', '.join(bad)}")
+    s = np.linspace(0.0, 1.0, 41)
+    x = s * 2.0 * summary["half_chord_m"]
+    prof = pd.DataFrame(
+        {
+            "x_over_2L": s,
+            "x_m": x,
+            "delta_m": np.asarray(flow.delta(x)),
+            "alpha_m": np.asarray(flow.alpha(x)),
+            "Lambda": np.asarray(flow.Lambda_at(x)),
+            "bed_depth_m": np.asarray(geo.bed_depth(x)),
+            "surface_velocity_m_s": np.asarray(flow.surface_velocity_at(x)),
+        }
+    )
+    summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
+    summary["config"] = cfg
+    sense = 1 if cfg["drum"]["sense"] == "ccw" else -1
+    with atomic_output_dir(args.out) as tmp:
+        write_json(tmp / "summary.json", summary)
+        prof.to_csv(tmp / "flow_profiles.csv", index=False)
+        ax = plot_bed(model, sense=sense)
+        ax.set_title(f"{Path(args.config).stem}: {cfg['drum']['rpm']:g} rpm, fill {geo.fill:.2f}")
+        ax.figure.savefig(tmp / "bed.png", dpi=150)
+        plt.close(ax.figure)
+    print(f"wrote {args.out}/summary.json, flow_profiles.csv, bed.png")
+    for key in ("half_chord_m", "h_m", "froude", "delta_mid_m", "turnover_mono_s"):
+        print(f"  {key} = {summary[key]:.6g}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="drumjax", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("predict", help="run the forward model of one drum condition")
+    p.add_argument("config", help="TOML config of the drum condition")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_predict)
+    return parser
+
+
+def main(argv=None) -> int:
+    from .config import ConfigError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, FileExistsError, RuntimeError, ValueError) as exc:
+        print(f"drumjax {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,129 @@
+"""Bed turnover times of small and large particles (Eq. 13-22a). SI units (m, s, kg).
+
+Turnover times do not depend on the bulk density: it cancels between the loading M_L (Eq. 16)
+and the mass fluxes (Eq. 15). Functions here therefore work with volumes per unit length.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .flow import FlowModel
+
+__all__ = [
+    "interface_influx_density",
+    "active_layer_influx",
+    "influx_small",
+    "influx_large",
+    "turnover_small",
+    "turnover_large",
+    "turnover_mono",
+    "midchord_fluxes",
+    "turnover_ratio_eq22",
+    "turnover_ratio_eq22a",
+    "peak_concentration_for_ratio",
+]
+
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(64)
+
+
+def interface_influx_density(flow: FlowModel, x):
+    """Volume entering the active layer per unit chord length, ω[(L - x) - (h + δ) dδ/dx]
+    (m/s; Eq. 14 divided by ρ C_fδ)."""
+    x = jnp.asarray(x, dtype=float)
+    g = flow.geometry
+    d = flow.delta(x)
+    dd = jnp.vectorize(jax.grad(lambda a: flow.delta(a)))(x)
+    return flow.omega * ((g.half_chord - x) - (g.h + d) * dd)
+
+
+def _first_half_integral(flow: FlowModel, weight):
+    L = flow.geometry.half_chord
+    x = 0.5 * L * (jnp.asarray(_GL_NODES) + 1.0)
+    w = 0.5 * L * jnp.asarray(_GL_WEIGHTS)
+    return jnp.sum(w * interface_influx_density(flow, x) * weight(x))
+
+
+def _as_function(c):
+    return c if callable(c) else (lambda x: jnp.broadcast_to(jnp.asarray(c, float), jnp.shape(x)))
+
+
+def active_layer_influx(flow: FlowModel):
+    """Total volume entering the active layer over the first half-chord per unit drum length
+    and time, ∫₀^L ω[(L-x) - (h+δ)δ'] dx = ω(L² - 2hδ_m - δ_m²)/2 (m²/s)."""
+    return _first_half_integral(flow, lambda x: jnp.ones_like(x))
+
+
+def influx_small(flow: FlowModel, interface_concentration):
+    """m_eS/ρ: volume of fines entering the active layer (m²/s, Eq. 15).
+
+    ``interface_concentration`` is C_fδ(x): a number or a function of x (m).
+    """
+    c = _as_function(interface_concentration)
+    return _first_half_integral(flow, c)
+
+
+def influx_large(flow: FlowModel, interface_concentration):
+    """m_eL/ρ: volume of large particles entering the active layer (m²/s, Eq. 15a)."""
+    c = _as_function(interface_concentration)
+    return _first_half_integral(flow, lambda x: 1.0 - c(x))
+
+
+def turnover_small(flow: FlowModel, fines_fraction, interface_concentration):
+    """(t_br)_S = M_L C_f0 / m_eS (s, Eq. 17)."""
+    area = flow.geometry.bed_area
+    return area * fines_fraction / influx_small(flow, interface_concentration)
+
+
+def turnover_large(flow: FlowModel, fines_fraction, interface_concentration):
+    """(t_br)_L = M_L (1 - C_f0) / m_eL (s, Eq. 17a)."""
+    area = flow.geometry.bed_area
+    return area * (1.0 - fines_fraction) / influx_large(flow, interface_concentration)
+
+
+def turnover_mono(flow: FlowModel):
+    """Mono-sized turnover time t_br = 2[R² arcsin(L/R) - Lh] / [ω(L² - 2hδ_m - δ_m²)] (s, Eq. 18)."""
+    g = flow.geometry
+    L, h = g.half_chord, g.h
+    dm = flow.delta(L)
+    return 2.0 * g.bed_area / (flow.omega * (L**2 - 2.0 * h * dm - dm**2))
+
+
+def midchord_fluxes(flow: FlowModel, peak_concentration):
+    """(m_eS/ρ, m_eL/ρ) through the mid-chord section above α_m, with C_f = C_fm y/y_m and
+    y_m = α_m (m²/s; Eq. 19a and the corrected Eq. 20a, see docs/paper_notes.md)."""
+    L = flow.geometry.half_chord
+    dm = flow.delta(L)
+    lam = flow.Lambda_at(L)
+    us = flow.surface_velocity_at(L)
+    W = flow.omega * (flow.geometry.h + dm)
+    B = (1.0 / 6.0 - lam / 12.0) * us + lam**2 * W / (12.0 * (1.0 - lam))
+    A = (0.5 - lam / 6.0) * us + lam**2 * W / (6.0 * (1.0 - lam))
+    m_s = peak_concentration * lam * dm * B
+    m_l = lam * dm * (A - peak_concentration * B)
+    return m_s, m_l
+
+
+def turnover_ratio_eq22(flow: FlowModel, fines_fraction, peak_concentration):
+    """(t_br)_S/(t_br)_L from Eq. 22 (dimensionless)."""
+    L = flow.geometry.half_chord
+    dm = flow.delta(L)
+    lam = flow.Lambda_at(L)
+    us = flow.surface_velocity_at(L)
+    W = flow.omega * (flow.geometry.h + dm)
+    X = 2.0 * us / ((2.0 - lam) * us + lam**2 * W / (1.0 - lam))
+    c0, cm = fines_fraction, peak_concentration
+    return c0 * (2.0 + X - cm) / (cm * (1.0 - c0))
+
+
+def turnover_ratio_eq22a(fines_fraction, peak_concentration):
+    """(t_br)_S/(t_br)_L = C_f0 (3 - C_fm) / (C_fm (1 - C_f0)) (Eq. 22a)."""
+    c0, cm = fines_fraction, peak_concentration
+    return c0 * (3.0 - cm) / (cm * (1.0 - c0))
+
+
+def peak_concentration_for_ratio(fines_fraction, ratio):
+    """The C_fm for which Eq. 22a gives ``ratio``: C_fm = 3 C_f0 / (r (1 - C_f0) + C_f0)."""
+    return 3.0 * fines_fraction / (ratio * (1.0 - fines_fraction) + fines_fraction)

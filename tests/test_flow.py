@@ -1,0 +1,230 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from drumjax import DrumGeometry, FlowError, check_flow, make_flow, rpm_to_omega
+from drumjax.profiles import Function, PaperSurfaceVelocity, Spline
+
+GL_X, GL_W = np.polynomial.legendre.leggauss(40)
+
+
+def flows(geometry, omega):
+    lam_spline = Spline([0.0, 0.3, 0.7, 1.0], [0.82, 0.78, 0.8, 0.86])
+    return {
+        "low_const": make_flow(geometry, omega, 0.8),
+        "low_spline": make_flow(geometry, omega, lam_spline),
+        "us_paper": make_flow(geometry, omega, 0.8, PaperSurfaceVelocity(0.2)),
+        "us_spline": make_flow(geometry, omega, lam_spline, Spline([0, 0.5, 1], [0.0, 0.18, 0.0])),
+    }
+
+
+X_TEST = np.array([0.005, 0.03, 0.08, 0.11, 0.15, 0.2, 0.215])
+
+
+@pytest.mark.parametrize("name", ["low_const", "low_spline", "us_paper", "us_spline"])
+def test_continuity_at_interface(paper_geometry, paper_omega, name):
+    flow = flows(paper_geometry, paper_omega)[name]
+    check_flow(flow)
+    x = jnp.asarray(X_TEST)
+    d = flow.delta(x)
+    # Just inside the active layer: v must match the rigid-body value ω(x - L).
+    v = flow.v(x, d * (1.0 - 1e-13))
+    np.testing.assert_allclose(
+        np.asarray(v), np.asarray(paper_omega * (x - paper_geometry.half_chord)), atol=1e-10
+    )
+    u = flow.u(x, d * (1.0 - 1e-13))
+    np.testing.assert_allclose(
+        np.asarray(u), np.asarray(-paper_omega * (paper_geometry.h + d)), atol=1e-10
+    )
+    # u vanishes at the flow-reversal depth (Eq. 9b).
+    np.testing.assert_allclose(np.asarray(flow.u(x, flow.alpha(x))), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["low_const", "low_spline", "us_paper", "us_spline"])
+def test_eq5_integrated_numerically(paper_geometry, paper_omega, name):
+    flow = flows(paper_geometry, paper_omega)[name]
+    g, w = paper_geometry, paper_omega
+    L, h = g.half_chord, g.h
+
+    def q(x):  # ∫₀^δ u dy by Gauss quadrature of the velocity field itself
+        d = flow.delta(x)
+        y = 0.5 * d * (jnp.asarray(GL_X) + 1.0)
+        return jnp.sum(0.5 * d * jnp.asarray(GL_W) * flow.u(jnp.full_like(y, x), y))
+
+    for x in X_TEST:
+        d = float(flow.delta(x))
+        lhs = float(q(x))
+        rhs = 0.5 * w * ((2 * L * x - x**2) - 2 * h * d - d**2)
+        assert lhs == pytest.approx(float(rhs), rel=1e-10)
+        # Eq. 5 in differential form, with central differences of the quadrature.
+        eps = 1e-6
+        dq = (float(q(x + eps)) - float(q(x - eps))) / (2 * eps)
+        dd = float(jax.grad(flow.delta)(x))
+        assert dq == pytest.approx(float(w * ((L - x) - (h + d) * dd)), rel=1e-6, abs=1e-10)
+
+
+def test_stream_function_boundaries_and_divergence(paper_geometry, paper_omega):
+    flow = flows(paper_geometry, paper_omega)["us_spline"]
+    g = paper_geometry
+    x = jnp.asarray(X_TEST)
+    np.testing.assert_allclose(np.asarray(flow.psi(x, 0.0 * x)), 0.0, atol=1e-16)
+    np.testing.assert_allclose(np.asarray(flow.psi(x, g.bed_depth(x))), 0.0, atol=1e-15)
+    d = flow.delta(x)
+    above = flow.psi(x, d * (1 - 1e-14))
+    below = flow.psi(x, d)
+    np.testing.assert_allclose(np.asarray(above), np.asarray(below), atol=1e-14)
+
+    def div(xx, yy):
+        du = jax.grad(lambda a: flow.u(a, yy))(xx)
+        dv = jax.grad(lambda b: flow.v(xx, b))(yy)
+        return du + dv
+
+    for xx in [0.04, 0.1, 0.17]:
+        for frac in [0.2, 0.6, 1.3]:
+            yy = float(flow.delta(xx)) * frac
+            assert abs(float(div(xx, yy))) < 1e-12
+
+
+def test_low_speed_profile_properties(paper_geometry, paper_omega):
+    flow = make_flow(paper_geometry, paper_omega, 0.8)
+    L = paper_geometry.half_chord
+    dudy0 = jax.grad(lambda y: flow.u(L, y))(0.0)
+    assert abs(float(dudy0)) < 1e-14
+    # Eq. 10c with the u_s that Eq. 10 implies reproduces Eq. 10a.
+    us_implied = Function(lambda s: flow.surface_velocity_at(s * 2 * L))
+    flow_b = make_flow(paper_geometry, paper_omega, 0.8, us_implied)
+    x = jnp.asarray(X_TEST)
+    np.testing.assert_allclose(np.asarray(flow_b.delta(x)), np.asarray(flow.delta(x)), rtol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(flow_b.u(x, 0.3 * flow.delta(x))),
+        np.asarray(flow.u(x, 0.3 * flow.delta(x))),
+        rtol=1e-12,
+    )
+
+
+def test_surface_velocity_boundary(paper_geometry, paper_omega):
+    flow = make_flow(paper_geometry, paper_omega, 0.8, PaperSurfaceVelocity(0.2))
+    x = jnp.asarray(X_TEST)
+    np.testing.assert_allclose(
+        np.asarray(flow.u(x, 0.0 * x)), np.asarray(flow.surface_velocity_at(x)), rtol=1e-14
+    )
+    assert float(flow.surface_velocity_at(paper_geometry.half_chord)) == pytest.approx(0.2)
+
+
+def test_paper_surface_velocity_shape():
+    p = PaperSurfaceVelocity(1.0)
+    s = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
+    xl = 2 * s
+    expect = np.where(xl <= 1, 1 - (1 - xl) ** 2, (1 - (1 - xl) ** 2) ** (2 / 3))
+    np.testing.assert_allclose(np.asarray(p(jnp.asarray(s))), expect, atol=1e-15)
+
+
+def test_shear_rate_matches_autodiff(paper_geometry, paper_omega):
+    flow = flows(paper_geometry, paper_omega)["us_paper"]
+    for xx in [0.05, 0.11, 0.18]:
+        d = float(flow.delta(xx))
+        for yy in [0.1 * d, 0.5 * d, 0.9 * d]:
+            ref = abs(float(jax.grad(lambda y: flow.u(xx, y))(yy)))
+            assert float(flow.shear_rate(xx, yy)) == pytest.approx(ref, rel=1e-12)
+        assert float(flow.shear_rate(xx, 1.2 * d)) == 0.0
+
+
+def test_delta_mid_grad_matches_fd(paper_geometry, paper_omega):
+    L = paper_geometry.half_chord
+
+    for us in [None, PaperSurfaceVelocity(0.2)]:
+        f = lambda lam: make_flow(paper_geometry, paper_omega, lam, us).delta(L)  # noqa: E731,B023
+        g = float(jax.grad(f)(0.8))
+        eps = 1e-5
+        fd = (float(f(0.8 + eps)) - float(f(0.8 - eps))) / (2 * eps)
+        assert g == pytest.approx(fd, rel=1e-6)
+    # Gradient with respect to spline knot values as well.
+    f = lambda vals: make_flow(paper_geometry, paper_omega, Spline([0, 0.5, 1], vals)).delta(L)  # noqa: E731
+    vals = jnp.array([0.8, 0.8, 0.85])
+    g = np.asarray(jax.grad(f)(vals))
+    for i in range(3):
+        e = jnp.zeros(3).at[i].set(1e-5)
+        fd = (float(f(vals + e)) - float(f(vals - e))) / 2e-5
+        assert g[i] == pytest.approx(fd, rel=1e-6, abs=1e-12)
+
+
+def test_jit_vmap_over_rpm_and_lambda(paper_geometry):
+    L = paper_geometry.half_chord
+
+    @jax.jit
+    def dmid(rpm, lam):
+        flow = make_flow(paper_geometry, rpm_to_omega(rpm), lam, PaperSurfaceVelocity(0.1 * rpm / 9.6))
+        return flow.delta(L)
+
+    rpms = jnp.array([2.0, 5.0, 9.6])
+    lams = jnp.array([0.75, 0.8, 0.85, 0.9])
+    grid = jax.vmap(lambda r: jax.vmap(lambda l: dmid(r, l))(lams))(rpms)
+    assert grid.shape == (3, 4)
+    for i, r in enumerate(rpms):
+        for j, l in enumerate(lams):
+            assert float(grid[i, j]) == pytest.approx(float(dmid(r, l)), rel=1e-14)
+    # Larger Λ means a thinner active layer (Eq. 10a), whatever the speed.
+    assert np.all(np.diff(np.asarray(grid), axis=1) < 0)
+
+
+def test_paper_delta_mid_low_speed(paper_geometry, paper_omega):
+    """Eq. 10a at mid-chord, evaluated by hand."""
+    g = paper_geometry
+    L, h, lam = float(g.half_chord), float(g.h), 0.8
+    ref = (np.sqrt(6 * (1 - lam**2) * (3 * lam**2 + 1) * (L * L - L * L / 2) + 4 * h * h) - 2 * h) / (
+        3 * lam**2 + 1
+    )
+    assert float(make_flow(g, paper_omega, lam).delta(L)) == pytest.approx(ref, rel=1e-14)
+
+
+def test_momentum_residual_consistent(paper_geometry, paper_omega):
+    flow = make_flow(paper_geometry, paper_omega, 0.8)
+    g = paper_geometry
+    xi, beta = np.deg2rad(27.0), np.deg2rad(24.0)
+    for xx in [0.05, 0.11, 0.17]:
+        eps = 1e-6
+        dI = (float(flow.momentum_flux(xx + eps)) - float(flow.momentum_flux(xx - eps))) / (2 * eps)
+        d = float(flow.delta(xx))
+        dd = (float(flow.delta(xx + eps)) - float(flow.delta(xx - eps))) / (2 * eps)
+        w, h, L = float(paper_omega), float(g.h), float(g.half_chord)
+        ref = dI - w**2 * (h + d) * ((h + d) * dd - (L - xx)) - 9.81 * np.cos(xi) * (
+            np.tan(xi) - np.tan(beta)
+        ) * d
+        assert float(flow.momentum_residual(xx, xi, beta)) == pytest.approx(ref, rel=1e-6)
+    # ∫u² dy against quadrature of u².
+    xx = 0.09
+    d = float(flow.delta(xx))
+    y = 0.5 * d * (GL_X + 1)
+    quad = np.sum(0.5 * d * GL_W * np.asarray(flow.u(np.full_like(y, xx), y)) ** 2)
+    assert float(flow.momentum_flux(xx)) == pytest.approx(quad, rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    "lam, us, match",
+    [
+        (1.0, None, "Lambda must lie in"),
+        (1.2, None, "Lambda must lie in"),
+        (0.0, None, "Lambda must lie in"),
+        (0.5, None, "deeper than the bed"),
+        (0.8, Spline([0, 0.5, 1], [0.0, -0.1, 0.0]), "surface velocity must be"),
+    ],
+)
+def test_invalid_flow_rejected(paper_geometry, paper_omega, lam, us, match):
+    with pytest.raises(FlowError, match=match):
+        check_flow(make_flow(paper_geometry, paper_omega, lam, us))
+
+
+def test_invalid_fill_rejected(paper_omega):
+    with pytest.raises(FlowError, match="fill"):
+        check_flow(make_flow(DrumGeometry(0.12, 0.5), paper_omega, 0.8))
+
+
+def test_spline_interpolates_knots():
+    sp = Spline([0.0, 0.2, 0.5, 1.0], [1.0, 2.0, 0.5, 3.0])
+    np.testing.assert_allclose(np.asarray(sp(jnp.array([0.0, 0.2, 0.5, 1.0]))), [1, 2, 0.5, 3], atol=1e-14)
+    assert float(sp(1.5)) == pytest.approx(3.0)
+    d2 = jax.grad(jax.grad(sp))
+    assert abs(float(d2(0.0 + 1e-9))) < 1e-6  # natural end condition
+    with pytest.raises(ValueError, match="increasing"):
+        Spline([0.0, 0.0, 1.0], [1.0, 2.0, 3.0])
