@@ -52,6 +52,9 @@ class PackingConstants(eqx.Module):
     e_bar: jax.Array = eqx.field(converter=jnp.asarray, default=0.4)
 
 
+DEFAULT_PACKING = PackingConstants()
+
+
 class Material(eqx.Module):
     """A binary mixture of small (fines) and large spheres of one material density.
 
@@ -69,7 +72,7 @@ class Material(eqx.Module):
     friction: jax.Array = eqx.field(converter=jnp.asarray, default=0.15)
     drag_coefficient: jax.Array = eqx.field(converter=jnp.asarray, default=0.44)
     fluid_density: jax.Array = eqx.field(converter=jnp.asarray, default=1.2)
-    packing: PackingConstants = PackingConstants()
+    packing: PackingConstants = DEFAULT_PACKING
 
     @property
     def size_ratio(self):
@@ -107,7 +110,7 @@ def _void_term(E, e_bar):
     return (E + e_bar - E_MIN + 1.0) * jnp.exp(-(E - E_MIN) / (e_bar - E_MIN))
 
 
-def savage_lun_vp0(sigma, eta, packing: PackingConstants = PackingConstants()):
+def savage_lun_vp0(sigma, eta, packing: PackingConstants = DEFAULT_PACKING):
     """Dimensionless percolation coefficient v_p0 (Eq. 7a, with ΔE from Eq. 7b).
 
     E_b is clamped at E_m: a small particle that is below the critical size ratio finds every
@@ -123,7 +126,7 @@ def savage_lun_vp0(sigma, eta, packing: PackingConstants = PackingConstants()):
     return num / den * dE
 
 
-def solids_fraction(sigma, eta, packing: PackingConstants = PackingConstants()):
+def solids_fraction(sigma, eta, packing: PackingConstants = DEFAULT_PACKING):
     """Solids volume fraction ν_s of the mixture (Eq. 8c)."""
     p = packing
     ratio = (1.0 + eta * sigma) ** 2 / ((1.0 + eta) * (1.0 + eta * sigma**2))

@@ -64,9 +64,7 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
             "number", True, low=0.0, high=1.0, doc="C_f0, volume fraction of small particles"
         ),
         "particle_density_kg_m3": Key("number", default=2900.0, low=0.0, doc="ρ_p (kg/m³)"),
-        "restitution": Key(
-            "number", default=0.9, low=0.0, high=1.0, open_high=False, doc="e_p"
-        ),
+        "restitution": Key("number", default=0.9, low=0.0, high=1.0, open_high=False, doc="e_p"),
         "friction": Key("number", default=0.15, low=0.0, open_low=False, doc="μ_p, kinetic"),
         "drag_coefficient": Key("number", default=0.44, low=0.0, open_low=False, doc="C_D"),
         "fluid_density_kg_m3": Key(

@@ -197,9 +197,7 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
         bad = ~(us >= 0.0)
         if bad.any():
             i = int(np.argmax(bad))
-            raise FlowError(
-                f"surface velocity must be >= 0; u_s(x/2L={s[i]:.3f}) = {us[i]} m/s"
-            )
+            raise FlowError(f"surface velocity must be >= 0; u_s(x/2L={s[i]:.3f}) = {us[i]} m/s")
     d = np.asarray(flow.delta(jnp.asarray(x)))
     Hw = np.asarray(geo.bed_depth(jnp.asarray(x)))
     bad = ~np.isfinite(d) | (d > Hw * (1.0 + 1e-9) + 1e-15)

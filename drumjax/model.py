@@ -7,7 +7,13 @@ import jax
 import jax.numpy as jnp
 
 from . import turnover
-from .closures import DingDiffusion, FanDiffusion, Material, SavageLunPercolation, SchlickPercolation
+from .closures import (
+    DingDiffusion,
+    FanDiffusion,
+    Material,
+    SavageLunPercolation,
+    SchlickPercolation,
+)
 from .flow import FlowModel
 
 __all__ = ["DrumModel", "forward_summary"]

@@ -43,9 +43,18 @@ def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int
     W = u * e_x[1] + v * e_y[1]
     X, Z = bed_to_lab(XQ, YQ, geo, xi, sense=sense)
     speed = np.hypot(U, W)
-    q = ax.quiver(1e3 * np.asarray(X), 1e3 * np.asarray(Z), U, W, speed, cmap="viridis",
-                  angles="xy", scale_units="xy", scale=float(speed.max()) / (0.06 * R * 1e3),
-                  width=0.003)
+    q = ax.quiver(
+        1e3 * np.asarray(X),
+        1e3 * np.asarray(Z),
+        U,
+        W,
+        speed,
+        cmap="viridis",
+        angles="xy",
+        scale_units="xy",
+        scale=float(speed.max()) / (0.06 * R * 1e3),
+        width=0.003,
+    )
     cb = ax.figure.colorbar(q, ax=ax, shrink=0.7)
     cb.set_label("speed (m/s)")
     ax.set_aspect("equal")

@@ -80,7 +80,9 @@ class Spline(Profile):
                 f"and {values.shape}"
             )
         if knots.size < 2 or np.any(np.diff(knots) <= 0):
-            raise ValueError(f"spline knots must be at least two strictly increasing values: {knots}")
+            raise ValueError(
+                f"spline knots must be at least two strictly increasing values: {knots}"
+            )
         self.knots = tuple(float(k) for k in knots)
         self.values = values
 

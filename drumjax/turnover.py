@@ -84,7 +84,7 @@ def turnover_large(flow: FlowModel, fines_fraction, interface_concentration):
 
 
 def turnover_mono(flow: FlowModel):
-    """Mono-sized turnover time t_br = 2[R² arcsin(L/R) - Lh] / [ω(L² - 2hδ_m - δ_m²)] (s, Eq. 18)."""
+    """Mono-sized turnover time 2[R² arcsin(L/R) - Lh] / [ω(L² - 2hδ_m - δ_m²)] (s, Eq. 18)."""
     g = flow.geometry
     L, h = g.half_chord, g.h
     dm = flow.delta(L)

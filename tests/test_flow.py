@@ -125,7 +125,7 @@ def test_shear_rate_matches_autodiff(paper_geometry, paper_omega):
     for xx in [0.05, 0.11, 0.18]:
         d = float(flow.delta(xx))
         for yy in [0.1 * d, 0.5 * d, 0.9 * d]:
-            ref = abs(float(jax.grad(lambda y: flow.u(xx, y))(yy)))
+            ref = abs(float(jax.grad(lambda y, xx=xx: flow.u(xx, y))(yy)))
             assert float(flow.shear_rate(xx, yy)) == pytest.approx(ref, rel=1e-12)
         assert float(flow.shear_rate(xx, 1.2 * d)) == 0.0
 
@@ -154,7 +154,9 @@ def test_jit_vmap_over_rpm_and_lambda(paper_geometry):
 
     @jax.jit
     def dmid(rpm, lam):
-        flow = make_flow(paper_geometry, rpm_to_omega(rpm), lam, PaperSurfaceVelocity(0.1 * rpm / 9.6))
+        flow = make_flow(
+            paper_geometry, rpm_to_omega(rpm), lam, PaperSurfaceVelocity(0.1 * rpm / 9.6)
+        )
         return flow.delta(L)
 
     rpms = jnp.array([2.0, 5.0, 9.6])
@@ -172,9 +174,9 @@ def test_paper_delta_mid_low_speed(paper_geometry, paper_omega):
     """Eq. 10a at mid-chord, evaluated by hand."""
     g = paper_geometry
     L, h, lam = float(g.half_chord), float(g.h), 0.8
-    ref = (np.sqrt(6 * (1 - lam**2) * (3 * lam**2 + 1) * (L * L - L * L / 2) + 4 * h * h) - 2 * h) / (
-        3 * lam**2 + 1
-    )
+    ref = (
+        np.sqrt(6 * (1 - lam**2) * (3 * lam**2 + 1) * (L * L - L * L / 2) + 4 * h * h) - 2 * h
+    ) / (3 * lam**2 + 1)
     assert float(make_flow(g, paper_omega, lam).delta(L)) == pytest.approx(ref, rel=1e-14)
 
 
@@ -188,9 +190,11 @@ def test_momentum_residual_consistent(paper_geometry, paper_omega):
         d = float(flow.delta(xx))
         dd = (float(flow.delta(xx + eps)) - float(flow.delta(xx - eps))) / (2 * eps)
         w, h, L = float(paper_omega), float(g.h), float(g.half_chord)
-        ref = dI - w**2 * (h + d) * ((h + d) * dd - (L - xx)) - 9.81 * np.cos(xi) * (
-            np.tan(xi) - np.tan(beta)
-        ) * d
+        ref = (
+            dI
+            - w**2 * (h + d) * ((h + d) * dd - (L - xx))
+            - 9.81 * np.cos(xi) * (np.tan(xi) - np.tan(beta)) * d
+        )
         assert float(flow.momentum_residual(xx, xi, beta)) == pytest.approx(ref, rel=1e-6)
     # ∫u² dy against quadrature of u².
     xx = 0.09
@@ -222,7 +226,9 @@ def test_invalid_fill_rejected(paper_omega):
 
 def test_spline_interpolates_knots():
     sp = Spline([0.0, 0.2, 0.5, 1.0], [1.0, 2.0, 0.5, 3.0])
-    np.testing.assert_allclose(np.asarray(sp(jnp.array([0.0, 0.2, 0.5, 1.0]))), [1, 2, 0.5, 3], atol=1e-14)
+    np.testing.assert_allclose(
+        np.asarray(sp(jnp.array([0.0, 0.2, 0.5, 1.0]))), [1, 2, 0.5, 3], atol=1e-14
+    )
     assert float(sp(1.5)) == pytest.approx(3.0)
     d2 = jax.grad(jax.grad(sp))
     assert abs(float(d2(0.0 + 1e-9))) < 1e-6  # natural end condition
