@@ -24,28 +24,36 @@ __all__ = [
 G_DEFAULT = 9.81
 
 
-@jax.custom_jvp
-def central_angle_from_fill(fill):
-    """Central angle θ (rad) subtended by the bed surface chord for volumetric fill f < 0.5.
+def _newton_theta(th, target):
+    return th - (th - jnp.sin(th) - target) / (1.0 - jnp.cos(th))
 
-    Solves (θ - sin θ) / (2π) = f by Newton's method; the derivative is implicit.
-    """
+
+@jax.custom_jvp
+def _central_angle(fill):
     fill = jnp.asarray(fill, dtype=float)
     target = 2.0 * jnp.pi * fill
 
     # g(θ) = θ - sin θ - 2πf is increasing and convex on (0, π); Newton from θ = π
     # therefore decreases monotonically onto the root without overshoot.
-    def body(_, th):
-        return th - (th - jnp.sin(th) - target) / (1.0 - jnp.cos(th))
+    return jax.lax.fori_loop(
+        0, 60, lambda _, th: _newton_theta(th, target), jnp.full_like(fill, jnp.pi)
+    )
 
-    return jax.lax.fori_loop(0, 60, body, jnp.full_like(fill, jnp.pi))
 
-
-@central_angle_from_fill.defjvp
+@_central_angle.defjvp
 def _central_angle_jvp(primals, tangents):
     (fill,), (dfill,) = primals, tangents
-    th = central_angle_from_fill(fill)
+    th = _central_angle(fill)
     return th, 2.0 * jnp.pi * dfill / (1.0 - jnp.cos(th))
+
+
+@jax.jit
+def central_angle_from_fill(fill):
+    """Central angle θ (rad) subtended by the bed surface chord for volumetric fill f < 0.5.
+
+    Solves (θ - sin θ) / (2π) = f by Newton's method; the derivative is implicit.
+    """
+    return _central_angle(fill)
 
 
 def rpm_to_omega(rpm):
