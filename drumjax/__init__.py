@@ -8,7 +8,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import closures, flow, geometry, profiles, turnover  # noqa: E402
+from . import closures, flow, geometry, profiles, segregation, turnover  # noqa: E402
 from .closures import (  # noqa: E402
     E_MIN,
     DingDiffusion,
@@ -32,6 +32,7 @@ from .geometry import (  # noqa: E402
 )
 from .model import DrumModel, forward_summary  # noqa: E402
 from .profiles import Constant, Function, PaperSurfaceVelocity, Spline  # noqa: E402
+from .segregation import SegregationError, SegregationSolution, solve_steady  # noqa: E402
 from .turnover import (  # noqa: E402
     influx_large,
     influx_small,
@@ -81,6 +82,10 @@ __all__ = [
     "profiles",
     "rpm_to_omega",
     "savage_lun_vp0",
+    "segregation",
+    "SegregationError",
+    "SegregationSolution",
+    "solve_steady",
     "solids_fraction",
     "turnover",
     "turnover_large",
