@@ -96,6 +96,16 @@ def _bernoulli(z):
     return jnp.where(small, 1.0 - 0.5 * z + z**2 / 12.0, zs / jnp.expm1(zs))
 
 
+def fitted_flux(c_upper, c_lower, d_face, dy, pe):
+    """Exponentially fitted percolation-diffusion flux into the bed (m/s) across a face:
+    (D/Δy)[B(-Pe) C_u (1 - C_l) - B(Pe) C_l (1 - C_u)], zero on the logistic profile."""
+    return (
+        d_face
+        / dy
+        * (_bernoulli(-pe) * c_upper * (1 - c_lower) - _bernoulli(pe) * c_lower * (1 - c_upper))
+    )
+
+
 def _face_values(c, flux, axis, scheme, same_region=None):
     """Upwinded face values at interior faces along ``axis`` (faces between k-1 and k)."""
     cm = jnp.moveaxis(c, axis, 0)
@@ -162,8 +172,7 @@ def make_residual(nx: int, n_active: int, n_passive: int, scheme: str = "kappa")
         # Double where: the passive region has D = 0, and 0/0 there must not reach gradients.
         d_face = jnp.where(pos, 2.0 * dc[:, 1:] * dc[:, :-1] / jnp.where(pos, dsum, 1.0), 0.0)
         pe = kp / kd * dy
-        cu, cl = c[:, :-1], c[:, 1:]
-        sg = d_face / dy * (_bernoulli(-pe) * cu * (1 - cl) - _bernoulli(pe) * cl * (1 - cu))
+        sg = fitted_flux(c[:, :-1], c[:, 1:], d_face, dy, pe)
         inside = (k < n_active)[None, :]
         dxf = (xv[1:] - xv[:-1])[:, None]
         flux_y = adv_y + jnp.where(inside, sg * dxf, 0.0)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import drumjax as dj
-from drumjax.segregation import SegregationError, make_residual, solve_steady
+from drumjax.segregation import SegregationError, fitted_flux, make_residual, solve_steady
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 GRID = dict(nx=32, n_active=8, n_passive=8)
@@ -75,3 +75,19 @@ def test_implicit_gradient_matches_fd(model):
         e = jnp.zeros(4).at[i].set(eps)
         fd = (float(loss(p + e)) - float(loss(p - e))) / (2 * eps)
         assert g[i] == pytest.approx(fd, rel=1e-5)
+
+
+def test_fitted_flux_exact_on_logistic_and_consistent():
+    """Zero flux on the 1-D logistic v C(1-C) = D dC/dy; the continuum flux for small Pe."""
+    v, D = 2e-3, 1e-6
+    y = jnp.linspace(0.0, 0.01, 41)
+    c = 1.0 / (1.0 + jnp.exp(-(v / D) * (y - 0.005)))
+    dy = y[1] - y[0]
+    f = fitted_flux(c[:-1], c[1:], D, dy, v * dy / D)
+    assert float(jnp.max(jnp.abs(f))) < 1e-15
+    # Small cells: F -> v C(1 - C) - D dC/dy on an arbitrary smooth profile.
+    h = 1e-7
+    cu, cl = 0.3, 0.3 + 0.05 * h / 1e-3
+    f = float(fitted_flux(cu, cl, D, h, v * h / D))
+    cm = 0.5 * (cu + cl)
+    assert f == pytest.approx(v * cm * (1 - cm) - D * (cl - cu) / h, rel=1e-5)
