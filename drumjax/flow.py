@@ -82,6 +82,11 @@ class FlowModel(eqx.Module):
             c = 3.0 * w * chord
         return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
 
+    def delta_slope(self, x):
+        """dδ/dx (dimensionless), by autodiff of :meth:`delta`."""
+        x = jnp.asarray(x, dtype=float)
+        return jnp.vectorize(jax.grad(lambda a: self.delta(a)))(x)
+
     def alpha(self, x):
         """Flow-reversal depth α(x) = Λ δ (m), where u = 0 (Eq. 9b)."""
         return self.Lambda_at(x) * self.delta(x)
@@ -160,7 +165,7 @@ class FlowModel(eqx.Module):
         geo = self.geometry
         dI = jnp.vectorize(jax.grad(lambda a: self.momentum_flux(a)))(x)
         d = self.delta(x)
-        dd = jnp.vectorize(jax.grad(lambda a: self.delta(a)))(x)
+        dd = self.delta_slope(x)
         hd = geo.h + d
         inertia = self.omega**2 * hd * (hd * dd - (geo.half_chord - x))
         gravity = g * jnp.cos(repose_angle) * (jnp.tan(repose_angle) - jnp.tan(friction_angle))

@@ -178,13 +178,11 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
     def compute(self, state, vector, options):
         _, _, f = state
         nx, ny = self.shape
-        b = vector.reshape(-1)
         z = self._unpack(_thomas_solve(f.lower, f.lus, f.Gs, self._pack(vector))).reshape(-1)
         if f.transposed:
             x = z - f.w * z[-1] / (1.0 + f.w[-1])
         else:
             x = z - f.w * jnp.dot(f.q, z) / (1.0 + jnp.dot(f.q, f.w))
-        del b
         return x.reshape(nx, ny), lx.RESULTS.successful, {}
 
     def transpose(self, state, options):

@@ -6,7 +6,6 @@ and the mass fluxes (Eq. 15). Functions here therefore work with volumes per uni
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -35,7 +34,7 @@ def interface_influx_density(flow: FlowModel, x):
     x = jnp.asarray(x, dtype=float)
     g = flow.geometry
     d = flow.delta(x)
-    dd = jnp.vectorize(jax.grad(lambda a: flow.delta(a)))(x)
+    dd = flow.delta_slope(x)
     return flow.omega * ((g.half_chord - x) - (g.h + d) * dd)
 
 
@@ -91,14 +90,17 @@ def turnover_mono(flow: FlowModel):
     return 2.0 * g.bed_area / (flow.omega * (L**2 - 2.0 * h * dm - dm**2))
 
 
+def _midchord_state(flow: FlowModel):
+    """(δ_m, Λ_m, u_s at x = L, ω(h + δ_m)) at mid-chord."""
+    L = flow.geometry.half_chord
+    dm = flow.delta(L)
+    return dm, flow.Lambda_at(L), flow.surface_velocity_at(L), flow.omega * (flow.geometry.h + dm)
+
+
 def midchord_fluxes(flow: FlowModel, peak_concentration):
     """(m_eS/ρ, m_eL/ρ) through the mid-chord section above α_m, with C_f = C_fm y/y_m and
     y_m = α_m (m²/s; Eq. 19a and the corrected Eq. 20a, see docs/paper_notes.md)."""
-    L = flow.geometry.half_chord
-    dm = flow.delta(L)
-    lam = flow.Lambda_at(L)
-    us = flow.surface_velocity_at(L)
-    W = flow.omega * (flow.geometry.h + dm)
+    dm, lam, us, W = _midchord_state(flow)
     B = (1.0 / 6.0 - lam / 12.0) * us + lam**2 * W / (12.0 * (1.0 - lam))
     A = (0.5 - lam / 6.0) * us + lam**2 * W / (6.0 * (1.0 - lam))
     m_s = peak_concentration * lam * dm * B
@@ -108,11 +110,7 @@ def midchord_fluxes(flow: FlowModel, peak_concentration):
 
 def turnover_ratio_eq22(flow: FlowModel, fines_fraction, peak_concentration):
     """(t_br)_S/(t_br)_L from Eq. 22 (dimensionless)."""
-    L = flow.geometry.half_chord
-    dm = flow.delta(L)
-    lam = flow.Lambda_at(L)
-    us = flow.surface_velocity_at(L)
-    W = flow.omega * (flow.geometry.h + dm)
+    _, lam, us, W = _midchord_state(flow)
     X = 2.0 * us / ((2.0 - lam) * us + lam**2 * W / (1.0 - lam))
     c0, cm = fines_fraction, peak_concentration
     return c0 * (2.0 + X - cm) / (cm * (1.0 - c0))
