@@ -41,17 +41,58 @@ def _predict(args) -> int:
         }
     )
     summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
+    seg_cfg = cfg["segregation"]
+    conc = None
+    if seg_cfg["solve"]:
+        from .segregation import solve_steady, steady_outputs
+
+        grid_args = {k: seg_cfg[k] for k in ("nx", "n_active", "n_passive", "scheme")}
+        sol = solve_steady(model, **grid_args)
+        seg = {k: float(v) for k, v in steady_outputs(sol, model).items()}
+        seg["solver_iterations"] = int(seg["solver_iterations"])
+        summary.update(seg)
+        summary["segregation_grid"] = grid_args
+        g = sol.grid
+        eta = np.asarray(g.yc / geo.bed_depth(g.xc))
+        conc = pd.DataFrame(
+            {
+                "column": np.repeat(np.arange(g.xc.shape[0]), g.xc.shape[1]),
+                "row": np.tile(np.arange(g.xc.shape[1]), g.xc.shape[0]),
+                "x_m": np.asarray(g.xc).ravel(),
+                "y_m": np.asarray(g.yc).ravel(),
+                "x_over_2L": np.asarray(g.xc).ravel() / (2.0 * summary["half_chord_m"]),
+                "y_over_Hw": eta.ravel(),
+                "area_m2": np.asarray(g.area).ravel(),
+                "active": np.tile(np.arange(g.xc.shape[1]) < g.n_active, g.xc.shape[0]),
+                "concentration": np.asarray(sol.concentration).ravel(),
+            }
+        )
     summary["config"] = cfg
     sense = 1 if cfg["drum"]["sense"] == "ccw" else -1
+    title = f"{Path(args.config).stem}: {cfg['drum']['rpm']:g} rpm, fill {geo.fill:.2f}"
+    written = ["summary.json", "flow_profiles.csv", "bed.png"]
     with atomic_output_dir(args.out) as tmp:
         write_json(tmp / "summary.json", summary)
         prof.to_csv(tmp / "flow_profiles.csv", index=False)
         ax = plot_bed(model, sense=sense)
-        ax.set_title(f"{Path(args.config).stem}: {cfg['drum']['rpm']:g} rpm, fill {geo.fill:.2f}")
+        ax.set_title(title)
         ax.figure.savefig(tmp / "bed.png", dpi=150)
         plt.close(ax.figure)
-    print(f"wrote {args.out}/summary.json, flow_profiles.csv, bed.png")
-    for key in ("half_chord_m", "h_m", "froude", "delta_mid_m", "turnover_mono_s"):
+        if conc is not None:
+            from .plots import plot_concentration_map
+
+            conc.to_csv(tmp / "concentration.csv", index=False)
+            ax = plot_concentration_map(sol, model)
+            ax.set_title(title)
+            ax.figure.savefig(tmp / "concentration.png", dpi=150)
+            plt.close(ax.figure)
+            written += ["concentration.csv", "concentration.png"]
+    print(f"wrote {args.out}/: {', '.join(written)}")
+    keys = ["half_chord_m", "h_m", "froude", "delta_mid_m", "turnover_mono_s"]
+    if conc is not None:
+        keys += ["peak_concentration", "peak_y_over_Hw_mid", "turnover_small_s"]
+        keys += ["turnover_large_s", "mass_error"]
+    for key in keys:
         print(f"  {key} = {summary[key]:.6g}")
     return 0
 
@@ -73,7 +114,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, FileExistsError, RuntimeError, ValueError) as exc:
+    except (ConfigError, FileExistsError, RuntimeError, ValueError) as exc:  # SegregationError too
         print(f"drumjax {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -35,7 +35,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Key:
-    kind: str  # "number", "string", "numbers"
+    kind: str  # "number", "integer", "bool", "string", "numbers"
     required: bool = False
     default: object = None
     low: float | None = None
@@ -99,6 +99,18 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         "percolation_prefactor": Key("number", default=1.0, low=0.0, doc="k_p"),
         "diffusion_prefactor": Key("number", default=1.0, low=0.0, doc="k_D"),
     },
+    "segregation": {
+        "solve": Key("bool", default=True, doc="solve the steady Eq. 1 in `drumjax predict`"),
+        "scheme": Key(
+            "string",
+            default="kappa",
+            choices=("kappa", "limited", "upwind"),
+            doc="advection: κ = 1/3, van Albada-limited κ = 1/3, or the paper's upwind (Eq. 11)",
+        ),
+        "nx": Key("integer", default=128, low=4, high=4096, doc="columns along the chord"),
+        "n_active": Key("integer", default=32, low=2, high=1024, doc="cells across δ(x)"),
+        "n_passive": Key("integer", default=32, low=2, high=1024, doc="cells from δ to H_w"),
+    },
     "packing": {
         "m_over_n": Key("number", default=PackingConstants().m_over_n.item(), low=0.0, doc="M/N"),
         "k_av": Key("number", default=1.0, low=0.0, doc="k_AV"),
@@ -124,6 +136,18 @@ def _check_value(where: str, key: str, spec: Key, value):
             fail(f"must be {'>' if spec.open_low else '>='} {spec.low}")
         if spec.high is not None and (value >= spec.high if spec.open_high else value > spec.high):
             fail(f"must be {'<' if spec.open_high else '<='} {spec.high}")
+        return value
+    if spec.kind == "integer":
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail("expected an integer")
+        if (spec.low is not None and value < spec.low) or (
+            spec.high is not None and value > spec.high
+        ):
+            fail(f"must lie in [{spec.low:g}, {spec.high:g}]")
+        return value
+    if spec.kind == "bool":
+        if not isinstance(value, bool):
+            fail("expected true or false")
         return value
     if spec.kind == "string":
         if not isinstance(value, str):

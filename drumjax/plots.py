@@ -11,7 +11,7 @@ import numpy as np  # noqa: E402
 from .geometry import bed_basis, bed_to_lab  # noqa: E402
 from .model import DrumModel  # noqa: E402
 
-__all__ = ["plot_bed"]
+__all__ = ["plot_bed", "plot_concentration_map"]
 
 
 def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int] = (24, 14)):
@@ -63,4 +63,49 @@ def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int
     ax.set_xlim(-1.08e3 * R, 1.08e3 * R)
     ax.set_ylim(-1.08e3 * R, 0.6e3 * R)
     ax.legend(loc="upper left", fontsize=8, frameon=False)
+    return ax
+
+
+def plot_concentration_map(sol, model: DrumModel, s=(0.1, 0.3, 0.5, 0.7, 0.9), ax=None):
+    """Bed-frame map of the steady fines concentration with δ(x), beside the profiles
+    C(y/H_w) at chord positions ``s`` (the paper's Fig. 13). Returns the map's axes."""
+    from .segregation import column_profiles
+
+    g = sol.grid
+    if ax is None:
+        fig, (ax, ax2) = plt.subplots(
+            1, 2, figsize=(10.0, 4.2), width_ratios=(2.2, 1.0), constrained_layout=True
+        )
+    else:
+        fig, ax2 = ax.figure, None
+    xv = np.asarray(g.xv)
+    X = np.broadcast_to(xv[:, None], np.asarray(g.yv).shape)
+    c = np.asarray(sol.concentration)
+    m = ax.pcolormesh(
+        1e3 * X, 1e3 * np.asarray(g.yv), c, cmap="viridis", vmin=0.0, vmax=max(c.max(), 1e-3)
+    )
+    ax.plot(
+        1e3 * xv,
+        1e3 * np.asarray(model.flow.delta(xv)),
+        color="C1",
+        lw=1.0,
+        ls="--",
+        label=r"interface $y=\delta(x)$",
+    )
+    ax.invert_yaxis()
+    ax.set_xlabel("x along the free surface (mm)")
+    ax.set_ylabel("depth y (mm)")
+    ax.legend(loc="lower right", fontsize=8, frameon=False)
+    cb = fig.colorbar(m, ax=ax, shrink=0.85)
+    cb.set_label(r"fines concentration $C_f$")
+    if ax2 is not None:
+        eta = np.linspace(0.0, 1.0, 201)
+        prof = np.asarray(column_profiles(sol, model, np.asarray(s), eta))
+        for k, si in enumerate(s):
+            ax2.plot(prof[k], eta, label=f"x/2L = {si:.1f}")
+        ax2.axvline(float(model.material.fines_fraction), color="0.5", lw=0.8, ls=":")
+        ax2.invert_yaxis()
+        ax2.set_xlabel(r"$C_f$")
+        ax2.set_ylabel(r"$y/H_w$")
+        ax2.legend(fontsize=7, frameon=False)
     return ax

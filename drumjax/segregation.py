@@ -27,6 +27,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
 from .linsolve import BorderedBlockBanded
@@ -39,10 +40,22 @@ __all__ = [
     "SegregationSolution",
     "SegregationError",
     "solve_steady",
+    "check_solution",
+    "residual_history",
+    "segregation_index",
+    "column_profiles",
+    "midchord_peak",
+    "interface_concentration",
+    "steady_outputs",
+    "TransientSolution",
+    "solve_transient",
+    "fit_kinetics",
 ]
 
 
-SCHEMES = ("kappa", "upwind")
+SCHEMES = ("limited", "kappa", "upwind")
+LIMITER_EPS = 1e-8
+LINEAR_RTOL = 1e-8
 
 
 class SegregationError(RuntimeError):
@@ -90,6 +103,18 @@ def _kappa13(c_up, c_upup, c_down):
     return c_up + (c_up - c_upup) / 6.0 + (c_down - c_up) / 3.0
 
 
+def _kappa13_limited(c_up, c_upup, c_down):
+    """κ = 1/3 face value with a smooth van Albada switch s = (2ab + ε)/(a² + b² + ε), a and b
+    the upwind and downwind differences: s = 1 (the unlimited κ value) where the data are
+    smooth, s -> 0 (first order) at extrema, so no new over- or undershoots."""
+    a = c_up - c_upup
+    b = c_down - c_up
+    sw = (2.0 * a * b + LIMITER_EPS) / (a * a + b * b + LIMITER_EPS)
+    sw = 0.5 * (sw + jnp.sqrt(sw * sw + LIMITER_EPS))
+    k = 1.0 / 3.0
+    return c_up + 0.25 * sw * ((1.0 - k * sw) * a + (1.0 + k * sw) * b)
+
+
 def _bernoulli(z):
     small = jnp.abs(z) < 1e-6
     zs = jnp.where(small, 1.0, z)
@@ -116,8 +141,9 @@ def _face_values(c, flux, axis, scheme, same_region=None):
     else:
         pad_lo = jnp.concatenate([cm[:1], cm[:-2]], axis=0)  # cell k-2 (edge: k-1)
         pad_hi = jnp.concatenate([cm[2:], cm[-1:]], axis=0)  # cell k+1 (edge: k)
-        fl = _kappa13(left, pad_lo, right)
-        fr = _kappa13(right, pad_hi, left)
+        face = _kappa13_limited if scheme == "limited" else _kappa13
+        fl = face(left, pad_lo, right)
+        fr = face(right, pad_hi, left)
         first = jnp.arange(1, n)
         # At the first/last face there is no second upwind cell: first order there.
         fl = jnp.where((first == 1).reshape((-1,) + (1,) * (cm.ndim - 1)), left, fl)
@@ -132,11 +158,14 @@ def _face_values(c, flux, axis, scheme, same_region=None):
     return jnp.moveaxis(val, 0, axis)
 
 
-def make_residual(nx: int, n_active: int, n_passive: int, scheme: str = "kappa"):
+def make_residual(
+    nx: int, n_active: int, n_passive: int, scheme: str = "kappa", constrained: bool = True
+):
     """Factory: returns ``residual(c, model)`` of the steady Eq. 1 on the (nx, ny) grid.
 
-    The residual is the net inflow of fines into each cell (m²/s); its last entry is replaced by
-    the mass constraint (mean concentration minus C_f0), which makes the root unique.
+    The residual is the net inflow of fines into each cell (m²/s). With ``constrained`` its
+    last entry is replaced by the mass constraint (mean concentration minus C_f0), which makes
+    the steady root unique; without, it is the right-hand side of the transient balance.
     """
     if scheme not in SCHEMES:
         raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}; got {scheme!r}")
@@ -181,6 +210,8 @@ def make_residual(nx: int, n_active: int, n_passive: int, scheme: str = "kappa")
         Fx = jnp.concatenate([zero_x, adv_x, zero_x], axis=0)  # (nx+1, ny)
         Fy = jnp.concatenate([zero_y, flux_y, zero_y], axis=1)  # (nx, ny+1)
         net_in = (Fx[:-1] - Fx[1:]) + (Fy[:, :-1] - Fy[:, 1:])
+        if not constrained:
+            return net_in
         total = jnp.sum(g.area)
         mass = jnp.sum(g.area * c) / total - model.material.fines_fraction
         return net_in.at[-1, -1].set(mass)
@@ -204,18 +235,25 @@ def _root(model, y0, nx, n_active, n_passive, scheme, rtol, atol, max_steps):
     ny = n_active + n_passive
     residual = make_residual(nx, n_active, n_passive, scheme)
     px = 1 if scheme == "upwind" else 2
-    lin = BorderedBlockBanded((nx, ny), px=px, py=px)
+    # Inexact Newton: inner GMRES to 1e-8 keeps Newton's fast convergence; the adjoint solve,
+    # which sets the gradient's accuracy, goes to 1e-12.
+    newton_lin = BorderedBlockBanded((nx, ny), px=px, py=px, rtol=LINEAR_RTOL)
+    adjoint_lin = BorderedBlockBanded((nx, ny), px=px, py=px, rtol=1e-12)
     sol = optx.root_find(
         residual,
-        optx.Newton(rtol=rtol, atol=atol, linear_solver=lin),
+        optx.Newton(rtol=rtol, atol=atol, linear_solver=newton_lin),
         y0,
         args=model,
-        adjoint=optx.ImplicitAdjoint(linear_solver=lin),
+        adjoint=optx.ImplicitAdjoint(linear_solver=adjoint_lin),
         max_steps=max_steps,
         throw=False,
     )
     r = residual(jax.lax.stop_gradient(sol.value), jax.lax.stop_gradient(model))
     return sol.value, sol.stats["num_steps"], sol.result, jnp.max(jnp.abs(r))
+
+
+def _is_traced(tree) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
 
 
 def solve_steady(
@@ -233,38 +271,74 @@ def solve_steady(
 ) -> SegregationSolution:
     """Steady C(x, y) of Eq. 1 by Newton's method; gradients by the implicit function theorem.
 
-    Newton starts from the well-mixed bed and is continued in the percolation prefactor
-    (``continuation`` lists the fractions of k_p solved first), because a full-strength start
-    from C = C_f0 can diverge. Only the last solve carries gradients. Raises
-    :class:`SegregationError` (eagerly) if any stage does not converge.
+    Newton starts from ``y0`` (default: the well-mixed bed). If that fails, the solve is
+    continued in the percolation prefactor (``continuation`` lists the fractions of k_p solved
+    first). When the model carries tracers (``jax.grad``, ``jax.jvp``), a last Newton solve
+    from the converged field carries the implicit gradient. Raises :class:`SegregationError`
+    (eagerly) if the solve does not converge.
     """
     if scheme not in SCHEMES:
         raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}; got {scheme!r}")
     args = (nx, n_active, n_passive, scheme, rtol, atol, max_steps)
-    c = jnp.full((nx, n_active + n_passive), model.material.fines_fraction) if y0 is None else y0
-    steps = 0
-    for frac in continuation:
-        staged = eqx.tree_at(
-            lambda m: m.percolation.prefactor, model, model.percolation.prefactor * frac
-        )
-        c, n, result, rnorm = _root(jax.lax.stop_gradient(staged), c, *args)
-        steps = steps + n
-        if throw and not isinstance(c, jax.core.Tracer) and result != optx.RESULTS.successful:
-            raise SegregationError(
-                f"steady segregation solve failed at continuation stage k_p x {frac}: "
-                f"{optx.RESULTS[result]!s}; Newton steps {int(n)}, "
-                f"max |residual| {float(rnorm):.3e}"
+    ny = n_active + n_passive
+    c = jnp.full((nx, ny), model.material.fines_fraction) if y0 is None else jnp.asarray(y0)
+    if c.shape != (nx, ny):
+        raise ValueError(f"y0 has shape {c.shape}; the grid needs {(nx, ny)}")
+    frozen = jax.lax.stop_gradient(model)
+    c, steps, result, rnorm = _root(frozen, jax.lax.stop_gradient(c), *args)
+    eager = not isinstance(c, jax.core.Tracer)
+    if eager and result != optx.RESULTS.successful and continuation:
+        c = jnp.full((nx, ny), model.material.fines_fraction)
+        for frac in tuple(continuation) + (1.0,):
+            staged = eqx.tree_at(
+                lambda m: m.percolation.prefactor, frozen, frozen.percolation.prefactor * frac
             )
-        c = jax.lax.stop_gradient(c)
-    c, n, result, rnorm = _root(model, c, *args)
-    steps = steps + n
+            c0_stage = c
+            c, n, result, rnorm = _root(staged, c, *args)
+            steps = steps + n
+            if throw and result != optx.RESULTS.successful:
+                hist = residual_history(staged, c0_stage, nx, n_active, n_passive, scheme)
+                raise SegregationError(
+                    f"steady segregation solve failed from the well-mixed start and at "
+                    f"continuation stage k_p x {frac}: {optx.RESULTS[result]!s}; Newton steps "
+                    f"{int(n)}, max |residual| {float(rnorm):.3e}; residual history "
+                    f"(max |R| per Newton step) {_fmt_hist(hist)}"
+                )
+    if _is_traced(model):
+        c, n, result, rnorm = _root(model, jax.lax.stop_gradient(c), *args)
+        steps = steps + n
     grid = build_grid(model, nx, n_active, n_passive)
     total = model.material.fines_fraction * jnp.sum(grid.area)
     mass_err = (jnp.sum(grid.area * c) - total) / total
     out = SegregationSolution(c, grid, steps, result, rnorm, mass_err)
     if throw and not isinstance(c, jax.core.Tracer):
+        if result != optx.RESULTS.successful:
+            start = jnp.full((nx, ny), model.material.fines_fraction) if y0 is None else y0
+            hist = residual_history(frozen, start, nx, n_active, n_passive, scheme)
+            raise SegregationError(
+                f"steady segregation solve failed: {optx.RESULTS[result]!s}; Newton steps "
+                f"{int(steps)}, final max |residual| {float(rnorm):.3e}; residual history "
+                f"(max |R| per Newton step from the start) {_fmt_hist(hist)}"
+            )
         check_solution(out)
     return out
+
+
+def residual_history(model, c0, nx, n_active, n_passive, scheme="kappa", n_steps=12):
+    """max |residual| after each of ``n_steps`` single Newton steps from ``c0`` (diagnostics)."""
+    res = make_residual(nx, n_active, n_passive, scheme)
+    c = jnp.asarray(c0)
+    hist = [float(jnp.max(jnp.abs(res(c, model))))]
+    for _ in range(n_steps):
+        c, _, _, rnorm = _root(model, c, nx, n_active, n_passive, scheme, 0.0, 0.0, 1)
+        hist.append(float(rnorm))
+        if not np.isfinite(hist[-1]):
+            break
+    return hist
+
+
+def _fmt_hist(hist):
+    return "[" + ", ".join(f"{h:.2e}" for h in hist) + "]"
 
 
 def check_solution(sol: SegregationSolution) -> None:
@@ -279,3 +353,238 @@ def check_solution(sol: SegregationSolution) -> None:
             f"{int(sol.steps)}, final max |residual| {float(sol.residual_norm):.3e}, "
             f"C range [{lo:.4g}, {hi:.4g}], mass error {float(sol.mass_error):.3e}"
         )
+
+
+# ---------------------------------------------------------------------------------------------
+# Outputs of a solved field (issue 3, item 5). All differentiable in the concentration and model.
+
+
+def segregation_index(c, area, fines_fraction):
+    """Danckwerts intensity of segregation sqrt(<(C - C_f0)²>) / sqrt(C_f0 (1 - C_f0)),
+    area-weighted over the bed: 0 well mixed, 1 fully segregated (dimensionless)."""
+    var = jnp.sum(area * (c - fines_fraction) ** 2) / jnp.sum(area)
+    return jnp.sqrt(var / (fines_fraction * (1.0 - fines_fraction)))
+
+
+def _eta(grid: BedGrid, model: DrumModel):
+    """y / H_w(x) at cell centres."""
+    return grid.yc / model.geometry.bed_depth(grid.xc)
+
+
+def column_profiles(sol: SegregationSolution, model: DrumModel, s, eta):
+    """C(y/H_w) at chord positions ``s`` = x/2L (Fig. 13): each column is interpolated in
+    y/H_w, then the two columns bracketing x are blended linearly. Returns (len(s), len(eta))."""
+    g = sol.grid
+    s = jnp.atleast_1d(jnp.asarray(s, float))
+    eta = jnp.asarray(eta, float)
+    e = _eta(g, model)
+    cols = jax.vmap(lambda ec, cc: jnp.interp(eta, ec, cc))(e, sol.concentration)
+    sc = g.xc[:, 0] / (2.0 * model.geometry.half_chord)
+    return jax.vmap(lambda col: jnp.interp(s, sc, col), in_axes=1, out_axes=1)(cols)
+
+
+def midchord_peak(sol: SegregationSolution, model: DrumModel, s=0.5, n_eta=None):
+    """(peak C, its y/H_w) on the profile at x/2L = ``s``, refined by a parabola through the
+    largest cell value and its neighbours (so both are smooth functions of the parameters)."""
+    g = sol.grid
+    ny = sol.concentration.shape[1]
+    eta = jnp.linspace(0.0, 1.0, 2 * ny + 1 if n_eta is None else n_eta)[1:-1]
+    prof = column_profiles(sol, model, jnp.asarray([s]), eta)[0]
+    k = jnp.clip(jnp.argmax(prof), 1, eta.shape[0] - 2)
+    y0, y1, y2 = prof[k - 1], prof[k], prof[k + 1]
+    h = eta[1] - eta[0]
+    den = y0 - 2.0 * y1 + y2
+    safe = jnp.where(den < 0, den, -1.0)
+    off = jnp.clip(jnp.where(den < 0, 0.5 * (y0 - y2) / safe, 0.0), -0.5, 0.5)
+    peak = y1 - 0.25 * (y0 - y2) * off
+    del g
+    return peak, eta[k] + off * h
+
+
+def interface_concentration(sol: SegregationSolution, side: str = "passive"):
+    """(x_c, C at the interface) per column: the first passive cell below y = δ(x)
+    (``"passive"``, the fines actually carried across the interface) or the last active cell."""
+    g = sol.grid
+    j = g.n_active if side == "passive" else g.n_active - 1
+    if side not in ("passive", "active"):
+        raise ValueError(f"side must be 'passive' or 'active'; got {side!r}")
+    return g.xc[:, 0], sol.concentration[:, j]
+
+
+def steady_outputs(sol: SegregationSolution, model: DrumModel, s=(0.1, 0.3, 0.5, 0.7, 0.9)):
+    """Headline outputs of a steady solve (SI): the mid-chord peak and its y/H_w, peak y/H_w at
+    ``s``, the interface concentration fed to Eq. 15-17, turnover times and the index."""
+    from . import turnover
+
+    flow = model.flow
+    c0 = model.material.fines_fraction
+    peak, eta_peak = midchord_peak(sol, model)
+    xc, ci = interface_concentration(sol, "passive")
+
+    def c_interface(x):
+        return jnp.interp(x, xc, ci)
+
+    t_s = turnover.turnover_small(flow, c0, c_interface)
+    t_l = turnover.turnover_large(flow, c0, c_interface)
+    out = {
+        "peak_concentration": peak,
+        "peak_y_over_Hw_mid": eta_peak,
+        "turnover_small_s": t_s,
+        "turnover_large_s": t_l,
+        "turnover_ratio": t_s / t_l,
+        "segregation_index": segregation_index(sol.concentration, sol.grid.area, c0),
+        "mass_error": sol.mass_error,
+        "solver_iterations": sol.steps,
+        "concentration_min": jnp.min(sol.concentration),
+        "concentration_max": jnp.max(sol.concentration),
+    }
+    for si in s:
+        p, e = midchord_peak(sol, model, si)
+        out[f"peak_y_over_Hw_s{si:.1f}"] = e
+        out[f"peak_concentration_s{si:.1f}"] = p
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Transient solve (issue 3, item 4): backward Euler from the well-mixed bed.
+
+
+class TransientSolution(eqx.Module):
+    """Segregation index and fines volume at ``times`` (s), the final field, and diagnostics."""
+
+    times: jax.Array
+    revolutions: jax.Array
+    index: jax.Array
+    fines_volume: jax.Array
+    concentration: jax.Array
+    grid: BedGrid
+    newton_steps: jax.Array
+    max_mass_error: jax.Array
+
+
+@eqx.filter_jit
+def _transient(model, c0, dt, n_steps, nx, n_active, n_passive, scheme, rtol, atol):
+    ny = n_active + n_passive
+    rhs = make_residual(nx, n_active, n_passive, scheme, constrained=False)
+    area = build_grid(model, nx, n_active, n_passive).area
+    px = 1 if scheme == "upwind" else 2
+    lin = BorderedBlockBanded((nx, ny), px=px, py=px, rtol=1e-12)
+
+    def implicit_euler(c, args):
+        c_old, m = args
+        return area * (c - c_old) / dt - rhs(c, m)
+
+    def step(c, _):
+        sol = optx.root_find(
+            implicit_euler,
+            optx.Newton(rtol=rtol, atol=atol, linear_solver=lin),
+            c,
+            args=(c, model),
+            adjoint=optx.ImplicitAdjoint(linear_solver=lin),
+            max_steps=30,
+            throw=False,
+        )
+        c_new = sol.value
+        ok = sol.result == optx.RESULTS.successful
+        return c_new, (
+            jnp.sum(area * c_new),
+            segregation_index(c_new, area, model.material.fines_fraction),
+            sol.stats["num_steps"],
+            ok,
+        )
+
+    c, (vol, idx, steps, ok) = jax.lax.scan(step, c0, None, length=n_steps)
+    return c, vol, idx, steps, ok
+
+
+def solve_transient(
+    model: DrumModel,
+    t_end: float,
+    n_steps: int = 200,
+    nx: int = 64,
+    n_active: int = 16,
+    n_passive: int = 16,
+    scheme: str = "kappa",
+    c0=None,
+    rtol: float = 1e-10,
+    atol: float = 1e-14,
+) -> TransientSolution:
+    """Integrate ∂C/∂t of Eq. 1 from the well-mixed bed (or ``c0``) to ``t_end`` (s) with
+    ``n_steps`` backward-Euler steps, each a Newton root find. Fines are conserved to round-off
+    because every cell's net inflow telescopes. Raises :class:`SegregationError` if a step fails.
+    """
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}; got {scheme!r}")
+    if not (t_end > 0 and n_steps >= 1):
+        raise ValueError(f"need t_end > 0 and n_steps >= 1; got t_end={t_end}, n_steps={n_steps}")
+    ny = n_active + n_passive
+    cf0 = model.material.fines_fraction
+    c_init = jnp.full((nx, ny), cf0) if c0 is None else jnp.asarray(c0)
+    dt = t_end / n_steps
+    c, vol, idx, steps, ok = _transient(
+        model, c_init, dt, n_steps, nx, n_active, n_passive, scheme, rtol, atol
+    )
+    grid = build_grid(model, nx, n_active, n_passive)
+    vol0 = jnp.sum(grid.area * c_init)
+    times = dt * jnp.arange(0, n_steps + 1)
+    vol = jnp.concatenate([vol0[None], vol])
+    idx = jnp.concatenate([segregation_index(c_init, grid.area, cf0)[None], idx])
+    err = jnp.max(jnp.abs(vol - vol0)) / vol0
+    if not isinstance(c, jax.core.Tracer):
+        bad = np.flatnonzero(~np.asarray(ok))
+        if bad.size or not bool(jnp.all(jnp.isfinite(c))):
+            first = int(bad[0]) if bad.size else -1
+            raise SegregationError(
+                f"transient segregation solve failed: Newton did not converge at step "
+                f"{first + 1} of {n_steps} (t = {(first + 1) * dt:.4g} s, dt = {dt:.4g} s); "
+                f"Newton steps per step so far {np.asarray(steps)[: first + 1].tolist()}; "
+                f"try more steps"
+            )
+    revs = times * model.flow.omega / (2.0 * jnp.pi)
+    return TransientSolution(times, revs, idx, vol, c, grid, steps, err)
+
+
+def fit_kinetics(t, index) -> dict:
+    """Fit first-order I = I∞(1 - e^(-t/τ)) and zeroth-order I = I∞ min(t/t_s, 1) kinetics to a
+    segregation index I(t) by least squares (I∞ linear, τ or t_s by a log-spaced scan refined by
+    golden section). Returns both fits with their rms residuals and the better form."""
+    t = np.asarray(t, float)
+    y = np.asarray(index, float)
+    if t.shape != y.shape or t.size < 4:
+        raise ValueError("need matching t and index arrays with at least 4 points")
+    y = y - y[0]
+
+    def shape_first(tau):
+        return 1.0 - np.exp(-t / tau)
+
+    def shape_zeroth(ts):
+        return np.minimum(t / ts, 1.0)
+
+    def best(shape):
+        def cost(logp):
+            f = shape(np.exp(logp))
+            amp = float(f @ y / max(f @ f, 1e-300))
+            return float(np.sqrt(np.mean((y - amp * f) ** 2))), amp
+
+        span = t[-1] - t[0] if t[-1] > t[0] else 1.0
+        grid = np.linspace(np.log(span * 1e-3), np.log(span * 10.0), 200)
+        k = int(np.argmin([cost(g)[0] for g in grid]))
+        a, b = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+        phi = (np.sqrt(5.0) - 1.0) / 2.0
+        for _ in range(60):
+            c1, c2 = b - phi * (b - a), a + phi * (b - a)
+            if cost(c1)[0] < cost(c2)[0]:
+                b = c2
+            else:
+                a = c1
+        p = 0.5 * (a + b)
+        rms, amp = cost(p)
+        return float(np.exp(p)), amp, rms
+
+    tau, a1, r1 = best(shape_first)
+    ts, a0, r0 = best(shape_zeroth)
+    return {
+        "first_order": {"tau_s": tau, "index_inf": a1 + float(index[0]), "rms": r1},
+        "zeroth_order": {"t_saturation_s": ts, "index_inf": a0 + float(index[0]), "rms": r0},
+        "better": "first_order" if r1 <= r0 else "zeroth_order",
+    }
