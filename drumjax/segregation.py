@@ -297,7 +297,9 @@ def solve_steady(
             c, n, result, rnorm = _root(staged, c, *args)
             steps = steps + n
             if throw and result != optx.RESULTS.successful:
-                hist = residual_history(staged, c0_stage, nx, n_active, n_passive, scheme)
+                hist = residual_history(
+                    staged, c0_stage, nx, n_active, n_passive, scheme, 12, rtol, atol
+                )
                 raise SegregationError(
                     f"steady segregation solve failed from the well-mixed start and at "
                     f"continuation stage k_p x {frac}: {optx.RESULTS[result]!s}; Newton steps "
@@ -314,7 +316,7 @@ def solve_steady(
     if throw and not isinstance(c, jax.core.Tracer):
         if result != optx.RESULTS.successful:
             start = jnp.full((nx, ny), model.material.fines_fraction) if y0 is None else y0
-            hist = residual_history(frozen, start, nx, n_active, n_passive, scheme)
+            hist = residual_history(frozen, start, nx, n_active, n_passive, scheme, 12, rtol, atol)
             raise SegregationError(
                 f"steady segregation solve failed: {optx.RESULTS[result]!s}; Newton steps "
                 f"{int(steps)}, final max |residual| {float(rnorm):.3e}; residual history "
@@ -324,13 +326,15 @@ def solve_steady(
     return out
 
 
-def residual_history(model, c0, nx, n_active, n_passive, scheme="kappa", n_steps=12):
+def residual_history(
+    model, c0, nx, n_active, n_passive, scheme="kappa", n_steps=12, rtol=1e-10, atol=1e-12
+):
     """max |residual| after each of ``n_steps`` single Newton steps from ``c0`` (diagnostics)."""
     res = make_residual(nx, n_active, n_passive, scheme)
     c = jnp.asarray(c0)
     hist = [float(jnp.max(jnp.abs(res(c, model))))]
     for _ in range(n_steps):
-        c, _, _, rnorm = _root(model, c, nx, n_active, n_passive, scheme, 0.0, 0.0, 1)
+        c, _, _, rnorm = _root(model, c, nx, n_active, n_passive, scheme, rtol, atol, 1)
         hist.append(float(rnorm))
         if not np.isfinite(hist[-1]):
             break
@@ -383,22 +387,26 @@ def column_profiles(sol: SegregationSolution, model: DrumModel, s, eta):
     return jax.vmap(lambda col: jnp.interp(s, sc, col), in_axes=1, out_axes=1)(cols)
 
 
-def midchord_peak(sol: SegregationSolution, model: DrumModel, s=0.5, n_eta=None):
-    """(peak C, its y/H_w) on the profile at x/2L = ``s``, refined by a parabola through the
-    largest cell value and its neighbours (so both are smooth functions of the parameters)."""
+def midchord_peak(sol: SegregationSolution, model: DrumModel, s=0.5):
+    """(peak C, its y/H_w) of the profile C(y/H_w) at x/2L = ``s``: the peak is the largest value
+    of the piecewise-linear profile (at the cell centres of the two bracketing columns); its
+    position is refined by a parabola through that node and its neighbours."""
     g = sol.grid
-    ny = sol.concentration.shape[1]
-    eta = jnp.linspace(0.0, 1.0, 2 * ny + 1 if n_eta is None else n_eta)[1:-1]
-    prof = column_profiles(sol, model, jnp.asarray([s]), eta)[0]
-    k = jnp.clip(jnp.argmax(prof), 1, eta.shape[0] - 2)
-    y0, y1, y2 = prof[k - 1], prof[k], prof[k + 1]
-    h = eta[1] - eta[0]
-    den = y0 - 2.0 * y1 + y2
-    safe = jnp.where(den < 0, den, -1.0)
-    off = jnp.clip(jnp.where(den < 0, 0.5 * (y0 - y2) / safe, 0.0), -0.5, 0.5)
-    peak = y1 - 0.25 * (y0 - y2) * off
-    del g
-    return peak, eta[k] + off * h
+    e = _eta(g, model)
+    sc = g.xc[:, 0] / (2.0 * model.geometry.half_chord)
+    i = jnp.clip(jnp.searchsorted(sc, s) - 1, 0, sc.shape[0] - 2)
+    nodes = jnp.sort(jnp.concatenate([e[i], e[i + 1]]))
+    prof = column_profiles(sol, model, jnp.asarray([s]), nodes)[0]
+    k = jnp.argmax(prof)
+    kk = jnp.clip(k, 1, nodes.shape[0] - 2)
+    (x0, x1, x2), (y0, y1, y2) = nodes[kk - 1 : kk + 2], prof[kk - 1 : kk + 2]
+    # Vertex of the parabola through three unequally spaced points.
+    num = (x1 - x0) ** 2 * (y1 - y2) - (x1 - x2) ** 2 * (y1 - y0)
+    den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0)
+    ok = jnp.abs(den) > 1e-14
+    vertex = x1 - 0.5 * num / jnp.where(ok, den, 1.0)
+    pos = jnp.where(ok, jnp.clip(vertex, x0, x2), nodes[k])
+    return prof[k], pos
 
 
 def interface_concentration(sol: SegregationSolution, side: str = "passive"):

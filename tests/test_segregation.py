@@ -4,10 +4,22 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 import drumjax as dj
-from drumjax.segregation import SegregationError, fitted_flux, make_residual, solve_steady
+from drumjax.segregation import (
+    SegregationError,
+    column_profiles,
+    fit_kinetics,
+    fitted_flux,
+    interface_concentration,
+    make_residual,
+    segregation_index,
+    solve_steady,
+    solve_transient,
+    steady_outputs,
+)
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 GRID = dict(nx=32, n_active=8, n_passive=8)
@@ -44,9 +56,123 @@ def test_higher_order_scheme_is_less_diffusive(model):
     assert ka.max() - ka.min() > 1.3 * (up.max() - up.min())
 
 
-def test_nonconvergence_raises(model):
-    with pytest.raises(SegregationError, match="Newton steps"):
+def test_nonconvergence_raises_with_history(model):
+    with pytest.raises(SegregationError, match=r"residual history .*\[\d"):
         solve_steady(model, max_steps=1, continuation=(), **GRID)
+
+
+def test_limited_scheme_is_bounded(model):
+    c = np.asarray(solve_steady(model, scheme="limited", **GRID).concentration)
+    assert c.min() >= 0.0 and c.max() <= 1.0
+    assert c.max() > 0.3
+
+
+def test_outputs_and_turnover_balance(model):
+    """Fines plus large influx is the whole influx, so C_f0/t_S + (1-C_f0)/t_L = 1/t_mono."""
+    sol = solve_steady(model, **GRID)
+    out = steady_outputs(sol, model)
+    c0 = float(model.material.fines_fraction)
+    lhs = c0 / float(out["turnover_small_s"]) + (1 - c0) / float(out["turnover_large_s"])
+    assert lhs == pytest.approx(1.0 / float(dj.turnover.turnover_mono(model.flow)), rel=1e-8)
+    eta = jnp.linspace(0.01, 0.99, 400)
+    prof = np.asarray(column_profiles(sol, model, [0.5], eta))[0]
+    assert float(out["peak_concentration"]) >= prof.max() - 1e-3
+    assert 0.0 < float(out["peak_y_over_Hw_mid"]) < 1.0
+    assert 0.0 < float(out["segregation_index"]) < 1.0
+    # A uniform field has index 0, a fully segregated one index 1.
+    area = sol.grid.area
+    assert float(segregation_index(jnp.full_like(area, c0), area, c0)) == pytest.approx(0.0)
+    xc, ci = interface_concentration(sol)
+    assert xc.shape == ci.shape == (GRID["nx"],)
+
+
+def test_transient_conserves_mass_and_reaches_the_steady_state(model):
+    grid = dict(nx=16, n_active=4, n_passive=4)
+    tr = solve_transient(model, 400.0, 80, **grid)
+    assert float(tr.max_mass_error) < 1e-10
+    idx = np.asarray(tr.index)
+    assert idx[0] == pytest.approx(0.0, abs=1e-12)
+    assert np.all(np.diff(idx) > -1e-9)
+    steady = solve_steady(model, **grid).concentration
+    np.testing.assert_allclose(np.asarray(tr.concentration), np.asarray(steady), atol=1e-6)
+    assert float(tr.revolutions[-1]) == pytest.approx(400.0 * float(model.flow.omega) / 2 / np.pi)
+
+
+def test_fit_kinetics_recovers_both_forms():
+    t = np.linspace(0.0, 60.0, 121)
+    first = 0.4 * (1 - np.exp(-t / 12.0))
+    k = fit_kinetics(t, first)
+    assert k["better"] == "first_order"
+    assert k["first_order"]["tau_s"] == pytest.approx(12.0, rel=1e-4)
+    assert k["first_order"]["index_inf"] == pytest.approx(0.4, rel=1e-4)
+    zeroth = 0.3 * np.minimum(t / 25.0, 1.0)
+    k = fit_kinetics(t, zeroth)
+    assert k["better"] == "zeroth_order"
+    assert k["zeroth_order"]["t_saturation_s"] == pytest.approx(25.0, rel=1e-3)
+
+
+@pytest.mark.slow
+def test_output_gradients_match_fd(model):
+    def outs(p):
+        kp, lam = p
+        flow = dj.make_flow(model.geometry, model.flow.omega, lam)
+        m = eqx.tree_at(lambda m: (m.percolation.prefactor, m.flow), model, (kp, flow))
+        o = steady_outputs(solve_steady(m, **GRID), m)
+        return jnp.stack([o["peak_concentration"], o["turnover_small_s"]])
+
+    p = jnp.array([1.0, 0.8])
+    J = np.asarray(jax.jacrev(outs)(p))
+    for i, eps in enumerate([1e-4, 1e-5]):
+        e = jnp.zeros(2).at[i].set(eps)
+        fd = (np.asarray(outs(p + e)) - np.asarray(outs(p - e))) / (2 * eps)
+        np.testing.assert_allclose(J[:, i], fd, rtol=1e-5)
+
+
+def test_jit_and_vmap_over_a_prefactor(model):
+    def peak(kp):
+        m = eqx.tree_at(lambda m: m.percolation.prefactor, model, kp)
+        return jnp.max(solve_steady(m, **GRID).concentration)
+
+    kps = jnp.array([0.9, 1.1])
+    batched = np.asarray(jax.jit(jax.vmap(peak))(kps))
+    np.testing.assert_allclose(batched, [float(peak(k)) for k in kps], rtol=1e-9)
+    assert batched[1] > batched[0]
+
+
+def _column_solution(n, scheme):
+    """Closed column of height H with constant v_p and D, mean C_f0: cell values."""
+    H, v, D, c0 = 0.01, 2e-3, 2e-6, 0.3
+    dy = H / n
+
+    def residual(c, _):
+        if scheme == "fitted":
+            f = fitted_flux(c[:-1], c[1:], D, dy, v * dy / D)
+        else:  # upwind percolation (into +y, donor = upper cell) + central diffusion
+            f = v * c[:-1] * (1 - c[1:]) - D * (c[1:] - c[:-1]) / dy
+        F = jnp.concatenate([jnp.zeros(1), f, jnp.zeros(1)])
+        r = F[:-1] - F[1:]
+        return r.at[-1].set(jnp.mean(c) - c0)
+
+    sol = optx.root_find(residual, optx.Newton(1e-13, 1e-15), jnp.full(n, c0), max_steps=60)
+    y = (jnp.arange(n) + 0.5) * dy
+    # Exact: logistic with slope v/D whose mean over [0, H] is c0 (centre from a 1-D root).
+    a = v / D
+
+    def mean_minus(y0, _):
+        return (jnp.log1p(jnp.exp(a * (H - y0))) - jnp.log1p(jnp.exp(-a * y0))) / (a * H) - c0
+
+    y0 = optx.root_find(mean_minus, optx.Newton(1e-14, 1e-16), jnp.asarray(H / 2)).value
+    exact = 1.0 / (1.0 + jnp.exp(-a * (y - y0)))
+    return float(jnp.max(jnp.abs(sol.value - exact)))
+
+
+def test_one_dimensional_logistic_order_of_accuracy():
+    """Fitted flux: second order (only the mass constraint's midpoint rule errs); the
+    upwind + central scheme: first order."""
+    for scheme, order in [("fitted", 2.0), ("upwind", 1.0)]:
+        e = [_column_solution(n, scheme) for n in (40, 80, 160)]
+        observed = np.log2(e[1] / e[2])
+        assert observed == pytest.approx(order, abs=0.25), (scheme, e)
 
 
 def test_steady_state_independent_of_speed(model):

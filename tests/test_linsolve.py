@@ -1,0 +1,71 @@
+"""The bordered block-banded lineax solver against dense linear algebra."""
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import pytest
+
+from drumjax.linsolve import BorderedBlockBanded, gmres, probe_band
+
+
+def banded_operator(nx, ny, px, py, seed=0):
+    """A random (nx*ny)² matrix with the solver's structure: band plus a dense last row."""
+    rng = np.random.default_rng(seed)
+    N = nx * ny
+    idx = np.arange(N).reshape(nx, ny)
+    M = np.zeros((N, N))
+    for i in range(nx):
+        for j in range(ny):
+            for di in range(-px, px + 1):
+                for dj in range(-py, py + 1):
+                    k, m = i + di, j + dj
+                    if 0 <= k < nx and 0 <= m < ny:
+                        # Strongest coupling to the nearest column, as in an upwind stencil.
+                        scale = 1.0 if abs(di) <= 1 else 0.15
+                        M[idx[i, j], idx[k, m]] = scale * rng.normal()
+    M += np.diag(4.0 + rng.random(N))
+    M[-1] = rng.random(N) + 0.5
+    return M
+
+
+@pytest.mark.parametrize("px", [1, 2])
+def test_solve_and_transpose_match_dense(px):
+    nx, ny = 9, 5
+    M = banded_operator(nx, ny, px, px)
+    op = lx.MatrixLinearOperator(jnp.asarray(M))
+    fop = lx.FunctionLinearOperator(
+        lambda v: (op.mv(v.reshape(-1))).reshape(nx, ny), jax.ShapeDtypeStruct((nx, ny), float)
+    )
+    b = jnp.asarray(np.random.default_rng(1).normal(size=(nx, ny)))
+    solver = BorderedBlockBanded((nx, ny), px=px, py=px)
+    x = lx.linear_solve(fop, b, solver).value
+    np.testing.assert_allclose(np.asarray(x).ravel(), np.linalg.solve(M, b.ravel()), rtol=1e-9)
+    state = solver.init(fop, {})
+    tstate, _ = solver.transpose(state, {})
+    xt, result, _ = solver.compute(tstate, b, {})
+    assert result == lx.RESULTS.successful
+    np.testing.assert_allclose(np.asarray(xt).ravel(), np.linalg.solve(M.T, b.ravel()), rtol=1e-9)
+
+
+def test_probe_band_reads_entries():
+    nx, ny = 7, 4
+    M = banded_operator(nx, ny, 2, 1, seed=3)
+    M[-1] = 0.0
+    M[-1, -1] = 1.0
+    band = np.asarray(
+        probe_band(lambda v: (jnp.asarray(M) @ v.ravel()).reshape(nx, ny), (nx, ny), 2, 1)
+    )
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    for i, j, di, dj in [(3, 1, -2, 1), (0, 0, 1, 0), (6, 3, -1, -1), (2, 2, 2, 0)]:
+        assert band[di + 2, dj + 1, i, j] == M[idx[i, j], idx[i + di, j + dj]]
+
+
+def test_gmres_reports_nonconvergence():
+    A = jnp.asarray(np.random.default_rng(0).normal(size=(40, 40)))
+    b = jnp.ones(40)
+    x, rn, nmv, ok = gmres(lambda v: A @ v, lambda v: v, b, jnp.zeros(40), 1e-12, 0.0, 3, 2)
+    assert not bool(ok) and float(rn) > 1e-6
+    x, rn, nmv, ok = gmres(lambda v: A @ v, lambda v: v, b, jnp.zeros(40), 1e-12, 0.0, 40, 3)
+    assert bool(ok)
+    np.testing.assert_allclose(np.asarray(A @ x), np.ones(40), atol=1e-9)
