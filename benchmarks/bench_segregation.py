@@ -81,7 +81,10 @@ def bench_grid(base, p0, nx, ny, scheme="kappa"):
         e = jnp.zeros_like(p0).at[i].set(1e-5 * max(abs(float(p0[i])), 1e-3))
         fd.append((float(loss(p0 + e)) - float(loss(p0 - e))) / (2 * float(e[i])))
     fd_s = time.perf_counter() - t
-    rel = max(abs(float(a) - b) / max(abs(b), 1e-30) for a, b in zip(g, fd))
+    # ω has an exactly zero gradient (the steady C does not depend on speed), so errors are
+    # relative to max(|FD|, 1e-6 × the largest FD component).
+    scale = 1e-6 * max(abs(b) for b in fd)
+    rel = max(abs(float(a) - b) / max(abs(b), scale) for a, b in zip(g, fd, strict=True))
     peak, _ = midchord_peak(sol, build(base, p0))
     return {
         "grid": f"{nx}x{ny}",
@@ -116,7 +119,9 @@ def richardson(c1, c2, c3):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grids", default="32x16,64x32,128x64,256x128")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_segregation.json"))
+    ap.add_argument(
+        "--out", default=str(ROOT / "benchmarks" / "results" / "bench_segregation.json")
+    )
     args = ap.parse_args()
     base, _ = dj.load_model(CONFIG)
     p0 = jnp.array([1.0, 1.0, 0.8, float(base.geometry.fill), float(base.flow.omega), 0.2])
@@ -140,7 +145,7 @@ def main():
         conv[scheme] = entry
     if rows and "richardson_peak" in conv["kappa"] and conv["kappa"]["richardson_peak"]:
         rows[-1]["accuracy"] = conv["kappa"]["finest_relative_error"]
-    for small, big in zip(rows, rows[1:]):
+    for small, big in zip(rows, rows[1:], strict=False):
         big["time_ratio_vs_previous_grid"] = round(big["forward_s"] / small["forward_s"], 2)
     result = {
         "benchmark": "segregation",

@@ -1,4 +1,4 @@
-"""Command-line interface: ``drumjax predict CONFIG.toml --out DIR``.
+"""Command-line interface: ``drumjax predict|analyse CONFIG.toml --out DIR``.
 
 Input errors print one line to stderr and exit with status 2, without a traceback.
 """
@@ -97,6 +97,24 @@ def _predict(args) -> int:
     return 0
 
 
+def _analyse(args) -> int:
+    from ._io import atomic_output_dir
+    from .analysis.pipeline import run_config, write_outputs
+
+    result, cfg = run_config(args.config)
+    with atomic_output_dir(args.out) as tmp:
+        written = write_outputs(result, cfg, tmp)
+    s = result.summary
+    print(f"wrote {args.out}/: {', '.join(written)}")
+    print(f"  omega = {s['omega_rad_s']:.4f} rad/s ({s['rpm_measured']:.3f} rpm, {s['sense']})")
+    print(f"  repose angle = {s['repose_angle_deg']:.2f} deg, fill = {s['fill']:.3f}")
+    for name, d in s["Dz_m2_s"].items():
+        print(f"  D_z ({name}) = {d['value']:.3g} +- {d['err']:.2g} m^2/s")
+    for w in s["warnings"]:
+        print(f"  warning: {w}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="drumjax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -104,17 +122,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="TOML config of the drum condition")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_predict)
+    p = sub.add_parser("analyse", help="turn PEPT trajectories into bed-frame fields and profiles")
+    p.add_argument("config", help="TOML analysis config")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_analyse)
     return parser
 
 
 def main(argv=None) -> int:
+    from .analysis.trajectories import TrajectoryError
     from .config import ConfigError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, FileExistsError, RuntimeError, ValueError) as exc:  # SegregationError too
+    except (ConfigError, TrajectoryError, FileExistsError, RuntimeError, ValueError) as exc:
         print(f"drumjax {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -155,6 +155,10 @@ def _check_value(where: str, key: str, spec: Key, value):
         if spec.choices and value not in spec.choices:
             fail(f"must be one of {', '.join(spec.choices)}")
         return value
+    if spec.kind == "strings":
+        if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+            fail("expected a non-empty list of strings")
+        return list(value)
     if spec.kind == "numbers":
         if not isinstance(value, list) or not value:
             fail("expected a non-empty list of numbers")
@@ -167,18 +171,16 @@ def _check_value(where: str, key: str, spec: Key, value):
     raise AssertionError(spec.kind)
 
 
-def validate_config(raw: dict, source: str = "<config>") -> dict:
-    """Check ``raw`` against :data:`CONFIG_SCHEMA`; return it with defaults filled in."""
+def validate_sections(raw: dict, schema: dict, source: str, required=(), extra=()) -> dict:
+    """Check ``raw`` against a section -> key -> :class:`Key` schema; fill in defaults."""
     out = {}
     for section in raw:
-        if section not in CONFIG_SCHEMA and section not in ("name", "description"):
-            raise ConfigError(
-                f"{source}: unknown section [{section}]; known: {', '.join(CONFIG_SCHEMA)}"
-            )
-    for section in _REQUIRED_SECTIONS:
+        if section not in schema and section not in extra:
+            raise ConfigError(f"{source}: unknown section [{section}]; known: {', '.join(schema)}")
+    for section in required:
         if section not in raw:
             raise ConfigError(f"{source}: missing section [{section}]")
-    for section, keys in CONFIG_SCHEMA.items():
+    for section, keys in schema.items():
         given = raw.get(section, {})
         if not isinstance(given, dict):
             raise ConfigError(f"{source}: {section} must be a table [{section}]")
@@ -196,6 +198,24 @@ def validate_config(raw: dict, source: str = "<config>") -> dict:
             else:
                 sec[key] = spec.default
         out[section] = sec
+    return out
+
+
+def read_toml(path) -> dict:
+    """Parse a TOML file, with :class:`ConfigError` naming the file on failure."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
+def validate_config(raw: dict, source: str = "<config>") -> dict:
+    """Check ``raw`` against :data:`CONFIG_SCHEMA`; return it with defaults filled in."""
+    out = validate_sections(raw, CONFIG_SCHEMA, source, _REQUIRED_SECTIONS, ("name", "description"))
     mat = out["material"]
     if mat["d_small_m"] >= mat["d_large_m"]:
         raise ConfigError(
@@ -207,15 +227,7 @@ def validate_config(raw: dict, source: str = "<config>") -> dict:
 
 def load_config(path) -> dict:
     """Read and validate a TOML config file."""
-    path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            raw = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return validate_config(raw, str(path))
+    return validate_config(read_toml(path), str(path))
 
 
 def _knot_profile(where, fl, kname, vname, low=None, high=None):

@@ -11,7 +11,16 @@ import numpy as np  # noqa: E402
 from .geometry import bed_basis, bed_to_lab  # noqa: E402
 from .model import DrumModel  # noqa: E402
 
-__all__ = ["plot_bed", "plot_concentration_map"]
+__all__ = [
+    "plot_bed",
+    "plot_concentration_map",
+    "plot_velocity_field",
+    "plot_occupancy_maps",
+    "plot_velocity_profiles",
+    "plot_surface_velocity",
+    "plot_axial_occupancy",
+    "plot_msd",
+]
 
 
 def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int] = (24, 14)):
@@ -108,4 +117,155 @@ def plot_concentration_map(sol, model: DrumModel, s=(0.1, 0.3, 0.5, 0.7, 0.9), a
         ax2.set_xlabel(r"$C_f$")
         ax2.set_ylabel(r"$y/H_w$")
         ax2.legend(fontsize=7, frameon=False)
+    return ax
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures of `drumjax analyse` (measured fields). Inputs are plain arrays, lengths in m.
+
+
+def plot_velocity_field(table, radius, ax=None, min_visits=5):
+    """Lab-frame mean velocity vectors per cell (the paper's Fig. 5), coloured by speed."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6.0, 5.4), constrained_layout=True)
+    X, Z = np.asarray(table["X_m"]), np.asarray(table["Z_m"])
+    vX, vZ = np.asarray(table["vX_m_s"]), np.asarray(table["vZ_m_s"])
+    ok = np.isfinite(vX) & (np.asarray(table["visits"]) >= min_visits)
+    t = np.linspace(0.0, 2.0 * np.pi, 400)
+    ax.plot(1e3 * radius * np.cos(t), 1e3 * radius * np.sin(t), color="0.3", lw=1.0)
+    speed = np.hypot(vX[ok], vZ[ok])
+    q = ax.quiver(
+        1e3 * X[ok],
+        1e3 * Z[ok],
+        vX[ok],
+        vZ[ok],
+        speed,
+        cmap="viridis",
+        angles="xy",
+        scale_units="xy",
+        scale=float(speed.max()) / (0.1 * radius * 1e3),
+        width=0.003,
+    )
+    cb = ax.figure.colorbar(q, ax=ax, shrink=0.8)
+    cb.set_label("speed (m/s)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("X (mm)")
+    ax.set_ylabel("Z (mm)")
+    ax.set_title("mean velocity per cell")
+    return ax
+
+
+def plot_occupancy_maps(edges, occupancy: dict, radius):
+    """Occupancy (fraction of tracking time per cell) of each species (Fig. 11). Returns fig."""
+    names = list(occupancy)
+    fig, axes = plt.subplots(
+        1, len(names), figsize=(5.0 * len(names), 4.6), constrained_layout=True, squeeze=False
+    )
+    t = np.linspace(0.0, 2.0 * np.pi, 400)
+    for ax, name in zip(axes[0], names, strict=False):
+        occ = np.ma.masked_equal(occupancy[name], 0.0)
+        m = ax.pcolormesh(1e3 * edges, 1e3 * edges, occ.T, cmap="magma_r")
+        ax.plot(1e3 * radius * np.cos(t), 1e3 * radius * np.sin(t), color="0.3", lw=1.0)
+        ax.set_aspect("equal")
+        ax.set_xlabel("X (mm)")
+        ax.set_ylabel("Z (mm)")
+        ax.set_title(f"occupancy, {name} tracers")
+        fig.colorbar(m, ax=ax, shrink=0.8).set_label("fraction of time per cell")
+    return fig
+
+
+def plot_velocity_profiles(rows, positions, model_profiles=None):
+    """u(y) at chosen x/2L, per species, with standard errors (Fig. 6, 7, 10). Returns fig."""
+    fig, axes = plt.subplots(
+        1,
+        len(positions),
+        figsize=(2.6 * len(positions), 4.2),
+        sharey=True,
+        constrained_layout=True,
+        squeeze=False,
+    )
+    sp = np.asarray(rows["species"])
+    s = np.asarray(rows["x_over_2L"])
+    for ax, sk in zip(axes[0], positions, strict=False):
+        for name, style in (("small", "o"), ("large", "s"), ("all", "-")):
+            m = (sp == name) & np.isclose(s, sk)
+            if not m.any():
+                continue
+            y = 1e3 * np.asarray(rows["y_m"])[m]
+            u = np.asarray(rows["u_m_s"])[m]
+            e = np.asarray(rows["u_err_m_s"])[m]
+            if style == "-":
+                ax.plot(u, y, color="k", lw=1.0, label="all")
+            else:
+                ax.errorbar(u, y, xerr=e, fmt=style, ms=3, label=name, alpha=0.8)
+        if model_profiles is not None and sk in model_profiles:
+            yy, uu = model_profiles[sk]
+            ax.plot(uu, 1e3 * np.asarray(yy), color="C3", lw=1.2, label="model")
+        ax.axvline(0.0, color="0.6", lw=0.6)
+        ax.set_title(f"x/2L = {sk:g}")
+        ax.set_xlabel("u (m/s)")
+    axes[0][0].invert_yaxis()
+    axes[0][0].set_ylabel("depth y (mm)")
+    axes[0][0].legend(fontsize=7, frameon=False)
+    return fig
+
+
+def plot_surface_velocity(table, ax=None):
+    """u_s/u_m against x/L (Fig. 9) and the surface y-velocity (Fig. 8). Returns the axes."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5.4, 3.8), constrained_layout=True)
+    xl = np.asarray(table["x_over_L"])
+    ax.errorbar(
+        xl,
+        table["us_over_um"],
+        yerr=np.asarray(table["us_err_m_s"]) / np.nanmax(np.asarray(table["us_m_s"])),
+        fmt="o",
+        ms=4,
+        label=r"$u_s/u_m$",
+    )
+    ax.set_xlabel("x/L")
+    ax.set_ylabel(r"$u_s/u_m$")
+    ax2 = ax.twinx()
+    ax2.plot(xl, table["vs_m_s"], "s--", ms=3, color="C1", label="surface v (m/s)")
+    ax2.set_ylabel("surface v (m/s)", color="C1")
+    ax.set_title("surface velocity")
+    return ax
+
+
+def plot_axial_occupancy(edges, occupancy: dict, ax=None):
+    """Fraction of tracking time per axial slice, per species (Fig. 12)."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5.4, 3.6), constrained_layout=True)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    for name, occ in occupancy.items():
+        ax.step(1e3 * centres, occ, where="mid", label=name)
+    ax.set_xlabel("axial position (mm)")
+    ax.set_ylabel("fraction of time per slice")
+    ax.legend(frameon=False)
+    ax.set_title("axial occupancy")
+    return ax
+
+
+def plot_msd(msd: dict, species_of: dict, ax=None):
+    """Mean-squared axial displacement against lag per tracer, with the fitted 2 D_z τ + b."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5.4, 4.0), constrained_layout=True)
+    for tid, d in msd.items():
+        c = "C0" if species_of[tid] == "small" else "C1"
+        ax.plot(d["lags_s"], 1e6 * np.asarray(d["msd_m2"]), color=c, lw=0.6, alpha=0.5)
+        ax.plot(
+            d["lags_s"],
+            1e6 * (2 * d["Dz_m2_s"] * np.asarray(d["lags_s"]) + d["intercept_m2"]),
+            color=c,
+            lw=0.6,
+            ls=":",
+            alpha=0.5,
+        )
+    ax.plot([], [], color="C0", label="small tracers")
+    ax.plot([], [], color="C1", label="large tracers")
+    ax.plot([], [], color="k", ls=":", label=r"fit $2D_z\tau + b$")
+    ax.set_xlabel(r"lag $\tau$ (s)")
+    ax.set_ylabel(r"$\langle\Delta z^2\rangle$ (mm$^2$)")
+    ax.legend(frameon=False, fontsize=8)
+    ax.set_title("axial mean-squared displacement (Eq. 12)")
     return ax

@@ -10,6 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 import drumjax as dj
@@ -164,7 +165,68 @@ def build() -> str:
     w(f"With that C_fm = {cm:.3f}, Eq. 22 gives a ratio of {r22:.4f} instead of Eq. 22a's")
     w(f"{PAPER_T[9.6][0] / PAPER_T[9.6][1]:.4f}.")
     w("")
+    segregation_section(w)
     return "\n".join(lines) + "\n"
+
+
+SEG_GRID = dict(nx=128, n_active=32, n_passive=32, scheme="kappa")
+EXAMPLES = Path(__file__).resolve().parents[1] / "data" / "examples"
+
+
+def segregation_section(w):
+    from drumjax.segregation import interface_concentration, solve_steady, steady_outputs
+
+    w("## Steady segregation (Eq. 1), the paper's two speeds")
+    w("")
+    w(
+        f"Grid {SEG_GRID['nx']} × ({SEG_GRID['n_active']} + {SEG_GRID['n_passive']}), scheme "
+        f"`{SEG_GRID['scheme']}`, the example configs (Λ = {LAMBDA_EXAMPLE}, low-speed profile,"
+    )
+    w("Savage–Lun percolation, Ding diffusion, all prefactors 1). Not tuned to the paper.")
+    w("")
+    s_list = (0.1, 0.3, 0.5, 0.7, 0.9)
+    head = " | ".join(f"x/2L = {si}" for si in s_list)
+    w(
+        f"| case | peak C_f (mid) | {head} | (t_br)_S (s) | (t_br)_L (s) | ratio | ratio, active-side C_fδ |"
+    )
+    w("|---|---|" + "---|" * len(s_list) + "---|---|---|---|")
+    for name, rpm in (("ding2002_9p6rpm", 9.6), ("ding2002_2p04rpm", 2.04)):
+        model, _ = dj.load_model(EXAMPLES / f"{name}.toml")
+        sol = solve_steady(model, **SEG_GRID)
+        out = {k: float(v) for k, v in steady_outputs(sol, model, s_list).items()}
+        xc, ca = (np.asarray(a) for a in interface_concentration(sol, "active"))
+
+        def c_active(x, xc=xc, ca=ca):
+            return jnp.interp(x, xc, ca)
+
+        ts_a = float(tv.turnover_small(model.flow, C_F0, c_active))
+        tl_a = float(tv.turnover_large(model.flow, C_F0, c_active))
+        peaks = " | ".join(
+            f"{out[f'peak_y_over_Hw_s{si:.1f}']:.3f} ({out[f'peak_concentration_s{si:.1f}']:.3f})"
+            for si in s_list
+        )
+        w(
+            f"| {rpm} rpm | {out['peak_concentration']:.3f} | {peaks} | "
+            f"{out['turnover_small_s']:.3f} | {out['turnover_large_s']:.3f} | "
+            f"{out['turnover_ratio']:.3f} | {ts_a / tl_a:.3f} |"
+        )
+    w("")
+    w("Each x/2L cell gives the y/H_w of the profile's peak and, in brackets, the peak C_f.")
+    w("The paper reports a peak near y/H_w ≈ 0.4, a lower and more diffuse peak at the higher")
+    w("speed, and (t_br)_S/(t_br)_L ≈ 0.87 (0.869 at 9.6 rpm, 0.850 at 2.04 rpm).")
+    w("")
+    w("What the model gives, and why:")
+    w("- The two speeds give the same field. With shear-rate closures every term of Eq. 1 scales")
+    w("  with ω, so at fixed Λ and the low-speed profile the steady C does not depend on speed")
+    w("  (a tested property). The paper's speed dependence must come from Λ(x) and u_s(x), which")
+    w("  the examples keep equal; a fit to measured profiles (issue 5) is what sets them.")
+    w("- The peak sits just above the interface (y = δ), where percolating fines collect, deeper")
+    w("  than the paper's 0.4; the closed eddy of the active layer (around y = α) holds a second,")
+    w("  lower maximum.")
+    w("- The turnover ratio uses the passive-side interface concentration (the fines carried")
+    w("  across the interface); the active-side value gives the last column. Both differ from")
+    w("  the paper's 0.87 and neither is adjusted.")
+    w("")
 
 
 def main(argv=None):

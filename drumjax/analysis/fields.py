@@ -1,0 +1,135 @@
+"""Binned fields from located tracers: occupancy, velocity statistics, profiles, concentration.
+
+Every statistic carries a count of *visits* (runs of consecutive locations of one tracer in a
+bin), because consecutive PEPT locations are strongly correlated: standard errors use
+std/√visits, not std/√locations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "bin_index",
+    "visits",
+    "binned_stats",
+    "occupancy",
+    "path_occupancy",
+    "concentration_from_occupancy",
+]
+
+
+def bin_index(values, edges):
+    """Bin of each value (0..len(edges)-2), or -1 outside the edges."""
+    k = np.searchsorted(edges, values, side="right") - 1
+    return np.where((k >= 0) & (k < len(edges) - 1) & np.isfinite(values), k, -1)
+
+
+def flat_index(ia, ib, nb):
+    """Flattened 2-D bin index, -1 where either is outside."""
+    return np.where((ia >= 0) & (ib >= 0), ia * nb + ib, -1)
+
+
+def visits(flat, tracer, segment=None):
+    """1 where a location starts a new visit to its bin (a change of bin, tracer or segment)."""
+    new = np.ones(flat.shape[0], bool)
+    new[1:] = (flat[1:] != flat[:-1]) | (tracer[1:] != tracer[:-1])
+    if segment is not None:
+        new[1:] |= segment[1:] != segment[:-1]
+    return new & (flat >= 0)
+
+
+def binned_stats(flat, n_bins, values, weights, new_visit):
+    """Weighted mean, standard deviation, standard error, location count and visit count of
+    ``values`` (n,) or (n, k) per flat bin (-1 ignored, NaN values ignored)."""
+    vals = np.asarray(values, float)
+    one = vals.ndim == 1
+    if one:
+        vals = vals[:, None]
+    ok = (flat >= 0) & np.all(np.isfinite(vals), axis=1) & (weights > 0)
+    f = flat[ok]
+    w = weights[ok]
+    v = vals[ok]
+    sw = np.bincount(f, w, n_bins)
+    cnt = np.bincount(f, None, n_bins)
+    nv = np.bincount(f, new_visit[ok].astype(float), n_bins)
+    mean = np.stack([np.bincount(f, w * v[:, j], n_bins) for j in range(v.shape[1])], 1)
+    sq = np.stack([np.bincount(f, w * v[:, j] ** 2, n_bins) for j in range(v.shape[1])], 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = mean / sw[:, None]
+        var = np.clip(sq / sw[:, None] - mean**2, 0.0, None)
+        std = np.sqrt(var)
+        se = std / np.sqrt(np.maximum(nv, 1.0))[:, None]
+    empty = sw <= 0
+    mean[empty], std[empty], se[empty] = np.nan, np.nan, np.nan
+    if one:
+        mean, std, se = mean[:, 0], std[:, 0], se[:, 0]
+    return {"mean": mean, "std": std, "se": se, "count": cnt, "visits": nv, "time": sw}
+
+
+def occupancy(a, b, edges_a, edges_b, weights):
+    """Fraction of the total time spent in each (a, b) cell: shape (len(edges_a)-1,
+    len(edges_b)-1), summing to the fraction of time spent inside the grid."""
+    ia, ib = bin_index(a, edges_a), bin_index(b, edges_b)
+    na, nb = len(edges_a) - 1, len(edges_b) - 1
+    flat = flat_index(ia, ib, nb)
+    ok = flat >= 0
+    occ = np.bincount(flat[ok], weights[ok], na * nb).reshape(na, nb)
+    return occ / max(float(np.sum(weights)), 1e-300)
+
+
+def _sunflower(n):
+    k = np.arange(n) + 0.5
+    r = np.sqrt(k / n)
+    th = np.pi * (3.0 - np.sqrt(5.0)) * np.arange(n)
+    return r * np.cos(th), r * np.sin(th)
+
+
+def path_occupancy(a, b, step_ok, dt, edges_a, edges_b, radius=0.0, n_disc=16, max_sub=64):
+    """Occupancy that shares each step's time between the cells its path crosses.
+
+    Step i runs from location i to i+1 over ``dt[i]`` s (only where ``step_ok[i]``); it is cut
+    into sub-steps no longer than a quarter of the smaller cell side, and with ``radius`` > 0
+    each sub-step's time is spread over a disc of that radius (an equal-area sunflower of
+    ``n_disc`` points), a finite-tracer-size mode like that of the pept library.
+    """
+    a0, a1 = a[:-1][step_ok], a[1:][step_ok]
+    b0, b1 = b[:-1][step_ok], b[1:][step_ok]
+    d = dt[step_ok]
+    h = 0.25 * min(np.min(np.diff(edges_a)), np.min(np.diff(edges_b)))
+    n_sub = np.clip(np.ceil(np.hypot(a1 - a0, b1 - b0) / h).astype(int), 1, max_sub)
+    rep = np.repeat(np.arange(a0.size), n_sub)
+    start = np.cumsum(n_sub) - n_sub
+    frac = (np.arange(rep.size) - start[rep] + 0.5) / n_sub[rep]
+    pa = a0[rep] + frac * (a1 - a0)[rep]
+    pb = b0[rep] + frac * (b1 - b0)[rep]
+    w = (d / n_sub)[rep]
+    if radius > 0:
+        ox, oy = _sunflower(n_disc)
+        pa = (pa[:, None] + radius * ox[None, :]).ravel()
+        pb = (pb[:, None] + radius * oy[None, :]).ravel()
+        w = np.repeat(w / n_disc, n_disc)
+    na, nb = len(edges_a) - 1, len(edges_b) - 1
+    flat = flat_index(bin_index(pa, edges_a), bin_index(pb, edges_b), nb)
+    ok = flat >= 0
+    occ = np.bincount(flat[ok], w[ok], na * nb).reshape(na, nb)
+    return occ / max(float(np.sum(d)), 1e-300)
+
+
+def concentration_from_occupancy(
+    occ_small, occ_large, fines_fraction, visits_small=None, visits_large=None
+):
+    """C_f = C_f0 O_s / (C_f0 O_s + (1 - C_f0) O_L) per cell (Section 3), with a counting
+    error C(1 - C) sqrt(1/n_s + 1/n_L) from the visit counts when given (NaN where empty)."""
+    num = fines_fraction * occ_small
+    den = num + (1.0 - fines_fraction) * occ_large
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.where(den > 0, num / den, np.nan)
+        if visits_small is None or visits_large is None:
+            return c, None
+        err = (
+            c
+            * (1 - c)
+            * np.sqrt(1.0 / np.maximum(visits_small, 0.5) + 1.0 / np.maximum(visits_large, 0.5))
+        )
+    return c, err

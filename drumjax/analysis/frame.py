@@ -1,0 +1,256 @@
+"""The drum frame from trajectories: centre, sense and speed of rotation, repose angle, fill.
+
+Lab positions (n, 3) are reduced to the transverse plane (X horizontal, Z up) by naming the
+lab axis along the drum axis and the vertical lab axis. Everything else is measured:
+- a first centre, the sense and ω from a robust (RANSAC, then Tukey-biweight) fit of rigid
+  rotation v = Ω ẑ × (r - c) to the velocities, the active layer being the outliers;
+- the centre, refined by fitting a circle of radius R - d/2 through the outermost locations
+  (tracers touch the wall);
+- ω and the sense as the time-weighted median angular velocity about that centre of the
+  locations in a band along the wall (2 tracer diameters or 0.05 R, whichever is wider);
+- the repose angle ξ from the direction, seen from the centre, of the time-weighted centroid of
+  all locations (it lies on the normal of the free surface through the centre);
+- h (hence the fill) as the distance from the centre along that normal at which the
+  chord-normalised occupancy of locations falls to half its bulk value.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import DrumGeometry
+
+__all__ = [
+    "DrumFrame",
+    "plane_indices",
+    "fit_rigid_rotation",
+    "wall_centre",
+    "estimate_frame",
+]
+
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def plane_indices(axis: str, vertical: str = "z"):
+    """(axial, X, Z) lab indices for a drum axis and a vertical (up) lab axis."""
+    if axis not in AXES or vertical not in AXES or axis == vertical:
+        raise ValueError(f"axis = {axis!r}, vertical = {vertical!r}: need two different of x, y, z")
+    a, v = AXES[axis], AXES[vertical]
+    h = ({0, 1, 2} - {a, v}).pop()
+    return a, h, v
+
+
+@dataclass(frozen=True)
+class DrumFrame:
+    """Measured drum frame: radius (m), centre (X, Z) (m), ω (rad/s), sense (+1 ccw, -1 cw,
+    seen with X right and Z up), repose angle ξ (rad), fill and the lab axis indices."""
+
+    radius: float
+    centre: tuple
+    omega: float
+    sense: int
+    repose_angle: float
+    fill: float
+    axial: int
+    ix: int
+    iz: int
+
+    @property
+    def geometry(self) -> DrumGeometry:
+        return DrumGeometry(self.radius, self.fill)
+
+    def basis(self):
+        """Lab (X, Z) unit vectors e_x (down the surface) and e_y (into the bed)."""
+        c, s = math.cos(self.repose_angle), math.sin(self.repose_angle)
+        return np.array([-self.sense * c, -s]), np.array([self.sense * s, -c])
+
+    def plane(self, pos):
+        """(X - Xc, Z - Zc) of lab positions (n, 3), m."""
+        return pos[:, self.ix] - self.centre[0], pos[:, self.iz] - self.centre[1]
+
+    def to_bed(self, pos):
+        """Bed-frame x (along the surface from its upper end), y (depth) and axial z (m)."""
+        X, Z = self.plane(pos)
+        ex, ey = self.basis()
+        g = self.geometry
+        L, h = float(g.half_chord), float(g.h)
+        return L + X * ex[0] + Z * ex[1], -h + X * ey[0] + Z * ey[1], pos[:, self.axial]
+
+    def velocity_to_bed(self, vel):
+        """Bed-frame (u, v) and axial velocity of lab velocities (n, 3), m/s."""
+        ex, ey = self.basis()
+        vX, vZ = vel[:, self.ix], vel[:, self.iz]
+        return vX * ex[0] + vZ * ex[1], vX * ey[0] + vZ * ey[1], vel[:, self.axial]
+
+    def rigid_u(self, y):
+        """Bed-frame x-velocity of rigid rotation, -ω(h + y) (m/s)."""
+        return -self.omega * (float(self.geometry.h) + np.asarray(y))
+
+
+def _solve_rigid(X, Z, vX, vZ, w, centre):
+    if centre is None:
+        # vX = -Ω Z + a, vZ = Ω X + b, linear in (Ω, a, b); c = (-b/Ω, a/Ω).
+        n = X.size
+        A = np.zeros((2 * n, 3))
+        A[:n, 0], A[:n, 1] = -Z, 1.0
+        A[n:, 0], A[n:, 2] = X, 1.0
+        sw = np.sqrt(np.concatenate([w, w]))
+        sol, *_ = np.linalg.lstsq(A * sw[:, None], np.concatenate([vX, vZ]) * sw, rcond=None)
+        Om, a, b = sol
+        if Om == 0:
+            return 0.0, (0.0, 0.0)
+        return float(Om), (float(-b / Om), float(a / Om))
+    dX, dZ = X - centre[0], Z - centre[1]
+    Om = np.sum(w * (-dZ * vX + dX * vZ)) / max(np.sum(w * (dX**2 + dZ**2)), 1e-300)
+    return float(Om), tuple(centre)
+
+
+def _rigid_residual(X, Z, vX, vZ, Om, c):
+    return np.hypot(vX + Om * (Z - c[1]), vZ - Om * (X - c[0]))
+
+
+def fit_rigid_rotation(X, Z, vX, vZ, weights=None, centre=None, rel_tol=0.15, n_trials=400, seed=0):
+    """Robust fit of v = Ω ẑ × (r - c): returns (Ω (rad/s, + ccw), centre (Xc, Zc), inlier
+    weights). With ``centre`` given, only Ω is fitted.
+
+    The active layer can hold a third of the locations, too many for a plain M-estimator, so
+    the fit is RANSAC: rigid motions through random pairs of locations, scored by the time
+    in locations whose velocity lies within ``rel_tol`` of the rigid one; the best is refined
+    by Tukey-biweight reweighting with the scale of its inliers.
+    """
+    X, Z, vX, vZ = (np.asarray(a, float) for a in (X, Z, vX, vZ))
+    w0 = np.ones_like(X) if weights is None else np.asarray(weights, float)
+    rng = np.random.default_rng(seed)
+    sub = rng.choice(X.size, size=min(X.size, 20000), replace=False)
+    floor = 0.05 * np.median(np.hypot(vX, vZ))
+
+    def score(Om, c, idx):
+        r = _rigid_residual(X[idx], Z[idx], vX[idx], vZ[idx], Om, c)
+        lim = rel_tol * np.maximum(abs(Om) * np.hypot(X[idx] - c[0], Z[idx] - c[1]), floor)
+        return np.sum(w0[idx] * (r < lim))
+
+    best, best_score = None, -1.0
+    for _ in range(n_trials):
+        k = rng.choice(X.size, size=2 if centre is None else 1, replace=False)
+        Om, c = _solve_rigid(X[k], Z[k], vX[k], vZ[k], np.ones(k.size), centre)
+        if not np.isfinite(Om) or Om == 0 or max(abs(c[0]), abs(c[1])) > 1e6:
+            continue
+        sc = score(Om, c, sub)
+        if sc > best_score:
+            best, best_score = (Om, c), sc
+    if best is None:
+        raise ValueError("rigid-rotation fit failed: no usable pair of locations")
+    Om, c = best
+    r = _rigid_residual(X, Z, vX, vZ, Om, c)
+    lim = rel_tol * np.maximum(abs(Om) * np.hypot(X - c[0], Z - c[1]), floor)
+    inl = r < lim
+    scale = 1.4826 * np.median(r[inl]) + 1e-12
+    w = w0 * inl
+    for _ in range(20):
+        Om, c = _solve_rigid(X, Z, vX, vZ, w, centre)
+        u = _rigid_residual(X, Z, vX, vZ, Om, c) / (4.685 * scale)
+        w = w0 * np.where(u < 1, (1 - u**2) ** 2, 0.0)
+    return float(Om), (float(c[0]), float(c[1])), w
+
+
+def _weighted_median(v, w):
+    order = np.argsort(v)
+    cw = np.cumsum(w[order])
+    return float(v[order][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
+def _fill_from_h(radius, h):
+    theta = 2.0 * math.acos(min(max(h / radius, -1.0), 1.0))
+    return (theta - math.sin(theta)) / (2.0 * math.pi)
+
+
+def estimate_frame(
+    pos,
+    vel,
+    time_weight,
+    radius,
+    axis="y",
+    vertical="z",
+    centre=None,
+    n_bins=200,
+    tracer_diameter=0.0,
+) -> DrumFrame:
+    """Measure the drum frame from lab positions (n, 3), velocities (n, 3, NaN allowed) and
+    per-location time weights (s). ``radius`` (m) is given; ``centre`` optionally."""
+    axial, ix, iz = plane_indices(axis, vertical)
+    X, Z = pos[:, ix], pos[:, iz]
+    ok = np.isfinite(vel[:, ix]) & np.isfinite(vel[:, iz])
+    if ok.sum() < 50:
+        raise ValueError(f"only {int(ok.sum())} locations have velocities; need at least 50")
+    Om, c, _ = fit_rigid_rotation(X[ok], Z[ok], vel[ok, ix], vel[ok, iz], time_weight[ok], centre)
+    if centre is None:
+        # The wall pins the centre better than the (slightly slipping) rigid region does.
+        c = wall_centre(X, Z, radius - 0.5 * tracer_diameter, c)
+    # ω from the band along the wall, which the wall drives: deeper in, a real bed creeps
+    # (the DEM's inner passive region turns about 10 % slower than the drum).
+    dX, dZ = X[ok] - c[0], Z[ok] - c[1]
+    r = np.hypot(dX, dZ)
+    band = r > radius - max(2.0 * tracer_diameter, 0.05 * radius)
+    if band.sum() < 20:
+        raise ValueError(f"only {int(band.sum())} locations lie near the wall; cannot measure ω")
+    om = (dX * vel[ok, iz] - dZ * vel[ok, ix])[band] / r[band] ** 2
+    Om = _weighted_median(om, time_weight[ok][band])
+    sense = 1 if Om > 0 else -1
+    dX, dZ = X - c[0], Z - c[1]
+    W = time_weight.sum()
+    n_down = np.array([np.sum(time_weight * dX), np.sum(time_weight * dZ)]) / W
+    n_down /= np.hypot(*n_down)
+    xi = math.atan2(sense * n_down[0], -n_down[1])
+    # Distance p of each location from the centre along the surface normal (into the bed).
+    p = dX * n_down[0] + dZ * n_down[1]
+    edges = np.linspace(-radius, radius, n_bins + 1)
+    hist, _ = np.histogram(p, bins=edges, weights=time_weight)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    chord = 2.0 * np.sqrt(np.clip(radius**2 - mid**2, 0.0, None))
+    dens = np.where(chord > 0, hist / np.maximum(chord, 1e-300), 0.0)
+    bulk = np.median(dens[dens > 0.2 * dens.max()])
+    above = np.flatnonzero(dens >= 0.5 * bulk)
+    k = int(above[0])
+    if k == 0:
+        h = float(edges[0])
+    else:
+        # Linear interpolation of the half-bulk crossing between bins k-1 and k.
+        f0, f1 = dens[k - 1], dens[k]
+        h = float(mid[k - 1] + (0.5 * bulk - f0) / (f1 - f0) * (mid[k] - mid[k - 1]))
+    fill = _fill_from_h(radius, h)
+    return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz)
+
+
+def wall_centre(X, Z, wall_radius, c0, n_bins=48, q=0.995, n_iter=5):
+    """Centre (m) of the circle of radius ``wall_radius`` (R minus a tracer radius) through the
+    outermost locations: per angular bin about the current centre, the ``q`` quantile of the
+    distance; bins away from the wall (the free surface side) are dropped; Gauss-Newton."""
+    c = np.asarray(c0, float)
+    for _ in range(n_iter):
+        dX, dZ = X - c[0], Z - c[1]
+        r = np.hypot(dX, dZ)
+        ang = np.arctan2(dZ, dX)
+        k = np.clip(((ang + np.pi) / (2 * np.pi) * n_bins).astype(int), 0, n_bins - 1)
+        px, pz = [], []
+        for b in range(n_bins):
+            m = k == b
+            if m.sum() < 50:
+                continue
+            rq = np.quantile(r[m], q)
+            if rq < 0.9 * wall_radius:
+                continue  # the free surface, not the wall
+            j = np.flatnonzero(m)[np.argmin(np.abs(r[m] - rq))]
+            px.append(X[j])
+            pz.append(Z[j])
+        px, pz = np.asarray(px), np.asarray(pz)
+        if px.size < 5:
+            return tuple(c0)
+        for _ in range(10):
+            d = np.hypot(px - c[0], pz - c[1])
+            J = -np.stack([(px - c[0]) / d, (pz - c[1]) / d], 1)
+            step, *_ = np.linalg.lstsq(J, -(d - wall_radius), rcond=None)
+            c = c + step
+    return float(c[0]), float(c[1])

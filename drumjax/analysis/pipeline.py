@@ -1,0 +1,595 @@
+"""The `drumjax analyse` pipeline: config, trajectories -> drum frame -> fields -> outputs."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ConfigError, Key, read_toml, validate_sections
+from . import dispersion, fields, structure
+from .frame import DrumFrame, estimate_frame
+from .trajectories import (
+    Trajectories,
+    TrajectoryError,
+    local_polynomial_velocity,
+    read_trajectories,
+    segments,
+    time_weights,
+)
+
+__all__ = ["ANALYSIS_SCHEMA", "load_analysis_config", "AnalysisResult", "analyse", "run_config"]
+
+ANALYSIS_SCHEMA = {
+    "data": {
+        "files": Key(
+            "strings", True, doc="trajectory files (CSV or Parquet), relative to the config"
+        ),
+        "time_unit": Key("string", default="s", choices=("s", "ms"), doc="unit of the time column"),
+        "length_unit": Key("string", default="m", choices=("m", "mm", "cm"), doc="position unit"),
+        "t_column": Key("string", default="t", doc="time column"),
+        "x_column": Key("string", default="x", doc="lab x column"),
+        "y_column": Key("string", default="y", doc="lab y column"),
+        "z_column": Key("string", default="z", doc="lab z column"),
+        "id_column": Key("string", default="", doc="tracer id column ('' = one tracer per file)"),
+        "diameter_column": Key("string", default="", doc="tracer diameter column (same unit)"),
+        "error_column": Key("string", default="", doc="location error column (same unit)"),
+        "t_start_s": Key("number", default=0.0, low=0.0, open_low=False, doc="discard before"),
+        "t_end_s": Key("number", low=0.0, doc="discard after (s); optional"),
+        "max_gap_s": Key("number", default=0.05, low=0.0, doc="longer steps are gaps (s)"),
+    },
+    "drum": {
+        "radius_m": Key("number", True, low=0.0, doc="drum inner radius R (m)"),
+        "axis": Key("string", default="y", choices=("x", "y", "z"), doc="lab axis of the drum"),
+        "vertical": Key("string", default="z", choices=("x", "y", "z"), doc="lab axis pointing up"),
+        "rpm": Key("number", low=0.0, doc="stated speed (rev/min), checked against the data"),
+        "centre_m": Key("numbers", doc="drum centre (X, Z) in the transverse plane (m); optional"),
+        "fill": Key("number", low=0.0, high=0.5, doc="fill; measured when absent"),
+        "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="ξ (deg); measured when absent"),
+    },
+    "species": {
+        "split_diameter_m": Key("number", low=0.0, doc="tracers below this diameter are small"),
+        "small_ids": Key("numbers", doc="ids of small tracers (instead of a diameter column)"),
+        "fines_fraction": Key("number", True, low=0.0, high=1.0, doc="C_f0 of the bed"),
+    },
+    "analysis": {
+        "velocity_window": Key("integer", default=7, low=3, high=1001, doc="locations per fit"),
+        "velocity_degree": Key("integer", default=2, low=1, high=2, doc="local polynomial degree"),
+        "cell_m": Key("number", default=0.0025, low=0.0, doc="lab occupancy cell (m)"),
+        "occupancy_mode": Key(
+            "string", default="point", choices=("point", "path"), doc="time per location or path"
+        ),
+        "tracer_radius_m": Key("number", default=0.0, low=0.0, open_low=False, doc="path mode"),
+        "profile_positions": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L"),
+        "profile_half_width": Key("number", default=0.05, low=0.0, high=0.5, doc="band in x/2L"),
+        "profile_dy_m": Key("number", default=0.002, low=0.0, doc="depth bin (m)"),
+        "min_visits": Key(
+            "integer", default=5, low=1, high=100000, doc="visits for a bin to count"
+        ),
+        "delta_threshold": Key(
+            "number", default=0.1, low=0.0, high=1.0, doc="relative departure from rigid rotation"
+        ),
+        "surface_layer_m": Key("number", default=0.004, low=0.0, doc="depth of the u_s layer (m)"),
+        "dz_tau_min_s": Key("number", default=0.5, low=0.0, doc="shortest MSD lag (s)"),
+        "dz_tau_max_s": Key("number", default=5.0, low=0.0, doc="longest MSD lag (s)"),
+        "turnover_min_dwell_s": Key("number", default=0.2, low=0.0, open_low=False, doc="s"),
+        "rpm_tolerance": Key("number", default=0.05, low=0.0, doc="relative ω mismatch allowed"),
+    },
+}
+
+
+def load_analysis_config(path) -> dict:
+    """Read and validate an analysis TOML; file paths become absolute."""
+    path = Path(path)
+    cfg = validate_sections(
+        read_toml(path), ANALYSIS_SCHEMA, str(path), ("data", "drum", "species")
+    )
+    cfg["data"]["files"] = [str((path.parent / f).resolve()) for f in cfg["data"]["files"]]
+    sp = cfg["species"]
+    if (sp["split_diameter_m"] is None) == (sp["small_ids"] is None):
+        raise ConfigError(f"{path}: [species] give exactly one of split_diameter_m, small_ids")
+    if sp["split_diameter_m"] is not None and not cfg["data"]["diameter_column"]:
+        raise ConfigError(f"{path}: [species] split_diameter_m needs [data] diameter_column")
+    c = cfg["drum"]["centre_m"]
+    if c is not None and len(c) != 2:
+        raise ConfigError(f"{path}: [drum] centre_m = {c}: expected two numbers [X, Z]")
+    a = cfg["analysis"]
+    if a["velocity_window"] % 2 == 0:
+        raise ConfigError(
+            f"{path}: [analysis] velocity_window = {a['velocity_window']}: must be odd"
+        )
+    if a["dz_tau_max_s"] <= a["dz_tau_min_s"]:
+        raise ConfigError(f"{path}: [analysis] dz_tau_max_s must exceed dz_tau_min_s")
+    cfg["source"] = str(path)
+    return cfg
+
+
+@dataclass
+class AnalysisResult:
+    """Everything `drumjax analyse` computes: the frame, tables (dicts of columns), summary."""
+
+    frame: DrumFrame
+    summary: dict
+    tables: dict = field(default_factory=dict)
+    arrays: dict = field(default_factory=dict)
+
+
+def _species_masks(tr: Trajectories, sp: dict):
+    if sp["small_ids"] is not None:
+        small = np.isin(tr.tracer, np.asarray(sp["small_ids"], int))
+    else:
+        small = tr.diameter < sp["split_diameter_m"]
+    return {"small": small, "large": ~small}
+
+
+def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
+    """Run the whole analysis of trajectories ``tr`` with a validated config ``cfg``."""
+    d, dr, sp, a = cfg["data"], cfg["drum"], cfg["species"], cfg["analysis"]
+    if d["t_end_s"] is not None:
+        tr = tr.select(tr.t <= d["t_end_s"])
+    tr = tr.after(d["t_start_s"])
+    if len(tr) < 100:
+        raise TrajectoryError(f"only {len(tr)} locations remain after t_start_s/t_end_s")
+    gap = d["max_gap_s"]
+    seg = segments(tr, gap)
+    w = time_weights(tr, gap)
+    vel = local_polynomial_velocity(tr, a["velocity_window"], gap, a["velocity_degree"])
+    R = dr["radius_m"]
+    frame = estimate_frame(
+        tr.pos,
+        vel,
+        w,
+        R,
+        dr["axis"],
+        dr["vertical"],
+        None if dr["centre_m"] is None else tuple(dr["centre_m"]),
+        tracer_diameter=float(np.nanmedian(tr.diameter)) if np.isfinite(tr.diameter).any() else 0.0,
+    )
+    if dr["fill"] is not None or dr["repose_angle_deg"] is not None:
+        frame = DrumFrame(
+            frame.radius,
+            frame.centre,
+            frame.omega,
+            frame.sense,
+            frame.repose_angle
+            if dr["repose_angle_deg"] is None
+            else math.radians(dr["repose_angle_deg"]),
+            frame.fill if dr["fill"] is None else dr["fill"],
+            frame.axial,
+            frame.ix,
+            frame.iz,
+        )
+    warnings = []
+    if dr["rpm"] is not None:
+        stated = dr["rpm"] * 2 * math.pi / 60
+        rel = abs(frame.omega - stated) / stated
+        if rel > a["rpm_tolerance"]:
+            warnings.append(
+                f"measured ω = {frame.omega:.4f} rad/s differs from the stated "
+                f"{dr['rpm']} rpm ({stated:.4f} rad/s) by {100 * rel:.1f} %"
+            )
+    geo = frame.geometry
+    L, h = float(geo.half_chord), float(geo.h)
+    x, y, z = frame.to_bed(tr.pos)
+    u, v, _ = frame.velocity_to_bed(vel)
+    s = x / (2 * L)
+    masks = _species_masks(tr, sp)
+    masks = {k: m for k, m in masks.items() if m.any()}
+    tables, arrays = {}, {}
+
+    # Occupancy in the lab transverse plane (Fig. 11) and along the axis (Fig. 12).
+    cell = a["cell_m"]
+    n = int(math.ceil(R / cell))
+    edges = np.linspace(-n * cell, n * cell, 2 * n + 1)
+    X, Z = frame.plane(tr.pos)
+    dt = np.diff(tr.t)
+    step_ok = (tr.tracer[1:] == tr.tracer[:-1]) & (dt <= gap) & (dt > 0)
+    occ, vis = {}, {}
+    nb = len(edges) - 1
+    flat_lab = fields.flat_index(fields.bin_index(X, edges), fields.bin_index(Z, edges), nb)
+    for name, m in masks.items():
+        if a["occupancy_mode"] == "point":
+            occ[name] = fields.occupancy(X[m], Z[m], edges, edges, w[m])
+        else:
+            keep = m[:-1] & m[1:] & step_ok
+            occ[name] = fields.path_occupancy(X, Z, keep, dt, edges, edges, a["tracer_radius_m"])
+        f = np.where(m, flat_lab, -1)
+        vis[name] = np.bincount(
+            f[f >= 0], fields.visits(f, tr.tracer, seg)[f >= 0].astype(float), nb * nb
+        ).reshape(nb, nb)
+    arrays["lab_edges_m"] = edges
+    arrays["occupancy"] = occ
+    zc = tr.pos[:, frame.axial]
+    z_edges = np.linspace(np.min(zc), np.max(zc), 41)
+    arrays["axial_edges_m"] = z_edges
+    arrays["axial_occupancy"] = {
+        k: np.histogram(zc[m], z_edges, weights=w[m])[0] / max(w[m].sum(), 1e-300)
+        for k, m in masks.items()
+    }
+    cols = {"X_m": [], "Z_m": [], "species": [], "occupancy": [], "visits": []}
+    cX = 0.5 * (edges[1:] + edges[:-1])
+    GX, GZ = np.meshgrid(cX, cX, indexing="ij")
+    for name in occ:
+        cols["X_m"] += list(GX.ravel())
+        cols["Z_m"] += list(GZ.ravel())
+        cols["species"] += [name] * GX.size
+        cols["occupancy"] += list(occ[name].ravel())
+        cols["visits"] += list(vis[name].ravel())
+    tables["occupancy_lab"] = cols
+
+    # Velocity vector field in the lab plane (Fig. 5): mean, std and count per cell.
+    st = fields.binned_stats(
+        flat_lab,
+        nb * nb,
+        np.stack([vel[:, frame.ix], vel[:, frame.iz], u, v], 1),
+        w,
+        fields.visits(flat_lab, tr.tracer, seg),
+    )
+    tables["velocity_field"] = {
+        "X_m": GX.ravel(),
+        "Z_m": GZ.ravel(),
+        "vX_m_s": st["mean"][:, 0],
+        "vZ_m_s": st["mean"][:, 1],
+        "vX_std_m_s": st["std"][:, 0],
+        "vZ_std_m_s": st["std"][:, 1],
+        "u_bed_m_s": st["mean"][:, 2],
+        "v_bed_m_s": st["mean"][:, 3],
+        "count": st["count"],
+        "visits": st["visits"],
+    }
+
+    # u(y) profiles per species and pooled (Fig. 6, 7, 10); δ, α, Λ from the pooled ones.
+    pos_s = np.asarray(a["profile_positions"])
+    y_edges = np.arange(0.0, float(geo.bed_depth(L)) + a["profile_dy_m"], a["profile_dy_m"])
+    prof_rows = {
+        k: []
+        for k in (
+            "x_over_2L",
+            "x_m",
+            "y_m",
+            "species",
+            "u_m_s",
+            "u_err_m_s",
+            "u_std_m_s",
+            "v_m_s",
+            "v_err_m_s",
+            "visits",
+            "count",
+        )
+    }
+    depth_rows = {
+        k: []
+        for k in (
+            "x_over_2L",
+            "x_m",
+            "delta_m",
+            "delta_err_m",
+            "alpha_m",
+            "alpha_err_m",
+            "Lambda",
+            "Lambda_err",
+            "bed_depth_m",
+        )
+    }
+    groups = dict(masks)
+    groups["all"] = np.ones(len(tr), bool)
+    pooled = None
+    for name, m in groups.items():
+        pr = structure.velocity_profiles(
+            s[m],
+            y[m],
+            u[m],
+            v[m],
+            w[m],
+            tr.tracer[m],
+            seg[m],
+            pos_s,
+            a["profile_half_width"],
+            y_edges,
+        )
+        if name == "all":
+            pooled = pr
+        for k, sk in enumerate(pos_s):
+            good = pr["visits"][k] >= a["min_visits"]
+            for j in np.flatnonzero(good):
+                prof_rows["x_over_2L"].append(sk)
+                prof_rows["x_m"].append(2 * L * sk)
+                prof_rows["y_m"].append(pr["y"][j])
+                prof_rows["species"].append(name)
+                prof_rows["u_m_s"].append(pr["u"][k, j])
+                prof_rows["u_err_m_s"].append(pr["u_se"][k, j])
+                prof_rows["u_std_m_s"].append(pr["u_std"][k, j])
+                prof_rows["v_m_s"].append(pr["v"][k, j])
+                prof_rows["v_err_m_s"].append(pr["v_se"][k, j])
+                prof_rows["visits"].append(pr["visits"][k, j])
+                prof_rows["count"].append(pr["count"][k, j])
+    tables["velocity_profiles"] = prof_rows
+    for k, sk in enumerate(pos_s):
+        Hw = float(geo.bed_depth(2 * L * sk))
+        dlt, sd, alp, sa = structure.layer_depths(
+            pooled["y"],
+            pooled["u"][k],
+            pooled["u_se"][k],
+            frame.rigid_u,
+            a["delta_threshold"],
+            a["min_visits"],
+            pooled["visits"][k],
+            Hw,
+        )
+        lam = alp / dlt if np.isfinite(alp) and np.isfinite(dlt) else np.nan
+        lam_err = lam * np.hypot(sa / alp, sd / dlt) if np.isfinite(lam) else np.nan
+        for key, val in zip(
+            depth_rows, (sk, 2 * L * sk, dlt, sd, alp, sa, lam, lam_err, Hw), strict=False
+        ):
+            depth_rows[key].append(float(val))
+    tables["layer_depths"] = depth_rows
+    arrays["pooled_profiles"] = pooled
+
+    # Surface velocity (Fig. 8, 9).
+    s_edges = np.linspace(0.0, 1.0, 21)
+    sv = structure.surface_velocity(s, y, u, v, w, tr.tracer, seg, s_edges, a["surface_layer_m"])
+    good = sv["visits"] >= a["min_visits"]
+    mid = np.flatnonzero(good)
+    u_m = float(np.interp(0.5, sv["s"][mid], sv["us"][mid])) if mid.size >= 2 else np.nan
+    tables["surface_velocity"] = {
+        "x_over_2L": sv["s"][good],
+        "x_over_L": 2 * sv["s"][good],
+        "x_m": 2 * L * sv["s"][good],
+        "us_m_s": sv["us"][good],
+        "us_err_m_s": sv["us_se"][good],
+        "us_over_um": sv["us"][good] / u_m,
+        "vs_m_s": sv["vs"][good],
+        "vs_err_m_s": sv["vs_se"][good],
+        "visits": sv["visits"][good],
+    }
+
+    # Concentration from occupancy in the bed frame (Fig. 14, 15), as y/H_w profiles.
+    conc_rows = {
+        k: []
+        for k in (
+            "x_over_2L",
+            "y_over_Hw",
+            "occupancy_small",
+            "occupancy_large",
+            "visits_small",
+            "visits_large",
+            "concentration",
+            "concentration_err",
+        )
+    }
+    if "small" in masks and "large" in masks:
+        eta = y / np.maximum(np.asarray(geo.bed_depth(np.clip(x, 0.0, 2 * L))), 1e-9)
+        eta_edges = np.linspace(0.0, 1.0, 11)
+        ie = fields.bin_index(eta, eta_edges)
+        o, vv = {}, {}
+        for name in ("small", "large"):
+            m = masks[name]
+            tot = w[m].sum()
+            o[name], vv[name] = [], []
+            for sk in pos_s:
+                band = (np.abs(s - sk) < a["profile_half_width"]) & m
+                f = np.where(band, ie, -1)
+                o[name].append(np.bincount(f[f >= 0], w[f >= 0], 10) / tot)
+                vv[name].append(
+                    np.bincount(
+                        f[f >= 0], fields.visits(f, tr.tracer, seg)[f >= 0].astype(float), 10
+                    )
+                )
+        for k, sk in enumerate(pos_s):
+            c, e = fields.concentration_from_occupancy(
+                o["small"][k], o["large"][k], sp["fines_fraction"], vv["small"][k], vv["large"][k]
+            )
+            for j in range(10):
+                for key, val in zip(
+                    conc_rows,
+                    (
+                        sk,
+                        0.5 * (eta_edges[j] + eta_edges[j + 1]),
+                        o["small"][k][j],
+                        o["large"][k][j],
+                        vv["small"][k][j],
+                        vv["large"][k][j],
+                        c[j],
+                        e[j],
+                    ),
+                    strict=False,
+                ):
+                    conc_rows[key].append(float(val))
+    tables["concentration_profiles"] = conc_rows
+
+    # Axial dispersion (Eq. 12).
+    disp = dispersion.dispersion_per_tracer(
+        tr.t, z, tr.tracer, seg, a["dz_tau_min_s"], a["dz_tau_max_s"]
+    )
+    species_of = {
+        int(t): (
+            "small" if masks.get("small", np.zeros(len(tr), bool))[tr.tracer == t][0] else "large"
+        )
+        for t in tr.tracer_ids
+    }
+    tables["dispersion"] = {
+        "tracer_id": list(disp),
+        "species": [species_of[t] for t in disp],
+        "Dz_m2_s": [disp[t]["Dz_m2_s"] for t in disp],
+        "Dz_err_m2_s": [disp[t]["Dz_se_m2_s"] for t in disp],
+        "intercept_m2": [disp[t]["intercept_m2"] for t in disp],
+        "duration_s": [disp[t]["duration_s"] for t in disp],
+    }
+    arrays["msd"] = disp
+    dz_summary = {}
+    for name in masks:
+        vals = np.asarray([disp[t]["Dz_m2_s"] for t in disp if species_of[t] == name])
+        vals = vals[np.isfinite(vals)]
+        if vals.size:
+            err = (
+                float(np.std(vals, ddof=1) / np.sqrt(vals.size))
+                if vals.size > 1
+                else (float(disp[next(t for t in disp if species_of[t] == name)]["Dz_se_m2_s"]))
+            )
+            dz_summary[name] = {
+                "value": float(np.mean(vals)),
+                "err": err,
+                "n_tracers": int(vals.size),
+            }
+
+    # Turnover from the data: time between entries into the active layer (checked vs Eq. 17).
+    ok = np.isfinite(depth_rows["delta_m"])
+    turnover = {}
+    if ok.sum() >= 2:
+        sx = np.asarray(depth_rows["x_m"])[ok]
+        sd = np.asarray(depth_rows["delta_m"])[ok]
+        # δ vanishes at the chord ends.
+        xs = np.r_[0.0, sx, 2 * L]
+        ds = np.r_[0.0, sd, 0.0]
+
+        def delta_of_x(xx):
+            return np.interp(xx, xs, ds)
+
+        for name, m in masks.items():
+            iv, _ = structure.active_layer_entries(
+                tr.t[m], x[m], y[m], tr.tracer[m], seg[m], delta_of_x, a["turnover_min_dwell_s"]
+            )
+            if iv.size:
+                turnover[name] = {
+                    "value": float(np.mean(iv)),
+                    "err": float(np.std(iv, ddof=1) / np.sqrt(iv.size)) if iv.size > 1 else None,
+                    "n_intervals": int(iv.size),
+                }
+    summary = {
+        "omega_rad_s": frame.omega,
+        "rpm_measured": frame.omega * 60 / (2 * math.pi),
+        "rpm_stated": dr["rpm"],
+        "sense": "ccw" if frame.sense > 0 else "cw",
+        "centre_m": list(frame.centre),
+        "repose_angle_deg": math.degrees(frame.repose_angle),
+        "fill": frame.fill,
+        "h_m": h,
+        "half_chord_m": L,
+        "delta_m": {
+            "x_over_2L": depth_rows["x_over_2L"],
+            "value": depth_rows["delta_m"],
+            "err": depth_rows["delta_err_m"],
+        },
+        "alpha_m": {
+            "x_over_2L": depth_rows["x_over_2L"],
+            "value": depth_rows["alpha_m"],
+            "err": depth_rows["alpha_err_m"],
+        },
+        "Lambda": {
+            "x_over_2L": depth_rows["x_over_2L"],
+            "value": depth_rows["Lambda"],
+            "err": depth_rows["Lambda_err"],
+        },
+        "u_m_m_s": u_m,
+        "Dz_m2_s": dz_summary,
+        "turnover_s": turnover,
+        "n_locations": int(len(tr)),
+        "n_tracers": int(tr.tracer_ids.size),
+        "tracking_time_s": float(w.sum()),
+        "warnings": warnings,
+    }
+    return AnalysisResult(frame, summary, tables, arrays)
+
+
+def run_config(path):
+    """Load an analysis config, read its trajectories and analyse them."""
+    cfg = load_analysis_config(path)
+    d = cfg["data"]
+    columns = {
+        "t": d["t_column"],
+        "x": d["x_column"],
+        "y": d["y_column"],
+        "z": d["z_column"],
+        "id": d["id_column"] or None,
+        "diameter": d["diameter_column"] or None,
+        "error": d["error_column"] or None,
+    }
+    tr = read_trajectories(d["files"], columns, d["time_unit"], d["length_unit"])
+    return analyse(tr, cfg), cfg
+
+
+PROFILE_FILES = {
+    "velocity_profiles": "velocity_profiles.csv",
+    "surface_velocity": "surface_velocity.csv",
+    "layer_depths": "layer_depths.csv",
+    "concentration_profiles": "concentration_profiles.csv",
+}
+OTHER_FILES = {
+    "occupancy_lab": "occupancy_lab.csv",
+    "velocity_field": "velocity_field.csv",
+    "dispersion": "dispersion.csv",
+}
+
+
+def _nan_to_none(obj):
+    """JSON has no NaN: quantities that could not be measured are written as null."""
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_nan_to_none(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path) -> list:
+    """Write tables (CSV), summary.json and figures into folder ``tmp``; return file names."""
+    import pandas as pd
+
+    from .. import plots
+    from .._io import write_json
+
+    written = []
+    for key, name in {**PROFILE_FILES, **OTHER_FILES}.items():
+        pd.DataFrame(result.tables[key]).to_csv(tmp / name, index=False)
+        written.append(name)
+    msd_rows = {"tracer_id": [], "lag_s": [], "msd_m2": [], "pairs": []}
+    for tid, d in result.arrays["msd"].items():
+        msd_rows["tracer_id"] += [tid] * len(d["lags_s"])
+        msd_rows["lag_s"] += list(d["lags_s"])
+        msd_rows["msd_m2"] += list(d["msd_m2"])
+        msd_rows["pairs"] += list(d["pairs"])
+    pd.DataFrame(msd_rows).to_csv(tmp / "msd.csv", index=False)
+    e = result.arrays["axial_edges_m"]
+    ax_rows = {"z_m": 0.5 * (e[1:] + e[:-1])}
+    for k, v in result.arrays["axial_occupancy"].items():
+        ax_rows[f"occupancy_{k}"] = v
+    pd.DataFrame(ax_rows).to_csv(tmp / "axial_occupancy.csv", index=False)
+    written += ["msd.csv", "axial_occupancy.csv"]
+    summary = _nan_to_none(dict(result.summary))
+    summary["config"] = {k: v for k, v in cfg.items() if k != "source"}
+    write_json(tmp / "summary.json", summary)
+    written.append("summary.json")
+    R = result.frame.radius
+    figs = {
+        "velocity_field.png": plots.plot_velocity_field(result.tables["velocity_field"], R).figure,
+        "occupancy.png": plots.plot_occupancy_maps(
+            result.arrays["lab_edges_m"], result.arrays["occupancy"], R
+        ),
+        "velocity_profiles.png": plots.plot_velocity_profiles(
+            result.tables["velocity_profiles"], cfg["analysis"]["profile_positions"]
+        ),
+        "surface_velocity.png": plots.plot_surface_velocity(
+            result.tables["surface_velocity"]
+        ).figure,
+        "axial_occupancy.png": plots.plot_axial_occupancy(
+            e, result.arrays["axial_occupancy"]
+        ).figure,
+        "msd.png": plots.plot_msd(
+            result.arrays["msd"],
+            dict(
+                zip(
+                    result.tables["dispersion"]["tracer_id"],
+                    result.tables["dispersion"]["species"],
+                    strict=False,
+                )
+            ),
+        ).figure,
+    }
+    for name, fig in figs.items():
+        fig.savefig(tmp / name, dpi=130)
+        plots.plt.close(fig)
+        written.append(name)
+    return written

@@ -1,0 +1,119 @@
+"""Bed structure from binned bed-frame velocities: u(y) profiles, the active-layer depth δ(x),
+the flow-reversal depth α(x), Λ = α/δ, the surface velocity u_s(x) and measured turnover.
+
+Criterion for δ (stated in docs/analysis.md): scanning a profile u(y) up from the wall, δ is the
+depth at which the mean u first departs from the rigid-body line u_r = -ω(h + y) by more than
+``threshold`` × |u_r| and by more than 3 standard errors, linearly interpolated between bins.
+α is the zero crossing of u(y) below the surface, also interpolated.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .fields import bin_index, binned_stats, visits
+
+__all__ = ["velocity_profiles", "layer_depths", "surface_velocity", "active_layer_entries"]
+
+
+def velocity_profiles(s, y, u, v, w, tracer, segment, s_positions, half_width, y_edges):
+    """u(y) and v(y) statistics in bands |x/2L - s_k| < half_width: a dict of (n_s, n_y) arrays
+    (mean/se/std/visits for u and v, and y centres)."""
+    n_y = len(y_edges) - 1
+    out = {k: np.full((len(s_positions), n_y), np.nan) for k in ("u", "u_se", "u_std", "v", "v_se")}
+    out["visits"] = np.zeros((len(s_positions), n_y))
+    out["count"] = np.zeros((len(s_positions), n_y))
+    iy = bin_index(y, y_edges)
+    for k, sk in enumerate(s_positions):
+        band = np.abs(s - sk) < half_width
+        flat = np.where(band, iy, -1)
+        st = binned_stats(flat, n_y, np.stack([u, v], 1), w, visits(flat, tracer, segment))
+        out["u"][k], out["v"][k] = st["mean"][:, 0], st["mean"][:, 1]
+        out["u_se"][k], out["v_se"][k] = st["se"][:, 0], st["se"][:, 1]
+        out["u_std"][k] = st["std"][:, 0]
+        out["visits"][k], out["count"][k] = st["visits"], st["count"]
+    out["y"] = 0.5 * (y_edges[1:] + y_edges[:-1])
+    return out
+
+
+def _crossing(y, f, k):
+    """Linear zero of f between bins k and k+1."""
+    f0, f1 = f[k], f[k + 1]
+    return y[k] + f0 / (f0 - f1) * (y[k + 1] - y[k])
+
+
+def layer_depths(y, u, u_se, rigid_u, threshold=0.1, min_visits=None, visits_=None, bed_depth=None):
+    """(δ, σ_δ, α, σ_α) of one u(y) profile (m); NaN where no crossing is found."""
+    y = np.asarray(y)
+    good = np.isfinite(u)
+    if min_visits is not None and visits_ is not None:
+        good &= visits_ >= min_visits
+    if bed_depth is not None:
+        good &= y < bed_depth
+    idx = np.flatnonzero(good)
+    if idx.size < 4:
+        return (np.nan,) * 4
+    yy, uu, se = y[idx], u[idx], u_se[idx]
+    ur = rigid_u(yy)
+    dev = np.abs(uu - ur) - np.maximum(threshold * np.abs(ur), 3.0 * se)
+    delta = sig_d = np.nan
+    # Deepest bin that departs, with the next deeper one rigid: the interface lies between.
+    dep = np.flatnonzero(dev > 0)
+    if dep.size and dep[-1] < yy.size - 1:
+        k = dep[-1]
+        delta = _crossing(yy, dev, k)
+        slope = abs((dev[k + 1] - dev[k]) / (yy[k + 1] - yy[k]))
+        sig_d = np.hypot(
+            np.hypot(se[k], se[k + 1]) / max(slope, 1e-300), (yy[k + 1] - yy[k]) / np.sqrt(12.0)
+        )
+    alpha = sig_a = np.nan
+    neg = np.flatnonzero((uu[:-1] > 0) & (uu[1:] <= 0))
+    if neg.size:
+        k = neg[0]
+        alpha = _crossing(yy, uu, k)
+        slope = abs((uu[k + 1] - uu[k]) / (yy[k + 1] - yy[k]))
+        sig_a = np.hypot(se[k], se[k + 1]) / max(slope, 1e-300)
+    return delta, sig_d, alpha, sig_a
+
+
+def surface_velocity(s, y, u, v, w, tracer, segment, s_edges, layer):
+    """Mean u and v of locations shallower than ``layer`` (m) per x/2L bin: the surface
+    velocity u_s(x) and the surface y-velocity (dict of arrays, SI)."""
+    n = len(s_edges) - 1
+    flat = np.where(y < layer, bin_index(s, s_edges), -1)
+    st = binned_stats(flat, n, np.stack([u, v], 1), w, visits(flat, tracer, segment))
+    return {
+        "s": 0.5 * (s_edges[1:] + s_edges[:-1]),
+        "us": st["mean"][:, 0],
+        "us_se": st["se"][:, 0],
+        "vs": st["mean"][:, 1],
+        "vs_se": st["se"][:, 1],
+        "visits": st["visits"],
+    }
+
+
+def active_layer_entries(t, x, y, tracer, segment, delta_of_x, min_dwell=0.1):
+    """Times between successive entries into the active layer (y < δ(x)), per location
+    stream: an entry counts after at least ``min_dwell`` s in the passive region. Returns
+    (intervals (s), tracer of each interval)."""
+    active = y < delta_of_x(x)
+    intervals, owners = [], []
+    starts = np.flatnonzero(
+        np.r_[True, (tracer[1:] != tracer[:-1]) | (segment[1:] != segment[:-1])]
+    )
+    ends = np.r_[starts[1:], t.size]
+    for a, b in zip(starts, ends, strict=False):
+        last_entry = None
+        passive_since = None
+        for i in range(a, b):
+            if not active[i]:
+                if passive_since is None:
+                    passive_since = t[i]
+                continue
+            if passive_since is not None and t[i] - passive_since >= min_dwell:
+                if last_entry is not None:
+                    intervals.append(t[i] - last_entry)
+                    owners.append(tracer[i])
+                last_entry = t[i]
+            passive_since = None
+    return np.asarray(intervals), np.asarray(owners)
