@@ -122,14 +122,14 @@ def _validate_frame(df, path, columns, t_scale, l_scale, default_id):
             k = int(np.flatnonzero(dt < 0)[0])
             raise TrajectoryError(
                 f"{path}: row {rows[k + 1] + 2}, column {columns['t']!r}: time "
-                f"{df[columns['t']].iloc[rows[k + 1]]!r} is earlier than the previous row of "
+                f"{df[columns['t']].iloc[rows[k + 1]]} is earlier than the previous row of "
                 f"tracer {tid}; sort the file by time"
             )
         if np.any(dt == 0):
             k = int(np.flatnonzero(dt == 0)[0])
             raise TrajectoryError(
                 f"{path}: row {rows[k + 1] + 2}, column {columns['t']!r}: duplicate time "
-                f"{df[columns['t']].iloc[rows[k + 1]]!r} for tracer {tid}"
+                f"{df[columns['t']].iloc[rows[k + 1]]} for tracer {tid}"
             )
     return t, pos, ids, diam, err
 

@@ -1,0 +1,152 @@
+"""Synthetic PEPT: tracers moved by the model's flow, percolation and diffusion, then "measured".
+
+In the bed frame a tracer obeys the Itô SDE
+    dx = u dt,    dy = (v + v_p + ∂D/∂y) dt + sqrt(2 D) dW,    dz = sqrt(2 D_z) dW_z,
+whose Fokker-Planck equation is the dilute (C -> 0) form of Eq. 1: the ∂D/∂y drift makes the
+density flux v_p P - D ∂P/∂y, as in Eq. 1, not the Itô artefact -∂(D P)/∂y. Advection is
+midpoint (RK2); noise is Euler-Maruyama; tracers reflect at the surface and the wall, and
+non-advective steps reflect at the interface y = δ, which Eq. 1's zero-flux face makes a
+barrier to percolation and diffusion (D drops to zero there, a jump Itô's ∂D/∂y cannot see). Then
+PEPT effects are added: Gaussian location noise, a sampling interval, and drop-out gaps.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .analysis.trajectories import Trajectories
+from .analysis.frame import plane_indices
+from .geometry import bed_to_lab
+from .model import DrumModel
+
+__all__ = ["simulate_bed", "to_lab", "add_pept_effects", "uniform_bed_points"]
+
+
+def uniform_bed_points(model: DrumModel, n, seed=0):
+    """``n`` bed-frame points (x, y) uniform over the bed cross-section (m)."""
+    rng = np.random.default_rng(seed)
+    g = model.geometry
+    R, L, h = float(g.radius), float(g.half_chord), float(g.h)
+    out = []
+    while sum(len(o) for o in out) < n:
+        X = rng.uniform(-L, L, 4 * n)
+        Y = rng.uniform(0.0, R - h, 4 * n)
+        keep = (X**2 + (Y + h) ** 2) < R**2
+        out.append(np.stack([X[keep] + L, Y[keep]], 1))
+    return np.concatenate(out)[:n]
+
+
+def simulate_bed(
+    model: DrumModel,
+    x0,
+    y0,
+    duration,
+    dt,
+    seed=0,
+    percolate=True,
+    diffuse=True,
+    axial_diffusivity=None,
+    save_every=1,
+):
+    """Bed-frame paths (t (n_t,), x, y, z (n_t, n_tracers)) of tracers started at (x0, y0).
+
+    ``percolate`` adds the Savage-Lun drift (small tracers); ``diffuse`` the shear diffusion.
+    The axial walk uses ``axial_diffusivity``: None for the local D_y, or a number (m²/s).
+    """
+    flow, geo = model.flow, model.geometry
+    L = geo.half_chord
+    n_steps = int(round(duration / dt))
+    n_save = n_steps // save_every
+
+    def D(x, y):
+        return model.diffusivity(x, y) if diffuse else jnp.zeros_like(y)
+
+    def drift(x, y):
+        u, v = flow.velocity(x, y)
+        vp = model.percolation_velocity(x, y) if percolate else 0.0
+        dDdy = jax.grad(lambda yy: D(x, yy))(y) if diffuse else 0.0
+        return u, v, vp + dDdy
+
+    def reflect(x, y):
+        x = jnp.clip(x, 1e-9, 2.0 * L - 1e-9)
+        y = jnp.abs(y)
+        Hw = geo.bed_depth(x)
+        y = jnp.where(y > Hw, 2.0 * Hw - y, y)
+        return x, jnp.clip(y, 0.0, Hw)
+
+    def one_step(state, key):
+        x, y, z = state
+        k1, k2 = jax.random.split(key)
+        ux, uy, wy = drift(x, y)
+        xm, ym = reflect(x + 0.5 * dt * ux, y + 0.5 * dt * (uy + wy))
+        ux, uy, wy = drift(xm, ym)
+        d = D(x, y)
+        x_new, y_adv = reflect(x + dt * ux, y + dt * uy)
+        y_new = y_adv + dt * wy + jnp.sqrt(2.0 * d * dt) * jax.random.normal(k1)
+        # Percolation and diffusion act only inside the active layer, and Eq. 1 carries no
+        # such flux across y = δ: a non-advective step that would cross it is reflected.
+        dl = flow.delta(x_new)
+        y_new = jnp.where((y_adv < dl) & (y_new > dl), 2.0 * dl - y_new, y_new)
+        x_new, y_new = reflect(x_new, y_new)
+        dz_coef = d if axial_diffusivity is None else axial_diffusivity
+        z_new = z + jnp.sqrt(2.0 * dz_coef * dt) * jax.random.normal(k2)
+        return (x_new, y_new, z_new), None
+
+    def block(state, key):
+        keys = jax.random.split(key, save_every)
+        state, _ = jax.lax.scan(one_step, state, keys)
+        return state, state
+
+    @jax.jit
+    def run(x0, y0, key):
+        def single(x, y, k):
+            _, path = jax.lax.scan(block, (x, y, jnp.zeros_like(x)), jax.random.split(k, n_save))
+            return path
+
+        keys = jax.random.split(key, x0.shape[0])
+        return jax.vmap(single)(x0, y0, keys)
+
+    x0 = jnp.asarray(x0, float)
+    y0 = jnp.asarray(y0, float)
+    xs, ys, zs = run(x0, y0, jax.random.PRNGKey(seed))
+    t = dt * save_every * np.arange(1, n_save + 1)
+    return t, np.asarray(xs).T, np.asarray(ys).T, np.asarray(zs).T
+
+
+def to_lab(model: DrumModel, t, x, y, z, sense=1, centre=(0.0, 0.0), axis="y", vertical="z",
+           diameter=np.nan, first_id=1) -> Trajectories:
+    """Lab-frame :class:`Trajectories` of bed-frame paths (n_t, n_tracers) from
+    :func:`simulate_bed`, for a drum with the model's repose angle."""
+    X, Z = bed_to_lab(x, y, model.geometry, model.repose_angle, centre, sense)
+    X, Z = np.asarray(X), np.asarray(Z)
+    axial, ix, iz = plane_indices(axis, vertical)
+    n_t, n = x.shape
+    pos = np.zeros((n_t * n, 3))
+    order = lambda a: np.asarray(a).T.ravel()  # noqa: E731 (tracer-major)
+    pos[:, ix], pos[:, iz], pos[:, axial] = order(X), order(Z), order(z)
+    tt = np.tile(t, n)
+    ids = np.repeat(np.arange(first_id, first_id + n), n_t)
+    return Trajectories(tt, pos, ids, np.full(tt.size, diameter), np.full(tt.size, np.nan))
+
+
+def add_pept_effects(tr: Trajectories, noise=0.0, every=1, dropout_rate=0.0,
+                     dropout_mean=0.05, seed=0) -> Trajectories:
+    """Subsample every ``every``-th location, drop gaps (Poisson-started at ``dropout_rate``
+    per second, exponentially long with mean ``dropout_mean`` s), add isotropic Gaussian
+    location noise of standard deviation ``noise`` (m) and record it as the error."""
+    rng = np.random.default_rng(seed)
+    keep = np.zeros(len(tr), bool)
+    for tid in tr.tracer_ids:
+        rows = np.flatnonzero(tr.tracer == tid)[::every]
+        ok = np.ones(rows.size, bool)
+        if dropout_rate > 0:
+            t = tr.t[rows]
+            n_gaps = rng.poisson(dropout_rate * (t[-1] - t[0]))
+            for start in rng.uniform(t[0], t[-1], n_gaps):
+                ok &= ~((t >= start) & (t < start + rng.exponential(dropout_mean)))
+        keep[rows[ok]] = True
+    out = tr.select(keep)
+    pos = out.pos + rng.normal(0.0, noise, out.pos.shape) if noise > 0 else out.pos
+    return Trajectories(out.t, pos, out.tracer, out.diameter, np.full(len(out), noise), out.sources)

@@ -1,0 +1,283 @@
+"""PEPT analysis on synthetic trajectories with known truth, bad files, and the DEM example."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import drumjax as dj
+from drumjax import synth
+from drumjax.analysis import (
+    Trajectories,
+    TrajectoryError,
+    dispersion_per_tracer,
+    fit_rigid_rotation,
+    layer_depths,
+    local_polynomial_velocity,
+    occupancy,
+    path_occupancy,
+    pipeline,
+    read_trajectories,
+    segments,
+    time_weights,
+    velocity_profiles,
+)
+from drumjax.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "data" / "examples"
+SHARED = ROOT.parent / "shared" / "data" / "dem_drum_14p87rpm"
+
+
+def make_traj(t, pos, ids=None):
+    n = len(t)
+    ids = np.zeros(n, int) if ids is None else ids
+    return Trajectories(np.asarray(t), np.asarray(pos), ids, np.full(n, np.nan), np.full(n, np.nan))
+
+
+def test_local_polynomial_velocity_exact_on_quadratic_and_nan_at_ends():
+    t = np.linspace(0.0, 1.0, 101)
+    pos = np.stack([3 * t**2, -2 * t, 0.5 + 0 * t], 1)
+    v = local_polynomial_velocity(make_traj(t, pos), window=7, max_gap=0.02)
+    np.testing.assert_allclose(v[3:-3, 0], 6 * t[3:-3], atol=1e-10)
+    np.testing.assert_allclose(v[3:-3, 1], -2.0, atol=1e-10)
+    assert np.isnan(v[:3]).all() and np.isnan(v[-3:]).all()
+
+
+def test_gaps_split_segments_and_carry_no_time():
+    t = np.r_[np.arange(0, 1, 0.01), np.arange(2, 3, 0.01)]
+    tr = make_traj(t, np.zeros((t.size, 3)))
+    seg = segments(tr, 0.05)
+    assert seg[0] == 0 and seg[-1] == 1
+    w = time_weights(tr, 0.05)
+    assert w.sum() == pytest.approx(0.99 + 0.99, rel=1e-9)
+
+
+def rigid_tracers(omega=1.3, centre=(0.004, -0.003), n=30, noise=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, 10.0, 0.01)
+    rows = []
+    for _k in range(n):
+        r = rng.uniform(0.005, 0.048)
+        ph = rng.uniform(0, 2 * np.pi)
+        X = centre[0] + r * np.cos(ph + omega * t)
+        Z = centre[1] + r * np.sin(ph + omega * t)
+        rows.append(np.stack([X, rng.uniform(0, 0.01) + 0 * t, Z], 1))
+    pos = np.concatenate(rows) + rng.normal(0, noise, (n * t.size, 3))
+    return make_traj(np.tile(t, n), pos, np.repeat(np.arange(n), t.size))
+
+
+def test_rigid_rotation_gives_omega_centre_and_no_active_layer():
+    tr = rigid_tracers(noise=5e-4)
+    v = local_polynomial_velocity(tr, 15, 0.05)
+    ok = np.isfinite(v[:, 0])
+    Om, c, _ = fit_rigid_rotation(tr.pos[ok, 0], tr.pos[ok, 2], v[ok, 0], v[ok, 2])
+    assert Om == pytest.approx(1.3, rel=5e-3)
+    assert c == pytest.approx((0.004, -0.003), abs=3e-4)
+    tr_cw = rigid_tracers(omega=-1.3)
+    v = local_polynomial_velocity(tr_cw, 15, 0.05)
+    ok = np.isfinite(v[:, 0])
+    assert fit_rigid_rotation(tr_cw.pos[ok, 0], tr_cw.pos[ok, 2], v[ok, 0], v[ok, 2])[0] < 0
+    # Seen in a bed frame, rigid rotation departs nowhere from -ω(h + y): no active layer.
+    frame = dj.analysis.DrumFrame(0.05, (0.004, -0.003), 1.3, 1, math.radians(30), 0.3, 1, 0, 2)
+    x, y, _ = frame.to_bed(tr.pos)
+    u, vv, _ = frame.velocity_to_bed(local_polynomial_velocity(tr, 15, 0.05))
+    L = float(frame.geometry.half_chord)
+    w = time_weights(tr, 0.05)
+    edges = np.arange(0.0, 0.04, 0.003)
+    pr = velocity_profiles(
+        x / (2 * L), y, u, vv, w, tr.tracer, segments(tr, 0.05), [0.5], 0.1, edges
+    )
+    d, _, a, _ = layer_depths(
+        pr["y"], pr["u"][0], pr["u_se"][0], frame.rigid_u, 0.1, 5, pr["visits"][0]
+    )
+    assert np.isnan(d) and np.isnan(a)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return dj.load_model(EXAMPLES / "ding2002_9p6rpm.toml")[0]
+
+
+SYNTH_CFG = {
+    "data": {"t_end_s": None, "t_start_s": 0.0, "max_gap_s": 0.02},
+    "drum": {
+        "radius_m": 0.12,
+        "axis": "y",
+        "vertical": "z",
+        "rpm": 9.6,
+        "centre_m": None,
+        "fill": None,
+        "repose_angle_deg": None,
+    },
+    "species": {"split_diameter_m": None, "small_ids": list(range(1, 151)), "fines_fraction": 0.2},
+    "analysis": {
+        "velocity_window": 9,
+        "velocity_degree": 2,
+        "cell_m": 0.005,
+        "occupancy_mode": "point",
+        "tracer_radius_m": 0.0,
+        "profile_positions": [0.3, 0.5, 0.7],
+        "profile_half_width": 0.05,
+        "profile_dy_m": 0.003,
+        "min_visits": 5,
+        "delta_threshold": 0.1,
+        "surface_layer_m": 0.005,
+        "dz_tau_min_s": 0.5,
+        "dz_tau_max_s": 2.0,
+        "turnover_min_dwell_s": 0.2,
+        "rpm_tolerance": 0.05,
+    },
+}
+
+
+def test_known_active_layer_gives_delta_alpha_and_frame_back(model):
+    p = synth.uniform_bed_points(model, 300, seed=1)
+    t, x, y, z = synth.simulate_bed(
+        model, p[:, 0], p[:, 1], 6.0, 0.002, percolate=False, save_every=5
+    )
+    tr = synth.to_lab(model, t, x, y, z, sense=1, centre=(0.01, -0.005))
+    tr = synth.add_pept_effects(tr, noise=5e-4, dropout_rate=0.5, seed=2)
+    s = pipeline.analyse(tr, SYNTH_CFG).summary
+    assert s["omega_rad_s"] == pytest.approx(float(model.flow.omega), rel=0.02)
+    assert s["sense"] == "ccw"
+    assert s["centre_m"] == pytest.approx([0.01, -0.005], abs=2e-3)
+    assert s["repose_angle_deg"] == pytest.approx(27.0, abs=2.5)
+    assert s["fill"] == pytest.approx(0.26, abs=0.02)
+    L = 2 * float(model.geometry.half_chord)
+    for k, sk in enumerate((0.3, 0.5, 0.7)):
+        assert s["delta_m"]["value"][k] == pytest.approx(float(model.flow.delta(L * sk)), rel=0.08)
+        assert s["alpha_m"]["value"][k] == pytest.approx(float(model.flow.alpha(L * sk)), rel=0.08)
+
+
+def test_random_walk_gives_dz_back():
+    rng = np.random.default_rng(4)
+    D, dt, n = 3e-6, 0.01, 4000
+    rows, ids = [], []
+    for k in range(20):
+        z = np.cumsum(np.sqrt(2 * D * dt) * rng.normal(size=n))
+        rows.append(z)
+        ids.append(np.full(n, k))
+    t = np.tile(dt * np.arange(n), 20)
+    z = np.concatenate(rows)
+    ids = np.concatenate(ids)
+    tr = make_traj(t, np.stack([0 * z, z, 0 * z], 1), ids)
+    res = dispersion_per_tracer(tr.t, z, ids, segments(tr, 0.05), 0.5, 5.0)
+    vals = np.array([r["Dz_m2_s"] for r in res.values()])
+    mean, se = vals.mean(), vals.std(ddof=1) / np.sqrt(vals.size)
+    assert abs(mean - D) < 3 * se
+    assert se < 0.2 * D
+
+
+def test_uniform_motion_gives_uniform_occupancy():
+    # A tracer crossing a 10-cell row at constant speed, back and forth.
+    t = np.arange(0.0, 20.0, 0.001)
+    X = 0.05 * (1 - np.abs((t % 2.0) - 1.0))  # triangle wave over [0, 0.05]
+    w = np.full(t.size, 0.001)
+    edges = np.linspace(0.0, 0.05, 11)
+    occ = occupancy(X, np.full(t.size, 0.5), edges, np.array([0.0, 1.0]), w)[:, 0]
+    np.testing.assert_allclose(occ, 0.1, rtol=1e-2)
+    # The path mode, from locations 20 ms apart, shares each step between the cells it crosses.
+    ts = t[::20]
+    Xs = X[::20]
+    occ_p = path_occupancy(
+        Xs,
+        np.full(ts.size, 0.5),
+        np.ones(ts.size - 1, bool),
+        np.diff(ts),
+        edges,
+        np.array([0.0, 1.0]),
+        radius=0.0,
+    )[:, 0]
+    np.testing.assert_allclose(occ_p, 0.1, rtol=1e-2)
+    # ... and beats counting the coarse locations as points.
+    ws = np.full(ts.size, 0.02)
+    occ_c = occupancy(Xs, np.full(ts.size, 0.5), edges, np.array([0.0, 1.0]), ws)[:, 0]
+    assert np.max(np.abs(occ_p - 0.1)) < np.max(np.abs(occ_c - 0.1))
+
+
+def write_csv(path, text):
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    "body, expect",
+    [
+        ("t,x,y,z\n0,0,0,0\n0.01,0,0,nan\n", "row 3 (line 3 counting the header), column 'z'"),
+        ("t,x,y,z\n0,0,0,0\n0.02,0,0,0\n0.01,0,0,0\n", "row 4, column 't': time 0.01 is earlier"),
+        ("t,x,y,z\n0,0,0,0\n0,1,0,0\n", "duplicate time"),
+        ("t,x,y\n0,0,0\n", "missing column 'z'"),
+        ("t,x,y,z\n0,a,0,0\n", "column 'x': value 'a' is not a finite number"),
+    ],
+)
+def test_bad_files_name_file_row_column(tmp_path, body, expect):
+    p = write_csv(tmp_path / "bad.csv", body)
+    with pytest.raises(TrajectoryError) as err:
+        read_trajectories(p)
+    assert expect in str(err.value) and str(p) in str(err.value)
+
+
+def test_units_and_ids_across_files(tmp_path):
+    a = write_csv(tmp_path / "a.csv", "t_ms,x_mm,y_mm,z_mm\n0,1,2,3\n10,2,2,3\n")
+    b = write_csv(tmp_path / "b.csv", "t_ms,x_mm,y_mm,z_mm\n5,1,2,3\n15,1,2,4\n")
+    cols = {"t": "t_ms", "x": "x_mm", "y": "y_mm", "z": "z_mm"}
+    tr = read_trajectories([a, b], cols, time_unit="ms", length_unit="mm")
+    assert list(tr.tracer) == [0, 0, 1, 1]
+    np.testing.assert_allclose(tr.t, [0, 0.01, 0.005, 0.015])
+    np.testing.assert_allclose(tr.pos[0], [1e-3, 2e-3, 3e-3])
+
+
+def test_analyse_cli_bad_config_exits_2(tmp_path, capsys):
+    cfg = tmp_path / "a.toml"
+    cfg.write_text(
+        '[data]\nfiles = ["missing.csv"]\n[drum]\nradius_m = 0.05\n'
+        "[species]\nsplit_diameter_m = 2e-3\nfines_fraction = 0.2\n"
+    )
+    assert main(["analyse", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "diameter_column" in err and "Traceback" not in err
+    cfg.write_text(
+        '[data]\nfiles = ["missing.csv"]\n[drum]\nradius_m = 0.05\n'
+        "[species]\nsmall_ids = [1]\nfines_fraction = 0.2\n"
+    )
+    assert main(["analyse", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    assert "missing.csv: no such file" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_dem_example_runs_and_is_physical(tmp_path):
+    """The shipped 50 Hz copy of the DEM run (no ../shared needed)."""
+    out = tmp_path / "dem"
+    assert main(["analyse", str(EXAMPLES / "dem_14p87rpm_analyse.toml"), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["omega_rad_s"] == pytest.approx(1.5572, rel=0.05)
+    assert s["sense"] == "cw"  # right-handed about +y: from +z towards +x
+    assert 20.0 < s["repose_angle_deg"] < 35.0
+    assert 0.22 < s["fill"] < 0.30
+    lam = [v for v in s["Lambda"]["value"] if v is not None]
+    assert len(lam) >= 3 and all(0.3 < v < 0.95 for v in lam)
+    for sp in ("small", "large"):
+        assert 1e-7 < s["Dz_m2_s"][sp]["value"] < 1e-4
+        assert s["turnover_s"][sp]["value"] > 0
+    import pandas as pd
+
+    conc = pd.read_csv(out / "concentration_profiles.csv")
+    mid = conc[np.isclose(conc.x_over_2L, 0.5)]
+    assert mid.concentration.max() > 0.5  # fines collect in the core
+    for name in ("velocity_profiles.csv", "layer_depths.csv", "surface_velocity.csv", "msd.png"):
+        assert (out / name).exists()
+
+
+@pytest.mark.skipif(not SHARED.exists(), reason="../shared DEM data not present")
+def test_full_dem_data_agree_with_subsample():
+    cfg = pipeline.load_analysis_config(EXAMPLES / "dem_14p87rpm_analyse.toml")
+    cfg["data"]["files"] = [str(SHARED / "tracers.csv")]
+    cfg["analysis"]["velocity_window"] = 9
+    tr = read_trajectories(cfg["data"]["files"], {"id": "tracer_id", "diameter": "diameter"})
+    s = pipeline.analyse(tr, cfg).summary
+    assert s["omega_rad_s"] == pytest.approx(1.5572, rel=0.05)
+    assert s["centre_m"] == pytest.approx([0.0, 0.0], abs=1e-3)
+    assert 0.24 < s["fill"] < 0.28
