@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .analysis.trajectories import Trajectories
 from .analysis.frame import plane_indices
+from .analysis.trajectories import Trajectories
 from .geometry import bed_to_lab
 from .model import DrumModel
 
@@ -115,8 +115,19 @@ def simulate_bed(
     return t, np.asarray(xs).T, np.asarray(ys).T, np.asarray(zs).T
 
 
-def to_lab(model: DrumModel, t, x, y, z, sense=1, centre=(0.0, 0.0), axis="y", vertical="z",
-           diameter=np.nan, first_id=1) -> Trajectories:
+def to_lab(
+    model: DrumModel,
+    t,
+    x,
+    y,
+    z,
+    sense=1,
+    centre=(0.0, 0.0),
+    axis="y",
+    vertical="z",
+    diameter=np.nan,
+    first_id=1,
+) -> Trajectories:
     """Lab-frame :class:`Trajectories` of bed-frame paths (n_t, n_tracers) from
     :func:`simulate_bed`, for a drum with the model's repose angle."""
     X, Z = bed_to_lab(x, y, model.geometry, model.repose_angle, centre, sense)
@@ -131,8 +142,9 @@ def to_lab(model: DrumModel, t, x, y, z, sense=1, centre=(0.0, 0.0), axis="y", v
     return Trajectories(tt, pos, ids, np.full(tt.size, diameter), np.full(tt.size, np.nan))
 
 
-def add_pept_effects(tr: Trajectories, noise=0.0, every=1, dropout_rate=0.0,
-                     dropout_mean=0.05, seed=0) -> Trajectories:
+def add_pept_effects(
+    tr: Trajectories, noise=0.0, every=1, dropout_rate=0.0, dropout_mean=0.05, seed=0
+) -> Trajectories:
     """Subsample every ``every``-th location, drop gaps (Poisson-started at ``dropout_rate``
     per second, exponentially long with mean ``dropout_mean`` s), add isotropic Gaussian
     location noise of standard deviation ``noise`` (m) and record it as the error."""

@@ -20,9 +20,22 @@ __all__ = [
 
 
 def bin_index(values, edges):
-    """Bin of each value (0..len(edges)-2), or -1 outside the edges."""
-    k = np.searchsorted(edges, values, side="right") - 1
-    return np.where((k >= 0) & (k < len(edges) - 1) & np.isfinite(values), k, -1)
+    """Bin of each value (0..len(edges)-2), or -1 outside the edges (or NaN)."""
+    edges = np.asarray(edges, float)
+    n = len(edges) - 1
+    h = np.diff(edges)
+    values = np.asarray(values, float)
+    if np.allclose(h, h[0], rtol=1e-12, atol=0.0):
+        # Uniform bins: arithmetic is ~10x faster than a binary search on 10^7 values.
+        with np.errstate(invalid="ignore"):
+            k = np.floor((values - edges[0]) / h[0])
+        k = np.where(np.isfinite(k), k, -1.0).astype(np.int64)
+        # Values on the top edge belong to the last bin, as in a closed histogram.
+        k[(k == n) & (values == edges[-1])] = n - 1
+    else:
+        k = np.searchsorted(edges, values, side="right") - 1
+    k[(k < 0) | (k >= n)] = -1
+    return k
 
 
 def flat_index(ia, ib, nb):
@@ -46,15 +59,18 @@ def binned_stats(flat, n_bins, values, weights, new_visit):
     one = vals.ndim == 1
     if one:
         vals = vals[:, None]
-    ok = (flat >= 0) & np.all(np.isfinite(vals), axis=1) & (weights > 0)
-    f = flat[ok]
-    w = weights[ok]
-    v = vals[ok]
-    sw = np.bincount(f, w, n_bins)
-    cnt = np.bincount(f, None, n_bins)
-    nv = np.bincount(f, new_visit[ok].astype(float), n_bins)
-    mean = np.stack([np.bincount(f, w * v[:, j], n_bins) for j in range(v.shape[1])], 1)
-    sq = np.stack([np.bincount(f, w * v[:, j] ** 2, n_bins) for j in range(v.shape[1])], 1)
+    finite = np.all(np.isfinite(vals), axis=1)
+    ok = (flat >= 0) & finite & (weights > 0)
+    # Invalid locations go to an overflow bin that is dropped: no gathers of 10^7 values.
+    f = np.where(ok, flat, n_bins)
+    w = np.where(ok, weights, 0.0)
+    m = n_bins + 1
+    sw = np.bincount(f, w, m)[:n_bins]
+    cnt = np.bincount(f, ok.astype(float), m)[:n_bins]
+    nv = np.bincount(f, (new_visit & ok).astype(float), m)[:n_bins]
+    v = np.where(finite[:, None], vals, 0.0)
+    mean = np.stack([np.bincount(f, w * v[:, j], m)[:n_bins] for j in range(v.shape[1])], 1)
+    sq = np.stack([np.bincount(f, w * v[:, j] ** 2, m)[:n_bins] for j in range(v.shape[1])], 1)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = mean / sw[:, None]
         var = np.clip(sq / sw[:, None] - mean**2, 0.0, None)
@@ -64,7 +80,14 @@ def binned_stats(flat, n_bins, values, weights, new_visit):
     mean[empty], std[empty], se[empty] = np.nan, np.nan, np.nan
     if one:
         mean, std, se = mean[:, 0], std[:, 0], se[:, 0]
-    return {"mean": mean, "std": std, "se": se, "count": cnt, "visits": nv, "time": sw}
+    return {
+        "mean": mean,
+        "std": std,
+        "se": se,
+        "count": cnt.astype(np.int64),
+        "visits": nv,
+        "time": sw,
+    }
 
 
 def occupancy(a, b, edges_a, edges_b, weights):
@@ -72,9 +95,8 @@ def occupancy(a, b, edges_a, edges_b, weights):
     len(edges_b)-1), summing to the fraction of time spent inside the grid."""
     ia, ib = bin_index(a, edges_a), bin_index(b, edges_b)
     na, nb = len(edges_a) - 1, len(edges_b) - 1
-    flat = flat_index(ia, ib, nb)
-    ok = flat >= 0
-    occ = np.bincount(flat[ok], weights[ok], na * nb).reshape(na, nb)
+    flat = np.where((ia >= 0) & (ib >= 0), ia * nb + ib, na * nb)
+    occ = np.bincount(flat, weights, na * nb + 1)[:-1].reshape(na, nb)
     return occ / max(float(np.sum(weights)), 1e-300)
 
 

@@ -20,20 +20,40 @@ def velocity_profiles(s, y, u, v, w, tracer, segment, s_positions, half_width, y
     """u(y) and v(y) statistics in bands |x/2L - s_k| < half_width: a dict of (n_s, n_y) arrays
     (mean/se/std/visits for u and v, and y centres)."""
     n_y = len(y_edges) - 1
-    out = {k: np.full((len(s_positions), n_y), np.nan) for k in ("u", "u_se", "u_std", "v", "v_se")}
-    out["visits"] = np.zeros((len(s_positions), n_y))
-    out["count"] = np.zeros((len(s_positions), n_y))
+    n_s = len(s_positions)
     iy = bin_index(y, y_edges)
-    for k, sk in enumerate(s_positions):
-        band = np.abs(s - sk) < half_width
-        flat = np.where(band, iy, -1)
-        st = binned_stats(flat, n_y, np.stack([u, v], 1), w, visits(flat, tracer, segment))
-        out["u"][k], out["v"][k] = st["mean"][:, 0], st["mean"][:, 1]
-        out["u_se"][k], out["v_se"][k] = st["se"][:, 0], st["se"][:, 1]
-        out["u_std"][k] = st["std"][:, 0]
-        out["visits"][k], out["count"][k] = st["visits"], st["count"]
-    out["y"] = 0.5 * (y_edges[1:] + y_edges[:-1])
-    return out
+    sp = np.asarray(s_positions, float)
+    order = np.argsort(sp)
+    disjoint = np.all(np.diff(sp[order]) >= 2 * half_width)
+    groups = [list(range(n_s))] if disjoint else [[k] for k in range(n_s)]
+    mean = np.full((n_s, n_y, 2), np.nan)
+    se = np.full((n_s, n_y, 2), np.nan)
+    std = np.full((n_s, n_y), np.nan)
+    nv = np.zeros((n_s, n_y))
+    cnt = np.zeros((n_s, n_y))
+    uv = np.stack([u, v], 1)
+    for grp in groups:
+        # Disjoint bands share one pass: the band number becomes part of the bin index.
+        band = np.full(s.shape, -1, np.int64)
+        for k in grp:
+            band[np.abs(s - sp[k]) < half_width] = k
+        flat = np.where((band >= 0) & (iy >= 0), band * n_y + iy, -1)
+        st = binned_stats(flat, n_s * n_y, uv, w, visits(flat, tracer, segment))
+        for k in grp:
+            sl = slice(k * n_y, (k + 1) * n_y)
+            mean[k], se[k] = st["mean"][sl], st["se"][sl]
+            std[k] = st["std"][sl, 0]
+            nv[k], cnt[k] = st["visits"][sl], st["count"][sl]
+    return {
+        "u": mean[..., 0],
+        "v": mean[..., 1],
+        "u_se": se[..., 0],
+        "v_se": se[..., 1],
+        "u_std": std,
+        "visits": nv,
+        "count": cnt,
+        "y": 0.5 * (y_edges[1:] + y_edges[:-1]),
+    }
 
 
 def _crossing(y, f, k):
