@@ -57,7 +57,7 @@ def dispersion_per_tracer(t, z, tracer, segment, tau_min=0.5, tau_max=5.0, n_lag
         block = []
         for j in range(n_blocks):
             mb = (tt >= edges[j]) & (tt <= edges[j + 1])
-            if mb.sum() > 10 and edges[j + 1] - edges[j] > 2 * tau_max:
+            if mb.sum() > 10 and edges[j + 1] - edges[j] > 1.5 * tau_max:
                 c, _ = msd(tt[mb], zz[mb], ss[mb], lags)
                 block.append(fit_dz(lags, c)[0])
         block = np.asarray([d for d in block if np.isfinite(d)])

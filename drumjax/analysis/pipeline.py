@@ -447,6 +447,10 @@ def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         def delta_of_x(xx):
             return np.interp(xx, xs, ds)
 
+        if "small" in masks and "large" in masks:
+            turnover["eq17"] = _eq17_from_data(
+                frame, x, y, w, masks, delta_of_x, sp["fines_fraction"], a["profile_dy_m"]
+            )
         for name, m in masks.items():
             iv, _ = structure.active_layer_entries(
                 tr.t[m], x[m], y[m], tr.tracer[m], seg[m], delta_of_x, a["turnover_min_dwell_s"]
@@ -491,6 +495,39 @@ def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         "warnings": warnings,
     }
     return AnalysisResult(frame, summary, tables, arrays)
+
+
+def _eq17_from_data(frame, x, y, w, masks, delta_of_x, cf0, band, n_bins=10):
+    """(t_br)_S and (t_br)_L of Eq. 15-17 from measured δ(x) and the occupancy-derived
+    concentration just below the interface (a ``band`` m thick, passive side) over the first
+    half-chord, with the measured geometry and ω (s)."""
+    g = frame.geometry
+    L, h, area = float(g.half_chord), float(g.h), float(g.bed_area)
+    edges = np.linspace(0.0, L, n_bins + 1)
+    xc = 0.5 * (edges[1:] + edges[:-1])
+    d = delta_of_x(x)
+    near = (y > d) & (y < d + band) & (x >= 0) & (x < L)
+    ix = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, n_bins - 1)
+    occ = {}
+    for name in ("small", "large"):
+        m = near & masks[name]
+        occ[name] = np.bincount(ix[m], w[m], n_bins) / max(w[masks[name]].sum(), 1e-300)
+    c, _ = fields.concentration_from_occupancy(occ["small"], occ["large"], cf0)
+    ok = np.isfinite(c)
+    if ok.sum() < 3:
+        return None
+    xs = np.linspace(0.0, L, 401)
+    dd = delta_of_x(xs)
+    slope = np.gradient(dd, xs)
+    influx = frame.omega * ((L - xs) - (h + dd) * slope)
+    cf = np.interp(xs, xc[ok], c[ok])
+    m_s = np.trapezoid(influx * cf, xs)
+    m_l = np.trapezoid(influx * (1 - cf), xs)
+    return {
+        "small_s": area * cf0 / m_s,
+        "large_s": area * (1 - cf0) / m_l,
+        "interface_concentration_mean": float(np.mean(c[ok])),
+    }
 
 
 def run_config(path):
