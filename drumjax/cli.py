@@ -1,4 +1,4 @@
-"""Command-line interface: ``drumjax predict|analyse CONFIG.toml --out DIR``.
+"""Command-line interface: ``drumjax predict|analyse CONFIG.toml --out DIR``, ``drumjax locate``.
 
 Input errors print one line to stderr and exit with status 2, without a traceback.
 """
@@ -115,6 +115,80 @@ def _analyse(args) -> int:
     return 0
 
 
+def _locate(args) -> int:
+    import numpy as np
+    import pandas as pd
+
+    from . import locate as lc
+    from ._io import atomic_output_dir, write_json
+
+    if args.format == "adac":
+        lors = lc.read_adac(args.lors, args.separation)
+    else:
+        lors = lc.read_lors(args.lors, args.time_unit, args.length_unit)
+    pts = lc.locate_tracers(
+        lors, args.tracers, args.sample_size, args.overlap, args.fopt, args.removal_radius_mm * 1e-3
+    )
+    if pts.shape[0] == 0:
+        raise ValueError(
+            f"{args.lors}: fewer LoRs ({lors.shape[0]}) than one sample ({args.sample_size})"
+        )
+    med = float(np.median(pts[:, 4]))
+    max_err = args.max_error_factor * med
+    ids = lc.link_trajectories(pts, args.max_speed, args.max_gap, max_err)
+    keep = ids >= 0
+    # Renumber tracks by size, dropping fragments shorter than --min-points.
+    uniq, counts = np.unique(ids[keep], return_counts=True)
+    order = [u for _, u in sorted(zip(counts, uniq, strict=True), reverse=True)]
+    new = {u: k for k, u in enumerate([u for u in order if np.sum(ids == u) >= args.min_points])}
+    tid = np.array([new.get(i, -1) for i in ids])
+    m = tid >= 0
+    traj = pd.DataFrame(
+        {
+            "t_s": pts[m, 0],
+            "x_m": pts[m, 1],
+            "y_m": pts[m, 2],
+            "z_m": pts[m, 3],
+            "error_m": pts[m, 4],
+            "tracer_id": tid[m],
+        }
+    )
+    traj = traj.sort_values(["tracer_id", "t_s"], kind="stable")
+    tracks = {}
+    for k in sorted(new.values()):
+        sel = traj.tracer_id == k
+        tracks[str(k)] = {
+            "points": int(sel.sum()),
+            "t_start_s": float(traj.t_s[sel].min()),
+            "t_end_s": float(traj.t_s[sel].max()),
+            "median_error_m": float(traj.error_m[sel].median()),
+        }
+    summary = {
+        "lors": int(lors.shape[0]),
+        "duration_s": float(lors[-1, 0] - lors[0, 0]),
+        "sample_size": args.sample_size,
+        "overlap": args.overlap,
+        "fopt": args.fopt
+        if args.fopt is not None
+        else (lc.DEFAULT_FOPT if args.tracers == 1 else 0.6 / args.tracers),
+        "tracers_per_sample": args.tracers,
+        "located": int(pts.shape[0]),
+        "kept": int(m.sum()),
+        "median_error_m": med,
+        "max_error_m": max_err,
+        "trajectories": tracks,
+    }
+    with atomic_output_dir(args.out) as tmp:
+        traj.to_csv(tmp / "trajectories.csv", index=False)
+        write_json(tmp / "summary.json", summary)
+    print(f"wrote {args.out}/: trajectories.csv, summary.json")
+    print(
+        f"  {summary['lors']} LoRs -> {summary['located']} locations, {summary['kept']} in "
+        f"{len(tracks)} trajectories; median error {1e3 * med:.2f} mm"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="drumjax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -126,18 +200,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="TOML analysis config")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_analyse)
+    p = sub.add_parser("locate", help="locate tracers from PEPT lines of response")
+    p.add_argument("lors", help="LoR file: ADAC 't x1 y1 x2 y2' (ms, mm) or 't x1 y1 z1 x2 y2 z2'")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--format", choices=("adac", "3d"), default="adac")
+    p.add_argument("--separation", type=float, help="ADAC screen separation (mm); else header")
+    p.add_argument("--time-unit", choices=("s", "ms"), default="ms", help="for --format 3d")
+    p.add_argument("--length-unit", choices=("m", "mm"), default="mm", help="for --format 3d")
+    p.add_argument("--sample-size", type=int, default=250, help="LoRs per location (250)")
+    p.add_argument("--overlap", type=int, default=0, help="LoRs shared by successive samples")
+    p.add_argument("--fopt", type=float, help="fraction of LoRs kept (0.5; 0.6/tracers)")
+    p.add_argument("--tracers", type=int, default=1, help="tracers located per sample")
+    p.add_argument(
+        "--removal-radius-mm",
+        type=float,
+        default=10.0,
+        help="LoRs this close to a located tracer are removed before the next",
+    )
+    p.add_argument("--max-speed", type=float, default=2.0, help="linking speed limit (m/s)")
+    p.add_argument("--max-gap", type=float, default=0.1, help="linking time gap (s)")
+    p.add_argument(
+        "--max-error-factor",
+        type=float,
+        default=2.0,
+        help="drop locations with error above this times the median",
+    )
+    p.add_argument("--min-points", type=int, default=10, help="shortest trajectory kept")
+    p.set_defaults(func=_locate)
     return parser
 
 
 def main(argv=None) -> int:
     from .analysis.trajectories import TrajectoryError
     from .config import ConfigError
+    from .locate import LoRError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, TrajectoryError, FileExistsError, RuntimeError, ValueError) as exc:
+    except (
+        ConfigError,
+        TrajectoryError,
+        LoRError,
+        FileExistsError,
+        RuntimeError,
+        ValueError,
+    ) as exc:
         print(f"drumjax {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,77 @@
+"""Benchmark of the Birmingham-method locator on 10^6 synthetic LoRs: prints JSON and saves it.
+
+One static tracer plus 20 % random lines, 1 mm scatter; samples of 250 LoRs, f_opt = 0.5.
+Reports compile time, locate time (after compilation), LoRs per second and the location error.
+The pept library's BirminghamMethod could not be timed beside it: pept does not install with
+NumPy 2, and no side environment with NumPy < 2 is available offline here.
+
+Usage: python benchmarks/bench_locate.py [--n 1000000] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drumjax import locate as lc
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def synthetic(n, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 1e-5
+    a = np.stack([rng.uniform(0, 0.6, n), rng.uniform(0, 0.45, n), np.zeros(n)], 1)
+    p = np.array([0.3, 0.2, 0.35]) + rng.normal(0, 1e-3, (n, 3))
+    b = a + (p - a) * (0.712 / (p - a)[:, 2:3])
+    rand = rng.random(n) < 0.2
+    b[rand] = np.stack(
+        [
+            rng.uniform(0, 0.6, rand.sum()),
+            rng.uniform(0, 0.45, rand.sum()),
+            np.full(rand.sum(), 0.712),
+        ],
+        1,
+    )
+    return np.concatenate([t[:, None], a, b], 1)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1_000_000)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_locate.json"))
+    args = ap.parse_args()
+    lors = synthetic(args.n)
+    t0 = time.perf_counter()
+    lc.birmingham(lors[: 250 * 4096])
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    loc = lc.birmingham(lors)
+    wall = time.perf_counter() - t0
+    err = np.linalg.norm(loc[:, 1:4] - np.array([0.3, 0.2, 0.35]), axis=1)
+    result = {
+        "benchmark": "locate",
+        "n_lors": int(args.n),
+        "sample_size": lc.DEFAULT_SAMPLE_SIZE,
+        "fopt": lc.DEFAULT_FOPT,
+        "locations": int(loc.shape[0]),
+        "compile_and_first_chunk_s": round(first, 3),
+        "locate_s": round(wall, 3),
+        "lors_per_s": round(args.n / wall),
+        "median_error_to_truth_m": float(np.median(err)),
+        "pept_total_s": None,
+        "pept_note": "pept does not install with numpy>=2; not measured",
+    }
+    text = json.dumps(result, indent=2)
+    print(text)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,318 @@
+"""From PEPT lines of response (LoRs) to tracer locations: the Birmingham method, in JAX.
+
+A LoR is stored as (t, x1, y1, z1, x2, y2, z2) in s and m. The Birmingham method cuts the
+LoRs, in time order, into samples of N with an overlap; in each sample it finds the point of
+least summed squared distance to the lines, then repeatedly discards the furthest lines and
+refits until a fraction f_opt remains. The location is that point; its time the mean time of
+the kept lines; its error the rms distance of the kept lines to it. All samples are located at
+once (``jax.vmap``), with a fixed trimming schedule: after step k of K, the closest
+N·f_opt^(k/K) lines are kept.
+
+Several tracers in one field of view: locate, remove the lines passing within
+``removal_radius`` of the point, locate again, as many times as there are tracers; then link the
+points into trajectories by nearest-neighbour continuity in space and time.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "LoRError",
+    "read_adac",
+    "read_lors",
+    "birmingham",
+    "locate_tracers",
+    "link_trajectories",
+    "fit_circle",
+    "DEFAULT_SAMPLE_SIZE",
+    "DEFAULT_FOPT",
+]
+
+#: Birmingham defaults: 250 LoRs per sample; keep half of them. The ADAC header of the shared
+#: 42 rpm file states 250 events per slice (with f_opt = 0.05 for its own locator).
+DEFAULT_SAMPLE_SIZE = 250
+DEFAULT_FOPT = 0.5
+
+
+class LoRError(ValueError):
+    """A LoR file is unreadable or invalid; the message names the file, line and column."""
+
+
+def _parse_rows(path: Path, lines, start, ncol, names):
+    rows = []
+    last = max((k for k, ln in enumerate(lines) if ln.strip()), default=-1) + 1
+    for k, line in enumerate(lines[start:], start=start + 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) < ncol and k == last:
+            # A camera file cut off mid-row: drop the fragment, but say so.
+            warnings.warn(f"{path}: line {k}: incomplete last row {line.strip()!r} skipped "
+                          "(truncated file?)", stacklevel=3)
+            continue
+        if len(parts) != ncol:
+            raise LoRError(
+                f"{path}: line {k}: expected {ncol} columns ({' '.join(names)}), "
+                f"found {len(parts)}: {line.strip()!r}"
+            )
+        try:
+            vals = [float(p) for p in parts]
+        except ValueError:
+            bad = next(i for i, p in enumerate(parts) if not _is_float(p))
+            raise LoRError(
+                f"{path}: line {k}, column {names[bad]!r}: value {parts[bad]!r} is not a number"
+            ) from None
+        if not all(np.isfinite(vals)):
+            bad = int(np.flatnonzero(~np.isfinite(vals))[0])
+            raise LoRError(
+                f"{path}: line {k}, column {names[bad]!r}: value {parts[bad]!r} is not finite"
+            )
+        rows.append(vals)
+    if not rows:
+        raise LoRError(f"{path}: no LoR rows found")
+    return np.asarray(rows)
+
+
+def _is_float(s):
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def _first_data_line(lines, ncol):
+    for k, line in enumerate(lines):
+        parts = line.split()
+        if len(parts) == ncol and all(_is_float(p) for p in parts):
+            return k
+    return len(lines)
+
+
+def read_adac(path, separation=None) -> np.ndarray:
+    """Read a Birmingham ADAC parallel-screen file (text header, then ``t x1 y1 x2 y2`` in ms
+    and mm). The screen separation (mm) is ``separation`` or the header's ``Separation=``.
+    Returns LoRs (n, 7): t (s), x1, y1, 0, x2, y2, separation (m), sorted by time."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise LoRError(f"{path}: no such file") from None
+    start = _first_data_line(lines, 5)
+    header = "\n".join(lines[:start])
+    m = re.search(r"Separation\s*=\s*([0-9.eE+-]+)", header)
+    if separation is None:
+        if m is None:
+            raise LoRError(f"{path}: no 'Separation=' line in the header; give the separation")
+        separation = float(m.group(1))
+    if not separation > 0:
+        raise LoRError(f"{path}: separation = {separation}: must be positive (mm)")
+    d = _parse_rows(path, lines, start, 5, ("t", "x1", "y1", "x2", "y2"))
+    out = np.empty((d.shape[0], 7))
+    out[:, 0] = d[:, 0] * 1e-3
+    out[:, 1], out[:, 2], out[:, 3] = d[:, 1] * 1e-3, d[:, 2] * 1e-3, 0.0
+    out[:, 4], out[:, 5], out[:, 6] = d[:, 3] * 1e-3, d[:, 4] * 1e-3, separation * 1e-3
+    return _sorted(path, out)
+
+
+def read_lors(path, time_unit="ms", length_unit="mm") -> np.ndarray:
+    """Read a generic 3-D LoR table ``t x1 y1 z1 x2 y2 z2`` (whitespace or comma separated,
+    optional text header). Returns LoRs (n, 7) in s and m, sorted by time."""
+    path = Path(path)
+    ts = {"s": 1.0, "ms": 1e-3}[time_unit]
+    ls = {"m": 1.0, "mm": 1e-3}[length_unit]
+    try:
+        lines = [ln.replace(",", " ") for ln in path.read_text().splitlines()]
+    except FileNotFoundError:
+        raise LoRError(f"{path}: no such file") from None
+    start = _first_data_line(lines, 7)
+    d = _parse_rows(path, lines, start, 7, ("t", "x1", "y1", "z1", "x2", "y2", "z2"))
+    d[:, 0] *= ts
+    d[:, 1:] *= ls
+    return _sorted(path, d)
+
+
+def _sorted(path, lors):
+    dt = np.diff(lors[:, 0])
+    if np.any(dt < 0):
+        k = int(np.flatnonzero(dt < 0)[0])
+        # Camera files are time-ordered; a few ties or reorders are sorted, not rejected.
+        order = np.argsort(lors[:, 0], kind="stable")
+        del k
+        return lors[order]
+    return lors
+
+
+def _lines(lors):
+    a = lors[..., 1:4]
+    d = lors[..., 4:7] - a
+    n = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    return a, n
+
+
+def _closest_point(a, n, w):
+    """Point minimising Σ w_i |(I - n_i n_iᵀ)(p - a_i)|² (the normal equations, 3 x 3)."""
+    eye = jnp.eye(3)
+    P = eye[None] - n[:, :, None] * n[:, None, :]
+    A = jnp.einsum("i,ijk->jk", w, P)
+    b = jnp.einsum("i,ijk,ik->j", w, P, a)
+    return jnp.linalg.solve(A + 1e-18 * eye, b)
+
+
+def _distances(p, a, n):
+    r = p[None] - a
+    return jnp.linalg.norm(r - jnp.sum(r * n, -1, keepdims=True) * n, axis=-1)
+
+
+def _birmingham_sample(lors, valid, fopt, n_iter):
+    """One sample (N, 7) with a validity mask: (t, x, y, z, error, n_kept)."""
+    a, n = _lines(jnp.where(valid[:, None], lors, jnp.array([0, 0, 0, 0, 0, 0, 1.0])))
+    N = lors.shape[0]
+    n_valid = jnp.sum(valid)
+    w = valid.astype(float)
+    p = _closest_point(a, n, w)
+    for k in range(1, n_iter + 1):
+        keep = jnp.maximum(jnp.floor(n_valid * fopt ** (k / n_iter)), 3)
+        d = jnp.where(valid, _distances(p, a, n), jnp.inf)
+        rank = jnp.argsort(jnp.argsort(d))
+        w = (rank < keep).astype(float)
+        p = _closest_point(a, n, w)
+    d = _distances(p, a, n)
+    err = jnp.sqrt(jnp.sum(w * d**2) / jnp.sum(w))
+    t = jnp.sum(w * lors[:, 0]) / jnp.sum(w)
+    del N
+    return jnp.concatenate([t[None], p, err[None], jnp.sum(w)[None]])
+
+
+@jax.jit
+def _locate_batch(samples, valid, fopt):
+    return jax.vmap(lambda s, v: _birmingham_sample(s, v, fopt, 8))(samples, valid)
+
+
+def _windows(n, size, overlap):
+    if overlap >= size:
+        raise ValueError(f"overlap = {overlap} must be smaller than the sample size {size}")
+    step = size - overlap
+    starts = np.arange(0, max(n - size, 0) + 1, step)
+    return starts[:, None] + np.arange(size)[None, :]
+
+
+def birmingham(
+    lors, sample_size=DEFAULT_SAMPLE_SIZE, overlap=0, fopt=DEFAULT_FOPT, valid=None, chunk=4096
+) -> np.ndarray:
+    """Locate one tracer per sample of ``sample_size`` LoRs (``overlap`` shared with the next).
+    Returns (n_samples, 6): t (s), x, y, z (m), error (m), kept lines."""
+    if not 0 < fopt <= 1:
+        raise ValueError(f"fopt = {fopt}: must lie in (0, 1]")
+    if sample_size < 4:
+        raise ValueError(f"sample_size = {sample_size}: need at least 4 LoRs")
+    lors = np.asarray(lors, float)
+    ok = np.ones(lors.shape[0], bool) if valid is None else np.asarray(valid, bool)
+    idx = _windows(lors.shape[0], sample_size, overlap)
+    out = []
+    for a in range(0, idx.shape[0], chunk):
+        sl = idx[a : a + chunk]
+        out.append(
+            np.asarray(_locate_batch(jnp.asarray(lors[sl]), jnp.asarray(ok[sl]), float(fopt)))
+        )
+    return np.concatenate(out) if out else np.zeros((0, 6))
+
+
+def locate_tracers(
+    lors,
+    n_tracers=1,
+    sample_size=DEFAULT_SAMPLE_SIZE,
+    overlap=0,
+    fopt=None,
+    removal_radius=0.01,
+    chunk=4096,
+) -> np.ndarray:
+    """Iterative locate-and-remove for ``n_tracers`` tracers per sample. Returns
+    (n_samples * n_tracers, 7): t, x, y, z, error, kept lines, pass index (0 = strongest).
+
+    ``fopt`` defaults to 0.5 for one tracer and 0.6/n_tracers for several: each tracer owns
+    only its share of a sample's lines, and keeping more than that share drags the point
+    between tracers (on the shared two-tracer file, f_opt = 0.5 fails and 0.3 works)."""
+    lors = np.asarray(lors, float)
+    if fopt is None:
+        fopt = DEFAULT_FOPT if n_tracers == 1 else 0.6 / n_tracers
+    idx = _windows(lors.shape[0], sample_size, overlap)
+    res = []
+    for a in range(0, idx.shape[0], chunk):
+        sl = idx[a : a + chunk]
+        L = jnp.asarray(lors[sl])
+        valid = jnp.ones(sl.shape, bool)
+        an = _lines(L)
+        for k in range(n_tracers):
+            loc = _locate_batch(L, valid, float(fopt))
+            res.append(np.concatenate([np.asarray(loc), np.full((sl.shape[0], 1), k)], 1))
+            d = jax.vmap(_distances)(loc[:, 1:4], an[0], an[1])
+            valid = valid & (d > removal_radius)
+    out = np.concatenate(res) if res else np.zeros((0, 7))
+    return out[np.argsort(out[:, 0], kind="stable")]
+
+
+def link_trajectories(points, max_speed, max_gap, max_error=np.inf):
+    """Link located points (t, x, y, z, error, ...) into trajectories: each point joins the
+    track whose last point is nearest, if reachable at ``max_speed`` (m/s) and not older than
+    ``max_gap`` (s); otherwise it starts a track. Returns a tracer id per point (-1: rejected
+    for an error above ``max_error``)."""
+    ids = np.full(points.shape[0], -1)
+    tracks = []  # [last_t, last_pos, id]
+    for i in np.argsort(points[:, 0], kind="stable"):
+        t, p, err = points[i, 0], points[i, 1:4], points[i, 4]
+        if not err <= max_error:
+            continue
+        best, best_d = None, np.inf
+        for tr in tracks:
+            dt = t - tr[0]
+            if dt > max_gap or dt < 0:
+                continue
+            d = np.linalg.norm(p - tr[1])
+            if d <= max_speed * max(dt, 1e-6) + 3 * err and d < best_d:
+                best, best_d = tr, d
+        if best is None:
+            tracks.append([t, p, len(tracks)])
+            ids[i] = tracks[-1][2]
+        else:
+            best[0], best[1] = t, p
+            ids[i] = best[2]
+    return ids
+
+
+@dataclass(frozen=True)
+class Circle:
+    """A circle fitted to 3-D points: centre (m), radius (m), unit normal, angular speed
+    (rad/s, signed about the normal) and the rms radial residual (m)."""
+
+    centre: np.ndarray
+    radius: float
+    normal: np.ndarray
+    omega: float
+    rms: float
+
+
+def fit_circle(t, pos) -> Circle:
+    """Least-squares circle through points (n, 3) in their best plane, and the angular speed
+    from a line fit of the unwrapped angle against ``t``."""
+    c0 = pos.mean(0)
+    _, _, vt = np.linalg.svd(pos - c0)
+    e1, e2, nrm = vt[0], vt[1], vt[2]
+    u, v = (pos - c0) @ e1, (pos - c0) @ e2
+    # Kasa fit: u² + v² = 2 a u + 2 b v + c, linear in (a, b, c).
+    A = np.stack([2 * u, 2 * v, np.ones_like(u)], 1)
+    (a, b, c), *_ = np.linalg.lstsq(A, u**2 + v**2, rcond=None)
+    r = float(np.sqrt(c + a * a + b * b))
+    centre = c0 + a * e1 + b * e2
+    ang = np.unwrap(np.arctan2(v - b, u - a))
+    omega = float(np.polyfit(t, ang, 1)[0])
+    rms = float(np.sqrt(np.mean((np.hypot(u - a, v - b) - r) ** 2)))
+    return Circle(centre, r, nrm, omega, rms)
