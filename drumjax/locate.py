@@ -55,8 +55,10 @@ def _parse_rows(path: Path, lines, start, ncol, names):
             continue
         if len(parts) < ncol and k == last:
             # A camera file cut off mid-row: drop the fragment, but say so.
-            warnings.warn(f"{path}: line {k}: incomplete last row {line.strip()!r} skipped "
-                          "(truncated file?)", stacklevel=3)
+            warnings.warn(
+                f"{path}: line {k}: incomplete last row {line.strip()!r} skipped (truncated file?)",
+                stacklevel=3,
+            )
             continue
         if len(parts) != ncol:
             raise LoRError(
