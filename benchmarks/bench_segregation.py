@@ -55,7 +55,7 @@ def timed(fn, repeat=3):
     return best, out
 
 
-def bench_grid(base, p0, nx, ny, scheme="kappa"):
+def bench_grid(base, p0, nx, ny, scheme="hybrid"):
     grid = dict(nx=nx, n_active=ny // 2, n_passive=ny // 2, scheme=scheme)
 
     def forward():
@@ -128,7 +128,7 @@ def main():
     grids = [tuple(int(v) for v in g.split("x")) for g in args.grids.split(",")]
     rows = [bench_grid(base, p0, nx, ny) for nx, ny in grids]
     conv = {}
-    for scheme in ("kappa", "upwind"):
+    for scheme in ("hybrid", "kappa", "upwind"):
         peaks = {}
         for nx, ny in grids:
             m = build(base, p0)
@@ -143,8 +143,8 @@ def main():
             if ext is not None:
                 entry["finest_relative_error"] = abs(vals[-1] - ext) / ext
         conv[scheme] = entry
-    if rows and "richardson_peak" in conv["kappa"] and conv["kappa"]["richardson_peak"]:
-        rows[-1]["accuracy"] = conv["kappa"]["finest_relative_error"]
+    if rows and "richardson_peak" in conv["hybrid"] and conv["hybrid"]["richardson_peak"]:
+        rows[-1]["accuracy"] = conv["hybrid"]["finest_relative_error"]
     for small, big in zip(rows, rows[1:], strict=False):
         big["time_ratio_vs_previous_grid"] = round(big["forward_s"] / small["forward_s"], 2)
     result = {

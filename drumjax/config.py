@@ -103,9 +103,10 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         "solve": Key("bool", default=True, doc="solve the steady Eq. 1 in `drumjax predict`"),
         "scheme": Key(
             "string",
-            default="kappa",
-            choices=("kappa", "limited", "upwind"),
-            doc="advection: κ = 1/3, van Albada-limited κ = 1/3, or the paper's upwind (Eq. 11)",
+            default="hybrid",
+            choices=("hybrid", "kappa", "limited", "upwind"),
+            doc="advection: κ = 1/3 limited in the passive region only (bounded), unlimited "
+            "κ = 1/3, κ = 1/3 limited everywhere, or the paper's upwind (Eq. 11)",
         ),
         "nx": Key("integer", default=128, low=4, high=4096, doc="columns along the chord"),
         "n_active": Key("integer", default=32, low=2, high=1024, doc="cells across δ(x)"),

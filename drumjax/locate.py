@@ -163,9 +163,9 @@ def _lines(lors):
 def _closest_point(a, n, w):
     """Point minimising Σ w_i |(I - n_i n_iᵀ)(p - a_i)|² (the normal equations, 3 x 3)."""
     eye = jnp.eye(3)
-    P = eye[None] - n[:, :, None] * n[:, None, :]
-    A = jnp.einsum("i,ijk->jk", w, P)
-    b = jnp.einsum("i,ijk,ik->j", w, P, a)
+    wn = w[:, None] * n
+    A = jnp.sum(w) * eye - wn.T @ n
+    b = w @ a - (jnp.sum(n * a, axis=1) * w) @ n
     return jnp.linalg.solve(A + 1e-18 * eye, b)
 
 
@@ -184,8 +184,9 @@ def _birmingham_sample(lors, valid, fopt, n_iter):
     for k in range(1, n_iter + 1):
         keep = jnp.maximum(jnp.floor(n_valid * fopt ** (k / n_iter)), 3)
         d = jnp.where(valid, _distances(p, a, n), jnp.inf)
-        rank = jnp.argsort(jnp.argsort(d))
-        w = (rank < keep).astype(float)
+        # The keep-th smallest distance is the cut: one sort instead of a double argsort.
+        cut = jnp.take(jnp.sort(d), keep.astype(int) - 1)
+        w = (d <= cut).astype(float)
         p = _closest_point(a, n, w)
     d = _distances(p, a, n)
     err = jnp.sqrt(jnp.sum(w * d**2) / jnp.sum(w))

@@ -6,11 +6,14 @@ each column ``n_active`` cells between the surface and the interface y = δ(x) a
 stencil reaches across it. Cells are ordered column by column (array shape (nx, ny)).
 
 Fluxes. Advective face fluxes are differences of the stream function ψ at the face's end
-vertices, so every cell's volume balance closes to round-off. Fines are advected with a
-the unlimited κ = 1/3 upwind-biased face value (``"kappa"``, default) or first-order upwind
-(``"upwind"``, the paper's Eq. 11). The unlimited scheme can undershoot slightly near steep
-fronts (C about -4e-3 on 64 x 32 for the paper's case); a Koren-limited variant was tried and
-dropped because Newton does not converge on its non-smooth residual. Percolation plus
+vertices, so every cell's volume balance closes to round-off. Fines are advected with
+κ = 1/3 upwind-biased face values. ``"hybrid"`` (default) applies a smooth van Albada limiter
+in the passive region only, where no diffusion smooths the jumps that the interface sends
+round the closed streamlines, and keeps the unlimited value in the active layer: it is bounded
+(min C > 0 on every grid tried). ``"kappa"`` is unlimited everywhere (about 3x faster, but it
+undershoots: C = -3.6e-3 on 64 x 32, -7e-5 on 128 x 64); ``"limited"`` limits everywhere
+(bounded, more diffusive); ``"upwind"`` is first order, the paper's Eq. 11. A Koren limiter
+was tried and dropped: Newton does not converge on its non-smooth residual. Percolation plus
 diffusion across faces inside the active layer use an exponentially fitted
 (Scharfetter-Gummel type) flux, exact for the zero-flux logistic profile:
 F = (D/Δy)[B(-Pe) C_u (1 - C_l) - B(Pe) C_l (1 - C_u)], B(z) = z/(eᶻ - 1), Pe = v_p Δy / D.
@@ -53,7 +56,7 @@ __all__ = [
 ]
 
 
-SCHEMES = ("limited", "kappa", "upwind")
+SCHEMES = ("hybrid", "limited", "kappa", "upwind")
 LIMITER_EPS = 1e-8
 LINEAR_RTOL = 1e-8
 
@@ -131,8 +134,9 @@ def fitted_flux(c_upper, c_lower, d_face, dy, pe):
     )
 
 
-def _face_values(c, flux, axis, scheme, same_region=None):
-    """Upwinded face values at interior faces along ``axis`` (faces between k-1 and k)."""
+def _face_values(c, flux, axis, scheme, same_region=None, limit_mask=None):
+    """Upwinded face values at interior faces along ``axis`` (faces between k-1 and k).
+    For ``"hybrid"``, ``limit_mask`` (broadcastable to the faces) marks the limited ones."""
     cm = jnp.moveaxis(c, axis, 0)
     n = cm.shape[0]
     left, right = cm[:-1], cm[1:]  # cells k-1 and k for faces k = 1..n-1
@@ -141,9 +145,17 @@ def _face_values(c, flux, axis, scheme, same_region=None):
     else:
         pad_lo = jnp.concatenate([cm[:1], cm[:-2]], axis=0)  # cell k-2 (edge: k-1)
         pad_hi = jnp.concatenate([cm[2:], cm[-1:]], axis=0)  # cell k+1 (edge: k)
-        face = _kappa13_limited if scheme == "limited" else _kappa13
-        fl = face(left, pad_lo, right)
-        fr = face(right, pad_hi, left)
+        if scheme == "hybrid":
+            fl = jnp.where(
+                limit_mask, _kappa13_limited(left, pad_lo, right), _kappa13(left, pad_lo, right)
+            )
+            fr = jnp.where(
+                limit_mask, _kappa13_limited(right, pad_hi, left), _kappa13(right, pad_hi, left)
+            )
+        else:
+            face = _kappa13_limited if scheme == "limited" else _kappa13
+            fl = face(left, pad_lo, right)
+            fr = face(right, pad_hi, left)
         first = jnp.arange(1, n)
         # At the first/last face there is no second upwind cell: first order there.
         fl = jnp.where((first == 1).reshape((-1,) + (1,) * (cm.ndim - 1)), left, fl)
@@ -159,7 +171,7 @@ def _face_values(c, flux, axis, scheme, same_region=None):
 
 
 def make_residual(
-    nx: int, n_active: int, n_passive: int, scheme: str = "kappa", constrained: bool = True
+    nx: int, n_active: int, n_passive: int, scheme: str = "hybrid", constrained: bool = True
 ):
     """Factory: returns ``residual(c, model)`` of the steady Eq. 1 on the (nx, ny) grid.
 
@@ -184,11 +196,11 @@ def make_residual(
         psi, xv = g.psi, g.xv
         # Advection. x faces at vertex columns 1..nx-1 (chord ends are points: no flux).
         fx = (psi[:, 1:] - psi[:, :-1])[1:-1]  # (nx-1, ny), +x
-        cx = _face_values(c, fx, 0, scheme)
+        cx = _face_values(c, fx, 0, scheme, limit_mask=~is_active[None, :])
         adv_x = fx * cx
         # y faces on lines 1..ny-1, +y is into the bed.
         fy = (psi[:-1, :] - psi[1:, :])[:, 1:-1]  # (nx, ny-1)
-        cy = _face_values(c, fy, 1, scheme, (lo_ok, hi_ok))
+        cy = _face_values(c, fy, 1, scheme, (lo_ok, hi_ok), (k - 1 >= n_active)[:, None])
         adv_y = fy * cy
         # Percolation + diffusion on faces strictly inside the active layer.
         shear = model.flow.shear_rate(g.xc, g.yc)
@@ -261,7 +273,7 @@ def solve_steady(
     nx: int = 64,
     n_active: int = 16,
     n_passive: int = 16,
-    scheme: str = "kappa",
+    scheme: str = "hybrid",
     rtol: float = 1e-10,
     atol: float = 1e-12,
     max_steps: int = 40,
@@ -327,7 +339,7 @@ def solve_steady(
 
 
 def residual_history(
-    model, c0, nx, n_active, n_passive, scheme="kappa", n_steps=12, rtol=1e-10, atol=1e-12
+    model, c0, nx, n_active, n_passive, scheme="hybrid", n_steps=12, rtol=1e-10, atol=1e-12
 ):
     """max |residual| after each of ``n_steps`` single Newton steps from ``c0`` (diagnostics)."""
     res = make_residual(nx, n_active, n_passive, scheme)
@@ -512,7 +524,7 @@ def solve_transient(
     nx: int = 64,
     n_active: int = 16,
     n_passive: int = 16,
-    scheme: str = "kappa",
+    scheme: str = "hybrid",
     c0=None,
     rtol: float = 1e-10,
     atol: float = 1e-14,

@@ -169,7 +169,7 @@ def build() -> str:
     return "\n".join(lines) + "\n"
 
 
-SEG_GRID = dict(nx=128, n_active=32, n_passive=32, scheme="kappa")
+SEG_GRID = dict(nx=128, n_active=32, n_passive=32, scheme="hybrid")
 EXAMPLES = Path(__file__).resolve().parents[1] / "data" / "examples"
 
 

@@ -39,7 +39,7 @@ def test_advective_fluxes_are_divergence_free(model):
     assert float(jnp.max(jnp.abs(r))) < 1e-16
 
 
-@pytest.mark.parametrize("scheme", ["kappa", "upwind"])
+@pytest.mark.parametrize("scheme", ["hybrid", "kappa", "upwind"])
 def test_steady_mass_and_segregation(model, scheme):
     sol = solve_steady(model, scheme=scheme, **GRID)
     c = np.asarray(sol.concentration)
@@ -61,10 +61,15 @@ def test_nonconvergence_raises_with_history(model):
         solve_steady(model, max_steps=1, continuation=(), **GRID)
 
 
-def test_limited_scheme_is_bounded(model):
-    c = np.asarray(solve_steady(model, scheme="limited", **GRID).concentration)
+@pytest.mark.parametrize("scheme", ["hybrid", "limited"])
+def test_limited_schemes_are_bounded(model, scheme):
+    """The default (limited in the passive region) and the fully limited scheme keep
+    0 <= C <= 1 on a grid where the unlimited scheme undershoots."""
+    grid = dict(nx=64, n_active=16, n_passive=16)
+    c = np.asarray(solve_steady(model, scheme=scheme, **grid).concentration)
     assert c.min() >= 0.0 and c.max() <= 1.0
-    assert c.max() > 0.3
+    assert c.max() > 0.5
+    assert float(solve_steady(model, scheme="kappa", **grid).concentration.min()) < 0
 
 
 def test_outputs_and_turnover_balance(model):
