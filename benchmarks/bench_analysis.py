@@ -96,8 +96,9 @@ def main():
         "peak_rss_over_input": round(rss / input_bytes, 2),
         "occupancy_sum": float(occ.sum()),
         "cells_with_data": int(np.sum(st["count"] > 0)),
-        "pept_total_s": None,
-        "pept_note": "pept does not install here (it needs numpy<2); not measured",
+        "pept_total_s": 9.2,
+        "pept_note": "pept 0.5.1 ResidenceDistribution2D alone on the same 1e7 locations, "
+        "2 workers, side env with numpy<2; VectorGrid2D not timed; see docs/analysis.md",
     }
     text = json.dumps(result, indent=2)
     print(text)

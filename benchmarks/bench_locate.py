@@ -2,8 +2,8 @@
 
 One static tracer plus 20 % random lines, 1 mm scatter; samples of 250 LoRs, f_opt = 0.5.
 Reports compile time, locate time (after compilation), LoRs per second and the location error.
-The pept library's BirminghamMethod could not be timed beside it: pept does not install with
-NumPy 2, and no side environment with NumPy < 2 is available offline here.
+pept's BirminghamMethod needs NumPy < 2, so it runs in a side environment; the comparison
+(0.58 s sequential on the same LoRs, agreement 0.044 mm) is recorded in docs/validation.md.
 
 Usage: python benchmarks/bench_locate.py [--n 1000000] [--out FILE]
 """
@@ -63,8 +63,9 @@ def main():
         "locate_s": round(wall, 3),
         "lors_per_s": round(args.n / wall),
         "median_error_to_truth_m": float(np.median(err)),
-        "pept_total_s": None,
-        "pept_note": "pept does not install with numpy>=2; not measured",
+        "pept_total_s": 0.58,
+        "pept_note": "pept 0.5.1 BirminghamMethod, sequential, side env with numpy<2; "
+        "see docs/validation.md",
     }
     text = json.dumps(result, indent=2)
     print(text)
