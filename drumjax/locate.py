@@ -122,7 +122,7 @@ def read_adac(path, separation=None) -> np.ndarray:
     out[:, 0] = d[:, 0] * 1e-3
     out[:, 1], out[:, 2], out[:, 3] = d[:, 1] * 1e-3, d[:, 2] * 1e-3, 0.0
     out[:, 4], out[:, 5], out[:, 6] = d[:, 3] * 1e-3, d[:, 4] * 1e-3, separation * 1e-3
-    return _sorted(path, out)
+    return _sorted(out)
 
 
 def read_lors(path, time_unit="ms", length_unit="mm") -> np.ndarray:
@@ -139,17 +139,13 @@ def read_lors(path, time_unit="ms", length_unit="mm") -> np.ndarray:
     d = _parse_rows(path, lines, start, 7, ("t", "x1", "y1", "z1", "x2", "y2", "z2"))
     d[:, 0] *= ts
     d[:, 1:] *= ls
-    return _sorted(path, d)
+    return _sorted(d)
 
 
-def _sorted(path, lors):
-    dt = np.diff(lors[:, 0])
-    if np.any(dt < 0):
-        k = int(np.flatnonzero(dt < 0)[0])
-        # Camera files are time-ordered; a few ties or reorders are sorted, not rejected.
-        order = np.argsort(lors[:, 0], kind="stable")
-        del k
-        return lors[order]
+def _sorted(lors):
+    # Camera files are time-ordered; a few reorders are sorted, not rejected.
+    if np.any(np.diff(lors[:, 0]) < 0):
+        return lors[np.argsort(lors[:, 0], kind="stable")]
     return lors
 
 
@@ -177,7 +173,6 @@ def _distances(p, a, n):
 def _birmingham_sample(lors, valid, fopt, n_iter):
     """One sample (N, 7) with a validity mask: (t, x, y, z, error, n_kept)."""
     a, n = _lines(jnp.where(valid[:, None], lors, jnp.array([0, 0, 0, 0, 0, 0, 1.0])))
-    N = lors.shape[0]
     n_valid = jnp.sum(valid)
     w = valid.astype(float)
     p = _closest_point(a, n, w)
@@ -191,7 +186,6 @@ def _birmingham_sample(lors, valid, fopt, n_iter):
     d = _distances(p, a, n)
     err = jnp.sqrt(jnp.sum(w * d**2) / jnp.sum(w))
     t = jnp.sum(w * lors[:, 0]) / jnp.sum(w)
-    del N
     return jnp.concatenate([t[None], p, err[None], jnp.sum(w)[None]])
 
 

@@ -220,7 +220,6 @@ def local_polynomial_velocity(
     # Windows entirely inside one segment, centred on location i = start + k.
     starts = np.arange(n - window + 1)
     same = seg[starts] == seg[starts + window - 1]
-    centre = starts + k
     chunk = 1 << 18
     offs = np.arange(window)
     for a in range(0, starts.size, chunk):
@@ -255,5 +254,4 @@ def local_polynomial_velocity(
             coef = np.linalg.solve(A, B)
             slope = coef[:, 1, :]
         vel[c] = slope / sc
-    del centre
     return vel
