@@ -11,8 +11,9 @@ C(x, y/H_w); it is minimised by Levenberg-Marquardt (optimistix) with Jacobians 
 (through the implicit solve). The Gauss-Newton covariance (JᵀJ)⁻¹, scaled by the reduced χ²,
 gives standard errors and correlations.
 
-Not yet built (issue 5 is open): the `drumjax fit` verb and its outputs, L-BFGS/Adam and
-multi-start, priors, several conditions at once, profile likelihoods and the benchmark.
+`drumjax fit CONFIG.toml --out DIR` (:func:`run_fit_config`) fits one condition. Not yet built
+(issue 5 is open): L-BFGS/Adam and multi-start, priors, several conditions at once, profile
+likelihoods, predicting from params.json and the benchmark against gradient-free fits.
 """
 
 from __future__ import annotations
@@ -29,7 +30,15 @@ from .flow import make_flow
 from .model import DrumModel
 from .profiles import PaperSurfaceVelocity, Spline
 
-__all__ = ["Observations", "FitSpec", "FitResult", "fit", "observations_from_tables"]
+__all__ = [
+    "Observations",
+    "FitSpec",
+    "FitResult",
+    "fit",
+    "observations_from_tables",
+    "FIT_SCHEMA",
+    "run_fit_config",
+]
 
 
 @dataclass(frozen=True)
@@ -264,3 +273,113 @@ def fit(
         converged=bool(sol.result == optx.RESULTS.successful),
         warnings=warnings,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# `drumjax fit`: a drum config (the sections of `drumjax predict`) plus a [fit] section.
+
+
+def _fit_schema():
+    from .config import Key
+
+    return {
+        "profiles_dir": Key("string", True, doc="folder with the `drumjax analyse` tables"),
+        "species": Key(
+            "string",
+            default="all",
+            choices=("all", "small", "large"),
+            doc="which velocity profiles to fit",
+        ),
+        "use": Key(
+            "strings",
+            default=["velocity", "surface", "delta"],
+            doc="observations: velocity, surface, delta, concentration",
+        ),
+        "lambda_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots"),
+        "lambda_min": Key("number", default=0.34, low=0.0, high=1.0, doc="lower bound of Λ"),
+        "surface_velocity": Key("bool", default=True, doc="fit u_m of the Fig. 9 u_s shape"),
+        "fit_prefactors": Key("bool", default=False, doc="fit k_D and k_p (needs concentration)"),
+        "max_steps": Key("integer", default=200, low=1, high=100000, doc="LM step limit"),
+    }
+
+
+FIT_SCHEMA = None  # filled lazily (config imports would be circular at module load)
+
+_TABLES = {
+    "velocity": "velocity_profiles.csv",
+    "surface": "surface_velocity.csv",
+    "delta": "layer_depths.csv",
+    "concentration": "concentration_profiles.csv",
+}
+
+
+def load_fit_config(path):
+    """Validate a fit config: the predict sections plus [fit]; returns (cfg, base model)."""
+    from pathlib import Path
+
+    from .config import CONFIG_SCHEMA, ConfigError, model_from_config, read_toml, validate_sections
+
+    path = Path(path)
+    raw = read_toml(path)
+    fit_raw = {"fit": raw.pop("fit", None)}
+    if fit_raw["fit"] is None:
+        raise ConfigError(f"{path}: missing section [fit]")
+    cfg = validate_sections(
+        raw, CONFIG_SCHEMA, str(path), ("drum", "material"), ("name", "description")
+    )
+    cfg.update(validate_sections(fit_raw, {"fit": _fit_schema()}, str(path), ("fit",)))
+    f = cfg["fit"]
+    for u in f["use"]:
+        if u not in _TABLES:
+            raise ConfigError(f"{path}: [fit] use entry {u!r}: must be one of {', '.join(_TABLES)}")
+    if f["fit_prefactors"] and "concentration" not in f["use"]:
+        raise ConfigError(f"{path}: [fit] fit_prefactors = true needs 'concentration' in use")
+    for k in f["lambda_knots"]:
+        if not 0.0 <= k <= 1.0:
+            raise ConfigError(f"{path}: [fit] lambda_knots entry {k}: must lie in [0, 1]")
+    f["profiles_dir"] = str((path.parent / f["profiles_dir"]).resolve())
+    if cfg["flow"]["Lambda"] is None and cfg["flow"]["Lambda_knots"] is None:
+        cfg["flow"]["Lambda"] = 0.8  # only the start of Λ; the fit replaces it
+    return cfg, model_from_config(cfg, str(path))
+
+
+def run_fit_config(path):
+    """Load a fit config and its profile tables, and fit. Returns (FitResult, cfg, obs, spec)."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    from .config import ConfigError
+
+    cfg, base = load_fit_config(path)
+    f = cfg["fit"]
+    tables = {}
+    for u in f["use"]:
+        p = Path(f["profiles_dir"]) / _TABLES[u]
+        if not p.exists():
+            raise ConfigError(f"{path}: [fit] profiles_dir: no {_TABLES[u]} in {p.parent}")
+        df = pd.read_csv(p)
+        if len(df) == 0:
+            raise ConfigError(f"{p}: empty profile file")
+        tables[u] = df
+    obs = observations_from_tables(
+        tables.get("velocity"),
+        tables.get("surface"),
+        tables.get("delta"),
+        tables.get("concentration"),
+        species=f["species"],
+    )
+    spec = FitSpec(
+        base,
+        tuple(f["lambda_knots"]),
+        f["lambda_min"],
+        f["surface_velocity"],
+        f["fit_prefactors"],
+        dict(
+            nx=cfg["segregation"]["nx"],
+            n_active=cfg["segregation"]["n_active"],
+            n_passive=cfg["segregation"]["n_passive"],
+        ),
+    )
+    result = fit(spec, obs, max_steps=f["max_steps"])
+    return result, cfg, obs, spec

@@ -195,7 +195,7 @@ def plot_velocity_profiles(rows, positions, model_profiles=None):
             u = np.asarray(rows["u_m_s"])[m]
             e = np.asarray(rows["u_err_m_s"])[m]
             if style == "-":
-                ax.plot(u, y, color="k", lw=1.0, label="all")
+                ax.plot(u, y, color="k", lw=1.0, label="all tracers")
             else:
                 ax.errorbar(u, y, xerr=e, fmt=style, ms=3, label=name, alpha=0.8)
         if model_profiles is not None and sk in model_profiles:
