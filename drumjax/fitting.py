@@ -11,7 +11,8 @@ C(x, y/H_w); it is minimised by Levenberg-Marquardt (optimistix) with Jacobians 
 (through the implicit solve). The Gauss-Newton covariance (JᵀJ)⁻¹, scaled by the reduced χ²,
 gives standard errors and correlations.
 
-`drumjax fit CONFIG.toml --out DIR` (:func:`run_fit_config`) fits one condition. Not yet built
+`drumjax fit CONFIG.toml --out DIR` (:func:`run_fit_config`) fits one condition. Fitting
+concentration profiles (and with them k_D, k_p) does not work yet and is refused. Not yet built
 (issue 5 is open): L-BFGS/Adam and multi-start, priors, several conditions at once, profile
 likelihoods, predicting from params.json and the benchmark against gradient-free fits.
 """
@@ -222,6 +223,13 @@ def fit(
 ) -> FitResult:
     """Weighted least squares by Levenberg-Marquardt; covariance (JᵀJ)⁻¹ χ²_red in θ, carried
     to the physical parameters by the Jacobian of θ -> parameters."""
+    if obs.concentration:
+        # Wired through the implicit solve, but it fails: during LM the GMRES of the implicit
+        # JVP reaches its iteration limit. Refused rather than left to fail obscurely.
+        raise NotImplementedError(
+            "fitting concentration profiles through the segregation solve does not work yet "
+            "(issue 5): the implicit JVP's GMRES reaches its iteration limit during the fit"
+        )
     n_obs = obs.count()
     names = spec.names()
     if n_obs <= len(names):
@@ -334,6 +342,11 @@ def load_fit_config(path):
             raise ConfigError(f"{path}: [fit] use entry {u!r}: must be one of {', '.join(_TABLES)}")
     if f["fit_prefactors"] and "concentration" not in f["use"]:
         raise ConfigError(f"{path}: [fit] fit_prefactors = true needs 'concentration' in use")
+    if "concentration" in f["use"]:
+        raise ConfigError(
+            f"{path}: [fit] use = {f['use']}: fitting 'concentration' profiles does not work "
+            "yet (issue 5); fit velocity, surface and delta"
+        )
     for k in f["lambda_knots"]:
         if not 0.0 <= k <= 1.0:
             raise ConfigError(f"{path}: [fit] lambda_knots entry {k}: must lie in [0, 1]")

@@ -32,6 +32,7 @@ def test_fit_dem_example(tmp_path):
         ('use = ["velocity", "surface", "delta"]', 'use = ["speed"]', "use entry 'speed'"),
         ("surface_velocity = true", "fit_prefactors = true", "needs 'concentration'"),
         ('profiles_dir = "../dem_14p87rpm/profiles"', 'profiles_dir = "nowhere"', "no velocity"),
+        ('"surface", "delta"]', '"surface", "delta", "concentration"]', "does not work yet"),
     ],
 )
 def test_fit_bad_configs(tmp_path, capsys, old, new, expect):
