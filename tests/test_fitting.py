@@ -61,3 +61,21 @@ def test_default_errors_from_tables():
     }
     obs = observations_from_tables(velocity=vel)
     np.testing.assert_allclose(obs.velocity[3], [0.01, 0.004])  # 5 % default, then given
+
+
+@pytest.mark.slow
+def test_recovery_within_2_sigma_in_90_percent_of_20_trials():
+    base, _ = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    spec = FitSpec(base)
+    lam = np.array([0.72, 0.78, 0.82, 0.80, 0.75])
+    truth = [*lam, 0.2]
+    hits = total = 0
+    for seed in range(20):
+        r = fit(spec, synthetic(spec, lam, 0.2, seed=seed))
+        assert r.converged
+        for name, value in zip(spec.names(), truth, strict=True):
+            hits += abs(r.values[name] - value) < 2 * r.stderr[name]
+            total += 1
+    # Counted per parameter: measured 113/120 = 94 %. (All six at once: 15/20 trials, as
+    # expected, 0.95⁶ = 74 %, for a correct Gaussian estimator.)
+    assert hits / total >= 0.9
