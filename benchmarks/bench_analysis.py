@@ -11,12 +11,12 @@ Usage: python benchmarks/bench_analysis.py [--n 10000000] [--out FILE]
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import time
 from pathlib import Path
 
 import numpy as np
+from _emit import emit
 
 from drumjax.analysis import fields, structure
 from drumjax.analysis.trajectories import Trajectories, local_polynomial_velocity, segments
@@ -100,11 +100,7 @@ def main():
         "pept_note": "pept 0.5.1 ResidenceDistribution2D alone on the same 1e7 locations, "
         "2 workers, side env with numpy<2; VectorGrid2D not timed; see docs/analysis.md",
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text + "\n")
+    emit(result, args.out)
 
 
 if __name__ == "__main__":

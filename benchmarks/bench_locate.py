@@ -11,11 +11,11 @@ Usage: python benchmarks/bench_locate.py [--n 1000000] [--out FILE]
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+from _emit import emit
 
 from drumjax import locate as lc
 
@@ -67,11 +67,7 @@ def main():
         "pept_note": "pept 0.5.1 BirminghamMethod, sequential, side env with numpy<2; "
         "see docs/validation.md",
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text + "\n")
+    emit(result, args.out)
 
 
 if __name__ == "__main__":

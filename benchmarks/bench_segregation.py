@@ -13,7 +13,6 @@ Usage: python benchmarks/bench_segregation.py [--grids 32x16,64x32] [--out FILE]
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ from pathlib import Path
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from _emit import emit
 
 import drumjax as dj
 from drumjax.segregation import midchord_peak, solve_steady
@@ -154,11 +154,7 @@ def main():
         "results": rows,
         "convergence": conv,
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text + "\n")
+    emit(result, args.out)
 
 
 if __name__ == "__main__":

@@ -197,7 +197,7 @@ def _fit(args) -> int:
     import pandas as pd
 
     from ._io import atomic_output_dir, write_json
-    from .fitting import _residuals, run_fit_config
+    from .fitting import run_fit_config
     from .plots import plot_velocity_profiles, plt
 
     out = Path(args.out)
@@ -229,7 +229,7 @@ def _fit(args) -> int:
             },
         },
     }
-    r = np.asarray(_residuals(res.theta, spec, obs))
+    r = res.residuals
     kinds = []
     for name, part in (
         ("velocity", obs.velocity),

@@ -199,7 +199,8 @@ def _residuals(theta, spec: FitSpec, obs: Observations):
 
 @dataclass(frozen=True)
 class FitResult:
-    """Fitted θ and physical parameters with standard errors, the correlation matrix, χ²,
+    """Fitted θ and physical parameters with standard errors, the correlation matrix, the
+    weighted residuals (model - data)/σ in the order velocity, surface, delta, concentration, χ²,
     degrees of freedom, LM steps and near-singular directions (warnings)."""
 
     theta: np.ndarray
@@ -207,6 +208,7 @@ class FitResult:
     values: dict
     stderr: dict
     correlation: np.ndarray
+    residuals: np.ndarray
     chi2: float
     dof: int
     steps: int
@@ -275,6 +277,7 @@ def fit(
         values=dict(zip(names, vals.tolist(), strict=True)),
         stderr=dict(zip(names, se.tolist(), strict=True)),
         correlation=corr,
+        residuals=np.asarray(r),
         chi2=chi2,
         dof=dof,
         steps=int(sol.stats["num_steps"]),

@@ -23,6 +23,32 @@ __all__ = [
 ]
 
 
+def _drum_wall(ax, radius, **style):
+    """The drum wall, a circle of ``radius`` (m) about the origin, drawn in mm."""
+    t = np.linspace(0.0, 2.0 * np.pi, 400)
+    ax.plot(1e3 * radius * np.cos(t), 1e3 * radius * np.sin(t), color="0.3", **style)
+
+
+def _speed_quiver(ax, X, Z, U, W, arrow_mm, shrink):
+    """Velocity arrows at (X, Z) (m) coloured by speed, the fastest ``arrow_mm`` long, with a
+    speed colour bar; returns the quiver."""
+    speed = np.hypot(U, W)
+    q = ax.quiver(
+        1e3 * np.asarray(X),
+        1e3 * np.asarray(Z),
+        U,
+        W,
+        speed,
+        cmap="viridis",
+        angles="xy",
+        scale_units="xy",
+        scale=float(speed.max()) / arrow_mm,
+        width=0.003,
+    )
+    ax.figure.colorbar(q, ax=ax, shrink=shrink).set_label("speed (m/s)")
+    return q
+
+
 def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int] = (24, 14)):
     """Lab-frame view of the bed: drum wall, free surface, δ(x), α(x) and the velocity field."""
     geo, flow = model.geometry, model.flow
@@ -30,8 +56,7 @@ def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int
     xi = float(model.repose_angle)
     if ax is None:
         _, ax = plt.subplots(figsize=(6.4, 6.0), constrained_layout=True)
-    t = np.linspace(0.0, 2.0 * np.pi, 400)
-    ax.plot(1e3 * R * np.cos(t), 1e3 * R * np.sin(t), color="0.3", lw=1.2, label="drum wall")
+    _drum_wall(ax, R, lw=1.2, label="drum wall")
     x = np.linspace(0.0, 2.0 * L, 301)
     for y, style, label in [
         (np.zeros_like(x), dict(color="k", lw=1.5), "free surface"),
@@ -51,21 +76,7 @@ def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int
     U = u * e_x[0] + v * e_y[0]
     W = u * e_x[1] + v * e_y[1]
     X, Z = bed_to_lab(XQ, YQ, geo, xi, sense=sense)
-    speed = np.hypot(U, W)
-    q = ax.quiver(
-        1e3 * np.asarray(X),
-        1e3 * np.asarray(Z),
-        U,
-        W,
-        speed,
-        cmap="viridis",
-        angles="xy",
-        scale_units="xy",
-        scale=float(speed.max()) / (0.06 * R * 1e3),
-        width=0.003,
-    )
-    cb = ax.figure.colorbar(q, ax=ax, shrink=0.7)
-    cb.set_label("speed (m/s)")
+    _speed_quiver(ax, X, Z, U, W, 0.06 * R * 1e3, shrink=0.7)
     ax.set_aspect("equal")
     ax.set_xlabel("X (mm)")
     ax.set_ylabel("Z (mm)")
@@ -131,23 +142,8 @@ def plot_velocity_field(table, radius, ax=None, min_visits=5):
     X, Z = np.asarray(table["X_m"]), np.asarray(table["Z_m"])
     vX, vZ = np.asarray(table["vX_m_s"]), np.asarray(table["vZ_m_s"])
     ok = np.isfinite(vX) & (np.asarray(table["visits"]) >= min_visits)
-    t = np.linspace(0.0, 2.0 * np.pi, 400)
-    ax.plot(1e3 * radius * np.cos(t), 1e3 * radius * np.sin(t), color="0.3", lw=1.0)
-    speed = np.hypot(vX[ok], vZ[ok])
-    q = ax.quiver(
-        1e3 * X[ok],
-        1e3 * Z[ok],
-        vX[ok],
-        vZ[ok],
-        speed,
-        cmap="viridis",
-        angles="xy",
-        scale_units="xy",
-        scale=float(speed.max()) / (0.1 * radius * 1e3),
-        width=0.003,
-    )
-    cb = ax.figure.colorbar(q, ax=ax, shrink=0.8)
-    cb.set_label("speed (m/s)")
+    _drum_wall(ax, radius, lw=1.0)
+    _speed_quiver(ax, X[ok], Z[ok], vX[ok], vZ[ok], 0.1 * radius * 1e3, shrink=0.8)
     ax.set_aspect("equal")
     ax.set_xlabel("X (mm)")
     ax.set_ylabel("Z (mm)")
@@ -161,11 +157,10 @@ def plot_occupancy_maps(edges, occupancy: dict, radius):
     fig, axes = plt.subplots(
         1, len(names), figsize=(5.0 * len(names), 4.6), constrained_layout=True, squeeze=False
     )
-    t = np.linspace(0.0, 2.0 * np.pi, 400)
     for ax, name in zip(axes[0], names, strict=False):
         occ = np.ma.masked_equal(occupancy[name], 0.0)
         m = ax.pcolormesh(1e3 * edges, 1e3 * edges, occ.T, cmap="magma_r")
-        ax.plot(1e3 * radius * np.cos(t), 1e3 * radius * np.sin(t), color="0.3", lw=1.0)
+        _drum_wall(ax, radius, lw=1.0)
         ax.set_aspect("equal")
         ax.set_xlabel("X (mm)")
         ax.set_ylabel("Z (mm)")

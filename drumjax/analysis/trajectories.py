@@ -81,6 +81,8 @@ def _read_table(path: Path):
 
 
 def _validate_frame(df, path, columns, t_scale, l_scale, default_id):
+    import pandas as pd
+
     for key in ("t", "x", "y", "z"):
         name = columns[key]
         if name not in df.columns:
@@ -99,7 +101,7 @@ def _validate_frame(df, path, columns, t_scale, l_scale, default_id):
             wanted[k] = columns[k]
     for key, name in wanted.items():
         col = df[name]
-        vals = np.asarray(__import__("pandas").to_numeric(col, errors="coerce"), dtype=float)
+        vals = np.asarray(pd.to_numeric(col, errors="coerce"), dtype=float)
         bad = ~np.isfinite(vals)
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
