@@ -8,7 +8,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import closures, flow, geometry, profiles, segregation, turnover  # noqa: E402
+from . import closures, fitting, flow, geometry, profiles, segregation, turnover  # noqa: E402
 from .closures import (  # noqa: E402
     E_MIN,
     DingDiffusion,
@@ -31,7 +31,7 @@ from .geometry import (  # noqa: E402
     rpm_to_omega,
 )
 from .model import DrumModel, forward_summary  # noqa: E402
-from .profiles import Constant, Function, PaperSurfaceVelocity, Spline  # noqa: E402
+from .profiles import Constant, Function, LogSpline, PaperSurfaceVelocity, Spline  # noqa: E402
 from .segregation import SegregationError, SegregationSolution, solve_steady  # noqa: E402
 from .turnover import (  # noqa: E402
     influx_large,
@@ -57,6 +57,7 @@ __all__ = [
     "FlowError",
     "FlowModel",
     "Function",
+    "LogSpline",
     "Material",
     "PackingConstants",
     "PaperSurfaceVelocity",
@@ -67,6 +68,7 @@ __all__ = [
     "check_flow",
     "closures",
     "ding_diffusion_coefficient",
+    "fitting",
     "flow",
     "forward_summary",
     "froude_number",

@@ -22,6 +22,13 @@ def _predict(args) -> int:
     from .plots import plot_bed, plt
 
     model, cfg = load_model(args.config)
+    applied = None
+    if args.params:
+        from .fitting import apply_params
+
+        model, applied = apply_params(model, args.params, args.condition)
+    elif args.condition:
+        raise ValueError("--condition needs --params")
     flow, geo = model.flow, model.geometry
     summary = {k: float(v) for k, v in forward_summary(model).items()}
     bad = [k for k, v in summary.items() if not np.isfinite(v)]
@@ -68,6 +75,8 @@ def _predict(args) -> int:
             }
         )
     summary["config"] = cfg
+    if applied is not None:
+        summary["params_from"] = {"file": str(args.params), "applied": applied}
     sense = 1 if cfg["drum"]["sense"] == "ccw" else -1
     title = f"{Path(args.config).stem}: {cfg['drum']['rpm']:g} rpm, fill {geo.fill:.2f}"
     written = ["summary.json", "flow_profiles.csv", "bed.png"]
@@ -190,100 +199,32 @@ def _locate(args) -> int:
 
 
 def _fit(args) -> int:
-    import os
     import time
 
-    import numpy as np
-    import pandas as pd
-
-    from ._io import atomic_output_dir, write_json
-    from .fitting import run_fit_config
-    from .plots import plot_velocity_profiles, plt
+    from ._io import atomic_output_dir
+    from .fitting import run_fit_config, write_fit_outputs
 
     out = Path(args.out)
     if out.exists() and not args.force and any(out.iterdir()):
         raise FileExistsError(f"{out}: folder exists and is not empty (use --force)")
     t0 = time.perf_counter()
-    res, cfg, obs, spec = run_fit_config(args.config)
-    wall = time.perf_counter() - t0
-    model = spec.model(res.theta)
-    params = {
-        "names": res.names,
-        "values": res.values,
-        "stderr": res.stderr,
-        "correlation": res.correlation.tolist(),
-        "chi2": res.chi2,
-        "dof": res.dof,
-        "reduced_chi2": res.reduced_chi2,
-        "lm_steps": res.steps,
-        "converged": res.converged,
-        "warnings": res.warnings,
-        "wall_s": wall,
-        "config": {
-            **cfg,
-            "fit": {
-                **cfg["fit"],
-                "profiles_dir": os.path.relpath(
-                    cfg["fit"]["profiles_dir"], Path(args.config).resolve().parent
-                ),
-            },
-        },
-    }
-    r = res.residuals
-    kinds = []
-    for name, part in (
-        ("velocity", obs.velocity),
-        ("surface", obs.surface),
-        ("delta", obs.delta),
-        ("concentration", obs.concentration),
-    ):
-        if part:
-            kinds += [name] * len(part[0])
-    resid = pd.DataFrame({"observation": kinds, "weighted_residual": r})
+    res, problem, cfg, hashes, prof = run_fit_config(
+        args.config, progress=False if args.quiet else None
+    )
     with atomic_output_dir(out, force=args.force) as tmp:
-        write_json(tmp / "params.json", params)
-        resid.to_csv(tmp / "residuals.csv", index=False)
-        if obs.velocity:
-            x, y, u, s = obs.velocity
-            L = float(model.geometry.half_chord)
-            pos = sorted({round(float(v) / (2 * L), 6) for v in x})
-            rows = {
-                "x_over_2L": list(x / (2 * L)),
-                "y_m": list(y),
-                "species": ["all"] * len(x),
-                "u_m_s": list(u),
-                "u_err_m_s": list(s),
-            }
-            mp = {}
-            for p in pos:
-                yy = np.linspace(0.0, float(model.geometry.bed_depth(2 * L * p)), 80)
-                mp[p] = (yy, np.asarray(model.flow.u(2 * L * p, yy)))
-            fig = plot_velocity_profiles(rows, pos, model_profiles=mp)
-            fig.savefig(tmp / "velocity_profiles_fit.png", dpi=130)
-            plt.close(fig)
-        lines = [
-            f"# Fit of {args.config}",
-            "",
-            "| parameter | value | standard error |",
-            "|---|---|---|",
-        ]
-        lines += [f"| {n} | {res.values[n]:.5g} | {res.stderr[n]:.2g} |" for n in res.names]
-        lines += [
-            "",
-            f"χ² = {res.chi2:.4g} for {res.dof} degrees of freedom "
-            f"(reduced {res.reduced_chi2:.3g}); {res.steps} Levenberg–Marquardt steps; "
-            f"converged: {res.converged}.",
-        ]
-        lines += [f"- warning: {w}" for w in res.warnings]
-        (tmp / "report.md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {out}/: params.json, residuals.csv, report.md, velocity_profiles_fit.png")
+        written, record = write_fit_outputs(tmp, res, problem, cfg, hashes, args.config, prof)
+    print(f"wrote {out}/: {', '.join(written)}")
     for n in res.names:
         print(f"  {n} = {res.values[n]:.5g} +- {res.stderr[n]:.2g}")
     print(
-        f"  reduced chi2 = {res.reduced_chi2:.3g}, LM steps {res.steps}, converged {res.converged}"
+        f"  reduced chi2 = {res.reduced_chi2:.3g} (chi2 {res.chi2:.4g}, dof {res.dof}); "
+        f"{res.optimizer}: {res.steps} steps, {res.evaluations} model evaluations; "
+        f"{res.stop_reason}; {time.perf_counter() - t0:.1f} s"
     )
+    for w in res.warnings:
+        print(f"  warning: {w}")
     if not res.converged:
-        print("  warning: the fit stopped at the step limit ([fit] max_steps)")
+        print("  warning: the fit did not converge ([fit] max_steps, rtol, atol)")
     return 0
 
 
@@ -293,6 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("predict", help="run the forward model of one drum condition")
     p.add_argument("config", help="TOML config of the drum condition")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--params", help="params.json of a fit: apply its fitted values")
+    p.add_argument("--condition", help="which fitted condition's u_s, Λ and fill to apply")
     p.set_defaults(func=_predict)
     p = sub.add_parser("analyse", help="turn PEPT trajectories into bed-frame fields and profiles")
     p.add_argument("config", help="TOML analysis config")
@@ -325,10 +268,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--min-points", type=int, default=10, help="shortest trajectory kept")
     p.set_defaults(func=_locate)
-    p = sub.add_parser("fit", help="fit the flow model to measured profiles (partial, issue 5)")
+    p = sub.add_parser("fit", help="fit the model to measured profiles (one or more conditions)")
     p.add_argument("config", help="TOML: the drum sections of predict plus [fit]")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
+    p.add_argument("--quiet", action="store_true", help="no per-step progress on stderr")
     p.set_defaults(func=_fit)
     return parser
 

@@ -257,6 +257,13 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
             self.restart,
             self.max_restarts,
         )
+        # A non-finite right-hand side (optimistix evaluates some branches on placeholder
+        # values) gives a non-finite answer, as a direct solve would: that is not a GMRES failure.
+        # A zero right-hand side has the exact answer zero, whatever the operator (the implicit
+        # JVP of a stop-gradient solve passes one, possibly at a failed, non-finite root).
+        zero_b = ~jnp.any(b != 0)
+        ok = ok | ~jnp.all(jnp.isfinite(b)) | zero_b
+        x = jnp.where(zero_b, 0.0, x)
         result = lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
         return x.reshape(nx, ny), result, {"matvecs": nmv, "residual_norm": rn}
 

@@ -20,6 +20,10 @@ __all__ = [
     "plot_surface_velocity",
     "plot_axial_occupancy",
     "plot_msd",
+    "plot_concentration_profiles",
+    "plot_fit_curves",
+    "plot_residuals",
+    "plot_profile_likelihood",
 ]
 
 
@@ -169,8 +173,9 @@ def plot_occupancy_maps(edges, occupancy: dict, radius):
     return fig
 
 
-def plot_velocity_profiles(rows, positions, model_profiles=None):
-    """u(y) at chosen x/2L, per species, with standard errors (Fig. 6, 7, 10). Returns fig."""
+def plot_velocity_profiles(rows, positions, model_profiles=None, data_style="-"):
+    """u(y) at chosen x/2L, per species, with standard errors (Fig. 6, 7, 10); the all-tracer
+    profile is a line (``data_style="-"``) or markers with error bars. Returns fig."""
     fig, axes = plt.subplots(
         1,
         len(positions),
@@ -182,7 +187,7 @@ def plot_velocity_profiles(rows, positions, model_profiles=None):
     sp = np.asarray(rows["species"])
     s = np.asarray(rows["x_over_2L"])
     for ax, sk in zip(axes[0], positions, strict=False):
-        for name, style in (("small", "o"), ("large", "s"), ("all", "-")):
+        for name, style in (("small", "o"), ("large", "s"), ("all", data_style)):
             m = (sp == name) & np.isclose(s, sk)
             if not m.any():
                 continue
@@ -191,6 +196,8 @@ def plot_velocity_profiles(rows, positions, model_profiles=None):
             e = np.asarray(rows["u_err_m_s"])[m]
             if style == "-":
                 ax.plot(u, y, color="k", lw=1.0, label="all tracers")
+            elif name == "all":
+                ax.errorbar(u, y, xerr=e, fmt=style, ms=3, color="k", label="measured")
             else:
                 ax.errorbar(u, y, xerr=e, fmt=style, ms=3, label=name, alpha=0.8)
         if model_profiles is not None and sk in model_profiles:
@@ -264,3 +271,117 @@ def plot_msd(msd: dict, species_of: dict, ax=None):
     ax.legend(frameon=False, fontsize=8)
     ax.set_title("axial mean-squared displacement (Eq. 12)")
     return ax
+
+
+def plot_concentration_profiles(table, positions, model=None):
+    """Fines concentration C against y/H_w at chosen x/2L, measured (with errors) and, given
+    ``model = (eta, C[len(positions), len(eta)])``, the model (Fig. 13-15). Returns fig."""
+    fig, axes = plt.subplots(
+        1,
+        len(positions),
+        figsize=(2.4 * len(positions), 4.0),
+        sharey=True,
+        sharex=True,
+        constrained_layout=True,
+        squeeze=False,
+    )
+    s = np.round(np.asarray(table["x_over_2L"], float), 6)
+    for k, (ax, sk) in enumerate(zip(axes[0], positions, strict=False)):
+        m = np.isclose(s, sk)
+        ax.errorbar(
+            np.asarray(table["concentration"])[m],
+            np.asarray(table["y_over_Hw"])[m],
+            xerr=np.asarray(table["concentration_err"])[m],
+            fmt="o",
+            ms=3,
+            color="k",
+            label="measured",
+        )
+        if model is not None:
+            eta, c = model
+            ax.plot(c[k], eta, color="C3", lw=1.2, label="model")
+        ax.set_title(f"x/2L = {sk:g}")
+        ax.set_xlabel("fines fraction C (-)")
+        ax.set_xlim(0.0, 1.0)
+    axes[0][0].set_ylim(1.0, 0.0)
+    axes[0][0].set_ylabel("depth y/H_w (-)")
+    axes[0][0].legend(fontsize=7, frameon=False)
+    return fig
+
+
+def plot_fit_curves(s, curves: dict):
+    """Fitted Λ(x) and u_s(x) against x/2L with ±1σ bands, per condition; ``curves`` maps a
+    condition to {"Lambda": (v, se), "u_s": (v, se), "u_s_data": (s, u, σ)}. Returns fig."""
+    has_us = any("u_s" in c for c in curves.values())
+    fig, axes = plt.subplots(
+        1,
+        2 if has_us else 1,
+        figsize=(9.0 if has_us else 4.8, 3.8),
+        constrained_layout=True,
+        squeeze=False,
+    )
+    for k, (name, c) in enumerate(curves.items()):
+        col = f"C{k}"
+        v, se = c["Lambda"]
+        ax = axes[0][0]
+        ax.plot(s, v, color=col, label=name)
+        ax.fill_between(s, v - se, v + se, color=col, alpha=0.25, lw=0)
+        if has_us and "u_s" in c:
+            v, se = c["u_s"]
+            ax = axes[0][1]
+            ax.plot(s, v, color=col, label=f"{name}: fit ±1σ")
+            ax.fill_between(s, v - se, v + se, color=col, alpha=0.25, lw=0)
+            ds, du, de = c.get("u_s_data", ((), (), ()))
+            if len(ds):
+                ax.errorbar(
+                    ds, du, yerr=de, fmt="o", ms=3, color=col, alpha=0.7, label=f"{name}: measured"
+                )
+    axes[0][0].set_xlabel("x/2L (-)")
+    axes[0][0].set_ylabel("Λ = α/δ (-)")
+    axes[0][0].set_title("flow-reversal depth ratio")
+    axes[0][0].legend(fontsize=7, frameon=False)
+    if has_us:
+        axes[0][1].set_xlabel("x/2L (-)")
+        axes[0][1].set_ylabel("surface velocity u_s (m/s)")
+        axes[0][1].set_title("surface velocity")
+        axes[0][1].legend(fontsize=7, frameon=False)
+    return fig
+
+
+def plot_residuals(table):
+    """Weighted residuals (model - data)/σ per observation, by condition and kind, with their
+    histogram against the unit normal. Returns fig."""
+    fig, (a1, a2) = plt.subplots(
+        1, 2, figsize=(9.5, 3.6), constrained_layout=True, gridspec_kw={"width_ratios": [3, 1]}
+    )
+    r = np.asarray(table["weighted_residual"], float)
+    groups = list(dict.fromkeys(zip(table["condition"], table["observation"], strict=True)))
+    for k, (c, o) in enumerate(groups):
+        m = (np.asarray(table["condition"]) == c) & (np.asarray(table["observation"]) == o)
+        a1.plot(np.flatnonzero(m), r[m], "o", ms=2.5, color=f"C{k % 10}", label=f"{c}: {o}")
+    a1.axhline(0.0, color="0.5", lw=0.6)
+    for v in (-2, 2):
+        a1.axhline(v, color="0.7", lw=0.6, ls="--")
+    a1.set_xlabel("observation index")
+    a1.set_ylabel("(model − data)/σ (-)")
+    a1.legend(fontsize=7, frameon=False, ncol=2)
+    lim = max(4.0, float(np.nanmax(np.abs(r))) if r.size else 4.0)
+    bins = np.linspace(-lim, lim, 41)
+    a2.hist(r, bins=bins, density=True, color="0.6", orientation="horizontal")
+    z = np.linspace(-lim, lim, 200)
+    a2.plot(np.exp(-0.5 * z**2) / np.sqrt(2 * np.pi), z, color="C3", label="N(0, 1)")
+    a2.set_xlabel("density (-)")
+    a2.legend(fontsize=7, frameon=False)
+    return fig
+
+
+def plot_profile_likelihood(profile: dict, ax=None):
+    """Δχ²/χ²_red against one parameter (the profile likelihood), with the 1σ level."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(4.8, 3.6), constrained_layout=True)
+    ax.plot(profile["values"], profile["scaled_delta_chi2"], "o-", ms=3)
+    ax.axhline(1.0, color="C3", lw=0.8, ls="--", label="1σ (Δχ²/χ²_red = 1)")
+    ax.set_xlabel(profile["parameter"])
+    ax.set_ylabel("Δχ² / χ²_red (-)")
+    ax.legend(fontsize=7, frameon=False)
+    return ax.figure

@@ -19,6 +19,7 @@ __all__ = [
     "Spline",
     "Function",
     "PaperSurfaceVelocity",
+    "LogSpline",
     "as_profile",
 ]
 
@@ -144,3 +145,23 @@ def as_profile(value) -> Profile:
         "a profile must be a number, a (knots, values) pair, a callable or a Profile; "
         f"got {type(value).__name__}"
     )
+
+
+class LogSpline(Profile):
+    """A positive curve: exp of the natural cubic spline through log(values) on knots of s.
+
+    Used for a free surface velocity u_s(x) (m/s) that stays positive by construction.
+    Outside the knot range the end values are held.
+    """
+
+    log_spline: Spline
+
+    def __init__(self, knots, values):
+        self.log_spline = Spline(knots, jnp.log(jnp.asarray(values, dtype=float)))
+
+    @property
+    def knots(self):
+        return self.log_spline.knots
+
+    def __call__(self, s):
+        return jnp.exp(self.log_spline(s))

@@ -21,7 +21,13 @@ from .analysis.trajectories import Trajectories
 from .geometry import bed_to_lab
 from .model import DrumModel
 
-__all__ = ["simulate_bed", "to_lab", "add_pept_effects", "uniform_bed_points"]
+__all__ = [
+    "simulate_bed",
+    "to_lab",
+    "add_pept_effects",
+    "uniform_bed_points",
+    "synthetic_profiles",
+]
 
 
 def uniform_bed_points(model: DrumModel, n, seed=0):
@@ -162,3 +168,73 @@ def add_pept_effects(
     out = tr.select(keep)
     pos = out.pos + rng.normal(0.0, noise, out.pos.shape) if noise > 0 else out.pos
     return Trajectories(out.t, pos, out.tracer, out.diameter, np.full(len(out), noise), out.sources)
+
+
+def synthetic_profiles(
+    model: DrumModel,
+    seed=0,
+    positions=(0.1, 0.3, 0.5, 0.7, 0.9),
+    n_depth=15,
+    rel_noise=0.05,
+    abs_noise=0.003,
+    concentration_grid=None,
+    concentration_noise=0.02,
+):
+    """Profile tables in the `drumjax analyse` schema (dicts of arrays, SI), computed from
+    ``model`` and perturbed with Gaussian noise of the stated σ (which the tables carry):
+    velocity profiles u(x, y) at ``positions`` (x/2L) over 0.05-1.5 δ, surface velocities at 19
+    points, δ(x) at ``positions``, and, with ``concentration_grid = (nx, n_active, n_passive)``,
+    the fines concentration C(x/2L, y/H_w) of the steady solve of Eq. 1."""
+    rng = np.random.default_rng(seed)
+    flow, geo = model.flow, model.geometry
+    L = float(geo.half_chord)
+    pos = np.asarray(positions, float)
+    xs = np.repeat(2 * L * pos, n_depth)
+    d = np.asarray(flow.delta(jnp.asarray(xs)))
+    ys = np.tile(np.linspace(0.05, 1.5, n_depth), pos.size) * d
+    u = np.asarray(flow.u(jnp.asarray(xs), jnp.asarray(ys)))
+    su = rel_noise * np.abs(u) + abs_noise
+    xu = 2 * L * np.linspace(0.05, 0.95, 19)
+    us = np.asarray(flow.surface_velocity_at(jnp.asarray(xu)))
+    sus = rel_noise * us + abs_noise
+    xd = 2 * L * pos
+    dd = np.asarray(flow.delta(jnp.asarray(xd)))
+    sd = rel_noise * dd
+    out = {
+        "velocity": {
+            "x_over_2L": xs / (2 * L),
+            "x_m": xs,
+            "y_m": ys,
+            "species": np.array(["all"] * xs.size),
+            "u_m_s": u + rng.normal(0.0, su),
+            "u_err_m_s": su,
+        },
+        "surface": {
+            "x_over_2L": xu / (2 * L),
+            "x_m": xu,
+            "us_m_s": us + rng.normal(0.0, sus),
+            "us_err_m_s": sus,
+        },
+        "delta": {
+            "x_over_2L": pos,
+            "x_m": xd,
+            "delta_m": dd + rng.normal(0.0, sd),
+            "delta_err_m": sd,
+        },
+    }
+    if concentration_grid is not None:
+        from .segregation import column_profiles, solve_steady
+
+        nx, na, npas = concentration_grid
+        sol = solve_steady(model, nx=nx, n_active=na, n_passive=npas)
+        eta = np.linspace(0.05, 0.95, 10)
+        c = np.asarray(column_profiles(sol, model, jnp.asarray(pos), jnp.asarray(eta)))
+        S, E = np.meshgrid(pos, eta, indexing="ij")
+        sc = np.full(S.size, concentration_noise)
+        out["concentration"] = {
+            "x_over_2L": S.ravel(),
+            "y_over_Hw": E.ravel(),
+            "concentration": c.ravel() + rng.normal(0.0, sc),
+            "concentration_err": sc,
+        }
+    return out

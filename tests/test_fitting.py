@@ -1,54 +1,196 @@
-"""Calibration core (issue 5, first part): parameter recovery on synthetic profiles."""
+"""Calibration (issue 5): recovery on synthetic profiles, optimisers, multi-start, priors,
+profile likelihoods, several conditions, uncertainties and gradients through the objective."""
 
 from pathlib import Path
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import drumjax as dj
-from drumjax.fitting import FitSpec, Observations, fit, observations_from_tables
+from drumjax.fitting import (
+    Condition,
+    Observations,
+    Problem,
+    build_parametrisation,
+    fit,
+    fit_multistart,
+    observations_from_tables,
+    profile_likelihood,
+    start_points,
+)
+from drumjax.synth import synthetic_profiles
 
 ROOT = Path(__file__).resolve().parents[1]
+LAM = np.array([0.72, 0.78, 0.82, 0.80, 0.75])
 
 
-def synthetic(spec, lam, u_m, seed):
-    m = spec.model(spec.from_params(lam, u_m))
-    L = float(m.geometry.half_chord)
-    rng = np.random.default_rng(seed)
-    xs, ys = [], []
-    for s in (0.1, 0.3, 0.5, 0.7, 0.9):
-        d = float(m.flow.delta(2 * L * s))
-        xs += [2 * L * s] * 15
-        ys += list(np.linspace(0.05, 1.5, 15) * d)
-    xs, ys = np.array(xs), np.array(ys)
-    u = np.asarray(m.flow.u(xs, ys))
-    sig = 0.05 * np.abs(u) + 0.003
-    xu = 2 * L * np.linspace(0.05, 0.95, 19)
-    us = np.asarray(m.flow.surface_velocity_at(xu))
-    su = 0.05 * us + 0.003
-    return Observations(
-        velocity=(xs, ys, u + rng.normal(0, sig), sig), surface=(xu, us + rng.normal(0, su), su)
+def _base():
+    base, _ = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    return base
+
+
+def _truth_model(base, lam=LAM, u_m=0.2):
+    flow = dj.make_flow(
+        base.geometry,
+        base.flow.omega,
+        ((0.1, 0.3, 0.5, 0.7, 0.9), lam),
+        dj.PaperSurfaceVelocity(u_m),
     )
+    return eqx.tree_at(lambda m: m.flow, base, flow)
+
+
+def _obs(model, seed, **kw):
+    t = synthetic_profiles(model, seed=seed, **kw)
+    return observations_from_tables(t["velocity"], t["surface"], t["delta"], t.get("concentration"))
+
+
+def _problem(obs, base=None, **kw):
+    base = _base() if base is None else base
+    start = _truth_model(base, np.full(5, 0.8), 0.15)
+    par = build_parametrisation([("c", start)], **kw)
+    return Problem(par, (Condition("c", start, obs),))
 
 
 def test_recovers_lambda_knots_and_um_within_errors():
-    base, _ = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
-    spec = FitSpec(base)
-    lam = np.array([0.72, 0.78, 0.82, 0.80, 0.75])
-    r = fit(spec, synthetic(spec, lam, 0.2, seed=0))
+    obs = _obs(_truth_model(_base()), seed=0)
+    r = fit(_problem(obs))
     assert r.converged and not r.warnings
     assert 0.6 < r.reduced_chi2 < 1.5
-    truth = dict(zip(spec.names(), [*lam, 0.2], strict=True))
+    truth = dict(zip(r.names, [*LAM, 0.2], strict=True))
     for name, value in truth.items():
         assert abs(r.values[name] - value) < 3 * r.stderr[name], name
     assert np.allclose(np.diag(r.correlation), 1.0)
+    assert r.evaluations == r.steps + 1 and r.fixed["fill"] == pytest.approx(0.26)
+
+
+def test_objective_gradient_matches_central_differences():
+    prob = _problem(_obs(_truth_model(_base()), seed=1))
+    th = prob.par.theta0() + 0.05
+
+    def loss(t):
+        return 0.5 * jnp.sum(prob.residuals(t) ** 2)
+
+    g = jax.grad(loss)(th)
+    h = 1e-6
+    fd = np.array(
+        [(loss(th.at[i].add(h)) - loss(th.at[i].add(-h))) / (2 * h) for i in range(th.size)]
+    )
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "adam"])
+def test_optax_optimisers_reach_the_lm_optimum(method):
+    prob = _problem(_obs(_truth_model(_base()), seed=2))
+    lm = fit(prob)
+    kw = dict(max_steps=400) if method == "lbfgs" else dict(max_steps=3000, learning_rate=0.02)
+    r = fit(prob, optimizer=method, **kw)
+    # Adam is a first-order method: close to the optimum, not onto it.
+    tol = 1e-6 if method == "lbfgs" else 1e-2
+    assert r.chi2 == pytest.approx(lm.chi2, rel=tol)
+    assert r.optimizer == method
+
+
+def test_iteration_limit_is_reported():
+    prob = _problem(_obs(_truth_model(_base()), seed=3))
+    r = fit(prob, max_steps=2)
+    assert not r.converged and "iteration limit" in r.stop_reason
+
+
+def test_multistart_uses_the_documented_starts_and_keeps_the_best():
+    prob = _problem(_obs(_truth_model(_base()), seed=4))
+    starts = start_points(prob.par, 3)
+    assert len(starts) == 3 and not np.allclose(starts[0], starts[1])
+    r = fit_multistart(prob, starts=3)
+    assert len(r.starts) == 3
+    assert r.chi2 == pytest.approx(min(s["chi2"] for s in r.starts))
+    with pytest.raises(ValueError, match="between 1 and 5"):
+        start_points(prob.par, 6)
+
+
+def test_prior_pulls_a_parameter_and_shrinks_its_error():
+    obs = _obs(_truth_model(_base()), seed=5)
+    free = fit(_problem(obs))
+    prior = fit(_problem(obs, priors={"u_m_m_s": (0.25, 0.001)}))
+    assert prior.values["u_m_m_s"] > free.values["u_m_m_s"] + 0.01
+    assert prior.stderr["u_m_m_s"] < free.stderr["u_m_m_s"]
+    assert prior.chi2_total > prior.chi2
+
+
+def test_profile_likelihood_agrees_with_the_standard_error():
+    prob = _problem(_obs(_truth_model(_base()), seed=6))
+    r = fit(prob)
+    p = profile_likelihood(prob, r, "u_m_m_s", n=7, span=2.0)
+    k = int(np.argmin(p["chi2"]))
+    assert k == 3 and p["chi2"][k] == pytest.approx(r.chi2, rel=1e-6)
+    lo, hi = p["interval_1sigma"]
+    # For a nearly linear model the 1σ profile interval is the ±1σ Gauss-Newton interval.
+    assert (hi - lo) / 2 == pytest.approx(r.stderr["u_m_m_s"], rel=0.1)
+
+
+def test_near_singular_direction_is_named():
+    # Surface velocities alone cannot see Λ: every Λ knot is unidentifiable.
+    m = _truth_model(_base())
+    t = synthetic_profiles(m, seed=0)
+    obs = observations_from_tables(surface=t["surface"])
+    r = fit(_problem(obs))
+    assert r.warnings and "Lambda" in r.warnings[0]
+
+
+def test_two_conditions_share_lambda_and_keep_their_own_um():
+    base = _base()
+    fast = eqx.tree_at(lambda m: m.flow.omega, base, base.flow.omega * 1.5)
+    obs = [_obs(_truth_model(base, u_m=0.2), seed=7), _obs(_truth_model(fast, u_m=0.3), seed=8)]
+    starts = [_truth_model(b, np.full(5, 0.8), 0.15) for b in (base, fast)]
+    par = build_parametrisation([("slow", starts[0]), ("fast", starts[1])])
+    assert par.names() == [
+        *(f"Lambda[{k:g}]" for k in (0.1, 0.3, 0.5, 0.7, 0.9)),
+        "u_m_m_s@slow",
+        "u_m_m_s@fast",
+    ]
+    prob = Problem(
+        par, (Condition("slow", starts[0], obs[0]), Condition("fast", starts[1], obs[1]))
+    )
+    r = fit(prob)
+    assert r.converged
+    assert abs(r.values["u_m_m_s@slow"] - 0.2) < 3 * r.stderr["u_m_m_s@slow"]
+    assert abs(r.values["u_m_m_s@fast"] - 0.3) < 3 * r.stderr["u_m_m_s@fast"]
+    assert prob.labels()[-1][0] == "fast"
+
+
+def test_free_surface_velocity_knots_are_positive_and_fit():
+    obs = _obs(_truth_model(_base()), seed=9)
+    r = fit(_problem(obs, surface="knots"))
+    assert r.converged
+    assert all(r.values[f"u_s_m_s[{k:g}]"] > 0 for k in (0.1, 0.3, 0.5, 0.7, 0.9))
+    # The paper's shape times 0.2 m/s at x/2L = 0.5.
+    assert abs(r.values["u_s_m_s[0.5]"] - 0.2) < 3 * r.stderr["u_s_m_s[0.5]"]
+
+
+def test_repose_offset_and_fill_can_be_freed():
+    obs = _obs(_truth_model(_base()), seed=10)
+    r = fit(_problem(obs, free=("Lambda", "u_s", "repose_offset", "fill")))
+    assert r.converged
+    assert abs(r.values["repose_offset_deg"]) < 3 * r.stderr["repose_offset_deg"]
+    assert abs(r.values["fill"] - 0.26) < 3 * r.stderr["fill"]
+
+
+def test_bad_parameter_names_and_all_fixed():
+    obs = _obs(_truth_model(_base()), seed=0)
+    with pytest.raises(ValueError, match="unknown parameter 'lambda'"):
+        _problem(obs, free=("lambda",))
+    with pytest.raises(ValueError, match="all parameters are fixed"):
+        _problem(obs, free=("Lambda", "u_s"), fixed=("Lambda", "u_s"))
+    with pytest.raises(ValueError, match="prior on unknown"):
+        _problem(obs, priors={"k": (1.0, 0.1)})
 
 
 def test_too_few_observations_is_an_error():
-    base, _ = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
     obs = Observations(surface=(np.array([0.1, 0.2]), np.array([0.1, 0.1]), np.array([0.01] * 2)))
     with pytest.raises(ValueError, match="cannot pin down 6 parameters"):
-        fit(FitSpec(base), obs)
+        fit(_problem(obs))
 
 
 def test_default_errors_from_tables():
@@ -61,21 +203,52 @@ def test_default_errors_from_tables():
     }
     obs = observations_from_tables(velocity=vel)
     np.testing.assert_allclose(obs.velocity[3], [0.01, 0.004])  # 5 % default, then given
+    conc = {
+        "x_over_2L": [0.5, 0.5],
+        "y_over_Hw": [0.1, 0.2],
+        "concentration": [0.2, 0.5],
+        "visits_small": [10, 40],
+        "visits_large": [40, 60],
+    }
+    obs = observations_from_tables(concentration=conc)
+    # Counting statistics sqrt(C(1 - C)/n), floored at 0.01.
+    np.testing.assert_allclose(obs.concentration[3], [np.sqrt(0.16 / 50), np.sqrt(0.25 / 100)])
+
+
+def test_concentration_fit_recovers_percolation_prefactor():
+    base = _base()
+    truth = eqx.tree_at(lambda m: m.percolation.prefactor, _truth_model(base), jnp.asarray(0.7))
+    grid = dict(nx=16, n_active=4, n_passive=4, scheme="hybrid")
+    obs = _obs(truth, seed=11, concentration_grid=(16, 4, 4), concentration_noise=0.01)
+    start = _truth_model(base)
+    par = build_parametrisation([("c", start)], free=("percolation_prefactor",))
+    prob = Problem(par, (Condition("c", start, obs, grid),))
+    r = fit(prob)
+    assert r.converged
+    assert abs(r.values["percolation_prefactor"] - 0.7) < 3 * r.stderr["percolation_prefactor"]
+    assert r.stderr["percolation_prefactor"] < 0.2
 
 
 @pytest.mark.slow
 def test_recovery_within_2_sigma_in_90_percent_of_20_trials():
-    base, _ = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
-    spec = FitSpec(base)
-    lam = np.array([0.72, 0.78, 0.82, 0.80, 0.75])
-    truth = [*lam, 0.2]
     hits = total = 0
+    m = _truth_model(_base())
     for seed in range(20):
-        r = fit(spec, synthetic(spec, lam, 0.2, seed=seed))
+        r = fit(_problem(_obs(m, seed=100 + seed)))
         assert r.converged
-        for name, value in zip(spec.names(), truth, strict=True):
+        for name, value in zip(r.names, [*LAM, 0.2], strict=True):
             hits += abs(r.values[name] - value) < 2 * r.stderr[name]
             total += 1
-    # Counted per parameter: measured 113/120 = 94 %. (All six at once: 15/20 trials, as
-    # expected, 0.95⁶ = 74 %, for a correct Gaussian estimator.)
+    # Counted per parameter (all six at once would be 0.95⁶ = 74 % for a Gaussian estimator).
     assert hits / total >= 0.9
+
+
+def test_quick_recovery_within_2_sigma_over_3_trials():
+    hits = total = 0
+    m = _truth_model(_base())
+    for seed in range(3):
+        r = fit(_problem(_obs(m, seed=200 + seed)))
+        for name, value in zip(r.names, [*LAM, 0.2], strict=True):
+            hits += abs(r.values[name] - value) < 2 * r.stderr[name]
+            total += 1
+    assert hits / total >= 0.75

@@ -1,0 +1,246 @@
+"""`drumjax fit` configs: the sections of `drumjax predict` plus [fit] (and [fit.priors],
+[[fit.condition]] for several conditions); validation with errors that name the key."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+
+from ..config import CONFIG_SCHEMA, ConfigError, Key, model_from_config, read_toml
+from ..config import validate_sections as _validate
+from .core import OPTIMIZERS, Condition, Problem
+from .observations import PROFILE_TABLES, ObservationError, read_profiles
+from .parameters import GROUPS, build_parametrisation
+
+__all__ = ["FIT_SCHEMA", "CONDITION_SCHEMA", "load_fit_problem", "run_fit_config"]
+
+FIT_SCHEMA = {
+    "profiles_dir": Key("string", doc="folder with the `drumjax analyse` tables (one condition)"),
+    "species": Key(
+        "string",
+        default="all",
+        choices=("all", "small", "large"),
+        doc="which velocity profiles to fit",
+    ),
+    "use": Key(
+        "strings",
+        default=["velocity", "surface", "delta"],
+        doc="observations: velocity, surface, delta, concentration",
+    ),
+    "lambda_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of Λ(x)"),
+    "lambda_min": Key("number", default=0.34, low=0.0, high=1.0, doc="lower bound of Λ"),
+    "share_lambda": Key(
+        "bool", default=True, doc="one Λ(x) for all conditions (else one per condition)"
+    ),
+    "surface_velocity": Key(
+        "string",
+        default="paper",
+        choices=("paper", "knots", "none"),
+        doc="u_s(x): u_m × the Fig. 9 shape, a free positive curve on us_knots, or none (Eq. 10)",
+    ),
+    "us_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of u_s(x)"),
+    "free": Key(
+        "strings",
+        doc="groups or names to fit (default: Lambda, u_s, and the two prefactors when "
+        "concentration is used); groups: " + ", ".join(GROUPS),
+    ),
+    "fixed": Key("strings", doc="groups or names held at their start values"),
+    "optimizer": Key(
+        "string",
+        default="lm",
+        choices=OPTIMIZERS,
+        doc="Levenberg-Marquardt (optimistix), L-BFGS or Adam (optax)",
+    ),
+    "max_steps": Key("integer", default=200, low=1, high=1000000, doc="iteration limit"),
+    "rtol": Key("number", default=1e-8, low=0.0, doc="relative tolerance on θ and χ²"),
+    "atol": Key("number", default=1e-10, low=0.0, doc="absolute tolerance on θ and χ²"),
+    "learning_rate": Key("number", default=0.02, low=0.0, doc="Adam step size (in θ)"),
+    "starts": Key("integer", default=1, low=1, high=5, doc="multi-start: number of starts"),
+    "profile_parameter": Key("string", doc="name of a parameter to profile (likelihood)"),
+    "profile_points": Key("integer", default=11, low=3, high=101, doc="points of the profile"),
+    "profile_span": Key("number", default=3.0, low=0.0, doc="profile half-width (std errors)"),
+    "grid": Key(
+        "numbers",
+        default=[32, 8, 8],
+        doc="segregation grid (nx, n_active, n_passive) for concentration residuals",
+    ),
+    "progress": Key("bool", default=True, doc="print each optimiser step to stderr"),
+}
+
+CONDITION_SCHEMA = {
+    "name": Key("string", True, doc="condition name (used in parameter names)"),
+    "profiles_dir": Key("string", True, doc="folder with this condition's tables"),
+    "rpm": Key("number", low=0.0, doc="overrides [drum] rpm"),
+    "fill": Key("number", low=0.0, high=0.5, doc="overrides [drum] fill"),
+    "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="overrides [drum] repose angle"),
+    "fines_fraction": Key("number", low=0.0, high=1.0, doc="overrides [material] C_f0"),
+    "u_m_m_s": Key("number", low=0.0, doc="start value of u_m (overrides [flow])"),
+}
+
+
+def _condition_cfg(cfg, cond):
+    c = copy.deepcopy(cfg)
+    for key, sec in (
+        ("rpm", "drum"),
+        ("fill", "drum"),
+        ("repose_angle_deg", "drum"),
+        ("fines_fraction", "material"),
+        ("u_m_m_s", "flow"),
+    ):
+        if cond.get(key) is not None:
+            c[sec][key] = cond[key]
+    return c
+
+
+def _read_priors(path, raw):
+    out = {}
+    if raw is None:
+        return out
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: [fit.priors] must be a table of name = [mean, sd]")
+    for name, v in raw.items():
+        ok = (
+            isinstance(v, list)
+            and len(v) == 2
+            and all(isinstance(a, int | float) and not isinstance(a, bool) for a in v)
+        )
+        if not ok or not (np.isfinite(v[0]) and np.isfinite(v[1]) and v[1] > 0):
+            raise ConfigError(
+                f"{path}: [fit.priors] {name} = {v!r}: expected [mean, sd] with sd > 0"
+            )
+        out[name] = (float(v[0]), float(v[1]))
+    return out
+
+
+def load_fit_problem(path):
+    """Validate a fit config and read its profiles; returns (Problem, cfg, input hashes)."""
+    path = Path(path)
+    raw = read_toml(path)
+    fit_raw = raw.pop("fit", None)
+    if fit_raw is None:
+        raise ConfigError(f"{path}: missing section [fit]")
+    if not isinstance(fit_raw, dict):
+        raise ConfigError(f"{path}: fit must be a table [fit]")
+    fit_raw = dict(fit_raw)
+    priors = _read_priors(path, fit_raw.pop("priors", None))
+    conds_raw = fit_raw.pop("condition", None)
+    cfg = _validate(raw, CONFIG_SCHEMA, str(path), ("drum", "material"), ("name", "description"))
+    cfg.update(_validate({"fit": fit_raw}, {"fit": FIT_SCHEMA}, str(path), ("fit",)))
+    f = cfg["fit"]
+    f["priors"] = {k: list(v) for k, v in priors.items()}
+    for u in f["use"]:
+        if u not in PROFILE_TABLES:
+            raise ConfigError(
+                f"{path}: [fit] use entry {u!r}: must be one of {', '.join(PROFILE_TABLES)}"
+            )
+    for key in ("lambda_knots", "us_knots"):
+        ks = f[key]
+        if any(not 0.0 <= k <= 1.0 for k in ks) or np.any(np.diff(ks) <= 0) or len(ks) < 2:
+            raise ConfigError(
+                f"{path}: [fit] {key} = {ks}: need two or more increasing values in [0, 1]"
+            )
+    g = f["grid"]
+    if len(g) != 3 or any(int(v) != v or v < 2 for v in g):
+        raise ConfigError(f"{path}: [fit] grid = {g}: need three integers >= 2")
+    conc = "concentration" in f["use"]
+    if f["free"] is None:
+        f["free"] = ["Lambda"] + (["u_s"] if f["surface_velocity"] != "none" else [])
+        if conc:
+            f["free"] += ["diffusion_prefactor", "percolation_prefactor"]
+    if f["fixed"] is None:
+        f["fixed"] = []
+    if not conc:
+        bad = [e for e in f["free"] if e in ("diffusion_prefactor", "percolation_prefactor")]
+        if bad:
+            raise ConfigError(
+                f"{path}: [fit] free = {f['free']}: {bad[0]} only acts on concentration "
+                "profiles; add 'concentration' to use"
+            )
+    if cfg["flow"]["Lambda"] is None and cfg["flow"]["Lambda_knots"] is None:
+        cfg["flow"]["Lambda"] = 0.8  # only the start of Λ; the fit replaces it
+    if f["surface_velocity"] != "none":
+        cfg["flow"]["profile"] = "surface_velocity"
+        if cfg["flow"]["u_m_m_s"] is None and cfg["flow"]["surface_velocity"] == "paper":
+            cfg["flow"]["u_m_m_s"] = 0.1
+    else:
+        cfg["flow"]["profile"] = "low_speed"
+    # Conditions: [[fit.condition]] tables, or the one condition of [drum] and profiles_dir.
+    if conds_raw is None:
+        if f["profiles_dir"] is None:
+            raise ConfigError(f"{path}: [fit] needs profiles_dir (or [[fit.condition]] tables)")
+        conds_raw = [{"name": cfg.get("name") or path.stem, "profiles_dir": f["profiles_dir"]}]
+    elif f["profiles_dir"] is not None:
+        raise ConfigError(
+            f"{path}: [fit] profiles_dir and [[fit.condition]] both given; use one of them"
+        )
+    if not isinstance(conds_raw, list) or not conds_raw:
+        raise ConfigError(f"{path}: [[fit.condition]] must be one or more tables")
+    conditions, hashes, cond_cfgs = [], {}, []
+    grid = dict(
+        nx=int(g[0]), n_active=int(g[1]), n_passive=int(g[2]), scheme=cfg["segregation"]["scheme"]
+    )
+    for k, cr in enumerate(conds_raw):
+        where = f"{path}: [[fit.condition]] #{k + 1}"
+        cc = _validate({"c": cr}, {"c": CONDITION_SCHEMA}, where, ("c",))["c"]
+        cc["profiles_dir"] = str((path.parent / cc["profiles_dir"]).resolve())
+        c_cfg = _condition_cfg(cfg, cc)
+        base = model_from_config(c_cfg, f"{where} ({cc['name']})")
+        try:
+            obs, _, h = read_profiles(cc["profiles_dir"], f["use"], f["species"])
+        except ObservationError as exc:
+            raise ConfigError(f"{path}: condition {cc['name']!r}: {exc}") from None
+        hashes.update({f"{cc['name']}/{n}": v for n, v in h.items()})
+        conditions.append(Condition(cc["name"], base, obs, grid))
+        cond_cfgs.append(cc)
+    try:
+        par = build_parametrisation(
+            [(c.name, c.base) for c in conditions],
+            lambda_knots=tuple(f["lambda_knots"]),
+            lambda_min=f["lambda_min"],
+            surface=f["surface_velocity"],
+            us_knots=tuple(f["us_knots"]),
+            share_lambda=f["share_lambda"],
+            free=tuple(f["free"]),
+            fixed=tuple(f["fixed"]),
+            priors=priors,
+        )
+    except ValueError as exc:
+        raise ConfigError(f"{path}: [fit] {exc}") from None
+    if f["profile_parameter"] is not None and f["profile_parameter"] not in par.names():
+        raise ConfigError(
+            f"{path}: [fit] profile_parameter = {f['profile_parameter']!r}: not a free "
+            f"parameter ({', '.join(par.names())})"
+        )
+    cfg["fit"]["conditions"] = cond_cfgs
+    return Problem(par, tuple(conditions)), cfg, hashes
+
+
+def run_fit_config(path, progress=None):
+    """Load a fit config and fit it (multi-start if asked, then the profile likelihood if
+    asked). Returns (FitResult, Problem, cfg, hashes, profile or None)."""
+    from .core import fit_multistart, profile_likelihood
+
+    problem, cfg, hashes = load_fit_problem(path)
+    f = cfg["fit"]
+    show = f["progress"] if progress is None else progress
+    kw = dict(
+        optimizer=f["optimizer"],
+        rtol=f["rtol"],
+        atol=f["atol"],
+        max_steps=f["max_steps"],
+        learning_rate=f["learning_rate"],
+    )
+    res = fit_multistart(problem, starts=f["starts"], progress=show, **kw)
+    prof = None
+    if f["profile_parameter"] is not None:
+        prof = profile_likelihood(
+            problem,
+            res,
+            f["profile_parameter"],
+            n=f["profile_points"],
+            span=f["profile_span"],
+            **kw,
+        )
+    return res, problem, cfg, hashes, prof

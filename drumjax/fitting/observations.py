@@ -1,0 +1,193 @@
+"""Measured profiles for calibration, read from the `drumjax analyse` tables (SI units).
+
+The schema is the one in docs/data_formats.md; hand-digitised CSVs must use the same column
+names, with the units in the names (``x_m``, ``u_m_s``, ...). Missing or non-positive errors
+get documented defaults: 5 % of |value| for velocities and depths (the paper's PEPT velocity
+error), and counting statistics sqrt(C(1 - C)/n) for occupancy-derived concentrations.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "Observations",
+    "observations_from_tables",
+    "read_profiles",
+    "PROFILE_TABLES",
+    "ObservationError",
+]
+
+KINDS = ("velocity", "surface", "delta", "concentration")
+UNITS = {"velocity": "m/s", "surface": "m/s", "delta": "m", "concentration": "1"}
+
+PROFILE_TABLES = {
+    "velocity": "velocity_profiles.csv",
+    "surface": "surface_velocity.csv",
+    "delta": "layer_depths.csv",
+    "concentration": "concentration_profiles.csv",
+}
+# Columns each table must have (errors and counts are optional).
+REQUIRED = {
+    "velocity": ("x_m", "y_m", "u_m_s"),
+    "surface": ("x_m", "us_m_s"),
+    "delta": ("x_m", "delta_m"),
+    "concentration": ("x_over_2L", "y_over_Hw", "concentration"),
+}
+_UNIT_SUFFIX = re.compile(r"_(mm|cm|um|km|in|ft|mm_s|cm_s|m_min|mm_ms|ms|s|deg|pct|percent)$")
+
+
+class ObservationError(ValueError):
+    """A profile table is missing, empty, or has the wrong columns or units."""
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Measured profiles in the bed frame (SI): each entry is a tuple of equal-length arrays."""
+
+    velocity: tuple = ()  # (x_m, y_m, u_m_s, sigma_m_s)
+    surface: tuple = ()  # (x_m, us_m_s, sigma_m_s)
+    delta: tuple = ()  # (x_m, delta_m, sigma_m)
+    concentration: tuple = ()  # (x_over_2L, y_over_Hw, C, sigma)
+
+    def parts(self):
+        """(kind, tuple) for every kind present, in the residual order."""
+        return [(k, getattr(self, k)) for k in KINDS if getattr(self, k)]
+
+    def count(self):
+        return sum(len(p[0]) for _, p in self.parts())
+
+
+def _default_sigma(value, err, rel=0.05, floor=1e-4):
+    """Given errors where finite and positive; else rel·|value|, never below ``floor``."""
+    value = np.asarray(value, float)
+    err = np.asarray(err, float) if err is not None else np.full(value.shape, np.nan)
+    out = np.where(np.isfinite(err) & (err > 0), err, rel * np.abs(value))
+    return np.maximum(out, floor)
+
+
+def _col(table, name, default=None):
+    if name in table:
+        return np.asarray(table[name], float)
+    if default is None:
+        return None
+    return np.full(len(table[next(iter(table))]), default, dtype=float)
+
+
+def observations_from_tables(
+    velocity=None, surface=None, depths=None, concentration=None, species="all"
+) -> Observations:
+    """Observations from the `drumjax analyse` tables (dicts or DataFrames of columns, see
+    docs/data_formats.md); missing errors get the documented defaults. Rows with a missing
+    value are dropped."""
+    out = {}
+    if velocity is not None:
+        sp = np.asarray(velocity["species"]) if "species" in velocity else None
+        u = np.asarray(velocity["u_m_s"], float)
+        m = np.isfinite(u) if sp is None else (sp == species) & np.isfinite(u)
+        err = _col(velocity, "u_err_m_s", np.nan)
+        out["velocity"] = (
+            np.asarray(velocity["x_m"], float)[m],
+            np.asarray(velocity["y_m"], float)[m],
+            u[m],
+            _default_sigma(u[m], err[m]),
+        )
+    if surface is not None:
+        us = np.asarray(surface["us_m_s"], float)
+        ok = np.isfinite(us)
+        err = _col(surface, "us_err_m_s", np.nan)
+        out["surface"] = (
+            np.asarray(surface["x_m"], float)[ok],
+            us[ok],
+            _default_sigma(us[ok], err[ok]),
+        )
+    if depths is not None:
+        d = np.asarray(depths["delta_m"], float)
+        ok = np.isfinite(d)
+        err = _col(depths, "delta_err_m", np.nan)
+        out["delta"] = (
+            np.asarray(depths["x_m"], float)[ok],
+            d[ok],
+            _default_sigma(d[ok], err[ok]),
+        )
+    if concentration is not None:
+        c = np.asarray(concentration["concentration"], float)
+        ok = np.isfinite(c)
+        err = _col(concentration, "concentration_err", np.nan)
+        n = _col(concentration, "visits_small", 0.0) + _col(concentration, "visits_large", 0.0)
+        counting = np.sqrt(np.clip(c * (1 - c), 0.0, None) / np.maximum(n, 1.0))
+        err = np.where(np.isfinite(err) & (err > 0), err, counting)
+        out["concentration"] = (
+            np.asarray(concentration["x_over_2L"], float)[ok],
+            np.asarray(concentration["y_over_Hw"], float)[ok],
+            c[ok],
+            # A floor of 0.01: the counting error of an empty or all-one-species cell is 0.
+            np.maximum(err[ok], 0.01),
+        )
+    return Observations(**out)
+
+
+def _check_columns(path: Path, df, kind):
+    for col in REQUIRED[kind]:
+        if col in df.columns:
+            continue
+        stem = col.split("_")[0]
+        other = [c for c in df.columns if c.startswith(stem + "_") and _UNIT_SUFFIX.search(c)]
+        if other:
+            raise ObservationError(
+                f"{path}: column {other[0]!r} is not in SI units: drumjax expects {col!r} "
+                "(metres, seconds); convert the column and rename it"
+            )
+        raise ObservationError(
+            f"{path}: missing column {col!r} (columns found: {', '.join(map(str, df.columns))})"
+        )
+    for col in REQUIRED[kind]:
+        vals = np.asarray(df[col], float) if col != "species" else None
+        if vals is not None and not np.isfinite(vals).any():
+            raise ObservationError(f"{path}: column {col!r} has no finite values")
+
+
+def read_profiles(profiles_dir, use, species="all"):
+    """Read the tables named in ``use`` from ``profiles_dir``; returns (Observations, tables,
+    sha256 hashes by file name). Raises :class:`ObservationError` naming the file."""
+    import pandas as pd
+
+    d = Path(profiles_dir)
+    tables, hashes = {}, {}
+    for kind in use:
+        if kind not in PROFILE_TABLES:
+            raise ObservationError(
+                f"unknown observation kind {kind!r}: must be one of {', '.join(PROFILE_TABLES)}"
+            )
+        p = d / PROFILE_TABLES[kind]
+        if not p.exists():
+            raise ObservationError(f"{p}: no {PROFILE_TABLES[kind]} in {d}")
+        try:
+            df = pd.read_csv(p)
+        except pd.errors.EmptyDataError:
+            raise ObservationError(f"{p}: empty profile file") from None
+        except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+            raise ObservationError(f"{p}: not a readable CSV: {exc}") from None
+        if len(df) == 0:
+            raise ObservationError(f"{p}: empty profile file (a header and no rows)")
+        _check_columns(p, df, kind)
+        tables[kind] = df
+        hashes[p.name] = hashlib.sha256(p.read_bytes()).hexdigest()
+    obs = observations_from_tables(
+        tables.get("velocity"),
+        tables.get("surface"),
+        tables.get("delta"),
+        tables.get("concentration"),
+        species=species,
+    )
+    for kind in KINDS:
+        part = getattr(obs, kind)
+        if kind in use and (not part or len(part[0]) == 0):
+            what = f" for species {species!r}" if kind == "velocity" else ""
+            raise ObservationError(f"{d / PROFILE_TABLES[kind]}: no usable rows{what}")
+    return obs, tables, hashes

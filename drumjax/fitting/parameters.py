@@ -1,0 +1,324 @@
+"""Fit parameters: names, bounds by smooth transforms, fixed/free, priors, shared/per condition.
+
+Every parameter has a physical value and an unconstrained coordinate θ:
+- Λ knots: Λ = Λ_min + (1 - Λ_min) sigmoid(θ), so Λ_min < Λ < 1;
+- u_m, u_s knots, k_D, k_p: value = exp(θ) (positive);
+- fill: f = f_lo + (f_hi - f_lo) sigmoid(θ) with (f_lo, f_hi) = (0.02, 0.49);
+- the repose-angle offset (deg): θ itself.
+Material-level parameters (k_D, k_p and, with ``share_lambda``, the Λ knots) are shared by all
+conditions; condition-level ones (u_m or the u_s knots, Λ when not shared, fill, offset) carry
+``@condition`` in their names when there is more than one condition.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..flow import make_flow
+from ..geometry import DrumGeometry
+from ..model import DrumModel
+from ..profiles import LogSpline, PaperSurfaceVelocity, Spline
+
+__all__ = ["Param", "Parametrisation", "GROUPS", "build_parametrisation"]
+
+GROUPS = (
+    "Lambda",
+    "u_s",
+    "diffusion_prefactor",
+    "percolation_prefactor",
+    "repose_offset",
+    "fill",
+)
+FILL_BOUNDS = (0.02, 0.49)
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: its physical start value, transform, bounds, group, condition (None for
+    shared), whether it is free, and an optional Gaussian prior (mean, sd) in physical units."""
+
+    name: str
+    value: float
+    transform: str  # "logit", "log" or "identity"
+    group: str
+    condition: str | None = None
+    low: float = -np.inf
+    high: float = np.inf
+    free: bool = True
+    prior: tuple | None = None
+
+    def to_theta(self, v):
+        v = np.asarray(v, float)
+        if self.transform == "log":
+            return np.log(v)
+        if self.transform == "logit":
+            z = (v - self.low) / (self.high - self.low)
+            return np.log(z / (1.0 - z))
+        return v
+
+    def from_theta(self, t):
+        if self.transform == "log":
+            return jnp.exp(t)
+        if self.transform == "logit":
+            return self.low + (self.high - self.low) * jax.nn.sigmoid(t)
+        return t
+
+    def check_value(self, v):
+        """Error text if ``v`` is outside the parameter's open range, else None."""
+        if not np.isfinite(v):
+            return f"{self.name} = {v}: not finite"
+        if self.transform == "log" and not v > 0:
+            return f"{self.name} = {v}: must be positive"
+        if self.transform == "logit" and not self.low < v < self.high:
+            return f"{self.name} = {v}: must lie in ({self.low:g}, {self.high:g})"
+        return None
+
+
+@dataclass(frozen=True)
+class Parametrisation:
+    """All parameters of a fit and how they map onto the models of the conditions.
+
+    ``surface`` is "paper" (u_m times the Fig. 9 shape), "knots" (a free positive curve on
+    ``us_knots``) or "none" (the low-speed Eq. 10).
+    """
+
+    params: tuple
+    conditions: tuple
+    lambda_knots: tuple
+    lambda_min: float
+    surface: str
+    us_knots: tuple
+    share_lambda: bool
+
+    @property
+    def free(self):
+        return tuple(p for p in self.params if p.free)
+
+    def names(self):
+        """Names of the free parameters, in θ order."""
+        return [p.name for p in self.free]
+
+    def index(self, name):
+        for i, p in enumerate(self.params):
+            if p.name == name:
+                return i
+        raise KeyError(name)
+
+    def theta0(self):
+        return jnp.asarray([p.to_theta(p.value) for p in self.free], float)
+
+    def theta_of(self, values: dict):
+        """θ for a dict of physical values of the free parameters."""
+        return jnp.asarray([p.to_theta(values[p.name]) for p in self.free], float)
+
+    def fixed_values(self):
+        """Values of the fixed parameters, in parameter order (a traced argument of the fit,
+        so that refits with other fixed values reuse the compiled objective)."""
+        return jnp.asarray([p.value for p in self.params if not p.free], float)
+
+    def values(self, theta, fixed=None) -> dict:
+        """Physical values (JAX scalars) of every parameter, fixed ones included."""
+        fixed = self.fixed_values() if fixed is None else fixed
+        out, i, j = {}, 0, 0
+        for p in self.params:
+            if p.free:
+                out[p.name] = p.from_theta(theta[i])
+                i += 1
+            else:
+                out[p.name] = fixed[j]
+                j += 1
+        return out
+
+    def with_fixed(self, name, value):
+        """The same parametrisation with ``name`` fixed at ``value`` (profile likelihoods)."""
+        ps = tuple(
+            replace(p, free=False, value=float(value)) if p.name == name else p for p in self.params
+        )
+        return replace(self, params=ps)
+
+    def with_values(self, values: dict):
+        """The same parametrisation started from the physical ``values`` (a dict by name)."""
+        ps = tuple(
+            replace(p, value=float(values[p.name])) if p.name in values else p for p in self.params
+        )
+        return replace(self, params=ps)
+
+    def _key(self, base, cond, shared):
+        return base if shared or len(self.conditions) == 1 else f"{base}@{cond}"
+
+    def lambda_names(self, cond):
+        return [self._key(f"Lambda[{k:g}]", cond, self.share_lambda) for k in self.lambda_knots]
+
+    def us_names(self, cond):
+        if self.surface == "paper":
+            return [self._key("u_m_m_s", cond, False)]
+        if self.surface == "knots":
+            return [self._key(f"u_s_m_s[{k:g}]", cond, False) for k in self.us_knots]
+        return []
+
+    def lambda_profile(self, vals, cond):
+        return Spline(self.lambda_knots, jnp.stack([vals[n] for n in self.lambda_names(cond)]))
+
+    def us_profile(self, vals, cond):
+        names = self.us_names(cond)
+        if self.surface == "paper":
+            return PaperSurfaceVelocity(vals[names[0]])
+        if self.surface == "knots":
+            return LogSpline(self.us_knots, jnp.stack([vals[n] for n in names]))
+        return None
+
+    def model(self, vals: dict, cond: str, base: DrumModel) -> DrumModel:
+        """The DrumModel of condition ``cond`` for physical values ``vals``."""
+        geo = base.geometry
+        fill_key = self._key("fill", cond, False)
+        if fill_key in vals:
+            geo = DrumGeometry(geo.radius, vals[fill_key])
+        flow = make_flow(
+            geo, base.flow.omega, self.lambda_profile(vals, cond), self.us_profile(vals, cond)
+        )
+        m = eqx.tree_at(lambda m: m.flow, base, flow)
+        return eqx.tree_at(
+            lambda m: (m.diffusion.prefactor, m.percolation.prefactor),
+            m,
+            (vals["diffusion_prefactor"], vals["percolation_prefactor"]),
+        )
+
+    def repose_offset(self, vals, cond):
+        """Repose-angle offset (rad) of the model's bed frame from the analysed one."""
+        return jnp.deg2rad(vals[self._key("repose_offset_deg", cond, False)])
+
+
+def build_parametrisation(
+    conditions,
+    lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9),
+    lambda_min=0.34,
+    surface="paper",
+    us_knots=(0.1, 0.3, 0.5, 0.7, 0.9),
+    share_lambda=True,
+    free=("Lambda", "u_s"),
+    fixed=(),
+    priors=None,
+) -> Parametrisation:
+    """Parameters for ``conditions`` (a sequence of (name, base DrumModel)). Start values come
+    from the base models. ``free`` and ``fixed`` list groups (see ``GROUPS``) or parameter
+    names; ``priors`` maps names to (mean, sd). Raises ValueError for unknown names."""
+    if surface not in ("paper", "knots", "none"):
+        raise ValueError(f"surface must be 'paper', 'knots' or 'none'; got {surface!r}")
+    names = tuple(c for c, _ in conditions)
+    if len(set(names)) != len(names):
+        raise ValueError(f"condition names must be distinct: {list(names)}")
+    probe = Parametrisation(
+        (), names, tuple(lambda_knots), lambda_min, surface, tuple(us_knots), share_lambda
+    )
+    ps = []
+    seen = set()
+
+    def add(p):
+        if p.name not in seen:
+            seen.add(p.name)
+            ps.append(p)
+
+    for cname, base in conditions:
+        flow = base.flow
+        lam0 = np.clip(
+            np.asarray(flow.Lambda(jnp.asarray(lambda_knots))), lambda_min + 1e-3, 1 - 1e-3
+        )
+        for n, v in zip(probe.lambda_names(cname), lam0, strict=True):
+            add(
+                Param(
+                    n, float(v), "logit", "Lambda", None if share_lambda else cname, lambda_min, 1.0
+                )
+            )
+        if surface != "none":
+            if flow.surface_velocity is not None:
+                us0 = np.asarray(
+                    flow.surface_velocity(jnp.asarray([0.5] if surface == "paper" else us_knots))
+                )
+            else:
+                us0 = np.asarray(
+                    flow.surface_velocity_at(
+                        jnp.asarray([0.5] if surface == "paper" else us_knots)
+                        * 2.0
+                        * float(base.geometry.half_chord)
+                    )
+                )
+            for n, v in zip(probe.us_names(cname), np.maximum(us0, 1e-4), strict=True):
+                add(Param(n, float(v), "log", "u_s", cname, 0.0))
+        add(
+            Param(
+                probe._key("repose_offset_deg", cname, False),
+                0.0,
+                "identity",
+                "repose_offset",
+                cname,
+            )
+        )
+        add(
+            Param(
+                probe._key("fill", cname, False),
+                float(base.geometry.fill),
+                "logit",
+                "fill",
+                cname,
+                *FILL_BOUNDS,
+            )
+        )
+    base0 = conditions[0][1]
+    add(
+        Param(
+            "diffusion_prefactor",
+            float(base0.diffusion.prefactor),
+            "log",
+            "diffusion_prefactor",
+            None,
+            0.0,
+        )
+    )
+    add(
+        Param(
+            "percolation_prefactor",
+            float(base0.percolation.prefactor),
+            "log",
+            "percolation_prefactor",
+            None,
+            0.0,
+        )
+    )
+
+    all_names = {p.name for p in ps}
+
+    def matches(p, entry):
+        return entry == p.group or entry == p.name
+
+    for entry in (*free, *fixed):
+        if entry not in GROUPS and entry not in all_names:
+            raise ValueError(
+                f"unknown parameter {entry!r}: use a group ({', '.join(GROUPS)}) or a name "
+                f"({', '.join(sorted(all_names))})"
+            )
+    out = []
+    for p in ps:
+        is_free = any(matches(p, e) for e in free) and not any(matches(p, e) for e in fixed)
+        out.append(replace(p, free=is_free))
+    priors = dict(priors or {})
+    for name, (mu, sd) in priors.items():
+        if name not in all_names:
+            raise ValueError(f"prior on unknown parameter {name!r}")
+        if not (np.isfinite(mu) and np.isfinite(sd) and sd > 0):
+            raise ValueError(f"prior on {name}: need a finite mean and sd > 0, got {mu}, {sd}")
+    out = [
+        replace(p, prior=tuple(map(float, priors[p.name]))) if p.name in priors else p for p in out
+    ]
+    for p in out:
+        err = p.check_value(p.value)
+        if err:
+            raise ValueError(f"start value {err}")
+    par = replace(probe, params=tuple(out))
+    if not par.free:
+        raise ValueError("all parameters are fixed: free at least one (see [fit] free)")
+    return par

@@ -1,0 +1,349 @@
+"""What `drumjax fit` writes: params.json, predicted_profiles.csv, report.md and figures;
+and reading a params.json back onto a model (`drumjax predict --params`)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .core import FitResult, Problem
+from .observations import UNITS
+
+__all__ = ["fit_record", "predicted_table", "write_fit_outputs", "apply_params", "band"]
+
+
+def band(problem: Problem, result: FitResult, fn):
+    """(value, standard error) of a vector function of the physical parameters, ``fn(vals)``,
+    by the delta method with the fit's covariance."""
+    th = jnp.asarray(result.theta)
+
+    def g(t):
+        return fn(problem.par.values(t))
+
+    v = np.asarray(g(th))
+    G = np.asarray(jax.jacfwd(g)(th)).reshape(v.size, -1)
+    var = np.einsum("ij,jk,ik->i", G, result.covariance_theta, G)
+    return v, np.sqrt(np.clip(var, 0.0, None)).reshape(v.shape)
+
+
+def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, profile=None):
+    """The params.json content: values, errors, correlations, χ², evaluations, wall time, the
+    drumjax version, input hashes, the parametrisation and the full config."""
+    from .. import __version__
+
+    par = problem.par
+    base_dir = Path(config_path).resolve().parent
+    cfg = json.loads(json.dumps(cfg, default=str))
+    for c in cfg["fit"].get("conditions", []):
+        c["profiles_dir"] = os.path.relpath(c["profiles_dir"], base_dir)
+    labels = problem.labels()
+    per = {}
+    for (cname, kind), r in zip(labels, result.residuals[: len(labels)], strict=True):
+        d = per.setdefault(cname, {}).setdefault(kind, {"n": 0, "chi2": 0.0})
+        d["n"] += 1
+        d["chi2"] += float(r**2)
+    return {
+        "drumjax_version": __version__,
+        "names": result.names,
+        "values": result.values,
+        "stderr": result.stderr,
+        "correlation": np.asarray(result.correlation).tolist(),
+        "fixed": result.fixed,
+        "chi2": result.chi2,
+        "chi2_with_priors": result.chi2_total,
+        "dof": result.dof,
+        "reduced_chi2": result.reduced_chi2,
+        "chi2_by_condition": per,
+        "optimizer": result.optimizer,
+        "steps": result.steps,
+        "model_evaluations": result.evaluations,
+        "converged": result.converged,
+        "stop_reason": result.stop_reason,
+        "wall_s": result.wall_s,
+        "starts": result.starts,
+        "warnings": result.warnings,
+        "profile_likelihood": profile,
+        "parametrisation": {
+            "conditions": list(par.conditions),
+            "lambda_knots": list(par.lambda_knots),
+            "lambda_min": par.lambda_min,
+            "surface_velocity": par.surface,
+            "us_knots": list(par.us_knots),
+            "share_lambda": par.share_lambda,
+            "groups": {p.name: p.group for p in par.params},
+            "condition_of": {p.name: p.condition for p in par.params},
+        },
+        "input_sha256": hashes,
+        "config": cfg,
+    }
+
+
+def predicted_table(problem: Problem, result: FitResult):
+    """One row per observation: condition, kind, position, measured, σ, predicted (SI, the
+    unit in the ``unit`` column) and the weighted residual."""
+    import pandas as pd
+
+    models = problem.models(jnp.asarray(result.theta))
+    rows = []
+    i = 0
+    for c in problem.conditions:
+        m = models[c.name]
+        L = float(m.geometry.half_chord)
+        for kind, part in c.obs.parts():
+            n = len(part[0])
+            r = result.residuals[i : i + n]
+            i += n
+            if kind == "velocity":
+                x, y, val, s = part
+                s_, eta = x / (2 * L), y / np.asarray(m.geometry.bed_depth(x))
+            elif kind == "concentration":
+                s_, eta, val, s = part
+                x = s_ * 2 * L
+                y = eta * np.asarray(m.geometry.bed_depth(x))
+            else:
+                x, val, s = part
+                s_, y, eta = x / (2 * L), np.full(n, np.nan), np.full(n, np.nan)
+            rows.append(
+                pd.DataFrame(
+                    {
+                        "condition": c.name,
+                        "observation": kind,
+                        "unit": UNITS[kind],
+                        "x_m": x,
+                        "y_m": y,
+                        "x_over_2L": s_,
+                        "y_over_Hw": eta,
+                        "measured": val,
+                        "sigma": s,
+                        "predicted": val + r * s,
+                        "weighted_residual": r,
+                    }
+                )
+            )
+    return pd.concat(rows, ignore_index=True)
+
+
+def _figures(tmp, problem, result, table, profile):
+    from ..plots import (
+        plot_concentration_profiles,
+        plot_fit_curves,
+        plot_profile_likelihood,
+        plot_residuals,
+        plot_velocity_profiles,
+        plt,
+    )
+
+    written = []
+    models = problem.models(jnp.asarray(result.theta))
+    multi = len(problem.conditions) > 1
+    for c in problem.conditions:
+        m = models[c.name]
+        sfx = f"_{c.name}" if multi else ""
+        L = float(m.geometry.half_chord)
+        t = table[(table.condition == c.name)]
+        tv = t[t.observation == "velocity"]
+        if len(tv):
+            pos = sorted({round(float(v), 6) for v in tv.x_over_2L})
+            rows = {
+                "x_over_2L": tv.x_over_2L.round(6).to_numpy(),
+                "y_m": tv.y_m.to_numpy(),
+                "species": np.array(["all"] * len(tv)),
+                "u_m_s": tv.measured.to_numpy(),
+                "u_err_m_s": tv.sigma.to_numpy(),
+            }
+            mp = {}
+            for p in pos:
+                yy = np.linspace(0.0, float(m.geometry.bed_depth(2 * L * p)), 80)
+                mp[p] = (yy, np.asarray(m.flow.u(2 * L * p, yy)))
+            fig = plot_velocity_profiles(rows, pos, model_profiles=mp, data_style="o")
+            fig.suptitle(f"{c.name}: u(y), measured and fitted")
+            name = f"velocity_profiles_fit{sfx}.png"
+            fig.savefig(tmp / name, dpi=130)
+            plt.close(fig)
+            written.append(name)
+        tc = t[t.observation == "concentration"]
+        if len(tc):
+            from ..segregation import column_profiles, solve_steady
+
+            sol = solve_steady(m, **c.grid)
+            pos = sorted({round(float(v), 6) for v in tc.x_over_2L})
+            eta = np.linspace(0.0, 1.0, 101)
+            prof = np.asarray(column_profiles(sol, m, jnp.asarray(pos), jnp.asarray(eta)))
+            fig = plot_concentration_profiles(
+                {
+                    "x_over_2L": tc.x_over_2L.to_numpy(),
+                    "y_over_Hw": tc.y_over_Hw.to_numpy(),
+                    "concentration": tc.measured.to_numpy(),
+                    "concentration_err": tc.sigma.to_numpy(),
+                },
+                pos,
+                model=(eta, prof),
+            )
+            fig.suptitle(f"{c.name}: fines concentration C(y/H_w), measured and fitted")
+            name = f"concentration_profiles_fit{sfx}.png"
+            fig.savefig(tmp / name, dpi=130)
+            plt.close(fig)
+            written.append(name)
+    s = np.linspace(0.0, 1.0, 101)
+    curves = {}
+    par = problem.par
+    for c in problem.conditions:
+        lam, lam_se = band(problem, result, lambda v, c=c: par.lambda_profile(v, c.name)(s))
+        entry = {"Lambda": (lam, lam_se)}
+        if par.surface != "none":
+            us, us_se = band(problem, result, lambda v, c=c: par.us_profile(v, c.name)(s))
+            entry["u_s"] = (us, us_se)
+        t = table[table.condition == c.name]
+        su = t[t.observation == "surface"]
+        entry["u_s_data"] = (su.x_over_2L.to_numpy(), su.measured.to_numpy(), su.sigma.to_numpy())
+        curves[c.name] = entry
+    fig = plot_fit_curves(s, curves)
+    fig.savefig(tmp / "lambda_us_fit.png", dpi=130)
+    plt.close(fig)
+    written.append("lambda_us_fit.png")
+    fig = plot_residuals(table)
+    fig.savefig(tmp / "residuals.png", dpi=130)
+    plt.close(fig)
+    written.append("residuals.png")
+    if profile is not None:
+        fig = plot_profile_likelihood(profile)
+        fig.savefig(tmp / "profile_likelihood.png", dpi=130)
+        plt.close(fig)
+        written.append("profile_likelihood.png")
+    return written
+
+
+def _report_md(config_path, record, figures):
+    r = record
+    lines = [f"# Fit of `{config_path}`", ""]
+    lines += ["| parameter | value | standard error |", "|---|---|---|"]
+    lines += [f"| {n} | {r['values'][n]:.5g} | {r['stderr'][n]:.2g} |" for n in r["names"]]
+    if r["fixed"]:
+        lines += ["", "Fixed: " + ", ".join(f"{k} = {v:.4g}" for k, v in r["fixed"].items()) + "."]
+    lines += [
+        "",
+        f"χ² = {r['chi2']:.4g} for {r['dof']} degrees of freedom (reduced χ² "
+        f"{r['reduced_chi2']:.3g}); standard errors are scaled by the reduced χ². "
+        f"Optimiser {r['optimizer']}: {r['steps']} steps, {r['model_evaluations']} model "
+        f"evaluations, {r['wall_s']:.1f} s; {r['stop_reason']}.",
+        "",
+        "| condition | observation | n | χ² | χ²/n |",
+        "|---|---|---|---|---|",
+    ]
+    for c, kinds in r["chi2_by_condition"].items():
+        for k, d in kinds.items():
+            lines.append(f"| {c} | {k} | {d['n']} | {d['chi2']:.4g} | {d['chi2'] / d['n']:.3g} |")
+    if len(r["starts"]) > 1:
+        lines += ["", "| start | χ² | steps | stop |", "|---|---|---|---|"]
+        for s in r["starts"]:
+            chi = "failed" if s["chi2"] is None else f"{s['chi2']:.6g}"
+            lines.append(f"| {s['start']} | {chi} | {s['steps']} | {s['stop_reason']} |")
+    p = r["profile_likelihood"]
+    if p is not None:
+        iv = p["interval_1sigma"]
+        lines += [
+            "",
+            f"Profile likelihood of {p['parameter']}: "
+            + (
+                f"Δχ²/χ²_red = 1 at [{iv[0]:.5g}, {iv[1]:.5g}]."
+                if iv
+                else "Δχ²/χ²_red stays below 1 over the profiled range."
+            ),
+        ]
+    names = r["names"]
+    corr = np.asarray(r["correlation"])
+    big = [
+        (names[i], names[j], corr[i, j])
+        for i in range(len(names))
+        for j in range(i + 1, len(names))
+        if abs(corr[i, j]) > 0.8
+    ]
+    if big:
+        lines += ["", "Strong correlations: " + "; ".join(f"{a}–{b} {c:+.2f}" for a, b, c in big)]
+    lines += [f"- warning: {w}" for w in r["warnings"]]
+    lines += [""] + [f"![{f}]({f})" for f in figures]
+    return "\n".join(lines) + "\n"
+
+
+def write_fit_outputs(tmp, result, problem, cfg, hashes, config_path, profile=None):
+    """Write params.json, predicted_profiles.csv, report.md and the figures into ``tmp``."""
+    from .._io import write_json
+
+    tmp = Path(tmp)
+    record = fit_record(result, problem, cfg, hashes, config_path, profile)
+    table = predicted_table(problem, result)
+    write_json(tmp / "params.json", record)
+    table.to_csv(tmp / "predicted_profiles.csv", index=False)
+    figures = _figures(tmp, problem, result, table, profile)
+    (tmp / "report.md").write_text(_report_md(config_path, record, figures))
+    return ["params.json", "predicted_profiles.csv", "report.md", *figures], record
+
+
+def apply_params(model, params_path, condition=None):
+    """``model`` with the fitted values of a params.json applied: the material-level ones (k_D,
+    k_p, shared Λ) always, the condition-level ones (u_s, Λ, fill) of ``condition`` when given
+    (or of the only condition). Returns (model, names applied)."""
+    import equinox as eqx
+
+    from ..flow import make_flow
+    from ..geometry import DrumGeometry
+    from .parameters import Parametrisation
+
+    path = Path(params_path)
+    try:
+        rec = json.loads(path.read_text())
+        pz = rec["parametrisation"]
+        values = {**rec["fixed"], **rec["values"]}
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not a drumjax params.json ({exc})") from None
+    conds = pz["conditions"]
+    if condition is None and len(conds) == 1:
+        condition = conds[0]
+    if condition is not None and condition not in conds:
+        raise ValueError(f"{path}: no condition {condition!r} in the fit ({', '.join(conds)})")
+    par = Parametrisation(
+        (),
+        tuple(conds),
+        tuple(pz["lambda_knots"]),
+        pz["lambda_min"],
+        pz["surface_velocity"],
+        tuple(pz["us_knots"]),
+        pz["share_lambda"],
+    )
+    applied = []
+    vals = {k: jnp.asarray(v) for k, v in values.items()}
+    flow, geo = model.flow, model.geometry
+    lam_names = (
+        par.lambda_names(condition)
+        if condition
+        else (par.lambda_names(conds[0]) if pz["share_lambda"] else [])
+    )
+    lam = flow.Lambda
+    if lam_names:
+        lam = par.lambda_profile(vals, condition or conds[0])
+        applied += lam_names
+    us = flow.surface_velocity
+    if condition is not None and pz["surface_velocity"] != "none":
+        us = par.us_profile(vals, condition)
+        applied += par.us_names(condition)
+    fill_key = par._key("fill", condition, False) if condition else None
+    if fill_key in rec["values"]:
+        geo = DrumGeometry(geo.radius, vals[fill_key])
+        applied.append(fill_key)
+    m = eqx.tree_at(
+        lambda m: m.flow, model, make_flow(geo, flow.omega, lam, us), is_leaf=lambda x: x is None
+    )
+    m = eqx.tree_at(
+        lambda m: (m.diffusion.prefactor, m.percolation.prefactor),
+        m,
+        (vals["diffusion_prefactor"], vals["percolation_prefactor"]),
+    )
+    applied += ["diffusion_prefactor", "percolation_prefactor"]
+    return m, applied
