@@ -1,4 +1,4 @@
-"""`drumjax fit` on the shipped DEM profiles, and its input errors."""
+"""`drumjax fit` on the shipped DEM profiles, `predict --params`, and input errors."""
 
 import json
 from pathlib import Path
@@ -9,30 +9,88 @@ from drumjax.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ROOT / "data" / "examples" / "dem_14p87rpm_fit.toml"
+PROFILES = ROOT / "data" / "dem_14p87rpm" / "profiles"
 
 
-def test_fit_dem_example(tmp_path):
+def _quick(text):
+    """The example without its profile likelihood (11 refits), for speed."""
+    return text.replace('profile_parameter = "u_m_m_s"', "").replace(
+        "../dem_14p87rpm", str(CFG.parent.parent / "dem_14p87rpm")
+    )
+
+
+def test_fit_dem_example_and_predict_from_its_params(tmp_path):
+    cfg = tmp_path / "dem.toml"
+    cfg.write_text(_quick(CFG.read_text()))
     out = tmp_path / "fit"
-    assert main(["fit", str(CFG), "--out", str(out)]) == 0
+    assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 0
     p = json.loads((out / "params.json").read_text())
-    assert p["converged"]
+    assert p["converged"] and p["model_evaluations"] == p["steps"] + 1
     for k in range(5):
         name = p["names"][k]
         assert 0.6 < p["values"][name] < 0.95 and 0 < p["stderr"][name] < 0.1
     assert 0.1 < p["values"]["u_m_m_s"] < 0.25
-    assert (out / "report.md").exists() and (out / "velocity_profiles_fit.png").exists()
+    assert set(p["input_sha256"]) == {
+        "dem/velocity_profiles.csv",
+        "dem/surface_velocity.csv",
+        "dem/layer_depths.csv",
+    }
+    for f in (
+        "report.md",
+        "predicted_profiles.csv",
+        "velocity_profiles_fit.png",
+        "lambda_us_fit.png",
+        "residuals.png",
+    ):
+        assert (out / f).exists(), f
     # An existing folder is overwritten only with --force.
-    assert main(["fit", str(CFG), "--out", str(out)]) == 2
+    assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 2
+    # predict with the fitted values: Λ(x/2L = 0.5) and u_m come from the fit.
+    pred = tmp_path / "pred"
+    src = ROOT / "data" / "examples" / "ding2002_9p6rpm.toml"
+    text = src.read_text().replace("[segregation]", "[segregation]\nsolve = false")
+    if "[segregation]" not in text:
+        text += "\n[segregation]\nsolve = false\n"
+    pc = tmp_path / "p.toml"
+    pc.write_text(text)
+    assert main(["predict", str(pc), "--out", str(pred), "--params", str(out / "params.json")]) == 0
+    s = json.loads((pred / "summary.json").read_text())
+    assert s["Lambda_mid"] == pytest.approx(p["values"]["Lambda[0.5]"], rel=1e-9)
+    assert s["surface_velocity_mid_m_s"] == pytest.approx(p["values"]["u_m_m_s"], rel=1e-9)
+    assert "u_m_m_s" in s["params_from"]["applied"]
+    assert (
+        main(
+            [
+                "predict",
+                str(pc),
+                "--out",
+                str(tmp_path / "q"),
+                "--params",
+                str(out / "params.json"),
+                "--condition",
+                "nope",
+            ]
+        )
+        == 2
+    )
 
 
 @pytest.mark.parametrize(
     "old, new, expect",
     [
-        ("surface_velocity = true", "surface_velocityy = true", "unknown key 'surface_velocityy'"),
+        (
+            'surface_velocity = "paper"',
+            'surface_velocityy = "paper"',
+            "unknown key 'surface_velocityy'",
+        ),
         ('use = ["velocity", "surface", "delta"]', 'use = ["speed"]', "use entry 'speed'"),
-        ("surface_velocity = true", "fit_prefactors = true", "needs 'concentration'"),
+        ('surface_velocity = "paper"', 'free = ["diffusion_prefactor"]', "add 'concentration'"),
+        ('surface_velocity = "paper"', 'free = ["lambda"]', "unknown parameter 'lambda'"),
+        ('surface_velocity = "paper"', 'fixed = ["Lambda", "u_s"]', "all parameters are fixed"),
+        ('surface_velocity = "paper"', "[fit.priors]\nu_m_m_s = [0.1, -1]", "sd > 0"),
+        ('optimizer = "lm"', 'optimizer = "bfgs"', "must be one of lm, lbfgs, adam"),
+        ('profile_parameter = "u_m_m_s"', 'profile_parameter = "k"', "not a free parameter"),
         ('profiles_dir = "../dem_14p87rpm/profiles"', 'profiles_dir = "nowhere"', "no velocity"),
-        ('"surface", "delta"]', '"surface", "delta", "concentration"]', "does not work yet"),
     ],
 )
 def test_fit_bad_configs(tmp_path, capsys, old, new, expect):
@@ -43,20 +101,52 @@ def test_fit_bad_configs(tmp_path, capsys, old, new, expect):
         text.replace(old, new).replace("../dem_14p87rpm", str(CFG.parent.parent / "dem_14p87rpm"))
     )
     out = tmp_path / "o"
-    assert main(["fit", str(cfg), "--out", str(out)]) == 2
+    assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert expect in err and "Traceback" not in err
     assert not out.exists()
 
 
-def test_fit_empty_profile_file(tmp_path, capsys):
+def _with_profiles(tmp_path, velocity_text):
     prof = tmp_path / "profiles"
     prof.mkdir()
-    src = CFG.parent.parent / "dem_14p87rpm" / "profiles"
     for name in ("surface_velocity.csv", "layer_depths.csv"):
-        (prof / name).write_text((src / name).read_text())
-    (prof / "velocity_profiles.csv").write_text("x_over_2L,x_m,y_m,species,u_m_s,u_err_m_s\n")
+        (prof / name).write_text((PROFILES / name).read_text())
+    (prof / "velocity_profiles.csv").write_text(velocity_text)
     cfg = tmp_path / "c.toml"
-    cfg.write_text(CFG.read_text().replace('"../dem_14p87rpm/profiles"', f'"{prof}"'))
-    assert main(["fit", str(cfg), "--out", str(tmp_path / "o")]) == 2
-    assert "empty profile file" in capsys.readouterr().err
+    cfg.write_text(
+        _quick(CFG.read_text()).replace(
+            f'"{CFG.parent.parent / "dem_14p87rpm"}/profiles"', f'"{prof}"'
+        )
+    )
+    return cfg
+
+
+@pytest.mark.parametrize(
+    "text, expect",
+    [
+        ("x_over_2L,x_m,y_m,species,u_m_s,u_err_m_s\n", "empty profile file"),
+        ("", "empty profile file"),
+        ("x_over_2L,x_mm,y_mm,species,u_m_s\n0.5,45.0,3.0,all,0.1\n", "'x_mm' is not in SI"),
+        ("x_over_2L,x_m,y_m,species,u_mm_s\n0.5,0.045,0.003,all,100\n", "'u_mm_s' is not in SI"),
+        ("x_over_2L,x_m,y_m,species,speed\n0.5,0.045,0.003,all,0.1\n", "missing column 'u_m_s'"),
+    ],
+)
+def test_fit_bad_profile_files(tmp_path, capsys, text, expect):
+    cfg = _with_profiles(tmp_path, text)
+    out = tmp_path / "o"
+    assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert expect in err and "velocity_profiles.csv" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_two_condition_example_config_loads():
+    from drumjax.fitting import load_fit_problem
+
+    prob, cfg, hashes = load_fit_problem(ROOT / "data" / "examples" / "dem_two_rpm_fit.toml")
+    assert [c.name for c in prob.conditions] == ["rpm14p87", "rpm7p4"]
+    assert "u_m_m_s@rpm7p4" in prob.par.names() and "Lambda[0.5]" in prob.par.names()
+    assert len(hashes) == 6
+    omegas = [float(c.base.flow.omega) for c in prob.conditions]
+    assert omegas[0] == pytest.approx(14.509 * 2 * 3.141592653589793 / 60)
