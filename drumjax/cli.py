@@ -228,6 +228,101 @@ def _fit(args) -> int:
     return 0
 
 
+def _sensitivity(args) -> int:
+    import numpy as np
+    import pandas as pd
+
+    from . import sensitivity as sn
+    from ._io import atomic_output_dir, write_json
+    from .config import ConfigError, load_model
+    from .plots import plot_tornado, plot_turnover_ratio_sweep, plt
+    from .turnover import turnover_ratio_eq22a
+
+    model, cfg = load_model(args.config)
+    sc = cfg["sensitivity"]
+    where = f"{args.config}: [sensitivity]"
+    g = sc["grid"]
+    if len(g) != 3 or any(int(v) != v or v < 2 for v in g):
+        raise ConfigError(f"{where} grid = {g}: need three integers >= 2")
+    grid = dict(
+        nx=int(g[0]), n_active=int(g[1]), n_passive=int(g[2]), scheme=cfg["segregation"]["scheme"]
+    )
+    knots = tuple(sc["lambda_knots"])
+    x = sn.base_inputs(model, knots)
+    names = sc["inputs"] or list(x)
+    bad = [n for n in names if n not in x]
+    if bad:
+        raise ConfigError(f"{where} inputs entry {bad[0]!r}: must be one of {', '.join(x)}")
+    s = sn.sensitivities(model, names, knots, grid)
+    rows = pd.DataFrame(s["elasticity"].T, index=list(names), columns=list(s["outputs"]))
+    rows.insert(0, "value_si", s["values"])
+    rows.index.name = "input"
+    rpm0 = cfg["drum"]["rpm"]
+    rpms = sc["sweep_rpm"] or [0.5 * rpm0, rpm0, 1.5 * rpm0]
+    cf = np.asarray(sc["sweep_fines_fraction"], float)
+    if np.any((cf <= 0) | (cf >= 1)):
+        raise ConfigError(f"{where} sweep_fines_fraction = {cf.tolist()}: values in (0, 1)")
+    R, C = np.meshgrid(np.asarray(rpms, float), cf, indexing="ij")
+    sw = sn.sweep(
+        model,
+        {"rpm": R.ravel(), "fines_fraction": C.ravel()},
+        knots,
+        grid,
+        gradients=False,
+        inputs=x,
+    )
+    y = sw["y"]
+    o = list(sn.OUTPUTS)
+    ratio = y[:, o.index("turnover_ratio")].reshape(R.shape)
+    peak = y[:, o.index("peak_concentration")].reshape(R.shape)
+    r22a = np.asarray(turnover_ratio_eq22a(C, peak))
+    sweep_df = pd.DataFrame({"rpm": R.ravel(), "fines_fraction": C.ravel()})
+    for k in o:
+        sweep_df[k] = y[:, o.index(k)]
+    sweep_df["turnover_ratio_eq22a"] = r22a.ravel()
+    spread = {
+        f"{r:g}": float((ratio[i].max() - ratio[i].min()) / ratio[i].mean())
+        for i, r in enumerate(rpms)
+    }
+    summary = {
+        "outputs": dict(zip(s["outputs"], s["y"].tolist(), strict=True)),
+        "inputs": dict(zip(names, s["values"].tolist(), strict=True)),
+        "turnover_ratio_relative_spread_over_fines_fraction": spread,
+        "grid": grid,
+        "config": cfg,
+    }
+    with atomic_output_dir(args.out, force=args.force) as tmp:
+        rows.to_csv(tmp / "elasticities.csv")
+        md = ["| input | value (SI) | " + " | ".join(o) + " |", "|---|---|" + "---|" * len(o)]
+        for n, r in rows.iterrows():
+            md.append(
+                f"| {n} | {r['value_si']:.4g} | " + " | ".join(f"{r[k]:+.3f}" for k in o) + " |"
+            )
+        (tmp / "elasticities.md").write_text(
+            "Elasticities d ln(output) / d ln(input) at the configured point.\n\n"
+            + "\n".join(md)
+            + "\n"
+        )
+        sweep_df.to_csv(tmp / "sweep.csv", index=False)
+        write_json(tmp / "summary.json", summary)
+        fig = plot_tornado(list(names), s["elasticity"], s["outputs"])
+        fig.savefig(tmp / "tornado.png", dpi=130)
+        plt.close(fig)
+        fig = plot_turnover_ratio_sweep(cf, rpms, ratio, r22a)
+        fig.savefig(tmp / "turnover_ratio_sweep.png", dpi=130)
+        plt.close(fig)
+    print(
+        f"wrote {args.out}/: elasticities.csv, elasticities.md, sweep.csv, summary.json, "
+        "tornado.png, turnover_ratio_sweep.png"
+    )
+    for r, v in spread.items():
+        print(
+            f"  {r} rpm: turnover ratio varies by {100 * v:.1f} % over C_f0 = "
+            f"{cf.min():g}-{cf.max():g}"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="drumjax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -274,6 +369,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
     p.add_argument("--quiet", action="store_true", help="no per-step progress on stderr")
     p.set_defaults(func=_fit)
+    p = sub.add_parser("sensitivity", help="elasticities of the outputs and a C_f0 x rpm sweep")
+    p.add_argument("config", help="TOML config of the drum condition (predict sections)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
+    p.set_defaults(func=_sensitivity)
     return parser
 
 

@@ -112,6 +112,25 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         "n_active": Key("integer", default=32, low=2, high=1024, doc="cells across δ(x)"),
         "n_passive": Key("integer", default=32, low=2, high=1024, doc="cells from δ to H_w"),
     },
+    "sensitivity": {
+        "inputs": Key(
+            "strings",
+            doc="inputs to differentiate in `drumjax sensitivity` (default: all; see "
+            "drumjax.sensitivity)",
+        ),
+        "lambda_knots": Key(
+            "numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots at which Λ is varied"
+        ),
+        "grid": Key(
+            "numbers", default=[32, 8, 8], doc="segregation grid (nx, n_active, n_passive)"
+        ),
+        "sweep_rpm": Key("numbers", doc="rpm values of the sweep (default 0.5, 1, 1.5 × rpm)"),
+        "sweep_fines_fraction": Key(
+            "numbers",
+            default=[0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4],
+            doc="C_f0 values of the sweep",
+        ),
+    },
     "packing": {
         "m_over_n": Key("number", default=PackingConstants().m_over_n.item(), low=0.0, doc="M/N"),
         "k_av": Key("number", default=1.0, low=0.0, doc="k_AV"),

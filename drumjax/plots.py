@@ -24,6 +24,8 @@ __all__ = [
     "plot_fit_curves",
     "plot_residuals",
     "plot_profile_likelihood",
+    "plot_tornado",
+    "plot_turnover_ratio_sweep",
 ]
 
 
@@ -385,3 +387,50 @@ def plot_profile_likelihood(profile: dict, ax=None):
     ax.set_ylabel("Δχ² / χ²_red (-)")
     ax.legend(fontsize=7, frameon=False)
     return ax.figure
+
+
+def plot_tornado(
+    inputs,
+    elasticity,
+    outputs,
+    show=("peak_concentration", "turnover_small_s", "turnover_large_s", "segregation_index"),
+):
+    """Tornado chart: elasticities d ln y / d ln θ of chosen outputs, inputs sorted by size."""
+    show = [o for o in show if o in outputs]
+    fig, axes = plt.subplots(
+        1,
+        len(show),
+        figsize=(3.3 * len(show), 0.28 * len(inputs) + 1.6),
+        constrained_layout=True,
+        squeeze=False,
+    )
+    for ax, o in zip(axes[0], show, strict=True):
+        e = np.asarray(elasticity)[list(outputs).index(o)]
+        order = np.argsort(np.abs(np.nan_to_num(e)))
+        ax.barh(np.arange(len(order)), e[order], color=np.where(e[order] >= 0, "C0", "C3"))
+        ax.set_yticks(np.arange(len(order)), [inputs[i] for i in order], fontsize=7)
+        ax.axvline(0.0, color="0.4", lw=0.6)
+        ax.set_title(o, fontsize=9)
+        ax.set_xlabel("elasticity d ln y / d ln θ (-)")
+    return fig
+
+
+def plot_turnover_ratio_sweep(fines_fraction, rpms, ratio, ratio_eq22a=None):
+    """(t_br)_S/(t_br)_L against C_f0 at several rpm, from the segregation solve (lines) and,
+    optionally, Eq. 22a with the solve's peak concentration (dashed). ``ratio``: (n_rpm, n_c)."""
+    fig, ax = plt.subplots(figsize=(5.2, 3.8), constrained_layout=True)
+    for k, r in enumerate(rpms):
+        ax.plot(fines_fraction, ratio[k], "o-", ms=3, color=f"C{k}", label=f"{r:g} rpm: Eq. 1 + 17")
+        if ratio_eq22a is not None:
+            ax.plot(
+                fines_fraction,
+                ratio_eq22a[k],
+                "--",
+                color=f"C{k}",
+                lw=1,
+                label=f"{r:g} rpm: Eq. 22a",
+            )
+    ax.set_xlabel("fines fraction C_f0 (-)")
+    ax.set_ylabel("turnover-time ratio (t_br)_S/(t_br)_L (-)")
+    ax.legend(fontsize=7, frameon=False)
+    return fig

@@ -297,6 +297,14 @@ def solve_steady(
     if c.shape != (nx, ny):
         raise ValueError(f"y0 has shape {c.shape}; the grid needs {(nx, ny)}")
     frozen = jax.lax.stop_gradient(model)
+    if _is_traced(frozen):
+        # Under jit or vmap there is no eager fallback to enable, so one solve (which also
+        # carries the implicit gradient) is enough: half the code to compile.
+        c, steps, result, rnorm = _root(model, jax.lax.stop_gradient(c), *args)
+        grid = build_grid(model, nx, n_active, n_passive)
+        total = model.material.fines_fraction * jnp.sum(grid.area)
+        mass_err = (jnp.sum(grid.area * c) - total) / total
+        return SegregationSolution(c, grid, steps, result, rnorm, mass_err)
     c, steps, result, rnorm = _root(frozen, jax.lax.stop_gradient(c), *args)
     eager = not isinstance(c, jax.core.Tracer)
     if eager and result != optx.RESULTS.successful and continuation:
@@ -411,7 +419,8 @@ def midchord_peak(sol: SegregationSolution, model: DrumModel, s=0.5):
     prof = column_profiles(sol, model, jnp.asarray([s]), nodes)[0]
     k = jnp.argmax(prof)
     kk = jnp.clip(k, 1, nodes.shape[0] - 2)
-    (x0, x1, x2), (y0, y1, y2) = nodes[kk - 1 : kk + 2], prof[kk - 1 : kk + 2]
+    (x0, x1, x2) = jax.lax.dynamic_slice(nodes, (kk - 1,), (3,))
+    (y0, y1, y2) = jax.lax.dynamic_slice(prof, (kk - 1,), (3,))
     # Vertex of the parabola through three unequally spaced points.
     num = (x1 - x0) ** 2 * (y1 - y2) - (x1 - x2) ** 2 * (y1 - y0)
     den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0)

@@ -316,8 +316,8 @@ def fit(
         raise ValueError(f"{n_data} observations cannot pin down {len(names)} parameters")
     theta0 = par.theta0() if theta0 is None else jnp.asarray(theta0, float)
     fixed = par.fixed_values() if fixed is None else jnp.asarray(fixed, float)
-    _, jac = problem.compiled()
-    r0 = problem.residuals(theta0, fixed)
+    fn, jac = problem.compiled()
+    r0 = jax.jit(fn)(theta0, fixed)
     if not bool(jnp.all(jnp.isfinite(r0))):
         raise FitError("non-finite residuals at the start; check the data and start values")
     prog = _Progress(progress, label)
@@ -328,10 +328,13 @@ def fit(
         th, steps, evals, ok, why = _optax(
             problem, theta0, fixed, optimizer, rtol, atol, max_steps, learning_rate, prog
         )
-    # Eagerly, so that a steady solve that fails at the optimum raises with its diagnostics.
-    r = problem.residuals(th, fixed)
+    r = jax.jit(fn)(th, fixed)
     if not bool(jnp.all(jnp.isfinite(r))):
         raise FitError(f"fit produced non-finite residuals ({why}); check the data and the start")
+    if bool(jnp.any(r == FAILED_SOLVE_RESIDUAL)):
+        # Eagerly, so that the failed steady solve raises with its residual history.
+        problem.residuals(th, fixed)
+        raise FitError("the steady segregation solve fails at the fitted parameters")
     J = np.asarray(jac(th, fixed))
     wall = time.perf_counter() - t0
     r = np.asarray(r)

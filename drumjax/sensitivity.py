@@ -1,0 +1,289 @@
+"""Sensitivities of the model's headline outputs, by autodiff through the implicit solve.
+
+Inputs (a flat dict of scalars, SI): Λ knots ``Lambda[s]``, ``u_m_m_s``, the prefactors
+``diffusion_prefactor`` and ``percolation_prefactor``, the packing constants ``m_over_n``,
+``k_av``, ``k_lt``, ``e_bar`` (closure constants of Eq. 8c/7b), and the operating conditions
+``rpm``, ``fill``, ``size_ratio`` d_s/d_l (d_l held), ``fines_fraction`` C_f0,
+``restitution`` e_p and ``friction`` μ_p. Outputs: δ at mid-chord (m), the mid-chord peak fines
+concentration and its y/H_w, (t_br)_S and (t_br)_L (s, Eq. 15-17 with the passive-side
+interface concentration), their ratio, and the segregation index.
+
+Elasticities are d ln y / d ln θ. Sweeps evaluate the outputs (and their Jacobians) over a
+batch of input sets with ``vmap``, the batch axis sharded across devices (``jax.sharding``).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from .closures import Material, PackingConstants
+from .flow import make_flow
+from .geometry import DrumGeometry
+from .model import DrumModel
+from .profiles import PaperSurfaceVelocity, Spline
+
+__all__ = [
+    "PARAMETERS",
+    "CONDITIONS",
+    "OUTPUTS",
+    "base_inputs",
+    "model_at",
+    "headline_outputs",
+    "make_output_fn",
+    "sensitivities",
+    "fd_jacobian",
+    "fit_influence",
+    "sweep",
+]
+
+PARAMETERS = (
+    "u_m_m_s",
+    "diffusion_prefactor",
+    "percolation_prefactor",
+    "m_over_n",
+    "k_av",
+    "k_lt",
+    "e_bar",
+)
+CONDITIONS = ("rpm", "fill", "size_ratio", "fines_fraction", "restitution", "friction")
+OUTPUTS = (
+    "delta_mid_m",
+    "peak_concentration",
+    "peak_y_over_Hw_mid",
+    "turnover_small_s",
+    "turnover_large_s",
+    "turnover_ratio",
+    "segregation_index",
+)
+
+
+def base_inputs(model: DrumModel, lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9)) -> dict:
+    """The input dict of ``model`` (Λ sampled at ``lambda_knots``; u_m is u_s at mid-chord)."""
+    flow, mat = model.flow, model.material
+    lam = np.asarray(flow.Lambda(jnp.asarray(lambda_knots)))
+    out = {f"Lambda[{k:g}]": float(v) for k, v in zip(lambda_knots, lam, strict=True)}
+    out["u_m_m_s"] = float(flow.surface_velocity_at(model.geometry.half_chord))
+    out["diffusion_prefactor"] = float(model.diffusion.prefactor)
+    out["percolation_prefactor"] = float(model.percolation.prefactor)
+    pk = mat.packing
+    out.update(
+        m_over_n=float(pk.m_over_n), k_av=float(pk.k_av), k_lt=float(pk.k_lt), e_bar=float(pk.e_bar)
+    )
+    out.update(
+        rpm=float(flow.omega) * 60.0 / (2.0 * np.pi),
+        fill=float(model.geometry.fill),
+        size_ratio=float(mat.size_ratio),
+        fines_fraction=float(mat.fines_fraction),
+        restitution=float(mat.restitution),
+        friction=float(mat.friction),
+    )
+    return out
+
+
+def model_at(base: DrumModel, x: dict, lambda_knots) -> DrumModel:
+    """``base`` with every input of ``x`` applied (u_s = u_m × the paper's Fig. 9 shape)."""
+    mat0 = base.material
+    packing = PackingConstants(x["m_over_n"], x["k_av"], x["k_lt"], x["e_bar"])
+    mat = Material(
+        d_small=x["size_ratio"] * mat0.d_large,
+        d_large=mat0.d_large,
+        fines_fraction=x["fines_fraction"],
+        particle_density=mat0.particle_density,
+        restitution=x["restitution"],
+        friction=x["friction"],
+        drag_coefficient=mat0.drag_coefficient,
+        fluid_density=mat0.fluid_density,
+        packing=packing,
+    )
+    geo = DrumGeometry(base.geometry.radius, x["fill"])
+    lam = Spline(lambda_knots, jnp.stack([x[f"Lambda[{k:g}]"] for k in lambda_knots]))
+    omega = x["rpm"] * (2.0 * jnp.pi / 60.0)
+    flow = make_flow(geo, omega, lam, PaperSurfaceVelocity(x["u_m_m_s"]))
+    perc = eqx.tree_at(
+        lambda p: (p.material, p.prefactor), base.percolation, (mat, x["percolation_prefactor"])
+    )
+    diff = eqx.tree_at(
+        lambda d: (d.material, d.prefactor), base.diffusion, (mat, x["diffusion_prefactor"])
+    )
+    return DrumModel(flow, mat, perc, diff, base.repose_angle, base.friction_angle)
+
+
+def headline_outputs(model: DrumModel, grid: dict) -> dict:
+    """The headline outputs (see the module docstring) of ``model``, plus ``solve_ok`` (1.0 when
+    the steady solve converged), as JAX scalars."""
+    from .segregation import solve_steady, steady_outputs
+
+    sol = solve_steady(model, **grid)
+    o = steady_outputs(sol, model)
+    out = {k: o[k] for k in OUTPUTS if k in o}
+    out["delta_mid_m"] = model.flow.delta(model.geometry.half_chord)
+    out["solve_ok"] = (sol.result == optx.RESULTS.successful).astype(float)
+    return {k: out[k] for k in (*OUTPUTS, "solve_ok")}
+
+
+def make_output_fn(base: DrumModel, names, lambda_knots, grid):
+    """Factory: f(vector of the inputs ``names``, rest dict) -> vector of OUTPUTS + solve_ok."""
+    names = tuple(names)
+
+    def f(v, rest):
+        x = {**rest, **dict(zip(names, v, strict=True))}
+        o = headline_outputs(model_at(base, x, lambda_knots), grid)
+        return jnp.stack([o[k] for k in (*OUTPUTS, "solve_ok")])
+
+    return f
+
+
+def _grid(grid):
+    g = dict(nx=32, n_active=8, n_passive=8, scheme="hybrid")
+    g.update(grid or {})
+    return g
+
+
+def sensitivities(
+    base: DrumModel, names=None, lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9), grid=None, inputs=None
+):
+    """Outputs, Jacobian ∂y/∂θ and elasticities d ln y / d ln θ at ``inputs`` (default: the
+    base model's), for the inputs ``names`` (default: all). Reverse mode: one adjoint solve per
+    output. Raises RuntimeError if the steady solve fails."""
+    x = base_inputs(base, lambda_knots) if inputs is None else dict(inputs)
+    names = tuple(x) if names is None else tuple(names)
+    unknown = [n for n in names if n not in x]
+    if unknown:
+        raise ValueError(f"unknown inputs {unknown}; known: {', '.join(x)}")
+    f = make_output_fn(base, names, lambda_knots, _grid(grid))
+    rest = {k: jnp.asarray(v) for k, v in x.items() if k not in names}
+    v = jnp.asarray([x[n] for n in names], float)
+    y = np.asarray(jax.jit(f)(v, rest))
+    if y[-1] != 1.0:
+        raise RuntimeError(f"steady segregation solve failed at inputs {x}")
+    J = np.asarray(jax.jit(jax.jacrev(f))(v, rest))[:-1]
+    y = y[:-1]
+    elast = J * np.asarray(v)[None, :] / np.where(y != 0, y, np.nan)[:, None]
+    return {
+        "inputs": names,
+        "values": np.asarray(v),
+        "outputs": OUTPUTS,
+        "y": y,
+        "jacobian": J,
+        "elasticity": elast,
+    }
+
+
+def fd_jacobian(
+    base: DrumModel,
+    names,
+    lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9),
+    grid=None,
+    rel_step=1e-5,
+    inputs=None,
+):
+    """Central finite differences of the outputs in the inputs ``names`` (for checks)."""
+    x = base_inputs(base, lambda_knots) if inputs is None else dict(inputs)
+    f = jax.jit(make_output_fn(base, names, lambda_knots, _grid(grid)))
+    rest = {k: jnp.asarray(v) for k, v in x.items() if k not in names}
+    v = np.asarray([x[n] for n in names], float)
+    cols = []
+    for i in range(v.size):
+        h = rel_step * max(abs(v[i]), 1e-3)
+        up, dn = v.copy(), v.copy()
+        up[i] += h
+        dn[i] -= h
+        cols.append(
+            (np.asarray(f(jnp.asarray(up), rest)) - np.asarray(f(jnp.asarray(dn), rest))) / (2 * h)
+        )
+    return np.stack(cols, axis=1)[:-1]
+
+
+def fit_influence(problem, result):
+    """Influence of each observation on the fitted parameters: d(value)/d(datum) (physical
+    units per unit of the datum) as an (n_params, n_data) array, and each datum's leverage
+    h_ii = [J (JᵀJ)⁻¹ Jᵀ]_ii. From θ* solving Jᵀ r = 0 with r = (model − y)/σ."""
+    th = jnp.asarray(result.theta)
+    fixed = jnp.asarray([result.fixed[p.name] for p in problem.par.params if not p.free])
+    J = np.asarray(jax.jacfwd(lambda t: problem.residuals(t, fixed))(th))
+    n = problem.n_data
+    Jd = J[:n]
+    sigma = np.concatenate([part[-1] for c in problem.conditions for _, part in c.obs.parts()])
+    A = np.linalg.pinv(J.T @ J)
+    dtheta_dy = A @ Jd.T / sigma[None, :]
+    G = np.asarray(jax.jacfwd(lambda t: problem.physical(t, fixed))(th))
+    lev = np.einsum("ij,jk,ik->i", Jd, A, Jd)
+    return {
+        "names": result.names,
+        "influence": G @ dtheta_dy,
+        "leverage": lev,
+        "labels": problem.labels(),
+    }
+
+
+def sweep(
+    base: DrumModel,
+    conditions: dict,
+    lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9),
+    grid=None,
+    gradients=True,
+    devices=None,
+    inputs=None,
+):
+    """Outputs (and, with ``gradients``, their Jacobians in all inputs) over a batch of input
+    sets: ``conditions`` maps input names to equal-length arrays (one entry per case; others
+    from ``inputs`` or the base model). The batch axis is sharded over a 1-D mesh of
+    ``devices`` (default: all; with ``jax.distributed`` that spans hosts) and padded to a
+    multiple of the device count. Returns {"y": (n, n_out), "jacobian":
+    (n, n_out, n_in), "inputs", "outputs", "conditions"}; raises if any solve failed."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    x = base_inputs(base, lambda_knots) if inputs is None else dict(inputs)
+    names = tuple(x)
+    cols = {k: np.asarray(v, float).ravel() for k, v in conditions.items()}
+    bad = [k for k in cols if k not in x]
+    if bad:
+        raise ValueError(f"unknown sweep inputs {bad}; known: {', '.join(names)}")
+    sizes = {v.size for v in cols.values()}
+    if len(sizes) != 1:
+        raise ValueError(f"sweep arrays must have equal lengths, got {sorted(sizes)}")
+    n = sizes.pop()
+    V = np.tile(np.asarray([x[k] for k in names], float), (n, 1))
+    for k, v in cols.items():
+        V[:, names.index(k)] = v
+    f = make_output_fn(base, names, lambda_knots, _grid(grid))
+
+    def one(v):
+        y = f(v, {})
+        if not gradients:
+            return y, jnp.zeros((y.shape[0], 0))
+        return y, jax.jacrev(f)(v, {})
+
+    devices = jax.devices() if devices is None else list(devices)
+    nd = len(devices)
+    pad = (-n) % nd
+    Vp = np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V
+    if nd == 1:
+        run = jax.jit(jax.vmap(one))
+    else:
+        mesh = Mesh(np.asarray(devices), ("batch",))
+        spec = PartitionSpec("batch")
+        # The batch axis is sharded across the mesh; XLA's SPMD partitioner splits the
+        # vmapped solve along it, so each device computes its own cases (shard_map is not
+        # used: optimistix's closure conversion does not accept its varying-axis types).
+        sh = NamedSharding(mesh, spec)
+        run = jax.jit(jax.vmap(one), in_shardings=sh, out_shardings=(sh, sh))
+    y, jac = run(jnp.asarray(Vp))
+    y, jac = np.asarray(y)[:n], np.asarray(jac)[:n]
+    failed = np.flatnonzero(y[:, -1] != 1.0)
+    if failed.size:
+        case = {k: float(V[failed[0], names.index(k)]) for k in cols}
+        raise RuntimeError(
+            f"steady segregation solve failed in {failed.size} of {n} sweep cases, first at {case}"
+        )
+    return {
+        "y": y[:, :-1],
+        "jacobian": jac[:, :-1] if gradients else None,
+        "inputs": names,
+        "outputs": OUTPUTS,
+        "conditions": cols,
+    }

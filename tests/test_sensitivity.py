@@ -1,0 +1,161 @@
+"""Sensitivities (issue 6): autodiff Jacobians and elasticities through the implicit solve,
+checked against central differences; fit influence; sharded sweeps equal unsharded ones."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import drumjax as dj
+from drumjax import sensitivity as sn
+
+ROOT = Path(__file__).resolve().parents[1]
+GRID = dict(nx=16, n_active=4, n_passive=4)
+
+
+def _base():
+    base, _ = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    x = sn.base_inputs(base)
+    return base, x
+
+
+def test_jacobian_and_elasticities_match_central_differences():
+    base, x = _base()
+    names = [
+        "Lambda[0.5]",
+        "u_m_m_s",
+        "diffusion_prefactor",
+        "percolation_prefactor",
+        "rpm",
+        "fill",
+        "size_ratio",
+        "fines_fraction",
+        "restitution",
+        "friction",
+        "e_bar",
+    ]
+    s = sn.sensitivities(base, names, grid=GRID)
+    fd = sn.fd_jacobian(base, names, grid=GRID)
+    # Relative to each output's largest sensitivity (measured agreement: ≤ 1.3e-8).
+    scale = np.abs(fd).max(axis=1, keepdims=True)
+    assert np.all(np.abs(s["jacobian"] - fd) <= 1e-6 * scale)
+    # Elasticity of δ_mid in u_m: from Eq. 10c alone, without the solve.
+    i, j = s["outputs"].index("delta_mid_m"), names.index("u_m_m_s")
+    assert s["elasticity"][i, j] < 0
+    # k_D and k_p do not act on δ: zero sensitivity.
+    assert s["jacobian"][i, names.index("diffusion_prefactor")] == 0.0
+    # Dimensionless: an elasticity of a ratio is the difference of the elasticities.
+    r, a, b = (
+        s["outputs"].index(k) for k in ("turnover_ratio", "turnover_small_s", "turnover_large_s")
+    )
+    np.testing.assert_allclose(
+        s["elasticity"][r], s["elasticity"][a] - s["elasticity"][b], atol=1e-8
+    )
+
+
+def test_unknown_input_is_an_error():
+    base, _ = _base()
+    with pytest.raises(ValueError, match="unknown inputs"):
+        sn.sensitivities(base, ["omega"], grid=GRID)
+
+
+def test_fit_influence_has_the_gauss_newton_identities():
+    from drumjax.fitting import (
+        Condition,
+        Problem,
+        build_parametrisation,
+        fit,
+        observations_from_tables,
+    )
+    from drumjax.synth import synthetic_profiles
+
+    base, _ = _base()
+    m = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")[0]
+    m = sn.model_at(base, sn.base_inputs(m), (0.1, 0.3, 0.5, 0.7, 0.9))
+    t = synthetic_profiles(m, seed=0)
+    obs = observations_from_tables(t["velocity"], t["surface"], t["delta"])
+    par = build_parametrisation([("c", m)])
+    prob = Problem(par, (Condition("c", m, obs),))
+    r = fit(prob)
+    inf = sn.fit_influence(prob, r)
+    assert inf["influence"].shape == (len(r.names), prob.n_data)
+    # Leverages lie in [0, 1] and sum to the number of parameters.
+    assert np.all(inf["leverage"] > -1e-12) and np.all(inf["leverage"] < 1 + 1e-12)
+    assert inf["leverage"].sum() == pytest.approx(len(r.names), rel=1e-8)
+    # Moving every surface datum up by 1 % moves u_m by about 1 % (the influence is linear).
+    k = r.names.index("u_m_m_s")
+    surf = np.array([lab[1] == "surface" for lab in inf["labels"]])
+    dy = np.zeros(prob.n_data)
+    dy[surf] = 0.01 * obs.surface[1]
+    assert 0.0 < inf["influence"][k] @ dy < 0.02 * r.values["u_m_m_s"]
+
+
+def test_sweep_matches_single_calls():
+    base, _ = _base()
+    cf = np.array([0.1, 0.2, 0.3])
+    out = sn.sweep(base, {"fines_fraction": cf, "rpm": [6.0, 9.6, 12.0]}, grid=GRID)
+    assert out["y"].shape == (3, len(sn.OUTPUTS))
+    x = sn.base_inputs(base)
+    x.update(fines_fraction=0.3, rpm=12.0)
+    single = sn.sensitivities(base, grid=GRID, inputs=x)
+    np.testing.assert_allclose(out["y"][2], single["y"], rtol=1e-10)
+    j = [out["inputs"].index(n) for n in single["inputs"]]
+    np.testing.assert_allclose(out["jacobian"][2][:, j], single["jacobian"], rtol=1e-8, atol=1e-12)
+
+
+SHARDED = r"""
+import json, sys
+import numpy as np
+import jax
+import drumjax as dj
+from drumjax import sensitivity as sn
+base, _ = dj.load_model(sys.argv[1])
+cf = np.linspace(0.1, 0.3, 6)
+kw = dict(grid=dict(nx=16, n_active=4, n_passive=4))
+one = sn.sweep(base, {"fines_fraction": cf}, devices=jax.devices()[:1], **kw)
+many = sn.sweep(base, {"fines_fraction": cf}, **kw)
+print(json.dumps({"devices": len(jax.devices()),
+                  "dy": float(np.abs(one["y"] - many["y"]).max()),
+                  "dj": float(np.abs(one["jacobian"] - many["jacobian"]).max()),
+                  "scale": float(np.abs(one["jacobian"]).max())}))
+"""
+
+
+def test_sharded_sweep_equals_unsharded_on_4_host_devices():
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+        "JAX_PLATFORMS": "cpu",
+    }
+    cfg = ROOT / "data" / "examples" / "ding2002_9p6rpm.toml"
+    p = subprocess.run(
+        [sys.executable, "-c", SHARDED, str(cfg)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    assert res["devices"] == 4
+    assert res["dy"] <= 1e-12 and res["dj"] <= 1e-10 * res["scale"]
+
+
+def test_eq22a_claim_turnover_ratio_nearly_independent_of_fines_fraction():
+    # The paper: (t_br)_S/(t_br)_L is "almost independent" of C_f0 (Eq. 22a). With the steady
+    # solve it changes by 9.8 % over C_f0 = 0.05-0.4 at 9.6 rpm on 32 x 16 (docs/reproduction.md);
+    # here, on 16 x 8, over C_f0 = 0.1-0.3.
+    base, _ = _base()
+    cf = np.array([0.1, 0.2, 0.3])
+    out = sn.sweep(base, {"fines_fraction": cf}, grid=GRID, gradients=False)
+    o = list(out["outputs"])
+    ratio = out["y"][:, o.index("turnover_ratio")]
+    spread = (ratio.max() - ratio.min()) / ratio.mean()
+    assert np.all(np.isfinite(ratio)) and spread < 0.1
+    # The peak concentration it is built on does move with C_f0 (elasticity about 0.45).
+    peak = out["y"][:, o.index("peak_concentration")]
+    assert (peak.max() - peak.min()) / peak.mean() > 2 * spread
