@@ -166,6 +166,7 @@ def build() -> str:
     w(f"{PAPER_T[9.6][0] / PAPER_T[9.6][1]:.4f}.")
     w("")
     segregation_section(w)
+    eq22a_section(w)
     return "\n".join(lines) + "\n"
 
 
@@ -226,6 +227,61 @@ def segregation_section(w):
     w("- The turnover ratio uses the passive-side interface concentration (the fines carried")
     w("  across the interface); the active-side value gives the last column. Both differ from")
     w("  the paper's 0.87 and neither is adjusted.")
+    w("")
+
+
+def eq22a_section(w):
+    """The paper's claim that (t_br)_S/(t_br)_L hardly depends on C_f0, from the steady solve."""
+    from drumjax import sensitivity as sn
+
+    model, _ = dj.load_model(EXAMPLES / "ding2002_9p6rpm.toml")
+    cf = np.array([0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4])
+    rpms = (4.8, 9.6, 14.4)
+    grid = dict(nx=32, n_active=8, n_passive=8)
+    R, C = np.meshgrid(np.asarray(rpms), cf, indexing="ij")
+    out = sn.sweep(
+        model, {"rpm": R.ravel(), "fines_fraction": C.ravel()}, grid=grid, gradients=False
+    )
+    o = list(out["outputs"])
+    ratio = out["y"][:, o.index("turnover_ratio")].reshape(R.shape)
+    peak = out["y"][:, o.index("peak_concentration")].reshape(R.shape)
+    r22a = np.asarray(tv.turnover_ratio_eq22a(C, peak))
+    w("## Is the turnover ratio independent of C_f0? (Eq. 22a)")
+    w("")
+    w('The paper finds (t_br)_S/(t_br)_L "nearly independent of the concentration of small')
+    w('particles" and explains it with Eq. 22a. Here the ratio comes from the steady solve')
+    w("(Eq. 1, then Eq. 15-17 with the passive-side interface concentration), 32 × (8 + 8) grid,")
+    w("the 9.6 rpm example with u_s = u_m × Fig. 9 shape (`drumjax sensitivity`'s model), and")
+    w("Eq. 22a evaluated with the solve's own mid-chord peak C_fm:")
+    w("")
+    w("| C_f0 | " + " | ".join(f"{r:g} rpm: ratio (Eq. 22a)" for r in rpms) + " |")
+    w("|---|" + "---|" * len(rpms))
+    for j, c in enumerate(cf):
+        w(
+            f"| {c:.2f} | "
+            + " | ".join(f"{ratio[i, j]:.3f} ({r22a[i, j]:.3f})" for i in range(len(rpms)))
+            + " |"
+        )
+    w("")
+    spread = [(ratio[i].max() - ratio[i].min()) / ratio[i].mean() for i in range(len(rpms))]
+    spread22 = [(r22a[i].max() - r22a[i].min()) / r22a[i].mean() for i in range(len(rpms))]
+    w(
+        "Relative spread (max − min)/mean over C_f0 = 0.05-0.4: "
+        + ", ".join(
+            f"{r:g} rpm {100 * a:.1f} % (Eq. 22a {100 * b:.0f} %)"
+            for r, a, b in zip(rpms, spread, spread22, strict=True)
+        )
+        + "."
+    )
+    w("")
+    i0 = rpms.index(9.6)
+    w("Outcome: the claim holds for the model in the sense that the ratio changes by 7-17 %")
+    w("over an eight-fold change of C_f0 (tested in tests/test_sensitivity.py), most at the")
+    w(f"lowest speed, while the mid-chord peak concentration rises from {peak[i0, 0]:.2f} to")
+    w(f"{peak[i0, -1]:.2f} (9.6 rpm). Eq. 22a itself, fed those peak concentrations, varies")
+    w("by a factor of 3-5: its explanation (competing terms) is not what keeps the ratio flat")
+    w("here, and its approximation X = 1 (section above) is far from the model. The ratio is")
+    w("close to 1, not the paper's 0.87; see the segregation section for why.")
     w("")
 
 

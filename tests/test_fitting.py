@@ -54,9 +54,14 @@ def _problem(obs, base=None, **kw):
     return Problem(par, (Condition("c", start, obs),))
 
 
-def test_recovers_lambda_knots_and_um_within_errors():
-    obs = _obs(_truth_model(_base()), seed=0)
-    r = fit(_problem(obs))
+@pytest.fixture(scope="module")
+def prob():
+    """One flow-only problem shared by several tests, so its objective is compiled once."""
+    return _problem(_obs(_truth_model(_base()), seed=0))
+
+
+def test_recovers_lambda_knots_and_um_within_errors(prob):
+    r = fit(prob)
     assert r.converged and not r.warnings
     assert 0.6 < r.reduced_chi2 < 1.5
     truth = dict(zip(r.names, [*LAM, 0.2], strict=True))
@@ -66,8 +71,7 @@ def test_recovers_lambda_knots_and_um_within_errors():
     assert r.evaluations == r.steps + 1 and r.fixed["fill"] == pytest.approx(0.26)
 
 
-def test_objective_gradient_matches_central_differences():
-    prob = _problem(_obs(_truth_model(_base()), seed=1))
+def test_objective_gradient_matches_central_differences(prob):
     th = prob.par.theta0() + 0.05
 
     def loss(t):
@@ -82,8 +86,7 @@ def test_objective_gradient_matches_central_differences():
 
 
 @pytest.mark.parametrize("method", ["lbfgs", "adam"])
-def test_optax_optimisers_reach_the_lm_optimum(method):
-    prob = _problem(_obs(_truth_model(_base()), seed=2))
+def test_optax_optimisers_reach_the_lm_optimum(prob, method):
     lm = fit(prob)
     kw = dict(max_steps=400) if method == "lbfgs" else dict(max_steps=3000, learning_rate=0.02)
     r = fit(prob, optimizer=method, **kw)
@@ -93,14 +96,12 @@ def test_optax_optimisers_reach_the_lm_optimum(method):
     assert r.optimizer == method
 
 
-def test_iteration_limit_is_reported():
-    prob = _problem(_obs(_truth_model(_base()), seed=3))
+def test_iteration_limit_is_reported(prob):
     r = fit(prob, max_steps=2)
     assert not r.converged and "iteration limit" in r.stop_reason
 
 
-def test_multistart_uses_the_documented_starts_and_keeps_the_best():
-    prob = _problem(_obs(_truth_model(_base()), seed=4))
+def test_multistart_uses_the_documented_starts_and_keeps_the_best(prob):
     starts = start_points(prob.par, 3)
     assert len(starts) == 3 and not np.allclose(starts[0], starts[1])
     r = fit_multistart(prob, starts=3)
@@ -110,17 +111,16 @@ def test_multistart_uses_the_documented_starts_and_keeps_the_best():
         start_points(prob.par, 6)
 
 
-def test_prior_pulls_a_parameter_and_shrinks_its_error():
-    obs = _obs(_truth_model(_base()), seed=5)
-    free = fit(_problem(obs))
+def test_prior_pulls_a_parameter_and_shrinks_its_error(prob):
+    obs = prob.conditions[0].obs
+    free = fit(prob)
     prior = fit(_problem(obs, priors={"u_m_m_s": (0.25, 0.001)}))
     assert prior.values["u_m_m_s"] > free.values["u_m_m_s"] + 0.01
     assert prior.stderr["u_m_m_s"] < free.stderr["u_m_m_s"]
     assert prior.chi2_total > prior.chi2
 
 
-def test_profile_likelihood_agrees_with_the_standard_error():
-    prob = _problem(_obs(_truth_model(_base()), seed=6))
+def test_profile_likelihood_agrees_with_the_standard_error(prob):
     r = fit(prob)
     p = profile_likelihood(prob, r, "u_m_m_s", n=7, span=2.0)
     k = int(np.argmin(p["chi2"]))
@@ -215,6 +215,7 @@ def test_default_errors_from_tables():
     np.testing.assert_allclose(obs.concentration[3], [np.sqrt(0.16 / 50), np.sqrt(0.25 / 100)])
 
 
+@pytest.mark.slow
 def test_concentration_fit_recovers_percolation_prefactor():
     base = _base()
     truth = eqx.tree_at(lambda m: m.percolation.prefactor, _truth_model(base), jnp.asarray(0.7))
@@ -252,3 +253,31 @@ def test_quick_recovery_within_2_sigma_over_3_trials():
             hits += abs(r.values[name] - value) < 2 * r.stderr[name]
             total += 1
     assert hits / total >= 0.75
+
+
+def test_concentration_residual_jacobian_matches_central_differences():
+    # The quick default-run check of fitting through the steady solve (the full concentration
+    # fit is a slow test): d residual / d θ of k_D and k_p by forward-mode implicit JVPs.
+    base = _base()
+    truth = _truth_model(base)
+    obs = _obs(truth, seed=12, concentration_grid=(12, 3, 3))
+    obs = Observations(concentration=obs.concentration)
+    par = build_parametrisation(
+        [("c", truth)], free=("diffusion_prefactor", "percolation_prefactor")
+    )
+    prob = Problem(par, (Condition("c", truth, obs, dict(nx=12, n_active=3, n_passive=3)),))
+    fn, jac = prob.compiled()
+    th = prob.par.theta0() + jnp.asarray([0.2, -0.1])
+    fx = prob.par.fixed_values()
+    J = np.asarray(jac(th, fx))
+    h = 1e-6
+    f = jax.jit(fn)
+    fd = np.stack(
+        [
+            (np.asarray(f(th.at[i].add(h), fx)) - np.asarray(f(th.at[i].add(-h), fx))) / (2 * h)
+            for i in range(2)
+        ],
+        axis=1,
+    )
+    assert np.abs(J).max() > 0.1
+    np.testing.assert_allclose(J, fd, atol=1e-6 * np.abs(fd).max())

@@ -1,6 +1,8 @@
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -13,6 +15,7 @@ def _script():
     return mod
 
 
+@pytest.mark.slow  # CI runs `scripts/reproduce_ding2002.py --check` directly
 def test_reproduction_doc_is_current():
     mod = _script()
     assert (ROOT / "docs" / "reproduction.md").read_text() == mod.build()

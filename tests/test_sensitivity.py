@@ -94,6 +94,7 @@ def test_fit_influence_has_the_gauss_newton_identities():
     assert 0.0 < inf["influence"][k] @ dy < 0.02 * r.values["u_m_m_s"]
 
 
+@pytest.mark.slow
 def test_sweep_matches_single_calls():
     base, _ = _base()
     cf = np.array([0.1, 0.2, 0.3])
