@@ -9,7 +9,7 @@ concentration and its y/H_w, (t_br)_S and (t_br)_L (s, Eq. 15-17 with the passiv
 interface concentration), their ratio, and the segregation index.
 
 Elasticities are d ln y / d ln θ. Sweeps evaluate the outputs (and their Jacobians) over a
-batch of input sets inside one compiled program, split across devices (``jax.sharding``).
+batch of input sets with ``vmap``, the batch axis sharded across devices (``jax.sharding``).
 """
 
 from __future__ import annotations
@@ -231,9 +231,8 @@ def sweep(
 ):
     """Outputs (and, with ``gradients``, their Jacobians in all inputs) over a batch of input
     sets: ``conditions`` maps input names to equal-length arrays (one entry per case; others
-    from ``inputs`` or the base model). The cases are split into one block per device of a 1-D
-    mesh of ``devices`` (default: all; with ``jax.distributed`` that spans hosts), each block
-    mapped over inside one compiled program; the batch is padded to a
+    from ``inputs`` or the base model). The batch axis is sharded over a 1-D mesh of
+    ``devices`` (default: all; with ``jax.distributed`` that spans hosts) and padded to a
     multiple of the device count. Returns {"y": (n, n_out), "jacobian":
     (n, n_out, n_in), "inputs", "outputs", "conditions"}; raises if any solve failed."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -263,25 +262,18 @@ def sweep(
     nd = len(devices)
     pad = (-n) % nd
     Vp = np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V
-    # Cases run one after another inside one compiled program (lax.map): vmapping the Newton
-    # and GMRES loops across cases was measured 9x slower than separate calls on CPU. Across
-    # devices, the leading axis (one block of cases per device) is vmapped and sharded, so each
-    # device maps over its own block.
-    blocks = jnp.asarray(Vp.reshape(nd, -1, Vp.shape[1]))
-
-    def per_device(block):
-        return jax.lax.map(one, block)
-
     if nd == 1:
-        run = jax.jit(jax.vmap(per_device))
+        run = jax.jit(jax.vmap(one))
     else:
         mesh = Mesh(np.asarray(devices), ("batch",))
-        sh = NamedSharding(mesh, PartitionSpec("batch"))
-        run = jax.jit(jax.vmap(per_device), in_shardings=sh, out_shardings=(sh, sh))
-    y, jac = run(blocks)
-    total = Vp.shape[0]
-    y = np.asarray(y).reshape((total,) + y.shape[2:])[:n]
-    jac = np.asarray(jac).reshape((total,) + jac.shape[2:])[:n]
+        spec = PartitionSpec("batch")
+        # The batch axis is sharded across the mesh; XLA's SPMD partitioner splits the
+        # vmapped solve along it, so each device computes its own cases (shard_map is not
+        # used: optimistix's closure conversion does not accept its varying-axis types).
+        sh = NamedSharding(mesh, spec)
+        run = jax.jit(jax.vmap(one), in_shardings=sh, out_shardings=(sh, sh))
+    y, jac = run(jnp.asarray(Vp))
+    y, jac = np.asarray(y)[:n], np.asarray(jac)[:n]
     failed = np.flatnonzero(y[:, -1] != 1.0)
     if failed.size:
         case = {k: float(V[failed[0], names.index(k)]) for k in cols}
