@@ -204,7 +204,8 @@ def fit_influence(problem, result):
     h_ii = [J (JᵀJ)⁻¹ Jᵀ]_ii. From θ* solving Jᵀ r = 0 with r = (model − y)/σ."""
     th = jnp.asarray(result.theta)
     fixed = jnp.asarray([result.fixed[p.name] for p in problem.par.params if not p.free])
-    J = np.asarray(jax.jacfwd(lambda t: problem.residuals(t, fixed))(th))
+    # The fit's own compiled Jacobian, not an eager re-trace of the solve.
+    J = np.asarray(problem.compiled()[1](th, fixed))
     n = problem.n_data
     Jd = J[:n]
     sigma = np.concatenate([part[-1] for c in problem.conditions for _, part in c.obs.parts()])
