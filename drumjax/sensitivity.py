@@ -140,7 +140,28 @@ def make_output_fn(base: DrumModel, names, lambda_knots, grid):
 def _grid(grid):
     g = dict(nx=32, n_active=8, n_passive=8, scheme="hybrid")
     g.update(grid or {})
-    return g
+    return tuple(sorted(g.items()))
+
+
+def _outputs_and_jacobian(base, v, rest, names, lambda_knots, grid, gradients):
+    f = make_output_fn(base, names, lambda_knots, dict(grid))
+    y = f(v, rest)
+    if not gradients:
+        return y, jnp.zeros((y.shape[0], 0), y.dtype)
+    return y, jax.jacrev(f)(v, rest)
+
+
+# Module-level compiled functions: the base model is a traced argument, not a closed-over
+# constant, so repeated calls (notebooks, sweeps, the CLI) reuse one compilation per input set,
+# grid and batch shape instead of recompiling (~50 s with gradients) on every call.
+_evaluate = eqx.filter_jit(_outputs_and_jacobian)
+
+
+@eqx.filter_jit
+def _evaluate_batch(base, V, names, lambda_knots, grid, gradients):
+    return jax.vmap(
+        lambda v: _outputs_and_jacobian(base, v, {}, names, lambda_knots, grid, gradients)
+    )(V)
 
 
 def sensitivities(
@@ -154,13 +175,12 @@ def sensitivities(
     unknown = [n for n in names if n not in x]
     if unknown:
         raise ValueError(f"unknown inputs {unknown}; known: {', '.join(x)}")
-    f = make_output_fn(base, names, lambda_knots, _grid(grid))
-    rest = {k: jnp.asarray(v) for k, v in x.items() if k not in names}
+    rest = {k: jnp.asarray(v, float) for k, v in x.items() if k not in names}
     v = jnp.asarray([x[n] for n in names], float)
-    y = np.asarray(jax.jit(f)(v, rest))
+    y, J = _evaluate(base, v, rest, names, tuple(lambda_knots), _grid(grid), True)
+    y, J = np.asarray(y), np.asarray(J)[:-1]
     if y[-1] != 1.0:
         raise RuntimeError(f"steady segregation solve failed at inputs {x}")
-    J = np.asarray(jax.jit(jax.jacrev(f))(v, rest))[:-1]
     y = y[:-1]
     elast = J * np.asarray(v)[None, :] / np.where(y != 0, y, np.nan)[:, None]
     return {
@@ -183,7 +203,7 @@ def fd_jacobian(
 ):
     """Central finite differences of the outputs in the inputs ``names`` (for checks)."""
     x = base_inputs(base, lambda_knots) if inputs is None else dict(inputs)
-    f = jax.jit(make_output_fn(base, names, lambda_knots, _grid(grid)))
+    f = jax.jit(make_output_fn(base, names, lambda_knots, dict(_grid(grid))))
     rest = {k: jnp.asarray(v) for k, v in x.items() if k not in names}
     v = np.asarray([x[n] for n in names], float)
     cols = []
@@ -251,29 +271,21 @@ def sweep(
     V = np.tile(np.asarray([x[k] for k in names], float), (n, 1))
     for k, v in cols.items():
         V[:, names.index(k)] = v
-    f = make_output_fn(base, names, lambda_knots, _grid(grid))
-
-    def one(v):
-        y = f(v, {})
-        if not gradients:
-            return y, jnp.zeros((y.shape[0], 0))
-        return y, jax.jacrev(f)(v, {})
-
     devices = jax.devices() if devices is None else list(devices)
     nd = len(devices)
     pad = (-n) % nd
-    Vp = np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V
-    if nd == 1:
-        run = jax.jit(jax.vmap(one))
-    else:
+    Vp = jnp.asarray(np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V)
+    if nd > 1:
+        # Computation follows data: the batch axis of the inputs is sharded across the mesh and
+        # the model replicated, so XLA's SPMD partitioner splits the vmapped solve along the
+        # batch and each device computes its own cases (shard_map is not used: optimistix's
+        # closure conversion does not accept its varying-axis types).
         mesh = Mesh(np.asarray(devices), ("batch",))
-        spec = PartitionSpec("batch")
-        # The batch axis is sharded across the mesh; XLA's SPMD partitioner splits the
-        # vmapped solve along it, so each device computes its own cases (shard_map is not
-        # used: optimistix's closure conversion does not accept its varying-axis types).
-        sh = NamedSharding(mesh, spec)
-        run = jax.jit(jax.vmap(one), in_shardings=sh, out_shardings=(sh, sh))
-    y, jac = run(jnp.asarray(Vp))
+        Vp = jax.device_put(Vp, NamedSharding(mesh, PartitionSpec("batch")))
+        arrays, static = eqx.partition(base, eqx.is_array)
+        arrays = jax.device_put(arrays, NamedSharding(mesh, PartitionSpec()))
+        base = eqx.combine(arrays, static)
+    y, jac = _evaluate_batch(base, Vp, names, tuple(lambda_knots), _grid(grid), bool(gradients))
     y, jac = np.asarray(y)[:n], np.asarray(jac)[:n]
     failed = np.flatnonzero(y[:, -1] != 1.0)
     if failed.size:
