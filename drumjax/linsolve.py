@@ -218,7 +218,8 @@ class _State(eqx.Module):
 
 class BorderedBlockBanded(lx.AbstractLinearSolver):
     """Solver for (nx, ny)-shaped block-banded operators (half-widths px, py) with a dense
-    last row: direct block Thomas for px = 1, block-Thomas-preconditioned GMRES for px > 1."""
+    last row: direct block Thomas for px = 1, block-Thomas-preconditioned GMRES for px > 1 or
+    with ``krylov`` (for operators that carry further, non-banded terms)."""
 
     shape: tuple = eqx.field(static=True)
     px: int = eqx.field(static=True, default=1)
@@ -227,6 +228,7 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
     atol: float = eqx.field(static=True, default=1e-30)
     restart: int = eqx.field(static=True, default=20)
     max_restarts: int = eqx.field(static=True, default=10)
+    krylov: bool = eqx.field(static=True, default=False)
 
     def init(self, operator, options: dict[str, Any]):
         nx, ny = self.shape
@@ -239,7 +241,8 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
         e = jnp.zeros((nx, ny)).at[-1, -1].set(1.0)
         last_row = operator.transpose().mv(e)
         f = _factor(*blocks, last_row, False)
-        return _State(blocks, last_row, f, operator if self.px > 1 else None)
+        # px = 1 without ``krylov``: the factor is the exact inverse, no GMRES needed.
+        return _State(blocks, last_row, f, operator if (self.px > 1 or self.krylov) else None)
 
     def compute(self, state: _State, vector, options):
         nx, ny = self.shape

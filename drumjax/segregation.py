@@ -57,6 +57,7 @@ __all__ = [
 
 
 SCHEMES = ("hybrid", "limited", "kappa", "upwind")
+BOUNDARIES = ("zero_flux", "dirichlet")
 LIMITER_EPS = 1e-8
 LINEAR_RTOL = 1e-8
 
@@ -170,17 +171,32 @@ def _face_values(c, flux, axis, scheme, same_region=None, limit_mask=None):
     return jnp.moveaxis(val, 0, axis)
 
 
+def _check_choices(scheme, boundary):
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}; got {scheme!r}")
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary must be one of {', '.join(BOUNDARIES)}; got {boundary!r}")
+
+
 def make_residual(
-    nx: int, n_active: int, n_passive: int, scheme: str = "hybrid", constrained: bool = True
+    nx: int,
+    n_active: int,
+    n_passive: int,
+    scheme: str = "hybrid",
+    constrained: bool = True,
+    boundary: str = "zero_flux",
 ):
     """Factory: returns ``residual(c, model)`` of the steady Eq. 1 on the (nx, ny) grid.
 
     The residual is the net inflow of fines into each cell (m²/s). With ``constrained`` its
     last entry is replaced by the mass constraint (mean concentration minus C_f0), which makes
     the steady root unique; without, it is the right-hand side of the transient balance.
+    ``boundary="zero_flux"`` (default): no fines cross the surface or the wall.
+    ``"dirichlet"``: the paper's Eq. 9, C = 0 at y = 0 and y = H_w; the fines that leave through
+    those faces are returned uniformly over the bed, so the inventory C_f0 × area is kept
+    (see docs/segregation.md).
     """
-    if scheme not in SCHEMES:
-        raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}; got {scheme!r}")
+    _check_choices(scheme, boundary)
     ny = n_active + n_passive
     jrow = jnp.arange(ny)
     is_active = jrow < n_active
@@ -219,12 +235,23 @@ def make_residual(
         flux_y = adv_y + jnp.where(inside, sg * dxf, 0.0)
         zero_x = jnp.zeros((1, ny), c.dtype)
         zero_y = jnp.zeros((nx, 1), c.dtype)
+        top = zero_y
+        if boundary == "dirichlet":
+            # Eq. 9 at the surface: fitted flux between the boundary value C = 0 and the first
+            # cell, over the distance from the surface to its centre, with that cell's D. (The
+            # face value D(y = 0) vanishes for Eq. 10, where du/dy = 0 at the surface, but the
+            # continuum flux D ∂C/∂y does not: with D ∝ y and C(0) = 0, C ~ ln y.) At the
+            # wall D = v_p = 0 (passive region), so Eq. 9 there sets no flux.
+            h = g.yc[:, 0]
+            top = (fitted_flux(0.0, c[:, 0], dc[:, 0], h, kp / kd * h) * dxf[:, 0])[:, None]
         Fx = jnp.concatenate([zero_x, adv_x, zero_x], axis=0)  # (nx+1, ny)
-        Fy = jnp.concatenate([zero_y, flux_y, zero_y], axis=1)  # (nx, ny+1)
+        Fy = jnp.concatenate([top, flux_y, zero_y], axis=1)  # (nx, ny+1)
         net_in = (Fx[:-1] - Fx[1:]) + (Fy[:, :-1] - Fy[:, 1:])
+        total = jnp.sum(g.area)
+        if boundary == "dirichlet":
+            net_in = net_in - g.area * (jnp.sum(top) / total)
         if not constrained:
             return net_in
-        total = jnp.sum(g.area)
         mass = jnp.sum(g.area * c) / total - model.material.fines_fraction
         return net_in.at[-1, -1].set(mass)
 
@@ -242,15 +269,25 @@ class SegregationSolution(eqx.Module):
     mass_error: jax.Array
 
 
-@eqx.filter_jit
-def _root(model, y0, nx, n_active, n_passive, scheme, rtol, atol, max_steps):
-    ny = n_active + n_passive
-    residual = make_residual(nx, n_active, n_passive, scheme)
+def _linear_solvers(nx, ny, scheme, boundary):
     px = 1 if scheme == "upwind" else 2
+    # Eq. 9's uniform return of the lost fines adds a dense rank-one term to the Jacobian:
+    # the banded factor then only preconditions GMRES on the exact operator.
+    krylov = boundary == "dirichlet"
     # Inexact Newton: inner GMRES to 1e-8 keeps Newton's fast convergence; the adjoint solve,
     # which sets the gradient's accuracy, goes to 1e-12.
-    newton_lin = BorderedBlockBanded((nx, ny), px=px, py=px, rtol=LINEAR_RTOL)
-    adjoint_lin = BorderedBlockBanded((nx, ny), px=px, py=px, rtol=1e-12)
+    newton = BorderedBlockBanded((nx, ny), px=px, py=px, rtol=LINEAR_RTOL, krylov=krylov)
+    adjoint = BorderedBlockBanded((nx, ny), px=px, py=px, rtol=1e-12, krylov=krylov)
+    return newton, adjoint
+
+
+@eqx.filter_jit
+def _root(
+    model, y0, nx, n_active, n_passive, scheme, rtol, atol, max_steps, boundary="zero_flux"
+):
+    ny = n_active + n_passive
+    residual = make_residual(nx, n_active, n_passive, scheme, boundary=boundary)
+    newton_lin, adjoint_lin = _linear_solvers(nx, ny, scheme, boundary)
     sol = optx.root_find(
         residual,
         optx.Newton(rtol=rtol, atol=atol, linear_solver=newton_lin),
@@ -280,6 +317,7 @@ def solve_steady(
     continuation: tuple = (0.25, 0.5, 0.75),
     y0=None,
     throw: bool = True,
+    boundary: str = "zero_flux",
 ) -> SegregationSolution:
     """Steady C(x, y) of Eq. 1 by Newton's method; gradients by the implicit function theorem.
 
@@ -287,11 +325,11 @@ def solve_steady(
     continued in the percolation prefactor (``continuation`` lists the fractions of k_p solved
     first). When the model carries tracers (``jax.grad``, ``jax.jvp``), a last Newton solve
     from the converged field carries the implicit gradient. Raises :class:`SegregationError`
-    (eagerly) if the solve does not converge.
+    (eagerly) if the solve does not converge. ``boundary`` is ``"zero_flux"`` (default) or
+    ``"dirichlet"`` (Eq. 9; see :func:`make_residual`).
     """
-    if scheme not in SCHEMES:
-        raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}; got {scheme!r}")
-    args = (nx, n_active, n_passive, scheme, rtol, atol, max_steps)
+    _check_choices(scheme, boundary)
+    args = (nx, n_active, n_passive, scheme, rtol, atol, max_steps, boundary)
     ny = n_active + n_passive
     c = jnp.full((nx, ny), model.material.fines_fraction) if y0 is None else jnp.asarray(y0)
     if c.shape != (nx, ny):
@@ -318,7 +356,7 @@ def solve_steady(
             steps = steps + n
             if throw and result != optx.RESULTS.successful:
                 hist = residual_history(
-                    staged, c0_stage, nx, n_active, n_passive, scheme, 12, rtol, atol
+                    staged, c0_stage, nx, n_active, n_passive, scheme, 12, rtol, atol, boundary
                 )
                 raise SegregationError(
                     f"steady segregation solve failed from the well-mixed start and at "
@@ -336,7 +374,9 @@ def solve_steady(
     if throw and not isinstance(c, jax.core.Tracer):
         if result != optx.RESULTS.successful:
             start = jnp.full((nx, ny), model.material.fines_fraction) if y0 is None else y0
-            hist = residual_history(frozen, start, nx, n_active, n_passive, scheme, 12, rtol, atol)
+            hist = residual_history(
+                frozen, start, nx, n_active, n_passive, scheme, 12, rtol, atol, boundary
+            )
             raise SegregationError(
                 f"steady segregation solve failed: {optx.RESULTS[result]!s}; Newton steps "
                 f"{int(steps)}, final max |residual| {float(rnorm):.3e}; residual history "
@@ -347,14 +387,25 @@ def solve_steady(
 
 
 def residual_history(
-    model, c0, nx, n_active, n_passive, scheme="hybrid", n_steps=12, rtol=1e-10, atol=1e-12
+    model,
+    c0,
+    nx,
+    n_active,
+    n_passive,
+    scheme="hybrid",
+    n_steps=12,
+    rtol=1e-10,
+    atol=1e-12,
+    boundary="zero_flux",
 ):
     """max |residual| after each of ``n_steps`` single Newton steps from ``c0`` (diagnostics)."""
-    res = make_residual(nx, n_active, n_passive, scheme)
+    res = make_residual(nx, n_active, n_passive, scheme, boundary=boundary)
     c = jnp.asarray(c0)
     hist = [float(jnp.max(jnp.abs(res(c, model))))]
     for _ in range(n_steps):
-        c, _, _, rnorm = _root(model, c, nx, n_active, n_passive, scheme, rtol, atol, 1)
+        c, _, _, rnorm = _root(
+            model, c, nx, n_active, n_passive, scheme, rtol, atol, 1, boundary
+        )
         hist.append(float(rnorm))
         if not np.isfinite(hist[-1]):
             break
@@ -492,12 +543,11 @@ class TransientSolution(eqx.Module):
 
 
 @eqx.filter_jit
-def _transient(model, c0, dt, n_steps, nx, n_active, n_passive, scheme, rtol, atol):
+def _transient(model, c0, dt, n_steps, nx, n_active, n_passive, scheme, rtol, atol, boundary):
     ny = n_active + n_passive
-    rhs = make_residual(nx, n_active, n_passive, scheme, constrained=False)
+    rhs = make_residual(nx, n_active, n_passive, scheme, constrained=False, boundary=boundary)
     area = build_grid(model, nx, n_active, n_passive).area
-    px = 1 if scheme == "upwind" else 2
-    lin = BorderedBlockBanded((nx, ny), px=px, py=px, rtol=1e-12)
+    lin = _linear_solvers(nx, ny, scheme, boundary)[1]
 
     def implicit_euler(c, args):
         c_old, m = args
@@ -537,13 +587,13 @@ def solve_transient(
     c0=None,
     rtol: float = 1e-10,
     atol: float = 1e-14,
+    boundary: str = "zero_flux",
 ) -> TransientSolution:
     """Integrate ∂C/∂t of Eq. 1 from the well-mixed bed (or ``c0``) to ``t_end`` (s) with
     ``n_steps`` backward-Euler steps, each a Newton root find. Fines are conserved to round-off
     because every cell's net inflow telescopes. Raises :class:`SegregationError` if a step fails.
     """
-    if scheme not in SCHEMES:
-        raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}; got {scheme!r}")
+    _check_choices(scheme, boundary)
     if not (t_end > 0 and n_steps >= 1):
         raise ValueError(f"need t_end > 0 and n_steps >= 1; got t_end={t_end}, n_steps={n_steps}")
     ny = n_active + n_passive
@@ -551,7 +601,7 @@ def solve_transient(
     c_init = jnp.full((nx, ny), cf0) if c0 is None else jnp.asarray(c0)
     dt = t_end / n_steps
     c, vol, idx, steps, ok = _transient(
-        model, c_init, dt, n_steps, nx, n_active, n_passive, scheme, rtol, atol
+        model, c_init, dt, n_steps, nx, n_active, n_passive, scheme, rtol, atol, boundary
     )
     grid = build_grid(model, nx, n_active, n_passive)
     vol0 = jnp.sum(grid.area * c_init)
