@@ -53,7 +53,7 @@ def _predict(args) -> int:
     if seg_cfg["solve"]:
         from .segregation import solve_steady, steady_outputs
 
-        grid_args = {k: seg_cfg[k] for k in ("nx", "n_active", "n_passive", "scheme")}
+        grid_args = {k: seg_cfg[k] for k in ("nx", "n_active", "n_passive", "scheme", "boundary")}
         sol = solve_steady(model, **grid_args)
         seg = {k: float(v) for k, v in steady_outputs(sol, model).items()}
         seg["solver_iterations"] = int(seg["solver_iterations"])
@@ -245,7 +245,11 @@ def _sensitivity(args) -> int:
     if len(g) != 3 or any(int(v) != v or v < 2 for v in g):
         raise ConfigError(f"{where} grid = {g}: need three integers >= 2")
     grid = dict(
-        nx=int(g[0]), n_active=int(g[1]), n_passive=int(g[2]), scheme=cfg["segregation"]["scheme"]
+        nx=int(g[0]),
+        n_active=int(g[1]),
+        n_passive=int(g[2]),
+        scheme=cfg["segregation"]["scheme"],
+        boundary=cfg["segregation"]["boundary"],
     )
     knots = tuple(sc["lambda_knots"])
     x = sn.base_inputs(model, knots)

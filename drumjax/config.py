@@ -108,6 +108,13 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
             doc="advection: κ = 1/3 limited in the passive region only (bounded), unlimited "
             "κ = 1/3, κ = 1/3 limited everywhere, or the paper's upwind (Eq. 11)",
         ),
+        "boundary": Key(
+            "string",
+            default="zero_flux",
+            choices=("zero_flux", "dirichlet"),
+            doc="no fines cross the surface and the wall, or the paper's Eq. 9 (C = 0 there; "
+            "the fines lost are returned uniformly, keeping C_f0 × bed area)",
+        ),
         "nx": Key("integer", default=128, low=4, high=4096, doc="columns along the chord"),
         "n_active": Key("integer", default=32, low=2, high=1024, doc="cells across δ(x)"),
         "n_passive": Key("integer", default=32, low=2, high=1024, doc="cells from δ to H_w"),

@@ -63,6 +63,7 @@ BASE = (EXAMPLES / "ding2002_9p6rpm.toml").read_text()
         ("fill = 0.26", "fill = [0.26", "not valid TOML"),
         ("[closures]", "[segregation]\nnx = 2.5\n[closures]", "nx = 2.5: expected an integer"),
         ("[closures]", '[segregation]\nscheme = "quick"\n[closures]', "scheme = 'quick'"),
+        ("[closures]", '[segregation]\nboundary = "wall"\n[closures]', "boundary = 'wall'"),
     ],
 )
 def test_bad_configs_exit_2(tmp_path, capsys, old, new, expect):

@@ -23,6 +23,7 @@ from drumjax.segregation import (
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 GRID = dict(nx=32, n_active=8, n_passive=8)
+G16 = dict(nx=16, n_active=4, n_passive=4)
 
 
 @pytest.fixture(scope="module")
@@ -227,8 +228,8 @@ def test_fitted_flux_exact_on_logistic_and_consistent():
 def test_eq9_dirichlet_keeps_the_inventory_and_drains_the_surface(model):
     """Eq. 9: the surface loses fines (returned uniformly), so C there drops below the zero-flux
     solution; mass is kept to round-off in the steady and the transient solve."""
-    zf = solve_steady(model, **GRID)
-    di = solve_steady(model, boundary="dirichlet", **GRID)
+    zf = solve_steady(model, **G16)
+    di = solve_steady(model, boundary="dirichlet", **G16)
     assert abs(float(di.mass_error)) < 1e-10
     assert float(di.residual_norm) < 1e-12
     c_zf, c_di = np.asarray(zf.concentration), np.asarray(di.concentration)
@@ -236,9 +237,9 @@ def test_eq9_dirichlet_keeps_the_inventory_and_drains_the_surface(model):
     assert c_di.min() > 0.0
     # On the well-mixed bed the surface faces carry fines out (the top row loses on balance,
     # every deeper cell gains the uniform return) and the balance still sums to zero.
-    c0 = jnp.full((32, 16), 0.2)
-    d = make_residual(32, 8, 8, constrained=False, boundary="dirichlet")(c0, model)
-    d = d - make_residual(32, 8, 8, constrained=False)(c0, model)
+    c0 = jnp.full((16, 8), 0.2)
+    d = make_residual(16, 4, 4, constrained=False, boundary="dirichlet")(c0, model)
+    d = d - make_residual(16, 4, 4, constrained=False)(c0, model)
     assert float(jnp.sum(d[:, 0])) < 0 and np.all(np.asarray(d[:, 1:]) > 0)
     assert abs(float(jnp.sum(d))) < 1e-12 * float(jnp.sum(jnp.abs(d)))
     tr = solve_transient(model, 200.0, 20, nx=16, n_active=4, n_passive=4, boundary="dirichlet")
@@ -248,7 +249,7 @@ def test_eq9_dirichlet_keeps_the_inventory_and_drains_the_surface(model):
 def test_eq9_gradient_matches_fd(model):
     def loss(kp):
         m = eqx.tree_at(lambda m: m.percolation.prefactor, model, kp)
-        c = solve_steady(m, boundary="dirichlet", **GRID).concentration
+        c = solve_steady(m, boundary="dirichlet", **G16).concentration
         return jnp.sum(c[:, :4] ** 2)
 
     g = float(jax.grad(loss)(1.0))
@@ -258,4 +259,4 @@ def test_eq9_gradient_matches_fd(model):
 
 def test_unknown_boundary_is_an_error(model):
     with pytest.raises(ValueError, match="boundary must be one of"):
-        solve_steady(model, boundary="periodic", **GRID)
+        solve_steady(model, boundary="periodic", **G16)

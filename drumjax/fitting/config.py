@@ -179,7 +179,11 @@ def load_fit_problem(path):
         raise ConfigError(f"{path}: [[fit.condition]] must be one or more tables")
     conditions, hashes, cond_cfgs = [], {}, []
     grid = dict(
-        nx=int(g[0]), n_active=int(g[1]), n_passive=int(g[2]), scheme=cfg["segregation"]["scheme"]
+        nx=int(g[0]),
+        n_active=int(g[1]),
+        n_passive=int(g[2]),
+        scheme=cfg["segregation"]["scheme"],
+        boundary=cfg["segregation"]["boundary"],
     )
     for k, cr in enumerate(conds_raw):
         where = f"{path}: [[fit.condition]] #{k + 1}"
