@@ -282,9 +282,7 @@ def _linear_solvers(nx, ny, scheme, boundary):
 
 
 @eqx.filter_jit
-def _root(
-    model, y0, nx, n_active, n_passive, scheme, rtol, atol, max_steps, boundary="zero_flux"
-):
+def _root(model, y0, nx, n_active, n_passive, scheme, rtol, atol, max_steps, boundary="zero_flux"):
     ny = n_active + n_passive
     residual = make_residual(nx, n_active, n_passive, scheme, boundary=boundary)
     newton_lin, adjoint_lin = _linear_solvers(nx, ny, scheme, boundary)
@@ -403,9 +401,7 @@ def residual_history(
     c = jnp.asarray(c0)
     hist = [float(jnp.max(jnp.abs(res(c, model))))]
     for _ in range(n_steps):
-        c, _, _, rnorm = _root(
-            model, c, nx, n_active, n_passive, scheme, rtol, atol, 1, boundary
-        )
+        c, _, _, rnorm = _root(model, c, nx, n_active, n_passive, scheme, rtol, atol, 1, boundary)
         hist.append(float(rnorm))
         if not np.isfinite(hist[-1]):
             break
