@@ -202,10 +202,12 @@ def test_implicit_gradient_matches_fd(model):
         return jnp.sum(c**2 * m.geometry.bed_area)
 
     p = jnp.array([1.0, 1.0, 0.8, 0.26])
+    # Eager grad (the path with the continuation fallback); the FD values reuse one compilation.
     g = np.asarray(jax.grad(loss)(p))
+    f = jax.jit(loss)
     for i, eps in enumerate([1e-4, 1e-4, 1e-5, 1e-5]):
         e = jnp.zeros(4).at[i].set(eps)
-        fd = (float(loss(p + e)) - float(loss(p - e))) / (2 * eps)
+        fd = (float(f(p + e)) - float(f(p - e))) / (2 * eps)
         assert g[i] == pytest.approx(fd, rel=1e-5)
 
 
@@ -252,8 +254,11 @@ def test_eq9_gradient_matches_fd(model):
         c = solve_steady(m, boundary="dirichlet", **G16).concentration
         return jnp.sum(c[:, :4] ** 2)
 
-    g = float(jax.grad(loss)(1.0))
-    fd = (float(loss(1.0 + 1e-4)) - float(loss(1.0 - 1e-4))) / 2e-4
+    # Jitted: one traced solve carries the implicit gradient, and the FD values reuse one
+    # compilation (half the compile time of the eager path).
+    g = float(jax.jit(jax.grad(loss))(1.0))
+    f = jax.jit(loss)
+    fd = (float(f(1.0 + 1e-4)) - float(f(1.0 - 1e-4))) / 2e-4
     assert g == pytest.approx(fd, rel=1e-5)
 
 
