@@ -281,11 +281,20 @@ def sweep(
         # batch and each device computes its own cases (shard_map is not used: optimistix's
         # closure conversion does not accept its varying-axis types).
         mesh = Mesh(np.asarray(devices), ("batch",))
-        Vp = jax.device_put(Vp, NamedSharding(mesh, PartitionSpec("batch")))
+        host = np.asarray(Vp)
+        # Built from a callback, so that under jax.distributed each process places only the
+        # rows of its own devices (every process holds the same full input).
+        Vp = jax.make_array_from_callback(
+            host.shape, NamedSharding(mesh, PartitionSpec("batch")), lambda idx: host[idx]
+        )
         arrays, static = eqx.partition(base, eqx.is_array)
         arrays = jax.device_put(arrays, NamedSharding(mesh, PartitionSpec()))
         base = eqx.combine(arrays, static)
     y, jac = _evaluate_batch(base, Vp, names, tuple(lambda_knots), _grid(grid), bool(gradients))
+    if not y.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        y, jac = multihost_utils.process_allgather((y, jac), tiled=True)
     y, jac = np.asarray(y)[:n], np.asarray(jac)[:n]
     failed = np.flatnonzero(y[:, -1] != 1.0)
     if failed.size:
