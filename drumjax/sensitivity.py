@@ -274,14 +274,15 @@ def sweep(
     devices = jax.devices() if devices is None else list(devices)
     nd = len(devices)
     pad = (-n) % nd
-    Vp = jnp.asarray(np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V)
-    if nd > 1:
+    host = np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V
+    if nd == 1:
+        Vp = jax.device_put(host, devices[0])
+    else:
         # Computation follows data: the batch axis of the inputs is sharded across the mesh and
         # the model replicated, so XLA's SPMD partitioner splits the vmapped solve along the
         # batch and each device computes its own cases (shard_map is not used: optimistix's
         # closure conversion does not accept its varying-axis types).
         mesh = Mesh(np.asarray(devices), ("batch",))
-        host = np.asarray(Vp)
         # Built from a callback, so that under jax.distributed each process places only the
         # rows of its own devices (every process holds the same full input).
         Vp = jax.make_array_from_callback(
