@@ -273,6 +273,8 @@ def sweep(
         V[:, names.index(k)] = v
     devices = jax.devices() if devices is None else list(devices)
     nd = len(devices)
+    if nd == 0:
+        raise ValueError("sweep needs at least one device; got devices=[]")
     pad = (-n) % nd
     host = np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V
     if nd == 1:

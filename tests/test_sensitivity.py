@@ -57,6 +57,12 @@ def test_jacobian_and_elasticities_match_central_differences():
     )
 
 
+def test_sweep_without_devices_is_an_error():
+    base, _ = _base()
+    with pytest.raises(ValueError, match="at least one device"):
+        sn.sweep(base, {"fines_fraction": [0.1, 0.2]}, devices=[])
+
+
 def test_unknown_input_is_an_error():
     base, _ = _base()
     with pytest.raises(ValueError, match="unknown inputs"):
