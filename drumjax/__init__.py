@@ -32,7 +32,13 @@ from .geometry import (  # noqa: E402
 )
 from .model import DrumModel, forward_summary  # noqa: E402
 from .profiles import Constant, Function, LogSpline, PaperSurfaceVelocity, Spline  # noqa: E402
-from .segregation import SegregationError, SegregationSolution, solve_steady  # noqa: E402
+from .segregation import (  # noqa: E402
+    DEFAULT_OPTIONS,
+    SegregationError,
+    SegregationOptions,
+    SegregationSolution,
+    solve_steady,
+)
 from .turnover import (  # noqa: E402
     influx_large,
     influx_small,
@@ -47,6 +53,7 @@ from .turnover import (  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
+    "DEFAULT_OPTIONS",
     "E_MIN",
     "ConfigError",
     "Constant",
@@ -86,6 +93,7 @@ __all__ = [
     "savage_lun_vp0",
     "segregation",
     "SegregationError",
+    "SegregationOptions",
     "SegregationSolution",
     "solve_steady",
     "solids_fraction",

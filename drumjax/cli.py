@@ -12,6 +12,25 @@ from pathlib import Path
 __all__ = ["main"]
 
 
+def _fit_options(params_path):
+    """The segregation options a params.json records, or None (older files)."""
+    import json
+
+    from .segregation import SegregationOptions
+
+    try:
+        rec = json.loads(Path(params_path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None  # apply_params has already reported an unreadable file
+    d = rec.get("segregation_options") if isinstance(rec, dict) else None
+    if d is None:
+        return None
+    try:
+        return SegregationOptions.from_dict(d)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{params_path}: segregation_options {d!r}: {exc}") from None
+
+
 def _predict(args) -> int:
     import numpy as np
     import pandas as pd
@@ -51,14 +70,26 @@ def _predict(args) -> int:
     seg_cfg = cfg["segregation"]
     conc = None
     if seg_cfg["solve"]:
-        from .segregation import solve_steady, steady_outputs
+        from .config import segregation_options
+        from .segregation import SegregationOptions, solve_steady, steady_outputs
 
-        grid_args = {k: seg_cfg[k] for k in ("nx", "n_active", "n_passive", "scheme", "boundary")}
-        sol = solve_steady(model, **grid_args)
+        options = segregation_options(cfg, str(args.config))
+        if args.params:
+            fitted = _fit_options(args.params)
+            if fitted is not None and fitted != options:
+                used = fitted if args.segregation_options == "fit" else options
+                print(
+                    f"note: the fit used segregation options {fitted.label} "
+                    f"({fitted.to_dict()}); the config gives {options.label}; solving on "
+                    f"{used.label} (--segregation-options {args.segregation_options})"
+                )
+                options = used
+        print(f"solving the steady segregation balance on {options.label} ...", flush=True)
+        sol = solve_steady(model, options)
         seg = {k: float(v) for k, v in steady_outputs(sol, model).items()}
         seg["solver_iterations"] = int(seg["solver_iterations"])
         summary.update(seg)
-        summary["segregation_grid"] = grid_args
+        summary["segregation_options"] = SegregationOptions.to_dict(options)
         g = sol.grid
         eta = np.asarray(g.yc / geo.bed_depth(g.xc))
         conc = pd.DataFrame(
@@ -241,23 +272,16 @@ def _sensitivity(args) -> int:
     model, cfg = load_model(args.config)
     sc = cfg["sensitivity"]
     where = f"{args.config}: [sensitivity]"
-    g = sc["grid"]
-    if len(g) != 3 or any(int(v) != v or v < 2 for v in g):
-        raise ConfigError(f"{where} grid = {g}: need three integers >= 2")
-    grid = dict(
-        nx=int(g[0]),
-        n_active=int(g[1]),
-        n_passive=int(g[2]),
-        scheme=cfg["segregation"]["scheme"],
-        boundary=cfg["segregation"]["boundary"],
-    )
+    from .config import segregation_options
+
+    options = segregation_options(cfg, str(args.config))
     knots = tuple(sc["lambda_knots"])
     x = sn.base_inputs(model, knots)
     names = sc["inputs"] or list(x)
     bad = [n for n in names if n not in x]
     if bad:
         raise ConfigError(f"{where} inputs entry {bad[0]!r}: must be one of {', '.join(x)}")
-    s = sn.sensitivities(model, names, knots, grid)
+    s = sn.sensitivities(model, names, knots, options)
     rows = pd.DataFrame(s["elasticity"].T, index=list(names), columns=list(s["outputs"]))
     rows.insert(0, "value_si", s["values"])
     rows.index.name = "input"
@@ -271,7 +295,7 @@ def _sensitivity(args) -> int:
         model,
         {"rpm": R.ravel(), "fines_fraction": C.ravel()},
         knots,
-        grid,
+        options,
         gradients=False,
         inputs=x,
     )
@@ -292,7 +316,7 @@ def _sensitivity(args) -> int:
         "outputs": dict(zip(s["outputs"], s["y"].tolist(), strict=True)),
         "inputs": dict(zip(names, s["values"].tolist(), strict=True)),
         "turnover_ratio_relative_spread_over_fines_fraction": spread,
-        "grid": grid,
+        "segregation_options": options.to_dict(),
         "config": cfg,
     }
     with atomic_output_dir(args.out, force=args.force) as tmp:
@@ -335,6 +359,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--params", help="params.json of a fit: apply its fitted values")
     p.add_argument("--condition", help="which fitted condition's u_s, Λ and fill to apply")
+    p.add_argument(
+        "--segregation-options",
+        choices=("fit", "config"),
+        default="fit",
+        help="with --params: solve on the fit's grid and scheme (default) or on the config's",
+    )
     p.set_defaults(func=_predict)
     p = sub.add_parser("analyse", help="turn PEPT trajectories into bed-frame fields and profiles")
     p.add_argument("config", help="TOML analysis config")

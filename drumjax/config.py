@@ -25,6 +25,9 @@ from .flow import FlowError, check_flow, make_flow
 from .geometry import DrumGeometry, rpm_to_omega
 from .model import DrumModel
 from .profiles import PaperSurfaceVelocity, Spline
+from .segregation.boundaries import BOUNDARIES
+from .segregation.options import DEFAULT_OPTIONS, STRETCHINGS, SegregationOptions
+from .segregation.schemes import SCHEMES
 
 __all__ = ["ConfigError", "load_config", "model_from_config", "load_model", "CONFIG_SCHEMA"]
 
@@ -103,21 +106,38 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         "solve": Key("bool", default=True, doc="solve the steady Eq. 1 in `drumjax predict`"),
         "scheme": Key(
             "string",
-            default="hybrid",
-            choices=("hybrid", "kappa", "limited", "upwind"),
+            default=DEFAULT_OPTIONS.scheme.name,
+            choices=tuple(SCHEMES),
             doc="advection: κ = 1/3 limited in the passive region only (bounded), unlimited "
             "κ = 1/3, κ = 1/3 limited everywhere, or the paper's upwind (Eq. 11)",
         ),
         "boundary": Key(
             "string",
-            default="zero_flux",
-            choices=("zero_flux", "dirichlet"),
+            default=DEFAULT_OPTIONS.boundary.name,
+            choices=tuple(BOUNDARIES),
             doc="no fines cross the surface and the wall, or the paper's Eq. 9 (C = 0 there; "
             "the fines lost are returned uniformly, keeping C_f0 × bed area)",
         ),
-        "nx": Key("integer", default=128, low=4, high=4096, doc="columns along the chord"),
-        "n_active": Key("integer", default=32, low=2, high=1024, doc="cells across δ(x)"),
-        "n_passive": Key("integer", default=32, low=2, high=1024, doc="cells from δ to H_w"),
+        "stretching": Key(
+            "string",
+            default=DEFAULT_OPTIONS.stretching.to_dict()["kind"],
+            choices=tuple(STRETCHINGS),
+            doc="rows clustered toward the interface y = δ(x) by the fines layer length "
+            "ℓ = D/v_p (see docs/segregation.md), or uniform",
+        ),
+        "nx": Key(
+            "integer", default=DEFAULT_OPTIONS.nx, low=4, high=4096, doc="columns along the chord"
+        ),
+        "n_active": Key(
+            "integer", default=DEFAULT_OPTIONS.n_active, low=2, high=1024, doc="cells across δ(x)"
+        ),
+        "n_passive": Key(
+            "integer",
+            default=DEFAULT_OPTIONS.n_passive,
+            low=2,
+            high=1024,
+            doc="cells from δ to H_w",
+        ),
     },
     "sensitivity": {
         "inputs": Key(
@@ -127,9 +147,6 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         ),
         "lambda_knots": Key(
             "numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots at which Λ is varied"
-        ),
-        "grid": Key(
-            "numbers", default=[32, 8, 8], doc="segregation grid (nx, n_active, n_passive)"
         ),
         "sweep_rpm": Key("numbers", doc="rpm values of the sweep (default 0.5, 1, 1.5 × rpm)"),
         "sweep_fines_fraction": Key(
@@ -335,6 +352,16 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
         repose_angle=jnp.deg2rad(drum["repose_angle_deg"]),
         friction_angle=None if beta is None else jnp.deg2rad(beta),
     )
+
+
+def segregation_options(cfg: dict, source: str = "<config>") -> SegregationOptions:
+    """The solver options of a validated config's ``[segregation]`` section."""
+    sc = cfg["segregation"]
+    keys = ("nx", "n_active", "n_passive", "scheme", "boundary", "stretching")
+    try:
+        return DEFAULT_OPTIONS.replace(**{k: sc[k] for k in keys})
+    except ValueError as exc:
+        raise ConfigError(f"{source}: [segregation] {exc}") from None
 
 
 def load_model(path) -> tuple[DrumModel, dict]:

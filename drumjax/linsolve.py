@@ -2,15 +2,16 @@
 
 The segregation Jacobian on an (nx, ny) grid couples cell (i, j) only to cells
 (i + di, j + dj) with |di| <= px, |dj| <= py, except its last row, which holds the fines-mass
-constraint. The solver reads the band with (2px+1)(2py+1) coloured matrix-vector products and
-the dense row with one transposed product, so it never forms an N x N matrix.
+constraint. The solver reads the band with (2px+1)(2py+1) coloured matrix-vector products
+(fewer, by a cross colouring, when the stencil is a cross) and the dense row with one
+transposed product, so it never forms an N x N matrix.
 
 The |di| <= 1 part of the band is block-tridiagonal with dense (ny x ny) blocks and is
 factored by block Thomas in O(nx ny³); the bordered row is handled by Sherman-Morrison around
 a copy whose last row is a unit row. For px = 1 (the first-order upwind stencil) that factor
 *is* the inverse. For px = 2 (the κ = 1/3 stencil) the |di| = 2 couplings are lumped onto the
 |di| = 1 blocks on the same side, and that factor preconditions a right-preconditioned
-restarted GMRES on the exact operator: the defect-correction idea of issue 3, made exact by the
+restarted GMRES on the exact operator: defect correction, made exact by the
 Krylov outer loop. (Simply dropping the |di| = 2 couplings gives a useless preconditioner:
 the spectral radius of I - P⁻¹A is about 45 on the paper's case, against 0.66 lumped and 0.87
 for the first-order upwind Jacobian.)
@@ -27,26 +28,46 @@ import jax.scipy.linalg as jsl
 import lineax as lx
 import numpy as np
 
-__all__ = ["BorderedBlockBanded", "probe_band", "gmres"]
+__all__ = ["BorderedBlockBanded", "probe_band", "cross_colouring", "gmres"]
 
 
-def probe_band(mv, shape, px, py, dtype=float):
+def cross_colouring(px, py):
+    """(m, k): colour (i + k j) mod m separates every pair of cells that share a row of a
+    cross-shaped stencil (|di| <= px on a row line, |dj| <= py on a column line): m probes,
+    independent of the grid size (10 for px = py = 2, 5 for px = py = 1)."""
+    arms = [(a, 0) for a in range(-px, px + 1)] + [(0, b) for b in range(-py, py + 1) if b]
+    diffs = {(p[0] - q[0], p[1] - q[1]) for p in arms for q in arms} - {(0, 0)}
+    for m in range(1, (2 * px + 1) * (2 * py + 1) + 1):
+        for k in range(m):
+            if all((dx + k * dy) % m for dx, dy in diffs):
+                return m, k
+    raise AssertionError("unreachable: the box colouring always works")
+
+
+def probe_band(mv, shape, px, py, dtype=float, cross=False):
     """Band entries band[di+px, dj+py, i, j] = M[(i,j), (i+di, j+dj)] of a linear map ``mv``
-    on arrays of ``shape`` = (nx, ny)."""
+    on arrays of ``shape`` = (nx, ny). With ``cross`` the map may couple (i, j) only to cells on
+    its own row and column lines, which needs fewer probes (:func:`cross_colouring`)."""
     nx, ny = shape
     mx, my = 2 * px + 1, 2 * py + 1
     ii = jnp.arange(nx)[:, None]
     jj = jnp.arange(ny)[None, :]
+    di = jnp.arange(-px, px + 1)[:, None, None, None]
+    dj = jnp.arange(-py, py + 1)[None, :, None, None]
+    ok = (ii + di >= 0) & (ii + di < nx) & (jj + dj >= 0) & (jj + dj < ny)
+    if cross:
+        m, k = cross_colouring(px, py)
+        colour = (ii + k * jj) % m
+        seeds = jnp.stack([(colour == q).astype(dtype) for q in range(m)])
+        outs = jax.vmap(mv)(seeds)
+        val = outs[(ii + di + k * (jj + dj)) % m, ii, jj]
+        ok = ok & ((di == 0) | (dj == 0))
+        return jnp.where(ok, val, 0.0)
     seeds = jnp.stack(
         [((ii % mx == cx) & (jj % my == cy)).astype(dtype) for cx in range(mx) for cy in range(my)]
     )
     outs = jax.vmap(mv)(seeds).reshape(mx, my, nx, ny)
-    di = jnp.arange(-px, px + 1)[:, None, None, None]
-    dj = jnp.arange(-py, py + 1)[None, :, None, None]
-    cx = (ii + di) % mx
-    cy = (jj + dj) % my
-    val = outs[cx, cy, ii, jj]
-    ok = (ii + di >= 0) & (ii + di < nx) & (jj + dj >= 0) & (jj + dj < ny)
+    val = outs[(ii + di) % mx, (jj + dj) % my, ii, jj]
     return jnp.where(ok, val, 0.0)
 
 
@@ -229,6 +250,9 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
     restart: int = eqx.field(static=True, default=20)
     max_restarts: int = eqx.field(static=True, default=10)
     krylov: bool = eqx.field(static=True, default=False)
+    #: The operator couples each cell only along its own row and column lines (a cross): its
+    #: band is read with fewer probes. The bordered last row is read separately either way.
+    cross: bool = eqx.field(static=True, default=False)
 
     def init(self, operator, options: dict[str, Any]):
         nx, ny = self.shape
@@ -236,7 +260,7 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
             raise ValueError(
                 f"operator acts on {operator.in_structure().shape}, expected {(nx, ny)}"
             )
-        band = probe_band(operator.mv, (nx, ny), self.px, self.py)
+        band = probe_band(operator.mv, (nx, ny), self.px, self.py, cross=self.cross)
         blocks = _tridiagonal_blocks(band, ny, self.px, self.py)
         e = jnp.zeros((nx, ny)).at[-1, -1].set(1.0)
         last_row = operator.transpose().mv(e)

@@ -25,6 +25,7 @@ from .flow import make_flow
 from .geometry import DrumGeometry
 from .model import DrumModel
 from .profiles import PaperSurfaceVelocity, Spline
+from .segregation.options import SegregationOptions, as_options
 
 __all__ = [
     "PARAMETERS",
@@ -112,12 +113,12 @@ def model_at(base: DrumModel, x: dict, lambda_knots) -> DrumModel:
     return DrumModel(flow, mat, perc, diff, base.repose_angle, base.friction_angle)
 
 
-def headline_outputs(model: DrumModel, grid: dict) -> dict:
+def headline_outputs(model: DrumModel, options: SegregationOptions | None = None) -> dict:
     """The headline outputs (see the module docstring) of ``model``, plus ``solve_ok`` (1.0 when
     the steady solve converged), as JAX scalars."""
     from .segregation import solve_steady, steady_outputs
 
-    sol = solve_steady(model, **grid)
+    sol = solve_steady(model, options, throw=False)
     o = steady_outputs(sol, model)
     out = {k: o[k] for k in OUTPUTS if k in o}
     out["delta_mid_m"] = model.flow.delta(model.geometry.half_chord)
@@ -125,26 +126,20 @@ def headline_outputs(model: DrumModel, grid: dict) -> dict:
     return {k: out[k] for k in (*OUTPUTS, "solve_ok")}
 
 
-def make_output_fn(base: DrumModel, names, lambda_knots, grid):
+def make_output_fn(base: DrumModel, names, lambda_knots, options):
     """Factory: f(vector of the inputs ``names``, rest dict) -> vector of OUTPUTS + solve_ok."""
     names = tuple(names)
 
     def f(v, rest):
         x = {**rest, **dict(zip(names, v, strict=True))}
-        o = headline_outputs(model_at(base, x, lambda_knots), grid)
+        o = headline_outputs(model_at(base, x, lambda_knots), options)
         return jnp.stack([o[k] for k in (*OUTPUTS, "solve_ok")])
 
     return f
 
 
-def _grid(grid):
-    g = dict(nx=32, n_active=8, n_passive=8, scheme="hybrid")
-    g.update(grid or {})
-    return tuple(sorted(g.items()))
-
-
-def _outputs_and_jacobian(base, v, rest, names, lambda_knots, grid, gradients):
-    f = make_output_fn(base, names, lambda_knots, dict(grid))
+def _outputs_and_jacobian(base, v, rest, names, lambda_knots, options, gradients):
+    f = make_output_fn(base, names, lambda_knots, options)
     y = f(v, rest)
     if not gradients:
         return y, jnp.zeros((y.shape[0], 0), y.dtype)
@@ -153,19 +148,19 @@ def _outputs_and_jacobian(base, v, rest, names, lambda_knots, grid, gradients):
 
 # Module-level compiled functions: the base model is a traced argument, not a closed-over
 # constant, so repeated calls (notebooks, sweeps, the CLI) reuse one compilation per input set,
-# grid and batch shape instead of recompiling (~50 s with gradients) on every call.
+# options and batch shape instead of recompiling (~50 s with gradients) on every call.
 _evaluate = eqx.filter_jit(_outputs_and_jacobian)
 
 
 @eqx.filter_jit
-def _evaluate_batch(base, V, names, lambda_knots, grid, gradients):
+def _evaluate_batch(base, V, names, lambda_knots, options, gradients):
     return jax.vmap(
-        lambda v: _outputs_and_jacobian(base, v, {}, names, lambda_knots, grid, gradients)
+        lambda v: _outputs_and_jacobian(base, v, {}, names, lambda_knots, options, gradients)
     )(V)
 
 
 def sensitivities(
-    base: DrumModel, names=None, lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9), grid=None, inputs=None
+    base: DrumModel, names=None, lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9), options=None, inputs=None
 ):
     """Outputs, Jacobian ∂y/∂θ and elasticities d ln y / d ln θ at ``inputs`` (default: the
     base model's), for the inputs ``names`` (default: all). Reverse mode: one adjoint solve per
@@ -177,7 +172,7 @@ def sensitivities(
         raise ValueError(f"unknown inputs {unknown}; known: {', '.join(x)}")
     rest = {k: jnp.asarray(v, float) for k, v in x.items() if k not in names}
     v = jnp.asarray([x[n] for n in names], float)
-    y, J = _evaluate(base, v, rest, names, tuple(lambda_knots), _grid(grid), True)
+    y, J = _evaluate(base, v, rest, names, tuple(lambda_knots), as_options(options), True)
     y, J = np.asarray(y), np.asarray(J)[:-1]
     if y[-1] != 1.0:
         raise RuntimeError(f"steady segregation solve failed at inputs {x}")
@@ -197,13 +192,13 @@ def fd_jacobian(
     base: DrumModel,
     names,
     lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9),
-    grid=None,
+    options=None,
     rel_step=1e-5,
     inputs=None,
 ):
     """Central finite differences of the outputs in the inputs ``names`` (for checks)."""
     x = base_inputs(base, lambda_knots) if inputs is None else dict(inputs)
-    f = jax.jit(make_output_fn(base, names, lambda_knots, dict(_grid(grid))))
+    f = jax.jit(make_output_fn(base, names, lambda_knots, as_options(options)))
     rest = {k: jnp.asarray(v) for k, v in x.items() if k not in names}
     v = np.asarray([x[n] for n in names], float)
     cols = []
@@ -245,7 +240,7 @@ def sweep(
     base: DrumModel,
     conditions: dict,
     lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9),
-    grid=None,
+    options=None,
     gradients=True,
     devices=None,
     inputs=None,
@@ -293,7 +288,9 @@ def sweep(
         arrays, static = eqx.partition(base, eqx.is_array)
         arrays = jax.device_put(arrays, NamedSharding(mesh, PartitionSpec()))
         base = eqx.combine(arrays, static)
-    y, jac = _evaluate_batch(base, Vp, names, tuple(lambda_knots), _grid(grid), bool(gradients))
+    y, jac = _evaluate_batch(
+        base, Vp, names, tuple(lambda_knots), as_options(options), bool(gradients)
+    )
     if not y.is_fully_addressable:
         from jax.experimental import multihost_utils
 

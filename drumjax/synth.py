@@ -177,14 +177,15 @@ def synthetic_profiles(
     n_depth=15,
     rel_noise=0.05,
     abs_noise=0.003,
-    concentration_grid=None,
+    concentration_options=None,
     concentration_noise=0.02,
 ):
     """Profile tables in the `drumjax analyse` schema (dicts of arrays, SI), computed from
     ``model`` and perturbed with Gaussian noise of the stated σ (which the tables carry):
     velocity profiles u(x, y) at ``positions`` (x/2L) over 0.05-1.5 δ, surface velocities at 19
-    points, δ(x) at ``positions``, and, with ``concentration_grid = (nx, n_active, n_passive)``,
-    the fines concentration C(x/2L, y/H_w) of the steady solve of Eq. 1."""
+    points, δ(x) at ``positions``, and, with ``concentration_options`` (segregation solver
+    options, or a dict of changes to the default), the fines concentration C(x/2L, y/H_w) of
+    the steady solve of Eq. 1."""
     rng = np.random.default_rng(seed)
     flow, geo = model.flow, model.geometry
     L = float(geo.half_chord)
@@ -222,11 +223,10 @@ def synthetic_profiles(
             "delta_err_m": sd,
         },
     }
-    if concentration_grid is not None:
-        from .segregation import column_profiles, solve_steady
+    if concentration_options is not None:
+        from .segregation import as_options, column_profiles, solve_steady
 
-        nx, na, npas = concentration_grid
-        sol = solve_steady(model, nx=nx, n_active=na, n_passive=npas)
+        sol = solve_steady(model, as_options(concentration_options))
         eta = np.linspace(0.05, 0.95, 10)
         c = np.asarray(column_profiles(sol, model, jnp.asarray(pos), jnp.asarray(eta)))
         S, E = np.meshgrid(pos, eta, indexing="ij")

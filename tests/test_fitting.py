@@ -219,8 +219,8 @@ def test_default_errors_from_tables():
 def test_concentration_fit_recovers_percolation_prefactor():
     base = _base()
     truth = eqx.tree_at(lambda m: m.percolation.prefactor, _truth_model(base), jnp.asarray(0.7))
-    grid = dict(nx=16, n_active=4, n_passive=4, scheme="hybrid")
-    obs = _obs(truth, seed=11, concentration_grid=(16, 4, 4), concentration_noise=0.01)
+    grid = dj.DEFAULT_OPTIONS.replace(nx=16, n_active=4, n_passive=4)
+    obs = _obs(truth, seed=11, concentration_options=grid, concentration_noise=0.01)
     start = _truth_model(base)
     par = build_parametrisation([("c", start)], free=("percolation_prefactor",))
     prob = Problem(par, (Condition("c", start, obs, grid),))
@@ -260,12 +260,13 @@ def test_concentration_residual_jacobian_matches_central_differences():
     # fit is a slow test): d residual / d θ of k_D and k_p by forward-mode implicit JVPs.
     base = _base()
     truth = _truth_model(base)
-    obs = _obs(truth, seed=12, concentration_grid=(12, 3, 3))
+    obs = _obs(truth, seed=12, concentration_options=dict(nx=12, n_active=3, n_passive=3))
     obs = Observations(concentration=obs.concentration)
     par = build_parametrisation(
         [("c", truth)], free=("diffusion_prefactor", "percolation_prefactor")
     )
-    prob = Problem(par, (Condition("c", truth, obs, dict(nx=12, n_active=3, n_passive=3)),))
+    opts = dj.DEFAULT_OPTIONS.replace(nx=12, n_active=3, n_passive=3)
+    prob = Problem(par, (Condition("c", truth, obs, opts),))
     fn, jac = prob.compiled()
     th = prob.par.theta0() + jnp.asarray([0.2, -0.1])
     fx = prob.par.fixed_values()

@@ -38,8 +38,8 @@ def test_jacobian_and_elasticities_match_central_differences():
         "friction",
         "e_bar",
     ]
-    s = sn.sensitivities(base, names, grid=GRID)
-    fd = sn.fd_jacobian(base, names, grid=GRID)
+    s = sn.sensitivities(base, names, options=GRID)
+    fd = sn.fd_jacobian(base, names, options=GRID)
     # Relative to each output's largest sensitivity (measured agreement: ≤ 1.3e-8).
     scale = np.abs(fd).max(axis=1, keepdims=True)
     assert np.all(np.abs(s["jacobian"] - fd) <= 1e-6 * scale)
@@ -66,7 +66,7 @@ def test_sweep_without_devices_is_an_error():
 def test_unknown_input_is_an_error():
     base, _ = _base()
     with pytest.raises(ValueError, match="unknown inputs"):
-        sn.sensitivities(base, ["omega"], grid=GRID)
+        sn.sensitivities(base, ["omega"], options=GRID)
 
 
 def test_fit_influence_has_the_gauss_newton_identities():
@@ -104,11 +104,11 @@ def test_fit_influence_has_the_gauss_newton_identities():
 def test_sweep_matches_single_calls():
     base, _ = _base()
     cf = np.array([0.1, 0.2, 0.3])
-    out = sn.sweep(base, {"fines_fraction": cf, "rpm": [6.0, 9.6, 12.0]}, grid=GRID)
+    out = sn.sweep(base, {"fines_fraction": cf, "rpm": [6.0, 9.6, 12.0]}, options=GRID)
     assert out["y"].shape == (3, len(sn.OUTPUTS))
     x = sn.base_inputs(base)
     x.update(fines_fraction=0.3, rpm=12.0)
-    single = sn.sensitivities(base, grid=GRID, inputs=x)
+    single = sn.sensitivities(base, options=GRID, inputs=x)
     np.testing.assert_allclose(out["y"][2], single["y"], rtol=1e-10)
     j = [out["inputs"].index(n) for n in single["inputs"]]
     np.testing.assert_allclose(out["jacobian"][2][:, j], single["jacobian"], rtol=1e-8, atol=1e-12)
@@ -122,7 +122,7 @@ import drumjax as dj
 from drumjax import sensitivity as sn
 base, _ = dj.load_model(sys.argv[1])
 cf = np.linspace(0.1, 0.3, 6)
-kw = dict(grid=dict(nx=16, n_active=4, n_passive=4))
+kw = dict(options=dict(nx=16, n_active=4, n_passive=4))
 one = sn.sweep(base, {"fines_fraction": cf}, devices=jax.devices()[:1], **kw)
 many = sn.sweep(base, {"fines_fraction": cf}, **kw)
 print(json.dumps({"devices": len(jax.devices()),
@@ -158,7 +158,7 @@ def test_eq22a_claim_turnover_ratio_nearly_independent_of_fines_fraction():
     # here, on 16 x 8, over C_f0 = 0.1-0.3.
     base, _ = _base()
     cf = np.array([0.1, 0.2, 0.3])
-    out = sn.sweep(base, {"fines_fraction": cf}, grid=GRID, gradients=False)
+    out = sn.sweep(base, {"fines_fraction": cf}, options=GRID, gradients=False)
     o = list(out["outputs"])
     ratio = out["y"][:, o.index("turnover_ratio")]
     spread = (ratio.max() - ratio.min()) / ratio.mean()

@@ -18,7 +18,9 @@ TRUTH = {
     "u_m_m_s": 0.2,
     "diffusion_prefactor": 1.5,
     "percolation_prefactor": 0.7,
-    "grid": [32, 8, 8],
+    # Made on the default grid refined twice in each direction, so that a fit on the default
+    # grid would show a grid-dependent bias.
+    "segregation_options": dj.DEFAULT_OPTIONS.refined(2).to_dict(),
     "seed": 0,
 }
 
@@ -40,7 +42,9 @@ def main():
         m,
         (jnp.asarray(TRUTH["diffusion_prefactor"]), jnp.asarray(TRUTH["percolation_prefactor"])),
     )
-    tables = synthetic_profiles(m, seed=TRUTH["seed"], concentration_grid=TRUTH["grid"])
+    tables = synthetic_profiles(
+        m, seed=TRUTH["seed"], concentration_options=TRUTH["segregation_options"]
+    )
     out = HERE / "profiles"
     out.mkdir(exist_ok=True)
     names = {

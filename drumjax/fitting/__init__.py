@@ -1,4 +1,4 @@
-"""Calibration of the flow and segregation model to measured profiles (issue 5).
+"""Calibration of the flow and segregation model to measured profiles.
 
 - :mod:`.observations`: the profile tables of `drumjax analyse` (or digitised by hand), with
   default uncertainties;
@@ -7,7 +7,8 @@
 - :mod:`.core`: weighted least squares through the forward model (the implicit steady solve
   for concentrations), by Levenberg-Marquardt (optimistix), L-BFGS or Adam (optax), multi-start,
   Gauss-Newton covariance and profile likelihoods;
-- :mod:`.config`, :mod:`.report`: `drumjax fit` configs and outputs, and `predict --params`.
+- :mod:`.config`, :mod:`.report`: `drumjax fit` configs and outputs, and `predict --params`;
+- :mod:`.kinetics`: first- and zeroth-order fits to a segregation index I(t).
 """
 
 from .config import CONDITION_SCHEMA, FIT_SCHEMA, load_fit_problem, run_fit_config
@@ -23,6 +24,7 @@ from .core import (
     profile_likelihood,
     start_points,
 )
+from .kinetics import fit_kinetics
 from .observations import ObservationError, Observations, observations_from_tables, read_profiles
 from .parameters import GROUPS, Param, Parametrisation, build_parametrisation
 from .report import apply_params, band, predicted_table, write_fit_outputs
@@ -45,6 +47,7 @@ __all__ = [
     "build_parametrisation",
     "condition_residuals",
     "fit",
+    "fit_kinetics",
     "fit_multistart",
     "load_fit_problem",
     "observations_from_tables",

@@ -8,7 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import CONFIG_SCHEMA, ConfigError, Key, model_from_config, read_toml
+from ..config import (
+    CONFIG_SCHEMA,
+    ConfigError,
+    Key,
+    model_from_config,
+    read_toml,
+    segregation_options,
+)
 from ..config import validate_sections as _validate
 from .core import OPTIMIZERS, Condition, Problem
 from .observations import PROFILE_TABLES, ObservationError, read_profiles
@@ -61,11 +68,6 @@ FIT_SCHEMA = {
     "profile_parameter": Key("string", doc="name of a parameter to profile (likelihood)"),
     "profile_points": Key("integer", default=11, low=3, high=101, doc="points of the profile"),
     "profile_span": Key("number", default=3.0, low=0.0, doc="profile half-width (std errors)"),
-    "grid": Key(
-        "numbers",
-        default=[32, 8, 8],
-        doc="segregation grid (nx, n_active, n_passive) for concentration residuals",
-    ),
     "progress": Key("bool", default=True, doc="print each optimiser step to stderr"),
 }
 
@@ -141,9 +143,6 @@ def load_fit_problem(path):
             raise ConfigError(
                 f"{path}: [fit] {key} = {ks}: need two or more increasing values in [0, 1]"
             )
-    g = f["grid"]
-    if len(g) != 3 or any(int(v) != v or v < 2 for v in g):
-        raise ConfigError(f"{path}: [fit] grid = {g}: need three integers >= 2")
     conc = "concentration" in f["use"]
     if f["free"] is None:
         f["free"] = ["Lambda"] + (["u_s"] if f["surface_velocity"] != "none" else [])
@@ -178,13 +177,7 @@ def load_fit_problem(path):
     if not isinstance(conds_raw, list) or not conds_raw:
         raise ConfigError(f"{path}: [[fit.condition]] must be one or more tables")
     conditions, hashes, cond_cfgs = [], {}, []
-    grid = dict(
-        nx=int(g[0]),
-        n_active=int(g[1]),
-        n_passive=int(g[2]),
-        scheme=cfg["segregation"]["scheme"],
-        boundary=cfg["segregation"]["boundary"],
-    )
+    options = segregation_options(cfg, str(path))
     for k, cr in enumerate(conds_raw):
         where = f"{path}: [[fit.condition]] #{k + 1}"
         cc = _validate({"c": cr}, {"c": CONDITION_SCHEMA}, where, ("c",))["c"]
@@ -196,7 +189,7 @@ def load_fit_problem(path):
         except ObservationError as exc:
             raise ConfigError(f"{path}: condition {cc['name']!r}: {exc}") from None
         hashes.update({f"{cc['name']}/{n}": v for n, v in h.items()})
-        conditions.append(Condition(cc["name"], base, obs, grid))
+        conditions.append(Condition(cc["name"], base, obs, options))
         cond_cfgs.append(cc)
     try:
         par = build_parametrisation(

@@ -18,6 +18,7 @@ import numpy as np
 import optimistix as optx
 
 from ..model import DrumModel
+from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
 from .observations import Observations
 from .parameters import Parametrisation
 
@@ -47,14 +48,12 @@ class FitError(RuntimeError):
 @dataclass(frozen=True)
 class Condition:
     """One measured condition: its name, base model (geometry, ω, material, closures), its
-    observations and the segregation grid (nx, n_active, n_passive, scheme) for C(x, y)."""
+    observations and the segregation solver options for C(x, y)."""
 
     name: str
     base: DrumModel
     obs: Observations
-    grid: dict = field(
-        default_factory=lambda: dict(nx=32, n_active=8, n_passive=8, scheme="hybrid")
-    )
+    options: SegregationOptions = DEFAULT_OPTIONS
 
 
 def _rotate_into_model(x, y, L, phi):
@@ -65,7 +64,9 @@ def _rotate_into_model(x, y, L, phi):
     return L + c * dx - s * y, s * dx + c * y
 
 
-def condition_residuals(model: DrumModel, obs: Observations, grid: dict, offset=0.0):
+def condition_residuals(
+    model: DrumModel, obs: Observations, options: SegregationOptions = DEFAULT_OPTIONS, offset=0.0
+):
     """Weighted residuals (model - data)/σ of one condition, in the order of ``obs.parts()``.
 
     With a repose-angle offset φ, velocity data are compared with the model velocity at the
@@ -89,7 +90,7 @@ def condition_residuals(model: DrumModel, obs: Observations, grid: dict, offset=
         from ..segregation import column_profiles, solve_steady
 
         sv, eta, c, s = obs.concentration
-        sol = solve_steady(model, **grid)
+        sol = solve_steady(model, options, throw=False)
         su, eu = np.unique(sv), np.unique(eta)
         prof = column_profiles(sol, model, jnp.asarray(su), jnp.asarray(eu))
         r = (prof[np.searchsorted(su, sv), np.searchsorted(eu, eta)] - c) / s
@@ -115,7 +116,9 @@ class Problem:
         out = []
         for c in self.conditions:
             m = self.par.model(vals, c.name, c.base)
-            out.append(condition_residuals(m, c.obs, c.grid, self.par.repose_offset(vals, c.name)))
+            out.append(
+                condition_residuals(m, c.obs, c.options, self.par.repose_offset(vals, c.name))
+            )
         for p in self.par.params:
             if p.prior is not None:
                 out.append(jnp.atleast_1d((vals[p.name] - p.prior[0]) / p.prior[1]))

@@ -78,9 +78,57 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
             "groups": {p.name: p.group for p in par.params},
             "condition_of": {p.name: p.condition for p in par.params},
         },
+        "segregation_options": problem.conditions[0].options.to_dict(),
+        "discretisation_check": discretisation_check(problem, result),
         "input_sha256": hashes,
         "config": cfg,
     }
+
+
+#: A refined-grid change of a fitted observable above this fraction of its data error is
+#: reported as not small.
+DISCRETISATION_TOLERANCE = 0.2
+
+
+def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
+    """Re-solve each condition with concentration data at the fitted values on the grid
+    refined ``factor`` times in each direction; the change of every fitted concentration
+    against its data error σ (max and rms of |ΔC|/σ), with a warning when it is not small.
+    None when no condition fits concentrations."""
+    from ..segregation import column_profiles, solve_steady
+
+    models = problem.models(jnp.asarray(result.theta))
+    out = {}
+    for c in problem.conditions:
+        if not c.obs.concentration:
+            continue
+        sv, eta, _, sig = (np.asarray(a) for a in c.obs.concentration)
+        su, eu = np.unique(sv), np.unique(eta)
+        m = models[c.name]
+        vals = []
+        for opts in (c.options, c.options.refined(factor)):
+            sol = solve_steady(m, opts)
+            prof = np.asarray(column_profiles(sol, m, jnp.asarray(su), jnp.asarray(eu)))
+            vals.append(prof[np.searchsorted(su, sv), np.searchsorted(eu, eta)])
+        z = np.abs(vals[1] - vals[0]) / sig
+        out[c.name] = {
+            "options": c.options.label,
+            "refined": c.options.refined(factor).label,
+            "max_change_over_sigma": float(z.max()),
+            "rms_change_over_sigma": float(np.sqrt(np.mean(z**2))),
+            "max_change": float(np.abs(vals[1] - vals[0]).max()),
+        }
+        if z.max() > DISCRETISATION_TOLERANCE:
+            msg = (
+                f"condition {c.name!r}: refining the segregation grid {c.options.label} -> "
+                f"{c.options.refined(factor).label} changes a fitted concentration by "
+                f"{z.max():.2g} sigma (more than {DISCRETISATION_TOLERANCE}); the fitted k_D, "
+                "k_p partly absorb discretisation error: use a finer [segregation] grid"
+            )
+            out[c.name]["warning"] = msg
+            if msg not in result.warnings:
+                result.warnings.append(msg)
+    return out or None
 
 
 def predicted_table(problem: Problem, result: FitResult):
@@ -170,7 +218,7 @@ def _figures(tmp, problem, result, table, profile):
         if len(tc):
             from ..segregation import column_profiles, solve_steady
 
-            sol = solve_steady(m, **c.grid)
+            sol = solve_steady(m, c.options)
             pos = sorted({round(float(v), 6) for v in tc.x_over_2L})
             eta = np.linspace(0.0, 1.0, 101)
             prof = np.asarray(column_profiles(sol, m, jnp.asarray(pos), jnp.asarray(eta)))

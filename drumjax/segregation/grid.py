@@ -1,0 +1,142 @@
+"""The mapped bed grid of the segregation solve: columns along the chord, rows aligned with the
+surface, the interface y = δ(x) and the wall, with rows clustered toward the interface.
+
+Each column holds ``n_active`` cells between the surface and δ(x) and ``n_passive`` between
+δ(x) and the wall H_w(x); the interface is a grid line. Row positions inside each region follow
+a smooth map t -> η of the logical coordinate t in [0, 1] (:class:`Uniform` or
+:class:`InterfaceClustering`), so the same map is refined as the cell counts grow.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..model import DrumModel
+
+__all__ = [
+    "BedGrid",
+    "Uniform",
+    "InterfaceClustering",
+    "build_grid",
+    "layer_length",
+    "clustering_parameter",
+]
+
+
+class BedGrid(NamedTuple):
+    """Vertices (xv: (nx+1,), yv: (nx+1, ny+1)), ψ at vertices, cell centres and areas (SI)."""
+
+    xv: jax.Array
+    yv: jax.Array
+    psi: jax.Array
+    xc: jax.Array
+    yc: jax.Array
+    area: jax.Array
+    n_active: int
+
+
+def layer_length(model: DrumModel):
+    """ℓ = D / v_p (m), the thickness of the fines layer that percolation piles against the
+    interface; both closures scale with γ̇, so ℓ is the ratio of their coefficients."""
+    return model.diffusion.coefficient() / model.percolation.coefficient()
+
+
+def clustering_parameter(ratio):
+    """β with 2β / sinh(2β) = ``ratio`` (0 < ratio <= 1): the tanh map's cell size at the
+    clustered end relative to a uniform cell. Newton on log, unrolled so that it differentiates."""
+    r = jnp.clip(ratio, 1e-6, 1.0 - 1e-9)
+    # Start from the large-β asymptote 4β e^(-2β) = r, or the small-β series 1 - (2β)²/6 = r.
+    b = jnp.where(r < 0.5, 0.5 * jnp.log(4.0 / r) + 0.5 * jnp.log(jnp.log(4.0 / r)), 0.0)
+    b = jnp.where(r < 0.5, b, jnp.sqrt(1.5 * (1.0 - r)))
+
+    def g(b):
+        z = 2.0 * b
+        return jnp.log(z) - jnp.log(jnp.sinh(z)) - jnp.log(r)
+
+    def step(_, b):
+        gb, dg = jax.value_and_grad(g)(b)
+        return jnp.maximum(b - gb / dg, 1e-3)
+
+    return jax.lax.fori_loop(0, 30, step, jnp.maximum(b, 1e-3))
+
+
+class Uniform(eqx.Module):
+    """Equal cells across each region."""
+
+    def maps(self, model: DrumModel):
+        """(active map, passive map): functions t -> η in [0, 1], both the identity here."""
+        return (lambda t: t), (lambda t: t)
+
+    def to_dict(self) -> dict:
+        return {"kind": "uniform"}
+
+
+class InterfaceClustering(eqx.Module):
+    """Rows clustered toward y = δ(x) from both sides by tanh maps. The cell next to the
+    interface is r = clip(``factor`` ℓ / h, ``r_min``, 1) times a uniform cell, with
+    ℓ = D/v_p the fines layer length and h the mid-chord depth of the region (δ for the active
+    layer, H_w - δ below it).
+
+    The map is fixed by the model's closures and flow, not by the cell count, so refining the
+    grid refines one smooth map and the observed order of convergence is meaningful.
+    """
+
+    factor: float = eqx.field(static=True, default=4.0)
+    r_min: float = eqx.field(static=True, default=0.08)
+
+    def ratios(self, model: DrumModel):
+        """(r_active, r_passive): interface cell size over the uniform cell size."""
+        L = model.geometry.half_chord
+        d = model.flow.delta(L)
+        hp = model.geometry.bed_depth(L) - d
+        ell = layer_length(model)
+        ra = jnp.clip(self.factor * ell / d, self.r_min, 1.0)
+        rp = jnp.clip(self.factor * ell / hp, self.r_min, 1.0)
+        return ra, rp
+
+    def maps(self, model: DrumModel):
+        ra, rp = self.ratios(model)
+        ba, bp = clustering_parameter(ra), clustering_parameter(rp)
+
+        def active(t):  # fine at t = 1 (the interface)
+            return jnp.tanh(ba * t) / jnp.tanh(ba)
+
+        def passive(t):  # fine at t = 0 (the interface)
+            return 1.0 - jnp.tanh(bp * (1.0 - t)) / jnp.tanh(bp)
+
+        return active, passive
+
+    def to_dict(self) -> dict:
+        return {"kind": "interface", "factor": self.factor, "r_min": self.r_min}
+
+
+def build_grid(
+    model: DrumModel, nx: int, n_active: int, n_passive: int, stretching=None
+) -> BedGrid:
+    """Interface-aligned mapped grid over the bed cross-section, with ψ at its vertices (SI)."""
+    stretching = Uniform() if stretching is None else stretching
+    flow, geo = model.flow, model.geometry
+    L = geo.half_chord
+    xv = jnp.linspace(0.0, 2.0 * L, nx + 1)
+    d = flow.delta(xv)
+    Hw = geo.bed_depth(xv)
+    fa, fp = stretching.maps(model)
+    ta = fa(jnp.linspace(0.0, 1.0, n_active + 1)).at[0].set(0.0).at[-1].set(1.0)
+    tp = fp(jnp.linspace(0.0, 1.0, n_passive + 1)).at[0].set(0.0).at[-1].set(1.0)[1:]
+    ya = d[:, None] * ta[None, :]
+    yp = d[:, None] + (Hw - d)[:, None] * tp[None, :]
+    yv = jnp.concatenate([ya, yp], axis=1)
+    X = jnp.broadcast_to(xv[:, None], yv.shape)
+    psi = flow.psi(X, yv)
+    # The surface and the wall are streamlines: make ψ = 0 there exactly, not to round-off.
+    psi = psi.at[:, 0].set(0.0).at[:, -1].set(0.0).at[0, :].set(0.0).at[-1, :].set(0.0)
+    xc = 0.5 * (xv[1:] + xv[:-1])
+    yc = 0.25 * (yv[1:, 1:] + yv[1:, :-1] + yv[:-1, 1:] + yv[:-1, :-1])
+    dx = (xv[1:] - xv[:-1])[:, None]
+    # Shoelace area of the quadrilateral (x_i, x_{i+1}) x (y lines j, j+1): a trapezoid in x.
+    area = 0.5 * dx * ((yv[:-1, 1:] - yv[:-1, :-1]) + (yv[1:, 1:] - yv[1:, :-1]))
+    return BedGrid(xv, yv, psi, jnp.broadcast_to(xc[:, None], yc.shape), yc, area, n_active)

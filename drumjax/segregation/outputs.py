@@ -1,0 +1,111 @@
+"""Outputs of a solved field: profiles, the mid-chord peak, the interface concentration fed
+to the turnover times (Eq. 15-17) and the segregation index. All differentiable."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import turnover
+from ..model import DrumModel
+from .grid import BedGrid
+from .steady import SegregationSolution
+
+__all__ = [
+    "segregation_index",
+    "column_profiles",
+    "midchord_peak",
+    "interface_concentration",
+    "steady_outputs",
+]
+
+
+def segregation_index(c, area, fines_fraction):
+    """Danckwerts intensity of segregation sqrt(<(C - C_f0)²>) / sqrt(C_f0 (1 - C_f0)),
+    area-weighted over the bed: 0 well mixed, 1 fully segregated (dimensionless)."""
+    var = jnp.sum(area * (c - fines_fraction) ** 2) / jnp.sum(area)
+    return jnp.sqrt(var / (fines_fraction * (1.0 - fines_fraction)))
+
+
+def _eta(grid: BedGrid, model: DrumModel):
+    """y / H_w(x) at cell centres."""
+    return grid.yc / model.geometry.bed_depth(grid.xc)
+
+
+def column_profiles(sol: SegregationSolution, model: DrumModel, s, eta):
+    """C(y/H_w) at chord positions ``s`` = x/2L (Fig. 13): each column is interpolated in
+    y/H_w through its cell centres, then the two columns bracketing x are blended linearly.
+    Returns (len(s), len(eta))."""
+    g = sol.grid
+    s = jnp.atleast_1d(jnp.asarray(s, float))
+    eta = jnp.asarray(eta, float)
+    e = _eta(g, model)
+    cols = jax.vmap(lambda ec, cc: jnp.interp(eta, ec, cc))(e, sol.concentration)
+    sc = g.xc[:, 0] / (2.0 * model.geometry.half_chord)
+    return jax.vmap(lambda col: jnp.interp(s, sc, col), in_axes=1, out_axes=1)(cols)
+
+
+def midchord_peak(sol: SegregationSolution, model: DrumModel, s=0.5):
+    """(peak C, its y/H_w) of the profile C(y/H_w) at x/2L = ``s``: the peak is the largest value
+    of the piecewise-linear profile (at the cell centres of the two bracketing columns); its
+    position is refined by a parabola through that node and its neighbours."""
+    g = sol.grid
+    e = _eta(g, model)
+    sc = g.xc[:, 0] / (2.0 * model.geometry.half_chord)
+    i = jnp.clip(jnp.searchsorted(sc, s) - 1, 0, sc.shape[0] - 2)
+    nodes = jnp.sort(jnp.concatenate([e[i], e[i + 1]]))
+    prof = column_profiles(sol, model, jnp.asarray([s]), nodes)[0]
+    k = jnp.argmax(prof)
+    kk = jnp.clip(k, 1, nodes.shape[0] - 2)
+    (x0, x1, x2) = jax.lax.dynamic_slice(nodes, (kk - 1,), (3,))
+    (y0, y1, y2) = jax.lax.dynamic_slice(prof, (kk - 1,), (3,))
+    # Vertex of the parabola through three unequally spaced points.
+    num = (x1 - x0) ** 2 * (y1 - y2) - (x1 - x2) ** 2 * (y1 - y0)
+    den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0)
+    ok = jnp.abs(den) > 1e-14
+    vertex = x1 - 0.5 * num / jnp.where(ok, den, 1.0)
+    pos = jnp.where(ok, jnp.clip(vertex, x0, x2), nodes[k])
+    return prof[k], pos
+
+
+def interface_concentration(sol: SegregationSolution, side: str = "passive"):
+    """(x_c, C at the interface) per column: the first passive cell below y = δ(x)
+    (``"passive"``, the fines actually carried across the interface) or the last active cell."""
+    g = sol.grid
+    j = g.n_active if side == "passive" else g.n_active - 1
+    if side not in ("passive", "active"):
+        raise ValueError(f"side must be 'passive' or 'active'; got {side!r}")
+    return g.xc[:, 0], sol.concentration[:, j]
+
+
+def steady_outputs(sol: SegregationSolution, model: DrumModel, s=(0.1, 0.3, 0.5, 0.7, 0.9)):
+    """Headline outputs of a steady solve (SI): the mid-chord peak and its y/H_w, peak y/H_w at
+    ``s``, the interface concentration fed to Eq. 15-17, turnover times and the index."""
+
+    flow = model.flow
+    c0 = model.material.fines_fraction
+    peak, eta_peak = midchord_peak(sol, model)
+    xc, ci = interface_concentration(sol, "passive")
+
+    def c_interface(x):
+        return jnp.interp(x, xc, ci)
+
+    t_s = turnover.turnover_small(flow, c0, c_interface)
+    t_l = turnover.turnover_large(flow, c0, c_interface)
+    out = {
+        "peak_concentration": peak,
+        "peak_y_over_Hw_mid": eta_peak,
+        "turnover_small_s": t_s,
+        "turnover_large_s": t_l,
+        "turnover_ratio": t_s / t_l,
+        "segregation_index": segregation_index(sol.concentration, sol.grid.area, c0),
+        "mass_error": sol.mass_error,
+        "solver_iterations": sol.steps,
+        "concentration_min": jnp.min(sol.concentration),
+        "concentration_max": jnp.max(sol.concentration),
+    }
+    for si in s:
+        p, e = midchord_peak(sol, model, si)
+        out[f"peak_y_over_Hw_s{si:.1f}"] = e
+        out[f"peak_concentration_s{si:.1f}"] = p
+    return out

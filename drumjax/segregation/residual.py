@@ -1,0 +1,86 @@
+"""Finite-volume residual of the steady fines balance, Eq. 1, on the mapped bed grid.
+
+Advective face fluxes are differences of the stream function ψ at each face's end vertices,
+so every cell's volume balance closes to round-off and a uniform field is an exact steady
+state. Percolation plus diffusion cross the faces inside the active layer with the
+exponentially fitted flux; none crosses the interface or the wall.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..model import DrumModel
+from .grid import build_grid, layer_length
+from .options import DEFAULT_OPTIONS, SegregationOptions
+from .schemes import fitted_flux
+
+__all__ = ["make_residual", "residual"]
+
+
+def residual(c, model: DrumModel, options: SegregationOptions, constrained: bool = True):
+    """Net inflow of fines into each cell (m²/s), shape (nx, ny).
+
+    With ``constrained`` the last entry is the mass constraint (mean C minus C_f0), which makes
+    the steady root unique; without, it is the right-hand side of the transient balance.
+    """
+    nx, na, npas = options.nx, options.n_active, options.n_passive
+    ny = na + npas
+    scheme, boundary = options.scheme, options.boundary
+    g = build_grid(model, nx, na, npas, options.stretching)
+    psi, xv = g.psi, g.xv
+    jrow = jnp.arange(ny)
+    is_active = jrow < na
+    # y faces k = 1..ny-1 between rows k-1 and k: high order only if k-2, k-1, k (flux down)
+    # or k-1, k, k+1 (flux up) share a region.
+    k = jnp.arange(1, ny)
+    reg = is_active.astype(int)
+    lo_ok = (k >= 2) & (reg[jnp.clip(k - 2, 0)] == reg[k - 1]) & (reg[k - 1] == reg[k])
+    hi_ok = (k <= ny - 2) & (reg[jnp.clip(k + 1, None, ny - 1)] == reg[k]) & (reg[k - 1] == reg[k])
+    # Advection. x faces at vertex columns 1..nx-1 (chord ends are points: no flux).
+    fx = (psi[:, 1:] - psi[:, :-1])[1:-1]  # (nx-1, ny), +x
+    cx = scheme.face_values(c, fx, 0, limit_mask=~is_active[None, :])
+    adv_x = fx * cx
+    # y faces on lines 1..ny-1, +y is into the bed.
+    fy = (psi[:-1, :] - psi[1:, :])[:, 1:-1]  # (nx, ny-1)
+    cy = scheme.face_values(c, fy, 1, (lo_ok, hi_ok), (k - 1 >= na)[:, None])
+    adv_y = fy * cy
+    # Percolation + diffusion on faces strictly inside the active layer.
+    shear = model.flow.shear_rate(g.xc, g.yc)
+    dc = model.diffusion(shear)
+    ell_inv = 1.0 / layer_length(model)
+    dy = g.yc[:, 1:] - g.yc[:, :-1]
+    dsum = dc[:, 1:] + dc[:, :-1]
+    pos = dsum > 0
+    # Double where: the passive region has D = 0, and 0/0 there must not reach gradients.
+    d_face = jnp.where(pos, 2.0 * dc[:, 1:] * dc[:, :-1] / jnp.where(pos, dsum, 1.0), 0.0)
+    sg = fitted_flux(c[:, :-1], c[:, 1:], d_face, dy, ell_inv * dy)
+    inside = (k < na)[None, :]
+    dxf = xv[1:] - xv[:-1]
+    flux_y = adv_y + jnp.where(inside, sg * dxf[:, None], 0.0)
+    top = boundary.surface_flux(c[:, 0], dc[:, 0], g.yc[:, 0], ell_inv, dxf)[:, None]
+    zero_x = jnp.zeros((1, ny), c.dtype)
+    zero_y = jnp.zeros((nx, 1), c.dtype)
+    Fx = jnp.concatenate([zero_x, adv_x, zero_x], axis=0)  # (nx+1, ny)
+    Fy = jnp.concatenate([top, flux_y, zero_y], axis=1)  # (nx, ny+1)
+    net_in = (Fx[:-1] - Fx[1:]) + (Fy[:, :-1] - Fy[:, 1:])
+    total = jnp.sum(g.area)
+    if boundary.returns_lost_fines:
+        # Fines lost through the surface come back uniformly per unit area: the inventory holds
+        # and the balances sum to zero, so the mass row still closes the system.
+        net_in = net_in - g.area * (jnp.sum(top) / total)
+    if not constrained:
+        return net_in
+    mass = jnp.sum(g.area * c) / total - model.material.fines_fraction
+    return net_in.at[-1, -1].set(mass)
+
+
+def make_residual(options: SegregationOptions | None = None, constrained: bool = True, **changes):
+    """``residual(c, model)`` of Eq. 1 for fixed options (see :func:`residual`); keyword
+    ``changes`` (``nx=16``, ``boundary="dirichlet"``) are applied to ``options``."""
+    opts = (options or DEFAULT_OPTIONS).replace(**changes)
+
+    def fn(c, model):
+        return residual(c, model, opts, constrained)
+
+    return fn
