@@ -1,38 +1,57 @@
-"""Benchmark of the steady segregation solve (issue 3): prints one JSON object and saves it.
+"""Benchmark of the steady segregation solve: prints one JSON object and saves it.
 
-Rows per grid (nx x (n_active + n_passive)): compile, forward, gradient (value and gradient of
-a scalar loss with respect to all n_params parameters, implicit adjoint), the same gradient by
-central finite differences, mass error and Newton steps. The 256 x 128 row carries ``accuracy``:
-the relative distance of its mid-chord peak concentration from a Richardson extrapolation of
-the 64/128/256 peaks. A ``convergence`` block gives the peaks and observed orders for the
-default scheme and the paper's first-order upwind scheme.
+For each case (the paper's 9.6 rpm example; the DEM 14.87 rpm drum) and closure family
+(Savage-Lun + Ding; Schlick + Fan), on grids refined by 2 in every direction from the default's
+coarsening: forward time, value-and-gradient time (a scalar loss against k_p, k_D, Λ, fill, ω,
+C_f0, implicit adjoint), Newton steps, mass error, the mid-chord peak and its distance from the
+converged peak (Richardson extrapolation of the three finest grids, with the observed order).
+Beside each drumjax forward: a scipy baseline, Newton with ``scipy.sparse.linalg.splu`` on the
+same residual and the same Jacobian (its band read by the same probes, plus the mass row).
 
-Usage: python benchmarks/bench_segregation.py [--grids 32x16,64x32] [--out FILE]
+Usage: python benchmarks/bench_segregation.py [--levels 3] [--cases paper,dem] [--out FILE]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from pathlib import Path
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from _emit import emit
 
 import drumjax as dj
-from drumjax.segregation import midchord_peak, solve_steady
+from drumjax.config import model_from_config, read_toml, validate_config
+from drumjax.linsolve import probe_band
+from drumjax.segregation import DEFAULT_OPTIONS, make_residual, midchord_peak, solve_steady
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "data" / "examples" / "ding2002_9p6rpm.toml"
-PARAMS = ("percolation_prefactor", "diffusion_prefactor", "Lambda", "fill", "omega", "C_f0")
+CASES = {
+    "paper_9p6rpm": ROOT / "data" / "examples" / "ding2002_9p6rpm.toml",
+    "dem_14p87rpm": ROOT / "data" / "examples" / "dem_14p87rpm_fit.toml",
+}
+CLOSURES = ("savage_lun+ding", "schlick+fan")
+
+
+def load_case(path, closures):
+    raw = read_toml(path)
+    raw.pop("fit", None)
+    raw.setdefault("closures", {})
+    perc, diff = closures.split("+")
+    raw["closures"]["percolation"], raw["closures"]["diffusion"] = perc, diff
+    return model_from_config(validate_config(raw, str(path)), str(path))
 
 
 def build(base, p):
     kp, kd, lam, fill, omega, cf0 = p
-    flow = dj.make_flow(dj.DrumGeometry(base.geometry.radius, fill), omega, lam)
+    flow = dj.make_flow(
+        dj.DrumGeometry(base.geometry.radius, fill), omega, lam, base.flow.surface_velocity
+    )
     return eqx.tree_at(
         lambda m: (
             m.percolation.prefactor,
@@ -46,8 +65,7 @@ def build(base, p):
 
 
 def timed(fn, repeat=3):
-    best = math.inf
-    out = None
+    best, out = math.inf, None
     for _ in range(repeat):
         t = time.perf_counter()
         out = jax.block_until_ready(fn())
@@ -55,60 +73,98 @@ def timed(fn, repeat=3):
     return best, out
 
 
-def bench_grid(base, p0, nx, ny, scheme="hybrid"):
-    grid = dict(nx=nx, n_active=ny // 2, n_passive=ny // 2, scheme=scheme)
+def scipy_newton(model, opts, tol):
+    """Newton with SuperLU on the same residual and Jacobian; returns (C, steps)."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
 
+    nx, ny = opts.shape
+    res = jax.jit(lambda c: make_residual(opts)(c, model))
+    p = opts.scheme.halfwidth
+
+    @jax.jit
+    def jac_parts(c):
+        mv = lambda v: jax.jvp(lambda w: make_residual(opts)(w, model), (c,), (v,))[1]  # noqa: E731
+        band = probe_band(mv, (nx, ny), p, p, cross=True)
+        e = jnp.zeros((nx, ny)).at[-1, -1].set(1.0)
+        last = jax.vjp(lambda w: make_residual(opts)(w, model), c)[1](e)[0]
+        return band, last
+
+    ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    rows, cols, keys = [], [], []
+    for di in range(-p, p + 1):
+        for dj_ in range(-p, p + 1):
+            if di and dj_:
+                continue
+            ok = (ii + di >= 0) & (ii + di < nx) & (jj + dj_ >= 0) & (jj + dj_ < ny)
+            ok[-1, -1] = False  # the mass row is dense: added below
+            rows.append((ii * ny + jj)[ok])
+            cols.append(((ii + di) * ny + jj + dj_)[ok])
+            keys.append((di + p, dj_ + p, ok))
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    N = nx * ny
+    c = np.full(N, float(model.material.fines_fraction))
+    steps = 0
+    for steps in range(1, 41):  # noqa: B007
+        r = np.asarray(res(jnp.asarray(c.reshape(nx, ny)))).ravel()
+        if np.max(np.abs(r)) < tol:
+            break
+        band, last = (np.asarray(a) for a in jac_parts(jnp.asarray(c.reshape(nx, ny))))
+        vals = np.concatenate([band[a, b][ok] for a, b, ok in keys])
+        A = sp.csc_matrix(
+            (
+                np.concatenate([vals, last.ravel()]),
+                (np.concatenate([rows, np.full(N, N - 1)]), np.concatenate([cols, np.arange(N)])),
+            ),
+            shape=(N, N),
+        )
+        c = c + splu(A).solve(-r)
+    return c.reshape(nx, ny), steps
+
+
+def bench(base, p0, opts, with_scipy):
     def forward():
-        return solve_steady(build(base, p0), **grid)
+        return solve_steady(build(base, p0), opts)
 
     def loss(p):
         m = build(base, p)
-        sol = solve_steady(m, **grid)
+        sol = solve_steady(m, opts)
         return jnp.sum(sol.grid.area * sol.concentration**2) / jnp.sum(sol.grid.area)
 
     t = time.perf_counter()
-    sol = jax.block_until_ready(forward())
+    jax.block_until_ready(forward())
     first = time.perf_counter() - t
     fwd, sol = timed(forward)
-    vg = jax.value_and_grad(loss)
-    t = time.perf_counter()
+    vg = jax.jit(jax.value_and_grad(loss))
     jax.block_until_ready(vg(p0))
-    grad_first = time.perf_counter() - t
-    grad_s, (_, g) = timed(lambda: vg(p0), repeat=2)
-    t = time.perf_counter()
-    fd = []
-    for i in range(len(p0)):
-        e = jnp.zeros_like(p0).at[i].set(1e-5 * max(abs(float(p0[i])), 1e-3))
-        fd.append((float(loss(p0 + e)) - float(loss(p0 - e))) / (2 * float(e[i])))
-    fd_s = time.perf_counter() - t
-    # ω has an exactly zero gradient (the steady C does not depend on speed), so errors are
-    # relative to max(|FD|, 1e-6 × the largest FD component).
-    scale = 1e-6 * max(abs(b) for b in fd)
-    rel = max(abs(float(a) - b) / max(abs(b), scale) for a, b in zip(g, fd, strict=True))
-    peak, _ = midchord_peak(sol, build(base, p0))
-    return {
-        "grid": f"{nx}x{ny}",
-        "scheme": scheme,
-        "compile_s": round(first - fwd, 3),
+    grad_s, _ = timed(lambda: vg(p0), repeat=2)
+    m = build(base, p0)
+    peak, eta = midchord_peak(sol, m)
+    row = {
+        "grid": opts.label,
+        "compile_s": round(first - fwd, 2),
         "forward_s": round(fwd, 4),
         "gradient_s": round(grad_s, 4),
-        "gradient_compile_s": round(grad_first - grad_s, 3),
         "gradient_over_forward": round(grad_s / fwd, 2),
-        "fd_gradient_s": round(fd_s, 3),
-        "fd_over_gradient": round(fd_s / grad_s, 2),
-        "n_params": len(p0),
-        "params": list(PARAMS),
-        "gradient_vs_fd_max_rel": float(f"{rel:.3g}"),
-        "mass_error": float(f"{float(sol.mass_error):.3g}"),
         "iterations": int(sol.steps),
+        "mass_error": float(f"{float(sol.mass_error):.3g}"),
         "peak_concentration_mid": float(peak),
-        "concentration_min": float(jnp.min(sol.concentration)),
-        "concentration_max": float(jnp.max(sol.concentration)),
+        "peak_y_over_Hw_mid": float(eta),
     }
+    if with_scipy:
+        c_sp, n_sp = scipy_newton(m, opts, float(sol.residual_norm) * 10 + 1e-14)
+        t = time.perf_counter()
+        c_sp, n_sp = scipy_newton(m, opts, float(sol.residual_norm) * 10 + 1e-14)
+        row["scipy_splu_s"] = round(time.perf_counter() - t, 4)
+        row["scipy_splu_steps"] = n_sp
+        row["scipy_vs_drumjax_max_abs_diff"] = float(
+            np.abs(c_sp - np.asarray(sol.concentration)).max()
+        )
+        row["drumjax_speedup_vs_scipy"] = round(row["scipy_splu_s"] / fwd, 2)
+    return row
 
 
 def richardson(c1, c2, c3):
-    """Observed order and extrapolated value from three grids refined by 2."""
     d1, d2 = c2 - c1, c3 - c2
     if d1 == 0 or d2 == 0 or d1 / d2 <= 0:
         return None, None
@@ -118,39 +174,60 @@ def richardson(c1, c2, c3):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--grids", default="32x16,64x32,128x64,256x128")
+    ap.add_argument("--levels", type=int, default=3, help="grids: d/2^(levels-2), ..., d/2, d, 2d")
+    ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--closures", default=",".join(CLOSURES))
+    ap.add_argument("--no-scipy", action="store_true")
     ap.add_argument(
         "--out", default=str(ROOT / "benchmarks" / "results" / "bench_segregation.json")
     )
     args = ap.parse_args()
-    base, _ = dj.load_model(CONFIG)
-    p0 = jnp.array([1.0, 1.0, 0.8, float(base.geometry.fill), float(base.flow.omega), 0.2])
-    grids = [tuple(int(v) for v in g.split("x")) for g in args.grids.split(",")]
-    rows = [bench_grid(base, p0, nx, ny) for nx, ny in grids]
-    conv = {}
-    for scheme in ("hybrid", "kappa", "upwind"):
-        peaks = {}
-        for nx, ny in grids:
-            m = build(base, p0)
-            sol = solve_steady(m, nx=nx, n_active=ny // 2, n_passive=ny // 2, scheme=scheme)
-            peaks[f"{nx}x{ny}"] = float(midchord_peak(sol, m)[0])
-        vals = list(peaks.values())
-        entry = {"peak_concentration_mid": peaks}
-        if len(vals) >= 3:
-            p, ext = richardson(*vals[-3:])
-            entry["observed_order"] = p
-            entry["richardson_peak"] = ext
-            if ext is not None:
-                entry["finest_relative_error"] = abs(vals[-1] - ext) / ext
-        conv[scheme] = entry
-    if rows and "richardson_peak" in conv["hybrid"] and conv["hybrid"]["richardson_peak"]:
-        rows[-1]["accuracy"] = conv["hybrid"]["finest_relative_error"]
-    for small, big in zip(rows, rows[1:], strict=False):
-        big["time_ratio_vs_previous_grid"] = round(big["forward_s"] / small["forward_s"], 2)
+    d = DEFAULT_OPTIONS
+
+    # The default refined once and coarsened by 2 per further level: (..., d/2, d, 2d).
+    def scaled(f):
+        return d.replace(
+            nx=int(d.nx * f), n_active=int(d.n_active * f), n_passive=int(d.n_passive * f)
+        )
+
+    levels = [scaled(2.0 ** (k - args.levels + 2)) for k in range(args.levels)]
+    rows, conv = [], {}
+    for case in args.cases.split(","):
+        for closures in args.closures.split(","):
+            base = load_case(CASES[case], closures)
+            p0 = jnp.array(
+                [
+                    1.0,
+                    1.0,
+                    0.8,
+                    float(base.geometry.fill),
+                    float(base.flow.omega),
+                    float(base.material.fines_fraction),
+                ]
+            )
+            peaks = []
+            for opts in levels:
+                print(f"{case} {closures} {opts.label} ...", file=sys.stderr, flush=True)
+                scipy_here = not args.no_scipy
+                row = {"case": case, "closures": closures, **bench(base, p0, opts, scipy_here)}
+                rows.append(row)
+                peaks.append(row["peak_concentration_mid"])
+            order, ext = richardson(*peaks[-3:]) if len(peaks) >= 3 else (None, None)
+            conv[f"{case}/{closures}"] = {"observed_order": order, "richardson_peak": ext}
+            for row in rows[-len(levels) :]:
+                row["accuracy"] = (
+                    abs(row["peak_concentration_mid"] - ext) / ext if ext is not None else None
+                )
+    paper = [r for r in rows if r["case"] == "paper_9p6rpm" and r["closures"] == CLOSURES[0]]
+    ok = [r for r in paper if r.get("accuracy") is not None and r["accuracy"] <= 0.01]
+    ttp = {"drumjax": None, "scipy_splu": None}
+    if ok:
+        ttp = {"drumjax": ok[0]["forward_s"], "scipy_splu": ok[0].get("scipy_splu_s")}
     result = {
         "benchmark": "segregation",
         "device": str(jax.devices()[0]),
-        "config": str(CONFIG.relative_to(ROOT)),
+        "default_grid": d.label,
+        "time_to_1pct_s": ttp,
         "results": rows,
         "convergence": conv,
     }

@@ -34,17 +34,16 @@ base, _ = dj.load_model(sys.argv[1])
 R, F, C = np.meshgrid([6.0, 8.0, 9.6, 12.0], [0.2, 0.23, 0.26, 0.29], [0.1, 0.15, 0.2, 0.3],
                       indexing="ij")
 cond = {"rpm": R.ravel(), "fill": F.ravel(), "fines_fraction": C.ravel()}
-grid = dict(nx=32, n_active=8, n_passive=8)
+grid = dj.DEFAULT_OPTIONS.replace(nx=32, n_active=8, n_passive=8)
 out = {"devices": len(jax.devices())}
-sn.sweep(base, cond, grid=grid)
+sn.sweep(base, cond, options=grid)
 t = time.perf_counter()
-res = sn.sweep(base, cond, grid=grid)
+res = sn.sweep(base, cond, options=grid)
 out["batched_s"] = time.perf_counter() - t
 if sys.argv[2] == "separate":
     x = sn.base_inputs(base)
     names = tuple(x)
-    f = sn.make_output_fn(base, names, (0.1, 0.3, 0.5, 0.7, 0.9),
-                          dict(grid, scheme="hybrid"))
+    f = sn.make_output_fn(base, names, (0.1, 0.3, 0.5, 0.7, 0.9), grid)
     both = jax.jit(lambda v: (f(v, {}), jax.jacrev(f)(v, {})))
     V = np.tile(np.asarray([x[k] for k in names]), (64, 1))
     for k, v in cond.items():

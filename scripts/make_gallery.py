@@ -95,7 +95,7 @@ def main() -> int:
     cfg.write_text(text)
     model, _ = dj.load_model(cfg)
     model, _ = apply_params(model, fit_dir / "params.json")
-    sol = solve_steady(model, nx=64, n_active=16, n_passive=16)
+    sol = solve_steady(model)
     data = pd.read_csv(ROOT / "data" / "dem_14p87rpm" / "profiles" / "concentration_profiles.csv")
     pos = sorted(data.x_over_2L.round(6).unique())
     eta = np.linspace(0.0, 1.0, 101)

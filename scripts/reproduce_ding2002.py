@@ -170,7 +170,7 @@ def build() -> str:
     return "\n".join(lines) + "\n"
 
 
-SEG_GRID = dict(nx=128, n_active=32, n_passive=32, scheme="hybrid")
+SEG_OPTIONS = dj.DEFAULT_OPTIONS
 EXAMPLES = Path(__file__).resolve().parents[1] / "data" / "examples"
 
 
@@ -180,8 +180,8 @@ def segregation_section(w):
     w("## Steady segregation (Eq. 1), the paper's two speeds")
     w("")
     w(
-        f"Grid {SEG_GRID['nx']} × ({SEG_GRID['n_active']} + {SEG_GRID['n_passive']}), scheme "
-        f"`{SEG_GRID['scheme']}`, the example configs (Λ = {LAMBDA_EXAMPLE}, low-speed profile,"
+        f"Grid {SEG_OPTIONS.label} (the default segregation options, rows clustered toward "
+        f"the interface), scheme `{SEG_OPTIONS.scheme.name}`, the example configs (Λ = {LAMBDA_EXAMPLE}, low-speed profile,"
     )
     w("Savage–Lun percolation, Ding diffusion, all prefactors 1). Not tuned to the paper.")
     w("")
@@ -193,7 +193,7 @@ def segregation_section(w):
     w("|---|---|" + "---|" * len(s_list) + "---|---|---|---|")
     for name, rpm in (("ding2002_9p6rpm", 9.6), ("ding2002_2p04rpm", 2.04)):
         model, _ = dj.load_model(EXAMPLES / f"{name}.toml")
-        sol = solve_steady(model, **SEG_GRID)
+        sol = solve_steady(model, SEG_OPTIONS)
         out = {k: float(v) for k, v in steady_outputs(sol, model, s_list).items()}
         xc, ca = (np.asarray(a) for a in interface_concentration(sol, "active"))
 
@@ -237,10 +237,10 @@ def eq22a_section(w):
     model, _ = dj.load_model(EXAMPLES / "ding2002_9p6rpm.toml")
     cf = np.array([0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4])
     rpms = (4.8, 9.6, 14.4)
-    grid = dict(nx=32, n_active=8, n_passive=8)
+    grid = dj.DEFAULT_OPTIONS
     R, C = np.meshgrid(np.asarray(rpms), cf, indexing="ij")
     out = sn.sweep(
-        model, {"rpm": R.ravel(), "fines_fraction": C.ravel()}, grid=grid, gradients=False
+        model, {"rpm": R.ravel(), "fines_fraction": C.ravel()}, options=grid, gradients=False
     )
     o = list(out["outputs"])
     ratio = out["y"][:, o.index("turnover_ratio")].reshape(R.shape)
@@ -250,7 +250,7 @@ def eq22a_section(w):
     w("")
     w('The paper finds (t_br)_S/(t_br)_L "nearly independent of the concentration of small')
     w('particles" and explains it with Eq. 22a. Here the ratio comes from the steady solve')
-    w("(Eq. 1, then Eq. 15-17 with the passive-side interface concentration), 32 × (8 + 8) grid,")
+    w(f"(Eq. 1, then Eq. 15-17 with the passive-side interface concentration), {grid.label} grid,")
     w("the 9.6 rpm example with u_s = u_m × Fig. 9 shape (`drumjax sensitivity`'s model), and")
     w("Eq. 22a evaluated with the solve's own mid-chord peak C_fm:")
     w("")
@@ -275,11 +275,14 @@ def eq22a_section(w):
     )
     w("")
     i0 = rpms.index(9.6)
-    w("Outcome: the claim holds for the model in the sense that the ratio changes by 7-17 %")
-    w("over an eight-fold change of C_f0 (tested in tests/test_sensitivity.py), most at the")
-    w(f"lowest speed, while the mid-chord peak concentration rises from {peak[i0, 0]:.2f} to")
+    lo, hi = 100 * min(spread), 100 * max(spread)
+    w(f"Outcome: the claim holds for the model in the sense that the ratio changes by {lo:.0f}-")
+    w(f"{hi:.0f} % over an eight-fold change of C_f0 (tested in tests/test_sensitivity.py), most")
+    w(
+        f"at the lowest speed, while the mid-chord peak concentration rises from {peak[i0, 0]:.2f} to"
+    )
     w(f"{peak[i0, -1]:.2f} (9.6 rpm). Eq. 22a itself, fed those peak concentrations, varies")
-    w("by a factor of 3-5: its explanation (competing terms) is not what keeps the ratio flat")
+    w("by a factor of 3-7: its explanation (competing terms) is not what keeps the ratio flat")
     w("here, and its approximation X = 1 (section above) is far from the model. The ratio is")
     w("close to 1, not the paper's 0.87; see the segregation section for why.")
     w("")

@@ -286,10 +286,12 @@ def test_clustered_grid_conserves_and_keeps_uniform_state(model):
     # Rows are clustered toward the interface from both sides.
     dy = np.diff(np.asarray(g.yv[8]))
     assert dy[5] < 0.6 * dy[0] and dy[6] < 0.6 * dy[-1]
-    # The first interface cell is r = clip(4 l / delta, r_min, 1) of a uniform one.
-    ra, _ = opts.stretching.ratios(model)
-    beta = float(dj.segregation.clustering_parameter(ra))
-    assert 2 * beta / np.sinh(2 * beta) == pytest.approx(float(ra), rel=1e-10)
+    # The map strength comes from the layer length: beta = ln(1 + 2 h / l) / 2.
+    ba, bp = opts.stretching.strengths(model)
+    L = model.geometry.half_chord
+    h = float(model.flow.delta(L)) / float(dj.segregation.layer_length(model))
+    assert float(ba) == pytest.approx(0.5 * np.log1p(2 * h), rel=1e-12)
+    assert 1.5 < float(ba) < 2.5 and 1.2 < float(bp) < 2.2
 
 
 def test_jitted_and_eager_solves_agree(model):
@@ -323,15 +325,15 @@ def test_cross_colouring_reads_the_exact_band(model):
         lambda v: jax.jvp(lambda w: res(w, model), (c,), (v,))[1], opts.shape, 2, 2, cross=True
     )
     nx, ny = opts.shape
-    for i in range(nx):
-        for j in range(ny - 1 if i == nx - 1 else ny):  # the last row is the mass constraint
-            for di in range(-2, 3):
-                for dj_ in range(-2, 3):
-                    ii, jj = i + di, j + dj_
-                    if 0 <= ii < nx and 0 <= jj < ny:
-                        assert float(band[di + 2, dj_ + 2, i, j]) == pytest.approx(
-                            float(J[i, j, ii, jj]), abs=1e-18
-                        )
+    J, band = np.asarray(J), np.asarray(band)
+    ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    for di in range(-2, 3):
+        for dj_ in range(-2, 3):
+            ok = (ii + di >= 0) & (ii + di < nx) & (jj + dj_ >= 0) & (jj + dj_ < ny)
+            ok[-1, -1] = False  # the last row is the mass constraint, read separately
+            want = np.zeros((nx, ny))
+            want[ok] = J[ii[ok], jj[ok], ii[ok] + di, jj[ok] + dj_]
+            np.testing.assert_allclose(np.where(ok, band[di + 2, dj_ + 2], 0.0), want, atol=1e-18)
 
 
 def test_options_round_trip_and_refine():
@@ -343,3 +345,18 @@ def test_options_round_trip_and_refine():
         dj.DEFAULT_OPTIONS.replace(scheme="quick")
     with pytest.raises(ValueError, match="unknown segregation option 'grid'"):
         dj.DEFAULT_OPTIONS.replace(grid=3)
+
+
+def test_interface_value_is_exact_on_the_zero_flux_logistic(model):
+    """The interface node of the profiles extrapolates along logit C = y/l, exactly."""
+    from drumjax.segregation import interface_value, logistic_extrapolation
+
+    ell, y0 = 1.8e-3, 0.01
+    c = 1.0 / (1.0 + np.exp(-(0.004 - y0) / ell))
+    out = float(logistic_extrapolation(c, 0.003, ell))
+    assert out == pytest.approx(1.0 / (1.0 + np.exp(-(0.007 - y0) / ell)), rel=1e-13)
+    sol = solve_steady(model, **GRID)
+    ci = np.asarray(interface_value(sol, model))
+    last = np.asarray(sol.concentration[:, GRID["n_active"] - 1])
+    # Percolation piles fines against the interface: the edge value lies above the last cell's.
+    assert np.all(ci >= last) and np.all(ci <= 1.0)

@@ -132,7 +132,9 @@ print(json.dumps({"devices": len(jax.devices()),
 """
 
 
+@pytest.mark.slow
 def test_sharded_sweep_equals_unsharded_on_4_host_devices():
+    # Slow: 530 s in the default run on 2 cores (two compilations under 4 host devices).
     env = {
         **os.environ,
         "XLA_FLAGS": "--xla_force_host_platform_device_count=4",

@@ -45,23 +45,11 @@ def layer_length(model: DrumModel):
     return model.diffusion.coefficient() / model.percolation.coefficient()
 
 
-def clustering_parameter(ratio):
-    """β with 2β / sinh(2β) = ``ratio`` (0 < ratio <= 1): the tanh map's cell size at the
-    clustered end relative to a uniform cell. Newton on log, unrolled so that it differentiates."""
-    r = jnp.clip(ratio, 1e-6, 1.0 - 1e-9)
-    # Start from the large-β asymptote 4β e^(-2β) = r, or the small-β series 1 - (2β)²/6 = r.
-    b = jnp.where(r < 0.5, 0.5 * jnp.log(4.0 / r) + 0.5 * jnp.log(jnp.log(4.0 / r)), 0.0)
-    b = jnp.where(r < 0.5, b, jnp.sqrt(1.5 * (1.0 - r)))
-
-    def g(b):
-        z = 2.0 * b
-        return jnp.log(z) - jnp.log(jnp.sinh(z)) - jnp.log(r)
-
-    def step(_, b):
-        gb, dg = jax.value_and_grad(g)(b)
-        return jnp.maximum(b - gb / dg, 1e-3)
-
-    return jax.lax.fori_loop(0, 30, step, jnp.maximum(b, 1e-3))
+def clustering_parameter(length_ratio):
+    """β of the tanh map for a region of depth h holding a layer of length ℓ: β = ½ ln(1 + h/ℓ)
+    (``length_ratio`` = h/ℓ). Closed form and smooth, so the grid differentiates with the
+    closures; the interface cell is then r = 2β / sinh 2β times a uniform one."""
+    return 0.5 * jnp.log1p(jnp.maximum(length_ratio, 0.0))
 
 
 class Uniform(eqx.Module):
@@ -76,31 +64,30 @@ class Uniform(eqx.Module):
 
 
 class InterfaceClustering(eqx.Module):
-    """Rows clustered toward y = δ(x) from both sides by tanh maps. The cell next to the
-    interface is r = clip(``factor`` ℓ / h, ``r_min``, 1) times a uniform cell, with
-    ℓ = D/v_p the fines layer length and h the mid-chord depth of the region (δ for the active
-    layer, H_w - δ below it).
+    """Rows clustered toward y = δ(x) from both sides by tanh maps of strength
+    β = ½ ln(1 + ``factor`` h/ℓ), with ℓ = D/v_p the fines layer length and h the mid-chord depth
+    of the region (δ for the active layer, H_w - δ below it). β = 0 is the uniform grid.
 
     The map is fixed by the model's closures and flow, not by the cell count, so refining the
     grid refines one smooth map and the observed order of convergence is meaningful.
     """
 
-    factor: float = eqx.field(static=True, default=4.0)
-    r_min: float = eqx.field(static=True, default=0.08)
+    factor: float = eqx.field(static=True, default=2.0)
 
-    def ratios(self, model: DrumModel):
-        """(r_active, r_passive): interface cell size over the uniform cell size."""
+    def strengths(self, model: DrumModel):
+        """(β_active, β_passive) of the two tanh maps."""
         L = model.geometry.half_chord
         d = model.flow.delta(L)
         hp = model.geometry.bed_depth(L) - d
         ell = layer_length(model)
-        ra = jnp.clip(self.factor * ell / d, self.r_min, 1.0)
-        rp = jnp.clip(self.factor * ell / hp, self.r_min, 1.0)
-        return ra, rp
+        return (
+            clustering_parameter(self.factor * d / ell),
+            clustering_parameter(self.factor * hp / ell),
+        )
 
     def maps(self, model: DrumModel):
-        ra, rp = self.ratios(model)
-        ba, bp = clustering_parameter(ra), clustering_parameter(rp)
+        ba, bp = self.strengths(model)
+        ba, bp = jnp.maximum(ba, 1e-6), jnp.maximum(bp, 1e-6)
 
         def active(t):  # fine at t = 1 (the interface)
             return jnp.tanh(ba * t) / jnp.tanh(ba)
@@ -111,7 +98,7 @@ class InterfaceClustering(eqx.Module):
         return active, passive
 
     def to_dict(self) -> dict:
-        return {"kind": "interface", "factor": self.factor, "r_min": self.r_min}
+        return {"kind": "interface", "factor": self.factor}
 
 
 def build_grid(

@@ -8,12 +8,14 @@ import jax.numpy as jnp
 
 from .. import turnover
 from ..model import DrumModel
-from .grid import BedGrid
+from .grid import BedGrid, layer_length
 from .steady import SegregationSolution
 
 __all__ = [
     "segregation_index",
     "column_profiles",
+    "interface_value",
+    "logistic_extrapolation",
     "midchord_peak",
     "interface_concentration",
     "steady_outputs",
@@ -32,25 +34,57 @@ def _eta(grid: BedGrid, model: DrumModel):
     return grid.yc / model.geometry.bed_depth(grid.xc)
 
 
+def logistic_extrapolation(c, distance, ell):
+    """C a ``distance`` (m) deeper along a zero-flux logistic of length ``ell``:
+    logit C' = logit C + distance/ℓ, written without logs so that it is smooth for any C."""
+    g = jnp.exp(distance / ell)
+    return c * g / (1.0 + c * (g - 1.0))
+
+
+def interface_value(sol: SegregationSolution, model: DrumModel):
+    """C at y = δ(x)⁻ per column (nx,): the last active cell's value carried to the interface
+    by the interface condition v_p C(1 - C) = D ∂C/∂y (no percolation-diffusion flux into the
+    rigid region), i.e. logit C rising at 1/ℓ, ℓ = D/v_p. Second order in the cell size."""
+    g = sol.grid
+    na = g.n_active
+    y_if = 0.5 * (g.yv[1:, na] + g.yv[:-1, na])
+    c = sol.concentration[:, na - 1]
+    return logistic_extrapolation(c, y_if - g.yc[:, na - 1], layer_length(model))
+
+
+def _column_nodes(sol: SegregationSolution, model: DrumModel):
+    """(y/H_w, C) per column: the cell centres, and y = δ⁻ with :func:`interface_value`, where
+    the fines-rich edge of the active layer (and so the peak) lies."""
+    g = sol.grid
+    na = g.n_active
+    e = _eta(g, model)
+    eta_if = 0.5 * (g.yv[1:, na] + g.yv[:-1, na]) / model.geometry.bed_depth(g.xc[:, 0])
+    c = sol.concentration
+    e = jnp.concatenate([e[:, :na], eta_if[:, None], e[:, na:]], axis=1)
+    vals = jnp.concatenate([c[:, :na], interface_value(sol, model)[:, None], c[:, na:]], axis=1)
+    return e, vals
+
+
 def column_profiles(sol: SegregationSolution, model: DrumModel, s, eta):
     """C(y/H_w) at chord positions ``s`` = x/2L (Fig. 13): each column is interpolated in
-    y/H_w through its cell centres, then the two columns bracketing x are blended linearly.
+    y/H_w through its cell centres and its interface value (:func:`interface_value`), then the
+    two columns bracketing x are blended linearly.
     Returns (len(s), len(eta))."""
     g = sol.grid
     s = jnp.atleast_1d(jnp.asarray(s, float))
     eta = jnp.asarray(eta, float)
-    e = _eta(g, model)
-    cols = jax.vmap(lambda ec, cc: jnp.interp(eta, ec, cc))(e, sol.concentration)
+    e, vals = _column_nodes(sol, model)
+    cols = jax.vmap(lambda ec, cc: jnp.interp(eta, ec, cc))(e, vals)
     sc = g.xc[:, 0] / (2.0 * model.geometry.half_chord)
     return jax.vmap(lambda col: jnp.interp(s, sc, col), in_axes=1, out_axes=1)(cols)
 
 
 def midchord_peak(sol: SegregationSolution, model: DrumModel, s=0.5):
     """(peak C, its y/H_w) of the profile C(y/H_w) at x/2L = ``s``: the peak is the largest value
-    of the piecewise-linear profile (at the cell centres of the two bracketing columns); its
+    of the piecewise-linear profile (at the nodes of the two bracketing columns); its
     position is refined by a parabola through that node and its neighbours."""
     g = sol.grid
-    e = _eta(g, model)
+    e, _ = _column_nodes(sol, model)
     sc = g.xc[:, 0] / (2.0 * model.geometry.half_chord)
     i = jnp.clip(jnp.searchsorted(sc, s) - 1, 0, sc.shape[0] - 2)
     nodes = jnp.sort(jnp.concatenate([e[i], e[i + 1]]))

@@ -18,16 +18,18 @@ from .schemes import fitted_flux
 __all__ = ["make_residual", "residual"]
 
 
-def residual(c, model: DrumModel, options: SegregationOptions, constrained: bool = True):
+def residual(c, model: DrumModel, options: SegregationOptions, constrained: bool = True, grid=None):
     """Net inflow of fines into each cell (m²/s), shape (nx, ny).
 
     With ``constrained`` the last entry is the mass constraint (mean C minus C_f0), which makes
     the steady root unique; without, it is the right-hand side of the transient balance.
+    ``grid`` is ``build_grid(model, ...)`` for these options, built here when not given (the
+    solvers build it once per solve rather than at every Jacobian probe).
     """
     nx, na, npas = options.nx, options.n_active, options.n_passive
     ny = na + npas
     scheme, boundary = options.scheme, options.boundary
-    g = build_grid(model, nx, na, npas, options.stretching)
+    g = build_grid(model, nx, na, npas, options.stretching) if grid is None else grid
     psi, xv = g.psi, g.xv
     jrow = jnp.arange(ny)
     is_active = jrow < na

@@ -13,7 +13,7 @@ from ..linsolve import BorderedBlockBanded
 from ..model import DrumModel
 from .grid import BedGrid, build_grid
 from .options import DEFAULT_OPTIONS, SegregationOptions
-from .residual import make_residual
+from .residual import make_residual, residual
 
 __all__ = [
     "SegregationError",
@@ -56,14 +56,24 @@ def linear_solvers(options: SegregationOptions):
     )
 
 
+def _grid(model, options: SegregationOptions):
+    return build_grid(model, options.nx, options.n_active, options.n_passive, options.stretching)
+
+
 def _newton(model, c0, options: SegregationOptions, max_steps: int):
-    residual = make_residual(options)
     newton_lin, adjoint_lin = linear_solvers(options)
+
+    def fn(c, args):
+        m, g = args
+        return residual(c, m, options, True, g)
+
     sol = optx.root_find(
-        residual,
+        fn,
         optx.Newton(rtol=options.rtol, atol=options.atol, linear_solver=newton_lin),
         c0,
-        args=model,
+        # The grid depends on the model (δ(x), ℓ): as an argument it is built once per solve,
+        # and the implicit adjoint still differentiates through it.
+        args=(model, _grid(model, options)),
         adjoint=optx.ImplicitAdjoint(linear_solver=adjoint_lin),
         max_steps=max_steps,
         throw=False,
@@ -107,8 +117,14 @@ def _solve(model, y0, options: SegregationOptions):
 
     if options.continuation:
         c, ok, steps = jax.lax.cond(ok, lambda _: (c, ok, steps), fallback, None)
-    r = make_residual(options)(jax.lax.stop_gradient(c), jax.lax.stop_gradient(model))
-    grid = build_grid(model, options.nx, options.n_active, options.n_passive, options.stretching)
+    grid = _grid(model, options)
+    r = residual(
+        jax.lax.stop_gradient(c),
+        jax.lax.stop_gradient(model),
+        options,
+        True,
+        jax.lax.stop_gradient(grid),
+    )
     total = model.material.fines_fraction * jnp.sum(grid.area)
     mass_err = (jnp.sum(grid.area * c) - total) / total
     result = optx.RESULTS.where(ok, optx.RESULTS.successful, optx.RESULTS.nonlinear_divergence)

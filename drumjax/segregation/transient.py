@@ -12,7 +12,7 @@ from ..model import DrumModel
 from .grid import BedGrid, build_grid
 from .options import DEFAULT_OPTIONS, SegregationOptions
 from .outputs import segregation_index
-from .residual import make_residual
+from .residual import residual
 from .steady import SegregationError, linear_solvers
 
 __all__ = ["TransientSolution", "solve_transient"]
@@ -33,21 +33,21 @@ class TransientSolution(eqx.Module):
 
 @eqx.filter_jit
 def _transient(model, c0, dt, n_steps, options: SegregationOptions):
-    rhs = make_residual(options, constrained=False)
     o = options
-    area = build_grid(model, o.nx, o.n_active, o.n_passive, o.stretching).area
+    grid = build_grid(model, o.nx, o.n_active, o.n_passive, o.stretching)
+    area = grid.area
     lin = linear_solvers(options)[1]
 
     def implicit_euler(c, args):
-        c_old, m = args
-        return area * (c - c_old) / dt - rhs(c, m)
+        c_old, m, g = args
+        return g.area * (c - c_old) / dt - residual(c, m, o, False, g)
 
     def step(c, _):
         sol = optx.root_find(
             implicit_euler,
             optx.Newton(rtol=o.rtol, atol=o.atol * 1e-2, linear_solver=lin),
             c,
-            args=(c, model),
+            args=(c, model, grid),
             adjoint=optx.ImplicitAdjoint(linear_solver=lin),
             max_steps=30,
             throw=False,
