@@ -73,22 +73,38 @@ def timed(fn, repeat=3):
     return best, out
 
 
+@eqx.filter_jit
+def _residual(c, model, opts):
+    return make_residual(opts)(c, model)
+
+
+@eqx.filter_jit
+def _jacobian_parts(c, model, opts):
+    """The band (by the same cross-coloured probes) and the dense mass row of the Jacobian."""
+    p = opts.scheme.halfwidth
+
+    def mv(v):
+        return jax.jvp(lambda w: make_residual(opts)(w, model), (c,), (v,))[1]
+
+    band = probe_band(mv, opts.shape, p, p, cross=True)
+    e = jnp.zeros(opts.shape).at[-1, -1].set(1.0)
+    last = jax.vjp(lambda w: make_residual(opts)(w, model), c)[1](e)[0]
+    return band, last
+
+
 def scipy_newton(model, opts, tol):
     """Newton with SuperLU on the same residual and Jacobian; returns (C, steps)."""
     import scipy.sparse as sp
     from scipy.sparse.linalg import splu
 
     nx, ny = opts.shape
-    res = jax.jit(lambda c: make_residual(opts)(c, model))
     p = opts.scheme.halfwidth
 
-    @jax.jit
+    def res(c):
+        return _residual(c, model, opts)
+
     def jac_parts(c):
-        mv = lambda v: jax.jvp(lambda w: make_residual(opts)(w, model), (c,), (v,))[1]  # noqa: E731
-        band = probe_band(mv, (nx, ny), p, p, cross=True)
-        e = jnp.zeros((nx, ny)).at[-1, -1].set(1.0)
-        last = jax.vjp(lambda w: make_residual(opts)(w, model), c)[1](e)[0]
-        return band, last
+        return _jacobian_parts(c, model, opts)
 
     ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     rows, cols, keys = [], [], []
