@@ -71,7 +71,7 @@ def _predict(args) -> int:
     conc = None
     if seg_cfg["solve"]:
         from .config import segregation_options
-        from .segregation import SegregationOptions, solve_steady, steady_outputs
+        from .segregation import solve_steady, steady_outputs
 
         options = segregation_options(cfg, str(args.config))
         if args.params:
@@ -89,7 +89,7 @@ def _predict(args) -> int:
         seg = {k: float(v) for k, v in steady_outputs(sol, model).items()}
         seg["solver_iterations"] = int(seg["solver_iterations"])
         summary.update(seg)
-        summary["segregation_options"] = SegregationOptions.to_dict(options)
+        summary["segregation_options"] = options.to_dict()
         g = sol.grid
         eta = np.asarray(g.yc / geo.bed_depth(g.xc))
         conc = pd.DataFrame(

@@ -109,7 +109,7 @@ def _as_object(key, value):
     return table[value]()
 
 
-#: The one default: within 1 % of grid-converged on the paper's case (docs/segregation.md).
+#: The one default. On the paper's case it is 6.1 % below grid-converged (docs/segregation.md).
 DEFAULT_OPTIONS = SegregationOptions()
 
 

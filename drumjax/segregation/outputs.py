@@ -47,9 +47,13 @@ def interface_value(sol: SegregationSolution, model: DrumModel):
     rigid region), i.e. logit C rising at 1/ℓ, ℓ = D/v_p. Second order in the cell size."""
     g = sol.grid
     na = g.n_active
-    y_if = 0.5 * (g.yv[1:, na] + g.yv[:-1, na])
     c = sol.concentration[:, na - 1]
-    return logistic_extrapolation(c, y_if - g.yc[:, na - 1], layer_length(model))
+    return logistic_extrapolation(c, _interface_depth(g) - g.yc[:, na - 1], layer_length(model))
+
+
+def _interface_depth(g: BedGrid):
+    """δ at the column centres (m): the interface grid line, midway between its vertices."""
+    return 0.5 * (g.yv[1:, g.n_active] + g.yv[:-1, g.n_active])
 
 
 def _column_nodes(sol: SegregationSolution, model: DrumModel):
@@ -58,7 +62,7 @@ def _column_nodes(sol: SegregationSolution, model: DrumModel):
     g = sol.grid
     na = g.n_active
     e = _eta(g, model)
-    eta_if = 0.5 * (g.yv[1:, na] + g.yv[:-1, na]) / model.geometry.bed_depth(g.xc[:, 0])
+    eta_if = _interface_depth(g) / model.geometry.bed_depth(g.xc[:, 0])
     c = sol.concentration
     e = jnp.concatenate([e[:, :na], eta_if[:, None], e[:, na:]], axis=1)
     vals = jnp.concatenate([c[:, :na], interface_value(sol, model)[:, None], c[:, na:]], axis=1)

@@ -60,7 +60,7 @@ def _grid(model, options: SegregationOptions):
     return build_grid(model, options.nx, options.n_active, options.n_passive, options.stretching)
 
 
-def _newton(model, c0, options: SegregationOptions, max_steps: int):
+def _newton(model, c0, options: SegregationOptions, max_steps: int, grid=None):
     newton_lin, adjoint_lin = linear_solvers(options)
 
     def fn(c, args):
@@ -73,7 +73,7 @@ def _newton(model, c0, options: SegregationOptions, max_steps: int):
         c0,
         # The grid depends on the model (δ(x), ℓ): as an argument it is built once per solve,
         # and the implicit adjoint still differentiates through it.
-        args=(model, _grid(model, options)),
+        args=(model, _grid(model, options) if grid is None else grid),
         adjoint=optx.ImplicitAdjoint(linear_solver=adjoint_lin),
         max_steps=max_steps,
         throw=False,
@@ -108,16 +108,16 @@ def _continued(model, options: SegregationOptions):
 def _solve(model, y0, options: SegregationOptions):
     """Newton from ``y0``; if it fails, continuation in k_p, then a last Newton solve from the
     continued field that carries the implicit gradient. One algorithm, eager or traced."""
-    c, ok, steps = _newton(model, jax.lax.stop_gradient(y0), options, options.max_steps)
+    grid = _grid(model, options)
+    c, ok, steps = _newton(model, jax.lax.stop_gradient(y0), options, options.max_steps, grid)
 
     def fallback(_):
         cc, ok_c, n = _continued(model, options)
-        c2, ok2, n2 = _newton(model, jax.lax.stop_gradient(cc), options, options.max_steps)
+        c2, ok2, n2 = _newton(model, jax.lax.stop_gradient(cc), options, options.max_steps, grid)
         return c2, ok_c & ok2, steps + n + n2
 
     if options.continuation:
         c, ok, steps = jax.lax.cond(ok, lambda _: (c, ok, steps), fallback, None)
-    grid = _grid(model, options)
     r = residual(
         jax.lax.stop_gradient(c),
         jax.lax.stop_gradient(model),
