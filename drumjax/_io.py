@@ -1,55 +1,59 @@
-"""Atomic output folders: everything is written to a temporary sibling, then moved in place."""
+"""Writing results: JSON with non-finite values refused, file hashes and provenance records."""
 
 from __future__ import annotations
 
-import contextlib
+import hashlib
 import json
 import math
-import os
-import shutil
-import tempfile
+import sys
 from pathlib import Path
 
-__all__ = ["atomic_output_dir", "to_jsonable", "write_json"]
+from .errors import ComputationError
+
+__all__ = ["provenance", "sha256", "to_jsonable", "write_json"]
 
 
-@contextlib.contextmanager
-def atomic_output_dir(out, force: bool = True):
-    """Yield a temporary folder; on success its files replace those in ``out``.
-
-    On any exception the temporary folder is removed and ``out`` is left as it was.
-    """
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out}: exists and is not a folder")
-    if out.exists() and not force and any(out.iterdir()):
-        raise FileExistsError(f"{out}: folder exists and is not empty (use --force)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        yield tmp
-        if out.exists():
-            backup = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-            os.replace(out, backup / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(backup, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+def sha256(path) -> str:
+    """The SHA-256 hex digest of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
-def to_jsonable(obj):
-    """Convert JAX/NumPy scalars and arrays to plain Python for JSON."""
+def provenance(config_path=None, inputs=None, options=None) -> dict:
+    """What a result was made from: drumjax version, command line, the config file and every
+    input file (path and SHA-256), and the segregation solver options when there are any."""
+    from . import __version__
+
+    files = {}
+    if config_path is not None:
+        files["config"] = config_path
+    files.update({k: v for k, v in (inputs or {}).items() if v is not None})
+    out = {
+        "drumjax_version": __version__,
+        "command": ["drumjax", *sys.argv[1:]] if sys.argv and sys.argv[0] else None,
+        "input_sha256": {
+            k: {"path": str(Path(v).resolve()), "sha256": sha256(v)} for k, v in files.items()
+        },
+    }
+    if options is not None:
+        out["segregation_options"] = options.to_dict()
+    return out
+
+
+def to_jsonable(obj, where: str = ""):
+    """Convert JAX/NumPy scalars and arrays to plain Python for JSON; a NaN or infinity raises
+    :class:`ComputationError` naming its key."""
     if isinstance(obj, dict):
-        return {k: to_jsonable(v) for k, v in obj.items()}
+        return {k: to_jsonable(v, f"{where}.{k}" if where else str(k)) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [to_jsonable(v) for v in obj]
+        return [to_jsonable(v, f"{where}[{i}]") for i, v in enumerate(obj)]
     if hasattr(obj, "tolist"):
-        return to_jsonable(obj.tolist())
+        return to_jsonable(obj.tolist(), where)
     if isinstance(obj, float) and not math.isfinite(obj):
-        raise ValueError(f"refusing to write non-finite value {obj} to JSON")
+        raise ComputationError(f"result {where or 'value'} = {obj!r} is not finite; not written")
     return obj
 
 

@@ -11,6 +11,8 @@ SI units throughout (m, s, kg).
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -34,7 +36,11 @@ __all__ = [
 
 #: Minimum void-diameter ratio E_m = 2/√3 - 1 ≈ 0.1547: the critical size ratio for spontaneous
 #: percolation (Savage & Lun 1988; Bridgwater et al. 1985).
-E_MIN = 2.0 / jnp.sqrt(3.0) - 1.0
+E_MIN = 2.0 / math.sqrt(3.0) - 1.0
+
+
+#: The default M/N: Eq. 8c gives ν_s = 0.6 for a monodisperse bed (see PackingConstants).
+M_OVER_N = (1.0 / 0.9 - 1.0) / 0.16
 
 
 class PackingConstants(eqx.Module):
@@ -46,13 +52,10 @@ class PackingConstants(eqx.Module):
     k_LT = 1, k_AV = 1, Ē = 0.4 and M/N = (1/0.9 - 1)/0.16 = 0.6944.
     """
 
-    m_over_n: jax.Array = eqx.field(converter=jnp.asarray, default=(1.0 / 0.9 - 1.0) / 0.16)
+    m_over_n: jax.Array = eqx.field(converter=jnp.asarray, default=M_OVER_N)
     k_av: jax.Array = eqx.field(converter=jnp.asarray, default=1.0)
     k_lt: jax.Array = eqx.field(converter=jnp.asarray, default=1.0)
     e_bar: jax.Array = eqx.field(converter=jnp.asarray, default=0.4)
-
-
-DEFAULT_PACKING = PackingConstants()
 
 
 class Material(eqx.Module):
@@ -72,7 +75,7 @@ class Material(eqx.Module):
     friction: jax.Array = eqx.field(converter=jnp.asarray, default=0.15)
     drag_coefficient: jax.Array = eqx.field(converter=jnp.asarray, default=0.44)
     fluid_density: jax.Array = eqx.field(converter=jnp.asarray, default=1.2)
-    packing: PackingConstants = DEFAULT_PACKING
+    packing: PackingConstants = eqx.field(default_factory=PackingConstants)
 
     @property
     def size_ratio(self):
@@ -110,13 +113,13 @@ def _void_term(E, e_bar):
     return (E + e_bar - E_MIN + 1.0) * jnp.exp(-(E - E_MIN) / (e_bar - E_MIN))
 
 
-def savage_lun_vp0(sigma, eta, packing: PackingConstants = DEFAULT_PACKING):
+def savage_lun_vp0(sigma, eta, packing: PackingConstants | None = None):
     """Dimensionless percolation coefficient v_p0 (Eq. 7a, with ΔE from Eq. 7b).
 
     E_b is clamped at E_m: a small particle that is below the critical size ratio finds every
     void large enough, so its capture probability stops growing.
     """
-    p = packing
+    p = PackingConstants() if packing is None else packing
     E_a = (1.0 + eta) / (1.0 + eta * sigma)
     E_b = jnp.maximum((1.0 + eta) * sigma / (1.0 + eta * sigma), E_MIN)
     dE = _void_term(E_b, p.e_bar) - _void_term(E_a, p.e_bar)
@@ -126,9 +129,9 @@ def savage_lun_vp0(sigma, eta, packing: PackingConstants = DEFAULT_PACKING):
     return num / den * dE
 
 
-def solids_fraction(sigma, eta, packing: PackingConstants = DEFAULT_PACKING):
+def solids_fraction(sigma, eta, packing: PackingConstants | None = None):
     """Solids volume fraction ν_s of the mixture (Eq. 8c)."""
-    p = packing
+    p = PackingConstants() if packing is None else packing
     ratio = (1.0 + eta * sigma) ** 2 / ((1.0 + eta) * (1.0 + eta * sigma**2))
     num = 2.0 * (1.0 + eta) * (1.0 + eta * sigma**3)
     den = (

@@ -14,6 +14,7 @@ from pathlib import Path
 import jax.numpy as jnp
 
 from .closures import (
+    M_OVER_N,
     DingDiffusion,
     FanDiffusion,
     Material,
@@ -21,6 +22,7 @@ from .closures import (
     SavageLunPercolation,
     SchlickPercolation,
 )
+from .errors import InputError
 from .flow import FlowError, check_flow, make_flow
 from .geometry import DrumGeometry, rpm_to_omega
 from .model import DrumModel
@@ -32,7 +34,7 @@ from .segregation.schemes import SCHEMES
 __all__ = ["ConfigError", "load_config", "model_from_config", "load_model", "CONFIG_SCHEMA"]
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A configuration file is missing a key, has an unknown key, or holds an invalid value."""
 
 
@@ -156,7 +158,7 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         ),
     },
     "packing": {
-        "m_over_n": Key("number", default=PackingConstants().m_over_n.item(), low=0.0, doc="M/N"),
+        "m_over_n": Key("number", default=M_OVER_N, low=0.0, doc="M/N"),
         "k_av": Key("number", default=1.0, low=0.0, doc="k_AV"),
         "k_lt": Key("number", default=1.0, low=0.0, doc="k_LT"),
         "e_bar": Key("number", default=0.4, low=0.0, doc="Ē, mean void diameter ratio"),

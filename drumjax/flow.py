@@ -13,13 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import InputError
 from .geometry import G_DEFAULT, DrumGeometry
 from .profiles import Profile, as_profile
 
 __all__ = ["FlowModel", "FlowError", "make_flow", "check_flow"]
 
 
-class FlowError(ValueError):
+class FlowError(InputError):
     """Raised when a flow specification is physically invalid."""
 
 

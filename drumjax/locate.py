@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import InputError, read_text
+
 __all__ = [
     "LoRError",
     "read_adac",
@@ -40,9 +42,12 @@ __all__ = [
 #: 42 rpm file states 250 events per slice (with f_opt = 0.05 for its own locator).
 DEFAULT_SAMPLE_SIZE = 250
 DEFAULT_FOPT = 0.5
+#: Smallest eigenvalue of the mean (I - n nᵀ) of a sample's kept lines below which the lines are
+#: taken as parallel (an rms angle to their mean direction under about 0.06°): no location.
+MIN_LINE_SPREAD = 1e-6
 
 
-class LoRError(ValueError):
+class LoRError(InputError):
     """A LoR file is unreadable or invalid; the message names the file, line and column."""
 
 
@@ -79,7 +84,7 @@ def _parse_rows(path: Path, lines, start, ncol, names):
             )
         rows.append(vals)
     if not rows:
-        raise LoRError(f"{path}: no LoR rows found")
+        raise LoRError(f"{path}: no rows of {ncol} numbers ({' '.join(names)}) found")
     return np.asarray(rows)
 
 
@@ -92,11 +97,23 @@ def _is_float(s):
 
 
 def _first_data_line(lines, ncol):
+    # The header is text; the first all-numeric line starts the data, whatever its width, so
+    # that a file with the wrong column count is reported as such.
     for k, line in enumerate(lines):
         parts = line.split()
-        if len(parts) == ncol and all(_is_float(p) for p in parts):
+        if parts and all(_is_float(p) for p in parts):
             return k
     return len(lines)
+
+
+def _read_lines(path: Path) -> list[str]:
+    try:
+        text = read_text(path, "LoR file")
+    except InputError as exc:
+        raise LoRError(str(exc)) from None
+    if not text.strip():
+        raise LoRError(f"{path}: the file is empty")
+    return text.splitlines()
 
 
 def read_adac(path, separation=None) -> np.ndarray:
@@ -104,10 +121,7 @@ def read_adac(path, separation=None) -> np.ndarray:
     and mm). The screen separation (mm) is ``separation`` or the header's ``Separation=``.
     Returns LoRs (n, 7): t (s), x1, y1, 0, x2, y2, separation (m), sorted by time."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise LoRError(f"{path}: no such file") from None
+    lines = _read_lines(path)
     start = _first_data_line(lines, 5)
     header = "\n".join(lines[:start])
     m = re.search(r"Separation\s*=\s*([0-9.eE+-]+)", header)
@@ -131,10 +145,7 @@ def read_lors(path, time_unit="ms", length_unit="mm") -> np.ndarray:
     path = Path(path)
     ts = {"s": 1.0, "ms": 1e-3}[time_unit]
     ls = {"m": 1.0, "mm": 1e-3}[length_unit]
-    try:
-        lines = [ln.replace(",", " ") for ln in path.read_text().splitlines()]
-    except FileNotFoundError:
-        raise LoRError(f"{path}: no such file") from None
+    lines = [ln.replace(",", " ") for ln in _read_lines(path)]
     start = _first_data_line(lines, 7)
     d = _parse_rows(path, lines, start, 7, ("t", "x1", "y1", "z1", "x2", "y2", "z2"))
     d[:, 0] *= ts
@@ -186,6 +197,13 @@ def _birmingham_sample(lors, valid, fopt, n_iter):
     d = _distances(p, a, n)
     err = jnp.sqrt(jnp.sum(w * d**2) / jnp.sum(w))
     t = jnp.sum(w * lors[:, 0]) / jnp.sum(w)
+    # Lines (nearly) all parallel leave the point free along them: no location at all.
+    wn = w[:, None] * n
+    spread = jnp.linalg.eigvalsh(jnp.eye(3) - wn.T @ n / jnp.sum(w))[0]
+    p, err = (
+        jnp.where(spread > MIN_LINE_SPREAD, p, jnp.nan),
+        jnp.where(spread > MIN_LINE_SPREAD, err, jnp.nan),
+    )
     return jnp.concatenate([t[None], p, err[None], jnp.sum(w)[None]])
 
 
@@ -196,10 +214,36 @@ def _locate_batch(samples, valid, fopt):
 
 def _windows(n, size, overlap):
     if overlap >= size:
-        raise ValueError(f"overlap = {overlap} must be smaller than the sample size {size}")
+        raise LoRError(f"--overlap {overlap!r}: must be smaller than --sample-size {size!r}")
     step = size - overlap
     starts = np.arange(0, max(n - size, 0) + 1, step)
     return starts[:, None] + np.arange(size)[None, :]
+
+
+def check_locate_options(n_lors, n_tracers, sample_size, overlap, fopt, removal_radius=0.0):
+    """Raise :class:`LoRError` naming the option when the locator cannot run with these."""
+    for name, v in (("--tracers", n_tracers), ("--sample-size", sample_size)):
+        if isinstance(v, bool) or not isinstance(v, int | np.integer):
+            raise LoRError(f"{name} {v!r}: must be a whole number")
+    if n_tracers < 1:
+        raise LoRError(f"--tracers {n_tracers!r}: must be 1 or more")
+    if sample_size < 4:
+        raise LoRError(f"--sample-size {sample_size!r}: need at least 4 LoRs")
+    if sample_size < 4 * n_tracers:
+        raise LoRError(
+            f"--sample-size {sample_size!r}: need at least 4 LoRs per tracer "
+            f"(--tracers {n_tracers!r})"
+        )
+    if not overlap >= 0:
+        raise LoRError(f"--overlap {overlap!r}: must be 0 or more")
+    if overlap >= sample_size:
+        raise LoRError(f"--overlap {overlap!r}: must be smaller than --sample-size {sample_size!r}")
+    if not 0 < fopt <= 1:
+        raise LoRError(f"--fopt {fopt!r}: must lie in (0, 1]")
+    if not removal_radius >= 0:
+        raise LoRError(f"--removal-radius-mm {1e3 * removal_radius!r}: must be 0 or more")
+    if n_lors < sample_size:
+        raise LoRError(f"only {n_lors} LoRs, fewer than one sample (--sample-size {sample_size!r})")
 
 
 def birmingham(
@@ -207,11 +251,8 @@ def birmingham(
 ) -> np.ndarray:
     """Locate one tracer per sample of ``sample_size`` LoRs (``overlap`` shared with the next).
     Returns (n_samples, 6): t (s), x, y, z (m), error (m), kept lines."""
-    if not 0 < fopt <= 1:
-        raise ValueError(f"fopt = {fopt}: must lie in (0, 1]")
-    if sample_size < 4:
-        raise ValueError(f"sample_size = {sample_size}: need at least 4 LoRs")
     lors = np.asarray(lors, float)
+    check_locate_options(lors.shape[0], 1, sample_size, overlap, fopt)
     ok = np.ones(lors.shape[0], bool) if valid is None else np.asarray(valid, bool)
     idx = _windows(lors.shape[0], sample_size, overlap)
     out = []
@@ -241,6 +282,7 @@ def locate_tracers(
     lors = np.asarray(lors, float)
     if fopt is None:
         fopt = DEFAULT_FOPT if n_tracers == 1 else 0.6 / n_tracers
+    check_locate_options(lors.shape[0], n_tracers, sample_size, overlap, fopt, removal_radius)
     idx = _windows(lors.shape[0], sample_size, overlap)
     res = []
     for a in range(0, idx.shape[0], chunk):
@@ -313,3 +355,117 @@ def fit_circle(t, pos) -> Circle:
     omega = float(np.polyfit(t, ang, 1)[0])
     rms = float(np.sqrt(np.mean((np.hypot(u - a, v - b) - r) ** 2)))
     return Circle(centre, r, nrm, omega, rms)
+
+
+#: Every file ``locate`` writes.
+LOCATE_FILES = ("trajectories.csv", "summary.json")
+
+
+def run_locate(
+    lors_path,
+    fmt="adac",
+    separation=None,
+    time_unit="ms",
+    length_unit="mm",
+    n_tracers=1,
+    sample_size=DEFAULT_SAMPLE_SIZE,
+    overlap=0,
+    fopt=None,
+    removal_radius=0.01,
+    max_speed=2.0,
+    max_gap=0.1,
+    max_error_factor=2.0,
+    min_points=10,
+    progress=print,
+):
+    """Read a LoR file, locate its tracers and link them into trajectories: what ``drumjax
+    locate`` computes. Returns (trajectories DataFrame in s and m, summary dict)."""
+    import pandas as pd
+
+    from ._io import provenance
+
+    if fopt is None:
+        fopt = DEFAULT_FOPT if n_tracers == 1 else 0.6 / n_tracers
+    check_locate_options(sample_size, n_tracers, sample_size, overlap, fopt, removal_radius)
+    for name, v, low in (
+        ("--max-speed", max_speed, 0.0),
+        ("--max-gap", max_gap, 0.0),
+        ("--max-error-factor", max_error_factor, 0.0),
+    ):
+        if not (np.isfinite(v) and v > low):
+            raise LoRError(f"{name} {v!r}: must be a positive number")
+    if not (isinstance(min_points, int) and min_points >= 1):
+        raise LoRError(f"--min-points {min_points!r}: must be a whole number >= 1")
+    if fmt == "adac":
+        lors = read_adac(lors_path, separation)
+    elif fmt == "3d":
+        lors = read_lors(lors_path, time_unit, length_unit)
+    else:
+        raise LoRError(f"--format {fmt!r}: must be 'adac' or '3d'")
+    check_locate_options(lors.shape[0], n_tracers, sample_size, overlap, fopt, removal_radius)
+    if progress:
+        progress(f"locating {n_tracers} tracer(s) in {lors.shape[0]} LoRs ...")
+    pts = locate_tracers(lors, n_tracers, sample_size, overlap, fopt, removal_radius)
+    found = np.all(np.isfinite(pts[:, 1:5]), axis=1)
+    warnings_ = []
+    if not found.all():
+        warnings_.append(
+            f"{int((~found).sum())} of {found.size} samples had (nearly) parallel lines of "
+            "response, which fix no point along them: no location for those samples"
+        )
+    pts = pts[found]
+    if pts.shape[0] == 0:
+        raise LoRError(
+            f"{lors_path}: no sample could be located (all lines of response nearly parallel)"
+        )
+    med = float(np.median(pts[:, 4]))
+    max_err = max_error_factor * med
+    if progress:
+        progress(f"linking {pts.shape[0]} locations into trajectories ...")
+    ids = link_trajectories(pts, max_speed, max_gap, max_err)
+    keep = ids >= 0
+    # Renumber tracks by size, dropping fragments shorter than min_points.
+    uniq, counts = np.unique(ids[keep], return_counts=True)
+    order = [u for _, u in sorted(zip(counts, uniq, strict=True), reverse=True)]
+    sizes = dict(zip(uniq, counts, strict=True))
+    new = {u: k for k, u in enumerate([u for u in order if sizes[u] >= min_points])}
+    tid = np.array([new.get(i, -1) for i in ids])
+    m = tid >= 0
+    traj = pd.DataFrame(
+        {
+            "t_s": pts[m, 0],
+            "x_m": pts[m, 1],
+            "y_m": pts[m, 2],
+            "z_m": pts[m, 3],
+            "error_m": pts[m, 4],
+            "tracer_id": tid[m],
+        }
+    ).sort_values(["tracer_id", "t_s"], kind="stable")
+    tracks = {}
+    for k, g in traj.groupby("tracer_id"):
+        tracks[str(k)] = {
+            "points": len(g),
+            "t_start_s": float(g.t_s.min()),
+            "t_end_s": float(g.t_s.max()),
+            "median_error_m": float(g.error_m.median()),
+        }
+    if not tracks:
+        warnings_.append(
+            f"no trajectory has --min-points {min_points} points; trajectories.csv is empty"
+        )
+    summary = {
+        "lors": int(lors.shape[0]),
+        "duration_s": float(lors[-1, 0] - lors[0, 0]),
+        "sample_size": sample_size,
+        "overlap": overlap,
+        "fopt": float(fopt),
+        "tracers_per_sample": n_tracers,
+        "located": int(pts.shape[0]),
+        "kept": int(m.sum()),
+        "median_error_m": med,
+        "max_error_m": max_err,
+        "trajectories": tracks,
+        "warnings": warnings_,
+        "provenance": provenance(None, {"lors": lors_path}),
+    }
+    return traj, summary

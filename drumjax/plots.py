@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
+
 import matplotlib
 
+# Figures are only ever written to files; a display backend would need a display.
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .errors import InputError  # noqa: E402
 from .geometry import bed_basis, bed_to_lab  # noqa: E402
 from .model import DrumModel  # noqa: E402
 
 __all__ = [
+    "FigureOptions",
+    "save_figure",
     "plot_bed",
     "plot_concentration_map",
     "plot_velocity_field",
@@ -27,6 +34,41 @@ __all__ = [
     "plot_tornado",
     "plot_turnover_ratio_sweep",
 ]
+
+
+FIGURE_FORMATS = ("png", "svg", "pdf")
+
+
+@dataclass(frozen=True)
+class FigureOptions:
+    """How figures are saved: file formats (png, svg, pdf) and the raster resolution (dpi)."""
+
+    formats: tuple = ("png",)
+    dpi: int = 150
+
+    def __post_init__(self):
+        bad = [f for f in self.formats if f not in FIGURE_FORMATS]
+        if bad or not self.formats:
+            first = bad[0] if bad else ""
+            choices = ", ".join(FIGURE_FORMATS)
+            raise InputError(f"--figure-format {first!r}: must be one of {choices}")
+        if not 50 <= self.dpi <= 1200:
+            raise InputError(f"--dpi {self.dpi!r}: must lie in [50, 1200]")
+
+    def names(self, stem: str) -> list[str]:
+        """The file names a figure ``stem`` is saved under."""
+        return [f"{stem}.{f}" for f in self.formats]
+
+
+def save_figure(fig, folder, stem: str, options: FigureOptions | None = None) -> list[str]:
+    """Save ``fig`` as ``folder/stem.<format>`` for each of ``options.formats``, close it, and
+    return the file names."""
+    options = options or FigureOptions()
+    names = options.names(stem)
+    for name in names:
+        fig.savefig(Path(folder) / name, dpi=options.dpi, bbox_inches="tight")
+    plt.close(fig)
+    return names
 
 
 def _drum_wall(ax, radius, **style):

@@ -14,6 +14,8 @@ batch of input sets with ``vmap``, the batch axis sharded across devices (``jax.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -39,6 +41,8 @@ __all__ = [
     "fd_jacobian",
     "fit_influence",
     "sweep",
+    "run_sensitivity",
+    "write_sensitivity",
 ]
 
 PARAMETERS = (
@@ -309,3 +313,129 @@ def sweep(
         "outputs": OUTPUTS,
         "conditions": cols,
     }
+
+
+#: Every file ``sensitivity`` writes (figures in the default png format).
+SENSITIVITY_FILES = (
+    "elasticities.csv",
+    "elasticities.md",
+    "sweep.csv",
+    "summary.json",
+    "tornado.png",
+    "turnover_ratio_sweep.png",
+)
+
+
+def run_sensitivity(config, progress=print) -> dict:
+    """Elasticities at the configured point and the C_f0 × rpm sweep of ``config``: what
+    ``drumjax sensitivity`` computes. Returns a dict of tables (DataFrames), arrays for the
+    figures and the JSON summary."""
+    import pandas as pd
+
+    from ._io import provenance
+    from .config import ConfigError, load_model, segregation_options
+    from .turnover import turnover_ratio_eq22a
+
+    model, cfg = load_model(config)
+    sc = cfg["sensitivity"]
+    where = f"{config}: [sensitivity]"
+    options = segregation_options(cfg, str(config))
+    knots = tuple(sc["lambda_knots"])
+    x = base_inputs(model, knots)
+    names = sc["inputs"] or list(x)
+    bad = [n for n in names if n not in x]
+    if bad:
+        raise ConfigError(f"{where} inputs entry {bad[0]!r}: must be one of {', '.join(x)}")
+    rpm0 = cfg["drum"]["rpm"]
+    rpms = sc["sweep_rpm"] or [0.5 * rpm0, rpm0, 1.5 * rpm0]
+    r = np.asarray(rpms, float)
+    if not np.all(np.isfinite(r) & (r > 0)):
+        raise ConfigError(f"{where} sweep_rpm = {list(rpms)!r}: values must be positive")
+    cf = np.asarray(sc["sweep_fines_fraction"], float)
+    if cf.size == 0 or np.any(~((cf > 0) & (cf < 1))):
+        raise ConfigError(f"{where} sweep_fines_fraction = {cf.tolist()!r}: need values in (0, 1)")
+    if progress:
+        progress(
+            f"elasticities of {len(OUTPUTS)} outputs to {len(names)} inputs on {options.label} "
+            "(compiling the solve and its gradient, about a minute) ..."
+        )
+    s = sensitivities(model, names, knots, options)
+    rows = pd.DataFrame(s["elasticity"].T, index=list(names), columns=list(s["outputs"]))
+    rows.insert(0, "value_si", s["values"])
+    rows.index.name = "input"
+    R, C = np.meshgrid(r, cf, indexing="ij")
+    if progress:
+        progress(f"sweep of {R.size} cases ({len(rpms)} rpm x {cf.size} C_f0) ...")
+    sw = sweep(
+        model,
+        {"rpm": R.ravel(), "fines_fraction": C.ravel()},
+        knots,
+        options,
+        gradients=False,
+        inputs=x,
+    )
+    y = sw["y"]
+    o = list(OUTPUTS)
+    ratio = y[:, o.index("turnover_ratio")].reshape(R.shape)
+    peak = y[:, o.index("peak_concentration")].reshape(R.shape)
+    r22a = np.asarray(turnover_ratio_eq22a(C, peak))
+    sweep_df = pd.DataFrame({"rpm": R.ravel(), "fines_fraction": C.ravel()})
+    for k in o:
+        sweep_df[k] = y[:, o.index(k)]
+    sweep_df["turnover_ratio_eq22a"] = r22a.ravel()
+    spread = {
+        f"{v:g}": float((ratio[i].max() - ratio[i].min()) / ratio[i].mean())
+        for i, v in enumerate(rpms)
+    }
+    summary = {
+        "outputs": dict(zip(s["outputs"], s["y"].tolist(), strict=True)),
+        "inputs": dict(zip(names, s["values"].tolist(), strict=True)),
+        "turnover_ratio_relative_spread_over_fines_fraction": spread,
+        "segregation_options": options.to_dict(),
+        "config": cfg,
+        "provenance": provenance(config, None, options),
+    }
+    return {
+        "elasticities": rows,
+        "sweep": sweep_df,
+        "summary": summary,
+        "names": list(names),
+        "elasticity": s["elasticity"],
+        "outputs": list(s["outputs"]),
+        "rpms": list(rpms),
+        "fines_fraction": cf,
+        "ratio": ratio,
+        "ratio_eq22a": r22a,
+        "title": f"{Path(config).stem}: {rpm0:g} rpm",
+    }
+
+
+def write_sensitivity(res: dict, folder, figures=None) -> list[str]:
+    """Write the tables, elasticities.md, summary.json and figures of :func:`run_sensitivity`
+    into ``folder``; returns the file names."""
+    from ._io import write_json
+    from .plots import plot_tornado, plot_turnover_ratio_sweep, save_figure
+
+    folder = Path(folder)
+    rows, o = res["elasticities"], list(OUTPUTS)
+    rows.to_csv(folder / "elasticities.csv")
+    md = ["| input | value (SI) | " + " | ".join(o) + " |", "|---|---|" + "---|" * len(o)]
+    for n, r in rows.iterrows():
+        md.append(f"| {n} | {r['value_si']:.4g} | " + " | ".join(f"{r[k]:+.3f}" for k in o) + " |")
+    (folder / "elasticities.md").write_text(
+        "Elasticities d ln(output) / d ln(input) at the configured point.\n\n"
+        + "\n".join(md)
+        + "\n"
+    )
+    res["sweep"].to_csv(folder / "sweep.csv", index=False)
+    write_json(folder / "summary.json", res["summary"])
+    written = ["elasticities.csv", "elasticities.md", "sweep.csv", "summary.json"]
+    fig = plot_tornado(res["names"], res["elasticity"], res["outputs"])
+    fig.suptitle(res["title"])
+    written += save_figure(fig, folder, "tornado", figures)
+    fig = plot_turnover_ratio_sweep(
+        res["fines_fraction"], res["rpms"], res["ratio"], res["ratio_eq22a"]
+    )
+    fig.suptitle(res["title"])
+    written += save_figure(fig, folder, "turnover_ratio_sweep", figures)
+    return written

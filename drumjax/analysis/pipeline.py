@@ -571,7 +571,26 @@ def _nan_to_none(obj):
     return obj
 
 
-def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path) -> list:
+FIGURE_STEMS = (
+    "velocity_field",
+    "occupancy",
+    "velocity_profiles",
+    "surface_velocity",
+    "axial_occupancy",
+    "msd",
+)
+#: Every file ``analyse`` writes (figures in the default png format).
+OUTPUT_FILES = (
+    *PROFILE_FILES.values(),
+    *OTHER_FILES.values(),
+    "msd.csv",
+    "axial_occupancy.csv",
+    "summary.json",
+    *(f"{s}.png" for s in FIGURE_STEMS),
+)
+
+
+def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) -> list:
     """Write tables (CSV), summary.json and figures into folder ``tmp``; return file names."""
     import pandas as pd
 
@@ -601,20 +620,16 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path) -> list:
     written.append("summary.json")
     R = result.frame.radius
     figs = {
-        "velocity_field.png": plots.plot_velocity_field(result.tables["velocity_field"], R).figure,
-        "occupancy.png": plots.plot_occupancy_maps(
+        "velocity_field": plots.plot_velocity_field(result.tables["velocity_field"], R).figure,
+        "occupancy": plots.plot_occupancy_maps(
             result.arrays["lab_edges_m"], result.arrays["occupancy"], R
         ),
-        "velocity_profiles.png": plots.plot_velocity_profiles(
+        "velocity_profiles": plots.plot_velocity_profiles(
             result.tables["velocity_profiles"], cfg["analysis"]["profile_positions"]
         ),
-        "surface_velocity.png": plots.plot_surface_velocity(
-            result.tables["surface_velocity"]
-        ).figure,
-        "axial_occupancy.png": plots.plot_axial_occupancy(
-            e, result.arrays["axial_occupancy"]
-        ).figure,
-        "msd.png": plots.plot_msd(
+        "surface_velocity": plots.plot_surface_velocity(result.tables["surface_velocity"]).figure,
+        "axial_occupancy": plots.plot_axial_occupancy(e, result.arrays["axial_occupancy"]).figure,
+        "msd": plots.plot_msd(
             result.arrays["msd"],
             dict(
                 zip(
@@ -625,8 +640,7 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path) -> list:
             ),
         ).figure,
     }
-    for name, fig in figs.items():
-        fig.savefig(tmp / name, dpi=130)
-        plots.plt.close(fig)
-        written.append(name)
+    assert tuple(figs) == FIGURE_STEMS
+    for stem, fig in figs.items():
+        written += plots.save_figure(fig, tmp, stem, figures)
     return written

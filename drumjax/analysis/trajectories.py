@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
+
 __all__ = [
     "TrajectoryError",
     "Trajectories",
@@ -26,7 +28,7 @@ DEFAULT_COLUMNS = {"t": "t", "x": "x", "y": "y", "z": "z"}
 OPTIONAL_COLUMNS = ("id", "diameter", "error")
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(InputError):
     """A trajectory file is unreadable or invalid; the message names the file, row and column."""
 
 

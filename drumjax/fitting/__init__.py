@@ -27,7 +27,14 @@ from .core import (
 from .kinetics import fit_kinetics
 from .observations import ObservationError, Observations, observations_from_tables, read_profiles
 from .parameters import GROUPS, Param, Parametrisation, build_parametrisation
-from .report import apply_params, band, predicted_table, write_fit_outputs
+from .report import (
+    FIT_FILES,
+    apply_params,
+    band,
+    predicted_table,
+    read_params,
+    write_fit_outputs,
+)
 
 __all__ = [
     "CONDITION_SCHEMA",
@@ -42,7 +49,9 @@ __all__ = [
     "Param",
     "Parametrisation",
     "Problem",
+    "FIT_FILES",
     "apply_params",
+    "read_params",
     "band",
     "build_parametrisation",
     "condition_residuals",

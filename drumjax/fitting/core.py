@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ..errors import ComputationError
 from ..model import DrumModel
 from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
 from .observations import Observations
@@ -41,7 +42,7 @@ FAILED_SOLVE_RESIDUAL = 1e3
 _COMPILED: dict = {}
 
 
-class FitError(RuntimeError):
+class FitError(ComputationError):
     """The fit could not be carried out (non-finite residuals, a failed solve at the optimum)."""
 
 

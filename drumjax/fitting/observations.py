@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
+
 __all__ = [
     "Observations",
     "observations_from_tables",
@@ -42,7 +44,7 @@ REQUIRED = {
 _UNIT_SUFFIX = re.compile(r"_(mm|cm|um|km|in|ft|mm_s|cm_s|m_min|mm_ms|ms|s|deg|pct|percent)$")
 
 
-class ObservationError(ValueError):
+class ObservationError(InputError):
     """A profile table is missing, empty, or has the wrong columns or units."""
 
 

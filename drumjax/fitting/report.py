@@ -11,10 +11,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import InputError, read_text
 from .core import FitResult, Problem
 from .observations import UNITS
 
-__all__ = ["fit_record", "predicted_table", "write_fit_outputs", "apply_params", "band"]
+__all__ = [
+    "fit_record",
+    "predicted_table",
+    "write_fit_outputs",
+    "apply_params",
+    "read_params",
+    "band",
+]
 
 
 def band(problem: Problem, result: FitResult, fn):
@@ -176,14 +184,14 @@ def predicted_table(problem: Problem, result: FitResult):
     return pd.concat(rows, ignore_index=True)
 
 
-def _figures(tmp, problem, result, table, profile):
+def _figures(tmp, problem, result, table, profile, options=None):
     from ..plots import (
         plot_concentration_profiles,
         plot_fit_curves,
         plot_profile_likelihood,
         plot_residuals,
         plot_velocity_profiles,
-        plt,
+        save_figure,
     )
 
     written = []
@@ -210,10 +218,7 @@ def _figures(tmp, problem, result, table, profile):
                 mp[p] = (yy, np.asarray(m.flow.u(2 * L * p, yy)))
             fig = plot_velocity_profiles(rows, pos, model_profiles=mp, data_style="o")
             fig.suptitle(f"{c.name}: u(y), measured and fitted")
-            name = f"velocity_profiles_fit{sfx}.png"
-            fig.savefig(tmp / name, dpi=130)
-            plt.close(fig)
-            written.append(name)
+            written += save_figure(fig, tmp, f"velocity_profiles_fit{sfx}", options)
         tc = t[t.observation == "concentration"]
         if len(tc):
             from ..segregation import column_profiles, solve_steady
@@ -233,10 +238,7 @@ def _figures(tmp, problem, result, table, profile):
                 model=(eta, prof),
             )
             fig.suptitle(f"{c.name}: fines concentration C(y/H_w), measured and fitted")
-            name = f"concentration_profiles_fit{sfx}.png"
-            fig.savefig(tmp / name, dpi=130)
-            plt.close(fig)
-            written.append(name)
+            written += save_figure(fig, tmp, f"concentration_profiles_fit{sfx}", options)
     s = np.linspace(0.0, 1.0, 101)
     curves = {}
     par = problem.par
@@ -251,18 +253,12 @@ def _figures(tmp, problem, result, table, profile):
         entry["u_s_data"] = (su.x_over_2L.to_numpy(), su.measured.to_numpy(), su.sigma.to_numpy())
         curves[c.name] = entry
     fig = plot_fit_curves(s, curves)
-    fig.savefig(tmp / "lambda_us_fit.png", dpi=130)
-    plt.close(fig)
-    written.append("lambda_us_fit.png")
+    written += save_figure(fig, tmp, "lambda_us_fit", options)
     fig = plot_residuals(table)
-    fig.savefig(tmp / "residuals.png", dpi=130)
-    plt.close(fig)
-    written.append("residuals.png")
+    written += save_figure(fig, tmp, "residuals", options)
     if profile is not None:
         fig = plot_profile_likelihood(profile)
-        fig.savefig(tmp / "profile_likelihood.png", dpi=130)
-        plt.close(fig)
-        written.append("profile_likelihood.png")
+        written += save_figure(fig, tmp, "profile_likelihood", options)
     return written
 
 
@@ -314,11 +310,28 @@ def _report_md(config_path, record, figures):
     if big:
         lines += ["", "Strong correlations: " + "; ".join(f"{a}–{b} {c:+.2f}" for a, b, c in big)]
     lines += [f"- warning: {w}" for w in r["warnings"]]
-    lines += [""] + [f"![{f}]({f})" for f in figures]
+    shown = [f for f in figures if f.endswith((".png", ".svg"))] or figures
+    lines += [""] + [f"![{f}]({f})" for f in shown]
     return "\n".join(lines) + "\n"
 
 
-def write_fit_outputs(tmp, result, problem, cfg, hashes, config_path, profile=None):
+#: The files every ``fit`` writes (figures in the default png format); per-condition figures
+#: add ``velocity_profiles_fit_<name>`` and ``concentration_profiles_fit_<name>``.
+FIT_FILES = (
+    "params.json",
+    "predicted_profiles.csv",
+    "report.md",
+    "lambda_us_fit.png",
+    "residuals.png",
+    "profile_likelihood.png",
+    "velocity_profiles_fit.png",
+    "concentration_profiles_fit.png",
+)
+
+
+def write_fit_outputs(
+    tmp, result, problem, cfg, hashes, config_path, profile=None, figure_options=None
+):
     """Write params.json, predicted_profiles.csv, report.md and the figures into ``tmp``."""
     from .._io import write_json
 
@@ -327,9 +340,38 @@ def write_fit_outputs(tmp, result, problem, cfg, hashes, config_path, profile=No
     table = predicted_table(problem, result)
     write_json(tmp / "params.json", record)
     table.to_csv(tmp / "predicted_profiles.csv", index=False)
-    figures = _figures(tmp, problem, result, table, profile)
+    figures = _figures(tmp, problem, result, table, profile, figure_options)
     (tmp / "report.md").write_text(_report_md(config_path, record, figures))
     return ["params.json", "predicted_profiles.csv", "report.md", *figures], record
+
+
+def read_params(path) -> dict:
+    """A params.json written by ``drumjax fit``, checked for the keys ``predict`` needs; its
+    path is kept under ``"_path"``."""
+    path = Path(path)
+    text = read_text(path, "params.json")
+    try:
+        rec = json.loads(text)
+        for key in ("parametrisation", "fixed", "values"):
+            if key not in rec:
+                raise KeyError(key)
+        pz = rec["parametrisation"]
+        for key in (
+            "conditions",
+            "lambda_knots",
+            "lambda_min",
+            "surface_velocity",
+            "us_knots",
+            "share_lambda",
+        ):
+            if key not in pz:
+                raise KeyError(f"parametrisation.{key}")
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON: {exc}") from None
+    except (KeyError, TypeError) as exc:
+        raise InputError(f"{path}: not a drumjax params.json (no key {exc})") from None
+    rec["_path"] = str(path)
+    return rec
 
 
 def apply_params(model, params_path, condition=None):
@@ -342,20 +384,17 @@ def apply_params(model, params_path, condition=None):
     from ..geometry import DrumGeometry
     from .parameters import Parametrisation
 
-    path = Path(params_path)
-    try:
-        rec = json.loads(path.read_text())
-        pz = rec["parametrisation"]
-        values = {**rec["fixed"], **rec["values"]}
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: not a drumjax params.json ({exc})") from None
+    rec = read_params(params_path) if not isinstance(params_path, dict) else params_path
+    path = rec["_path"]
+    pz = rec["parametrisation"]
+    values = {**rec["fixed"], **rec["values"]}
     conds = pz["conditions"]
     if condition is None and len(conds) == 1:
         condition = conds[0]
     if condition is not None and condition not in conds:
-        raise ValueError(f"{path}: no condition {condition!r} in the fit ({', '.join(conds)})")
+        raise InputError(
+            f"{path}: --condition {condition!r}: no such condition in the fit ({', '.join(conds)})"
+        )
     par = Parametrisation(
         (),
         tuple(conds),

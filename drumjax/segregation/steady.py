@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ..errors import ComputationError
 from ..linsolve import BorderedBlockBanded
 from ..model import DrumModel
 from .grid import BedGrid, build_grid
@@ -25,7 +26,7 @@ __all__ = [
 ]
 
 
-class SegregationError(RuntimeError):
+class SegregationError(ComputationError):
     """The steady solve did not converge; the message carries the diagnostics."""
 
 

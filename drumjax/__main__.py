@@ -1,0 +1,5 @@
+"""``python -m drumjax``: the drumjax command."""
+
+from .cli import console_main
+
+console_main()

@@ -1,0 +1,166 @@
+"""The forward model of one drum condition as files: what ``drumjax predict`` computes and writes.
+
+:func:`run_predict` loads a config (optionally with a fit's params.json applied), evaluates the
+flow, the bed turnover and, when asked, the steady segregation solve (Eq. 1).
+:func:`write_prediction` writes summary.json, flow_profiles.csv, concentration.csv and figures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ComputationError, InputError
+
+__all__ = ["Prediction", "run_predict", "write_prediction", "PREDICT_FILES"]
+
+#: Every file ``predict`` may write (figures in the default png format).
+PREDICT_FILES = (
+    "summary.json",
+    "flow_profiles.csv",
+    "concentration.csv",
+    "bed.png",
+    "concentration.png",
+)
+
+
+@dataclass
+class Prediction:
+    """A forward run: ``summary`` (JSON-ready), ``tables`` (name → DataFrame), the model and the
+    segregation solution (None when ``[segregation] solve = false``), and a figure title."""
+
+    summary: dict
+    tables: dict
+    model: object
+    solution: object = None
+    title: str = ""
+    sense: int = 1
+    notes: list = field(default_factory=list)
+
+
+def _say(progress, msg):
+    if progress:
+        progress(msg)
+
+
+def run_predict(config, params=None, condition=None, options_from="fit", progress=print):
+    """Evaluate the model of ``config`` (a TOML path), with a fit's ``params`` (params.json path)
+    applied to ``condition`` when given. ``options_from`` ("fit" or "config") picks whose
+    segregation options solve it when the two differ. ``progress`` gets one-line messages."""
+    import pandas as pd
+
+    from ._io import provenance
+    from .config import load_model, segregation_options
+    from .model import forward_summary
+
+    if condition and not params:
+        raise InputError("--condition needs --params")
+    if options_from not in ("fit", "config"):
+        raise InputError(f"--segregation-options {options_from!r}: must be 'fit' or 'config'")
+    model, cfg = load_model(config)
+    applied, notes, rec = None, [], None
+    options = segregation_options(cfg, str(config)) if cfg["segregation"]["solve"] else None
+    if params:
+        from .fitting import apply_params, read_params
+        from .segregation import SegregationOptions
+
+        rec = read_params(params)
+        model, applied = apply_params(model, rec, condition)
+        d = rec.get("segregation_options")
+        if options is not None and d is not None:
+            try:
+                fitted = SegregationOptions.from_dict(d)
+            except (ValueError, TypeError) as exc:
+                raise InputError(f"{params}: segregation_options = {d!r}: {exc}") from None
+            if fitted != options:
+                used = fitted if options_from == "fit" else options
+                notes.append(
+                    f"the fit used segregation options {fitted.label}; the config gives "
+                    f"{options.label}; solving on {used.label} "
+                    f"(--segregation-options {options_from})"
+                )
+                options = used
+    flow, geo = model.flow, model.geometry
+    _say(progress, "evaluating the flow and bed turnover ...")
+    summary = {k: float(v) for k, v in forward_summary(model).items()}
+    bad = [k for k, v in summary.items() if not np.isfinite(v)]
+    if bad:
+        raise ComputationError(
+            f"{config}: the model gives non-finite {', '.join(bad)}; check [drum] and [flow]"
+        )
+    s = np.linspace(0.0, 1.0, 41)
+    x = s * 2.0 * summary["half_chord_m"]
+    prof = pd.DataFrame(
+        {
+            "x_over_2L": s,
+            "x_m": x,
+            "delta_m": np.asarray(flow.delta(x)),
+            "alpha_m": np.asarray(flow.alpha(x)),
+            "Lambda": np.asarray(flow.Lambda_at(x)),
+            "bed_depth_m": np.asarray(geo.bed_depth(x)),
+            "surface_velocity_m_s": np.asarray(flow.surface_velocity_at(x)),
+        }
+    )
+    summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
+    tables = {"flow_profiles.csv": prof}
+    sol = None
+    if options is not None:
+        from .segregation import solve_steady, steady_outputs
+
+        _say(
+            progress,
+            f"solving the steady segregation balance on {options.label} "
+            "(the first solve compiles, 20-60 s) ...",
+        )
+        sol = solve_steady(model, options)
+        seg = {k: float(v) for k, v in steady_outputs(sol, model).items()}
+        seg["solver_iterations"] = int(seg["solver_iterations"])
+        summary.update(seg)
+        summary["segregation_options"] = options.to_dict()
+        g = sol.grid
+        nx, ny = g.xc.shape
+        tables["concentration.csv"] = pd.DataFrame(
+            {
+                "column": np.repeat(np.arange(nx), ny),
+                "row": np.tile(np.arange(ny), nx),
+                "x_m": np.asarray(g.xc).ravel(),
+                "y_m": np.asarray(g.yc).ravel(),
+                "x_over_2L": np.asarray(g.xc).ravel() / (2.0 * summary["half_chord_m"]),
+                "y_over_Hw": np.asarray(g.yc / geo.bed_depth(g.xc)).ravel(),
+                "area_m2": np.asarray(g.area).ravel(),
+                "active": np.tile(np.arange(ny) < g.n_active, nx),
+                "concentration": np.asarray(sol.concentration).ravel(),
+            }
+        )
+    summary["config"] = cfg
+    if applied is not None:
+        summary["params_from"] = {"file": str(params), "applied": applied}
+    summary["provenance"] = provenance(config, {"params": params}, options)
+    summary["notes"] = notes
+    sense = 1 if cfg["drum"]["sense"] == "ccw" else -1
+    title = f"{Path(config).stem}: {cfg['drum']['rpm']:g} rpm, fill {float(geo.fill):.2f}"
+    return Prediction(summary, tables, model, sol, title, sense, notes)
+
+
+def write_prediction(pred: Prediction, folder, figures=None) -> list[str]:
+    """Write ``pred`` into ``folder``: summary.json, the tables and the figures; returns the
+    file names."""
+    from ._io import write_json
+    from .plots import plot_bed, plot_concentration_map, save_figure
+
+    folder = Path(folder)
+    write_json(folder / "summary.json", pred.summary)
+    written = ["summary.json"]
+    for name, table in pred.tables.items():
+        table.to_csv(folder / name, index=False)
+        written.append(name)
+    ax = plot_bed(pred.model, sense=pred.sense)
+    ax.set_title(pred.title)
+    written += save_figure(ax.figure, folder, "bed", figures)
+    if pred.solution is not None:
+        ax = plot_concentration_map(pred.solution, pred.model)
+        ax.set_title(pred.title)
+        written += save_figure(ax.figure, folder, "concentration", figures)
+    return written
