@@ -22,7 +22,7 @@ from .closures import (
     SavageLunPercolation,
     SchlickPercolation,
 )
-from .errors import InputError
+from .errors import InputError, read_text
 from .flow import FlowError, check_flow, make_flow
 from .geometry import DrumGeometry, rpm_to_omega
 from .model import DrumModel
@@ -251,10 +251,11 @@ def read_toml(path) -> dict:
     """Parse a TOML file, with :class:`ConfigError` naming the file on failure."""
     path = Path(path)
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
+        text = read_text(path, "TOML config")
+    except InputError as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 

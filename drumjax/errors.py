@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["ComputationError", "InputError", "read_text"]
+__all__ = ["ComputationError", "InputError", "read_text", "show", "rows"]
 
 
 class InputError(ValueError):
@@ -41,3 +41,18 @@ def read_text(path, what: str = "file") -> str:
         ) from None
     except OSError as exc:
         raise InputError(f"{p}: cannot read the {what}: {exc.strerror}") from None
+
+
+def show(value) -> str:
+    """``repr`` of a value as the user wrote it: NumPy and JAX scalars as plain Python."""
+    item = getattr(value, "item", None)
+    if callable(item) and getattr(value, "ndim", 1) == 0:
+        value = item()
+    elif hasattr(value, "tolist"):
+        value = value.tolist()
+    return repr(value)
+
+
+def rows(n: int) -> str:
+    """ "1 row", "3 rows"."""
+    return f"{n} row" if n == 1 else f"{n} rows"

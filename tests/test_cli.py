@@ -106,3 +106,218 @@ def test_failed_run_keeps_previous_output(tmp_path, capsys):
     cfg.write_text(BASE.replace("Lambda = 0.8", "Lambda = 1.5"))
     assert main(["predict", str(cfg), "--out", str(out)]) == 2
     assert (out / "summary.json").read_text() == before
+
+
+# --- the CLI contract: output folders, signals, provenance, bad input -----------------------
+
+NO_SOLVE = "\n[segregation]\nsolve = false\n"
+VERB_INPUTS = {
+    "predict": EXAMPLES / "ding2002_9p6rpm.toml",
+    "analyse": EXAMPLES / "dem_14p87rpm_analyse.toml",
+    "fit": EXAMPLES / "dem_14p87rpm_fit.toml",
+    "sensitivity": EXAMPLES / "ding2002_9p6rpm.toml",
+    "locate": EXAMPLES / "ding2002_9p6rpm.toml",  # never read: refused first
+}
+
+
+@pytest.mark.parametrize("verb", sorted(VERB_INPUTS))
+def test_every_verb_refuses_a_non_empty_out_before_working(tmp_path, capsys, verb):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert main([verb, str(VERB_INPUTS[verb]), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "not empty; use --force" in err and "Traceback" not in err
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
+@pytest.mark.parametrize("verb", sorted(VERB_INPUTS))
+def test_every_verb_refuses_out_that_is_a_file(tmp_path, capsys, verb):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main([verb, str(VERB_INPUTS[verb]), "--out", str(f)]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+    assert f.read_text() == "x"
+
+
+def test_version(capsys):
+    import drumjax
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.strip() == f"drumjax {drumjax.__version__}"
+
+
+def test_predict_force_keeps_user_files_and_records_provenance(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(BASE + NO_SOLVE)
+    out = tmp_path / "o"
+    assert main(["predict", str(cfg), "--out", str(out), "--quiet"]) == 0
+    (out / "notes.txt").write_text("mine")
+    args = ["predict", str(cfg), "--out", str(out), "--force", "--figure-format", "svg,pdf"]
+    assert main([*args, "--dpi", "300"]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(
+        [".drumjax-manifest.json", "notes.txt", "summary.json", "flow_profiles.csv"]
+        + ["bed.svg", "bed.pdf"]
+    )  # bed.png of the first run was drumjax's: removed
+    s = json.loads((out / "summary.json").read_text())
+    prov = s["provenance"]
+    import drumjax
+
+    assert prov["drumjax_version"] == drumjax.__version__
+    assert prov["input_sha256"]["config"]["path"] == str(cfg.resolve())
+    import hashlib
+
+    assert prov["input_sha256"]["config"]["sha256"] == hashlib.sha256(cfg.read_bytes()).hexdigest()
+    assert "progress" not in capsys.readouterr().err
+
+
+def _child(args, tmp_path):
+    import signal
+
+    return subprocess.Popen(
+        [sys.executable, "-m", "drumjax", *args],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        # A background job of a shell has SIGINT ignored; a user's terminal does not.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+
+
+@pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_signal_during_a_solve_stops_fast_and_keeps_the_previous_result(tmp_path, signame, code):
+    import signal
+    import time
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(BASE + SMALL_GRID)
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "summary.json").write_text('{"previous": true}\n')
+    (out / ".drumjax-manifest.json").write_text('{"files": ["summary.json"]}\n')
+    p = _child(["predict", str(cfg), "--out", str(out), "--force"], tmp_path)
+    line = ""
+    while "solving the steady segregation" not in line:
+        line = p.stderr.readline()
+        assert line, "the child ended before solving"
+    time.sleep(1.0)  # inside the compile or the solve
+    t0 = time.perf_counter()
+    p.send_signal(getattr(signal, signame))
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == code
+    assert time.perf_counter() - t0 < 2.0
+    assert "Traceback" not in err and "partial results removed" in err
+    assert json.loads((out / "summary.json").read_text()) == {"previous": True}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.toml", "o"]
+
+
+def test_a_killed_run_leaves_staging_that_the_next_run_removes(tmp_path):
+    import signal
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(BASE + SMALL_GRID)
+    p = _child(["predict", str(cfg), "--out", "o"], tmp_path)
+    while "solving" not in p.stderr.readline():
+        pass
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=30)
+    assert list(tmp_path.glob(".o.drumjax-tmp-*"))
+    cfg.write_text(BASE + NO_SOLVE)
+    q = subprocess.run(
+        [sys.executable, "-m", "drumjax", "predict", "c.toml", "--out", "o"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
+    assert q.returncode == 0, q.stderr
+    assert "partial output of an earlier run that was killed" in q.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.toml", "o"]
+
+
+@pytest.mark.parametrize(
+    "args, expect",
+    [
+        (["--tracers", "0"], "must be 1 or more"),
+        (["--tracers", "-1"], "must be 1 or more"),
+        (["--fopt", "-0.5"], "must be a positive finite number"),
+        (["--fopt", "1.5"], "must lie in (0, 1]"),
+        (["--overlap", "-50"], "must be 0 or more"),
+        (["--sample-size", "abc"], "is not a whole number"),
+    ],
+)
+def test_locate_bad_options_exit_2(tmp_path, capsys, args, expect):
+    f = tmp_path / "l.txt"
+    f.write_text("Separation= 700\n0 1 2 3 4\n")
+    with pytest.raises(SystemExit) as e:
+        main(["locate", str(f), "--out", str(tmp_path / "o"), *args])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert expect in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "content, extra, expect",
+    [
+        (b"", [], "the file is empty"),
+        (b"Separation= 700\n", [], "no rows of 5 numbers"),
+        (b"h\n1 2 3 4 5 6\n1 2 3 4 5 6\n", ["--format", "3d"], "expected 7 columns"),
+        (b"Separation= 700\n0 1 2 3 4\n1 0.0x5 2 3 4\n", [], "value '0.0x5' is not a number"),
+        (b"Separation= 700\n0 1 2 3 \xff\n", [], "line 2: not UTF-8"),
+        (b"Separation= 700\n" + b"0 1 2 3 4\n" * 10, [], "only 10 LoRs, fewer than one sample"),
+        (b"Separation= 700\n" + b"0 1 2 3 4\n" * 300, ["--overlap", "250"], "smaller than"),
+    ],
+)
+def test_locate_bad_files_exit_2(tmp_path, capsys, content, extra, expect):
+    f = tmp_path / "l.txt"
+    f.write_bytes(content)
+    assert main(["locate", str(f), "--out", str(tmp_path / "o"), *extra]) == 2
+    err = capsys.readouterr().err
+    assert expect in err and "Traceback" not in err
+    if "Separation" in content.decode(errors="replace") or extra:
+        assert str(f) in err or "--" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_parallel_lors_give_no_invented_location(tmp_path, capsys):
+    import numpy as np
+
+    from drumjax import locate as lc
+
+    rng = np.random.default_rng(0)
+    n = 1000
+    a = rng.uniform(-0.1, 0.1, (n, 3))
+    d = np.tile([0.0, 0.0, 1.0], (n, 1))  # every line along z
+    lors = np.c_[np.arange(n) * 1e-3, a, a + 0.5 * d]
+    pts = lc.locate_tracers(lors, 1, 250)
+    assert np.isnan(pts[:, 3]).all()  # no depth along the lines
+
+
+@pytest.mark.parametrize("what", ["config", "params"])
+def test_a_folder_given_as_a_file_exits_2(tmp_path, capsys, what):
+    d = tmp_path / "d"
+    d.mkdir()
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(BASE + NO_SOLVE)
+    args = ["predict", str(d if what == "config" else cfg), "--out", str(tmp_path / "o")]
+    if what == "params":
+        args += ["--params", str(d)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"{d}: is a folder" in err and "Traceback" not in err
+
+
+def test_importing_drumjax_starts_no_xla_backend():
+    code = (
+        "import os, drumjax, drumjax.cli, drumjax.fitting, drumjax.analysis\n"
+        "import jax._src.xla_bridge as xb\n"
+        "print(len(xb._backends), len(os.listdir('/proc/self/task')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    backends, threads = map(int, out.stdout.split())
+    assert backends == 0  # so the console entry can route signals before XLA makes threads
+    assert threads <= 4

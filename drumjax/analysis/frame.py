@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import DrumGeometry
+from .trajectories import TrajectoryError
 
 __all__ = [
     "DrumFrame",
@@ -142,7 +143,7 @@ def fit_rigid_rotation(X, Z, vX, vZ, weights=None, centre=None, rel_tol=0.15, n_
         if sc > best_score:
             best, best_score = (Om, c), sc
     if best is None:
-        raise ValueError("rigid-rotation fit failed: no usable pair of locations")
+        raise TrajectoryError("rigid-rotation fit failed: no usable pair of locations")
     Om, c = best
     r = _rigid_residual(X, Z, vX, vZ, Om, c)
     lim = rel_tol * np.maximum(abs(Om) * np.hypot(X - c[0], Z - c[1]), floor)
@@ -184,7 +185,11 @@ def estimate_frame(
     X, Z = pos[:, ix], pos[:, iz]
     ok = np.isfinite(vel[:, ix]) & np.isfinite(vel[:, iz])
     if ok.sum() < 50:
-        raise ValueError(f"only {int(ok.sum())} locations have velocities; need at least 50")
+        raise TrajectoryError(
+            f"only {int(ok.sum())} locations have velocities; need at least 50 (are the "
+            "trajectories long enough for [analysis] velocity_window, and [data] max_gap_s "
+            "longer than the time step?)"
+        )
     Om, c, _ = fit_rigid_rotation(X[ok], Z[ok], vel[ok, ix], vel[ok, iz], time_weight[ok], centre)
     if centre is None:
         # The wall pins the centre better than the (slightly slipping) rigid region does.
@@ -193,9 +198,13 @@ def estimate_frame(
     # (the DEM's inner passive region turns about 10 % slower than the drum).
     dX, dZ = X[ok] - c[0], Z[ok] - c[1]
     r = np.hypot(dX, dZ)
-    band = r > radius - max(2.0 * tracer_diameter, 0.05 * radius)
+    band_w = max(2.0 * tracer_diameter, 0.05 * radius)
+    band = r > radius - band_w
     if band.sum() < 20:
-        raise ValueError(f"only {int(band.sum())} locations lie near the wall; cannot measure ω")
+        raise TrajectoryError(
+            f"only {int(band.sum())} locations lie within {band_w:.3g} m of the wall of radius "
+            f"{radius!r} m, so ω cannot be measured: check [drum] radius_m and [data] length_unit"
+        )
     om = (dX * vel[ok, iz] - dZ * vel[ok, ix])[band] / r[band] ** 2
     Om = _weighted_median(om, time_weight[ok][band])
     sense = 1 if Om > 0 else -1

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ConfigError, Key, read_toml, validate_sections
-from . import dispersion, fields, structure
+from . import checks, dispersion, fields, structure
+from .checks import check_grid_sizes
 from .frame import DrumFrame, estimate_frame
 from .trajectories import (
     Trajectories,
@@ -102,6 +103,7 @@ def load_analysis_config(path) -> dict:
         )
     if a["dz_tau_max_s"] <= a["dz_tau_min_s"]:
         raise ConfigError(f"{path}: [analysis] dz_tau_max_s must exceed dz_tau_min_s")
+    check_grid_sizes(cfg, str(path))
     cfg["source"] = str(path)
     return cfg
 
@@ -133,6 +135,11 @@ def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
     if len(tr) < 100:
         raise TrajectoryError(f"only {len(tr)} locations remain after t_start_s/t_end_s")
     gap = d["max_gap_s"]
+    centre = None if dr["centre_m"] is None else tuple(dr["centre_m"])
+    checks.check_time_steps(tr, gap, d.get("time_unit", "s"))
+    checks.check_extent(tr, dr["radius_m"], dr["axis"], dr["vertical"], d.get("length_unit", "m"))
+    checks.check_centre(tr, dr["radius_m"], centre, dr["axis"], dr["vertical"])
+    checks.check_species(_species_masks(tr, sp), sp)
     seg = segments(tr, gap)
     w = time_weights(tr, gap)
     vel = local_polynomial_velocity(tr, a["velocity_window"], gap, a["velocity_degree"])
@@ -144,9 +151,11 @@ def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         R,
         dr["axis"],
         dr["vertical"],
-        None if dr["centre_m"] is None else tuple(dr["centre_m"]),
+        centre,
         tracer_diameter=float(np.nanmedian(tr.diameter)) if np.isfinite(tr.diameter).any() else 0.0,
     )
+    if dr["repose_angle_deg"] is None:
+        checks.check_repose_angle(frame.repose_angle, dr["vertical"])
     if dr["fill"] is not None or dr["repose_angle_deg"] is not None:
         frame = DrumFrame(
             frame.radius,
@@ -161,7 +170,7 @@ def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
             frame.ix,
             frame.iz,
         )
-    warnings = []
+    warnings = checks.long_gaps(tr, 2.0 * math.pi / frame.omega)
     if dr["rpm"] is not None:
         stated = dr["rpm"] * 2 * math.pi / 60
         rel = abs(frame.omega - stated) / stated

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, show
+from ..errors import rows as n_rows
 
 __all__ = [
     "TrajectoryError",
@@ -109,7 +110,8 @@ def _validate_frame(df, path, columns, t_scale, l_scale, default_id):
             row = int(np.flatnonzero(bad)[0])
             raise TrajectoryError(
                 f"{path}: row {row + 2} (line {row + 2} counting the header), column {name!r}: "
-                f"value {col.iloc[row]!r} is not a finite number ({int(bad.sum())} such rows)"
+                f"value {show(col.iloc[row])} is not a finite number "
+                f"({n_rows(int(bad.sum()))} like this)"
             )
         out[key] = vals
     n = len(df)

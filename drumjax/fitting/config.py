@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 
 from ..config import (
-    CONFIG_SCHEMA,
     ConfigError,
     Key,
     model_from_config,
     read_toml,
     segregation_options,
+    validate_config,
 )
 from ..config import validate_sections as _validate
 from .core import OPTIMIZERS, Condition, Problem
@@ -128,7 +128,7 @@ def load_fit_problem(path):
     fit_raw = dict(fit_raw)
     priors = _read_priors(path, fit_raw.pop("priors", None))
     conds_raw = fit_raw.pop("condition", None)
-    cfg = _validate(raw, CONFIG_SCHEMA, str(path), ("drum", "material"), ("name", "description"))
+    cfg = validate_config(raw, str(path))
     cfg.update(_validate({"fit": fit_raw}, {"fit": FIT_SCHEMA}, str(path), ("fit",)))
     f = cfg["fit"]
     f["priors"] = {k: list(v) for k, v in priors.items()}

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, read_text, rows, show
 
 __all__ = [
     "Observations",
@@ -148,10 +148,23 @@ def _check_columns(path: Path, df, kind):
         raise ObservationError(
             f"{path}: missing column {col!r} (columns found: {', '.join(map(str, df.columns))})"
         )
+    import pandas as pd
+
     for col in REQUIRED[kind]:
-        vals = np.asarray(df[col], float) if col != "species" else None
-        if vals is not None and not np.isfinite(vals).any():
+        if col == "species":
+            continue
+        raw = df[col]
+        vals = np.asarray(pd.to_numeric(raw, errors="coerce"), float)
+        text = raw.notna() & np.isnan(vals)
+        if text.any():
+            k = int(np.flatnonzero(text)[0])
+            raise ObservationError(
+                f"{path}: line {k + 2}, column {col!r}: value {show(raw.iloc[k])} is not a "
+                f"number ({rows(int(text.sum()))} like this)"
+            )
+        if not np.isfinite(vals).any():
             raise ObservationError(f"{path}: column {col!r} has no finite values")
+        df[col] = vals
 
 
 def read_profiles(profiles_dir, use, species="all"):
@@ -167,14 +180,23 @@ def read_profiles(profiles_dir, use, species="all"):
                 f"unknown observation kind {kind!r}: must be one of {', '.join(PROFILE_TABLES)}"
             )
         p = d / PROFILE_TABLES[kind]
+        if not d.is_dir():
+            raise ObservationError(f"{d}: profiles_dir is not a folder")
         if not p.exists():
             raise ObservationError(f"{p}: no {PROFILE_TABLES[kind]} in {d}")
+        if p.is_dir():
+            raise ObservationError(f"{p}: is a folder, expected a CSV table")
         try:
             df = pd.read_csv(p)
         except pd.errors.EmptyDataError:
             raise ObservationError(f"{p}: empty profile file") from None
-        except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+        except UnicodeDecodeError:
+            read_text(p, "CSV table")  # names the line of the bad byte
+            raise
+        except pd.errors.ParserError as exc:
             raise ObservationError(f"{p}: not a readable CSV: {exc}") from None
+        except OSError as exc:
+            raise ObservationError(f"{p}: cannot read: {exc.strerror}") from None
         if len(df) == 0:
             raise ObservationError(f"{p}: empty profile file (a header and no rows)")
         _check_columns(p, df, kind)
