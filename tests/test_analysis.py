@@ -281,3 +281,103 @@ def test_full_dem_data_agree_with_subsample():
     assert s["omega_rad_s"] == pytest.approx(1.5572, rel=0.05)
     assert s["centre_m"] == pytest.approx([0.0, 0.0], abs=1e-3)
     assert 0.24 < s["fill"] < 0.28
+
+
+# --- sanity checks of data against the config ------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bed_tracers(model):
+    p = synth.uniform_bed_points(model, 200, seed=3)
+    t, x, y, z = synth.simulate_bed(
+        model, p[:, 0], p[:, 1], 3.0, 0.002, percolate=False, save_every=5
+    )
+    return synth.to_lab(model, t, x, y, z, sense=1, centre=(0.0, 0.0))
+
+
+def _cfg(**changes):
+    import copy
+
+    cfg = copy.deepcopy(SYNTH_CFG)
+    for key, value in changes.items():
+        section, name = key.split("__")
+        cfg[section][name] = value
+    return cfg
+
+
+def _scaled(tr, t=1.0, pos=1.0):
+    return Trajectories(tr.t * t, tr.pos * pos, tr.tracer, tr.diameter, tr.error)
+
+
+def test_check_mm_data_declared_as_metres(bed_tracers):
+    with pytest.raises(TrajectoryError, match=r"length_unit = 'm'.*radius_m"):
+        pipeline.analyse(_scaled(bed_tracers, pos=1e3), _cfg())
+
+
+def test_check_metre_data_with_a_mm_radius_claim(bed_tracers):
+    with pytest.raises(TrajectoryError, match="the data span only"):
+        pipeline.analyse(_scaled(bed_tracers, pos=1e-3), _cfg())
+
+
+def test_check_ms_data_declared_as_seconds(bed_tracers):
+    with pytest.raises(TrajectoryError, match="time_unit = 'ms'"):
+        pipeline.analyse(_scaled(bed_tracers, t=1e3), _cfg(data__time_unit="s"))
+
+
+def test_check_species_ids_that_match_nothing(bed_tracers):
+    with pytest.raises(TrajectoryError, match=r"small_ids = \[9999\] leaves no small tracers"):
+        pipeline.analyse(bed_tracers, _cfg(species__small_ids=[9999]))
+
+
+def test_check_centre_far_from_the_data(bed_tracers):
+    with pytest.raises(TrajectoryError, match=r"centre_m = \[0.5, 0.5\]: \d+ % of the locations"):
+        pipeline.analyse(bed_tracers, _cfg(drum__centre_m=[0.5, 0.5]))
+
+
+def test_check_wrong_vertical_axis(bed_tracers):
+    with pytest.raises(TrajectoryError, match=r"repose angle is -?\d+\.\d°.*vertical = 'x'"):
+        pipeline.analyse(bed_tracers, _cfg(drum__vertical="x"))
+
+
+def test_check_radius_too_large(bed_tracers):
+    with pytest.raises(TrajectoryError, match="near the wall|lie within"):
+        pipeline.analyse(bed_tracers, _cfg(drum__radius_m=0.12 * 1.2))
+
+
+def test_check_long_gap_is_warned(bed_tracers):
+    from drumjax.analysis import checks
+
+    tr = bed_tracers
+    assert checks.long_gaps(tr, 6.25) == []
+    t = tr.t.copy()
+    first = tr.tracer == tr.tracer[0]
+    k = np.flatnonzero(first)[len(np.flatnonzero(first)) // 2]
+    t[k:][tr.tracer[k:] == tr.tracer[0]] += 3600.0
+    w = checks.long_gaps(Trajectories(t, tr.pos, tr.tracer, tr.diameter, tr.error), 6.25)
+    assert len(w) == 1 and "gap of 3600 s" in w[0] and "two runs" in w[0]
+
+
+@pytest.mark.parametrize(
+    "section, key, value, expect",
+    [
+        ("analysis", "cell_m", 1e-7, "occupancy cells"),
+        ("analysis", "profile_dy_m", 1e-9, "depth bins"),
+        ("drum", "vertical", "y", "must be two different lab axes"),
+    ],
+)
+def test_analysis_config_bounds(tmp_path, capsys, section, key, value, expect):
+    text = (EXAMPLES / "dem_14p87rpm_analyse.toml").read_text()
+    cfg = tmp_path / "a.toml"
+    extra = f"{key} = {value!r}".replace("'", '"')
+    import re
+
+    if re.search(rf"^{key} = .*$", text, flags=re.M):
+        text = re.sub(rf"^{key} = .*$", extra, text, flags=re.M)
+    elif f"[{section}]" in text:
+        text = text.replace(f"[{section}]", f"[{section}]\n{extra}", 1)
+    else:
+        text += f"\n[{section}]\n{extra}\n"
+    cfg.write_text(text)
+    assert main(["analyse", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert expect in err and str(cfg) in err and "Traceback" not in err

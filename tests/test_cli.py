@@ -175,16 +175,18 @@ def test_predict_force_keeps_user_files_and_records_provenance(tmp_path, capsys)
 
 
 def _child(args, tmp_path):
-    import signal
-
+    # A background job of a shell has SIGINT ignored; a user's terminal does not. Reset it in
+    # the child itself (a preexec_fn would fork a multithreaded process).
+    code = (
+        "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+        f"sys.argv = ['drumjax', *{list(args)!r}]; runpy.run_module('drumjax', run_name='__main__')"
+    )
     return subprocess.Popen(
-        [sys.executable, "-m", "drumjax", *args],
+        [sys.executable, "-c", code],
         cwd=tmp_path,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        # A background job of a shell has SIGINT ignored; a user's terminal does not.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
 
 

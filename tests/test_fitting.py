@@ -101,12 +101,17 @@ def test_iteration_limit_is_reported(prob):
     assert not r.converged and "iteration limit" in r.stop_reason
 
 
-def test_multistart_uses_the_documented_starts_and_keeps_the_best(prob):
+def test_multistart_uses_the_documented_starts_and_keeps_the_best(prob, capsys):
     starts = start_points(prob.par, 3)
     assert len(starts) == 3 and not np.allclose(starts[0], starts[1])
-    r = fit_multistart(prob, starts=3)
+    r = fit_multistart(prob, starts=3, progress=True)
     assert len(r.starts) == 3
     assert r.chi2 == pytest.approx(min(s["chi2"] for s in r.starts))
+    # One compiled solve serves every start, and each start's steps carry its own label.
+    err = capsys.readouterr().err
+    for k in range(3):
+        assert f"[start {k}] step" in err
+    assert "rejected  " not in err  # rejected steps are counted, not printed
     with pytest.raises(ValueError, match="between 1 and 5"):
         start_points(prob.par, 6)
 

@@ -2,8 +2,9 @@
 
 Each check catches one way that real files go wrong: lengths in the wrong unit or the wrong
 radius, times in the wrong unit, the wrong vertical axis, species ids that match nothing, a
-centre far from the data, a gap that joins two runs. It raises :class:`TrajectoryError` (or
-:class:`~drumjax.config.ConfigError`) with the likely cause, or returns a warning in words.
+centre far from the data, a gap that joins two runs. It raises :class:`TrajectoryError` with the
+likely cause, or returns a warning in words. Checks of the config alone (grid sizes bounded by
+memory) are in :func:`drumjax.schema.validate_analysis`.
 """
 
 from __future__ import annotations
@@ -16,9 +17,6 @@ from .frame import plane_indices
 from .trajectories import Trajectories, TrajectoryError
 
 __all__ = [
-    "MAX_LAB_CELLS",
-    "MAX_DEPTH_BINS",
-    "check_grid_sizes",
     "check_time_steps",
     "check_extent",
     "check_centre",
@@ -26,36 +24,6 @@ __all__ = [
     "check_repose_angle",
     "long_gaps",
 ]
-
-#: Bound on the lab occupancy grid ((2R / cell_m)², a few float maps per species).
-MAX_LAB_CELLS = 4_000_000
-#: Bound on the depth bins of a profile (R / profile_dy_m).
-MAX_DEPTH_BINS = 100_000
-
-
-def check_grid_sizes(cfg: dict, where: str) -> None:
-    """Raise when ``cell_m`` or ``profile_dy_m`` would make grids too big for memory."""
-    from ..config import ConfigError
-
-    R, a = cfg["drum"]["radius_m"], cfg["analysis"]
-    n = (2.0 * math.ceil(R / a["cell_m"])) ** 2
-    if n > MAX_LAB_CELLS:
-        least = 2.0 * R / math.sqrt(MAX_LAB_CELLS)
-        raise ConfigError(
-            f"{where}: [analysis] cell_m = {a['cell_m']!r} gives {n:.3g} occupancy cells for "
-            f"radius_m = {R!r}; the most is {MAX_LAB_CELLS} (cell_m >= {least:.3g})"
-        )
-    nd = R / a["profile_dy_m"]
-    if nd > MAX_DEPTH_BINS:
-        raise ConfigError(
-            f"{where}: [analysis] profile_dy_m = {a['profile_dy_m']!r} gives {nd:.3g} depth "
-            f"bins; the most is {MAX_DEPTH_BINS} (profile_dy_m >= {R / MAX_DEPTH_BINS:.3g})"
-        )
-    axis, vertical = cfg["drum"]["axis"], cfg["drum"]["vertical"]
-    if axis == vertical:
-        raise ConfigError(
-            f"{where}: [drum] axis = {axis!r} and vertical = {vertical!r}: must differ"
-        )
 
 
 def check_time_steps(tr: Trajectories, max_gap: float, time_unit: str) -> None:

@@ -8,9 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError, Key, read_toml, validate_sections
+from ..schema import ANALYSIS_SCHEMA, read_toml, validate_analysis
 from . import checks, dispersion, fields, structure
-from .checks import check_grid_sizes
 from .frame import DrumFrame, estimate_frame
 from .trajectories import (
     Trajectories,
@@ -23,87 +22,12 @@ from .trajectories import (
 
 __all__ = ["ANALYSIS_SCHEMA", "load_analysis_config", "AnalysisResult", "analyse", "run_config"]
 
-ANALYSIS_SCHEMA = {
-    "data": {
-        "files": Key(
-            "strings", True, doc="trajectory files (CSV or Parquet), relative to the config"
-        ),
-        "time_unit": Key("string", default="s", choices=("s", "ms"), doc="unit of the time column"),
-        "length_unit": Key("string", default="m", choices=("m", "mm", "cm"), doc="position unit"),
-        "t_column": Key("string", default="t", doc="time column"),
-        "x_column": Key("string", default="x", doc="lab x column"),
-        "y_column": Key("string", default="y", doc="lab y column"),
-        "z_column": Key("string", default="z", doc="lab z column"),
-        "id_column": Key("string", default="", doc="tracer id column ('' = one tracer per file)"),
-        "diameter_column": Key("string", default="", doc="tracer diameter column (same unit)"),
-        "error_column": Key("string", default="", doc="location error column (same unit)"),
-        "t_start_s": Key("number", default=0.0, low=0.0, open_low=False, doc="discard before"),
-        "t_end_s": Key("number", low=0.0, doc="discard after (s); optional"),
-        "max_gap_s": Key("number", default=0.05, low=0.0, doc="longer steps are gaps (s)"),
-    },
-    "drum": {
-        "radius_m": Key("number", True, low=0.0, doc="drum inner radius R (m)"),
-        "axis": Key("string", default="y", choices=("x", "y", "z"), doc="lab axis of the drum"),
-        "vertical": Key("string", default="z", choices=("x", "y", "z"), doc="lab axis pointing up"),
-        "rpm": Key("number", low=0.0, doc="stated speed (rev/min), checked against the data"),
-        "centre_m": Key("numbers", doc="drum centre (X, Z) in the transverse plane (m); optional"),
-        "fill": Key("number", low=0.0, high=0.5, doc="fill; measured when absent"),
-        "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="ξ (deg); measured when absent"),
-    },
-    "species": {
-        "split_diameter_m": Key("number", low=0.0, doc="tracers below this diameter are small"),
-        "small_ids": Key("numbers", doc="ids of small tracers (instead of a diameter column)"),
-        "fines_fraction": Key("number", True, low=0.0, high=1.0, doc="C_f0 of the bed"),
-    },
-    "analysis": {
-        "velocity_window": Key("integer", default=7, low=3, high=1001, doc="locations per fit"),
-        "velocity_degree": Key("integer", default=2, low=1, high=2, doc="local polynomial degree"),
-        "cell_m": Key("number", default=0.0025, low=0.0, doc="lab occupancy cell (m)"),
-        "occupancy_mode": Key(
-            "string", default="point", choices=("point", "path"), doc="time per location or path"
-        ),
-        "tracer_radius_m": Key("number", default=0.0, low=0.0, open_low=False, doc="path mode"),
-        "profile_positions": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L"),
-        "profile_half_width": Key("number", default=0.05, low=0.0, high=0.5, doc="band in x/2L"),
-        "profile_dy_m": Key("number", default=0.002, low=0.0, doc="depth bin (m)"),
-        "min_visits": Key(
-            "integer", default=5, low=1, high=100000, doc="visits for a bin to count"
-        ),
-        "delta_threshold": Key(
-            "number", default=0.1, low=0.0, high=1.0, doc="relative departure from rigid rotation"
-        ),
-        "surface_layer_m": Key("number", default=0.004, low=0.0, doc="depth of the u_s layer (m)"),
-        "dz_tau_min_s": Key("number", default=0.5, low=0.0, doc="shortest MSD lag (s)"),
-        "dz_tau_max_s": Key("number", default=5.0, low=0.0, doc="longest MSD lag (s)"),
-        "turnover_min_dwell_s": Key("number", default=0.2, low=0.0, open_low=False, doc="s"),
-        "rpm_tolerance": Key("number", default=0.05, low=0.0, doc="relative ω mismatch allowed"),
-    },
-}
-
 
 def load_analysis_config(path) -> dict:
     """Read and validate an analysis TOML; file paths become absolute."""
     path = Path(path)
-    cfg = validate_sections(
-        read_toml(path), ANALYSIS_SCHEMA, str(path), ("data", "drum", "species")
-    )
+    cfg = validate_analysis(read_toml(path), str(path))
     cfg["data"]["files"] = [str((path.parent / f).resolve()) for f in cfg["data"]["files"]]
-    sp = cfg["species"]
-    if (sp["split_diameter_m"] is None) == (sp["small_ids"] is None):
-        raise ConfigError(f"{path}: [species] give exactly one of split_diameter_m, small_ids")
-    if sp["split_diameter_m"] is not None and not cfg["data"]["diameter_column"]:
-        raise ConfigError(f"{path}: [species] split_diameter_m needs [data] diameter_column")
-    c = cfg["drum"]["centre_m"]
-    if c is not None and len(c) != 2:
-        raise ConfigError(f"{path}: [drum] centre_m = {c}: expected two numbers [X, Z]")
-    a = cfg["analysis"]
-    if a["velocity_window"] % 2 == 0:
-        raise ConfigError(
-            f"{path}: [analysis] velocity_window = {a['velocity_window']}: must be odd"
-        )
-    if a["dz_tau_max_s"] <= a["dz_tau_min_s"]:
-        raise ConfigError(f"{path}: [analysis] dz_tau_max_s must exceed dz_tau_min_s")
-    check_grid_sizes(cfg, str(path))
     cfg["source"] = str(path)
     return cfg
 

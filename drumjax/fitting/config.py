@@ -10,76 +10,18 @@ import numpy as np
 
 from ..config import (
     ConfigError,
-    Key,
     model_from_config,
     read_toml,
     segregation_options,
     validate_config,
 )
-from ..config import validate_sections as _validate
-from .core import OPTIMIZERS, Condition, Problem
+from ..schema import CONDITION_SCHEMA, FIT_SCHEMA
+from ..schema import validate_sections as _validate
+from .core import Condition, Problem
 from .observations import PROFILE_TABLES, ObservationError, read_profiles
-from .parameters import GROUPS, build_parametrisation
+from .parameters import build_parametrisation
 
 __all__ = ["FIT_SCHEMA", "CONDITION_SCHEMA", "load_fit_problem", "run_fit_config"]
-
-FIT_SCHEMA = {
-    "profiles_dir": Key("string", doc="folder with the `drumjax analyse` tables (one condition)"),
-    "species": Key(
-        "string",
-        default="all",
-        choices=("all", "small", "large"),
-        doc="which velocity profiles to fit",
-    ),
-    "use": Key(
-        "strings",
-        default=["velocity", "surface", "delta"],
-        doc="observations: velocity, surface, delta, concentration",
-    ),
-    "lambda_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of Λ(x)"),
-    "lambda_min": Key("number", default=0.34, low=0.0, high=1.0, doc="lower bound of Λ"),
-    "share_lambda": Key(
-        "bool", default=True, doc="one Λ(x) for all conditions (else one per condition)"
-    ),
-    "surface_velocity": Key(
-        "string",
-        default="paper",
-        choices=("paper", "knots", "none"),
-        doc="u_s(x): u_m × the Fig. 9 shape, a free positive curve on us_knots, or none (Eq. 10)",
-    ),
-    "us_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of u_s(x)"),
-    "free": Key(
-        "strings",
-        doc="groups or names to fit (default: Lambda, u_s, and the two prefactors when "
-        "concentration is used); groups: " + ", ".join(GROUPS),
-    ),
-    "fixed": Key("strings", doc="groups or names held at their start values"),
-    "optimizer": Key(
-        "string",
-        default="lm",
-        choices=OPTIMIZERS,
-        doc="Levenberg-Marquardt (optimistix), L-BFGS or Adam (optax)",
-    ),
-    "max_steps": Key("integer", default=200, low=1, high=1000000, doc="iteration limit"),
-    "rtol": Key("number", default=1e-8, low=0.0, doc="relative tolerance on θ and χ²"),
-    "atol": Key("number", default=1e-10, low=0.0, doc="absolute tolerance on θ and χ²"),
-    "learning_rate": Key("number", default=0.02, low=0.0, doc="Adam step size (in θ)"),
-    "starts": Key("integer", default=1, low=1, high=5, doc="multi-start: number of starts"),
-    "profile_parameter": Key("string", doc="name of a parameter to profile (likelihood)"),
-    "profile_points": Key("integer", default=11, low=3, high=101, doc="points of the profile"),
-    "profile_span": Key("number", default=3.0, low=0.0, doc="profile half-width (std errors)"),
-    "progress": Key("bool", default=True, doc="print each optimiser step to stderr"),
-}
-
-CONDITION_SCHEMA = {
-    "name": Key("string", True, doc="condition name (used in parameter names)"),
-    "profiles_dir": Key("string", True, doc="folder with this condition's tables"),
-    "rpm": Key("number", low=0.0, doc="overrides [drum] rpm"),
-    "fill": Key("number", low=0.0, high=0.5, doc="overrides [drum] fill"),
-    "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="overrides [drum] repose angle"),
-    "fines_fraction": Key("number", low=0.0, high=1.0, doc="overrides [material] C_f0"),
-    "u_m_m_s": Key("number", low=0.0, doc="start value of u_m (overrides [flow])"),
-}
 
 
 def _condition_cfg(cfg, cond):
@@ -238,6 +180,7 @@ def run_fit_config(path, progress=None):
             f["profile_parameter"],
             n=f["profile_points"],
             span=f["profile_span"],
+            progress=show,
             **kw,
         )
     return res, problem, cfg, hashes, prof

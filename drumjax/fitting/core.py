@@ -19,6 +19,7 @@ import optimistix as optx
 
 from ..errors import ComputationError
 from ..model import DrumModel
+from ..schema import OPTIMIZERS
 from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
 from .observations import Observations
 from .parameters import Parametrisation
@@ -35,7 +36,6 @@ __all__ = [
     "OPTIMIZERS",
 ]
 
-OPTIMIZERS = ("lm", "lbfgs", "adam")
 # A residual for observations whose steady solve failed at a trial point: large, finite, with a
 # zero gradient, so the optimiser rejects the step instead of being poisoned by NaN.
 FAILED_SOLVE_RESIDUAL = 1e3
@@ -184,29 +184,42 @@ class FitResult:
 
 
 class _Progress:
-    """Prints iteration, χ², step norm and elapsed time (stderr) from inside a jitted solve."""
+    """Prints iteration, χ², step norm and elapsed time (stderr) from inside a jitted solve.
+    Rejected steps are counted, not printed: they repeat the last χ²."""
 
     def __init__(self, enabled, label):
         self.enabled, self.label, self.t0 = enabled, label, time.perf_counter()
         self.last = None
+        self.rejected = 0
 
     def __call__(self, step, chi2, y, accepted):
+        if not accepted:
+            self.rejected += 1
+            return
         y = np.asarray(y)
         step_norm = 0.0 if self.last is None else float(np.linalg.norm(y - self.last))
         self.last = y
         if self.enabled:
+            extra = f"  ({self.rejected} rejected before)" if self.rejected else ""
             print(
                 f"  [{self.label}] step {int(step):4d}  chi2 {float(chi2):.6g}  "
-                f"|step| {float(step_norm):.3e}  {'accepted' if accepted else 'rejected'}  "
-                f"{time.perf_counter() - self.t0:7.1f} s",
+                f"|step| {float(step_norm):.3e}  {time.perf_counter() - self.t0:7.1f} s{extra}",
                 file=sys.stderr,
                 flush=True,
             )
+        self.rejected = 0
+
+
+def _dispatch(*args):
+    # Looked up when the step runs, not when the solve is traced: a compiled solve reused by a
+    # later start or profile point reports to that run's printer.
+    if _PROGRESS:
+        _PROGRESS[-1](*args)
 
 
 def _verbose(**kw):
     jax.debug.callback(
-        _PROGRESS[-1],
+        _dispatch,
         kw["num_steps"][1],
         2.0 * kw["loss_this_step"][1],
         kw["y"][1],
@@ -320,8 +333,23 @@ def fit(
         raise ValueError(f"{n_data} observations cannot pin down {len(names)} parameters")
     theta0 = par.theta0() if theta0 is None else jnp.asarray(theta0, float)
     fixed = par.fixed_values() if fixed is None else jnp.asarray(fixed, float)
+    first = id(problem) not in _COMPILED
     fn, jac = problem.compiled()
+    if progress and first:
+        print(
+            f"  [{label}] compiling the residuals of {n_data} observations in {len(names)} "
+            "parameters (with concentration data, 1-2 min on 2 cores) ...",
+            file=sys.stderr,
+            flush=True,
+        )
+    tc = time.perf_counter()
     r0 = jax.jit(fn)(theta0, fixed)
+    if progress and first:
+        print(
+            f"  [{label}] compiled in {time.perf_counter() - tc:.1f} s; fitting ...",
+            file=sys.stderr,
+            flush=True,
+        )
     if not bool(jnp.all(jnp.isfinite(r0))):
         raise FitError("non-finite residuals at the start; check the data and start values")
     prog = _Progress(progress, label)
@@ -442,7 +470,9 @@ def fit_multistart(problem: Problem, starts=1, progress=False, **kw) -> FitResul
     return FitResult(**{**best.__dict__, "starts": summary})
 
 
-def profile_likelihood(problem: Problem, result: FitResult, name: str, n=11, span=3.0, **kw):
+def profile_likelihood(
+    problem: Problem, result: FitResult, name: str, n=11, span=3.0, progress=False, **kw
+):
     """Profile of χ² in one free parameter: at ``n`` values across ±``span`` standard errors
     the others are refitted. Returns {values, chi2, delta_chi2, scaled (Δχ²/χ²_red),
     interval_1sigma (where the scaled profile crosses 1, or None)}."""
@@ -461,7 +491,13 @@ def profile_likelihood(problem: Problem, result: FitResult, name: str, n=11, spa
     base_fixed = np.asarray(sub.par.fixed_values())
     th0 = jnp.asarray(np.delete(result.theta, result.names.index(name)))
     chi2 = []
-    for v in grid:
+    for i, v in enumerate(grid):
+        if progress:
+            print(
+                f"  profile likelihood of {name}: refit {i + 1}/{n} at {name} = {v:.5g}",
+                file=sys.stderr,
+                flush=True,
+            )
         fixed = base_fixed.copy()
         fixed[k] = v
         chi2.append(fit(sub, th0, fixed=jnp.asarray(fixed), **kw).chi2)

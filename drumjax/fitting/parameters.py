@@ -23,17 +23,10 @@ from ..flow import make_flow
 from ..geometry import DrumGeometry
 from ..model import DrumModel
 from ..profiles import LogSpline, PaperSurfaceVelocity, Spline
+from ..schema import GROUPS
 
 __all__ = ["Param", "Parametrisation", "GROUPS", "build_parametrisation"]
 
-GROUPS = (
-    "Lambda",
-    "u_s",
-    "diffusion_prefactor",
-    "percolation_prefactor",
-    "repose_offset",
-    "fill",
-)
 FILL_BOUNDS = (0.02, 0.49)
 
 

@@ -1,0 +1,545 @@
+"""One configuration schema for every verb: the keys, their types, bounds and defaults, and
+the validator that checks a TOML file against them.
+
+Each section is a ``key -> Key`` table. :func:`validate_sections` checks a parsed TOML against
+one, with errors that name the file, the section, the key and the value; the cross-key checks
+follow in :func:`validate_config` (model), :func:`validate_analysis` (``analyse``) and the fit
+loader. ``scripts/make_config_reference.py`` turns the same tables into
+``docs/config_reference.md`` and ``docs/config.schema.json``, so the documentation states the
+bounds the code enforces.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from .closures import M_OVER_N
+from .errors import InputError, read_text
+from .segregation.boundaries import BOUNDARIES
+from .segregation.options import DEFAULT_OPTIONS, STRETCHINGS
+from .segregation.schemes import SCHEMES
+
+__all__ = [
+    "ConfigError",
+    "Key",
+    "CONFIG_SCHEMA",
+    "FIT_SCHEMA",
+    "CONDITION_SCHEMA",
+    "ANALYSIS_SCHEMA",
+    "OPTIMIZERS",
+    "GROUPS",
+    "read_toml",
+    "validate_sections",
+    "validate_config",
+    "validate_analysis",
+    "json_schema",
+]
+
+#: Optimisers of ``drumjax fit``.
+OPTIMIZERS = ("lm", "lbfgs", "adam")
+#: Parameter groups that ``[fit] free`` and ``fixed`` accept.
+GROUPS = (
+    "Lambda",
+    "u_s",
+    "diffusion_prefactor",
+    "percolation_prefactor",
+    "repose_offset",
+    "fill",
+)
+
+
+class ConfigError(InputError):
+    """A configuration file is missing a key, has an unknown key, or holds an invalid value."""
+
+
+@dataclass(frozen=True)
+class Key:
+    kind: str  # "number", "integer", "bool", "string", "numbers"
+    required: bool = False
+    default: object = None
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = True
+    open_high: bool = True
+    choices: tuple = ()
+    doc: str = ""
+
+
+#: Every accepted key: section -> key -> Key. Used for validation and the config reference.
+CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
+    "drum": {
+        "radius_m": Key("number", True, low=0.0, doc="drum inner radius R (m)"),
+        "fill": Key("number", True, low=0.0, high=0.5, doc="volumetric fill f, in (0, 0.5)"),
+        "rpm": Key("number", True, low=0.0, doc="rotational speed (rev/min)"),
+        "repose_angle_deg": Key(
+            "number", True, low=0.0, high=90.0, doc="dynamic repose angle ξ (degrees)"
+        ),
+        "sense": Key("string", default="ccw", choices=("ccw", "cw"), doc="sense of rotation"),
+    },
+    "material": {
+        "d_small_m": Key("number", True, low=0.0, doc="small-particle diameter (m)"),
+        "d_large_m": Key("number", True, low=0.0, doc="large-particle diameter (m)"),
+        "fines_fraction": Key(
+            "number", True, low=0.0, high=1.0, doc="C_f0, volume fraction of small particles"
+        ),
+        "particle_density_kg_m3": Key("number", default=2900.0, low=0.0, doc="ρ_p (kg/m³)"),
+        "restitution": Key("number", default=0.9, low=0.0, high=1.0, open_high=False, doc="e_p"),
+        "friction": Key("number", default=0.15, low=0.0, open_low=False, doc="μ_p, kinetic"),
+        "drag_coefficient": Key("number", default=0.44, low=0.0, open_low=False, doc="C_D"),
+        "fluid_density_kg_m3": Key(
+            "number", default=1.2, low=0.0, open_low=False, doc="interstitial fluid ρ_f (kg/m³)"
+        ),
+        "internal_friction_angle_deg": Key(
+            "number", low=0.0, high=90.0, doc="β for the Eq. 6 residual (degrees); optional"
+        ),
+    },
+    "flow": {
+        "profile": Key(
+            "string",
+            default="low_speed",
+            choices=("low_speed", "surface_velocity"),
+            doc="Eq. 10/10a (du/dy = 0 at the surface) or Eq. 10b/10c (given u_s)",
+        ),
+        "Lambda": Key("number", low=0.0, high=1.0, doc="constant Λ = α/δ, in (0, 1)"),
+        "Lambda_knots": Key("numbers", doc="x/2L knots of a spline Λ(x)"),
+        "Lambda_values": Key("numbers", doc="Λ at those knots"),
+        "surface_velocity": Key(
+            "string", default="paper", choices=("paper", "knots"), doc="u_s(x) shape"
+        ),
+        "u_m_m_s": Key("number", low=0.0, doc="mid-chord surface velocity u_m (m/s)"),
+        "us_knots": Key("numbers", doc="x/2L knots of a spline u_s(x)"),
+        "us_values_m_s": Key("numbers", doc="u_s at those knots (m/s)"),
+    },
+    "closures": {
+        "percolation": Key(
+            "string", default="savage_lun", choices=("savage_lun", "schlick"), doc="v_p closure"
+        ),
+        "diffusion": Key("string", default="ding", choices=("ding", "fan"), doc="D_y closure"),
+        "percolation_prefactor": Key("number", default=1.0, low=0.0, doc="k_p"),
+        "diffusion_prefactor": Key("number", default=1.0, low=0.0, doc="k_D"),
+    },
+    "segregation": {
+        "solve": Key("bool", default=True, doc="solve the steady Eq. 1 in `drumjax predict`"),
+        "scheme": Key(
+            "string",
+            default=DEFAULT_OPTIONS.scheme.name,
+            choices=tuple(SCHEMES),
+            doc="advection: κ = 1/3 limited in the passive region only (bounded), unlimited "
+            "κ = 1/3, κ = 1/3 limited everywhere, or the paper's upwind (Eq. 11)",
+        ),
+        "boundary": Key(
+            "string",
+            default=DEFAULT_OPTIONS.boundary.name,
+            choices=tuple(BOUNDARIES),
+            doc="no fines cross the surface and the wall, or the paper's Eq. 9 (C = 0 there; "
+            "the fines lost are returned uniformly, keeping C_f0 × bed area)",
+        ),
+        "stretching": Key(
+            "string",
+            default=DEFAULT_OPTIONS.stretching.to_dict()["kind"],
+            choices=tuple(STRETCHINGS),
+            doc="rows clustered toward the interface y = δ(x) by the fines layer length "
+            "ℓ = D/v_p (see docs/segregation.md), or uniform",
+        ),
+        "nx": Key(
+            "integer", default=DEFAULT_OPTIONS.nx, low=4, high=4096, doc="columns along the chord"
+        ),
+        "n_active": Key(
+            "integer", default=DEFAULT_OPTIONS.n_active, low=2, high=1024, doc="cells across δ(x)"
+        ),
+        "n_passive": Key(
+            "integer",
+            default=DEFAULT_OPTIONS.n_passive,
+            low=2,
+            high=1024,
+            doc="cells from δ to H_w",
+        ),
+    },
+    "sensitivity": {
+        "inputs": Key(
+            "strings",
+            doc="inputs to differentiate in `drumjax sensitivity` (default: all; see "
+            "drumjax.sensitivity)",
+        ),
+        "lambda_knots": Key(
+            "numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots at which Λ is varied"
+        ),
+        "sweep_rpm": Key("numbers", doc="rpm values of the sweep (default 0.5, 1, 1.5 × rpm)"),
+        "sweep_fines_fraction": Key(
+            "numbers",
+            default=[0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4],
+            doc="C_f0 values of the sweep",
+        ),
+    },
+    "packing": {
+        "m_over_n": Key("number", default=M_OVER_N, low=0.0, doc="M/N"),
+        "k_av": Key("number", default=1.0, low=0.0, doc="k_AV"),
+        "k_lt": Key("number", default=1.0, low=0.0, doc="k_LT"),
+        "e_bar": Key("number", default=0.4, low=0.0, doc="Ē, mean void diameter ratio"),
+    },
+}
+
+_REQUIRED_SECTIONS = ("drum", "material")
+
+
+def _check_value(where: str, key: str, spec: Key, value):
+    def fail(reason):
+        raise ConfigError(f"{where}: {key} = {value!r}: {reason}")
+
+    if spec.kind == "number":
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            fail("expected a number")
+        value = float(value)
+        if not math.isfinite(value):
+            fail("must be finite")
+        if spec.low is not None and (value <= spec.low if spec.open_low else value < spec.low):
+            fail(f"must be {'>' if spec.open_low else '>='} {spec.low}")
+        if spec.high is not None and (value >= spec.high if spec.open_high else value > spec.high):
+            fail(f"must be {'<' if spec.open_high else '<='} {spec.high}")
+        return value
+    if spec.kind == "integer":
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail("expected an integer")
+        if (spec.low is not None and value < spec.low) or (
+            spec.high is not None and value > spec.high
+        ):
+            fail(f"must lie in [{spec.low:g}, {spec.high:g}]")
+        return value
+    if spec.kind == "bool":
+        if not isinstance(value, bool):
+            fail("expected true or false")
+        return value
+    if spec.kind == "string":
+        if not isinstance(value, str):
+            fail("expected a string")
+        if spec.choices and value not in spec.choices:
+            fail(f"must be one of {', '.join(spec.choices)}")
+        return value
+    if spec.kind == "strings":
+        if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+            fail("expected a non-empty list of strings")
+        return list(value)
+    if spec.kind == "numbers":
+        if not isinstance(value, list) or not value:
+            fail("expected a non-empty list of numbers")
+        out = []
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                fail(f"element {v!r} is not a finite number")
+            out.append(float(v))
+        return out
+    raise AssertionError(spec.kind)
+
+
+def validate_sections(raw: dict, schema: dict, source: str, required=(), extra=()) -> dict:
+    """Check ``raw`` against a section -> key -> :class:`Key` schema; fill in defaults."""
+    out = {}
+    for section in raw:
+        if section not in schema and section not in extra:
+            raise ConfigError(f"{source}: unknown section [{section}]; known: {', '.join(schema)}")
+    for section in required:
+        if section not in raw:
+            raise ConfigError(f"{source}: missing section [{section}]")
+    for section, keys in schema.items():
+        given = raw.get(section, {})
+        if not isinstance(given, dict):
+            raise ConfigError(f"{source}: {section} must be a table [{section}]")
+        for key in given:
+            if key not in keys:
+                raise ConfigError(
+                    f"{source}: [{section}] unknown key {key!r}; known: {', '.join(keys)}"
+                )
+        sec = {}
+        for key, spec in keys.items():
+            if key in given:
+                sec[key] = _check_value(f"{source}: [{section}]", key, spec, given[key])
+            elif spec.required:
+                raise ConfigError(f"{source}: [{section}] missing required key {key!r}")
+            else:
+                sec[key] = spec.default
+        out[section] = sec
+    return out
+
+
+def read_toml(path) -> dict:
+    """Parse a TOML file, with :class:`ConfigError` naming the file on failure."""
+    path = Path(path)
+    try:
+        text = read_text(path, "TOML config")
+    except InputError as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
+def validate_config(raw: dict, source: str = "<config>") -> dict:
+    """Check ``raw`` against :data:`CONFIG_SCHEMA`; return it with defaults filled in."""
+    out = validate_sections(raw, CONFIG_SCHEMA, source, _REQUIRED_SECTIONS, ("name", "description"))
+    mat = out["material"]
+    if mat["d_small_m"] >= mat["d_large_m"]:
+        raise ConfigError(
+            f"{source}: [material] d_small_m = {mat['d_small_m']} must be smaller than "
+            f"d_large_m = {mat['d_large_m']}"
+        )
+    return out
+
+
+FIT_SCHEMA = {
+    "profiles_dir": Key("string", doc="folder with the `drumjax analyse` tables (one condition)"),
+    "species": Key(
+        "string",
+        default="all",
+        choices=("all", "small", "large"),
+        doc="which velocity profiles to fit",
+    ),
+    "use": Key(
+        "strings",
+        default=["velocity", "surface", "delta"],
+        doc="observations: velocity, surface, delta, concentration",
+    ),
+    "lambda_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of Λ(x)"),
+    "lambda_min": Key("number", default=0.34, low=0.0, high=1.0, doc="lower bound of Λ"),
+    "share_lambda": Key(
+        "bool", default=True, doc="one Λ(x) for all conditions (else one per condition)"
+    ),
+    "surface_velocity": Key(
+        "string",
+        default="paper",
+        choices=("paper", "knots", "none"),
+        doc="u_s(x): u_m × the Fig. 9 shape, a free positive curve on us_knots, or none (Eq. 10)",
+    ),
+    "us_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of u_s(x)"),
+    "free": Key(
+        "strings",
+        doc="groups or names to fit (default: Lambda, u_s, and the two prefactors when "
+        "concentration is used); groups: " + ", ".join(GROUPS),
+    ),
+    "fixed": Key("strings", doc="groups or names held at their start values"),
+    "optimizer": Key(
+        "string",
+        default="lm",
+        choices=OPTIMIZERS,
+        doc="Levenberg-Marquardt (optimistix), L-BFGS or Adam (optax)",
+    ),
+    "max_steps": Key("integer", default=200, low=1, high=1000000, doc="iteration limit"),
+    "rtol": Key("number", default=1e-8, low=0.0, doc="relative tolerance on θ and χ²"),
+    "atol": Key("number", default=1e-10, low=0.0, doc="absolute tolerance on θ and χ²"),
+    "learning_rate": Key("number", default=0.02, low=0.0, doc="Adam step size (in θ)"),
+    "starts": Key("integer", default=1, low=1, high=5, doc="multi-start: number of starts"),
+    "profile_parameter": Key("string", doc="name of a parameter to profile (likelihood)"),
+    "profile_points": Key("integer", default=11, low=3, high=101, doc="points of the profile"),
+    "profile_span": Key("number", default=3.0, low=0.0, doc="profile half-width (std errors)"),
+    "progress": Key("bool", default=True, doc="print each optimiser step to stderr"),
+}
+
+CONDITION_SCHEMA = {
+    "name": Key("string", True, doc="condition name (used in parameter names)"),
+    "profiles_dir": Key("string", True, doc="folder with this condition's tables"),
+    "rpm": Key("number", low=0.0, doc="overrides [drum] rpm"),
+    "fill": Key("number", low=0.0, high=0.5, doc="overrides [drum] fill"),
+    "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="overrides [drum] repose angle"),
+    "fines_fraction": Key("number", low=0.0, high=1.0, doc="overrides [material] C_f0"),
+    "u_m_m_s": Key("number", low=0.0, doc="start value of u_m (overrides [flow])"),
+}
+
+
+ANALYSIS_SCHEMA = {
+    "data": {
+        "files": Key(
+            "strings", True, doc="trajectory files (CSV or Parquet), relative to the config"
+        ),
+        "time_unit": Key("string", default="s", choices=("s", "ms"), doc="unit of the time column"),
+        "length_unit": Key("string", default="m", choices=("m", "mm", "cm"), doc="position unit"),
+        "t_column": Key("string", default="t", doc="time column"),
+        "x_column": Key("string", default="x", doc="lab x column"),
+        "y_column": Key("string", default="y", doc="lab y column"),
+        "z_column": Key("string", default="z", doc="lab z column"),
+        "id_column": Key("string", default="", doc="tracer id column ('' = one tracer per file)"),
+        "diameter_column": Key("string", default="", doc="tracer diameter column (same unit)"),
+        "error_column": Key("string", default="", doc="location error column (same unit)"),
+        "t_start_s": Key("number", default=0.0, low=0.0, open_low=False, doc="discard before"),
+        "t_end_s": Key("number", low=0.0, doc="discard after (s); optional"),
+        "max_gap_s": Key("number", default=0.05, low=0.0, doc="longer steps are gaps (s)"),
+    },
+    "drum": {
+        "radius_m": Key("number", True, low=0.0, doc="drum inner radius R (m)"),
+        "axis": Key("string", default="y", choices=("x", "y", "z"), doc="lab axis of the drum"),
+        "vertical": Key("string", default="z", choices=("x", "y", "z"), doc="lab axis pointing up"),
+        "rpm": Key("number", low=0.0, doc="stated speed (rev/min), checked against the data"),
+        "centre_m": Key("numbers", doc="drum centre (X, Z) in the transverse plane (m); optional"),
+        "fill": Key("number", low=0.0, high=0.5, doc="fill; measured when absent"),
+        "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="ξ (deg); measured when absent"),
+    },
+    "species": {
+        "split_diameter_m": Key("number", low=0.0, doc="tracers below this diameter are small"),
+        "small_ids": Key("numbers", doc="ids of small tracers (instead of a diameter column)"),
+        "fines_fraction": Key("number", True, low=0.0, high=1.0, doc="C_f0 of the bed"),
+    },
+    "analysis": {
+        "velocity_window": Key("integer", default=7, low=3, high=1001, doc="locations per fit"),
+        "velocity_degree": Key("integer", default=2, low=1, high=2, doc="local polynomial degree"),
+        "cell_m": Key("number", default=0.0025, low=0.0, doc="lab occupancy cell (m)"),
+        "occupancy_mode": Key(
+            "string", default="point", choices=("point", "path"), doc="time per location or path"
+        ),
+        "tracer_radius_m": Key("number", default=0.0, low=0.0, open_low=False, doc="path mode"),
+        "profile_positions": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L"),
+        "profile_half_width": Key("number", default=0.05, low=0.0, high=0.5, doc="band in x/2L"),
+        "profile_dy_m": Key("number", default=0.002, low=0.0, doc="depth bin (m)"),
+        "min_visits": Key(
+            "integer", default=5, low=1, high=100000, doc="visits for a bin to count"
+        ),
+        "delta_threshold": Key(
+            "number", default=0.1, low=0.0, high=1.0, doc="relative departure from rigid rotation"
+        ),
+        "surface_layer_m": Key("number", default=0.004, low=0.0, doc="depth of the u_s layer (m)"),
+        "dz_tau_min_s": Key("number", default=0.5, low=0.0, doc="shortest MSD lag (s)"),
+        "dz_tau_max_s": Key("number", default=5.0, low=0.0, doc="longest MSD lag (s)"),
+        "turnover_min_dwell_s": Key("number", default=0.2, low=0.0, open_low=False, doc="s"),
+        "rpm_tolerance": Key("number", default=0.05, low=0.0, doc="relative ω mismatch allowed"),
+    },
+}
+
+
+#: Bound on the lab occupancy grid of ``analyse``: (2R / cell_m)² cells, a few maps per species.
+MAX_LAB_CELLS = 4_000_000
+#: Bound on the depth bins of a profile: R / profile_dy_m.
+MAX_DEPTH_BINS = 100_000
+
+
+def validate_analysis(raw: dict, source: str = "<config>") -> dict:
+    """Check an ``analyse`` config against :data:`ANALYSIS_SCHEMA` and its cross-key rules
+    (one species rule, axis ≠ vertical, grid sizes bounded by memory); fill in defaults."""
+    cfg = validate_sections(raw, ANALYSIS_SCHEMA, source, ("data", "drum", "species"))
+    sp, dr, a = cfg["species"], cfg["drum"], cfg["analysis"]
+    if (sp["split_diameter_m"] is None) == (sp["small_ids"] is None):
+        raise ConfigError(f"{source}: [species] give exactly one of split_diameter_m, small_ids")
+    if sp["split_diameter_m"] is not None and not cfg["data"]["diameter_column"]:
+        raise ConfigError(f"{source}: [species] split_diameter_m needs [data] diameter_column")
+    c = dr["centre_m"]
+    if c is not None and len(c) != 2:
+        raise ConfigError(f"{source}: [drum] centre_m = {c!r}: expected two numbers [X, Z]")
+    if dr["axis"] == dr["vertical"]:
+        raise ConfigError(
+            f"{source}: [drum] axis = {dr['axis']!r} and vertical = {dr['vertical']!r}: "
+            "must be two different lab axes"
+        )
+    if a["velocity_window"] % 2 == 0:
+        raise ConfigError(
+            f"{source}: [analysis] velocity_window = {a['velocity_window']!r}: must be odd"
+        )
+    if a["dz_tau_max_s"] <= a["dz_tau_min_s"]:
+        raise ConfigError(
+            f"{source}: [analysis] dz_tau_max_s = {a['dz_tau_max_s']!r} must exceed "
+            f"dz_tau_min_s = {a['dz_tau_min_s']!r}"
+        )
+    R = dr["radius_m"]
+    n = (2.0 * math.ceil(R / a["cell_m"])) ** 2
+    if n > MAX_LAB_CELLS:
+        raise ConfigError(
+            f"{source}: [analysis] cell_m = {a['cell_m']!r} gives {n:.3g} occupancy cells for "
+            f"radius_m = {R!r}; at most {MAX_LAB_CELLS} fit in memory "
+            f"(cell_m >= {2.0 * R / math.sqrt(MAX_LAB_CELLS):.3g})"
+        )
+    nd = R / a["profile_dy_m"]
+    if nd > MAX_DEPTH_BINS:
+        raise ConfigError(
+            f"{source}: [analysis] profile_dy_m = {a['profile_dy_m']!r} gives {nd:.3g} depth "
+            f"bins; at most {MAX_DEPTH_BINS} (profile_dy_m >= {R / MAX_DEPTH_BINS:.3g})"
+        )
+    return cfg
+
+
+_JSON_TYPES = {
+    "number": {"type": "number"},
+    "integer": {"type": "integer"},
+    "bool": {"type": "boolean"},
+    "string": {"type": "string"},
+    "strings": {"type": "array", "items": {"type": "string"}, "minItems": 1},
+    "numbers": {"type": "array", "items": {"type": "number"}, "minItems": 1},
+}
+
+
+def _json_key(k: Key) -> dict:
+    out = dict(_JSON_TYPES[k.kind])
+    if k.doc:
+        out["description"] = k.doc
+    if k.default is not None:
+        out["default"] = k.default
+    if k.choices:
+        out["enum"] = list(k.choices)
+    if k.kind == "integer":
+        # Integer bounds are closed, whatever open_low/open_high say.
+        if k.low is not None:
+            out["minimum"] = k.low
+        if k.high is not None:
+            out["maximum"] = k.high
+    elif k.kind == "number":
+        if k.low is not None:
+            out["exclusiveMinimum" if k.open_low else "minimum"] = k.low
+        if k.high is not None:
+            out["exclusiveMaximum" if k.open_high else "maximum"] = k.high
+    return out
+
+
+def _json_sections(schema: dict, required=()) -> dict:
+    props = {}
+    for section, keys in schema.items():
+        props[section] = {
+            "type": "object",
+            "additionalProperties": False,
+            "properties": {n: _json_key(k) for n, k in keys.items()},
+            "required": [n for n, k in keys.items() if k.required],
+        }
+    return {"properties": props, "required": list(required)}
+
+
+def json_schema() -> dict:
+    """A JSON Schema (draft 2020-12) of every verb's TOML config, for editors (taplo, VS Code):
+    the model config with ``[fit]`` and ``[[fit.condition]]``, and the ``analyse`` config."""
+    model = _json_sections(CONFIG_SCHEMA, _REQUIRED_SECTIONS)
+    model["properties"]["name"] = {"type": "string"}
+    model["properties"]["description"] = {"type": "string"}
+    fit = {n: _json_key(k) for n, k in FIT_SCHEMA.items()}
+    fit["condition"] = {
+        "type": "array",
+        "items": {
+            "type": "object",
+            "additionalProperties": False,
+            "properties": {n: _json_key(k) for n, k in CONDITION_SCHEMA.items()},
+            "required": [n for n, k in CONDITION_SCHEMA.items() if k.required],
+        },
+    }
+    fit["priors"] = {
+        "type": "object",
+        "additionalProperties": {
+            "type": "array",
+            "items": {"type": "number"},
+            "minItems": 2,
+            "maxItems": 2,
+        },
+    }
+    model["properties"]["fit"] = {
+        "type": "object",
+        "additionalProperties": False,
+        "properties": fit,
+    }
+    analysis = _json_sections(ANALYSIS_SCHEMA, ("data", "drum", "species"))
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "drumjax configuration",
+        "oneOf": [
+            {
+                "title": "predict, sensitivity, fit",
+                "type": "object",
+                **model,
+                "additionalProperties": False,
+            },
+            {"title": "analyse", "type": "object", **analysis, "additionalProperties": False},
+        ],
+    }
