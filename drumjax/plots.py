@@ -18,6 +18,8 @@ from .model import DrumModel  # noqa: E402
 
 __all__ = [
     "FigureOptions",
+    "DISPLAY_NAMES",
+    "display_name",
     "save_figure",
     "plot_bed",
     "plot_concentration_map",
@@ -37,6 +39,48 @@ __all__ = [
 
 
 FIGURE_FORMATS = ("png", "svg", "pdf")
+
+#: Plain-language labels, with units, of the code names that reach figures.
+DISPLAY_NAMES = {
+    "u_m_m_s": "u_m, mid-chord surface velocity (m/s)",
+    "diffusion_prefactor": "k_D, diffusion prefactor (-)",
+    "percolation_prefactor": "k_p, percolation prefactor (-)",
+    "m_over_n": "M/N, packing constant (-)",
+    "k_av": "k_AV, packing constant (-)",
+    "k_lt": "k_LT, packing constant (-)",
+    "e_bar": "Ē, mean void diameter ratio (-)",
+    "rpm": "drum speed (rpm)",
+    "fill": "fill fraction (-)",
+    "size_ratio": "size ratio d_s/d_l (-)",
+    "fines_fraction": "fines fraction C_f0 (-)",
+    "restitution": "restitution coefficient e_p (-)",
+    "friction": "friction coefficient μ_p (-)",
+    "repose_offset_deg": "repose angle offset (°)",
+    "delta_mid_m": "active-layer depth δ at mid-chord (m)",
+    "peak_concentration": "peak fines concentration (-)",
+    "peak_y_over_Hw": "depth of the peak, y/H_w (-)",
+    "peak_y_over_Hw_mid": "depth of the mid-chord peak, y/H_w (-)",
+    "turnover_small_s": "fines turnover time (t_br)_S (s)",
+    "turnover_large_s": "coarse turnover time (t_br)_L (s)",
+    "turnover_ratio": "turnover ratio (t_br)_S/(t_br)_L (-)",
+    "segregation_index": "segregation index (-)",
+}
+
+
+def display_name(code: str) -> str:
+    """The label of a code name on a figure: ``Lambda[0.5]`` is "Λ at x/2L = 0.5"; a
+    per-condition name ``name@cond`` keeps its condition in brackets."""
+    import re
+
+    base, _, cond = code.partition("@")
+    tail = f" [{cond}]" if cond else ""
+    m = re.fullmatch(r"Lambda\[([0-9.]+)\]", base)
+    if m:
+        return f"Λ at x/2L = {m.group(1)}{tail}"
+    m = re.fullmatch(r"u_s_m_s\[([0-9.]+)\]", base)
+    if m:
+        return f"u_s at x/2L = {m.group(1)} (m/s){tail}"
+    return DISPLAY_NAMES.get(base, base) + tail
 
 
 @dataclass(frozen=True)
@@ -171,7 +215,13 @@ def plot_concentration_map(sol, model: DrumModel, s=(0.1, 0.3, 0.5, 0.7, 0.9), a
         prof = np.asarray(column_profiles(sol, model, np.asarray(s), eta))
         for k, si in enumerate(s):
             ax2.plot(prof[k], eta, label=f"x/2L = {si:.1f}")
-        ax2.axvline(float(model.material.fines_fraction), color="0.5", lw=0.8, ls=":")
+        ax2.axvline(
+            float(model.material.fines_fraction),
+            color="0.5",
+            lw=0.8,
+            ls=":",
+            label=r"mean $C_{f0}$",
+        )
         ax2.invert_yaxis()
         ax2.set_xlabel(r"$C_f$")
         ax2.set_ylabel(r"$y/H_w$")
@@ -213,7 +263,9 @@ def plot_occupancy_maps(edges, occupancy: dict, radius):
         ax.set_xlabel("X (mm)")
         ax.set_ylabel("Z (mm)")
         ax.set_title(f"occupancy, {name} tracers")
-        fig.colorbar(m, ax=ax, shrink=0.8).set_label("fraction of time per cell")
+        cb = fig.colorbar(m, ax=ax, shrink=0.8, pad=0.02, fraction=0.05)
+        cb.set_label("fraction of time per cell")
+        cb.formatter.set_powerlimits((-2, 3))
     return fig
 
 
@@ -425,35 +477,35 @@ def plot_profile_likelihood(profile: dict, ax=None):
         _, ax = plt.subplots(figsize=(4.8, 3.6), constrained_layout=True)
     ax.plot(profile["values"], profile["scaled_delta_chi2"], "o-", ms=3)
     ax.axhline(1.0, color="C3", lw=0.8, ls="--", label="1σ (Δχ²/χ²_red = 1)")
-    ax.set_xlabel(profile["parameter"])
+    ax.set_xlabel(display_name(profile["parameter"]))
     ax.set_ylabel("Δχ² / χ²_red (-)")
     ax.legend(fontsize=7, frameon=False)
     return ax.figure
 
 
-def plot_tornado(
-    inputs,
-    elasticity,
-    outputs,
-    show=("peak_concentration", "turnover_small_s", "turnover_large_s", "segregation_index"),
-):
-    """Tornado chart: elasticities d ln y / d ln θ of chosen outputs, inputs sorted by size."""
-    show = [o for o in show if o in outputs]
+def plot_tornado(inputs, elasticity, outputs, show=None, ncols=4):
+    """Tornado chart: elasticities d ln y / d ln θ of every output (or those in ``show``), one
+    panel each, inputs sorted by size, labelled in words with units."""
+    show = list(outputs) if show is None else [o for o in show if o in outputs]
+    nrows = -(-len(show) // ncols)
+    ncols = min(ncols, len(show))
     fig, axes = plt.subplots(
-        1,
-        len(show),
-        figsize=(3.3 * len(show), 0.28 * len(inputs) + 1.6),
+        nrows,
+        ncols,
+        figsize=(3.6 * ncols, nrows * (0.26 * len(inputs) + 1.5)),
         constrained_layout=True,
         squeeze=False,
     )
-    for ax, o in zip(axes[0], show, strict=True):
+    for ax in axes.flat[len(show) :]:
+        ax.set_visible(False)
+    for ax, o in zip(axes.flat, show, strict=False):
         e = np.asarray(elasticity)[list(outputs).index(o)]
         order = np.argsort(np.abs(np.nan_to_num(e)))
         ax.barh(np.arange(len(order)), e[order], color=np.where(e[order] >= 0, "C0", "C3"))
-        ax.set_yticks(np.arange(len(order)), [inputs[i] for i in order], fontsize=7)
+        ax.set_yticks(np.arange(len(order)), [display_name(inputs[i]) for i in order], fontsize=7)
         ax.axvline(0.0, color="0.4", lw=0.6)
-        ax.set_title(o, fontsize=9)
-        ax.set_xlabel("elasticity d ln y / d ln θ (-)")
+        ax.set_title(display_name(o), fontsize=9)
+        ax.set_xlabel("elasticity d ln(output) / d ln(input)", fontsize=8)
     return fig
 
 

@@ -574,6 +574,9 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
         ).figure,
     }
     assert tuple(figs) == FIGURE_STEMS
+    run = Path(cfg["source"]).stem if cfg.get("source") else "analysis"
+    title = f"{run}: {result.summary['rpm_measured']:.2f} rpm measured"
     for stem, fig in figs.items():
+        fig.suptitle(title, fontsize=10)
         written += plots.save_figure(fig, tmp, stem, figures)
     return written
