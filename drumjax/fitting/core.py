@@ -338,7 +338,7 @@ def fit(
     if progress and first:
         print(
             f"  [{label}] compiling the residuals of {n_data} observations in {len(names)} "
-            "parameters (with concentration data, 1-2 min on 2 cores) ...",
+            "parameters (seconds for flow data; 1-2 min with concentration on 2 cores) ...",
             file=sys.stderr,
             flush=True,
         )
@@ -346,7 +346,8 @@ def fit(
     r0 = jax.jit(fn)(theta0, fixed)
     if progress and first:
         print(
-            f"  [{label}] compiled in {time.perf_counter() - tc:.1f} s; fitting ...",
+            f"  [{label}] residuals compiled in {time.perf_counter() - tc:.1f} s; compiling the "
+            f"{optimizer} loop and its Jacobian (about as long again), then fitting ...",
             file=sys.stderr,
             flush=True,
         )
@@ -367,6 +368,13 @@ def fit(
         # Eagerly, so that the failed steady solve raises with its residual history.
         problem.residuals(th, fixed)
         raise FitError("the steady segregation solve fails at the fitted parameters")
+    if progress:
+        print(
+            f"  [{label}] {why} after {steps} steps; the Jacobian at the optimum for the "
+            "covariance (compiled once per problem, about half a minute) ...",
+            file=sys.stderr,
+            flush=True,
+        )
     J = np.asarray(jac(th, fixed))
     wall = time.perf_counter() - t0
     r = np.asarray(r)
