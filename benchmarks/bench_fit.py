@@ -1,4 +1,4 @@
-"""Calibration benchmark (issue 5): our Levenberg-Marquardt with implicit gradients against a
+"""Calibration benchmark: our Levenberg-Marquardt with implicit gradients against a
 gradient-free baseline (scipy Nelder-Mead) on the same objective.
 
 The problem is data/examples/synthetic_fit.toml: 8 parameters (5 Λ knots, u_m, k_D, k_p) fitted

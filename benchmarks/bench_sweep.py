@@ -1,4 +1,4 @@
-"""Sweep benchmark (issue 6): a 64-condition sweep (rpm x fill x C_f0 = 4 x 4 x 4) of the
+"""Sweep benchmark: a 64-condition sweep (rpm x fill x C_f0 = 4 x 4 x 4) of the
 headline outputs with their Jacobians in all 18 inputs, on the paper's 9.6 rpm drum with a
 32 x (8 + 8) segregation grid.
 

@@ -139,7 +139,7 @@ def build() -> str:
     w("longer than the times the paper implies. drumjax reports the times its")
     w("equations give and does not adjust δ to close the gap. The binary times themselves need the")
     w(
-        "interface concentration from the segregation solve (issue 3); Eq. 17 takes C_fδ as an input."
+        "interface concentration from the segregation solve; Eq. 17 takes C_fδ as an input."
     )
     w("")
     w("## Turnover-time ratio (Eq. 22, 22a)")
@@ -220,7 +220,7 @@ def segregation_section(w):
     w("- The two speeds give the same field. With shear-rate closures every term of Eq. 1 scales")
     w("  with ω, so at fixed Λ and the low-speed profile the steady C does not depend on speed")
     w("  (a tested property). The paper's speed dependence must come from Λ(x) and u_s(x), which")
-    w("  the examples keep equal; a fit to measured profiles (issue 5) is what sets them.")
+    w("  the examples keep equal; a fit to measured profiles is what sets them.")
     w("- The peak sits just above the interface (y = δ), where percolating fines collect, deeper")
     w("  than the paper's 0.4; the closed eddy of the active layer (around y = α) holds a second,")
     w("  lower maximum.")

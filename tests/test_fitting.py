@@ -1,4 +1,4 @@
-"""Calibration (issue 5): recovery on synthetic profiles, optimisers, multi-start, priors,
+"""Calibration: recovery on synthetic profiles, optimisers, multi-start, priors,
 profile likelihoods, several conditions, uncertainties and gradients through the objective."""
 
 from pathlib import Path

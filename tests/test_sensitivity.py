@@ -1,4 +1,4 @@
-"""Sensitivities (issue 6): autodiff Jacobians and elasticities through the implicit solve,
+"""Sensitivities: autodiff Jacobians and elasticities through the implicit solve,
 checked against central differences; fit influence; sharded sweeps equal unsharded ones."""
 
 import json

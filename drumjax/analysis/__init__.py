@@ -1,4 +1,4 @@
-"""PEPT analysis: trajectories to the bed-frame quantities the paper measures (issue 4).
+"""PEPT analysis: trajectories to the bed-frame quantities the paper measures.
 
 Uses NumPy (and pandas for files); it is not part of the differentiable core.
 """
