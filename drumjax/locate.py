@@ -220,6 +220,14 @@ def _windows(n, size, overlap):
     return starts[:, None] + np.arange(size)[None, :]
 
 
+#: LoRs held on the device per batch of samples (7 floats each: about 220 MB).
+MAX_BATCH_LORS = 4_000_000
+
+
+def _chunk(chunk, sample_size):
+    return max(1, min(chunk, MAX_BATCH_LORS // sample_size))
+
+
 def check_locate_options(n_lors, n_tracers, sample_size, overlap, fopt, removal_radius=0.0):
     """Raise :class:`LoRError` naming the option when the locator cannot run with these."""
     for name, v in (("--tracers", n_tracers), ("--sample-size", sample_size)):
@@ -255,6 +263,7 @@ def birmingham(
     check_locate_options(lors.shape[0], 1, sample_size, overlap, fopt)
     ok = np.ones(lors.shape[0], bool) if valid is None else np.asarray(valid, bool)
     idx = _windows(lors.shape[0], sample_size, overlap)
+    chunk = _chunk(chunk, sample_size)
     out = []
     for a in range(0, idx.shape[0], chunk):
         sl = idx[a : a + chunk]
@@ -284,6 +293,7 @@ def locate_tracers(
         fopt = DEFAULT_FOPT if n_tracers == 1 else 0.6 / n_tracers
     check_locate_options(lors.shape[0], n_tracers, sample_size, overlap, fopt, removal_radius)
     idx = _windows(lors.shape[0], sample_size, overlap)
+    chunk = _chunk(chunk, sample_size)
     res = []
     for a in range(0, idx.shape[0], chunk):
         sl = idx[a : a + chunk]

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import InputError
+
 __all__ = [
     "Profile",
     "Constant",
@@ -76,12 +78,12 @@ class Spline(Profile):
         knots = np.asarray(knots, dtype=float)
         values = jnp.asarray(values, dtype=float)
         if knots.ndim != 1 or knots.shape != values.shape:
-            raise ValueError(
+            raise InputError(
                 f"spline knots and values must be 1-D and the same length, got {knots.shape} "
                 f"and {values.shape}"
             )
         if knots.size < 2 or np.any(np.diff(knots) <= 0):
-            raise ValueError(
+            raise InputError(
                 f"spline knots must be at least two strictly increasing values: {knots}"
             )
         self.knots = tuple(float(k) for k in knots)
@@ -141,7 +143,7 @@ def as_profile(value) -> Profile:
         return Spline(*value)
     if isinstance(value, (int, float, np.ndarray, jax.Array)) and jnp.ndim(value) == 0:
         return Constant(value)
-    raise TypeError(
+    raise InputError(
         "a profile must be a number, a (knots, values) pair, a callable or a Profile; "
         f"got {type(value).__name__}"
     )

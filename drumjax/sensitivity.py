@@ -23,6 +23,7 @@ import numpy as np
 import optimistix as optx
 
 from .closures import Material, PackingConstants
+from .errors import ComputationError, InputError
 from .flow import make_flow
 from .geometry import DrumGeometry
 from .model import DrumModel
@@ -173,13 +174,13 @@ def sensitivities(
     names = tuple(x) if names is None else tuple(names)
     unknown = [n for n in names if n not in x]
     if unknown:
-        raise ValueError(f"unknown inputs {unknown}; known: {', '.join(x)}")
+        raise InputError(f"unknown inputs {unknown}; known: {', '.join(x)}")
     rest = {k: jnp.asarray(v, float) for k, v in x.items() if k not in names}
     v = jnp.asarray([x[n] for n in names], float)
     y, J = _evaluate(base, v, rest, names, tuple(lambda_knots), as_options(options), True)
     y, J = np.asarray(y), np.asarray(J)[:-1]
     if y[-1] != 1.0:
-        raise RuntimeError(f"steady segregation solve failed at inputs {x}")
+        raise ComputationError(f"steady segregation solve failed at inputs {x}")
     y = y[:-1]
     elast = J * np.asarray(v)[None, :] / np.where(y != 0, y, np.nan)[:, None]
     return {
@@ -262,10 +263,10 @@ def sweep(
     cols = {k: np.asarray(v, float).ravel() for k, v in conditions.items()}
     bad = [k for k in cols if k not in x]
     if bad:
-        raise ValueError(f"unknown sweep inputs {bad}; known: {', '.join(names)}")
+        raise InputError(f"unknown sweep inputs {bad}; known: {', '.join(names)}")
     sizes = {v.size for v in cols.values()}
     if len(sizes) != 1:
-        raise ValueError(f"sweep arrays must have equal lengths, got {sorted(sizes)}")
+        raise InputError(f"sweep arrays must have equal lengths, got {sorted(sizes)}")
     n = sizes.pop()
     V = np.tile(np.asarray([x[k] for k in names], float), (n, 1))
     for k, v in cols.items():
@@ -273,7 +274,7 @@ def sweep(
     devices = jax.devices() if devices is None else list(devices)
     nd = len(devices)
     if nd == 0:
-        raise ValueError("sweep needs at least one device; got devices=[]")
+        raise InputError("sweep needs at least one device; got devices=[]")
     pad = (-n) % nd
     host = np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V
     if nd == 1:
@@ -303,7 +304,7 @@ def sweep(
     failed = np.flatnonzero(y[:, -1] != 1.0)
     if failed.size:
         case = {k: float(V[failed[0], names.index(k)]) for k in cols}
-        raise RuntimeError(
+        raise ComputationError(
             f"steady segregation solve failed in {failed.size} of {n} sweep cases, first at {case}"
         )
     return {

@@ -91,6 +91,8 @@ def test_fit_dem_example_and_predict_from_its_params(tmp_path):
         ('optimizer = "lm"', 'optimizer = "bfgs"', "must be one of lm, lbfgs, adam"),
         ('profile_parameter = "u_m_m_s"', 'profile_parameter = "k"', "not a free parameter"),
         ('profiles_dir = "../dem_14p87rpm/profiles"', 'profiles_dir = "nowhere"', "no velocity"),
+        ("d_small_m = 1.5e-3", "d_small_m = 4e-3", "must be smaller than d_large_m"),
+        ("[fit]", "[segregation]\nnx = 4096\nn_active = 512\nn_passive = 512\n[fit]", "cells"),
     ],
 )
 def test_fit_bad_configs(tmp_path, capsys, old, new, expect):
@@ -130,6 +132,10 @@ def _with_profiles(tmp_path, velocity_text):
         ("x_over_2L,x_mm,y_mm,species,u_m_s\n0.5,45.0,3.0,all,0.1\n", "'x_mm' is not in SI"),
         ("x_over_2L,x_m,y_m,species,u_mm_s\n0.5,0.045,0.003,all,100\n", "'u_mm_s' is not in SI"),
         ("x_over_2L,x_m,y_m,species,speed\n0.5,0.045,0.003,all,0.1\n", "missing column 'u_m_s'"),
+        (
+            "x_over_2L,x_m,y_m,species,u_m_s\n0.5,0.045,0.003,all,0.1\n0.5,0.045,0.004,all,0.0x5\n",
+            "line 3, column 'u_m_s': value '0.0x5' is not a number (1 row like this)",
+        ),
     ],
 )
 def test_fit_bad_profile_files(tmp_path, capsys, text, expect):
@@ -139,6 +145,15 @@ def test_fit_bad_profile_files(tmp_path, capsys, text, expect):
     err = capsys.readouterr().err
     assert expect in err and "velocity_profiles.csv" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_profile_table_that_is_a_folder(tmp_path, capsys):
+    cfg = _with_profiles(tmp_path, "x")
+    (tmp_path / "profiles" / "velocity_profiles.csv").unlink()
+    (tmp_path / "profiles" / "velocity_profiles.csv").mkdir()
+    assert main(["fit", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "velocity_profiles.csv: is a folder" in err and "Traceback" not in err
 
 
 def test_two_condition_example_config_loads():

@@ -212,11 +212,11 @@ def local_polynomial_velocity(
     ``degree`` (1 or 2) in time over ``window`` (odd) consecutive locations centred on it,
     within one gap-free segment; NaN within window//2 of a segment end."""
     if window < 3 or window % 2 == 0:
-        raise ValueError(f"window = {window}: must be an odd integer >= 3")
+        raise InputError(f"window = {window}: must be an odd integer >= 3")
     if degree not in (1, 2):
-        raise ValueError(f"degree = {degree}: must be 1 or 2")
+        raise InputError(f"degree = {degree}: must be 1 or 2")
     if window < degree + 2:
-        raise ValueError(f"window = {window} is too short for degree {degree}")
+        raise InputError(f"window = {window} is too short for degree {degree}")
     n = len(tr)
     k = window // 2
     seg = segments(tr, max_gap)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ..errors import ComputationError
+from ..errors import ComputationError, InputError
 from ..model import DrumModel
 from ..schema import OPTIMIZERS
 from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
@@ -325,12 +325,12 @@ def fit(
     the Gauss-Newton covariance (JᵀJ)⁻¹ χ²_red at the optimum, carried to the physical
     parameters through the Jacobian of θ -> parameters."""
     if optimizer not in OPTIMIZERS:
-        raise ValueError(f"optimizer must be one of {', '.join(OPTIMIZERS)}; got {optimizer!r}")
+        raise InputError(f"optimizer must be one of {', '.join(OPTIMIZERS)}; got {optimizer!r}")
     par = problem.par
     names = par.names()
     n_data = problem.n_data
     if n_data <= len(names):
-        raise ValueError(f"{n_data} observations cannot pin down {len(names)} parameters")
+        raise InputError(f"{n_data} observations cannot pin down {len(names)} parameters")
     theta0 = par.theta0() if theta0 is None else jnp.asarray(theta0, float)
     fixed = par.fixed_values() if fixed is None else jnp.asarray(fixed, float)
     first = id(problem) not in _COMPILED
@@ -434,7 +434,7 @@ def start_points(par: Parametrisation, n: int):
     start k shifts the Λ knots by START_LAMBDA_SHIFT[k] in θ and scales u_m, u_s, k_D and k_p by
     START_SCALE[k] (and the prefactors by its inverse)."""
     if not 1 <= n <= len(START_SCALE):
-        raise ValueError(f"starts must be between 1 and {len(START_SCALE)}; got {n}")
+        raise InputError(f"starts must be between 1 and {len(START_SCALE)}; got {n}")
     th0 = np.asarray(par.theta0())
     out = []
     for k in range(n):
@@ -486,7 +486,7 @@ def profile_likelihood(
     interval_1sigma (where the scaled profile crosses 1, or None)}."""
     par = problem.par
     if name not in result.names:
-        raise ValueError(f"profile parameter {name!r} is not a free parameter: {result.names}")
+        raise InputError(f"profile parameter {name!r} is not a free parameter: {result.names}")
     p = par.params[par.index(name)]
     v0, se = result.values[name], result.stderr[name]
     grid = v0 + se * np.linspace(-span, span, n)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import InputError
+
 __all__ = ["fit_kinetics"]
 
 
@@ -15,7 +17,7 @@ def fit_kinetics(t, index) -> dict:
     t = np.asarray(t, float)
     y = np.asarray(index, float)
     if t.shape != y.shape or t.size < 4:
-        raise ValueError("need matching t and index arrays with at least 4 points")
+        raise InputError("need matching t and index arrays with at least 4 points")
     y = y - y[0]
 
     def shape_first(tau):

@@ -181,7 +181,7 @@ def read_profiles(profiles_dir, use, species="all"):
             )
         p = d / PROFILE_TABLES[kind]
         if not d.is_dir():
-            raise ObservationError(f"{d}: profiles_dir is not a folder")
+            raise ObservationError(f"{p}: no {PROFILE_TABLES[kind]} in {d}: no such folder")
         if not p.exists():
             raise ObservationError(f"{p}: no {PROFILE_TABLES[kind]} in {d}")
         if p.is_dir():

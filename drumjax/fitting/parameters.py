@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import InputError
 from ..flow import make_flow
 from ..geometry import DrumGeometry
 from ..model import DrumModel
@@ -201,10 +202,10 @@ def build_parametrisation(
     from the base models. ``free`` and ``fixed`` list groups (see ``GROUPS``) or parameter
     names; ``priors`` maps names to (mean, sd). Raises ValueError for unknown names."""
     if surface not in ("paper", "knots", "none"):
-        raise ValueError(f"surface must be 'paper', 'knots' or 'none'; got {surface!r}")
+        raise InputError(f"surface must be 'paper', 'knots' or 'none'; got {surface!r}")
     names = tuple(c for c, _ in conditions)
     if len(set(names)) != len(names):
-        raise ValueError(f"condition names must be distinct: {list(names)}")
+        raise InputError(f"condition names must be distinct: {list(names)}")
     probe = Parametrisation(
         (), names, tuple(lambda_knots), lambda_min, surface, tuple(us_knots), share_lambda
     )
@@ -290,7 +291,7 @@ def build_parametrisation(
 
     for entry in (*free, *fixed):
         if entry not in GROUPS and entry not in all_names:
-            raise ValueError(
+            raise InputError(
                 f"unknown parameter {entry!r}: use a group ({', '.join(GROUPS)}) or a name "
                 f"({', '.join(sorted(all_names))})"
             )
@@ -301,17 +302,17 @@ def build_parametrisation(
     priors = dict(priors or {})
     for name, (mu, sd) in priors.items():
         if name not in all_names:
-            raise ValueError(f"prior on unknown parameter {name!r}")
+            raise InputError(f"prior on unknown parameter {name!r}")
         if not (np.isfinite(mu) and np.isfinite(sd) and sd > 0):
-            raise ValueError(f"prior on {name}: need a finite mean and sd > 0, got {mu}, {sd}")
+            raise InputError(f"prior on {name}: need a finite mean and sd > 0, got {mu}, {sd}")
     out = [
         replace(p, prior=tuple(map(float, priors[p.name]))) if p.name in priors else p for p in out
     ]
     for p in out:
         err = p.check_value(p.value)
         if err:
-            raise ValueError(f"start value {err}")
+            raise InputError(f"start value {err}")
     par = replace(probe, params=tuple(out))
     if not par.free:
-        raise ValueError("all parameters are fixed: free at least one (see [fit] free)")
+        raise InputError("all parameters are fixed: free at least one (see [fit] free)")
     return par

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import equinox as eqx
 
+from ..errors import InputError
 from .boundaries import BOUNDARIES, AbstractBoundary, ZeroFlux
 from .grid import InterfaceClustering, Uniform
 from .schemes import SCHEMES, AbstractScheme, Hybrid
@@ -12,6 +13,10 @@ from .schemes import SCHEMES, AbstractScheme, Hybrid
 __all__ = ["SegregationOptions", "DEFAULT_OPTIONS", "STRETCHINGS", "as_options"]
 
 STRETCHINGS = {"uniform": Uniform, "interface": InterfaceClustering}
+
+
+#: Bound on nx × (n_active + n_passive): about 2 GB of Jacobian band and factor.
+MAX_CELLS = 1 << 20
 
 
 class SegregationOptions(eqx.Module):
@@ -37,11 +42,18 @@ class SegregationOptions(eqx.Module):
         for key in ("nx", "n_active", "n_passive"):
             v = getattr(self, key)
             if not isinstance(v, int) or isinstance(v, bool) or v < 2:
-                raise ValueError(f"segregation option {key} = {v!r}: need an integer >= 2")
+                raise InputError(f"segregation option {key} = {v!r}: need an integer >= 2")
+        cells = self.nx * (self.n_active + self.n_passive)
+        if cells > MAX_CELLS:
+            raise InputError(
+                f"segregation options nx = {self.nx}, n_active = {self.n_active}, n_passive = "
+                f"{self.n_passive} give {cells} cells; the most is {MAX_CELLS} (the banded "
+                "Jacobian and its factor need about 2 kB a cell)"
+            )
         if not isinstance(self.scheme, AbstractScheme):
-            raise ValueError(f"segregation option scheme = {self.scheme!r}: not a scheme")
+            raise InputError(f"segregation option scheme = {self.scheme!r}: not a scheme")
         if not isinstance(self.boundary, AbstractBoundary):
-            raise ValueError(f"segregation option boundary = {self.boundary!r}: not a boundary")
+            raise InputError(f"segregation option boundary = {self.boundary!r}: not a boundary")
 
     @property
     def ny(self) -> int:
@@ -62,7 +74,7 @@ class SegregationOptions(eqx.Module):
         d = {f: getattr(self, f) for f in self.__dataclass_fields__}
         for key, value in changes.items():
             if key not in d:
-                raise ValueError(
+                raise InputError(
                     f"unknown segregation option {key!r}; expected one of {', '.join(d)}"
                 )
             d[key] = _as_object(key, value)
@@ -105,7 +117,7 @@ def _as_object(key, value):
     if table is None or not isinstance(value, str):
         return value
     if value not in table:
-        raise ValueError(f"{key} must be one of {', '.join(table)}; got {value!r}")
+        raise InputError(f"{key} must be one of {', '.join(table)}; got {value!r}")
     return table[value]()
 
 

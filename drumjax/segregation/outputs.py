@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import turnover
+from ..errors import InputError
 from ..model import DrumModel
 from .grid import BedGrid, layer_length
 from .steady import SegregationSolution
@@ -112,7 +113,7 @@ def interface_concentration(sol: SegregationSolution, side: str = "passive"):
     g = sol.grid
     j = g.n_active if side == "passive" else g.n_active - 1
     if side not in ("passive", "active"):
-        raise ValueError(f"side must be 'passive' or 'active'; got {side!r}")
+        raise InputError(f"side must be 'passive' or 'active'; got {side!r}")
     return g.xc[:, 0], sol.concentration[:, j]
 
 

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ..errors import ComputationError
+from ..errors import ComputationError, InputError
 from ..linsolve import BorderedBlockBanded
 from ..model import DrumModel
 from .grid import BedGrid, build_grid
@@ -152,7 +152,7 @@ def solve_steady(
     opts = (options or DEFAULT_OPTIONS).replace(**changes)
     c0 = jnp.full(opts.shape, model.material.fines_fraction) if y0 is None else jnp.asarray(y0)
     if c0.shape != opts.shape:
-        raise ValueError(f"y0 has shape {c0.shape}; the grid needs {opts.shape}")
+        raise InputError(f"y0 has shape {c0.shape}; the grid needs {opts.shape}")
     out = _solve(model, c0, opts)
     if not throw:
         return out

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ..errors import InputError
 from ..model import DrumModel
 from .grid import BedGrid, build_grid
 from .options import DEFAULT_OPTIONS, SegregationOptions
@@ -79,7 +80,7 @@ def solve_transient(
     inflow telescopes. Raises :class:`SegregationError` if a step fails."""
     opts = (options or DEFAULT_OPTIONS).replace(**changes)
     if not (t_end > 0 and n_steps >= 1):
-        raise ValueError(f"need t_end > 0 and n_steps >= 1; got t_end={t_end}, n_steps={n_steps}")
+        raise InputError(f"need t_end > 0 and n_steps >= 1; got t_end={t_end}, n_steps={n_steps}")
     cf0 = model.material.fines_fraction
     c_init = jnp.full(opts.shape, cf0) if c0 is None else jnp.asarray(c0)
     dt = t_end / n_steps
