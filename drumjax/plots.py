@@ -345,27 +345,43 @@ def plot_axial_occupancy(edges, occupancy: dict, ax=None):
 
 
 def plot_msd(msd: dict, species_of: dict, ax=None):
-    """Mean-squared axial displacement against lag per tracer, with the fitted 2 D_z τ + b."""
+    """Mean-squared axial displacement against lag: each tracer (faint), each species' mean
+    over its tracers with the standard error, and the fitted 2 D_z τ + b (Eq. 12)."""
+    from .analysis.dispersion import fit_dz, species_msd
+
     if ax is None:
-        _, ax = plt.subplots(figsize=(5.4, 4.0), constrained_layout=True)
+        _, ax = plt.subplots(figsize=(5.6, 4.2), constrained_layout=True)
     for tid, d in msd.items():
         c = "C0" if species_of[tid] == "small" else "C1"
-        ax.plot(d["lags_s"], 1e6 * np.asarray(d["msd_m2"]), color=c, lw=0.6, alpha=0.5)
-        ax.plot(
-            d["lags_s"],
-            1e6 * (2 * d["Dz_m2_s"] * np.asarray(d["lags_s"]) + d["intercept_m2"]),
+        ax.plot(d["lags_s"], 1e6 * np.asarray(d["msd_m2"]), color=c, lw=0.5, alpha=0.25)
+    for name, c in (("small", "C0"), ("large", "C1")):
+        ids = [t for t in msd if species_of[t] == name]
+        lag, mean, se = species_msd(msd, ids)
+        if not np.isfinite(mean).any():
+            continue
+        ax.errorbar(
+            lag,
+            1e6 * mean,
+            yerr=1e6 * np.nan_to_num(se),
+            fmt="o",
+            ms=3,
             color=c,
-            lw=0.6,
-            ls=":",
-            alpha=0.5,
+            capsize=2,
+            label=f"{name} tracers: mean ± s.e. ({len(ids)})",
         )
-    ax.plot([], [], color="C0", label="small tracers")
-    ax.plot([], [], color="C1", label="large tracers")
-    ax.plot([], [], color="k", ls=":", label=r"fit $2D_z\tau + b$")
+        dz, b = fit_dz(lag, mean)
+        if np.isfinite(dz):
+            ax.plot(
+                lag,
+                1e6 * (2 * dz * lag + b),
+                color=c,
+                lw=1.2,
+                label=rf"fit $2D_z\tau + b$: $D_z$ = {dz:.2g} m²/s",
+            )
     ax.set_xlabel(r"lag $\tau$ (s)")
     ax.set_ylabel(r"$\langle\Delta z^2\rangle$ (mm$^2$)")
-    ax.legend(frameon=False, fontsize=8)
-    ax.set_title("axial mean-squared displacement (Eq. 12)")
+    ax.legend(frameon=False, fontsize=7)
+    ax.set_title("axial mean-squared displacement (Eq. 12)", fontsize=9)
     return ax
 
 

@@ -398,8 +398,15 @@ ANALYSIS_SCHEMA = {
             "number", default=0.1, low=0.0, high=1.0, doc="relative departure from rigid rotation"
         ),
         "surface_layer_m": Key("number", default=0.004, low=0.0, doc="depth of the u_s layer (m)"),
-        "dz_tau_min_s": Key("number", default=0.5, low=0.0, doc="shortest MSD lag (s)"),
-        "dz_tau_max_s": Key("number", default=5.0, low=0.0, doc="longest MSD lag (s)"),
+        "dz_tau_min_s": Key(
+            "number", low=0.0, doc="shortest MSD lag (s); default one drum revolution"
+        ),
+        "dz_tau_max_s": Key(
+            "number",
+            low=0.0,
+            doc="longest MSD lag (s); default five revolutions, at most a third of the "
+            "longest record",
+        ),
         "turnover_min_dwell_s": Key("number", default=0.2, low=0.0, open_low=False, doc="s"),
         "rpm_tolerance": Key("number", default=0.05, low=0.0, doc="relative ω mismatch allowed"),
     },
@@ -433,7 +440,8 @@ def validate_analysis(raw: dict, source: str = "<config>") -> dict:
         raise ConfigError(
             f"{source}: [analysis] velocity_window = {a['velocity_window']!r}: must be odd"
         )
-    if a["dz_tau_max_s"] <= a["dz_tau_min_s"]:
+    lo, hi = a["dz_tau_min_s"], a["dz_tau_max_s"]
+    if lo is not None and hi is not None and hi <= lo:
         raise ConfigError(
             f"{source}: [analysis] dz_tau_max_s = {a['dz_tau_max_s']!r} must exceed "
             f"dz_tau_min_s = {a['dz_tau_min_s']!r}"

@@ -164,11 +164,49 @@ def test_random_walk_gives_dz_back():
     z = np.concatenate(rows)
     ids = np.concatenate(ids)
     tr = make_traj(t, np.stack([0 * z, z, 0 * z], 1), ids)
-    res = dispersion_per_tracer(tr.t, z, ids, segments(tr, 0.05), 0.5, 5.0)
+    res = dispersion_per_tracer(tr.t, z, ids, 0.5, 5.0)
     vals = np.array([r["Dz_m2_s"] for r in res.values()])
     mean, se = vals.mean(), vals.std(ddof=1) / np.sqrt(vals.size)
     assert abs(mean - D) < 3 * se
     assert se < 0.2 * D
+
+
+def test_msd_pairs_by_time_on_irregular_sampling_with_dropouts():
+    """Jittered time steps, 5 % random drop-outs, bursts of missing data and location noise:
+    every lag keeps its pairs and D_z comes back."""
+    from drumjax.analysis.dispersion import msd
+
+    rng = np.random.default_rng(7)
+    D, n_tr = 3e-6, 20
+    t_all, z_all, id_all = [], [], []
+    for k in range(n_tr):
+        dt = 0.004 * rng.uniform(0.5, 1.5, 12000)  # irregular: 2-6 ms
+        t = np.cumsum(dt)
+        z = np.cumsum(np.sqrt(2 * D * dt) * rng.normal(size=dt.size))
+        keep = rng.uniform(size=t.size) > 0.05
+        for start in rng.integers(0, t.size - 200, 5):  # 5 bursts of 200 missing points
+            keep[start : start + 200] = False
+        z = z + rng.normal(0.0, 2e-4, z.size)  # 0.2 mm location noise
+        t_all.append(t[keep])
+        z_all.append(z[keep])
+        id_all.append(np.full(keep.sum(), k))
+    t, z, ids = map(np.concatenate, (t_all, z_all, id_all))
+    lags = np.linspace(0.5, 5.0, 20)
+    curve, pairs, actual = msd(t[ids == 0], z[ids == 0], lags)
+    n0 = int((ids == 0).sum())
+    assert (pairs > 0.6 * n0).all()  # every lag keeps most of its pairs
+    assert np.allclose(actual, lags, atol=0.003)
+    res = dispersion_per_tracer(t, z, ids, 0.5, 5.0)
+    vals = np.array([r["Dz_m2_s"] for r in res.values()])
+    assert np.isfinite(vals).all()
+    mean, se = vals.mean(), vals.std(ddof=1) / np.sqrt(vals.size)
+    assert abs(mean - D) < 3 * se and abs(mean - D) < 0.15 * D
+    # Pairing by index offset, within 1 % of the median step, kept under 1 % of those pairs.
+    t0 = t[ids == 0]
+    med = np.median(np.diff(t0))
+    for lag, p in zip(lags, pairs, strict=True):
+        m = int(round(lag / med))
+        assert np.sum(np.abs(t0[m:] - t0[:-m] - lag) < 0.01 * med) < 0.01 * p
 
 
 def test_uniform_motion_gives_uniform_occupancy():
@@ -253,6 +291,8 @@ def test_dem_example_runs_and_is_physical(tmp_path):
     out = tmp_path / "dem"
     assert main(["analyse", str(EXAMPLES / "dem_14p87rpm_analyse.toml"), "--out", str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
+    assert s["provenance"]["input_sha256"]["config"]["sha256"]
+    assert len(s["provenance"]["input_sha256"]) == 1 + len(s["config"]["data"]["files"])
     assert s["omega_rad_s"] == pytest.approx(1.5572, rel=0.05)
     assert s["sense"] == "cw"  # right-handed about +y: from +z towards +x
     assert 20.0 < s["repose_angle_deg"] < 35.0

@@ -171,7 +171,8 @@ def test_predict_force_keeps_user_files_and_records_provenance(tmp_path, capsys)
     import hashlib
 
     assert prov["input_sha256"]["config"]["sha256"] == hashlib.sha256(cfg.read_bytes()).hexdigest()
-    assert "progress" not in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "evaluating the flow" in err and "writing the results" in err  # not --quiet
 
 
 def _child(args, tmp_path):
@@ -323,3 +324,68 @@ def test_importing_drumjax_starts_no_xla_backend():
     backends, threads = map(int, out.stdout.split())
     assert backends == 0  # so the console entry can route signals before XLA makes threads
     assert threads <= 4
+
+
+def test_read_only_parent_is_refused_before_work(tmp_path, capsys, monkeypatch):
+    import os
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(BASE + NO_SOLVE)
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, m: False if "ro" in str(p) else real(p, m))
+    (tmp_path / "ro").mkdir()
+    assert main(["predict", str(cfg), "--out", str(tmp_path / "ro" / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "is not writable (permission denied)" in err and "Traceback" not in err
+    assert "evaluating" not in err
+
+
+def test_non_finite_result_names_its_key():
+    from drumjax._io import to_jsonable
+    from drumjax.errors import ComputationError, show
+
+    with pytest.raises(ComputationError, match=r"result a\.b\[1\] = nan is not finite"):
+        to_jsonable({"a": {"b": [1.0, float("nan")]}})
+    import numpy as np
+
+    assert show(np.float64("nan")) == "nan" and show(np.int64(3)) == "3"
+
+
+def test_bad_sweep_value_is_refused_before_the_solves(tmp_path, capsys):
+    import time
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(BASE + "\n[sensitivity]\nsweep_rpm = [5.0, -1.0]\n" + SMALL_GRID)
+    t0 = time.perf_counter()
+    assert main(["sensitivity", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert time.perf_counter() - t0 < 20.0  # no compile happened
+    assert "sweep_rpm = [5.0, -1.0]: values must be positive" in capsys.readouterr().err
+
+
+def test_locate_end_to_end_force_and_provenance(tmp_path, capsys):
+    import numpy as np
+
+    rng = np.random.default_rng(1)
+    n = 2000
+    p = np.array([0.1, 0.05, 0.2])
+    a = p + rng.normal(0, 0.2, (n, 3))
+    a[:, 2] = 0.0
+    b = p + (p - a) * rng.uniform(0.5, 2.0, (n, 1))
+    body = "\n".join(
+        " ".join(f"{v:.5f}" for v in (k * 0.5, *(1e3 * a[k]), *(1e3 * b[k]))) for k in range(n)
+    )
+    f = tmp_path / "lors.txt"
+    f.write_text("t x1 y1 z1 x2 y2 z2\n" + body + "\n")
+    out = tmp_path / "o"
+    args = ["locate", str(f), "--out", str(out), "--format", "3d", "--min-points", "2"]
+    assert main(args) == 0
+    (out / "mine.txt").write_text("keep")
+    assert main([*args, "--sample-size", "100"]) == 2  # not empty, no --force
+    assert main([*args, "--sample-size", "100", "--force"]) == 0
+    assert (out / "mine.txt").read_text() == "keep"
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sample_size"] == 100 and s["provenance"]["input_sha256"]["lors"]["path"] == str(f)
+    import pandas as pd
+
+    traj = pd.read_csv(out / "trajectories.csv")
+    assert np.allclose(traj[["x_m", "y_m", "z_m"]].median(), p, atol=2e-3)

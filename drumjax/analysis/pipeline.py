@@ -333,9 +333,17 @@ def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
     tables["concentration_profiles"] = conc_rows
 
     # Axial dispersion (Eq. 12).
-    disp = dispersion.dispersion_per_tracer(
-        tr.t, z, tr.tracer, seg, a["dz_tau_min_s"], a["dz_tau_max_s"]
-    )
+    period = 2.0 * math.pi / frame.omega
+    longest = max(float(np.ptp(tr.t[tr.tracer == k])) for k in tr.tracer_ids)
+    tau = dispersion.lag_window(period, longest, a["dz_tau_min_s"], a["dz_tau_max_s"])
+    if tau[1] <= 1.5 * tau[0]:
+        warnings.append(
+            f"the longest record ({longest:.3g} s) is too short for an MSD lag window of one to "
+            f"five revolutions ({period:.3g} s each); D_z uses τ = {tau[0]:.3g}-"
+            f"{max(tau[1], 1.5 * tau[0]):.3g} s and may be biased"
+        )
+        tau = (tau[0], max(tau[1], 1.5 * tau[0]))
+    disp = dispersion.dispersion_per_tracer(tr.t, z, tr.tracer, tau[0], tau[1])
     species_of = {
         int(t): (
             "small" if masks.get("small", np.zeros(len(tr), bool))[tr.tracer == t][0] else "large"
@@ -361,11 +369,28 @@ def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
                 if vals.size > 1
                 else (float(disp[next(t for t in disp if species_of[t] == name)]["Dz_se_m2_s"]))
             )
+            ids = [t for t in disp if species_of[t] == name]
+            lag, mean_msd, _ = dispersion.species_msd(disp, ids)
+            ratio = dispersion.linearity(lag, mean_msd)
             dz_summary[name] = {
                 "value": float(np.mean(vals)),
                 "err": err,
                 "n_tracers": int(vals.size),
+                "slope_ratio_second_to_first_half": None if np.isnan(ratio) else ratio,
             }
+            if np.isfinite(ratio) and not 2.0 / 3.0 <= ratio <= 1.5:
+                warnings.append(
+                    f"the {name} tracers' MSD is not linear over τ = {tau[0]:.3g}-{tau[1]:.3g} s "
+                    f"(the slope of the second half is {ratio:.2f}× the first): D_z (Eq. 12) "
+                    "assumes diffusive spreading; set [analysis] dz_tau_min_s/dz_tau_max_s"
+                )
+        else:
+            n_sp = sum(species_of[t] == name for t in disp)
+            warnings.append(
+                f"D_z of the {name} tracers could not be computed: none of its {n_sp} tracers "
+                f"has two locations τ = {tau[0]:.3g}-{tau[1]:.3g} s apart at two or more lags "
+                "(records too short, or [analysis] dz_tau_max_s too long)"
+            )
 
     # Turnover from the data: time between entries into the active layer (checked vs Eq. 17).
     ok = np.isfinite(depth_rows["delta_m"])
@@ -421,6 +446,7 @@ def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         },
         "u_m_m_s": u_m,
         "Dz_m2_s": dz_summary,
+        "Dz_lag_window_s": list(tau),
         "turnover_s": turnover,
         "n_locations": int(len(tr)),
         "n_tracers": int(tr.tracer_ids.size),
@@ -528,7 +554,7 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
     import pandas as pd
 
     from .. import plots
-    from .._io import write_json
+    from .._io import provenance, write_json
 
     written = []
     for key, name in {**PROFILE_FILES, **OTHER_FILES}.items():
@@ -549,6 +575,8 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
     written += ["msd.csv", "axial_occupancy.csv"]
     summary = _nan_to_none(dict(result.summary))
     summary["config"] = {k: v for k, v in cfg.items() if k != "source"}
+    files = {f"data[{i}]": f for i, f in enumerate(cfg["data"].get("files", []))}
+    summary["provenance"] = provenance(cfg.get("source"), files)
     write_json(tmp / "summary.json", summary)
     written.append("summary.json")
     R = result.frame.radius

@@ -43,6 +43,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
     """The params.json content: values, errors, correlations, χ², evaluations, wall time, the
     drumjax version, input hashes, the parametrisation and the full config."""
     from .. import __version__
+    from .._io import provenance
 
     par = problem.par
     base_dir = Path(config_path).resolve().parent
@@ -89,6 +90,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "segregation_options": problem.conditions[0].options.to_dict(),
         "discretisation_check": discretisation_check(problem, result),
         "input_sha256": hashes,
+        "provenance": provenance(config_path, None, problem.conditions[0].options),
         "config": cfg,
     }
 
