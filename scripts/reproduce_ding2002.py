@@ -138,9 +138,7 @@ def build() -> str:
     w(f"δ_mid = 0.0455 m; with 0.0455 m, Eq. 18 gives turnover times {' and '.join(longer)}")
     w("longer than the times the paper implies. drumjax reports the times its")
     w("equations give and does not adjust δ to close the gap. The binary times themselves need the")
-    w(
-        "interface concentration from the segregation solve; Eq. 17 takes C_fδ as an input."
-    )
+    w("interface concentration from the segregation solve; Eq. 17 takes C_fδ as an input.")
     w("")
     w("## Turnover-time ratio (Eq. 22, 22a)")
     w("")
