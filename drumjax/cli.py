@@ -94,7 +94,7 @@ def _analyse(args, say) -> int:
 
 def _locate(args, say) -> int:
     from ._io import write_json
-    from .locate import LOCATE_FILES, run_locate
+    from .locate import LOCATE_FILES, run_locate, write_pept_points
 
     with _folder(args, "locate", LOCATE_FILES) as folder:
         traj, summary = run_locate(
@@ -115,8 +115,12 @@ def _locate(args, say) -> int:
             progress=say,
         )
         traj.to_csv(folder.staging / "trajectories.csv", index=False)
+        written = ["trajectories.csv", "summary.json"]
+        if args.pept_output:
+            write_pept_points(traj, folder.staging / "trajectories_pept.csv")
+            written.append("trajectories_pept.csv")
         write_json(folder.staging / "summary.json", summary)
-    print(f"wrote {args.out}/: trajectories.csv, summary.json")
+    print(f"wrote {args.out}/: {', '.join(written)}")
     print(
         f"  {summary['lors']} LoRs -> {summary['located']} locations, {summary['kept']} in "
         f"{len(summary['trajectories'])} trajectories; median error "

@@ -27,6 +27,8 @@ import numpy as np
 from .errors import InputError, read_text
 
 __all__ = [
+    "write_pept_points",
+    "run_locate",
     "LoRError",
     "read_adac",
     "read_lors",
@@ -368,7 +370,23 @@ def fit_circle(t, pos) -> Circle:
 
 
 #: Every file ``locate`` writes.
-LOCATE_FILES = ("trajectories.csv", "summary.json")
+LOCATE_FILES = ("trajectories.csv", "summary.json", "trajectories_pept.csv")
+
+
+def write_pept_points(traj, path) -> None:
+    """Write trajectories (a DataFrame in s and m) in pept's PointData text layout: a
+    ``# t x y z error label`` header, then space-separated rows in ms and mm."""
+    cols = np.column_stack(
+        [
+            1e3 * traj["t_s"].to_numpy(),
+            1e3 * traj["x_m"].to_numpy(),
+            1e3 * traj["y_m"].to_numpy(),
+            1e3 * traj["z_m"].to_numpy(),
+            1e3 * traj["error_m"].to_numpy(),
+            traj["tracer_id"].to_numpy(),
+        ]
+    )
+    np.savetxt(path, cols, fmt=["%.6f"] * 5 + ["%d"], header="t x y z error label")
 
 
 def run_locate(

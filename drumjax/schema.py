@@ -353,8 +353,19 @@ ANALYSIS_SCHEMA = {
         "files": Key(
             "strings", True, doc="trajectory files (CSV or Parquet), relative to the config"
         ),
-        "time_unit": Key("string", default="s", choices=("s", "ms"), doc="unit of the time column"),
-        "length_unit": Key("string", default="m", choices=("m", "mm", "cm"), doc="position unit"),
+        "format": Key(
+            "string",
+            default="table",
+            choices=("table", "pept"),
+            doc="`table`: CSV or whitespace text with a header row, Parquet, HDF5; `pept`: "
+            "pept's PointData text (`# t x y z error label`, ms and mm, `label` the tracer id)",
+        ),
+        "time_unit": Key(
+            "string", choices=("s", "ms"), doc="unit of the time column (default s; pept: ms)"
+        ),
+        "length_unit": Key(
+            "string", choices=("m", "mm", "cm"), doc="position unit (default m; pept: mm)"
+        ),
         "t_column": Key("string", default="t", doc="time column"),
         "x_column": Key("string", default="x", doc="lab x column"),
         "y_column": Key("string", default="y", doc="lab y column"),
@@ -423,7 +434,10 @@ def validate_analysis(raw: dict, source: str = "<config>") -> dict:
     """Check an ``analyse`` config against :data:`ANALYSIS_SCHEMA` and its cross-key rules
     (one species rule, axis ≠ vertical, grid sizes bounded by memory); fill in defaults."""
     cfg = validate_sections(raw, ANALYSIS_SCHEMA, source, ("data", "drum", "species"))
-    sp, dr, a = cfg["species"], cfg["drum"], cfg["analysis"]
+    sp, dr, a, d = cfg["species"], cfg["drum"], cfg["analysis"], cfg["data"]
+    pept = d["format"] == "pept"
+    d["time_unit"] = d["time_unit"] or ("ms" if pept else "s")
+    d["length_unit"] = d["length_unit"] or ("mm" if pept else "m")
     if (sp["split_diameter_m"] is None) == (sp["small_ids"] is None):
         raise ConfigError(f"{source}: [species] give exactly one of split_diameter_m, small_ids")
     if sp["split_diameter_m"] is not None and not cfg["data"]["diameter_column"]:

@@ -421,3 +421,65 @@ def test_analysis_config_bounds(tmp_path, capsys, section, key, value, expect):
     assert main(["analyse", str(cfg), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert expect in err and str(cfg) in err and "Traceback" not in err
+
+
+# --- file formats as users have them ---------------------------------------------------------
+
+
+def test_pept_point_data_round_trip(tmp_path):
+    import pandas as pd
+
+    from drumjax.locate import write_pept_points
+
+    rng = np.random.default_rng(0)
+    n = 50
+    traj = pd.DataFrame(
+        {
+            "t_s": np.r_[np.arange(n), np.arange(n)] * 1e-3,
+            "x_m": rng.uniform(-0.05, 0.05, 2 * n),
+            "y_m": rng.uniform(-0.05, 0.05, 2 * n),
+            "z_m": rng.uniform(-0.05, 0.05, 2 * n),
+            "error_m": rng.uniform(1e-4, 1e-3, 2 * n),
+            "tracer_id": np.repeat([0, 1], n),
+        }
+    )
+    f = tmp_path / "points.csv"
+    write_pept_points(traj, f)
+    head = f.read_text().splitlines()[0]
+    assert head == "# t x y z error label"
+    tr = read_trajectories([f], {"id": "label", "error": "error"}, "ms", "mm")
+    assert list(np.unique(tr.tracer)) == [0, 1]
+    np.testing.assert_allclose(tr.pos, traj[["x_m", "y_m", "z_m"]].to_numpy(), atol=1e-9)
+    np.testing.assert_allclose(tr.t, traj.t_s.to_numpy(), atol=1e-9)
+    np.testing.assert_allclose(tr.error, traj.error_m.to_numpy(), atol=1e-9)
+
+
+def test_pept_format_key_sets_units_and_label(tmp_path):
+    from drumjax.analysis.pipeline import load_analysis_config
+
+    (tmp_path / "p.csv").write_text("# t x y z error label\n0 1 2 3 0.5 0\n1 1 2 3 0.5 0\n")
+    cfg = tmp_path / "a.toml"
+    cfg.write_text(
+        '[data]\nfiles = ["p.csv"]\nformat = "pept"\n[drum]\nradius_m = 0.05\n'
+        "[species]\nsmall_ids = [0]\nfines_fraction = 0.2\n"
+    )
+    c = load_analysis_config(cfg)
+    assert (c["data"]["time_unit"], c["data"]["length_unit"]) == ("ms", "mm")
+    assert pipeline._pept_label(c["data"]) == "label"
+
+
+def test_whitespace_table_with_a_header_row(tmp_path):
+    f = tmp_path / "t.txt"
+    f.write_text("t   x  y  z\n0.0 1 2 3\n0.01 1 2 4\n")
+    tr = read_trajectories([f])
+    np.testing.assert_allclose(tr.pos[1], [1, 2, 4])
+
+
+def test_trajectory_file_that_is_a_folder_or_not_utf8(tmp_path):
+    (tmp_path / "d").mkdir()
+    with pytest.raises(TrajectoryError, match="is a folder"):
+        read_trajectories([tmp_path / "d"])
+    f = tmp_path / "bad.csv"
+    f.write_bytes(b"t,x,y,z\n0,1,2,3\n0.1,1,2,\xff\n")
+    with pytest.raises(TrajectoryError, match=r"bad.csv: line 3: not UTF-8"):
+        read_trajectories([f])

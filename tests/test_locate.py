@@ -146,3 +146,12 @@ def test_real_static_file_gives_two_points():
     for k in top:
         spread = loc[ids == k, 1:4].std(0)
         assert np.all(spread < 2e-3)
+
+
+def test_pept_line_data_text_reads_as_3d_lors(tmp_path):
+    """pept's LineData.to_csv: a '# t x1 y1 z1 x2 y2 z2' header, spaces, ms and mm."""
+    f = tmp_path / "lines.csv"
+    f.write_text("# t x1 y1 z1 x2 y2 z2\n0.5 1 2 3 4 5 6\n1.5 1 2 3 4 5 7\n")
+    lors = lc.read_lors(f, "ms", "mm")
+    np.testing.assert_allclose(lors[:, 0], [5e-4, 1.5e-3])
+    np.testing.assert_allclose(lors[1, 1:], [1e-3, 2e-3, 3e-3, 4e-3, 5e-3, 7e-3])

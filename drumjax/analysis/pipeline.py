@@ -489,6 +489,16 @@ def _eq17_from_data(frame, x, y, w, masks, delta_of_x, cf0, band, n_bins=10):
     }
 
 
+def _pept_label(d: dict) -> str | None:
+    """pept files number their tracers in a ``label`` column, when they have several."""
+    if d["format"] != "pept":
+        return None
+    from .trajectories import _first_line
+
+    heads = [_first_line(Path(f)).lstrip("#").split() for f in d["files"] if Path(f).is_file()]
+    return "label" if heads and all("label" in h for h in heads) else None
+
+
 def run_config(path):
     """Load an analysis config, read its trajectories and analyse them."""
     cfg = load_analysis_config(path)
@@ -498,11 +508,14 @@ def run_config(path):
         "x": d["x_column"],
         "y": d["y_column"],
         "z": d["z_column"],
-        "id": d["id_column"] or None,
+        "id": d["id_column"] or _pept_label(d) or None,
         "diameter": d["diameter_column"] or None,
         "error": d["error_column"] or None,
     }
     tr = read_trajectories(d["files"], columns, d["time_unit"], d["length_unit"])
+    if columns["id"] == "label":
+        # pept labels points it could not cluster -1: they belong to no tracer.
+        tr = tr.select(tr.tracer >= 0)
     return analyse(tr, cfg), cfg
 
 

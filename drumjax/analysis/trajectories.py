@@ -62,21 +62,58 @@ class Trajectories:
         return self.select(self.t >= t_start)
 
 
+def _first_line(path: Path) -> str:
+    with open(path, "rb") as fh:
+        for raw in fh:
+            line = raw.decode("utf-8", errors="replace").strip()
+            if line:
+                return line
+    return ""
+
+
 def _read_table(path: Path):
+    """A trajectory table as a DataFrame: CSV (comma), whitespace-separated text with a header
+    row, pept's text layout (whitespace, header in a ``# t x y z ...`` comment), Parquet or
+    HDF5 (the last two need the ``parquet`` and ``hdf5`` extras)."""
     import pandas as pd
 
     suffix = path.suffix.lower()
+    if path.is_dir():
+        raise TrajectoryError(f"{path}: is a folder, expected a trajectory file")
     try:
         if suffix in (".parquet", ".pq"):
             try:
                 return pd.read_parquet(path)
-            except ImportError as exc:
+            except ImportError:
                 raise TrajectoryError(
-                    f"{path}: reading Parquet needs pyarrow (pip install pyarrow): {exc}"
+                    f"{path}: reading Parquet needs pyarrow: pip install 'drumjax[parquet]'"
                 ) from None
-        return pd.read_csv(path, comment="#", skipinitialspace=True)
+        if suffix in (".h5", ".hdf5", ".hdf"):
+            try:
+                return pd.read_hdf(path)
+            except ImportError:
+                raise TrajectoryError(
+                    f"{path}: reading HDF5 needs PyTables: pip install 'drumjax[hdf5]'"
+                ) from None
+        first = _first_line(path)
+        if first.startswith("#"):
+            # pept's PointData.to_csv: "# t x y z error label", then whitespace-separated rows.
+            names = first.lstrip("#").replace(",", " ").split()
+            sep = "," if "," in first else r"\s+"
+            return pd.read_csv(path, sep=sep, comment="#", header=None, names=names)
+        if "," in first:
+            return pd.read_csv(path, comment="#", skipinitialspace=True)
+        return pd.read_csv(path, sep=r"\s+", comment="#")
     except FileNotFoundError:
         raise TrajectoryError(f"{path}: no such file") from None
+    except UnicodeDecodeError:
+        from ..errors import read_text
+
+        try:
+            read_text(path, "trajectory file")
+        except InputError as exc:
+            raise TrajectoryError(str(exc)) from None
+        raise
     except (ValueError, OSError) as exc:
         if isinstance(exc, TrajectoryError):
             raise
