@@ -483,3 +483,45 @@ def test_trajectory_file_that_is_a_folder_or_not_utf8(tmp_path):
     f.write_bytes(b"t,x,y,z\n0,1,2,3\n0.1,1,2,\xff\n")
     with pytest.raises(TrajectoryError, match=r"bad.csv: line 3: not UTF-8"):
         read_trajectories([f])
+
+
+def test_dataframe_api_without_toml(bed_tracers):
+    import pandas as pd
+
+    tr = bed_tracers
+    df = pd.DataFrame(
+        {
+            "time_ms": 1e3 * tr.t,
+            "X": 1e3 * tr.pos[:, 0],
+            "Y": 1e3 * tr.pos[:, 1],
+            "Z": 1e3 * tr.pos[:, 2],
+            "tracer": tr.tracer,
+        }
+    )
+    res = dj.analysis.analyse(
+        df,
+        drum={"radius_m": 0.12, "rpm": 9.6},
+        species={"small_ids": list(range(1, 101)), "fines_fraction": 0.2},
+        units={"time": "ms", "length": "mm"},
+        data={
+            "t_column": "time_ms",
+            "x_column": "X",
+            "y_column": "Y",
+            "z_column": "Z",
+            "id_column": "tracer",
+            "max_gap_s": 0.02,
+        },
+    )
+    assert isinstance(res.tables["layer_depths"], pd.DataFrame)
+    assert res.summary["omega_rad_s"] == pytest.approx(9.6 * 2 * np.pi / 60, rel=0.02)
+    # The same data as SI Trajectories with the same config give the same answer.
+    same = dj.analysis.analyse(
+        tr,
+        res.summary["config"] if "config" in res.summary else None,
+        drum={"radius_m": 0.12, "rpm": 9.6},
+        species={"small_ids": list(range(1, 101)), "fines_fraction": 0.2},
+        data={"max_gap_s": 0.02},
+    )
+    assert same.summary["fill"] == pytest.approx(res.summary["fill"], rel=1e-9)
+    with pytest.raises(dj.ConfigError, match="radius_m"):
+        dj.analysis.analyse(df, drum={}, species={"small_ids": [1], "fines_fraction": 0.2})

@@ -11,7 +11,14 @@ from .fields import (
     path_occupancy,
 )
 from .frame import DrumFrame, estimate_frame, fit_rigid_rotation, plane_indices, wall_centre
-from .pipeline import AnalysisResult, analyse, load_analysis_config, run_config, write_outputs
+from .pipeline import (
+    AnalysisResult,
+    analyse,
+    config_from_dict,
+    load_analysis_config,
+    run_config,
+    write_outputs,
+)
 from .structure import active_layer_entries, layer_depths, surface_velocity, velocity_profiles
 from .trajectories import (
     Trajectories,
@@ -31,6 +38,7 @@ __all__ = [
     "analyse",
     "binned_stats",
     "concentration_from_occupancy",
+    "config_from_dict",
     "dispersion_per_tracer",
     "estimate_frame",
     "fit_dz",

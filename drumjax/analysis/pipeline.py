@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from ..schema import ANALYSIS_SCHEMA, read_toml, validate_analysis
 from . import checks, dispersion, fields, structure
 from .frame import DrumFrame, estimate_frame
@@ -20,7 +21,14 @@ from .trajectories import (
     time_weights,
 )
 
-__all__ = ["ANALYSIS_SCHEMA", "load_analysis_config", "AnalysisResult", "analyse", "run_config"]
+__all__ = [
+    "ANALYSIS_SCHEMA",
+    "load_analysis_config",
+    "config_from_dict",
+    "AnalysisResult",
+    "analyse",
+    "run_config",
+]
 
 
 def load_analysis_config(path) -> dict:
@@ -34,7 +42,8 @@ def load_analysis_config(path) -> dict:
 
 @dataclass
 class AnalysisResult:
-    """Everything `drumjax analyse` computes: the frame, tables (dicts of columns), summary."""
+    """Everything `drumjax analyse` computes: the frame, the summary, tables (name →
+    DataFrame, the CSV files' contents) and arrays for the figures."""
 
     frame: DrumFrame
     summary: dict
@@ -50,8 +59,62 @@ def _species_masks(tr: Trajectories, sp: dict):
     return {"small": small, "large": ~small}
 
 
-def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
-    """Run the whole analysis of trajectories ``tr`` with a validated config ``cfg``."""
+def config_from_dict(
+    drum: dict, species: dict, data: dict | None = None, analysis: dict | None = None
+) -> dict:
+    """A validated ``analyse`` config from Python dicts of the TOML sections (the same keys
+    and checks; ``[data] files`` is not needed when the data are given directly)."""
+    raw = {"data": dict(data or {}), "drum": dict(drum), "species": dict(species)}
+    if analysis:
+        raw["analysis"] = dict(analysis)
+    raw["data"].setdefault("files", ["<DataFrame>"])
+    return validate_analysis(raw, "<config>")
+
+
+def _frame_to_trajectories(df, cfg) -> Trajectories:
+    from .trajectories import DEFAULT_COLUMNS, LENGTH_UNITS, TIME_UNITS, _validate_frame
+
+    d = cfg["data"]
+    cols = dict(DEFAULT_COLUMNS)
+    names = {"t": "t_column", "x": "x_column", "y": "y_column", "z": "z_column"}
+    cols.update({k: d[v] for k, v in names.items()})
+    for k, v in (("id", "id_column"), ("diameter", "diameter_column"), ("error", "error_column")):
+        if d[v]:
+            cols[k] = d[v]
+    t, pos, ids, diam, err = _validate_frame(
+        df, "<DataFrame>", cols, TIME_UNITS[d["time_unit"]], LENGTH_UNITS[d["length_unit"]], 0
+    )
+    order = np.lexsort((t, ids))
+    return Trajectories(t[order], pos[order], ids[order], diam[order], err[order])
+
+
+def analyse(data, cfg: dict | None = None, /, *, drum=None, species=None, units=None, **sections):
+    """Run the whole analysis. ``data``: :class:`Trajectories` (SI) or a pandas DataFrame
+    (columns t, x, y, z, and optionally id, diameter, error, or as ``sections["data"]`` maps
+    them). ``cfg``: a validated config; or build it from ``drum`` and ``species`` dicts (the
+    TOML sections' keys), ``units`` = {"time": "s"|"ms", "length": "m"|"mm"|"cm"} and optional
+    ``data=``/``analysis=`` dicts. Returns an :class:`AnalysisResult` whose tables are
+    DataFrames."""
+    if cfg is None:
+        if drum is None or species is None:
+            raise InputError("analyse needs a config, or drum= and species= dicts")
+        dsec = dict(sections.pop("data", None) or {})
+        if units:
+            bad = set(units) - {"time", "length"}
+            if bad:
+                raise InputError(f"units keys {sorted(bad)!r}: use 'time' and 'length'")
+            dsec.setdefault("time_unit", units.get("time", "s"))
+            dsec.setdefault("length_unit", units.get("length", "m"))
+        extra = set(sections) - {"analysis"}
+        if extra:
+            raise InputError(f"unknown sections {sorted(extra)!r}: data, analysis")
+        cfg = config_from_dict(drum, species, dsec, sections.get("analysis"))
+    if not isinstance(data, Trajectories):
+        data = _frame_to_trajectories(data, cfg)
+    return _analyse(data, cfg)
+
+
+def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
     d, dr, sp, a = cfg["data"], cfg["drum"], cfg["species"], cfg["analysis"]
     if d["t_end_s"] is not None:
         tr = tr.select(tr.t <= d["t_end_s"])
@@ -453,6 +516,9 @@ def analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         "tracking_time_s": float(w.sum()),
         "warnings": warnings,
     }
+    import pandas as pd
+
+    tables = {k: pd.DataFrame(v) for k, v in tables.items()}
     return AnalysisResult(frame, summary, tables, arrays)
 
 
