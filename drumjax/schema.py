@@ -339,8 +339,14 @@ FIT_SCHEMA = {
 
 CONDITION_SCHEMA = {
     "name": Key("string", True, doc="condition name (used in parameter names)"),
-    "profiles_dir": Key("string", True, doc="folder with this condition's tables"),
+    "profiles_dir": Key("string", doc="folder with this condition's tables"),
+    "analysis": Key(
+        "string",
+        doc="a `drumjax analyse` output folder, instead of profiles_dir: its tables, and the "
+        "measured rpm, sense, fill and repose angle (unless given here)",
+    ),
     "rpm": Key("number", low=0.0, doc="overrides [drum] rpm"),
+    "sense": Key("string", choices=("ccw", "cw"), doc="overrides [drum] sense"),
     "fill": Key("number", low=0.0, high=0.5, doc="overrides [drum] fill"),
     "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="overrides [drum] repose angle"),
     "fines_fraction": Key("number", low=0.0, high=1.0, doc="overrides [material] C_f0"),

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 
+import drumjax as dj
 from drumjax.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -165,3 +166,37 @@ def test_two_condition_example_config_loads():
     assert len(hashes) == 6
     omegas = [float(c.base.flow.omega) for c in prob.conditions]
     assert omegas[0] == pytest.approx(14.509 * 2 * 3.141592653589793 / 60)
+
+
+def test_condition_can_name_an_analyse_output_folder(tmp_path):
+    import hashlib
+    import json
+    import math
+    import shutil
+
+    from drumjax.fitting import load_fit_problem
+
+    out = tmp_path / "dem14"
+    out.mkdir()
+    for f in PROFILES.iterdir():
+        shutil.copy(f, out / f.name)
+    summary = {"rpm_measured": 14.509, "sense": "ccw", "fill": 0.251, "repose_angle_deg": 28.19}
+    (out / "summary.json").write_text(json.dumps(summary))
+    text = (ROOT / "data" / "examples" / "dem_two_rpm_fit.toml").read_text()
+    head = text[: text.index("[[fit.condition]]")]
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(head + '[[fit.condition]]\nname = "a"\nanalysis = "dem14"\nfill = 0.26\n')
+    prob, cfg_out, hashes = load_fit_problem(cfg)
+    base = prob.conditions[0].base
+    assert float(base.flow.omega) == pytest.approx(14.509 * 2 * math.pi / 60)
+    assert float(base.geometry.fill) == pytest.approx(0.26)  # given here: wins
+    assert math.degrees(float(base.repose_angle)) == pytest.approx(28.19)
+    assert cfg_out["fit"]["conditions"][0]["sense"] == "ccw"
+    digest = hashlib.sha256((out / "summary.json").read_bytes()).hexdigest()
+    assert hashes["a/summary.json"] == digest
+    cfg.write_text(head + '[[fit.condition]]\nname = "a"\nanalysis = "nowhere"\n')
+    with pytest.raises(dj.ConfigError, match="analysis = .*nowhere.*: no such folder"):
+        load_fit_problem(cfg)
+    cfg.write_text(head + '[[fit.condition]]\nname = "a"\nanalysis = "dem14"\nprofiles_dir = "x"\n')
+    with pytest.raises(dj.ConfigError, match="exactly one of profiles_dir and analysis"):
+        load_fit_problem(cfg)

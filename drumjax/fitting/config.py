@@ -28,6 +28,7 @@ def _condition_cfg(cfg, cond):
     c = copy.deepcopy(cfg)
     for key, sec in (
         ("rpm", "drum"),
+        ("sense", "drum"),
         ("fill", "drum"),
         ("repose_angle_deg", "drum"),
         ("fines_fraction", "material"),
@@ -36,6 +37,33 @@ def _condition_cfg(cfg, cond):
         if cond.get(key) is not None:
             c[sec][key] = cond[key]
     return c
+
+
+def _from_analysis(folder: Path, where: str):
+    """The drum condition measured by a ``drumjax analyse`` output folder (rpm, sense, fill,
+    repose angle) and the SHA-256 of its summary.json."""
+    import hashlib
+    import json
+
+    from ..errors import read_text
+
+    f = folder / "summary.json"
+    if not folder.is_dir():
+        raise ConfigError(f"{where}: analysis = {str(folder)!r}: no such folder")
+    text = read_text(f, "analyse summary.json")
+    try:
+        s = json.loads(text)
+        out = {
+            "rpm": float(s["rpm_measured"]),
+            "sense": str(s["sense"]),
+            "fill": float(s["fill"]),
+            "repose_angle_deg": float(s["repose_angle_deg"]),
+        }
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(
+            f"{where}: {f}: not the summary.json of `drumjax analyse` ({exc!r})"
+        ) from None
+    return out, hashlib.sha256(text.encode()).hexdigest()
 
 
 def _read_priors(path, raw):
@@ -123,6 +151,16 @@ def load_fit_problem(path):
     for k, cr in enumerate(conds_raw):
         where = f"{path}: [[fit.condition]] #{k + 1}"
         cc = _validate({"c": cr}, {"c": CONDITION_SCHEMA}, where, ("c",))["c"]
+        if (cc["profiles_dir"] is None) == (cc["analysis"] is None):
+            raise ConfigError(f"{where}: give exactly one of profiles_dir and analysis")
+        if cc["analysis"] is not None:
+            cc["analysis"] = str((path.parent / cc["analysis"]).resolve())
+            measured, h_summary = _from_analysis(Path(cc["analysis"]), where)
+            for key, value in measured.items():
+                if cc.get(key) is None:
+                    cc[key] = value
+            cc["profiles_dir"] = cc["analysis"]
+            hashes[f"{cc['name']}/summary.json"] = h_summary
         cc["profiles_dir"] = str((path.parent / cc["profiles_dir"]).resolve())
         c_cfg = _condition_cfg(cfg, cc)
         base = model_from_config(c_cfg, f"{where} ({cc['name']})")
