@@ -299,6 +299,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="drop locations with error above this times the median",
     )
     p.add_argument("--min-points", type=_positive_int, default=10, help="shortest trajectory kept")
+    p.add_argument(
+        "--pept-output",
+        action="store_true",
+        help="also write trajectories_pept.csv in pept's PointData layout (ms, mm, label)",
+    )
     p.set_defaults(func=_locate)
     p = sub.add_parser("fit", help="fit the model to measured profiles (one or more conditions)")
     p.add_argument("config", help="TOML: the drum sections of predict plus [fit]")

@@ -29,6 +29,7 @@ from drumjax.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "data" / "examples"
 SHARED = ROOT.parent / "shared" / "data" / "dem_drum_14p87rpm"
+BED_TRUTH = json.loads((ROOT / "benchmarks" / "results" / "bed_truth.json").read_text())
 
 
 def make_traj(t, pos, ids=None):
@@ -295,8 +296,11 @@ def test_dem_example_runs_and_is_physical(tmp_path):
     assert len(s["provenance"]["input_sha256"]) == 1 + len(s["config"]["data"]["files"])
     assert s["omega_rad_s"] == pytest.approx(1.5572, rel=0.05)
     assert s["sense"] == "cw"  # right-handed about +y: from +z towards +x
-    assert 20.0 < s["repose_angle_deg"] < 35.0
-    assert 0.22 < s["fill"] < 0.30
+    # Against the all-particle truth of scripts/bed_truth_from_snapshots.py (every particle
+    # every 0.5 s): the 40 tracers give the repose angle within 1° and the fill within 0.01.
+    truth = BED_TRUTH["dem_drum_14p87rpm"]
+    assert abs(s["repose_angle_deg"] - truth["repose_angle_deg"]) < 1.0
+    assert abs(s["fill"] - truth["fill"]) < 0.01
     lam = [v for v in s["Lambda"]["value"] if v is not None]
     assert len(lam) >= 3 and all(0.3 < v < 0.95 for v in lam)
     for sp in ("small", "large"):
@@ -525,3 +529,31 @@ def test_dataframe_api_without_toml(bed_tracers):
     assert same.summary["fill"] == pytest.approx(res.summary["fill"], rel=1e-9)
     with pytest.raises(dj.ConfigError, match="radius_m"):
         dj.analysis.analyse(df, drum={}, species={"small_ids": [1], "fines_fraction": 0.2})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("run", ["dem_7p4rpm", "dem_f18_10rpm"])
+def test_other_dem_runs_bed_geometry_against_snapshot_truth(tmp_path, run):
+    out = tmp_path / run
+    assert main(["analyse", str(EXAMPLES / f"{run}_analyse.toml"), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    truth = BED_TRUTH["dem_drum_" + run.removeprefix("dem_")]
+    assert abs(s["repose_angle_deg"] - truth["repose_angle_deg"]) < 1.0
+    assert abs(s["fill"] - truth["fill"]) < 0.01
+
+
+@pytest.mark.skipif(not SHARED.exists(), reason="../shared DEM snapshots not present")
+def test_snapshot_truth_script_reproduces_the_committed_numbers(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "t.json"
+    subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "bed_truth_from_snapshots.py"), "--out", str(out)],
+        check=True,
+        capture_output=True,
+    )
+    got = json.loads(out.read_text())
+    for run, want in BED_TRUTH.items():
+        assert got[run]["fill"] == pytest.approx(want["fill"], abs=1e-9)
+        assert got[run]["repose_angle_deg"] == pytest.approx(want["repose_angle_deg"], abs=1e-9)

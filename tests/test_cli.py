@@ -381,8 +381,10 @@ def test_locate_end_to_end_force_and_provenance(tmp_path, capsys):
     assert main(args) == 0
     (out / "mine.txt").write_text("keep")
     assert main([*args, "--sample-size", "100"]) == 2  # not empty, no --force
-    assert main([*args, "--sample-size", "100", "--force"]) == 0
+    assert main([*args, "--sample-size", "100", "--force", "--pept-output"]) == 0
     assert (out / "mine.txt").read_text() == "keep"
+    pept = (out / "trajectories_pept.csv").read_text().splitlines()
+    assert pept[0] == "# t x y z error label" and len(pept) > 10
     s = json.loads((out / "summary.json").read_text())
     assert s["sample_size"] == 100 and s["provenance"]["input_sha256"]["lors"]["path"] == str(f)
     import pandas as pd

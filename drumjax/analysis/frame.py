@@ -25,6 +25,8 @@ from ..geometry import DrumGeometry
 from .trajectories import TrajectoryError
 
 __all__ = [
+    "surface_repose_angle",
+    "species_bed_weights",
     "DrumFrame",
     "plane_indices",
     "fit_rigid_rotation",
@@ -178,9 +180,13 @@ def estimate_frame(
     centre=None,
     n_bins=200,
     tracer_diameter=0.0,
+    bed_weight=None,
 ) -> DrumFrame:
     """Measure the drum frame from lab positions (n, 3), velocities (n, 3, NaN allowed) and
-    per-location time weights (s). ``radius`` (m) is given; ``centre`` optionally."""
+    per-location time weights (s). ``radius`` (m) is given; ``centre`` optionally.
+    ``bed_weight`` (per location, default ``time_weight``) weights the locations for the bed
+    geometry (repose angle and fill), so that they sample the bed's volume: see
+    :func:`species_bed_weights`."""
     axial, ix, iz = plane_indices(axis, vertical)
     X, Z = pos[:, ix], pos[:, iz]
     ok = np.isfinite(vel[:, ix]) & np.isfinite(vel[:, iz])
@@ -209,14 +215,19 @@ def estimate_frame(
     Om = _weighted_median(om, time_weight[ok][band])
     sense = 1 if Om > 0 else -1
     dX, dZ = X - c[0], Z - c[1]
-    W = time_weight.sum()
-    n_down = np.array([np.sum(time_weight * dX), np.sum(time_weight * dZ)]) / W
+    bw = time_weight if bed_weight is None else np.asarray(bed_weight, float)
+    W = bw.sum()
+    n_down = np.array([np.sum(bw * dX), np.sum(bw * dZ)]) / W
     n_down /= np.hypot(*n_down)
     xi = math.atan2(sense * n_down[0], -n_down[1])
+    # The centroid direction assumes a flat surface; the real one is S-shaped, which tilts the
+    # centroid (by 1-2.5° on the shared DEM runs). Flatten the bed's upper edge instead.
+    xi = surface_repose_angle(dX, dZ, xi, sense, radius)
+    n_down = np.array([sense * math.sin(xi), -math.cos(xi)])
     # Distance p of each location from the centre along the surface normal (into the bed).
     p = dX * n_down[0] + dZ * n_down[1]
     edges = np.linspace(-radius, radius, n_bins + 1)
-    hist, _ = np.histogram(p, bins=edges, weights=time_weight)
+    hist, _ = np.histogram(p, bins=edges, weights=bw)
     mid = 0.5 * (edges[1:] + edges[:-1])
     chord = 2.0 * np.sqrt(np.clip(radius**2 - mid**2, 0.0, None))
     dens = np.where(chord > 0, hist / np.maximum(chord, 1e-300), 0.0)
@@ -231,6 +242,58 @@ def estimate_frame(
         h = float(mid[k - 1] + (0.5 * bulk - f0) / (f1 - f0) * (mid[k] - mid[k - 1]))
     fill = _fill_from_h(radius, h)
     return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz)
+
+
+def _edge_slope(dX, dZ, xi, sense, radius, q, span, n_bins):
+    n = np.array([sense * math.sin(xi), -math.cos(xi)])  # into the bed
+    t = np.array([n[1], -n[0]])
+    p = dX * n[0] + dZ * n[1]
+    u = dX * t[0] + dZ * t[1]
+    h = float(np.quantile(p, 1.0 - 0.999))
+    half = math.sqrt(max(radius**2 - h**2, 1e-12))
+    edges = np.linspace(-span * half, span * half, n_bins + 1)
+    k = np.digitize(u, edges) - 1
+    uc, top = [], []
+    for b in range(n_bins):
+        m = k == b
+        if m.sum() >= 50:
+            uc.append(0.5 * (edges[b] + edges[b + 1]))
+            top.append(np.quantile(p[m], 1.0 - q))
+    if len(uc) < 4:
+        return np.nan
+    return float(np.polyfit(uc, top, 1)[0])
+
+
+def surface_repose_angle(dX, dZ, xi0, sense, radius, q=0.98, span=0.7, n_bins=20):
+    """Dynamic repose angle ξ (rad) of the middle of the free surface: the angle at which the
+    bed's upper edge (the ``1 - q`` quantile of the depth of locations, per bin along the
+    surface over the middle ``span`` of the chord) has no slope. Locations (dX, dZ) are from
+    the centre; ``xi0`` is the start. Returns ``xi0`` when too few bins are filled."""
+    xi, d = xi0, 1e-3
+    for _ in range(12):
+        b = _edge_slope(dX, dZ, xi, sense, radius, q, span, n_bins)
+        b2 = _edge_slope(dX, dZ, xi + d, sense, radius, q, span, n_bins)
+        if not (np.isfinite(b) and np.isfinite(b2)) or b2 == b:
+            return xi0
+        step = -b * d / (b2 - b)
+        xi += float(np.clip(step, -0.1, 0.1))
+        if abs(step) < 1e-5:
+            break
+    return xi if abs(xi - xi0) < 0.3 else xi0
+
+
+def species_bed_weights(time_weight, masks: dict, fines_fraction: float):
+    """Per-location weights under which the tracers sample the bed by volume: each species'
+    tracking time is scaled to its volume fraction (C_f0 for the small, 1 − C_f0 for the
+    large). Equal tracer counts of segregated species otherwise over-sample the fines' core."""
+    w = np.asarray(time_weight, float)
+    out = np.zeros_like(w)
+    share = {"small": fines_fraction, "large": 1.0 - fines_fraction}
+    for name, m in masks.items():
+        total = w[m].sum()
+        if total > 0:
+            out[m] = w[m] * share[name] / total
+    return out
 
 
 def wall_centre(X, Z, wall_radius, c0, n_bins=48, q=0.995, n_iter=5):

@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import InputError
 from ..schema import ANALYSIS_SCHEMA, read_toml, validate_analysis
 from . import checks, dispersion, fields, structure
-from .frame import DrumFrame, estimate_frame
+from .frame import DrumFrame, estimate_frame, species_bed_weights
 from .trajectories import (
     Trajectories,
     TrajectoryError,
@@ -126,7 +126,8 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
     checks.check_time_steps(tr, gap, d.get("time_unit", "s"))
     checks.check_extent(tr, dr["radius_m"], dr["axis"], dr["vertical"], d.get("length_unit", "m"))
     checks.check_centre(tr, dr["radius_m"], centre, dr["axis"], dr["vertical"])
-    checks.check_species(_species_masks(tr, sp), sp)
+    masks0 = _species_masks(tr, sp)
+    checks.check_species(masks0, sp)
     seg = segments(tr, gap)
     w = time_weights(tr, gap)
     vel = local_polynomial_velocity(tr, a["velocity_window"], gap, a["velocity_degree"])
@@ -140,6 +141,7 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         dr["vertical"],
         centre,
         tracer_diameter=float(np.nanmedian(tr.diameter)) if np.isfinite(tr.diameter).any() else 0.0,
+        bed_weight=species_bed_weights(w, masks0, sp["fines_fraction"]),
     )
     if dr["repose_angle_deg"] is None:
         checks.check_repose_angle(frame.repose_angle, dr["vertical"])
