@@ -77,6 +77,8 @@ def install() -> None:
     global _installed, _SIGNALS
     if _installed or threading.current_thread() is not threading.main_thread():
         return
+    if not hasattr(signal, "sigtimedwait"):
+        return  # not on macOS or Windows: Python's own KeyboardInterrupt handling stays
     # A shell starts background jobs with SIGINT ignored; like Python itself, keep it so.
     _SIGNALS = tuple(s for s in _SIGNALS if signal.getsignal(s) is not signal.SIG_IGN)
     if not _SIGNALS:
