@@ -230,6 +230,12 @@ def _chunk(chunk, sample_size):
     return max(1, min(chunk, MAX_BATCH_LORS // sample_size))
 
 
+def default_fopt(n_tracers: int) -> float:
+    """f_opt for ``n_tracers`` per sample: 0.5 for one, 0.6/n for several (see
+    :func:`locate_tracers`)."""
+    return DEFAULT_FOPT if n_tracers == 1 else 0.6 / n_tracers
+
+
 def check_locate_options(n_lors, n_tracers, sample_size, overlap, fopt, removal_radius=0.0):
     """Raise :class:`LoRError` naming the option when the locator cannot run with these."""
     for name, v in (("--tracers", n_tracers), ("--sample-size", sample_size)):
@@ -292,7 +298,7 @@ def locate_tracers(
     between tracers (on the shared two-tracer file, f_opt = 0.5 fails and 0.3 works)."""
     lors = np.asarray(lors, float)
     if fopt is None:
-        fopt = DEFAULT_FOPT if n_tracers == 1 else 0.6 / n_tracers
+        fopt = default_fopt(n_tracers)
     check_locate_options(lors.shape[0], n_tracers, sample_size, overlap, fopt, removal_radius)
     idx = _windows(lors.shape[0], sample_size, overlap)
     chunk = _chunk(chunk, sample_size)
@@ -413,7 +419,7 @@ def run_locate(
     from ._io import provenance
 
     if fopt is None:
-        fopt = DEFAULT_FOPT if n_tracers == 1 else 0.6 / n_tracers
+        fopt = default_fopt(n_tracers)
     check_locate_options(sample_size, n_tracers, sample_size, overlap, fopt, removal_radius)
     for name, v, low in (
         ("--max-speed", max_speed, 0.0),

@@ -126,8 +126,8 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
     checks.check_time_steps(tr, gap, d.get("time_unit", "s"))
     checks.check_extent(tr, dr["radius_m"], dr["axis"], dr["vertical"], d.get("length_unit", "m"))
     checks.check_centre(tr, dr["radius_m"], centre, dr["axis"], dr["vertical"])
-    masks0 = _species_masks(tr, sp)
-    checks.check_species(masks0, sp)
+    masks = _species_masks(tr, sp)
+    checks.check_species(masks, sp)
     seg = segments(tr, gap)
     w = time_weights(tr, gap)
     vel = local_polynomial_velocity(tr, a["velocity_window"], gap, a["velocity_degree"])
@@ -141,7 +141,7 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         dr["vertical"],
         centre,
         tracer_diameter=float(np.nanmedian(tr.diameter)) if np.isfinite(tr.diameter).any() else 0.0,
-        bed_weight=species_bed_weights(w, masks0, sp["fines_fraction"]),
+        bed_weight=species_bed_weights(w, masks, sp["fines_fraction"]),
     )
     if dr["repose_angle_deg"] is None:
         checks.check_repose_angle(frame.repose_angle, dr["vertical"])
@@ -173,8 +173,6 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
     x, y, z = frame.to_bed(tr.pos)
     u, v, _ = frame.velocity_to_bed(vel)
     s = x / (2 * L)
-    masks = _species_masks(tr, sp)
-    masks = {k: m for k, m in masks.items() if m.any()}
     tables, arrays = {}, {}
 
     # Occupancy in the lab transverse plane (Fig. 11) and along the axis (Fig. 12).
