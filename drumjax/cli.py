@@ -74,7 +74,8 @@ def _predict(args, say) -> int:
 
 
 def _analyse(args, say) -> int:
-    from .analysis.pipeline import OUTPUT_FILES, run_config, write_outputs
+    from .analysis.outputs import OUTPUT_FILES, write_outputs
+    from .analysis.pipeline import run_config
 
     with _folder(args, "analyse", OUTPUT_FILES) as folder:
         say(f"analysing the trajectories of {args.config} ...")
@@ -94,7 +95,7 @@ def _analyse(args, say) -> int:
 
 def _locate(args, say) -> int:
     from ._io import write_json
-    from .locate import LOCATE_FILES, run_locate, write_pept_points
+    from .analysis.locate import LOCATE_FILES, run_locate, write_pept_points
 
     with _folder(args, "locate", LOCATE_FILES) as folder:
         traj, summary = run_locate(

@@ -426,6 +426,21 @@ ANALYSIS_SCHEMA = {
         ),
         "turnover_min_dwell_s": Key("number", default=0.2, low=0.0, open_low=False, doc="s"),
         "rpm_tolerance": Key("number", default=0.05, low=0.0, doc="relative ω mismatch allowed"),
+        "bootstrap_replicates": Key(
+            "integer",
+            default=200,
+            low=0,
+            high=100000,
+            open_low=False,
+            doc="bootstrap resamples for the errors; 0: counting errors only",
+        ),
+        "bootstrap_block_revolutions": Key(
+            "number",
+            low=0.0,
+            doc="resample blocks of this many drum revolutions of each record; default: whole "
+            "records with 8 or more tracers, else blocks of 5 revolutions",
+        ),
+        "bootstrap_seed": Key("integer", default=0, low=0, open_low=False, doc="random seed"),
     },
 }
 

@@ -12,6 +12,7 @@ import numpy as np
 from .flow import FlowModel
 
 __all__ = [
+    "influx_density",
     "interface_influx_density",
     "active_layer_influx",
     "influx_small",
@@ -28,14 +29,18 @@ __all__ = [
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(64)
 
 
+def influx_density(omega, half_chord, h, x, delta, delta_slope):
+    """ω[(L - x) - (h + δ) dδ/dx] for any interface δ(x), given with its slope at x (m/s;
+    Eq. 14 divided by ρ C_fδ): the model's, or one measured by PEPT."""
+    return omega * ((half_chord - x) - (h + delta) * delta_slope)
+
+
 def interface_influx_density(flow: FlowModel, x):
     """Volume entering the active layer per unit chord length, ω[(L - x) - (h + δ) dδ/dx]
     (m/s; Eq. 14 divided by ρ C_fδ)."""
     x = jnp.asarray(x, dtype=float)
     g = flow.geometry
-    d = flow.delta(x)
-    dd = flow.delta_slope(x)
-    return flow.omega * ((g.half_chord - x) - (g.h + d) * dd)
+    return influx_density(flow.omega, g.half_chord, g.h, x, flow.delta(x), flow.delta_slope(x))
 
 
 def _first_half_integral(flow: FlowModel, weight):

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 import drumjax as dj
-from drumjax import synth
 from drumjax.analysis import (
     Trajectories,
     TrajectoryError,
@@ -24,6 +23,7 @@ from drumjax.analysis import (
     time_weights,
     velocity_profiles,
 )
+from drumjax.analysis import synthetic as synth
 from drumjax.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,6 +130,9 @@ SYNTH_CFG = {
         "dz_tau_max_s": 2.0,
         "turnover_min_dwell_s": 0.2,
         "rpm_tolerance": 0.05,
+        "bootstrap_replicates": 100,
+        "bootstrap_block_revolutions": None,
+        "bootstrap_seed": 0,
     },
 }
 
@@ -433,7 +436,7 @@ def test_analysis_config_bounds(tmp_path, capsys, section, key, value, expect):
 def test_pept_point_data_round_trip(tmp_path):
     import pandas as pd
 
-    from drumjax.locate import write_pept_points
+    from drumjax.analysis.io import write_pept_points
 
     rng = np.random.default_rng(0)
     n = 50

@@ -289,7 +289,7 @@ def test_locate_bad_files_exit_2(tmp_path, capsys, content, extra, expect):
 def test_parallel_lors_give_no_invented_location(tmp_path, capsys):
     import numpy as np
 
-    from drumjax import locate as lc
+    from drumjax.analysis import locate as lc
 
     rng = np.random.default_rng(0)
     n = 1000

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import drumjax as dj
+from drumjax.analysis.synthetic import synthetic_profiles
 from drumjax.fitting import (
     Condition,
     Observations,
@@ -21,7 +22,6 @@ from drumjax.fitting import (
     profile_likelihood,
     start_points,
 )
-from drumjax.synth import synthetic_profiles
 
 ROOT = Path(__file__).resolve().parents[1]
 LAM = np.array([0.72, 0.78, 0.82, 0.80, 0.75])

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drumjax import locate as lc
+from drumjax.analysis import locate as lc
 from drumjax.cli import main
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "pept_lors_2p_42rpm"

@@ -70,6 +70,7 @@ def test_unknown_input_is_an_error():
 
 
 def test_fit_influence_has_the_gauss_newton_identities():
+    from drumjax.analysis.synthetic import synthetic_profiles
     from drumjax.fitting import (
         Condition,
         Problem,
@@ -77,7 +78,6 @@ def test_fit_influence_has_the_gauss_newton_identities():
         fit,
         observations_from_tables,
     )
-    from drumjax.synth import synthetic_profiles
 
     base, _ = _base()
     m = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")[0]

@@ -1,8 +1,11 @@
-"""PEPT analysis: trajectories to the bed-frame quantities the paper measures.
+"""The PEPT side: lines of response to locations (``locate``), trajectories to the bed-frame
+quantities the paper measures (``analyse``), and synthetic PEPT from the model (``synthetic``).
 
-Uses NumPy (and pandas for files); it is not part of the differentiable core.
+Uses NumPy (and pandas for files); it is not part of the differentiable core, and the core
+imports nothing from it.
 """
 
+from .bootstrap import Resampler, replicate_spread, resampling_units
 from .dispersion import dispersion_per_tracer, fit_dz, msd
 from .fields import (
     binned_stats,
@@ -11,26 +14,30 @@ from .fields import (
     path_occupancy,
 )
 from .frame import DrumFrame, estimate_frame, fit_rigid_rotation, plane_indices, wall_centre
+from .io import read_adac, read_lors, read_trajectories, write_pept_points
+from .outputs import write_outputs
 from .pipeline import (
     AnalysisResult,
+    Bed,
     analyse,
     config_from_dict,
     load_analysis_config,
+    prepare,
     run_config,
-    write_outputs,
 )
 from .structure import active_layer_entries, layer_depths, surface_velocity, velocity_profiles
 from .trajectories import (
     Trajectories,
     TrajectoryError,
     local_polynomial_velocity,
-    read_trajectories,
     segments,
     time_weights,
 )
 
 __all__ = [
     "AnalysisResult",
+    "Bed",
+    "Resampler",
     "DrumFrame",
     "Trajectories",
     "TrajectoryError",
@@ -50,7 +57,12 @@ __all__ = [
     "occupancy",
     "path_occupancy",
     "plane_indices",
+    "read_adac",
+    "read_lors",
     "read_trajectories",
+    "prepare",
+    "replicate_spread",
+    "resampling_units",
     "run_config",
     "segments",
     "surface_velocity",
@@ -58,4 +70,5 @@ __all__ = [
     "velocity_profiles",
     "wall_centre",
     "write_outputs",
+    "write_pept_points",
 ]

@@ -12,6 +12,8 @@ import numpy as np
 __all__ = [
     "bin_index",
     "visits",
+    "binned_sums",
+    "stats_from_sums",
     "binned_stats",
     "occupancy",
     "path_occupancy",
@@ -52,12 +54,12 @@ def visits(flat, tracer, segment=None):
     return new & (flat >= 0)
 
 
-def binned_stats(flat, n_bins, values, weights, new_visit):
-    """Weighted mean, standard deviation, standard error, location count and visit count of
-    ``values`` (n,) or (n, k) per flat bin (-1 ignored, NaN values ignored)."""
+def binned_sums(flat, n_bins, values, weights, new_visit):
+    """Per flat bin (-1 ignored, locations with a NaN value ignored): the summed weight
+    ``time`` (n_bins,), weighted sums of ``values`` (n, k) and of their squares (n_bins, k),
+    the location count and the visit count. Sums over disjoint sets of tracers add."""
     vals = np.asarray(values, float)
-    one = vals.ndim == 1
-    if one:
+    if vals.ndim == 1:
         vals = vals[:, None]
     finite = np.all(np.isfinite(vals), axis=1)
     ok = (flat >= 0) & finite & (weights > 0)
@@ -65,29 +67,46 @@ def binned_stats(flat, n_bins, values, weights, new_visit):
     f = np.where(ok, flat, n_bins)
     w = np.where(ok, weights, 0.0)
     m = n_bins + 1
-    sw = np.bincount(f, w, m)[:n_bins]
-    cnt = np.bincount(f, ok.astype(float), m)[:n_bins]
-    nv = np.bincount(f, (new_visit & ok).astype(float), m)[:n_bins]
     v = np.where(finite[:, None], vals, 0.0)
-    mean = np.stack([np.bincount(f, w * v[:, j], m)[:n_bins] for j in range(v.shape[1])], 1)
-    sq = np.stack([np.bincount(f, w * v[:, j] ** 2, m)[:n_bins] for j in range(v.shape[1])], 1)
+    wv = w[:, None] * v
+    return {
+        "time": np.bincount(f, w, m)[:n_bins],
+        "sum": np.stack([np.bincount(f, wv[:, j], m)[:n_bins] for j in range(v.shape[1])], 1),
+        "sq": np.stack(
+            [np.bincount(f, wv[:, j] * v[:, j], m)[:n_bins] for j in range(v.shape[1])], 1
+        ),
+        "count": np.bincount(f, ok.astype(float), m)[:n_bins],
+        "visits": np.bincount(f, (new_visit & ok).astype(float), m)[:n_bins],
+    }
+
+
+def stats_from_sums(sums: dict) -> dict:
+    """Weighted mean, standard deviation, standard error (std/√visits), counts and time per
+    bin from :func:`binned_sums` (NaN in empty bins)."""
+    sw, nv = sums["time"], sums["visits"]
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = mean / sw[:, None]
-        var = np.clip(sq / sw[:, None] - mean**2, 0.0, None)
-        std = np.sqrt(var)
+        mean = sums["sum"] / sw[:, None]
+        std = np.sqrt(np.clip(sums["sq"] / sw[:, None] - mean**2, 0.0, None))
         se = std / np.sqrt(np.maximum(nv, 1.0))[:, None]
     empty = sw <= 0
     mean[empty], std[empty], se[empty] = np.nan, np.nan, np.nan
-    if one:
-        mean, std, se = mean[:, 0], std[:, 0], se[:, 0]
     return {
         "mean": mean,
         "std": std,
         "se": se,
-        "count": cnt.astype(np.int64),
+        "count": sums["count"].astype(np.int64),
         "visits": nv,
         "time": sw,
     }
+
+
+def binned_stats(flat, n_bins, values, weights, new_visit):
+    """Weighted mean, standard deviation, standard error, location count and visit count of
+    ``values`` (n,) or (n, k) per flat bin (-1 ignored, NaN values ignored)."""
+    st = stats_from_sums(binned_sums(flat, n_bins, values, weights, new_visit))
+    if np.ndim(values) == 1:
+        st = {**st, "mean": st["mean"][:, 0], "std": st["std"][:, 0], "se": st["se"][:, 0]}
+    return st
 
 
 def occupancy(a, b, edges_a, edges_b, weights):

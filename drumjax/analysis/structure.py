@@ -13,7 +13,31 @@ import numpy as np
 
 from .fields import bin_index, binned_stats, visits
 
-__all__ = ["velocity_profiles", "layer_depths", "surface_velocity", "active_layer_entries"]
+__all__ = [
+    "profile_bins",
+    "velocity_profiles",
+    "layer_depths",
+    "surface_velocity",
+    "active_layer_entries",
+]
+
+
+def profile_bins(s, y, s_positions, half_width, y_edges):
+    """Flat bin indices of depth profiles in bands |x/2L - s_k| < half_width: a list of
+    (flat (n,), stations) pairs, bin ``k * n_y + j`` for station k and depth bin j (-1 outside).
+    Disjoint bands share one index; overlapping bands get one index each."""
+    n_y = len(y_edges) - 1
+    iy = bin_index(y, y_edges)
+    sp = np.asarray(s_positions, float)
+    disjoint = np.all(np.diff(np.sort(sp)) >= 2 * half_width)
+    groups = [list(range(sp.size))] if disjoint else [[k] for k in range(sp.size)]
+    out = []
+    for grp in groups:
+        band = np.full(np.shape(s), -1, np.int64)
+        for k in grp:
+            band[np.abs(s - sp[k]) < half_width] = k
+        out.append((np.where((band >= 0) & (iy >= 0), band * n_y + iy, -1), grp))
+    return out
 
 
 def velocity_profiles(s, y, u, v, w, tracer, segment, s_positions, half_width, y_edges):
@@ -21,23 +45,13 @@ def velocity_profiles(s, y, u, v, w, tracer, segment, s_positions, half_width, y
     (mean/se/std/visits for u and v, and y centres)."""
     n_y = len(y_edges) - 1
     n_s = len(s_positions)
-    iy = bin_index(y, y_edges)
-    sp = np.asarray(s_positions, float)
-    order = np.argsort(sp)
-    disjoint = np.all(np.diff(sp[order]) >= 2 * half_width)
-    groups = [list(range(n_s))] if disjoint else [[k] for k in range(n_s)]
     mean = np.full((n_s, n_y, 2), np.nan)
     se = np.full((n_s, n_y, 2), np.nan)
     std = np.full((n_s, n_y), np.nan)
     nv = np.zeros((n_s, n_y))
     cnt = np.zeros((n_s, n_y))
     uv = np.stack([u, v], 1)
-    for grp in groups:
-        # Disjoint bands share one pass: the band number becomes part of the bin index.
-        band = np.full(s.shape, -1, np.int64)
-        for k in grp:
-            band[np.abs(s - sp[k]) < half_width] = k
-        flat = np.where((band >= 0) & (iy >= 0), band * n_y + iy, -1)
+    for flat, grp in profile_bins(s, y, s_positions, half_width, y_edges):
         st = binned_stats(flat, n_s * n_y, uv, w, visits(flat, tracer, segment))
         for k in grp:
             sl = slice(k * n_y, (k + 1) * n_y)
@@ -115,25 +129,22 @@ def surface_velocity(s, y, u, v, w, tracer, segment, s_edges, layer):
 def active_layer_entries(t, x, y, tracer, segment, delta_of_x, min_dwell=0.1):
     """Times between successive entries into the active layer (y < δ(x)), per location
     stream: an entry counts after at least ``min_dwell`` s in the passive region. Returns
-    (intervals (s), tracer of each interval)."""
+    (intervals (s), tracer of each interval, index of the location that ends each interval)."""
     active = y < delta_of_x(x)
-    intervals, owners = [], []
-    starts = np.flatnonzero(
-        np.r_[True, (tracer[1:] != tracer[:-1]) | (segment[1:] != segment[:-1])]
-    )
-    ends = np.r_[starts[1:], t.size]
-    for a, b in zip(starts, ends, strict=False):
-        last_entry = None
-        passive_since = None
-        for i in range(a, b):
-            if not active[i]:
-                if passive_since is None:
-                    passive_since = t[i]
-                continue
-            if passive_since is not None and t[i] - passive_since >= min_dwell:
-                if last_entry is not None:
-                    intervals.append(t[i] - last_entry)
-                    owners.append(tracer[i])
-                last_entry = t[i]
-            passive_since = None
-    return np.asarray(intervals), np.asarray(owners)
+    passive = ~active
+    n = t.size
+    idx = np.arange(n)
+    same = np.zeros(n, bool)
+    same[1:] = (tracer[1:] == tracer[:-1]) & (segment[1:] == segment[:-1])
+    # The location at which the current passive run began (runs restart in each stream).
+    run_start = passive & ~(same & np.r_[False, passive[:-1]])
+    began = np.maximum.accumulate(np.where(run_start, idx, 0))
+    prev = np.maximum(idx - 1, 0)
+    entry = active & same & np.r_[False, passive[:-1]]
+    entry &= t - t[began[prev]] >= min_dwell
+    e = np.flatnonzero(entry)
+    if e.size < 2:
+        return np.zeros(0), np.zeros(0, tracer.dtype), np.zeros(0, np.int64)
+    stream = np.cumsum(~same) - 1
+    pair = stream[e[1:]] == stream[e[:-1]]
+    return (t[e[1:]] - t[e[:-1]])[pair], tracer[e[1:]][pair], e[1:][pair]

@@ -3,7 +3,9 @@
 The schema is the one in docs/data_formats.md; hand-digitised CSVs must use the same column
 names, with the units in the names (``x_m``, ``u_m_s``, ...). Missing or non-positive errors
 get documented defaults: 5 % of |value| for velocities and depths (the paper's PEPT velocity
-error), and counting statistics sqrt(C(1 - C)/n) for occupancy-derived concentrations.
+error), and counting statistics C(1 - C) sqrt(1/n_s + 1/n_L) for occupancy-derived
+concentrations (n_s, n_L: visits of each species). A layer-depth table's ``delta_sys_m`` is
+added to ``delta_err_m`` in quadrature.
 """
 
 from __future__ import annotations
@@ -112,6 +114,9 @@ def observations_from_tables(
         d = np.asarray(depths["delta_m"], float)
         ok = np.isfinite(d)
         err = _col(depths, "delta_err_m", np.nan)
+        # The threshold systematic of the analysis is as real as the statistical error.
+        sys = np.nan_to_num(_col(depths, "delta_sys_m", 0.0))
+        err = np.hypot(err, sys)
         out["delta"] = (
             np.asarray(depths["x_m"], float)[ok],
             d[ok],
@@ -121,8 +126,11 @@ def observations_from_tables(
         c = np.asarray(concentration["concentration"], float)
         ok = np.isfinite(c)
         err = _col(concentration, "concentration_err", np.nan)
-        n = _col(concentration, "visits_small", 0.0) + _col(concentration, "visits_large", 0.0)
-        counting = np.sqrt(np.clip(c * (1 - c), 0.0, None) / np.maximum(n, 1.0))
+        # Two tracer populations: C = C_f0 O_s / (C_f0 O_s + (1 - C_f0) O_L) has the
+        # relative errors of O_s and O_L, each counted in its own visits.
+        n_s = np.maximum(_col(concentration, "visits_small", 0.0), 0.5)
+        n_l = np.maximum(_col(concentration, "visits_large", 0.0), 0.5)
+        counting = np.clip(c * (1 - c), 0.0, None) * np.sqrt(1.0 / n_s + 1.0 / n_l)
         err = np.where(np.isfinite(err) & (err > 0), err, counting)
         out["concentration"] = (
             np.asarray(concentration["x_over_2L"], float)[ok],

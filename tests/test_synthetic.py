@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import drumjax as dj
-from drumjax import synth
+from drumjax.analysis import synthetic as synth
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -16,10 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .analysis.frame import plane_indices
-from .analysis.trajectories import Trajectories
-from .geometry import bed_to_lab
-from .model import DrumModel
+from ..geometry import bed_to_lab
+from ..model import DrumModel
+from .frame import plane_indices
+from .trajectories import Trajectories
 
 __all__ = [
     "simulate_bed",
@@ -224,7 +224,7 @@ def synthetic_profiles(
         },
     }
     if concentration_options is not None:
-        from .segregation import as_options, column_profiles, solve_steady
+        from ..segregation import as_options, column_profiles, solve_steady
 
         sol = solve_steady(model, as_options(concentration_options))
         eta = np.linspace(0.05, 0.95, 10)

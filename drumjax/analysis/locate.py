@@ -15,16 +15,13 @@ points into trajectories by nearest-neighbour continuity in space and time.
 
 from __future__ import annotations
 
-import re
-import warnings
 from dataclasses import dataclass
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import InputError, read_text
+from .io import LoRError, read_adac, read_lors, write_pept_points
 
 __all__ = [
     "write_pept_points",
@@ -47,119 +44,6 @@ DEFAULT_FOPT = 0.5
 #: Smallest eigenvalue of the mean (I - n nᵀ) of a sample's kept lines below which the lines are
 #: taken as parallel (an rms angle to their mean direction under about 0.06°): no location.
 MIN_LINE_SPREAD = 1e-6
-
-
-class LoRError(InputError):
-    """A LoR file is unreadable or invalid; the message names the file, line and column."""
-
-
-def _parse_rows(path: Path, lines, start, ncol, names):
-    rows = []
-    last = max((k for k, ln in enumerate(lines) if ln.strip()), default=-1) + 1
-    for k, line in enumerate(lines[start:], start=start + 1):
-        parts = line.split()
-        if not parts:
-            continue
-        if len(parts) < ncol and k == last:
-            # A camera file cut off mid-row: drop the fragment, but say so.
-            warnings.warn(
-                f"{path}: line {k}: incomplete last row {line.strip()!r} skipped (truncated file?)",
-                stacklevel=3,
-            )
-            continue
-        if len(parts) != ncol:
-            raise LoRError(
-                f"{path}: line {k}: expected {ncol} columns ({' '.join(names)}), "
-                f"found {len(parts)}: {line.strip()!r}"
-            )
-        try:
-            vals = [float(p) for p in parts]
-        except ValueError:
-            bad = next(i for i, p in enumerate(parts) if not _is_float(p))
-            raise LoRError(
-                f"{path}: line {k}, column {names[bad]!r}: value {parts[bad]!r} is not a number"
-            ) from None
-        if not all(np.isfinite(vals)):
-            bad = int(np.flatnonzero(~np.isfinite(vals))[0])
-            raise LoRError(
-                f"{path}: line {k}, column {names[bad]!r}: value {parts[bad]!r} is not finite"
-            )
-        rows.append(vals)
-    if not rows:
-        raise LoRError(f"{path}: no rows of {ncol} numbers ({' '.join(names)}) found")
-    return np.asarray(rows)
-
-
-def _is_float(s):
-    try:
-        float(s)
-        return True
-    except ValueError:
-        return False
-
-
-def _first_data_line(lines, ncol):
-    # The header is text; the first all-numeric line starts the data, whatever its width, so
-    # that a file with the wrong column count is reported as such.
-    for k, line in enumerate(lines):
-        parts = line.split()
-        if parts and all(_is_float(p) for p in parts):
-            return k
-    return len(lines)
-
-
-def _read_lines(path: Path) -> list[str]:
-    try:
-        text = read_text(path, "LoR file")
-    except InputError as exc:
-        raise LoRError(str(exc)) from None
-    if not text.strip():
-        raise LoRError(f"{path}: the file is empty")
-    return text.splitlines()
-
-
-def read_adac(path, separation=None) -> np.ndarray:
-    """Read a Birmingham ADAC parallel-screen file (text header, then ``t x1 y1 x2 y2`` in ms
-    and mm). The screen separation (mm) is ``separation`` or the header's ``Separation=``.
-    Returns LoRs (n, 7): t (s), x1, y1, 0, x2, y2, separation (m), sorted by time."""
-    path = Path(path)
-    lines = _read_lines(path)
-    start = _first_data_line(lines, 5)
-    header = "\n".join(lines[:start])
-    m = re.search(r"Separation\s*=\s*([0-9.eE+-]+)", header)
-    if separation is None:
-        if m is None:
-            raise LoRError(f"{path}: no 'Separation=' line in the header; give the separation")
-        separation = float(m.group(1))
-    if not separation > 0:
-        raise LoRError(f"{path}: separation = {separation}: must be positive (mm)")
-    d = _parse_rows(path, lines, start, 5, ("t", "x1", "y1", "x2", "y2"))
-    out = np.empty((d.shape[0], 7))
-    out[:, 0] = d[:, 0] * 1e-3
-    out[:, 1], out[:, 2], out[:, 3] = d[:, 1] * 1e-3, d[:, 2] * 1e-3, 0.0
-    out[:, 4], out[:, 5], out[:, 6] = d[:, 3] * 1e-3, d[:, 4] * 1e-3, separation * 1e-3
-    return _sorted(out)
-
-
-def read_lors(path, time_unit="ms", length_unit="mm") -> np.ndarray:
-    """Read a generic 3-D LoR table ``t x1 y1 z1 x2 y2 z2`` (whitespace or comma separated,
-    optional text header). Returns LoRs (n, 7) in s and m, sorted by time."""
-    path = Path(path)
-    ts = {"s": 1.0, "ms": 1e-3}[time_unit]
-    ls = {"m": 1.0, "mm": 1e-3}[length_unit]
-    lines = [ln.replace(",", " ") for ln in _read_lines(path)]
-    start = _first_data_line(lines, 7)
-    d = _parse_rows(path, lines, start, 7, ("t", "x1", "y1", "z1", "x2", "y2", "z2"))
-    d[:, 0] *= ts
-    d[:, 1:] *= ls
-    return _sorted(d)
-
-
-def _sorted(lors):
-    # Camera files are time-ordered; a few reorders are sorted, not rejected.
-    if np.any(np.diff(lors[:, 0]) < 0):
-        return lors[np.argsort(lors[:, 0], kind="stable")]
-    return lors
 
 
 def _lines(lors):
@@ -379,22 +263,6 @@ def fit_circle(t, pos) -> Circle:
 LOCATE_FILES = ("trajectories.csv", "summary.json", "trajectories_pept.csv")
 
 
-def write_pept_points(traj, path) -> None:
-    """Write trajectories (a DataFrame in s and m) in pept's PointData text layout: a
-    ``# t x y z error label`` header, then space-separated rows in ms and mm."""
-    cols = np.column_stack(
-        [
-            1e3 * traj["t_s"].to_numpy(),
-            1e3 * traj["x_m"].to_numpy(),
-            1e3 * traj["y_m"].to_numpy(),
-            1e3 * traj["z_m"].to_numpy(),
-            1e3 * traj["error_m"].to_numpy(),
-            traj["tracer_id"].to_numpy(),
-        ]
-    )
-    np.savetxt(path, cols, fmt=["%.6f"] * 5 + ["%d"], header="t x y z error label")
-
-
 def run_locate(
     lors_path,
     fmt="adac",
@@ -416,7 +284,7 @@ def run_locate(
     locate`` computes. Returns (trajectories DataFrame in s and m, summary dict)."""
     import pandas as pd
 
-    from ._io import provenance
+    from .._io import provenance
 
     if fopt is None:
         fopt = default_fopt(n_tracers)
