@@ -93,6 +93,57 @@ def _analyse(args, say) -> int:
     return 0
 
 
+def _batch(args, say) -> int:
+    import pandas as pd
+
+    from ._io import provenance, write_json
+    from .analysis.batch import RUN_ERRORS, SUMMARY_COLUMNS, load_manifest, summary_row
+    from .analysis.outputs import write_outputs
+    from .outdir import write_manifest
+
+    runs = load_manifest(args.manifest)
+    names = [r.name for r in runs]
+    rows, failed = [], []
+    with _folder(args, "batch", [*names, "runs.csv", "summary.json"]) as folder:
+        for k, run in enumerate(runs):
+            say(
+                f"run {k + 1}/{len(runs)} ({run.name}): analysing "
+                f"{len(run.cfg['data']['files'])} file(s) ..."
+            )
+            try:
+                result = run.analyse()
+            except RUN_ERRORS as exc:
+                print(f"error: run {run.name!r}: {exc}", file=sys.stderr)
+                rows.append(summary_row(run.name, None, exc))
+                failed.append(exc)
+                continue
+            sub = folder.staging / run.name
+            sub.mkdir()
+            write_outputs(result, run.cfg, sub, _figures(args))
+            write_manifest(sub, "analyse")
+            rows.append(summary_row(run.name, result.summary))
+        pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS)).to_csv(
+            folder.staging / "runs.csv", index=False
+        )
+        write_json(
+            folder.staging / "summary.json",
+            {
+                "runs": [
+                    {"run": r["run"], "status": r["status"], "message": r["message"]} for r in rows
+                ],
+                "provenance": provenance(args.manifest, {}),
+            },
+        )
+    print(f"wrote {args.out}/: runs.csv, summary.json and {len(runs) - len(failed)} run folder(s)")
+    for r in rows:
+        print(f"  {r['run']}: {r['status']}")
+    if failed:
+        from .errors import InputError
+
+        return 2 if any(isinstance(e, InputError) for e in failed) else 3
+    return 0
+
+
 def _locate(args, say) -> int:
     from ._io import write_json
     from .analysis.locate import LOCATE_FILES, run_locate, write_pept_points
@@ -267,6 +318,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="TOML analysis config")
     _common(p)
     p.set_defaults(func=_analyse)
+    p = sub.add_parser(
+        "batch", help="analyse many PEPT runs from a manifest, with a table across them"
+    )
+    p.add_argument("manifest", help="TOML manifest: [batch] base and [[run]] entries")
+    _common(p)
+    p.set_defaults(func=_batch)
     p = sub.add_parser("locate", help="locate tracers from PEPT lines of response")
     p.add_argument("lors", help="LoR file: ADAC 't x1 y1 x2 y2' (ms, mm) or 't x1 y1 z1 x2 y2 z2'")
     _common(p, figures=False)

@@ -67,7 +67,11 @@ class OutputFolder:
 
     def _user_files_in_the_way(self, names) -> list[str]:
         ours = self._manifest()
-        return sorted(n for n in names if n not in ours and (self.out / n).exists())
+        clash = [n for n in names if n not in ours and (self.out / n).exists()]
+        for n in names:
+            if n in ours and (self.out / n).is_dir():
+                clash += [f"{n}/{f}" for f in foreign_files(self.out / n)]
+        return sorted(clash)
 
     def check(self) -> None:
         """Raise :class:`InputError` if this run could not write its results into ``out``."""
@@ -196,8 +200,53 @@ class OutputFolder:
             )
         old = self._manifest()
         for name in new:
+            if (self.out / name).is_dir():
+                _remove_ours(self.out / name)
             os.replace(staging / name, self.out / name)
         for name in sorted(old - set(new) - {MANIFEST}):
+            if (self.out / name).is_dir():
+                _remove_ours(self.out / name)
+                continue
             with contextlib.suppress(FileNotFoundError):
                 (self.out / name).unlink()
         os.replace(staging / MANIFEST, self.out / MANIFEST)
+
+
+def write_manifest(folder, verb: str) -> None:
+    """List a results folder's files (and sub-folders) in its manifest, so that a later run
+    with ``--force`` may replace them and nothing else."""
+    folder = Path(folder)
+    files = sorted(p.name for p in folder.iterdir() if p.name != MANIFEST)
+    manifest = {"drumjax_version": _version(), "verb": verb, "files": files}
+    (folder / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def foreign_files(folder) -> list[str]:
+    """Entries of a drumjax results folder that its manifest does not list (recursively, as
+    paths relative to it): files a user put there."""
+    folder = Path(folder)
+    p = folder / MANIFEST
+    try:
+        ours = set(json.loads(p.read_text())["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        ours = set()
+    out = []
+    for entry in sorted(folder.iterdir()):
+        if entry.name == MANIFEST:
+            continue
+        if entry.name not in ours:
+            out.append(entry.name)
+        elif entry.is_dir():
+            out += [f"{entry.name}/{f}" for f in foreign_files(entry)]
+    return out
+
+
+def _remove_ours(folder: Path) -> None:
+    """Remove a sub-folder drumjax wrote, after checking that it holds nothing else."""
+    foreign = foreign_files(folder)
+    if foreign:
+        raise InputError(
+            f"{folder}: holds {', '.join(foreign)}, which drumjax did not write; results not "
+            "written"
+        )
+    shutil.rmtree(folder)

@@ -1,12 +1,13 @@
-"""From PEPT lines of response (LoRs) to tracer locations: the Birmingham method, in JAX.
+"""From PEPT lines of response (LoRs) to tracer locations: the Birmingham method (NumPy).
 
 A LoR is stored as (t, x1, y1, z1, x2, y2, z2) in s and m. The Birmingham method cuts the
 LoRs, in time order, into samples of N with an overlap; in each sample it finds the point of
 least summed squared distance to the lines, then repeatedly discards the furthest lines and
 refits until a fraction f_opt remains. The location is that point; its time the mean time of
-the kept lines; its error the rms distance of the kept lines to it. All samples are located at
-once (``jax.vmap``), with a fixed trimming schedule: after step k of K, the closest
-N·f_opt^(k/K) lines are kept.
+the kept lines; its error the rms distance of the kept lines to it. A batch of samples is
+located at once (arrays of samples × lines), with a fixed trimming schedule: after step k of
+K, the closest N·f_opt^(k/K) lines are kept, found by a partial sort of each sample's squared
+distances.
 
 Several tracers in one field of view: locate, remove the lines passing within
 ``removal_radius`` of the point, locate again, as many times as there are tracers; then link the
@@ -17,8 +18,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .io import LoRError, read_adac, read_lors, write_pept_points
@@ -47,55 +46,87 @@ MIN_LINE_SPREAD = 1e-6
 
 
 def _lines(lors):
+    """Lines of a batch of samples (S, N, 7): a point a on each (m) and its unit direction n."""
     a = lors[..., 1:4]
     d = lors[..., 4:7] - a
-    n = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-    return a, n
+    return a, d / np.sqrt(np.einsum("...i,...i->...", d, d))[..., None]
 
 
-def _closest_point(a, n, w):
-    """Point minimising Σ w_i |(I - n_i n_iᵀ)(p - a_i)|² (the normal equations, 3 x 3)."""
-    eye = jnp.eye(3)
-    wn = w[:, None] * n
-    A = jnp.sum(w) * eye - wn.T @ n
-    b = w @ a - (jnp.sum(n * a, axis=1) * w) @ n
-    return jnp.linalg.solve(A + 1e-18 * eye, b)
+class _Sample:
+    """Per-line terms of the normal equations of a batch of samples, formed once: the point of
+    least weighted squared distance solves Σ w (I - n nᵀ) p = Σ w (a - (a·n) n). Every sum
+    over lines is a batched matrix product."""
+
+    def __init__(self, lors, valid):
+        if not valid.all():
+            lors = np.where(valid[..., None], lors, np.array([0.0, 0, 0, 0, 0, 0, 1.0]))
+        self.t = lors[..., 0]
+        a, n = _lines(lors)
+        self.n = n
+        self.an = np.einsum("sni,sni->sn", a, n)
+        self.aa = np.einsum("sni,sni->sn", a, a)
+        self.ma = a - self.an[..., None] * n
+        # [a; n] stacked so that p·a and p·n of every line come from one product.
+        self.a_n = np.concatenate([a, n], axis=1)
+
+    def normal_matrix(self, w):
+        """Σ w n nᵀ / Σ w (S, 3, 3)."""
+        wn = self.n * w[..., None]
+        return np.matmul(wn.transpose(0, 2, 1), self.n) / w.sum(1)[:, None, None]
+
+    def point(self, w):
+        sw = w.sum(1)
+        wn = self.n * w[..., None]
+        A = sw[:, None, None] * np.eye(3) - np.matmul(wn.transpose(0, 2, 1), self.n)
+        b = np.matmul(w[:, None, :], self.ma)[:, 0]
+        # A relative ridge keeps (nearly) parallel lines solvable; they are rejected after.
+        ridge = 1e-12 * np.maximum(np.trace(A, axis1=1, axis2=2), 1e-300)
+        A = A + ridge[:, None, None] * np.eye(3)
+        return np.linalg.solve(A, b[..., None])[..., 0]
+
+    def distance2(self, p):
+        """Squared distance (m²) of every line to its sample's point p (S, 3)."""
+        N = self.an.shape[1]
+        proj = np.matmul(self.a_n, p[:, :, None])[..., 0]
+        pa, pn = proj[:, :N], proj[:, N:]
+        d2 = np.einsum("si,si->s", p, p)[:, None] - 2.0 * pa + self.aa - (pn - self.an) ** 2
+        return np.maximum(d2, 0.0)
 
 
-def _distances(p, a, n):
-    r = p[None] - a
-    return jnp.linalg.norm(r - jnp.sum(r * n, -1, keepdims=True) * n, axis=-1)
-
-
-def _birmingham_sample(lors, valid, fopt, n_iter):
-    """One sample (N, 7) with a validity mask: (t, x, y, z, error, n_kept)."""
-    a, n = _lines(jnp.where(valid[:, None], lors, jnp.array([0, 0, 0, 0, 0, 0, 1.0])))
-    n_valid = jnp.sum(valid)
+def _locate_batch(lors, valid, fopt, n_iter=8):
+    """Birmingham method on samples (S, N, 7) with validity masks (S, N): rows of (t, x, y, z,
+    error, n_kept); after step k of ``n_iter``, the closest N_valid·f_opt^(k/n_iter) lines of
+    each sample are kept."""
+    smp = _Sample(lors, valid)
+    n_valid = valid.sum(1)
     w = valid.astype(float)
-    p = _closest_point(a, n, w)
+    p = smp.point(w)
     for k in range(1, n_iter + 1):
-        keep = jnp.maximum(jnp.floor(n_valid * fopt ** (k / n_iter)), 3)
-        d = jnp.where(valid, _distances(p, a, n), jnp.inf)
-        # The keep-th smallest distance is the cut: one sort instead of a double argsort.
-        cut = jnp.take(jnp.sort(d), keep.astype(int) - 1)
-        w = (d <= cut).astype(float)
-        p = _closest_point(a, n, w)
-    d = _distances(p, a, n)
-    err = jnp.sqrt(jnp.sum(w * d**2) / jnp.sum(w))
-    t = jnp.sum(w * lors[:, 0]) / jnp.sum(w)
+        keep = np.maximum(np.floor(n_valid * fopt ** (k / n_iter)), 3).astype(np.int64)
+        d2 = np.where(valid, smp.distance2(p), np.inf)
+        if np.all(keep == keep[0]):
+            # One rank for every sample: a partial sort (introselect), not a full sort.
+            cut = np.partition(d2, keep[0] - 1, axis=1)[:, keep[0] - 1]
+        else:
+            cut = np.take_along_axis(np.sort(d2, axis=1), keep[:, None] - 1, axis=1)[:, 0]
+        w = (d2 <= cut[:, None]).astype(float)
+        p = smp.point(w)
+    sw = w.sum(1)
+    d2 = smp.distance2(p)
+    err = np.sqrt(np.einsum("sn,sn->s", w, d2) / sw)
+    t = np.einsum("sn,sn->s", w, smp.t) / sw
     # Lines (nearly) all parallel leave the point free along them: no location at all.
-    wn = w[:, None] * n
-    spread = jnp.linalg.eigvalsh(jnp.eye(3) - wn.T @ n / jnp.sum(w))[0]
-    p, err = (
-        jnp.where(spread > MIN_LINE_SPREAD, p, jnp.nan),
-        jnp.where(spread > MIN_LINE_SPREAD, err, jnp.nan),
-    )
-    return jnp.concatenate([t[None], p, err[None], jnp.sum(w)[None]])
+    M = np.eye(3) - smp.normal_matrix(w)
+    bad = np.linalg.eigvalsh(M)[:, 0] <= MIN_LINE_SPREAD
+    p[bad], err[bad] = np.nan, np.nan
+    return np.column_stack([t, p, err, sw])
 
 
-@jax.jit
-def _locate_batch(samples, valid, fopt):
-    return jax.vmap(lambda s, v: _birmingham_sample(s, v, fopt, 8))(samples, valid)
+def _distances(p, lors):
+    """Distance (m) of every line of each sample (S, N, 7) to that sample's point p (S, 3)."""
+    a, n = _lines(lors)
+    r = p[:, None, :] - a
+    return np.linalg.norm(r - np.sum(r * n, -1, keepdims=True) * n, axis=-1)
 
 
 def _windows(n, size, overlap):
@@ -106,7 +137,7 @@ def _windows(n, size, overlap):
     return starts[:, None] + np.arange(size)[None, :]
 
 
-#: LoRs held on the device per batch of samples (7 floats each: about 220 MB).
+#: LoRs held in memory per batch of samples (about 170 bytes each with the per-line terms).
 MAX_BATCH_LORS = 4_000_000
 
 
@@ -159,9 +190,7 @@ def birmingham(
     out = []
     for a in range(0, idx.shape[0], chunk):
         sl = idx[a : a + chunk]
-        out.append(
-            np.asarray(_locate_batch(jnp.asarray(lors[sl]), jnp.asarray(ok[sl]), float(fopt)))
-        )
+        out.append(_locate_batch(lors[sl], ok[sl], float(fopt)))
     return np.concatenate(out) if out else np.zeros((0, 6))
 
 
@@ -189,14 +218,14 @@ def locate_tracers(
     res = []
     for a in range(0, idx.shape[0], chunk):
         sl = idx[a : a + chunk]
-        L = jnp.asarray(lors[sl])
-        valid = jnp.ones(sl.shape, bool)
-        an = _lines(L)
+        L = lors[sl]
+        valid = np.ones(sl.shape, bool)
         for k in range(n_tracers):
             loc = _locate_batch(L, valid, float(fopt))
-            res.append(np.concatenate([np.asarray(loc), np.full((sl.shape[0], 1), k)], 1))
-            d = jax.vmap(_distances)(loc[:, 1:4], an[0], an[1])
-            valid = valid & (d > removal_radius)
+            res.append(np.concatenate([loc, np.full((sl.shape[0], 1), k)], 1))
+            # A sample without a location (NaN) removes no lines.
+            d = _distances(np.nan_to_num(loc[:, 1:4], nan=np.inf), L)
+            valid = valid & ~(d <= removal_radius)
     out = np.concatenate(res) if res else np.zeros((0, 7))
     return out[np.argsort(out[:, 0], kind="stable")]
 

@@ -164,7 +164,9 @@ def prepare(tr: Trajectories, cfg: dict) -> Bed:
         tr = tr.select(tr.t <= d["t_end_s"])
     tr = tr.after(d["t_start_s"])
     if len(tr) < 100:
-        raise TrajectoryError(f"only {len(tr)} locations remain after t_start_s/t_end_s")
+        raise TrajectoryError(
+            f"only {len(tr)} locations remain after [data] t_start_s/t_end_s; need at least 100"
+        )
     gap = d["max_gap_s"]
     centre = None if dr["centre_m"] is None else tuple(dr["centre_m"])
     checks.check_time_steps(tr, gap, d.get("time_unit", "s"))
@@ -823,9 +825,8 @@ def _pept_label(d: dict) -> str | None:
     return "label" if heads and all("label" in h for h in heads) else None
 
 
-def run_config(path):
-    """Load an analysis config, read its trajectories and analyse them."""
-    cfg = load_analysis_config(path)
+def read_data(cfg: dict) -> Trajectories:
+    """Read the trajectory files of a validated config (``[data]``) into SI trajectories."""
     d = cfg["data"]
     columns = {
         "t": d["t_column"],
@@ -840,4 +841,10 @@ def run_config(path):
     if columns["id"] == "label":
         # pept labels points it could not cluster -1: they belong to no tracer.
         tr = tr.select(tr.tracer >= 0)
-    return analyse(tr, cfg), cfg
+    return tr
+
+
+def run_config(path):
+    """Load an analysis config, read its trajectories and analyse them."""
+    cfg = load_analysis_config(path)
+    return analyse(read_data(cfg), cfg), cfg
