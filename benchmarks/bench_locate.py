@@ -1,16 +1,21 @@
 """Benchmark of the Birmingham-method locator on 10^6 synthetic LoRs: prints JSON and saves it.
 
 One static tracer plus 20 % random lines, 1 mm scatter; samples of 250 LoRs, f_opt = 0.5.
-Reports compile time, locate time (after compilation), LoRs per second and the location error.
-pept's BirminghamMethod needs NumPy < 2, so it runs in a side environment; the comparison
-(0.58 s sequential on the same LoRs, agreement 0.044 mm) is recorded in docs/validation.md.
+Reports the locate time (best of three), LoRs per second and the location error. With
+``--pept-python`` (the Python of a side environment holding pept 0.5.1, which needs
+NumPy < 2: see benchmarks/README.md) it also runs pept's BirminghamMethod on the same LoRs,
+sequentially and with its default joblib executor, and reports the ratios and the
+location-by-location agreement.
 
-Usage: python benchmarks/bench_locate.py [--n 1000000] [--out FILE]
+Usage: python benchmarks/bench_locate.py [--n 1000000] [--pept-python PY] [--out FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -44,29 +49,55 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_locate.json"))
+    ap.add_argument("--pept-python", help="Python of a side environment with pept installed")
     args = ap.parse_args()
     lors = synthetic(args.n)
-    t0 = time.perf_counter()
-    lc.birmingham(lors[: 250 * 4096])
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    loc = lc.birmingham(lors)
-    wall = time.perf_counter() - t0
-    err = np.linalg.norm(loc[:, 1:4] - np.array([0.3, 0.2, 0.35]), axis=1)
+    truth = np.array([0.3, 0.2, 0.35])
+    walls = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        loc = lc.birmingham(lors)
+        walls.append(time.perf_counter() - t0)
+    wall = min(walls)
+    err = np.linalg.norm(loc[:, 1:4] - truth, axis=1)
     result = {
         "benchmark": "locate",
         "n_lors": int(args.n),
         "sample_size": lc.DEFAULT_SAMPLE_SIZE,
         "fopt": lc.DEFAULT_FOPT,
+        "trim_steps": lc.trim_steps(lc.DEFAULT_FOPT),
         "locations": int(loc.shape[0]),
-        "compile_and_first_chunk_s": round(first, 3),
         "locate_s": round(wall, 3),
+        "locate_runs_s": [round(w, 3) for w in walls],
         "lors_per_s": round(args.n / wall),
         "median_error_to_truth_m": float(np.median(err)),
-        "pept_total_s": 0.58,
-        "pept_note": "pept 0.5.1 BirminghamMethod, sequential, side env with numpy<2; "
-        "see docs/validation.md",
     }
+    if args.pept_python:
+        with tempfile.TemporaryDirectory() as tmp:
+            np.save(Path(tmp) / "lors.npy", lors)
+            side = Path(__file__).parent / "pept_side" / "locate_pept.py"
+            run = subprocess.run(
+                [args.pept_python, str(side), f"{tmp}/lors.npy", f"{tmp}/pept.npy"],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            pept = json.loads(run.stdout.strip().splitlines()[-1])
+            pts = np.load(Path(tmp) / "pept.npy")
+        # Both locate the same samples, in the same order.
+        gap = np.linalg.norm(loc[:, 1:4] - pts[:, 1:4], axis=1)
+        result.update(
+            pept_version=pept["pept_version"],
+            pept_sequential_s=pept["sequential_s"],
+            pept_joblib_s=pept["joblib_s"],
+            speed_vs_pept_sequential=round(pept["sequential_s"] / wall, 2),
+            speed_vs_pept_joblib=round(pept["joblib_s"] / wall, 2),
+            pept_median_error_to_truth_m=float(
+                np.median(np.linalg.norm(pts[:, 1:4] - truth, axis=1))
+            ),
+            median_distance_to_pept_m=float(np.median(gap)),
+            p90_distance_to_pept_m=float(np.percentile(gap, 90)),
+        )
     emit(result, args.out)
 
 

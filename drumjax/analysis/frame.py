@@ -165,11 +165,6 @@ def _weighted_median(v, w):
     return float(v[order][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
-def _fill_from_h(radius, h):
-    theta = 2.0 * math.acos(min(max(h / radius, -1.0), 1.0))
-    return (theta - math.sin(theta)) / (2.0 * math.pi)
-
-
 def estimate_frame(
     pos,
     vel,
@@ -240,7 +235,7 @@ def estimate_frame(
         # Linear interpolation of the half-bulk crossing between bins k-1 and k.
         f0, f1 = dens[k - 1], dens[k]
         h = float(mid[k - 1] + (0.5 * bulk - f0) / (f1 - f0) * (mid[k] - mid[k - 1]))
-    fill = _fill_from_h(radius, h)
+    fill = float(DrumGeometry.from_h(radius, min(max(h, -radius), radius)).fill)
     return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz)
 
 
