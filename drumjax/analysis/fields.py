@@ -28,14 +28,17 @@ def bin_index(values, edges):
     h = np.diff(edges)
     values = np.asarray(values, float)
     if np.allclose(h, h[0], rtol=1e-12, atol=0.0):
-        # Uniform bins: arithmetic is ~10x faster than a binary search on 10^7 values.
+        # Uniform bins: arithmetic is ~10x faster than a binary search on 10^7 values. The
+        # shift by one bin makes truncation toward zero a floor for every value inside.
         with np.errstate(invalid="ignore"):
-            k = np.floor((values - edges[0]) / h[0])
-        k = np.where(np.isfinite(k), k, -1.0).astype(np.int64)
+            k = ((values - edges[0]) * (1.0 / h[0]) + 1.0).astype(np.int64)
+        k -= 1
         # Values on the top edge belong to the last bin, as in a closed histogram.
-        k[(k == n) & (values == edges[-1])] = n - 1
+        top = np.flatnonzero(k == n)
+        k[top[values[top] == edges[-1]]] = n - 1
     else:
         k = np.searchsorted(edges, values, side="right") - 1
+    # NaN casts to a huge negative integer: outside, like every value beyond the edges.
     k[(k < 0) | (k >= n)] = -1
     return k
 
@@ -61,22 +64,27 @@ def binned_sums(flat, n_bins, values, weights, new_visit):
     vals = np.asarray(values, float)
     if vals.ndim == 1:
         vals = vals[:, None]
-    finite = np.all(np.isfinite(vals), axis=1)
-    ok = (flat >= 0) & finite & (weights > 0)
+    cols = [np.ascontiguousarray(vals[:, j]) for j in range(vals.shape[1])]
+    ok = (flat >= 0) & (weights > 0)
+    for c in cols:
+        ok &= np.isfinite(c)
     # Invalid locations go to an overflow bin that is dropped: no gathers of 10^7 values.
     f = np.where(ok, flat, n_bins)
     w = np.where(ok, weights, 0.0)
     m = n_bins + 1
-    v = np.where(finite[:, None], vals, 0.0)
-    wv = w[:, None] * v
+    sums, sqs = [], []
+    for c in cols:
+        c0 = np.where(ok, c, 0.0)
+        wc = w * c0
+        sums.append(np.bincount(f, wc, m)[:n_bins])
+        wc *= c0
+        sqs.append(np.bincount(f, wc, m)[:n_bins])
     return {
         "time": np.bincount(f, w, m)[:n_bins],
-        "sum": np.stack([np.bincount(f, wv[:, j], m)[:n_bins] for j in range(v.shape[1])], 1),
-        "sq": np.stack(
-            [np.bincount(f, wv[:, j] * v[:, j], m)[:n_bins] for j in range(v.shape[1])], 1
-        ),
-        "count": np.bincount(f, ok.astype(float), m)[:n_bins],
-        "visits": np.bincount(f, (new_visit & ok).astype(float), m)[:n_bins],
+        "sum": np.stack(sums, 1),
+        "sq": np.stack(sqs, 1),
+        "count": np.bincount(f, minlength=m)[:n_bins].astype(float),
+        "visits": np.bincount(f[new_visit & ok], minlength=m)[:n_bins].astype(float),
     }
 
 

@@ -29,14 +29,19 @@ def profile_bins(s, y, s_positions, half_width, y_edges):
     n_y = len(y_edges) - 1
     iy = bin_index(y, y_edges)
     sp = np.asarray(s_positions, float)
-    disjoint = np.all(np.diff(np.sort(sp)) >= 2 * half_width)
-    groups = [list(range(sp.size))] if disjoint else [[k] for k in range(sp.size)]
+    order = np.argsort(sp)
+    disjoint = np.all(np.diff(sp[order]) >= 2 * half_width)
     out = []
-    for grp in groups:
-        band = np.full(np.shape(s), -1, np.int64)
-        for k in grp:
-            band[np.abs(s - sp[k]) < half_width] = k
-        out.append((np.where((band >= 0) & (iy >= 0), band * n_y + iy, -1), grp))
+    if disjoint:
+        # The nearest station by a binary search on the midpoints, then the band test.
+        mids = 0.5 * (sp[order][1:] + sp[order][:-1])
+        k = order[np.searchsorted(mids, s)]
+        inside = np.abs(s - sp[k]) < half_width
+        out.append((np.where(inside & (iy >= 0), k * n_y + iy, -1), list(range(sp.size))))
+        return out
+    for k in range(sp.size):
+        inside = np.abs(s - sp[k]) < half_width
+        out.append((np.where(inside & (iy >= 0), k * n_y + iy, -1), [k]))
     return out
 
 

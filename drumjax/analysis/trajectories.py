@@ -54,20 +54,30 @@ class Trajectories:
         return self.select(self.t >= t_start)
 
 
+def _steps_ok(tr: Trajectories, max_gap: float) -> np.ndarray:
+    """True for each step i -> i+1 within one tracer, forward in time and no longer than
+    ``max_gap`` (s)."""
+    dt = np.diff(tr.t)
+    ok = tr.tracer[1:] == tr.tracer[:-1]
+    ok &= dt <= max_gap
+    ok &= dt > 0
+    return ok
+
+
 def segments(tr: Trajectories, max_gap: float) -> np.ndarray:
     """Segment label per location: a new segment starts at each new tracer and after each
     time step longer than ``max_gap`` (s)."""
-    new = np.ones(len(tr), bool)
-    new[1:] = (tr.tracer[1:] != tr.tracer[:-1]) | (np.diff(tr.t) > max_gap)
-    return np.cumsum(new) - 1
+    new = np.ones(len(tr), np.int64)
+    new[1:] = ~_steps_ok(tr, max_gap)
+    return np.cumsum(new, out=new) - 1
 
 
 def time_weights(tr: Trajectories, max_gap: float) -> np.ndarray:
     """Time (s) represented by each location: half of each neighbouring step, not counting steps
     across gaps longer than ``max_gap`` or between tracers."""
-    dt = np.diff(tr.t)
-    ok = (tr.tracer[1:] == tr.tracer[:-1]) & (dt <= max_gap) & (dt > 0)
-    half = np.where(ok, 0.5 * dt, 0.0)
+    half = np.diff(tr.t)
+    half *= 0.5
+    half[~_steps_ok(tr, max_gap)] = 0.0
     w = np.zeros(len(tr))
     w[:-1] += half
     w[1:] += half
@@ -93,40 +103,45 @@ def local_polynomial_velocity(
     if n < window:
         return vel
     # Windows entirely inside one segment, centred on location i = start + k.
-    starts = np.arange(n - window + 1)
-    same = seg[starts] == seg[starts + window - 1]
-    chunk = 1 << 18
-    offs = np.arange(window)
-    for a in range(0, starts.size, chunk):
-        s = starts[a : a + chunk][same[a : a + chunk]]
-        if s.size == 0:
+    M = n - window + 1
+    inside = seg[:M] == seg[window - 1 :]
+    t, pos = tr.t, tr.pos
+    # Chunks of consecutive windows, small enough for the running sums to stay in cache:
+    # every sum over the window is a sum of shifted contiguous slices, and the normal
+    # equations are solved in closed form (no batched 3 x 3 solve over 10^7 points).
+    chunk = 1 << 14
+    for a in range(0, M, chunk):
+        e = min(a + chunk, M)
+        keep = inside[a:e]
+        if not keep.any():
             continue
-        idx = s[:, None] + offs[None, :]
-        c = s + k
-        tau = tr.t[idx] - tr.t[c][:, None]
+        tc, xc = t[a + k : e + k], pos[a + k : e + k]
         # Centring and scaling tau keeps the normal equations well conditioned.
-        sc = np.max(np.abs(tau), axis=1, keepdims=True)
-        tau = tau / sc
-        X = tr.pos[idx] - tr.pos[c][:, None, :]
+        sc = np.maximum(t[a + window - 1 : e + window - 1] - tc, tc - t[a:e])
+        inv = 1.0 / np.where(keep, sc, 1.0)
+        m = [np.full(e - a, float(window))] + [np.zeros(e - a) for _ in range(2 * degree)]
+        b = [np.zeros((e - a, 3)) for _ in range(degree + 1)]
+        for o in range(window):
+            tau = (t[a + o : e + o] - tc) * inv
+            X = pos[a + o : e + o] - xc
+            b[0] += X
+            tp = tau
+            for q in range(1, 2 * degree + 1):
+                m[q] += tp
+                if q <= degree:
+                    b[q] += tp[:, None] * X
+                if q < 2 * degree:
+                    tp = tp * tau
         if degree == 1:
-            s0, s1, s2 = window, tau.sum(1), (tau**2).sum(1)
-            b0 = X.sum(1)
-            b1 = (tau[:, :, None] * X).sum(1)
-            det = s0 * s2 - s1 * s1
-            slope = (s0 * b1 - s1[:, None] * b0) / det[:, None]
+            det = m[0] * m[2] - m[1] * m[1]
+            slope = (m[0][:, None] * b[1] - m[1][:, None] * b[0]) / det[:, None]
         else:
-            m = [np.full(s.size, float(window))] + [(tau**p).sum(1) for p in range(1, 5)]
-            b = [(tau[:, :, None] ** p * X).sum(1) for p in range(3)]
-            A = np.stack(
-                [
-                    np.stack([m[0], m[1], m[2]], -1),
-                    np.stack([m[1], m[2], m[3]], -1),
-                    np.stack([m[2], m[3], m[4]], -1),
-                ],
-                -2,
-            )
-            B = np.stack(b, axis=1)  # (s, 3 coeffs, 3 dims)
-            coef = np.linalg.solve(A, B)
-            slope = coef[:, 1, :]
-        vel[c] = slope / sc
+            # Row 1 of the inverse of the symmetric [[m0, m1, m2], [m1, m2, m3], [m2, m3, m4]].
+            a0, b0, c0, e0, f0 = m[0], m[1], m[2], m[3], m[4]
+            r0 = -(b0 * f0 - c0 * e0)
+            r1 = a0 * f0 - c0 * c0
+            r2 = -(a0 * e0 - b0 * c0)
+            det = a0 * (c0 * f0 - e0 * e0) - b0 * (b0 * f0 - c0 * e0) + c0 * (b0 * e0 - c0 * c0)
+            slope = (r0[:, None] * b[0] + r1[:, None] * b[1] + r2[:, None] * b[2]) / det[:, None]
+        vel[a + k : e + k][keep] = (slope * inv[:, None])[keep]
     return vel
