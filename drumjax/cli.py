@@ -86,6 +86,8 @@ def _analyse(args, say) -> int:
     print(f"wrote {args.out}/: {', '.join(written)}")
     print(f"  omega = {s['omega_rad_s']:.4f} rad/s ({s['rpm_measured']:.3f} rpm, {s['sense']})")
     print(f"  repose angle = {s['repose_angle_deg']:.2f} deg, fill = {s['fill']:.3f}")
+    for note in s["notes"]:
+        print(f"  note: {note}")
     for name, d in s["Dz_m2_s"].items():
         print(f"  D_z ({name}) = {d['value']:.3g} +- {d['err']:.2g} m^2/s")
     for w in s["warnings"]:

@@ -385,8 +385,18 @@ ANALYSIS_SCHEMA = {
     },
     "drum": {
         "radius_m": Key("number", True, low=0.0, doc="drum inner radius R (m)"),
-        "axis": Key("string", default="y", choices=("x", "y", "z"), doc="lab axis of the drum"),
-        "vertical": Key("string", default="z", choices=("x", "y", "z"), doc="lab axis pointing up"),
+        "axis": Key(
+            "string",
+            default="auto",
+            choices=("x", "y", "z", "auto"),
+            doc="lab axis of the drum; auto: the axis the tracers turn about",
+        ),
+        "vertical": Key(
+            "string",
+            default="auto",
+            choices=("x", "y", "z", "auto"),
+            doc="lab axis pointing up; auto: inferred from where the bed lies",
+        ),
         "rpm": Key("number", low=0.0, doc="stated speed (rev/min), checked against the data"),
         "centre_m": Key("numbers", doc="drum centre (X, Z) in the transverse plane (m); optional"),
         "fill": Key("number", low=0.0, high=0.5, doc="fill; measured when absent"),
@@ -466,7 +476,7 @@ def validate_analysis(raw: dict, source: str = "<config>") -> dict:
     c = dr["centre_m"]
     if c is not None and len(c) != 2:
         raise ConfigError(f"{source}: [drum] centre_m = {c!r}: expected two numbers [X, Z]")
-    if dr["axis"] == dr["vertical"]:
+    if dr["axis"] == dr["vertical"] != "auto":
         raise ConfigError(
             f"{source}: [drum] axis = {dr['axis']!r} and vertical = {dr['vertical']!r}: "
             "must be two different lab axes"

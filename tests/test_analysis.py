@@ -11,6 +11,7 @@ import drumjax as dj
 from drumjax.analysis import (
     Trajectories,
     TrajectoryError,
+    checks,
     dispersion_per_tracer,
     fit_rigid_rotation,
     layer_depths,
@@ -379,6 +380,37 @@ def test_check_species_ids_that_match_nothing(bed_tracers):
 def test_check_centre_far_from_the_data(bed_tracers):
     with pytest.raises(TrajectoryError, match=r"centre_m = \[0.5, 0.5\]: \d+ % of the locations"):
         pipeline.analyse(bed_tracers, _cfg(drum__centre_m=[0.5, 0.5]))
+
+
+@pytest.mark.parametrize(
+    "perm, axis, vertical",
+    [((0, 1, 2), "y", "z"), ((0, 2, 1), "z", "y"), ((1, 0, 2), "x", "z"), ((2, 1, 0), "y", "x")],
+)
+def test_axes_are_inferred_and_said(bed_tracers, perm, axis, vertical):
+    """The data's lab axes permuted (pept's convention is y up, z along the drum): the drum
+    axis and the vertical are found, the summary says so, and the frame comes out the same."""
+    tr = Trajectories(
+        bed_tracers.t,
+        bed_tracers.pos[:, perm],
+        bed_tracers.tracer,
+        bed_tracers.diameter,
+        bed_tracers.error,
+    )
+    got = checks.infer_axes(tr, 0.02)
+    assert got[:2] == (axis, vertical)
+    s = pipeline.analyse(tr, _cfg(drum__axis="auto", drum__vertical="auto")).summary
+    assert (s["axis"], s["vertical"]) == (axis, vertical)
+    assert any(f"axis = {axis!r}" in n for n in s["notes"])
+    ref = pipeline.analyse(bed_tracers, _cfg()).summary
+    assert s["repose_angle_deg"] == pytest.approx(ref["repose_angle_deg"], abs=1e-6)
+    assert s["omega_rad_s"] == pytest.approx(ref["omega_rad_s"], rel=1e-9)
+
+
+def test_an_axis_pointing_down_is_refused(bed_tracers):
+    tr = _scaled(bed_tracers)
+    tr = Trajectories(tr.t, tr.pos * np.array([1.0, 1.0, -1.0]), tr.tracer, tr.diameter, tr.error)
+    with pytest.raises(TrajectoryError, match="z axis, so that axis points down"):
+        pipeline.analyse(tr, _cfg(drum__axis="auto", drum__vertical="auto"))
 
 
 def test_check_wrong_vertical_axis(bed_tracers):

@@ -17,6 +17,7 @@ from .frame import plane_indices
 from .trajectories import Trajectories, TrajectoryError
 
 __all__ = [
+    "infer_axes",
     "check_time_steps",
     "check_extent",
     "check_centre",
@@ -44,6 +45,71 @@ def check_time_steps(tr: Trajectories, max_gap: float, time_unit: str) -> None:
             f"the median time step is {med:.4g} s, longer than [data] max_gap_s = {max_gap!r}, "
             f"so every step would be a gap (time_unit = {time_unit!r}).{hint}"
         )
+
+
+def _rotation_coherence(P, V):
+    """|⟨r × v⟩| / ⟨|r||v|⟩ in a plane (P, V: (n, 2) positions about their centre, velocities):
+    near 1 for a body turning about the plane's normal, near 0 for motion along it."""
+    cross = P[:, 0] * V[:, 1] - P[:, 1] * V[:, 0]
+    norm = np.hypot(P[:, 0], P[:, 1]) * np.hypot(V[:, 0], V[:, 1])
+    return float(abs(np.mean(cross)) / max(np.mean(norm), 1e-300))
+
+
+def infer_axes(tr: Trajectories, max_gap: float, max_points: int = 200_000):
+    """The drum's lab axis and the lab's up axis from the data: (axis, vertical, words).
+
+    The axis is the lab axis about which the tracers turn most coherently (the passive bed
+    turns as a rigid body). The vertical is, of the other two, the one along which the bed
+    sits furthest off the middle of the data's extent: the bed lies in the lower part of the
+    drum, tilted by its repose angle but not by 45°. Raises when the bed lies on the positive
+    side of that axis (an axis that points down)."""
+    step = max(1, len(tr) // max_points)
+    idx = np.arange(0, len(tr) - 1, step)
+    dt = tr.t[idx + 1] - tr.t[idx]
+    ok = (tr.tracer[idx + 1] == tr.tracer[idx]) & (dt > 0) & (dt <= max_gap)
+    idx, dt = idx[ok], dt[ok]
+    if idx.size < 100:
+        raise TrajectoryError(
+            "too few steps within [data] max_gap_s to infer [drum] axis and vertical; "
+            "give them in the config"
+        )
+    pos = tr.pos[idx]
+    vel = (tr.pos[idx + 1] - pos) / dt[:, None]
+    lo, hi = np.percentile(tr.pos, 0.5, axis=0), np.percentile(tr.pos, 99.5, axis=0)
+    mid = 0.5 * (lo + hi)
+    names = "xyz"
+    score = []
+    for a in range(3):
+        plane = [j for j in range(3) if j != a]
+        score.append(_rotation_coherence(pos[:, plane] - mid[plane], vel[:, plane]))
+    a = int(np.argmax(score))
+    plane = [j for j in range(3) if j != a]
+    off = [(float(np.mean(tr.pos[:, j])) - mid[j]) / max(hi[j] - lo[j], 1e-300) for j in plane]
+    big = int(np.argmax(np.abs(off)))
+    v, h = plane[big], plane[1 - big]
+    offset, other = off[big], off[1 - big]
+    words = (
+        f"inferred [drum] axis = {names[a]!r} (rotation coherence {score[a]:.2f}, against "
+        f"{', '.join(f'{names[j]} {score[j]:.2f}' for j in range(3) if j != a)}) and vertical = "
+        f"{names[v]!r} (the bed's centroid sits {100 * abs(offset):.0f} % of the data's extent "
+        f"off its middle along {names[v]}, {100 * abs(other):.0f} % along {names[h]})"
+    )
+    if score[a] < 0.2 or sorted(score)[1] > 0.5 * score[a]:
+        raise TrajectoryError(
+            f"cannot tell the drum's axis from the data ({words}): give [drum] axis and vertical"
+        )
+    # The two offsets stand about as tan ξ: beyond ξ ≈ 40° the vertical is not clear.
+    if abs(other) > 0.85 * abs(offset):
+        raise TrajectoryError(
+            f"cannot tell the vertical from the data ({words}): give [drum] vertical"
+        )
+    if offset > 0:
+        raise TrajectoryError(
+            f"the bed lies on the positive side of the lab's {names[v]} axis, so that axis "
+            f"points down ({words}); drumjax needs an up axis: negate the "
+            f"{names[v]} column, or give [drum] axis and vertical"
+        )
+    return names[a], names[v], words
 
 
 def check_extent(tr: Trajectories, radius: float, axis: str, vertical: str, unit: str) -> None:

@@ -129,7 +129,8 @@ class Bed:
     """The trajectories in the drum's bed frame and what every stage shares: species masks
     (``code`` 0 small, 1 large), gap-free segments, time weights (s), lab velocities (m/s),
     bed-frame positions x, y, z (m) and velocities u, v (m/s), s = x/2L, the bootstrap
-    resampler (None when off) and the warnings so far."""
+    resampler (None when off), the warnings so far, the lab (axis, vertical) used and notes
+    on what was inferred."""
 
     tr: Trajectories
     frame: DrumFrame
@@ -146,6 +147,8 @@ class Bed:
     s: np.ndarray
     resampler: Resampler | None
     warnings: list
+    axes: tuple = ("y", "z")
+    notes: list = field(default_factory=list)
 
     @property
     def geometry(self):
@@ -170,6 +173,19 @@ def prepare(tr: Trajectories, cfg: dict) -> Bed:
     gap = d["max_gap_s"]
     centre = None if dr["centre_m"] is None else tuple(dr["centre_m"])
     checks.check_time_steps(tr, gap, d.get("time_unit", "s"))
+    words = None
+    if dr["axis"] == "auto" or dr["vertical"] == "auto":
+        axis, vertical, words = checks.infer_axes(tr, gap)
+        if dr["axis"] != "auto" and dr["axis"] != axis:
+            words += f"; [drum] axis = {dr['axis']!r} is kept as given"
+            axis = dr["axis"]
+        if dr["vertical"] != "auto" and dr["vertical"] != vertical:
+            words += f"; [drum] vertical = {dr['vertical']!r} is kept as given"
+            vertical = dr["vertical"]
+        if axis == vertical:
+            raise TrajectoryError(f"{words}: the axis and the vertical coincide; give both")
+        cfg = {**cfg, "drum": {**dr, "axis": axis, "vertical": vertical}}
+        dr = cfg["drum"]
     checks.check_extent(tr, dr["radius_m"], dr["axis"], dr["vertical"], d.get("length_unit", "m"))
     checks.check_centre(tr, dr["radius_m"], centre, dr["axis"], dr["vertical"])
     masks = _species_masks(tr, sp)
@@ -201,6 +217,7 @@ def prepare(tr: Trajectories, cfg: dict) -> Bed:
         )
     period = 2.0 * math.pi / frame.omega
     warnings = checks.long_gaps(tr, period)
+    notes = [words] if words else []
     if dr["rpm"] is not None:
         stated = dr["rpm"] * 2 * math.pi / 60
         rel = abs(frame.omega - stated) / stated
@@ -238,6 +255,8 @@ def prepare(tr: Trajectories, cfg: dict) -> Bed:
         x / (2 * float(frame.geometry.half_chord)),
         resampler,
         warnings,
+        (dr["axis"], dr["vertical"]),
+        notes,
     )
 
 
@@ -812,6 +831,9 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         "n_locations": int(len(bed.tr)),
         "n_tracers": int(bed.tr.tracer_ids.size),
         "tracking_time_s": float(bed.w.sum()),
+        "axis": bed.axes[0],
+        "vertical": bed.axes[1],
+        "notes": bed.notes,
         "warnings": bed.warnings,
     }
     return AnalysisResult(frame, summary, tables, arrays)
