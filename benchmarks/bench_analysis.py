@@ -2,8 +2,9 @@
 
 Times the occupancy grid, the velocity field (binned mean/std/count of given velocities) and
 the u(y) profiles, all on the same synthetic data (40 tracers in rigid rotation plus a sheared
-layer, 100 Hz), and separately the local-polynomial differentiation. Reports peak resident
-memory against the size of the input arrays (t and pos: 32 bytes per location).
+layer, 100 Hz), and separately the local-polynomial differentiation. Memory: the peak of the
+arrays the stages allocate (tracemalloc, which sees NumPy's buffers, in a second run of the
+stages), and that plus the input against the input (t and pos: 32 bytes per location).
 
 Usage: python benchmarks/bench_analysis.py [--n 10000000] [--out FILE]
 """
@@ -11,15 +12,24 @@ Usage: python benchmarks/bench_analysis.py [--n 10000000] [--out FILE]
 from __future__ import annotations
 
 import argparse
+import json
 import resource
+import subprocess
+import tempfile
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
 from _emit import emit
 
 from drumjax.analysis import fields, structure
-from drumjax.analysis.trajectories import Trajectories, local_polynomial_velocity, segments
+from drumjax.analysis.trajectories import (
+    Trajectories,
+    local_polynomial_velocity,
+    segments,
+    time_weights,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,46 +50,53 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10_000_000)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_analysis.json"))
+    ap.add_argument("--pept-python", help="Python of a side environment with pept installed")
     args = ap.parse_args()
     tr = synthetic(args.n)
     input_bytes = tr.t.nbytes + tr.pos.nbytes
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     vel = 1.5 * np.stack([-tr.pos[:, 2], 0 * tr.t, tr.pos[:, 0]], 1)  # given velocities
+
+    def stages(timings):
+        t0 = time.perf_counter()
+        seg = segments(tr, 0.05)
+        w = time_weights(tr, 0.05)
+        timings["weights_s"] = time.perf_counter() - t0
+        edges = np.linspace(-0.05, 0.05, 41)
+        t1 = time.perf_counter()
+        X, Z = tr.pos[:, 0], tr.pos[:, 2]
+        flat = fields.flat_index(fields.bin_index(X, edges), fields.bin_index(Z, edges), 40)
+        occ = fields.occupancy_of(flat, 40, 40, w)
+        timings["occupancy_s"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        st = fields.binned_stats(flat, 1600, vel[:, [0, 2]], w, fields.visits(flat, tr.tracer, seg))
+        timings["velocity_field_s"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        s = (X + 0.05) / 0.1
+        y = 0.05 - Z
+        structure.velocity_profiles(
+            s,
+            y,
+            vel[:, 0],
+            vel[:, 2],
+            w,
+            tr.tracer,
+            seg,
+            [0.1, 0.3, 0.5, 0.7, 0.9],
+            0.05,
+            np.arange(0, 0.05, 0.002),
+        )
+        timings["profiles_s"] = time.perf_counter() - t1
+        timings["total_s"] = time.perf_counter() - t0
+        return occ, st
+
     timings = {}
-    t0 = time.perf_counter()
-    seg = segments(tr, 0.05)
-    dt = np.diff(tr.t)
-    ok = (tr.tracer[1:] == tr.tracer[:-1]) & (dt <= 0.05)
-    w = np.zeros(tr.t.size)
-    w[:-1] += np.where(ok, 0.5 * dt, 0)
-    w[1:] += np.where(ok, 0.5 * dt, 0)
-    timings["weights_s"] = time.perf_counter() - t0
-    edges = np.linspace(-0.05, 0.05, 41)
-    t1 = time.perf_counter()
-    X, Z = tr.pos[:, 0], tr.pos[:, 2]
-    occ = fields.occupancy(X, Z, edges, edges, w)
-    timings["occupancy_s"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    flat = fields.flat_index(fields.bin_index(X, edges), fields.bin_index(Z, edges), 40)
-    st = fields.binned_stats(flat, 1600, vel[:, [0, 2]], w, fields.visits(flat, tr.tracer, seg))
-    timings["velocity_field_s"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    s = (X + 0.05) / 0.1
-    y = 0.05 - Z
-    structure.velocity_profiles(
-        s,
-        y,
-        vel[:, 0],
-        vel[:, 2],
-        w,
-        tr.tracer,
-        seg,
-        [0.1, 0.3, 0.5, 0.7, 0.9],
-        0.05,
-        np.arange(0, 0.05, 0.002),
-    )
-    timings["profiles_s"] = time.perf_counter() - t1
-    total = time.perf_counter() - t0
+    occ, st = stages(timings)
+    tracemalloc.start()
+    stages({})
+    _, extra = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    total = timings.pop("total_s")
     t1 = time.perf_counter()
     local_polynomial_velocity(tr, window=7, max_gap=0.05)
     diff_s = time.perf_counter() - t1
@@ -94,12 +111,30 @@ def main():
         "peak_rss_bytes": int(rss),
         "peak_rss_before_bytes": int(rss0),
         "peak_rss_over_input": round(rss / input_bytes, 2),
+        "stage_peak_alloc_bytes": int(extra),
+        "input_plus_stage_peak_over_input": round((input_bytes + extra) / input_bytes, 2),
         "occupancy_sum": float(occ.sum()),
         "cells_with_data": int(np.sum(st["count"] > 0)),
-        "pept_total_s": 9.2,
-        "pept_note": "pept 0.5.1 ResidenceDistribution2D alone on the same 1e7 locations, "
-        "2 workers, side env with numpy<2; VectorGrid2D not timed; see docs/analysis.md",
     }
+    if args.pept_python:
+        with tempfile.TemporaryDirectory() as tmp:
+            np.save(Path(tmp) / "points.npy", np.column_stack([tr.t, tr.pos]))
+            side = Path(__file__).parent / "pept_side" / "occupancy_pept.py"
+            run = subprocess.run(
+                [args.pept_python, str(side), f"{tmp}/points.npy"],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+        pept = json.loads(run.stdout.strip().splitlines()[-1])
+        ours = timings["weights_s"] + timings["occupancy_s"]
+        result.update(
+            pept_version=pept["pept_version"],
+            pept_residence_2d_s=pept["residence_2d_s"],
+            pept_workers=pept["workers"],
+            drumjax_weights_and_occupancy_s=round(ours, 3),
+            occupancy_speed_vs_pept=round(pept["residence_2d_s"] / ours, 2),
+        )
     emit(result, args.out)
 
 

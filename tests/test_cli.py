@@ -100,7 +100,10 @@ def test_missing_file_and_no_traceback(tmp_path):
 
 def test_failed_run_keeps_previous_output(tmp_path, capsys):
     out = tmp_path / "out"
-    assert main(["predict", str(small(tmp_path, "ding2002_9p6rpm")), "--out", str(out)]) == 0
+    good = tmp_path / "good.toml"
+    # No segregation solve: the contract is the same, without a 75 s compilation.
+    good.write_text(BASE + "\n[segregation]\nsolve = false\n")
+    assert main(["predict", str(good), "--out", str(out)]) == 0
     before = (out / "summary.json").read_text()
     cfg = tmp_path / "bad.toml"
     cfg.write_text(BASE.replace("Lambda = 0.8", "Lambda = 1.5"))

@@ -85,7 +85,7 @@ def test_objective_gradient_matches_central_differences(prob):
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
 
 
-@pytest.mark.parametrize("method", ["lbfgs", "adam"])
+@pytest.mark.parametrize("method", [pytest.param("lbfgs", marks=pytest.mark.slow), "adam"])
 def test_optax_optimisers_reach_the_lm_optimum(prob, method):
     lm = fit(prob)
     kw = dict(max_steps=400) if method == "lbfgs" else dict(max_steps=3000, learning_rate=0.02)
@@ -216,8 +216,15 @@ def test_default_errors_from_tables():
         "visits_large": [40, 60],
     }
     obs = observations_from_tables(concentration=conc)
-    # Counting statistics sqrt(C(1 - C)/n), floored at 0.01.
-    np.testing.assert_allclose(obs.concentration[3], [np.sqrt(0.16 / 50), np.sqrt(0.25 / 100)])
+    # Two populations: C(1 - C) sqrt(1/n_s + 1/n_L), floored at 0.01.
+    np.testing.assert_allclose(
+        obs.concentration[3], [0.16 * np.sqrt(1 / 10 + 1 / 40), 0.25 * np.sqrt(1 / 40 + 1 / 60)]
+    )
+    depths = {"x_m": [0.02, 0.05], "delta_m": [0.015, 0.02], "delta_err_m": [3e-4, 4e-4]}
+    np.testing.assert_allclose(observations_from_tables(depths=depths).delta[2], [3e-4, 4e-4])
+    # The threshold systematic adds in quadrature; a missing one adds nothing.
+    depths["delta_sys_m"] = [4e-4, np.nan]
+    np.testing.assert_allclose(observations_from_tables(depths=depths).delta[2], [5e-4, 4e-4])
 
 
 @pytest.mark.slow
@@ -249,6 +256,7 @@ def test_recovery_within_2_sigma_in_90_percent_of_20_trials():
     assert hits / total >= 0.9
 
 
+@pytest.mark.slow
 def test_quick_recovery_within_2_sigma_over_3_trials():
     hits = total = 0
     m = _truth_model(_base())

@@ -253,6 +253,8 @@ def test_eq9_dirichlet_keeps_the_inventory_and_drains_the_surface(model):
     assert float(tr.max_mass_error) < 1e-10
 
 
+# The zero-flux implicit gradient is checked in the default run; this is its Eq. 9 twin.
+@pytest.mark.slow
 def test_eq9_gradient_matches_fd(model):
     def loss(kp):
         m = eqx.tree_at(lambda m: m.percolation.prefactor, model, kp)

@@ -23,21 +23,36 @@ def _base():
     return base, x
 
 
+ALL_INPUTS = [
+    "Lambda[0.5]",
+    "u_m_m_s",
+    "diffusion_prefactor",
+    "percolation_prefactor",
+    "rpm",
+    "fill",
+    "size_ratio",
+    "fines_fraction",
+    "restitution",
+    "friction",
+    "e_bar",
+]
+#: One input of each kind (flow curve, velocity, closure prefactor, drum, material): the
+#: default run's check; every input is checked by the slow test.
+QUICK_INPUTS = ["Lambda[0.5]", "u_m_m_s", "diffusion_prefactor", "rpm", "size_ratio"]
+
+
+@pytest.mark.slow
+def test_every_input_matches_central_differences():
+    base, _ = _base()
+    s = sn.sensitivities(base, ALL_INPUTS, options=GRID)
+    fd = sn.fd_jacobian(base, ALL_INPUTS, options=GRID)
+    scale = np.abs(fd).max(axis=1, keepdims=True)
+    assert np.all(np.abs(s["jacobian"] - fd) <= 1e-6 * scale)
+
+
 def test_jacobian_and_elasticities_match_central_differences():
     base, x = _base()
-    names = [
-        "Lambda[0.5]",
-        "u_m_m_s",
-        "diffusion_prefactor",
-        "percolation_prefactor",
-        "rpm",
-        "fill",
-        "size_ratio",
-        "fines_fraction",
-        "restitution",
-        "friction",
-        "e_bar",
-    ]
+    names = QUICK_INPUTS
     s = sn.sensitivities(base, names, options=GRID)
     fd = sn.fd_jacobian(base, names, options=GRID)
     # Relative to each output's largest sensitivity (measured agreement: ≤ 1.3e-8).

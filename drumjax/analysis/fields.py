@@ -16,9 +16,15 @@ __all__ = [
     "stats_from_sums",
     "binned_stats",
     "occupancy",
+    "occupancy_of",
     "path_occupancy",
     "concentration_from_occupancy",
 ]
+
+
+#: Locations per chunk of the element-wise passes: their temporaries stay in cache, which on
+#: a 2-core machine makes a pass over 10^7 values several times cheaper than one big pass.
+CHUNK = 1 << 16
 
 
 def bin_index(values, edges):
@@ -27,33 +33,46 @@ def bin_index(values, edges):
     n = len(edges) - 1
     h = np.diff(edges)
     values = np.asarray(values, float)
-    if np.allclose(h, h[0], rtol=1e-12, atol=0.0):
-        # Uniform bins: arithmetic is ~10x faster than a binary search on 10^7 values. The
-        # shift by one bin makes truncation toward zero a floor for every value inside.
+    if not np.allclose(h, h[0], rtol=1e-12, atol=0.0):
+        k = np.searchsorted(edges, values, side="right") - 1
+        k[(k < 0) | (k >= n)] = -1
+        return k
+    # Uniform bins: arithmetic is ~10x faster than a binary search on 10^7 values. The shift
+    # by one bin makes truncation toward zero a floor for every value inside.
+    out = np.empty(values.shape, np.int64)
+    e0, inv, top = edges[0], 1.0 / h[0], edges[-1]
+    flat_v, flat_o = values.reshape(-1), out.reshape(-1)
+    for a in range(0, flat_v.size, CHUNK):
+        v = flat_v[a : a + CHUNK]
         with np.errstate(invalid="ignore"):
-            k = ((values - edges[0]) * (1.0 / h[0]) + 1.0).astype(np.int64)
+            k = ((v - e0) * inv + 1.0).astype(np.int64)
         k -= 1
         # Values on the top edge belong to the last bin, as in a closed histogram.
-        top = np.flatnonzero(k == n)
-        k[top[values[top] == edges[-1]]] = n - 1
-    else:
-        k = np.searchsorted(edges, values, side="right") - 1
-    # NaN casts to a huge negative integer: outside, like every value beyond the edges.
-    k[(k < 0) | (k >= n)] = -1
-    return k
+        k[(k == n) & (v == top)] = n - 1
+        # NaN casts to a huge negative integer: outside, like every value beyond the edges.
+        k[(k < 0) | (k >= n)] = -1
+        flat_o[a : a + CHUNK] = k
+    return out
 
 
 def flat_index(ia, ib, nb):
     """Flattened 2-D bin index, -1 where either is outside."""
-    return np.where((ia >= 0) & (ib >= 0), ia * nb + ib, -1)
+    out = np.empty(np.shape(ia), np.int64)
+    for a in range(0, out.shape[0], CHUNK):
+        x, y = ia[a : a + CHUNK], ib[a : a + CHUNK]
+        out[a : a + CHUNK] = np.where((x >= 0) & (y >= 0), x * nb + y, -1)
+    return out
 
 
 def visits(flat, tracer, segment=None):
     """1 where a location starts a new visit to its bin (a change of bin, tracer or segment)."""
-    new = np.ones(flat.shape[0], bool)
-    new[1:] = (flat[1:] != flat[:-1]) | (tracer[1:] != tracer[:-1])
-    if segment is not None:
-        new[1:] |= segment[1:] != segment[:-1]
+    n = flat.shape[0]
+    new = np.ones(n, bool)
+    # Segments never span two tracers, so a change of segment covers a change of tracer.
+    run = tracer if segment is None else segment
+    for a in range(1, n, CHUNK):
+        b = min(a + CHUNK, n)
+        new[a:b] = (flat[a:b] != flat[a - 1 : b - 1]) | (run[a:b] != run[a - 1 : b - 1])
     return new & (flat >= 0)
 
 
@@ -64,27 +83,36 @@ def binned_sums(flat, n_bins, values, weights, new_visit):
     vals = np.asarray(values, float)
     if vals.ndim == 1:
         vals = vals[:, None]
-    cols = [np.ascontiguousarray(vals[:, j]) for j in range(vals.shape[1])]
-    ok = (flat >= 0) & (weights > 0)
-    for c in cols:
-        ok &= np.isfinite(c)
-    # Invalid locations go to an overflow bin that is dropped: no gathers of 10^7 values.
-    f = np.where(ok, flat, n_bins)
-    w = np.where(ok, weights, 0.0)
+    k = vals.shape[1]
     m = n_bins + 1
-    sums, sqs = [], []
-    for c in cols:
-        c0 = np.where(ok, c, 0.0)
-        wc = w * c0
-        sums.append(np.bincount(f, wc, m)[:n_bins])
-        wc *= c0
-        sqs.append(np.bincount(f, wc, m)[:n_bins])
+    time, count, nvis = np.zeros(m), np.zeros(m), np.zeros(m)
+    sums, sqs = np.zeros((k, m)), np.zeros((k, m))
+    # Each chunk's bincounts cost a table of m bins: chunk only while that is small.
+    step = CHUNK if m <= CHUNK // 4 else max(flat.shape[0], 1)
+    for a in range(0, flat.shape[0], step):
+        sl = slice(a, a + step)
+        fl, wt, vv = flat[sl], weights[sl], vals[sl]
+        ok = (fl >= 0) & (wt > 0)
+        for j in range(k):
+            ok &= np.isfinite(vv[:, j])
+        # Invalid locations go to an overflow bin that is dropped.
+        f = np.where(ok, fl, n_bins)
+        w = np.where(ok, wt, 0.0)
+        time += np.bincount(f, w, m)
+        count += np.bincount(f, minlength=m)
+        nvis += np.bincount(f[new_visit[sl] & ok], minlength=m)
+        for j in range(k):
+            c0 = np.where(ok, vv[:, j], 0.0)
+            wc = w * c0
+            sums[j] += np.bincount(f, wc, m)
+            wc *= c0
+            sqs[j] += np.bincount(f, wc, m)
     return {
-        "time": np.bincount(f, w, m)[:n_bins],
-        "sum": np.stack(sums, 1),
-        "sq": np.stack(sqs, 1),
-        "count": np.bincount(f, minlength=m)[:n_bins].astype(float),
-        "visits": np.bincount(f[new_visit & ok], minlength=m)[:n_bins].astype(float),
+        "time": time[:n_bins],
+        "sum": sums[:, :n_bins].T.copy(),
+        "sq": sqs[:, :n_bins].T.copy(),
+        "count": count[:n_bins],
+        "visits": nvis[:n_bins],
     }
 
 
@@ -120,10 +148,15 @@ def binned_stats(flat, n_bins, values, weights, new_visit):
 def occupancy(a, b, edges_a, edges_b, weights):
     """Fraction of the total time spent in each (a, b) cell: shape (len(edges_a)-1,
     len(edges_b)-1), summing to the fraction of time spent inside the grid."""
-    ia, ib = bin_index(a, edges_a), bin_index(b, edges_b)
     na, nb = len(edges_a) - 1, len(edges_b) - 1
-    flat = np.where((ia >= 0) & (ib >= 0), ia * nb + ib, na * nb)
-    occ = np.bincount(flat, weights, na * nb + 1)[:-1].reshape(na, nb)
+    flat = flat_index(bin_index(a, edges_a), bin_index(b, edges_b), nb)
+    return occupancy_of(flat, na, nb, weights)
+
+
+def occupancy_of(flat, na, nb, weights):
+    """Occupancy (na, nb) from flat cell indices (-1 outside) and time weights."""
+    ok = flat >= 0
+    occ = np.bincount(np.where(ok, flat, na * nb), weights, na * nb + 1)[:-1].reshape(na, nb)
     return occ / max(float(np.sum(weights)), 1e-300)
 
 

@@ -337,7 +337,7 @@ def occupancy_table(bed: Bed, a: dict, max_gap: float):
     occ, vis = {}, {}
     for name, m in bed.masks.items():
         if a["occupancy_mode"] == "point":
-            occ[name] = fields.occupancy(X[m], Z[m], edges, edges, w[m])
+            occ[name] = fields.occupancy_of(np.where(m, flat_lab, -1), nb, nb, np.where(m, w, 0.0))
         else:
             keep = m[:-1] & m[1:] & step_ok
             occ[name] = fields.path_occupancy(X, Z, keep, dt, edges, edges, a["tracer_radius_m"])

@@ -57,10 +57,13 @@ class Trajectories:
 def _steps_ok(tr: Trajectories, max_gap: float) -> np.ndarray:
     """True for each step i -> i+1 within one tracer, forward in time and no longer than
     ``max_gap`` (s)."""
-    dt = np.diff(tr.t)
-    ok = tr.tracer[1:] == tr.tracer[:-1]
-    ok &= dt <= max_gap
-    ok &= dt > 0
+    n = len(tr)
+    ok = np.empty(max(n - 1, 0), bool)
+    t, tracer, chunk = tr.t, tr.tracer, 1 << 16
+    for a in range(0, n - 1, chunk):
+        b = min(a + chunk, n - 1)
+        dt = t[a + 1 : b + 1] - t[a:b]
+        ok[a:b] = (tracer[a + 1 : b + 1] == tracer[a:b]) & (dt <= max_gap) & (dt > 0)
     return ok
 
 
