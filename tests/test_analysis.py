@@ -317,6 +317,26 @@ def test_dem_example_runs_and_is_physical(tmp_path):
     assert mid.concentration.max() > 0.5  # fines collect in the core
     for name in ("velocity_profiles.csv", "layer_depths.csv", "surface_velocity.csv", "msd.png"):
         assert (out / name).exists()
+    # Errors: 40 tracers, so whole records are resampled; the threshold systematic is there.
+    assert s["errors"]["method"] == "bootstrap" and s["errors"]["unit"] == "record"
+    assert s["errors"]["units"] == 40 and s["errors"]["u_err_growth_when_blocks_double"] is None
+    depths = pd.read_csv(out / "layer_depths.csv")
+    ok = depths.delta_sys_m.notna()
+    assert ok.sum() >= 3 and np.all(depths.delta_sys_m[ok] > depths.delta_err_m[ok])
+    vel = pd.read_csv(out / "velocity_profiles.csv")
+    assert np.all(vel.u_err_m_s >= vel.u_err_visits_m_s) and vel.units.max() == 40
+
+
+def test_short_blocks_are_checked_against_longer_ones():
+    """With blocks of half a revolution, the bootstrap is redone with blocks twice as long;
+    on this short DEM record (little persistence) the errors do not grow."""
+    cfg = pipeline.load_analysis_config(EXAMPLES / "dem_14p87rpm_analyse.toml")
+    cfg["analysis"]["bootstrap_block_revolutions"] = 0.5
+    cfg["analysis"]["bootstrap_replicates"] = 100
+    s = pipeline.analyse(pipeline.read_data(cfg), cfg).summary
+    assert s["errors"]["unit"] == "block" and s["errors"]["units"] > 200
+    assert 0.8 < s["errors"]["u_err_growth_when_blocks_double"] < 1.2
+    assert not any("blocks double" in w for w in s["warnings"])
 
 
 @pytest.mark.skipif(not SHARED.exists(), reason="../shared DEM data not present")

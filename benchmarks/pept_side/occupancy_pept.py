@@ -32,7 +32,9 @@ def main():
         resolution=(args.cells, args.cells),
         xlim=lim,
         ylim=lim,
-    ).fit(data, max_workers=args.workers, verbose=False)
+        max_workers=args.workers,
+        verbose=False,
+    ).fit(data)
     wall = time.perf_counter() - t0
     print(
         json.dumps(
@@ -41,7 +43,7 @@ def main():
                 "n_points": int(pts.shape[0]),
                 "residence_2d_s": round(wall, 3),
                 "workers": args.workers,
-                "sum": float(np.asarray(pix).sum()),
+                "sum": float(np.asarray(getattr(pix, "pixels", pix)).sum()),
             }
         )
     )

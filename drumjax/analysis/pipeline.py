@@ -436,6 +436,40 @@ def profile_statistics(bed: Bed, a: dict) -> dict:
     return out
 
 
+def check_block_length(bed: Bed, a: dict, prof: dict) -> float | None:
+    """With blocks shorter than whole records, redo the u(y) bootstrap with blocks twice as
+    long: errors that grow mean that streamlines persist longer than a block, so that the
+    errors are still too small. Warns, and returns the median ratio (None when not run)."""
+    r = bed.resampler
+    if r is None or r.n_units == bed.tr.tracer_ids.size:
+        return None
+    period = 2.0 * math.pi / bed.frame.omega
+    block = bootstrap_block_s(a["bootstrap_block_revolutions"], bed.tr.tracer_ids.size, period)
+    units = resampling_units(bed.tr.t, bed.tr.tracer, 2.0 * block)
+    if units.max() + 1 < 8:
+        return None
+    twice = dataclasses.replace(
+        bed, resampler=Resampler.draw(units, r.replicates, a["bootstrap_seed"] + 1)
+    )
+    long = profile_statistics(twice, a)["all"]
+    one = replicate_spread(prof["all"]["u_boot"])
+    two = replicate_spread(long["u_boot"])
+    ok = (
+        np.isfinite(one) & np.isfinite(two) & (one > 0) & (prof["all"]["visits"] >= a["min_visits"])
+    )
+    if ok.sum() < 5:
+        return None
+    ratio = float(np.median(two[ok] / one[ok]))
+    if ratio > 1.2:
+        bed.warnings.append(
+            f"the bootstrap errors of u(y) grow by {100 * (ratio - 1):.0f} % when the blocks "
+            f"double from {block:.3g} s: tracers keep their streamlines longer than a block, "
+            "so the errors are still too small; set [analysis] bootstrap_block_revolutions "
+            "longer (or track more tracers)"
+        )
+    return ratio
+
+
 def velocity_profile_table(prof: dict, L: float, a: dict) -> pd.DataFrame:
     """The velocity-profile table: bins with at least ``min_visits`` visits, per group."""
     pos_s = np.asarray(a["profile_positions"], float)
@@ -781,6 +815,7 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
     )
     arrays.update(occ)
     prof = profile_statistics(bed, a)
+    growth = check_block_length(bed, a, prof)
     tables["velocity_profiles"] = velocity_profile_table(prof, L, a)
     depths = layer_depth_table(bed, prof, a)
     tables["layer_depths"] = depths
@@ -826,6 +861,7 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
             if r.n_units == bed.tr.tracer_ids.size
             else "block",
             "units": 0 if r is None else r.n_units,
+            "u_err_growth_when_blocks_double": growth,
             "delta_threshold_scan": [f * a["delta_threshold"] for f in THRESHOLD_SCAN],
         },
         "n_locations": int(len(bed.tr)),

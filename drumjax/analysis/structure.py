@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fields import bin_index, binned_stats, visits
+from .fields import CHUNK, bin_index, binned_stats, visits
 
 __all__ = [
     "profile_bins",
@@ -33,11 +33,16 @@ def profile_bins(s, y, s_positions, half_width, y_edges):
     disjoint = np.all(np.diff(sp[order]) >= 2 * half_width)
     out = []
     if disjoint:
-        # The nearest station by a binary search on the midpoints, then the band test.
+        # The nearest station by a binary search on the midpoints, then the band test, in
+        # cache-sized chunks.
         mids = 0.5 * (sp[order][1:] + sp[order][:-1])
-        k = order[np.searchsorted(mids, s)]
-        inside = np.abs(s - sp[k]) < half_width
-        out.append((np.where(inside & (iy >= 0), k * n_y + iy, -1), list(range(sp.size))))
+        flat = np.empty(iy.shape, np.int64)
+        for a in range(0, iy.size, CHUNK):
+            sc, yc = s[a : a + CHUNK], iy[a : a + CHUNK]
+            k = order[np.searchsorted(mids, sc)]
+            inside = np.abs(sc - sp[k]) < half_width
+            flat[a : a + CHUNK] = np.where(inside & (yc >= 0), k * n_y + yc, -1)
+        out.append((flat, list(range(sp.size))))
         return out
     for k in range(sp.size):
         inside = np.abs(s - sp[k]) < half_width
