@@ -69,7 +69,9 @@ def main():
         occ = fields.occupancy_of(flat, 40, 40, w)
         timings["occupancy_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        st = fields.binned_stats(flat, 1600, vel[:, [0, 2]], w, fields.visits(flat, tr.tracer, seg))
+        st = fields.binned_stats(
+            flat, 1600, (vel[:, 0], vel[:, 2]), w, fields.visits(flat, tr.tracer, seg)
+        )
         timings["velocity_field_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()
         s = (X + 0.05) / 0.1

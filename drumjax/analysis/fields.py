@@ -78,12 +78,16 @@ def visits(flat, tracer, segment=None):
 
 def binned_sums(flat, n_bins, values, weights, new_visit):
     """Per flat bin (-1 ignored, locations with a NaN value ignored): the summed weight
-    ``time`` (n_bins,), weighted sums of ``values`` (n, k) and of their squares (n_bins, k),
-    the location count and the visit count. Sums over disjoint sets of tracers add."""
-    vals = np.asarray(values, float)
-    if vals.ndim == 1:
-        vals = vals[:, None]
-    k = vals.shape[1]
+    ``time`` (n_bins,), weighted sums of ``values`` ((n, k), or a list of k columns) and of
+    their squares (n_bins, k), the location count and the visit count. Sums over disjoint
+    sets of tracers add."""
+    if isinstance(values, list | tuple):
+        # Columns given one by one: no stacked (n, k) copy of 10^7 values.
+        cols = [np.asarray(c, float) for c in values]
+    else:
+        vals = np.asarray(values, float)
+        cols = [vals] if vals.ndim == 1 else [vals[:, j] for j in range(vals.shape[1])]
+    k = len(cols)
     m = n_bins + 1
     time, count, nvis = np.zeros(m), np.zeros(m), np.zeros(m)
     sums, sqs = np.zeros((k, m)), np.zeros((k, m))
@@ -91,10 +95,11 @@ def binned_sums(flat, n_bins, values, weights, new_visit):
     step = CHUNK if m <= CHUNK // 4 else max(flat.shape[0], 1)
     for a in range(0, flat.shape[0], step):
         sl = slice(a, a + step)
-        fl, wt, vv = flat[sl], weights[sl], vals[sl]
+        fl, wt = flat[sl], weights[sl]
+        vv = [c[sl] for c in cols]
         ok = (fl >= 0) & (wt > 0)
-        for j in range(k):
-            ok &= np.isfinite(vv[:, j])
+        for c in vv:
+            ok &= np.isfinite(c)
         # Invalid locations go to an overflow bin that is dropped.
         f = np.where(ok, fl, n_bins)
         w = np.where(ok, wt, 0.0)
@@ -102,7 +107,7 @@ def binned_sums(flat, n_bins, values, weights, new_visit):
         count += np.bincount(f, minlength=m)
         nvis += np.bincount(f[new_visit[sl] & ok], minlength=m)
         for j in range(k):
-            c0 = np.where(ok, vv[:, j], 0.0)
+            c0 = np.where(ok, vv[j], 0.0)
             wc = w * c0
             sums[j] += np.bincount(f, wc, m)
             wc *= c0
@@ -140,7 +145,7 @@ def binned_stats(flat, n_bins, values, weights, new_visit):
     """Weighted mean, standard deviation, standard error, location count and visit count of
     ``values`` (n,) or (n, k) per flat bin (-1 ignored, NaN values ignored)."""
     st = stats_from_sums(binned_sums(flat, n_bins, values, weights, new_visit))
-    if np.ndim(values) == 1:
+    if not isinstance(values, list | tuple) and np.ndim(values) == 1:
         st = {**st, "mean": st["mean"][:, 0], "std": st["std"][:, 0], "se": st["se"][:, 0]}
     return st
 

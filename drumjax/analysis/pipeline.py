@@ -380,7 +380,7 @@ def velocity_field_table(bed: Bed, flat_lab, centres):
     st = fields.binned_stats(
         flat_lab,
         nb2,
-        np.stack([bed.vel[:, frame.ix], bed.vel[:, frame.iz], bed.u, bed.v], 1),
+        (bed.vel[:, frame.ix], bed.vel[:, frame.iz], bed.u, bed.v),
         bed.w,
         fields.visits(flat_lab, bed.tr.tracer, bed.seg),
     )

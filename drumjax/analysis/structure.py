@@ -60,7 +60,7 @@ def velocity_profiles(s, y, u, v, w, tracer, segment, s_positions, half_width, y
     std = np.full((n_s, n_y), np.nan)
     nv = np.zeros((n_s, n_y))
     cnt = np.zeros((n_s, n_y))
-    uv = np.stack([u, v], 1)
+    uv = (u, v)
     for flat, grp in profile_bins(s, y, s_positions, half_width, y_edges):
         st = binned_stats(flat, n_s * n_y, uv, w, visits(flat, tracer, segment))
         for k in grp:
