@@ -145,8 +145,10 @@ def _distances(p, comps):
     a = np.moveaxis(comps[1:4], 0, -1)
     d = np.moveaxis(comps[4:7], 0, -1) - a
     n = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    r = p[:, None, :] - a
-    return np.linalg.norm(r - np.sum(r * n, -1, keepdims=True) * n, axis=-1)
+    # A sample without a location comes as p = inf: its distances are NaN, by intent.
+    with np.errstate(invalid="ignore"):
+        r = p[:, None, :] - a
+        return np.linalg.norm(r - np.sum(r * n, -1, keepdims=True) * n, axis=-1)
 
 
 def _windows(n, size, overlap):
