@@ -15,6 +15,7 @@ u_m) are recomputed per replicate from the replicated profiles.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,18 +40,25 @@ def resampling_units(t, tracer, block_s: float) -> np.ndarray:
 @dataclass(frozen=True)
 class Resampler:
     """B draws of ``n_units`` units with replacement: ``counts`` (B, n_units), how often each
-    unit is drawn; ``unit`` is the unit of each location."""
+    unit is drawn; ``unit`` is the unit of each location; ``block_s`` the block length the
+    units were cut with (inf: whole records)."""
 
     unit: np.ndarray
     counts: np.ndarray
+    block_s: float = math.inf
 
     @classmethod
-    def draw(cls, unit, replicates: int, seed: int = 0) -> Resampler:
+    def draw(cls, unit, replicates: int, seed: int = 0, block_s: float = math.inf) -> Resampler:
         unit = np.asarray(unit, np.int64)
         n = int(unit.max()) + 1 if unit.size else 0
         rng = np.random.default_rng(seed)
         counts = rng.multinomial(n, np.full(n, 1.0 / n), size=replicates).astype(float)
-        return cls(unit, counts)
+        return cls(unit, counts, block_s)
+
+    @classmethod
+    def of_blocks(cls, t, tracer, block_s: float, replicates: int, seed: int = 0) -> Resampler:
+        """Draws of the (tracer, ``block_s`` block) units of locations sorted by tracer, time."""
+        return cls.draw(resampling_units(t, tracer, block_s), replicates, seed, block_s)
 
     @property
     def n_units(self) -> int:

@@ -167,6 +167,17 @@ def _chunk(chunk, sample_size):
     return max(1, min(chunk, MAX_BATCH_LORS // sample_size))
 
 
+def _sample_batches(lors, sample_size, overlap, chunk):
+    """Batches of samples: (LoR indices (S, N), their seven columns as contiguous (7, S, N)
+    arrays), at most ``chunk`` samples (and :data:`MAX_BATCH_LORS` LoRs) at a time."""
+    idx = _windows(lors.shape[0], sample_size, overlap)
+    chunk = _chunk(chunk, sample_size)
+    cols = np.ascontiguousarray(lors.T)
+    for a in range(0, idx.shape[0], chunk):
+        sl = idx[a : a + chunk]
+        yield sl, np.take(cols, sl, axis=1)
+
+
 def default_fopt(n_tracers: int) -> float:
     """f_opt for ``n_tracers`` per sample: 0.5 for one, 0.6/n for several (see
     :func:`locate_tracers`)."""
@@ -207,13 +218,10 @@ def birmingham(
     lors = np.asarray(lors, float)
     check_locate_options(lors.shape[0], 1, sample_size, overlap, fopt)
     ok = np.ones(lors.shape[0], bool) if valid is None else np.asarray(valid, bool)
-    idx = _windows(lors.shape[0], sample_size, overlap)
-    chunk = _chunk(chunk, sample_size)
-    cols = np.ascontiguousarray(lors.T)
-    out = []
-    for a in range(0, idx.shape[0], chunk):
-        sl = idx[a : a + chunk]
-        out.append(_locate_batch(np.take(cols, sl, axis=1), ok[sl], float(fopt)))
+    out = [
+        _locate_batch(cols, ok[sl], float(fopt))
+        for sl, cols in _sample_batches(lors, sample_size, overlap, chunk)
+    ]
     return np.concatenate(out) if out else np.zeros((0, 6))
 
 
@@ -236,13 +244,8 @@ def locate_tracers(
     if fopt is None:
         fopt = default_fopt(n_tracers)
     check_locate_options(lors.shape[0], n_tracers, sample_size, overlap, fopt, removal_radius)
-    idx = _windows(lors.shape[0], sample_size, overlap)
-    chunk = _chunk(chunk, sample_size)
-    cols = np.ascontiguousarray(lors.T)
     res = []
-    for a in range(0, idx.shape[0], chunk):
-        sl = idx[a : a + chunk]
-        L = np.take(cols, sl, axis=1)
+    for sl, L in _sample_batches(lors, sample_size, overlap, chunk):
         valid = np.ones(sl.shape, bool)
         for k in range(n_tracers):
             loc = _locate_batch(L, valid, float(fopt))

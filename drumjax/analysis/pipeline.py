@@ -15,7 +15,7 @@ import pandas as pd
 from ..errors import InputError
 from ..schema import ANALYSIS_SCHEMA, read_toml, validate_analysis
 from . import checks, dispersion, fields, structure
-from .bootstrap import Resampler, replicate_spread, resampling_units
+from .bootstrap import Resampler, replicate_spread
 from .frame import DrumFrame, estimate_frame, species_bed_weights
 from .io import (
     DEFAULT_COLUMNS,
@@ -30,6 +30,7 @@ from .trajectories import (
     TrajectoryError,
     local_polynomial_velocity,
     segments,
+    steps_ok,
     time_weights,
 )
 
@@ -158,6 +159,11 @@ class Bed:
     def half_chord(self) -> float:
         return float(self.frame.geometry.half_chord)
 
+    @property
+    def records_resampled(self) -> bool:
+        """True when the bootstrap units are whole tracer records."""
+        return self.resampler is not None and self.resampler.n_units == self.tr.tracer_ids.size
+
 
 def prepare(tr: Trajectories, cfg: dict) -> Bed:
     """Select the time window, run the sanity checks, split the species, and measure the drum
@@ -231,10 +237,11 @@ def prepare(tr: Trajectories, cfg: dict) -> Bed:
     resampler = None
     if a["bootstrap_replicates"] > 0:
         block = bootstrap_block_s(a["bootstrap_block_revolutions"], tr.tracer_ids.size, period)
-        units = resampling_units(tr.t, tr.tracer, block)
-        if units.max() + 1 >= 2:
-            resampler = Resampler.draw(units, a["bootstrap_replicates"], a["bootstrap_seed"])
-        else:
+        resampler = Resampler.of_blocks(
+            tr.t, tr.tracer, block, a["bootstrap_replicates"], a["bootstrap_seed"]
+        )
+        if resampler.n_units < 2:
+            resampler = None
             warnings.append(
                 f"one tracer, and its record is one block of {block:.3g} s: no bootstrap, "
                 "so the errors count visits as independent"
@@ -332,16 +339,16 @@ def occupancy_table(bed: Bed, a: dict, max_gap: float):
     X, Z = frame.plane(tr.pos)
     nb = len(edges) - 1
     flat_lab = fields.flat_index(fields.bin_index(X, edges), fields.bin_index(Z, edges), nb)
-    dt = np.diff(tr.t)
-    step_ok = (tr.tracer[1:] == tr.tracer[:-1]) & (dt <= max_gap) & (dt > 0)
     occ, vis = {}, {}
     for name, m in bed.masks.items():
-        if a["occupancy_mode"] == "point":
-            occ[name] = fields.occupancy_of(np.where(m, flat_lab, -1), nb, nb, np.where(m, w, 0.0))
-        else:
-            keep = m[:-1] & m[1:] & step_ok
-            occ[name] = fields.path_occupancy(X, Z, keep, dt, edges, edges, a["tracer_radius_m"])
         f = np.where(m, flat_lab, -1)
+        if a["occupancy_mode"] == "point":
+            occ[name] = fields.occupancy_of(f, nb, nb, np.where(m, w, 0.0))
+        else:
+            keep = m[:-1] & m[1:] & steps_ok(tr, max_gap)
+            occ[name] = fields.path_occupancy(
+                X, Z, keep, np.diff(tr.t), edges, edges, a["tracer_radius_m"]
+            )
         new = fields.visits(f, tr.tracer, bed.seg)
         vis[name] = np.bincount(f[new], minlength=nb * nb).astype(float).reshape(nb, nb)
     cX = 0.5 * (edges[1:] + edges[:-1])
@@ -441,16 +448,15 @@ def check_block_length(bed: Bed, a: dict, prof: dict) -> float | None:
     long: errors that grow mean that streamlines persist longer than a block, so that the
     errors are still too small. Warns, and returns the median ratio (None when not run)."""
     r = bed.resampler
-    if r is None or r.n_units == bed.tr.tracer_ids.size:
+    if r is None or bed.records_resampled:
         return None
-    period = 2.0 * math.pi / bed.frame.omega
-    block = bootstrap_block_s(a["bootstrap_block_revolutions"], bed.tr.tracer_ids.size, period)
-    units = resampling_units(bed.tr.t, bed.tr.tracer, 2.0 * block)
-    if units.max() + 1 < 8:
-        return None
-    twice = dataclasses.replace(
-        bed, resampler=Resampler.draw(units, r.replicates, a["bootstrap_seed"] + 1)
+    block = r.block_s
+    longer = Resampler.of_blocks(
+        bed.tr.t, bed.tr.tracer, 2.0 * block, r.replicates, a["bootstrap_seed"] + 1
     )
+    if longer.n_units < 8:
+        return None
+    twice = dataclasses.replace(bed, resampler=longer)
     long = profile_statistics(twice, a)["all"]
     one = replicate_spread(prof["all"]["u_boot"])
     two = replicate_spread(long["u_boot"])
@@ -846,20 +852,8 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         "errors": {
             "method": "bootstrap" if r is not None else "visits",
             "replicates": 0 if r is None else r.replicates,
-            "block_s": None
-            if r is None
-            else _finite_or_none(
-                bootstrap_block_s(
-                    a["bootstrap_block_revolutions"],
-                    bed.tr.tracer_ids.size,
-                    2 * math.pi / frame.omega,
-                )
-            ),
-            "unit": None
-            if r is None
-            else "record"
-            if r.n_units == bed.tr.tracer_ids.size
-            else "block",
+            "block_s": None if r is None else _finite_or_none(r.block_s),
+            "unit": None if r is None else "record" if bed.records_resampled else "block",
             "units": 0 if r is None else r.n_units,
             "u_err_growth_when_blocks_double": growth,
             "delta_threshold_scan": [f * a["delta_threshold"] for f in THRESHOLD_SCAN],

@@ -16,6 +16,7 @@ __all__ = [
     "TrajectoryError",
     "Trajectories",
     "segments",
+    "steps_ok",
     "time_weights",
     "local_polynomial_velocity",
 ]
@@ -54,7 +55,7 @@ class Trajectories:
         return self.select(self.t >= t_start)
 
 
-def _steps_ok(tr: Trajectories, max_gap: float) -> np.ndarray:
+def steps_ok(tr: Trajectories, max_gap: float) -> np.ndarray:
     """True for each step i -> i+1 within one tracer, forward in time and no longer than
     ``max_gap`` (s)."""
     n = len(tr)
@@ -71,7 +72,7 @@ def segments(tr: Trajectories, max_gap: float) -> np.ndarray:
     """Segment label per location: a new segment starts at each new tracer and after each
     time step longer than ``max_gap`` (s)."""
     new = np.ones(len(tr), np.int64)
-    new[1:] = ~_steps_ok(tr, max_gap)
+    new[1:] = ~steps_ok(tr, max_gap)
     return np.cumsum(new, out=new) - 1
 
 
@@ -80,7 +81,7 @@ def time_weights(tr: Trajectories, max_gap: float) -> np.ndarray:
     across gaps longer than ``max_gap`` or between tracers."""
     half = np.diff(tr.t)
     half *= 0.5
-    half[~_steps_ok(tr, max_gap)] = 0.0
+    half[~steps_ok(tr, max_gap)] = 0.0
     w = np.zeros(len(tr))
     w[:-1] += half
     w[1:] += half
