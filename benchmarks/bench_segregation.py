@@ -3,12 +3,14 @@
 For each case (the paper's 9.6 rpm example; the DEM 14.87 rpm drum) and closure family
 (Savage-Lun + Ding; Schlick + Fan), on grids refined by 2 in every direction from the default's
 coarsening: forward time, value-and-gradient time (a scalar loss against k_p, k_D, Λ, fill, ω,
-C_f0, implicit adjoint), Newton steps, mass error, the mid-chord peak and its distance from the
-converged peak (Richardson extrapolation of the three finest grids, with the observed order).
+C_f0, implicit adjoint), Newton steps, mass error, the mid-chord peak, its y/H_w, (t_br)_S and
+(t_br)_L, and their distances from converged: a reference run on the finest level (the default
+refined 4x), with the observed order of the peak from the three finest levels where the
+sequence is monotone (Richardson), shown beside it.
 Beside each drumjax forward: a scipy baseline, Newton with ``scipy.sparse.linalg.splu`` on the
 same residual and the same Jacobian (its band read by the same probes, plus the mass row).
 
-Usage: python benchmarks/bench_segregation.py [--levels 3] [--cases paper,dem] [--out FILE]
+Usage: python benchmarks/bench_segregation.py [--levels 4] [--cases paper,dem] [--out FILE]
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from _emit import emit
 import drumjax as dj
 from drumjax.config import model_from_config, read_toml, validate_config
 from drumjax.linsolve import probe_band
-from drumjax.segregation import DEFAULT_OPTIONS, make_residual, midchord_peak, solve_steady
+from drumjax.segregation import DEFAULT_OPTIONS, make_residual, solve_steady, steady_outputs
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {
@@ -36,6 +38,12 @@ CASES = {
     "dem_14p87rpm": ROOT / "data" / "examples" / "dem_14p87rpm_fit.toml",
 }
 CLOSURES = ("savage_lun+ding", "schlick+fan")
+QUANTITIES = (
+    "peak_concentration_mid",
+    "peak_y_over_Hw_mid",
+    "turnover_small_s",
+    "turnover_large_s",
+)
 
 
 def load_case(path, closures):
@@ -155,7 +163,7 @@ def bench(base, p0, opts, with_scipy):
     jax.block_until_ready(vg(p0))
     grad_s, _ = timed(lambda: vg(p0), repeat=2)
     m = build(base, p0)
-    peak, eta = midchord_peak(sol, m)
+    out = steady_outputs(sol, m)
     row = {
         "grid": opts.label,
         "compile_s": round(first - fwd, 2),
@@ -164,8 +172,11 @@ def bench(base, p0, opts, with_scipy):
         "gradient_over_forward": round(grad_s / fwd, 2),
         "iterations": int(sol.steps),
         "mass_error": float(f"{float(sol.mass_error):.3g}"),
-        "peak_concentration_mid": float(peak),
-        "peak_y_over_Hw_mid": float(eta),
+        "peak_concentration_mid": float(out["peak_concentration"]),
+        "peak_y_over_Hw_mid": float(out["peak_y_over_Hw_mid"]),
+        "turnover_small_s": float(out["turnover_small_s"]),
+        "turnover_large_s": float(out["turnover_large_s"]),
+        "concentration_min": float(out["concentration_min"]),
     }
     if with_scipy:
         c_sp, n_sp = scipy_newton(m, opts, float(sol.residual_norm) * 10 + 1e-14)
@@ -190,7 +201,9 @@ def richardson(c1, c2, c3):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--levels", type=int, default=3, help="grids: d/2^(levels-2), ..., d/2, d, 2d")
+    ap.add_argument(
+        "--levels", type=int, default=4, help="grids: d/2^(levels-3), ..., d/2, d, 2d, 4d"
+    )
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--closures", default=",".join(CLOSURES))
     ap.add_argument("--no-scipy", action="store_true")
@@ -200,13 +213,13 @@ def main():
     args = ap.parse_args()
     d = DEFAULT_OPTIONS
 
-    # The default refined once and coarsened by 2 per further level: (..., d/2, d, 2d).
+    # The default refined twice and coarsened by 2 per further level: (..., d/2, d, 2d, 4d).
     def scaled(f):
         return d.replace(
             nx=int(d.nx * f), n_active=int(d.n_active * f), n_passive=int(d.n_passive * f)
         )
 
-    levels = [scaled(2.0 ** (k - args.levels + 2)) for k in range(args.levels)]
+    levels = [scaled(2.0 ** (k - args.levels + 3)) for k in range(args.levels)]
     rows, conv = [], {}
     for case in args.cases.split(","):
         for closures in args.closures.split(","):
@@ -222,20 +235,28 @@ def main():
                 ]
             )
             peaks = []
-            for opts in levels:
+            for n, opts in enumerate(levels):
                 print(f"{case} {closures} {opts.label} ...", file=sys.stderr, flush=True)
-                scipy_here = not args.no_scipy
+                # The reference level is too large for SuperLU to be worth the wait.
+                scipy_here = not args.no_scipy and n < len(levels) - 1
                 row = {"case": case, "closures": closures, **bench(base, p0, opts, scipy_here)}
                 rows.append(row)
                 peaks.append(row["peak_concentration_mid"])
             order, ext = richardson(*peaks[-3:]) if len(peaks) >= 3 else (None, None)
-            conv[f"{case}/{closures}"] = {"observed_order": order, "richardson_peak": ext}
+            ref = rows[-1]
+            conv[f"{case}/{closures}"] = {
+                "reference_grid": ref["grid"],
+                "reference": {k: ref[k] for k in QUANTITIES},
+                "observed_order": order,
+                "richardson_peak": ext,
+            }
             for row in rows[-len(levels) :]:
-                row["accuracy"] = (
-                    abs(row["peak_concentration_mid"] - ext) / ext if ext is not None else None
-                )
+                errs = {k: abs(row[k] - ref[k]) / abs(ref[k]) for k in QUANTITIES}
+                row["accuracy"] = errs["peak_concentration_mid"]
+                row["accuracy_all"] = errs
     paper = [r for r in rows if r["case"] == "paper_9p6rpm" and r["closures"] == CLOSURES[0]]
-    ok = [r for r in paper if r.get("accuracy") is not None and r["accuracy"] <= 0.01]
+    # The cheapest grid, below the reference, with all four quantities within 1 %.
+    ok = [r for r in paper[:-1] if max(r["accuracy_all"].values()) <= 0.01]
     ttp = {"drumjax": None, "scipy_splu": None}
     if ok:
         ttp = {"drumjax": ok[0]["forward_s"], "scipy_splu": ok[0].get("scipy_splu_s")}

@@ -6,19 +6,19 @@ constraint. The solver reads the band with (2px+1)(2py+1) coloured matrix-vector
 (fewer, by a cross colouring, when the stencil is a cross) and the dense row with one
 transposed product, so it never forms an N x N matrix.
 
-The |di| <= 1 part of the band is block-tridiagonal with dense (ny x ny) blocks and is
-factored by block Thomas in O(nx ny³); the bordered row is handled by Sherman-Morrison around
-a copy whose last row is a unit row. For px = 1 (the first-order upwind stencil) that factor
-*is* the inverse. For px = 2 (the κ = 1/3 stencil) the |di| = 2 couplings are lumped onto the
-|di| = 1 blocks on the same side, and that factor preconditions a right-preconditioned
-restarted GMRES on the exact operator: defect correction, made exact by the
-Krylov outer loop. (Simply dropping the |di| = 2 couplings gives a useless preconditioner:
-the spectral radius of I - P⁻¹A is about 45 on the paper's case, against 0.66 lumped and 0.87
-for the first-order upwind Jacobian.)
+Grouping px neighbouring columns into one block makes the band exactly block-tridiagonal,
+with dense (px·ny × px·ny) blocks, and block Thomas factors it in O(nx px² ny³): for the
+κ = 1/3 stencil (px = 2) that is 4× the flops of a single-column factor, and it is the exact
+inverse, so Newton needs no inner iterations. (The earlier design lumped the |di| = 2
+couplings onto single-column blocks and used that factor to precondition GMRES: about 20
+Krylov iterations per Newton step, each a scan over the columns; the direct block solve is
+several times faster on every grid measured.) The bordered row is handled by Sherman-Morrison
+around a copy whose last row is a unit row, and the transposed solve reuses the same factor.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import equinox as eqx
@@ -26,7 +26,6 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import lineax as lx
-import numpy as np
 
 __all__ = ["BorderedBlockBanded", "probe_band", "cross_colouring", "gmres"]
 
@@ -71,33 +70,97 @@ def probe_band(mv, shape, px, py, dtype=float, cross=False):
     return jnp.where(ok, val, 0.0)
 
 
-def _tridiagonal_blocks(band, ny, px, py):
-    """Dense blocks (lower, diag, upper), each (nx, ny, ny), of the block-tridiagonal
-    approximation: M[(i,:), (i+d,:)] for d = -1, 0, 1, with the couplings to columns i +- 2..px
-    lumped onto the neighbouring column on the same side (same row sums)."""
-    j = jnp.arange(ny)
-    side = np.sign(np.arange(-px, px + 1))
-    lumped = [jnp.sum(band[side == d], axis=0) if d else band[px] for d in (-1, 0, 1)]
-    out = []
-    for part in lumped:
-        blk = jnp.zeros(band.shape[2:] + (ny,), band.dtype)
-        for b in range(2 * py + 1):
-            col = j + b - py
-            ok = (col >= 0) & (col < ny)
-            blk = blk.at[:, j, jnp.clip(col, 0, ny - 1)].add(jnp.where(ok[None, :], part[b], 0))
-        out.append(blk)
-    return tuple(out)
+def _superblocks(band, shape, px, py, cross=False):
+    """Blocks (lower, diag, upper) of the exact block-tridiagonal form of the band, px
+    neighbouring columns to a block of m = px·ny cells, so couplings |di| <= px reach only the
+    next block. ``diag`` is dense (nb, m, m). For a cross stencil the off-diagonal blocks couple
+    a cell only to cells of its own row j, and are stored compactly as (nb, ny, px, px); else
+    they are dense. When px does not divide nx, identity columns are put in front (the
+    bordered last cell stays last)."""
+    nx, ny = shape
+    pad = (-nx) % px
+    nb = (nx + pad) // px
+    # couple[di][i] = M[(i, :), (i + di, :)], each (ny, ny): the band's diagonals in j laid out
+    # by dense products with shifted identities, no scatter.
+    couple = sum(
+        band[:, b, :, :, None] * jnp.eye(ny, k=b - py, dtype=band.dtype) for b in range(2 * py + 1)
+    )
+    if pad:
+        front = jnp.zeros((2 * px + 1, pad, ny, ny), band.dtype)
+        front = front.at[px].set(jnp.eye(ny, dtype=band.dtype))
+        couple = jnp.concatenate([front, couple], axis=1)
+        band = jnp.concatenate([jnp.zeros(band.shape[:2] + (pad, ny), band.dtype), band], axis=2)
+    couple = couple.reshape(2 * px + 1, nb, px, ny, ny)
+    zero = jnp.zeros((nb, ny, ny), band.dtype)
+
+    def dense(k):
+        rows = []
+        for a in range(px):
+            cols = []
+            for a2 in range(px):
+                di = px * k + a2 - a
+                cols.append(couple[di + px, :, a] if abs(di) <= px else zero)
+            rows.append(jnp.concatenate(cols, axis=2))
+        return jnp.concatenate(rows, axis=1)
+
+    if not cross:
+        return dense(-1), dense(0), dense(1)
+    on_row = band[:, py].reshape(2 * px + 1, nb, px, ny)  # dj = 0 entries
+
+    def compact(k):
+        out = jnp.zeros((nb, ny, px, px), band.dtype)
+        for a in range(px):
+            for a2 in range(px):
+                di = px * k + a2 - a
+                if abs(di) <= px:
+                    out = out.at[:, :, a, a2].set(on_row[di + px, :, a])
+        return out
+
+    return compact(-1), dense(0), compact(1)
+
+
+def _mul(A, X):
+    """A @ X for an off-diagonal block A, dense (m, m) or compact (ny, px, px)."""
+    if A.ndim == 2:
+        return A @ X
+    ny, px = A.shape[0], A.shape[1]
+    Xr = X.reshape((px, ny) + X.shape[1:])
+    extra = (1,) * (X.ndim - 1)
+    # px² scaled rows, not a batched 2 x 2 product: XLA handles the former far better.
+    rows = [sum(A[:, a, b].reshape((ny,) + extra) * Xr[b] for b in range(px)) for a in range(px)]
+    return jnp.concatenate(rows, axis=0)
+
+
+def _rmul(X, A):
+    """X @ A for an off-diagonal block A, dense or compact; X is (r, m)."""
+    if A.ndim == 2:
+        return X @ A
+    ny, px = A.shape[0], A.shape[1]
+    Xr = X.reshape(X.shape[0], px, ny)
+    cols = [sum(Xr[:, a] * A[:, a, b] for a in range(px)) for b in range(px)]
+    return jnp.concatenate(cols, axis=1)
+
+
+def _transpose(A):
+    return A.T if A.ndim == 2 else jnp.swapaxes(A, 1, 2)
+
+
+def _pad(v, shape, px):
+    """Flat vector of ``shape`` cells in the padded block order of :func:`_superblocks`."""
+    nx, ny = shape
+    pad = (-nx) % px
+    return jnp.concatenate([jnp.zeros(pad * ny, v.dtype), v.reshape(-1)]) if pad else v.reshape(-1)
 
 
 def _thomas_factor(lower, diag, upper):
     """Block Thomas: explicit inverses of the Schur complements, Dinv_i = (D_i - A_i G_{i-1})⁻¹,
-    and G_i = Dinv_i U_i. Explicit inverses make each later solve two mat-vecs per column."""
+    and G_i = Dinv_i U_i. Explicit inverses make each later solve two mat-vecs per block."""
 
     def step(prev_G, blk):
         A, D, U = blk
-        S = D - A @ prev_G
+        S = D - _mul(A, prev_G)
         Dinv = jsl.lu_solve(jsl.lu_factor(S), jnp.eye(S.shape[0], dtype=S.dtype))
-        G = Dinv @ U
+        G = _rmul(Dinv, U)
         return G, (Dinv, G)
 
     m = diag.shape[-1]
@@ -106,20 +169,45 @@ def _thomas_factor(lower, diag, upper):
 
 
 def _thomas_solve(lower, Dinvs, Gs, b):
+    """x = A⁻¹ b for the factored block-tridiagonal A = L Ũ (L: S_i and A_i; Ũ: I and G_i)."""
+
     def fwd(prev_y, blk):
         A, Dinv, rhs = blk
-        y = Dinv @ (rhs - A @ prev_y)
+        y = Dinv @ (rhs - _mul(A, prev_y))
         return y, y
 
     m = b.shape[1]
-    _, ys = jax.lax.scan(fwd, jnp.zeros(m, b.dtype), (lower, Dinvs, b), unroll=8)
+    _, ys = jax.lax.scan(fwd, jnp.zeros(m, b.dtype), (lower, Dinvs, b), unroll=4)
 
     def bwd(next_x, blk):
         y, G = blk
         x = y - G @ next_x
         return x, x
 
-    _, xs = jax.lax.scan(bwd, jnp.zeros(m, b.dtype), (ys, Gs), reverse=True, unroll=8)
+    _, xs = jax.lax.scan(bwd, jnp.zeros(m, b.dtype), (ys, Gs), reverse=True, unroll=4)
+    return xs
+
+
+def _thomas_solve_transposed(lower, Dinvs, Gs, b):
+    """x = A⁻ᵀ b from the same factors: Ũᵀ z = b forward, then Lᵀ x = z backward."""
+
+    def fwd(G_prev_z, blk):
+        G, rhs = blk
+        z = rhs - G_prev_z
+        return G.T @ z, z
+
+    m = b.shape[1]
+    _, zs = jax.lax.scan(fwd, jnp.zeros(m, b.dtype), (Gs, b), unroll=4)
+    lower_next = jnp.concatenate([lower[1:], jnp.zeros_like(lower[:1])])
+
+    def bwd(next_x, blk):
+        A_next, Dinv, z = blk
+        x = Dinv.T @ (z - _mul(_transpose(A_next), next_x))
+        return x, x
+
+    _, xs = jax.lax.scan(
+        bwd, jnp.zeros(m, b.dtype), (lower_next, Dinvs, zs), reverse=True, unroll=4
+    )
     return xs
 
 
@@ -196,51 +284,47 @@ class _Factor(eqx.Module):
     lower: jax.Array
     Dinvs: jax.Array
     Gs: jax.Array
-    w: jax.Array  # B^{-1} e_N (or B^{-T} q for the transpose)
+    w: jax.Array  # B⁻¹ e_N
+    wt: jax.Array  # B⁻ᵀ q
     q: jax.Array  # bordered row minus e_N
     transposed: bool = eqx.field(static=True)
 
 
-def _factor(lower, diag, upper, last_row, transposed):
-    nx, ny, _ = diag.shape
-    N = nx * ny
-    # Replace the last row by the unit row e_N: B is then block-tridiagonal and regular.
+def _factor(lower, diag, upper, last_row):
+    """Factor A = B + e_N qᵀ: B is the band with its last row replaced by the unit row e_N
+    (block-tridiagonal and regular), q the bordered row minus e_N (Sherman-Morrison)."""
+    nb, m, _ = diag.shape
     diag = diag.at[-1, -1, :].set(0.0).at[-1, -1, -1].set(1.0)
-    lower = lower.at[-1, -1, :].set(0.0)
-    e_N = jnp.zeros(N, diag.dtype).at[-1].set(1.0)
-    q = last_row.reshape(-1) - e_N
-    if transposed:
-        zero = jnp.zeros_like(diag[:1])
-        lower, diag, upper = (
-            jnp.concatenate([zero, jnp.swapaxes(upper[:-1], 1, 2)]),
-            jnp.swapaxes(diag, 1, 2),
-            jnp.concatenate([jnp.swapaxes(lower[1:], 1, 2), zero]),
-        )
+    # The last cell's couplings to the block before: its row of the compact (ny, px, px)
+    # form is (j = ny - 1, a = px - 1).
+    lower = lower.at[-1, -1, :].set(0.0) if lower.ndim == 3 else lower.at[-1, -1, -1].set(0.0)
+    e_N = jnp.zeros(nb * m, diag.dtype).at[-1].set(1.0)
+    q = last_row - e_N
     Dinvs, Gs = _thomas_factor(lower, diag, upper)
-    rhs = q if transposed else e_N
-    w = _thomas_solve(lower, Dinvs, Gs, rhs.reshape(nx, ny)).reshape(-1)
-    return _Factor(lower, Dinvs, Gs, w, q, transposed)
+    w = _thomas_solve(lower, Dinvs, Gs, e_N.reshape(nb, m)).reshape(-1)
+    wt = _thomas_solve_transposed(lower, Dinvs, Gs, q.reshape(nb, m)).reshape(-1)
+    return _Factor(lower, Dinvs, Gs, w, wt, q, False)
 
 
 def _apply_factor(f: _Factor, v):
-    nx = f.lower.shape[0]
-    z = _thomas_solve(f.lower, f.Dinvs, f.Gs, v.reshape(nx, -1)).reshape(-1)
+    nb, m = f.Dinvs.shape[:2]
     if f.transposed:
-        return z - f.w * z[-1] / (1.0 + f.w[-1])
+        z = _thomas_solve_transposed(f.lower, f.Dinvs, f.Gs, v.reshape(nb, m)).reshape(-1)
+        return z - f.wt * z[-1] / (1.0 + f.wt[-1])
+    z = _thomas_solve(f.lower, f.Dinvs, f.Gs, v.reshape(nb, m)).reshape(-1)
     return z - f.w * jnp.dot(f.q, z) / (1.0 + jnp.dot(f.q, f.w))
 
 
 class _State(eqx.Module):
-    blocks: tuple
-    last_row: jax.Array
     factor: _Factor
     operator: Any
 
 
 class BorderedBlockBanded(lx.AbstractLinearSolver):
-    """Solver for (nx, ny)-shaped block-banded operators (half-widths px, py) with a dense
-    last row: direct block Thomas for px = 1, block-Thomas-preconditioned GMRES for px > 1 or
-    with ``krylov`` (for operators that carry further, non-banded terms)."""
+    """Direct solver for (nx, ny)-shaped block-banded operators (half-widths px, py) with a
+    dense last row: block Thomas on blocks of px columns, Sherman-Morrison for the row. With
+    ``krylov`` the factor preconditions GMRES on the exact operator, for operators that carry
+    further, non-banded terms. The transpose reuses the factor."""
 
     shape: tuple = eqx.field(static=True)
     px: int = eqx.field(static=True, default=1)
@@ -261,22 +345,24 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
                 f"operator acts on {operator.in_structure().shape}, expected {(nx, ny)}"
             )
         band = probe_band(operator.mv, (nx, ny), self.px, self.py, cross=self.cross)
-        blocks = _tridiagonal_blocks(band, ny, self.px, self.py)
+        blocks = _superblocks(band, self.shape, self.px, self.py, self.cross)
         e = jnp.zeros((nx, ny)).at[-1, -1].set(1.0)
-        last_row = operator.transpose().mv(e)
-        f = _factor(*blocks, last_row, False)
-        # px = 1 without ``krylov``: the factor is the exact inverse, no GMRES needed.
-        return _State(blocks, last_row, f, operator if (self.px > 1 or self.krylov) else None)
+        last_row = _pad(operator.transpose().mv(e), self.shape, self.px)
+        return _State(_factor(*blocks, last_row), operator if self.krylov else None)
+
+    def _direct(self, f: _Factor, b):
+        nx, ny = self.shape
+        return _apply_factor(f, _pad(b, self.shape, self.px))[-nx * ny :]
 
     def compute(self, state: _State, vector, options):
         nx, ny = self.shape
         b = vector.reshape(-1)
         if state.operator is None:
-            return _apply_factor(state.factor, b).reshape(nx, ny), lx.RESULTS.successful, {}
+            return self._direct(state.factor, b).reshape(nx, ny), lx.RESULTS.successful, {}
         op = state.operator
         x, rn, nmv, ok = gmres(
             lambda v: op.mv(v.reshape(nx, ny)).reshape(-1),
-            lambda v: _apply_factor(state.factor, v),
+            lambda v: self._direct(state.factor, v),
             b,
             jnp.zeros_like(b),
             self.rtol,
@@ -295,9 +381,9 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
         return x.reshape(nx, ny), result, {"matvecs": nmv, "residual_norm": rn}
 
     def transpose(self, state: _State, options):
-        f = _factor(*state.blocks, state.last_row, not state.factor.transposed)
+        f = dataclasses.replace(state.factor, transposed=not state.factor.transposed)
         op = None if state.operator is None else state.operator.transpose()
-        return _State(state.blocks, state.last_row, f, op), options
+        return _State(f, op), options
 
     def conj(self, state, options):
         return state, options

@@ -141,8 +141,9 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
             "string",
             default=DEFAULT_OPTIONS.stretching.to_dict()["kind"],
             choices=tuple(STRETCHINGS),
-            doc="rows clustered toward the interface y = δ(x) by the fines layer length "
-            "ℓ = D/v_p (see docs/segregation.md), or uniform",
+            doc="equal rows; rows clustered toward the interface y = δ(x) from both sides by "
+            "the fines layer length ℓ = D/v_p; or those active rows with passive rows on the "
+            "rigid-body circles (see docs/segregation.md)",
         ),
         "nx": Key(
             "integer", default=DEFAULT_OPTIONS.nx, low=4, high=4096, doc="columns along the chord"

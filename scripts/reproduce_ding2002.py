@@ -178,8 +178,8 @@ def segregation_section(w):
     w("## Steady segregation (Eq. 1), the paper's two speeds")
     w("")
     w(
-        f"Grid {SEG_OPTIONS.label} (the default segregation options, rows clustered toward "
-        f"the interface), scheme `{SEG_OPTIONS.scheme.name}`, the example configs (Λ = {LAMBDA_EXAMPLE}, low-speed profile,"
+        f"Grid {SEG_OPTIONS.label} (the default segregation options, stretching "
+        f"`{SEG_OPTIONS.stretching.to_dict()['kind']}`), scheme `{SEG_OPTIONS.scheme.name}`, the example configs (Λ = {LAMBDA_EXAMPLE}, low-speed profile,"
     )
     w("Savage–Lun percolation, Ding diffusion, all prefactors 1). Not tuned to the paper.")
     w("")

@@ -9,8 +9,9 @@ import pytest
 from drumjax.linsolve import BorderedBlockBanded, gmres, probe_band
 
 
-def banded_operator(nx, ny, px, py, seed=0):
-    """A random (nx*ny)² matrix with the solver's structure: band plus a dense last row."""
+def banded_operator(nx, ny, px, py, seed=0, cross=False):
+    """A random (nx*ny)² matrix with the solver's structure: band (a cross with ``cross``)
+    plus a dense last row."""
     rng = np.random.default_rng(seed)
     N = nx * ny
     idx = np.arange(N).reshape(nx, ny)
@@ -20,6 +21,8 @@ def banded_operator(nx, ny, px, py, seed=0):
             for di in range(-px, px + 1):
                 for dj in range(-py, py + 1):
                     k, m = i + di, j + dj
+                    if cross and di and dj:
+                        continue
                     if 0 <= k < nx and 0 <= m < ny:
                         # Strongest coupling to the nearest column, as in an upwind stencil.
                         scale = 1.0 if abs(di) <= 1 else 0.15
@@ -29,16 +32,18 @@ def banded_operator(nx, ny, px, py, seed=0):
     return M
 
 
-@pytest.mark.parametrize("px", [1, 2])
-def test_solve_and_transpose_match_dense(px):
-    nx, ny = 9, 5
-    M = banded_operator(nx, ny, px, px)
+@pytest.mark.parametrize("px,cross", [(1, False), (2, False), (1, True), (2, True), (3, True)])
+@pytest.mark.parametrize("nx", [9, 10])
+def test_solve_and_transpose_match_dense(px, cross, nx):
+    """Exact on blocks of px columns, also when px does not divide nx (padded columns)."""
+    ny = 5
+    M = banded_operator(nx, ny, px, px, cross=cross)
     op = lx.MatrixLinearOperator(jnp.asarray(M))
     fop = lx.FunctionLinearOperator(
         lambda v: (op.mv(v.reshape(-1))).reshape(nx, ny), jax.ShapeDtypeStruct((nx, ny), float)
     )
     b = jnp.asarray(np.random.default_rng(1).normal(size=(nx, ny)))
-    solver = BorderedBlockBanded((nx, ny), px=px, py=px)
+    solver = BorderedBlockBanded((nx, ny), px=px, py=px, cross=cross)
     x = lx.linear_solve(fop, b, solver).value
     np.testing.assert_allclose(np.asarray(x).ravel(), np.linalg.solve(M, b.ravel()), rtol=1e-9)
     state = solver.init(fop, {})

@@ -274,9 +274,51 @@ def test_unknown_boundary_is_an_error(model):
         solve_steady(model, boundary="periodic", **G16)
 
 
+@pytest.mark.parametrize("stretching", ["interface", "streamline"])
+def test_stretched_grids_conserve_and_keep_uniform_state(model, stretching):
+    """Both stretched grids: a uniform field is still an exact steady state of the advection,
+    and the solve keeps the fines inventory to round-off."""
+    opts = dj.DEFAULT_OPTIONS.replace(nx=16, n_active=6, n_passive=4, stretching=stretching)
+    m0 = eqx.tree_at(lambda m: m.percolation.prefactor, model, jnp.asarray(0.0))
+    m0 = eqx.tree_at(lambda m: m.diffusion.prefactor, m0, jnp.asarray(1.0))
+    r = make_residual(opts, constrained=False)(jnp.full(opts.shape, 0.2), m0)
+    assert float(jnp.max(jnp.abs(r))) < 1e-16
+    sol = solve_steady(model, opts)
+    assert abs(float(sol.mass_error)) < 1e-12
+    assert float(jnp.min(sol.grid.area)) > 0
+
+
+def test_streamline_rows_follow_the_rigid_body_circles(model):
+    """Passive rows lie on circles about the drum axis wherever they are below the interface
+    band, so no advective flux crosses them there; elsewhere they stay ordered under δ(x)."""
+    from drumjax.segregation.grid import build_grid
+
+    opts = dj.DEFAULT_OPTIONS.replace(nx=48, n_active=8, n_passive=8, stretching="streamline")
+    g = build_grid(model, opts.nx, opts.n_active, opts.n_passive, opts.stretching)
+    geo = model.geometry
+    X = np.broadcast_to(np.asarray(g.xv)[:, None], g.yv.shape)
+    r = np.asarray(geo.radius_at(X, g.yv))
+    d = np.asarray(model.flow.delta(g.xv))
+    hw = np.asarray(geo.bed_depth(g.xv))
+    na = opts.n_active
+    free = 0
+    for k in range(na + 1, na + opts.n_passive):
+        frac = (np.asarray(g.yv[:, k]) - d) / np.where(hw > d, hw - d, 1.0)
+        on = frac > 2 * opts.stretching.band
+        free += on.sum()
+        if not on.any():
+            continue
+        # On its circle: constant radius and (nearly) constant ψ along the row.
+        assert np.ptp(r[on, k]) < 1e-6 * geo.radius
+        psi = np.asarray(g.psi[on, k])
+        assert np.ptp(psi) < 1e-3 * np.abs(psi).max()
+    assert free > 0.25 * opts.nx * (opts.n_passive - 1)
+    assert np.all(np.diff(np.asarray(g.yv[1:-1]), axis=1) > 0)
+
+
 def test_clustered_grid_conserves_and_keeps_uniform_state(model):
-    """The interface-clustered grid: a uniform field is still an exact steady state of the
-    advection, and the solve keeps the fines inventory to round-off."""
+    """The interface-clustered grid: rows cluster toward the interface from both sides, with
+    the map strength set by the layer length."""
     opts = dj.DEFAULT_OPTIONS.replace(nx=16, n_active=6, n_passive=4, stretching="interface")
     m0 = eqx.tree_at(lambda m: m.percolation.prefactor, model, jnp.asarray(0.0))
     m0 = eqx.tree_at(lambda m: m.diffusion.prefactor, m0, jnp.asarray(1.0))

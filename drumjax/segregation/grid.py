@@ -3,8 +3,9 @@ surface, the interface y = δ(x) and the wall, with rows clustered toward the in
 
 Each column holds ``n_active`` cells between the surface and δ(x) and ``n_passive`` between
 δ(x) and the wall H_w(x); the interface is a grid line. Row positions inside each region follow
-a smooth map t -> η of the logical coordinate t in [0, 1] (:class:`Uniform` or
-:class:`InterfaceClustering`), so the same map is refined as the cell counts grow.
+a smooth map t -> η of the logical coordinate t in [0, 1] (:class:`Uniform`,
+:class:`InterfaceClustering`), so the same map is refined as the cell counts grow; with
+:class:`StreamlineClustering` (the default) the passive rows follow the rigid-body circles.
 """
 
 from __future__ import annotations
@@ -52,8 +53,16 @@ def clustering_parameter(length_ratio):
     return 0.5 * jnp.log1p(jnp.maximum(length_ratio, 0.0))
 
 
+def _mapped_rows(model, xv, d, Hw, tp):
+    """Passive rows at fractions ``tp`` of the depth between δ(x) and H_w(x) (m)."""
+    return d[:, None] + (Hw - d)[:, None] * tp[None, :]
+
+
 class Uniform(eqx.Module):
     """Equal cells across each region."""
+
+    def passive_rows(self, model, xv, d, Hw, tp):
+        return _mapped_rows(model, xv, d, Hw, tp)
 
     def maps(self, model: DrumModel):
         """(active map, passive map): functions t -> η in [0, 1], both the identity here."""
@@ -85,6 +94,9 @@ class InterfaceClustering(eqx.Module):
             clustering_parameter(self.factor * hp / ell),
         )
 
+    def passive_rows(self, model, xv, d, Hw, tp):
+        return _mapped_rows(model, xv, d, Hw, tp)
+
     def maps(self, model: DrumModel):
         ba, bp = self.strengths(model)
         ba, bp = jnp.maximum(ba, 1e-6), jnp.maximum(bp, 1e-6)
@@ -115,7 +127,7 @@ def build_grid(
     ta = fa(jnp.linspace(0.0, 1.0, n_active + 1)).at[0].set(0.0).at[-1].set(1.0)
     tp = fp(jnp.linspace(0.0, 1.0, n_passive + 1)).at[0].set(0.0).at[-1].set(1.0)[1:]
     ya = d[:, None] * ta[None, :]
-    yp = d[:, None] + (Hw - d)[:, None] * tp[None, :]
+    yp = stretching.passive_rows(model, xv, d, Hw, tp)
     yv = jnp.concatenate([ya, yp], axis=1)
     X = jnp.broadcast_to(xv[:, None], yv.shape)
     psi = flow.psi(X, yv)
@@ -127,3 +139,34 @@ def build_grid(
     # Shoelace area of the quadrilateral (x_i, x_{i+1}) x (y lines j, j+1): a trapezoid in x.
     area = 0.5 * dx * ((yv[:-1, 1:] - yv[:-1, :-1]) + (yv[1:, 1:] - yv[1:, :-1]))
     return BedGrid(xv, yv, psi, jnp.broadcast_to(xc[:, None], yc.shape), yc, area, n_active)
+
+
+class StreamlineClustering(InterfaceClustering):
+    """:class:`InterfaceClustering` whose passive rows follow the rigid-body streamlines, the
+    circles about the drum axis, wherever they lie below the interface; where a circle has
+    risen into the active layer its row runs in a thin band under y = δ(x). Fines then cross
+    passive rows only where they are deposited, and the closed streamlines carry C round
+    without cross-stream numerical diffusion."""
+
+    factor: float = eqx.field(static=True, default=1.0)
+    band: float = eqx.field(static=True, default=0.1)
+    smoothing: float = eqx.field(static=True, default=0.02)
+
+    def passive_rows(self, model, xv, d, Hw, tp):
+        geo = model.geometry
+        L, h = geo.half_chord, geo.h
+        # Radius of each row's circle: through its mapped depth at mid-chord.
+        dL = model.flow.delta(L)
+        r = h + dL + (geo.bed_depth(L) - dL) * tp
+        depth = jnp.sqrt(jnp.clip(r[None, :] ** 2 - (xv[:, None] - L) ** 2, h**2, None)) - h
+        span = Hw - d
+        safe = jnp.where(span > 0, span, 1.0)
+        g = (depth - d[:, None]) / safe[:, None]
+        floor = self.band * tp[None, :]
+        w = self.smoothing * self.band
+        f = 0.5 * (g + floor + jnp.sqrt((g - floor) ** 2 + w * w))
+        f = jnp.minimum(f, 1.0).at[:, -1].set(1.0)
+        return d[:, None] + span[:, None] * f
+
+    def to_dict(self) -> dict:
+        return {"kind": "streamline", "factor": self.factor, "band": self.band}

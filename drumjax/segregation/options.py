@@ -7,16 +7,21 @@ import equinox as eqx
 
 from ..errors import InputError
 from .boundaries import BOUNDARIES, AbstractBoundary, ZeroFlux
-from .grid import InterfaceClustering, Uniform
-from .schemes import SCHEMES, AbstractScheme, Hybrid
+from .grid import InterfaceClustering, StreamlineClustering, Uniform
+from .schemes import SCHEMES, AbstractScheme, Kappa
 
 __all__ = ["SegregationOptions", "DEFAULT_OPTIONS", "STRETCHINGS", "as_options"]
 
-STRETCHINGS = {"uniform": Uniform, "interface": InterfaceClustering}
+STRETCHINGS = {
+    "uniform": Uniform,
+    "interface": InterfaceClustering,
+    "streamline": StreamlineClustering,
+}
 
 
-#: Bound on nx × (n_active + n_passive): about 2 GB of Jacobian band and factor.
-MAX_CELLS = 1 << 20
+#: Bound on the memory of the block factor (Schur inverses and their products with the upper
+#: blocks): 16 p nx ny² bytes for a stencil of half-width p.
+MAX_FACTOR_BYTES = 4 << 30
 
 
 class SegregationOptions(eqx.Module):
@@ -25,10 +30,10 @@ class SegregationOptions(eqx.Module):
     nx: int = eqx.field(static=True, default=64)
     n_active: int = eqx.field(static=True, default=24)
     n_passive: int = eqx.field(static=True, default=16)
-    scheme: AbstractScheme = eqx.field(static=True, default=Hybrid())
+    scheme: AbstractScheme = eqx.field(static=True, default=Kappa())
     boundary: AbstractBoundary = eqx.field(static=True, default=ZeroFlux())
-    stretching: Uniform | InterfaceClustering = eqx.field(
-        static=True, default=InterfaceClustering()
+    stretching: Uniform | InterfaceClustering | StreamlineClustering = eqx.field(
+        static=True, default=StreamlineClustering()
     )
     rtol: float = eqx.field(static=True, default=1e-10)
     atol: float = eqx.field(static=True, default=1e-12)
@@ -43,15 +48,17 @@ class SegregationOptions(eqx.Module):
             v = getattr(self, key)
             if not isinstance(v, int) or isinstance(v, bool) or v < 2:
                 raise InputError(f"segregation option {key} = {v!r}: need an integer >= 2")
-        cells = self.nx * (self.n_active + self.n_passive)
-        if cells > MAX_CELLS:
-            raise InputError(
-                f"segregation options nx = {self.nx}, n_active = {self.n_active}, n_passive = "
-                f"{self.n_passive} give {cells} cells; the most is {MAX_CELLS} (the banded "
-                "Jacobian and its factor need about 2 kB a cell)"
-            )
         if not isinstance(self.scheme, AbstractScheme):
             raise InputError(f"segregation option scheme = {self.scheme!r}: not a scheme")
+        ny = self.n_active + self.n_passive
+        need = 16 * self.scheme.halfwidth * self.nx * ny**2
+        if need > MAX_FACTOR_BYTES:
+            raise InputError(
+                f"segregation options nx = {self.nx}, n_active = {self.n_active}, n_passive = "
+                f"{self.n_passive}: the block factor would need {need / 2**30:.1f} GiB, more "
+                f"than {MAX_FACTOR_BYTES / 2**30:.0f} GiB (it grows as nx × (n_active + "
+                "n_passive)²: use fewer rows)"
+            )
         if not isinstance(self.boundary, AbstractBoundary):
             raise InputError(f"segregation option boundary = {self.boundary!r}: not a boundary")
 
@@ -121,7 +128,7 @@ def _as_object(key, value):
     return table[value]()
 
 
-#: The one default. On the paper's case it is 6.1 % below grid-converged (docs/segregation.md).
+#: The one default. Its error against a 4x finer reference is in docs/segregation.md.
 DEFAULT_OPTIONS = SegregationOptions()
 
 

@@ -115,7 +115,8 @@ class Upwind(AbstractScheme):
 
 
 class Kappa(AbstractScheme):
-    """Unlimited κ = 1/3 everywhere (fast; undershoots on coarse grids)."""
+    """Unlimited κ = 1/3 everywhere (default: the most accurate and fastest on the streamline
+    grid; undershoots slightly on coarse grids)."""
 
     halfwidth: ClassVar[int] = 2
     name: ClassVar[str] = "kappa"
@@ -135,7 +136,7 @@ class Limited(AbstractScheme):
 
 
 class Hybrid(AbstractScheme):
-    """κ = 1/3, limited in the passive region only (default). There nothing diffuses, so the
+    """κ = 1/3, limited in the passive region only. There nothing diffuses, so the
     jump in C that the interface sends round the closed streamlines needs the limiter; in the
     active layer diffusion keeps C smooth and the unlimited value is kept."""
 

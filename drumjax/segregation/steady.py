@@ -45,14 +45,12 @@ class SegregationSolution(eqx.Module):
 def linear_solvers(options: SegregationOptions):
     """(Newton's, the adjoint's) linear solvers for the Jacobian of ``options``' residual."""
     p = options.scheme.halfwidth
-    # Surface losses returned uniformly add a dense rank-one term to the Jacobian: the banded
-    # factor then only preconditions GMRES on the exact operator.
+    # Surface losses returned uniformly add a dense rank-one term to the Jacobian: the exact
+    # banded factor then preconditions GMRES, which needs about two iterations.
     krylov = options.boundary.returns_lost_fines
     kw = dict(px=p, py=p, krylov=krylov, cross=True)
-    # Inexact Newton: inner GMRES to 1e-8 keeps Newton's fast convergence; the adjoint solve,
-    # which sets the gradient's accuracy, goes to 1e-12.
     return (
-        BorderedBlockBanded(options.shape, rtol=1e-8, **kw),
+        BorderedBlockBanded(options.shape, rtol=1e-10, **kw),
         BorderedBlockBanded(options.shape, rtol=1e-12, **kw),
     )
 
