@@ -93,7 +93,7 @@ def test_fit_dem_example_and_predict_from_its_params(tmp_path):
         ('profile_parameter = "u_m_m_s"', 'profile_parameter = "k"', "not a free parameter"),
         ('profiles_dir = "../dem_14p87rpm/profiles"', 'profiles_dir = "nowhere"', "no velocity"),
         ("d_small_m = 1.5e-3", "d_small_m = 4e-3", "must be smaller than d_large_m"),
-        ("[fit]", "[segregation]\nnx = 4096\nn_active = 512\nn_passive = 512\n[fit]", "cells"),
+        ("[fit]", "[segregation]\nnx = 4096\nn_active = 512\nn_passive = 512\n[fit]", "GiB"),
     ],
 )
 def test_fit_bad_configs(tmp_path, capsys, old, new, expect):
