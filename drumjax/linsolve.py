@@ -357,8 +357,18 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
     def compute(self, state: _State, vector, options):
         nx, ny = self.shape
         b = vector.reshape(-1)
+        # A zero right-hand side has the exact answer zero, whatever the operator: the implicit
+        # JVP of a solve with no tangent passes one, possibly at a failed, non-finite root.
+        zero_b = ~jnp.any(b != 0)
         if state.operator is None:
-            return self._direct(state.factor, b).reshape(nx, ny), lx.RESULTS.successful, {}
+            x = self._direct(state.factor, b)
+            # A factor that breaks down (a singular Schur block at a bad trial point) is a
+            # failed solve with a finite answer, so that Newton stops at a finite iterate
+            # instead of carrying inf into the implicit gradient.
+            broke = ~jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(b))
+            x = jnp.where(zero_b | broke, 0.0, x)
+            result = lx.RESULTS.where(broke & ~zero_b, lx.RESULTS.singular, lx.RESULTS.successful)
+            return x.reshape(nx, ny), result, {}
         op = state.operator
         x, rn, nmv, ok = gmres(
             lambda v: op.mv(v.reshape(nx, ny)).reshape(-1),
@@ -372,9 +382,6 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
         )
         # A non-finite right-hand side (optimistix evaluates some branches on placeholder
         # values) gives a non-finite answer, as a direct solve would: that is not a GMRES failure.
-        # A zero right-hand side has the exact answer zero, whatever the operator (the implicit
-        # JVP of a stop-gradient solve passes one, possibly at a failed, non-finite root).
-        zero_b = ~jnp.any(b != 0)
         ok = ok | ~jnp.all(jnp.isfinite(b)) | zero_b
         x = jnp.where(zero_b, 0.0, x)
         result = lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)

@@ -74,3 +74,19 @@ def test_gmres_reports_nonconvergence():
     x, rn, nmv, ok = gmres(lambda v: A @ v, lambda v: v, b, jnp.zeros(40), 1e-12, 0.0, 40, 3)
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(A @ x), np.ones(40), atol=1e-9)
+
+
+@pytest.mark.parametrize("krylov", [False, True])
+def test_zero_right_hand_side_gives_zero_even_for_a_failed_operator(krylov):
+    """The implicit JVP of a solve with no tangent passes b = 0, possibly with the Jacobian of a
+    failed, non-finite root: the answer is exactly zero, not NaN."""
+    nx, ny = 6, 4
+    M = banded_operator(nx, ny, 2, 2, cross=True)
+    M[3, 3] = np.nan
+    op = lx.MatrixLinearOperator(jnp.asarray(M))
+    fop = lx.FunctionLinearOperator(
+        lambda v: (op.mv(v.reshape(-1))).reshape(nx, ny), jax.ShapeDtypeStruct((nx, ny), float)
+    )
+    solver = BorderedBlockBanded((nx, ny), px=2, py=2, cross=True, krylov=krylov)
+    x = lx.linear_solve(fop, jnp.zeros((nx, ny)), solver).value
+    assert np.all(np.asarray(x) == 0.0)
