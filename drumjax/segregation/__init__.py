@@ -10,6 +10,7 @@ from .boundaries import BOUNDARIES, AbstractBoundary, Dirichlet, ZeroFlux
 from .grid import (
     BedGrid,
     InterfaceClustering,
+    StreamlineClustering,
     Uniform,
     build_grid,
     clustering_parameter,
@@ -46,6 +47,7 @@ __all__ = [
     "Dirichlet",
     "Hybrid",
     "InterfaceClustering",
+    "StreamlineClustering",
     "Kappa",
     "Limited",
     "SCHEMES",
