@@ -316,17 +316,14 @@ def test_streamline_rows_follow_the_rigid_body_circles(model):
     assert np.all(np.diff(np.asarray(g.yv[1:-1]), axis=1) > 0)
 
 
-def test_clustered_grid_conserves_and_keeps_uniform_state(model):
-    """The interface-clustered grid: rows cluster toward the interface from both sides, with
-    the map strength set by the layer length."""
+def test_interface_clustering_follows_the_layer_length(model):
+    """The interface-clustered grid (its conservation is tested with the streamline grid
+    above): rows cluster toward the interface from both sides, with the map strength set by
+    the layer length."""
+    from drumjax.segregation.grid import build_grid
+
     opts = dj.DEFAULT_OPTIONS.replace(nx=16, n_active=6, n_passive=4, stretching="interface")
-    m0 = eqx.tree_at(lambda m: m.percolation.prefactor, model, jnp.asarray(0.0))
-    m0 = eqx.tree_at(lambda m: m.diffusion.prefactor, m0, jnp.asarray(1.0))
-    r = make_residual(opts, constrained=False)(jnp.full(opts.shape, 0.2), m0)
-    assert float(jnp.max(jnp.abs(r))) < 1e-16
-    sol = solve_steady(model, opts)
-    assert abs(float(sol.mass_error)) < 1e-12
-    g = sol.grid
+    g = build_grid(model, opts.nx, opts.n_active, opts.n_passive, opts.stretching)
     # Rows are clustered toward the interface from both sides.
     dy = np.diff(np.asarray(g.yv[8]))
     assert dy[5] < 0.6 * dy[0] and dy[6] < 0.6 * dy[-1]
