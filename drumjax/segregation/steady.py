@@ -46,10 +46,11 @@ def linear_solvers(options: SegregationOptions):
     """(Newton's, the adjoint's) linear solvers for the Jacobian of ``options``' residual."""
     p = options.scheme.halfwidth
     # The exact banded factor preconditions GMRES on the exact operator: one or two Krylov
-    # iterations, and a true residual check. The bare direct solve broke the concentration
-    # fit (synthetic_fit.toml): at some trial steps Newton reached a state whose implicit
-    # tangent was non-finite, which GMRES reports as a failed solve instead. The dense
-    # rank-one term of the Eq. 9 return needs GMRES anyway.
+    # iterations. The bare direct solve stopped the concentration fit (synthetic_fit.toml):
+    # at some trial steps the implicit tangent's right-hand side is non-finite; the direct
+    # solve returns NaN and lineax raises, while GMRES returns a zero tangent there (as it
+    # always has; the non-finite source is not yet found). Eq. 9's rank-one return needs
+    # GMRES anyway.
     krylov = True
     kw = dict(px=p, py=p, krylov=krylov, cross=True)
     return (
@@ -67,10 +68,6 @@ def _newton(model, c0, options: SegregationOptions, max_steps: int, grid=None):
 
     def fn(c, args):
         m, g = args
-        # A failed solve may end on a non-finite iterate; its residual and the implicit
-        # gradient's tangent are then taken at C = 0, finite, so the failure is reported
-        # through the result code rather than as NaN inside the adjoint's linear solve.
-        c = jnp.where(jnp.isfinite(c), c, 0.0)
         return residual(c, m, options, True, g)
 
     sol = optx.root_find(
