@@ -28,6 +28,7 @@ from drumjax.analysis.trajectories import (
     Trajectories,
     local_polynomial_velocity,
     segments,
+    steps_ok,
     time_weights,
 )
 
@@ -59,13 +60,14 @@ def main():
 
     def stages(timings):
         t0 = time.perf_counter()
-        seg = segments(tr, 0.05)
-        w = time_weights(tr, 0.05)
+        ok = steps_ok(tr, 0.05)
+        seg = segments(tr, 0.05, ok)
+        w = time_weights(tr, 0.05, ok)
         timings["weights_s"] = time.perf_counter() - t0
         edges = np.linspace(-0.05, 0.05, 41)
         t1 = time.perf_counter()
         X, Z = tr.pos[:, 0], tr.pos[:, 2]
-        flat = fields.flat_index(fields.bin_index(X, edges), fields.bin_index(Z, edges), 40)
+        flat = fields.flat_bins(X, edges, Z, edges)
         occ = fields.occupancy_of(flat, 40, 40, w)
         timings["occupancy_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()

@@ -57,6 +57,95 @@ def test_gaps_split_segments_and_carry_no_time():
     assert w.sum() == pytest.approx(0.99 + 0.99, rel=1e-9)
 
 
+@pytest.fixture
+def small_blocks(monkeypatch):
+    """Blocks and chunks of a few locations, so that short arrays span many threads."""
+    from drumjax.analysis import blocks
+
+    monkeypatch.setattr(blocks, "BLOCK", 64)
+    monkeypatch.setattr(blocks, "CHUNK", 16)
+    from drumjax.analysis import fields, structure
+
+    monkeypatch.setattr(fields, "CHUNK", 16)
+    monkeypatch.setattr(structure, "CHUNK", 16)
+    return blocks
+
+
+def _tracks(n=3000, seed=3):
+    rng = np.random.default_rng(seed)
+    tracer = np.sort(rng.integers(0, 7, n))
+    t = np.cumsum(rng.choice([0.01, 0.01, 0.01, 0.2], n))
+    pos = np.cumsum(rng.normal(0, 0.004, (n, 3)), 0) % 0.1 - 0.05
+    pos[rng.random(n) < 0.02, 0] = np.nan
+    return make_traj(t, pos, tracer)
+
+
+def test_blocked_segments_weights_and_sums_match_a_direct_loop(small_blocks, monkeypatch):
+    from drumjax.analysis import fields
+
+    tr = _tracks()
+    n = len(tr)
+    seg, w = segments(tr, 0.05), time_weights(tr, 0.05)
+    # Direct loop: a new segment at a new tracer or a step outside (0, 0.05] s.
+    ref_seg = np.zeros(n, int)
+    ref_w = np.zeros(n)
+    for i in range(1, n):
+        dt = tr.t[i] - tr.t[i - 1]
+        same = tr.tracer[i] == tr.tracer[i - 1] and 0 < dt <= 0.05
+        ref_seg[i] = ref_seg[i - 1] + (not same)
+        if same:
+            ref_w[i] += dt / 2
+            ref_w[i - 1] += dt / 2
+    assert np.array_equal(seg, ref_seg)
+    np.testing.assert_allclose(w, ref_w, rtol=1e-12, atol=1e-15)
+
+    edges = np.linspace(-0.05, 0.05, 11)
+    X, Z, V = tr.pos[:, 0], tr.pos[:, 2], tr.pos[:, 1]
+    flat = fields.flat_bins(X, edges, Z, edges)
+    assert np.array_equal(
+        flat, fields.flat_index(fields.bin_index(X, edges), fields.bin_index(Z, edges), 10)
+    )
+    new = fields.visits(flat, tr.tracer, seg)
+    got = fields.binned_sums(flat, 100, (X, V), w, new)
+    ref = {k: np.zeros(100) for k in ("time", "count", "visits", "sx", "sv", "qx")}
+    prev = None
+    for i in range(n):
+        f = flat[i]
+        starts, prev = (f, seg[i]) != prev, (f, seg[i])
+        if f < 0 or not (w[i] > 0 and np.isfinite(X[i]) and np.isfinite(V[i])):
+            continue
+        # A visit is counted where it starts at a location that carries a value.
+        ref["visits"][f] += starts
+        ref["time"][f] += w[i]
+        ref["count"][f] += 1
+        ref["sx"][f] += w[i] * X[i]
+        ref["sv"][f] += w[i] * V[i]
+        ref["qx"][f] += w[i] * X[i] ** 2
+    np.testing.assert_allclose(got["time"], ref["time"], rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(got["count"], ref["count"])
+    np.testing.assert_array_equal(got["visits"], ref["visits"])
+    np.testing.assert_allclose(got["sum"][:, 0], ref["sx"], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(got["sum"][:, 1], ref["sv"], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(got["sq"][:, 0], ref["qx"], rtol=1e-12, atol=1e-15)
+    # The fixed blocks make the result the same, to the bit, on any number of threads.
+    monkeypatch.setenv("DRUMJAX_THREADS", "1")
+    serial = fields.binned_sums(flat, 100, (X, V), w, new)
+    for k in got:
+        assert np.array_equal(got[k], serial[k]), k
+    assert np.array_equal(segments(tr, 0.05), seg)
+
+
+def test_bins_are_closed_at_the_top_edge_on_uniform_and_uneven_edges():
+    from drumjax.analysis import fields
+
+    v = np.array([-0.1, 0.0, 0.25, 0.5, 0.9999, 1.0, 1.0001, np.nan, np.inf, -np.inf])
+    for edges in (np.linspace(0, 1, 5), np.array([0.0, 0.1, 0.5, 0.7, 1.0])):
+        k = fields.bin_index(v, edges)
+        assert k[[0, 6, 7, 8, 9]].tolist() == [-1] * 5
+        assert k[1] == 0 and k[4] == 3 and k[5] == 3
+    assert fields.bin_index(np.array([0.25, 0.5]), np.linspace(0, 1, 5)).tolist() == [1, 2]
+
+
 def rigid_tracers(omega=1.3, centre=(0.004, -0.003), n=30, noise=0.0, seed=0):
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, 10.0, 0.01)

@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .blocks import BLOCK, CHUNK, map_blocks
+
 __all__ = [
     "bin_index",
+    "flat_index",
+    "flat_bins",
     "visits",
     "binned_sums",
     "stats_from_sums",
@@ -22,58 +26,108 @@ __all__ = [
 ]
 
 
-#: Locations per chunk of the element-wise passes: their temporaries stay in cache, which on
-#: a 2-core machine makes a pass over 10^7 values several times cheaper than one big pass.
-CHUNK = 1 << 16
+def _uniform_bins(v, e0, inv, n, top):
+    """Bins of a cache-sized chunk on uniform edges: -1 outside [e0, top] or NaN."""
+    q = v - e0
+    q *= inv
+    # Values on the top edge belong to the last bin, as in a closed histogram; inside, q >= 0,
+    # so truncation is a floor.
+    np.minimum(q, n - 1, out=q)
+    # NaN casts to an arbitrary integer, masked below.
+    with np.errstate(invalid="ignore"):
+        k = q.astype(np.int64)
+    inside = v >= e0
+    inside &= v <= top
+    return np.where(inside, k, -1)
+
+
+def _binner(edges):
+    edges = np.asarray(edges, float)
+    n = len(edges) - 1
+    h = np.diff(edges)
+    if np.allclose(h, h[0], rtol=1e-12, atol=0.0):
+        # Uniform bins: arithmetic is ~10x faster than a binary search on 10^7 values.
+        e0, inv, top = edges[0], 1.0 / h[0], edges[-1]
+        return lambda v: _uniform_bins(v, e0, inv, n, top)
+
+    def search(v):
+        k = np.searchsorted(edges, v, side="right") - 1
+        # The top edge belongs to the last bin.
+        k[v == edges[-1]] = n - 1
+        return np.where((k >= 0) & (k < n), k, -1)
+
+    return search
 
 
 def bin_index(values, edges):
     """Bin of each value (0..len(edges)-2), or -1 outside the edges (or NaN)."""
-    edges = np.asarray(edges, float)
-    n = len(edges) - 1
-    h = np.diff(edges)
     values = np.asarray(values, float)
-    if not np.allclose(h, h[0], rtol=1e-12, atol=0.0):
-        k = np.searchsorted(edges, values, side="right") - 1
-        k[(k < 0) | (k >= n)] = -1
-        return k
-    # Uniform bins: arithmetic is ~10x faster than a binary search on 10^7 values. The shift
-    # by one bin makes truncation toward zero a floor for every value inside.
+    binner = _binner(edges)
     out = np.empty(values.shape, np.int64)
-    e0, inv, top = edges[0], 1.0 / h[0], edges[-1]
     flat_v, flat_o = values.reshape(-1), out.reshape(-1)
-    for a in range(0, flat_v.size, CHUNK):
-        v = flat_v[a : a + CHUNK]
-        with np.errstate(invalid="ignore"):
-            k = ((v - e0) * inv + 1.0).astype(np.int64)
-        k -= 1
-        # Values on the top edge belong to the last bin, as in a closed histogram.
-        k[(k == n) & (v == top)] = n - 1
-        # NaN casts to a huge negative integer: outside, like every value beyond the edges.
-        k[(k < 0) | (k >= n)] = -1
-        flat_o[a : a + CHUNK] = k
+
+    def block(a, b):
+        for c in range(a, b, CHUNK):
+            e = min(c + CHUNK, b)
+            flat_o[c:e] = binner(flat_v[c:e])
+
+    map_blocks(block, flat_v.size)
     return out
 
 
 def flat_index(ia, ib, nb):
     """Flattened 2-D bin index, -1 where either is outside."""
     out = np.empty(np.shape(ia), np.int64)
-    for a in range(0, out.shape[0], CHUNK):
-        x, y = ia[a : a + CHUNK], ib[a : a + CHUNK]
-        out[a : a + CHUNK] = np.where((x >= 0) & (y >= 0), x * nb + y, -1)
+
+    def block(a, b):
+        for c in range(a, b, CHUNK):
+            e = min(c + CHUNK, b)
+            x, y = ia[c:e], ib[c:e]
+            out[c:e] = np.where((x >= 0) & (y >= 0), x * nb + y, -1)
+
+    map_blocks(block, out.shape[0])
+    return out
+
+
+def flat_bins(a, edges_a, b, edges_b):
+    """Flattened 2-D bin index of (a, b) on the given edges, -1 where either is outside:
+    :func:`flat_index` of two :func:`bin_index` calls in one pass."""
+    ba, bb = _binner(edges_a), _binner(edges_b)
+    nb = len(edges_b) - 1
+    out = np.empty(np.shape(a), np.int64)
+
+    def block(lo, hi):
+        for c in range(lo, hi, CHUNK):
+            e = min(c + CHUNK, hi)
+            x, y = ba(a[c:e]), bb(b[c:e])
+            out[c:e] = np.where((x >= 0) & (y >= 0), x * nb + y, -1)
+
+    map_blocks(block, out.shape[0])
     return out
 
 
 def visits(flat, tracer, segment=None):
     """1 where a location starts a new visit to its bin (a change of bin, tracer or segment)."""
     n = flat.shape[0]
-    new = np.ones(n, bool)
+    new = np.empty(n, bool)
     # Segments never span two tracers, so a change of segment covers a change of tracer.
     run = tracer if segment is None else segment
-    for a in range(1, n, CHUNK):
-        b = min(a + CHUNK, n)
-        new[a:b] = (flat[a:b] != flat[a - 1 : b - 1]) | (run[a:b] != run[a - 1 : b - 1])
-    return new & (flat >= 0)
+
+    def block(a, b):
+        for c in range(a, b, CHUNK):
+            e = min(c + CHUNK, b)
+            if c == 0:
+                new[0] = flat[0] >= 0
+                c = 1
+            x = flat[c:e]
+            m = x != flat[c - 1 : e - 1]
+            m |= run[c:e] != run[c - 1 : e - 1]
+            m &= x >= 0
+            new[c:e] = m
+
+    if n:
+        map_blocks(block, n)
+    return new
 
 
 def binned_sums(flat, n_bins, values, weights, new_visit):
@@ -89,34 +143,47 @@ def binned_sums(flat, n_bins, values, weights, new_visit):
         cols = [vals] if vals.ndim == 1 else [vals[:, j] for j in range(vals.shape[1])]
     k = len(cols)
     m = n_bins + 1
-    time, count, nvis = np.zeros(m), np.zeros(m), np.zeros(m)
-    sums, sqs = np.zeros((k, m)), np.zeros((k, m))
     # Each chunk's bincounts cost a table of m bins: chunk only while that is small.
-    step = CHUNK if m <= CHUNK // 4 else max(flat.shape[0], 1)
-    for a in range(0, flat.shape[0], step):
-        sl = slice(a, a + step)
-        fl, wt = flat[sl], weights[sl]
-        vv = [c[sl] for c in cols]
-        ok = (fl >= 0) & (wt > 0)
-        for c in vv:
-            ok &= np.isfinite(c)
-        # Invalid locations go to an overflow bin that is dropped.
-        f = np.where(ok, fl, n_bins)
-        w = np.where(ok, wt, 0.0)
-        time += np.bincount(f, w, m)
-        count += np.bincount(f, minlength=m)
-        nvis += np.bincount(f[new_visit[sl] & ok], minlength=m)
-        for j in range(k):
-            c0 = np.where(ok, vv[j], 0.0)
-            wc = w * c0
-            sums[j] += np.bincount(f, wc, m)
-            wc *= c0
-            sqs[j] += np.bincount(f, wc, m)
+    step = CHUNK if m <= CHUNK // 4 else BLOCK
+
+    def block(lo, hi):
+        acc = np.zeros((2 + 2 * k, m))
+        cv = np.zeros(2 * m)
+        for a in range(lo, hi, step):
+            sl = slice(a, min(a + step, hi))
+            fl, wt = flat[sl], weights[sl]
+            vv = [c[sl] for c in cols]
+            ok = fl >= 0
+            ok &= wt > 0
+            for c in vv:
+                ok &= np.isfinite(c)
+            # Invalid locations go to an overflow bin that is dropped, so their weights and
+            # values (NaN included) need no masking.
+            f = np.where(ok, fl, n_bins)
+            acc[0] += np.bincount(f, wt, m)
+            # Locations and visits in one count: index 2f + (starts a visit).
+            f2 = f * 2
+            f2 += new_visit[sl]
+            cv += np.bincount(f2, minlength=2 * m)
+            for j in range(k):
+                wc = wt * vv[j]
+                acc[2 + j] += np.bincount(f, wc, m)
+                wc *= vv[j]
+                acc[2 + k + j] += np.bincount(f, wc, m)
+        acc[1] = cv[0::2] + cv[1::2]
+        return acc, cv[1::2]
+
+    parts = map_blocks(block, flat.shape[0])
+    acc = np.zeros((2 + 2 * k, m))
+    nvis = np.zeros(m)
+    for p, v in parts:
+        acc += p
+        nvis += v
     return {
-        "time": time[:n_bins],
-        "sum": sums[:, :n_bins].T.copy(),
-        "sq": sqs[:, :n_bins].T.copy(),
-        "count": count[:n_bins],
+        "time": acc[0, :n_bins],
+        "sum": acc[2 : 2 + k, :n_bins].T.copy(),
+        "sq": acc[2 + k :, :n_bins].T.copy(),
+        "count": acc[1, :n_bins],
         "visits": nvis[:n_bins],
     }
 

@@ -196,8 +196,9 @@ def prepare(tr: Trajectories, cfg: dict) -> Bed:
     checks.check_centre(tr, dr["radius_m"], centre, dr["axis"], dr["vertical"])
     masks = _species_masks(tr, sp)
     checks.check_species(masks, sp)
-    seg = segments(tr, gap)
-    w = time_weights(tr, gap)
+    ok = steps_ok(tr, gap)
+    seg = segments(tr, gap, ok)
+    w = time_weights(tr, gap, ok)
     vel = local_polynomial_velocity(tr, a["velocity_window"], gap, a["velocity_degree"])
     diameter = float(np.nanmedian(tr.diameter)) if np.isfinite(tr.diameter).any() else 0.0
     frame = estimate_frame(
@@ -338,7 +339,7 @@ def occupancy_table(bed: Bed, a: dict, max_gap: float):
     edges = np.linspace(-n * cell, n * cell, 2 * n + 1)
     X, Z = frame.plane(tr.pos)
     nb = len(edges) - 1
-    flat_lab = fields.flat_index(fields.bin_index(X, edges), fields.bin_index(Z, edges), nb)
+    flat_lab = fields.flat_bins(X, edges, Z, edges)
     occ, vis = {}, {}
     for name, m in bed.masks.items():
         f = np.where(m, flat_lab, -1)

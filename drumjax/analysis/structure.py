@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fields import CHUNK, bin_index, binned_stats, visits
+from .blocks import CHUNK, map_blocks
+from .fields import _binner, bin_index, binned_stats, visits
 
 __all__ = [
     "profile_bins",
@@ -27,23 +28,35 @@ def profile_bins(s, y, s_positions, half_width, y_edges):
     (flat (n,), stations) pairs, bin ``k * n_y + j`` for station k and depth bin j (-1 outside).
     Disjoint bands share one index; overlapping bands get one index each."""
     n_y = len(y_edges) - 1
-    iy = bin_index(y, y_edges)
     sp = np.asarray(s_positions, float)
     order = np.argsort(sp)
     disjoint = np.all(np.diff(sp[order]) >= 2 * half_width)
     out = []
     if disjoint:
-        # The nearest station by a binary search on the midpoints, then the band test, in
-        # cache-sized chunks.
+        # The nearest station is the number of midpoints below s (a handful of comparisons,
+        # cheaper than a binary search), then the band test, in cache-sized chunks.
         mids = 0.5 * (sp[order][1:] + sp[order][:-1])
-        flat = np.empty(iy.shape, np.int64)
-        for a in range(0, iy.size, CHUNK):
-            sc, yc = s[a : a + CHUNK], iy[a : a + CHUNK]
-            k = order[np.searchsorted(mids, sc)]
-            inside = np.abs(sc - sp[k]) < half_width
-            flat[a : a + CHUNK] = np.where(inside & (yc >= 0), k * n_y + yc, -1)
+        flat = np.empty(np.shape(s), np.int64)
+        ybins = _binner(y_edges)
+
+        def block(lo, hi):
+            for a in range(lo, hi, CHUNK):
+                e = min(a + CHUNK, hi)
+                sc, yc = s[a:e], ybins(y[a:e])
+                r = np.zeros(e - a, np.int64)
+                for m in mids:
+                    r += sc > m
+                k = order[r]
+                inside = np.abs(sc - sp[k]) < half_width
+                inside &= yc >= 0
+                k *= n_y
+                k += yc
+                flat[a:e] = np.where(inside, k, -1)
+
+        map_blocks(block, flat.size)
         out.append((flat, list(range(sp.size))))
         return out
+    iy = bin_index(y, y_edges)
     for k in range(sp.size):
         inside = np.abs(s - sp[k]) < half_width
         out.append((np.where(inside & (iy >= 0), k * n_y + iy, -1), [k]))

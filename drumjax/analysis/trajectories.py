@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
+from .blocks import block_ranges, map_blocks
 
 __all__ = [
     "TrajectoryError",
@@ -68,23 +69,35 @@ def steps_ok(tr: Trajectories, max_gap: float) -> np.ndarray:
     return ok
 
 
-def segments(tr: Trajectories, max_gap: float) -> np.ndarray:
+def segments(tr: Trajectories, max_gap: float, ok: np.ndarray | None = None) -> np.ndarray:
     """Segment label per location: a new segment starts at each new tracer and after each
-    time step longer than ``max_gap`` (s)."""
-    new = np.ones(len(tr), np.int64)
-    new[1:] = ~steps_ok(tr, max_gap)
-    return np.cumsum(new, out=new) - 1
+    time step longer than ``max_gap`` (s). ``ok``: :func:`steps_ok`, when already computed."""
+    n = len(tr)
+    new = np.ones(n, np.int64)
+    new[1:] = ~(steps_ok(tr, max_gap) if ok is None else ok)
+    # A running sum by blocks in threads, then each block's offset: a serial cumsum is the
+    # slowest pass of the analysis on 10^7 locations.
+    ends = map_blocks(lambda a, b: np.cumsum(new[a:b], out=new[a:b])[-1], n)
+    starts = [a for a, _ in block_ranges(n)]
+    offsets = dict(zip(starts, (np.cumsum([0] + ends[:-1]) - 1).tolist(), strict=True))
+    map_blocks(lambda a, b: np.add(new[a:b], offsets[a], out=new[a:b]), n)
+    return new
 
 
-def time_weights(tr: Trajectories, max_gap: float) -> np.ndarray:
+def time_weights(tr: Trajectories, max_gap: float, ok: np.ndarray | None = None) -> np.ndarray:
     """Time (s) represented by each location: half of each neighbouring step, not counting steps
-    across gaps longer than ``max_gap`` or between tracers."""
+    across gaps longer than ``max_gap`` or between tracers. ``ok``: :func:`steps_ok`, when
+    already computed."""
+    n = len(tr)
+    w = np.empty(n)
+    if n == 0:
+        return w
     half = np.diff(tr.t)
+    np.multiply(half, steps_ok(tr, max_gap) if ok is None else ok, out=half)
     half *= 0.5
-    half[~steps_ok(tr, max_gap)] = 0.0
-    w = np.zeros(len(tr))
+    w[0] = 0.0
+    w[1:] = half
     w[:-1] += half
-    w[1:] += half
     return w
 
 
