@@ -334,6 +334,9 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
     restart: int = eqx.field(static=True, default=20)
     max_restarts: int = eqx.field(static=True, default=10)
     krylov: bool = eqx.field(static=True, default=False)
+    #: A factor that breaks down, or a non-finite right-hand side, gives zero and success
+    #: instead of the ``singular`` result (for tangents at points the caller reports failed).
+    zero_on_breakdown: bool = eqx.field(static=True, default=False)
     #: The operator couples each cell only along its own row and column lines (a cross): its
     #: band is read with fewer probes. The bordered last row is read separately either way.
     cross: bool = eqx.field(static=True, default=False)
@@ -365,9 +368,11 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
             # A factor that breaks down (a singular Schur block at a bad trial point) is a
             # failed solve with a finite answer, so that Newton stops at a finite iterate
             # instead of carrying inf into the implicit gradient.
-            broke = ~jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(b))
+            finite_b = jnp.all(jnp.isfinite(b))
+            broke = ~jnp.all(jnp.isfinite(x)) & (finite_b | self.zero_on_breakdown)
             x = jnp.where(zero_b | broke, 0.0, x)
-            result = lx.RESULTS.where(broke & ~zero_b, lx.RESULTS.singular, lx.RESULTS.successful)
+            failed = broke & ~zero_b & (not self.zero_on_breakdown)
+            result = lx.RESULTS.where(failed, lx.RESULTS.singular, lx.RESULTS.successful)
             return x.reshape(nx, ny), result, {}
         op = state.operator
         x, rn, nmv, ok = gmres(
@@ -383,7 +388,13 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
         # A non-finite right-hand side (optimistix evaluates some branches on placeholder
         # values) gives a non-finite answer, as a direct solve would: that is not a GMRES failure.
         ok = ok | ~jnp.all(jnp.isfinite(b)) | zero_b
-        x = jnp.where(zero_b, 0.0, x)
+        bad = False
+        if self.zero_on_breakdown:
+            # The factor of a singular operator breaks down: its preconditioned residual is
+            # non-finite, and GMRES cannot converge either.
+            bad = ~jnp.all(jnp.isfinite(x)) | ~jnp.all(jnp.isfinite(self._direct(state.factor, b)))
+            ok = ok | bad
+        x = jnp.where(zero_b | bad, 0.0, x)
         result = lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
         return x.reshape(nx, ny), result, {"matvecs": nmv, "residual_norm": rn}
 

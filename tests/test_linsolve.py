@@ -90,3 +90,36 @@ def test_zero_right_hand_side_gives_zero_even_for_a_failed_operator(krylov):
     solver = BorderedBlockBanded((nx, ny), px=2, py=2, cross=True, krylov=krylov)
     x = lx.linear_solve(fop, jnp.zeros((nx, ny)), solver).value
     assert np.all(np.asarray(x) == 0.0)
+
+
+@pytest.mark.parametrize("krylov", [False, True])
+def test_breakdown_is_an_error_unless_asked_to_give_zero(krylov):
+    """A singular operator (a decoupled cell with no coupling at all, as where every closure
+    vanishes) or a non-finite right-hand side: by default the solve fails; the adjoint's
+    solver (``zero_on_breakdown``) returns zero, for tangents at roots already reported
+    failed."""
+    nx, ny = 6, 4
+    M = banded_operator(nx, ny, 2, 2, cross=True)
+    M[5, :] = 0.0
+    M[:, 5] = 0.0
+    op = lx.MatrixLinearOperator(jnp.asarray(M))
+    fop = lx.FunctionLinearOperator(
+        lambda v: (op.mv(v.reshape(-1))).reshape(nx, ny), jax.ShapeDtypeStruct((nx, ny), float)
+    )
+    b = jnp.ones((nx, ny))
+    kw = dict(px=2, py=2, cross=True, krylov=krylov)
+    plain = lx.linear_solve(fop, b, BorderedBlockBanded((nx, ny), **kw), throw=False)
+    assert plain.result != lx.RESULTS.successful
+    safe = BorderedBlockBanded((nx, ny), zero_on_breakdown=True, **kw)
+    x = lx.linear_solve(fop, b, safe).value
+    assert np.all(np.asarray(x) == 0.0)
+    x = lx.linear_solve(fop, b.at[0, 0].set(jnp.nan), safe).value
+    assert np.all(np.asarray(x) == 0.0)
+    # A regular operator is solved exactly as without the option.
+    op2 = lx.MatrixLinearOperator(jnp.asarray(banded_operator(nx, ny, 2, 2, cross=True)))
+    fop2 = lx.FunctionLinearOperator(
+        lambda v: (op2.mv(v.reshape(-1))).reshape(nx, ny), jax.ShapeDtypeStruct((nx, ny), float)
+    )
+    a = lx.linear_solve(fop2, b, safe).value
+    ref = lx.linear_solve(fop2, b, BorderedBlockBanded((nx, ny), **kw)).value
+    np.testing.assert_allclose(np.asarray(a), np.asarray(ref), rtol=1e-12, atol=1e-14)

@@ -45,17 +45,15 @@ class SegregationSolution(eqx.Module):
 def linear_solvers(options: SegregationOptions):
     """(Newton's, the adjoint's) linear solvers for the Jacobian of ``options``' residual."""
     p = options.scheme.halfwidth
-    # The exact banded factor preconditions GMRES on the exact operator: one or two Krylov
-    # iterations. The bare direct solve stopped the concentration fit (synthetic_fit.toml):
-    # at some trial steps the implicit tangent's right-hand side is non-finite; the direct
-    # solve returns NaN and lineax raises, while GMRES returns a zero tangent there (as it
-    # always has; the non-finite source is not yet found). Eq. 9's rank-one return needs
-    # GMRES anyway.
-    krylov = True
-    kw = dict(px=p, py=p, krylov=krylov, cross=True)
+    # The banded factor is exact for the stencil; Eq. 9's uniform return of lost fines adds a
+    # rank-one term outside the band, so there the factor preconditions GMRES instead.
+    kw = dict(px=p, py=p, krylov=options.boundary.returns_lost_fines, cross=True)
+    # The implicit tangent is also taken where the solve failed (a non-finite iterate, or a
+    # singular Jacobian where a closure vanishes over a whole row): a zero tangent there, as
+    # the solution's result already says it failed, instead of an error inside a fit.
     return (
         BorderedBlockBanded(options.shape, rtol=1e-10, **kw),
-        BorderedBlockBanded(options.shape, rtol=1e-12, **kw),
+        BorderedBlockBanded(options.shape, rtol=1e-12, zero_on_breakdown=True, **kw),
     )
 
 
