@@ -71,6 +71,16 @@ def test_recovers_lambda_knots_and_um_within_errors(prob):
     assert r.evaluations == r.steps + 1 and r.fixed["fill"] == pytest.approx(0.26)
 
 
+def test_covariance_comes_from_the_jacobian_at_the_optimum(prob):
+    """LM's covariance reuses the solver's linearisation at its last accepted point: it must
+    equal (JᵀJ)⁻¹ χ²_red with J the forward-mode Jacobian at the returned θ."""
+    r = fit(prob)
+    _, jac = prob.compiled()
+    J = np.asarray(jac(jnp.asarray(r.theta), prob.par.fixed_values()))
+    ref = np.linalg.pinv(J.T @ J) * r.chi2 / r.dof
+    np.testing.assert_allclose(r.covariance_theta, ref, rtol=1e-8)
+
+
 def test_objective_gradient_matches_central_differences(prob):
     th = prob.par.theta0() + 0.05
 
@@ -240,6 +250,20 @@ def test_concentration_fit_recovers_percolation_prefactor():
     assert r.converged
     assert abs(r.values["percolation_prefactor"] - 0.7) < 3 * r.stderr["percolation_prefactor"]
     assert r.stderr["percolation_prefactor"] < 0.2
+    # The refined-grid check takes the fit grid's values from the residuals: they must be
+    # those of a fresh solve there, and the 2x refined grid must move them.
+    from drumjax.fitting.report import discretisation_check
+    from drumjax.segregation import column_profiles, solve_steady
+
+    chk = discretisation_check(prob, r)["c"]
+    m = prob.models(jnp.asarray(r.theta))["c"]
+    sv, eta, cd, sig = (np.asarray(a) for a in obs.concentration)
+    su, eu = np.unique(sv), np.unique(eta)
+    prof = np.asarray(column_profiles(solve_steady(m, grid), m, jnp.asarray(su), jnp.asarray(eu)))
+    fresh = prof[np.searchsorted(su, sv), np.searchsorted(eu, eta)]
+    mine = np.array([lab == ("c", "concentration") for lab in prob.labels()])
+    np.testing.assert_allclose(cd + r.residuals[: mine.size][mine] * sig, fresh, atol=1e-9)
+    assert chk["refined"] == grid.refined(2).label and chk["max_change"] > 1e-4
 
 
 @pytest.mark.slow

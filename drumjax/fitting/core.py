@@ -12,6 +12,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -230,7 +231,15 @@ def _verbose(**kw):
 _PROGRESS: list = []
 
 
+@eqx.filter_jit
+def _as_matrix(operator):
+    return operator.as_matrix()
+
+
 def _lm(problem, theta0, fixed, rtol, atol, max_steps, progress):
+    """Levenberg–Marquardt; returns (θ, steps, evaluations, converged, why, J): J is the
+    Jacobian at θ, materialised from the solver's own linearisation there (so the covariance
+    needs no second compiled Jacobian)."""
     fn, _ = problem.compiled()
     _PROGRESS.append(progress)
     try:
@@ -245,17 +254,14 @@ def _lm(problem, theta0, fixed, rtol, atol, max_steps, progress):
     finally:
         _PROGRESS.pop()
     steps = int(sol.stats["num_steps"])
+    J = _as_matrix(sol.state.f_info.jac)
     if sol.result == optx.RESULTS.successful:
-        return sol.value, steps, steps + 1, True, "converged (optimistix Cauchy test on θ and χ²)"
+        why = "converged (optimistix Cauchy test on θ and χ²)"
+        return sol.value, steps, steps + 1, True, why, J
     if sol.result == optx.RESULTS.nonlinear_max_steps_reached:
-        return (
-            sol.value,
-            steps,
-            steps + 1,
-            False,
-            f"hit the iteration limit (max_steps = {max_steps})",
-        )
-    return sol.value, steps, steps + 1, False, f"stopped: {optx.RESULTS[sol.result]!s}"
+        why = f"hit the iteration limit (max_steps = {max_steps})"
+        return sol.value, steps, steps + 1, False, why, J
+    return sol.value, steps, steps + 1, False, f"stopped: {optx.RESULTS[sol.result]!s}", J
 
 
 def _optax(problem, theta0, fixed, method, rtol, atol, max_steps, learning_rate, progress):
@@ -356,8 +362,9 @@ def fit(
     prog = _Progress(progress, label)
     t0 = time.perf_counter()
     if optimizer == "lm":
-        th, steps, evals, ok, why = _lm(problem, theta0, fixed, rtol, atol, max_steps, prog)
+        th, steps, evals, ok, why, J = _lm(problem, theta0, fixed, rtol, atol, max_steps, prog)
     else:
+        J = None
         th, steps, evals, ok, why = _optax(
             problem, theta0, fixed, optimizer, rtol, atol, max_steps, learning_rate, prog
         )
@@ -368,14 +375,23 @@ def fit(
         # Eagerly, so that the failed steady solve raises with its residual history.
         problem.residuals(th, fixed)
         raise FitError("the steady segregation solve fails at the fitted parameters")
-    if progress:
+    if J is None:
+        if progress:
+            print(
+                f"  [{label}] {why} after {steps} steps; the Jacobian at the optimum for the "
+                "covariance (compiled once per problem, about half a minute) ...",
+                file=sys.stderr,
+                flush=True,
+            )
+        J = jac(th, fixed)
+    elif progress:
         print(
-            f"  [{label}] {why} after {steps} steps; the Jacobian at the optimum for the "
-            "covariance (compiled once per problem, about half a minute) ...",
+            f"  [{label}] {why} after {steps} steps; the covariance from the solver's "
+            "Jacobian at the optimum ...",
             file=sys.stderr,
             flush=True,
         )
-    J = np.asarray(jac(th, fixed))
+    J = np.asarray(J)
     wall = time.perf_counter() - t0
     r = np.asarray(r)
     chi2 = float(np.sum(r[:n_data] ** 2))

@@ -108,18 +108,21 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
     from ..segregation import column_profiles, solve_steady
 
     models = problem.models(jnp.asarray(result.theta))
+    labels = problem.labels()
+    r = np.asarray(result.residuals)[: len(labels)]
     out = {}
     for c in problem.conditions:
         if not c.obs.concentration:
             continue
-        sv, eta, _, sig = (np.asarray(a) for a in c.obs.concentration)
+        sv, eta, cd, sig = (np.asarray(a) for a in c.obs.concentration)
         su, eu = np.unique(sv), np.unique(eta)
         m = models[c.name]
-        vals = []
-        for opts in (c.options, c.options.refined(factor)):
-            sol = solve_steady(m, opts)
-            prof = np.asarray(column_profiles(sol, m, jnp.asarray(su), jnp.asarray(eu)))
-            vals.append(prof[np.searchsorted(su, sv), np.searchsorted(eu, eta)])
+        # On the fit's own grid the model values are in the residuals, (C - data)/σ.
+        mine = np.array([lab == (c.name, "concentration") for lab in labels])
+        vals = [cd + r[mine] * sig]
+        sol = solve_steady(m, c.options.refined(factor))
+        prof = np.asarray(column_profiles(sol, m, jnp.asarray(su), jnp.asarray(eu)))
+        vals.append(prof[np.searchsorted(su, sv), np.searchsorted(eu, eta)])
         z = np.abs(vals[1] - vals[0]) / sig
         out[c.name] = {
             "options": c.options.label,
