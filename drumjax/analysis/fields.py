@@ -75,35 +75,32 @@ def bin_index(values, edges):
     return out
 
 
-def flat_index(ia, ib, nb):
-    """Flattened 2-D bin index, -1 where either is outside."""
+def _flat(ia, ib, nb, bin_a=None, bin_b=None):
+    """Flattened 2-D index of two index arrays, or of two value arrays binned chunk by chunk
+    by ``bin_a`` and ``bin_b``; -1 where either is outside."""
     out = np.empty(np.shape(ia), np.int64)
 
-    def block(a, b):
-        for c in range(a, b, CHUNK):
-            e = min(c + CHUNK, b)
-            x, y = ia[c:e], ib[c:e]
+    def block(lo, hi):
+        for c in range(lo, hi, CHUNK):
+            e = min(c + CHUNK, hi)
+            x = ia[c:e] if bin_a is None else bin_a(ia[c:e])
+            y = ib[c:e] if bin_b is None else bin_b(ib[c:e])
             out[c:e] = np.where((x >= 0) & (y >= 0), x * nb + y, -1)
 
     map_blocks(block, out.shape[0])
     return out
+
+
+def flat_index(ia, ib, nb):
+    """Flattened 2-D bin index, -1 where either is outside."""
+    return _flat(ia, ib, nb)
 
 
 def flat_bins(a, edges_a, b, edges_b):
     """Flattened 2-D bin index of (a, b) on the given edges, -1 where either is outside:
     :func:`flat_index` of two :func:`bin_index` calls in one pass."""
-    ba, bb = _binner(edges_a), _binner(edges_b)
-    nb = len(edges_b) - 1
-    out = np.empty(np.shape(a), np.int64)
-
-    def block(lo, hi):
-        for c in range(lo, hi, CHUNK):
-            e = min(c + CHUNK, hi)
-            x, y = ba(a[c:e]), bb(b[c:e])
-            out[c:e] = np.where((x >= 0) & (y >= 0), x * nb + y, -1)
-
-    map_blocks(block, out.shape[0])
-    return out
+    a, b = np.asarray(a, float).reshape(-1), np.asarray(b, float).reshape(-1)
+    return _flat(a, b, len(edges_b) - 1, _binner(edges_a), _binner(edges_b))
 
 
 def visits(flat, tracer, segment=None):
@@ -221,7 +218,7 @@ def occupancy(a, b, edges_a, edges_b, weights):
     """Fraction of the total time spent in each (a, b) cell: shape (len(edges_a)-1,
     len(edges_b)-1), summing to the fraction of time spent inside the grid."""
     na, nb = len(edges_a) - 1, len(edges_b) - 1
-    flat = flat_index(bin_index(a, edges_a), bin_index(b, edges_b), nb)
+    flat = flat_bins(a, edges_a, b, edges_b)
     return occupancy_of(flat, na, nb, weights)
 
 
@@ -264,7 +261,7 @@ def path_occupancy(a, b, step_ok, dt, edges_a, edges_b, radius=0.0, n_disc=16, m
         pb = (pb[:, None] + radius * oy[None, :]).ravel()
         w = np.repeat(w / n_disc, n_disc)
     na, nb = len(edges_a) - 1, len(edges_b) - 1
-    flat = flat_index(bin_index(pa, edges_a), bin_index(pb, edges_b), nb)
+    flat = flat_bins(pa, edges_a, pb, edges_b)
     ok = flat >= 0
     occ = np.bincount(flat[ok], w[ok], na * nb).reshape(na, nb)
     return occ / max(float(np.sum(d)), 1e-300)
