@@ -67,7 +67,13 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
         from .segregation import SegregationOptions
 
         rec = read_params(params)
+        fill_config = float(model.geometry.fill)
         model, applied = apply_params(model, rec, condition)
+        if abs(float(model.geometry.fill) - fill_config) > 1e-12:
+            notes.append(
+                f"the fill of the fitted condition, {float(model.geometry.fill):.4g}, replaces "
+                f"the config's {fill_config:.4g} (a condition's fitted values define it)"
+            )
         d = rec.get("segregation_options")
         if options is not None and d is not None:
             try:

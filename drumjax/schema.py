@@ -325,7 +325,14 @@ FIT_SCHEMA = {
         "string",
         default="lm",
         choices=OPTIMIZERS,
-        doc="Levenberg-Marquardt (optimistix), L-BFGS or Adam (optax)",
+        doc="Levenberg-Marquardt, L-BFGS or Adam (optax), all through optimistix",
+    ),
+    "error_model": Key(
+        "string",
+        default="chi2",
+        choices=("chi2", "discrepancy"),
+        doc="chi2: errors as measured, standard errors scaled by χ²/dof; discrepancy: a model "
+        "discrepancy per observation kind fitted by maximum likelihood, errors not rescaled",
     ),
     "max_steps": Key("integer", default=200, low=1, high=1000000, doc="iteration limit"),
     "rtol": Key("number", default=1e-8, low=0.0, doc="relative tolerance on θ and χ²"),

@@ -24,10 +24,8 @@ import optimistix as optx
 
 from .closures import Material, PackingConstants
 from .errors import ComputationError, InputError
-from .flow import make_flow
-from .geometry import DrumGeometry
+from .fitting.parameters import Parametrisation
 from .model import DrumModel
-from .profiles import PaperSurfaceVelocity, Spline
 from .segregation.options import SegregationOptions, as_options
 
 __all__ = [
@@ -105,17 +103,13 @@ def model_at(base: DrumModel, x: dict, lambda_knots) -> DrumModel:
         fluid_density=mat0.fluid_density,
         packing=packing,
     )
-    geo = DrumGeometry(base.geometry.radius, x["fill"])
-    lam = Spline(lambda_knots, jnp.stack([x[f"Lambda[{k:g}]"] for k in lambda_knots]))
-    omega = x["rpm"] * (2.0 * jnp.pi / 60.0)
-    flow = make_flow(geo, omega, lam, PaperSurfaceVelocity(x["u_m_m_s"]))
-    perc = eqx.tree_at(
-        lambda p: (p.material, p.prefactor), base.percolation, (mat, x["percolation_prefactor"])
-    )
-    diff = eqx.tree_at(
-        lambda d: (d.material, d.prefactor), base.diffusion, (mat, x["diffusion_prefactor"])
-    )
-    return DrumModel(flow, mat, perc, diff, base.repose_angle, base.friction_angle)
+    perc = eqx.tree_at(lambda p: p.material, base.percolation, mat)
+    diff = eqx.tree_at(lambda d: d.material, base.diffusion, mat)
+    m = DrumModel(base.flow, mat, perc, diff, base.repose_angle, base.friction_angle)
+    # The flow and the prefactors through the fit's own parameter map, so that a sensitivity
+    # at fitted values is the fitted model.
+    par = Parametrisation((), ("c",), tuple(lambda_knots), 0.0, "paper", (), True)
+    return par.apply(x, m, "c")[0]
 
 
 def headline_outputs(model: DrumModel, options: SegregationOptions | None = None) -> dict:
@@ -224,11 +218,14 @@ def fit_influence(problem, result):
     h_ii = [J (JᵀJ)⁻¹ Jᵀ]_ii. From θ* solving Jᵀ r = 0 with r = (model − y)/σ."""
     th = jnp.asarray(result.theta)
     fixed = jnp.asarray([result.fixed[p.name] for p in problem.par.params if not p.free])
+    from .fitting.observations import KINDS
+
     # The fit's own compiled Jacobian, not an eager re-trace of the solve.
-    J = np.asarray(problem.compiled()[1](th, fixed))
+    tau = [result.tau.get(k, 0.0) for k in KINDS] if result.tau else None
+    J = np.asarray(problem.jacobian(th, fixed, tau))
     n = problem.n_data
     Jd = J[:n]
-    sigma = np.concatenate([part[-1] for c in problem.conditions for _, part in c.obs.parts()])
+    sigma = problem.sigmas() if result.sigma_total is None else np.asarray(result.sigma_total)
     A = np.linalg.pinv(J.T @ J)
     dtheta_dy = A @ Jd.T / sigma[None, :]
     G = np.asarray(jax.jacfwd(lambda t: problem.physical(t, fixed))(th))

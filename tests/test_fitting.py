@@ -75,8 +75,7 @@ def test_covariance_comes_from_the_jacobian_at_the_optimum(prob):
     """LM's covariance reuses the solver's linearisation at its last accepted point: it must
     equal (JᵀJ)⁻¹ χ²_red with J the forward-mode Jacobian at the returned θ."""
     r = fit(prob)
-    _, jac = prob.compiled()
-    J = np.asarray(jac(jnp.asarray(r.theta), prob.par.fixed_values()))
+    J = np.asarray(prob.jacobian(jnp.asarray(r.theta)))
     ref = np.linalg.pinv(J.T @ J) * r.chi2 / r.dof
     np.testing.assert_allclose(r.covariance_theta, ref, rtol=1e-8)
 
@@ -117,11 +116,13 @@ def test_multistart_uses_the_documented_starts_and_keeps_the_best(prob, capsys):
     r = fit_multistart(prob, starts=3, progress=True)
     assert len(r.starts) == 3
     assert r.chi2 == pytest.approx(min(s["chi2"] for s in r.starts))
-    # One compiled solve serves every start, and each start's steps carry its own label.
+    # One compiled solve serves every start; each start's steps follow its own header.
     err = capsys.readouterr().err
-    for k in range(3):
-        assert f"[start {k}] step" in err
-    assert "rejected  " not in err  # rejected steps are counted, not printed
+    heads = [err.index(f"[start {k}]") for k in range(3)]
+    assert heads == sorted(heads)
+    for a, b in zip(heads, [*heads[1:], len(err)], strict=True):
+        assert "    step " in err[a:b]
+    assert "rejected so far" in err
     with pytest.raises(ValueError, match="between 1 and 5"):
         start_points(prob.par, 6)
 
@@ -304,12 +305,11 @@ def test_concentration_residual_jacobian_matches_central_differences():
     )
     opts = dj.DEFAULT_OPTIONS.replace(nx=12, n_active=3, n_passive=3)
     prob = Problem(par, (Condition("c", truth, obs, opts),))
-    fn, jac = prob.compiled()
     th = prob.par.theta0() + jnp.asarray([0.2, -0.1])
     fx = prob.par.fixed_values()
-    J = np.asarray(jac(th, fx))
+    J = np.asarray(prob.jacobian(th, fx))
     h = 1e-6
-    f = jax.jit(fn)
+    f = jax.jit(lambda t, fx: prob.residuals(t, fx))
     fd = np.stack(
         [
             (np.asarray(f(th.at[i].add(h), fx)) - np.asarray(f(th.at[i].add(-h), fx))) / (2 * h)
@@ -319,3 +319,89 @@ def test_concentration_residual_jacobian_matches_central_differences():
     )
     assert np.abs(J).max() > 0.1
     np.testing.assert_allclose(J, fd, atol=1e-6 * np.abs(fd).max())
+
+
+def test_a_second_data_set_of_the_same_structure_does_not_recompile(prob):
+    """The data are traced arguments: refitting other observations (and other start values
+    and fixed values) of the same shapes reuses the compiled solve and Jacobian."""
+    from drumjax.fitting.objective import TRACES
+
+    fit(prob)
+    prob.jacobian(prob.par.theta0())
+    before = dict(TRACES)
+    other = _problem(_obs(_truth_model(_base(), u_m=0.22), seed=31))
+    assert other is not prob and other.n_data == prob.n_data
+    r = fit(other)
+    other.jacobian(other.par.theta0())
+    assert r.converged and abs(r.values["u_m_m_s"] - 0.22) < 3 * r.stderr["u_m_m_s"]
+    assert dict(TRACES) == before
+    # A different structure (one more free group) does compile anew.
+    fit(_problem(other.conditions[0].obs, free=("Lambda", "u_s", "fill")))
+    assert TRACES["lm"] == before["lm"] + 1
+
+
+def test_ml_discrepancy_of_known_residuals():
+    from drumjax.fitting import ml_discrepancy
+
+    rng = np.random.default_rng(4)
+    sigma = rng.uniform(0.5, 1.5, 20000)
+    e = rng.normal(0.0, np.sqrt(sigma**2 + 0.8**2))
+    assert ml_discrepancy(e, sigma) == pytest.approx(0.8, rel=0.03)
+    # Residuals no larger than their errors: no discrepancy.
+    assert ml_discrepancy(rng.normal(0.0, 0.5 * sigma), sigma) == 0.0
+    assert ml_discrepancy([], []) == 0.0
+
+
+def test_discrepancy_fit_recovers_an_added_discrepancy():
+    """Velocity data with an extra N(0, τ²) scatter that their errors do not report: the
+    discrepancy fit finds τ, the other kinds stay near zero, and the standard errors grow to
+    cover the truth where the χ² mode's did not need to."""
+    m = _truth_model(_base())
+    t = synthetic_profiles(m, seed=5)
+    rng = np.random.default_rng(6)
+    tau_true = 0.01
+    vel = dict(t["velocity"])
+    vel["u_m_s"] = np.asarray(vel["u_m_s"]) + rng.normal(0.0, tau_true, len(vel["u_m_s"]))
+    obs = observations_from_tables(vel, t["surface"], t["delta"])
+    prob = _problem(obs)
+    plain = fit(prob)
+    r = fit(prob, error_model="discrepancy")
+    assert r.converged and r.error_model == "discrepancy"
+    assert r.tau["velocity"] == pytest.approx(tau_true, rel=0.25)
+    med = np.median(obs.surface[2])
+    assert r.tau["surface"] < med
+    assert any("cannot follow the velocity data" in w for w in r.warnings)
+    # The velocity kind no longer dominates: its χ²/n is near one.
+    kinds = np.array([k for _, k in prob.labels()])
+    vel_rows = kinds == "velocity"
+    assert np.mean(r.residuals[: vel_rows.size][vel_rows] ** 2) == pytest.approx(1.0, abs=0.15)
+    assert np.mean(plain.residuals[: vel_rows.size][vel_rows] ** 2) > 2.0
+    truth = dict(zip(r.names, [*LAM, 0.2], strict=True))
+    hits = sum(abs(r.values[n] - v) < 2 * r.stderr[n] for n, v in truth.items())
+    assert hits >= 5
+    # Multi-start and reports compare −2 ln L, which includes the discrepancy's log term.
+    assert r.neg2_log_likelihood > r.chi2_total
+
+
+def test_parametrisation_round_trips_and_applies_like_the_fit(prob):
+    from drumjax.fitting import Parametrisation, apply_params
+
+    par = prob.par
+    back = Parametrisation.from_dict(par.to_dict())
+    assert back == par
+    assert [p.value for p in back.params] == [p.value for p in par.params]
+    r = fit(prob)
+    rec = {
+        "_path": "params.json",
+        "parametrisation": par.to_dict(),
+        "values": r.values,
+        "fixed": r.fixed,
+    }
+    base = prob.conditions[0].base
+    m, applied = apply_params(base, rec)
+    fitted = prob.models(jnp.asarray(r.theta))["c"]
+    x = jnp.linspace(0.0, 2 * float(base.geometry.half_chord), 9)
+    np.testing.assert_allclose(m.flow.delta(x), fitted.flow.delta(x), rtol=1e-12)
+    assert "fill" in applied and "u_m_m_s" in applied
+    with pytest.raises(ValueError, match="no such condition"):
+        par.apply(par.values(jnp.asarray(r.theta)), base, "other")

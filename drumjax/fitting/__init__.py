@@ -4,28 +4,28 @@
   default uncertainties;
 - :mod:`.parameters`: Λ knots, u_m or u_s knots, k_D, k_p, fill and a repose-angle offset,
   bounded by smooth transforms, fixed or free, shared or per condition, with Gaussian priors;
-- :mod:`.core`: weighted least squares through the forward model (the implicit steady solve
-  for concentrations), by Levenberg-Marquardt (optimistix), L-BFGS or Adam (optax), multi-start,
-  Gauss-Newton covariance and profile likelihoods;
+- :mod:`.objective`: the weighted residuals as a pure function of (θ, args), the data traced;
+- :mod:`.optimise`: Levenberg-Marquardt, L-BFGS or Adam through optimistix, multi-start, the
+  discrepancy error model and profile likelihoods;
+- :mod:`.uncertainty`: Gauss-Newton covariance, weak directions, ML discrepancies;
 - :mod:`.config`, :mod:`.report`: `drumjax fit` configs and outputs, and `predict --params`;
 - :mod:`.kinetics`: first- and zeroth-order fits to a segregation index I(t).
 """
 
 from .config import CONDITION_SCHEMA, FIT_SCHEMA, load_fit_problem, run_fit_config
-from .core import (
+from .kinetics import fit_kinetics
+from .objective import Condition, FitArgs, Problem, condition_residuals, residuals
+from .observations import ObservationError, Observations, observations_from_tables, read_profiles
+from .optimise import (
+    ERROR_MODELS,
     OPTIMIZERS,
-    Condition,
     FitError,
     FitResult,
-    Problem,
-    condition_residuals,
     fit,
     fit_multistart,
     profile_likelihood,
     start_points,
 )
-from .kinetics import fit_kinetics
-from .observations import ObservationError, Observations, observations_from_tables, read_profiles
 from .parameters import GROUPS, Param, Parametrisation, build_parametrisation
 from .report import (
     FIT_FILES,
@@ -35,9 +35,14 @@ from .report import (
     read_params,
     write_fit_outputs,
 )
+from .uncertainty import ml_discrepancy
 
 __all__ = [
     "CONDITION_SCHEMA",
+    "ERROR_MODELS",
+    "FitArgs",
+    "ml_discrepancy",
+    "residuals",
     "FIT_SCHEMA",
     "GROUPS",
     "OPTIMIZERS",

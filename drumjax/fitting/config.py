@@ -17,7 +17,7 @@ from ..config import (
 )
 from ..schema import CONDITION_SCHEMA, FIT_SCHEMA
 from ..schema import validate_sections as _validate
-from .core import Condition, Problem
+from .objective import Condition, Problem
 from .observations import PROFILE_TABLES, ObservationError, read_profiles
 from .parameters import build_parametrisation
 
@@ -197,7 +197,7 @@ def load_fit_problem(path):
 def run_fit_config(path, progress=None):
     """Load a fit config and fit it (multi-start if asked, then the profile likelihood if
     asked). Returns (FitResult, Problem, cfg, hashes, profile or None)."""
-    from .core import fit_multistart, profile_likelihood
+    from .optimise import fit_multistart, profile_likelihood
 
     problem, cfg, hashes = load_fit_problem(path)
     f = cfg["fit"]
@@ -208,6 +208,7 @@ def run_fit_config(path, progress=None):
         atol=f["atol"],
         max_steps=f["max_steps"],
         learning_rate=f["learning_rate"],
+        error_model=f["error_model"],
     )
     res = fit_multistart(problem, starts=f["starts"], progress=show, **kw)
     prof = None

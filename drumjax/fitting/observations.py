@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import hashlib
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
+import equinox as eqx
 import numpy as np
 
 from ..errors import InputError, read_text, rows, show
@@ -50,14 +50,38 @@ class ObservationError(InputError):
     """A profile table is missing, empty, or has the wrong columns or units."""
 
 
-@dataclass(frozen=True)
-class Observations:
-    """Measured profiles in the bed frame (SI): each entry is a tuple of equal-length arrays."""
+class Observations(eqx.Module):
+    """Measured profiles in the bed frame (SI): each entry is a tuple of equal-length arrays.
+
+    The arrays are pytree leaves, so a compiled fit objective takes them as traced arguments: a
+    second data set of the same sizes reuses its compilation. ``concentration_cells`` holds the
+    distinct s and η of the concentration rows and each row's index into them."""
 
     velocity: tuple = ()  # (x_m, y_m, u_m_s, sigma_m_s)
     surface: tuple = ()  # (x_m, us_m_s, sigma_m_s)
     delta: tuple = ()  # (x_m, delta_m, sigma_m)
     concentration: tuple = ()  # (x_over_2L, y_over_Hw, C, sigma)
+    concentration_cells: tuple = ()  # (s unique, η unique, row index into s, into η)
+
+    def __init__(self, velocity=(), surface=(), delta=(), concentration=()):
+        def arrays(part):
+            return tuple(np.asarray(a, float) for a in part)
+
+        self.velocity = arrays(velocity)
+        self.surface = arrays(surface)
+        self.delta = arrays(delta)
+        self.concentration = arrays(concentration)
+        if self.concentration:
+            sv, eta = self.concentration[:2]
+            su, eu = np.unique(sv), np.unique(eta)
+            self.concentration_cells = (
+                su,
+                eu,
+                np.searchsorted(su, sv).astype(np.int32),
+                np.searchsorted(eu, eta).astype(np.int32),
+            )
+        else:
+            self.concentration_cells = ()
 
     def parts(self):
         """(kind, tuple) for every kind present, in the residual order."""
@@ -65,6 +89,11 @@ class Observations:
 
     def count(self):
         return sum(len(p[0]) for _, p in self.parts())
+
+    def sigmas(self):
+        """The measurement errors of every row, in the residual order (numpy)."""
+        parts = [np.asarray(p[-1]) for _, p in self.parts()]
+        return np.concatenate(parts) if parts else np.zeros(0)
 
 
 def _default_sigma(value, err, rel=0.05, floor=1e-4):

@@ -12,7 +12,7 @@ conditions; condition-level ones (u_m or the u_s knots, Λ when not shared, fill
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import equinox as eqx
 import jax
@@ -34,17 +34,51 @@ FILL_BOUNDS = (0.02, 0.49)
 @dataclass(frozen=True)
 class Param:
     """One parameter: its physical start value, transform, bounds, group, condition (None for
-    shared), whether it is free, and an optional Gaussian prior (mean, sd) in physical units."""
+    shared), whether it is free, and an optional Gaussian prior (mean, sd) in physical units.
+
+    The value and the prior are data, not structure: they are left out of equality and hashing,
+    so two fits that differ only in them share one compiled objective (both reach it traced)."""
 
     name: str
-    value: float
+    value: float = field(compare=False)
     transform: str  # "logit", "log" or "identity"
     group: str
     condition: str | None = None
     low: float = -np.inf
     high: float = np.inf
     free: bool = True
-    prior: tuple | None = None
+    prior: tuple | None = field(default=None, compare=False)
+    has_prior: bool = field(init=False, default=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "has_prior", self.prior is not None)
+
+    def to_dict(self):
+        return {
+            "name": self.name,
+            "value": float(self.value),
+            "transform": self.transform,
+            "group": self.group,
+            "condition": self.condition,
+            "low": _finite_or_none(self.low),
+            "high": _finite_or_none(self.high),
+            "free": self.free,
+            "prior": None if self.prior is None else list(self.prior),
+        }
+
+    @classmethod
+    def from_dict(cls, d):
+        return cls(
+            d["name"],
+            float(d["value"]),
+            d["transform"],
+            d["group"],
+            d["condition"],
+            -np.inf if d["low"] is None else float(d["low"]),
+            np.inf if d["high"] is None else float(d["high"]),
+            bool(d["free"]),
+            None if d["prior"] is None else tuple(map(float, d["prior"])),
+        )
 
     def to_theta(self, v):
         v = np.asarray(v, float)
@@ -71,6 +105,10 @@ class Param:
         if self.transform == "logit" and not self.low < v < self.high:
             return f"{self.name} = {v}: must lie in ({self.low:g}, {self.high:g})"
         return None
+
+
+def _finite_or_none(v):
+    return float(v) if np.isfinite(v) else None
 
 
 @dataclass(frozen=True)
@@ -128,6 +166,13 @@ class Parametrisation:
                 j += 1
         return out
 
+    def priors(self):
+        """(index, mean, sd) arrays of the parameters with a Gaussian prior, in parameter order."""
+        k = [i for i, p in enumerate(self.params) if p.prior is not None]
+        mu = np.asarray([self.params[i].prior[0] for i in k], float)
+        sd = np.asarray([self.params[i].prior[1] for i in k], float)
+        return k, mu, sd
+
     def with_fixed(self, name, value):
         """The same parametrisation with ``name`` fixed at ``value`` (profile likelihoods)."""
         ps = tuple(
@@ -166,20 +211,73 @@ class Parametrisation:
             return LogSpline(self.us_knots, jnp.stack([vals[n] for n in names]))
         return None
 
-    def model(self, vals: dict, cond: str, base: DrumModel) -> DrumModel:
-        """The DrumModel of condition ``cond`` for physical values ``vals``."""
-        geo = base.geometry
-        fill_key = self._key("fill", cond, False)
+    def apply(self, vals: dict, base: DrumModel, cond: str | None = None):
+        """``base`` with the physical values ``vals`` applied; returns (model, names applied).
+
+        The one map from fitted values to a model, used by fit, predict and sensitivity. The
+        material-level values (k_D, k_p, shared Λ) always apply. With ``cond`` (a condition
+        of this parametrisation) its own values apply too, fixed or free: Λ when not shared,
+        u_m or the u_s knots, and the fill. An ``rpm`` entry in ``vals`` sets ω."""
+        if cond is not None and cond not in self.conditions:
+            raise InputError(
+                f"condition {cond!r}: no such condition in the fit ({', '.join(self.conditions)})"
+            )
+        applied = []
+        geo, flow = base.geometry, base.flow
+        omega = flow.omega
+        if "rpm" in vals:
+            omega = vals["rpm"] * (2.0 * jnp.pi / 60.0)
+            applied.append("rpm")
+        lam = flow.Lambda
+        if self.share_lambda or cond is not None:
+            names = self.lambda_names(cond or self.conditions[0])
+            lam = self.lambda_profile(vals, cond or self.conditions[0])
+            applied += names
+        us = flow.surface_velocity
+        if cond is not None and self.surface != "none":
+            us = self.us_profile(vals, cond)
+            applied += self.us_names(cond)
+        fill_key = self._key("fill", cond, False) if cond is not None else None
         if fill_key in vals:
             geo = DrumGeometry(geo.radius, vals[fill_key])
-        flow = make_flow(
-            geo, base.flow.omega, self.lambda_profile(vals, cond), self.us_profile(vals, cond)
+            applied.append(fill_key)
+        m = eqx.tree_at(
+            lambda m: m.flow, base, make_flow(geo, omega, lam, us), is_leaf=lambda x: x is None
         )
-        m = eqx.tree_at(lambda m: m.flow, base, flow)
-        return eqx.tree_at(
+        m = eqx.tree_at(
             lambda m: (m.diffusion.prefactor, m.percolation.prefactor),
             m,
             (vals["diffusion_prefactor"], vals["percolation_prefactor"]),
+        )
+        applied += ["diffusion_prefactor", "percolation_prefactor"]
+        return m, applied
+
+    def to_dict(self):
+        """The parametrisation as JSON-ready data; :meth:`from_dict` inverts it."""
+        return {
+            "conditions": list(self.conditions),
+            "lambda_knots": list(self.lambda_knots),
+            "lambda_min": self.lambda_min,
+            "surface_velocity": self.surface,
+            "us_knots": list(self.us_knots),
+            "share_lambda": self.share_lambda,
+            "groups": {p.name: p.group for p in self.params},
+            "condition_of": {p.name: p.condition for p in self.params},
+            "params": [p.to_dict() for p in self.params],
+        }
+
+    @classmethod
+    def from_dict(cls, d):
+        """Inverse of :meth:`to_dict`. A params.json written before ``params`` was recorded
+        gives the structure only (enough for :meth:`apply`)."""
+        return cls(
+            tuple(Param.from_dict(p) for p in d.get("params", ())),
+            tuple(d["conditions"]),
+            tuple(float(k) for k in d["lambda_knots"]),
+            float(d["lambda_min"]),
+            d["surface_velocity"],
+            tuple(float(k) for k in d["us_knots"]),
+            bool(d["share_lambda"]),
         )
 
     def repose_offset(self, vals, cond):

@@ -12,8 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError, read_text
-from .core import FitResult, Problem
+from .objective import Problem
 from .observations import UNITS
+from .optimise import FitResult
 
 __all__ = [
     "fit_record",
@@ -23,6 +24,10 @@ __all__ = [
     "read_params",
     "band",
 ]
+
+
+def _sigma_total(result, sigma):
+    return sigma if result.sigma_total is None else np.asarray(result.sigma_total)
 
 
 def band(problem: Problem, result: FitResult, fn):
@@ -51,11 +56,18 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
     for c in cfg["fit"].get("conditions", []):
         c["profiles_dir"] = os.path.relpath(c["profiles_dir"], base_dir)
     labels = problem.labels()
+    sigma = problem.sigmas()
+    s_tot = _sigma_total(result, sigma)
     per = {}
-    for (cname, kind), r in zip(labels, result.residuals[: len(labels)], strict=True):
-        d = per.setdefault(cname, {}).setdefault(kind, {"n": 0, "chi2": 0.0})
+    for (cname, kind), r, s0, s1 in zip(
+        labels, result.residuals[: len(labels)], sigma, s_tot, strict=True
+    ):
+        d = per.setdefault(cname, {}).setdefault(
+            kind, {"n": 0, "chi2": 0.0, "chi2_measurement_only": 0.0}
+        )
         d["n"] += 1
         d["chi2"] += float(r**2)
+        d["chi2_measurement_only"] += float((r * s1 / s0) ** 2)
     return {
         "drumjax_version": __version__,
         "names": result.names,
@@ -77,16 +89,10 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "starts": result.starts,
         "warnings": result.warnings,
         "profile_likelihood": profile,
-        "parametrisation": {
-            "conditions": list(par.conditions),
-            "lambda_knots": list(par.lambda_knots),
-            "lambda_min": par.lambda_min,
-            "surface_velocity": par.surface,
-            "us_knots": list(par.us_knots),
-            "share_lambda": par.share_lambda,
-            "groups": {p.name: p.group for p in par.params},
-            "condition_of": {p.name: p.condition for p in par.params},
-        },
+        "error_model": result.error_model,
+        "discrepancy": result.tau,
+        "neg2_log_likelihood": result.neg2_log_likelihood,
+        "parametrisation": par.to_dict(),
         "segregation_options": problem.conditions[0].options.to_dict(),
         "discretisation_check": discretisation_check(problem, result),
         "input_sha256": hashes,
@@ -110,6 +116,7 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
     models = problem.models(jnp.asarray(result.theta))
     labels = problem.labels()
     r = np.asarray(result.residuals)[: len(labels)]
+    s_tot = _sigma_total(result, problem.sigmas())
     out = {}
     for c in problem.conditions:
         if not c.obs.concentration:
@@ -119,7 +126,7 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
         m = models[c.name]
         # On the fit's own grid the model values are in the residuals, (C - data)/σ.
         mine = np.array([lab == (c.name, "concentration") for lab in labels])
-        vals = [cd + r[mine] * sig]
+        vals = [cd + r[mine] * s_tot[mine]]
         sol = solve_steady(m, c.options.refined(factor))
         prof = np.asarray(column_profiles(sol, m, jnp.asarray(su), jnp.asarray(eu)))
         vals.append(prof[np.searchsorted(su, sv), np.searchsorted(eu, eta)])
@@ -150,6 +157,7 @@ def predicted_table(problem: Problem, result: FitResult):
     import pandas as pd
 
     models = problem.models(jnp.asarray(result.theta))
+    s_tot = _sigma_total(result, problem.sigmas())
     rows = []
     i = 0
     for c in problem.conditions:
@@ -158,6 +166,7 @@ def predicted_table(problem: Problem, result: FitResult):
         for kind, part in c.obs.parts():
             n = len(part[0])
             r = result.residuals[i : i + n]
+            st = s_tot[i : i + n]
             i += n
             if kind == "velocity":
                 x, y, val, s = part
@@ -181,7 +190,8 @@ def predicted_table(problem: Problem, result: FitResult):
                         "y_over_Hw": eta,
                         "measured": val,
                         "sigma": s,
-                        "predicted": val + r * s,
+                        "sigma_total": st,
+                        "predicted": val + r * st,
                         "weighted_residual": r,
                     }
                 )
@@ -380,62 +390,21 @@ def read_params(path) -> dict:
 
 
 def apply_params(model, params_path, condition=None):
-    """``model`` with the fitted values of a params.json applied: the material-level ones (k_D,
-    k_p, shared Λ) always, the condition-level ones (u_s, Λ, fill) of ``condition`` when given
-    (or of the only condition). Returns (model, names applied)."""
-    import equinox as eqx
-
-    from ..flow import make_flow
-    from ..geometry import DrumGeometry
+    """``model`` with the fitted values of a params.json applied by the fit's own parameter
+    map (:meth:`Parametrisation.apply`): the material-level ones (k_D, k_p, shared Λ) always,
+    the condition-level ones (u_s, Λ, fill) of ``condition`` when given (or of the only
+    condition). Returns (model, names applied)."""
     from .parameters import Parametrisation
 
     rec = read_params(params_path) if not isinstance(params_path, dict) else params_path
     path = rec["_path"]
-    pz = rec["parametrisation"]
-    values = {**rec["fixed"], **rec["values"]}
-    conds = pz["conditions"]
+    par = Parametrisation.from_dict(rec["parametrisation"])
+    conds = par.conditions
     if condition is None and len(conds) == 1:
         condition = conds[0]
     if condition is not None and condition not in conds:
         raise InputError(
             f"{path}: --condition {condition!r}: no such condition in the fit ({', '.join(conds)})"
         )
-    par = Parametrisation(
-        (),
-        tuple(conds),
-        tuple(pz["lambda_knots"]),
-        pz["lambda_min"],
-        pz["surface_velocity"],
-        tuple(pz["us_knots"]),
-        pz["share_lambda"],
-    )
-    applied = []
-    vals = {k: jnp.asarray(v) for k, v in values.items()}
-    flow, geo = model.flow, model.geometry
-    lam_names = (
-        par.lambda_names(condition)
-        if condition
-        else (par.lambda_names(conds[0]) if pz["share_lambda"] else [])
-    )
-    lam = flow.Lambda
-    if lam_names:
-        lam = par.lambda_profile(vals, condition or conds[0])
-        applied += lam_names
-    us = flow.surface_velocity
-    if condition is not None and pz["surface_velocity"] != "none":
-        us = par.us_profile(vals, condition)
-        applied += par.us_names(condition)
-    fill_key = par._key("fill", condition, False) if condition else None
-    if fill_key in rec["values"]:
-        geo = DrumGeometry(geo.radius, vals[fill_key])
-        applied.append(fill_key)
-    m = eqx.tree_at(
-        lambda m: m.flow, model, make_flow(geo, flow.omega, lam, us), is_leaf=lambda x: x is None
-    )
-    m = eqx.tree_at(
-        lambda m: (m.diffusion.prefactor, m.percolation.prefactor),
-        m,
-        (vals["diffusion_prefactor"], vals["percolation_prefactor"]),
-    )
-    applied += ["diffusion_prefactor", "percolation_prefactor"]
-    return m, applied
+    vals = {k: jnp.asarray(v) for k, v in {**rec["fixed"], **rec["values"]}.items()}
+    return par.apply(vals, model, condition)

@@ -1,0 +1,469 @@
+"""Minimising the fit objective and the uncertainties at the optimum.
+
+Optimisers: Levenberg-Marquardt (the default), L-BFGS and Adam, all through optimistix
+(``optx.least_squares``, ``optx.minimise`` with ``optx.LBFGS`` and ``optx.OptaxMinimiser``).
+Each runs as one compiled function of (θ₀, args): a new data set, start point or error-model
+update of the same problem structure reuses the compilation. With the ``discrepancy`` error
+model, θ and the discrepancy τ_k of each observation kind are fitted jointly by maximum
+likelihood (alternating: θ by least squares at fixed τ, then each τ_k in closed form).
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+import time
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ..errors import ComputationError, InputError
+from ..schema import OPTIMIZERS
+from .objective import FAILED_SOLVE_RESIDUAL, TRACES, FitArgs, Problem, residuals
+from .observations import KINDS
+from .parameters import Parametrisation
+from .uncertainty import (
+    ERROR_MODELS,
+    gauss_newton_covariance,
+    ml_discrepancy,
+    weak_directions,
+)
+
+__all__ = [
+    "FitResult",
+    "FitError",
+    "fit",
+    "fit_multistart",
+    "start_points",
+    "profile_likelihood",
+    "OPTIMIZERS",
+    "ERROR_MODELS",
+]
+
+
+class FitError(ComputationError):
+    """The fit could not be carried out (non-finite residuals, a failed solve at the optimum)."""
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Fitted parameters (physical) with standard errors and correlations, the weighted
+    residuals, χ² (data only, and with priors), the degrees of freedom, the optimiser's steps,
+    model evaluations, whether it converged or why it stopped, and warnings. ``tau`` is the
+    discrepancy per observation kind (zero for the plain χ² error model) and ``sigma_total``
+    the error each data residual is divided by."""
+
+    theta: np.ndarray
+    names: list
+    values: dict
+    stderr: dict
+    correlation: np.ndarray
+    covariance_theta: np.ndarray
+    residuals: np.ndarray
+    chi2: float
+    chi2_total: float
+    dof: int
+    steps: int
+    evaluations: int
+    converged: bool
+    stop_reason: str
+    optimizer: str
+    wall_s: float
+    warnings: list
+    fixed: dict
+    starts: list = field(default_factory=list)
+    error_model: str = "chi2"
+    tau: dict = field(default_factory=dict)
+    sigma_total: np.ndarray | None = None
+    neg2_log_likelihood: float = float("nan")
+
+    @property
+    def reduced_chi2(self):
+        return self.chi2 / max(self.dof, 1)
+
+
+def _print_step(step, chi2, accepted, n_accepted):
+    if accepted:
+        print(
+            f"    step {int(step):4d}  chi2 {float(chi2):.6g}  "
+            f"({int(step) + 1 - int(n_accepted)} rejected so far)  {time.strftime('%H:%M:%S')}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def _verbose_lm(**kw):
+    # Stateless: the compiled solve is shared by every run, so it prints no run label or
+    # start time; the driver prints those around it.
+    jax.debug.callback(
+        _print_step,
+        kw["num_steps"][1],
+        2.0 * kw["loss_this_step"][1],
+        kw["steps_since_acceptance"][1] == 0,
+        kw["accepted_steps"][1],
+    )
+
+
+def _print_loss(step, chi2):
+    if step % 50 == 0:
+        print(
+            f"    step {int(step):4d}  chi2 {float(chi2):.6g}  {time.strftime('%H:%M:%S')}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def _verbose_min(**kw):
+    step = kw["num_steps"][1] if "num_steps" in kw else 0
+    jax.debug.callback(_print_loss, step, 2.0 * kw["loss_this_step"][1])
+
+
+def _lm_impl(theta0, args, solver, max_steps):
+    TRACES["lm"] += 1
+    sol = optx.least_squares(
+        residuals, solver, theta0, args=args, max_steps=max_steps, throw=False
+    )
+    return sol.value, sol.result, sol.stats["num_steps"], sol.state.f_info.jac.as_matrix()
+
+
+def _loss(theta, args):
+    r = residuals(theta, args)
+    return 0.5 * jnp.sum(r**2)
+
+
+def _min_impl(theta0, args, solver, max_steps):
+    TRACES["minimise"] += 1
+    sol = optx.minimise(_loss, solver, theta0, args=args, max_steps=max_steps, throw=False)
+    return sol.value, sol.result, sol.stats["num_steps"]
+
+
+_lm_solve = eqx.filter_jit(_lm_impl)
+_min_solve = eqx.filter_jit(_min_impl)
+
+
+@functools.lru_cache(maxsize=8)
+def _adam(learning_rate):
+    # One transformation object per learning rate: optax builds closures, and a new closure
+    # would make the compiled minimiser a new function.
+    import optax
+
+    return optax.adam(learning_rate)
+
+
+def _why(result, max_steps, method):
+    if result == optx.RESULTS.successful:
+        return True, f"converged ({method}: optimistix Cauchy test on θ and χ²)"
+    if result == optx.RESULTS.nonlinear_max_steps_reached:
+        return False, f"hit the iteration limit (max_steps = {max_steps})"
+    return False, f"stopped: {optx.RESULTS[result]!s}"
+
+
+def _optimise(args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress):
+    """One run of the optimiser at fixed args; returns (θ, steps, evaluations, converged,
+    why, J or None)."""
+    if optimizer == "lm":
+        solver = optx.LevenbergMarquardt(
+            rtol=rtol, atol=atol, verbose=_verbose_lm if progress else False
+        )
+        th, res, steps, J = _lm_solve(theta0, args, solver, max_steps)
+        ok, why = _why(res, max_steps, "Levenberg-Marquardt")
+        return th, int(steps), int(steps) + 1, ok, why, J
+    verbose = _verbose_min if progress else False
+    if optimizer == "lbfgs":
+        solver = optx.LBFGS(rtol=rtol, atol=atol, verbose=verbose)
+    else:
+        solver = optx.OptaxMinimiser(_adam(float(learning_rate)), rtol, atol, verbose=verbose)
+    th, res, steps = _min_solve(theta0, args, solver, max_steps)
+    ok, why = _why(res, max_steps, optimizer)
+    return th, int(steps), int(steps) + 1, ok, why, None
+
+
+def _say(progress, label, msg):
+    if progress:
+        print(f"  [{label}] {msg}", file=sys.stderr, flush=True)
+
+
+def _update_tau(problem, r, sigma_tot, tau):
+    """The ML discrepancy of every kind, given the weighted residuals ``r`` at fixed θ."""
+    labels = problem.labels()
+    e = np.asarray(r[: len(labels)]) * sigma_tot
+    sigma = problem.sigmas()
+    kinds = np.array([k for _, k in labels])
+    new = np.zeros(len(KINDS))
+    for i, k in enumerate(KINDS):
+        m = kinds == k
+        if m.any():
+            new[i] = ml_discrepancy(e[m], sigma[m])
+    return new
+
+
+def _sigma_total(problem, tau):
+    kinds = [k for _, k in problem.labels()]
+    t = np.asarray([tau[KINDS.index(k)] for k in kinds])
+    return np.sqrt(problem.sigmas() ** 2 + t**2)
+
+
+def fit(
+    problem: Problem,
+    theta0=None,
+    optimizer="lm",
+    rtol=1e-8,
+    atol=1e-10,
+    max_steps=200,
+    learning_rate=0.02,
+    progress=False,
+    label="fit",
+    fixed=None,
+    error_model="chi2",
+    tau=None,
+    max_discrepancy_updates=30,
+) -> FitResult:
+    """Minimise χ² from ``theta0`` (default: the parametrisation's start values) and compute
+    the Gauss-Newton covariance at the optimum, carried to the physical parameters through the
+    Jacobian of θ -> parameters. ``error_model`` "chi2" scales the covariance by χ²/dof;
+    "discrepancy" fits τ per observation kind (start ``tau``) with θ and does not rescale."""
+    if optimizer not in OPTIMIZERS:
+        raise InputError(f"optimizer must be one of {', '.join(OPTIMIZERS)}; got {optimizer!r}")
+    if error_model not in ERROR_MODELS:
+        raise InputError(
+            f"error_model must be one of {', '.join(ERROR_MODELS)}; got {error_model!r}"
+        )
+    par = problem.par
+    names = par.names()
+    n_data = problem.n_data
+    if n_data <= len(names):
+        raise InputError(f"{n_data} observations cannot pin down {len(names)} parameters")
+    theta0 = par.theta0() if theta0 is None else jnp.asarray(theta0, float)
+    tau = np.zeros(len(KINDS)) if tau is None else np.asarray(tau, float)
+    args = FitArgs.of(problem, fixed, tau)
+    fixed = args.fixed
+    _say(
+        progress,
+        label,
+        f"{n_data} observations, {len(names)} parameters, {optimizer}, error model "
+        f"{error_model}; the first fit of a problem structure compiles its residuals and "
+        "optimiser (seconds for flow data; 1-2 min with concentration on 2 cores) ...",
+    )
+    t0 = time.perf_counter()
+    th, steps, evals, ok, why, J = _optimise(
+        args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress
+    )
+    _say(progress, label, f"{why} after {steps} steps ({time.perf_counter() - t0:.1f} s)")
+    updates = 0
+    if error_model == "discrepancy":
+        for updates in range(1, max_discrepancy_updates + 1):
+            r = np.asarray(problem.residuals(th, fixed, tau))
+            if not np.all(np.isfinite(r)):
+                break
+            new = _update_tau(problem, r, _sigma_total(problem, tau), tau)
+            scale = np.array(
+                [
+                    np.median(problem.sigmas()[[k == kind for _, k in problem.labels()]])
+                    if kind in {k for _, k in problem.labels()}
+                    else 1.0
+                    for kind in KINDS
+                ]
+            )
+            moved = np.max(np.abs(new - tau) / scale)
+            tau = new
+            _say(
+                progress,
+                label,
+                "discrepancy update "
+                f"{updates}: "
+                + ", ".join(f"tau_{k} = {t:.3g}" for k, t in zip(KINDS, tau, strict=True) if t)
+                + f"; refitting θ (change {moved:.2g} of the median error) ...",
+            )
+            args = FitArgs.of(problem, fixed, tau)
+            th, s_, e_, ok, why, J = _optimise(
+                args, th, optimizer, rtol, atol, max_steps, learning_rate, progress
+            )
+            steps, evals = steps + s_, evals + e_
+            if moved < 1e-3:
+                break
+        else:
+            ok = False
+            why += f"; the discrepancy did not settle in {max_discrepancy_updates} updates"
+    r = np.asarray(problem.residuals(th, fixed, tau))
+    if not np.all(np.isfinite(r)):
+        raise FitError(f"fit produced non-finite residuals ({why}); check the data and the start")
+    if np.any(r == FAILED_SOLVE_RESIDUAL):
+        from ..segregation import solve_steady
+
+        # Eagerly, so that the failed steady solve raises with its residual history.
+        for c, m in zip(problem.conditions, problem.models(th, fixed).values(), strict=True):
+            if c.obs.concentration:
+                solve_steady(m, c.options)
+        raise FitError("the steady segregation solve fails at the fitted parameters")
+    if J is None:
+        _say(progress, label, "the Jacobian at the optimum for the covariance ...")
+        J = problem.jacobian(th, fixed, tau)
+    J = np.asarray(J)
+    wall = time.perf_counter() - t0
+    chi2 = float(np.sum(r[:n_data] ** 2))
+    dof = n_data - len(names)
+    warnings = weak_directions(J.T @ J, names)
+    scale = chi2 / max(dof, 1) if error_model == "chi2" else 1.0
+    cov_theta = gauss_newton_covariance(J, scale)
+    G = np.asarray(jax.jacfwd(lambda t: problem.physical(t, fixed))(th))
+    cov = G @ cov_theta @ G.T
+    se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    safe = np.where(se > 0, se, 1.0)
+    corr = cov / np.outer(safe, safe)
+    vals = np.asarray(problem.physical(th, fixed))
+    fixed_d = dict(
+        zip([p.name for p in par.params if not p.free], np.asarray(fixed).tolist(), strict=True)
+    )
+    if error_model == "discrepancy":
+        sigma = problem.sigmas()
+        for k, t in zip(KINDS, tau, strict=True):
+            m = np.array([kk == k for _, kk in problem.labels()])
+            if m.any() and t > np.median(sigma[m]):
+                warnings.append(
+                    f"the model cannot follow the {k} data: its fitted discrepancy "
+                    f"tau = {t:.3g} is {t / np.median(sigma[m]):.1f} times their median "
+                    "measurement error"
+                )
+        why += f" ({updates} discrepancy updates)"
+    return FitResult(
+        theta=np.asarray(th),
+        names=names,
+        values=dict(zip(names, vals.tolist(), strict=True)),
+        stderr=dict(zip(names, se.tolist(), strict=True)),
+        correlation=corr,
+        covariance_theta=cov_theta,
+        residuals=r,
+        chi2=chi2,
+        chi2_total=float(np.sum(r**2)),
+        dof=dof,
+        steps=steps,
+        evaluations=evals,
+        converged=ok,
+        stop_reason=why,
+        optimizer=optimizer,
+        wall_s=wall,
+        warnings=warnings,
+        fixed=fixed_d,
+        error_model=error_model,
+        tau={k: float(t) for k, t in zip(KINDS, tau, strict=True)},
+        sigma_total=_sigma_total(problem, tau),
+        # −2 ln L up to a constant: χ² plus the discrepancy's log-determinant term, which is
+        # what the discrepancy fit maximises and what multi-start compares.
+        neg2_log_likelihood=float(
+            np.sum(r**2) + np.sum(np.log(_sigma_total(problem, tau) ** 2 / problem.sigmas() ** 2))
+        ),
+    )
+
+
+# The documented multi-start set: start k scales the start values of each group by these factors
+# (Λ knots are moved in the unconstrained coordinate instead, so they stay inside (Λ_min, 1)).
+START_LAMBDA_SHIFT = (0.0, -1.0, 1.0, -0.5, 0.5)
+START_SCALE = (1.0, 0.7, 1.4, 0.85, 1.2)
+
+
+def start_points(par: Parametrisation, n: int):
+    """The first ``n`` (≤ 5) documented starting points θ_k: start 0 is the configured start;
+    start k shifts the Λ knots by START_LAMBDA_SHIFT[k] in θ and scales u_m, u_s, k_D and k_p by
+    START_SCALE[k] (and the prefactors by its inverse)."""
+    if not 1 <= n <= len(START_SCALE):
+        raise InputError(f"starts must be between 1 and {len(START_SCALE)}; got {n}")
+    th0 = np.asarray(par.theta0())
+    out = []
+    for k in range(n):
+        th = th0.copy()
+        for i, p in enumerate(par.free):
+            if p.group == "Lambda":
+                th[i] += START_LAMBDA_SHIFT[k]
+            elif p.group == "u_s":
+                th[i] += np.log(START_SCALE[k])
+            elif p.group in ("diffusion_prefactor", "percolation_prefactor"):
+                th[i] -= np.log(START_SCALE[k])
+        out.append(jnp.asarray(th))
+    return out
+
+
+def fit_multistart(problem: Problem, starts=1, progress=False, **kw) -> FitResult:
+    """Fit from each of the documented start points; return the lowest-χ² result, with every
+    start's χ², steps and stop reason in ``result.starts``."""
+    results = []
+    for k, th0 in enumerate(start_points(problem.par, starts)):
+        try:
+            r = fit(problem, th0, progress=progress, label=f"start {k}", **kw)
+        except FitError as exc:
+            results.append((None, str(exc)))
+            continue
+        results.append((r, r.stop_reason))
+    good = [r for r, _ in results if r is not None]
+    if not good:
+        raise FitError("every start failed: " + "; ".join(m for _, m in results))
+    best = min(good, key=lambda r: r.neg2_log_likelihood)
+    summary = [
+        {
+            "start": k,
+            "chi2": None if r is None else r.chi2,
+            "steps": None if r is None else r.steps,
+            "converged": False if r is None else r.converged,
+            "stop_reason": m,
+        }
+        for k, (r, m) in enumerate(results)
+    ]
+    return FitResult(**{**best.__dict__, "starts": summary})
+
+
+def profile_likelihood(
+    problem: Problem, result: FitResult, name: str, n=11, span=3.0, progress=False, **kw
+):
+    """Profile of χ² in one free parameter: at ``n`` values across ±``span`` standard errors
+    the others are refitted. Returns {values, chi2, delta_chi2, scaled (Δχ²/χ²_red),
+    interval_1sigma (where the scaled profile crosses 1, or None)}."""
+    par = problem.par
+    if name not in result.names:
+        raise InputError(f"profile parameter {name!r} is not a free parameter: {result.names}")
+    p = par.params[par.index(name)]
+    v0, se = result.values[name], result.stderr[name]
+    grid = v0 + se * np.linspace(-span, span, n)
+    if p.transform == "log":
+        grid = v0 * np.exp((se / v0) * np.linspace(-span, span, n))
+    if p.transform == "logit":
+        grid = np.clip(grid, p.low + 1e-6 * (p.high - p.low), p.high - 1e-6 * (p.high - p.low))
+    # The discrepancy stays at its fitted value along the profile.
+    kw = {**kw, "error_model": "chi2", "tau": [result.tau.get(k, 0.0) for k in KINDS]}
+    sub = Problem(par.with_values(result.values).with_fixed(name, v0), problem.conditions)
+    k = [q.name for q in sub.par.params if not q.free].index(name)
+    base_fixed = np.asarray(sub.par.fixed_values())
+    th0 = jnp.asarray(np.delete(result.theta, result.names.index(name)))
+    chi2 = []
+    for i, v in enumerate(grid):
+        if progress:
+            print(
+                f"  profile likelihood of {name}: refit {i + 1}/{n} at {name} = {v:.5g}",
+                file=sys.stderr,
+                flush=True,
+            )
+        fixed = base_fixed.copy()
+        fixed[k] = v
+        chi2.append(fit(sub, th0, fixed=jnp.asarray(fixed), **kw).chi2)
+    chi2 = np.asarray(chi2)
+    red = result.reduced_chi2 if result.error_model == "chi2" else 1.0
+    scaled = (chi2 - result.chi2) / red
+    interval = None
+    lo_side, hi_side = grid < v0, grid > v0
+    try:
+        lo = np.interp(1.0, scaled[lo_side][::-1], grid[lo_side][::-1])
+        hi = np.interp(1.0, scaled[hi_side], grid[hi_side])
+        if scaled[lo_side].max() >= 1 and scaled[hi_side].max() >= 1:
+            interval = [float(lo), float(hi)]
+    except ValueError:
+        interval = None
+    return {
+        "parameter": name,
+        "values": grid.tolist(),
+        "chi2": chi2.tolist(),
+        "delta_chi2": (chi2 - result.chi2).tolist(),
+        "scaled_delta_chi2": scaled.tolist(),
+        "interval_1sigma": interval,
+    }
