@@ -124,9 +124,7 @@ def _verbose_min(**kw):
 
 def _lm_impl(theta0, args, solver, max_steps):
     TRACES["lm"] += 1
-    sol = optx.least_squares(
-        residuals, solver, theta0, args=args, max_steps=max_steps, throw=False
-    )
+    sol = optx.least_squares(residuals, solver, theta0, args=args, max_steps=max_steps, throw=False)
     return sol.value, sol.result, sol.stats["num_steps"], sol.state.f_info.jac.as_matrix()
 
 
