@@ -205,6 +205,11 @@ def _fit(args, say) -> int:
         f"{res.optimizer}: {res.steps} steps, {res.evaluations} model evaluations; "
         f"{res.stop_reason}; {time.perf_counter() - say.t0:.1f} s"
     )
+    if res.error_model == "discrepancy":
+        taus = [
+            f"{k} {t:.3g} +- {res.tau_stderr.get(k, 0.0):.2g}" for k, t in res.tau.items() if t > 0
+        ]
+        print("  model discrepancy tau (SI): " + (", ".join(taus) or "none needed"))
     for w in res.warnings:
         print(f"  warning: {w}")
     if not res.converged:

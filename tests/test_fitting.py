@@ -78,6 +78,8 @@ def test_covariance_comes_from_the_jacobian_at_the_optimum(prob):
     J = np.asarray(prob.jacobian(jnp.asarray(r.theta)))
     ref = np.linalg.pinv(J.T @ J) * r.chi2 / r.dof
     np.testing.assert_allclose(r.covariance_theta, ref, rtol=1e-8)
+    # The reported residuals are LM's own at that point, too.
+    np.testing.assert_allclose(r.residuals, prob.residuals(jnp.asarray(r.theta)), atol=1e-12)
 
 
 def test_objective_gradient_matches_central_differences(prob):
@@ -381,6 +383,15 @@ def test_discrepancy_fit_recovers_an_added_discrepancy():
     assert hits >= 5
     # Multi-start and reports compare −2 ln L, which includes the discrepancy's log term.
     assert r.neg2_log_likelihood > r.chi2_total
+    # The joint fit's τ is the one-dimensional ML discrepancy of its own residuals (to 1 %, far
+    # inside its statistical error: LM stops where −2 ln L is flat to rtol), and its
+    # standard error is about τ/√(2 n) for n rows of that kind.
+    from drumjax.fitting import ml_discrepancy
+
+    e = r.residuals[: vel_rows.size][vel_rows] * r.sigma_total[vel_rows]
+    assert ml_discrepancy(e, obs.velocity[3]) == pytest.approx(r.tau["velocity"], rel=0.01)
+    n = int(vel_rows.sum())
+    assert 0.5 < r.tau_stderr["velocity"] / (r.tau["velocity"] / np.sqrt(2 * n)) < 2.0
 
 
 def test_parametrisation_round_trips_and_applies_like_the_fit(prob):
@@ -405,3 +416,43 @@ def test_parametrisation_round_trips_and_applies_like_the_fit(prob):
     assert "fill" in applied and "u_m_m_s" in applied
     with pytest.raises(ValueError, match="no such condition"):
         par.apply(par.values(jnp.asarray(r.theta)), base, "other")
+
+
+@pytest.mark.slow
+def test_conditions_of_one_structure_share_one_batched_solve():
+    """Two conditions with concentration data go through one lax.map over the stacked models:
+    their residuals and Jacobian equal those of each condition on its own."""
+    from drumjax.fitting import condition_residuals
+
+    base = _base()
+    fast = eqx.tree_at(lambda m: m.flow.omega, base, base.flow.omega * 1.5)
+    opts = dj.DEFAULT_OPTIONS.replace(nx=12, n_active=3, n_passive=3)
+    ms = [_truth_model(base), _truth_model(fast, u_m=0.3)]
+    obs = [
+        Observations(concentration=_obs(m, seed=40 + k, concentration_options=opts).concentration)
+        for k, m in enumerate(ms)
+    ]
+    par = build_parametrisation(
+        [("slow", ms[0]), ("fast", ms[1])],
+        free=("diffusion_prefactor", "percolation_prefactor", "u_s"),
+    )
+    prob = Problem(
+        par, (Condition("slow", ms[0], obs[0], opts), Condition("fast", ms[1], obs[1], opts))
+    )
+    from drumjax.fitting import FitArgs, residuals
+
+    th = par.theta0() + 0.05
+    args = FitArgs.of(prob)
+    f = eqx.filter_jit(residuals)
+    r = np.asarray(f(th, args))
+    models = prob.models(th)
+    alone = np.concatenate(
+        [np.asarray(condition_residuals(models[c.name], c.obs, opts)) for c in prob.conditions]
+    )
+    np.testing.assert_allclose(r, alone, rtol=1e-10, atol=1e-12)
+    J = np.asarray(prob.jacobian(th))
+    h = 1e-6
+    k = par.names().index("percolation_prefactor")
+    fd = (np.asarray(f(th.at[k].add(h), args)) - np.asarray(f(th.at[k].add(-h), args))) / (2 * h)
+    assert np.abs(fd).max() > 0.01
+    np.testing.assert_allclose(J[:, k], fd, atol=1e-6 * np.abs(fd).max())

@@ -29,6 +29,7 @@ __all__ = [
     "FitArgs",
     "condition_residuals",
     "residuals",
+    "residuals_with_discrepancy",
     "FAILED_SOLVE_RESIDUAL",
     "TRACES",
 ]
@@ -64,11 +65,47 @@ def _total_sigma(s, tau, kind):
     return jnp.sqrt(jnp.asarray(s) ** 2 + tau[KINDS.index(kind)] ** 2)
 
 
+def concentration_predictions(model: DrumModel, cells, options: SegregationOptions):
+    """Model C at the concentration rows described by ``cells`` = (s unique, η unique, row
+    index into s, into η), and whether the steady solve succeeded."""
+    from ..segregation import column_profiles, solve_steady
+
+    su, eu, iu, ie = cells
+    sol = solve_steady(model, options, throw=False)
+    prof = column_profiles(sol, model, jnp.asarray(su), jnp.asarray(eu))
+    return prof[iu, ie], sol.result == optx.RESULTS.successful
+
+
+def _batched_concentrations(models, conditions):
+    """Concentration predictions of several conditions with the same model structure, options
+    and table shapes, through one ``lax.map`` over the stacked conditions, so that the steady
+    solve is compiled once for all of them instead of once per condition."""
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *models)
+    cells = jax.tree.map(
+        lambda *a: jnp.stack([jnp.asarray(x) for x in a]),
+        *[c.obs.concentration_cells for c in conditions],
+    )
+    options = conditions[0].options
+    return jax.lax.map(
+        lambda mc: concentration_predictions(mc[0], mc[1], options), (stacked, cells)
+    )
+
+
+def _structure(model, c):
+    shapes = tuple(np.shape(a) for a in c.obs.concentration_cells)
+    return jax.tree.structure(model), c.options, shapes
+
+
 def condition_predictions(
-    model: DrumModel, obs: Observations, options: SegregationOptions = DEFAULT_OPTIONS, offset=0.0
+    model: DrumModel,
+    obs: Observations,
+    options: SegregationOptions = DEFAULT_OPTIONS,
+    offset=0.0,
+    concentration=None,
 ):
     """Model values at every observation of one condition, in the order of ``obs.parts()``, and
-    whether the steady solve (if any) succeeded.
+    whether the steady solve (if any) succeeded. ``concentration`` = (values, ok), when already
+    computed (batched over conditions), replaces the solve.
 
     With a repose-angle offset φ, velocity data are compared with the model velocity at the
     rotated point, projected back onto the analysis' x direction."""
@@ -86,13 +123,10 @@ def condition_predictions(
     if obs.delta:
         out.append(flow.delta(jnp.asarray(obs.delta[0])))
     if obs.concentration:
-        from ..segregation import column_profiles, solve_steady
-
-        su, eu, iu, ie = obs.concentration_cells
-        sol = solve_steady(model, options, throw=False)
-        prof = column_profiles(sol, model, jnp.asarray(su), jnp.asarray(eu))
-        out.append(prof[iu, ie])
-        ok = sol.result == optx.RESULTS.successful
+        if concentration is None:
+            concentration = concentration_predictions(model, obs.concentration_cells, options)
+        out.append(concentration[0])
+        ok = concentration[1]
     return out, ok
 
 
@@ -102,11 +136,12 @@ def condition_residuals(
     options: SegregationOptions = DEFAULT_OPTIONS,
     offset=0.0,
     tau=None,
+    concentration=None,
 ):
     """Weighted residuals (model − data)/σ_tot of one condition, in the order of
     ``obs.parts()``; ``tau`` (one discrepancy per kind of ``KINDS``, default zero)."""
     tau = jnp.zeros(len(KINDS)) if tau is None else jnp.asarray(tau)
-    pred, ok = condition_predictions(model, obs, options, offset)
+    pred, ok = condition_predictions(model, obs, options, offset, concentration)
     out = []
     for (kind, part), p in zip(obs.parts(), pred, strict=True):
         r = (p - jnp.asarray(part[-2])) / _total_sigma(part[-1], tau, kind)
@@ -147,6 +182,11 @@ class Problem(eqx.Module):
                 out += [(c.name, kind)] * len(part[0])
         return out
 
+    def kinds(self):
+        """The observation kinds present in any condition, in ``KINDS`` order (static)."""
+        have = {k for c in self.conditions for k, _ in c.obs.parts()}
+        return [k for k in KINDS if k in have]
+
     def sigmas(self):
         """Measurement errors of every data residual, in order (numpy)."""
         return np.concatenate([c.obs.sigmas() for c in self.conditions])
@@ -182,11 +222,31 @@ def residuals(theta, args: FitArgs):
     problem = args.problem
     par = problem.par
     vals = par.values(theta, args.fixed)
+    models = [par.apply(vals, c.base, c.name)[0] for c in problem.conditions]
+    # Conditions with concentration data and one structure share one compiled solve.
+    groups = {}
+    for i, c in enumerate(problem.conditions):
+        if c.obs.concentration:
+            groups.setdefault(_structure(models[i], c), []).append(i)
+    conc = {}
+    for idx in groups.values():
+        if len(idx) == 1:
+            continue
+        vals_c, ok_c = _batched_concentrations(
+            [models[i] for i in idx], [problem.conditions[i] for i in idx]
+        )
+        conc.update({i: (vals_c[k], ok_c[k]) for k, i in enumerate(idx)})
     out = []
-    for c in problem.conditions:
-        m, _ = par.apply(vals, c.base, c.name)
+    for i, c in enumerate(problem.conditions):
         out.append(
-            condition_residuals(m, c.obs, c.options, par.repose_offset(vals, c.name), args.tau)
+            condition_residuals(
+                models[i],
+                c.obs,
+                c.options,
+                par.repose_offset(vals, c.name),
+                args.tau,
+                conc.get(i),
+            )
         )
     k, _, _ = par.priors()
     if k:
@@ -201,3 +261,25 @@ def _jacobian_impl(theta, args):
 
 
 _jacobian = eqx.filter_jit(_jacobian_impl)
+
+
+def residuals_with_discrepancy(theta_aug, args: FitArgs):
+    """The residuals of the joint maximum-likelihood fit of θ and the discrepancies:
+    ``theta_aug`` = [θ, ln τ_k for each kind of ``problem.kinds()``]. Returns r(θ; τ) (data,
+    priors), then one ρ_i = √ln(1 + τ_k²/σ_i²) per datum, so that Σ r² + Σ ρ² = −2 ln L + const
+    with σ_tot² = σ² + τ_k²: least squares on these residuals is maximum likelihood."""
+    problem = args.problem
+    p = len(problem.par.free)
+    kinds = problem.kinds()
+    tau = (
+        jnp.zeros(len(KINDS))
+        .at[jnp.asarray([KINDS.index(k) for k in kinds])]
+        .set(jnp.exp(theta_aug[p:]))
+    )
+    r = residuals(theta_aug[:p], eqx.tree_at(lambda a: a.tau, args, tau))
+    rho = [
+        jnp.sqrt(jnp.log1p((tau[KINDS.index(kind)] / jnp.asarray(part[-1])) ** 2))
+        for c in problem.conditions
+        for kind, part in c.obs.parts()
+    ]
+    return jnp.concatenate([r, *rho])

@@ -4,8 +4,8 @@ Optimisers: Levenberg-Marquardt (the default), L-BFGS and Adam, all through opti
 (``optx.least_squares``, ``optx.minimise`` with ``optx.LBFGS`` and ``optx.OptaxMinimiser``).
 Each runs as one compiled function of (θ₀, args): a new data set, start point or error-model
 update of the same problem structure reuses the compilation. With the ``discrepancy`` error
-model, θ and the discrepancy τ_k of each observation kind are fitted jointly by maximum
-likelihood (alternating: θ by least squares at fixed τ, then each τ_k in closed form).
+model, θ and ln τ_k of each observation kind are fitted jointly by maximum likelihood, as one
+least-squares problem (``residuals_with_discrepancy``).
 """
 
 from __future__ import annotations
@@ -23,13 +23,19 @@ import optimistix as optx
 
 from ..errors import ComputationError, InputError
 from ..schema import OPTIMIZERS
-from .objective import FAILED_SOLVE_RESIDUAL, TRACES, FitArgs, Problem, residuals
+from .objective import (
+    FAILED_SOLVE_RESIDUAL,
+    TRACES,
+    FitArgs,
+    Problem,
+    residuals,
+    residuals_with_discrepancy,
+)
 from .observations import KINDS
 from .parameters import Parametrisation
 from .uncertainty import (
     ERROR_MODELS,
     gauss_newton_covariance,
-    ml_discrepancy,
     weak_directions,
 )
 
@@ -79,6 +85,7 @@ class FitResult:
     error_model: str = "chi2"
     tau: dict = field(default_factory=dict)
     sigma_total: np.ndarray | None = None
+    tau_stderr: dict = field(default_factory=dict)
     neg2_log_likelihood: float = float("nan")
 
     @property
@@ -122,25 +129,44 @@ def _verbose_min(**kw):
     jax.debug.callback(_print_loss, step, 2.0 * kw["loss_this_step"][1])
 
 
-def _lm_impl(theta0, args, solver, max_steps):
+def _lm_impl(fn, theta0, args, solver, max_steps):
     TRACES["lm"] += 1
-    sol = optx.least_squares(residuals, solver, theta0, args=args, max_steps=max_steps, throw=False)
-    return sol.value, sol.result, sol.stats["num_steps"], sol.state.f_info.jac.as_matrix()
+    sol = optx.least_squares(fn, solver, theta0, args=args, max_steps=max_steps, throw=False)
+    f_info = sol.state.f_info
+    return sol.value, sol.result, sol.stats["num_steps"], f_info.jac.as_matrix(), f_info.residual
 
 
 def _loss(theta, args):
-    r = residuals(theta, args)
-    return 0.5 * jnp.sum(r**2)
+    return 0.5 * jnp.sum(residuals(theta, args) ** 2)
 
 
-def _min_impl(theta0, args, solver, max_steps):
+def _loss_with_discrepancy(theta, args):
+    return 0.5 * jnp.sum(residuals_with_discrepancy(theta, args) ** 2)
+
+
+_LOSS = {residuals: _loss, residuals_with_discrepancy: _loss_with_discrepancy}
+
+
+def _min_impl(fn, theta0, args, solver, max_steps):
     TRACES["minimise"] += 1
-    sol = optx.minimise(_loss, solver, theta0, args=args, max_steps=max_steps, throw=False)
+    sol = optx.minimise(_LOSS[fn], solver, theta0, args=args, max_steps=max_steps, throw=False)
     return sol.value, sol.result, sol.stats["num_steps"]
+
+
+def _residuals_impl(fn, theta, args):
+    TRACES["residuals"] += 1
+    return fn(theta, args)
 
 
 _lm_solve = eqx.filter_jit(_lm_impl)
 _min_solve = eqx.filter_jit(_min_impl)
+_residuals = eqx.filter_jit(_residuals_impl)
+
+
+@eqx.filter_jit
+def _jacobian(fn, theta, args):
+    TRACES["jacobian"] += 1
+    return jax.jacfwd(fn)(theta, args)
 
 
 @functools.lru_cache(maxsize=8)
@@ -160,43 +186,31 @@ def _why(result, max_steps, method):
     return False, f"stopped: {optx.RESULTS[result]!s}"
 
 
-def _optimise(args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress):
+def _optimise(fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress):
     """One run of the optimiser at fixed args; returns (θ, steps, evaluations, converged,
-    why, J or None)."""
+    why, J, r): LM gives the Jacobian and residuals of its own last linearisation, at θ (so
+    the covariance and the report need no second compiled function); the minimisers give
+    J = None."""
     if optimizer == "lm":
         solver = optx.LevenbergMarquardt(
             rtol=rtol, atol=atol, verbose=_verbose_lm if progress else False
         )
-        th, res, steps, J = _lm_solve(theta0, args, solver, max_steps)
+        th, res, steps, J, r = _lm_solve(fn, theta0, args, solver, max_steps)
         ok, why = _why(res, max_steps, "Levenberg-Marquardt")
-        return th, int(steps), int(steps) + 1, ok, why, J
+        return th, int(steps), int(steps) + 1, ok, why, J, np.asarray(r)
     verbose = _verbose_min if progress else False
     if optimizer == "lbfgs":
         solver = optx.LBFGS(rtol=rtol, atol=atol, verbose=verbose)
     else:
         solver = optx.OptaxMinimiser(_adam(float(learning_rate)), rtol, atol, verbose=verbose)
-    th, res, steps = _min_solve(theta0, args, solver, max_steps)
+    th, res, steps = _min_solve(fn, theta0, args, solver, max_steps)
     ok, why = _why(res, max_steps, optimizer)
-    return th, int(steps), int(steps) + 1, ok, why, None
+    return th, int(steps), int(steps) + 1, ok, why, None, np.asarray(_residuals(fn, th, args))
 
 
 def _say(progress, label, msg):
     if progress:
         print(f"  [{label}] {msg}", file=sys.stderr, flush=True)
-
-
-def _update_tau(problem, r, sigma_tot, tau):
-    """The ML discrepancy of every kind, given the weighted residuals ``r`` at fixed θ."""
-    labels = problem.labels()
-    e = np.asarray(r[: len(labels)]) * sigma_tot
-    sigma = problem.sigmas()
-    kinds = np.array([k for _, k in labels])
-    new = np.zeros(len(KINDS))
-    for i, k in enumerate(KINDS):
-        m = kinds == k
-        if m.any():
-            new[i] = ml_discrepancy(e[m], sigma[m])
-    return new
 
 
 def _sigma_total(problem, tau):
@@ -218,12 +232,12 @@ def fit(
     fixed=None,
     error_model="chi2",
     tau=None,
-    max_discrepancy_updates=30,
 ) -> FitResult:
     """Minimise χ² from ``theta0`` (default: the parametrisation's start values) and compute
     the Gauss-Newton covariance at the optimum, carried to the physical parameters through the
-    Jacobian of θ -> parameters. ``error_model`` "chi2" scales the covariance by χ²/dof;
-    "discrepancy" fits τ per observation kind (start ``tau``) with θ and does not rescale."""
+    Jacobian of θ -> parameters. ``error_model`` "chi2" scales the covariance by χ²/dof (with
+    a given ``tau``, the discrepancy is held there); "discrepancy" fits τ per observation kind
+    jointly with θ and does not rescale."""
     if optimizer not in OPTIMIZERS:
         raise InputError(f"optimizer must be one of {', '.join(OPTIMIZERS)}; got {optimizer!r}")
     if error_model not in ERROR_MODELS:
@@ -247,46 +261,38 @@ def fit(
         "optimiser (seconds for flow data; 1-2 min with concentration on 2 cores) ...",
     )
     t0 = time.perf_counter()
-    th, steps, evals, ok, why, J = _optimise(
-        args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress
+    p = len(names)
+    kinds = problem.kinds()
+    fn = residuals
+    if error_model == "discrepancy":
+        # Joint ML in (θ, ln τ): start each τ_k at its kind's median measurement error.
+        fn = residuals_with_discrepancy
+        labels = [k for _, k in problem.labels()]
+        sig = problem.sigmas()
+        eta0 = [np.log(np.median(sig[[k == kind for k in labels]])) for kind in kinds]
+        theta0 = jnp.concatenate([theta0, jnp.asarray(eta0, float)])
+    th, steps, evals, ok, why, J, r = _optimise(
+        fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress
     )
     _say(progress, label, f"{why} after {steps} steps ({time.perf_counter() - t0:.1f} s)")
-    updates = 0
+    th = np.asarray(th)
+    tau_se = {}
     if error_model == "discrepancy":
-        for updates in range(1, max_discrepancy_updates + 1):
-            r = np.asarray(problem.residuals(th, fixed, tau))
-            if not np.all(np.isfinite(r)):
-                break
-            new = _update_tau(problem, r, _sigma_total(problem, tau), tau)
-            scale = np.array(
-                [
-                    np.median(problem.sigmas()[[k == kind for _, k in problem.labels()]])
-                    if kind in {k for _, k in problem.labels()}
-                    else 1.0
-                    for kind in KINDS
-                ]
-            )
-            moved = np.max(np.abs(new - tau) / scale)
-            tau = new
-            _say(
-                progress,
-                label,
-                "discrepancy update "
-                f"{updates}: "
-                + ", ".join(f"tau_{k} = {t:.3g}" for k, t in zip(KINDS, tau, strict=True) if t)
-                + f"; refitting θ (change {moved:.2g} of the median error) ...",
-            )
-            args = FitArgs.of(problem, fixed, tau)
-            th, s_, e_, ok, why, J = _optimise(
-                args, th, optimizer, rtol, atol, max_steps, learning_rate, progress
-            )
-            steps, evals = steps + s_, evals + e_
-            if moved < 1e-3:
-                break
-        else:
-            ok = False
-            why += f"; the discrepancy did not settle in {max_discrepancy_updates} updates"
-    r = np.asarray(problem.residuals(th, fixed, tau))
+        if J is None:
+            _say(progress, label, "the Jacobian at the optimum for the covariance ...")
+            J = _jacobian(fn, jnp.asarray(th), args)
+        J = np.asarray(J)
+        cov_aug = gauss_newton_covariance(J)
+        eta = th[p:]
+        tau = np.zeros(len(KINDS))
+        for k, kind in enumerate(kinds):
+            tau[KINDS.index(kind)] = np.exp(eta[k])
+            tau_se[kind] = float(np.exp(eta[k]) * np.sqrt(max(cov_aug[p + k, p + k], 0.0)))
+        # Data and prior residuals; the log-determinant residuals follow them.
+        r = np.asarray(r)[: r.size - n_data]
+        th = th[:p]
+        cov_theta = cov_aug[:p, :p]
+        J = J[: r.size, :p]
     if not np.all(np.isfinite(r)):
         raise FitError(f"fit produced non-finite residuals ({why}); check the data and the start")
     if np.any(r == FAILED_SOLVE_RESIDUAL):
@@ -305,8 +311,8 @@ def fit(
     chi2 = float(np.sum(r[:n_data] ** 2))
     dof = n_data - len(names)
     warnings = weak_directions(J.T @ J, names)
-    scale = chi2 / max(dof, 1) if error_model == "chi2" else 1.0
-    cov_theta = gauss_newton_covariance(J, scale)
+    if error_model == "chi2":
+        cov_theta = gauss_newton_covariance(J, chi2 / max(dof, 1))
     G = np.asarray(jax.jacfwd(lambda t: problem.physical(t, fixed))(th))
     cov = G @ cov_theta @ G.T
     se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
@@ -326,7 +332,6 @@ def fit(
                     f"tau = {t:.3g} is {t / np.median(sigma[m]):.1f} times their median "
                     "measurement error"
                 )
-        why += f" ({updates} discrepancy updates)"
     return FitResult(
         theta=np.asarray(th),
         names=names,
@@ -349,6 +354,7 @@ def fit(
         error_model=error_model,
         tau={k: float(t) for k, t in zip(KINDS, tau, strict=True)},
         sigma_total=_sigma_total(problem, tau),
+        tau_stderr=tau_se,
         # −2 ln L up to a constant: χ² plus the discrepancy's log-determinant term, which is
         # what the discrepancy fit maximises and what multi-start compares.
         neg2_log_likelihood=float(

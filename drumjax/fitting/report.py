@@ -91,6 +91,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "profile_likelihood": profile,
         "error_model": result.error_model,
         "discrepancy": result.tau,
+        "discrepancy_stderr": result.tau_stderr,
         "neg2_log_likelihood": result.neg2_log_likelihood,
         "parametrisation": par.to_dict(),
         "segregation_options": problem.conditions[0].options.to_dict(),
@@ -287,16 +288,35 @@ def _report_md(config_path, record, figures):
     lines += [
         "",
         f"χ² = {r['chi2']:.4g} for {r['dof']} degrees of freedom (reduced χ² "
-        f"{r['reduced_chi2']:.3g}); standard errors are scaled by the reduced χ². "
-        f"Optimiser {r['optimizer']}: {r['steps']} steps, {r['model_evaluations']} model "
+        f"{r['reduced_chi2']:.3g}); "
+        + (
+            "standard errors are scaled by the reduced χ². "
+            if r["error_model"] == "chi2"
+            else "errors include a model discrepancy per observation kind, fitted by maximum "
+            "likelihood; standard errors are not rescaled. "
+        )
+        + f"Optimiser {r['optimizer']}: {r['steps']} steps, {r['model_evaluations']} model "
         f"evaluations, {r['wall_s']:.1f} s; {r['stop_reason']}.",
+    ]
+    if r["error_model"] == "discrepancy":
+        se = r["discrepancy_stderr"]
+        lines += ["", "| observation | discrepancy τ (SI) | standard error |", "|---|---|---|"]
+        lines += [
+            f"| {k} | {t:.3g} | {se.get(k, 0.0):.2g} |"
+            for k, t in r["discrepancy"].items()
+            if t > 0
+        ]
+    lines += [
         "",
-        "| condition | observation | n | χ² | χ²/n |",
-        "|---|---|---|---|---|",
+        "| condition | observation | n | χ² | χ²/n | χ²/n, measurement errors only |",
+        "|---|---|---|---|---|---|",
     ]
     for c, kinds in r["chi2_by_condition"].items():
         for k, d in kinds.items():
-            lines.append(f"| {c} | {k} | {d['n']} | {d['chi2']:.4g} | {d['chi2'] / d['n']:.3g} |")
+            lines.append(
+                f"| {c} | {k} | {d['n']} | {d['chi2']:.4g} | {d['chi2'] / d['n']:.3g} | "
+                f"{d['chi2_measurement_only'] / d['n']:.3g} |"
+            )
     if len(r["starts"]) > 1:
         lines += ["", "| start | χ² | steps | stop |", "|---|---|---|---|"]
         for s in r["starts"]:
