@@ -701,3 +701,20 @@ def test_snapshot_truth_script_reproduces_the_committed_numbers(tmp_path):
     for run, want in BED_TRUTH.items():
         assert got[run]["fill"] == pytest.approx(want["fill"], abs=1e-9)
         assert got[run]["repose_angle_deg"] == pytest.approx(want["repose_angle_deg"], abs=1e-9)
+
+
+def test_counting_error_of_a_cell_one_species_never_visited_is_not_zero():
+    from drumjax.analysis import concentration_from_occupancy
+
+    occ_s = np.array([0.05, 5e-4, 0.0])
+    occ_l = np.array([0.05, 0.0, 0.04])
+    vis_s = np.array([400.0, 5.0, 0.0])
+    vis_l = np.array([400.0, 0.0, 300.0])
+    c, e = concentration_from_occupancy(occ_s, occ_l, 0.2, vis_s, vis_l)
+    np.testing.assert_allclose(c, [0.2, 1.0, 0.0])
+    # Well visited: the plain delta-method error C(1 - C) sqrt(1/n_s + 1/n_L), to 1 %.
+    assert e[0] == pytest.approx(0.16 * np.sqrt(2 / 400), rel=0.01)
+    # Five fines visits and no large one: C = 1, but far from exact.
+    assert e[1] > 0.2
+    # Many large visits and no fines: C = 0 with a small, non-zero error.
+    assert 0 < e[2] < 0.01

@@ -270,17 +270,24 @@ def path_occupancy(a, b, step_ok, dt, edges_a, edges_b, radius=0.0, n_disc=16, m
 def concentration_from_occupancy(
     occ_small, occ_large, fines_fraction, visits_small=None, visits_large=None
 ):
-    """C_f = C_f0 O_s / (C_f0 O_s + (1 - C_f0) O_L) per cell (Section 3), with a counting
-    error C(1 - C) sqrt(1/n_s + 1/n_L) from the visit counts when given (NaN where empty)."""
+    """C_f = C_f0 O_s / (C_f0 O_s + (1 - C_f0) O_L) per cell (Section 3), NaN where empty;
+    with visit counts, also its counting error C'(1 - C') √(1/n_s' + 1/n_L').
+
+    The primes add half a visit of each species (n' = n + ½, O' = O + ½ ō, ō the species'
+    mean occupancy per visit over all cells; a Jeffreys-type regularisation): without it a cell
+    that one species never visited gets C = 0 or 1 with a zero error, however few visits the
+    other species made there."""
     num = fines_fraction * occ_small
     den = num + (1.0 - fines_fraction) * occ_large
     with np.errstate(invalid="ignore", divide="ignore"):
         c = np.where(den > 0, num / den, np.nan)
         if visits_small is None or visits_large is None:
             return c, None
-        err = (
-            c
-            * (1 - c)
-            * np.sqrt(1.0 / np.maximum(visits_small, 0.5) + 1.0 / np.maximum(visits_large, 0.5))
-        )
+        vs, vl = np.asarray(visits_small, float), np.asarray(visits_large, float)
+        per_s = np.sum(occ_small) / max(np.sum(vs), 1.0)
+        per_l = np.sum(occ_large) / max(np.sum(vl), 1.0)
+        num_r = fines_fraction * (occ_small + 0.5 * per_s)
+        c_r = num_r / (num_r + (1.0 - fines_fraction) * (occ_large + 0.5 * per_l))
+        err = c_r * (1 - c_r) * np.sqrt(1.0 / (vs + 0.5) + 1.0 / (vl + 0.5))
+        err = np.where(den > 0, err, np.nan)
     return c, err

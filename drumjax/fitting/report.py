@@ -44,6 +44,39 @@ def band(problem: Problem, result: FitResult, fn):
     return v, np.sqrt(np.clip(var, 0.0, None)).reshape(v.shape)
 
 
+def identified_combinations(problem: Problem, result: FitResult, threshold=0.95):
+    """For each pair of positive (log-transformed) free parameters with |correlation| above
+    ``threshold``: the combination the data do pin down, a/b for a positive correlation and
+    a·b for a negative one, with its standard error by the delta method."""
+    par = problem.par
+    names = result.names
+    corr = np.asarray(result.correlation)
+    out = []
+    logs = [i for i, n in enumerate(names) if par.params[par.index(n)].transform == "log"]
+    for ii, i in enumerate(logs):
+        for j in logs[ii + 1 :]:
+            if abs(corr[i, j]) <= threshold:
+                continue
+            a, b = names[i], names[j]
+            sign = -1.0 if corr[i, j] > 0 else 1.0
+
+            def g(v, a=a, b=b, sign=sign):
+                return jnp.stack([v[b] * v[a] ** sign])
+
+            val, se = band(problem, result, g)
+            out.append(
+                {
+                    "a": a,
+                    "b": b,
+                    "correlation": float(corr[i, j]),
+                    "combination": f"{b}/{a}" if sign < 0 else f"{b}*{a}",
+                    "value": float(val[0]),
+                    "stderr": float(se[0]),
+                }
+            )
+    return out
+
+
 def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, profile=None):
     """The params.json content: values, errors, correlations, χ², evaluations, wall time, the
     drumjax version, input hashes, the parametrisation and the full config."""
@@ -92,6 +125,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "error_model": result.error_model,
         "discrepancy": result.tau,
         "discrepancy_stderr": result.tau_stderr,
+        "identified_combinations": identified_combinations(problem, result),
         "neg2_log_likelihood": result.neg2_log_likelihood,
         "parametrisation": par.to_dict(),
         "segregation_options": problem.conditions[0].options.to_dict(),
@@ -110,7 +144,8 @@ DISCRETISATION_TOLERANCE = 0.2
 def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
     """Re-solve each condition with concentration data at the fitted values on the grid
     refined ``factor`` times in each direction; the change of every fitted concentration
-    against its data error σ (max and rms of |ΔC|/σ), with a warning when it is not small.
+    against the error the fit weighs it with, σ_tot (σ with the fitted discrepancy; max and rms
+    of |ΔC|/σ_tot), with a warning when it is not small.
     None when no condition fits concentrations."""
     from ..segregation import column_profiles, solve_steady
 
@@ -131,7 +166,7 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
         sol = solve_steady(m, c.options.refined(factor))
         prof = np.asarray(column_profiles(sol, m, jnp.asarray(su), jnp.asarray(eu)))
         vals.append(prof[np.searchsorted(su, sv), np.searchsorted(eu, eta)])
-        z = np.abs(vals[1] - vals[0]) / sig
+        z = np.abs(vals[1] - vals[0]) / s_tot[mine]
         out[c.name] = {
             "options": c.options.label,
             "refined": c.options.refined(factor).label,
@@ -344,6 +379,12 @@ def _report_md(config_path, record, figures):
     ]
     if big:
         lines += ["", "Strong correlations: " + "; ".join(f"{a}–{b} {c:+.2f}" for a, b, c in big)]
+    for c in r.get("identified_combinations", []):
+        lines.append(
+            f"- {c['a']} and {c['b']} are not identified separately (correlation "
+            f"{c['correlation']:+.2f}); their {c['combination']} is: {c['value']:.4g} ± "
+            f"{c['stderr']:.2g}"
+        )
     lines += [f"- warning: {w}" for w in r["warnings"]]
     shown = [f for f in figures if f.endswith((".png", ".svg"))] or figures
     lines += [""] + [f"![{f}]({f})" for f in shown]
