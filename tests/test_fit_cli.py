@@ -157,13 +157,17 @@ def test_profile_table_that_is_a_folder(tmp_path, capsys):
     assert "velocity_profiles.csv: is a folder" in err and "Traceback" not in err
 
 
-def test_two_condition_example_config_loads():
+def test_main_job_config_loads():
     from drumjax.fitting import load_fit_problem
 
     prob, cfg, hashes = load_fit_problem(ROOT / "data" / "examples" / "dem_two_rpm_fit.toml")
-    assert [c.name for c in prob.conditions] == ["rpm14p87", "rpm7p4"]
-    assert "u_m_m_s@rpm7p4" in prob.par.names() and "Lambda[0.5]" in prob.par.names()
-    assert len(hashes) == 6
+    assert [c.name for c in prob.conditions] == ["rpm14p87", "rpm7p4", "f18rpm9p25"]
+    names = prob.par.names()
+    assert "u_m_m_s@f18rpm9p25" in names and "Lambda[0.5]" in names
+    assert "diffusion_prefactor" in names and "percolation_prefactor" in names
+    assert cfg["fit"]["error_model"] == "discrepancy"
+    assert prob.kinds() == ["velocity", "surface", "delta", "concentration"]
+    assert len(hashes) == 12
     omegas = [float(c.base.flow.omega) for c in prob.conditions]
     assert omegas[0] == pytest.approx(14.509 * 2 * 3.141592653589793 / 60)
 
