@@ -30,6 +30,7 @@ __all__ = [
     "condition_residuals",
     "residuals",
     "residuals_with_discrepancy",
+    "jacobian",
     "FAILED_SOLVE_RESIDUAL",
     "TRACES",
 ]
@@ -168,7 +169,7 @@ class Problem(eqx.Module):
 
     def jacobian(self, theta, fixed=None, tau=None):
         """∂r/∂θ at ``theta`` (forward mode, compiled once per problem structure)."""
-        return _jacobian(jnp.asarray(theta, float), FitArgs.of(self, fixed, tau))
+        return jacobian(residuals, jnp.asarray(theta, float), FitArgs.of(self, fixed, tau))
 
     @property
     def n_data(self):
@@ -190,6 +191,16 @@ class Problem(eqx.Module):
     def sigmas(self):
         """Measurement errors of every data residual, in order (numpy)."""
         return np.concatenate([c.obs.sigmas() for c in self.conditions])
+
+    def row_kinds(self):
+        """The observation kind of every data residual, in order (numpy strings)."""
+        return np.asarray([k for _, k in self.labels()])
+
+    def sigma_total(self, tau):
+        """σ_tot = √(σ² + τ_k²) of every data residual, in order, for ``tau`` per kind of
+        ``KINDS`` (numpy)."""
+        t = np.asarray(tau, float)[[KINDS.index(k) for k in self.row_kinds()]]
+        return np.sqrt(self.sigmas() ** 2 + t**2)
 
     def physical(self, theta, fixed=None):
         """Physical values of the free parameters, as a vector (for the delta method)."""
@@ -255,12 +266,12 @@ def residuals(theta, args: FitArgs):
     return jnp.concatenate(out)
 
 
-def _jacobian_impl(theta, args):
+@eqx.filter_jit
+def jacobian(fn, theta, args):
+    """∂fn/∂θ of a residual function ``fn(θ, args)`` (forward mode), compiled once per
+    function and problem structure."""
     TRACES["jacobian"] += 1
-    return jax.jacfwd(residuals)(theta, args)
-
-
-_jacobian = eqx.filter_jit(_jacobian_impl)
+    return jax.jacfwd(fn)(theta, args)
 
 
 def residuals_with_discrepancy(theta_aug, args: FitArgs):

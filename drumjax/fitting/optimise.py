@@ -28,6 +28,7 @@ from .objective import (
     TRACES,
     FitArgs,
     Problem,
+    jacobian,
     residuals,
     residuals_with_discrepancy,
 )
@@ -136,20 +137,13 @@ def _lm_impl(fn, theta0, args, solver, max_steps):
     return sol.value, sol.result, sol.stats["num_steps"], f_info.jac.as_matrix(), f_info.residual
 
 
-def _loss(theta, args):
-    return 0.5 * jnp.sum(residuals(theta, args) ** 2)
-
-
-def _loss_with_discrepancy(theta, args):
-    return 0.5 * jnp.sum(residuals_with_discrepancy(theta, args) ** 2)
-
-
-_LOSS = {residuals: _loss, residuals_with_discrepancy: _loss_with_discrepancy}
-
-
 def _min_impl(fn, theta0, args, solver, max_steps):
     TRACES["minimise"] += 1
-    sol = optx.minimise(_LOSS[fn], solver, theta0, args=args, max_steps=max_steps, throw=False)
+
+    def loss(theta, args):
+        return 0.5 * jnp.sum(fn(theta, args) ** 2)
+
+    sol = optx.minimise(loss, solver, theta0, args=args, max_steps=max_steps, throw=False)
     return sol.value, sol.result, sol.stats["num_steps"]
 
 
@@ -161,12 +155,6 @@ def _residuals_impl(fn, theta, args):
 _lm_solve = eqx.filter_jit(_lm_impl)
 _min_solve = eqx.filter_jit(_min_impl)
 _residuals = eqx.filter_jit(_residuals_impl)
-
-
-@eqx.filter_jit
-def _jacobian(fn, theta, args):
-    TRACES["jacobian"] += 1
-    return jax.jacfwd(fn)(theta, args)
 
 
 @functools.lru_cache(maxsize=8)
@@ -213,12 +201,6 @@ def _say(progress, label, msg):
         print(f"  [{label}] {msg}", file=sys.stderr, flush=True)
 
 
-def _sigma_total(problem, tau):
-    kinds = [k for _, k in problem.labels()]
-    t = np.asarray([tau[KINDS.index(k)] for k in kinds])
-    return np.sqrt(problem.sigmas() ** 2 + t**2)
-
-
 def fit(
     problem: Problem,
     theta0=None,
@@ -263,13 +245,13 @@ def fit(
     t0 = time.perf_counter()
     p = len(names)
     kinds = problem.kinds()
+    row_kind, sigma = problem.row_kinds(), problem.sigmas()
+    median_sigma = {k: float(np.median(sigma[row_kind == k])) for k in kinds}
     fn = residuals
     if error_model == "discrepancy":
         # Joint ML in (θ, ln τ): start each τ_k at its kind's median measurement error.
         fn = residuals_with_discrepancy
-        labels = [k for _, k in problem.labels()]
-        sig = problem.sigmas()
-        eta0 = [np.log(np.median(sig[[k == kind for k in labels]])) for kind in kinds]
+        eta0 = [np.log(median_sigma[k]) for k in kinds]
         theta0 = jnp.concatenate([theta0, jnp.asarray(eta0, float)])
     th, steps, evals, ok, why, J, r = _optimise(
         fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress
@@ -280,7 +262,7 @@ def fit(
     if error_model == "discrepancy":
         if J is None:
             _say(progress, label, "the Jacobian at the optimum for the covariance ...")
-            J = _jacobian(fn, jnp.asarray(th), args)
+            J = jacobian(fn, jnp.asarray(th), args)
         J = np.asarray(J)
         cov_aug = gauss_newton_covariance(J)
         eta = th[p:]
@@ -323,15 +305,15 @@ def fit(
         zip([p.name for p in par.params if not p.free], np.asarray(fixed).tolist(), strict=True)
     )
     if error_model == "discrepancy":
-        sigma = problem.sigmas()
-        for k, t in zip(KINDS, tau, strict=True):
-            m = np.array([kk == k for _, kk in problem.labels()])
-            if m.any() and t > np.median(sigma[m]):
+        for k in kinds:
+            t = tau[KINDS.index(k)]
+            if t > median_sigma[k]:
                 warnings.append(
                     f"the model cannot follow the {k} data: its fitted discrepancy "
-                    f"tau = {t:.3g} is {t / np.median(sigma[m]):.1f} times their median "
+                    f"tau = {t:.3g} is {t / median_sigma[k]:.1f} times their median "
                     "measurement error"
                 )
+    sigma_total = problem.sigma_total(tau)
     return FitResult(
         theta=np.asarray(th),
         names=names,
@@ -353,13 +335,11 @@ def fit(
         fixed=fixed_d,
         error_model=error_model,
         tau={k: float(t) for k, t in zip(KINDS, tau, strict=True)},
-        sigma_total=_sigma_total(problem, tau),
+        sigma_total=sigma_total,
         tau_stderr=tau_se,
         # −2 ln L up to a constant: χ² plus the discrepancy's log-determinant term, which is
         # what the discrepancy fit maximises and what multi-start compares.
-        neg2_log_likelihood=float(
-            np.sum(r**2) + np.sum(np.log(_sigma_total(problem, tau) ** 2 / problem.sigmas() ** 2))
-        ),
+        neg2_log_likelihood=float(np.sum(r**2) + np.sum(np.log(sigma_total**2 / sigma**2))),
     )
 
 

@@ -157,15 +157,15 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
     for c in problem.conditions:
         if not c.obs.concentration:
             continue
-        sv, eta, cd, sig = (np.asarray(a) for a in c.obs.concentration)
-        su, eu = np.unique(sv), np.unique(eta)
+        cd = np.asarray(c.obs.concentration[2])
+        su, eu, iu, ie = c.obs.concentration_cells
         m = models[c.name]
         # On the fit's own grid the model values are in the residuals, (C - data)/σ.
         mine = np.array([lab == (c.name, "concentration") for lab in labels])
         vals = [cd + r[mine] * s_tot[mine]]
         sol = solve_steady(m, c.options.refined(factor))
         prof = np.asarray(column_profiles(sol, m, jnp.asarray(su), jnp.asarray(eu)))
-        vals.append(prof[np.searchsorted(su, sv), np.searchsorted(eu, eta)])
+        vals.append(prof[iu, ie])
         z = np.abs(vals[1] - vals[0]) / s_tot[mine]
         out[c.name] = {
             "options": c.options.label,
