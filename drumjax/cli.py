@@ -1,4 +1,4 @@
-"""Command line: ``drumjax predict|analyse|locate|fit|sensitivity ... --out DIR``.
+"""Command line: ``drumjax predict|analyse|locate|fit|validate|sensitivity ... --out DIR``.
 
 Every verb follows one contract. An existing non-empty ``--out`` is refused unless ``--force``,
 and then only the files drumjax wrote there are replaced. Results appear only when the run
@@ -217,6 +217,35 @@ def _fit(args, say) -> int:
     return 0
 
 
+def _validate(args, say) -> int:
+    from .fitting import load_fit_problem
+    from .fitting.validate import VALIDATE_FILES, figure_names, run_validate, write_validation
+
+    problem, _, _ = load_fit_problem(args.config)
+    names = [c.name for c in problem.conditions]
+    figs = [f"{s}.png" for s in figure_names(names)]
+    with _folder(args, "validate", [*VALIDATE_FILES, *figs]) as folder:
+        res = run_validate(args.config, args.workers, progress=say, verbose=not args.quiet)
+        say("writing the tables, the report and figures ...")
+        written = write_validation(res, folder.staging, _figures(args))
+    print(f"wrote {args.out}/: {', '.join(written)}")
+    for f in res["folds"]:
+        parts = []
+        for kind, m in f["metrics"].items():
+            parts.append(f"{kind} chi2/n {m['chi2_per_n_predictive']:.2g}")
+        d = f["metrics"].get("delta", {})
+        c = f["metrics"].get("concentration", {})
+        if "delta_error_pct_max" in d:
+            parts.append(f"delta error max {d['delta_error_pct_max']:.0f} %")
+        if "peak_error" in c:
+            parts.append(
+                f"peak C {c['peak_predicted']:.2f} vs {c['peak_observed']:.2f}, centroid "
+                f"{c['centroid_predicted_y_over_Hw']:.3f} vs {c['centroid_observed_y_over_Hw']:.3f}"
+            )
+        print(f"  left out {f['left_out']}: " + "; ".join(parts))
+    return 0
+
+
 def _sensitivity(args, say) -> int:
     from .sensitivity import SENSITIVITY_FILES, run_sensitivity, write_sensitivity
 
@@ -373,6 +402,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="TOML: the drum sections of predict plus [fit]")
     _common(p)
     p.set_defaults(func=_fit)
+    p = sub.add_parser(
+        "validate", help="cross-validate a fit: leave each condition out, fit the rest, predict it"
+    )
+    p.add_argument("config", help="TOML fit config with two or more [[fit.condition]] tables")
+    _common(p)
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        help="left-out fits run at once, in separate processes (default: one per CPU)",
+    )
+    p.set_defaults(func=_validate)
     p = sub.add_parser("sensitivity", help="elasticities of the outputs and a C_f0 x rpm sweep")
     p.add_argument("config", help="TOML config of the drum condition (predict sections)")
     _common(p)

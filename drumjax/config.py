@@ -31,8 +31,10 @@ from .schema import (  # noqa: F401  (re-exported: the schema's home was here)
     validate_sections,
 )
 from .segregation.options import DEFAULT_OPTIONS, SegregationOptions
+from .transfer import SurfaceVelocityLaw
 
 __all__ = [
+    "surface_law",
     "ConfigError",
     "load_config",
     "model_from_config",
@@ -67,6 +69,17 @@ def _knot_profile(where, fl, kname, vname, low=None, high=None):
         raise ConfigError(f"{where}: {kname}: {exc}") from None
 
 
+def surface_law(cfg: dict, source: str = "<config>"):
+    """The u_m law of [flow] surface_velocity = "law", or None for another u_s."""
+    fl = cfg["flow"]
+    if fl["profile"] != "surface_velocity" or fl["surface_velocity"] != "law":
+        return None
+    for k in ("u_law_ref_m_s", "u_law_exponent"):
+        if fl[k] is None:
+            raise ConfigError(f"{source}: [flow] surface_velocity = 'law' needs {k}")
+    return SurfaceVelocityLaw(fl["u_law_ref_m_s"], fl["u_law_exponent"], fl["u_law_fill_exponent"])
+
+
 def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
     """Assemble and check a :class:`DrumModel` from a validated config dict."""
     drum, mat, fl, clo, pk = (cfg[k] for k in ("drum", "material", "flow", "closures", "packing"))
@@ -87,9 +100,12 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
             if fl["u_m_m_s"] is None:
                 raise ConfigError(f"{where}: profile = 'surface_velocity' needs u_m_m_s")
             us = PaperSurfaceVelocity(fl["u_m_m_s"])
+        elif fl["surface_velocity"] == "law":
+            law = surface_law(cfg, source)
+            us = law.profile(geometry, omega)
         else:
             us = _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
-    flow = make_flow(geometry, omega, lam, us)
+    flow = make_flow(geometry, omega, lam, us, surface_floor=us is not None and fl["surface_floor"])
     try:
         check_flow(flow)
     except FlowError as exc:

@@ -36,12 +36,16 @@ class FlowModel(eqx.Module):
         omega: drum angular speed ω (rad/s), a magnitude; the bed frame fixes the sense.
         Lambda: Λ(s) = α/δ, the relative flow-reversal depth, as a profile of s = x/(2L).
         surface_velocity: u_s(s) (m/s) for Eq. 10b/10c, or None for the low-speed Eq. 10/10a.
+        surface_floor: when True, u_s is raised smoothly to at least the zero-surface-shear
+            value of Eq. 10 (:meth:`zero_shear_surface_velocity`), so the velocity maximum
+            stays at the surface; when False, :func:`check_flow` rejects a u_s below it.
     """
 
     geometry: DrumGeometry
     omega: jax.Array
     Lambda: Profile
     surface_velocity: Profile | None = None
+    surface_floor: bool = eqx.field(static=True, default=False)
 
     @property
     def low_speed(self) -> bool:
@@ -61,26 +65,55 @@ class FlowModel(eqx.Module):
         if self.low_speed:
             b0, _, _ = self._coefficients(x, self.delta(x))
             return b0
-        return self.surface_velocity(self.s(x))
+        return self._us(x)
+
+    def given_surface_velocity_at(self, x):
+        """u_s(x) (m/s) as the profile gives it, before any floor; None for the low-speed flow."""
+        return None if self.low_speed else self.surface_velocity(self.s(x))
+
+    def zero_shear_surface_velocity(self, x):
+        """u_0(x) = Λ²ω(h+δ₁₀)/(1-Λ²) (m/s), δ₁₀ from Eq. 10a: the surface velocity at which
+        Eq. 10b has zero surface shear. Below it the velocity maximum leaves the surface."""
+        x = jnp.asarray(x, dtype=float)
+        lam = self.Lambda_at(x)
+        d0 = self._delta_low_speed(x, lam)
+        return lam**2 * self.omega * (self.geometry.h + d0) / (1.0 - lam**2)
+
+    def _us(self, x):
+        us = self.surface_velocity(self.s(x))
+        if not self.surface_floor:
+            return us
+        u0 = self.zero_shear_surface_velocity(x)
+        # A C¹ max: exactly u_s where u_s ≥ 1.05 u_0, exactly u_0 below 0.95 u_0, a quadratic
+        # blend between. A hard max would put a kink into δ(x) and a jump into v.
+        w = 0.05 * u0
+        t = us - u0
+        blend = (t + w) ** 2 / (4.0 * w)
+        return u0 + jnp.where(t >= w, t, jnp.where(t <= -w, 0.0, blend))
+
+    def _chord(self, x):
+        L = self.geometry.half_chord
+        return jnp.clip(2.0 * L * x - x**2, 0.0, None)
+
+    # Both δ's are the positive root of a δ² + b δ - c = 0, written as 2c/(b + sqrt(b² + 4ac))
+    # to avoid cancellation near the chord ends where δ → 0.
+    def _delta_low_speed(self, x, lam):
+        a = 3.0 * lam**2 + 1.0
+        b = 4.0 * self.geometry.h
+        c = 3.0 * (1.0 - lam**2) * self._chord(x)
+        return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
 
     def delta(self, x):
         """Active-layer depth δ(x) (m): Eq. 10a (low speed) or Eq. 10c (with u_s)."""
         x = jnp.asarray(x, dtype=float)
-        g = self.geometry
-        L, h, w = g.half_chord, g.h, self.omega
-        chord = jnp.clip(2.0 * L * x - x**2, 0.0, None)
         lam = self.Lambda_at(x)
-        # Both are the positive root of a δ² + b δ - c = 0, written as 2c/(b + sqrt(b² + 4ac))
-        # to avoid cancellation near the chord ends where δ → 0.
         if self.low_speed:
-            a = 3.0 * lam**2 + 1.0
-            b = 4.0 * h
-            c = 3.0 * (1.0 - lam**2) * chord
-        else:
-            us = self.surface_velocity(self.s(x))
-            a = w / (1.0 - lam)
-            b = (3.0 * lam - 1.0) / lam * us + (4.0 - 3.0 * lam) / (1.0 - lam) * w * h
-            c = 3.0 * w * chord
+            return self._delta_low_speed(x, lam)
+        h, w = self.geometry.h, self.omega
+        us = self._us(x)
+        a = w / (1.0 - lam)
+        b = (3.0 * lam - 1.0) / lam * us + (4.0 - 3.0 * lam) / (1.0 - lam) * w * h
+        c = 3.0 * w * self._chord(x)
         return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
 
     def delta_slope(self, x):
@@ -99,7 +132,7 @@ class FlowModel(eqx.Module):
         if self.low_speed:
             b0 = W * lam**2 / (1.0 - lam**2)
             return b0, jnp.zeros_like(b0), -W / (1.0 - lam**2)
-        us = self.surface_velocity(self.s(x))
+        us = self._us(x)
         b1 = -((1.0 + lam) / lam * us - lam / (1.0 - lam) * W)
         b2 = us / lam - W / (1.0 - lam)
         return us, b1, b2
@@ -173,15 +206,20 @@ class FlowModel(eqx.Module):
         return dI - inertia - gravity * d
 
 
-def make_flow(geometry: DrumGeometry, omega, Lambda, surface_velocity=None) -> FlowModel:
+def make_flow(
+    geometry: DrumGeometry, omega, Lambda, surface_velocity=None, surface_floor=False
+) -> FlowModel:
     """Build a :class:`FlowModel`, turning numbers, (knots, values) pairs and callables into
     profiles. Λ and u_s are functions of s = x/(2L)."""
     us = None if surface_velocity is None else as_profile(surface_velocity)
-    return FlowModel(geometry, jnp.asarray(omega, dtype=float), as_profile(Lambda), us)
+    return FlowModel(
+        geometry, jnp.asarray(omega, dtype=float), as_profile(Lambda), us, bool(surface_floor)
+    )
 
 
 def check_flow(flow: FlowModel, n: int = 2001) -> None:
-    """Raise :class:`FlowError` if Λ leaves (0, 1), u_s < 0, or δ > H_w anywhere on the chord.
+    """Raise :class:`FlowError` if Λ leaves (0, 1), u_s < 0, the velocity maximum leaves the
+    surface (u_s below the zero-shear value of Eq. 10 without a floor), or δ > H_w anywhere.
 
     Eager only (needs concrete values); call it once on user input, outside ``jit``.
     """
@@ -204,6 +242,20 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
         if bad.any():
             i = int(np.argmax(bad))
             raise FlowError(f"surface velocity must be >= 0; u_s(x/2L={s[i]:.3f}) = {us[i]} m/s")
+        if not flow.surface_floor:
+            # The chord ends themselves are excluded: there δ → 0 and the profile has no depth.
+            inner = (s > 0.0) & (s < 1.0)
+            u0 = np.asarray(flow.zero_shear_surface_velocity(jnp.asarray(x)))
+            bad = inner & (us < u0 * (1.0 - 1e-9))
+            if bad.any():
+                i, j = int(np.argmax(bad)), int(len(bad) - 1 - np.argmax(bad[::-1]))
+                raise FlowError(
+                    "the velocity maximum leaves the free surface (Eq. 10b with du/dy > 0 at "
+                    f"y = 0) on {bad.mean():.0%} of the chord, first at x/2L = {s[i]:.4f} "
+                    f"(u_s = {us[i]:.4g} m/s < {u0[i]:.4g} m/s = Lambda^2 omega (h + delta) / "
+                    f"(1 - Lambda^2)), last at x/2L = {s[j]:.4f}; raise u_s there, or set [flow] "
+                    "surface_floor = true to lift it to that floor"
+                )
     d = np.asarray(flow.delta(jnp.asarray(x)))
     Hw = np.asarray(geo.bed_depth(jnp.asarray(x)))
     bad = ~np.isfinite(d) | (d > Hw * (1.0 + 1e-9) + 1e-15)

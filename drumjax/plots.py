@@ -35,6 +35,7 @@ __all__ = [
     "plot_profile_likelihood",
     "plot_tornado",
     "plot_turnover_ratio_sweep",
+    "plot_left_out",
 ]
 
 
@@ -43,6 +44,9 @@ FIGURE_FORMATS = ("png", "svg", "pdf")
 #: Plain-language labels, with units, of the code names that reach figures.
 DISPLAY_NAMES = {
     "u_m_m_s": "u_m, mid-chord surface velocity (m/s)",
+    "u_law_ref_m_s": "u_ref, u_m at ωL²/2 = 1e-3 m²/s (m/s)",
+    "u_law_exponent": "b, flux exponent of the u_m law (-)",
+    "u_law_fill_exponent": "c, fill exponent of the u_m law (-)",
     "diffusion_prefactor": "k_D, diffusion prefactor (-)",
     "percolation_prefactor": "k_p, percolation prefactor (-)",
     "m_over_n": "M/N, packing constant (-)",
@@ -543,4 +547,83 @@ def plot_turnover_ratio_sweep(fines_fraction, rpms, ratio, ratio_eq22a=None):
     ax.set_xlabel("fines fraction C_f0 (-)")
     ax.set_ylabel("turnover-time ratio (t_br)_S/(t_br)_L (-)")
     ax.legend(fontsize=7, frameon=False)
+    return fig
+
+
+def _band(ax, x, y, sd, color, label):
+    o = np.argsort(x)
+    ax.plot(x[o], y[o], "-", color=color, label=label)
+    ax.fill_between(x[o], (y - sd)[o], (y + sd)[o], color=color, alpha=0.25, lw=0)
+
+
+def plot_left_out(fold: dict):
+    """A left-out condition of ``drumjax validate``: measured δ(x), u_s(x), the mid-chord
+    velocity profile and C(y/H_w) against the prediction from the other conditions, with the
+    ±1 sd predictive band (σ, τ and the parameters) shaded."""
+    rows = {k: np.asarray(v) for k, v in fold["rows"].items()}
+    kinds = rows["kind"]
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.8))
+    pred_style = dict(color="C3")
+    for ax, kind, scale, ylab in (
+        (axes[0], "delta", 1e3, "δ (mm)"),
+        (axes[1], "surface", 1.0, "u_s (m/s)"),
+    ):
+        m = kinds == kind
+        if m.any():
+            x = rows["x_over_2L"][m]
+            ax.errorbar(
+                x,
+                rows["observed"][m] * scale,
+                rows["sigma"][m] * scale,
+                fmt="o",
+                ms=3,
+                color="k",
+                label="measured ± σ",
+            )
+            _band(
+                ax,
+                x,
+                rows["predicted"][m] * scale,
+                rows["sd_predictive"][m] * scale,
+                pred_style["color"],
+                "predicted ± sd",
+            )
+        ax.set_xlabel("x/2L")
+        ax.set_ylabel(ylab)
+    m = kinds == "velocity"
+    if m.any():
+        s = rows["x_over_2L"][m]
+        mid = np.abs(s - s[np.argmin(np.abs(s - 0.5))]) < 1e-9
+        y = rows["y_m"][m][mid] * 1e3
+        axes[2].errorbar(
+            rows["observed"][m][mid], y, xerr=rows["sigma"][m][mid], fmt="o", ms=3, color="k"
+        )
+        o = np.argsort(y)
+        p, sd = rows["predicted"][m][mid][o], rows["sd_predictive"][m][mid][o]
+        axes[2].plot(p, y[o], "-", **pred_style)
+        axes[2].fill_betweenx(y[o], p - sd, p + sd, alpha=0.25, lw=0, **pred_style)
+        axes[2].invert_yaxis()
+        axes[2].set_title(f"velocity at x/2L = {s[mid][0]:.2f}", fontsize=9)
+    axes[2].set_xlabel("u (m/s)")
+    axes[2].set_ylabel("depth y (mm)")
+    m = (kinds == "concentration") & (np.abs(rows["x_over_2L"] - 0.5) < 1e-6)
+    if m.any():
+        eta = rows["y_over_Hw"][m]
+        axes[3].errorbar(rows["observed"][m], eta, xerr=rows["sigma"][m], fmt="o", ms=3, color="k")
+        o = np.argsort(eta)
+        p, sd = rows["predicted"][m][o], rows["sd_predictive"][m][o]
+        axes[3].plot(p, eta[o], "-", **pred_style)
+        axes[3].fill_betweenx(eta[o], p - sd, p + sd, alpha=0.25, lw=0, **pred_style)
+        axes[3].invert_yaxis()
+        axes[3].set_title("fines at mid-chord", fontsize=9)
+    axes[3].set_xlabel("C (-)")
+    axes[3].set_ylabel("y/H_w")
+    axes[0].legend(fontsize=8)
+    d = fold["drum"]
+    fig.suptitle(
+        f"{fold['left_out']} ({d['rpm']:.2f} rpm, fill {d['fill']:.3f}) predicted from "
+        f"{', '.join(fold['trained_on'])}",
+        fontsize=10,
+    )
+    fig.tight_layout()
     return fig

@@ -45,6 +45,22 @@ def _say(progress, msg):
         progress(msg)
 
 
+#: The ±1σ columns of flow_profiles.csv, by the column they belong to.
+SD_COLUMNS = {
+    "delta_m": "delta_sd_m",
+    "alpha_m": "alpha_sd_m",
+    "surface_velocity_m_s": "surface_velocity_sd_m_s",
+}
+
+
+def _only(rec):
+    """The condition whose own values a params.json applies without --condition: its only one,
+    unless u_s comes from a law (then the config's drum condition is the one predicted)."""
+    pz = rec["parametrisation"]
+    conds = pz["conditions"]
+    return conds[0] if len(conds) == 1 and pz["surface_velocity"] != "law" else None
+
+
 def run_predict(config, params=None, condition=None, options_from="fit", progress=print):
     """Evaluate the model of ``config`` (a TOML path), with a fit's ``params`` (params.json path)
     applied to ``condition`` when given. ``options_from`` ("fit" or "config") picks whose
@@ -68,6 +84,7 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
 
         rec = read_params(params)
         fill_config = float(model.geometry.fill)
+        base = model
         model, applied = apply_params(model, rec, condition)
         if abs(float(model.geometry.fill) - fill_config) > 1e-12:
             notes.append(
@@ -111,6 +128,26 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
     )
     summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
     tables = {"flow_profiles.csv": prof}
+    bands = None
+    if rec is not None:
+        from .fitting.report import prediction_bands
+
+        _say(progress, "propagating the fit's parameter covariance to the flow ...")
+        bands = prediction_bands(rec, base, condition or _only(rec), options, progress)
+        if bands is None:
+            notes.append(f"{params} has no covariance (an older drumjax wrote it): no ±1σ bands")
+    if bands is not None:
+        fsd, ssd = bands
+        for k, col in SD_COLUMNS.items():
+            prof[col] = fsd[k]
+        summary["stderr"] = {k: float(v) for k, v in fsd.items() if np.ndim(v) == 0}
+        summary["delta_m"]["sd"] = prof["delta_sd_m"][::5].tolist()
+        if ssd is not None:
+            summary["stderr"].update({k: float(v) for k, v in ssd.items() if np.ndim(v) == 0})
+        summary["stderr_note"] = (
+            "±1σ from the fit's parameter covariance (delta method); the fit's model "
+            "discrepancy per observation kind is in params.json (discrepancy)"
+        )
     sol = None
     if options is not None:
         from .segregation import solve_steady, steady_outputs
@@ -140,6 +177,10 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
                 "concentration": np.asarray(sol.concentration).ravel(),
             }
         )
+        if bands is not None and bands[1] is not None:
+            tables["concentration.csv"]["concentration_sd"] = np.asarray(
+                bands[1]["concentration"]
+            ).ravel()
     summary["config"] = cfg
     if applied is not None:
         summary["params_from"] = {"file": str(params), "applied": applied}

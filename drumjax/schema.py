@@ -48,6 +48,7 @@ GROUPS = (
     "percolation_prefactor",
     "repose_offset",
     "fill",
+    "u_law_fill",
 )
 
 
@@ -107,11 +108,26 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         "Lambda_knots": Key("numbers", doc="x/2L knots of a spline Λ(x)"),
         "Lambda_values": Key("numbers", doc="Λ at those knots"),
         "surface_velocity": Key(
-            "string", default="paper", choices=("paper", "knots"), doc="u_s(x) shape"
+            "string",
+            default="paper",
+            choices=("paper", "law", "knots"),
+            doc="u_s(x): u_m_m_s × the Fig. 9 shape; law: u_m from the u_law_* keys at this "
+            "drum's speed, radius and fill, times that shape; or a spline on us_knots",
         ),
+        "u_law_ref_m_s": Key(
+            "number", low=0.0, doc="law: u_m at q = ωL²/2 = 1e-3 m²/s and fill 0.25 (m/s)"
+        ),
+        "u_law_exponent": Key("number", doc="law: exponent b of q"),
+        "u_law_fill_exponent": Key("number", default=0.0, doc="law: exponent c of fill/0.25"),
         "u_m_m_s": Key("number", low=0.0, doc="mid-chord surface velocity u_m (m/s)"),
         "us_knots": Key("numbers", doc="x/2L knots of a spline u_s(x)"),
         "us_values_m_s": Key("numbers", doc="u_s at those knots (m/s)"),
+        "surface_floor": Key(
+            "bool",
+            default=True,
+            doc="raise u_s smoothly to the zero-surface-shear value of Eq. 10 where it falls "
+            "below (the velocity maximum stays at the surface); false rejects such a u_s",
+        ),
     },
     "closures": {
         "percolation": Key(
@@ -311,8 +327,10 @@ FIT_SCHEMA = {
     "surface_velocity": Key(
         "string",
         default="paper",
-        choices=("paper", "knots", "none"),
-        doc="u_s(x): u_m × the Fig. 9 shape, a free positive curve on us_knots, or none (Eq. 10)",
+        choices=("paper", "law", "knots", "none"),
+        doc="u_s(x): u_m per condition × the Fig. 9 shape; law: u_m = u_ref (ωL²/2 / 1e-3 "
+        "m²/s)^b (fill/0.25)^c shared by all conditions, which carries to new ones (c is "
+        "free only if listed in free); a free positive curve on us_knots; or none (Eq. 10)",
     ),
     "us_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of u_s(x)"),
     "free": Key(

@@ -24,7 +24,7 @@ import optimistix as optx
 
 from .closures import Material, PackingConstants
 from .errors import ComputationError, InputError
-from .fitting.parameters import Parametrisation
+from .fitting.parameters import LAW_NAMES, Parametrisation
 from .model import DrumModel
 from .segregation.options import SegregationOptions, as_options
 
@@ -65,12 +65,18 @@ OUTPUTS = (
 )
 
 
-def base_inputs(model: DrumModel, lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9)) -> dict:
-    """The input dict of ``model`` (Λ sampled at ``lambda_knots``; u_m is u_s at mid-chord)."""
+def base_inputs(model: DrumModel, lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9), law=None) -> dict:
+    """The input dict of ``model`` (Λ sampled at ``lambda_knots``; u_m is u_s at mid-chord, or,
+    with a :class:`~drumjax.transfer.SurfaceVelocityLaw` ``law``, the law's three parameters,
+    so that u_m follows rpm and fill through it)."""
     flow, mat = model.flow, model.material
     lam = np.asarray(flow.Lambda(jnp.asarray(lambda_knots)))
     out = {f"Lambda[{k:g}]": float(v) for k, v in zip(lambda_knots, lam, strict=True)}
-    out["u_m_m_s"] = float(flow.surface_velocity_at(model.geometry.half_chord))
+    if law is None:
+        out["u_m_m_s"] = float(flow.surface_velocity_at(model.geometry.half_chord))
+    else:
+        vals = (law.u_ref, law.exponent, law.fill_exponent)
+        out.update({n: float(v) for n, v in zip(LAW_NAMES, vals, strict=True)})
     out["diffusion_prefactor"] = float(model.diffusion.prefactor)
     out["percolation_prefactor"] = float(model.percolation.prefactor)
     pk = mat.packing
@@ -108,7 +114,9 @@ def model_at(base: DrumModel, x: dict, lambda_knots) -> DrumModel:
     m = DrumModel(base.flow, mat, perc, diff, base.repose_angle, base.friction_angle)
     # The flow and the prefactors through the fit's own parameter map, so that a sensitivity
     # at fitted values is the fitted model.
-    par = Parametrisation((), ("c",), tuple(lambda_knots), 0.0, "paper", (), True)
+    surface = "law" if LAW_NAMES[0] in x else "paper"
+    floor = base.flow.surface_floor
+    par = Parametrisation((), ("c",), tuple(lambda_knots), 0.0, surface, (), True, floor)
     return par.apply(x, m, "c")[0]
 
 
@@ -331,7 +339,7 @@ def run_sensitivity(config, progress=print) -> dict:
     import pandas as pd
 
     from ._io import provenance
-    from .config import ConfigError, load_model, segregation_options
+    from .config import ConfigError, load_model, segregation_options, surface_law
     from .turnover import turnover_ratio_eq22a
 
     model, cfg = load_model(config)
@@ -339,7 +347,8 @@ def run_sensitivity(config, progress=print) -> dict:
     where = f"{config}: [sensitivity]"
     options = segregation_options(cfg, str(config))
     knots = tuple(sc["lambda_knots"])
-    x = base_inputs(model, knots)
+    law = surface_law(cfg, str(config))
+    x = base_inputs(model, knots, law)
     names = sc["inputs"] or list(x)
     bad = [n for n in names if n not in x]
     if bad:
@@ -390,6 +399,13 @@ def run_sensitivity(config, progress=print) -> dict:
         "inputs": dict(zip(names, s["values"].tolist(), strict=True)),
         "turnover_ratio_relative_spread_over_fines_fraction": spread,
         "segregation_options": options.to_dict(),
+        "u_m_across_the_sweep": (
+            "from the [flow] u_m law at each rpm"
+            if law is not None
+            else "held at the config's value (give [flow] surface_velocity = 'law' to carry it)"
+            if cfg["flow"]["profile"] == "surface_velocity"
+            else "none: the low-speed profile (Eq. 10)"
+        ),
         "config": cfg,
         "provenance": provenance(config, None, options),
     }

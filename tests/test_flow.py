@@ -14,8 +14,10 @@ def flows(geometry, omega):
     return {
         "low_const": make_flow(geometry, omega, 0.8),
         "low_spline": make_flow(geometry, omega, lam_spline),
-        "us_paper": make_flow(geometry, omega, 0.8, PaperSurfaceVelocity(0.2)),
-        "us_spline": make_flow(geometry, omega, lam_spline, Spline([0, 0.5, 1], [0.0, 0.18, 0.0])),
+        "us_paper": make_flow(geometry, omega, 0.8, PaperSurfaceVelocity(0.2), True),
+        "us_spline": make_flow(
+            geometry, omega, lam_spline, Spline([0, 0.5, 1], [0.0, 0.18, 0.0]), True
+        ),
     }
 
 
@@ -234,3 +236,65 @@ def test_spline_interpolates_knots():
     assert abs(float(d2(0.0 + 1e-9))) < 1e-6  # natural end condition
     with pytest.raises(ValueError, match="increasing"):
         Spline([0.0, 0.0, 1.0], [1.0, 2.0, 3.0])
+
+
+def _surface_shear(flow, x):
+    """∂u/∂y at y = 0⁺ (1/s) by autodiff; negative when u falls with depth from the surface."""
+    du = jnp.vectorize(jax.grad(lambda a, b: flow.u(a, b), argnums=1))
+    return np.asarray(du(jnp.asarray(x), jnp.zeros_like(jnp.asarray(x))))
+
+
+def test_the_zero_shear_floor_is_where_the_surface_shear_changes_sign(paper_geometry, paper_omega):
+    """Below u_0 = Λ²ω(h+δ₁₀)/(1-Λ²) Eq. 10b has its velocity maximum inside the layer, above
+    it at the surface; at u_s = u_0 it is the low-speed Eq. 10 profile (same δ)."""
+    L = float(paper_geometry.half_chord)
+    x = np.linspace(0.02, 1.98, 50) * L
+    low = make_flow(paper_geometry, paper_omega, 0.8)
+    for um in (0.02, 0.05, 0.1, 0.2):
+        raw = make_flow(paper_geometry, paper_omega, 0.8, PaperSurfaceVelocity(um))
+        u0 = np.asarray(raw.zero_shear_surface_velocity(jnp.asarray(x)))
+        us = np.asarray(raw.surface_velocity_at(jnp.asarray(x)))
+        shear = _surface_shear(raw, x)
+        far = np.abs(us - u0) > 1e-3 * u0
+        assert np.array_equal((shear > 0)[far], (us < u0)[far])
+    at_u0 = make_flow(
+        paper_geometry, paper_omega, 0.8, Function(lambda s: low.surface_velocity_at(2 * L * s))
+    )
+    np.testing.assert_allclose(
+        np.asarray(at_u0.delta(jnp.asarray(x))), np.asarray(low.delta(jnp.asarray(x))), rtol=1e-12
+    )
+    np.testing.assert_allclose(_surface_shear(at_u0, x), 0.0, atol=1e-9)
+
+
+def test_check_flow_rejects_a_velocity_maximum_below_the_surface(paper_geometry, paper_omega):
+    raw = make_flow(paper_geometry, paper_omega, 0.8, PaperSurfaceVelocity(0.2))
+    msg = r"velocity maximum leaves the free surface .* on \d+% of the chord"
+    with pytest.raises(FlowError, match=msg):
+        check_flow(raw)
+    # The same u_s with the floor: accepted, the maximum at the surface everywhere, and
+    # the given u_s untouched wherever it is 5 % or more above the floor.
+    floored = make_flow(paper_geometry, paper_omega, 0.8, PaperSurfaceVelocity(0.2), True)
+    check_flow(floored)
+    L = float(paper_geometry.half_chord)
+    x = jnp.asarray(np.linspace(0.001, 1.999, 400) * L)
+    assert np.all(_surface_shear(floored, x) <= 1e-12)
+    given = np.asarray(floored.given_surface_velocity_at(x))
+    u0 = np.asarray(floored.zero_shear_surface_velocity(x))
+    used = np.asarray(floored.surface_velocity_at(x))
+    keep = given >= 1.05 * u0
+    assert keep.any() and (~keep).any()
+    np.testing.assert_array_equal(used[keep], given[keep])
+    assert np.all(used >= np.maximum(given, u0) - 1e-15)
+
+    # The floor is differentiable: d δ_mid / d u_m by autodiff matches central differences.
+    def dmid(um):
+        f = make_flow(paper_geometry, paper_omega, 0.8, PaperSurfaceVelocity(um), True)
+        return f.delta(0.3 * L)
+
+    # u_m where the given u_s meets u_0 at x = 0.3 L (shape 1 - 0.7² there): check in the blend
+    # and above it.
+    u_cross = float(floored.zero_shear_surface_velocity(0.3 * L)) / (1.0 - 0.7**2)
+    for um in (1.02 * u_cross, 1.2 * u_cross):
+        g = float(jax.grad(dmid)(um))
+        fd = (float(dmid(um + 1e-7)) - float(dmid(um - 1e-7))) / 2e-7
+        assert g == pytest.approx(fd, rel=1e-6) and g < 0.0

@@ -21,7 +21,14 @@ from .objective import Condition, Problem
 from .observations import PROFILE_TABLES, ObservationError, read_profiles
 from .parameters import build_parametrisation
 
-__all__ = ["FIT_SCHEMA", "CONDITION_SCHEMA", "load_fit_problem", "run_fit_config"]
+__all__ = [
+    "FIT_SCHEMA",
+    "CONDITION_SCHEMA",
+    "load_fit_problem",
+    "run_fit_config",
+    "subproblem",
+    "fit_options",
+]
 
 
 def _condition_cfg(cfg, cond):
@@ -84,6 +91,42 @@ def _read_priors(path, raw):
             )
         out[name] = (float(v[0]), float(v[1]))
     return out
+
+
+def _parametrisation(path, conditions, f, priors):
+    try:
+        return build_parametrisation(
+            [(c.name, c.base) for c in conditions],
+            lambda_knots=tuple(f["lambda_knots"]),
+            lambda_min=f["lambda_min"],
+            surface=f["surface_velocity"],
+            us_knots=tuple(f["us_knots"]),
+            share_lambda=f["share_lambda"],
+            free=tuple(f["free"]),
+            fixed=tuple(f["fixed"]),
+            priors=priors,
+        )
+    except ValueError as exc:
+        raise ConfigError(f"{path}: [fit] {exc}") from None
+
+
+def subproblem(problem: Problem, cfg, names, path="<config>") -> Problem:
+    """The fit of ``problem`` (loaded with ``cfg``) restricted to the conditions ``names``: the
+    same [fit] settings, its own parametrisation. Priors on the other conditions' parameters
+    are dropped; with one condition left, its parameter names lose their ``@condition``."""
+    conds = tuple(c for c in problem.conditions if c.name in names)
+    missing = sorted(set(names) - {c.name for c in conds})
+    if missing:
+        raise ConfigError(f"{path}: no condition {missing[0]!r} in the fit")
+    priors = {}
+    for name, v in cfg["fit"]["priors"].items():
+        base, _, cond = name.partition("@")
+        if not cond:
+            priors[name] = v
+        elif cond in names:
+            priors[name if len(conds) > 1 else base] = v
+    par = _parametrisation(path, conds, cfg["fit"], priors)
+    return Problem(par, conds)
 
 
 def load_fit_problem(path):
@@ -171,20 +214,7 @@ def load_fit_problem(path):
         hashes.update({f"{cc['name']}/{n}": v for n, v in h.items()})
         conditions.append(Condition(cc["name"], base, obs, options))
         cond_cfgs.append(cc)
-    try:
-        par = build_parametrisation(
-            [(c.name, c.base) for c in conditions],
-            lambda_knots=tuple(f["lambda_knots"]),
-            lambda_min=f["lambda_min"],
-            surface=f["surface_velocity"],
-            us_knots=tuple(f["us_knots"]),
-            share_lambda=f["share_lambda"],
-            free=tuple(f["free"]),
-            fixed=tuple(f["fixed"]),
-            priors=priors,
-        )
-    except ValueError as exc:
-        raise ConfigError(f"{path}: [fit] {exc}") from None
+    par = _parametrisation(path, conditions, f, priors)
     if f["profile_parameter"] is not None and f["profile_parameter"] not in par.names():
         raise ConfigError(
             f"{path}: [fit] profile_parameter = {f['profile_parameter']!r}: not a free "
@@ -192,6 +222,13 @@ def load_fit_problem(path):
         )
     cfg["fit"]["conditions"] = cond_cfgs
     return Problem(par, tuple(conditions)), cfg, hashes
+
+
+def fit_options(cfg) -> dict:
+    """The keyword arguments of :func:`~drumjax.fitting.fit` that a config's [fit] sets."""
+    f = cfg["fit"]
+    keys = ("optimizer", "rtol", "atol", "max_steps", "learning_rate", "error_model")
+    return {k: f[k] for k in keys}
 
 
 def run_fit_config(path, progress=None):
@@ -202,14 +239,7 @@ def run_fit_config(path, progress=None):
     problem, cfg, hashes = load_fit_problem(path)
     f = cfg["fit"]
     show = f["progress"] if progress is None else progress
-    kw = dict(
-        optimizer=f["optimizer"],
-        rtol=f["rtol"],
-        atol=f["atol"],
-        max_steps=f["max_steps"],
-        learning_rate=f["learning_rate"],
-        error_model=f["error_model"],
-    )
+    kw = fit_options(cfg)
     res = fit_multistart(problem, starts=f["starts"], progress=show, **kw)
     prof = None
     if f["profile_parameter"] is not None:

@@ -25,10 +25,15 @@ from ..geometry import DrumGeometry
 from ..model import DrumModel
 from ..profiles import LogSpline, PaperSurfaceVelocity, Spline
 from ..schema import GROUPS
+from ..transfer import Q_REF_M2_S, SurfaceVelocityLaw
 
-__all__ = ["Param", "Parametrisation", "GROUPS", "build_parametrisation"]
+__all__ = ["Param", "Parametrisation", "GROUPS", "LAW_NAMES", "SURFACES", "build_parametrisation"]
 
 FILL_BOUNDS = (0.02, 0.49)
+#: The surface-velocity parametrisations of a fit.
+SURFACES = ("paper", "law", "knots", "none")
+#: The shared parameters of ``surface = "law"``: u_ref (m/s), the flux and the fill exponents.
+LAW_NAMES = ("u_law_ref_m_s", "u_law_exponent", "u_law_fill_exponent")
 
 
 @dataclass(frozen=True)
@@ -107,6 +112,23 @@ class Param:
         return None
 
 
+def _law_params(conditions, exponent=0.75):
+    """Shared parameters of the u_m law, started where it passes through the base models'
+    mid-chord u_s (their geometric mean) with a flux exponent of 0.75."""
+    refs = []
+    for _, base in conditions:
+        flow = base.flow
+        um = float(flow.surface_velocity_at(flow.geometry.half_chord))
+        q = float(SurfaceVelocityLaw.flux(flow.geometry, flow.omega))
+        refs.append(np.log(max(um, 1e-4)) - exponent * np.log(q / Q_REF_M2_S))
+    u_ref, b, c = LAW_NAMES
+    return (
+        Param(u_ref, float(np.exp(np.mean(refs))), "log", "u_s", None, 0.0),
+        Param(b, exponent, "identity", "u_s", None),
+        Param(c, 0.0, "identity", "u_law_fill", None),
+    )
+
+
 def _finite_or_none(v):
     return float(v) if np.isfinite(v) else None
 
@@ -115,8 +137,10 @@ def _finite_or_none(v):
 class Parametrisation:
     """All parameters of a fit and how they map onto the models of the conditions.
 
-    ``surface`` is "paper" (u_m times the Fig. 9 shape), "knots" (a free positive curve on
-    ``us_knots``) or "none" (the low-speed Eq. 10).
+    ``surface`` is "paper" (u_m per condition times the Fig. 9 shape), "law" (u_m from one
+    :class:`~drumjax.transfer.SurfaceVelocityLaw` shared by all conditions, so it carries to
+    new ones), "knots" (a free positive curve on ``us_knots``) or "none" (the low-speed
+    Eq. 10). ``surface_floor`` keeps the velocity maximum at the surface (see ``FlowModel``).
     """
 
     params: tuple
@@ -126,6 +150,7 @@ class Parametrisation:
     surface: str
     us_knots: tuple
     share_lambda: bool
+    surface_floor: bool = True
 
     @property
     def free(self):
@@ -200,6 +225,10 @@ class Parametrisation:
             return [self._key(f"u_s_m_s[{k:g}]", cond, False) for k in self.us_knots]
         return []
 
+    def law(self, vals):
+        """The shared u_m law of ``surface = "law"`` at the values ``vals``."""
+        return SurfaceVelocityLaw(*(vals[n] for n in LAW_NAMES))
+
     def lambda_profile(self, vals, cond):
         return Spline(self.lambda_knots, jnp.stack([vals[n] for n in self.lambda_names(cond)]))
 
@@ -228,21 +257,28 @@ class Parametrisation:
         if "rpm" in vals:
             omega = vals["rpm"] * (2.0 * jnp.pi / 60.0)
             applied.append("rpm")
+        fill_key = self._key("fill", cond, False) if cond is not None else None
+        if fill_key in vals:
+            geo = DrumGeometry(geo.radius, vals[fill_key])
+            applied.append(fill_key)
         lam = flow.Lambda
         if self.share_lambda or cond is not None:
             names = self.lambda_names(cond or self.conditions[0])
             lam = self.lambda_profile(vals, cond or self.conditions[0])
             applied += names
-        us = flow.surface_velocity
-        if cond is not None and self.surface != "none":
-            us = self.us_profile(vals, cond)
+        us, floor = flow.surface_velocity, flow.surface_floor
+        if self.surface == "law":
+            # The law needs no condition: this is what carries a fit to a new drum condition.
+            us, floor = self.law(vals).profile(geo, omega), self.surface_floor
+            applied += list(LAW_NAMES)
+        elif cond is not None and self.surface != "none":
+            us, floor = self.us_profile(vals, cond), self.surface_floor
             applied += self.us_names(cond)
-        fill_key = self._key("fill", cond, False) if cond is not None else None
-        if fill_key in vals:
-            geo = DrumGeometry(geo.radius, vals[fill_key])
-            applied.append(fill_key)
         m = eqx.tree_at(
-            lambda m: m.flow, base, make_flow(geo, omega, lam, us), is_leaf=lambda x: x is None
+            lambda m: m.flow,
+            base,
+            make_flow(geo, omega, lam, us, floor),
+            is_leaf=lambda x: x is None,
         )
         m = eqx.tree_at(
             lambda m: (m.diffusion.prefactor, m.percolation.prefactor),
@@ -261,6 +297,7 @@ class Parametrisation:
             "surface_velocity": self.surface,
             "us_knots": list(self.us_knots),
             "share_lambda": self.share_lambda,
+            "surface_floor": self.surface_floor,
             "groups": {p.name: p.group for p in self.params},
             "condition_of": {p.name: p.condition for p in self.params},
             "params": [p.to_dict() for p in self.params],
@@ -269,7 +306,8 @@ class Parametrisation:
     @classmethod
     def from_dict(cls, d):
         """Inverse of :meth:`to_dict`. A params.json written before ``params`` was recorded
-        gives the structure only (enough for :meth:`apply`)."""
+        gives the structure only (enough for :meth:`apply`); one written before the floor
+        existed had none."""
         return cls(
             tuple(Param.from_dict(p) for p in d.get("params", ())),
             tuple(d["conditions"]),
@@ -278,6 +316,7 @@ class Parametrisation:
             d["surface_velocity"],
             tuple(float(k) for k in d["us_knots"]),
             bool(d["share_lambda"]),
+            bool(d.get("surface_floor", False)),
         )
 
     def repose_offset(self, vals, cond):
@@ -295,17 +334,24 @@ def build_parametrisation(
     free=("Lambda", "u_s"),
     fixed=(),
     priors=None,
+    surface_floor=None,
 ) -> Parametrisation:
     """Parameters for ``conditions`` (a sequence of (name, base DrumModel)). Start values come
-    from the base models. ``free`` and ``fixed`` list groups (see ``GROUPS``) or parameter
-    names; ``priors`` maps names to (mean, sd). Raises ValueError for unknown names."""
-    if surface not in ("paper", "knots", "none"):
-        raise InputError(f"surface must be 'paper', 'knots' or 'none'; got {surface!r}")
+    from the base models; ``surface_floor`` (None: as the base models have it) keeps the
+    velocity maximum at the surface. ``free`` and ``fixed`` list groups (see ``GROUPS``) or
+    parameter names; ``priors`` maps names to (mean, sd). Raises ValueError for unknown names."""
+    if surface not in SURFACES:
+        raise InputError(f"surface must be one of {', '.join(SURFACES)}; got {surface!r}")
     names = tuple(c for c, _ in conditions)
     if len(set(names)) != len(names):
         raise InputError(f"condition names must be distinct: {list(names)}")
+    floor = (
+        all(b.flow.surface_floor for _, b in conditions)
+        if surface_floor is None
+        else bool(surface_floor)
+    )
     probe = Parametrisation(
-        (), names, tuple(lambda_knots), lambda_min, surface, tuple(us_knots), share_lambda
+        (), names, tuple(lambda_knots), lambda_min, surface, tuple(us_knots), share_lambda, floor
     )
     ps = []
     seen = set()
@@ -326,7 +372,7 @@ def build_parametrisation(
                     n, float(v), "logit", "Lambda", None if share_lambda else cname, lambda_min, 1.0
                 )
             )
-        if surface != "none":
+        if surface in ("paper", "knots"):
             if flow.surface_velocity is not None:
                 us0 = np.asarray(
                     flow.surface_velocity(jnp.asarray([0.5] if surface == "paper" else us_knots))
@@ -360,6 +406,9 @@ def build_parametrisation(
                 *FILL_BOUNDS,
             )
         )
+    if surface == "law":
+        for p in _law_params(conditions):
+            add(p)
     base0 = conditions[0][1]
     add(
         Param(

@@ -23,6 +23,7 @@ __all__ = [
     "apply_params",
     "read_params",
     "band",
+    "prediction_bands",
 ]
 
 
@@ -107,6 +108,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "values": result.values,
         "stderr": result.stderr,
         "correlation": np.asarray(result.correlation).tolist(),
+        "covariance_theta": np.asarray(result.covariance_theta).tolist(),
         "fixed": result.fixed,
         "chi2": result.chi2,
         "chi2_with_priors": result.chi2_total,
@@ -297,7 +299,12 @@ def _figures(tmp, problem, result, table, profile, options=None):
         lam, lam_se = band(problem, result, lambda v, c=c: par.lambda_profile(v, c.name)(s))
         entry = {"Lambda": (lam, lam_se)}
         if par.surface != "none":
-            us, us_se = band(problem, result, lambda v, c=c: par.us_profile(v, c.name)(s))
+            # The u_s the model uses (after any law and floor), on its own chord.
+            def us_of(v, c=c):
+                flow = par.apply(v, c.base, c.name)[0].flow
+                return flow.surface_velocity_at(s * 2.0 * flow.geometry.half_chord)
+
+            us, us_se = band(problem, result, us_of)
             entry["u_s"] = (us, us_se)
         t = table[table.condition == c.name]
         su = t[t.observation == "surface"]
@@ -454,14 +461,15 @@ def apply_params(model, params_path, condition=None):
     """``model`` with the fitted values of a params.json applied by the fit's own parameter
     map (:meth:`Parametrisation.apply`): the material-level ones (k_D, k_p, shared Λ) always,
     the condition-level ones (u_s, Λ, fill) of ``condition`` when given (or of the only
-    condition). Returns (model, names applied)."""
+    condition, unless u_s comes from a law: then ``model``'s own drum condition is predicted).
+    Returns (model, names applied)."""
     from .parameters import Parametrisation
 
     rec = read_params(params_path) if not isinstance(params_path, dict) else params_path
     path = rec["_path"]
     par = Parametrisation.from_dict(rec["parametrisation"])
     conds = par.conditions
-    if condition is None and len(conds) == 1:
+    if condition is None and len(conds) == 1 and par.surface != "law":
         condition = conds[0]
     if condition is not None and condition not in conds:
         raise InputError(
@@ -469,3 +477,73 @@ def apply_params(model, params_path, condition=None):
         )
     vals = {k: jnp.asarray(v) for k, v in {**rec["fixed"], **rec["values"]}.items()}
     return par.apply(vals, model, condition)
+
+
+def prediction_bands(rec: dict, model, condition=None, options=None, progress=None):
+    """±1σ of a prediction from a params.json ``rec`` applied to ``model`` (the drum condition
+    to predict, fitted or not), by the delta method with the fit's θ covariance: sd² = g Σ_θ gᵀ
+    with g = ∂output/∂θ by forward-mode autodiff (through the implicit steady solve when
+    ``options`` is given). Returns (flow sds: dict of arrays on x/2L = linspace(0, 1, 41) and
+    scalars, segregation sds: dict or None); None when the file has no covariance."""
+    from ..model import forward_summary
+    from .parameters import Parametrisation
+
+    if "covariance_theta" not in rec or not rec["parametrisation"].get("params"):
+        return None
+    par = Parametrisation.from_dict(rec["parametrisation"])
+    names = par.names()
+    if names != list(rec["names"]):
+        raise InputError(f"{rec['_path']}: names do not match its parametrisation")
+    theta = par.theta_of(rec["values"])
+    cov = np.asarray(rec["covariance_theta"], float)
+    fixed = par.fixed_values()
+    s = jnp.linspace(0.0, 1.0, 41)
+    scalars = ("delta_mid_m", "alpha_mid_m", "surface_velocity_mid_m_s", "turnover_mono_s")
+
+    def model_at(th):
+        return par.apply(par.values(th, fixed), model, condition)[0]
+
+    def flow_outputs(th):
+        m = model_at(th)
+        x = s * 2.0 * m.geometry.half_chord
+        head = forward_summary(m)
+        return {
+            "delta_m": m.flow.delta(x),
+            "alpha_m": m.flow.alpha(x),
+            "surface_velocity_m_s": m.flow.surface_velocity_at(x),
+            **{k: head[k] for k in scalars},
+        }
+
+    def sd(J):
+        G = np.asarray(J).reshape(-1, len(names))
+        return np.sqrt(np.clip(np.einsum("ij,jk,ik->i", G, cov, G), 0.0, None))
+
+    Jf = jax.jacfwd(flow_outputs)(theta)
+    flow = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Jf.items()}
+    seg = None
+    if options is not None:
+        from ..segregation import solve_steady, steady_outputs
+
+        if progress:
+            progress(
+                "propagating the fit's covariance through the steady solve (forward-mode "
+                f"derivatives in {len(names)} directions; the first compiles, 1-3 min) ..."
+            )
+        keys = (
+            "peak_concentration",
+            "peak_y_over_Hw_mid",
+            "turnover_small_s",
+            "turnover_large_s",
+            "turnover_ratio",
+            "segregation_index",
+        )
+
+        def seg_outputs(th):
+            m = model_at(th)
+            sol = solve_steady(m, options)
+            out = steady_outputs(sol, m)
+            return {"concentration": sol.concentration, **{k: out[k] for k in keys}}
+
+        Js = jax.jacfwd(seg_outputs)(theta)
+        seg = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Js.items()}
+    return flow, seg

@@ -1,0 +1,363 @@
+"""Cross-validation: fit all conditions but one, predict the one left out, for each condition.
+
+The left-out condition is predicted with the training fit's shared values (Λ(x), the u_m law,
+k_D, k_p) and its own measured drum condition (rpm, fill, repose angle). Each prediction
+carries three errors: the measurement σ, the training fit's model discrepancy τ of its kind,
+and the parameter uncertainty propagated by the delta method, sd_par² = g Σ_θ gᵀ.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+
+from ..errors import InputError
+from .config import fit_options, load_fit_problem, subproblem
+from .objective import KINDS, Problem
+from .observations import UNITS
+
+__all__ = ["VALIDATE_FILES", "run_validate", "predict_left_out", "validation_metrics", "TARGETS"]
+
+#: The files ``drumjax validate`` writes besides one figure per condition.
+VALIDATE_FILES = ("validation.json", "validation_metrics.csv", "validation_rows.csv", "report.md")
+
+#: What a transferable calibration should reach on a left-out condition: δ(x) within 10 % at
+#: x/2L = 0.1-0.9, the fines centroid at mid-chord within 0.05 H_w, its peak C within 0.05.
+TARGETS = {"delta_error_pct": 10.0, "centroid_error": 0.05, "peak_error": 0.05}
+
+
+def _check_transferable(problem: Problem, path):
+    par = problem.par
+    if len(problem.conditions) < 2:
+        raise InputError(f"{path}: validate needs two or more [[fit.condition]] tables")
+    if par.surface in ("paper", "knots"):
+        raise InputError(
+            f"{path}: [fit] surface_velocity = {par.surface!r} fits u_s per condition, which "
+            "cannot be carried to a left-out one; use 'law' (or 'none')"
+        )
+    if not par.share_lambda:
+        raise InputError(
+            f"{path}: [fit] share_lambda = false fits Λ(x) per condition, which cannot be "
+            "carried to a left-out one"
+        )
+
+
+def predict_left_out(test: Problem, values: dict, names, cov_theta, tau: dict):
+    """Predictions at every observation of the one condition of ``test`` from a fit that did not
+    see it: ``values`` and ``names``/``cov_theta`` (θ covariance, in ``names`` order) of the
+    training fit, ``tau`` its discrepancy per kind. Parameters of ``test`` the training fit did
+    not have (condition-level ones) stay at their start values with no variance.
+
+    Returns (rows dict of numpy columns, held names, Jacobian of the predictions ∂p/∂θ, Σ_θ)."""
+    par = test.par
+    free = par.names()
+    held = [n for n in free if n not in values]
+    start = {p.name: p.value for p in par.params}
+    theta = par.theta_of({n: values.get(n, start[n]) for n in free})
+    cov = np.zeros((len(free), len(free)))
+    idx = [(i, list(names).index(n)) for i, n in enumerate(free) if n in names]
+    if idx:
+        i1, i0 = (np.asarray(a) for a in zip(*idx, strict=True))
+        cov[np.ix_(i1, i1)] = np.asarray(cov_theta)[np.ix_(i0, i0)]
+    n = test.n_data
+    r = np.asarray(test.residuals(theta))[:n]
+    J = np.asarray(test.jacobian(theta))[:n]
+    sigma = test.sigmas()
+    cond = test.conditions[0]
+    L = float(cond.base.geometry.half_chord)
+    cols = {k: [] for k in ("kind", "x_over_2L", "x_m", "y_m", "y_over_Hw", "observed")}
+    for kind, part in cond.obs.parts():
+        m = len(part[0])
+        cols["kind"] += [kind] * m
+        nan = np.full(m, np.nan)
+        if kind == "concentration":
+            s, eta = part[0], part[1]
+            cols["x_over_2L"].append(s)
+            cols["x_m"].append(s * 2 * L)
+            cols["y_m"].append(nan)
+            cols["y_over_Hw"].append(eta)
+        else:
+            x = part[0]
+            cols["x_over_2L"].append(x / (2 * L))
+            cols["x_m"].append(x)
+            cols["y_m"].append(part[1] if kind == "velocity" else nan)
+            cols["y_over_Hw"].append(nan)
+        cols["observed"].append(part[-2])
+    rows = {k: (np.asarray(v) if k == "kind" else np.concatenate(v)) for k, v in cols.items()}
+    rows["unit"] = np.asarray([UNITS[k] for k in rows["kind"]])
+    rows["predicted"] = rows["observed"] + sigma * r
+    Jp = sigma[:, None] * J
+    rows["sigma"] = sigma
+    rows["tau"] = np.asarray([tau.get(k, 0.0) for k in rows["kind"]])
+    rows["sd_param"] = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", Jp, cov, Jp), 0.0, None))
+    rows["sd_predictive"] = np.sqrt(sigma**2 + rows["tau"] ** 2 + rows["sd_param"] ** 2)
+    rows["z"] = (rows["predicted"] - rows["observed"]) / rows["sd_predictive"]
+    return rows, held, Jp, cov
+
+
+def _centroid(c, eta):
+    w = np.clip(c, 0.0, None)
+    return float(np.sum(w * eta) / np.sum(w)) if np.sum(w) > 0 else np.nan
+
+
+def validation_metrics(rows, Jp, cov):
+    """Per kind: n, RMS prediction error against the median measured σ, χ²/n against σ alone,
+    σ and τ, and the full predictive sd, and the fraction within ±2 predictive sd; δ(x) errors
+    in % at x/2L = 0.1-0.9; the mid-chord peak C and fines centroid (y/H_w), measured and
+    predicted, each with the parameter sd of the prediction."""
+    out = {}
+    kinds = rows["kind"]
+    err = rows["predicted"] - rows["observed"]
+    for k in KINDS:
+        m = kinds == k
+        if not m.any():
+            continue
+        s, t, sp = rows["sigma"][m], rows["tau"][m], rows["sd_predictive"][m]
+        out[k] = {
+            "n": int(m.sum()),
+            "unit": UNITS[k],
+            "rms_error": float(np.sqrt(np.mean(err[m] ** 2))),
+            "median_sigma": float(np.median(s)),
+            "rms_error_over_median_sigma": float(np.sqrt(np.mean(err[m] ** 2)) / np.median(s)),
+            "chi2_per_n_sigma": float(np.mean((err[m] / s) ** 2)),
+            "chi2_per_n_sigma_tau": float(np.mean(err[m] ** 2 / (s**2 + t**2))),
+            "chi2_per_n_predictive": float(np.mean((err[m] / sp) ** 2)),
+            "within_2sd": float(np.mean(np.abs(err[m]) <= 2 * sp)),
+        }
+    m = (kinds == "delta") & (rows["x_over_2L"] >= 0.1 - 1e-9) & (rows["x_over_2L"] <= 0.9 + 1e-9)
+    if m.any():
+        pct = 100.0 * err[m] / rows["observed"][m]
+        i = int(np.argmax(np.abs(pct)))
+        out["delta"].update(
+            {
+                "delta_error_pct_max": float(np.abs(pct).max()),
+                "delta_error_pct_max_at_x_over_2L": float(rows["x_over_2L"][m][i]),
+                "delta_error_pct_rms": float(np.sqrt(np.mean(pct**2))),
+                "delta_bias_pct": float(np.mean(pct)),
+            }
+        )
+    mid = np.flatnonzero((kinds == "concentration") & (np.abs(rows["x_over_2L"] - 0.5) < 1e-6))
+    if mid.size:
+        eta = rows["y_over_Hw"][mid]
+        co, cp = rows["observed"][mid], rows["predicted"][mid]
+        w = np.clip(cp, 0.0, None)
+        g = (eta - _centroid(cp, eta)) / np.sum(w) if np.sum(w) > 0 else np.zeros_like(eta)
+        gc = g @ Jp[mid]
+        ip = int(np.argmax(cp))
+        out["concentration"].update(
+            {
+                "peak_observed": float(co.max()),
+                "peak_predicted": float(cp[ip]),
+                "peak_predicted_sd_param": float(rows["sd_param"][mid][ip]),
+                "peak_error": float(cp[ip] - co.max()),
+                "centroid_observed_y_over_Hw": _centroid(co, eta),
+                "centroid_predicted_y_over_Hw": _centroid(cp, eta),
+                "centroid_predicted_sd_param": float(np.sqrt(max(gc @ cov @ gc, 0.0))),
+                "centroid_error": _centroid(cp, eta) - _centroid(co, eta),
+            }
+        )
+    return out
+
+
+def _targets(metrics):
+    got = {}
+    d = metrics.get("delta", {})
+    if "delta_error_pct_max" in d:
+        got["delta_error_pct"] = d["delta_error_pct_max"] <= TARGETS["delta_error_pct"]
+    c = metrics.get("concentration", {})
+    if "centroid_error" in c:
+        got["centroid_error"] = abs(c["centroid_error"]) <= TARGETS["centroid_error"]
+        got["peak_error"] = abs(c["peak_error"]) <= TARGETS["peak_error"]
+    return got
+
+
+def _left_out(config, left, progress):
+    """One fold: fit every condition but ``left``, then predict ``left``. Runs in a worker
+    process or in this one; returns plain data only (it crosses a process boundary)."""
+    from .optimise import fit_multistart
+
+    t0 = time.perf_counter()
+    problem, cfg, _ = load_fit_problem(config)
+    names = [c.name for c in problem.conditions]
+    train = subproblem(problem, cfg, [n for n in names if n != left], config)
+    test = subproblem(problem, cfg, [left], config)
+    if progress:
+        print(f"  [without {left}] fitting {', '.join(train.par.conditions)} ...", file=sys.stderr)
+    res = fit_multistart(train, starts=cfg["fit"]["starts"], progress=progress, **fit_options(cfg))
+    rows, held, Jp, cov = predict_left_out(
+        test, res.values, res.names, res.covariance_theta, res.tau
+    )
+    metrics = validation_metrics(rows, Jp, cov)
+    if progress:
+        print(
+            f"  [without {left}] predicted {left} ({time.perf_counter() - t0:.0f} s)",
+            file=sys.stderr,
+        )
+    cond = test.conditions[0]
+    geo, flow = cond.base.geometry, cond.base.flow
+    law_names = [n for n in res.names if n.startswith("u_law")]
+    return {
+        "left_out": left,
+        "trained_on": list(train.par.conditions),
+        "drum": {
+            "rpm": float(flow.omega) * 60.0 / (2.0 * np.pi),
+            "fill": float(geo.fill),
+            "radius_m": float(geo.radius),
+        },
+        "fit": {
+            "values": res.values,
+            "stderr": res.stderr,
+            "tau": res.tau,
+            "converged": res.converged,
+            "reduced_chi2": res.reduced_chi2,
+            "steps": res.steps,
+            "wall_s": res.wall_s,
+            "warnings": res.warnings,
+            "u_law": {n: res.values[n] for n in law_names},
+        },
+        "held_at_start": held,
+        "metrics": metrics,
+        "targets_met": _targets(metrics),
+        "rows": {k: v.tolist() for k, v in rows.items()},
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def run_validate(config, workers=None, progress=print, verbose=False) -> dict:
+    """Leave-one-out cross-validation of the fit ``config``: for each condition, fit the
+    others and predict it. ``workers`` processes run the folds in parallel (default: one per
+    fold up to the CPU count; 1 runs them here, one after another)."""
+    problem, cfg, _ = load_fit_problem(config)
+    _check_transferable(problem, config)
+    names = [c.name for c in problem.conditions]
+    n_cpu = os.cpu_count() or 1
+    workers = min(len(names), n_cpu) if workers is None else max(1, min(workers, len(names)))
+    t0 = time.perf_counter()
+    if progress:
+        progress(
+            f"cross-validating {len(names)} conditions ({', '.join(names)}): one fit of the "
+            f"others per condition, {workers} at a time (each compiles first, 1-3 min) ..."
+        )
+    if workers == 1:
+        folds = [_left_out(str(config), n, verbose) for n in names]
+    else:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            futs = [pool.submit(_left_out, str(config), n, verbose) for n in names]
+            folds = []
+            for n, f in zip(names, futs, strict=True):
+                folds.append(f.result())
+                if progress:
+                    progress(f"left out {n}: done")
+    return {
+        "config": str(config),
+        "conditions": names,
+        "targets": TARGETS,
+        "folds": folds,
+        "workers": workers,
+        "wall_s": time.perf_counter() - t0,
+        "fit": {k: cfg["fit"][k] for k in ("use", "surface_velocity", "error_model", "free")},
+    }
+
+
+def metrics_table(res):
+    """One row per (left-out condition, kind) of the fold metrics (a DataFrame)."""
+    import pandas as pd
+
+    out = []
+    for f in res["folds"]:
+        for kind, m in f["metrics"].items():
+            out.append({"left_out": f["left_out"], "kind": kind, **m})
+    return pd.DataFrame(out)
+
+
+def _report_md(res):
+    lines = [
+        f"# Cross-validation of `{res['config']}`",
+        "",
+        "Each condition was left out in turn, the others fitted, and the left-out one predicted "
+        "from the shared values and its own drum condition. sd_pred² = σ² + τ² + sd_par².",
+        "",
+        "| left out | rpm | fill | kind | n | RMS error | median σ | χ²/n (σ) | χ²/n (σ, τ) | "
+        "χ²/n (pred) | within 2 sd |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for f in res["folds"]:
+        for kind, m in f["metrics"].items():
+            lines.append(
+                f"| {f['left_out']} | {f['drum']['rpm']:.2f} | {f['drum']['fill']:.3f} | {kind} | "
+                f"{m['n']} | {m['rms_error']:.3g} {m['unit']} | {m['median_sigma']:.3g} | "
+                f"{m['chi2_per_n_sigma']:.3g} | {m['chi2_per_n_sigma_tau']:.3g} | "
+                f"{m['chi2_per_n_predictive']:.3g} | {m['within_2sd']:.0%} |"
+            )
+    lines += [
+        "",
+        "| left out | δ error max (%) | at x/2L | δ error RMS (%) | peak C meas. | peak C pred. "
+        "| centroid meas. (y/H_w) | centroid pred. | targets met |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for f in res["folds"]:
+        d = f["metrics"].get("delta", {})
+        c = f["metrics"].get("concentration", {})
+
+        def num(dct, k, fmt=".3g"):
+            return format(dct[k], fmt) if k in dct else "–"
+
+        met = ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in f["targets_met"].items())
+        lines.append(
+            f"| {f['left_out']} | {num(d, 'delta_error_pct_max', '.1f')} | "
+            f"{num(d, 'delta_error_pct_max_at_x_over_2L', '.2f')} | "
+            f"{num(d, 'delta_error_pct_rms', '.1f')} | {num(c, 'peak_observed')} | "
+            f"{num(c, 'peak_predicted')} ± {num(c, 'peak_predicted_sd_param', '.2g')} | "
+            f"{num(c, 'centroid_observed_y_over_Hw')} | "
+            f"{num(c, 'centroid_predicted_y_over_Hw')} ± "
+            f"{num(c, 'centroid_predicted_sd_param', '.2g')} | {met or '–'} |"
+        )
+    lines += ["", "Training fits:", ""]
+    for f in res["folds"]:
+        law = ", ".join(f"{k} = {v:.4g}" for k, v in f["fit"]["u_law"].items())
+        lines.append(
+            f"- without {f['left_out']} (on {', '.join(f['trained_on'])}): {law}; "
+            f"k_D = {f['fit']['values'].get('diffusion_prefactor', float('nan')):.3g}, "
+            f"k_p = {f['fit']['values'].get('percolation_prefactor', float('nan')):.3g}; "
+            f"converged {f['fit']['converged']}, {f['fit']['steps']} steps, "
+            f"{f['wall_s']:.0f} s"
+            + (f"; held at start: {', '.join(f['held_at_start'])}" if f["held_at_start"] else "")
+        )
+    return "\n".join(lines) + "\n"
+
+
+def figure_names(conditions):
+    """The figure stems ``write_validation`` draws, one per condition."""
+    return [f"validate_{c}" for c in conditions]
+
+
+def write_validation(res, folder, figures=None) -> list[str]:
+    """Write the cross-validation into ``folder``: validation.json, the metrics and rows
+    tables, report.md and one figure per left-out condition; returns the file names."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    from .._io import write_json
+    from ..plots import plot_left_out, save_figure
+
+    folder = Path(folder)
+    slim = {**res, "folds": [{k: v for k, v in f.items() if k != "rows"} for f in res["folds"]]}
+    write_json(folder / "validation.json", slim)
+    metrics_table(res).to_csv(folder / "validation_metrics.csv", index=False)
+    rows = pd.concat(
+        [pd.DataFrame(f["rows"]).assign(left_out=f["left_out"]) for f in res["folds"]],
+        ignore_index=True,
+    )
+    rows.to_csv(folder / "validation_rows.csv", index=False)
+    (folder / "report.md").write_text(_report_md(res))
+    written = list(VALIDATE_FILES)
+    for f, stem in zip(res["folds"], figure_names(res["conditions"]), strict=True):
+        fig = plot_left_out(f)
+        written += save_figure(fig, folder, stem, figures)
+    return written

@@ -1,0 +1,237 @@
+"""`drumjax validate` (leave-one-out cross-validation) and the u_m law that carries a fit to a
+drum condition it did not see; `predict --params` bands at fitted and new conditions."""
+
+import json
+import re
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from drumjax import DrumGeometry, make_flow
+from drumjax.cli import main
+from drumjax.fitting import build_parametrisation
+from drumjax.fitting.validate import TARGETS, validation_metrics
+from drumjax.transfer import FILL_REF, Q_REF_M2_S, SurfaceVelocityLaw
+
+ROOT = Path(__file__).resolve().parents[1]
+MAIN_JOB = ROOT / "data" / "examples" / "dem_two_rpm_fit.toml"
+RUNS = {
+    "rpm14p87": ROOT / "data" / "dem_14p87rpm" / "profiles",
+    "rpm7p4": ROOT / "data" / "dem_7p4rpm" / "profiles",
+    "f18rpm9p25": ROOT / "data" / "dem_f18_10rpm" / "profiles",
+}
+
+
+def test_the_law_is_a_power_law_of_the_return_flux():
+    geo = DrumGeometry(0.05, 0.3)
+    law = SurfaceVelocityLaw(0.12, 0.7, 0.4)
+    for w in (0.5, 1.0, 2.0):
+        q = 0.5 * w * float(geo.half_chord) ** 2
+        want = 0.12 * (q / Q_REF_M2_S) ** 0.7 * (0.3 / FILL_REF) ** 0.4
+        assert float(law.u_m(geo, w)) == pytest.approx(want, rel=1e-13)
+    # d ln u_m / d ln ω is the flux exponent, by autodiff.
+    g = jax.grad(lambda lw: jnp.log(law.u_m(geo, jnp.exp(lw))))(0.0)
+    assert float(g) == pytest.approx(0.7, rel=1e-12)
+
+
+def test_a_law_parametrisation_carries_u_m_to_any_condition():
+    geo = DrumGeometry(0.05, 0.26)
+    base = {
+        "a": make_flow(geo, 1.5, 0.8, 0.17, True),
+        "b": make_flow(geo, 0.75, 0.8, 0.1, True),
+    }
+    from drumjax import load_model
+
+    model, _ = load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    import equinox as eqx
+
+    conds = [(k, eqx.tree_at(lambda m: m.flow, model, f)) for k, f in base.items()]
+    par = build_parametrisation(conds, surface="law", free=("Lambda", "u_s"))
+    assert "u_law_ref_m_s" in par.names() and "u_law_exponent" in par.names()
+    assert "u_law_fill_exponent" not in par.names()  # free only when asked for
+    vals = par.values(par.theta0())
+    # The start law passes through the two conditions' u_m (their geometric mean).
+    got = [
+        float(par.apply(vals, m, c)[0].flow.surface_velocity_at(geo.half_chord)) for c, m in conds
+    ]
+    assert np.sqrt(got[0] * got[1]) == pytest.approx(np.sqrt(0.17 * 0.1), rel=1e-6)
+    # With no condition (a new drum condition), the law applies at that model's ω and fill.
+    new = eqx.tree_at(lambda m: m.flow, model, make_flow(DrumGeometry(0.05, 0.2), 3.0, 0.8, 0.1))
+    m, applied = par.apply(vals, new, None)
+    law = par.law(vals)
+    assert "u_law_exponent" in applied
+    assert float(m.flow.surface_velocity_at(m.geometry.half_chord)) == pytest.approx(
+        float(law.u_m(m.geometry, 3.0)), rel=1e-12
+    )
+    assert m.flow.surface_floor
+
+
+def _equal_profiles(tmp_path):
+    """The three DEM runs cut to the same rows per kind, so that the training sets of all three
+    folds share one problem structure (one compile)."""
+    out = {}
+    for name, src in RUNS.items():
+        d = tmp_path / name
+        d.mkdir()
+        sv = pd.read_csv(src / "surface_velocity.csv")
+        sv.to_csv(d / "surface_velocity.csv", index=False)
+        ld = pd.read_csv(src / "layer_depths.csv")
+        ld[ld.x_over_2L.round(3).isin([0.3, 0.5, 0.7])].to_csv(d / "layer_depths.csv", index=False)
+        cp = pd.read_csv(src / "concentration_profiles.csv")
+        cp[cp.x_over_2L.round(3).isin([0.3, 0.5])].to_csv(
+            d / "concentration_profiles.csv", index=False
+        )
+        out[name] = d
+    return out
+
+
+def _coarse_main_job(tmp_path, use):
+    dirs = _equal_profiles(tmp_path)
+    text = MAIN_JOB.read_text()
+    for name, d in dirs.items():
+        rel = {"rpm14p87": "dem_14p87rpm", "rpm7p4": "dem_7p4rpm", "f18rpm9p25": "dem_f18_10rpm"}
+        text = text.replace(f'"../{rel[name]}/profiles"', f'"{d}"')
+    text = re.sub(r"^use = .*$", f"use = {json.dumps(use)}", text, flags=re.M)
+    text += "\n[segregation]\nnx = 16\nn_active = 6\nn_passive = 6\n"
+    cfg = tmp_path / "cv.toml"
+    cfg.write_text(text)
+    return cfg
+
+
+def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
+    cfg = _coarse_main_job(tmp_path, ["surface", "delta", "concentration"])
+    out = tmp_path / "cv"
+    assert main(["validate", str(cfg), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    res = json.loads((out / "validation.json").read_text())
+    assert [f["left_out"] for f in res["folds"]] == ["rpm14p87", "rpm7p4", "f18rpm9p25"]
+    for f in res["folds"]:
+        assert f["left_out"] not in f["trained_on"] and len(f["trained_on"]) == 2
+        assert set(f["metrics"]) == {"surface", "delta", "concentration"}
+        c = f["metrics"]["concentration"]
+        for k in ("peak_observed", "peak_predicted", "centroid_observed_y_over_Hw"):
+            assert np.isfinite(c[k])
+        assert 0.0 < c["centroid_predicted_y_over_Hw"] < 1.0
+        assert c["centroid_predicted_sd_param"] > 0.0
+        assert np.isfinite(f["metrics"]["delta"]["delta_error_pct_max"])
+        assert set(f["targets_met"]) == set(TARGETS)
+    # Each fold fits only the others: its law differs from the other folds'.
+    laws = [f["fit"]["u_law"]["u_law_exponent"] for f in res["folds"]]
+    assert len({round(v, 6) for v in laws}) == 3
+    rows = pd.read_csv(out / "validation_rows.csv")
+    assert set(rows.left_out) == set(res["conditions"])
+    assert (rows.sd_predictive >= rows.sigma).all() and (rows.sd_param > 0).any()
+    for f in ("report.md", "validation_metrics.csv", "validate_rpm7p4.png"):
+        assert (out / f).exists(), f
+    text = capsys.readouterr().out
+    assert "left out rpm7p4:" in text and "peak C" in text
+
+
+def test_validate_refuses_a_fit_that_cannot_transfer(tmp_path, capsys):
+    cfg = _coarse_main_job(tmp_path, ["surface", "delta"])
+    cfg.write_text(
+        cfg.read_text().replace('surface_velocity = "law"', 'surface_velocity = "paper"')
+    )
+    out = tmp_path / "o"
+    assert main(["validate", str(cfg), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "surface_velocity = 'paper' fits u_s per condition" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_validation_metrics_of_known_rows():
+    """δ error in %, the mid-chord peak and centroid, and χ²/n against each error, by hand."""
+    eta = np.array([0.1, 0.3, 0.5])
+    rows = {
+        "kind": np.array(["delta", "delta", "concentration", "concentration", "concentration"]),
+        "x_over_2L": np.array([0.3, 0.95, 0.5, 0.5, 0.5]),
+        "y_over_Hw": np.array([np.nan, np.nan, *eta]),
+        "observed": np.array([0.010, 0.004, 0.2, 0.8, 0.1]),
+        "predicted": np.array([0.011, 0.001, 0.3, 0.6, 0.1]),
+        "sigma": np.array([0.001, 0.001, 0.1, 0.1, 0.1]),
+        "tau": np.array([0.001, 0.001, 0.0, 0.0, 0.0]),
+        "sd_param": np.zeros(5),
+    }
+    rows["sd_predictive"] = np.sqrt(rows["sigma"] ** 2 + rows["tau"] ** 2)
+    Jp = np.zeros((5, 1))
+    m = validation_metrics(rows, Jp, np.eye(1))
+    # Only x/2L = 0.3 is inside 0.1-0.9: +10 %.
+    assert m["delta"]["delta_error_pct_max"] == pytest.approx(10.0)
+    assert m["delta"]["chi2_per_n_sigma"] == pytest.approx((1 + 9) / 2)
+    assert m["delta"]["chi2_per_n_sigma_tau"] == pytest.approx((1 + 9) / 4)
+    c = m["concentration"]
+    assert c["peak_observed"] == 0.8 and c["peak_predicted"] == 0.6
+    assert c["peak_error"] == pytest.approx(-0.2)
+    assert c["centroid_observed_y_over_Hw"] == pytest.approx((0.02 + 0.24 + 0.05) / 1.1)
+    assert c["centroid_predicted_y_over_Hw"] == pytest.approx((0.03 + 0.18 + 0.05) / 1.0)
+
+
+@pytest.fixture(scope="module")
+def law_fit(tmp_path_factory):
+    """A two-speed law fit (26 % fill, 14.5 and 7.2 rpm) to surface velocity and δ."""
+    tmp = tmp_path_factory.mktemp("lawfit")
+    cfg = _coarse_main_job(tmp, ["surface", "delta"])
+    text = cfg.read_text()
+    text = text[: text.index('[[fit.condition]]\nname = "f18rpm9p25"')]
+    cfg.write_text(text)
+    out = tmp / "fit"
+    assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 0
+    return tmp, cfg, out
+
+
+def _new_condition(tmp, cfg, name, rpm, fill, repose=26.0):
+    """The fit's own config, its [fit] tables removed and [drum] set to a new condition."""
+    text = cfg.read_text()
+    text = text[: text.index("[fit]")]
+    text = re.sub(r"^rpm = .*$", f"rpm = {rpm}", text, count=1, flags=re.M)
+    text = re.sub(r"^fill = .*$", f"fill = {fill}", text, count=1, flags=re.M)
+    text = re.sub(
+        r"^repose_angle_deg = .*$", f"repose_angle_deg = {repose}", text, count=1, flags=re.M
+    )
+    text += "\n[segregation]\nsolve = false\n"
+    p = tmp / f"{name}.toml"
+    p.write_text(text)
+    return p
+
+
+def _predict(tmp, toml, params, *extra):
+    out = tmp / f"pred_{toml.stem}_{len(extra)}"
+    assert (
+        main(["predict", str(toml), "--params", str(params), "--out", str(out), "--quiet", *extra])
+        == 0
+    )
+    return json.loads((out / "summary.json").read_text()), pd.read_csv(out / "flow_profiles.csv")
+
+
+def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
+    tmp, cfg, fit = law_fit
+    rec = json.loads((fit / "params.json").read_text())
+    c = rec["config"]["fit"]["conditions"][0]
+    toml = _new_condition(tmp, cfg, "at_fitted", c["rpm"], c["fill"], c["repose_angle_deg"])
+    for extra in ((), ("--condition", c["name"])):
+        summary, prof = _predict(tmp, toml, fit / "params.json", *extra)
+        table = pd.read_csv(fit / "predicted_profiles.csv")
+        t = table[(table.condition == c["name"])]
+        for kind, col in (("delta", "delta_m"), ("surface", "surface_velocity_m_s")):
+            tk = t[t.observation == kind]
+            got = np.interp(tk.x_over_2L, prof.x_over_2L, prof[col])
+            np.testing.assert_allclose(got, tk.model, rtol=1e-9)
+        assert summary["stderr"]["delta_mid_m"] > 0
+
+
+def test_prediction_bands_widen_away_from_the_fitted_speeds(law_fit):
+    tmp, cfg, fit = law_fit
+    rel = {}
+    for rpm in (3.0, 7.24, 10.0, 14.51, 30.0):
+        s, prof = _predict(
+            tmp, _new_condition(tmp, cfg, f"r{rpm:g}", rpm, 0.26), fit / "params.json"
+        )
+        rel[rpm] = s["stderr"]["surface_velocity_mid_m_s"] / s["surface_velocity_mid_m_s"]
+        assert (prof.delta_sd_m[1:-1] > 0).all()
+    # ln u_m is linear in ln ω with the two fitted speeds at 7.24 and 14.51 rpm: its variance
+    # is smallest between them and grows outside.
+    assert rel[3.0] > rel[7.24] and rel[30.0] > rel[14.51]
+    assert rel[10.0] < max(rel[7.24], rel[14.51])
