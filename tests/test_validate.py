@@ -102,22 +102,40 @@ def _coarse_main_job(tmp_path, use):
     return cfg
 
 
-def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
-    cfg = _coarse_main_job(tmp_path, ["surface", "delta", "concentration"])
+def _validate(tmp_path, use, workers="1"):
+    cfg = _coarse_main_job(tmp_path, use)
     out = tmp_path / "cv"
-    assert main(["validate", str(cfg), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    assert main(["validate", str(cfg), "--out", str(out), "--workers", workers, "--quiet"]) == 0
     res = json.loads((out / "validation.json").read_text())
     assert [f["left_out"] for f in res["folds"]] == ["rpm14p87", "rpm7p4", "f18rpm9p25"]
     for f in res["folds"]:
         assert f["left_out"] not in f["trained_on"] and len(f["trained_on"]) == 2
-        assert set(f["metrics"]) == {"surface", "delta", "concentration"}
+        assert set(f["metrics"]) == set(use)
+        assert np.isfinite(f["metrics"]["delta"]["delta_error_pct_max"])
+        names = set(f["fit"]["values"]) | set(f["fit"]["fixed"])
+        assert all("train" not in n for n in names)
+        assert {f"fill@{c}" for c in f["trained_on"]} <= names
+    return res, out
+
+
+@pytest.mark.slow
+def test_validate_with_concentration_on_a_coarse_grid_in_two_processes(tmp_path):
+    res, out = _validate(tmp_path, ["surface", "delta", "concentration"], workers="2")
+    assert res["workers"] == 2
+    for f in res["folds"]:
         c = f["metrics"]["concentration"]
         for k in ("peak_observed", "peak_predicted", "centroid_observed_y_over_Hw"):
             assert np.isfinite(c[k])
         assert 0.0 < c["centroid_predicted_y_over_Hw"] < 1.0
         assert c["centroid_predicted_sd_param"] > 0.0
-        assert np.isfinite(f["metrics"]["delta"]["delta_error_pct_max"])
         assert set(f["targets_met"]) == set(TARGETS)
+    assert (out / "validate_f18rpm9p25.png").exists()
+
+
+def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
+    res, out = _validate(tmp_path, ["surface", "delta"])
+    for f in res["folds"]:
+        assert set(f["targets_met"]) == {"delta_error_pct"}
     # Each fold fits only the others: its law differs from the other folds'.
     laws = [f["fit"]["u_law"]["u_law_exponent"] for f in res["folds"]]
     assert len({round(v, 6) for v in laws}) == 3
@@ -127,7 +145,7 @@ def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
     for f in ("report.md", "validation_metrics.csv", "validate_rpm7p4.png"):
         assert (out / f).exists(), f
     text = capsys.readouterr().out
-    assert "left out rpm7p4:" in text and "peak C" in text
+    assert "left out rpm7p4:" in text and "delta error max" in text
 
 
 def test_validate_refuses_a_fit_that_cannot_transfer(tmp_path, capsys):
@@ -207,19 +225,31 @@ def _predict(tmp, toml, params, *extra):
 
 
 def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
+    from drumjax import load_model
+    from drumjax.fitting import apply_params
+
     tmp, cfg, fit = law_fit
     rec = json.loads((fit / "params.json").read_text())
-    c = rec["config"]["fit"]["conditions"][0]
-    toml = _new_condition(tmp, cfg, "at_fitted", c["rpm"], c["fill"], c["repose_angle_deg"])
-    for extra in ((), ("--condition", c["name"])):
-        summary, prof = _predict(tmp, toml, fit / "params.json", *extra)
-        table = pd.read_csv(fit / "predicted_profiles.csv")
-        t = table[(table.condition == c["name"])]
-        for kind, col in (("delta", "delta_m"), ("surface", "surface_velocity_m_s")):
-            tk = t[t.observation == kind]
-            got = np.interp(tk.x_over_2L, prof.x_over_2L, prof[col])
-            np.testing.assert_allclose(got, tk.model, rtol=1e-9)
-        assert summary["stderr"]["delta_mid_m"] > 0
+    table = pd.read_csv(fit / "predicted_profiles.csv")
+    for c in rec["config"]["fit"]["conditions"]:
+        toml = _new_condition(
+            tmp, cfg, f"at_{c['name']}", c["rpm"], c["fill"], c["repose_angle_deg"]
+        )
+        for extra in ((), ("--condition", c["name"])):
+            summary, prof = _predict(tmp, toml, fit / "params.json", *extra)
+            model, _ = apply_params(load_model(toml)[0], str(fit / "params.json"), *extra[1:])
+            flow = model.flow
+            assert summary["delta_mid_m"] == pytest.approx(
+                float(flow.delta(model.geometry.half_chord)), rel=1e-12
+            )
+            np.testing.assert_allclose(prof.delta_m, np.asarray(flow.delta(prof.x_m.to_numpy())))
+            t = table[table.condition == c["name"]]
+            for kind, fn in (("delta", flow.delta), ("surface", flow.surface_velocity_at)):
+                tk = t[t.observation == kind]
+                np.testing.assert_allclose(
+                    np.asarray(fn(tk.x_m.to_numpy())), tk.predicted, rtol=1e-10
+                )
+            assert summary["stderr"]["delta_mid_m"] > 0
 
 
 def test_prediction_bands_widen_away_from_the_fitted_speeds(law_fit):

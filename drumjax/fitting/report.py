@@ -7,6 +7,7 @@ import json
 import os
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -108,6 +109,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "values": result.values,
         "stderr": result.stderr,
         "correlation": np.asarray(result.correlation).tolist(),
+        "theta": np.asarray(result.theta)[: len(result.names)].tolist(),
         "covariance_theta": np.asarray(result.covariance_theta).tolist(),
         "fixed": result.fixed,
         "chi2": result.chi2,
@@ -485,7 +487,6 @@ def prediction_bands(rec: dict, model, condition=None, options=None, progress=No
     with g = ∂output/∂θ by forward-mode autodiff (through the implicit steady solve when
     ``options`` is given). Returns (flow sds: dict of arrays on x/2L = linspace(0, 1, 41) and
     scalars, segregation sds: dict or None); None when the file has no covariance."""
-    from ..model import forward_summary
     from .parameters import Parametrisation
 
     if "covariance_theta" not in rec or not rec["parametrisation"].get("params"):
@@ -494,56 +495,71 @@ def prediction_bands(rec: dict, model, condition=None, options=None, progress=No
     names = par.names()
     if names != list(rec["names"]):
         raise InputError(f"{rec['_path']}: names do not match its parametrisation")
-    theta = par.theta_of(rec["values"])
+    # θ itself where recorded: a value at a bound does not survive the round trip through it.
+    theta = jnp.asarray(rec["theta"], float) if "theta" in rec else par.theta_of(rec["values"])
     cov = np.asarray(rec["covariance_theta"], float)
     fixed = par.fixed_values()
+
+    def sd(J):
+        G = np.asarray(J).reshape(-1, len(names))
+        return np.sqrt(np.clip(np.einsum("ij,jk,ik->i", G, cov, G), 0.0, None))
+
+    Jf = _flow_jacobian(par, condition, theta, fixed, model)
+    flow = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Jf.items()}
+    seg = None
+    if options is not None:
+        if progress:
+            progress(
+                "propagating the fit's covariance through the steady solve (forward-mode "
+                f"derivatives in {len(names)} directions; the first compiles, 1-3 min) ..."
+            )
+        Js = _segregation_jacobian(par, condition, options, theta, fixed, model)
+        seg = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Js.items()}
+    return flow, seg
+
+
+_BAND_SCALARS = ("delta_mid_m", "alpha_mid_m", "surface_velocity_mid_m_s", "turnover_mono_s")
+_BAND_SEGREGATION = (
+    "peak_concentration",
+    "peak_y_over_Hw_mid",
+    "turnover_small_s",
+    "turnover_large_s",
+    "turnover_ratio",
+    "segregation_index",
+)
+
+
+@eqx.filter_jit
+def _flow_jacobian(par, condition, theta, fixed, model):
+    """∂(flow outputs on x/2L = linspace(0, 1, 41), headline scalars)/∂θ, compiled once per
+    parametrisation and model structure (a new drum condition reuses it)."""
+    from ..model import forward_summary
+
     s = jnp.linspace(0.0, 1.0, 41)
-    scalars = ("delta_mid_m", "alpha_mid_m", "surface_velocity_mid_m_s", "turnover_mono_s")
 
-    def model_at(th):
-        return par.apply(par.values(th, fixed), model, condition)[0]
-
-    def flow_outputs(th):
-        m = model_at(th)
+    def outputs(th):
+        m = par.apply(par.values(th, fixed), model, condition)[0]
         x = s * 2.0 * m.geometry.half_chord
         head = forward_summary(m)
         return {
             "delta_m": m.flow.delta(x),
             "alpha_m": m.flow.alpha(x),
             "surface_velocity_m_s": m.flow.surface_velocity_at(x),
-            **{k: head[k] for k in scalars},
+            **{k: head[k] for k in _BAND_SCALARS},
         }
 
-    def sd(J):
-        G = np.asarray(J).reshape(-1, len(names))
-        return np.sqrt(np.clip(np.einsum("ij,jk,ik->i", G, cov, G), 0.0, None))
+    return jax.jacfwd(outputs)(theta)
 
-    Jf = jax.jacfwd(flow_outputs)(theta)
-    flow = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Jf.items()}
-    seg = None
-    if options is not None:
-        from ..segregation import solve_steady, steady_outputs
 
-        if progress:
-            progress(
-                "propagating the fit's covariance through the steady solve (forward-mode "
-                f"derivatives in {len(names)} directions; the first compiles, 1-3 min) ..."
-            )
-        keys = (
-            "peak_concentration",
-            "peak_y_over_Hw_mid",
-            "turnover_small_s",
-            "turnover_large_s",
-            "turnover_ratio",
-            "segregation_index",
-        )
+@eqx.filter_jit
+def _segregation_jacobian(par, condition, options, theta, fixed, model):
+    """∂(C field, headline segregation outputs)/∂θ through the implicit steady solve."""
+    from ..segregation import solve_steady, steady_outputs
 
-        def seg_outputs(th):
-            m = model_at(th)
-            sol = solve_steady(m, options)
-            out = steady_outputs(sol, m)
-            return {"concentration": sol.concentration, **{k: out[k] for k in keys}}
+    def outputs(th):
+        m = par.apply(par.values(th, fixed), model, condition)[0]
+        sol = solve_steady(m, options)
+        out = steady_outputs(sol, m)
+        return {"concentration": sol.concentration, **{k: out[k] for k in _BAND_SEGREGATION}}
 
-        Js = jax.jacfwd(seg_outputs)(theta)
-        seg = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Js.items()}
-    return flow, seg
+    return jax.jacfwd(outputs)(theta)

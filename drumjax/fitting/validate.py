@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 from .config import fit_options, load_fit_problem, subproblem
-from .objective import KINDS, Problem
+from .objective import KINDS, Condition, Problem
 from .observations import UNITS
 
 __all__ = ["VALIDATE_FILES", "run_validate", "predict_left_out", "validation_metrics", "TARGETS"]
@@ -47,20 +47,24 @@ def _check_transferable(problem: Problem, path):
         )
 
 
-def predict_left_out(test: Problem, values: dict, names, cov_theta, tau: dict):
+def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict):
     """Predictions at every observation of the one condition of ``test`` from a fit that did not
-    see it: ``values`` and ``names``/``cov_theta`` (θ covariance, in ``names`` order) of the
-    training fit, ``tau`` its discrepancy per kind. Parameters of ``test`` the training fit did
-    not have (condition-level ones) stay at their start values with no variance.
+    see it: ``theta_train``, ``names`` and ``cov_theta`` (θ and its covariance, in ``names``
+    order) of the training fit, ``tau`` its discrepancy per kind. Parameters of ``test`` the
+    training fit did not have (condition-level ones) stay at their start values with no
+    variance.
 
     Returns (rows dict of numpy columns, held names, Jacobian of the predictions ∂p/∂θ, Σ_θ)."""
     par = test.par
     free = par.names()
-    held = [n for n in free if n not in values]
-    start = {p.name: p.value for p in par.params}
-    theta = par.theta_of({n: values.get(n, start[n]) for n in free})
+    names = list(names)
+    held = [n for n in free if n not in names]
+    start = par.theta0()
+    theta = np.asarray(
+        [theta_train[names.index(n)] if n in names else start[i] for i, n in enumerate(free)]
+    )
     cov = np.zeros((len(free), len(free)))
-    idx = [(i, list(names).index(n)) for i, n in enumerate(free) if n in names]
+    idx = [(i, names.index(n)) for i, n in enumerate(free) if n in names]
     if idx:
         i1, i0 = (np.asarray(a) for a in zip(*idx, strict=True))
         cov[np.ix_(i1, i1)] = np.asarray(cov_theta)[np.ix_(i0, i0)]
@@ -176,6 +180,14 @@ def _targets(metrics):
     return got
 
 
+def _renamed(priors, local):
+    out = {}
+    for name, v in priors.items():
+        base, _, cond = name.partition("@")
+        out[f"{base}@{local[cond]}" if cond in local else name] = v
+    return out
+
+
 def _left_out(config, left, progress):
     """One fold: fit every condition but ``left``, then predict ``left``. Runs in a worker
     process or in this one; returns plain data only (it crosses a process boundary)."""
@@ -184,13 +196,22 @@ def _left_out(config, left, progress):
     t0 = time.perf_counter()
     problem, cfg, _ = load_fit_problem(config)
     names = [c.name for c in problem.conditions]
-    train = subproblem(problem, cfg, [n for n in names if n != left], config)
-    test = subproblem(problem, cfg, [left], config)
+    others = [n for n in names if n != left]
+    # Fold-local condition names: the training fits of all folds then have one structure, so
+    # folds whose data have the same shapes share one compiled fit (in one process).
+    local = {n: f"train{i}" for i, n in enumerate(others)} | {left: "test"}
+    problem = Problem(
+        problem.par,
+        tuple(Condition(local[c.name], c.base, c.obs, c.options) for c in problem.conditions),
+    )
+    cfg = {**cfg, "fit": {**cfg["fit"], "priors": _renamed(cfg["fit"]["priors"], local)}}
+    train = subproblem(problem, cfg, [local[n] for n in others], config)
+    test = subproblem(problem, cfg, ["test"], config)
     if progress:
-        print(f"  [without {left}] fitting {', '.join(train.par.conditions)} ...", file=sys.stderr)
+        print(f"  [without {left}] fitting {', '.join(others)} ...", file=sys.stderr)
     res = fit_multistart(train, starts=cfg["fit"]["starts"], progress=progress, **fit_options(cfg))
     rows, held, Jp, cov = predict_left_out(
-        test, res.values, res.names, res.covariance_theta, res.tau
+        test, np.asarray(res.theta)[: len(res.names)], res.names, res.covariance_theta, res.tau
     )
     metrics = validation_metrics(rows, Jp, cov)
     if progress:
@@ -200,18 +221,28 @@ def _left_out(config, left, progress):
         )
     cond = test.conditions[0]
     geo, flow = cond.base.geometry, cond.base.flow
+    back = {f"@{v}": f"@{k}" for k, v in local.items() if k != left}
+
+    def named(d):
+        out = {}
+        for k, v in d.items():
+            base, at, c = k.partition("@")
+            out[base + back.get(at + c, at + c)] = v
+        return out
+
     law_names = [n for n in res.names if n.startswith("u_law")]
     return {
         "left_out": left,
-        "trained_on": list(train.par.conditions),
+        "trained_on": others,
         "drum": {
             "rpm": float(flow.omega) * 60.0 / (2.0 * np.pi),
             "fill": float(geo.fill),
             "radius_m": float(geo.radius),
         },
         "fit": {
-            "values": res.values,
-            "stderr": res.stderr,
+            "values": named(res.values),
+            "stderr": named(res.stderr),
+            "fixed": named(res.fixed),
             "tau": res.tau,
             "converged": res.converged,
             "reduced_chi2": res.reduced_chi2,
