@@ -8,7 +8,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import closures, fitting, flow, geometry, profiles, segregation, turnover  # noqa: E402
+from . import closures, fitting, flow, geometry, profiles, segregation, transfer, turnover  # noqa: E402
 from .closures import (  # noqa: E402
     E_MIN,
     DingDiffusion,
@@ -39,6 +39,7 @@ from .segregation import (  # noqa: E402
     SegregationSolution,
     solve_steady,
 )
+from .transfer import SurfaceVelocityLaw  # noqa: E402
 from .turnover import (  # noqa: E402
     influx_large,
     influx_small,
@@ -73,6 +74,8 @@ __all__ = [
     "Spline",
     "bed_to_lab",
     "check_flow",
+    "SurfaceVelocityLaw",
+    "transfer",
     "closures",
     "ding_diffusion_coefficient",
     "fitting",

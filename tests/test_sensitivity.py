@@ -183,3 +183,52 @@ def test_eq22a_claim_turnover_ratio_nearly_independent_of_fines_fraction():
     # The peak concentration it is built on does move with C_f0 (elasticity about 0.45).
     peak = out["y"][:, o.index("peak_concentration")]
     assert (peak.max() - peak.min()) / peak.mean() > 2 * spread
+
+
+DISTRIBUTED = r"""
+import json, sys
+import numpy as np
+import jax
+port, pid, nproc, cfg, out = sys.argv[1:6]
+if int(nproc) > 1:
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(f"127.0.0.1:{port}", int(nproc), int(pid))
+import drumjax as dj
+from drumjax import sensitivity as sn
+base, _ = dj.load_model(cfg)
+cf = np.linspace(0.1, 0.3, 5)
+res = sn.sweep(base, {"fines_fraction": cf}, options=dict(nx=16, n_active=4, n_passive=4),
+               gradients=False)
+if int(pid) == 0:
+    json.dump({"devices": len(jax.devices()), "processes": jax.process_count(),
+               "y": res["y"].tolist()}, open(out, "w"))
+"""
+
+
+@pytest.mark.slow
+def test_the_sweep_on_two_local_jax_distributed_processes_equals_one_process(tmp_path):
+    """The multi-host path: two processes on 127.0.0.1, one CPU device each, share one sweep
+    (5 cases padded to 6, each process solving its 3); process 0 gathers the whole result."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": ""}
+    cfg = str(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    outs = [tmp_path / "two.json", tmp_path / "two_1.json", tmp_path / "one.json"]
+
+    def launch(pid, nproc, out):
+        cmd = [sys.executable, "-c", DISTRIBUTED, str(port), str(pid), str(nproc), cfg, str(out)]
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+    procs = [launch(0, 2, outs[0]), launch(1, 2, outs[1])]
+    for p in procs:
+        _, err = p.communicate(timeout=900)
+        assert p.returncode == 0, err.decode()[-2000:]
+    single = launch(0, 1, outs[2])
+    _, err = single.communicate(timeout=900)
+    assert single.returncode == 0, err.decode()[-2000:]
+    two, one = (json.loads(o.read_text()) for o in (outs[0], outs[2]))
+    assert two["processes"] == 2 and two["devices"] == 2 and one["devices"] == 1
+    np.testing.assert_allclose(two["y"], one["y"], rtol=1e-12, atol=1e-15)

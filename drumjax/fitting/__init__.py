@@ -8,11 +8,20 @@
 - :mod:`.optimise`: Levenberg-Marquardt, L-BFGS or Adam through optimistix, multi-start, the
   discrepancy error model and profile likelihoods;
 - :mod:`.uncertainty`: Gauss-Newton covariance, weak directions, ML discrepancies;
-- :mod:`.config`, :mod:`.report`: `drumjax fit` configs and outputs, and `predict --params`;
+- :mod:`.config`, :mod:`.report`: `drumjax fit` configs and outputs, and `predict --params`
+  with ±1σ bands;
+- :mod:`.validate`: leave-one-out cross-validation (`drumjax validate`);
 - :mod:`.kinetics`: first- and zeroth-order fits to a segregation index I(t).
 """
 
-from .config import CONDITION_SCHEMA, FIT_SCHEMA, load_fit_problem, run_fit_config
+from .config import (
+    CONDITION_SCHEMA,
+    FIT_SCHEMA,
+    fit_options,
+    load_fit_problem,
+    run_fit_config,
+    subproblem,
+)
 from .kinetics import fit_kinetics
 from .objective import Condition, FitArgs, Problem, condition_residuals, residuals
 from .observations import ObservationError, Observations, observations_from_tables, read_profiles
@@ -26,18 +35,35 @@ from .optimise import (
     profile_likelihood,
     start_points,
 )
-from .parameters import GROUPS, Param, Parametrisation, build_parametrisation
+from .parameters import GROUPS, LAW_NAMES, Param, Parametrisation, build_parametrisation
 from .report import (
     FIT_FILES,
     apply_params,
     band,
     predicted_table,
+    prediction_bands,
     read_params,
     write_fit_outputs,
 )
 from .uncertainty import ml_discrepancy
+from .validate import (
+    VALIDATE_FILES,
+    predict_left_out,
+    run_validate,
+    validation_metrics,
+    write_validation,
+)
 
 __all__ = [
+    "LAW_NAMES",
+    "VALIDATE_FILES",
+    "fit_options",
+    "predict_left_out",
+    "prediction_bands",
+    "run_validate",
+    "subproblem",
+    "validation_metrics",
+    "write_validation",
     "CONDITION_SCHEMA",
     "ERROR_MODELS",
     "FitArgs",
