@@ -232,3 +232,36 @@ def test_the_sweep_on_two_local_jax_distributed_processes_equals_one_process(tmp
     two, one = (json.loads(o.read_text()) for o in (outs[0], outs[2]))
     assert two["processes"] == 2 and two["devices"] == 2 and one["devices"] == 1
     np.testing.assert_allclose(two["y"], one["y"], rtol=1e-12, atol=1e-15)
+
+
+def test_with_a_law_the_rpm_input_carries_u_m_through_it():
+    """A [flow] u_m law: the inputs are the law's parameters, and a sweep over rpm moves u_m
+    as (ω L²)^b instead of holding it (u_s/ω fixed would leave C unchanged)."""
+    from drumjax.transfer import SurfaceVelocityLaw
+
+    base, _ = _base()
+    law = SurfaceVelocityLaw(0.1, 0.7)
+    x = sn.base_inputs(base, law=law)
+    assert "u_m_m_s" not in x and x["u_law_exponent"] == pytest.approx(0.7)
+    knots = (0.1, 0.3, 0.5, 0.7, 0.9)
+    um = []
+    for f in (1.0, 2.0):
+        m = sn.model_at(base, {**x, "rpm": f * x["rpm"]}, knots)
+        um.append(float(m.flow.surface_velocity_at(m.geometry.half_chord)))
+    assert um[1] / um[0] == pytest.approx(2.0**0.7, rel=1e-12)
+    assert um[0] == pytest.approx(float(law.u_m(base.geometry, base.flow.omega)), rel=1e-12)
+
+
+def test_a_law_in_flow_needs_its_parameters(tmp_path):
+    text = (ROOT / "data" / "examples" / "ding2002_9p6rpm.toml").read_text()
+    text = text.replace(
+        'profile = "low_speed"',
+        'profile = "surface_velocity"\nsurface_velocity = "law"\nu_law_ref_m_s = 0.1',
+    )
+    p = tmp_path / "law.toml"
+    p.write_text(text)
+    with pytest.raises(dj.ConfigError, match="surface_velocity = 'law' needs u_law_exponent"):
+        dj.load_model(p)
+    p.write_text(text.replace("u_law_ref_m_s = 0.1", "u_law_ref_m_s = 0.1\nu_law_exponent = 0.8"))
+    model, _ = dj.load_model(p)
+    assert model.flow.surface_floor
