@@ -240,7 +240,7 @@ def fit(
         label,
         f"{n_data} observations, {len(names)} parameters, {optimizer}, error model "
         f"{error_model}; the first fit of a problem structure compiles its residuals and "
-        "optimiser (seconds for flow data; 1-2 min with concentration on 2 cores) ...",
+        "optimiser (up to 2 min for flow data, 2-3 min with concentration, on 2 cores) ...",
     )
     t0 = time.perf_counter()
     p = len(names)

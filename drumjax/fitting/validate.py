@@ -272,7 +272,7 @@ def run_validate(config, workers=None, progress=print, verbose=False) -> dict:
     if progress:
         progress(
             f"cross-validating {len(names)} conditions ({', '.join(names)}): one fit of the "
-            f"others per condition, {workers} at a time (each compiles first, 1-3 min) ..."
+            f"others per condition, {workers} at a time (each fold compiles its own fit first: minutes, with concentration) ..."
         )
     if workers == 1:
         folds = [_left_out(str(config), n, verbose) for n in names]
