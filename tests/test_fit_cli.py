@@ -163,7 +163,9 @@ def test_main_job_config_loads():
     prob, cfg, hashes = load_fit_problem(ROOT / "data" / "examples" / "dem_two_rpm_fit.toml")
     assert [c.name for c in prob.conditions] == ["rpm14p87", "rpm7p4", "f18rpm9p25"]
     names = prob.par.names()
-    assert "u_m_m_s@f18rpm9p25" in names and "Lambda[0.5]" in names
+    # One shared u_m law, no per-run u_m: the fit carries to new conditions.
+    assert "u_law_ref_m_s" in names and "u_law_exponent" in names and "Lambda[0.5]" in names
+    assert not any(n.startswith("u_m_m_s") for n in names)
     assert "diffusion_prefactor" in names and "percolation_prefactor" in names
     assert cfg["fit"]["error_model"] == "discrepancy"
     assert prob.kinds() == ["velocity", "surface", "delta", "concentration"]
