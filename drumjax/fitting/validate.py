@@ -272,7 +272,8 @@ def run_validate(config, workers=None, progress=print, verbose=False) -> dict:
     if progress:
         progress(
             f"cross-validating {len(names)} conditions ({', '.join(names)}): one fit of the "
-            f"others per condition, {workers} at a time (each fold compiles its own fit first: minutes, with concentration) ..."
+            f"others per condition, {workers} at a time (each fold compiles its own fit "
+            "first: minutes with concentration) ..."
         )
     if workers == 1:
         folds = [_left_out(str(config), n, verbose) for n in names]
@@ -306,6 +307,10 @@ def metrics_table(res):
     return pd.DataFrame(out)
 
 
+def _unit(u):
+    return "" if u == "1" else f" {u}"
+
+
 def _report_md(res):
     lines = [
         f"# Cross-validation of `{res['config']}`",
@@ -321,7 +326,7 @@ def _report_md(res):
         for kind, m in f["metrics"].items():
             lines.append(
                 f"| {f['left_out']} | {f['drum']['rpm']:.2f} | {f['drum']['fill']:.3f} | {kind} | "
-                f"{m['n']} | {m['rms_error']:.3g} {m['unit']} | {m['median_sigma']:.3g} | "
+                f"{m['n']} | {m['rms_error']:.3g}{_unit(m['unit'])} | {m['median_sigma']:.3g} | "
                 f"{m['chi2_per_n_sigma']:.3g} | {m['chi2_per_n_sigma_tau']:.3g} | "
                 f"{m['chi2_per_n_predictive']:.3g} | {m['within_2sd']:.0%} |"
             )
@@ -350,11 +355,11 @@ def _report_md(res):
         )
     lines += ["", "Training fits:", ""]
     for f in res["folds"]:
-        law = ", ".join(f"{k} = {v:.4g}" for k, v in f["fit"]["u_law"].items())
+        v = f["fit"]["values"]
+        shown = (*f["fit"]["u_law"], "diffusion_prefactor", "percolation_prefactor")
+        fitted = ", ".join(f"{n} = {v[n]:.4g}" for n in shown if n in v)
         lines.append(
-            f"- without {f['left_out']} (on {', '.join(f['trained_on'])}): {law}; "
-            f"k_D = {f['fit']['values'].get('diffusion_prefactor', float('nan')):.3g}, "
-            f"k_p = {f['fit']['values'].get('percolation_prefactor', float('nan')):.3g}; "
+            f"- without {f['left_out']} (on {', '.join(f['trained_on'])}): {fitted}; "
             f"converged {f['fit']['converged']}, {f['fit']['steps']} steps, "
             f"{f['wall_s']:.0f} s"
             + (f"; held at start: {', '.join(f['held_at_start'])}" if f["held_at_start"] else "")
