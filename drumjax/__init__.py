@@ -22,7 +22,7 @@ from .closures import (  # noqa: E402
     solids_fraction,
 )
 from .config import ConfigError, load_config, load_model, model_from_config  # noqa: E402
-from .flow import FlowError, FlowModel, check_flow, make_flow  # noqa: E402
+from .flow import FlowError, FlowModel, PassiveCreep, check_flow, make_flow  # noqa: E402
 from .geometry import (  # noqa: E402
     DrumGeometry,
     bed_to_lab,
@@ -89,6 +89,7 @@ __all__ = [
     "load_config",
     "load_model",
     "make_flow",
+    "PassiveCreep",
     "model_from_config",
     "peak_concentration_for_ratio",
     "profiles",

@@ -105,7 +105,14 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
             us = law.profile(geometry, omega)
         else:
             us = _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
-    flow = make_flow(geometry, omega, lam, us, surface_floor=us is not None and fl["surface_floor"])
+    creep = None
+    if fl["creep_slip"] > 0.0:
+        if fl["creep_length_m"] is None:
+            raise ConfigError(f"{where}: creep_slip = {fl['creep_slip']} needs creep_length_m")
+        creep = (fl["creep_slip"], fl["creep_length_m"])
+    flow = make_flow(
+        geometry, omega, lam, us, surface_floor=us is not None and fl["surface_floor"], creep=creep
+    )
     try:
         check_flow(flow)
     except FlowError as exc:

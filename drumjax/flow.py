@@ -1,9 +1,11 @@
-"""Bulk flow: thin active layer (Eq. 10/10a, 10b/10c) over a rigidly rotating passive region.
+"""Bulk flow: thin active layer (Eq. 10/10a, 10b/10c) over a rigidly rotating passive region,
+optionally with a creeping layer under the interface (:class:`PassiveCreep`).
 
 The flow is built on a stream function ψ(x, y) with u = ∂ψ/∂y and v = -∂ψ/∂x:
-ψ = ∫₀^y u dy' in the active layer and ψ = ω (R² - r²)/2 in the passive region. ψ vanishes on
-the free surface and on the wall and is continuous at y = δ because δ satisfies Eq. 5, so any
-flux computed as a difference of ψ is exactly divergence-free. SI units throughout.
+ψ = ∫₀^y u dy' in the active layer and ψ = ω (R² - r²)/2 - ∫_y^{H_w} u_c dy' in the passive
+region (u_c the creep, zero without one). ψ vanishes on the free surface and on the wall and is
+continuous at y = δ because δ satisfies Eq. 5, so any flux computed as a difference of ψ is
+exactly divergence-free. SI units throughout.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from .errors import InputError
 from .geometry import G_DEFAULT, DrumGeometry
 from .profiles import Profile, as_profile
 
-__all__ = ["FlowModel", "FlowError", "make_flow", "check_flow"]
+__all__ = ["FlowModel", "FlowError", "PassiveCreep", "make_flow", "check_flow"]
 
 
 class FlowError(InputError):
@@ -26,6 +28,77 @@ class FlowError(InputError):
 
 def _safe(d):
     return jnp.where(d > 0, d, 1.0)
+
+
+def _phi(b):
+    """1 - e^{-b}(1 + b), by its series where the closed form cancels (b < 0.01)."""
+    small = b < 1e-2
+    bs = jnp.where(small, b, 0.0)
+    series = bs**2 * (0.5 - bs / 3.0 + bs**2 / 8.0 - bs**3 / 30.0)
+    bl = jnp.where(small, 1.0, b)
+    return jnp.where(small, series, -jnp.expm1(-bl) - bl * jnp.exp(-bl))
+
+
+def _ratio(num_expm1_arg, sigma):
+    """expm1(-b)/expm1(-σ) for 0 <= b <= σ, → b/σ as σ → 0."""
+    tiny = sigma < 1e-12
+    ss = jnp.where(tiny, 1.0, sigma)
+    bs = jnp.where(tiny, 1.0, num_expm1_arg)
+    return jnp.where(tiny, 1.0, jnp.expm1(-bs) / jnp.expm1(-ss))
+
+
+def _creep_mismatch(d, a, b, c, slip, h, Hw, ell):
+    """6/ω times Eq. 5's flux mismatch with a creep: a δ² + b δ - c + 6 ε (h+δ) ∫_δ^{H_w} g dy."""
+    _, integral, _ = PassiveCreep(slip, ell).shape(d, d, Hw)
+    return a * d**2 + b * d - c + 6.0 * slip * (h + d) * integral
+
+
+@jax.custom_jvp
+def _creep_root(a, b, c, slip, h, Hw, ell):
+    """δ (m) solving :func:`_creep_mismatch` = 0 in [0, H_w], elementwise; differentiated by the
+    implicit function theorem, so every order of derivative is that of the exact root."""
+    # Newton from the root without the creep's return flux, a small correction to it.
+    d = 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
+    for _ in range(8):
+        f, df = jax.jvp(
+            lambda dd: _creep_mismatch(dd, a, b, c, slip, h, Hw, ell), (d,), (jnp.ones_like(d),)
+        )
+        d = jnp.clip(d - f / jnp.where(df > 0, df, 1.0), 0.0, Hw)
+    return d
+
+
+@_creep_root.defjvp
+def _creep_root_jvp(primals, tangents):
+    d = _creep_root(*primals)
+    args = primals
+    _, df_args = jax.jvp(lambda *p: _creep_mismatch(d, *p), args, tangents)
+    _, df_d = jax.jvp(lambda dd: _creep_mismatch(dd, *args), (d,), (jnp.ones_like(d),))
+    return d, -df_args / jnp.where(df_d > 0, df_d, 1.0)
+
+
+class PassiveCreep(eqx.Module):
+    """A creeping layer under the interface: the passive region lags the rigid rotation by
+    u_c = ε ω(h+δ) g(y), with g = 1 at y = δ decaying over ``length`` ℓ (m) and g = 0 at the wall,
+    g = (e^{-(y-δ)/ℓ} - e^{-(H_w-δ)/ℓ}) / (1 - e^{-(H_w-δ)/ℓ}). ε (``slip``, dimensionless) is the
+    interface's lag as a fraction of its rigid speed; ε = 0 is the paper's rigid passive region.
+    """
+
+    slip: jax.Array
+    length: jax.Array
+
+    def shape(self, y, d, Hw):
+        """(g(y), ∫_y^{H_w} g dy' (m), -dg/dy (1/m)) for δ <= y <= H_w."""
+        ell = self.length
+        sigma = jnp.maximum(Hw - d, 0.0) / ell
+        a = jnp.clip((y - d) / ell, 0.0, sigma)
+        b = sigma - a
+        g = jnp.exp(-a) * _ratio(b, sigma)
+        tiny = sigma < 1e-12
+        den = jnp.where(tiny, 1.0, -jnp.expm1(-jnp.where(tiny, 1.0, sigma)))
+        # As σ → 0 the layer is thinner than ℓ and g is linear: ∫ g = (H_w - y)²/(2(H_w - δ)).
+        integral = jnp.where(tiny, 0.0, ell * jnp.exp(-a) * _phi(b) / den)
+        slope = jnp.where(tiny, 0.0, jnp.exp(-a) / (ell * den))
+        return g, integral, slope
 
 
 class FlowModel(eqx.Module):
@@ -39,6 +112,8 @@ class FlowModel(eqx.Module):
         surface_floor: when True, u_s is raised smoothly to at least the zero-surface-shear
             value of Eq. 10 (:meth:`zero_shear_surface_velocity`), so the velocity maximum
             stays at the surface; when False, :func:`check_flow` rejects a u_s below it.
+        creep: a :class:`PassiveCreep` under the interface, or None for the rigid passive
+            region of the paper.
     """
 
     geometry: DrumGeometry
@@ -46,6 +121,7 @@ class FlowModel(eqx.Module):
     Lambda: Profile
     surface_velocity: Profile | None = None
     surface_floor: bool = eqx.field(static=True, default=False)
+    creep: PassiveCreep | None = None
 
     @property
     def low_speed(self) -> bool:
@@ -72,12 +148,19 @@ class FlowModel(eqx.Module):
         return None if self.low_speed else self.surface_velocity(self.s(x))
 
     def zero_shear_surface_velocity(self, x):
-        """u_0(x) = Λ²ω(h+δ₁₀)/(1-Λ²) (m/s), δ₁₀ from Eq. 10a: the surface velocity at which
-        Eq. 10b has zero surface shear. Below it the velocity maximum leaves the surface."""
+        """u_0(x) = Λ² W(h+δ₁₀)/(1-Λ²) (m/s), δ₁₀ from Eq. 10a and W the interface speed
+        (:meth:`interface_speed`): the surface velocity at which Eq. 10b has zero surface
+        shear. Below it the velocity maximum leaves the surface."""
         x = jnp.asarray(x, dtype=float)
         lam = self.Lambda_at(x)
-        d0 = self._delta_low_speed(x, lam)
-        return lam**2 * self.omega * (self.geometry.h + d0) / (1.0 - lam**2)
+        d0 = self._delta_root(x, lam, None)
+        return lam**2 * self.interface_speed(x, d0) / (1.0 - lam**2)
+
+    def interface_speed(self, x, d):
+        """Speed W (m/s) of the bed at the interface y = d, moving up the slope: ω(h+d), less
+        the creep's lag ε ω(h+d) where there is one."""
+        W = self.omega * (self.geometry.h + d)
+        return W if self.creep is None else (1.0 - self.creep.slip) * W
 
     def _us(self, x):
         us = self.surface_velocity(self.s(x))
@@ -95,26 +178,32 @@ class FlowModel(eqx.Module):
         L = self.geometry.half_chord
         return jnp.clip(2.0 * L * x - x**2, 0.0, None)
 
-    # Both δ's are the positive root of a δ² + b δ - c = 0, written as 2c/(b + sqrt(b² + 4ac))
-    # to avoid cancellation near the chord ends where δ → 0.
-    def _delta_low_speed(self, x, lam):
-        a = 3.0 * lam**2 + 1.0
-        b = 4.0 * self.geometry.h
-        c = 3.0 * (1.0 - lam**2) * self._chord(x)
-        return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
+    def _delta_root(self, x, lam, us):
+        """δ(x) (m) of Eq. 5 for the low-speed profile (``us`` None) or Eq. 10b with ``us``."""
+        h, w = self.geometry.h, self.omega
+        ks = 1.0 if self.creep is None else 1.0 - self.creep.slip
+        # Without the creep's return flux, Eq. 5 is a δ² + b δ - c = 0; its positive root is
+        # written as 2c/(b + sqrt(b² + 4ac)) to avoid cancellation near the chord ends.
+        if us is None:
+            a = 2.0 * ks * (3.0 * lam**2 - 1.0) / (1.0 - lam**2) + 3.0
+            b = (2.0 * ks * (3.0 * lam**2 - 1.0) / (1.0 - lam**2) + 6.0) * h
+        else:
+            a = ks * (3.0 * lam - 2.0) / (1.0 - lam) + 3.0
+            b = (3.0 * lam - 1.0) / lam * us / w + (ks * (3.0 * lam - 2.0) / (1.0 - lam) + 6.0) * h
+        c = 3.0 * self._chord(x)
+        if self.creep is None:
+            return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
+        Hw = self.geometry.bed_depth(x)
+        a, b, c, Hw = jnp.broadcast_arrays(a, b, c, Hw)
+        slip, ell = self.creep.slip, self.creep.length
+        return _creep_root(a, b, c, slip * jnp.ones_like(a), h * jnp.ones_like(a), Hw, ell)
 
     def delta(self, x):
-        """Active-layer depth δ(x) (m): Eq. 10a (low speed) or Eq. 10c (with u_s)."""
+        """Active-layer depth δ(x) (m): Eq. 10a (low speed) or Eq. 10c (with u_s); with a creep,
+        the root of Eq. 5 with the creep's share of the return flux."""
         x = jnp.asarray(x, dtype=float)
         lam = self.Lambda_at(x)
-        if self.low_speed:
-            return self._delta_low_speed(x, lam)
-        h, w = self.geometry.h, self.omega
-        us = self._us(x)
-        a = w / (1.0 - lam)
-        b = (3.0 * lam - 1.0) / lam * us + (4.0 - 3.0 * lam) / (1.0 - lam) * w * h
-        c = 3.0 * w * self._chord(x)
-        return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
+        return self._delta_root(x, lam, None if self.low_speed else self._us(x))
 
     def delta_slope(self, x):
         """dδ/dx (dimensionless), by autodiff of :meth:`delta`."""
@@ -128,7 +217,7 @@ class FlowModel(eqx.Module):
     def _coefficients(self, x, d):
         """(b0, b1, b2) with u = b0 + b1 (y/δ) + b2 (y/δ)² in the active layer (m/s)."""
         lam = self.Lambda_at(x)
-        W = self.omega * (self.geometry.h + d)
+        W = self.interface_speed(x, d)
         if self.low_speed:
             b0 = W * lam**2 / (1.0 - lam**2)
             return b0, jnp.zeros_like(b0), -W / (1.0 - lam**2)
@@ -145,6 +234,9 @@ class FlowModel(eqx.Module):
         eta = y / _safe(d)
         active = b0 + b1 * eta + b2 * eta**2
         rigid = -self.omega * (y + self.geometry.h)
+        if self.creep is not None:
+            g, _, _ = self.creep.shape(y, d, self.geometry.bed_depth(x))
+            rigid = rigid + self.creep.slip * self.omega * (self.geometry.h + d) * g
         return jnp.where(y < d, active, rigid)
 
     def psi(self, x, y):
@@ -156,6 +248,9 @@ class FlowModel(eqx.Module):
         eta = y / _safe(d)
         active = d * eta * (b0 + b1 * eta / 2.0 + b2 * eta**2 / 3.0)
         passive = 0.5 * self.omega * (g.radius**2 - g.radius_at(x, y) ** 2)
+        if self.creep is not None:
+            _, integral, _ = self.creep.shape(y, d, g.bed_depth(x))
+            passive = passive - self.creep.slip * self.omega * (g.h + d) * integral
         return jnp.where(y < d, active, passive)
 
     def v(self, x, y):
@@ -169,13 +264,17 @@ class FlowModel(eqx.Module):
         return self.u(x, y), self.v(x, y)
 
     def shear_rate(self, x, y):
-        """Shear-rate magnitude |∂u/∂y| (1/s); zero in the rigid passive region."""
+        """Shear-rate magnitude |∂u/∂y| (1/s); below δ, that of the creep (zero when rigid)."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
         d = self.delta(x)
         _, b1, b2 = self._coefficients(x, d)
         sd = _safe(d)
         rate = jnp.abs(b1 + 2.0 * b2 * y / sd) / sd
-        return jnp.where(y < d, rate, 0.0)
+        below = jnp.zeros_like(rate)
+        if self.creep is not None:
+            _, _, slope = self.creep.shape(y, d, self.geometry.bed_depth(x))
+            below = self.creep.slip * self.omega * (self.geometry.h + d) * slope
+        return jnp.where(y < d, rate, below)
 
     def active_flux(self, x):
         """Volume flux down the slope in the active layer, ∫₀^δ u dy = ψ(x, δ) (m²/s, Eq. 5)."""
@@ -207,13 +306,22 @@ class FlowModel(eqx.Module):
 
 
 def make_flow(
-    geometry: DrumGeometry, omega, Lambda, surface_velocity=None, surface_floor=False
+    geometry: DrumGeometry, omega, Lambda, surface_velocity=None, surface_floor=False, creep=None
 ) -> FlowModel:
     """Build a :class:`FlowModel`, turning numbers, (knots, values) pairs and callables into
-    profiles. Λ and u_s are functions of s = x/(2L)."""
+    profiles. Λ and u_s are functions of s = x/(2L); ``creep`` is a :class:`PassiveCreep`, a
+    (slip, length in m) pair, or None."""
     us = None if surface_velocity is None else as_profile(surface_velocity)
+    if creep is not None and not isinstance(creep, PassiveCreep):
+        slip, length = creep
+        creep = PassiveCreep(jnp.asarray(slip, dtype=float), jnp.asarray(length, dtype=float))
     return FlowModel(
-        geometry, jnp.asarray(omega, dtype=float), as_profile(Lambda), us, bool(surface_floor)
+        geometry,
+        jnp.asarray(omega, dtype=float),
+        as_profile(Lambda),
+        us,
+        bool(surface_floor),
+        creep,
     )
 
 
@@ -229,6 +337,12 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
         raise FlowError(f"fill must lie in (0, 0.5) for the rolling-bed geometry, got {fill}")
     if not float(flow.omega) > 0.0:
         raise FlowError(f"omega must be positive (rad/s), got {float(flow.omega)}")
+    if flow.creep is not None:
+        slip, length = float(flow.creep.slip), float(flow.creep.length)
+        if not 0.0 <= slip < 1.0:
+            raise FlowError(f"creep slip must lie in [0, 1) (a fraction of ω(h+δ)), got {slip}")
+        if not length > 0.0:
+            raise FlowError(f"creep length must be positive (m), got {length}")
     s = np.linspace(0.0, 1.0, n)
     x = s * 2.0 * float(geo.half_chord)
     lam = np.asarray(flow.Lambda(jnp.asarray(s)))

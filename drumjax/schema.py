@@ -49,6 +49,7 @@ GROUPS = (
     "repose_offset",
     "fill",
     "u_law_fill",
+    "creep",
 )
 
 
@@ -122,6 +123,18 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         "u_m_m_s": Key("number", low=0.0, doc="mid-chord surface velocity u_m (m/s)"),
         "us_knots": Key("numbers", doc="x/2L knots of a spline u_s(x)"),
         "us_values_m_s": Key("numbers", doc="u_s at those knots (m/s)"),
+        "creep_slip": Key(
+            "number",
+            default=0.0,
+            low=0.0,
+            high=1.0,
+            open_low=False,
+            doc="creeping passive region: lag ε of the bed under δ as a fraction of its rigid "
+            "speed ω(h+δ), decaying with depth over creep_length_m; 0 is the rigid bed",
+        ),
+        "creep_length_m": Key(
+            "number", low=0.0, doc="decay length ℓ of the creep below δ (m); needs creep_slip > 0"
+        ),
         "surface_floor": Key(
             "bool",
             default=True,
@@ -323,6 +336,12 @@ FIT_SCHEMA = {
     "lambda_min": Key("number", default=0.34, low=0.0, high=1.0, doc="lower bound of Λ"),
     "share_lambda": Key(
         "bool", default=True, doc="one Λ(x) for all conditions (else one per condition)"
+    ),
+    "share_creep": Key(
+        "bool",
+        default=True,
+        doc="one creep (ε, ℓ) for all conditions (else one per condition); a creep is fitted "
+        "when [flow] has one or free names 'creep'",
     ),
     "surface_velocity": Key(
         "string",

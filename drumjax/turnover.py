@@ -6,6 +6,7 @@ and the mass fluxes (Eq. 15). Functions here therefore work with volumes per uni
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -37,9 +38,12 @@ def influx_density(omega, half_chord, h, x, delta, delta_slope):
 
 def interface_influx_density(flow: FlowModel, x):
     """Volume entering the active layer per unit chord length, ω[(L - x) - (h + δ) dδ/dx]
-    (m/s; Eq. 14 divided by ρ C_fδ)."""
+    (m/s; Eq. 14 divided by ρ C_fδ); with a creep, dQ/dx of the layer's flux Q = ψ(x, δ)."""
     x = jnp.asarray(x, dtype=float)
     g = flow.geometry
+    if flow.creep is not None:
+        # The creep carries part of the return flux, so the interface no longer moves rigidly.
+        return jnp.vectorize(jax.grad(lambda a: flow.active_flux(a)))(x)
     return influx_density(flow.omega, g.half_chord, g.h, x, flow.delta(x), flow.delta_slope(x))
 
 
@@ -88,18 +92,21 @@ def turnover_large(flow: FlowModel, fines_fraction, interface_concentration):
 
 
 def turnover_mono(flow: FlowModel):
-    """Mono-sized turnover time 2[R² arcsin(L/R) - Lh] / [ω(L² - 2hδ_m - δ_m²)] (s, Eq. 18)."""
+    """Mono-sized turnover time 2[R² arcsin(L/R) - Lh] / [ω(L² - 2hδ_m - δ_m²)] (s, Eq. 18);
+    with a creep, the bed area over the layer's mid-chord flux."""
     g = flow.geometry
     L, h = g.half_chord, g.h
     dm = flow.delta(L)
+    if flow.creep is not None:
+        return g.bed_area / flow.active_flux(L)
     return 2.0 * g.bed_area / (flow.omega * (L**2 - 2.0 * h * dm - dm**2))
 
 
 def _midchord_state(flow: FlowModel):
-    """(δ_m, Λ_m, u_s at x = L, ω(h + δ_m)) at mid-chord."""
+    """(δ_m, Λ_m, u_s at x = L, W) at mid-chord, W = ω(h + δ_m) less any creep's lag."""
     L = flow.geometry.half_chord
     dm = flow.delta(L)
-    return dm, flow.Lambda_at(L), flow.surface_velocity_at(L), flow.omega * (flow.geometry.h + dm)
+    return dm, flow.Lambda_at(L), flow.surface_velocity_at(L), flow.interface_speed(L, dm)
 
 
 def midchord_fluxes(flow: FlowModel, peak_concentration):

@@ -456,3 +456,47 @@ def test_conditions_of_one_structure_share_one_batched_solve():
     fd = (np.asarray(f(th.at[k].add(h), args)) - np.asarray(f(th.at[k].add(-h), args))) / (2 * h)
     assert np.abs(fd).max() > 0.01
     np.testing.assert_allclose(J[:, k], fd, atol=1e-6 * np.abs(fd).max())
+
+
+def test_a_creeping_bed_is_recovered_and_a_rigid_fit_cannot_follow_it():
+    base = _base()
+    truth = _truth_model(base)
+    truth = eqx.tree_at(
+        lambda m: m.flow.creep,
+        truth,
+        dj.PassiveCreep(jnp.asarray(0.3), jnp.asarray(0.004)),
+        is_leaf=lambda x: x is None,
+    )
+    obs = _obs(truth, seed=3)
+    r = fit(_problem(obs, free=("Lambda", "u_s", "creep")))
+    assert r.converged
+    assert 0.6 < r.reduced_chi2 < 1.5
+    for name, value in (("creep_slip", 0.3), ("creep_length_m", 0.004)):
+        assert abs(r.values[name] - value) < 3 * r.stderr[name], name
+        assert r.stderr[name] < 0.3 * value, name
+    # The rigid bed absorbs part of the lag into Λ, but not all: the likelihood ratio of the
+    # two extra parameters is far beyond chance (Δχ² > 25 has p < 4e-6 for 2 degrees of freedom).
+    rigid = fit(_problem(obs))
+    assert rigid.converged
+    assert rigid.neg2_log_likelihood - r.neg2_log_likelihood > 25.0
+
+
+def test_per_condition_creep_names_apply_and_round_trip():
+    from drumjax.fitting import Parametrisation
+
+    base = _base()
+    par = build_parametrisation(
+        [("a", base), ("b", base)], free=("Lambda", "u_s", "creep"), share_creep=False
+    )
+    names = par.names()
+    assert {"creep_slip@a", "creep_length_m@a", "creep_slip@b", "creep_length_m@b"} <= set(names)
+    assert Parametrisation.from_dict(par.to_dict()) == par
+    vals = par.values(par.theta0())
+    vals["creep_slip@b"] = jnp.asarray(0.4)
+    m, applied = par.apply(vals, base, "b")
+    assert float(m.flow.creep.slip) == pytest.approx(0.4) and "creep_slip@b" in applied
+    assert float(m.flow.creep.length) == pytest.approx(2 * float(base.material.d_large))
+    # Without a condition a per-condition creep cannot be applied: the base's (none) stays.
+    assert par.apply(vals, base)[0].flow.creep is None
+    shared = build_parametrisation([("a", base)], free=("Lambda", "u_s", "creep"))
+    assert shared.apply(shared.values(shared.theta0()), base)[0].flow.creep is not None

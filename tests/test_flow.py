@@ -298,3 +298,117 @@ def test_check_flow_rejects_a_velocity_maximum_below_the_surface(paper_geometry,
         g = float(jax.grad(dmid)(um))
         fd = (float(dmid(um + 1e-7)) - float(dmid(um - 1e-7))) / 2e-7
         assert g == pytest.approx(fd, rel=1e-6) and g < 0.0
+
+
+def creeping(geometry, omega, slip=0.2, length=0.004, us=0.2):
+    profile = None if us is None else PaperSurfaceVelocity(us)
+    return make_flow(geometry, omega, 0.8, profile, True, creep=(slip, length))
+
+
+@pytest.mark.parametrize("us", [None, 0.2])
+def test_a_creep_of_zero_slip_is_the_rigid_passive_region(paper_geometry, paper_omega, us):
+    rigid = make_flow(
+        paper_geometry, paper_omega, 0.8, None if us is None else PaperSurfaceVelocity(us), True
+    )
+    flow = creeping(paper_geometry, paper_omega, slip=0.0, us=us)
+    x = jnp.asarray(X_TEST)
+    Hw = paper_geometry.bed_depth(x)
+    y = jnp.linspace(0.0, 1.0, 7)[:, None] * Hw[None, :]
+    X = jnp.broadcast_to(x, y.shape)
+    for name in ("u", "psi", "v", "shear_rate"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(flow, name)(X, y)),
+            np.asarray(getattr(rigid, name)(X, y)),
+            rtol=1e-11,
+            atol=1e-13,
+            err_msg=name,
+        )
+
+
+@pytest.mark.parametrize("us", [None, 0.2])
+def test_a_creeping_bed_conserves_volume_and_lags_at_the_interface(paper_geometry, paper_omega, us):
+    """Eq. 5 with the creep: ψ is continuous at δ and zero at the wall, u = ∂ψ/∂y below δ,
+    u is continuous at δ where the bed lags its rigid speed by ε ω(h+δ), decaying as e^{-z/ℓ}."""
+    slip, ell = 0.2, 0.004
+    flow = creeping(paper_geometry, paper_omega, slip, ell, us)
+    check_flow(flow)
+    g = paper_geometry
+    x = jnp.asarray(X_TEST)
+    d, Hw = flow.delta(x), g.bed_depth(x)
+    np.testing.assert_allclose(
+        np.asarray(flow.active_flux(x)), np.asarray(flow.psi(x, d * (1 + 1e-12))), atol=1e-14
+    )
+    np.testing.assert_allclose(np.asarray(flow.psi(x, Hw)), 0.0, atol=1e-14)
+    W = paper_omega * (g.h + d)
+    above, below = flow.u(x, d * (1 - 1e-12)), flow.u(x, d * (1 + 1e-12))
+    np.testing.assert_allclose(np.asarray(above), np.asarray(below), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(below), np.asarray(-(1 - slip) * W), rtol=1e-9)
+    dpsi = jnp.vectorize(jax.grad(lambda a, b: flow.psi(a, b), argnums=1))
+    ys = d + jnp.asarray([0.3, 0.7])[:, None] * (Hw - d)
+    X = jnp.broadcast_to(x, ys.shape)
+    np.testing.assert_allclose(np.asarray(dpsi(X, ys)), np.asarray(flow.u(X, ys)), atol=1e-12)
+    # Mid-chord: the exponential, less the end value that brings the lag to zero at the wall.
+    L = g.half_chord
+    dL = flow.delta(L)
+    end = float(np.exp(-(g.bed_depth(L) - dL) / ell))
+    assert end < 0.01
+    for k in (1.0, 2.0):
+        lag = flow.u(L, dL + k * ell) + paper_omega * (g.h + dL + k * ell)
+        shape = (np.exp(-k) - end) / (1 - end)
+        assert float(lag) == pytest.approx(float(slip * paper_omega * (g.h + dL)) * shape, rel=1e-9)
+    # The creep returns part of the flux, so the layer carries less than over a rigid bed.
+    rigid = make_flow(g, paper_omega, 0.8, flow.surface_velocity, True)
+    assert float(flow.active_flux(L)) < float(rigid.active_flux(L))
+
+
+def test_creep_gradients_match_central_differences(paper_geometry, paper_omega):
+    L = paper_geometry.half_chord
+    x = jnp.asarray([0.3, 1.0, 1.7]) * L
+
+    def out(p):
+        flow = creeping(paper_geometry, paper_omega, p[0], p[1])
+        d = flow.delta(x)
+        return jnp.concatenate([d, flow.u(x, d + 0.003), flow.psi(x, d + 0.002)])
+
+    p0 = jnp.asarray([0.2, 0.004])
+    jac = np.asarray(jax.jacrev(out)(p0))
+    for i, h in enumerate((1e-6, 1e-9)):
+        e = jnp.zeros(2).at[i].set(h)
+        fd = (np.asarray(out(p0 + e)) - np.asarray(out(p0 - e))) / (2 * h)
+        np.testing.assert_allclose(jac[:, i], fd, rtol=1e-5, atol=1e-9)
+    assert np.all(np.isfinite(np.asarray(jax.jit(jax.vmap(out))(jnp.stack([p0, p0 * 0.5])))))
+
+
+@pytest.mark.parametrize(
+    "slip,length,match", [(1.0, 0.004, "slip must lie"), (0.2, 0.0, "length must be positive")]
+)
+def test_check_flow_rejects_a_bad_creep(paper_geometry, paper_omega, slip, length, match):
+    with pytest.raises(FlowError, match=match):
+        check_flow(creeping(paper_geometry, paper_omega, slip, length))
+
+
+def test_a_creep_in_the_config(tmp_path):
+    from pathlib import Path
+
+    import drumjax as dj
+
+    text = (Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml").read_text()
+    p = tmp_path / "creep.toml"
+    p.write_text(text.replace('profile = "low_speed"', 'profile = "low_speed"\ncreep_slip = 0.2'))
+    with pytest.raises(dj.ConfigError, match="creep_slip = 0.2 needs creep_length_m"):
+        dj.load_model(p)
+    p.write_text(text.replace('profile = "low_speed"', 'profile = "low_speed"\ncreep_slip = 1.5'))
+    with pytest.raises(dj.ConfigError, match="creep_slip"):
+        dj.load_model(p)
+    p.write_text(
+        text.replace(
+            'profile = "low_speed"',
+            'profile = "low_speed"\ncreep_slip = 0.2\ncreep_length_m = 0.003',
+        )
+    )
+    model, _ = dj.load_model(p)
+    assert float(model.flow.creep.slip) == 0.2 and float(model.flow.creep.length) == 0.003
+    rigid, _ = dj.load_model(
+        Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml"
+    )
+    assert rigid.flow.creep is None

@@ -8,16 +8,23 @@ from drumjax import turnover as tv
 from drumjax.profiles import PaperSurfaceVelocity
 
 
-@pytest.fixture(params=["low", "us"])
+@pytest.fixture(params=["low", "us", "low_creep", "us_creep"])
 def flow(request, paper_geometry, paper_omega):
-    us = None if request.param == "low" else PaperSurfaceVelocity(0.2)
-    return make_flow(paper_geometry, paper_omega, 0.8, us)
+    us = None if request.param.startswith("low") else PaperSurfaceVelocity(0.2)
+    creep = (0.15, 0.004) if request.param.endswith("creep") else None
+    return make_flow(paper_geometry, paper_omega, 0.8, us, creep=creep)
 
 
 def test_active_layer_influx_closed_form(flow):
     g = flow.geometry
     L, h, dm = g.half_chord, g.h, flow.delta(g.half_chord)
-    ref = flow.omega * (L**2 - 2 * h * dm - dm**2) / 2
+    if flow.creep is None:
+        ref = flow.omega * (L**2 - 2 * h * dm - dm**2) / 2
+    else:
+        # The creep returns part of the flux, so less crosses the interface than a rigid bed's.
+        rigid = flow.omega * (L**2 - 2 * h * dm - dm**2) / 2
+        ref = flow.active_flux(L)
+        assert float(ref) < float(rigid)
     assert float(tv.active_layer_influx(flow)) == pytest.approx(float(ref), rel=1e-10)
     # It is also the down-slope active-layer flux at mid-chord, ψ(L, δ_m).
     assert float(flow.active_flux(L)) == pytest.approx(float(ref), rel=1e-12)

@@ -102,6 +102,7 @@ def _parametrisation(path, conditions, f, priors):
             surface=f["surface_velocity"],
             us_knots=tuple(f["us_knots"]),
             share_lambda=f["share_lambda"],
+            share_creep=f["share_creep"],
             free=tuple(f["free"]),
             fixed=tuple(f["fixed"]),
             priors=priors,

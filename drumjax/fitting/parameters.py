@@ -4,10 +4,12 @@ Every parameter has a physical value and an unconstrained coordinate θ:
 - Λ knots: Λ = Λ_min + (1 - Λ_min) sigmoid(θ), so Λ_min < Λ < 1;
 - u_m, u_s knots, k_D, k_p: value = exp(θ) (positive);
 - fill: f = f_lo + (f_hi - f_lo) sigmoid(θ) with (f_lo, f_hi) = (0.02, 0.49);
-- the repose-angle offset (deg): θ itself.
-Material-level parameters (k_D, k_p and, with ``share_lambda``, the Λ knots) are shared by all
-conditions; condition-level ones (u_m or the u_s knots, Λ when not shared, fill, offset) carry
-``@condition`` in their names when there is more than one condition.
+- the repose-angle offset (deg): θ itself;
+- the creep slip ε: ε = 0.95 sigmoid(θ); the creep length (m): exp(θ).
+Material-level parameters (k_D, k_p and, with ``share_lambda``/``share_creep``, the Λ knots and
+the creep) are shared by all conditions; condition-level ones (u_m or the u_s knots, Λ or the
+creep when not shared, fill, offset) carry ``@condition`` in their names when there is more
+than one condition.
 """
 
 from __future__ import annotations
@@ -20,16 +22,28 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
-from ..flow import make_flow
+from ..flow import PassiveCreep, make_flow
 from ..geometry import DrumGeometry
 from ..model import DrumModel
 from ..profiles import LogSpline, PaperSurfaceVelocity, Spline
 from ..schema import GROUPS
 from ..transfer import Q_REF_M2_S, SurfaceVelocityLaw
 
-__all__ = ["Param", "Parametrisation", "GROUPS", "LAW_NAMES", "SURFACES", "build_parametrisation"]
+__all__ = [
+    "Param",
+    "Parametrisation",
+    "GROUPS",
+    "CREEP_NAMES",
+    "LAW_NAMES",
+    "SURFACES",
+    "build_parametrisation",
+]
 
 FILL_BOUNDS = (0.02, 0.49)
+#: The creep's slip ε lies in (0, SLIP_MAX).
+SLIP_MAX = 0.95
+#: The parameters of a creeping passive region: slip ε (-) and decay length ℓ (m).
+CREEP_NAMES = ("creep_slip", "creep_length_m")
 #: The surface-velocity parametrisations of a fit.
 SURFACES = ("paper", "law", "knots", "none")
 #: The shared parameters of ``surface = "law"``: u_ref (m/s), the flux and the fill exponents.
@@ -129,6 +143,20 @@ def _law_params(conditions, exponent=0.75):
     )
 
 
+def _creep_params(names, base, cond):
+    """Creep parameters started from the base model's creep, or (ε, ℓ) = (0.1, 2 d_large)."""
+    creep = base.flow.creep
+    if creep is None:
+        slip, length = 0.1, 2.0 * float(base.material.d_large)
+    else:
+        slip, length = float(creep.slip), float(creep.length)
+    slip = min(max(slip, 1e-3), SLIP_MAX - 1e-3)
+    return (
+        Param(names[0], slip, "logit", "creep", cond, 0.0, SLIP_MAX),
+        Param(names[1], length, "log", "creep", cond, 0.0),
+    )
+
+
 def _finite_or_none(v):
     return float(v) if np.isfinite(v) else None
 
@@ -141,6 +169,8 @@ class Parametrisation:
     :class:`~drumjax.transfer.SurfaceVelocityLaw` shared by all conditions, so it carries to
     new ones), "knots" (a free positive curve on ``us_knots``) or "none" (the low-speed
     Eq. 10). ``surface_floor`` keeps the velocity maximum at the surface (see ``FlowModel``).
+    ``share_creep`` makes one creeping passive region (``PassiveCreep``) for all conditions;
+    there is a creep only where the parameters hold :data:`CREEP_NAMES`.
     """
 
     params: tuple
@@ -151,6 +181,7 @@ class Parametrisation:
     us_knots: tuple
     share_lambda: bool
     surface_floor: bool = True
+    share_creep: bool = True
 
     @property
     def free(self):
@@ -218,6 +249,9 @@ class Parametrisation:
     def lambda_names(self, cond):
         return [self._key(f"Lambda[{k:g}]", cond, self.share_lambda) for k in self.lambda_knots]
 
+    def creep_names(self, cond):
+        return [self._key(n, cond, self.share_creep) for n in CREEP_NAMES]
+
     def us_names(self, cond):
         if self.surface == "paper":
             return [self._key("u_m_m_s", cond, False)]
@@ -266,6 +300,12 @@ class Parametrisation:
             names = self.lambda_names(cond or self.conditions[0])
             lam = self.lambda_profile(vals, cond or self.conditions[0])
             applied += names
+        creep = flow.creep
+        if self.share_creep or cond is not None:
+            names = self.creep_names(cond or self.conditions[0])
+            if names[0] in vals:
+                creep = PassiveCreep(vals[names[0]], vals[names[1]])
+                applied += names
         us, floor = flow.surface_velocity, flow.surface_floor
         if self.surface == "law":
             # The law needs no condition: this is what carries a fit to a new drum condition.
@@ -277,7 +317,7 @@ class Parametrisation:
         m = eqx.tree_at(
             lambda m: m.flow,
             base,
-            make_flow(geo, omega, lam, us, floor),
+            make_flow(geo, omega, lam, us, floor, creep),
             is_leaf=lambda x: x is None,
         )
         m = eqx.tree_at(
@@ -298,6 +338,7 @@ class Parametrisation:
             "us_knots": list(self.us_knots),
             "share_lambda": self.share_lambda,
             "surface_floor": self.surface_floor,
+            "share_creep": self.share_creep,
             "groups": {p.name: p.group for p in self.params},
             "condition_of": {p.name: p.condition for p in self.params},
             "params": [p.to_dict() for p in self.params],
@@ -317,6 +358,7 @@ class Parametrisation:
             tuple(float(k) for k in d["us_knots"]),
             bool(d["share_lambda"]),
             bool(d.get("surface_floor", False)),
+            bool(d.get("share_creep", True)),
         )
 
     def repose_offset(self, vals, cond):
@@ -335,11 +377,14 @@ def build_parametrisation(
     fixed=(),
     priors=None,
     surface_floor=None,
+    share_creep=True,
 ) -> Parametrisation:
     """Parameters for ``conditions`` (a sequence of (name, base DrumModel)). Start values come
     from the base models; ``surface_floor`` (None: as the base models have it) keeps the
-    velocity maximum at the surface. ``free`` and ``fixed`` list groups (see ``GROUPS``) or
-    parameter names; ``priors`` maps names to (mean, sd). Raises ValueError for unknown names."""
+    velocity maximum at the surface. A creep (see ``CREEP_NAMES``) is fitted where a base
+    model has one or ``free`` names the group "creep". ``free`` and ``fixed`` list groups
+    (see ``GROUPS``) or parameter names; ``priors`` maps names to (mean, sd). Raises
+    ValueError for unknown names."""
     if surface not in SURFACES:
         raise InputError(f"surface must be one of {', '.join(SURFACES)}; got {surface!r}")
     names = tuple(c for c, _ in conditions)
@@ -351,7 +396,20 @@ def build_parametrisation(
         else bool(surface_floor)
     )
     probe = Parametrisation(
-        (), names, tuple(lambda_knots), lambda_min, surface, tuple(us_knots), share_lambda, floor
+        (),
+        names,
+        tuple(lambda_knots),
+        lambda_min,
+        surface,
+        tuple(us_knots),
+        share_lambda,
+        floor,
+        bool(share_creep),
+    )
+    with_creep = (
+        "creep" in free
+        or any(n in free for n in CREEP_NAMES)
+        or any(b.flow.creep is not None for _, b in conditions)
     )
     ps = []
     seen = set()
@@ -406,6 +464,9 @@ def build_parametrisation(
                 *FILL_BOUNDS,
             )
         )
+        if with_creep:
+            for p in _creep_params(probe.creep_names(cname), base, None if share_creep else cname):
+                add(p)
     if surface == "law":
         for p in _law_params(conditions):
             add(p)
