@@ -107,9 +107,11 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
             us = _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
     creep = None
     if fl["creep_slip"] > 0.0:
-        if fl["creep_length_m"] is None:
-            raise ConfigError(f"{where}: creep_slip = {fl['creep_slip']} needs creep_length_m")
-        creep = (fl["creep_slip"], fl["creep_length_m"])
+        if fl["creep_depth_fraction"] is None:
+            raise ConfigError(
+                f"{where}: creep_slip = {fl['creep_slip']} needs creep_depth_fraction"
+            )
+        creep = (fl["creep_slip"], fl["creep_depth_fraction"])
     flow = make_flow(
         geometry, omega, lam, us, surface_floor=us is not None and fl["surface_floor"], creep=creep
     )

@@ -39,65 +39,34 @@ def _phi(b):
     return jnp.where(small, series, -jnp.expm1(-bl) - bl * jnp.exp(-bl))
 
 
-def _ratio(num_expm1_arg, sigma):
-    """expm1(-b)/expm1(-σ) for 0 <= b <= σ, → b/σ as σ → 0."""
-    tiny = sigma < 1e-12
-    ss = jnp.where(tiny, 1.0, sigma)
-    bs = jnp.where(tiny, 1.0, num_expm1_arg)
-    return jnp.where(tiny, 1.0, jnp.expm1(-bs) / jnp.expm1(-ss))
-
-
-def _creep_mismatch(d, a, b, c, slip, h, Hw, ell):
-    """6/ω times Eq. 5's flux mismatch with a creep: a δ² + b δ - c + 6 ε (h+δ) ∫_δ^{H_w} g dy."""
-    _, integral, _ = PassiveCreep(slip, ell).shape(d, d, Hw)
-    return a * d**2 + b * d - c + 6.0 * slip * (h + d) * integral
-
-
-@jax.custom_jvp
-def _creep_root(a, b, c, slip, h, Hw, ell):
-    """δ (m) solving :func:`_creep_mismatch` = 0 in [0, H_w], elementwise; differentiated by the
-    implicit function theorem, so every order of derivative is that of the exact root."""
-    # Newton from the root without the creep's return flux, a small correction to it.
-    d = 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
-    for _ in range(8):
-        f, df = jax.jvp(
-            lambda dd: _creep_mismatch(dd, a, b, c, slip, h, Hw, ell), (d,), (jnp.ones_like(d),)
-        )
-        d = jnp.clip(d - f / jnp.where(df > 0, df, 1.0), 0.0, Hw)
-    return d
-
-
-@_creep_root.defjvp
-def _creep_root_jvp(primals, tangents):
-    d = _creep_root(*primals)
-    args = primals
-    _, df_args = jax.jvp(lambda *p: _creep_mismatch(d, *p), args, tangents)
-    _, df_d = jax.jvp(lambda dd: _creep_mismatch(dd, *args), (d,), (jnp.ones_like(d),))
-    return d, -df_args / jnp.where(df_d > 0, df_d, 1.0)
-
-
 class PassiveCreep(eqx.Module):
     """A creeping layer under the interface: the passive region lags the rigid rotation by
-    u_c = ε ω(h+δ) g(y), with g = 1 at y = δ decaying over ``length`` ℓ (m) and g = 0 at the wall,
-    g = (e^{-(y-δ)/ℓ} - e^{-(H_w-δ)/ℓ}) / (1 - e^{-(H_w-δ)/ℓ}). ε (``slip``, dimensionless) is the
-    interface's lag as a fraction of its rigid speed; ε = 0 is the paper's rigid passive region.
+    u_c = ε ω(h+δ) g(t), t = (y-δ)/(H_w-δ), with g = (e^{-t/λ} - e^{-1/λ})/(1 - e^{-1/λ}): the
+    lag is ε ω(h+δ) at y = δ, decays over λ(H_w - δ) and vanishes on the wall. ``slip`` ε (-)
+    is the interface's lag as a fraction of its rigid speed, ``depth_fraction`` λ (-) the decay
+    length as a fraction of the passive depth. ε = 0 is the paper's rigid passive region.
     """
 
     slip: jax.Array
-    length: jax.Array
+    depth_fraction: jax.Array
+
+    def flux_factor(self):
+        """k = ∫₀¹ g dt = λ[1 - e^{-1/λ}(1 + 1/λ)]/(1 - e^{-1/λ}) (-): the creep carries
+        ε ω(h+δ) k (H_w - δ) of the return flux, so Eq. 5 stays a quadratic in δ."""
+        lam = self.depth_fraction
+        return lam * _phi(1.0 / lam) / -jnp.expm1(-1.0 / lam)
 
     def shape(self, y, d, Hw):
-        """(g(y), ∫_y^{H_w} g dy' (m), -dg/dy (1/m)) for δ <= y <= H_w."""
-        ell = self.length
-        sigma = jnp.maximum(Hw - d, 0.0) / ell
-        a = jnp.clip((y - d) / ell, 0.0, sigma)
-        b = sigma - a
-        g = jnp.exp(-a) * _ratio(b, sigma)
-        tiny = sigma < 1e-12
-        den = jnp.where(tiny, 1.0, -jnp.expm1(-jnp.where(tiny, 1.0, sigma)))
-        # As σ → 0 the layer is thinner than ℓ and g is linear: ∫ g = (H_w - y)²/(2(H_w - δ)).
-        integral = jnp.where(tiny, 0.0, ell * jnp.exp(-a) * _phi(b) / den)
-        slope = jnp.where(tiny, 0.0, jnp.exp(-a) / (ell * den))
+        """(g, ∫_y^{H_w} g dy' (m), -dg/dy (1/m)) for δ <= y <= H_w."""
+        lam = self.depth_fraction
+        span = jnp.maximum(Hw - d, 0.0)
+        safe = jnp.where(span > 0, span, 1.0)
+        t = jnp.clip((y - d) / safe, 0.0, 1.0)
+        a, b = t / lam, (1.0 - t) / lam
+        den = -jnp.expm1(-1.0 / lam)
+        g = -jnp.exp(-a) * jnp.expm1(-b) / den
+        integral = span * lam * jnp.exp(-a) * _phi(b) / den
+        slope = jnp.where(span > 0, jnp.exp(-a) / (lam * safe * den), 0.0)
         return g, integral, slope
 
 
@@ -182,8 +151,7 @@ class FlowModel(eqx.Module):
         """δ(x) (m) of Eq. 5 for the low-speed profile (``us`` None) or Eq. 10b with ``us``."""
         h, w = self.geometry.h, self.omega
         ks = 1.0 if self.creep is None else 1.0 - self.creep.slip
-        # Without the creep's return flux, Eq. 5 is a δ² + b δ - c = 0; its positive root is
-        # written as 2c/(b + sqrt(b² + 4ac)) to avoid cancellation near the chord ends.
+        # Eq. 5 times 6/ω, with the interface speed (1 - ε) ω(h+δ) (paper_notes.md §13).
         if us is None:
             a = 2.0 * ks * (3.0 * lam**2 - 1.0) / (1.0 - lam**2) + 3.0
             b = (2.0 * ks * (3.0 * lam**2 - 1.0) / (1.0 - lam**2) + 6.0) * h
@@ -191,12 +159,14 @@ class FlowModel(eqx.Module):
             a = ks * (3.0 * lam - 2.0) / (1.0 - lam) + 3.0
             b = (3.0 * lam - 1.0) / lam * us / w + (ks * (3.0 * lam - 2.0) / (1.0 - lam) + 6.0) * h
         c = 3.0 * self._chord(x)
-        if self.creep is None:
-            return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
-        Hw = self.geometry.bed_depth(x)
-        a, b, c, Hw = jnp.broadcast_arrays(a, b, c, Hw)
-        slip, ell = self.creep.slip, self.creep.length
-        return _creep_root(a, b, c, slip * jnp.ones_like(a), h * jnp.ones_like(a), Hw, ell)
+        if self.creep is not None:
+            # The creep returns ε ω(h+δ) k (H_w-δ), quadratic in δ: Eq. 5 keeps its form.
+            ek = 6.0 * self.creep.slip * self.creep.flux_factor()
+            Hw = self.geometry.bed_depth(x)
+            a, b, c = a - ek, b + ek * (Hw - h), c - ek * h * Hw
+        # Eq. 5 is a δ² + b δ - c = 0; its root in [0, H_w] is written as 2c/(b + sqrt(b² + 4ac))
+        # to avoid cancellation near the chord ends where δ → 0.
+        return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
 
     def delta(self, x):
         """Active-layer depth δ(x) (m): Eq. 10a (low speed) or Eq. 10c (with u_s); with a creep,
@@ -310,11 +280,11 @@ def make_flow(
 ) -> FlowModel:
     """Build a :class:`FlowModel`, turning numbers, (knots, values) pairs and callables into
     profiles. Λ and u_s are functions of s = x/(2L); ``creep`` is a :class:`PassiveCreep`, a
-    (slip, length in m) pair, or None."""
+    (slip, depth fraction) pair, or None."""
     us = None if surface_velocity is None else as_profile(surface_velocity)
     if creep is not None and not isinstance(creep, PassiveCreep):
-        slip, length = creep
-        creep = PassiveCreep(jnp.asarray(slip, dtype=float), jnp.asarray(length, dtype=float))
+        slip, frac = creep
+        creep = PassiveCreep(jnp.asarray(slip, dtype=float), jnp.asarray(frac, dtype=float))
     return FlowModel(
         geometry,
         jnp.asarray(omega, dtype=float),
@@ -338,11 +308,11 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
     if not float(flow.omega) > 0.0:
         raise FlowError(f"omega must be positive (rad/s), got {float(flow.omega)}")
     if flow.creep is not None:
-        slip, length = float(flow.creep.slip), float(flow.creep.length)
+        slip, frac = float(flow.creep.slip), float(flow.creep.depth_fraction)
         if not 0.0 <= slip < 1.0:
             raise FlowError(f"creep slip must lie in [0, 1) (a fraction of ω(h+δ)), got {slip}")
-        if not length > 0.0:
-            raise FlowError(f"creep length must be positive (m), got {length}")
+        if not frac > 0.0:
+            raise FlowError(f"creep depth fraction must be positive, got {frac}")
     s = np.linspace(0.0, 1.0, n)
     x = s * 2.0 * float(geo.half_chord)
     lam = np.asarray(flow.Lambda(jnp.asarray(s)))

@@ -47,6 +47,8 @@ DISPLAY_NAMES = {
     "u_law_ref_m_s": "u_ref, u_m at ωL²/2 = 1e-3 m²/s (m/s)",
     "u_law_exponent": "b, flux exponent of the u_m law (-)",
     "u_law_fill_exponent": "c, fill exponent of the u_m law (-)",
+    "creep_slip": "ε, creep lag under δ as a fraction of ω(h+δ) (-)",
+    "creep_depth_fraction": "λ, creep decay length / passive depth (-)",
     "diffusion_prefactor": "k_D, diffusion prefactor (-)",
     "percolation_prefactor": "k_p, percolation prefactor (-)",
     "m_over_n": "M/N, packing constant (-)",

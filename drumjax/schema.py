@@ -130,10 +130,14 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
             high=1.0,
             open_low=False,
             doc="creeping passive region: lag ε of the bed under δ as a fraction of its rigid "
-            "speed ω(h+δ), decaying with depth over creep_length_m; 0 is the rigid bed",
+            "speed ω(h+δ), decaying with depth over creep_depth_fraction of the passive depth "
+            "H_w - δ and zero on the wall; 0 is the rigid bed",
         ),
-        "creep_length_m": Key(
-            "number", low=0.0, doc="decay length ℓ of the creep below δ (m); needs creep_slip > 0"
+        "creep_depth_fraction": Key(
+            "number",
+            low=0.0,
+            doc="decay length of the creep as a fraction λ of the passive depth H_w - δ; needs "
+            "creep_slip > 0",
         ),
         "surface_floor": Key(
             "bool",

@@ -464,14 +464,14 @@ def test_a_creeping_bed_is_recovered_and_a_rigid_fit_cannot_follow_it():
     truth = eqx.tree_at(
         lambda m: m.flow.creep,
         truth,
-        dj.PassiveCreep(jnp.asarray(0.3), jnp.asarray(0.004)),
+        dj.PassiveCreep(jnp.asarray(0.3), jnp.asarray(0.25)),
         is_leaf=lambda x: x is None,
     )
     obs = _obs(truth, seed=3)
     r = fit(_problem(obs, free=("Lambda", "u_s", "creep")))
     assert r.converged
     assert 0.6 < r.reduced_chi2 < 1.5
-    for name, value in (("creep_slip", 0.3), ("creep_length_m", 0.004)):
+    for name, value in (("creep_slip", 0.3), ("creep_depth_fraction", 0.25)):
         assert abs(r.values[name] - value) < 3 * r.stderr[name], name
         assert r.stderr[name] < 0.3 * value, name
     # The rigid bed absorbs part of the lag into Λ, but not all: the likelihood ratio of the
@@ -489,13 +489,18 @@ def test_per_condition_creep_names_apply_and_round_trip():
         [("a", base), ("b", base)], free=("Lambda", "u_s", "creep"), share_creep=False
     )
     names = par.names()
-    assert {"creep_slip@a", "creep_length_m@a", "creep_slip@b", "creep_length_m@b"} <= set(names)
+    assert {
+        "creep_slip@a",
+        "creep_depth_fraction@a",
+        "creep_slip@b",
+        "creep_depth_fraction@b",
+    } <= set(names)
     assert Parametrisation.from_dict(par.to_dict()) == par
     vals = par.values(par.theta0())
     vals["creep_slip@b"] = jnp.asarray(0.4)
     m, applied = par.apply(vals, base, "b")
     assert float(m.flow.creep.slip) == pytest.approx(0.4) and "creep_slip@b" in applied
-    assert float(m.flow.creep.length) == pytest.approx(2 * float(base.material.d_large))
+    assert float(m.flow.creep.depth_fraction) == pytest.approx(0.2)
     # Without a condition a per-condition creep cannot be applied: the base's (none) stays.
     assert par.apply(vals, base)[0].flow.creep is None
     shared = build_parametrisation([("a", base)], free=("Lambda", "u_s", "creep"))

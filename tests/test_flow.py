@@ -300,9 +300,9 @@ def test_check_flow_rejects_a_velocity_maximum_below_the_surface(paper_geometry,
         assert g == pytest.approx(fd, rel=1e-6) and g < 0.0
 
 
-def creeping(geometry, omega, slip=0.2, length=0.004, us=0.2):
+def creeping(geometry, omega, slip=0.2, frac=0.2, us=0.2):
     profile = None if us is None else PaperSurfaceVelocity(us)
-    return make_flow(geometry, omega, 0.8, profile, True, creep=(slip, length))
+    return make_flow(geometry, omega, 0.8, profile, True, creep=(slip, frac))
 
 
 @pytest.mark.parametrize("us", [None, 0.2])
@@ -328,9 +328,10 @@ def test_a_creep_of_zero_slip_is_the_rigid_passive_region(paper_geometry, paper_
 @pytest.mark.parametrize("us", [None, 0.2])
 def test_a_creeping_bed_conserves_volume_and_lags_at_the_interface(paper_geometry, paper_omega, us):
     """Eq. 5 with the creep: ψ is continuous at δ and zero at the wall, u = ∂ψ/∂y below δ,
-    u is continuous at δ where the bed lags its rigid speed by ε ω(h+δ), decaying as e^{-z/ℓ}."""
-    slip, ell = 0.2, 0.004
-    flow = creeping(paper_geometry, paper_omega, slip, ell, us)
+    u is continuous at δ where the bed lags its rigid speed by ε ω(h+δ), decaying over
+    λ(H_w - δ) to zero at the wall."""
+    slip, frac = 0.2, 0.2
+    flow = creeping(paper_geometry, paper_omega, slip, frac, us)
     check_flow(flow)
     g = paper_geometry
     x = jnp.asarray(X_TEST)
@@ -347,15 +348,24 @@ def test_a_creeping_bed_conserves_volume_and_lags_at_the_interface(paper_geometr
     ys = d + jnp.asarray([0.3, 0.7])[:, None] * (Hw - d)
     X = jnp.broadcast_to(x, ys.shape)
     np.testing.assert_allclose(np.asarray(dpsi(X, ys)), np.asarray(flow.u(X, ys)), atol=1e-12)
-    # Mid-chord: the exponential, less the end value that brings the lag to zero at the wall.
+    # Mid-chord: the exponential over λ(H_w - δ), less the end value that zeroes it on the wall.
     L = g.half_chord
     dL = flow.delta(L)
-    end = float(np.exp(-(g.bed_depth(L) - dL) / ell))
-    assert end < 0.01
+    ell = frac * (g.bed_depth(L) - dL)
+    end = float(np.exp(-1.0 / frac))
     for k in (1.0, 2.0):
         lag = flow.u(L, dL + k * ell) + paper_omega * (g.h + dL + k * ell)
         shape = (np.exp(-k) - end) / (1 - end)
         assert float(lag) == pytest.approx(float(slip * paper_omega * (g.h + dL)) * shape, rel=1e-9)
+    # The creep's share of the return flux, by quadrature of its lag.
+    t, w = np.polynomial.legendre.leggauss(40)
+    ys = dL + (g.bed_depth(L) - dL) * 0.5 * (t + 1)
+    lagq = np.asarray(flow.u(L, jnp.asarray(ys)) + paper_omega * (g.h + ys))
+    share = float(np.sum(w * lagq) * 0.5 * (g.bed_depth(L) - dL))
+    k = float(flow.creep.flux_factor())
+    assert share == pytest.approx(
+        float(slip * paper_omega * (g.h + dL) * k * (g.bed_depth(L) - dL))
+    )
     # The creep returns part of the flux, so the layer carries less than over a rigid bed.
     rigid = make_flow(g, paper_omega, 0.8, flow.surface_velocity, True)
     assert float(flow.active_flux(L)) < float(rigid.active_flux(L))
@@ -370,9 +380,9 @@ def test_creep_gradients_match_central_differences(paper_geometry, paper_omega):
         d = flow.delta(x)
         return jnp.concatenate([d, flow.u(x, d + 0.003), flow.psi(x, d + 0.002)])
 
-    p0 = jnp.asarray([0.2, 0.004])
+    p0 = jnp.asarray([0.2, 0.2])
     jac = np.asarray(jax.jacrev(out)(p0))
-    for i, h in enumerate((1e-6, 1e-9)):
+    for i, h in enumerate((1e-6, 1e-6)):
         e = jnp.zeros(2).at[i].set(h)
         fd = (np.asarray(out(p0 + e)) - np.asarray(out(p0 - e))) / (2 * h)
         np.testing.assert_allclose(jac[:, i], fd, rtol=1e-5, atol=1e-9)
@@ -380,11 +390,11 @@ def test_creep_gradients_match_central_differences(paper_geometry, paper_omega):
 
 
 @pytest.mark.parametrize(
-    "slip,length,match", [(1.0, 0.004, "slip must lie"), (0.2, 0.0, "length must be positive")]
+    "slip,frac,match", [(1.0, 0.2, "slip must lie"), (0.2, 0.0, "fraction must be positive")]
 )
-def test_check_flow_rejects_a_bad_creep(paper_geometry, paper_omega, slip, length, match):
+def test_check_flow_rejects_a_bad_creep(paper_geometry, paper_omega, slip, frac, match):
     with pytest.raises(FlowError, match=match):
-        check_flow(creeping(paper_geometry, paper_omega, slip, length))
+        check_flow(creeping(paper_geometry, paper_omega, slip, frac))
 
 
 def test_a_creep_in_the_config(tmp_path):
@@ -395,7 +405,7 @@ def test_a_creep_in_the_config(tmp_path):
     text = (Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml").read_text()
     p = tmp_path / "creep.toml"
     p.write_text(text.replace('profile = "low_speed"', 'profile = "low_speed"\ncreep_slip = 0.2'))
-    with pytest.raises(dj.ConfigError, match="creep_slip = 0.2 needs creep_length_m"):
+    with pytest.raises(dj.ConfigError, match="creep_slip = 0.2 needs creep_depth_fraction"):
         dj.load_model(p)
     p.write_text(text.replace('profile = "low_speed"', 'profile = "low_speed"\ncreep_slip = 1.5'))
     with pytest.raises(dj.ConfigError, match="creep_slip"):
@@ -403,11 +413,11 @@ def test_a_creep_in_the_config(tmp_path):
     p.write_text(
         text.replace(
             'profile = "low_speed"',
-            'profile = "low_speed"\ncreep_slip = 0.2\ncreep_length_m = 0.003',
+            'profile = "low_speed"\ncreep_slip = 0.2\ncreep_depth_fraction = 0.3',
         )
     )
     model, _ = dj.load_model(p)
-    assert float(model.flow.creep.slip) == 0.2 and float(model.flow.creep.length) == 0.003
+    assert float(model.flow.creep.slip) == 0.2 and float(model.flow.creep.depth_fraction) == 0.3
     rigid, _ = dj.load_model(
         Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml"
     )

@@ -11,7 +11,7 @@ from drumjax.profiles import PaperSurfaceVelocity
 @pytest.fixture(params=["low", "us", "low_creep", "us_creep"])
 def flow(request, paper_geometry, paper_omega):
     us = None if request.param.startswith("low") else PaperSurfaceVelocity(0.2)
-    creep = (0.15, 0.004) if request.param.endswith("creep") else None
+    creep = (0.15, 0.2) if request.param.endswith("creep") else None
     return make_flow(paper_geometry, paper_omega, 0.8, us, creep=creep)
 
 

@@ -5,7 +5,7 @@ Every parameter has a physical value and an unconstrained coordinate θ:
 - u_m, u_s knots, k_D, k_p: value = exp(θ) (positive);
 - fill: f = f_lo + (f_hi - f_lo) sigmoid(θ) with (f_lo, f_hi) = (0.02, 0.49);
 - the repose-angle offset (deg): θ itself;
-- the creep slip ε: ε = 0.95 sigmoid(θ); the creep length (m): exp(θ).
+- the creep slip ε: ε = 0.95 sigmoid(θ); its depth fraction λ: exp(θ).
 Material-level parameters (k_D, k_p and, with ``share_lambda``/``share_creep``, the Λ knots and
 the creep) are shared by all conditions; condition-level ones (u_m or the u_s knots, Λ or the
 creep when not shared, fill, offset) carry ``@condition`` in their names when there is more
@@ -42,8 +42,8 @@ __all__ = [
 FILL_BOUNDS = (0.02, 0.49)
 #: The creep's slip ε lies in (0, SLIP_MAX).
 SLIP_MAX = 0.95
-#: The parameters of a creeping passive region: slip ε (-) and decay length ℓ (m).
-CREEP_NAMES = ("creep_slip", "creep_length_m")
+#: The parameters of a creeping passive region: slip ε (-) and decay depth fraction λ (-).
+CREEP_NAMES = ("creep_slip", "creep_depth_fraction")
 #: The surface-velocity parametrisations of a fit.
 SURFACES = ("paper", "law", "knots", "none")
 #: The shared parameters of ``surface = "law"``: u_ref (m/s), the flux and the fill exponents.
@@ -144,16 +144,16 @@ def _law_params(conditions, exponent=0.75):
 
 
 def _creep_params(names, base, cond):
-    """Creep parameters started from the base model's creep, or (ε, ℓ) = (0.1, 2 d_large)."""
+    """Creep parameters started from the base model's creep, or (ε, λ) = (0.1, 0.2)."""
     creep = base.flow.creep
     if creep is None:
-        slip, length = 0.1, 2.0 * float(base.material.d_large)
+        slip, frac = 0.1, 0.2
     else:
-        slip, length = float(creep.slip), float(creep.length)
+        slip, frac = float(creep.slip), float(creep.depth_fraction)
     slip = min(max(slip, 1e-3), SLIP_MAX - 1e-3)
     return (
         Param(names[0], slip, "logit", "creep", cond, 0.0, SLIP_MAX),
-        Param(names[1], length, "log", "creep", cond, 0.0),
+        Param(names[1], frac, "log", "creep", cond, 0.0),
     )
 
 
