@@ -19,7 +19,17 @@ from .errors import InputError
 from .geometry import G_DEFAULT, DrumGeometry
 from .profiles import Profile, as_profile
 
-__all__ = ["FlowModel", "FlowError", "PassiveCreep", "make_flow", "check_flow"]
+__all__ = [
+    "DELTA_THRESHOLD",
+    "FlowModel",
+    "FlowError",
+    "PassiveCreep",
+    "make_flow",
+    "check_flow",
+]
+
+#: `drumjax analyse`'s default departure threshold for δ (a fraction of the rigid speed).
+DELTA_THRESHOLD = 0.1
 
 
 class FlowError(InputError):
@@ -183,6 +193,40 @@ class FlowModel(eqx.Module):
     def alpha(self, x):
         """Flow-reversal depth α(x) = Λ δ (m), where u = 0 (Eq. 9b)."""
         return self.Lambda_at(x) * self.delta(x)
+
+    def departure_depth(self, x, threshold=DELTA_THRESHOLD, n_scan: int = 64, n_bisect: int = 52):
+        """δ as the analysis reads it from u(y) (m): the deepest y where |u - u_r| exceeds
+        ``threshold`` |u_r|, u_r = -ω(h+y) the rigid rotation. Shallower than δ(x) for a rigid
+        passive region, deeper where a creep's lag exceeds the threshold (paper_notes.md §14)."""
+        x = jnp.asarray(x, dtype=float)
+        return jnp.vectorize(lambda a: self._departure(a, threshold, n_scan, n_bisect))(x)
+
+    def _departure(self, x, threshold, n_scan, n_bisect):
+        g = self.geometry
+        Hw = g.bed_depth(x)
+
+        def excess(y):
+            ur = self.omega * (g.h + y)
+            return jnp.abs(self.u(x, y) + ur) - threshold * jnp.abs(ur)
+
+        # Bracket the deepest sign change on a scan, bisect it, then one Newton step from the
+        # (gradient-stopped) root: its value is the root's and its derivative the implicit one.
+        ys = jax.lax.stop_gradient(Hw) * jnp.linspace(0.0, 1.0, n_scan + 1)
+        f = jax.lax.stop_gradient(excess(ys))
+        k = jnp.max(jnp.where(f[:-1] > 0, jnp.arange(n_scan), 0))
+        lo, hi = ys[k], ys[k + 1]
+
+        def bisect(_, b):
+            lo, hi = b
+            mid = 0.5 * (lo + hi)
+            up = jax.lax.stop_gradient(excess(mid)) > 0
+            return jnp.where(up, mid, lo), jnp.where(up, hi, mid)
+
+        lo, hi = jax.lax.fori_loop(0, n_bisect, bisect, (lo, hi))
+        y0 = jax.lax.stop_gradient(0.5 * (lo + hi))
+        r, slope = jax.jvp(excess, (y0,), (jnp.ones_like(y0),))
+        # No bed at the chord ends: no layer either.
+        return jnp.where(Hw > 0, y0 - r / jnp.where(slope < 0, slope, -1.0), 0.0)
 
     def _coefficients(self, x, d):
         """(b0, b1, b2) with u = b0 + b1 (y/δ) + b2 (y/δ)² in the active layer (m/s)."""

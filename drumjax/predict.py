@@ -49,6 +49,7 @@ def _say(progress, msg):
 SD_COLUMNS = {
     "delta_m": "delta_sd_m",
     "alpha_m": "alpha_sd_m",
+    "delta_observed_m": "delta_observed_sd_m",
     "surface_velocity_m_s": "surface_velocity_sd_m_s",
 }
 
@@ -122,6 +123,7 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
             "delta_m": np.asarray(flow.delta(x)),
             "alpha_m": np.asarray(flow.alpha(x)),
             "Lambda": np.asarray(flow.Lambda_at(x)),
+            "delta_observed_m": np.asarray(flow.departure_depth(x)),
             "bed_depth_m": np.asarray(geo.bed_depth(x)),
             "surface_velocity_m_s": np.asarray(flow.surface_velocity_at(x)),
         }

@@ -356,6 +356,21 @@ FIT_SCHEMA = {
         "free only if listed in free); a free positive curve on us_knots; or none (Eq. 10)",
     ),
     "us_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of u_s(x)"),
+    "delta_definition": Key(
+        "string",
+        default="departure",
+        choices=("departure", "interface"),
+        doc="how the model's δ is read for the δ data: departure: by the analysis' rule (the "
+        "deepest departure of u from rigid rotation by more than delta_threshold); interface: "
+        "the model's y = δ(x), with the table's delta_sys_m added to the data's error",
+    ),
+    "delta_threshold": Key(
+        "number",
+        low=0.0,
+        high=1.0,
+        doc="the departure threshold the analysis used (default: the layer-depth table's "
+        "delta_threshold column, else 0.1, `drumjax analyse`'s default)",
+    ),
     "free": Key(
         "strings",
         doc="groups or names to fit (default: Lambda, u_s, and the two prefactors when "

@@ -206,3 +206,51 @@ def test_condition_can_name_an_analyse_output_folder(tmp_path):
     cfg.write_text(head + '[[fit.condition]]\nname = "a"\nanalysis = "dem14"\nprofiles_dir = "x"\n')
     with pytest.raises(dj.ConfigError, match="exactly one of profiles_dir and analysis"):
         load_fit_problem(cfg)
+
+
+def _with_depths(tmp_path, threshold=None, extra=""):
+    import pandas as pd
+
+    tmp_path.mkdir(exist_ok=True)
+    cfg = _with_profiles(tmp_path, (PROFILES / "velocity_profiles.csv").read_text())
+    if threshold is not None:
+        t = pd.read_csv(PROFILES / "layer_depths.csv")
+        t["delta_threshold"] = threshold
+        t.to_csv(tmp_path / "profiles" / "layer_depths.csv", index=False)
+    cfg.write_text(cfg.read_text().replace("[fit]", "[fit]\n" + extra, 1))
+    return cfg
+
+
+def test_the_model_delta_is_read_by_the_tables_threshold_rule(tmp_path):
+    """δ data are compared with the model's δ read by the analysis' departure rule, at the θ
+    the table records; the threshold systematic is then no error of the comparison. With
+    delta_definition = "interface" the model's y = δ(x) is compared and it is added."""
+    import numpy as np
+    import pandas as pd
+
+    from drumjax.fitting import DepartureDepth, InterfaceDepth, load_fit_problem
+
+    t = pd.read_csv(PROFILES / "layer_depths.csv").dropna(subset=["delta_m"])
+    prob, _, _ = load_fit_problem(_with_depths(tmp_path / "a", 0.2))
+    c = prob.conditions[0]
+    assert c.delta_rule == DepartureDepth(0.2)
+    np.testing.assert_allclose(c.obs.delta[2], t["delta_err_m"])
+    x = np.asarray(c.obs.delta[0])
+    assert np.all(np.asarray(c.delta_rule(c.base.flow, x)) < np.asarray(c.base.flow.delta(x)))
+    prob, _, _ = load_fit_problem(
+        _with_depths(tmp_path / "b", None, 'delta_definition = "interface"\n')
+    )
+    c = prob.conditions[0]
+    assert c.delta_rule == InterfaceDepth()
+    np.testing.assert_allclose(c.obs.delta[2], np.hypot(t["delta_err_m"], np.nan_to_num(t["delta_sys_m"])))
+    prob, _, _ = load_fit_problem(_with_depths(tmp_path / "c"))
+    assert prob.conditions[0].delta_rule == DepartureDepth(0.1)
+
+
+def test_a_threshold_that_contradicts_the_table_is_refused(tmp_path, capsys):
+    cfg = _with_depths(tmp_path, 0.2, "delta_threshold = 0.1\n")
+    out = tmp_path / "o"
+    assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "delta_threshold = 0.1" in err and "layer_depths.csv" in err and "0.2" in err
+    assert "Traceback" not in err and not out.exists()

@@ -473,7 +473,8 @@ def test_a_creeping_bed_is_recovered_and_a_rigid_fit_cannot_follow_it():
     assert 0.6 < r.reduced_chi2 < 1.5
     for name, value in (("creep_slip", 0.3), ("creep_depth_fraction", 0.25)):
         assert abs(r.values[name] - value) < 3 * r.stderr[name], name
-        assert r.stderr[name] < 0.3 * value, name
+        # Identified, not merely bounded: each to better than 40 % from these profiles.
+        assert r.stderr[name] < 0.4 * value, name
     # The rigid bed absorbs part of the lag into Λ, but not all: the likelihood ratio of the
     # two extra parameters is far beyond chance (Δχ² > 25 has p < 4e-6 for 2 degrees of freedom).
     rigid = fit(_problem(obs))

@@ -422,3 +422,61 @@ def test_a_creep_in_the_config(tmp_path):
         Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml"
     )
     assert rigid.flow.creep is None
+
+
+@pytest.mark.parametrize("slip", [0.0, 0.3])
+@pytest.mark.parametrize("us", [None, 0.2])
+def test_the_departure_depth_is_the_analysis_rule_on_the_model_profile(
+    paper_geometry, paper_omega, slip, us
+):
+    """δ read as `drumjax analyse` reads it: its own rule (structure.layer_depths) applied to
+    the model's u(y) on fine bins gives departure_depth; over a rigid bed it lies above δ,
+    over a creep that lags by more than the threshold below δ, at the root of ε(h+δ)g = 0.1(h+y)."""
+    from scipy.optimize import brentq
+
+    from drumjax.analysis.structure import layer_depths
+
+    flow = creeping(paper_geometry, paper_omega, slip=slip, frac=0.25, us=us)
+    g = paper_geometry
+    dy = 5e-5
+    for s in (0.2, 0.5, 0.8):
+        x = 2 * g.half_chord * s
+        Hw = float(g.bed_depth(x))
+        y = np.arange(0.5 * dy, Hw, dy)
+        u = np.asarray(flow.u(x, jnp.asarray(y)))
+        rigid = lambda yy: -paper_omega * (g.h + yy)  # noqa: E731
+        got = layer_depths(y, u, np.full(y.size, 1e-12), rigid, 0.1, bed_depth=Hw)[0]
+        dep = float(flow.departure_depth(x, 0.1))
+        assert dep == pytest.approx(got, abs=2 * dy)
+        d = float(flow.delta(x))
+        if slip == 0.0:
+            assert dep < d
+            assert float(flow.departure_depth(x, 1e-9)) == pytest.approx(d, rel=1e-6)
+        else:
+
+            def lag(yy, d=d, Hw=Hw, lam=0.25):
+                t = (yy - d) / (Hw - d)
+                shape = (np.exp(-t / lam) - np.exp(-1 / lam)) / (1 - np.exp(-1 / lam))
+                return slip * (g.h + d) * shape - 0.1 * (g.h + yy)
+
+            assert dep == pytest.approx(brentq(lag, d, Hw, xtol=1e-14), rel=1e-10)
+            assert dep > d
+
+
+def test_departure_depth_gradients_match_central_differences(paper_geometry, paper_omega):
+    x = jnp.asarray([0.3, 1.0, 1.7]) * paper_geometry.half_chord
+
+    def out(p):
+        flow = make_flow(
+            paper_geometry, paper_omega, p[2], PaperSurfaceVelocity(p[3]), True, (p[0], p[1])
+        )
+        return jnp.concatenate([flow.departure_depth(x), flow.departure_depth(x, 0.3)])
+
+    p0 = jnp.asarray([0.2, 0.2, 0.8, 0.2])
+    for jac in (np.asarray(jax.jacrev(out)(p0)), np.asarray(jax.jacfwd(out)(p0))):
+        for i in range(4):
+            e = jnp.zeros(4).at[i].set(1e-6)
+            fd = (np.asarray(out(p0 + e)) - np.asarray(out(p0 - e))) / 2e-6
+            np.testing.assert_allclose(jac[:, i], fd, rtol=1e-5, atol=1e-9)
+    batch = jax.jit(jax.vmap(out))(jnp.stack([p0, p0.at[0].set(0.05)]))
+    np.testing.assert_allclose(np.asarray(batch[0]), np.asarray(out(p0)), rtol=1e-12)

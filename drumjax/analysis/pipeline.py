@@ -558,6 +558,7 @@ def layer_depth_table(bed: Bed, prof: dict, a: dict) -> pd.DataFrame:
                 "Lambda": float(lam),
                 "Lambda_err": float(lam_err),
                 "Lambda_sys": l_sys,
+                "delta_threshold": float(thr),
                 "bed_depth_m": Hw,
             }
         )

@@ -179,13 +179,15 @@ def synthetic_profiles(
     abs_noise=0.003,
     concentration_options=None,
     concentration_noise=0.02,
+    delta_threshold=0.1,
 ):
     """Profile tables in the `drumjax analyse` schema (dicts of arrays, SI), computed from
     ``model`` and perturbed with Gaussian noise of the stated σ (which the tables carry):
     velocity profiles u(x, y) at ``positions`` (x/2L) over 0.05-1.5 δ, surface velocities at 19
-    points, δ(x) at ``positions``, and, with ``concentration_options`` (segregation solver
-    options, or a dict of changes to the default), the fines concentration C(x/2L, y/H_w) of
-    the steady solve of Eq. 1."""
+    points, δ(x) at ``positions`` as the analysis reads it (the deepest departure of u from
+    rigid rotation by more than ``delta_threshold``), and, with ``concentration_options``
+    (segregation solver options, or a dict of changes to the default), the fines concentration
+    C(x/2L, y/H_w) of the steady solve of Eq. 1."""
     rng = np.random.default_rng(seed)
     flow, geo = model.flow, model.geometry
     L = float(geo.half_chord)
@@ -199,7 +201,7 @@ def synthetic_profiles(
     us = np.asarray(flow.surface_velocity_at(jnp.asarray(xu)))
     sus = rel_noise * us + abs_noise
     xd = 2 * L * pos
-    dd = np.asarray(flow.delta(jnp.asarray(xd)))
+    dd = np.asarray(flow.departure_depth(jnp.asarray(xd), delta_threshold))
     sd = rel_noise * dd
     out = {
         "velocity": {
@@ -221,6 +223,7 @@ def synthetic_profiles(
             "x_m": xd,
             "delta_m": dd + rng.normal(0.0, sd),
             "delta_err_m": sd,
+            "delta_threshold": np.full(pos.size, float(delta_threshold)),
         },
     }
     if concentration_options is not None:

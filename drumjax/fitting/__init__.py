@@ -24,7 +24,14 @@ from .config import (
 )
 from .kinetics import fit_kinetics
 from .objective import Condition, FitArgs, Problem, condition_residuals, residuals
-from .observations import ObservationError, Observations, observations_from_tables, read_profiles
+from .observations import (
+    DepartureDepth,
+    InterfaceDepth,
+    ObservationError,
+    Observations,
+    observations_from_tables,
+    read_profiles,
+)
 from .optimise import (
     ERROR_MODELS,
     OPTIMIZERS,
@@ -55,6 +62,8 @@ from .validate import (
 )
 
 __all__ = [
+    "DepartureDepth",
+    "InterfaceDepth",
     "LAW_NAMES",
     "VALIDATE_FILES",
     "fit_options",

@@ -15,10 +15,18 @@ from ..config import (
     segregation_options,
     validate_config,
 )
+from ..flow import DELTA_THRESHOLD
 from ..schema import CONDITION_SCHEMA, FIT_SCHEMA
 from ..schema import validate_sections as _validate
 from .objective import Condition, Problem
-from .observations import PROFILE_TABLES, ObservationError, read_profiles
+from .observations import (
+    PROFILE_TABLES,
+    DepartureDepth,
+    InterfaceDepth,
+    ObservationError,
+    read_profiles,
+    table_threshold,
+)
 from .parameters import build_parametrisation
 
 __all__ = [
@@ -208,12 +216,22 @@ def load_fit_problem(path):
         cc["profiles_dir"] = str((path.parent / cc["profiles_dir"]).resolve())
         c_cfg = _condition_cfg(cfg, cc)
         base = model_from_config(c_cfg, f"{where} ({cc['name']})")
+        interface = f["delta_definition"] == "interface"
         try:
-            obs, _, h = read_profiles(cc["profiles_dir"], f["use"], f["species"])
+            obs, tables, h = read_profiles(
+                cc["profiles_dir"], f["use"], f["species"], delta_sys=interface
+            )
+            table = Path(cc["profiles_dir"]) / PROFILE_TABLES["delta"]
+            recorded = table_threshold(table, tables.get("delta"))
         except ObservationError as exc:
             raise ConfigError(f"{path}: condition {cc['name']!r}: {exc}") from None
         hashes.update({f"{cc['name']}/{n}": v for n, v in h.items()})
-        conditions.append(Condition(cc["name"], base, obs, options))
+        rule = (
+            InterfaceDepth()
+            if interface
+            else DepartureDepth(_threshold(path, f["delta_threshold"], recorded, table))
+        )
+        conditions.append(Condition(cc["name"], base, obs, options, rule))
         cond_cfgs.append(cc)
     par = _parametrisation(path, conditions, f, priors)
     if f["profile_parameter"] is not None and f["profile_parameter"] not in par.names():
@@ -223,6 +241,22 @@ def load_fit_problem(path):
         )
     cfg["fit"]["conditions"] = cond_cfgs
     return Problem(par, tuple(conditions)), cfg, hashes
+
+
+def _threshold(path, given, recorded, table):
+    """The departure threshold of a condition's δ data: the table's, the config's, or
+    `drumjax analyse`'s default."""
+    if given is not None and recorded is not None and abs(given - recorded) > 1e-12:
+        raise ConfigError(
+            f"{path}: [fit] delta_threshold = {given!r}, but {table} was analysed with "
+            f"delta_threshold = {recorded!r}; drop the key or re-analyse"
+        )
+    for v in (given, recorded):
+        if v is not None:
+            if not 0.0 < v < 1.0:
+                raise ConfigError(f"{path}: [fit] delta_threshold = {v!r}: must be in (0, 1)")
+            return float(v)
+    return DELTA_THRESHOLD
 
 
 def fit_options(cfg) -> dict:

@@ -18,9 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ..flow import DELTA_THRESHOLD
 from ..model import DrumModel
 from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
-from .observations import KINDS, Observations
+from .observations import KINDS, DepartureDepth, Observations
 from .parameters import Parametrisation
 
 __all__ = [
@@ -44,14 +45,20 @@ FAILED_SOLVE_RESIDUAL = 1e3
 TRACES: Counter = Counter()
 
 
+#: The model's δ read by `drumjax analyse`'s default rule.
+ANALYSIS_DELTA = DepartureDepth(DELTA_THRESHOLD)
+
+
 class Condition(eqx.Module):
     """One measured condition: its name, base model (geometry, ω, material, closures), its
-    observations and the segregation solver options for C(x, y)."""
+    observations, the segregation solver options for C(x, y) and the rule by which the model's
+    δ is observed (:class:`DepartureDepth`, the analysis' own, or :class:`InterfaceDepth`)."""
 
     name: str = eqx.field(static=True)
     base: DrumModel
     obs: Observations
     options: SegregationOptions = DEFAULT_OPTIONS
+    delta_rule: eqx.Module = ANALYSIS_DELTA
 
 
 def _rotate_into_model(x, y, L, phi):
@@ -103,10 +110,12 @@ def condition_predictions(
     options: SegregationOptions = DEFAULT_OPTIONS,
     offset=0.0,
     concentration=None,
+    delta_rule=ANALYSIS_DELTA,
 ):
     """Model values at every observation of one condition, in the order of ``obs.parts()``, and
     whether the steady solve (if any) succeeded. ``concentration`` = (values, ok), when already
-    computed (batched over conditions), replaces the solve.
+    computed (batched over conditions), replaces the solve. ``delta_rule`` reads the model's δ
+    as the data's δ was read.
 
     With a repose-angle offset φ, velocity data are compared with the model velocity at the
     rotated point, projected back onto the analysis' x direction."""
@@ -122,7 +131,7 @@ def condition_predictions(
     if obs.surface:
         out.append(flow.surface_velocity_at(jnp.asarray(obs.surface[0])))
     if obs.delta:
-        out.append(flow.delta(jnp.asarray(obs.delta[0])))
+        out.append(delta_rule(flow, jnp.asarray(obs.delta[0])))
     if obs.concentration:
         if concentration is None:
             concentration = concentration_predictions(model, obs.concentration_cells, options)
@@ -138,11 +147,12 @@ def condition_residuals(
     offset=0.0,
     tau=None,
     concentration=None,
+    delta_rule=ANALYSIS_DELTA,
 ):
     """Weighted residuals (model − data)/σ_tot of one condition, in the order of
     ``obs.parts()``; ``tau`` (one discrepancy per kind of ``KINDS``, default zero)."""
     tau = jnp.zeros(len(KINDS)) if tau is None else jnp.asarray(tau)
-    pred, ok = condition_predictions(model, obs, options, offset, concentration)
+    pred, ok = condition_predictions(model, obs, options, offset, concentration, delta_rule)
     out = []
     for (kind, part), p in zip(obs.parts(), pred, strict=True):
         r = (p - jnp.asarray(part[-2])) / _total_sigma(part[-1], tau, kind)
@@ -257,6 +267,7 @@ def residuals(theta, args: FitArgs):
                 par.repose_offset(vals, c.name),
                 args.tau,
                 conc.get(i),
+                c.delta_rule,
             )
         )
     k, _, _ = par.priors()

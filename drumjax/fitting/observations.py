@@ -18,8 +18,11 @@ import equinox as eqx
 import numpy as np
 
 from ..errors import InputError, read_text, rows, show
+from ..flow import DELTA_THRESHOLD
 
 __all__ = [
+    "DepartureDepth",
+    "InterfaceDepth",
     "Observations",
     "observations_from_tables",
     "read_profiles",
@@ -48,6 +51,31 @@ _UNIT_SUFFIX = re.compile(r"_(mm|cm|um|km|in|ft|mm_s|cm_s|m_min|mm_ms|ms|s|deg|p
 
 class ObservationError(InputError):
     """A profile table is missing, empty, or has the wrong columns or units."""
+
+
+class InterfaceDepth(eqx.Module):
+    """The model's δ observed as its interface y = δ(x) of Eq. 5 (m)."""
+
+    def __call__(self, flow, x):
+        return flow.delta(x)
+
+    @property
+    def label(self):
+        return "interface"
+
+
+class DepartureDepth(eqx.Module):
+    """The model's δ observed by the analysis' rule (m): the deepest departure of u(y) from the
+    rigid rotation by more than ``threshold`` of its speed (:meth:`FlowModel.departure_depth`)."""
+
+    threshold: float = eqx.field(static=True, default=DELTA_THRESHOLD)
+
+    def __call__(self, flow, x):
+        return flow.departure_depth(x, self.threshold)
+
+    @property
+    def label(self):
+        return f"departure > {self.threshold:g} of the rigid speed"
 
 
 class Observations(eqx.Module):
@@ -113,11 +141,12 @@ def _col(table, name, default=None):
 
 
 def observations_from_tables(
-    velocity=None, surface=None, depths=None, concentration=None, species="all"
+    velocity=None, surface=None, depths=None, concentration=None, species="all", delta_sys=True
 ) -> Observations:
     """Observations from the `drumjax analyse` tables (dicts or DataFrames of columns, see
     docs/data_formats.md); missing errors get the documented defaults. Rows with a missing
-    value are dropped."""
+    value are dropped. ``delta_sys``: add the table's threshold systematic to δ's error (for
+    a model δ that is not read by the analysis' own threshold rule)."""
     out = {}
     if velocity is not None:
         sp = np.asarray(velocity["species"]) if "species" in velocity else None
@@ -143,8 +172,9 @@ def observations_from_tables(
         d = np.asarray(depths["delta_m"], float)
         ok = np.isfinite(d)
         err = _col(depths, "delta_err_m", np.nan)
-        # The threshold systematic of the analysis is as real as the statistical error.
-        sys = np.nan_to_num(_col(depths, "delta_sys_m", 0.0))
+        # Against a model δ of another definition the threshold's systematic is as real as
+        # the statistical error; read by the same rule it is no error at all.
+        sys = np.nan_to_num(_col(depths, "delta_sys_m", 0.0)) if delta_sys else 0.0
         err = np.hypot(err, sys)
         out["delta"] = (
             np.asarray(depths["x_m"], float)[ok],
@@ -204,7 +234,7 @@ def _check_columns(path: Path, df, kind):
         df[col] = vals
 
 
-def read_profiles(profiles_dir, use, species="all"):
+def read_profiles(profiles_dir, use, species="all", delta_sys=True):
     """Read the tables named in ``use`` from ``profiles_dir``; returns (Observations, tables,
     sha256 hashes by file name). Raises :class:`ObservationError` naming the file."""
     import pandas as pd
@@ -245,6 +275,7 @@ def read_profiles(profiles_dir, use, species="all"):
         tables.get("delta"),
         tables.get("concentration"),
         species=species,
+        delta_sys=delta_sys,
     )
     for kind in KINDS:
         part = getattr(obs, kind)
@@ -252,3 +283,17 @@ def read_profiles(profiles_dir, use, species="all"):
             what = f" for species {species!r}" if kind == "velocity" else ""
             raise ObservationError(f"{d / PROFILE_TABLES[kind]}: no usable rows{what}")
     return obs, tables, hashes
+
+
+def table_threshold(path, depths):
+    """The departure threshold a layer-depth table records in its ``delta_threshold`` column
+    (one value), or None for a table without it."""
+    if depths is None or "delta_threshold" not in depths:
+        return None
+    vals = np.unique(np.asarray(depths["delta_threshold"], float))
+    vals = vals[np.isfinite(vals)]
+    if vals.size != 1 or not 0.0 < vals[0] < 1.0:
+        raise ObservationError(
+            f"{path}: column 'delta_threshold' holds {vals.tolist()}: need one value in (0, 1)"
+        )
+    return float(vals[0])

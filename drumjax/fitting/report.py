@@ -133,6 +133,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "neg2_log_likelihood": result.neg2_log_likelihood,
         "parametrisation": par.to_dict(),
         "segregation_options": problem.conditions[0].options.to_dict(),
+        "delta_rule": {c.name: c.delta_rule.label for c in problem.conditions},
         "discretisation_check": discretisation_check(problem, result),
         "input_sha256": hashes,
         "provenance": provenance(config_path, None, problem.conditions[0].options),
@@ -342,6 +343,11 @@ def _report_md(config_path, record, figures):
         + f"Optimiser {r['optimizer']}: {r['steps']} steps, {r['model_evaluations']} model "
         f"evaluations, {r['wall_s']:.1f} s; {r['stop_reason']}.",
     ]
+    if np.isfinite(r.get("neg2_log_likelihood") or np.nan):
+        lines[-1] += f" −2 ln L = {r['neg2_log_likelihood']:.2f}."
+    rules = set(r.get("delta_rule", {}).values())
+    if rules and any(k == "delta" for kinds in r["chi2_by_condition"].values() for k in kinds):
+        lines[-1] += " The model's δ is read as " + " / ".join(sorted(rules)) + "."
     if r["error_model"] == "discrepancy":
         se = r["discrepancy_stderr"]
         lines += ["", "| observation | discrepancy τ (SI) | standard error |", "|---|---|---|"]
@@ -544,6 +550,7 @@ def _flow_jacobian(par, condition, theta, fixed, model):
         return {
             "delta_m": m.flow.delta(x),
             "alpha_m": m.flow.alpha(x),
+            "delta_observed_m": m.flow.departure_depth(x),
             "surface_velocity_m_s": m.flow.surface_velocity_at(x),
             **{k: head[k] for k in _BAND_SCALARS},
         }

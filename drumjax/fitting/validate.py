@@ -207,7 +207,10 @@ def _left_out(config, left, progress):
     local = {n: f"train{i}" for i, n in enumerate(others)} | {left: "test"}
     problem = Problem(
         problem.par,
-        tuple(Condition(local[c.name], c.base, c.obs, c.options) for c in problem.conditions),
+        tuple(
+            Condition(local[c.name], c.base, c.obs, c.options, c.delta_rule)
+            for c in problem.conditions
+        ),
     )
     cfg = {**cfg, "fit": {**cfg["fit"], "priors": _renamed(cfg["fit"]["priors"], local)}}
     train = subproblem(problem, cfg, [local[n] for n in others], config)
