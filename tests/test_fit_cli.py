@@ -242,7 +242,9 @@ def test_the_model_delta_is_read_by_the_tables_threshold_rule(tmp_path):
     )
     c = prob.conditions[0]
     assert c.delta_rule == InterfaceDepth()
-    np.testing.assert_allclose(c.obs.delta[2], np.hypot(t["delta_err_m"], np.nan_to_num(t["delta_sys_m"])))
+    np.testing.assert_allclose(
+        c.obs.delta[2], np.hypot(t["delta_err_m"], np.nan_to_num(t["delta_sys_m"]))
+    )
     prob, _, _ = load_fit_problem(_with_depths(tmp_path / "c"))
     assert prob.conditions[0].delta_rule == DepartureDepth(0.1)
 
