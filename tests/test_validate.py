@@ -242,9 +242,16 @@ def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
             assert summary["delta_mid_m"] == pytest.approx(
                 float(flow.delta(model.geometry.half_chord)), rel=1e-12
             )
-            np.testing.assert_allclose(prof.delta_m, np.asarray(flow.delta(prof.x_m.to_numpy())))
+            xp = prof.x_m.to_numpy()
+            np.testing.assert_allclose(prof.delta_m, np.asarray(flow.delta(xp)))
+            np.testing.assert_allclose(prof.delta_observed_m, np.asarray(flow.departure_depth(xp)))
             t = table[table.condition == c["name"]]
-            for kind, fn in (("delta", flow.delta), ("surface", flow.surface_velocity_at)):
+            # The fit read the model's δ by the analysis' departure rule, as predict's
+            # delta_observed_m does.
+            for kind, fn in (
+                ("delta", flow.departure_depth),
+                ("surface", flow.surface_velocity_at),
+            ):
                 tk = t[t.observation == kind]
                 np.testing.assert_allclose(
                     np.asarray(fn(tk.x_m.to_numpy())), tk.predicted, rtol=1e-10
