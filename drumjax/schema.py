@@ -18,6 +18,7 @@ from pathlib import Path
 
 from .closures import M_OVER_N
 from .errors import InputError, read_text
+from .flow import DELTA_THRESHOLD
 from .segregation.boundaries import BOUNDARIES
 from .segregation.options import DEFAULT_OPTIONS, STRETCHINGS
 from .segregation.schemes import SCHEMES
@@ -486,7 +487,11 @@ ANALYSIS_SCHEMA = {
             "integer", default=5, low=1, high=100000, doc="visits for a bin to count"
         ),
         "delta_threshold": Key(
-            "number", default=0.1, low=0.0, high=1.0, doc="relative departure from rigid rotation"
+            "number",
+            default=DELTA_THRESHOLD,
+            low=0.0,
+            high=1.0,
+            doc="relative departure from rigid rotation",
         ),
         "surface_layer_m": Key("number", default=0.004, low=0.0, doc="depth of the u_s layer (m)"),
         "dz_tau_min_s": Key(

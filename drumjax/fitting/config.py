@@ -200,6 +200,7 @@ def load_fit_problem(path):
         raise ConfigError(f"{path}: [[fit.condition]] must be one or more tables")
     conditions, hashes, cond_cfgs = [], {}, []
     options = segregation_options(cfg, str(path))
+    interface = f["delta_definition"] == "interface"
     for k, cr in enumerate(conds_raw):
         where = f"{path}: [[fit.condition]] #{k + 1}"
         cc = _validate({"c": cr}, {"c": CONDITION_SCHEMA}, where, ("c",))["c"]
@@ -216,7 +217,6 @@ def load_fit_problem(path):
         cc["profiles_dir"] = str((path.parent / cc["profiles_dir"]).resolve())
         c_cfg = _condition_cfg(cfg, cc)
         base = model_from_config(c_cfg, f"{where} ({cc['name']})")
-        interface = f["delta_definition"] == "interface"
         try:
             obs, tables, h = read_profiles(
                 cc["profiles_dir"], f["use"], f["species"], delta_sys=interface
@@ -251,10 +251,9 @@ def _threshold(path, given, recorded, table):
             f"{path}: [fit] delta_threshold = {given!r}, but {table} was analysed with "
             f"delta_threshold = {recorded!r}; drop the key or re-analyse"
         )
+    # Both are already in (0, 1): the schema bounds the key, table_threshold the column.
     for v in (given, recorded):
         if v is not None:
-            if not 0.0 < v < 1.0:
-                raise ConfigError(f"{path}: [fit] delta_threshold = {v!r}: must be in (0, 1)")
             return float(v)
     return DELTA_THRESHOLD
 

@@ -18,7 +18,6 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ..flow import DELTA_THRESHOLD
 from ..model import DrumModel
 from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
 from .observations import KINDS, DepartureDepth, Observations
@@ -46,7 +45,7 @@ TRACES: Counter = Counter()
 
 
 #: The model's δ read by `drumjax analyse`'s default rule.
-ANALYSIS_DELTA = DepartureDepth(DELTA_THRESHOLD)
+ANALYSIS_DELTA = DepartureDepth()
 
 
 class Condition(eqx.Module):
