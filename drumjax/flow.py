@@ -269,9 +269,11 @@ class FlowModel(eqx.Module):
 
     def v(self, x, y):
         """y-wise velocity v = -∂ψ/∂x (m/s), from continuity (Eq. 2) by autodiff."""
-        dpsi = jnp.vectorize(jax.grad(lambda a, b: self.psi(a, b), argnums=0))
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
-        return -dpsi(x, y)
+        # ψ is pointwise in x, so one forward derivative with unit tangents is ∂ψ/∂x at every
+        # point (a per-point gradient would vectorise, and compile, once per axis).
+        _, dpsi = jax.jvp(lambda a: self.psi(a, y), (x,), (jnp.ones_like(x),))
+        return -dpsi
 
     def velocity(self, x, y):
         """(u, v) (m/s) at bed-frame points."""

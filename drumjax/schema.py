@@ -372,6 +372,27 @@ FIT_SCHEMA = {
         doc="the departure threshold the analysis used (default: the layer-depth table's "
         "delta_threshold column, else 0.1, `drumjax analyse`'s default)",
     ),
+    "sampling": Key(
+        "string",
+        default="bins",
+        choices=("bins", "points"),
+        doc="how the model is compared with velocity, surface and concentration rows: bins: "
+        "averaged over each row's bin (the table's x_lo/x_hi/y_lo/y_hi columns; point values "
+        "for a table without them, said in the report); points: at the bin centres",
+    ),
+    "exclusion": Key(
+        "bool",
+        default=True,
+        doc="with sampling = bins: tracer centres stay d/2 (each species' own diameter) off "
+        "the free surface and the wall",
+    ),
+    "sampling_points": Key(
+        "integer",
+        default=8,
+        low=1,
+        high=16,
+        doc="Gauss points a side of each bin (and each part of a depth bin split at δ)",
+    ),
     "free": Key(
         "strings",
         doc="groups or names to fit (default: Lambda, u_s, and the two prefactors when "

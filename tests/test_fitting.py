@@ -394,6 +394,37 @@ def test_discrepancy_fit_recovers_an_added_discrepancy():
     assert 0.5 < r.tau_stderr["velocity"] / (r.tau["velocity"] / np.sqrt(2 * n)) < 2.0
 
 
+def test_a_discrepancy_at_its_bound_converges_to_zero():
+    """Errors that overstate the scatter twofold: the likelihood's optimum is τ = 0 for every
+    kind. The joint fit converges there (τ_k = |t_k| s_k has a finite optimum at t = 0, where
+    ln τ would walk off to −∞ until the step limit) and equals the plain fit with τ = 0."""
+    m = _truth_model(_base())
+    t = synthetic_profiles(m, seed=8)
+    tables = []
+    for part, col in (
+        ("velocity", "u_err_m_s"),
+        ("surface", "us_err_m_s"),
+        ("delta", "delta_err_m"),
+    ):
+        d = dict(t[part])
+        d[col] = 2.0 * np.asarray(d[col])
+        tables.append(d)
+    obs = observations_from_tables(*tables)
+    prob = _problem(obs)
+    r = fit(prob, error_model="discrepancy", max_steps=100)
+    assert r.converged and r.steps < 60
+    sig, kinds = prob.sigmas(), prob.row_kinds()
+    for k in ("velocity", "surface", "delta"):
+        assert r.tau[k] < 1e-3 * np.median(sig[kinds == k])
+    # A plain fit with τ = 0 started there stays there: it is the likelihood's optimum. (This
+    # χ² has two local minima, 25.81 and 26.85; the two error models' paths from the default
+    # start end in different ones.)
+    ref = fit(prob, theta0=r.theta, tau=np.zeros(4))
+    for n in r.names:
+        assert abs(r.values[n] - ref.values[n]) < 0.01 * r.stderr[n]
+    assert r.neg2_log_likelihood == pytest.approx(ref.chi2, rel=1e-6)
+
+
 def test_parametrisation_round_trips_and_applies_like_the_fit(prob):
     from drumjax.fitting import Parametrisation, apply_params
 

@@ -417,12 +417,13 @@ def depth_edges(bed: Bed, a: dict):
 def profile_statistics(bed: Bed, a: dict) -> dict:
     """u(y), v(y) per station (Fig. 6, 7, 10), per species and pooled: a dict by group of
     (n_s, n_y) arrays ``u``, ``v``, ``u_err``, ``v_err``, ``u_se_visits``, ``u_std``,
-    ``visits``, ``count``, ``units``, and the bootstrap replicates ``u_boot`` (B, n_s, n_y)."""
+    ``visits``, ``count``, ``time`` (s), ``units``, and the bootstrap replicates ``u_boot``
+    (B, n_s, n_y)."""
     pos_s = np.asarray(a["profile_positions"], float)
     y_edges = depth_edges(bed, a)
     n_s, n_y = pos_s.size, len(y_edges) - 1
     B = bed.resampler.replicates if bed.resampler is not None else 0
-    keys = ("u", "v", "u_err", "v_err", "u_se_visits", "u_std", "visits", "count", "units")
+    keys = ("u", "v", "u_err", "v_err", "u_se_visits", "u_std", "visits", "count", "time", "units")
     out = {g: {k: np.full((n_s, n_y), np.nan) for k in keys} for g in ("small", "large", "all")}
     for g in out:
         out[g]["u_boot"] = np.full((B, n_s, n_y), np.nan)
@@ -438,6 +439,7 @@ def profile_statistics(bed: Bed, a: dict) -> dict:
                 o["u_se_visits"][k] = st["se"][sl, 0]
                 o["u_std"][k] = st["std"][sl, 0]
                 o["visits"][k], o["count"][k] = st["visits"][sl], st["count"][sl]
+                o["time"][k] = st["time"][sl]
                 if "boot" in st:
                     o["u_boot"][:, k] = st["boot"][:, sl, 0]
                     o["units"][k] = st["units"][sl]
@@ -480,6 +482,10 @@ def check_block_length(bed: Bed, a: dict, prof: dict) -> float | None:
 def velocity_profile_table(prof: dict, L: float, a: dict) -> pd.DataFrame:
     """The velocity-profile table: bins with at least ``min_visits`` visits, per group."""
     pos_s = np.asarray(a["profile_positions"], float)
+    hw, dy = a["profile_half_width"], a["profile_dy_m"]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        small = prof["small"]["time"] / prof["all"]["time"]
+    share = {"small": np.ones_like(small), "large": np.zeros_like(small), "all": small}
     parts = []
     for g, o in prof.items():
         k, j = np.nonzero(o["visits"] >= a["min_visits"])
@@ -489,6 +495,11 @@ def velocity_profile_table(prof: dict, L: float, a: dict) -> pd.DataFrame:
                     "x_over_2L": pos_s[k],
                     "x_m": 2 * L * pos_s[k],
                     "y_m": o["y"][j],
+                    "x_lo_m": 2 * L * np.clip(pos_s[k] - hw, 0.0, 1.0),
+                    "x_hi_m": 2 * L * np.clip(pos_s[k] + hw, 0.0, 1.0),
+                    "y_lo_m": o["y"][j] - 0.5 * dy,
+                    "y_hi_m": o["y"][j] + 0.5 * dy,
+                    "small_fraction": share[g][k, j],
                     "species": g,
                     "u_m_s": o["u"][k, j],
                     "u_err_m_s": o["u_err"][k, j],
@@ -570,8 +581,12 @@ def surface_velocity_table(bed: Bed, a: dict):
     mid-chord with its bootstrap error (m/s)."""
     s_edges = np.linspace(0.0, 1.0, 21)
     flat = np.where(bed.y < a["surface_layer_m"], fields.bin_index(bed.s, s_edges), -1)
-    st = species_binned(bed, flat, 20, np.stack([bed.u, bed.v], 1))["all"]
+    groups = species_binned(bed, flat, 20, np.stack([bed.u, bed.v], 1))
+    st = groups["all"]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        small = groups["small"]["time"] / st["time"]
     sc = 0.5 * (s_edges[1:] + s_edges[:-1])
+    L = bed.half_chord
     good = st["visits"] >= a["min_visits"]
     mid = np.flatnonzero(good)
 
@@ -587,7 +602,12 @@ def surface_velocity_table(bed: Bed, a: dict):
         {
             "x_over_2L": sc[good],
             "x_over_L": 2 * sc[good],
-            "x_m": 2 * bed.half_chord * sc[good],
+            "x_m": 2 * L * sc[good],
+            "x_lo_m": 2 * L * s_edges[:-1][good],
+            "x_hi_m": 2 * L * s_edges[1:][good],
+            "y_lo_m": 0.0,
+            "y_hi_m": a["surface_layer_m"],
+            "small_fraction": small[good],
             "us_m_s": st["mean"][good, 0],
             "us_err_m_s": _error(st, 0)[good],
             "us_over_um": st["mean"][good, 0] / u_m,
@@ -641,10 +661,15 @@ def concentration_table(bed: Bed, a: dict, fines_fraction: float) -> pd.DataFram
         e = np.fmax(replicate_spread(cb), e)
     k, j = np.meshgrid(np.arange(n_s), np.arange(N_ETA), indexing="ij")
     k, j = k.ravel(), j.ravel()
+    hw = a["profile_half_width"]
     return pd.DataFrame(
         {
             "x_over_2L": pos_s[k],
             "y_over_Hw": 0.5 * (eta_edges[j] + eta_edges[j + 1]),
+            "x_lo_over_2L": np.clip(pos_s[k] - hw, 0.0, 1.0),
+            "x_hi_over_2L": np.clip(pos_s[k] + hw, 0.0, 1.0),
+            "y_lo_over_Hw": eta_edges[j],
+            "y_hi_over_Hw": eta_edges[j + 1],
             "occupancy_small": occ[0][k, j],
             "occupancy_large": occ[1][k, j],
             "visits_small": vis[0][k, j],

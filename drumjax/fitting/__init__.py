@@ -52,6 +52,7 @@ from .report import (
     read_params,
     write_fit_outputs,
 )
+from .sampling import BinAverages, PointValues
 from .uncertainty import ml_discrepancy
 from .validate import (
     VALIDATE_FILES,
@@ -64,6 +65,8 @@ from .validate import (
 __all__ = [
     "DepartureDepth",
     "InterfaceDepth",
+    "BinAverages",
+    "PointValues",
     "LAW_NAMES",
     "VALIDATE_FILES",
     "fit_options",

@@ -28,6 +28,7 @@ from .observations import (
     table_threshold,
 )
 from .parameters import build_parametrisation
+from .sampling import BinAverages, PointValues
 
 __all__ = [
     "FIT_SCHEMA",
@@ -201,6 +202,11 @@ def load_fit_problem(path):
     conditions, hashes, cond_cfgs = [], {}, []
     options = segregation_options(cfg, str(path))
     interface = f["delta_definition"] == "interface"
+    sampling = (
+        BinAverages(f["sampling_points"], f["exclusion"])
+        if f["sampling"] == "bins"
+        else PointValues()
+    )
     for k, cr in enumerate(conds_raw):
         where = f"{path}: [[fit.condition]] #{k + 1}"
         cc = _validate({"c": cr}, {"c": CONDITION_SCHEMA}, where, ("c",))["c"]
@@ -231,7 +237,7 @@ def load_fit_problem(path):
             if interface
             else DepartureDepth(_threshold(path, f["delta_threshold"], recorded, table))
         )
-        conditions.append(Condition(cc["name"], base, obs, options, rule))
+        conditions.append(Condition(cc["name"], base, obs, options, rule, sampling))
         cond_cfgs.append(cc)
     par = _parametrisation(path, conditions, f, priors)
     if f["profile_parameter"] is not None and f["profile_parameter"] not in par.names():

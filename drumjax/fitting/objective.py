@@ -22,6 +22,7 @@ from ..model import DrumModel
 from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
 from .observations import KINDS, DepartureDepth, Observations
 from .parameters import Parametrisation
+from .sampling import DEFAULT_SAMPLING
 
 __all__ = [
     "Condition",
@@ -50,57 +51,54 @@ ANALYSIS_DELTA = DepartureDepth()
 
 class Condition(eqx.Module):
     """One measured condition: its name, base model (geometry, ω, material, closures), its
-    observations, the segregation solver options for C(x, y) and the rule by which the model's
-    δ is observed (:class:`DepartureDepth`, the analysis' own, or :class:`InterfaceDepth`)."""
+    observations, the segregation solver options for C(x, y), the rule by which the model's
+    δ is observed (:class:`DepartureDepth`, the analysis' own, or :class:`InterfaceDepth`) and
+    how the model is sampled in the data's bins (:class:`BinAverages` or :class:`PointValues`)."""
 
     name: str = eqx.field(static=True)
     base: DrumModel
     obs: Observations
     options: SegregationOptions = DEFAULT_OPTIONS
     delta_rule: eqx.Module = ANALYSIS_DELTA
-
-
-def _rotate_into_model(x, y, L, phi):
-    """Bed-frame points of the analysis, expressed in the model's frame turned by ``phi``
-    (rad) about the mid-chord surface point (L, 0)."""
-    c, s = jnp.cos(phi), jnp.sin(phi)
-    dx = x - L
-    return L + c * dx - s * y, s * dx + c * y
+    sampling: eqx.Module = DEFAULT_SAMPLING
 
 
 def _total_sigma(s, tau, kind):
     return jnp.sqrt(jnp.asarray(s) ** 2 + tau[KINDS.index(kind)] ** 2)
 
 
-def concentration_predictions(model: DrumModel, cells, options: SegregationOptions):
+def concentration_predictions(
+    model: DrumModel, cells, options: SegregationOptions, bins=(), sampling=DEFAULT_SAMPLING
+):
     """Model C at the concentration rows described by ``cells`` = (s unique, η unique, row
-    index into s, into η), and whether the steady solve succeeded."""
-    from ..segregation import column_profiles, solve_steady
+    index into s, into η) and their ``bins``, as ``sampling`` observes it, and whether the
+    steady solve succeeded."""
+    from ..segregation import solve_steady
 
-    su, eu, iu, ie = cells
     sol = solve_steady(model, options, throw=False)
-    prof = column_profiles(sol, model, jnp.asarray(su), jnp.asarray(eu))
-    return prof[iu, ie], sol.result == optx.RESULTS.successful
+    vals = sampling.concentration(sol, model, cells, bins)
+    return vals, sol.result == optx.RESULTS.successful
 
 
 def _batched_concentrations(models, conditions):
-    """Concentration predictions of several conditions with the same model structure, options
-    and table shapes, through one ``lax.map`` over the stacked conditions, so that the steady
-    solve is compiled once for all of them instead of once per condition."""
+    """Concentration predictions of several conditions with the same model structure, options,
+    sampling and table shapes, through one ``lax.map`` over the stacked conditions, so that
+    the steady solve is compiled once for all of them instead of once per condition."""
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *models)
-    cells = jax.tree.map(
+    data = jax.tree.map(
         lambda *a: jnp.stack([jnp.asarray(x) for x in a]),
-        *[c.obs.concentration_cells for c in conditions],
+        *[(c.obs.concentration_cells, c.obs.concentration_bins) for c in conditions],
     )
-    options = conditions[0].options
+    options, sampling = conditions[0].options, conditions[0].sampling
     return jax.lax.map(
-        lambda mc: concentration_predictions(mc[0], mc[1], options), (stacked, cells)
+        lambda md: concentration_predictions(md[0], md[1][0], options, md[1][1], sampling),
+        (stacked, data),
     )
 
 
 def _structure(model, c):
-    shapes = tuple(np.shape(a) for a in c.obs.concentration_cells)
-    return jax.tree.structure(model), c.options, shapes
+    shapes = tuple(np.shape(a) for a in (*c.obs.concentration_cells, *c.obs.concentration_bins))
+    return jax.tree.structure(model), c.options, c.sampling, shapes
 
 
 def condition_predictions(
@@ -110,30 +108,27 @@ def condition_predictions(
     offset=0.0,
     concentration=None,
     delta_rule=ANALYSIS_DELTA,
+    sampling=DEFAULT_SAMPLING,
 ):
     """Model values at every observation of one condition, in the order of ``obs.parts()``, and
     whether the steady solve (if any) succeeded. ``concentration`` = (values, ok), when already
     computed (batched over conditions), replaces the solve. ``delta_rule`` reads the model's δ
-    as the data's δ was read.
+    as the data's δ was read; ``sampling`` samples the model in the data's bins.
 
     With a repose-angle offset φ, velocity data are compared with the model velocity at the
     rotated point, projected back onto the analysis' x direction."""
     flow = model.flow
     out = []
     ok = jnp.asarray(True)
-    if obs.velocity:
-        x, y = obs.velocity[:2]
-        L = model.geometry.half_chord
-        xm, ym = _rotate_into_model(jnp.asarray(x), jnp.asarray(y), L, offset)
-        um, vm = flow.u(xm, ym), flow.v(xm, ym)
-        out.append(jnp.cos(offset) * um + jnp.sin(offset) * vm)
-    if obs.surface:
-        out.append(flow.surface_velocity_at(jnp.asarray(obs.surface[0])))
+    rows = sampling.flow_rows(model, obs, offset)
+    out += [rows[k] for k in ("velocity", "surface") if k in rows]
     if obs.delta:
         out.append(delta_rule(flow, jnp.asarray(obs.delta[0])))
     if obs.concentration:
         if concentration is None:
-            concentration = concentration_predictions(model, obs.concentration_cells, options)
+            concentration = concentration_predictions(
+                model, obs.concentration_cells, options, obs.concentration_bins, sampling
+            )
         out.append(concentration[0])
         ok = concentration[1]
     return out, ok
@@ -147,11 +142,14 @@ def condition_residuals(
     tau=None,
     concentration=None,
     delta_rule=ANALYSIS_DELTA,
+    sampling=DEFAULT_SAMPLING,
 ):
     """Weighted residuals (model − data)/σ_tot of one condition, in the order of
     ``obs.parts()``; ``tau`` (one discrepancy per kind of ``KINDS``, default zero)."""
     tau = jnp.zeros(len(KINDS)) if tau is None else jnp.asarray(tau)
-    pred, ok = condition_predictions(model, obs, options, offset, concentration, delta_rule)
+    pred, ok = condition_predictions(
+        model, obs, options, offset, concentration, delta_rule, sampling
+    )
     out = []
     for (kind, part), p in zip(obs.parts(), pred, strict=True):
         r = (p - jnp.asarray(part[-2])) / _total_sigma(part[-1], tau, kind)
@@ -227,6 +225,7 @@ class FitArgs(eqx.Module):
     tau: jax.Array
     prior_mean: jax.Array
     prior_sd: jax.Array
+    tau_scale: jax.Array
 
     @classmethod
     def of(cls, problem: Problem, fixed=None, tau=None):
@@ -234,7 +233,16 @@ class FitArgs(eqx.Module):
         fixed = par.fixed_values() if fixed is None else jnp.asarray(fixed, float)
         tau = jnp.zeros(len(KINDS)) if tau is None else jnp.asarray(tau, float)
         _, mu, sd = par.priors()
-        return cls(problem, fixed, tau, jnp.asarray(mu), jnp.asarray(sd))
+        return cls(problem, fixed, tau, jnp.asarray(mu), jnp.asarray(sd), tau_scales(problem))
+
+
+def tau_scales(problem: Problem):
+    """The unit of each kind's discrepancy in the joint fit: the median measurement error of
+    its rows (1 for kinds without rows)."""
+    sig, kind = problem.sigmas(), problem.row_kinds()
+    return jnp.asarray(
+        [float(np.median(sig[kind == k])) if np.any(kind == k) else 1.0 for k in KINDS]
+    )
 
 
 def residuals(theta, args: FitArgs):
@@ -267,6 +275,7 @@ def residuals(theta, args: FitArgs):
                 args.tau,
                 conc.get(i),
                 c.delta_rule,
+                c.sampling,
             )
         )
     k, _, _ = par.priors()
@@ -286,21 +295,23 @@ def jacobian(fn, theta, args):
 
 def residuals_with_discrepancy(theta_aug, args: FitArgs):
     """The residuals of the joint maximum-likelihood fit of θ and the discrepancies:
-    ``theta_aug`` = [θ, ln τ_k for each kind of ``problem.kinds()``]. Returns r(θ; τ) (data,
-    priors), then one ρ_i = √ln(1 + τ_k²/σ_i²) per datum, so that Σ r² + Σ ρ² = −2 ln L + const
-    with σ_tot² = σ² + τ_k²: least squares on these residuals is maximum likelihood."""
+    ``theta_aug`` = [θ, t_k for each kind of ``problem.kinds()``], τ_k = |t_k| s_k with s_k the
+    kind's median error (``tau_scale``). Returns r(θ; τ) (data, priors), then one signed
+    ρ_i = ±√ln(1 + τ_k²/σ_i²) per datum, so that Σ r² + Σ ρ² = −2 ln L + const with
+    σ_tot² = σ² + τ_k²: least squares on these residuals is maximum likelihood. Unlike ln τ,
+    t has a finite optimum where the likelihood's is at τ = 0."""
     problem = args.problem
     p = len(problem.par.free)
-    kinds = problem.kinds()
-    tau = (
-        jnp.zeros(len(KINDS))
-        .at[jnp.asarray([KINDS.index(k) for k in kinds])]
-        .set(jnp.exp(theta_aug[p:]))
-    )
-    r = residuals(theta_aug[:p], eqx.tree_at(lambda a: a.tau, args, tau))
-    rho = [
-        jnp.sqrt(jnp.log1p((tau[KINDS.index(kind)] / jnp.asarray(part[-1])) ** 2))
-        for c in problem.conditions
-        for kind, part in c.obs.parts()
-    ]
+    idx = jnp.asarray([KINDS.index(k) for k in problem.kinds()])
+    signed = jnp.zeros(len(KINDS)).at[idx].set(theta_aug[p:] * args.tau_scale[idx])
+    r = residuals(theta_aug[:p], eqx.tree_at(lambda a: a.tau, args, jnp.abs(signed)))
+    rho = []
+    for c in problem.conditions:
+        for kind, part in c.obs.parts():
+            z = signed[KINDS.index(kind)] / jnp.asarray(part[-1])
+            q = z**2
+            small = q < 1e-12
+            safe = jnp.where(small, 1.0, q)
+            # √(ln(1 + q)/q), smooth through q = 0, where it is 1 - q/4.
+            rho.append(z * jnp.where(small, 1.0 - q / 4.0, jnp.sqrt(jnp.log1p(safe) / safe)))
     return jnp.concatenate([r, *rho])

@@ -90,8 +90,20 @@ class Observations(eqx.Module):
     delta: tuple = ()  # (x_m, delta_m, sigma_m)
     concentration: tuple = ()  # (x_over_2L, y_over_Hw, C, sigma)
     concentration_cells: tuple = ()  # (s unique, η unique, row index into s, into η)
+    velocity_bins: tuple = ()  # (x_lo_m, x_hi_m, y_lo_m, y_hi_m, small time fraction)
+    surface_bins: tuple = ()  # (x_lo_m, x_hi_m, y_lo_m, y_hi_m, small time fraction)
+    concentration_bins: tuple = ()  # (x_lo/2L, x_hi/2L, y_lo/H_w, y_hi/H_w)
 
-    def __init__(self, velocity=(), surface=(), delta=(), concentration=()):
+    def __init__(
+        self,
+        velocity=(),
+        surface=(),
+        delta=(),
+        concentration=(),
+        velocity_bins=(),
+        surface_bins=(),
+        concentration_bins=(),
+    ):
         def arrays(part):
             return tuple(np.asarray(a, float) for a in part)
 
@@ -99,6 +111,14 @@ class Observations(eqx.Module):
         self.surface = arrays(surface)
         self.delta = arrays(delta)
         self.concentration = arrays(concentration)
+        self.velocity_bins = arrays(velocity_bins)
+        self.surface_bins = arrays(surface_bins)
+        self.concentration_bins = arrays(concentration_bins)
+        for kind in ("velocity", "surface", "concentration"):
+            b = getattr(self, f"{kind}_bins")
+            n = len(getattr(self, kind)[0]) if getattr(self, kind) else 0
+            if b and any(len(a) != n for a in b):
+                raise ObservationError(f"{kind}: {len(b[0])} bins for {n} rows")
         if self.concentration:
             sv, eta = self.concentration[:2]
             su, eu = np.unique(sv), np.unique(eta)
@@ -140,13 +160,62 @@ def _col(table, name, default=None):
     return np.full(len(table[next(iter(table))]), default, dtype=float)
 
 
+#: Bin edges of each table, when it gives them (docs/data_formats.md).
+BIN_COLUMNS = {
+    "velocity": ("x_lo_m", "x_hi_m", "y_lo_m", "y_hi_m"),
+    "surface": ("x_lo_m", "x_hi_m", "y_lo_m", "y_hi_m"),
+    "concentration": ("x_lo_over_2L", "x_hi_over_2L", "y_lo_over_Hw", "y_hi_over_Hw"),
+}
+#: A pooled row's share of small-tracer time where the table does not give it.
+SMALL_FRACTION_DEFAULT = 0.5
+
+
+def _bins(table, kind, rows, small=None):
+    """The rows' bin edges (and, for velocities, the small tracers' time fraction), or ()
+    for a table without all of the kind's edge columns."""
+    cols = BIN_COLUMNS[kind]
+    if not all(c in table for c in cols):
+        return ()
+    edges = []
+    for c in cols:
+        try:
+            edges.append(np.asarray(table[c], float)[rows])
+        except (TypeError, ValueError):
+            raise ObservationError(
+                f"{PROFILE_TABLES[kind]}: column {c!r} holds values that are not numbers"
+            ) from None
+    lo, hi = edges[::2], edges[1::2]
+    bad = ~np.all([np.isfinite(a) for a in edges], axis=0)
+    bad |= np.any([h <= a for a, h in zip(lo, hi, strict=True)], axis=0)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        line = int(np.flatnonzero(rows)[k]) + 2
+        raise ObservationError(
+            f"{PROFILE_TABLES[kind]}: line {line}: bin edges {', '.join(cols)} = "
+            f"{', '.join(f'{a[k]:g}' for a in edges)}: need finite edges with lo < hi"
+        )
+    if small is None:
+        return tuple(edges)
+    f = np.asarray(small, float)
+    return (*edges, np.where(np.isfinite(f), np.clip(f, 0.0, 1.0), SMALL_FRACTION_DEFAULT))
+
+
+def _small_fraction(table, rows, species):
+    if species == "small":
+        return np.ones(int(np.sum(rows)))
+    if species == "large":
+        return np.zeros(int(np.sum(rows)))
+    return _col(table, "small_fraction", np.nan)[rows]
+
+
 def observations_from_tables(
     velocity=None, surface=None, depths=None, concentration=None, species="all", delta_sys=True
 ) -> Observations:
     """Observations from the `drumjax analyse` tables (dicts or DataFrames of columns, see
     docs/data_formats.md); missing errors get the documented defaults. Rows with a missing
     value are dropped. ``delta_sys``: add the table's threshold systematic to δ's error (for
-    a model δ that is not read by the analysis' own threshold rule)."""
+    a model δ that is not read by the analysis' own threshold rule). Bin edges are read
+    where a table gives them."""
     out = {}
     if velocity is not None:
         sp = np.asarray(velocity["species"]) if "species" in velocity else None
@@ -159,6 +228,7 @@ def observations_from_tables(
             u[m],
             _default_sigma(u[m], err[m]),
         )
+        out["velocity_bins"] = _bins(velocity, "velocity", m, _small_fraction(velocity, m, species))
     if surface is not None:
         us = np.asarray(surface["us_m_s"], float)
         ok = np.isfinite(us)
@@ -168,6 +238,7 @@ def observations_from_tables(
             us[ok],
             _default_sigma(us[ok], err[ok]),
         )
+        out["surface_bins"] = _bins(surface, "surface", ok, _small_fraction(surface, ok, "all"))
     if depths is not None:
         d = np.asarray(depths["delta_m"], float)
         ok = np.isfinite(d)
@@ -198,6 +269,7 @@ def observations_from_tables(
             # A floor of 0.01: the counting error of an empty or all-one-species cell is 0.
             np.maximum(err[ok], 0.01),
         )
+        out["concentration_bins"] = _bins(concentration, "concentration", ok)
     return Observations(**out)
 
 
@@ -269,14 +341,17 @@ def read_profiles(profiles_dir, use, species="all", delta_sys=True):
         _check_columns(p, df, kind)
         tables[kind] = df
         hashes[p.name] = hashlib.sha256(p.read_bytes()).hexdigest()
-    obs = observations_from_tables(
-        tables.get("velocity"),
-        tables.get("surface"),
-        tables.get("delta"),
-        tables.get("concentration"),
-        species=species,
-        delta_sys=delta_sys,
-    )
+    try:
+        obs = observations_from_tables(
+            tables.get("velocity"),
+            tables.get("surface"),
+            tables.get("delta"),
+            tables.get("concentration"),
+            species=species,
+            delta_sys=delta_sys,
+        )
+    except ObservationError as exc:
+        raise ObservationError(f"{d}/{exc}") from None
     for kind in KINDS:
         part = getattr(obs, kind)
         if kind in use and (not part or len(part[0]) == 0):

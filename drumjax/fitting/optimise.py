@@ -4,7 +4,7 @@ Optimisers: Levenberg-Marquardt (the default), L-BFGS and Adam, all through opti
 (``optx.least_squares``, ``optx.minimise`` with ``optx.LBFGS`` and ``optx.OptaxMinimiser``).
 Each runs as one compiled function of (θ₀, args): a new data set, start point or error-model
 update of the same problem structure reuses the compilation. With the ``discrepancy`` error
-model, θ and ln τ_k of each observation kind are fitted jointly by maximum likelihood, as one
+model, θ and τ_k of each observation kind are fitted jointly by maximum likelihood, as one
 least-squares problem (``residuals_with_discrepancy``).
 """
 
@@ -249,10 +249,9 @@ def fit(
     median_sigma = {k: float(np.median(sigma[row_kind == k])) for k in kinds}
     fn = residuals
     if error_model == "discrepancy":
-        # Joint ML in (θ, ln τ): start each τ_k at its kind's median measurement error.
+        # Joint ML in (θ, t), τ_k = |t_k| × the kind's median error: start at τ_k = that error.
         fn = residuals_with_discrepancy
-        eta0 = [np.log(median_sigma[k]) for k in kinds]
-        theta0 = jnp.concatenate([theta0, jnp.asarray(eta0, float)])
+        theta0 = jnp.concatenate([theta0, jnp.ones(len(kinds))])
     th, steps, evals, ok, why, J, r = _optimise(
         fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress
     )
@@ -265,11 +264,12 @@ def fit(
             J = jacobian(fn, jnp.asarray(th), args)
         J = np.asarray(J)
         cov_aug = gauss_newton_covariance(J)
-        eta = th[p:]
+        scale = np.asarray(args.tau_scale)
         tau = np.zeros(len(KINDS))
         for k, kind in enumerate(kinds):
-            tau[KINDS.index(kind)] = np.exp(eta[k])
-            tau_se[kind] = float(np.exp(eta[k]) * np.sqrt(max(cov_aug[p + k, p + k], 0.0)))
+            s_k = scale[KINDS.index(kind)]
+            tau[KINDS.index(kind)] = abs(th[p + k]) * s_k
+            tau_se[kind] = float(s_k * np.sqrt(max(cov_aug[p + k, p + k], 0.0)))
         # Data and prior residuals; the log-determinant residuals follow them.
         r = np.asarray(r)[: r.size - n_data]
         th = th[:p]

@@ -134,6 +134,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "parametrisation": par.to_dict(),
         "segregation_options": problem.conditions[0].options.to_dict(),
         "delta_rule": {c.name: c.delta_rule.label for c in problem.conditions},
+        "sampling": sampling_labels(problem),
         "discretisation_check": discretisation_check(problem, result),
         "input_sha256": hashes,
         "provenance": provenance(config_path, None, problem.conditions[0].options),
@@ -146,13 +147,30 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
 DISCRETISATION_TOLERANCE = 0.2
 
 
+def sampling_labels(problem: Problem) -> dict:
+    """How the model was sampled for each condition's velocity, surface and concentration
+    rows: the sampling's label where the table gave its bins, else point values."""
+    out = {}
+    for c in problem.conditions:
+        kinds = {}
+        for kind, _ in c.obs.parts():
+            if kind == "delta":
+                continue
+            bins = getattr(c.obs, f"{kind}_bins")
+            kinds[kind] = (
+                c.sampling.label if c.sampling.reads(bins) else "point values at the bin centres"
+            )
+        out[c.name] = kinds
+    return out
+
+
 def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
     """Re-solve each condition with concentration data at the fitted values on the grid
     refined ``factor`` times in each direction; the change of every fitted concentration
     against the error the fit weighs it with, σ_tot (σ with the fitted discrepancy; max and rms
     of |ΔC|/σ_tot), with a warning when it is not small.
     None when no condition fits concentrations."""
-    from ..segregation import column_profiles, solve_steady
+    from ..segregation import solve_steady
 
     models = problem.models(jnp.asarray(result.theta))
     labels = problem.labels()
@@ -163,14 +181,18 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
         if not c.obs.concentration:
             continue
         cd = np.asarray(c.obs.concentration[2])
-        su, eu, iu, ie = c.obs.concentration_cells
         m = models[c.name]
         # On the fit's own grid the model values are in the residuals, (C - data)/σ.
         mine = np.array([lab == (c.name, "concentration") for lab in labels])
         vals = [cd + r[mine] * s_tot[mine]]
         sol = solve_steady(m, c.options.refined(factor))
-        prof = np.asarray(column_profiles(sol, m, jnp.asarray(su), jnp.asarray(eu)))
-        vals.append(prof[iu, ie])
+        vals.append(
+            np.asarray(
+                c.sampling.concentration(
+                    sol, m, c.obs.concentration_cells, c.obs.concentration_bins
+                )
+            )
+        )
         z = np.abs(vals[1] - vals[0]) / s_tot[mine]
         out[c.name] = {
             "options": c.options.label,
@@ -348,6 +370,9 @@ def _report_md(config_path, record, figures):
     rules = set(r.get("delta_rule", {}).values())
     if rules and any(k == "delta" for kinds in r["chi2_by_condition"].values() for k in kinds):
         lines[-1] += " The model's δ is read as " + " / ".join(sorted(rules)) + "."
+    how = {v for kinds in r.get("sampling", {}).values() for v in kinds.values()}
+    if how:
+        lines[-1] += " The model is sampled in the data's bins by " + " / ".join(sorted(how)) + "."
     if r["error_model"] == "discrepancy":
         se = r["discrepancy_stderr"]
         lines += ["", "| observation | discrepancy τ (SI) | standard error |", "|---|---|---|"]

@@ -208,7 +208,7 @@ def _left_out(config, left, progress):
     problem = Problem(
         problem.par,
         tuple(
-            Condition(local[c.name], c.base, c.obs, c.options, c.delta_rule)
+            Condition(local[c.name], c.base, c.obs, c.options, c.delta_rule, c.sampling)
             for c in problem.conditions
         ),
     )

@@ -19,6 +19,7 @@ from .grid import (
 from .options import DEFAULT_OPTIONS, SegregationOptions, as_options
 from .outputs import (
     column_profiles,
+    column_values,
     interface_concentration,
     interface_value,
     logistic_extrapolation,
@@ -63,6 +64,7 @@ __all__ = [
     "check_solution",
     "clustering_parameter",
     "column_profiles",
+    "column_values",
     "fitted_flux",
     "interface_concentration",
     "interface_value",

@@ -15,6 +15,7 @@ from .steady import SegregationSolution
 __all__ = [
     "segregation_index",
     "column_profiles",
+    "column_values",
     "interface_value",
     "logistic_extrapolation",
     "midchord_peak",
@@ -148,3 +149,21 @@ def steady_outputs(sol: SegregationSolution, model: DrumModel, s=(0.1, 0.3, 0.5,
         out[f"peak_y_over_Hw_s{si:.1f}"] = e
         out[f"peak_concentration_s{si:.1f}"] = p
     return out
+
+
+def column_values(sol: SegregationSolution, model: DrumModel, s, eta):
+    """C at points (s = x/2L, η = y/H_w) of one shape, interpolated as :func:`column_profiles`
+    does: in η through each column's nodes, then linearly between the two bracketing columns."""
+    g = sol.grid
+    s, eta = jnp.broadcast_arrays(jnp.asarray(s, float), jnp.asarray(eta, float))
+    e, vals = _column_nodes(sol, model)
+    sc = g.xc[:, 0] / (2.0 * model.geometry.half_chord)
+    i = jnp.clip(jnp.searchsorted(sc, s.ravel()) - 1, 0, sc.shape[0] - 2)
+    t = jnp.clip((s.ravel() - sc[i]) / (sc[i + 1] - sc[i]), 0.0, 1.0)
+
+    def one(k, et):
+        return jnp.interp(et, e[k], vals[k])
+
+    lo = jax.vmap(one)(i, eta.ravel())
+    hi = jax.vmap(one)(i + 1, eta.ravel())
+    return ((1.0 - t) * lo + t * hi).reshape(s.shape)

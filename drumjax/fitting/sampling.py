@@ -1,0 +1,207 @@
+"""How the model is observed in the data's bins (SI): its values at the bin centres, or its
+averages over each row's bin, as `drumjax analyse` averages tracer locations there.
+
+A PEPT bin average is a time average over the tracer centres that visit the bin. In a steady
+flow of uniform packing the time a species spends in an area is proportional to its volume
+there, so a velocity bin holds the area average of u over the part of the bin that the
+species' centres can reach, and a concentration bin holds ∫C dA / (∫C dA + ∫(1 − C) dA)
+over the bin (docs/paper_notes.md, §15). A centre stays d/2 inside the drum's wall. The
+analysis' free surface is the line where the centres' own occupancy halves, so at the
+surface the centres already start at y = 0 of the measured frame."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["PointValues", "BinAverages", "accessible_depth", "DEFAULT_SAMPLING"]
+
+
+def accessible_depth(geometry, x, diameter):
+    """Deepest reach (m) of a particle centre of ``diameter`` below the surface at x: the wall
+    circle shrunk by d/2, 0 where it no longer reaches the surface."""
+    L, h = geometry.half_chord, geometry.h
+    r = geometry.radius - 0.5 * diameter
+    inside = jnp.clip(r**2 - (x - L) ** 2, h**2, None)
+    return jnp.sqrt(inside) - h
+
+
+def _gauss(n):
+    z, w = np.polynomial.legendre.leggauss(n)
+    return jnp.asarray(z), jnp.asarray(w)
+
+
+def _nodes(lo, hi, n):
+    """Gauss–Legendre nodes and weights on [lo, hi] (broadcast; trailing axis n)."""
+    z, w = _gauss(n)
+    half = 0.5 * (hi - lo)[..., None]
+    return 0.5 * (hi + lo)[..., None] + half * z, half * w
+
+
+def _point_velocity(flow, geometry, x, y, offset):
+    """u at bed-frame points of the analysis, seen in the model's frame turned by ``offset``
+    (rad) about the mid-chord surface point and projected back on the analysis' x."""
+    x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
+    shape = x.shape
+    # One flat batch: flow.v vectorises a gradient over every axis, which compiles per axis.
+    x, y = x.ravel(), y.ravel()
+    L = geometry.half_chord
+    c, s = jnp.cos(offset), jnp.sin(offset)
+    dx = x - L
+    xm, ym = L + c * dx - s * y, s * dx + c * y
+    return (c * flow.u(xm, ym) + s * flow.v(xm, ym)).reshape(shape)
+
+
+class PointValues(eqx.Module):
+    """The model at each row's bin centre: u(x, y), u_s(x), C(x/2L, y/H_w)."""
+
+    label = "point values at the bin centres"
+
+    def velocity(self, model, x, y, bins, offset=0.0):
+        return _point_velocity(model.flow, model.geometry, x, y, offset)
+
+    def surface(self, model, x, bins, offset=0.0):
+        return model.flow.surface_velocity_at(x)
+
+    def concentration(self, sol, model, cells, bins):
+        from ..segregation import column_profiles
+
+        su, eu, iu, ie = cells
+        return column_profiles(sol, model, jnp.asarray(su), jnp.asarray(eu))[iu, ie]
+
+    def reads(self, bins):
+        return False
+
+    def flow_rows(self, model, obs, offset=0.0, kinds=("velocity", "surface")):
+        """{kind: model values} at the velocity and surface rows of ``obs`` (of ``kinds``)."""
+        out = {}
+        if obs.velocity and "velocity" in kinds:
+            x, y = (jnp.asarray(a) for a in obs.velocity[:2])
+            out["velocity"] = self.velocity(model, x, y, (), offset)
+        if obs.surface and "surface" in kinds:
+            out["surface"] = self.surface(model, jnp.asarray(obs.surface[0]), (), offset)
+        return out
+
+
+class BinAverages(eqx.Module):
+    """The model averaged over each row's bin with ``n`` Gauss points per direction (a velocity
+    depth bin is split at y = δ, where u has a kink); with ``exclusion``, over the reach of
+    each species' centres only, d/2 inside the wall. Rows of a table that gives no bins get
+    point values."""
+
+    n: int = eqx.field(static=True, default=8)
+    exclusion: bool = eqx.field(static=True, default=True)
+
+    @property
+    def label(self):
+        edge = ", centres d/2 inside the wall" if self.exclusion else ""
+        return f"bin averages ({self.n} Gauss points a side{edge})"
+
+    def reads(self, bins):
+        return bool(bins)
+
+    def _diameters(self, model):
+        m = model.material
+        zero = jnp.zeros(())
+        if not self.exclusion:
+            return (zero, zero)
+        return (m.d_small, m.d_large)
+
+    def _depth_average(self, model, bins, offset):
+        """Area average of u over each bin (x_lo, x_hi, y_lo, y_hi, small time fraction),
+        species by species over their centres' reach, mixed by the measured time fraction."""
+        flow, geo = model.flow, model.geometry
+        x_lo, x_hi, y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins)
+        xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
+        kink = flow.delta(xq)
+        d = jnp.stack(self._diameters(model))[:, None, None]  # (species, 1, 1)
+        lo = jnp.broadcast_to(y_lo[:, None], (2, *xq.shape))
+        hi = jnp.maximum(jnp.minimum(y_hi[:, None], accessible_depth(geo, xq, d)), lo)
+        mid = jnp.clip(kink, lo, hi)
+        # (part above δ and below, species, rows, n_x, n_y): one batch of u evaluations.
+        a, b = jnp.stack([lo, mid]), jnp.stack([mid, hi])
+        yq, wy = _nodes(a, b, self.n)
+        xx = jnp.broadcast_to(xq[..., None], yq.shape)
+        xc, yc = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
+        u = _point_velocity(
+            flow, geo, jnp.concatenate([xx.ravel(), xc]), jnp.concatenate([yq.ravel(), yc]), offset
+        )
+        point = u[xx.size :]
+        u = u[: xx.size].reshape(yq.shape)
+        total = jnp.sum(wx * jnp.sum(wy * u, -1), (0, -1))  # (species, rows)
+        length = jnp.sum(wx * (b - a), (0, -1))
+        ok = length > 0
+        mean = jnp.where(ok, total / jnp.where(ok, length, 1.0), point)
+        return f_small * mean[0] + (1.0 - f_small) * mean[1]
+
+    def flow_rows(self, model, obs, offset=0.0):
+        """{kind: model values} at the velocity and surface rows of ``obs``: the binned kinds
+        in one batch of flow evaluations (each batch is a copy of the flow in the compiled
+        objective), the others at their bin centres."""
+        binned = [
+            k
+            for k in ("velocity", "surface")
+            if getattr(obs, k) and self.reads(getattr(obs, f"{k}_bins"))
+        ]
+        rest = [k for k in ("velocity", "surface") if k not in binned]
+        out = PointValues().flow_rows(model, obs, offset, rest)
+        if binned:
+            parts = [getattr(obs, f"{k}_bins") for k in binned]
+            joined = tuple(
+                jnp.concatenate([jnp.asarray(p[i]) for p in parts]) for i in range(len(parts[0]))
+            )
+            vals = self._depth_average(model, joined, offset)
+            n0 = len(parts[0][0])
+            out.update(zip(binned, (vals[:n0], vals[n0:]), strict=False))
+        return out
+
+    def velocity(self, model, x, y, bins, offset=0.0):
+        if not bins:
+            return PointValues().velocity(model, x, y, bins, offset)
+        return self._depth_average(model, bins, offset)
+
+    def surface(self, model, x, bins, offset=0.0):
+        if not bins:
+            return PointValues().surface(model, x, bins, offset)
+        return self._depth_average(model, bins, offset)
+
+    def concentration(self, sol, model, cells, bins):
+        """C_f0 O_s / (C_f0 O_s + (1 − C_f0) O_L) of each bin (s_lo, s_hi, η_lo, η_hi), O the
+        model occupancy of each species' centres: in a column the centres of diameter d fill
+        y ∈ [0, H_d(x)] in the order the particles fill [0, H_w], so a bin of centres is a
+        stretched bin of the model's η (docs/paper_notes.md, §15)."""
+        from ..segregation import column_values
+
+        if not bins:
+            return PointValues().concentration(sol, model, cells, bins)
+        geo = model.geometry
+        two_l = 2.0 * geo.half_chord
+        s_lo, s_hi, e_lo, e_hi = (jnp.asarray(b) for b in bins)
+        sq, ws = _nodes(s_lo, s_hi, self.n)
+        xq = two_l * sq
+        H = geo.bed_depth(xq)
+        occupancy = []
+        for d, species in zip(self._diameters(model), (1.0, 0.0), strict=True):
+            span = accessible_depth(geo, xq, d) / H
+            good = span > 1e-9
+            span = jnp.where(good, span, 1.0)
+            m_lo = jnp.where(good, jnp.clip(e_lo[:, None] / span, 0.0, 1.0), 0.0)
+            m_hi = jnp.where(good, jnp.clip(e_hi[:, None] / span, 0.0, 1.0), 0.0)
+            eq, we = _nodes(m_lo, m_hi, self.n)
+            c = column_values(sol, model, jnp.broadcast_to(sq[..., None], eq.shape), eq)
+            c = species * c + (1.0 - species) * (1.0 - c)
+            occupancy.append(jnp.sum(ws * H * jnp.sum(we * c, -1), -1))
+        g = sol.grid
+        total_s = jnp.sum(g.area * sol.concentration)
+        total_l = jnp.sum(g.area) - total_s
+        cf0 = model.material.fines_fraction
+        fs = cf0 * occupancy[0] / total_s
+        fl = (1.0 - cf0) * occupancy[1] / total_l
+        ok = fs + fl > 0
+        point = PointValues().concentration(sol, model, cells, bins)
+        return jnp.where(ok, fs / jnp.where(ok, fs + fl, 1.0), point)
+
+
+#: What a fit uses unless told otherwise.
+DEFAULT_SAMPLING = BinAverages()

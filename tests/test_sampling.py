@@ -1,0 +1,281 @@
+"""Observation operators: the model sampled in the data's bins gives what `drumjax analyse`
+measures on tracers made from that model; the d/2 exclusion; gradients, jit and vmap."""
+
+import types
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import drumjax as dj
+from drumjax.analysis import pipeline
+from drumjax.analysis import synthetic as synth
+from drumjax.fitting import BinAverages, PointValues, observations_from_tables
+from drumjax.fitting.observations import ObservationError, read_profiles
+from drumjax.fitting.sampling import accessible_depth
+from drumjax.segregation import column_profiles, column_values, solve_steady
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "data" / "examples"
+
+ANALYSIS_CFG = {
+    "data": {"t_end_s": None, "t_start_s": 0.0, "max_gap_s": 0.02},
+    "drum": {
+        "radius_m": 0.12,
+        "axis": "y",
+        "vertical": "z",
+        "rpm": 9.6,
+        "centre_m": None,
+        "fill": None,
+        "repose_angle_deg": None,
+    },
+    "species": {"split_diameter_m": None, "small_ids": list(range(1, 301)), "fines_fraction": 0.2},
+    "analysis": {
+        "velocity_window": 5,
+        "velocity_degree": 2,
+        "cell_m": 0.005,
+        "occupancy_mode": "point",
+        "tracer_radius_m": 0.0,
+        "profile_positions": [0.3, 0.5, 0.7],
+        "profile_half_width": 0.05,
+        "profile_dy_m": 0.004,
+        "min_visits": 5,
+        "delta_threshold": 0.1,
+        "surface_layer_m": 0.005,
+        "dz_tau_min_s": 0.5,
+        "dz_tau_max_s": 2.0,
+        "turnover_min_dwell_s": 0.2,
+        "rpm_tolerance": 0.05,
+        "bootstrap_replicates": 50,
+        "bootstrap_block_revolutions": None,
+        "bootstrap_seed": 0,
+    },
+}
+
+
+@pytest.fixture(scope="module")
+def paper_model():
+    return dj.load_model(EXAMPLES / "ding2002_9p6rpm.toml")[0]
+
+
+@pytest.fixture(scope="module")
+def dem():
+    """The 26 % DEM drum (1.5 and 3 mm beads) and its steady C on the default grid."""
+    model = dj.load_model(EXAMPLES / "ding2002_9p6rpm.toml")[0]
+    geo = dj.DrumGeometry(0.05, 0.26)
+    mat = eqx.tree_at(
+        lambda m: (m.d_small, m.d_large), model.material, (jnp.asarray(1.5e-3), jnp.asarray(3e-3))
+    )
+    flow = dj.make_flow(
+        geo, dj.rpm_to_omega(14.5), 0.75, dj.PaperSurfaceVelocity(0.18), surface_floor=True
+    )
+    m = eqx.tree_at(lambda m: (m.material, m.flow), model, (mat, flow))
+    return m, solve_steady(m, dj.DEFAULT_OPTIONS)
+
+
+def _z(pred, obs_part):
+    return (np.asarray(pred) - obs_part[-2]) / obs_part[-1]
+
+
+def test_velocity_bin_averages_give_the_analysis_answer_on_tracers_of_the_model(paper_model):
+    """Tracers advected by the model's flow, through `drumjax analyse`: the velocity and
+    surface-velocity bins hold the model's bin averages, which its bin-centre values miss."""
+    m = paper_model
+    p = synth.uniform_bed_points(m, 600, seed=1)
+    t, x, y, z = synth.simulate_bed(
+        m, p[:, 0], p[:, 1], 12.0, 0.002, percolate=False, diffuse=False, save_every=5
+    )
+    res = pipeline.analyse(synth.to_lab(m, t, x, y, z, sense=1), ANALYSIS_CFG)
+    obs = observations_from_tables(
+        velocity=res.tables["velocity_profiles"], surface=res.tables["surface_velocity"]
+    )
+    assert obs.velocity_bins and obs.surface_bins
+    xv, yv = (jnp.asarray(a) for a in obs.velocity[:2])
+    xs = jnp.asarray(obs.surface[0])
+    rms = {}
+    for name, sm in (("point", PointValues()), ("bins", BinAverages(exclusion=False))):
+        zv = _z(sm.velocity(m, xv, yv, obs.velocity_bins), obs.velocity)
+        zs = _z(sm.surface(m, xs, obs.surface_bins), obs.surface)
+        rms[name] = (np.sqrt(np.mean(zv**2)), np.sqrt(np.mean(zs**2)))
+    # Measured on this set: velocity 4.7 -> 1.5, surface 13.8 -> 0.95 (z = residual / error).
+    assert rms["bins"][0] < 2.0 and rms["point"][0] > 2 * rms["bins"][0]
+    assert rms["bins"][1] < 1.5 and rms["point"][1] > 5.0
+
+
+def _bed(model, X, Y, code):
+    """What the analysis' concentration stage reads of a bed: tracer centres as one visit
+    each, of one time unit, code 0 small and 1 large."""
+    return types.SimpleNamespace(
+        half_chord=float(model.geometry.half_chord),
+        geometry=model.geometry,
+        x=X,
+        y=Y,
+        s=X / (2 * float(model.geometry.half_chord)),
+        w=np.ones(X.size),
+        code=code,
+        resampler=None,
+        tr=types.SimpleNamespace(tracer=np.arange(X.size)),
+        seg=np.zeros(X.size, int),
+    )
+
+
+STATIONS = {"profile_positions": [0.1, 0.3, 0.5, 0.7, 0.9], "profile_half_width": 0.05}
+
+
+def test_concentration_bin_averages_give_the_analysis_answer(dem):
+    """Particles drawn from the model's C (point centres), counted by the analysis' own
+    concentration stage: the bin averages match within the counting noise, the bin-centre
+    values do not."""
+    m, sol = dem
+    L = float(m.geometry.half_chord)
+    P = synth.uniform_bed_points(m, 3_000_000, seed=3)
+    eta = P[:, 1] / np.asarray(m.geometry.bed_depth(P[:, 0]))
+    c = np.asarray(column_values(sol, m, P[:, 0] / (2 * L), eta))
+    code = (np.random.default_rng(0).uniform(size=c.size) >= c).astype(int)
+    table = pipeline.concentration_table(_bed(m, P[:, 0], P[:, 1], code), STATIONS, 0.2)
+    obs = observations_from_tables(concentration=table)
+    cells, bins = obs.concentration_cells, obs.concentration_bins
+    err = {}
+    for name, sm in (("point", PointValues()), ("bins", BinAverages(exclusion=False))):
+        err[name] = np.abs(np.asarray(sm.concentration(sol, m, cells, bins)) - obs.concentration[2])
+    # Counting noise of a bin of ~2e4 particles: ~0.003. Measured: 0.006 against 0.018.
+    assert err["bins"].max() < 0.01
+    assert err["point"].max() > 2 * err["bins"].max()
+
+
+def test_exclusion_gives_the_analysis_answer_for_hard_spheres_in_a_mixed_bed(dem):
+    """A well-mixed bed whose centres stay d/2 inside the wall (and start at the frame's
+    surface, the centres' own): near the chord ends the bottom bins read far from C_f0, since
+    the small beads reach where the large cannot. The exclusion operator follows this;
+    without it the model reads C_f0 everywhere."""
+    m, sol = dem
+    cf0 = float(m.material.fines_fraction)
+    mixed = eqx.tree_at(lambda s: s.concentration, sol, jnp.full(sol.concentration.shape, cf0))
+    geo = m.geometry
+    L, R, h = float(geo.half_chord), float(geo.radius), float(geo.h)
+    X, Y, code = [], [], []
+    for k, d in enumerate((float(m.material.d_small), float(m.material.d_large))):
+        Q = synth.uniform_bed_points(m, 3_000_000, seed=5 + k)
+        keep = np.hypot(Q[:, 0] - L, Q[:, 1] + h) <= R - d / 2
+        X.append(Q[keep, 0])
+        Y.append(Q[keep, 1])
+        code.append(np.full(keep.sum(), k))
+    X, Y, code = map(np.concatenate, (X, Y, code))
+    table = pipeline.concentration_table(_bed(m, X, Y, code), STATIONS, cf0)
+    obs = observations_from_tables(concentration=table)
+    measured = obs.concentration[2].reshape(5, 10)
+    assert measured[[0, -1], -1].min() > 0.9  # near the chord ends no large centre fits
+    assert measured[2, -1] > cf0 + 0.03  # at mid-chord the bottom bin is rich in fines
+    cells, bins = obs.concentration_cells, obs.concentration_bins
+    with_ex = np.asarray(BinAverages().concentration(mixed, m, cells, bins)).reshape(5, 10)
+    without = np.asarray(BinAverages(exclusion=False).concentration(mixed, m, cells, bins))
+    # Only the bins holding the interface node differ: its logistic reconstruction is not C_f0.
+    assert np.allclose(without, cf0, atol=3e-3)
+    miss = np.abs(with_ex - measured)
+    assert miss.max() < 0.02
+    assert np.all(miss[:, -1] < 0.3 * np.abs(measured[:, -1] - cf0))
+
+
+def test_tiny_bins_are_point_values_and_centres_reach_less_than_the_wall(paper_model):
+    m = paper_model
+    L = float(m.geometry.half_chord)
+    x = jnp.asarray(2 * L * np.array([0.2, 0.5, 0.8]))
+    y = jnp.asarray([0.004, 0.02, 0.05])
+    e = 1e-7
+    f = jnp.full(3, 0.3)
+    bins = (x - e, x + e, y - e, y + e, f)
+    point = PointValues().velocity(m, x, y, ())
+    assert np.allclose(BinAverages(exclusion=False).velocity(m, x, y, bins), point, atol=1e-9)
+    H = m.geometry.bed_depth(x)
+    assert np.allclose(accessible_depth(m.geometry, x, 0.0), H, rtol=1e-12)
+    reach = accessible_depth(m.geometry, x, 0.01)
+    assert np.all(reach < H - 0.005 + 1e-12)  # the wall is below, and 5 mm off it normally
+    # The model's own bin average of a linear rigid rotation is its value at the bin centre.
+    xm, Hm = x[1:2], H[1:2]
+    assert float(m.flow.delta(xm)[0]) < float(Hm[0]) - 0.03  # the bin is below the layer
+    deep = (xm - 0.01, xm + 0.01, Hm - 0.03, Hm - 0.02, f[:1])
+    centre = PointValues().velocity(m, xm, Hm - 0.025, ())
+    got = BinAverages(exclusion=False).velocity(m, xm, Hm, deep)
+    assert np.allclose(got, centre, rtol=1e-10)
+
+
+def test_column_values_are_column_profiles(dem):
+    m, sol = dem
+    s = np.array([0.07, 0.3, 0.52])
+    eta = np.array([0.03, 0.31, 0.66, 0.97])
+    grid = np.asarray(column_profiles(sol, m, jnp.asarray(s), jnp.asarray(eta)))
+    S, E = np.meshgrid(s, eta, indexing="ij")
+    pts = np.asarray(column_values(sol, m, jnp.asarray(S), jnp.asarray(E)))
+    assert np.allclose(pts, grid, atol=1e-13)
+
+
+def _dem_obs():
+    return read_profiles(
+        ROOT / "data" / "dem_14p87rpm" / "profiles", ["velocity", "surface", "concentration"]
+    )[0]
+
+
+def test_gradients_jit_and_vmap_of_the_bin_averages(dem):
+    m, sol = dem
+    obs = _dem_obs()
+    xv, yv = (jnp.asarray(a) for a in obs.velocity[:2])
+    sm = BinAverages()
+
+    def f(u_m):
+        flow = eqx.tree_at(lambda fl: fl.surface_velocity.u_m, m.flow, u_m)
+        mm = eqx.tree_at(lambda q: q.flow, m, flow)
+        return jnp.concatenate(
+            [
+                sm.velocity(mm, xv, yv, obs.velocity_bins, 0.01),
+                sm.surface(mm, jnp.asarray(obs.surface[0]), obs.surface_bins, 0.01),
+            ]
+        )
+
+    # The surface floor's C¹ blend is active at some x here: a small step keeps the central
+    # difference clear of its jump in curvature.
+    u0, h = 0.18, 1e-7
+    fd = (f(u0 + h) - f(u0 - h)) / (2 * h)
+    g = jax.jacfwd(f)(u0)
+    assert np.allclose(g, fd, rtol=1e-6, atol=1e-8)
+    assert np.allclose(jax.jit(f)(u0), f(u0), rtol=1e-12)
+    batch = jax.vmap(f)(jnp.asarray([0.16, 0.18]))
+    assert np.allclose(batch[1], f(0.18), rtol=1e-12)
+
+    def conc(k):
+        mm = eqx.tree_at(lambda q: q.diffusion.prefactor, m, k)
+        s = solve_steady(mm, dj.DEFAULT_OPTIONS)
+        return sm.concentration(s, mm, obs.concentration_cells, obs.concentration_bins)
+
+    k0, hk = float(m.diffusion.prefactor), 1e-5
+    fd = (conc(k0 + hk) - conc(k0 - hk)) / (2 * hk)
+    assert np.allclose(jax.jacfwd(conc)(k0), fd, rtol=1e-5, atol=1e-7)
+
+
+def test_a_bad_bin_is_refused_with_the_file_and_line(tmp_path):
+    src = ROOT / "data" / "dem_14p87rpm" / "profiles" / "velocity_profiles.csv"
+    lines = src.read_text().splitlines()
+    head = lines[0].split(",")
+    k = next(i for i, line in enumerate(lines) if ",all," in line)
+    row = lines[k].split(",")
+    lo, hi = head.index("y_lo_m"), head.index("y_hi_m")
+    row[lo], row[hi] = row[hi], row[lo]
+    lines[k] = ",".join(row)
+    (tmp_path / "velocity_profiles.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(ObservationError, match=rf"velocity_profiles.csv: line {k + 1}: bin edges"):
+        read_profiles(tmp_path, ["velocity"])
+
+
+def test_a_table_without_bins_gets_point_values_and_says_so():
+    from drumjax.fitting.config import load_fit_problem
+    from drumjax.fitting.report import sampling_labels
+
+    prob = load_fit_problem(EXAMPLES / "synthetic_fit.toml")[0]
+    labels = sampling_labels(prob)
+    (kinds,) = labels.values()
+    assert set(kinds.values()) == {"point values at the bin centres"}
+    prob = load_fit_problem(EXAMPLES / "dem_14p87rpm_fit.toml")[0]
+    (kinds,) = sampling_labels(prob).values()
+    assert all(v.startswith("bin averages") for v in kinds.values())
