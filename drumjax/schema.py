@@ -382,9 +382,10 @@ FIT_SCHEMA = {
     ),
     "exclusion": Key(
         "bool",
-        default=True,
-        doc="with sampling = bins: tracer centres stay d/2 (each species' own diameter) off "
-        "the free surface and the wall",
+        default=False,
+        doc="with sampling = bins: tracer centres stay d/2 (each species' own diameter) inside "
+        "the wall; worth it where the measured frame puts the wall to better than d/2 near "
+        "the chord ends (docs/paper_notes.md §15)",
     ),
     "sampling_points": Key(
         "integer",

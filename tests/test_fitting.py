@@ -22,6 +22,7 @@ from drumjax.fitting import (
     profile_likelihood,
     start_points,
 )
+from drumjax.fitting.report import identified_combinations
 
 ROOT = Path(__file__).resolve().parents[1]
 LAM = np.array([0.72, 0.78, 0.82, 0.80, 0.75])
@@ -293,6 +294,48 @@ def test_quick_recovery_within_2_sigma_over_3_trials():
             hits += abs(r.values[name] - value) < 2 * r.stderr[name]
             total += 1
     assert hits / total >= 0.75
+
+
+@pytest.mark.slow
+def test_recovery_from_a_richer_flow_on_a_finer_grid_and_its_bias():
+    """Data made on the 2× refined grid, fitted on the default one, with the discrepancy error
+    model. From a rigid bed every parameter is recovered within 2σ and k_p/k_D within 2σ. From
+    a creeping bed (ε = 0.2, λ = 0.25), which the rigid fit cannot represent, u_m is still
+    recovered, but Λ and k_p/k_D are biased, by the amounts docs/fitting.md reports."""
+    base = _base()
+    truth = eqx.tree_at(
+        lambda m: (m.diffusion.prefactor, m.percolation.prefactor),
+        _truth_model(base),
+        (jnp.asarray(1.5), jnp.asarray(0.7)),
+    )
+    creeping = eqx.tree_at(
+        lambda m: m.flow.creep,
+        truth,
+        dj.PassiveCreep(jnp.asarray(0.2), jnp.asarray(0.25)),
+        is_leaf=lambda x: x is None,
+    )
+    fine = dj.DEFAULT_OPTIONS.refined(2)
+    free = ("Lambda", "u_s", "diffusion_prefactor", "percolation_prefactor")
+    values = [*LAM, 0.2, 1.5, 0.7]
+    out = {}
+    for name, tm in (("rigid", truth), ("creeping", creeping)):
+        obs = _obs(tm, seed=21, concentration_options=fine, concentration_noise=0.02)
+        prob = _problem(obs, free=free)
+        r = fit(prob, error_model="discrepancy", max_steps=400)
+        assert r.converged, name
+        z = {n: (r.values[n] - v) / r.stderr[n] for n, v in zip(r.names, values, strict=True)}
+        ratio = r.values["percolation_prefactor"] / r.values["diffusion_prefactor"]
+        (combo,) = [c for c in identified_combinations(prob, r) if "/" in c["combination"]]
+        out[name] = (r, z, ratio, combo)
+    r, z, ratio, combo = out["rigid"]
+    assert all(abs(v) < 2.0 for v in z.values()), z
+    assert abs(ratio - 0.7 / 1.5) < 2 * combo["stderr"]
+    r, z, ratio, combo = out["creeping"]
+    assert abs(z["u_m_m_s"]) < 2.0
+    lam = np.array([r.values[n] for n in r.names[:5]])
+    assert np.all(LAM - lam > 0.02) and np.all(LAM - lam < 0.1)  # measured: 0.04-0.07
+    assert 1.1 < ratio / (0.7 / 1.5) < 1.5  # measured: 1.27
+    assert (ratio - 0.7 / 1.5) > 2 * combo["stderr"]
 
 
 def test_concentration_residual_jacobian_matches_central_differences():

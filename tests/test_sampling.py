@@ -170,7 +170,8 @@ def test_exclusion_gives_the_analysis_answer_for_hard_spheres_in_a_mixed_bed(dem
     assert measured[[0, -1], -1].min() > 0.9  # near the chord ends no large centre fits
     assert measured[2, -1] > cf0 + 0.03  # at mid-chord the bottom bin is rich in fines
     cells, bins = obs.concentration_cells, obs.concentration_bins
-    with_ex = np.asarray(BinAverages().concentration(mixed, m, cells, bins)).reshape(5, 10)
+    with_ex = BinAverages(exclusion=True).concentration(mixed, m, cells, bins)
+    with_ex = np.asarray(with_ex).reshape(5, 10)
     without = np.asarray(BinAverages(exclusion=False).concentration(mixed, m, cells, bins))
     # Only the bins holding the interface node differ: its logistic reconstruction is not C_f0.
     assert np.allclose(without, cf0, atol=3e-3)
@@ -222,7 +223,7 @@ def test_gradients_jit_and_vmap_of_the_bin_averages(dem):
     m, sol = dem
     obs = _dem_obs()
     xv, yv = (jnp.asarray(a) for a in obs.velocity[:2])
-    sm = BinAverages()
+    sm = BinAverages(exclusion=True)
 
     def f(u_m):
         flow = eqx.tree_at(lambda fl: fl.surface_velocity.u_m, m.flow, u_m)

@@ -91,7 +91,7 @@ class BinAverages(eqx.Module):
     point values."""
 
     n: int = eqx.field(static=True, default=8)
-    exclusion: bool = eqx.field(static=True, default=True)
+    exclusion: bool = eqx.field(static=True, default=False)
 
     @property
     def label(self):
