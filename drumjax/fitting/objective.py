@@ -295,15 +295,16 @@ def jacobian(fn, theta, args):
 
 def residuals_with_discrepancy(theta_aug, args: FitArgs):
     """The residuals of the joint maximum-likelihood fit of θ and the discrepancies:
-    ``theta_aug`` = [θ, t_k for each kind of ``problem.kinds()``], τ_k = |t_k| s_k with s_k the
-    kind's median error (``tau_scale``). Returns r(θ; τ) (data, priors), then one signed
-    ρ_i = ±√ln(1 + τ_k²/σ_i²) per datum, so that Σ r² + Σ ρ² = −2 ln L + const with
-    σ_tot² = σ² + τ_k²: least squares on these residuals is maximum likelihood. Unlike ln τ,
-    t has a finite optimum where the likelihood's is at τ = 0."""
+    ``theta_aug`` = [θ, t_k for each kind of ``problem.kinds()``], τ_k = s_k |sinh t_k| with
+    s_k the kind's median error (``tau_scale``). Returns r(θ; τ) (data, priors), then one
+    signed ρ_i = ±√ln(1 + τ_k²/σ_i²) per datum, so that Σ r² + Σ ρ² = −2 ln L + const with
+    σ_tot² = σ² + τ_k²: least squares on these residuals is maximum likelihood. Where τ ≫ s,
+    t is ln τ, as well scaled as the other parameters; unlike ln τ, t has a finite optimum,
+    t = 0, where the likelihood's is at τ = 0."""
     problem = args.problem
     p = len(problem.par.free)
     idx = jnp.asarray([KINDS.index(k) for k in problem.kinds()])
-    signed = jnp.zeros(len(KINDS)).at[idx].set(theta_aug[p:] * args.tau_scale[idx])
+    signed = jnp.zeros(len(KINDS)).at[idx].set(jnp.sinh(theta_aug[p:]) * args.tau_scale[idx])
     r = residuals(theta_aug[:p], eqx.tree_at(lambda a: a.tau, args, jnp.abs(signed)))
     rho = []
     for c in problem.conditions:

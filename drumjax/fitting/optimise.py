@@ -249,9 +249,9 @@ def fit(
     median_sigma = {k: float(np.median(sigma[row_kind == k])) for k in kinds}
     fn = residuals
     if error_model == "discrepancy":
-        # Joint ML in (θ, t), τ_k = |t_k| × the kind's median error: start at τ_k = that error.
+        # Joint ML in (θ, t), τ_k = |sinh t_k| × the kind's median error: start at that error.
         fn = residuals_with_discrepancy
-        theta0 = jnp.concatenate([theta0, jnp.ones(len(kinds))])
+        theta0 = jnp.concatenate([theta0, jnp.full(len(kinds), np.arcsinh(1.0))])
     th, steps, evals, ok, why, J, r = _optimise(
         fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress
     )
@@ -268,8 +268,9 @@ def fit(
         tau = np.zeros(len(KINDS))
         for k, kind in enumerate(kinds):
             s_k = scale[KINDS.index(kind)]
-            tau[KINDS.index(kind)] = abs(th[p + k]) * s_k
-            tau_se[kind] = float(s_k * np.sqrt(max(cov_aug[p + k, p + k], 0.0)))
+            tau[KINDS.index(kind)] = abs(np.sinh(th[p + k])) * s_k
+            se_t = np.sqrt(max(cov_aug[p + k, p + k], 0.0))
+            tau_se[kind] = float(s_k * np.cosh(th[p + k]) * se_t)
         # Data and prior residuals; the log-determinant residuals follow them.
         r = np.asarray(r)[: r.size - n_data]
         th = th[:p]

@@ -43,14 +43,11 @@ def _point_velocity(flow, geometry, x, y, offset):
     """u at bed-frame points of the analysis, seen in the model's frame turned by ``offset``
     (rad) about the mid-chord surface point and projected back on the analysis' x."""
     x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
-    shape = x.shape
-    # One flat batch: flow.v vectorises a gradient over every axis, which compiles per axis.
-    x, y = x.ravel(), y.ravel()
     L = geometry.half_chord
     c, s = jnp.cos(offset), jnp.sin(offset)
     dx = x - L
     xm, ym = L + c * dx - s * y, s * dx + c * y
-    return (c * flow.u(xm, ym) + s * flow.v(xm, ym)).reshape(shape)
+    return c * flow.u(xm, ym) + s * flow.v(xm, ym)
 
 
 class PointValues(eqx.Module):
@@ -59,12 +56,15 @@ class PointValues(eqx.Module):
     label = "point values at the bin centres"
 
     def velocity(self, model, x, y, bins, offset=0.0):
+        """u (m/s) at the rows' (x, y)."""
         return _point_velocity(model.flow, model.geometry, x, y, offset)
 
     def surface(self, model, x, bins, offset=0.0):
+        """u_s(x) (m/s) at the rows' x."""
         return model.flow.surface_velocity_at(x)
 
     def concentration(self, sol, model, cells, bins):
+        """C at the rows' (x/2L, y/H_w) cell centres."""
         from ..segregation import column_profiles
 
         su, eu, iu, ie = cells
