@@ -297,8 +297,9 @@ def test_quick_recovery_within_2_sigma_over_3_trials():
 
 @pytest.mark.slow
 @pytest.mark.xfail(
-    reason="LM stops at its 200-step limit on these problems (even the rigid control with k_D "
-    "held), so the biases in docs/fitting.md come from unconverged fits; the cause is not found",
+    reason="with the discrepancy error model LM stops at its 200-step limit on these problems "
+    "(the χ² mode converges the rigid control in 32 steps): a τ whose optimum lies just at zero "
+    "leaves −2 ln L flat to fourth order in t, and the step test on t is never met",
     strict=False,
 )
 def test_recovery_from_a_richer_flow_on_a_finer_grid_and_its_bias():
