@@ -277,6 +277,6 @@ def test_a_table_without_bins_gets_point_values_and_says_so():
     labels = sampling_labels(prob)
     (kinds,) = labels.values()
     assert set(kinds.values()) == {"point values at the bin centres"}
-    prob = load_fit_problem(EXAMPLES / "dem_14p87rpm_fit.toml")[0]
-    (kinds,) = sampling_labels(prob).values()
-    assert all(v.startswith("bin averages") for v in kinds.values())
+    prob = load_fit_problem(EXAMPLES / "dem_two_rpm_fit.toml")[0]
+    for kinds in sampling_labels(prob).values():
+        assert all(v.startswith("bin averages") for v in kinds.values())

@@ -247,10 +247,16 @@ def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
             np.testing.assert_allclose(prof.delta_observed_m, np.asarray(flow.departure_depth(xp)))
             t = table[table.condition == c["name"]]
             # The fit read the model's δ by the analysis' departure rule, as predict's
-            # delta_observed_m does.
+            # delta_observed_m does, and its surface velocity as the average over each row's
+            # bin (the analysis' top layer), not u_s(x).
+            from drumjax.fitting import BinAverages
+            from drumjax.fitting.observations import read_profiles
+
+            where = Path(cfg).parent / c["profiles_dir"]
+            bins = read_profiles(where, ["surface"])[0].surface_bins
             for kind, fn in (
                 ("delta", flow.departure_depth),
-                ("surface", flow.surface_velocity_at),
+                ("surface", lambda x, m=model, b=bins: BinAverages().surface(m, x, b)),
             ):
                 tk = t[t.observation == kind]
                 np.testing.assert_allclose(
