@@ -245,8 +245,9 @@ def fit(
     t0 = time.perf_counter()
     p = len(names)
     kinds = problem.kinds()
-    row_kind, sigma = problem.row_kinds(), problem.sigmas()
-    median_sigma = {k: float(np.median(sigma[row_kind == k])) for k in kinds}
+    # The discrepancy's unit per kind is the kind's median measurement error (FitArgs).
+    median_sigma = {k: float(args.tau_scale[KINDS.index(k)]) for k in kinds}
+    sigma = problem.sigmas()
     fn = residuals
     if error_model == "discrepancy":
         # Joint ML in (θ, t), τ_k = |sinh t_k| × the kind's median error: start at that error.
