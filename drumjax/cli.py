@@ -210,6 +210,8 @@ def _fit(args, say) -> int:
             f"{k} {t:.3g} +- {res.tau_stderr.get(k, 0.0):.2g}" for k, t in res.tau.items() if t > 0
         ]
         print("  model discrepancy tau (SI): " + (", ".join(taus) or "none needed"))
+        if res.tau_at_bound:
+            print(f"  at its bound tau = 0 (held there): {', '.join(res.tau_at_bound)}")
     for w in res.warnings:
         print(f"  warning: {w}")
     if not res.converged:

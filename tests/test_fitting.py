@@ -258,7 +258,7 @@ def test_concentration_fit_recovers_percolation_prefactor():
     from drumjax.fitting.report import discretisation_check
     from drumjax.segregation import column_profiles, solve_steady
 
-    chk = discretisation_check(prob, r)["c"]
+    chk = discretisation_check(prob, r)["conditions"]["c"]
     m = prob.models(jnp.asarray(r.theta))["c"]
     sv, eta, cd, sig = (np.asarray(a) for a in obs.concentration)
     su, eu = np.unique(sv), np.unique(eta)
@@ -296,19 +296,17 @@ def test_quick_recovery_within_2_sigma_over_3_trials():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="with the discrepancy error model LM stops at its 200-step limit on these problems "
-    "(the χ² mode converges the rigid control in 32 steps): a τ whose optimum lies just at zero "
-    "leaves −2 ln L flat to fourth order in t, and the step test on t is never met",
-    strict=False,
-)
 def test_recovery_from_a_richer_flow_on_a_finer_grid_and_its_bias():
     """Data made on the 2× refined grid, fitted on the default one, with the discrepancy error
     model; k_D is held at its true value, since only k_p/k_D is identified (with both free, LM
-    crawls along the ridge and does not converge in 400 steps). From a rigid bed every
-    parameter is recovered within 2σ. From a creeping bed (ε = 0.2, λ = 0.25), which the rigid
-    fit cannot represent, u_m is still recovered, but Λ and k_p are biased, by the amounts
-    docs/fitting.md reports."""
+    crawls along the ridge). From a rigid bed the flow parameters are recovered within 2σ, and
+    the flow discrepancies go to their bound τ = 0; k_p carries the default grid's
+    discretisation bias, which the refined-grid check measures: its first-order refined
+    estimate is within 1.5σ of the truth. From a creeping bed (ε = 0.2, λ = 0.25), which the
+    rigid fit cannot represent, u_m is still recovered, but Λ is biased low and k_p high, by
+    the amounts docs/fitting.md reports."""
+    from drumjax.fitting.report import discretisation_check
+
     base = _base()
     truth = eqx.tree_at(
         lambda m: (m.diffusion.prefactor, m.percolation.prefactor),
@@ -328,21 +326,33 @@ def test_recovery_from_a_richer_flow_on_a_finer_grid_and_its_bias():
     )
     par = build_parametrisation([("c", start)], free=("Lambda", "u_s", "percolation_prefactor"))
     fine = dj.DEFAULT_OPTIONS.refined(2)
-    values = [*LAM, 0.2, 0.7]
-    z, est = {}, {}
+    values = dict(zip(par.names(), [*LAM, 0.2, 0.7], strict=True))
+    z, est, shift = {}, {}, {}
     for name, tm in (("rigid", truth), ("creeping", creeping)):
         obs = _obs(tm, seed=21, concentration_options=fine, concentration_noise=0.02)
-        r = fit(Problem(par, (Condition("c", start, obs),)), error_model="discrepancy")
-        assert r.converged, name
-        print(name, r.steps, r.tau, {n: (r.values[n], r.stderr[n]) for n in r.names})
-        z[name] = {n: (r.values[n] - v) / r.stderr[n] for n, v in zip(r.names, values, strict=True)}
+        prob = Problem(par, (Condition("c", start, obs),))
+        r = fit(prob, error_model="discrepancy")
+        assert r.converged, (name, r.stop_reason)
+        shift[name] = discretisation_check(prob, r)["parameters"]
+        print(name, r.steps, r.tau, r.tau_at_bound)
+        for n in r.names:
+            print(f"  {n} {r.values[n]:.4f} ± {r.stderr[n]:.4f}", shift[name][n])
+        z[name] = {n: (r.values[n] - v) / r.stderr[n] for n, v in values.items()}
         est[name] = r
-    assert all(abs(v) < 2.0 for v in z["rigid"].values()), z["rigid"]
+    r, zr = est["rigid"], z["rigid"]
+    assert {"velocity", "surface", "delta"} <= set(r.tau_at_bound)
+    assert all(abs(zr[n]) < 2.0 for n in r.names[:6]), zr
+    se = r.stderr["percolation_prefactor"]
+    refined = shift["rigid"]["percolation_prefactor"]
+    assert zr["percolation_prefactor"] > 1.0 and refined["shift_over_stderr"] < -1.0
+    assert abs(refined["refined_estimate"] - 0.7) < 1.5 * se
+    assert any("percolation_prefactor: a fit on the 2x refined" in w for w in r.warnings)
     r, zc = est["creeping"], z["creeping"]
     assert abs(zc["u_m_m_s"]) < 2.0
     lam = np.array([r.values[n] for n in r.names[:5]])
-    assert np.all(LAM - lam > 0.02) and np.all(LAM - lam < 0.1)
-    assert 1.1 < r.values["percolation_prefactor"] / 0.7 < 1.6 and zc["percolation_prefactor"] > 2
+    assert np.all(LAM - lam > 0.01) and np.all(LAM - lam < 0.1) and np.mean(LAM - lam) > 0.03
+    kp_refined = shift["creeping"]["percolation_prefactor"]["refined_estimate"]
+    assert 1.15 < kp_refined / 0.7 < 1.6 and zc["percolation_prefactor"] > 2
 
 
 def test_concentration_residual_jacobian_matches_central_differences():

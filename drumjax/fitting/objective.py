@@ -218,7 +218,9 @@ class Problem(eqx.Module):
 class FitArgs(eqx.Module):
     """What the compiled objective takes besides θ: the problem (its data as leaves), the
     values of the fixed parameters, the discrepancy τ per observation kind (SI units of each
-    kind), and the priors' means and sds."""
+    kind), the priors' means and sds, and for the joint discrepancy fit each kind's unit
+    ``tau_scale`` and ``tau_free`` (1, or 0 for a discrepancy held at its bound τ = 0; a
+    traced leaf, so holding one does not recompile)."""
 
     problem: Problem
     fixed: jax.Array
@@ -226,6 +228,7 @@ class FitArgs(eqx.Module):
     prior_mean: jax.Array
     prior_sd: jax.Array
     tau_scale: jax.Array
+    tau_free: jax.Array
 
     @classmethod
     def of(cls, problem: Problem, fixed=None, tau=None):
@@ -233,7 +236,8 @@ class FitArgs(eqx.Module):
         fixed = par.fixed_values() if fixed is None else jnp.asarray(fixed, float)
         tau = jnp.zeros(len(KINDS)) if tau is None else jnp.asarray(tau, float)
         _, mu, sd = par.priors()
-        return cls(problem, fixed, tau, jnp.asarray(mu), jnp.asarray(sd), tau_scales(problem))
+        scale, free = tau_scales(problem), jnp.ones(len(KINDS))
+        return cls(problem, fixed, tau, jnp.asarray(mu), jnp.asarray(sd), scale, free)
 
 
 def tau_scales(problem: Problem):
@@ -304,7 +308,8 @@ def residuals_with_discrepancy(theta_aug, args: FitArgs):
     problem = args.problem
     p = len(problem.par.free)
     idx = jnp.asarray([KINDS.index(k) for k in problem.kinds()])
-    signed = jnp.zeros(len(KINDS)).at[idx].set(jnp.sinh(theta_aug[p:]) * args.tau_scale[idx])
+    unit = args.tau_scale[idx] * args.tau_free[idx]
+    signed = jnp.zeros(len(KINDS)).at[idx].set(jnp.sinh(theta_aug[p:]) * unit)
     r = residuals(theta_aug[:p], eqx.tree_at(lambda a: a.tau, args, jnp.abs(signed)))
     rho = []
     for c in problem.conditions:

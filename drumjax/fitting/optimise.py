@@ -61,8 +61,10 @@ class FitResult:
     """Fitted parameters (physical) with standard errors and correlations, the weighted
     residuals, χ² (data only, and with priors), the degrees of freedom, the optimiser's steps,
     model evaluations, whether it converged or why it stopped, and warnings. ``tau`` is the
-    discrepancy per observation kind (zero for the plain χ² error model) and ``sigma_total``
-    the error each data residual is divided by."""
+    discrepancy per observation kind (zero for the plain χ² error model), ``sigma_total``
+    the error each data residual is divided by, ``tau_at_bound`` the kinds whose
+    discrepancy the likelihood puts at its bound, τ = 0 (held there), and ``jacobian``
+    ∂r/∂θ of the data and prior residuals at the optimum."""
 
     theta: np.ndarray
     names: list
@@ -88,6 +90,8 @@ class FitResult:
     sigma_total: np.ndarray | None = None
     tau_stderr: dict = field(default_factory=dict)
     neg2_log_likelihood: float = float("nan")
+    tau_at_bound: tuple = ()
+    jacobian: np.ndarray | None = None
 
     @property
     def reduced_chi2(self):
@@ -201,12 +205,84 @@ def _say(progress, label, msg):
         print(f"  [{label}] {msg}", file=sys.stderr, flush=True)
 
 
+#: A discrepancy below this fraction of its kind's median error is at its bound, τ = 0.
+BOUND_FRACTION = 1e-2
+
+
+def _bound_score(r, sigma, rows):
+    """The optimum τ² of one kind's discrepancy from the data residuals ``r`` = (model −
+    data)/σ at τ = 0: −2 ln L ≈ a u + b u²/2 in u = τ², with a = Σ(1 − r²)/σ² and
+    b = Σ(2r² − 1)/σ⁴; zero where a ≥ 0 (τ = 0 is the optimum), inf where −2 ln L falls
+    without bound in u to that order."""
+    z2, s2 = r[rows] ** 2, sigma[rows] ** 2
+    a = float(np.sum((1.0 - z2) / s2))
+    b = float(np.sum((2.0 * z2 - 1.0) / s2**2))
+    if a >= 0.0:
+        return 0.0
+    return -a / b if b > 0.0 else np.inf
+
+
+def _bound_rule(run, args, first, kinds, p, progress, label):
+    """The joint fit with each discrepancy at its bound held there. Where the likelihood's
+    optimum is τ_k = 0, −2 ln L is flat to fourth order in t_k if the kind's χ²/n is near one,
+    and Levenberg–Marquardt crawls there without meeting its step test. So a τ_k below
+    ``BOUND_FRACTION`` of its unit is set to zero and held, and the fit is rerun from where it
+    stopped; a held τ_k whose score says its optimum lies above the bound after all is
+    released and the fit run once more. Returns the last run and the kinds held at zero."""
+    th, steps, evals, ok, why, J, r = first
+    t = np.asarray(th)[p:]
+    held = [k for k, tk in zip(kinds, t, strict=True) if abs(np.sinh(tk)) < BOUND_FRACTION]
+    if not held:
+        return first, ()
+    problem = args.problem
+    n_data = problem.n_data
+    sigma, row_kind = problem.sigmas(), problem.row_kinds()
+    scale = np.asarray(args.tau_scale)
+    for attempt in range(2):
+        mask = np.ones(len(KINDS))
+        theta = np.asarray(th).copy()
+        for k in held:
+            mask[KINDS.index(k)] = 0.0
+            theta[p + kinds.index(k)] = 0.0
+        held_args = eqx.tree_at(lambda a: a.tau_free, args, jnp.asarray(mask))
+        _say(
+            progress,
+            label,
+            f"the {', '.join(held)} discrepancy is at its bound tau = 0: held there, and the "
+            "fit rerun from where it stopped ...",
+        )
+        th, s2, e2, ok, why, J, r = run(held_args, jnp.asarray(theta))
+        steps, evals = steps + s2, evals + e2
+        rd = np.asarray(r)[:n_data]
+        release = {}
+        for k in held:
+            u = _bound_score(rd, sigma, row_kind == k)
+            if np.sqrt(u) > BOUND_FRACTION * scale[KINDS.index(k)]:
+                release[k] = u
+        if not release or attempt == 1:
+            break
+        # Its score puts a kind's optimum above the bound: free it again, started there.
+        th = np.asarray(th).copy()
+        for k, u in release.items():
+            s_k = scale[KINDS.index(k)]
+            th[p + kinds.index(k)] = np.arcsinh(min(np.sqrt(u), 10.0 * s_k) / s_k)
+        held = [k for k in held if k not in release]
+        if not held:
+            th, s2, e2, ok, why, J, r = run(args, jnp.asarray(th))
+            steps, evals = steps + s2, evals + e2
+            break
+    if held:
+        why += f"; the {', '.join(held)} discrepancy held at its bound tau = 0"
+    _say(progress, label, f"{why} after {steps} steps in all")
+    return (th, steps, evals, ok, why, J, r), tuple(held)
+
+
 def fit(
     problem: Problem,
     theta0=None,
     optimizer="lm",
     rtol=1e-8,
-    atol=1e-10,
+    atol=1e-6,
     max_steps=200,
     learning_rate=0.02,
     progress=False,
@@ -253,10 +329,23 @@ def fit(
         # Joint ML in (θ, t), τ_k = |sinh t_k| × the kind's median error: start at that error.
         fn = residuals_with_discrepancy
         theta0 = jnp.concatenate([theta0, jnp.full(len(kinds), np.arcsinh(1.0))])
-    th, steps, evals, ok, why, J, r = _optimise(
-        fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress
+    run = functools.partial(
+        _optimise,
+        fn,
+        optimizer=optimizer,
+        rtol=rtol,
+        atol=atol,
+        max_steps=max_steps,
+        learning_rate=learning_rate,
+        progress=progress,
     )
+    th, steps, evals, ok, why, J, r = run(args, theta0)
     _say(progress, label, f"{why} after {steps} steps ({time.perf_counter() - t0:.1f} s)")
+    held = ()
+    if error_model == "discrepancy":
+        (th, steps, evals, ok, why, J, r), held = _bound_rule(
+            run, args, (th, steps, evals, ok, why, J, r), kinds, p, progress, label
+        )
     th = np.asarray(th)
     tau_se = {}
     if error_model == "discrepancy":
@@ -339,6 +428,8 @@ def fit(
         tau={k: float(t) for k, t in zip(KINDS, tau, strict=True)},
         sigma_total=sigma_total,
         tau_stderr=tau_se,
+        tau_at_bound=held,
+        jacobian=J,
         # −2 ln L up to a constant: χ² plus the discrepancy's log-determinant term, which is
         # what the discrepancy fit maximises and what multi-start compares.
         neg2_log_likelihood=float(np.sum(r**2) + np.sum(np.log(sigma_total**2 / sigma**2))),

@@ -129,6 +129,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "error_model": result.error_model,
         "discrepancy": result.tau,
         "discrepancy_stderr": result.tau_stderr,
+        "discrepancy_at_bound": list(result.tau_at_bound),
         "identified_combinations": identified_combinations(problem, result),
         "neg2_log_likelihood": result.neg2_log_likelihood,
         "parametrisation": par.to_dict(),
@@ -145,6 +146,9 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
 #: A refined-grid change of a fitted observable above this fraction of its data error is
 #: reported as not small.
 DISCRETISATION_TOLERANCE = 0.2
+#: A refined-grid shift of a fitted parameter above this fraction of its standard error is
+#: reported as not small.
+SHIFT_TOLERANCE = 0.5
 
 
 def sampling_labels(problem: Problem) -> dict:
@@ -166,52 +170,88 @@ def sampling_labels(problem: Problem) -> dict:
 
 def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
     """Re-solve each condition with concentration data at the fitted values on the grid
-    refined ``factor`` times in each direction; the change of every fitted concentration
-    against the error the fit weighs it with, σ_tot (σ with the fitted discrepancy; max and rms
-    of |ΔC|/σ_tot), with a warning when it is not small.
-    None when no condition fits concentrations."""
+    refined ``factor`` times in each direction. Returns ``conditions``: per condition, the
+    change of every fitted concentration against the error the fit weighs it with, σ_tot (σ
+    with the fitted discrepancy; max and rms of |ΔC|/σ_tot); and ``parameters``: per fitted
+    parameter, the shift a fit on the refined grid would make, Δθ = −(JᵀJ)⁻¹ JᵀΔr to first
+    order (Δr the residuals' change, J their Jacobian at the optimum, τ held), as the refined
+    estimate (physical units) and the shift over the standard error. Many small changes of
+    one sign can move a parameter by more than its error although none is large itself, so
+    both are checked, with a warning when either is not small. None when no condition fits
+    concentrations."""
     from ..segregation import solve_steady
 
     models = problem.models(jnp.asarray(result.theta))
     labels = problem.labels()
     r = np.asarray(result.residuals)[: len(labels)]
     s_tot = _sigma_total(result, problem.sigmas())
+    dr = np.zeros(np.asarray(result.residuals).size)
     out = {}
     for c in problem.conditions:
         if not c.obs.concentration:
             continue
-        cd = np.asarray(c.obs.concentration[2])
         m = models[c.name]
-        # On the fit's own grid the model values are in the residuals, (C - data)/σ.
         mine = np.array([lab == (c.name, "concentration") for lab in labels])
-        vals = [cd + r[mine] * s_tot[mine]]
+        # On the fit's own grid the model values are in the residuals, (C - data)/σ.
+        here = np.asarray(c.obs.concentration[2]) + r[mine] * s_tot[mine]
         sol = solve_steady(m, c.options.refined(factor))
-        vals.append(
-            np.asarray(
-                c.sampling.concentration(
-                    sol, m, c.obs.concentration_cells, c.obs.concentration_bins
-                )
-            )
+        there = np.asarray(
+            c.sampling.concentration(sol, m, c.obs.concentration_cells, c.obs.concentration_bins)
         )
-        z = np.abs(vals[1] - vals[0]) / s_tot[mine]
+        dr[: len(labels)][mine] = (there - here) / s_tot[mine]
+        z = np.abs(there - here) / s_tot[mine]
         out[c.name] = {
             "options": c.options.label,
             "refined": c.options.refined(factor).label,
             "max_change_over_sigma": float(z.max()),
             "rms_change_over_sigma": float(np.sqrt(np.mean(z**2))),
-            "max_change": float(np.abs(vals[1] - vals[0]).max()),
+            "max_change": float(np.abs(there - here).max()),
         }
         if z.max() > DISCRETISATION_TOLERANCE:
-            msg = (
+            _warn(
+                result,
                 f"condition {c.name!r}: refining the segregation grid {c.options.label} -> "
                 f"{c.options.refined(factor).label} changes a fitted concentration by "
                 f"{z.max():.2g} sigma (more than {DISCRETISATION_TOLERANCE}); the fitted k_D, "
-                "k_p partly absorb discretisation error: use a finer [segregation] grid"
+                "k_p partly absorb discretisation error: use a finer [segregation] grid",
             )
-            out[c.name]["warning"] = msg
-            if msg not in result.warnings:
-                result.warnings.append(msg)
-    return out or None
+    if not out:
+        return None
+    return {"conditions": out, "parameters": _refined_shift(problem, result, dr, factor)}
+
+
+def _warn(result, msg):
+    if msg not in result.warnings:
+        result.warnings.append(msg)
+
+
+def _refined_shift(problem: Problem, result: FitResult, dr, factor):
+    """First-order shift of the fitted parameters under a change ``dr`` of the residuals
+    (see ``discretisation_check``); empty without the fit's Jacobian."""
+    if result.jacobian is None:
+        return {}
+    J = np.asarray(result.jacobian)
+    dth = -np.linalg.pinv(J.T @ J) @ (J.T @ dr[: J.shape[0]])
+    theta = np.asarray(result.theta)
+    vals = np.asarray(problem.physical(jnp.asarray(theta + dth)))
+    se_theta = np.sqrt(np.clip(np.diag(result.covariance_theta), 0.0, None))
+    out = {}
+    for k, name in enumerate(result.names):
+        z = float(dth[k] / se_theta[k]) if se_theta[k] > 0 else 0.0
+        out[name] = {
+            "value": result.values[name],
+            "refined_estimate": float(vals[k]),
+            "shift_over_stderr": z,
+        }
+        if abs(z) > SHIFT_TOLERANCE:
+            _warn(
+                result,
+                f"{name}: a fit on the {factor}x refined segregation grid would move it by "
+                f"{z:+.2g} standard errors, to about {vals[k]:.4g} (the fitted "
+                f"{result.values[name]:.4g} carries that discretisation bias): use a finer "
+                "[segregation] grid",
+            )
+    return out
 
 
 def predicted_table(problem: Problem, result: FitResult):
@@ -381,6 +421,10 @@ def _report_md(config_path, record, figures):
             for k, t in r["discrepancy"].items()
             if t > 0
         ]
+        lines += [
+            f"| {k} | 0 (at its bound: the data need none) | – |"
+            for k in r.get("discrepancy_at_bound", [])
+        ]
     lines += [
         "",
         "| condition | observation | n | χ² | χ²/n | χ²/n, measurement errors only |",
@@ -409,6 +453,29 @@ def _report_md(config_path, record, figures):
                 else "Δχ²/χ²_red stays below 1 over the profiled range."
             ),
         ]
+    chk = r.get("discretisation_check")
+    if chk:
+        lines += [
+            "",
+            "Refined-grid check (the fit's grid against one refined 2× each way): "
+            + "; ".join(
+                f"{c} {d['options']} -> {d['refined']}, |ΔC|/σ_tot max "
+                f"{d['max_change_over_sigma']:.2g}, rms {d['rms_change_over_sigma']:.2g}"
+                for c, d in chk["conditions"].items()
+            )
+            + ".",
+        ]
+        if chk["parameters"]:
+            lines += [
+                "",
+                "| parameter | fitted | refined grid (first order) | shift / standard error |",
+                "|---|---|---|---|",
+            ]
+            lines += [
+                f"| {n} | {d['value']:.5g} | {d['refined_estimate']:.5g} | "
+                f"{d['shift_over_stderr']:+.2f} |"
+                for n, d in chk["parameters"].items()
+            ]
     names = r["names"]
     corr = np.asarray(r["correlation"])
     big = [
