@@ -422,7 +422,7 @@ FIT_SCHEMA = {
     ),
     "atol": Key(
         "number",
-        default=1e-6,
+        default=1e-10,
         low=0.0,
         doc="absolute tolerance on each θ and each residual (in units of its error)",
     ),

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import synthetic_analysis_config
 
 import drumjax as dj
 from drumjax.analysis import (
@@ -192,39 +193,7 @@ def model():
     return dj.load_model(EXAMPLES / "ding2002_9p6rpm.toml")[0]
 
 
-SYNTH_CFG = {
-    "data": {"t_end_s": None, "t_start_s": 0.0, "max_gap_s": 0.02},
-    "drum": {
-        "radius_m": 0.12,
-        "axis": "y",
-        "vertical": "z",
-        "rpm": 9.6,
-        "centre_m": None,
-        "fill": None,
-        "repose_angle_deg": None,
-    },
-    "species": {"split_diameter_m": None, "small_ids": list(range(1, 151)), "fines_fraction": 0.2},
-    "analysis": {
-        "velocity_window": 9,
-        "velocity_degree": 2,
-        "cell_m": 0.005,
-        "occupancy_mode": "point",
-        "tracer_radius_m": 0.0,
-        "profile_positions": [0.3, 0.5, 0.7],
-        "profile_half_width": 0.05,
-        "profile_dy_m": 0.003,
-        "min_visits": 5,
-        "delta_threshold": 0.1,
-        "surface_layer_m": 0.005,
-        "dz_tau_min_s": 0.5,
-        "dz_tau_max_s": 2.0,
-        "turnover_min_dwell_s": 0.2,
-        "rpm_tolerance": 0.05,
-        "bootstrap_replicates": 100,
-        "bootstrap_block_revolutions": None,
-        "bootstrap_seed": 0,
-    },
-}
+SYNTH_CFG = synthetic_analysis_config(150)
 
 
 def test_known_active_layer_gives_delta_alpha_and_frame_back(model):

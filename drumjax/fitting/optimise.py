@@ -178,6 +178,19 @@ def _why(result, max_steps, method):
     return False, f"stopped: {optx.RESULTS[result]!s}"
 
 
+#: Levenberg-Marquardt's stop is checked by the Gauss-Newton decrement there: the fit counts as
+#: converged only if a full Gauss-Newton step would lower Σ r² by no more than this (θ within
+#: about 0.01 standard errors of the optimum along every direction).
+DECREMENT_TOL = 1e-4
+
+
+def newton_decrement(J, r):
+    """rᵀJ (JᵀJ)⁺ Jᵀr: the decrease of Σ r² that a full Gauss-Newton step predicts."""
+    J, r = np.asarray(J), np.asarray(r)
+    g = J.T @ r
+    return float(g @ np.linalg.lstsq(J.T @ J, g, rcond=None)[0])
+
+
 def _optimise(fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress):
     """One run of the optimiser at fixed args; returns (θ, steps, evaluations, converged,
     why, J, r): LM gives the Jacobian and residuals of its own last linearisation, at θ (so
@@ -188,8 +201,30 @@ def _optimise(fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate,
             rtol=rtol, atol=atol, verbose=_verbose_lm if progress else False
         )
         th, res, steps, J, r = _lm_solve(fn, theta0, args, solver, max_steps)
+        steps = int(steps)
         ok, why = _why(res, max_steps, "Levenberg-Marquardt")
-        return th, int(steps), int(steps) + 1, ok, why, J, np.asarray(r)
+        dec = newton_decrement(J, r)
+        if ok and dec > DECREMENT_TOL:
+            ok, why = (
+                False,
+                (
+                    f"stopped by the Cauchy test with a Gauss-Newton decrement {dec:.2g} above "
+                    f"{DECREMENT_TOL:g}: the optimum is still some way off"
+                ),
+            )
+        elif res == optx.RESULTS.nonlinear_max_steps_reached and dec <= DECREMENT_TOL:
+            # The last steps fell below the objective's round-off (χ² resolves θ to about
+            # 1e-8), where the per-residual Cauchy test cannot pass; the decrement says the
+            # stop is the optimum all the same.
+            ok, why = (
+                True,
+                (
+                    f"converged (Levenberg-Marquardt: Gauss-Newton decrement {dec:.2g} <= "
+                    f"{DECREMENT_TOL:g} at the step limit, where the Cauchy test is below the "
+                    "objective's round-off)"
+                ),
+            )
+        return th, steps, steps + 1, ok, why, J, np.asarray(r)
     verbose = _verbose_min if progress else False
     if optimizer == "lbfgs":
         solver = optx.LBFGS(rtol=rtol, atol=atol, verbose=verbose)
@@ -282,7 +317,7 @@ def fit(
     theta0=None,
     optimizer="lm",
     rtol=1e-8,
-    atol=1e-6,
+    atol=1e-10,
     max_steps=200,
     learning_rate=0.02,
     progress=False,
