@@ -63,8 +63,9 @@ class FitResult:
     model evaluations, whether it converged or why it stopped, and warnings. ``tau`` is the
     discrepancy per observation kind (zero for the plain χ² error model), ``sigma_total``
     the error each data residual is divided by, ``tau_at_bound`` the kinds whose
-    discrepancy the likelihood puts at its bound, τ = 0 (held there), and ``jacobian``
-    ∂r/∂θ of the data and prior residuals at the optimum."""
+    discrepancy the likelihood puts at its bound, τ = 0 (held there), ``jacobian``
+    ∂r/∂θ of the data and prior residuals at the optimum, and ``decrement`` the fall of Σ r²
+    a full Gauss-Newton step from there predicts (LM only)."""
 
     theta: np.ndarray
     names: list
@@ -92,6 +93,7 @@ class FitResult:
     neg2_log_likelihood: float = float("nan")
     tau_at_bound: tuple = ()
     jacobian: np.ndarray | None = None
+    decrement: float = float("nan")
 
     @property
     def reduced_chi2(self):
@@ -178,10 +180,12 @@ def _why(result, max_steps, method):
     return False, f"stopped: {optx.RESULTS[result]!s}"
 
 
-#: Levenberg-Marquardt's stop is checked by the Gauss-Newton decrement there: the fit counts as
-#: converged only if a full Gauss-Newton step would lower Σ r² by no more than this (θ within
-#: about 0.01 standard errors of the optimum along every direction).
+#: A Levenberg-Marquardt run that reaches its step limit counts as converged if a full
+#: Gauss-Newton step from there would lower Σ r² by no more than this (θ within about 0.01
+#: standard errors of the optimum along every direction).
 DECREMENT_TOL = 1e-4
+#: A converged fit whose Gauss-Newton decrement is above this gets a warning.
+DECREMENT_WARN = 1.0
 
 
 def newton_decrement(J, r):
@@ -204,15 +208,7 @@ def _optimise(fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate,
         steps = int(steps)
         ok, why = _why(res, max_steps, "Levenberg-Marquardt")
         dec = newton_decrement(J, r)
-        if ok and dec > DECREMENT_TOL:
-            ok, why = (
-                False,
-                (
-                    f"stopped by the Cauchy test with a Gauss-Newton decrement {dec:.2g} above "
-                    f"{DECREMENT_TOL:g}: the optimum is still some way off"
-                ),
-            )
-        elif res == optx.RESULTS.nonlinear_max_steps_reached and dec <= DECREMENT_TOL:
+        if res == optx.RESULTS.nonlinear_max_steps_reached and dec <= DECREMENT_TOL:
             # The last steps fell below the objective's round-off (χ² resolves θ to about
             # 1e-8), where the per-residual Cauchy test cannot pass; the decrement says the
             # stop is the optimum all the same.
@@ -382,6 +378,7 @@ def fit(
             run, args, (th, steps, evals, ok, why, J, r), kinds, p, progress, label
         )
     th = np.asarray(th)
+    decrement = float("nan") if J is None else newton_decrement(J, r)
     tau_se = {}
     if error_model == "discrepancy":
         if J is None:
@@ -419,6 +416,12 @@ def fit(
     chi2 = float(np.sum(r[:n_data] ** 2))
     dof = n_data - len(names)
     warnings = weak_directions(J.T @ J, names)
+    if ok and decrement > DECREMENT_WARN:
+        warnings.append(
+            f"LM stopped where a full Gauss-Newton step still predicts a fall of {decrement:.2g} "
+            "in chi2 (its Cauchy test passed on a heavily damped step): the optimum may be up "
+            f"to about {np.sqrt(decrement):.1g} standard errors away along its weakest direction"
+        )
     if error_model == "chi2":
         cov_theta = gauss_newton_covariance(J, chi2 / max(dof, 1))
     G = np.asarray(jax.jacfwd(lambda t: problem.physical(t, fixed))(th))
@@ -465,6 +468,7 @@ def fit(
         tau_stderr=tau_se,
         tau_at_bound=held,
         jacobian=J,
+        decrement=decrement,
         # −2 ln L up to a constant: χ² plus the discrepancy's log-determinant term, which is
         # what the discrepancy fit maximises and what multi-start compares.
         neg2_log_likelihood=float(np.sum(r**2) + np.sum(np.log(sigma_total**2 / sigma**2))),

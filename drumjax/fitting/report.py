@@ -122,6 +122,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "model_evaluations": result.evaluations,
         "converged": result.converged,
         "stop_reason": result.stop_reason,
+        "gauss_newton_decrement": None if np.isnan(result.decrement) else result.decrement,
         "wall_s": result.wall_s,
         "starts": result.starts,
         "warnings": result.warnings,

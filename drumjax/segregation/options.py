@@ -27,9 +27,9 @@ MAX_FACTOR_BYTES = 4 << 30
 class SegregationOptions(eqx.Module):
     """How Eq. 1 is discretised and solved. Every field is static: a change recompiles."""
 
-    nx: int = eqx.field(static=True, default=64)
-    n_active: int = eqx.field(static=True, default=24)
-    n_passive: int = eqx.field(static=True, default=16)
+    nx: int = eqx.field(static=True, default=48)
+    n_active: int = eqx.field(static=True, default=32)
+    n_passive: int = eqx.field(static=True, default=12)
     scheme: AbstractScheme = eqx.field(static=True, default=Kappa())
     boundary: AbstractBoundary = eqx.field(static=True, default=ZeroFlux())
     stretching: Uniform | InterfaceClustering | StreamlineClustering = eqx.field(
@@ -72,7 +72,7 @@ class SegregationOptions(eqx.Module):
 
     @property
     def label(self) -> str:
-        """e.g. ``"64x(24+16)"``."""
+        """e.g. ``"48x(32+12)"``."""
         return f"{self.nx}x({self.n_active}+{self.n_passive})"
 
     def replace(self, **changes) -> SegregationOptions:
