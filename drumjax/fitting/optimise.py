@@ -37,6 +37,7 @@ from .parameters import Parametrisation
 from .uncertainty import (
     ERROR_MODELS,
     gauss_newton_covariance,
+    ml_discrepancy,
     weak_directions,
 )
 
@@ -240,26 +241,14 @@ def _say(progress, label, msg):
 BOUND_FRACTION = 1e-2
 
 
-def _bound_score(r, sigma, rows):
-    """The optimum τ² of one kind's discrepancy from the data residuals ``r`` = (model −
-    data)/σ at τ = 0: −2 ln L ≈ a u + b u²/2 in u = τ², with a = Σ(1 − r²)/σ² and
-    b = Σ(2r² − 1)/σ⁴; zero where a ≥ 0 (τ = 0 is the optimum), inf where −2 ln L falls
-    without bound in u to that order."""
-    z2, s2 = r[rows] ** 2, sigma[rows] ** 2
-    a = float(np.sum((1.0 - z2) / s2))
-    b = float(np.sum((2.0 * z2 - 1.0) / s2**2))
-    if a >= 0.0:
-        return 0.0
-    return -a / b if b > 0.0 else np.inf
-
-
 def _bound_rule(run, args, first, kinds, p, progress, label):
     """The joint fit with each discrepancy at its bound held there. Where the likelihood's
     optimum is τ_k = 0, −2 ln L is flat to fourth order in t_k if the kind's χ²/n is near one,
     and Levenberg–Marquardt crawls there without meeting its step test. So a τ_k below
     ``BOUND_FRACTION`` of its unit is set to zero and held, and the fit is rerun from where it
-    stopped; a held τ_k whose score says its optimum lies above the bound after all is
-    released and the fit run once more. Returns the last run and the kinds held at zero."""
+    stopped; a held τ_k whose one-dimensional ML value at the rerun's θ (``ml_discrepancy``)
+    lies above the bound after all is released and the fit run once more. Returns the last
+    run and the kinds held at zero."""
     th, steps, evals, ok, why, J, r = first
     t = np.asarray(th)[p:]
     held = [k for k, tk in zip(kinds, t, strict=True) if abs(np.sinh(tk)) < BOUND_FRACTION]
@@ -284,19 +273,20 @@ def _bound_rule(run, args, first, kinds, p, progress, label):
         )
         th, s2, e2, ok, why, J, r = run(held_args, jnp.asarray(theta))
         steps, evals = steps + s2, evals + e2
-        rd = np.asarray(r)[:n_data]
+        # Held kinds have τ = 0, so their data residuals are (model − data)/σ.
+        e = np.asarray(r)[:n_data] * sigma
         release = {}
         for k in held:
-            u = _bound_score(rd, sigma, row_kind == k)
-            if np.sqrt(u) > BOUND_FRACTION * scale[KINDS.index(k)]:
-                release[k] = u
+            rows = row_kind == k
+            tau_k = ml_discrepancy(e[rows], sigma[rows])
+            if tau_k > BOUND_FRACTION * scale[KINDS.index(k)]:
+                release[k] = tau_k
         if not release or attempt == 1:
             break
         # Its score puts a kind's optimum above the bound: free it again, started there.
         th = np.asarray(th).copy()
-        for k, u in release.items():
-            s_k = scale[KINDS.index(k)]
-            th[p + kinds.index(k)] = np.arcsinh(min(np.sqrt(u), 10.0 * s_k) / s_k)
+        for k, tau_k in release.items():
+            th[p + kinds.index(k)] = np.arcsinh(tau_k / scale[KINDS.index(k)])
         held = [k for k in held if k not in release]
         if not held:
             th, s2, e2, ok, why, J, r = run(args, jnp.asarray(th))

@@ -209,7 +209,7 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
             "max_change": float(np.abs(there - here).max()),
         }
         if z.max() > DISCRETISATION_TOLERANCE:
-            _warn(
+            out[c.name]["warning"] = _warn(
                 result,
                 f"condition {c.name!r}: refining the segregation grid {c.options.label} -> "
                 f"{c.options.refined(factor).label} changes a fitted concentration by "
@@ -224,6 +224,7 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
 def _warn(result, msg):
     if msg not in result.warnings:
         result.warnings.append(msg)
+    return msg
 
 
 def _refined_shift(problem: Problem, result: FitResult, dr, factor):
