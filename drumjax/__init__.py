@@ -21,6 +21,7 @@ from .closures import (  # noqa: E402
     savage_lun_vp0,
     solids_fraction,
 )
+from .compile_cache import enable_compilation_cache  # noqa: E402
 from .config import ConfigError, load_config, load_model, model_from_config  # noqa: E402
 from .flow import FlowError, FlowModel, PassiveCreep, check_flow, make_flow  # noqa: E402
 from .geometry import (  # noqa: E402
@@ -78,6 +79,7 @@ __all__ = [
     "transfer",
     "closures",
     "ding_diffusion_coefficient",
+    "enable_compilation_cache",
     "fitting",
     "flow",
     "forward_summary",

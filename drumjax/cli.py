@@ -337,7 +337,14 @@ def _common(p, figures=True):
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    parser = argparse.ArgumentParser(prog="drumjax", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="drumjax",
+        description=__doc__.splitlines()[0],
+        epilog=(
+            "Compiled fits are cached in ~/.cache/drumjax/jax ($XDG_CACHE_HOME respected); "
+            "DRUMJAX_CACHE_DIR=PATH moves the cache, DRUMJAX_CACHE_DIR=off turns it off."
+        ),
+    )
     parser.add_argument("--version", action="version", version=f"drumjax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("predict", help="run the forward model of one drum condition")
@@ -424,11 +431,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Run one verb; returns the exit status (0, 2 for bad input, 3 for a failed computation)."""
+    from .compile_cache import enable_compilation_cache
     from .errors import ComputationError, InputError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     say = _Progress(args.quiet)
+    # A second run of the same problem structure loads its compiled fit instead of recompiling.
+    enable_compilation_cache()
     try:
         return args.func(args, say)
     except InputError as exc:

@@ -1,9 +1,37 @@
+import os
+import shutil
+import tempfile
+
 import jax
 import pytest
 
 import drumjax  # noqa: F401  (turns on float64)
+from drumjax.compile_cache import enable_compilation_cache
 
 jax.config.update("jax_enable_x64", True)
+
+
+_TEST_CACHE = "DRUMJAX_TEST_CACHE_DIR"
+
+
+def pytest_configure(config):
+    """One compilation cache for the whole test run, shared by the xdist workers and the
+    CLI's subprocesses (they inherit the environment), and never the user's own: a structure
+    compiled by one test loads from disk in the next."""
+    where = os.environ.get(_TEST_CACHE)
+    if not where:
+        where = tempfile.mkdtemp(prefix="drumjax-test-cache-")
+        os.environ[_TEST_CACHE] = where
+        config._drumjax_cache_owner = where
+    os.environ["DRUMJAX_CACHE_DIR"] = where
+    enable_compilation_cache(where)
+
+
+def pytest_unconfigure(config):
+    where = getattr(config, "_drumjax_cache_owner", None)
+    if where:
+        shutil.rmtree(where, ignore_errors=True)
+
 
 SHARED = __import__("pathlib").Path(__file__).resolve().parents[1].parent / "shared"
 

@@ -473,10 +473,16 @@ def test_departure_depth_gradients_match_central_differences(paper_geometry, pap
         return jnp.concatenate([flow.departure_depth(x), flow.departure_depth(x, 0.3)])
 
     p0 = jnp.asarray([0.2, 0.2, 0.8, 0.2])
-    for jac in (np.asarray(jax.jacrev(out)(p0)), np.asarray(jax.jacfwd(out)(p0))):
-        for i in range(4):
-            e = jnp.zeros(4).at[i].set(1e-6)
-            fd = (np.asarray(out(p0 + e)) - np.asarray(out(p0 - e))) / 2e-6
-            np.testing.assert_allclose(jac[:, i], fd, rtol=1e-5, atol=1e-9)
+    # Compiled: op-by-op dispatch of the departure rule's graph is what makes this test slow.
+    out_j = jax.jit(out)
+    fd = np.stack(
+        [
+            (np.asarray(out_j(p0 + e)) - np.asarray(out_j(p0 - e))) / 2e-6
+            for e in 1e-6 * jnp.eye(4)
+        ],
+        axis=1,
+    )
+    for jac in (jax.jit(jax.jacrev(out))(p0), jax.jit(jax.jacfwd(out))(p0)):
+        np.testing.assert_allclose(np.asarray(jac), fd, rtol=1e-5, atol=1e-9)
     batch = jax.jit(jax.vmap(out))(jnp.stack([p0, p0.at[0].set(0.05)]))
     np.testing.assert_allclose(np.asarray(batch[0]), np.asarray(out(p0)), rtol=1e-12)

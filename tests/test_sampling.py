@@ -209,12 +209,15 @@ def test_gradients_jit_and_vmap_of_the_bin_averages(dem):
     # The surface floor's C¹ blend is active at some x here: a small step keeps the central
     # difference clear of its jump in curvature.
     u0, h = 0.18, 1e-7
-    fd = (f(u0 + h) - f(u0 - h)) / (2 * h)
-    g = jax.jacfwd(f)(u0)
+    # Compiled: op-by-op dispatch of the quadrature is what makes this test slow; one eager
+    # call checks that jit changes nothing.
+    f_j = jax.jit(f)
+    fd = (f_j(u0 + h) - f_j(u0 - h)) / (2 * h)
+    g = jax.jit(jax.jacfwd(f))(u0)
     assert np.allclose(g, fd, rtol=1e-6, atol=1e-8)
-    assert np.allclose(jax.jit(f)(u0), f(u0), rtol=1e-12)
-    batch = jax.vmap(f)(jnp.asarray([0.16, 0.18]))
-    assert np.allclose(batch[1], f(0.18), rtol=1e-12)
+    assert np.allclose(f_j(u0), f(u0), rtol=1e-12)
+    batch = jax.jit(jax.vmap(f))(jnp.asarray([0.16, 0.18]))
+    assert np.allclose(batch[1], f_j(0.18), rtol=1e-12)
 
     def conc(k):
         mm = eqx.tree_at(lambda q: q.diffusion.prefactor, m, k)
@@ -222,8 +225,9 @@ def test_gradients_jit_and_vmap_of_the_bin_averages(dem):
         return sm.concentration(s, mm, obs.concentration_cells, obs.concentration_bins)
 
     k0, hk = float(m.diffusion.prefactor), 1e-5
-    fd = (conc(k0 + hk) - conc(k0 - hk)) / (2 * hk)
-    assert np.allclose(jax.jacfwd(conc)(k0), fd, rtol=1e-5, atol=1e-7)
+    conc_j = jax.jit(conc)
+    fd = (conc_j(k0 + hk) - conc_j(k0 - hk)) / (2 * hk)
+    assert np.allclose(jax.jit(jax.jacfwd(conc))(k0), fd, rtol=1e-5, atol=1e-7)
 
 
 def test_a_bad_bin_is_refused_with_the_file_and_line(tmp_path):

@@ -1,0 +1,54 @@
+"""The persistent compilation cache: where it lives, how it is turned off, and that a second
+process loads a compiled function from it instead of compiling."""
+
+import os
+import subprocess
+import sys
+
+from drumjax.compile_cache import default_cache_dir, enable_compilation_cache
+
+
+def test_the_cache_folder_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.delenv("DRUMJAX_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_cache_dir() == tmp_path / "drumjax" / "jax"
+    monkeypatch.setenv("DRUMJAX_CACHE_DIR", str(tmp_path / "here"))
+    assert default_cache_dir() == tmp_path / "here"
+    for off in ("off", "OFF", "0", ""):
+        monkeypatch.setenv("DRUMJAX_CACHE_DIR", off)
+        assert default_cache_dir() is None
+        assert enable_compilation_cache() is None
+
+
+def test_an_unusable_folder_leaves_the_cache_off(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert enable_compilation_cache(blocker / "cache") is None
+
+
+_CHILD = """
+import jax, jax.numpy as jnp, jax.monitoring as mon
+from drumjax.compile_cache import enable_compilation_cache
+events = []
+mon.register_event_listener(lambda name, **kw: events.append(name))
+enable_compilation_cache(min_compile_s=0.0)
+jax.jit(lambda x: jnp.sin(x) * jnp.cos(x + 1.0)).lower(jnp.ones(3)).compile()
+n = lambda end: sum(e.endswith(end) for e in events)
+print(n("cache_hits"), n("cache_misses"))
+"""
+
+
+def test_a_second_process_loads_instead_of_compiling(tmp_path):
+    env = {**os.environ, "DRUMJAX_CACHE_DIR": str(tmp_path / "c")}
+
+    def run():
+        out = subprocess.run(
+            [sys.executable, "-c", _CHILD], env=env, capture_output=True, text=True, check=True
+        )
+        return tuple(int(v) for v in out.stdout.split()[-2:])
+
+    hits, misses = run()
+    assert hits == 0 and misses >= 1
+    assert any(p.name.startswith("jit_") for p in (tmp_path / "c").iterdir())
+    hits, misses = run()
+    assert hits >= 1 and misses == 0
