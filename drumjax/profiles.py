@@ -6,6 +6,8 @@ array leaves; knot positions and wrapped Python functions are static.
 
 from __future__ import annotations
 
+import functools
+
 from collections.abc import Callable
 
 import equinox as eqx
@@ -45,13 +47,13 @@ class Constant(Profile):
         return jnp.broadcast_to(self.value, jnp.shape(s)).astype(float)
 
 
-def _natural_spline_moments(xk, yk):
-    """Second derivatives at the knots of the natural cubic spline through (xk, yk)."""
-    n = xk.shape[0]
-    if n < 3:
-        return jnp.zeros_like(yk)
+@functools.lru_cache(maxsize=64)
+def _moment_operator(knots: tuple) -> np.ndarray:
+    """The (n, n) matrix taking knot values to the natural spline's second derivatives: fixed
+    by the (static) knots, so an evaluation costs one matrix product and no traced solve."""
+    xk = np.asarray(knots, float)
+    n = xk.size
     hk = np.diff(xk)
-    # The interior system is tiny (one row per knot), so a dense solve is the simple choice.
     A = np.zeros((n - 2, n - 2))
     for i in range(n - 2):
         A[i, i] = 2.0 * (hk[i] + hk[i + 1])
@@ -59,10 +61,22 @@ def _natural_spline_moments(xk, yk):
             A[i, i - 1] = hk[i]
         if i < n - 3:
             A[i, i + 1] = hk[i + 1]
-    slopes = jnp.diff(yk) / hk
-    rhs = 6.0 * (slopes[1:] - slopes[:-1])
-    inner = jnp.linalg.solve(jnp.asarray(A), rhs)
-    return jnp.concatenate([jnp.zeros(1), inner, jnp.zeros(1)])
+    # rhs = 6 (Δy_{i+1}/h_{i+1} − Δy_i/h_i) is linear in y: D y.
+    D = np.zeros((n - 2, n))
+    for i in range(n - 2):
+        D[i, i] = 6.0 / hk[i]
+        D[i, i + 1] = -6.0 / hk[i] - 6.0 / hk[i + 1]
+        D[i, i + 2] = 6.0 / hk[i + 1]
+    M = np.zeros((n, n))
+    M[1:-1] = np.linalg.solve(A, D)
+    return M
+
+
+def _natural_spline_moments(xk, yk):
+    """Second derivatives at the knots of the natural cubic spline through (xk, yk)."""
+    if xk.shape[0] < 3:
+        return jnp.zeros_like(yk)
+    return jnp.asarray(_moment_operator(tuple(float(v) for v in xk))) @ yk
 
 
 class Spline(Profile):

@@ -14,7 +14,7 @@ from drumjax.geometry import (
 )
 
 
-@pytest.mark.parametrize("fill", [0.01, 0.1, 0.26, 0.4, 0.499])
+@pytest.mark.parametrize("fill", [0.001, 0.01, 0.05, 0.1, 0.18, 0.26, 0.35, 0.4, 0.45, 0.499])
 def test_central_angle_solves_segment_area(fill):
     th = float(central_angle_from_fill(fill))
     assert abs((th - np.sin(th)) / (2 * np.pi) - fill) < 1e-14

@@ -361,10 +361,12 @@ def test_cross_colouring_reads_the_exact_band(model):
     opts = dj.DEFAULT_OPTIONS.replace(**G16)
     res = make_residual(opts)
     c = jnp.asarray(0.2 + 0.05 * np.random.default_rng(1).standard_normal(opts.shape))
-    J = jax.jacfwd(lambda v: res(v, model))(c).reshape(opts.shape + opts.shape)
-    band = probe_band(
-        lambda v: jax.jvp(lambda w: res(w, model), (c,), (v,))[1], opts.shape, 2, 2, cross=True
-    )
+    J = jax.jit(jax.jacfwd(lambda v: res(v, model)))(c).reshape(opts.shape + opts.shape)
+    band = jax.jit(
+        lambda c: probe_band(
+            lambda v: jax.jvp(lambda w: res(w, model), (c,), (v,))[1], opts.shape, 2, 2, cross=True
+        )
+    )(c)
     nx, ny = opts.shape
     J, band = np.asarray(J), np.asarray(band)
     ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
