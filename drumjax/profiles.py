@@ -7,7 +7,6 @@ array leaves; knot positions and wrapped Python functions are static.
 from __future__ import annotations
 
 import functools
-
 from collections.abc import Callable
 
 import equinox as eqx

@@ -476,10 +476,7 @@ def test_departure_depth_gradients_match_central_differences(paper_geometry, pap
     # Compiled: op-by-op dispatch of the departure rule's graph is what makes this test slow.
     out_j = jax.jit(out)
     fd = np.stack(
-        [
-            (np.asarray(out_j(p0 + e)) - np.asarray(out_j(p0 - e))) / 2e-6
-            for e in 1e-6 * jnp.eye(4)
-        ],
+        [(np.asarray(out_j(p0 + e)) - np.asarray(out_j(p0 - e))) / 2e-6 for e in 1e-6 * jnp.eye(4)],
         axis=1,
     )
     for jac in (jax.jit(jax.jacrev(out))(p0), jax.jit(jax.jacfwd(out))(p0)):
