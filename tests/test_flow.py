@@ -483,3 +483,21 @@ def test_departure_depth_gradients_match_central_differences(paper_geometry, pap
         np.testing.assert_allclose(np.asarray(jac), fd, rtol=1e-5, atol=1e-9)
     batch = jax.jit(jax.vmap(out))(jnp.stack([p0, p0.at[0].set(0.05)]))
     np.testing.assert_allclose(np.asarray(batch[0]), np.asarray(out(p0)), rtol=1e-12)
+
+
+def test_natural_spline_interpolates_with_continuous_curvature_and_free_ends():
+    knots = [0.0, 0.2, 0.45, 0.7, 1.0]
+    vals = jnp.asarray([0.82, 0.76, 0.8, 0.79, 0.86])
+    sp = Spline(knots, vals)
+    np.testing.assert_allclose(np.asarray(sp(jnp.asarray(knots))), vals, atol=1e-15)
+    d2 = jax.vmap(jax.grad(jax.grad(lambda s: sp(s))))
+    eps = 1e-9
+    inner = jnp.asarray(knots[1:-1])
+    # C² across interior knots, zero curvature at the natural ends.
+    np.testing.assert_allclose(d2(inner - eps), d2(inner + eps), atol=1e-6)
+    np.testing.assert_allclose(d2(jnp.asarray([eps, 1.0 - eps])), 0.0, atol=1e-6)
+    assert np.max(np.abs(np.asarray(d2(inner)))) > 0.1
+    # Linear in the values: the moments are a fixed matrix of them.
+    s = jnp.linspace(0.0, 1.0, 23)
+    both = Spline(knots, vals + 2.0 * vals[::-1])(s)
+    np.testing.assert_allclose(both, sp(s) + 2.0 * Spline(knots, vals[::-1])(s), atol=1e-14)
