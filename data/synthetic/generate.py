@@ -35,6 +35,8 @@ def main():
         base.flow.omega,
         (TRUTH["Lambda_knots"], TRUTH["Lambda_values"]),
         dj.PaperSurfaceVelocity(TRUTH["u_m_m_s"]),
+        # The fit's model keeps the velocity maximum at the surface; so must the truth.
+        base.flow.surface_floor,
     )
     m = eqx.tree_at(lambda m: m.flow, base, flow)
     m = eqx.tree_at(
