@@ -13,12 +13,13 @@ Where: ``DRUMJAX_CACHE_DIR`` when set (``off`` disables it), else
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
 import jax
 
-__all__ = ["default_cache_dir", "enable_compilation_cache"]
+__all__ = ["callback_free_checks", "default_cache_dir", "enable_compilation_cache"]
 
 _OFF = {"off", "0", "no", "false", "none"}
 
@@ -52,3 +53,32 @@ def enable_compilation_cache(path=None, min_compile_s: float = 1.0) -> Path | No
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_s))
     return where
+
+
+@contextlib.contextmanager
+def callback_free_checks():
+    """While tracing inside this block, equinox's runtime checks return NaN instead of calling
+    back into Python to raise. JAX never stores an executable that holds a host callback, and
+    the only such checks in a fit are lineax's in the implicit JVP's tangent solves, whose
+    factorisation the primal Newton solve has just used; a failure there gives a NaN step that
+    Levenberg–Marquardt rejects, and the fit reports it as not converged.
+
+    The checks are traced unjitted inside the block, so the NaN version never enters (and a
+    raising version never leaks out of) equinox's own trace cache. A no-op where this equinox
+    does not have the pieces it relies on."""
+    try:
+        from equinox import _errors
+    except ImportError:  # pragma: no cover - a future equinox
+        yield
+        return
+    names = ("EQX_ON_ERROR", "branched_error_if_impl", "branched_error_if_impl_jit")
+    if not all(hasattr(_errors, n) for n in names):  # pragma: no cover
+        yield
+        return
+    old = _errors.EQX_ON_ERROR, _errors.branched_error_if_impl_jit
+    _errors.EQX_ON_ERROR = "nan"
+    _errors.branched_error_if_impl_jit = _errors.branched_error_if_impl
+    try:
+        yield
+    finally:
+        _errors.EQX_ON_ERROR, _errors.branched_error_if_impl_jit = old

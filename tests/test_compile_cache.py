@@ -4,8 +4,13 @@ process loads a compiled function from it instead of compiling."""
 import os
 import subprocess
 import sys
+from pathlib import Path
 
-from drumjax.compile_cache import default_cache_dir, enable_compilation_cache
+from drumjax.compile_cache import (
+    callback_free_checks,
+    default_cache_dir,
+    enable_compilation_cache,
+)
 
 
 def test_the_cache_folder_follows_the_environment(monkeypatch, tmp_path):
@@ -52,3 +57,32 @@ def test_a_second_process_loads_instead_of_compiling(tmp_path):
     assert any(p.name.startswith("jit_") for p in (tmp_path / "c").iterdir())
     hits, misses = run()
     assert hits >= 1 and misses == 0
+
+
+def _implicit_solve_jacobian_hlo():
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import drumjax as dj
+
+    m, _ = dj.load_model(Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml")
+    opts = dj.DEFAULT_OPTIONS.replace(nx=12, n_active=6, n_passive=4)
+
+    def f(k):
+        mm = eqx.tree_at(lambda q: q.diffusion.prefactor, m, k)
+        return dj.solve_steady(mm, opts, throw=False).concentration.sum()
+
+    return jax.jit(jax.jacfwd(f)).lower(jnp.asarray(1.0)).as_text()
+
+
+def test_a_fit_graph_traced_callback_free_can_be_stored():
+    """lineax checks its tangent solves in the implicit JVP with a host callback, which JAX
+    never stores in the cache; traced under ``callback_free_checks`` the graph has none, and
+    outside it the checks are back."""
+    before = _implicit_solve_jacobian_hlo()
+    with callback_free_checks():
+        inside = _implicit_solve_jacobian_hlo()
+    after = _implicit_solve_jacobian_hlo()
+    assert "callback" not in inside
+    assert "callback" in before and "callback" in after

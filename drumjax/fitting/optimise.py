@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ..compile_cache import callback_free_checks
 from ..errors import ComputationError, InputError
 from ..schema import OPTIMIZERS
 from .objective import (
@@ -205,7 +206,9 @@ def _optimise(fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate,
         solver = optx.LevenbergMarquardt(
             rtol=rtol, atol=atol, verbose=_verbose_lm if progress else False
         )
-        th, res, steps, J, r = _lm_solve(fn, theta0, args, solver, max_steps)
+        # Callback-free, so that the compiled loop can be stored in the compilation cache.
+        with callback_free_checks():
+            th, res, steps, J, r = _lm_solve(fn, theta0, args, solver, max_steps)
         steps = int(steps)
         ok, why = _why(res, max_steps, "Levenberg-Marquardt")
         dec = newton_decrement(J, r)
@@ -402,6 +405,12 @@ def fit(
         _say(progress, label, "the Jacobian at the optimum for the covariance ...")
         J = problem.jacobian(th, fixed, tau)
     J = np.asarray(J)
+    if not np.all(np.isfinite(J)):
+        bad = sorted({names[j] for j in np.flatnonzero(~np.all(np.isfinite(J), axis=0))})
+        raise FitError(
+            f"the Jacobian at the fitted parameters is not finite in {', '.join(bad)} ({why}): "
+            "a tangent solve of the implicit steady state failed there"
+        )
     wall = time.perf_counter() - t0
     chi2 = float(np.sum(r[:n_data] ** 2))
     dof = n_data - len(names)
