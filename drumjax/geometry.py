@@ -34,8 +34,8 @@ def _central_angle(fill):
     target = 2.0 * jnp.pi * fill
     # Start from the inverted small-angle series of θ - sin θ = θ³/6 - θ⁵/120: within 4e-4
     # (relative) of the root for every f < 0.5, so four Newton steps reach round-off (measured
-    # ≤ 6e-16 for 0.01 ≤ f < 0.5). Unrolled, not a loop: every property of the geometry calls
-    # this, and a fit's compiled graph holds hundreds of copies.
+    # ≤ 6e-16 for 0.01 ≤ f < 0.5), where 60 from θ = π were run before. Unrolled, as a fixed
+    # count needs no loop (it did not change a fit's compile time measurably).
     s = jnp.cbrt(6.0 * target)
     th = s * (1.0 + s**2 / 60.0)
     for _ in range(4):

@@ -71,13 +71,6 @@ def _moment_operator(knots: tuple) -> np.ndarray:
     return M
 
 
-def _natural_spline_moments(xk, yk):
-    """Second derivatives at the knots of the natural cubic spline through (xk, yk)."""
-    if xk.shape[0] < 3:
-        return jnp.zeros_like(yk)
-    return jnp.asarray(_moment_operator(tuple(float(v) for v in xk))) @ yk
-
-
 class Spline(Profile):
     """Natural cubic spline through values on knots (C², so flow derivatives stay smooth).
 
@@ -106,7 +99,7 @@ class Spline(Profile):
         xk = np.asarray(self.knots)
         if xk.size == 2:
             return jnp.interp(s, jnp.asarray(xk), self.values)
-        M = _natural_spline_moments(xk, self.values)
+        M = jnp.asarray(_moment_operator(self.knots)) @ self.values
         s = jnp.clip(jnp.asarray(s, dtype=float), xk[0], xk[-1])
         i = jnp.clip(jnp.searchsorted(jnp.asarray(xk), s, side="right") - 1, 0, xk.size - 2)
         x0, x1 = jnp.asarray(xk)[i], jnp.asarray(xk)[i + 1]
