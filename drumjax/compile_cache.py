@@ -15,11 +15,17 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 from pathlib import Path
 
 import jax
 
-__all__ = ["callback_free_checks", "default_cache_dir", "enable_compilation_cache"]
+__all__ = [
+    "callback_free_checks",
+    "compile_in_background",
+    "default_cache_dir",
+    "enable_compilation_cache",
+]
 
 _OFF = {"off", "0", "no", "false", "none"}
 
@@ -82,3 +88,21 @@ def callback_free_checks():
         yield
     finally:
         _errors.EQX_ON_ERROR, _errors.branched_error_if_impl_jit = old
+
+
+def compile_in_background(lowered) -> threading.Thread:
+    """Compile already-lowered functions (``jax.stages.Lowered``) on a daemon thread and return
+    it. XLA compiles without the GIL, so on a second core it works while the caller goes on;
+    a later call of the same function with the same argument structure then finds the
+    executable compiled. Lowering (tracing) stays with the caller, so no trace sees another
+    thread's state (``callback_free_checks``). A compile that fails here is left to the later
+    call, which compiles as it would have and raises there."""
+
+    def work():
+        for lo in lowered:
+            with contextlib.suppress(Exception):
+                lo.compile()
+
+    t = threading.Thread(target=work, name="drumjax-precompile", daemon=True)
+    t.start()
+    return t

@@ -86,3 +86,40 @@ def test_a_fit_graph_traced_callback_free_can_be_stored():
     after = _implicit_solve_jacobian_hlo()
     assert "callback" not in inside
     assert "callback" in before and "callback" in after
+
+
+def test_a_solve_compiled_in_the_background_is_not_compiled_again():
+    """``lower_steady`` + ``compile_in_background``: once the thread is done, the first
+    ``solve_steady`` of that structure runs without a backend compile, and gives the answer
+    of a solve compiled in the usual way."""
+    import jax
+    import jax.monitoring as mon
+    import numpy as np
+
+    import drumjax as dj
+    from drumjax.compile_cache import compile_in_background
+    from drumjax.segregation import lower_steady
+
+    m, _ = dj.load_model(Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml")
+    opts = dj.DEFAULT_OPTIONS.replace(nx=10, n_active=5, n_passive=3)
+    compiles = []
+
+    def listen(name, secs, **kw):
+        if name == "/jax/core/compile/backend_compile_duration" and "_solve" in kw.get(
+            "fun_name", ""
+        ):
+            compiles.append(kw["fun_name"])
+
+    mon.register_event_duration_secs_listener(listen)
+    try:
+        compile_in_background([lower_steady(m, opts)]).join()
+        before = len(compiles)
+        assert before >= 1
+        sol = dj.solve_steady(m, opts)
+        assert len(compiles) == before
+        other = dj.solve_steady(m, opts.replace(rtol=opts.rtol * 0.999))
+        assert len(compiles) > before
+    finally:
+        mon.unregister_event_duration_listener(listen)
+    np.testing.assert_allclose(sol.concentration, other.concentration, atol=1e-9)
+    assert jax.numpy.all(sol.concentration >= 0)

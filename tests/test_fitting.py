@@ -402,6 +402,23 @@ def test_a_second_data_set_of_the_same_structure_does_not_recompile(prob):
     assert TRACES["lm"] == before["lm"] + 1
 
 
+def test_progress_lines_do_not_change_the_compiled_step(prob, capsys):
+    """Levenberg-Marquardt prints its progress between compiled steps: a fit with progress on
+    reuses the step compiled without it, gives the same answer, and the Jacobian it returns
+    is the problem's own forward-mode Jacobian at the optimum."""
+    from drumjax.fitting.objective import TRACES
+
+    quiet = fit(prob)
+    before = TRACES["lm"]
+    loud = fit(prob, progress=True)
+    assert TRACES["lm"] == before
+    err = capsys.readouterr().err
+    assert "step    0" in err and "chi2" in err
+    np.testing.assert_allclose(loud.theta, quiet.theta, rtol=0, atol=1e-12)
+    J = np.asarray(prob.jacobian(quiet.theta))
+    np.testing.assert_allclose(quiet.jacobian[: J.shape[0]], J, rtol=1e-9, atol=1e-12)
+
+
 def test_ml_discrepancy_of_known_residuals():
     from drumjax.fitting import ml_discrepancy
 
@@ -511,18 +528,22 @@ def test_parametrisation_round_trips_and_applies_like_the_fit(prob):
 
 @pytest.mark.slow
 def test_conditions_of_one_structure_share_one_batched_solve():
-    """Two conditions with concentration data go through one lax.map over the stacked models:
-    their residuals and Jacobian equal those of each condition on its own."""
+    """Two conditions with concentration data, in tables of different sizes, share one steady
+    solve mapped over the stacked models: their residuals and Jacobian equal those of each
+    condition on its own."""
     from drumjax.fitting import condition_residuals
 
     base = _base()
     fast = eqx.tree_at(lambda m: m.flow.omega, base, base.flow.omega * 1.5)
     opts = dj.DEFAULT_OPTIONS.replace(nx=12, n_active=3, n_passive=3)
     ms = [_truth_model(base), _truth_model(fast, u_m=0.3)]
-    obs = [
-        Observations(concentration=_obs(m, seed=40 + k, concentration_options=opts).concentration)
+    tables = [
+        synthetic_profiles(m, seed=40 + k, concentration_options=opts)["concentration"]
         for k, m in enumerate(ms)
     ]
+    tables[1] = {k: np.asarray(v)[::2] for k, v in tables[1].items()}
+    obs = [observations_from_tables(concentration=t) for t in tables]
+    assert obs[0].count() != obs[1].count()
     par = build_parametrisation(
         [("slow", ms[0]), ("fast", ms[1])],
         free=("diffusion_prefactor", "percolation_prefactor", "u_s"),

@@ -273,13 +273,17 @@ def fit_options(cfg) -> dict:
 
 def run_fit_config(path, progress=None):
     """Load a fit config and fit it (multi-start if asked, then the profile likelihood if
-    asked). Returns (FitResult, Problem, cfg, hashes, profile or None)."""
+    asked), compiling the solves its outputs need meanwhile. Returns (FitResult, Problem,
+    cfg, hashes, profile or None)."""
     from .optimise import fit_multistart, profile_likelihood
+    from .report import precompile_outputs
 
     problem, cfg, hashes = load_fit_problem(path)
     f = cfg["fit"]
     show = f["progress"] if progress is None else progress
     kw = fit_options(cfg)
+    # The outputs' solves compile on the second core while the fit compiles and runs.
+    precompile_outputs(problem)
     res = fit_multistart(problem, starts=f["starts"], progress=show, **kw)
     prof = None
     if f["profile_parameter"] is not None:

@@ -68,37 +68,38 @@ def _total_sigma(s, tau, kind):
 
 
 def concentration_predictions(
-    model: DrumModel, cells, options: SegregationOptions, bins=(), sampling=DEFAULT_SAMPLING
+    model: DrumModel,
+    cells,
+    options: SegregationOptions,
+    bins=(),
+    sampling=DEFAULT_SAMPLING,
+    solution=None,
 ):
     """Model C at the concentration rows described by ``cells`` = (s unique, η unique, row
     index into s, into η) and their ``bins``, as ``sampling`` observes it, and whether the
-    steady solve succeeded."""
+    steady solve succeeded; ``solution``, when already solved (batched over conditions),
+    replaces the solve."""
     from ..segregation import solve_steady
 
-    sol = solve_steady(model, options, throw=False)
+    sol = solve_steady(model, options, throw=False) if solution is None else solution
     vals = sampling.concentration(sol, model, cells, bins)
     return vals, sol.result == optx.RESULTS.successful
 
 
-def _batched_concentrations(models, conditions):
-    """Concentration predictions of several conditions with the same model structure, options,
-    sampling and table shapes, through one ``lax.map`` over the stacked conditions, so that
-    the steady solve is compiled once for all of them instead of once per condition."""
+def _batched_solves(models, options: SegregationOptions):
+    """The steady solves of several models of one structure on one grid, through one
+    ``lax.map`` over the stacked models: the solve is compiled once for all of them (it is
+    most of a concentration fit's compile time), whatever each condition's table holds."""
+    from ..segregation import solve_steady
+
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *models)
-    data = jax.tree.map(
-        lambda *a: jnp.stack([jnp.asarray(x) for x in a]),
-        *[(c.obs.concentration_cells, c.obs.concentration_bins) for c in conditions],
-    )
-    options, sampling = conditions[0].options, conditions[0].sampling
-    return jax.lax.map(
-        lambda md: concentration_predictions(md[0], md[1][0], options, md[1][1], sampling),
-        (stacked, data),
-    )
-
-
-def _structure(model, c):
-    shapes = tuple(np.shape(a) for a in (*c.obs.concentration_cells, *c.obs.concentration_bins))
-    return jax.tree.structure(model), c.options, c.sampling, shapes
+    sols = jax.lax.map(lambda m: solve_steady(m, options, throw=False), stacked)
+    out = []
+    for k in range(len(models)):
+        sol = jax.tree.map(lambda a, k=k: a[k], sols)
+        # The grid's layer count is a Python int, which the map turned into an array.
+        out.append(eqx.tree_at(lambda s: s.grid, sol, sol.grid._replace(n_active=options.n_active)))
+    return out
 
 
 def condition_predictions(
@@ -106,13 +107,13 @@ def condition_predictions(
     obs: Observations,
     options: SegregationOptions = DEFAULT_OPTIONS,
     offset=0.0,
-    concentration=None,
+    solution=None,
     delta_rule=ANALYSIS_DELTA,
     sampling=DEFAULT_SAMPLING,
 ):
     """Model values at every observation of one condition, in the order of ``obs.parts()``, and
-    whether the steady solve (if any) succeeded. ``concentration`` = (values, ok), when already
-    computed (batched over conditions), replaces the solve. ``delta_rule`` reads the model's δ
+    whether the steady solve (if any) succeeded. ``solution``, when already solved (batched
+    over conditions), replaces the solve. ``delta_rule`` reads the model's δ
     as the data's δ was read; ``sampling`` samples the model in the data's bins.
 
     With a repose-angle offset φ, velocity data are compared with the model velocity at the
@@ -125,12 +126,10 @@ def condition_predictions(
     if obs.delta:
         out.append(delta_rule(flow, jnp.asarray(obs.delta[0])))
     if obs.concentration:
-        if concentration is None:
-            concentration = concentration_predictions(
-                model, obs.concentration_cells, options, obs.concentration_bins, sampling
-            )
-        out.append(concentration[0])
-        ok = concentration[1]
+        vals, ok = concentration_predictions(
+            model, obs.concentration_cells, options, obs.concentration_bins, sampling, solution
+        )
+        out.append(vals)
     return out, ok
 
 
@@ -140,16 +139,14 @@ def condition_residuals(
     options: SegregationOptions = DEFAULT_OPTIONS,
     offset=0.0,
     tau=None,
-    concentration=None,
+    solution=None,
     delta_rule=ANALYSIS_DELTA,
     sampling=DEFAULT_SAMPLING,
 ):
     """Weighted residuals (model − data)/σ_tot of one condition, in the order of
     ``obs.parts()``; ``tau`` (one discrepancy per kind of ``KINDS``, default zero)."""
     tau = jnp.zeros(len(KINDS)) if tau is None else jnp.asarray(tau)
-    pred, ok = condition_predictions(
-        model, obs, options, offset, concentration, delta_rule, sampling
-    )
+    pred, ok = condition_predictions(model, obs, options, offset, solution, delta_rule, sampling)
     out = []
     for (kind, part), p in zip(obs.parts(), pred, strict=True):
         r = (p - jnp.asarray(part[-2])) / _total_sigma(part[-1], tau, kind)
@@ -255,19 +252,16 @@ def residuals(theta, args: FitArgs):
     par = problem.par
     vals = par.values(theta, args.fixed)
     models = [par.apply(vals, c.base, c.name)[0] for c in problem.conditions]
-    # Conditions with concentration data and one structure share one compiled solve.
+    # Conditions with concentration data, one model structure and one grid share one
+    # compiled solve.
     groups = {}
     for i, c in enumerate(problem.conditions):
         if c.obs.concentration:
-            groups.setdefault(_structure(models[i], c), []).append(i)
-    conc = {}
-    for idx in groups.values():
-        if len(idx) == 1:
-            continue
-        vals_c, ok_c = _batched_concentrations(
-            [models[i] for i in idx], [problem.conditions[i] for i in idx]
-        )
-        conc.update({i: (vals_c[k], ok_c[k]) for k, i in enumerate(idx)})
+            groups.setdefault((jax.tree.structure(models[i]), c.options), []).append(i)
+    solved = {}
+    for (_, options), idx in groups.items():
+        if len(idx) > 1:
+            solved.update(zip(idx, _batched_solves([models[i] for i in idx], options), strict=True))
     out = []
     for i, c in enumerate(problem.conditions):
         out.append(
@@ -277,7 +271,7 @@ def residuals(theta, args: FitArgs):
                 c.options,
                 par.repose_offset(vals, c.name),
                 args.tau,
-                conc.get(i),
+                solved.get(i),
                 c.delta_rule,
                 c.sampling,
             )

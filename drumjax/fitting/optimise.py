@@ -1,9 +1,12 @@
 """Minimising the fit objective and the uncertainties at the optimum.
 
 Optimisers: Levenberg-Marquardt (the default), L-BFGS and Adam, all through optimistix
-(``optx.least_squares``, ``optx.minimise`` with ``optx.LBFGS`` and ``optx.OptaxMinimiser``).
-Each runs as one compiled function of (θ₀, args): a new data set, start point or error-model
-update of the same problem structure reuses the compilation. With the ``discrepancy`` error
+(``optx.LevenbergMarquardt``, ``optx.minimise`` with ``optx.LBFGS`` and
+``optx.OptaxMinimiser``). Levenberg-Marquardt is driven step by step from Python, each step one
+compiled function of (θ, solver state, args) whose model Jacobian is materialised once by a
+vmapped forward pass; the minimisers run as one compiled loop of (θ₀, args). Either way a new
+data set, start point or error-model update of the same problem structure reuses the
+compilation. With the ``discrepancy`` error
 model, θ and τ_k of each observation kind are fitted jointly by maximum likelihood, as one
 least-squares problem (``residuals_with_discrepancy``).
 """
@@ -102,28 +105,6 @@ class FitResult:
         return self.chi2 / max(self.dof, 1)
 
 
-def _print_step(step, chi2, accepted, n_accepted):
-    if accepted:
-        print(
-            f"    step {int(step):4d}  chi2 {float(chi2):.6g}  "
-            f"({int(step) + 1 - int(n_accepted)} rejected so far)  {time.strftime('%H:%M:%S')}",
-            file=sys.stderr,
-            flush=True,
-        )
-
-
-def _verbose_lm(**kw):
-    # Stateless: the compiled solve is shared by every run, so it prints no run label or
-    # start time; the driver prints those around it.
-    jax.debug.callback(
-        _print_step,
-        kw["num_steps"][1],
-        2.0 * kw["loss_this_step"][1],
-        kw["steps_since_acceptance"][1] == 0,
-        kw["accepted_steps"][1],
-    )
-
-
 def _print_loss(step, chi2):
     if step % 50 == 0:
         print(
@@ -138,11 +119,94 @@ def _verbose_min(**kw):
     jax.debug.callback(_print_loss, step, 2.0 * kw["loss_this_step"][1])
 
 
-def _lm_impl(fn, theta0, args, solver, max_steps):
+def _dense_forward(fn, args):
+    """``fn(·, args)`` whose JVP materialises ∂r/∂θ once, by one vmapped forward pass, and
+    applies it as a matrix: LM's linearisation, its QR solve, its gradient (a transpose) and
+    the final Jacobian then reuse that matrix, instead of each tracing the model's tangent
+    (and, for the gradient, its transpose through the implicit solves) again."""
+
+    @jax.custom_jvp
+    def f(theta):
+        return fn(theta, args)
+
+    @f.defjvp
+    def f_jvp(primals, tangents):
+        (theta,), (dtheta,) = primals, tangents
+
+        def both(t):
+            r = fn(t, args)
+            return r, r
+
+        J, r = jax.jacfwd(both, has_aux=True)(theta)
+        return r, J @ dtheta
+
+    return f
+
+
+class _NoAux(eqx.Module):
+    """``fn(θ, args)`` as optimistix's solvers call it, (residuals, aux = None), with the model's
+    Jacobian materialised once per step (:func:`_dense_forward`)."""
+
+    fn: object = eqx.field(static=True)
+
+    def __call__(self, theta, args):
+        return _dense_forward(self.fn, args)(theta), None
+
+
+_TAGS = frozenset()
+
+
+def _lm_init_impl(fn, theta0, args, solver):
+    f_struct = jax.eval_shape(fn, theta0, args)
+    return solver.init(_NoAux(fn), theta0, args, {}, f_struct, None, _TAGS)
+
+
+def _lm_step_impl(fn, theta, state, args, solver):
+    """One Levenberg-Marquardt step of optimistix's solver, then its termination test on the
+    step's start point (as ``optx.least_squares`` runs them), the accepted point's χ², whether
+    this step was accepted, and the Jacobian and residuals there."""
     TRACES["lm"] += 1
-    sol = optx.least_squares(fn, solver, theta0, args=args, max_steps=max_steps, throw=False)
-    f_info = sol.state.f_info
-    return sol.value, sol.result, sol.stats["num_steps"], f_info.jac.as_matrix(), f_info.residual
+    g = _NoAux(fn)
+    new, state, _ = solver.step(g, theta, args, {}, state, _TAGS)
+    done, result = solver.terminate(g, theta, args, {}, state, _TAGS)
+    result = optx.RESULTS.where(jnp.all(jnp.isfinite(theta)), result, optx.RESULTS.nonfinite)
+    f_info = state.f_info
+    chi2 = jnp.sum(f_info.residual**2)
+    accepted = state.num_steps_since_acceptance == 0
+    return new, state, done, result, chi2, accepted, f_info.jac.as_matrix(), f_info.residual
+
+
+_lm_init = eqx.filter_jit(_lm_init_impl)
+_lm_step = eqx.filter_jit(_lm_step_impl)
+
+
+def _lm_run(fn, theta0, args, solver, max_steps, progress):
+    """optimistix's Levenberg-Marquardt driven step by step from Python: each step is one
+    compiled call (without host callbacks, so the compilation cache can store it), and the
+    progress line is printed between them. Returns (θ, result, steps, J, r) at the stop."""
+    with callback_free_checks():
+        state = _lm_init(fn, theta0, args, solver)
+        theta, steps, rejected = theta0, 0, 0
+        result, done = optx.RESULTS.successful, False
+        J = r = None
+        while steps < max_steps:
+            theta, state, done, result, chi2, accepted, J, r = _lm_step(
+                fn, theta, state, args, solver
+            )
+            steps += 1
+            rejected += not bool(accepted)
+            if progress and bool(accepted):
+                print(
+                    f"    step {steps - 1:4d}  chi2 {float(chi2):.6g}  ({rejected} rejected so far)"
+                    f"  {time.strftime('%H:%M:%S')}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            if bool(done) or result != optx.RESULTS.successful:
+                break
+    if result == optx.RESULTS.successful and not bool(done):
+        result = optx.RESULTS.nonlinear_max_steps_reached
+    return theta, result, steps, J, r
 
 
 def _min_impl(fn, theta0, args, solver, max_steps):
@@ -160,7 +224,6 @@ def _residuals_impl(fn, theta, args):
     return fn(theta, args)
 
 
-_lm_solve = eqx.filter_jit(_lm_impl)
 _min_solve = eqx.filter_jit(_min_impl)
 _residuals = eqx.filter_jit(_residuals_impl)
 
@@ -203,13 +266,8 @@ def _optimise(fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate,
     the covariance and the report need no second compiled function); the minimisers give
     J = None."""
     if optimizer == "lm":
-        solver = optx.LevenbergMarquardt(
-            rtol=rtol, atol=atol, verbose=_verbose_lm if progress else False
-        )
-        # Callback-free, so that the compiled loop can be stored in the compilation cache.
-        with callback_free_checks():
-            th, res, steps, J, r = _lm_solve(fn, theta0, args, solver, max_steps)
-        steps = int(steps)
+        solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+        th, res, steps, J, r = _lm_run(fn, theta0, args, solver, max_steps, progress)
         ok, why = _why(res, max_steps, "Levenberg-Marquardt")
         dec = newton_decrement(J, r)
         if res == optx.RESULTS.nonlinear_max_steps_reached and dec <= DECREMENT_TOL:

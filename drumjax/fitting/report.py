@@ -21,6 +21,7 @@ __all__ = [
     "fit_record",
     "predicted_table",
     "write_fit_outputs",
+    "precompile_outputs",
     "apply_params",
     "read_params",
     "band",
@@ -167,6 +168,29 @@ def sampling_labels(problem: Problem) -> dict:
             )
         out[c.name] = kinds
     return out
+
+
+def precompile_outputs(problem: Problem, factor: int = 2):
+    """Start compiling, on a background thread, the steady solves that writing a fit's outputs
+    needs: each concentration condition's grid (the figures) and that grid refined
+    ``factor`` times (:func:`discretisation_check`), once per model structure and grid. They
+    depend on the problem's structure only, so they compile while the fit runs instead of
+    after it. Returns the thread, or None where nothing needs a solve."""
+    from ..compile_cache import compile_in_background
+    from ..segregation import lower_steady
+
+    models = problem.models(jnp.asarray(problem.par.theta0(), float))
+    lowered, seen = [], set()
+    for c in problem.conditions:
+        if not c.obs.concentration:
+            continue
+        m = models[c.name]
+        for opts in (c.options, c.options.refined(factor)):
+            key = (jax.tree.structure(m), opts)
+            if key not in seen:
+                seen.add(key)
+                lowered.append(lower_steady(m, opts))
+    return compile_in_background(lowered) if lowered else None
 
 
 def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):

@@ -34,6 +34,7 @@ from .steady import (
     SegregationSolution,
     check_solution,
     linear_solvers,
+    lower_steady,
     residual_history,
     solve_steady,
 )
@@ -77,6 +78,7 @@ __all__ = [
     "residual_history",
     "segregation_index",
     "solve_steady",
+    "lower_steady",
     "solve_transient",
     "steady_outputs",
 ]

@@ -20,6 +20,7 @@ __all__ = [
     "SegregationError",
     "SegregationSolution",
     "solve_steady",
+    "lower_steady",
     "check_solution",
     "residual_history",
     "linear_solvers",
@@ -174,6 +175,14 @@ def solve_steady(
             f"step from the start) {_fmt_hist(hist)}"
         )
     return out
+
+
+def lower_steady(model: DrumModel, options: SegregationOptions | None = None):
+    """The compiled program of :func:`solve_steady` (default start) for this model structure and
+    these options, traced and lowered but not compiled: its ``.compile()`` ahead of the first
+    call (for example on another thread) saves that call the compilation."""
+    opts = options or DEFAULT_OPTIONS
+    return _solve.lower(model, jnp.full(opts.shape, model.material.fines_fraction), opts)
 
 
 @eqx.filter_jit
