@@ -1,7 +1,7 @@
 """JAX's persistent compilation cache for drumjax runs.
 
-A fit compiles its Levenberg–Marquardt loop through the implicit solve once per problem
-structure, which on 2 CPU cores takes 1.5–4 minutes; the compiled executable depends only on
+A fit compiles its Levenberg–Marquardt step through the implicit solve once per problem
+structure, which on 2 CPU cores takes 0.5–1.5 minutes; the compiled executable depends only on
 that structure (shapes, options, jax version), not on the data or the start values, so a second
 process with the same structure can load it from disk instead. The ``drumjax`` command turns
 the cache on; a script or notebook calls :func:`enable_compilation_cache` itself.

@@ -17,6 +17,7 @@ import functools
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -260,11 +261,24 @@ def newton_decrement(J, r):
     return float(g @ np.linalg.lstsq(J.T @ J, g, rcond=None)[0])
 
 
+class _Run(NamedTuple):
+    """One optimiser run: θ at the stop, steps, model evaluations, whether it converged and
+    why, and (LM only; None and NaN for the minimisers) the Jacobian and residuals of its last
+    linearisation, at θ, with their Gauss-Newton decrement."""
+
+    theta: np.ndarray
+    steps: int
+    evaluations: int
+    converged: bool
+    why: str
+    jacobian: np.ndarray | None
+    residuals: np.ndarray
+    decrement: float = float("nan")
+
+
 def _optimise(fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate, progress):
-    """One run of the optimiser at fixed args; returns (θ, steps, evaluations, converged,
-    why, J, r): LM gives the Jacobian and residuals of its own last linearisation, at θ (so
-    the covariance and the report need no second compiled function); the minimisers give
-    J = None."""
+    """One run of the optimiser at fixed args (a :class:`_Run`): LM's Jacobian comes from its
+    own last step, so the covariance and the report need no second compiled function."""
     if optimizer == "lm":
         solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
         th, res, steps, J, r = _lm_run(fn, theta0, args, solver, max_steps, progress)
@@ -282,7 +296,7 @@ def _optimise(fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate,
                     "objective's round-off)"
                 ),
             )
-        return th, steps, steps + 1, ok, why, J, np.asarray(r)
+        return _Run(np.asarray(th), steps, steps + 1, ok, why, np.asarray(J), np.asarray(r), dec)
     verbose = _verbose_min if progress else False
     if optimizer == "lbfgs":
         solver = optx.LBFGS(rtol=rtol, atol=atol, verbose=verbose)
@@ -290,7 +304,8 @@ def _optimise(fn, args, theta0, optimizer, rtol, atol, max_steps, learning_rate,
         solver = optx.OptaxMinimiser(_adam(float(learning_rate)), rtol, atol, verbose=verbose)
     th, res, steps = _min_solve(fn, theta0, args, solver, max_steps)
     ok, why = _why(res, max_steps, optimizer)
-    return th, int(steps), int(steps) + 1, ok, why, None, np.asarray(_residuals(fn, th, args))
+    r = np.asarray(_residuals(fn, th, args))
+    return _Run(np.asarray(th), int(steps), int(steps) + 1, ok, why, None, r)
 
 
 def _say(progress, label, msg):
@@ -309,8 +324,8 @@ def _bound_rule(run, args, first, kinds, p, progress, label):
     ``BOUND_FRACTION`` of its unit is set to zero and held, and the fit is rerun from where it
     stopped; a held τ_k whose one-dimensional ML value at the rerun's θ (``ml_discrepancy``)
     lies above the bound after all is released and the fit run once more. Returns the last
-    run and the kinds held at zero."""
-    th, steps, evals, ok, why, J, r = first
+    run (steps and evaluations summed over the runs) and the kinds held at zero."""
+    th, steps, evals = first.theta, first.steps, first.evaluations
     t = np.asarray(th)[p:]
     held = [k for k, tk in zip(kinds, t, strict=True) if abs(np.sinh(tk)) < BOUND_FRACTION]
     if not held:
@@ -332,10 +347,10 @@ def _bound_rule(run, args, first, kinds, p, progress, label):
             f"the {', '.join(held)} discrepancy is at its bound tau = 0: held there, and the "
             "fit rerun from where it stopped ...",
         )
-        th, s2, e2, ok, why, J, r = run(held_args, jnp.asarray(theta))
-        steps, evals = steps + s2, evals + e2
+        last = run(held_args, jnp.asarray(theta))
+        th, steps, evals = last.theta, steps + last.steps, evals + last.evaluations
         # Held kinds have τ = 0, so their data residuals are (model − data)/σ.
-        e = np.asarray(r)[:n_data] * sigma
+        e = np.asarray(last.residuals)[:n_data] * sigma
         release = {}
         for k in held:
             rows = row_kind == k
@@ -350,13 +365,14 @@ def _bound_rule(run, args, first, kinds, p, progress, label):
             th[p + kinds.index(k)] = np.arcsinh(tau_k / scale[KINDS.index(k)])
         held = [k for k in held if k not in release]
         if not held:
-            th, s2, e2, ok, why, J, r = run(args, jnp.asarray(th))
-            steps, evals = steps + s2, evals + e2
+            last = run(args, jnp.asarray(th))
+            th, steps, evals = last.theta, steps + last.steps, evals + last.evaluations
             break
+    why = last.why
     if held:
         why += f"; the {', '.join(held)} discrepancy held at its bound tau = 0"
     _say(progress, label, f"{why} after {steps} steps in all")
-    return (th, steps, evals, ok, why, J, r), tuple(held)
+    return last._replace(steps=steps, evaluations=evals, why=why), tuple(held)
 
 
 def fit(
@@ -397,8 +413,8 @@ def fit(
         progress,
         label,
         f"{n_data} observations, {len(names)} parameters, {optimizer}, error model "
-        f"{error_model}; the first fit of a problem structure compiles its residuals and "
-        "optimiser (up to 2 min for flow data, 2-3 min with concentration, on 2 cores) ...",
+        f"{error_model}; the first fit of a problem structure compiles its optimiser step "
+        "(0.5-1.5 min on 2 cores; a later run loads it from the compilation cache) ...",
     )
     t0 = time.perf_counter()
     p = len(names)
@@ -421,15 +437,12 @@ def fit(
         learning_rate=learning_rate,
         progress=progress,
     )
-    th, steps, evals, ok, why, J, r = run(args, theta0)
-    _say(progress, label, f"{why} after {steps} steps ({time.perf_counter() - t0:.1f} s)")
+    out = run(args, theta0)
+    _say(progress, label, f"{out.why} after {out.steps} steps ({time.perf_counter() - t0:.1f} s)")
     held = ()
     if error_model == "discrepancy":
-        (th, steps, evals, ok, why, J, r), held = _bound_rule(
-            run, args, (th, steps, evals, ok, why, J, r), kinds, p, progress, label
-        )
-    th = np.asarray(th)
-    decrement = float("nan") if J is None else newton_decrement(J, r)
+        out, held = _bound_rule(run, args, out, kinds, p, progress, label)
+    th, steps, evals, ok, why, J, r, decrement = out
     tau_se = {}
     if error_model == "discrepancy":
         if J is None:
