@@ -198,8 +198,7 @@ class FlowModel(eqx.Module):
         """δ as the analysis reads it from u(y) (m): the deepest y where |u - u_r| exceeds
         ``threshold`` |u_r|, u_r = -ω(h+y) the rigid rotation. Shallower than δ(x) for a rigid
         passive region, deeper where a creep's lag exceeds the threshold (paper_notes.md §14)."""
-        x = jnp.asarray(x, dtype=float)
-        return jnp.vectorize(lambda a: self._departure(a, threshold, n_scan, n_bisect))(x)
+        return _departure_depths(self, jnp.asarray(x, dtype=float), threshold, n_scan, n_bisect)
 
     def _departure(self, x, threshold, n_scan, n_bisect):
         g = self.geometry
@@ -339,6 +338,14 @@ def make_flow(
         bool(surface_floor),
         creep,
     )
+
+
+@eqx.filter_jit
+def _departure_depths(flow, x, threshold, n_scan, n_bisect):
+    # Compiled: the scan and bisection are hundreds of small operations per point, which an
+    # eager call (predict's tables, the report) would dispatch one by one; under an outer
+    # transformation it is inlined.
+    return jnp.vectorize(lambda a: flow._departure(a, threshold, n_scan, n_bisect))(x)
 
 
 def check_flow(flow: FlowModel, n: int = 2001) -> None:
