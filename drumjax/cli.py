@@ -431,14 +431,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Run one verb; returns the exit status (0, 2 for bad input, 3 for a failed computation)."""
-    from .compile_cache import enable_compilation_cache
+    from .compile_cache import default_cache_dir, enable_compilation_cache
     from .errors import ComputationError, InputError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     say = _Progress(args.quiet)
     # A second run of the same problem structure loads its compiled fit instead of recompiling.
-    enable_compilation_cache()
+    wanted = default_cache_dir()
+    if wanted is not None and enable_compilation_cache() is None:
+        print(
+            f"drumjax {args.command}: note: the compilation cache folder {wanted} cannot be made "
+            "or written; compiling without it (set DRUMJAX_CACHE_DIR to another folder, or to "
+            "off)",
+            file=sys.stderr,
+        )
     try:
         return args.func(args, say)
     except InputError as exc:

@@ -123,3 +123,18 @@ def test_a_solve_compiled_in_the_background_is_not_compiled_again():
         mon.unregister_event_duration_listener(listen)
     np.testing.assert_allclose(sol.concentration, other.concentration, atol=1e-9)
     assert jax.numpy.all(sol.concentration >= 0)
+
+
+def test_the_command_says_when_its_cache_folder_cannot_be_used(monkeypatch, tmp_path, capsys):
+    from drumjax.cli import main
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("DRUMJAX_CACHE_DIR", str(blocker / "cache"))
+    assert main(["fit", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert f"the compilation cache folder {blocker / 'cache'} cannot be made" in err
+    assert "Traceback" not in err
+    monkeypatch.setenv("DRUMJAX_CACHE_DIR", "off")
+    assert main(["fit", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert "compilation cache" not in capsys.readouterr().err
