@@ -196,13 +196,16 @@ def test_gradients_jit_and_vmap_of_the_bin_averages(dem):
     xv, yv = (jnp.asarray(a) for a in obs.velocity[:2])
     sm = BinAverages(exclusion=True)
 
-    def f(u_m):
+    def f(u_m, rows=slice(None)):
+        # ``rows``: all of each table, or an index array of some of them.
         flow = eqx.tree_at(lambda fl: fl.surface_velocity.u_m, m.flow, u_m)
         mm = eqx.tree_at(lambda q: q.flow, m, flow)
+        vb = tuple(jnp.asarray(b)[rows] for b in obs.velocity_bins)
+        sb = tuple(jnp.asarray(b)[rows] for b in obs.surface_bins)
         return jnp.concatenate(
             [
-                sm.velocity(mm, xv, yv, obs.velocity_bins, 0.01),
-                sm.surface(mm, jnp.asarray(obs.surface[0]), obs.surface_bins, 0.01),
+                sm.velocity(mm, xv[rows], yv[rows], vb, 0.01),
+                sm.surface(mm, jnp.asarray(obs.surface[0])[rows], sb, 0.01),
             ]
         )
 
@@ -210,12 +213,13 @@ def test_gradients_jit_and_vmap_of_the_bin_averages(dem):
     # difference clear of its jump in curvature.
     u0, h = 0.18, 1e-7
     # Compiled: op-by-op dispatch of the quadrature is what makes this test slow; one eager
-    # call checks that jit changes nothing.
+    # call, on a few rows of each table, checks that jit changes nothing.
     f_j = jax.jit(f)
     fd = (f_j(u0 + h) - f_j(u0 - h)) / (2 * h)
     g = jax.jit(jax.jacfwd(f))(u0)
     assert np.allclose(g, fd, rtol=1e-6, atol=1e-8)
-    assert np.allclose(f_j(u0), f(u0), rtol=1e-12)
+    few = jnp.arange(0, 20, 6)
+    assert np.allclose(jax.jit(f)(u0, few), f(u0, few), rtol=1e-12)
     batch = jax.jit(jax.vmap(f))(jnp.asarray([0.16, 0.18]))
     assert np.allclose(batch[1], f_j(0.18), rtol=1e-12)
 
