@@ -93,13 +93,19 @@ def _batched_solves(models, options: SegregationOptions):
     from ..segregation import solve_steady
 
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *models)
-    sols = jax.lax.map(lambda m: solve_steady(m, options, throw=False), stacked)
-    out = []
-    for k in range(len(models)):
-        sol = jax.tree.map(lambda a, k=k: a[k], sols)
-        # The grid's layer count is a Python int, which the map turned into an array.
-        out.append(eqx.tree_at(lambda s: s.grid, sol, sol.grid._replace(n_active=options.n_active)))
-    return out
+    static = []
+
+    def one(m):
+        # The map carries arrays only; the rest of the solution (the grid's layer count, the
+        # options) is put back on each condition's slice.
+        dynamic, rest = eqx.partition(solve_steady(m, options, throw=False), eqx.is_array)
+        static.append(rest)
+        return dynamic
+
+    sols = jax.lax.map(one, stacked)
+    return [
+        eqx.combine(jax.tree.map(lambda a, k=k: a[k], sols), static[0]) for k in range(len(models))
+    ]
 
 
 def condition_predictions(

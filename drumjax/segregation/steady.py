@@ -133,6 +133,11 @@ def _solve(model, y0, options: SegregationOptions):
     return SegregationSolution(c, grid, steps, result, jnp.max(jnp.abs(r)), mass_err, options)
 
 
+def _well_mixed(model, options: SegregationOptions):
+    """The default start of the steady solve: C = C_f0 in every cell."""
+    return jnp.full(options.shape, model.material.fines_fraction)
+
+
 def solve_steady(
     model: DrumModel,
     options: SegregationOptions | None = None,
@@ -151,7 +156,7 @@ def solve_steady(
     error); without, check ``result``.
     """
     opts = (options or DEFAULT_OPTIONS).replace(**changes)
-    c0 = jnp.full(opts.shape, model.material.fines_fraction) if y0 is None else jnp.asarray(y0)
+    c0 = _well_mixed(model, opts) if y0 is None else jnp.asarray(y0)
     if c0.shape != opts.shape:
         raise InputError(f"y0 has shape {c0.shape}; the grid needs {opts.shape}")
     out = _solve(model, c0, opts)
@@ -182,7 +187,7 @@ def lower_steady(model: DrumModel, options: SegregationOptions | None = None):
     these options, traced and lowered but not compiled: its ``.compile()`` ahead of the first
     call (for example on another thread) saves that call the compilation."""
     opts = options or DEFAULT_OPTIONS
-    return _solve.lower(model, jnp.full(opts.shape, model.material.fines_fraction), opts)
+    return _solve.lower(model, _well_mixed(model, opts), opts)
 
 
 @eqx.filter_jit
