@@ -403,3 +403,66 @@ def test_interface_value_is_exact_on_the_zero_flux_logistic(model):
     last = np.asarray(sol.concentration[:, GRID["n_active"] - 1])
     # Percolation piles fines against the interface: the edge value lies above the last cell's.
     assert np.all(ci >= last) and np.all(ci <= 1.0)
+
+
+def _creeping(model, slip, frac=0.25):
+    return eqx.tree_at(
+        lambda m: m.flow.creep,
+        model,
+        dj.PassiveCreep(jnp.asarray(slip), jnp.asarray(frac)),
+        is_leaf=lambda x: x is None,
+    )
+
+
+def _sheared_divergence(model, c):
+    """Net inflow by percolation and diffusion alone: both closures scale with their
+    prefactors and ℓ = D/v_p (so the grid) does not change when both double."""
+    res = make_residual(constrained=False, **G16)
+    twice = eqx.tree_at(
+        lambda m: (m.percolation.prefactor, m.diffusion.prefactor),
+        model,
+        (2.0 * model.percolation.prefactor, 2.0 * model.diffusion.prefactor),
+    )
+    return np.asarray(res(c, twice) - res(c, model))
+
+
+def test_a_creeping_bed_carries_percolation_and_diffusion_below_the_interface(model):
+    """With a rigid passive region no fines cross δ but by advection; a creep shears the bed
+    below δ, and the closures, which follow the local shear rate, act there too. Every flux
+    is still a difference across a face: the cell balances sum to zero."""
+    na = G16["n_active"]
+    c = jnp.asarray(np.random.default_rng(0).uniform(0.05, 0.95, (16, 8)))
+    rigid = _sheared_divergence(model, c)
+    assert np.all(rigid[:, na:] == 0.0)
+    creeping = _creeping(model, 0.3)
+    crept = _sheared_divergence(creeping, c)
+    assert np.abs(crept[:, na:]).max() > 1e-3 * np.abs(crept[:, :na]).max()
+    net = make_residual(constrained=False, **G16)(c, creeping)
+    assert abs(float(jnp.sum(net))) < 1e-15 * float(jnp.sum(jnp.abs(net)))
+
+
+def test_a_vanishing_creep_gives_the_rigid_steady_state(model):
+    rigid = solve_steady(model, **GRID)
+    crept = solve_steady(_creeping(model, 1e-9), **GRID)
+    assert abs(float(crept.mass_error)) < 1e-12
+    np.testing.assert_allclose(
+        np.asarray(crept.concentration), np.asarray(rigid.concentration), atol=1e-6
+    )
+    # A real creep moves fines below δ: the steady field changes.
+    strong = solve_steady(_creeping(model, 0.4), **GRID).concentration
+    assert np.abs(np.asarray(strong) - np.asarray(rigid.concentration)).max() > 0.01
+
+
+def test_implicit_gradient_in_the_creep_matches_fd(model):
+    def loss(p):
+        slip, frac = p
+        c = solve_steady(_creeping(model, slip, frac), **G16).concentration
+        return jnp.sum(c**2 * model.geometry.bed_area)
+
+    p = jnp.array([0.3, 0.25])
+    g = np.asarray(jax.jit(jax.grad(loss))(p))
+    f = jax.jit(loss)
+    for i in range(2):
+        e = jnp.zeros(2).at[i].set(1e-5)
+        fd = (float(f(p + e)) - float(f(p - e))) / 2e-5
+        assert g[i] == pytest.approx(fd, rel=1e-5)

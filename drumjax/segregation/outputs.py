@@ -46,11 +46,18 @@ def logistic_extrapolation(c, distance, ell):
 def interface_value(sol: SegregationSolution, model: DrumModel):
     """C at y = δ(x)⁻ per column (nx,): the last active cell's value carried to the interface
     by the interface condition v_p C(1 - C) = D ∂C/∂y (no percolation-diffusion flux into the
-    rigid region), i.e. logit C rising at 1/ℓ, ℓ = D/v_p. Second order in the cell size."""
+    rigid region), i.e. logit C rising at 1/ℓ, ℓ = D/v_p. Second order in the cell size.
+    Under a creeping passive region fines percolate and diffuse across δ, C is continuous
+    there, and the value is interpolated between the cells either side."""
     g = sol.grid
     na = g.n_active
     c = sol.concentration[:, na - 1]
-    return logistic_extrapolation(c, _interface_depth(g) - g.yc[:, na - 1], layer_length(model))
+    depth = _interface_depth(g)
+    if model.flow.creep is not None:
+        y0, y1 = g.yc[:, na - 1], g.yc[:, na]
+        w = (depth - y0) / (y1 - y0)
+        return (1.0 - w) * c + w * sol.concentration[:, na]
+    return logistic_extrapolation(c, depth - g.yc[:, na - 1], layer_length(model))
 
 
 def _interface_depth(g: BedGrid):

@@ -2,8 +2,10 @@
 
 Advective face fluxes are differences of the stream function ψ at each face's end vertices,
 so every cell's volume balance closes to round-off and a uniform field is an exact steady
-state. Percolation plus diffusion cross the faces inside the active layer with the
-exponentially fitted flux; none crosses the interface or the wall.
+state. Percolation plus diffusion cross the faces where the bed shears, with the exponentially
+fitted flux: inside the active layer, and with a creeping passive region inside the creep as
+well (the closures follow the local shear rate there too); none crosses the wall, nor the
+interface of a rigid passive region.
 """
 
 from __future__ import annotations
@@ -47,8 +49,14 @@ def residual(c, model: DrumModel, options: SegregationOptions, constrained: bool
     fy = (psi[:-1, :] - psi[1:, :])[:, 1:-1]  # (nx, ny-1)
     cy = scheme.face_values(c, fy, 1, (lo_ok, hi_ok), (k - 1 >= na)[:, None])
     adv_y = fy * cy
-    # Percolation + diffusion on faces strictly inside the active layer.
-    shear = model.flow.shear_rate(g.xc, g.yc)
+    # Percolation + diffusion where the bed shears: strictly inside the active layer, or with a
+    # creep on every interior face (D and v_p then fade with the creep's shear below δ).
+    yc = g.yc
+    if model.flow.creep is not None:
+        # Near the chord ends a passive cell's centre can lie above δ at its own x (the
+        # interface is straight between vertices): it takes the creep's shear at δ there.
+        yc = jnp.where(is_active[None, :], yc, jnp.maximum(yc, model.flow.delta(g.xc)))
+    shear = model.flow.shear_rate(g.xc, yc)
     dc = model.diffusion(shear)
     ell_inv = 1.0 / layer_length(model)
     dy = g.yc[:, 1:] - g.yc[:, :-1]
@@ -57,7 +65,7 @@ def residual(c, model: DrumModel, options: SegregationOptions, constrained: bool
     # Double where: the passive region has D = 0, and 0/0 there must not reach gradients.
     d_face = jnp.where(pos, 2.0 * dc[:, 1:] * dc[:, :-1] / jnp.where(pos, dsum, 1.0), 0.0)
     sg = fitted_flux(c[:, :-1], c[:, 1:], d_face, dy, ell_inv * dy)
-    inside = (k < na)[None, :]
+    inside = (k < (ny if model.flow.creep is not None else na))[None, :]
     dxf = xv[1:] - xv[:-1]
     flux_y = adv_y + jnp.where(inside, sg * dxf[:, None], 0.0)
     top = boundary.surface_flux(c[:, 0], dc[:, 0], g.yc[:, 0], ell_inv, dxf)[:, None]
