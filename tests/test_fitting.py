@@ -303,8 +303,9 @@ def test_recovery_from_a_richer_flow_on_a_finer_grid_and_its_bias():
     the flow discrepancies go to their bound τ = 0; k_p carries the default grid's
     discretisation bias, which the refined-grid check measures: its first-order refined
     estimate is within 1.5σ of the truth. From a creeping bed (ε = 0.2, λ = 0.25), which the
-    rigid fit cannot represent, u_m is still recovered, but Λ is biased low and k_p high, by
-    the amounts docs/fitting.md reports."""
+    rigid fit cannot represent, u_m is still recovered and Λ is biased low, by the amounts
+    docs/fitting.md reports; k_p is not biased by the creep, since the fines percolate
+    through the creep's shear in the truth as in the data."""
     from drumjax.fitting.report import discretisation_check
 
     base = _base()
@@ -352,7 +353,7 @@ def test_recovery_from_a_richer_flow_on_a_finer_grid_and_its_bias():
     lam = np.array([r.values[n] for n in r.names[:5]])
     assert np.all(LAM - lam > 0.01) and np.all(LAM - lam < 0.1) and np.mean(LAM - lam) > 0.03
     kp_refined = shift["creeping"]["percolation_prefactor"]["refined_estimate"]
-    assert 1.15 < kp_refined / 0.7 < 1.6 and zc["percolation_prefactor"] > 2
+    assert abs(kp_refined - 0.7) < 1.5 * r.stderr["percolation_prefactor"]
 
 
 def test_concentration_residual_jacobian_matches_central_differences():
