@@ -147,10 +147,19 @@ def make_output_fn(base: DrumModel, names, lambda_knots, options):
 
 def _outputs_and_jacobian(base, v, rest, names, lambda_knots, options, gradients):
     f = make_output_fn(base, names, lambda_knots, options)
-    y = f(v, rest)
     if not gradients:
+        y = f(v, rest)
         return y, jnp.zeros((y.shape[0], 0), y.dtype)
-    return y, jax.jacrev(f)(v, rest)
+
+    def both(a):
+        y = f(a, rest)
+        return y, y
+
+    # One primal solve, and whichever mode needs fewer tangent solves through it: forward for
+    # fewer inputs than outputs, else reverse (one adjoint solve per output).
+    jac = jax.jacfwd if v.shape[0] <= len(OUTPUTS) + 1 else jax.jacrev
+    J, y = jac(both, has_aux=True)(v)
+    return y, J
 
 
 # Module-level compiled functions: the base model is a traced argument, not a closed-over
@@ -170,8 +179,9 @@ def sensitivities(
     base: DrumModel, names=None, lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9), options=None, inputs=None
 ):
     """Outputs, Jacobian ∂y/∂θ and elasticities d ln y / d ln θ at ``inputs`` (default: the
-    base model's), for the inputs ``names`` (default: all). Reverse mode: one adjoint solve per
-    output. Raises RuntimeError if the steady solve fails."""
+    base model's), for the inputs ``names`` (default: all). Forward mode for fewer inputs than
+    outputs, else reverse mode (one adjoint solve per output); either way through the implicit
+    steady solve. Raises RuntimeError if the steady solve fails."""
     x = base_inputs(base, lambda_knots) if inputs is None else dict(inputs)
     names = tuple(x) if names is None else tuple(names)
     unknown = [n for n in names if n not in x]

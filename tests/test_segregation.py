@@ -460,9 +460,10 @@ def test_implicit_gradient_in_the_creep_matches_fd(model):
         return jnp.sum(c**2 * model.geometry.bed_area)
 
     p = jnp.array([0.3, 0.25])
-    g = np.asarray(jax.jit(jax.grad(loss))(p))
-    f = jax.jit(loss)
+    # One compiled function for the gradient and the differences' values.
+    vg = jax.jit(jax.value_and_grad(loss))
+    g = np.asarray(vg(p)[1])
     for i in range(2):
         e = jnp.zeros(2).at[i].set(1e-5)
-        fd = (float(f(p + e)) - float(f(p - e))) / 2e-5
+        fd = (float(vg(p + e)[0]) - float(vg(p - e)[0])) / 2e-5
         assert g[i] == pytest.approx(fd, rel=1e-5)
