@@ -51,6 +51,7 @@ GROUPS = (
     "fill",
     "u_law_fill",
     "creep",
+    "prefactor_froude",
 )
 
 

@@ -4,7 +4,9 @@ The surface velocity at mid-chord, u_m, is written as a power law of the volume 
 rigidly turning passive region returns across the mid-chord, q = ω L² / 2 (m²/s; by Eq. 5 it
 equals the active layer's flux there). q carries the drum speed, radius and fill in one
 kinematic variable, so a law fitted across conditions predicts u_m at a new one. The shape
-along the chord is the paper's Fig. 9 curve. SI units throughout.
+along the chord is the paper's Fig. 9 curve. The closure prefactors k_D and k_p may follow
+power laws in the rotational Froude number Fr = ω²R/g (:func:`froude_factor`). SI units
+throughout.
 """
 
 from __future__ import annotations
@@ -13,15 +15,23 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .geometry import DrumGeometry
+from .geometry import DrumGeometry, froude_number
 from .profiles import PaperSurfaceVelocity
 
-__all__ = ["SurfaceVelocityLaw", "Q_REF_M2_S", "FILL_REF"]
+__all__ = ["SurfaceVelocityLaw", "Q_REF_M2_S", "FILL_REF", "FROUDE_REF", "froude_factor"]
 
 #: Reference flux of the law (m²/s): a 0.1 m drum at about 10 rpm and a quarter fill.
 Q_REF_M2_S = 1.0e-3
 #: Reference fill fraction of the law's optional fill factor.
 FILL_REF = 0.25
+#: Reference Froude number of the prefactor laws (a 0.1 m drum at about 13 rpm).
+FROUDE_REF = 0.01
+
+
+def froude_factor(geometry: DrumGeometry, omega, exponent):
+    """(Fr / Fr_ref)^a with Fr = ω²R/g (-): the factor by which a closure prefactor fitted as
+    k (Fr/Fr_ref)^a changes with the drum speed and radius."""
+    return (froude_number(omega, geometry.radius) / FROUDE_REF) ** exponent
 
 
 class SurfaceVelocityLaw(eqx.Module):

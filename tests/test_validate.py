@@ -278,3 +278,58 @@ def test_prediction_bands_widen_away_from_the_fitted_speeds(law_fit):
     # is smallest between them and grows outside.
     assert rel[3.0] > rel[7.24] and rel[30.0] > rel[14.51]
     assert rel[10.0] < max(rel[7.24], rel[14.51])
+
+
+def test_froude_laws_scale_the_prefactors_at_every_condition():
+    """With the group "prefactor_froude" freed, k = k_ref (Fr/Fr_ref)^a for k_D and k_p, in
+    each condition's own Fr = ω²R/g and at a new condition; without it, no such parameters."""
+    import equinox as eqx
+
+    from drumjax import load_model
+    from drumjax.fitting import FROUDE_NAMES, Parametrisation
+    from drumjax.transfer import FROUDE_REF
+
+    model, _ = load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    geo = DrumGeometry(0.05, 0.26)
+    conds = [
+        (k, eqx.tree_at(lambda m: m.flow, model, make_flow(geo, w, 0.8, 0.15, True)))
+        for k, w in (("a", 1.5), ("b", 0.75))
+    ]
+    free = ("Lambda", "u_s", "diffusion_prefactor", "percolation_prefactor")
+    plain = build_parametrisation(conds, surface="law", free=free)
+    assert not set(FROUDE_NAMES) & {p.name for p in plain.params}
+    par = build_parametrisation(conds, surface="law", free=(*free, "prefactor_froude"))
+    assert set(FROUDE_NAMES) <= set(par.names())
+    vals = par.values(par.theta0())
+    # The start is a = 0: the prefactors are the base's, at every condition.
+    for c, m in conds:
+        got = par.apply(vals, m, c)[0]
+        assert float(got.diffusion.prefactor) == pytest.approx(float(vals["diffusion_prefactor"]))
+    vals = {**vals, FROUDE_NAMES[0]: jnp.asarray(0.5), FROUDE_NAMES[1]: jnp.asarray(-0.3)}
+    new = eqx.tree_at(lambda m: m.flow, model, make_flow(geo, 3.0, 0.8, 0.15, True))
+    for c, m in (*conds, (None, new)):
+        got, applied = par.apply(vals, m, c)
+        fr = float(m.flow.omega) ** 2 * 0.05 / 9.81 / FROUDE_REF
+        assert set(FROUDE_NAMES) <= set(applied)
+        assert float(got.diffusion.prefactor) == pytest.approx(
+            float(vals["diffusion_prefactor"]) * fr**0.5, rel=1e-12
+        )
+        assert float(got.percolation.prefactor) == pytest.approx(
+            float(vals["percolation_prefactor"]) * fr**-0.3, rel=1e-12
+        )
+    # params.json's parametrisation applies them the same way.
+    back = Parametrisation.from_dict(par.to_dict())
+    a = par.apply(vals, new, None)[0].percolation.prefactor
+    assert float(back.apply(vals, new, None)[0].percolation.prefactor) == float(a)
+
+
+def test_froude_laws_need_concentration_data(tmp_path, capsys):
+    text = MAIN_JOB.read_text().replace("../", str(MAIN_JOB.parents[1]) + "/")
+    text = re.sub(r"^use = .*$", 'use = ["velocity", "surface", "delta"]', text, flags=re.M)
+    text = text.replace("[fit]\n", '[fit]\nfree = ["Lambda", "u_s", "prefactor_froude"]\n', 1)
+    cfg = tmp_path / "fr.toml"
+    cfg.write_text(text)
+    assert main(["fit", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "prefactor_froude only acts on concentration" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()

@@ -42,7 +42,14 @@ from .optimise import (
     profile_likelihood,
     start_points,
 )
-from .parameters import GROUPS, LAW_NAMES, Param, Parametrisation, build_parametrisation
+from .parameters import (
+    FROUDE_NAMES,
+    GROUPS,
+    LAW_NAMES,
+    Param,
+    Parametrisation,
+    build_parametrisation,
+)
 from .report import (
     FIT_FILES,
     apply_params,
@@ -68,6 +75,7 @@ __all__ = [
     "BinAverages",
     "PointValues",
     "LAW_NAMES",
+    "FROUDE_NAMES",
     "VALIDATE_FILES",
     "fit_options",
     "predict_left_out",

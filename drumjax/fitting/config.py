@@ -174,7 +174,8 @@ def load_fit_problem(path):
     if f["fixed"] is None:
         f["fixed"] = []
     if not conc:
-        bad = [e for e in f["free"] if e in ("diffusion_prefactor", "percolation_prefactor")]
+        acting = ("diffusion_prefactor", "percolation_prefactor", "prefactor_froude")
+        bad = [e for e in f["free"] if e in acting]
         if bad:
             raise ConfigError(
                 f"{path}: [fit] free = {f['free']}: {bad[0]} only acts on concentration "

@@ -5,7 +5,8 @@ Every parameter has a physical value and an unconstrained coordinate θ:
 - u_m, u_s knots, k_D, k_p: value = exp(θ) (positive);
 - fill: f = f_lo + (f_hi - f_lo) sigmoid(θ) with (f_lo, f_hi) = (0.02, 0.49);
 - the repose-angle offset (deg): θ itself;
-- the creep slip ε: ε = 0.95 sigmoid(θ); its depth fraction λ: exp(θ).
+- the creep slip ε: ε = 0.95 sigmoid(θ); its depth fraction λ: exp(θ);
+- the Froude exponents of k_D and k_p: θ itself.
 Material-level parameters (k_D, k_p and, with ``share_lambda``/``share_creep``, the Λ knots and
 the creep) are shared by all conditions; condition-level ones (u_m or the u_s knots, Λ or the
 creep when not shared, fill, offset) carry ``@condition`` in their names when there is more
@@ -27,7 +28,7 @@ from ..geometry import DrumGeometry
 from ..model import DrumModel
 from ..profiles import LogSpline, PaperSurfaceVelocity, Spline
 from ..schema import GROUPS
-from ..transfer import Q_REF_M2_S, SurfaceVelocityLaw
+from ..transfer import Q_REF_M2_S, SurfaceVelocityLaw, froude_factor
 
 __all__ = [
     "Param",
@@ -35,6 +36,7 @@ __all__ = [
     "GROUPS",
     "CREEP_NAMES",
     "LAW_NAMES",
+    "FROUDE_NAMES",
     "SURFACES",
     "build_parametrisation",
 ]
@@ -48,6 +50,10 @@ CREEP_NAMES = ("creep_slip", "creep_depth_fraction")
 SURFACES = ("paper", "law", "knots", "none")
 #: The shared parameters of ``surface = "law"``: u_ref (m/s), the flux and the fill exponents.
 LAW_NAMES = ("u_law_ref_m_s", "u_law_exponent", "u_law_fill_exponent")
+#: The shared exponents a_D, a_p of k = k_ref (Fr/Fr_ref)^a for k_D and k_p (group
+#: "prefactor_froude"); present only where ``free`` names them, and then k_D, k_p are the
+#: values at Fr_ref.
+FROUDE_NAMES = ("diffusion_froude_exponent", "percolation_froude_exponent")
 
 
 @dataclass(frozen=True)
@@ -280,7 +286,8 @@ class Parametrisation:
         The one map from fitted values to a model, used by fit, predict and sensitivity. The
         material-level values (k_D, k_p, shared Λ) always apply. With ``cond`` (a condition
         of this parametrisation) its own values apply too, fixed or free: Λ when not shared,
-        u_m or the u_s knots, and the fill. An ``rpm`` entry in ``vals`` sets ω."""
+        u_m or the u_s knots, and the fill. An ``rpm`` entry in ``vals`` sets ω. With the
+        Froude exponents (:data:`FROUDE_NAMES`) k_D and k_p are scaled to the model's Fr."""
         if cond is not None and cond not in self.conditions:
             raise InputError(
                 f"condition {cond!r}: no such condition in the fit ({', '.join(self.conditions)})"
@@ -320,11 +327,13 @@ class Parametrisation:
             make_flow(geo, omega, lam, us, floor, creep),
             is_leaf=lambda x: x is None,
         )
-        m = eqx.tree_at(
-            lambda m: (m.diffusion.prefactor, m.percolation.prefactor),
-            m,
-            (vals["diffusion_prefactor"], vals["percolation_prefactor"]),
-        )
+        kd, kp = vals["diffusion_prefactor"], vals["percolation_prefactor"]
+        if FROUDE_NAMES[0] in vals:
+            # Shared laws in the condition's own Fr: they carry to a new condition too.
+            kd = kd * froude_factor(geo, omega, vals[FROUDE_NAMES[0]])
+            kp = kp * froude_factor(geo, omega, vals[FROUDE_NAMES[1]])
+            applied += list(FROUDE_NAMES)
+        m = eqx.tree_at(lambda m: (m.diffusion.prefactor, m.percolation.prefactor), m, (kd, kp))
         applied += ["diffusion_prefactor", "percolation_prefactor"]
         return m, applied
 
@@ -491,6 +500,10 @@ def build_parametrisation(
             0.0,
         )
     )
+
+    if "prefactor_froude" in free or any(n in free for n in FROUDE_NAMES):
+        for n in FROUDE_NAMES:
+            add(Param(n, 0.0, "identity", "prefactor_froude", None))
 
     all_names = {p.name for p in ps}
 
