@@ -349,6 +349,12 @@ FIT_SCHEMA = {
         doc="one creep (ε, ℓ) for all conditions (else one per condition); a creep is fitted "
         "when [flow] has one or free names 'creep'",
     ),
+    "share_prefactors": Key(
+        "bool",
+        default=True,
+        doc="one k_D and one k_p for all conditions (else one pair per condition, which "
+        "cannot be carried to a new condition)",
+    ),
     "surface_velocity": Key(
         "string",
         default="paper",

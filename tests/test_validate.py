@@ -333,3 +333,30 @@ def test_froude_laws_need_concentration_data(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "prefactor_froude only acts on concentration" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()
+
+
+def test_per_condition_prefactors_apply_per_condition_and_do_not_transfer(tmp_path, capsys):
+    import equinox as eqx
+
+    from drumjax import load_model
+    from drumjax.fitting import Parametrisation
+
+    model, _ = load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    conds = [("a", model), ("b", model)]
+    free = ("Lambda", "diffusion_prefactor", "percolation_prefactor")
+    par = build_parametrisation(conds, free=free, share_prefactors=False)
+    assert {"diffusion_prefactor@a", "percolation_prefactor@b"} <= set(par.names())
+    assert "diffusion_prefactor" not in par.names()
+    vals = {**par.values(par.theta0()), "diffusion_prefactor@b": jnp.asarray(2.5)}
+    got, applied = par.apply(vals, model, "b")
+    assert float(got.diffusion.prefactor) == 2.5 and "diffusion_prefactor@b" in applied
+    assert float(par.apply(vals, model, "a")[0].diffusion.prefactor) == pytest.approx(1.0)
+    # Without a condition the base's prefactors stay; the round trip keeps the flag.
+    base = eqx.tree_at(lambda m: m.diffusion.prefactor, model, jnp.asarray(0.7))
+    assert float(par.apply(vals, base, None)[0].diffusion.prefactor) == pytest.approx(0.7)
+    assert not Parametrisation.from_dict(par.to_dict()).share_prefactors
+    cfg = _coarse_main_job(tmp_path, ["surface", "delta", "concentration"])
+    cfg.write_text(cfg.read_text().replace("[fit]\n", "[fit]\nshare_prefactors = false\n", 1))
+    assert main(["validate", str(cfg), "--out", str(tmp_path / "cv")]) == 2
+    err = capsys.readouterr().err
+    assert "share_prefactors = false" in err and "Traceback" not in err

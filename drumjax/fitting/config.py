@@ -112,6 +112,7 @@ def _parametrisation(path, conditions, f, priors):
             us_knots=tuple(f["us_knots"]),
             share_lambda=f["share_lambda"],
             share_creep=f["share_creep"],
+            share_prefactors=f["share_prefactors"],
             free=tuple(f["free"]),
             fixed=tuple(f["fixed"]),
             priors=priors,

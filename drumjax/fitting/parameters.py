@@ -7,10 +7,10 @@ Every parameter has a physical value and an unconstrained coordinate θ:
 - the repose-angle offset (deg): θ itself;
 - the creep slip ε: ε = 0.95 sigmoid(θ); its depth fraction λ: exp(θ);
 - the Froude exponents of k_D and k_p: θ itself.
-Material-level parameters (k_D, k_p and, with ``share_lambda``/``share_creep``, the Λ knots and
-the creep) are shared by all conditions; condition-level ones (u_m or the u_s knots, Λ or the
-creep when not shared, fill, offset) carry ``@condition`` in their names when there is more
-than one condition.
+Material-level parameters (with ``share_prefactors``/``share_lambda``/``share_creep``, k_D and
+k_p, the Λ knots and the creep) are shared by all conditions; condition-level ones (u_m or the
+u_s knots, Λ, the creep or the prefactors when not shared, fill, offset) carry ``@condition``
+in their names when there is more than one condition.
 """
 
 from __future__ import annotations
@@ -176,7 +176,8 @@ class Parametrisation:
     new ones), "knots" (a free positive curve on ``us_knots``) or "none" (the low-speed
     Eq. 10). ``surface_floor`` keeps the velocity maximum at the surface (see ``FlowModel``).
     ``share_creep`` makes one creeping passive region (``PassiveCreep``) for all conditions;
-    there is a creep only where the parameters hold :data:`CREEP_NAMES`.
+    there is a creep only where the parameters hold :data:`CREEP_NAMES`. ``share_prefactors``
+    (default) makes k_D and k_p material constants; without it each condition has its own.
     """
 
     params: tuple
@@ -188,6 +189,7 @@ class Parametrisation:
     share_lambda: bool
     surface_floor: bool = True
     share_creep: bool = True
+    share_prefactors: bool = True
 
     @property
     def free(self):
@@ -258,6 +260,13 @@ class Parametrisation:
     def creep_names(self, cond):
         return [self._key(n, cond, self.share_creep) for n in CREEP_NAMES]
 
+    def prefactor_names(self, cond):
+        """Names of (k_D, k_p) for condition ``cond``."""
+        return [
+            self._key(n, cond, self.share_prefactors)
+            for n in ("diffusion_prefactor", "percolation_prefactor")
+        ]
+
     def us_names(self, cond):
         if self.surface == "paper":
             return [self._key("u_m_m_s", cond, False)]
@@ -327,15 +336,19 @@ class Parametrisation:
             make_flow(geo, omega, lam, us, floor, creep),
             is_leaf=lambda x: x is None,
         )
-        kd, kp = vals["diffusion_prefactor"], vals["percolation_prefactor"]
+        kd, kp = base.diffusion.prefactor, base.percolation.prefactor
+        names = []
+        if self.share_prefactors or cond is not None:
+            # Without a condition, per-condition prefactors cannot apply: the base's stay.
+            names = self.prefactor_names(cond or self.conditions[0])
+            kd, kp = vals[names[0]], vals[names[1]]
         if FROUDE_NAMES[0] in vals:
             # Shared laws in the condition's own Fr: they carry to a new condition too.
             kd = kd * froude_factor(geo, omega, vals[FROUDE_NAMES[0]])
             kp = kp * froude_factor(geo, omega, vals[FROUDE_NAMES[1]])
             applied += list(FROUDE_NAMES)
         m = eqx.tree_at(lambda m: (m.diffusion.prefactor, m.percolation.prefactor), m, (kd, kp))
-        applied += ["diffusion_prefactor", "percolation_prefactor"]
-        return m, applied
+        return m, applied + names
 
     def to_dict(self):
         """The parametrisation as JSON-ready data; :meth:`from_dict` inverts it."""
@@ -348,6 +361,7 @@ class Parametrisation:
             "share_lambda": self.share_lambda,
             "surface_floor": self.surface_floor,
             "share_creep": self.share_creep,
+            "share_prefactors": self.share_prefactors,
             "groups": {p.name: p.group for p in self.params},
             "condition_of": {p.name: p.condition for p in self.params},
             "params": [p.to_dict() for p in self.params],
@@ -368,6 +382,7 @@ class Parametrisation:
             bool(d["share_lambda"]),
             bool(d.get("surface_floor", False)),
             bool(d.get("share_creep", True)),
+            bool(d.get("share_prefactors", True)),
         )
 
     def repose_offset(self, vals, cond):
@@ -387,6 +402,7 @@ def build_parametrisation(
     priors=None,
     surface_floor=None,
     share_creep=True,
+    share_prefactors=True,
 ) -> Parametrisation:
     """Parameters for ``conditions`` (a sequence of (name, base DrumModel)). Start values come
     from the base models; ``surface_floor`` (None: as the base models have it) keeps the
@@ -414,6 +430,7 @@ def build_parametrisation(
         share_lambda,
         floor,
         bool(share_creep),
+        bool(share_prefactors),
     )
     with_creep = (
         "creep" in free
@@ -479,28 +496,12 @@ def build_parametrisation(
     if surface == "law":
         for p in _law_params(conditions):
             add(p)
-    base0 = conditions[0][1]
-    add(
-        Param(
-            "diffusion_prefactor",
-            float(base0.diffusion.prefactor),
-            "log",
-            "diffusion_prefactor",
-            None,
-            0.0,
-        )
-    )
-    add(
-        Param(
-            "percolation_prefactor",
-            float(base0.percolation.prefactor),
-            "log",
-            "percolation_prefactor",
-            None,
-            0.0,
-        )
-    )
-
+    for cname, base in conditions:
+        kd, kp = probe.prefactor_names(cname)
+        cond = None if share_prefactors else cname
+        start = (float(base.diffusion.prefactor), float(base.percolation.prefactor))
+        add(Param(kd, start[0], "log", "diffusion_prefactor", cond, 0.0))
+        add(Param(kp, start[1], "log", "percolation_prefactor", cond, 0.0))
     if "prefactor_froude" in free or any(n in free for n in FROUDE_NAMES):
         for n in FROUDE_NAMES:
             add(Param(n, 0.0, "identity", "prefactor_froude", None))

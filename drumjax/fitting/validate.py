@@ -45,6 +45,11 @@ def _check_transferable(problem: Problem, path):
             f"{path}: [fit] share_lambda = false fits Λ(x) per condition, which cannot be "
             "carried to a left-out one"
         )
+    if not par.share_prefactors:
+        raise InputError(
+            f"{path}: [fit] share_prefactors = false fits k_D and k_p per condition, which "
+            "cannot be carried to a left-out one (the Froude laws, group prefactor_froude, can)"
+        )
     if not par.share_creep and any(p.group == "creep" for p in par.params):
         raise InputError(
             f"{path}: [fit] share_creep = false fits the creep per condition, which cannot be "
