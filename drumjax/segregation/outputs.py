@@ -55,7 +55,8 @@ def interface_value(sol: SegregationSolution, model: DrumModel):
     depth = _interface_depth(g)
     if model.flow.creep is not None:
         y0, y1 = g.yc[:, na - 1], g.yc[:, na]
-        w = (depth - y0) / (y1 - y0)
+        gap = y1 - y0
+        w = jnp.where(gap > 0, (depth - y0) / jnp.where(gap > 0, gap, 1.0), 0.0)
         return (1.0 - w) * c + w * sol.concentration[:, na]
     return logistic_extrapolation(c, depth - g.yc[:, na - 1], layer_length(model))
 
