@@ -295,8 +295,9 @@ class Parametrisation:
         The one map from fitted values to a model, used by fit, predict and sensitivity. The
         material-level values (shared k_D, k_p, Λ and creep) always apply. With ``cond`` (a
         condition of this parametrisation) its own values apply too, fixed or free: Λ, the
-        creep or the prefactors when not shared, u_m or the u_s knots, and the fill. An ``rpm`` entry in ``vals`` sets ω. With the
-        Froude exponents (:data:`FROUDE_NAMES`) k_D and k_p are scaled to the model's Fr."""
+        creep or the prefactors when not shared, u_m or the u_s knots, and the fill. An
+        ``rpm`` entry in ``vals`` sets ω. With the Froude exponents (:data:`FROUDE_NAMES`)
+        k_D and k_p are scaled to the model's Fr."""
         if cond is not None and cond not in self.conditions:
             raise InputError(
                 f"condition {cond!r}: no such condition in the fit ({', '.join(self.conditions)})"
