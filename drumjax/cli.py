@@ -439,7 +439,7 @@ def main(argv=None) -> int:
     say = _Progress(args.quiet)
     # A second run of the same problem structure loads its compiled fit instead of recompiling.
     wanted = default_cache_dir()
-    if wanted is not None and enable_compilation_cache() is None:
+    if wanted is not None and enable_compilation_cache(wanted) is None:
         print(
             f"drumjax {args.command}: note: the compilation cache folder {wanted} cannot be made "
             "or written; compiling without it (set DRUMJAX_CACHE_DIR to another folder, or to "

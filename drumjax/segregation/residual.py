@@ -51,8 +51,9 @@ def residual(c, model: DrumModel, options: SegregationOptions, constrained: bool
     adv_y = fy * cy
     # Percolation + diffusion where the bed shears: strictly inside the active layer, or with a
     # creep on every interior face (D and v_p then fade with the creep's shear below δ).
+    creeping = model.flow.creep is not None
     yc = g.yc
-    if model.flow.creep is not None:
+    if creeping:
         # Near the chord ends a passive cell's centre can lie above δ at its own x (the
         # interface is straight between vertices): it takes the creep's shear at δ there.
         yc = jnp.where(is_active[None, :], yc, jnp.maximum(yc, model.flow.delta(g.xc)))
@@ -65,7 +66,7 @@ def residual(c, model: DrumModel, options: SegregationOptions, constrained: bool
     # Double where: the passive region has D = 0, and 0/0 there must not reach gradients.
     d_face = jnp.where(pos, 2.0 * dc[:, 1:] * dc[:, :-1] / jnp.where(pos, dsum, 1.0), 0.0)
     sg = fitted_flux(c[:, :-1], c[:, 1:], d_face, dy, ell_inv * dy)
-    inside = (k < (ny if model.flow.creep is not None else na))[None, :]
+    inside = (k < (ny if creeping else na))[None, :]
     dxf = xv[1:] - xv[:-1]
     flux_y = adv_y + jnp.where(inside, sg * dxf[:, None], 0.0)
     top = boundary.surface_flux(c[:, 0], dc[:, 0], g.yc[:, 0], ell_inv, dxf)[:, None]

@@ -88,7 +88,7 @@ def _continued(model, options: SegregationOptions):
     from the last, starting from the well-mixed bed; stops at the first failed stage."""
     frozen = jax.lax.stop_gradient(model)
     fracs = jnp.asarray(tuple(options.continuation) + (1.0,))
-    c0 = jnp.full(options.shape, frozen.material.fines_fraction)
+    c0 = _well_mixed(frozen, options)
 
     def cond(s):
         k, _, ok, _ = s
