@@ -118,9 +118,9 @@ class FlowModel(eqx.Module):
     def surface_velocity_at(self, x):
         """Surface velocity u_s(x) (m/s); for the low-speed profile, the value Eq. 10 implies."""
         if self.low_speed:
-            b0, _, _ = self._coefficients(x, self.delta(x))
+            _, (b0, _, _) = self._profile(x)
             return b0
-        return self._us(x)
+        return self._us(x, self.Lambda_at(x))
 
     def given_surface_velocity_at(self, x):
         """u_s(x) (m/s) as the profile gives it, before any floor; None for the low-speed flow."""
@@ -131,7 +131,9 @@ class FlowModel(eqx.Module):
         (:meth:`interface_speed`): the surface velocity at which Eq. 10b has zero surface
         shear. Below it the velocity maximum leaves the surface."""
         x = jnp.asarray(x, dtype=float)
-        lam = self.Lambda_at(x)
+        return self._zero_shear(x, self.Lambda_at(x))
+
+    def _zero_shear(self, x, lam):
         d0 = self._delta_root(x, lam, None)
         return lam**2 * self.interface_speed(x, d0) / (1.0 - lam**2)
 
@@ -141,11 +143,12 @@ class FlowModel(eqx.Module):
         W = self.omega * (self.geometry.h + d)
         return W if self.creep is None else (1.0 - self.creep.slip) * W
 
-    def _us(self, x):
+    def _us(self, x, lam):
+        """u_s(x) (m/s) after the floor, given Λ(x)."""
         us = self.surface_velocity(self.s(x))
         if not self.surface_floor:
             return us
-        u0 = self.zero_shear_surface_velocity(x)
+        u0 = self._zero_shear(x, lam)
         # A C¹ max: exactly u_s where u_s ≥ 1.05 u_0, exactly u_0 below 0.95 u_0, a quadratic
         # blend between. A hard max would put a kink into δ(x) and a jump into v.
         w = 0.05 * u0
@@ -182,8 +185,7 @@ class FlowModel(eqx.Module):
         """Active-layer depth δ(x) (m): Eq. 10a (low speed) or Eq. 10c (with u_s); with a creep,
         the root of Eq. 5 with the creep's share of the return flux."""
         x = jnp.asarray(x, dtype=float)
-        lam = self.Lambda_at(x)
-        return self._delta_root(x, lam, None if self.low_speed else self._us(x))
+        return self._profile(x)[0]
 
     def delta_slope(self, x):
         """dδ/dx (dimensionless), by autodiff of :meth:`delta`."""
@@ -203,10 +205,11 @@ class FlowModel(eqx.Module):
     def _departure(self, x, threshold, n_scan, n_bisect):
         g = self.geometry
         Hw = g.bed_depth(x)
+        prof = self._profile(x)
 
         def excess(y):
             ur = self.omega * (g.h + y)
-            return jnp.abs(self.u(x, y) + ur) - threshold * jnp.abs(ur)
+            return jnp.abs(self._u(x, y, prof) + ur) - threshold * jnp.abs(ur)
 
         # Bracket the deepest sign change on a scan, bisect it, then one Newton step from the
         # (gradient-stopped) root: its value is the root's and its derivative the implicit one.
@@ -227,23 +230,28 @@ class FlowModel(eqx.Module):
         # No bed at the chord ends: no layer either.
         return jnp.where(Hw > 0, y0 - r / jnp.where(slope < 0, slope, -1.0), 0.0)
 
-    def _coefficients(self, x, d):
-        """(b0, b1, b2) with u = b0 + b1 (y/δ) + b2 (y/δ)² in the active layer (m/s)."""
+    def _profile(self, x):
+        """(δ, (b0, b1, b2)) at x, u = b0 + b1 (y/δ) + b2 (y/δ)² in the active layer (m, m/s),
+        with Λ and u_s read once: every velocity, flux and shear of the layer derives from
+        them, and re-reading them per quantity multiplied the compiled program."""
         lam = self.Lambda_at(x)
+        us = None if self.low_speed else self._us(x, lam)
+        d = self._delta_root(x, lam, us)
         W = self.interface_speed(x, d)
         if self.low_speed:
             b0 = W * lam**2 / (1.0 - lam**2)
-            return b0, jnp.zeros_like(b0), -W / (1.0 - lam**2)
-        us = self._us(x)
+            return d, (b0, jnp.zeros_like(b0), -W / (1.0 - lam**2))
         b1 = -((1.0 + lam) / lam * us - lam / (1.0 - lam) * W)
         b2 = us / lam - W / (1.0 - lam)
-        return us, b1, b2
+        return d, (us, b1, b2)
 
     def u(self, x, y):
         """x-wise velocity u(x, y) (m/s): Eq. 10/10b in the active layer, -ω(y + h) below."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
-        d = self.delta(x)
-        b0, b1, b2 = self._coefficients(x, d)
+        return self._u(x, y, self._profile(x))
+
+    def _u(self, x, y, prof):
+        d, (b0, b1, b2) = prof
         eta = y / _safe(d)
         active = b0 + b1 * eta + b2 * eta**2
         rigid = -self.omega * (y + self.geometry.h)
@@ -256,8 +264,7 @@ class FlowModel(eqx.Module):
         """Stream function ψ(x, y) (m²/s): zero on the surface and the wall."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
         g = self.geometry
-        d = self.delta(x)
-        b0, b1, b2 = self._coefficients(x, d)
+        d, (b0, b1, b2) = self._profile(x)
         eta = y / _safe(d)
         active = d * eta * (b0 + b1 * eta / 2.0 + b2 * eta**2 / 3.0)
         passive = 0.5 * self.omega * (g.radius**2 - g.radius_at(x, y) ** 2)
@@ -281,8 +288,7 @@ class FlowModel(eqx.Module):
     def shear_rate(self, x, y):
         """Shear-rate magnitude |∂u/∂y| (1/s); below δ, that of the creep (zero when rigid)."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
-        d = self.delta(x)
-        _, b1, b2 = self._coefficients(x, d)
+        d, (_, b1, b2) = self._profile(x)
         sd = _safe(d)
         rate = jnp.abs(b1 + 2.0 * b2 * y / sd) / sd
         below = jnp.zeros_like(rate)
@@ -293,14 +299,12 @@ class FlowModel(eqx.Module):
 
     def active_flux(self, x):
         """Volume flux down the slope in the active layer, ∫₀^δ u dy = ψ(x, δ) (m²/s, Eq. 5)."""
-        d = self.delta(x)
-        b0, b1, b2 = self._coefficients(x, d)
+        d, (b0, b1, b2) = self._profile(x)
         return d * (b0 + b1 / 2.0 + b2 / 3.0)
 
     def momentum_flux(self, x):
         """∫₀^δ u² dy (m³/s²), the left-hand side of Eq. 6 before d/dx."""
-        d = self.delta(x)
-        b0, b1, b2 = self._coefficients(x, d)
+        d, (b0, b1, b2) = self._profile(x)
         return d * (b0**2 + b0 * b1 + (b1**2 + 2 * b0 * b2) / 3.0 + b1 * b2 / 2.0 + b2**2 / 5.0)
 
     def momentum_residual(self, x, repose_angle, friction_angle, g=G_DEFAULT):

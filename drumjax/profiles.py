@@ -101,7 +101,9 @@ class Spline(Profile):
             return jnp.interp(s, jnp.asarray(xk), self.values)
         M = jnp.asarray(_moment_operator(self.knots)) @ self.values
         s = jnp.clip(jnp.asarray(s, dtype=float), xk[0], xk[-1])
-        i = jnp.clip(jnp.searchsorted(jnp.asarray(xk), s, side="right") - 1, 0, xk.size - 2)
+        # A handful of knots: one comparison each beats the default scan, a loop per call site.
+        i = jnp.searchsorted(jnp.asarray(xk), s, side="right", method="compare_all") - 1
+        i = jnp.clip(i, 0, xk.size - 2)
         x0, x1 = jnp.asarray(xk)[i], jnp.asarray(xk)[i + 1]
         y0, y1 = self.values[i], self.values[i + 1]
         m0, m1 = M[i], M[i + 1]
