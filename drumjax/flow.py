@@ -263,8 +263,11 @@ class FlowModel(eqx.Module):
     def psi(self, x, y):
         """Stream function ψ(x, y) (m²/s): zero on the surface and the wall."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
+        return self._psi(x, y, self._profile(x))
+
+    def _psi(self, x, y, prof):
         g = self.geometry
-        d, (b0, b1, b2) = self._profile(x)
+        d, (b0, b1, b2) = prof
         eta = y / _safe(d)
         active = d * eta * (b0 + b1 * eta / 2.0 + b2 * eta**2 / 3.0)
         passive = 0.5 * self.omega * (g.radius**2 - g.radius_at(x, y) ** 2)
@@ -283,7 +286,12 @@ class FlowModel(eqx.Module):
 
     def velocity(self, x, y):
         """(u, v) (m/s) at bed-frame points."""
-        return self.u(x, y), self.v(x, y)
+        x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
+        # One pass over the profiles, with their x-derivative, gives u and ∂ψ/∂x together.
+        ones = jnp.ones_like(x)
+        prof, dprof = jax.jvp(self._profile, (x,), (ones,))
+        _, dpsi = jax.jvp(lambda a, p: self._psi(a, y, p), (x, prof), (ones, dprof))
+        return self._u(x, y, prof), -dpsi
 
     def shear_rate(self, x, y):
         """Shear-rate magnitude |∂u/∂y| (1/s); below δ, that of the creep (zero when rigid)."""

@@ -246,7 +246,7 @@ def fit_influence(problem, result):
     sigma = problem.sigmas() if result.sigma_total is None else np.asarray(result.sigma_total)
     A = np.linalg.pinv(J.T @ J)
     dtheta_dy = A @ Jd.T / sigma[None, :]
-    G = np.asarray(jax.jacfwd(lambda t: problem.physical(t, fixed))(th))
+    _, G = problem.physical_and_jacobian(th, fixed)
     lev = np.einsum("ij,jk,ik->i", Jd, A, Jd)
     return {
         "names": result.names,

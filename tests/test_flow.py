@@ -501,3 +501,17 @@ def test_natural_spline_interpolates_with_continuous_curvature_and_free_ends():
     s = jnp.linspace(0.0, 1.0, 23)
     both = Spline(knots, vals + 2.0 * vals[::-1])(s)
     np.testing.assert_allclose(both, sp(s) + 2.0 * Spline(knots, vals[::-1])(s), atol=1e-14)
+
+
+@pytest.mark.parametrize("creep", [None, (0.3, 0.2)])
+@pytest.mark.parametrize("surface", [None, 0.15])
+def test_velocity_in_one_pass_is_u_and_v(creep, surface):
+    geo = DrumGeometry(0.05, 0.26)
+    us = None if surface is None else PaperSurfaceVelocity(surface)
+    flow = make_flow(geo, 1.5, 0.8, us, surface_floor=us is not None, creep=creep)
+    x = jnp.linspace(0.005, 2 * float(geo.half_chord) - 0.005, 7)[:, None] * jnp.ones((1, 5))
+    y = jnp.asarray(np.random.default_rng(1).uniform(0.0, 0.02, x.shape))
+    u, v = flow.velocity(x, y)
+    np.testing.assert_allclose(u, flow.u(x, y), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(v, flow.v(x, y), rtol=0, atol=1e-15)
+    assert float(jnp.max(jnp.abs(v))) > 1e-4

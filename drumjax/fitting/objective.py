@@ -217,6 +217,23 @@ class Problem(eqx.Module):
         vals = self.par.values(theta, fixed)
         return jnp.stack([vals[n] for n in self.par.names()])
 
+    def physical_and_jacobian(self, theta, fixed=None):
+        """(:meth:`physical`, its Jacobian in θ) as numpy arrays, from one compiled call."""
+        fixed = self.par.fixed_values() if fixed is None else jnp.asarray(fixed, float)
+        vals, G = _physical_and_jacobian(self.par, jnp.asarray(theta, float), fixed)
+        return np.asarray(vals), np.asarray(G)
+
+
+@eqx.filter_jit
+def _physical_and_jacobian(par, theta, fixed):
+    # Compiled: run eagerly, the map's few dozen scalar operations and their tangents each
+    # compiled on their own, about 3 s of a cold fit.
+    def phys(t):
+        vals = par.values(t, fixed)
+        return jnp.stack([vals[n] for n in par.names()])
+
+    return phys(theta), jax.jacfwd(phys)(theta)
+
 
 class FitArgs(eqx.Module):
     """What the compiled objective takes besides θ: the problem (its data as leaves), the

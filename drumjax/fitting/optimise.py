@@ -157,9 +157,23 @@ class _NoAux(eqx.Module):
 _TAGS = frozenset()
 
 
+class _Placeholder(eqx.Module):
+    """Zeros of the residuals' shape, as a function of θ: a stand-in for the model when only
+    the structure of the solver's state is wanted."""
+
+    struct: jax.ShapeDtypeStruct = eqx.field(static=True)
+
+    def __call__(self, theta, args):
+        return jnp.zeros(self.struct.shape, self.struct.dtype) + 0.0 * jnp.sum(theta)
+
+
 def _lm_init_impl(fn, theta0, args, solver):
     f_struct = jax.eval_shape(fn, theta0, args)
-    return solver.init(_NoAux(fn), theta0, args, {}, f_struct, None, _TAGS)
+    # optimistix's init linearises its function only to learn the structure of the state.
+    # Through _dense_forward every linearisation is one (n, p) matrix product, whatever the
+    # model, so a stand-in with the residuals' shape gives the same state without tracing the
+    # model's forward-mode Jacobian once more (4.5 of a cold fit's 25 s).
+    return solver.init(_NoAux(_Placeholder(f_struct)), theta0, args, {}, f_struct, None, _TAGS)
 
 
 def _lm_step_impl(fn, theta, state, args, solver):
@@ -494,12 +508,11 @@ def fit(
         )
     if error_model == "chi2":
         cov_theta = gauss_newton_covariance(J, chi2 / max(dof, 1))
-    G = np.asarray(jax.jacfwd(lambda t: problem.physical(t, fixed))(th))
+    vals, G = problem.physical_and_jacobian(th, fixed)
     cov = G @ cov_theta @ G.T
     se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     safe = np.where(se > 0, se, 1.0)
     corr = cov / np.outer(safe, safe)
-    vals = np.asarray(problem.physical(th, fixed))
     fixed_d = dict(
         zip([p.name for p in par.params if not p.free], np.asarray(fixed).tolist(), strict=True)
     )

@@ -47,7 +47,8 @@ def _point_velocity(flow, geometry, x, y, offset):
     c, s = jnp.cos(offset), jnp.sin(offset)
     dx = x - L
     xm, ym = L + c * dx - s * y, s * dx + c * y
-    return c * flow.u(xm, ym) + s * flow.v(xm, ym)
+    u, v = flow.velocity(xm, ym)
+    return c * u + s * v
 
 
 class PointValues(eqx.Module):

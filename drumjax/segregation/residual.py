@@ -10,6 +10,8 @@ interface of a rigid passive region.
 
 from __future__ import annotations
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from ..model import DrumModel
@@ -17,16 +19,51 @@ from .grid import build_grid, layer_length
 from .options import DEFAULT_OPTIONS, SegregationOptions
 from .schemes import fitted_flux
 
-__all__ = ["make_residual", "residual"]
+__all__ = ["make_residual", "residual", "Closures", "closure_fields"]
 
 
-def residual(c, model: DrumModel, options: SegregationOptions, constrained: bool = True, grid=None):
+class Closures(eqx.Module):
+    """The closures of Eq. 1 on the grid, which do not depend on C: the harmonic-mean
+    diffusivity on the y faces (m²/s), D in the top row (m²/s) and 1/ℓ = v_p/D (1/m)."""
+
+    d_face: jax.Array
+    d_top: jax.Array
+    ell_inv: jax.Array
+
+
+def closure_fields(model: DrumModel, grid) -> Closures:
+    """:class:`Closures` of ``model`` on ``grid`` (Eq. 7-8e at the cell centres)."""
+    # Percolation + diffusion where the bed shears: strictly inside the active layer, or with a
+    # creep on every interior face (D and v_p then fade with the creep's shear below δ).
+    yc = grid.yc
+    if model.flow.creep is not None:
+        # Near the chord ends a passive cell's centre can lie above δ at its own x (the
+        # interface is straight between vertices): it takes the creep's shear at δ there.
+        active = jnp.arange(yc.shape[1]) < grid.n_active
+        yc = jnp.where(active[None, :], yc, jnp.maximum(yc, model.flow.delta(grid.xc)))
+    dc = model.diffusion(model.flow.shear_rate(grid.xc, yc))
+    dsum = dc[:, 1:] + dc[:, :-1]
+    pos = dsum > 0
+    # Double where: the passive region has D = 0, and 0/0 there must not reach gradients.
+    d_face = jnp.where(pos, 2.0 * dc[:, 1:] * dc[:, :-1] / jnp.where(pos, dsum, 1.0), 0.0)
+    return Closures(d_face, dc[:, 0], 1.0 / layer_length(model))
+
+
+def residual(
+    c,
+    model: DrumModel,
+    options: SegregationOptions,
+    constrained: bool = True,
+    grid=None,
+    closures: Closures | None = None,
+):
     """Net inflow of fines into each cell (m²/s), shape (nx, ny).
 
     With ``constrained`` the last entry is the mass constraint (mean C minus C_f0), which makes
     the steady root unique; without, it is the right-hand side of the transient balance.
     ``grid`` is ``build_grid(model, ...)`` for these options, built here when not given (the
-    solvers build it once per solve rather than at every Jacobian probe).
+    solvers build it once per solve rather than at every Jacobian probe); ``closures`` is
+    likewise ``closure_fields(model, grid)``.
     """
     nx, na, npas = options.nx, options.n_active, options.n_passive
     ny = na + npas
@@ -49,27 +86,14 @@ def residual(c, model: DrumModel, options: SegregationOptions, constrained: bool
     fy = (psi[:-1, :] - psi[1:, :])[:, 1:-1]  # (nx, ny-1)
     cy = scheme.face_values(c, fy, 1, (lo_ok, hi_ok), (k - 1 >= na)[:, None])
     adv_y = fy * cy
-    # Percolation + diffusion where the bed shears: strictly inside the active layer, or with a
-    # creep on every interior face (D and v_p then fade with the creep's shear below δ).
-    creeping = model.flow.creep is not None
-    yc = g.yc
-    if creeping:
-        # Near the chord ends a passive cell's centre can lie above δ at its own x (the
-        # interface is straight between vertices): it takes the creep's shear at δ there.
-        yc = jnp.where(is_active[None, :], yc, jnp.maximum(yc, model.flow.delta(g.xc)))
-    shear = model.flow.shear_rate(g.xc, yc)
-    dc = model.diffusion(shear)
-    ell_inv = 1.0 / layer_length(model)
+    cl = closure_fields(model, g) if closures is None else closures
+    ell_inv = cl.ell_inv
     dy = g.yc[:, 1:] - g.yc[:, :-1]
-    dsum = dc[:, 1:] + dc[:, :-1]
-    pos = dsum > 0
-    # Double where: the passive region has D = 0, and 0/0 there must not reach gradients.
-    d_face = jnp.where(pos, 2.0 * dc[:, 1:] * dc[:, :-1] / jnp.where(pos, dsum, 1.0), 0.0)
-    sg = fitted_flux(c[:, :-1], c[:, 1:], d_face, dy, ell_inv * dy)
-    inside = (k < (ny if creeping else na))[None, :]
+    sg = fitted_flux(c[:, :-1], c[:, 1:], cl.d_face, dy, ell_inv * dy)
+    inside = (k < (ny if model.flow.creep is not None else na))[None, :]
     dxf = xv[1:] - xv[:-1]
     flux_y = adv_y + jnp.where(inside, sg * dxf[:, None], 0.0)
-    top = boundary.surface_flux(c[:, 0], dc[:, 0], g.yc[:, 0], ell_inv, dxf)[:, None]
+    top = boundary.surface_flux(c[:, 0], cl.d_top, g.yc[:, 0], ell_inv, dxf)[:, None]
     zero_x = jnp.zeros((1, ny), c.dtype)
     zero_y = jnp.zeros((nx, 1), c.dtype)
     Fx = jnp.concatenate([zero_x, adv_x, zero_x], axis=0)  # (nx+1, ny)

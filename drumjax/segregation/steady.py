@@ -14,7 +14,7 @@ from ..linsolve import BorderedBlockBanded
 from ..model import DrumModel
 from .grid import BedGrid, build_grid
 from .options import DEFAULT_OPTIONS, SegregationOptions
-from .residual import make_residual, residual
+from .residual import closure_fields, make_residual, residual
 
 __all__ = [
     "SegregationError",
@@ -66,16 +66,19 @@ def _newton(model, c0, options: SegregationOptions, max_steps: int, grid=None):
     newton_lin, adjoint_lin = linear_solvers(options)
 
     def fn(c, args):
-        m, g = args
-        return residual(c, m, options, True, g)
+        m, g, cl = args
+        return residual(c, m, options, True, g, cl)
+
+    grid = _grid(model, options) if grid is None else grid
 
     sol = optx.root_find(
         fn,
         optx.Newton(rtol=options.rtol, atol=options.atol, linear_solver=newton_lin),
         c0,
-        # The grid depends on the model (δ(x), ℓ): as an argument it is built once per solve,
-        # and the implicit adjoint still differentiates through it.
-        args=(model, _grid(model, options) if grid is None else grid),
+        # The grid (δ(x), ℓ) and the closures depend on the model but not on C: as arguments
+        # they are evaluated once per solve, not in every residual and probe, and the implicit
+        # adjoint still differentiates through them.
+        args=(model, grid, closure_fields(model, grid)),
         adjoint=optx.ImplicitAdjoint(linear_solver=adjoint_lin),
         max_steps=max_steps,
         throw=False,
