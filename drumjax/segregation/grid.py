@@ -121,7 +121,8 @@ def build_grid(
     flow, geo = model.flow, model.geometry
     L = geo.half_chord
     xv = jnp.linspace(0.0, 2.0 * L, nx + 1)
-    d = flow.delta(xv)
+    prof = flow.profile(xv)
+    d = prof[0]
     Hw = geo.bed_depth(xv)
     fa, fp = stretching.maps(model)
     ta = fa(jnp.linspace(0.0, 1.0, n_active + 1)).at[0].set(0.0).at[-1].set(1.0)
@@ -129,8 +130,7 @@ def build_grid(
     ya = d[:, None] * ta[None, :]
     yp = stretching.passive_rows(model, xv, d, Hw, tp)
     yv = jnp.concatenate([ya, yp], axis=1)
-    X = jnp.broadcast_to(xv[:, None], yv.shape)
-    psi = flow.psi(X, yv)
+    psi = flow.column_psi(xv, yv, prof)
     # The surface and the wall are streamlines: make ψ = 0 there exactly, not to round-off.
     psi = psi.at[:, 0].set(0.0).at[:, -1].set(0.0).at[0, :].set(0.0).at[-1, :].set(0.0)
     xc = 0.5 * (xv[1:] + xv[:-1])
