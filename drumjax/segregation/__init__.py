@@ -27,7 +27,7 @@ from .outputs import (
     segregation_index,
     steady_outputs,
 )
-from .residual import make_residual, residual
+from .residual import Closures, closure_fields, make_residual, residual
 from .schemes import SCHEMES, AbstractScheme, Hybrid, Kappa, Limited, Upwind, fitted_flux
 from .steady import (
     SegregationError,
@@ -73,6 +73,8 @@ __all__ = [
     "linear_solvers",
     "logistic_extrapolation",
     "make_residual",
+    "Closures",
+    "closure_fields",
     "midchord_peak",
     "residual",
     "residual_history",
