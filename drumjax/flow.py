@@ -166,11 +166,11 @@ class FlowModel(eqx.Module):
         ks = 1.0 if self.creep is None else 1.0 - self.creep.slip
         # Eq. 5 times 6/ω, with the interface speed (1 - ε) ω(h+δ) (paper_notes.md §13).
         if us is None:
-            a = 2.0 * ks * (3.0 * lam**2 - 1.0) / (1.0 - lam**2) + 3.0
-            b = (2.0 * ks * (3.0 * lam**2 - 1.0) / (1.0 - lam**2) + 6.0) * h
+            q = 2.0 * ks * (3.0 * lam**2 - 1.0) / (1.0 - lam**2)
+            a, b = q + 3.0, (q + 6.0) * h
         else:
-            a = ks * (3.0 * lam - 2.0) / (1.0 - lam) + 3.0
-            b = (3.0 * lam - 1.0) / lam * us / w + (ks * (3.0 * lam - 2.0) / (1.0 - lam) + 6.0) * h
+            q = ks * (3.0 * lam - 2.0) / (1.0 - lam)
+            a, b = q + 3.0, (3.0 * lam - 1.0) / lam * us / w + (q + 6.0) * h
         c = 3.0 * self._chord(x)
         if self.creep is not None:
             # The creep returns ε ω(h+δ) k (H_w-δ), quadratic in δ: Eq. 5 keeps its form.
