@@ -214,8 +214,7 @@ class Problem(eqx.Module):
 
     def physical(self, theta, fixed=None):
         """Physical values of the free parameters, as a vector (for the delta method)."""
-        vals = self.par.values(theta, fixed)
-        return jnp.stack([vals[n] for n in self.par.names()])
+        return _physical(self.par, theta, fixed)
 
     def physical_and_jacobian(self, theta, fixed=None):
         """(:meth:`physical`, its Jacobian in θ) as numpy arrays, from one compiled call."""
@@ -224,15 +223,16 @@ class Problem(eqx.Module):
         return np.asarray(vals), np.asarray(G)
 
 
+def _physical(par, theta, fixed):
+    vals = par.values(theta, fixed)
+    return jnp.stack([vals[n] for n in par.names()])
+
+
 @eqx.filter_jit
 def _physical_and_jacobian(par, theta, fixed):
     # Compiled: run eagerly, the map's few dozen scalar operations and their tangents each
     # compiled on their own, about 3 s of a cold fit.
-    def phys(t):
-        vals = par.values(t, fixed)
-        return jnp.stack([vals[n] for n in par.names()])
-
-    return phys(theta), jax.jacfwd(phys)(theta)
+    return _physical(par, theta, fixed), jax.jacfwd(lambda t: _physical(par, t, fixed))(theta)
 
 
 class FitArgs(eqx.Module):

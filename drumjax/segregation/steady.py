@@ -62,7 +62,7 @@ def _grid(model, options: SegregationOptions):
     return build_grid(model, options.nx, options.n_active, options.n_passive, options.stretching)
 
 
-def _newton(model, c0, options: SegregationOptions, max_steps: int, grid=None):
+def _newton(model, c0, options: SegregationOptions, max_steps: int, grid=None, closures=None):
     newton_lin, adjoint_lin = linear_solvers(options)
 
     def fn(c, args):
@@ -70,6 +70,7 @@ def _newton(model, c0, options: SegregationOptions, max_steps: int, grid=None):
         return residual(c, m, options, True, g, cl)
 
     grid = _grid(model, options) if grid is None else grid
+    closures = closure_fields(model, grid) if closures is None else closures
 
     sol = optx.root_find(
         fn,
@@ -78,7 +79,7 @@ def _newton(model, c0, options: SegregationOptions, max_steps: int, grid=None):
         # The grid (δ(x), ℓ) and the closures depend on the model but not on C: as arguments
         # they are evaluated once per solve, not in every residual and probe, and the implicit
         # adjoint still differentiates through them.
-        args=(model, grid, closure_fields(model, grid)),
+        args=(model, grid, closures),
         adjoint=optx.ImplicitAdjoint(linear_solver=adjoint_lin),
         max_steps=max_steps,
         throw=False,
@@ -114,11 +115,14 @@ def _solve(model, y0, options: SegregationOptions):
     """Newton from ``y0``; if it fails, continuation in k_p, then a last Newton solve from the
     continued field that carries the implicit gradient. One algorithm, eager or traced."""
     grid = _grid(model, options)
-    c, ok, steps = _newton(model, jax.lax.stop_gradient(y0), options, options.max_steps, grid)
+    cl = closure_fields(model, grid)
+    c, ok, steps = _newton(model, jax.lax.stop_gradient(y0), options, options.max_steps, grid, cl)
 
     def fallback(_):
         cc, ok_c, n = _continued(model, options)
-        c2, ok2, n2 = _newton(model, jax.lax.stop_gradient(cc), options, options.max_steps, grid)
+        c2, ok2, n2 = _newton(
+            model, jax.lax.stop_gradient(cc), options, options.max_steps, grid, cl
+        )
         return c2, ok_c & ok2, steps + n + n2
 
     if options.continuation:
@@ -129,6 +133,7 @@ def _solve(model, y0, options: SegregationOptions):
         options,
         True,
         jax.lax.stop_gradient(grid),
+        jax.lax.stop_gradient(cl),
     )
     total = model.material.fines_fraction * jnp.sum(grid.area)
     mass_err = (jnp.sum(grid.area * c) - total) / total
