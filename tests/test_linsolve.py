@@ -1,5 +1,6 @@
 """The bordered block-banded lineax solver against dense linear algebra."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -32,6 +33,17 @@ def banded_operator(nx, ny, px, py, seed=0, cross=False):
     return M
 
 
+@eqx.filter_jit
+def _solve_dense(M, b, solver, throw=True):
+    """lineax solve of the dense matrix ``M`` seen as a map on (nx, ny) arrays, compiled once
+    per solver and shape (eager dispatch of the factor's scans is slow)."""
+    shape = b.shape
+    fop = lx.FunctionLinearOperator(
+        lambda v: (M @ v.reshape(-1)).reshape(shape), jax.ShapeDtypeStruct(shape, M.dtype)
+    )
+    return lx.linear_solve(fop, b, solver, throw=throw)
+
+
 @pytest.mark.parametrize("px,cross", [(1, False), (2, False), (1, True), (2, True), (3, True)])
 @pytest.mark.parametrize("nx", [9, 10])
 def test_solve_and_transpose_match_dense(px, cross, nx):
@@ -44,11 +56,17 @@ def test_solve_and_transpose_match_dense(px, cross, nx):
     )
     b = jnp.asarray(np.random.default_rng(1).normal(size=(nx, ny)))
     solver = BorderedBlockBanded((nx, ny), px=px, py=px, cross=cross)
-    x = lx.linear_solve(fop, b, solver).value
+
+    @eqx.filter_jit
+    def both(fop, b):
+        # One compiled program: op-by-op dispatch of the factor's scans is what costs here.
+        x = lx.linear_solve(fop, b, solver).value
+        tstate, _ = solver.transpose(solver.init(fop, {}), {})
+        xt, result, _ = solver.compute(tstate, b, {})
+        return x, xt, result
+
+    x, xt, result = both(fop, b)
     np.testing.assert_allclose(np.asarray(x).ravel(), np.linalg.solve(M, b.ravel()), rtol=1e-9)
-    state = solver.init(fop, {})
-    tstate, _ = solver.transpose(state, {})
-    xt, result, _ = solver.compute(tstate, b, {})
     assert result == lx.RESULTS.successful
     np.testing.assert_allclose(np.asarray(xt).ravel(), np.linalg.solve(M.T, b.ravel()), rtol=1e-9)
 
@@ -83,12 +101,8 @@ def test_zero_right_hand_side_gives_zero_even_for_a_failed_operator(krylov):
     nx, ny = 6, 4
     M = banded_operator(nx, ny, 2, 2, cross=True)
     M[3, 3] = np.nan
-    op = lx.MatrixLinearOperator(jnp.asarray(M))
-    fop = lx.FunctionLinearOperator(
-        lambda v: (op.mv(v.reshape(-1))).reshape(nx, ny), jax.ShapeDtypeStruct((nx, ny), float)
-    )
     solver = BorderedBlockBanded((nx, ny), px=2, py=2, cross=True, krylov=krylov)
-    x = lx.linear_solve(fop, jnp.zeros((nx, ny)), solver).value
+    x = _solve_dense(jnp.asarray(M), jnp.zeros((nx, ny)), solver).value
     assert np.all(np.asarray(x) == 0.0)
 
 
@@ -102,24 +116,17 @@ def test_breakdown_is_an_error_unless_asked_to_give_zero(krylov):
     M = banded_operator(nx, ny, 2, 2, cross=True)
     M[5, :] = 0.0
     M[:, 5] = 0.0
-    op = lx.MatrixLinearOperator(jnp.asarray(M))
-    fop = lx.FunctionLinearOperator(
-        lambda v: (op.mv(v.reshape(-1))).reshape(nx, ny), jax.ShapeDtypeStruct((nx, ny), float)
-    )
     b = jnp.ones((nx, ny))
     kw = dict(px=2, py=2, cross=True, krylov=krylov)
-    plain = lx.linear_solve(fop, b, BorderedBlockBanded((nx, ny), **kw), throw=False)
+    plain = _solve_dense(jnp.asarray(M), b, BorderedBlockBanded((nx, ny), **kw), throw=False)
     assert plain.result != lx.RESULTS.successful
     safe = BorderedBlockBanded((nx, ny), zero_on_breakdown=True, **kw)
-    x = lx.linear_solve(fop, b, safe).value
+    x = _solve_dense(jnp.asarray(M), b, safe).value
     assert np.all(np.asarray(x) == 0.0)
-    x = lx.linear_solve(fop, b.at[0, 0].set(jnp.nan), safe).value
+    x = _solve_dense(jnp.asarray(M), b.at[0, 0].set(jnp.nan), safe).value
     assert np.all(np.asarray(x) == 0.0)
     # A regular operator is solved exactly as without the option.
-    op2 = lx.MatrixLinearOperator(jnp.asarray(banded_operator(nx, ny, 2, 2, cross=True)))
-    fop2 = lx.FunctionLinearOperator(
-        lambda v: (op2.mv(v.reshape(-1))).reshape(nx, ny), jax.ShapeDtypeStruct((nx, ny), float)
-    )
-    a = lx.linear_solve(fop2, b, safe).value
-    ref = lx.linear_solve(fop2, b, BorderedBlockBanded((nx, ny), **kw)).value
+    M2 = jnp.asarray(banded_operator(nx, ny, 2, 2, cross=True))
+    a = _solve_dense(M2, b, safe).value
+    ref = _solve_dense(M2, b, BorderedBlockBanded((nx, ny), **kw)).value
     np.testing.assert_allclose(np.asarray(a), np.asarray(ref), rtol=1e-12, atol=1e-14)
