@@ -201,14 +201,20 @@ def lower_steady(model: DrumModel, options: SegregationOptions | None = None):
 @eqx.filter_jit
 def _one_step(model, c, options):
     c, _, _ = _newton(model, c, options, 1)
-    return c, jnp.max(jnp.abs(make_residual(options)(c, model)))
+    return c, _residual_norm(model, c, options)
+
+
+@eqx.filter_jit
+def _residual_norm(model, c, options):
+    # Compiled: dispatched op by op, the residual takes longer than compiling it.
+    return jnp.max(jnp.abs(make_residual(options)(c, model)))
 
 
 def residual_history(model, c0, options: SegregationOptions | None = None, n_steps: int = 12):
     """max |residual| after each of ``n_steps`` single Newton steps from ``c0`` (diagnostics)."""
     opts = options or DEFAULT_OPTIONS
     c = jnp.asarray(c0)
-    hist = [float(jnp.max(jnp.abs(make_residual(opts)(c, model))))]
+    hist = [float(_residual_norm(model, c, opts))]
     for _ in range(n_steps):
         c, rnorm = _one_step(model, c, opts)
         hist.append(float(rnorm))
