@@ -47,6 +47,12 @@ def dem():
     return m, solve_steady(m, dj.DEFAULT_OPTIONS)
 
 
+@eqx.filter_jit
+def _sample(sm, kind, *args):
+    """``sm.<kind>(*args)``, compiled: dispatched op by op, the quadrature is what is slow."""
+    return getattr(sm, kind)(*args)
+
+
 def _z(pred, obs_part):
     return (np.asarray(pred) - obs_part[-2]) / obs_part[-1]
 
@@ -68,8 +74,8 @@ def test_velocity_bin_averages_give_the_analysis_answer_on_tracers_of_the_model(
     xs = jnp.asarray(obs.surface[0])
     rms = {}
     for name, sm in (("point", PointValues()), ("bins", BinAverages(exclusion=False))):
-        zv = _z(sm.velocity(m, xv, yv, obs.velocity_bins), obs.velocity)
-        zs = _z(sm.surface(m, xs, obs.surface_bins), obs.surface)
+        zv = _z(_sample(sm, "velocity", m, xv, yv, obs.velocity_bins), obs.velocity)
+        zs = _z(_sample(sm, "surface", m, xs, obs.surface_bins), obs.surface)
         rms[name] = (np.sqrt(np.mean(zv**2)), np.sqrt(np.mean(zs**2)))
     # Measured on this set: velocity 4.7 -> 1.5, surface 13.8 -> 0.95 (z = residual / error).
     assert rms["bins"][0] < 2.0 and rms["point"][0] > 2 * rms["bins"][0]
@@ -111,7 +117,9 @@ def test_concentration_bin_averages_give_the_analysis_answer(dem):
     cells, bins = obs.concentration_cells, obs.concentration_bins
     err = {}
     for name, sm in (("point", PointValues()), ("bins", BinAverages(exclusion=False))):
-        err[name] = np.abs(np.asarray(sm.concentration(sol, m, cells, bins)) - obs.concentration[2])
+        err[name] = np.abs(
+            np.asarray(_sample(sm, "concentration", sol, m, cells, bins)) - obs.concentration[2]
+        )
     # Counting noise of a bin of ~2e4 particles: ~0.003. Measured: 0.006 against 0.018.
     assert err["bins"].max() < 0.01
     assert err["point"].max() > 2 * err["bins"].max()
@@ -141,9 +149,11 @@ def test_exclusion_gives_the_analysis_answer_for_hard_spheres_in_a_mixed_bed(dem
     assert measured[[0, -1], -1].min() > 0.9  # near the chord ends no large centre fits
     assert measured[2, -1] > cf0 + 0.03  # at mid-chord the bottom bin is rich in fines
     cells, bins = obs.concentration_cells, obs.concentration_bins
-    with_ex = BinAverages(exclusion=True).concentration(mixed, m, cells, bins)
+    with_ex = _sample(BinAverages(exclusion=True), "concentration", mixed, m, cells, bins)
     with_ex = np.asarray(with_ex).reshape(5, 10)
-    without = np.asarray(BinAverages(exclusion=False).concentration(mixed, m, cells, bins))
+    without = np.asarray(
+        _sample(BinAverages(exclusion=False), "concentration", mixed, m, cells, bins)
+    )
     # Only the bins holding the interface node differ: its logistic reconstruction is not C_f0.
     assert np.allclose(without, cf0, atol=3e-3)
     miss = np.abs(with_ex - measured)
@@ -159,8 +169,10 @@ def test_tiny_bins_are_point_values_and_centres_reach_less_than_the_wall(paper_m
     e = 1e-7
     f = jnp.full(3, 0.3)
     bins = (x - e, x + e, y - e, y + e, f)
-    point = PointValues().velocity(m, x, y, ())
-    assert np.allclose(BinAverages(exclusion=False).velocity(m, x, y, bins), point, atol=1e-9)
+    point = _sample(PointValues(), "velocity", m, x, y, ())
+    assert np.allclose(
+        _sample(BinAverages(exclusion=False), "velocity", m, x, y, bins), point, atol=1e-9
+    )
     H = m.geometry.bed_depth(x)
     assert np.allclose(accessible_depth(m.geometry, x, 0.0), H, rtol=1e-12)
     reach = accessible_depth(m.geometry, x, 0.01)
@@ -169,8 +181,8 @@ def test_tiny_bins_are_point_values_and_centres_reach_less_than_the_wall(paper_m
     xm, Hm = x[1:2], H[1:2]
     assert float(m.flow.delta(xm)[0]) < float(Hm[0]) - 0.03  # the bin is below the layer
     deep = (xm - 0.01, xm + 0.01, Hm - 0.03, Hm - 0.02, f[:1])
-    centre = PointValues().velocity(m, xm, Hm - 0.025, ())
-    got = BinAverages(exclusion=False).velocity(m, xm, Hm, deep)
+    centre = _sample(PointValues(), "velocity", m, xm, Hm - 0.025, ())
+    got = _sample(BinAverages(exclusion=False), "velocity", m, xm, Hm, deep)
     assert np.allclose(got, centre, rtol=1e-10)
 
 

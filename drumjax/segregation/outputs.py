@@ -3,6 +3,7 @@ to the turnover times (Eq. 15-17) and the segregation index. All differentiable.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -126,9 +127,11 @@ def interface_concentration(sol: SegregationSolution, side: str = "passive"):
     return g.xc[:, 0], sol.concentration[:, j]
 
 
+@eqx.filter_jit
 def steady_outputs(sol: SegregationSolution, model: DrumModel, s=(0.1, 0.3, 0.5, 0.7, 0.9)):
     """Headline outputs of a steady solve (SI): the mid-chord peak and its y/H_w, peak y/H_w at
-    ``s``, the interface concentration fed to Eq. 15-17, turnover times and the index."""
+    ``s``, the interface concentration fed to Eq. 15-17, turnover times and the index.
+    Compiled: its peak searches, dispatched op by op, take longer than compiling them."""
 
     flow = model.flow
     c0 = model.material.fines_fraction
