@@ -174,8 +174,9 @@ class Problem(eqx.Module):
         return {c.name: self.par.apply(vals, c.base, c.name)[0] for c in self.conditions}
 
     def residuals(self, theta, fixed=None, tau=None):
-        """All weighted residuals: each condition's data, then one per prior."""
-        return residuals(theta, FitArgs.of(self, fixed, tau))
+        """All weighted residuals: each condition's data, then one per prior (compiled once
+        per problem structure)."""
+        return _compiled_residuals(jnp.asarray(theta, float), FitArgs.of(self, fixed, tau))
 
     def jacobian(self, theta, fixed=None, tau=None):
         """∂r/∂θ at ``theta`` (forward mode, compiled once per problem structure)."""
@@ -304,6 +305,12 @@ def residuals(theta, args: FitArgs):
         p = jnp.stack([vals[par.params[i].name] for i in k])
         out.append((p - args.prior_mean) / args.prior_sd)
     return jnp.concatenate(out)
+
+
+@eqx.filter_jit
+def _compiled_residuals(theta, args):
+    # Dispatched op by op, the flow's quadratures cost more than compiling them.
+    return residuals(theta, args)
 
 
 @eqx.filter_jit
