@@ -46,8 +46,10 @@ class DrumModel(eqx.Module):
         return self.diffusion(self.flow.shear_rate(x, y))
 
 
+@eqx.filter_jit
 def forward_summary(model: DrumModel, n_profile: int = 101) -> dict:
-    """Headline scalar outputs of the flow model as a dict of JAX scalars (SI units)."""
+    """Headline scalar outputs of the flow model as a dict of JAX scalars (SI units); compiled,
+    as its few dozen flow evaluations dispatched op by op take longer than compiling them."""
     flow, geo = model.flow, model.geometry
     L = geo.half_chord
     dm = flow.delta(L)

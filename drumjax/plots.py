@@ -9,6 +9,8 @@ import matplotlib
 
 # Figures are only ever written to files; a display backend would need a display.
 matplotlib.use("Agg")
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -147,29 +149,38 @@ def _speed_quiver(ax, X, Z, U, W, arrow_mm, shrink):
     return q
 
 
+@eqx.filter_jit
+def _bed_fields(model, x, xq, frac):
+    """δ(x), α(x), and on the quiver points (xq, frac · H_w(xq)) their depth and (u, v), in one
+    compiled call (op by op, the flow's evaluations take longer than compiling them)."""
+    flow = model.flow
+    YQ = model.geometry.bed_depth(xq)[:, None] * frac[None, :]
+    XQ = jnp.broadcast_to(xq[:, None], YQ.shape)
+    u, v = flow.velocity(XQ, YQ)
+    return flow.delta(x), flow.alpha(x), YQ, u, v
+
+
 def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int] = (24, 14)):
     """Lab-frame view of the bed: drum wall, free surface, δ(x), α(x) and the velocity field."""
-    geo, flow = model.geometry, model.flow
+    geo = model.geometry
     R, L = float(geo.radius), float(geo.half_chord)
     xi = float(model.repose_angle)
     if ax is None:
         _, ax = plt.subplots(figsize=(6.4, 6.0), constrained_layout=True)
     _drum_wall(ax, R, lw=1.2, label="drum wall")
     x = np.linspace(0.0, 2.0 * L, 301)
+    nx, ny = n_quiver
+    xq = np.linspace(0.03, 0.97, nx) * 2.0 * L
+    frac = np.linspace(0.03, 0.97, ny)
+    d, a, YQ, u, v = (np.asarray(q) for q in _bed_fields(model, x, xq, frac))
     for y, style, label in [
         (np.zeros_like(x), dict(color="k", lw=1.5), "free surface"),
-        (np.asarray(flow.delta(x)), dict(color="C3", lw=1.5), r"interface $y=\delta(x)$"),
-        (np.asarray(flow.alpha(x)), dict(color="C0", lw=1.2, ls="--"), r"reversal $y=\alpha(x)$"),
+        (d, dict(color="C3", lw=1.5), r"interface $y=\delta(x)$"),
+        (a, dict(color="C0", lw=1.2, ls="--"), r"reversal $y=\alpha(x)$"),
     ]:
         X, Z = bed_to_lab(x, y, geo, xi, sense=sense)
         ax.plot(1e3 * np.asarray(X), 1e3 * np.asarray(Z), label=label, **style)
-    nx, ny = n_quiver
-    xq = np.linspace(0.03, 0.97, nx) * 2.0 * L
-    Hw = np.asarray(geo.bed_depth(xq))
-    frac = np.linspace(0.03, 0.97, ny)
     XQ = np.repeat(xq[:, None], ny, axis=1)
-    YQ = Hw[:, None] * frac[None, :]
-    u, v = (np.asarray(a) for a in flow.velocity(XQ, YQ))
     e_x, e_y = (np.asarray(e) for e in bed_basis(xi, sense))
     U = u * e_x[0] + v * e_y[0]
     W = u * e_x[1] + v * e_y[1]

@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
 from .errors import ComputationError, InputError
@@ -62,6 +64,21 @@ def _only(rec):
     return conds[0] if len(conds) == 1 and pz["surface_velocity"] != "law" else None
 
 
+@eqx.filter_jit
+def _flow_columns(model, x):
+    """δ, α, Λ, the departure-rule δ, H_w and u_s at chord positions ``x`` (m), in one compiled
+    call (dispatched op by op, the departure rule's bisection alone takes seconds)."""
+    flow, geo = model.flow, model.geometry
+    return {
+        "delta_m": flow.delta(x),
+        "alpha_m": flow.alpha(x),
+        "Lambda": flow.Lambda_at(x),
+        "delta_observed_m": flow.departure_depth(x),
+        "bed_depth_m": geo.bed_depth(x),
+        "surface_velocity_m_s": flow.surface_velocity_at(x),
+    }
+
+
 def run_predict(config, params=None, condition=None, options_from="fit", progress=print):
     """Evaluate the model of ``config`` (a TOML path), with a fit's ``params`` (params.json path)
     applied to ``condition`` when given. ``options_from`` ("fit" or "config") picks whose
@@ -106,7 +123,7 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
                     f"(--segregation-options {options_from})"
                 )
                 options = used
-    flow, geo = model.flow, model.geometry
+    geo = model.geometry
     _say(progress, "evaluating the flow and bed turnover ...")
     summary = {k: float(v) for k, v in forward_summary(model).items()}
     bad = [k for k, v in summary.items() if not np.isfinite(v)]
@@ -116,18 +133,8 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
         )
     s = np.linspace(0.0, 1.0, 41)
     x = s * 2.0 * summary["half_chord_m"]
-    prof = pd.DataFrame(
-        {
-            "x_over_2L": s,
-            "x_m": x,
-            "delta_m": np.asarray(flow.delta(x)),
-            "alpha_m": np.asarray(flow.alpha(x)),
-            "Lambda": np.asarray(flow.Lambda_at(x)),
-            "delta_observed_m": np.asarray(flow.departure_depth(x)),
-            "bed_depth_m": np.asarray(geo.bed_depth(x)),
-            "surface_velocity_m_s": np.asarray(flow.surface_velocity_at(x)),
-        }
-    )
+    cols = {k: np.asarray(v) for k, v in _flow_columns(model, jnp.asarray(x)).items()}
+    prof = pd.DataFrame({"x_over_2L": s, "x_m": x, **cols})
     summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
     tables = {"flow_profiles.csv": prof}
     bands = None

@@ -5,6 +5,7 @@ import json
 import re
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,6 +15,7 @@ import pytest
 from drumjax import DrumGeometry, make_flow
 from drumjax.cli import main
 from drumjax.fitting import build_parametrisation
+from drumjax.fitting.observations import read_profiles
 from drumjax.fitting.validate import TARGETS, validation_metrics
 from drumjax.transfer import FILL_REF, Q_REF_M2_S, SurfaceVelocityLaw
 
@@ -224,6 +226,21 @@ def _predict(tmp, toml, params, *extra):
     return json.loads((out / "summary.json").read_text()), pd.read_csv(out / "flow_profiles.csv")
 
 
+@eqx.filter_jit
+def _model_reads(model, xp, xd, xs, bins):
+    """δ and the departure-rule δ at predict's x, the rule at the fit's δ rows and the
+    bin-averaged u_s at its surface rows, compiled (the rule's bisection is slow op by op)."""
+    from drumjax.fitting import BinAverages
+
+    f = model.flow
+    return (
+        f.delta(xp),
+        f.departure_depth(xp),
+        f.departure_depth(xd),
+        BinAverages().surface(model, xs, bins),
+    )
+
+
 def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
     from drumjax import load_model
     from drumjax.fitting import apply_params
@@ -238,30 +255,24 @@ def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
         for extra in ((), ("--condition", c["name"])):
             summary, prof = _predict(tmp, toml, fit / "params.json", *extra)
             model, _ = apply_params(load_model(toml)[0], str(fit / "params.json"), *extra[1:])
-            flow = model.flow
             assert summary["delta_mid_m"] == pytest.approx(
-                float(flow.delta(model.geometry.half_chord)), rel=1e-12
+                float(model.flow.delta(model.geometry.half_chord)), rel=1e-12
             )
-            xp = prof.x_m.to_numpy()
-            np.testing.assert_allclose(prof.delta_m, np.asarray(flow.delta(xp)))
-            np.testing.assert_allclose(prof.delta_observed_m, np.asarray(flow.departure_depth(xp)))
             t = table[table.condition == c["name"]]
             # The fit read the model's δ by the analysis' departure rule, as predict's
             # delta_observed_m does, and its surface velocity as the average over each row's
             # bin (the analysis' top layer), not u_s(x).
-            from drumjax.fitting import BinAverages
-            from drumjax.fitting.observations import read_profiles
-
             where = Path(cfg).parent / c["profiles_dir"]
             bins = read_profiles(where, ["surface"])[0].surface_bins
-            for kind, fn in (
-                ("delta", flow.departure_depth),
-                ("surface", lambda x, m=model, b=bins: BinAverages().surface(m, x, b)),
-            ):
-                tk = t[t.observation == kind]
-                np.testing.assert_allclose(
-                    np.asarray(fn(tk.x_m.to_numpy())), tk.predicted, rtol=1e-10
-                )
+            td, ts = t[t.observation == "delta"], t[t.observation == "surface"]
+            xp = prof.x_m.to_numpy()
+            d, rule, rule_fit, us_fit = _model_reads(
+                model, xp, td.x_m.to_numpy(), ts.x_m.to_numpy(), bins
+            )
+            np.testing.assert_allclose(prof.delta_m, np.asarray(d))
+            np.testing.assert_allclose(prof.delta_observed_m, np.asarray(rule))
+            np.testing.assert_allclose(np.asarray(rule_fit), td.predicted, rtol=1e-10)
+            np.testing.assert_allclose(np.asarray(us_fit), ts.predicted, rtol=1e-10)
             assert summary["stderr"]["delta_mid_m"] > 0
 
 

@@ -36,15 +36,20 @@ def _sigma_total(result, sigma):
 def band(problem: Problem, result: FitResult, fn):
     """(value, standard error) of a vector function of the physical parameters, ``fn(vals)``,
     by the delta method with the fit's covariance."""
-    th = jnp.asarray(result.theta)
-
-    def g(t):
-        return fn(problem.par.values(t))
-
-    v = np.asarray(g(th))
-    G = np.asarray(jax.jacfwd(g)(th)).reshape(v.size, -1)
+    v, G = _value_and_jacobian(problem.par, fn, jnp.asarray(result.theta))
+    v = np.asarray(v)
+    G = np.asarray(G).reshape(v.size, -1)
     var = np.einsum("ij,jk,ik->i", G, result.covariance_theta, G)
     return v, np.sqrt(np.clip(var, 0.0, None)).reshape(v.shape)
+
+
+@eqx.filter_jit
+def _value_and_jacobian(par, fn, theta):
+    # Compiled: a flow output and its tangents, dispatched op by op, take seconds each.
+    def g(t):
+        return fn(par.values(t))
+
+    return g(theta), jax.jacfwd(g)(theta)
 
 
 def identified_combinations(problem: Problem, result: FitResult, threshold=0.95):
