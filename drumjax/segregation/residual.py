@@ -111,10 +111,13 @@ def residual(
 
 
 def make_residual(options: SegregationOptions | None = None, constrained: bool = True, **changes):
-    """``residual(c, model)`` of Eq. 1 for fixed options (see :func:`residual`); keyword
-    ``changes`` (``nx=16``, ``boundary="dirichlet"``) are applied to ``options``."""
+    """``residual(c, model)`` of Eq. 1 for fixed options (see :func:`residual`), compiled on
+    its first call; keyword ``changes`` (``nx=16``, ``boundary="dirichlet"``) are applied to
+    ``options``."""
     opts = (options or DEFAULT_OPTIONS).replace(**changes)
 
+    # Compiled: dispatched op by op, one residual takes longer than compiling it.
+    @eqx.filter_jit
     def fn(c, model):
         return residual(c, model, opts, constrained)
 

@@ -14,7 +14,7 @@ from ..linsolve import BorderedBlockBanded
 from ..model import DrumModel
 from .grid import BedGrid, build_grid
 from .options import DEFAULT_OPTIONS, SegregationOptions
-from .residual import closure_fields, make_residual, residual
+from .residual import closure_fields, residual
 
 __all__ = [
     "SegregationError",
@@ -206,8 +206,7 @@ def _one_step(model, c, options):
 
 @eqx.filter_jit
 def _residual_norm(model, c, options):
-    # Compiled: dispatched op by op, the residual takes longer than compiling it.
-    return jnp.max(jnp.abs(make_residual(options)(c, model)))
+    return jnp.max(jnp.abs(residual(c, model, options)))
 
 
 def residual_history(model, c0, options: SegregationOptions | None = None, n_steps: int = 12):
