@@ -116,9 +116,14 @@ def make_residual(options: SegregationOptions | None = None, constrained: bool =
     ``options``."""
     opts = (options or DEFAULT_OPTIONS).replace(**changes)
 
-    # Compiled: dispatched op by op, one residual takes longer than compiling it.
-    @eqx.filter_jit
     def fn(c, model):
-        return residual(c, model, opts, constrained)
+        return _compiled_residual(c, model, opts, constrained)
 
     return fn
+
+
+@eqx.filter_jit
+def _compiled_residual(c, model, options, constrained):
+    # Compiled, once per options: dispatched op by op, one residual takes longer than
+    # compiling it, and a second make_residual of the same options reuses the compilation.
+    return residual(c, model, options, constrained)
