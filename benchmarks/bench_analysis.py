@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from _emit import emit
 
-from drumjax.analysis import fields, structure
-from drumjax.analysis.trajectories import (
+from drumjax.pept import fields, structure
+from drumjax.pept.trajectories import (
     Trajectories,
     local_polynomial_velocity,
     segments,

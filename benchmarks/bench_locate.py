@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from _emit import emit
 
-from drumjax.analysis import locate as lc
+from drumjax.pept import locate as lc
 
 ROOT = Path(__file__).resolve().parents[1]
 

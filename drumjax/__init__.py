@@ -8,7 +8,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import closures, fitting, flow, geometry, profiles, segregation, transfer, turnover  # noqa: E402
+from . import closures, flow, geometry, profiles, transfer, turnover  # noqa: E402
 from .closures import (  # noqa: E402
     E_MIN,
     DingDiffusion,
@@ -21,8 +21,6 @@ from .closures import (  # noqa: E402
     savage_lun_vp0,
     solids_fraction,
 )
-from .compile_cache import enable_compilation_cache  # noqa: E402
-from .config import ConfigError, load_config, load_model, model_from_config  # noqa: E402
 from .flow import FlowError, FlowModel, PassiveCreep, check_flow, make_flow  # noqa: E402
 from .geometry import (  # noqa: E402
     DrumGeometry,
@@ -33,13 +31,6 @@ from .geometry import (  # noqa: E402
 )
 from .model import DrumModel, forward_summary  # noqa: E402
 from .profiles import Constant, Function, LogSpline, PaperSurfaceVelocity, Spline  # noqa: E402
-from .segregation import (  # noqa: E402
-    DEFAULT_OPTIONS,
-    SegregationError,
-    SegregationOptions,
-    SegregationSolution,
-    solve_steady,
-)
 from .transfer import SurfaceVelocityLaw  # noqa: E402
 from .turnover import (  # noqa: E402
     influx_large,
@@ -51,6 +42,40 @@ from .turnover import (  # noqa: E402
     turnover_ratio_eq22a,
     turnover_small,
 )
+
+# Names whose modules load the solver (optimistix, lineax), the config schema or the fit: they
+# are imported on first use, so that importing the model's core loads none of them.
+_LAZY = {
+    "DEFAULT_OPTIONS": "segregation",
+    "SegregationError": "segregation",
+    "SegregationOptions": "segregation",
+    "SegregationSolution": "segregation",
+    "solve_steady": "segregation",
+    "ConfigError": "config",
+    "load_config": "config",
+    "load_model": "config",
+    "model_from_config": "config",
+    "enable_compilation_cache": "compile_cache",
+}
+_LAZY_MODULES = ("segregation", "fitting", "config", "compile_cache")
+
+
+def __getattr__(name):
+    import importlib
+
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    elif name in _LAZY_MODULES:
+        value = importlib.import_module(f".{name}", __name__)
+    else:
+        raise AttributeError(f"module 'drumjax' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY) | set(_LAZY_MODULES))
+
 
 __version__ = "0.1.0"
 

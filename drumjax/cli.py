@@ -11,6 +11,7 @@ stdout.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -74,8 +75,8 @@ def _predict(args, say) -> int:
 
 
 def _analyse(args, say) -> int:
-    from .analysis.outputs import OUTPUT_FILES, write_outputs
-    from .analysis.pipeline import run_config
+    from .pept.outputs import OUTPUT_FILES, write_outputs
+    from .pept.pipeline import run_config
 
     with _folder(args, "analyse", OUTPUT_FILES) as folder:
         say(f"analysing the trajectories of {args.config} ...")
@@ -98,10 +99,10 @@ def _analyse(args, say) -> int:
 def _batch(args, say) -> int:
     import pandas as pd
 
-    from ._io import provenance, write_json
-    from .analysis.batch import RUN_ERRORS, SUMMARY_COLUMNS, load_manifest, summary_row
-    from .analysis.outputs import write_outputs
     from .outdir import write_manifest
+    from .pept.batch import RUN_ERRORS, SUMMARY_COLUMNS, load_manifest, summary_row
+    from .pept.outputs import write_outputs
+    from .provenance import provenance, write_json
 
     runs = load_manifest(args.manifest)
     names = [r.name for r in runs]
@@ -147,8 +148,8 @@ def _batch(args, say) -> int:
 
 
 def _locate(args, say) -> int:
-    from ._io import write_json
-    from .analysis.locate import LOCATE_FILES, run_locate, write_pept_points
+    from .pept.locate import LOCATE_FILES, run_locate, write_pept_points
+    from .provenance import write_json
 
     with _folder(args, "locate", LOCATE_FILES) as folder:
         traj, summary = run_locate(
@@ -437,6 +438,10 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     say = _Progress(args.quiet)
+    # The verbs write figures to files and never show one: no display backend, in this
+    # process or in its workers, whatever display the user has.
+    if "matplotlib" not in sys.modules:
+        os.environ.setdefault("MPLBACKEND", "Agg")
     # A second run of the same problem structure loads its compiled fit instead of recompiling.
     wanted = default_cache_dir()
     if wanted is not None and enable_compilation_cache(wanted) is None:

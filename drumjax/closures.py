@@ -11,7 +11,9 @@ SI units throughout (m, s, kg).
 
 from __future__ import annotations
 
+import abc
 import math
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -30,6 +32,10 @@ __all__ = [
     "ding_diffusion_coefficient",
     "SavageLunPercolation",
     "SchlickPercolation",
+    "Percolation",
+    "Diffusion",
+    "PERCOLATIONS",
+    "DIFFUSIONS",
     "DingDiffusion",
     "FanDiffusion",
 ]
@@ -183,9 +189,42 @@ def ding_diffusion_coefficient(material: Material):
     return 0.5 * s * lp
 
 
-class SavageLunPercolation(eqx.Module):
+class Percolation(eqx.Module):
+    """A percolation closure v_p = c γ̇ (m/s): ``coefficient()`` is c = v_p/γ̇ (m), scaled by the
+    dimensionless ``prefactor`` k_p. Subclasses are registered in :data:`PERCOLATIONS`."""
+
+    name: ClassVar[str]
+    material: eqx.AbstractVar[Material]
+    prefactor: eqx.AbstractVar[jax.Array]
+
+    @abc.abstractmethod
+    def coefficient(self):
+        """v_p / γ̇ (m)."""
+
+    def __call__(self, shear_rate):
+        return self.coefficient() * shear_rate
+
+
+class Diffusion(eqx.Module):
+    """A diffusion closure D = K γ̇ (m²/s): ``coefficient()`` is K (m²), scaled by the
+    dimensionless ``prefactor`` k_D. Subclasses are registered in :data:`DIFFUSIONS`."""
+
+    name: ClassVar[str]
+    material: eqx.AbstractVar[Material]
+    prefactor: eqx.AbstractVar[jax.Array]
+
+    @abc.abstractmethod
+    def coefficient(self):
+        """D / γ̇ (m²)."""
+
+    def __call__(self, shear_rate):
+        return self.coefficient() * shear_rate
+
+
+class SavageLunPercolation(Percolation):
     """v_p = k_p v_p0 d_pl γ̇ (m/s, Eq. 7), evaluated at the bed-mean number ratio."""
 
+    name: ClassVar[str] = "savage_lun"
     material: Material
     prefactor: jax.Array = eqx.field(converter=jnp.asarray, default=1.0)
 
@@ -194,17 +233,15 @@ class SavageLunPercolation(eqx.Module):
         m = self.material
         return self.prefactor * savage_lun_vp0(m.size_ratio, m.number_ratio, m.packing) * m.d_large
 
-    def __call__(self, shear_rate):
-        return self.coefficient() * shear_rate
 
-
-class SchlickPercolation(eqx.Module):
+class SchlickPercolation(Percolation):
     """v_p = k_p 0.26 d_s ln(d_l/d_s) γ̇ (m/s; Schlick et al. 2015).
 
     Schlick's velocity of the small species is S γ̇ (1 - c); the (1 - c) is the one already in
     the flux v_p C (1 - C) of Eq. 1, so it is not repeated here.
     """
 
+    name: ClassVar[str] = "schlick"
     material: Material
     prefactor: jax.Array = eqx.field(converter=jnp.asarray, default=1.0)
     constant: float = eqx.field(static=True, default=0.26)
@@ -213,27 +250,23 @@ class SchlickPercolation(eqx.Module):
         m = self.material
         return self.prefactor * self.constant * m.d_small * jnp.log(m.d_large / m.d_small)
 
-    def __call__(self, shear_rate):
-        return self.coefficient() * shear_rate
 
-
-class DingDiffusion(eqx.Module):
+class DingDiffusion(Diffusion):
     """D_y = k_D ½ λ l_p γ̇ (m²/s, Eq. 8-8e)."""
 
+    name: ClassVar[str] = "ding"
     material: Material
     prefactor: jax.Array = eqx.field(converter=jnp.asarray, default=1.0)
 
     def coefficient(self):
         return self.prefactor * ding_diffusion_coefficient(self.material)
 
-    def __call__(self, shear_rate):
-        return self.coefficient() * shear_rate
 
-
-class FanDiffusion(eqx.Module):
+class FanDiffusion(Diffusion):
     """D = k_D 0.042 γ̇ d̄² (m²/s; Fan et al. 2014), d̄ the volume-weighted mean diameter
     C_f0 d_s + (1 - C_f0) d_l."""
 
+    name: ClassVar[str] = "fan"
     material: Material
     prefactor: jax.Array = eqx.field(converter=jnp.asarray, default=1.0)
     constant: float = eqx.field(static=True, default=0.042)
@@ -243,5 +276,8 @@ class FanDiffusion(eqx.Module):
         d_bar = m.fines_fraction * m.d_small + (1.0 - m.fines_fraction) * m.d_large
         return self.prefactor * self.constant * d_bar**2
 
-    def __call__(self, shear_rate):
-        return self.coefficient() * shear_rate
+
+#: The percolation closures by their config name ([closures] percolation).
+PERCOLATIONS = {c.name: c for c in (SavageLunPercolation, SchlickPercolation)}
+#: The diffusion closures by their config name ([closures] diffusion).
+DIFFUSIONS = {c.name: c for c in (DingDiffusion, FanDiffusion)}

@@ -10,14 +10,7 @@ import math
 
 import jax.numpy as jnp
 
-from .closures import (
-    DingDiffusion,
-    FanDiffusion,
-    Material,
-    PackingConstants,
-    SavageLunPercolation,
-    SchlickPercolation,
-)
+from .closures import DIFFUSIONS, PERCOLATIONS, Material, PackingConstants
 from .flow import FlowError, check_flow, make_flow
 from .geometry import DrumGeometry, rpm_to_omega
 from .model import DrumModel
@@ -102,7 +95,7 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
             us = PaperSurfaceVelocity(fl["u_m_m_s"])
         elif fl["surface_velocity"] == "law":
             law = surface_law(cfg, source)
-            us = law.profile(geometry, omega)
+            us = law.surface_velocity(geometry, omega)
         else:
             us = _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
     creep = None
@@ -131,10 +124,8 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
         fluid_density=mat["fluid_density_kg_m3"],
         packing=packing,
     )
-    perc_cls = SavageLunPercolation if clo["percolation"] == "savage_lun" else SchlickPercolation
-    diff_cls = DingDiffusion if clo["diffusion"] == "ding" else FanDiffusion
-    percolation = perc_cls(material, clo["percolation_prefactor"])
-    diffusion = diff_cls(material, clo["diffusion_prefactor"])
+    percolation = PERCOLATIONS[clo["percolation"]](material, clo["percolation_prefactor"])
+    diffusion = DIFFUSIONS[clo["diffusion"]](material, clo["diffusion_prefactor"])
     k = float(diffusion.coefficient())
     if not (k > 0.0 and math.isfinite(k)):
         raise ConfigError(

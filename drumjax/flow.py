@@ -118,7 +118,7 @@ class FlowModel(eqx.Module):
     def surface_velocity_at(self, x):
         """Surface velocity u_s(x) (m/s); for the low-speed profile, the value Eq. 10 implies."""
         if self.low_speed:
-            _, (b0, _, _) = self.profile(x)
+            _, (b0, _, _) = self.layer(x)
             return b0
         return self._us(x, self.Lambda_at(x))
 
@@ -185,7 +185,7 @@ class FlowModel(eqx.Module):
         """Active-layer depth δ(x) (m): Eq. 10a (low speed) or Eq. 10c (with u_s); with a creep,
         the root of Eq. 5 with the creep's share of the return flux."""
         x = jnp.asarray(x, dtype=float)
-        return self.profile(x)[0]
+        return self.layer(x)[0]
 
     def delta_slope(self, x):
         """dδ/dx (dimensionless), by autodiff of :meth:`delta`."""
@@ -205,7 +205,7 @@ class FlowModel(eqx.Module):
     def _departure(self, x, threshold, n_scan, n_bisect):
         g = self.geometry
         Hw = g.bed_depth(x)
-        prof = self.profile(x)
+        prof = self.layer(x)
 
         def excess(y):
             ur = self.omega * (g.h + y)
@@ -230,7 +230,7 @@ class FlowModel(eqx.Module):
         # No bed at the chord ends: no layer either.
         return jnp.where(Hw > 0, y0 - r / jnp.where(slope < 0, slope, -1.0), 0.0)
 
-    def profile(self, x):
+    def layer(self, x):
         """(δ, (b0, b1, b2)) at x: the layer depth (m) and u = b0 + b1 (y/δ) + b2 (y/δ)² in the
         active layer (m/s, Eq. 10/10b), with Λ and u_s read once. Every velocity, flux and
         shear of the layer derives from them; reading them again per quantity multiplied the
@@ -249,7 +249,7 @@ class FlowModel(eqx.Module):
     def u(self, x, y):
         """x-wise velocity u(x, y) (m/s): Eq. 10/10b in the active layer, -ω(y + h) below."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
-        return self._u(x, y, self.profile(x))
+        return self._u(x, y, self.layer(x))
 
     def _u(self, x, y, prof):
         d, (b0, b1, b2) = prof
@@ -264,7 +264,7 @@ class FlowModel(eqx.Module):
     def psi(self, x, y):
         """Stream function ψ(x, y) (m²/s): zero on the surface and the wall."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
-        return self._psi(x, y, self.profile(x))
+        return self._psi(x, y, self.layer(x))
 
     def _psi(self, x, y, prof):
         g = self.geometry
@@ -277,11 +277,11 @@ class FlowModel(eqx.Module):
             passive = passive - self.creep.slip * self.omega * (g.h + d) * integral
         return jnp.where(y < d, active, passive)
 
-    def column_psi(self, x, y, profile=None):
+    def column_psi(self, x, y, layer=None):
         """ψ(x_i, y_ij) (m²/s) on columns: ``x`` of shape (n,), ``y`` (n, m), with the layer
-        ``profile`` at x (:meth:`profile`; computed when not given) read once per column."""
+        coefficients at x (:meth:`layer`; computed when not given) read once per column."""
         x, y = jnp.asarray(x, float), jnp.asarray(y, float)
-        prof = self.profile(x) if profile is None else profile
+        prof = self.layer(x) if layer is None else layer
         cols = jax.tree.map(lambda a: jnp.broadcast_to(a[:, None], y.shape), prof)
         return self._psi(jnp.broadcast_to(x[:, None], y.shape), y, cols)
 
@@ -298,14 +298,14 @@ class FlowModel(eqx.Module):
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
         # One pass over the profiles, with their x-derivative, gives u and ∂ψ/∂x together.
         ones = jnp.ones_like(x)
-        prof, dprof = jax.jvp(self.profile, (x,), (ones,))
+        prof, dprof = jax.jvp(self.layer, (x,), (ones,))
         _, dpsi = jax.jvp(lambda a, p: self._psi(a, y, p), (x, prof), (ones, dprof))
         return self._u(x, y, prof), -dpsi
 
     def shear_rate(self, x, y):
         """Shear-rate magnitude |∂u/∂y| (1/s); below δ, that of the creep (zero when rigid)."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
-        d, (_, b1, b2) = self.profile(x)
+        d, (_, b1, b2) = self.layer(x)
         sd = _safe(d)
         rate = jnp.abs(b1 + 2.0 * b2 * y / sd) / sd
         below = jnp.zeros_like(rate)
@@ -316,12 +316,12 @@ class FlowModel(eqx.Module):
 
     def active_flux(self, x):
         """Volume flux down the slope in the active layer, ∫₀^δ u dy = ψ(x, δ) (m²/s, Eq. 5)."""
-        d, (b0, b1, b2) = self.profile(x)
+        d, (b0, b1, b2) = self.layer(x)
         return d * (b0 + b1 / 2.0 + b2 / 3.0)
 
     def momentum_flux(self, x):
         """∫₀^δ u² dy (m³/s²), the left-hand side of Eq. 6 before d/dx."""
-        d, (b0, b1, b2) = self.profile(x)
+        d, (b0, b1, b2) = self.layer(x)
         return d * (b0**2 + b0 * b1 + (b1**2 + 2 * b0 * b2) / 3.0 + b1 * b2 / 2.0 + b2**2 / 5.0)
 
     def momentum_residual(self, x, repose_angle, friction_angle, g=G_DEFAULT):

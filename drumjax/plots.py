@@ -5,18 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import equinox as eqx
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+import numpy as np
 
-# Figures are only ever written to files; a display backend would need a display.
-matplotlib.use("Agg")
-import equinox as eqx  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .errors import InputError  # noqa: E402
-from .geometry import bed_basis, bed_to_lab  # noqa: E402
-from .model import DrumModel  # noqa: E402
+from .errors import InputError
+from .geometry import bed_basis, bed_to_lab
+from .model import DrumModel
 
 __all__ = [
     "FigureOptions",
@@ -361,32 +357,31 @@ def plot_axial_occupancy(edges, occupancy: dict, ax=None):
     return ax
 
 
-def plot_msd(msd: dict, species_of: dict, ax=None):
-    """Mean-squared axial displacement against lag: each tracer (faint), each species' mean
-    over its tracers with the standard error, and the fitted 2 D_z τ + b (Eq. 12)."""
-    from .analysis.dispersion import fit_dz, species_msd
-
+def plot_msd(msd: dict, species_of: dict, species_curves: dict, ax=None):
+    """Mean-squared axial displacement against lag: each tracer (faint), and each species' mean
+    over its tracers with the standard error and its fitted 2 D_z τ + b (Eq. 12), as
+    ``species_curves[name] = {lag_s, msd_m2, msd_se_m2, Dz_m2_s, intercept_m2, tracers}``."""
     if ax is None:
         _, ax = plt.subplots(figsize=(5.6, 4.2), constrained_layout=True)
     for tid, d in msd.items():
         c = "C0" if species_of[tid] == "small" else "C1"
         ax.plot(d["lags_s"], 1e6 * np.asarray(d["msd_m2"]), color=c, lw=0.5, alpha=0.25)
     for name, c in (("small", "C0"), ("large", "C1")):
-        ids = [t for t in msd if species_of[t] == name]
-        lag, mean, se = species_msd(msd, ids)
-        if not np.isfinite(mean).any():
+        cur = species_curves.get(name)
+        if cur is None or not np.isfinite(cur["msd_m2"]).any():
             continue
+        lag, mean = cur["lag_s"], cur["msd_m2"]
         ax.errorbar(
             lag,
             1e6 * mean,
-            yerr=1e6 * np.nan_to_num(se),
+            yerr=1e6 * np.nan_to_num(cur["msd_se_m2"]),
             fmt="o",
             ms=3,
             color=c,
             capsize=2,
-            label=f"{name} tracers: mean ± s.e. ({len(ids)})",
+            label=f"{name} tracers: mean ± s.e. ({cur['tracers']})",
         )
-        dz, b = fit_dz(lag, mean)
+        dz, b = cur["Dz_m2_s"], cur["intercept_m2"]
         if np.isfinite(dz):
             ax.plot(
                 lag,

@@ -85,9 +85,9 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
     segregation options solve it when the two differ. ``progress`` gets one-line messages."""
     import pandas as pd
 
-    from ._io import provenance
     from .config import load_model, segregation_options
     from .model import forward_summary
+    from .provenance import provenance
 
     if condition and not params:
         raise InputError("--condition needs --params")
@@ -139,7 +139,7 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
     tables = {"flow_profiles.csv": prof}
     bands = None
     if rec is not None:
-        from .fitting.report import prediction_bands
+        from .fitting.bands import prediction_bands
 
         _say(progress, "propagating the fit's parameter covariance to the flow ...")
         bands = prediction_bands(rec, base, condition or _only(rec), options, progress)
@@ -203,8 +203,8 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
 def write_prediction(pred: Prediction, folder, figures=None) -> list[str]:
     """Write ``pred`` into ``folder``: summary.json, the tables and the figures; returns the
     file names."""
-    from ._io import write_json
     from .plots import plot_bed, plot_concentration_map, save_figure
+    from .provenance import write_json
 
     folder = Path(folder)
     write_json(folder / "summary.json", pred.summary)

@@ -16,7 +16,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from .closures import M_OVER_N
+from .closures import DIFFUSIONS, M_OVER_N, PERCOLATIONS
 from .errors import InputError, read_text
 from .flow import DELTA_THRESHOLD
 from .segregation.boundaries import BOUNDARIES
@@ -31,6 +31,7 @@ __all__ = [
     "CONDITION_SCHEMA",
     "ANALYSIS_SCHEMA",
     "OPTIMIZERS",
+    "Choices",
     "GROUPS",
     "read_toml",
     "validate_sections",
@@ -39,8 +40,35 @@ __all__ = [
     "json_schema",
 ]
 
+
+class Choices:
+    """The names of a registry of choice objects elsewhere in drumjax (``module.attr``, a dict
+    name -> class), read on first use: the schema names no choice a second time, and loading
+    it does not load the fit."""
+
+    def __init__(self, module: str, attr: str):
+        self.module, self.attr = module, attr
+
+    def _names(self) -> tuple:
+        import importlib
+
+        return tuple(getattr(importlib.import_module(self.module), self.attr))
+
+    def __iter__(self):
+        return iter(self._names())
+
+    def __len__(self):
+        return len(self._names())
+
+    def __contains__(self, name):
+        return name in self._names()
+
+    def __repr__(self):
+        return f"Choices({self._names()!r})"
+
+
 #: Optimisers of ``drumjax fit``.
-OPTIMIZERS = ("lm", "lbfgs", "adam")
+OPTIMIZERS = Choices("drumjax.fitting.optimisers", "OPTIMIZERS")
 #: Parameter groups that ``[fit] free`` and ``fixed`` accept.
 GROUPS = (
     "Lambda",
@@ -150,9 +178,9 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
     },
     "closures": {
         "percolation": Key(
-            "string", default="savage_lun", choices=("savage_lun", "schlick"), doc="v_p closure"
+            "string", default="savage_lun", choices=tuple(PERCOLATIONS), doc="v_p closure"
         ),
-        "diffusion": Key("string", default="ding", choices=("ding", "fan"), doc="D_y closure"),
+        "diffusion": Key("string", default="ding", choices=tuple(DIFFUSIONS), doc="D_y closure"),
         "percolation_prefactor": Key("number", default=1.0, low=0.0, doc="k_p"),
         "diffusion_prefactor": Key("number", default=1.0, low=0.0, doc="k_D"),
     },
@@ -358,7 +386,7 @@ FIT_SCHEMA = {
     "surface_velocity": Key(
         "string",
         default="paper",
-        choices=("paper", "law", "knots", "none"),
+        choices=Choices("drumjax.fitting.parameters", "SURFACES"),
         doc="u_s(x): u_m per condition × the Fig. 9 shape; law: u_m = u_ref (ωL²/2 / 1e-3 "
         "m²/s)^b (fill/0.25)^c shared by all conditions, which carries to new ones (c is "
         "free only if listed in free); a free positive curve on us_knots; or none (Eq. 10)",
@@ -367,7 +395,7 @@ FIT_SCHEMA = {
     "delta_definition": Key(
         "string",
         default="departure",
-        choices=("departure", "interface"),
+        choices=Choices("drumjax.fitting.observations", "DELTA_RULES"),
         doc="how the model's δ is read for the δ data: departure: by the analysis' rule (the "
         "deepest departure of u from rigid rotation by more than delta_threshold); interface: "
         "the model's y = δ(x), with the table's delta_sys_m added to the data's error",
@@ -382,7 +410,7 @@ FIT_SCHEMA = {
     "sampling": Key(
         "string",
         default="bins",
-        choices=("bins", "points"),
+        choices=Choices("drumjax.fitting.sampling", "SAMPLINGS"),
         doc="how the model is compared with velocity, surface and concentration rows: bins: "
         "averaged over each row's bin (the table's x_lo/x_hi/y_lo/y_hi columns; point values "
         "for a table without them, said in the report); points: at the bin centres",
@@ -416,7 +444,7 @@ FIT_SCHEMA = {
     "error_model": Key(
         "string",
         default="chi2",
-        choices=("chi2", "discrepancy"),
+        choices=Choices("drumjax.fitting.error_models", "ERROR_MODELS"),
         doc="chi2: errors as measured, standard errors scaled by χ²/dof; discrepancy: a model "
         "discrepancy per observation kind fitted by maximum likelihood, errors not rescaled",
     ),

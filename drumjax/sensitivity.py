@@ -348,8 +348,8 @@ def run_sensitivity(config, progress=print) -> dict:
     figures and the JSON summary."""
     import pandas as pd
 
-    from ._io import provenance
     from .config import ConfigError, load_model, segregation_options, surface_law
+    from .provenance import provenance
     from .turnover import turnover_ratio_eq22a
 
     model, cfg = load_model(config)
@@ -437,8 +437,8 @@ def run_sensitivity(config, progress=print) -> dict:
 def write_sensitivity(res: dict, folder, figures=None) -> list[str]:
     """Write the tables, elasticities.md, summary.json and figures of :func:`run_sensitivity`
     into ``folder``; returns the file names."""
-    from ._io import write_json
     from .plots import plot_tornado, plot_turnover_ratio_sweep, save_figure
+    from .provenance import write_json
 
     folder = Path(folder)
     rows, o = res["elasticities"], list(OUTPUTS)

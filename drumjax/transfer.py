@@ -61,6 +61,6 @@ class SurfaceVelocityLaw(eqx.Module):
             * (geometry.fill / FILL_REF) ** self.fill_exponent
         )
 
-    def profile(self, geometry: DrumGeometry, omega) -> PaperSurfaceVelocity:
+    def surface_velocity(self, geometry: DrumGeometry, omega) -> PaperSurfaceVelocity:
         """u_s(x): u_m from the law times the Fig. 9 shape."""
         return PaperSurfaceVelocity(self.u_m(geometry, omega))

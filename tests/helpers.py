@@ -1,6 +1,7 @@
-"""Shared test inputs."""
+"""Shared test inputs: the paper's model, the shipped examples, the synthetic analysis config."""
 
 import copy
+import functools
 
 _SYNTH_ANALYSIS = {
     "data": {"t_end_s": None, "t_start_s": 0.0, "max_gap_s": 0.02},
@@ -48,3 +49,17 @@ def synthetic_analysis_config(n_small, **analysis):
         raise KeyError(f"not [analysis] keys: {sorted(unknown)}")
     cfg["analysis"].update(analysis)
     return cfg
+
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "data" / "examples"
+#: The paper's drum and mixture at 9.6 rpm (Table 1), the model most tests start from.
+PAPER_TOML = EXAMPLES / "ding2002_9p6rpm.toml"
+
+
+@functools.cache
+def paper_model():
+    """The model of ``PAPER_TOML`` (read once per test process; a DrumModel is immutable)."""
+    import drumjax as dj
+
+    return dj.load_model(PAPER_TOML)[0]

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import synthetic_analysis_config
+from helpers import paper_model, synthetic_analysis_config
 
 import drumjax as dj
-from drumjax.analysis import (
+from drumjax.cli import main
+from drumjax.pept import (
     Trajectories,
     TrajectoryError,
     checks,
@@ -25,8 +26,7 @@ from drumjax.analysis import (
     time_weights,
     velocity_profiles,
 )
-from drumjax.analysis import synthetic as synth
-from drumjax.cli import main
+from drumjax.pept import synthetic as synth
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "data" / "examples"
@@ -61,11 +61,11 @@ def test_gaps_split_segments_and_carry_no_time():
 @pytest.fixture
 def small_blocks(monkeypatch):
     """Blocks and chunks of a few locations, so that short arrays span many threads."""
-    from drumjax.analysis import blocks
+    from drumjax.pept import blocks
 
     monkeypatch.setattr(blocks, "BLOCK", 64)
     monkeypatch.setattr(blocks, "CHUNK", 16)
-    from drumjax.analysis import fields, structure
+    from drumjax.pept import fields, structure
 
     monkeypatch.setattr(fields, "CHUNK", 16)
     monkeypatch.setattr(structure, "CHUNK", 16)
@@ -82,7 +82,7 @@ def _tracks(n=3000, seed=3):
 
 
 def test_blocked_segments_weights_and_sums_match_a_direct_loop(small_blocks, monkeypatch):
-    from drumjax.analysis import fields
+    from drumjax.pept import fields
 
     tr = _tracks()
     n = len(tr)
@@ -137,7 +137,7 @@ def test_blocked_segments_weights_and_sums_match_a_direct_loop(small_blocks, mon
 
 
 def test_bins_are_closed_at_the_top_edge_on_uniform_and_uneven_edges():
-    from drumjax.analysis import fields
+    from drumjax.pept import fields
 
     v = np.array([-0.1, 0.0, 0.25, 0.5, 0.9999, 1.0, 1.0001, np.nan, np.inf, -np.inf])
     for edges in (np.linspace(0, 1, 5), np.array([0.0, 0.1, 0.5, 0.7, 1.0])):
@@ -173,7 +173,7 @@ def test_rigid_rotation_gives_omega_centre_and_no_active_layer():
     ok = np.isfinite(v[:, 0])
     assert fit_rigid_rotation(tr_cw.pos[ok, 0], tr_cw.pos[ok, 2], v[ok, 0], v[ok, 2])[0] < 0
     # Seen in a bed frame, rigid rotation departs nowhere from -ω(h + y): no active layer.
-    frame = dj.analysis.DrumFrame(0.05, (0.004, -0.003), 1.3, 1, math.radians(30), 0.3, 1, 0, 2)
+    frame = dj.pept.DrumFrame(0.05, (0.004, -0.003), 1.3, 1, math.radians(30), 0.3, 1, 0, 2)
     x, y, _ = frame.to_bed(tr.pos)
     u, vv, _ = frame.velocity_to_bed(local_polynomial_velocity(tr, 15, 0.05))
     L = float(frame.geometry.half_chord)
@@ -190,7 +190,7 @@ def test_rigid_rotation_gives_omega_centre_and_no_active_layer():
 
 @pytest.fixture(scope="module")
 def model():
-    return dj.load_model(EXAMPLES / "ding2002_9p6rpm.toml")[0]
+    return paper_model()
 
 
 SYNTH_CFG = synthetic_analysis_config(150)
@@ -237,7 +237,7 @@ def test_random_walk_gives_dz_back():
 def test_msd_pairs_by_time_on_irregular_sampling_with_dropouts():
     """Jittered time steps, 5 % random drop-outs, bursts of missing data and location noise:
     every lag keeps its pairs and D_z comes back."""
-    from drumjax.analysis.dispersion import msd
+    from drumjax.pept.dispersion import msd
 
     rng = np.random.default_rng(7)
     D, n_tr = 3e-6, 20
@@ -502,7 +502,7 @@ def test_check_radius_too_large(bed_tracers):
 
 
 def test_check_long_gap_is_warned(bed_tracers):
-    from drumjax.analysis import checks
+    from drumjax.pept import checks
 
     tr = bed_tracers
     assert checks.long_gaps(tr, 6.25) == []
@@ -546,7 +546,7 @@ def test_analysis_config_bounds(tmp_path, capsys, section, key, value, expect):
 def test_pept_point_data_round_trip(tmp_path):
     import pandas as pd
 
-    from drumjax.analysis.io import write_pept_points
+    from drumjax.pept.files import write_pept_points
 
     rng = np.random.default_rng(0)
     n = 50
@@ -572,7 +572,7 @@ def test_pept_point_data_round_trip(tmp_path):
 
 
 def test_pept_format_key_sets_units_and_label(tmp_path):
-    from drumjax.analysis.pipeline import load_analysis_config
+    from drumjax.pept.pipeline import load_analysis_config
 
     (tmp_path / "p.csv").write_text("# t x y z error label\n0 1 2 3 0.5 0\n1 1 2 3 0.5 0\n")
     cfg = tmp_path / "a.toml"
@@ -615,7 +615,7 @@ def test_dataframe_api_without_toml(bed_tracers):
             "tracer": tr.tracer,
         }
     )
-    res = dj.analysis.analyse(
+    res = dj.pept.analyse(
         df,
         drum={"radius_m": 0.12, "rpm": 9.6},
         species={"small_ids": list(range(1, 101)), "fines_fraction": 0.2},
@@ -632,7 +632,7 @@ def test_dataframe_api_without_toml(bed_tracers):
     assert isinstance(res.tables["layer_depths"], pd.DataFrame)
     assert res.summary["omega_rad_s"] == pytest.approx(9.6 * 2 * np.pi / 60, rel=0.02)
     # The same data as SI Trajectories with the same config give the same answer.
-    same = dj.analysis.analyse(
+    same = dj.pept.analyse(
         tr,
         res.summary["config"] if "config" in res.summary else None,
         drum={"radius_m": 0.12, "rpm": 9.6},
@@ -641,7 +641,7 @@ def test_dataframe_api_without_toml(bed_tracers):
     )
     assert same.summary["fill"] == pytest.approx(res.summary["fill"], rel=1e-9)
     with pytest.raises(dj.ConfigError, match="radius_m"):
-        dj.analysis.analyse(df, drum={}, species={"small_ids": [1], "fines_fraction": 0.2})
+        dj.pept.analyse(df, drum={}, species={"small_ids": [1], "fines_fraction": 0.2})
 
 
 @pytest.mark.slow
@@ -673,7 +673,7 @@ def test_snapshot_truth_script_reproduces_the_committed_numbers(tmp_path):
 
 
 def test_counting_error_of_a_cell_one_species_never_visited_is_not_zero():
-    from drumjax.analysis import concentration_from_occupancy
+    from drumjax.pept import concentration_from_occupancy
 
     occ_s = np.array([0.05, 5e-4, 0.0])
     occ_l = np.array([0.05, 0.0, 0.04])

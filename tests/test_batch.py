@@ -6,8 +6,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from drumjax.analysis.batch import SUMMARY_COLUMNS, load_manifest
 from drumjax.cli import main
+from drumjax.pept.batch import SUMMARY_COLUMNS, load_manifest
 from drumjax.schema import ConfigError
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "data" / "examples"

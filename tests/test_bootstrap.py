@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from drumjax.analysis import Resampler, replicate_spread, resampling_units
-from drumjax.analysis.fields import binned_stats, visits
+from drumjax.pept import Resampler, replicate_spread, resampling_units
+from drumjax.pept.fields import binned_stats, visits
 
 PERIOD = 5.0
 N_BINS = 8

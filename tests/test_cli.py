@@ -292,7 +292,7 @@ def test_locate_bad_files_exit_2(tmp_path, capsys, content, extra, expect):
 def test_parallel_lors_give_no_invented_location(tmp_path, capsys):
     import numpy as np
 
-    from drumjax.analysis import locate as lc
+    from drumjax.pept import locate as lc
 
     rng = np.random.default_rng(0)
     n = 1000
@@ -319,7 +319,7 @@ def test_a_folder_given_as_a_file_exits_2(tmp_path, capsys, what):
 
 def test_importing_drumjax_starts_no_xla_backend():
     code = (
-        "import os, drumjax, drumjax.cli, drumjax.fitting, drumjax.analysis\n"
+        "import os, drumjax, drumjax.cli, drumjax.fitting, drumjax.pept\n"
         "import jax._src.xla_bridge as xb\n"
         "print(len(xb._backends), len(os.listdir('/proc/self/task')))"
     )
@@ -344,8 +344,8 @@ def test_read_only_parent_is_refused_before_work(tmp_path, capsys, monkeypatch):
 
 
 def test_non_finite_result_names_its_key():
-    from drumjax._io import to_jsonable
     from drumjax.errors import ComputationError, show
+    from drumjax.provenance import to_jsonable
 
     with pytest.raises(ComputationError, match=r"result a\.b\[1\] = nan is not finite"):
         to_jsonable({"a": {"b": [1.0, float("nan")]}})

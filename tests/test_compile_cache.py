@@ -4,7 +4,8 @@ process loads a compiled function from it instead of compiling."""
 import os
 import subprocess
 import sys
-from pathlib import Path
+
+from helpers import paper_model
 
 from drumjax.compile_cache import (
     callback_free_checks,
@@ -66,7 +67,7 @@ def _implicit_solve_jacobian_hlo():
 
     import drumjax as dj
 
-    m, _ = dj.load_model(Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml")
+    m = paper_model()
     opts = dj.DEFAULT_OPTIONS.replace(nx=12, n_active=6, n_passive=4)
 
     def f(k):
@@ -100,7 +101,7 @@ def test_a_solve_compiled_in_the_background_is_not_compiled_again():
     from drumjax.compile_cache import compile_in_background
     from drumjax.segregation import lower_steady
 
-    m, _ = dj.load_model(Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml")
+    m = paper_model()
     opts = dj.DEFAULT_OPTIONS.replace(nx=10, n_active=5, n_passive=3)
     compiles = []
 

@@ -234,8 +234,8 @@ def test_the_model_delta_is_read_by_the_tables_threshold_rule(tmp_path):
     prob, _, _ = load_fit_problem(_with_depths(tmp_path / "a", 0.2))
     c = prob.conditions[0]
     assert c.delta_rule == DepartureDepth(0.2)
-    np.testing.assert_allclose(c.obs.delta[2], t["delta_err_m"])
-    x = np.asarray(c.obs.delta[0])
+    np.testing.assert_allclose(c.obs.get("delta").sigma, t["delta_err_m"])
+    x = np.asarray(c.obs.get("delta").x)
     assert np.all(np.asarray(c.delta_rule(c.base.flow, x)) < np.asarray(c.base.flow.delta(x)))
     prob, _, _ = load_fit_problem(
         _with_depths(tmp_path / "b", None, 'delta_definition = "interface"\n')
@@ -243,7 +243,7 @@ def test_the_model_delta_is_read_by_the_tables_threshold_rule(tmp_path):
     c = prob.conditions[0]
     assert c.delta_rule == InterfaceDepth()
     np.testing.assert_allclose(
-        c.obs.delta[2], np.hypot(t["delta_err_m"], np.nan_to_num(t["delta_sys_m"]))
+        c.obs.get("delta").sigma, np.hypot(t["delta_err_m"], np.nan_to_num(t["delta_sys_m"]))
     )
     prob, _, _ = load_fit_problem(_with_depths(tmp_path / "c"))
     assert prob.conditions[0].delta_rule == DepartureDepth(0.1)

@@ -8,9 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import paper_model
 
 import drumjax as dj
-from drumjax.analysis.synthetic import synthetic_profiles
 from drumjax.fitting import (
     Condition,
     Observations,
@@ -22,13 +22,15 @@ from drumjax.fitting import (
     profile_likelihood,
     start_points,
 )
+from drumjax.fitting.kinds import SurfaceVelocity
+from drumjax.pept.synthetic import synthetic_profiles
 
 ROOT = Path(__file__).resolve().parents[1]
 LAM = np.array([0.72, 0.78, 0.82, 0.80, 0.75])
 
 
 def _base():
-    base, _ = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    base = paper_model()
     return base
 
 
@@ -44,7 +46,9 @@ def _truth_model(base, lam=LAM, u_m=0.2):
 
 def _obs(model, seed, **kw):
     t = synthetic_profiles(model, seed=seed, **kw)
-    return observations_from_tables(t["velocity"], t["surface"], t["delta"], t.get("concentration"))
+    return observations_from_tables(
+        {k: t.get(k) for k in ("velocity", "surface", "delta", "concentration")}
+    )
 
 
 def _problem(obs, base=None, **kw):
@@ -206,7 +210,7 @@ def test_bad_parameter_names_and_all_fixed():
 
 
 def test_too_few_observations_is_an_error():
-    obs = Observations(surface=(np.array([0.1, 0.2]), np.array([0.1, 0.1]), np.array([0.01] * 2)))
+    obs = Observations(SurfaceVelocity([0.1, 0.2], [0.1, 0.1], [0.01] * 2))
     with pytest.raises(ValueError, match="cannot pin down 6 parameters"):
         fit(_problem(obs))
 
@@ -220,7 +224,7 @@ def test_default_errors_from_tables():
         "u_err_m_s": [np.nan, 0.004, 0.01],
     }
     obs = observations_from_tables(velocity=vel)
-    np.testing.assert_allclose(obs.velocity[3], [0.01, 0.004])  # 5 % default, then given
+    np.testing.assert_allclose(obs.get("velocity").sigma, [0.01, 0.004])  # 5 % default, then given
     conc = {
         "x_over_2L": [0.5, 0.5],
         "y_over_Hw": [0.1, 0.2],
@@ -231,13 +235,18 @@ def test_default_errors_from_tables():
     obs = observations_from_tables(concentration=conc)
     # Two populations: C(1 - C) sqrt(1/n_s + 1/n_L), floored at 0.01.
     np.testing.assert_allclose(
-        obs.concentration[3], [0.16 * np.sqrt(1 / 10 + 1 / 40), 0.25 * np.sqrt(1 / 40 + 1 / 60)]
+        obs.get("concentration").sigma,
+        [0.16 * np.sqrt(1 / 10 + 1 / 40), 0.25 * np.sqrt(1 / 40 + 1 / 60)],
     )
     depths = {"x_m": [0.02, 0.05], "delta_m": [0.015, 0.02], "delta_err_m": [3e-4, 4e-4]}
-    np.testing.assert_allclose(observations_from_tables(depths=depths).delta[2], [3e-4, 4e-4])
+    np.testing.assert_allclose(
+        observations_from_tables(delta=depths).get("delta").sigma, [3e-4, 4e-4]
+    )
     # The threshold systematic adds in quadrature; a missing one adds nothing.
     depths["delta_sys_m"] = [4e-4, np.nan]
-    np.testing.assert_allclose(observations_from_tables(depths=depths).delta[2], [5e-4, 4e-4])
+    np.testing.assert_allclose(
+        observations_from_tables(delta=depths).get("delta").sigma, [5e-4, 4e-4]
+    )
 
 
 @pytest.mark.slow
@@ -255,12 +264,13 @@ def test_concentration_fit_recovers_percolation_prefactor():
     assert r.stderr["percolation_prefactor"] < 0.2
     # The refined-grid check takes the fit grid's values from the residuals: they must be
     # those of a fresh solve there, and the 2x refined grid must move them.
-    from drumjax.fitting.report import discretisation_check
+    from drumjax.fitting.diagnostics import discretisation_check
     from drumjax.segregation import column_profiles, solve_steady
 
     chk = discretisation_check(prob, r)["conditions"]["c"]
     m = prob.models(jnp.asarray(r.theta))["c"]
-    sv, eta, cd, sig = (np.asarray(a) for a in obs.concentration)
+    rows = obs.get("concentration")
+    sv, eta, cd, sig = rows.s, rows.eta, rows.value, rows.sigma
     su, eu = np.unique(sv), np.unique(eta)
     prof = np.asarray(column_profiles(solve_steady(m, grid), m, jnp.asarray(su), jnp.asarray(eu)))
     fresh = prof[np.searchsorted(su, sv), np.searchsorted(eu, eta)]
@@ -306,7 +316,7 @@ def test_recovery_from_a_richer_flow_on_a_finer_grid_and_its_bias():
     rigid fit cannot represent, u_m is still recovered and Λ is biased low, by the amounts
     docs/fitting.md reports; k_p is not biased by the creep, since the fines percolate
     through the creep's shear in the truth as in the data."""
-    from drumjax.fitting.report import discretisation_check
+    from drumjax.fitting.diagnostics import discretisation_check
 
     base = _base()
     truth = eqx.tree_at(
@@ -362,7 +372,7 @@ def test_concentration_residual_jacobian_matches_central_differences():
     base = _base()
     truth = _truth_model(base)
     obs = _obs(truth, seed=12, concentration_options=dict(nx=12, n_active=3, n_passive=3))
-    obs = Observations(concentration=obs.concentration)
+    obs = Observations(obs.get("concentration"))
     par = build_parametrisation(
         [("c", truth)], free=("diffusion_prefactor", "percolation_prefactor")
     )
@@ -442,13 +452,13 @@ def test_discrepancy_fit_recovers_an_added_discrepancy():
     tau_true = 0.01
     vel = dict(t["velocity"])
     vel["u_m_s"] = np.asarray(vel["u_m_s"]) + rng.normal(0.0, tau_true, len(vel["u_m_s"]))
-    obs = observations_from_tables(vel, t["surface"], t["delta"])
+    obs = observations_from_tables(velocity=vel, surface=t["surface"], delta=t["delta"])
     prob = _problem(obs)
     plain = fit(prob)
     r = fit(prob, error_model="discrepancy")
     assert r.converged and r.error_model == "discrepancy"
     assert r.tau["velocity"] == pytest.approx(tau_true, rel=0.25)
-    med = np.median(obs.surface[2])
+    med = np.median(obs.get("surface").sigma)
     assert r.tau["surface"] < med
     assert any("cannot follow the velocity data" in w for w in r.warnings)
     # The velocity kind no longer dominates: its χ²/n is near one.
@@ -467,7 +477,9 @@ def test_discrepancy_fit_recovers_an_added_discrepancy():
     from drumjax.fitting import ml_discrepancy
 
     e = r.residuals[: vel_rows.size][vel_rows] * r.sigma_total[vel_rows]
-    assert ml_discrepancy(e, obs.velocity[3]) == pytest.approx(r.tau["velocity"], rel=0.01)
+    assert ml_discrepancy(e, obs.get("velocity").sigma) == pytest.approx(
+        r.tau["velocity"], rel=0.01
+    )
     n = int(vel_rows.sum())
     assert 0.5 < r.tau_stderr["velocity"] / (r.tau["velocity"] / np.sqrt(2 * n)) < 2.0
 
@@ -478,7 +490,7 @@ def test_a_discrepancy_at_its_bound_converges_to_zero():
     where ln τ would walk off to −∞ until the step limit) and equals the plain fit with τ = 0."""
     m = _truth_model(_base())
     t = synthetic_profiles(m, seed=8)
-    tables = []
+    tables = {}
     for part, col in (
         ("velocity", "u_err_m_s"),
         ("surface", "us_err_m_s"),
@@ -486,8 +498,8 @@ def test_a_discrepancy_at_its_bound_converges_to_zero():
     ):
         d = dict(t[part])
         d[col] = 2.0 * np.asarray(d[col])
-        tables.append(d)
-    obs = observations_from_tables(*tables)
+        tables[part] = d
+    obs = observations_from_tables(tables)
     prob = _problem(obs)
     r = fit(prob, error_model="discrepancy", max_steps=100)
     assert r.converged

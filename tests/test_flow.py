@@ -434,7 +434,7 @@ def test_the_departure_depth_is_the_analysis_rule_on_the_model_profile(
     over a creep that lags by more than the threshold below δ, at the root of ε(h+δ)g = 0.1(h+y)."""
     from scipy.optimize import brentq
 
-    from drumjax.analysis.structure import layer_depths
+    from drumjax.pept.structure import layer_depths
 
     flow = creeping(paper_geometry, paper_omega, slip=slip, frac=0.25, us=us)
     g = paper_geometry

@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drumjax.analysis import locate as lc
 from drumjax.cli import main
+from drumjax.pept import locate as lc
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "pept_lors_2p_42rpm"
 SEP = 0.712

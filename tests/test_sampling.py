@@ -5,6 +5,7 @@ import types
 from pathlib import Path
 
 import equinox as eqx
+import helpers
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,11 +13,11 @@ import pytest
 from helpers import synthetic_analysis_config
 
 import drumjax as dj
-from drumjax.analysis import pipeline
-from drumjax.analysis import synthetic as synth
 from drumjax.fitting import BinAverages, PointValues, observations_from_tables
 from drumjax.fitting.observations import ObservationError, read_profiles
 from drumjax.fitting.sampling import accessible_depth
+from drumjax.pept import pipeline
+from drumjax.pept import synthetic as synth
 from drumjax.segregation import column_profiles, column_values, solve_steady
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,13 +30,13 @@ ANALYSIS_CFG = synthetic_analysis_config(
 
 @pytest.fixture(scope="module")
 def paper_model():
-    return dj.load_model(EXAMPLES / "ding2002_9p6rpm.toml")[0]
+    return helpers.paper_model()
 
 
 @pytest.fixture(scope="module")
 def dem():
     """The 26 % DEM drum (1.5 and 3 mm beads) and its steady C on the default grid."""
-    model = dj.load_model(EXAMPLES / "ding2002_9p6rpm.toml")[0]
+    model = helpers.paper_model()
     geo = dj.DrumGeometry(0.05, 0.26)
     mat = eqx.tree_at(
         lambda m: (m.d_small, m.d_large), model.material, (jnp.asarray(1.5e-3), jnp.asarray(3e-3))
@@ -53,8 +54,8 @@ def _sample(sm, kind, *args):
     return getattr(sm, kind)(*args)
 
 
-def _z(pred, obs_part):
-    return (np.asarray(pred) - obs_part[-2]) / obs_part[-1]
+def _z(pred, rows):
+    return (np.asarray(pred) - rows.value) / rows.sigma
 
 
 def test_velocity_bin_averages_give_the_analysis_answer_on_tracers_of_the_model(paper_model):
@@ -69,13 +70,14 @@ def test_velocity_bin_averages_give_the_analysis_answer_on_tracers_of_the_model(
     obs = observations_from_tables(
         velocity=res.tables["velocity_profiles"], surface=res.tables["surface_velocity"]
     )
-    assert obs.velocity_bins and obs.surface_bins
-    xv, yv = (jnp.asarray(a) for a in obs.velocity[:2])
-    xs = jnp.asarray(obs.surface[0])
+    vel, surf = obs.get("velocity"), obs.get("surface")
+    assert vel.bins is not None and surf.bins is not None
+    xv, yv = jnp.asarray(vel.x), jnp.asarray(vel.y)
+    xs = jnp.asarray(surf.x)
     rms = {}
     for name, sm in (("point", PointValues()), ("bins", BinAverages(exclusion=False))):
-        zv = _z(_sample(sm, "velocity", m, xv, yv, obs.velocity_bins), obs.velocity)
-        zs = _z(_sample(sm, "surface", m, xs, obs.surface_bins), obs.surface)
+        zv = _z(_sample(sm, "velocity", m, xv, yv, vel.depth_bins()), vel)
+        zs = _z(_sample(sm, "surface", m, xs, surf.depth_bins()), surf)
         rms[name] = (np.sqrt(np.mean(zv**2)), np.sqrt(np.mean(zs**2)))
     # Measured on this set: velocity 4.7 -> 1.5, surface 13.8 -> 0.95 (z = residual / error).
     assert rms["bins"][0] < 2.0 and rms["point"][0] > 2 * rms["bins"][0]
@@ -114,11 +116,12 @@ def test_concentration_bin_averages_give_the_analysis_answer(dem):
     code = (np.random.default_rng(0).uniform(size=c.size) >= c).astype(int)
     table = pipeline.concentration_table(_bed(m, P[:, 0], P[:, 1], code), STATIONS, 0.2)
     obs = observations_from_tables(concentration=table)
-    cells, bins = obs.concentration_cells, obs.concentration_bins
+    rows = obs.get("concentration")
+    cells, bins = rows.cells, rows.bins.astuple()
     err = {}
     for name, sm in (("point", PointValues()), ("bins", BinAverages(exclusion=False))):
         err[name] = np.abs(
-            np.asarray(_sample(sm, "concentration", sol, m, cells, bins)) - obs.concentration[2]
+            np.asarray(_sample(sm, "concentration", sol, m, cells, bins)) - rows.value
         )
     # Counting noise of a bin of ~2e4 particles: ~0.003. Measured: 0.006 against 0.018.
     assert err["bins"].max() < 0.01
@@ -145,10 +148,11 @@ def test_exclusion_gives_the_analysis_answer_for_hard_spheres_in_a_mixed_bed(dem
     X, Y, code = map(np.concatenate, (X, Y, code))
     table = pipeline.concentration_table(_bed(m, X, Y, code), STATIONS, cf0)
     obs = observations_from_tables(concentration=table)
-    measured = obs.concentration[2].reshape(5, 10)
+    rows = obs.get("concentration")
+    measured = rows.value.reshape(5, 10)
     assert measured[[0, -1], -1].min() > 0.9  # near the chord ends no large centre fits
     assert measured[2, -1] > cf0 + 0.03  # at mid-chord the bottom bin is rich in fines
-    cells, bins = obs.concentration_cells, obs.concentration_bins
+    cells, bins = rows.cells, rows.bins.astuple()
     with_ex = _sample(BinAverages(exclusion=True), "concentration", mixed, m, cells, bins)
     with_ex = np.asarray(with_ex).reshape(5, 10)
     without = np.asarray(
@@ -205,19 +209,20 @@ def _dem_obs():
 def test_gradients_jit_and_vmap_of_the_bin_averages(dem):
     m, sol = dem
     obs = _dem_obs()
-    xv, yv = (jnp.asarray(a) for a in obs.velocity[:2])
+    vel, surf, conc_rows = (obs.get(k) for k in ("velocity", "surface", "concentration"))
+    xv, yv = jnp.asarray(vel.x), jnp.asarray(vel.y)
     sm = BinAverages(exclusion=True)
 
     def f(u_m, rows=slice(None)):
         # ``rows``: all of each table, or an index array of some of them.
         flow = eqx.tree_at(lambda fl: fl.surface_velocity.u_m, m.flow, u_m)
         mm = eqx.tree_at(lambda q: q.flow, m, flow)
-        vb = tuple(jnp.asarray(b)[rows] for b in obs.velocity_bins)
-        sb = tuple(jnp.asarray(b)[rows] for b in obs.surface_bins)
+        vb = tuple(jnp.asarray(b)[rows] for b in vel.depth_bins())
+        sb = tuple(jnp.asarray(b)[rows] for b in surf.depth_bins())
         return jnp.concatenate(
             [
                 sm.velocity(mm, xv[rows], yv[rows], vb, 0.01),
-                sm.surface(mm, jnp.asarray(obs.surface[0])[rows], sb, 0.01),
+                sm.surface(mm, jnp.asarray(surf.x)[rows], sb, 0.01),
             ]
         )
 
@@ -238,7 +243,7 @@ def test_gradients_jit_and_vmap_of_the_bin_averages(dem):
     def conc(k):
         mm = eqx.tree_at(lambda q: q.diffusion.prefactor, m, k)
         s = solve_steady(mm, dj.DEFAULT_OPTIONS)
-        return sm.concentration(s, mm, obs.concentration_cells, obs.concentration_bins)
+        return sm.concentration(s, mm, conc_rows.cells, conc_rows.bins.astuple())
 
     k0, hk = float(m.diffusion.prefactor), 1e-5
     conc_j = jax.jit(conc)
@@ -262,7 +267,7 @@ def test_a_bad_bin_is_refused_with_the_file_and_line(tmp_path):
 
 def test_a_table_without_bins_gets_point_values_and_says_so():
     from drumjax.fitting.config import load_fit_problem
-    from drumjax.fitting.report import sampling_labels
+    from drumjax.fitting.diagnostics import sampling_labels
 
     prob = load_fit_problem(EXAMPLES / "synthetic_fit.toml")[0]
     labels = sampling_labels(prob)

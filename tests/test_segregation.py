@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+from helpers import paper_model
 
 import drumjax as dj
 from drumjax.fitting import fit_kinetics
@@ -29,7 +30,7 @@ G16 = dict(nx=16, n_active=4, n_passive=4)
 
 @pytest.fixture(scope="module")
 def model():
-    m, _ = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    m = paper_model()
     return m
 
 

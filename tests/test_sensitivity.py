@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import paper_model
 
 import drumjax as dj
 from drumjax import sensitivity as sn
@@ -18,7 +19,7 @@ GRID = dict(nx=16, n_active=4, n_passive=4)
 
 
 def _base():
-    base, _ = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    base = paper_model()
     x = sn.base_inputs(base)
     return base, x
 
@@ -85,7 +86,6 @@ def test_unknown_input_is_an_error():
 
 
 def test_fit_influence_has_the_gauss_newton_identities():
-    from drumjax.analysis.synthetic import synthetic_profiles
     from drumjax.fitting import (
         Condition,
         Problem,
@@ -93,12 +93,13 @@ def test_fit_influence_has_the_gauss_newton_identities():
         fit,
         observations_from_tables,
     )
+    from drumjax.pept.synthetic import synthetic_profiles
 
     base, _ = _base()
-    m = dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")[0]
+    m = paper_model()
     m = sn.model_at(base, sn.base_inputs(m), (0.1, 0.3, 0.5, 0.7, 0.9))
     t = synthetic_profiles(m, seed=0)
-    obs = observations_from_tables(t["velocity"], t["surface"], t["delta"])
+    obs = observations_from_tables(velocity=t["velocity"], surface=t["surface"], delta=t["delta"])
     par = build_parametrisation([("c", m)])
     prob = Problem(par, (Condition("c", m, obs),))
     r = fit(prob)
@@ -111,7 +112,7 @@ def test_fit_influence_has_the_gauss_newton_identities():
     k = r.names.index("u_m_m_s")
     surf = np.array([lab[1] == "surface" for lab in inf["labels"]])
     dy = np.zeros(prob.n_data)
-    dy[surf] = 0.01 * obs.surface[1]
+    dy[surf] = 0.01 * obs.get("surface").value
     assert 0.0 < inf["influence"][k] @ dy < 0.02 * r.values["u_m_m_s"]
 
 

@@ -6,16 +6,16 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import paper_model
 
-import drumjax as dj
-from drumjax.analysis import synthetic as synth
+from drumjax.pept import synthetic as synth
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def model():
-    return dj.load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")[0]
+    return paper_model()
 
 
 def test_passive_tracers_turn_rigidly(model):

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
+from helpers import paper_model
 
 from drumjax import DrumGeometry, make_flow
 from drumjax.cli import main
@@ -46,9 +47,8 @@ def test_a_law_parametrisation_carries_u_m_to_any_condition():
         "a": make_flow(geo, 1.5, 0.8, 0.17, True),
         "b": make_flow(geo, 0.75, 0.8, 0.1, True),
     }
-    from drumjax import load_model
 
-    model, _ = load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    model = paper_model()
     import equinox as eqx
 
     conds = [(k, eqx.tree_at(lambda m: m.flow, model, f)) for k, f in base.items()]
@@ -263,7 +263,7 @@ def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
             # delta_observed_m does, and its surface velocity as the average over each row's
             # bin (the analysis' top layer), not u_s(x).
             where = Path(cfg).parent / c["profiles_dir"]
-            bins = read_profiles(where, ["surface"])[0].surface_bins
+            bins = read_profiles(where, ["surface"])[0].get("surface").depth_bins()
             td, ts = t[t.observation == "delta"], t[t.observation == "surface"]
             xp = prof.x_m.to_numpy()
             d, rule, rule_fit, us_fit = _model_reads(
@@ -296,11 +296,10 @@ def test_froude_laws_scale_the_prefactors_at_every_condition():
     each condition's own Fr = ω²R/g and at a new condition; without it, no such parameters."""
     import equinox as eqx
 
-    from drumjax import load_model
     from drumjax.fitting import FROUDE_NAMES, Parametrisation
     from drumjax.transfer import FROUDE_REF
 
-    model, _ = load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    model = paper_model()
     geo = DrumGeometry(0.05, 0.26)
     conds = [
         (k, eqx.tree_at(lambda m: m.flow, model, make_flow(geo, w, 0.8, 0.15, True)))
@@ -349,10 +348,9 @@ def test_froude_laws_need_concentration_data(tmp_path, capsys):
 def test_per_condition_prefactors_apply_per_condition_and_do_not_transfer(tmp_path, capsys):
     import equinox as eqx
 
-    from drumjax import load_model
     from drumjax.fitting import Parametrisation
 
-    model, _ = load_model(ROOT / "data" / "examples" / "ding2002_9p6rpm.toml")
+    model = paper_model()
     conds = [("a", model), ("b", model)]
     free = ("Lambda", "diffusion_prefactor", "percolation_prefactor")
     par = build_parametrisation(conds, free=free, share_prefactors=False)

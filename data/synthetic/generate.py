@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import pandas as pd
 
 import drumjax as dj
-from drumjax.analysis.synthetic import synthetic_profiles
 from drumjax.config import model_from_config, read_toml, validate_config
+from drumjax.pept.synthetic import synthetic_profiles
 
 HERE = Path(__file__).resolve().parent
 TRUTH = {

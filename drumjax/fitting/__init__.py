@@ -8,12 +8,15 @@
 - :mod:`.optimise`: Levenberg-Marquardt, L-BFGS or Adam through optimistix, multi-start, the
   discrepancy error model and profile likelihoods;
 - :mod:`.uncertainty`: Gauss-Newton covariance, weak directions, ML discrepancies;
-- :mod:`.config`, :mod:`.report`: `drumjax fit` configs and outputs, and `predict --params`
-  with ±1σ bands;
+- :mod:`.kinds`: the observation kinds, one class each, and their registry;
+- :mod:`.config`, :mod:`.report`: `drumjax fit` configs and outputs; :mod:`.diagnostics`:
+  identified combinations, sampling and the discretisation check; :mod:`.params_file`:
+  params.json read back onto a model; :mod:`.bands`: ±1σ bands by the delta method;
 - :mod:`.validate`: leave-one-out cross-validation (`drumjax validate`);
 - :mod:`.kinetics`: first- and zeroth-order fits to a segregation index I(t).
 """
 
+from .bands import band, prediction_bands
 from .config import (
     CONDITION_SCHEMA,
     FIT_SCHEMA,
@@ -50,15 +53,8 @@ from .parameters import (
     Parametrisation,
     build_parametrisation,
 )
-from .report import (
-    FIT_FILES,
-    apply_params,
-    band,
-    predicted_table,
-    prediction_bands,
-    read_params,
-    write_fit_outputs,
-)
+from .params_file import apply_params, read_params
+from .report import FIT_FILES, predicted_table, write_fit_outputs
 from .sampling import BinAverages, PointValues
 from .uncertainty import ml_discrepancy
 from .validate import (

@@ -20,15 +20,15 @@ from ..schema import CONDITION_SCHEMA, FIT_SCHEMA
 from ..schema import validate_sections as _validate
 from .objective import Condition, Problem
 from .observations import (
+    DELTA_RULES,
     PROFILE_TABLES,
     DepartureDepth,
-    InterfaceDepth,
     ObservationError,
     read_profiles,
     table_threshold,
 )
 from .parameters import build_parametrisation
-from .sampling import BinAverages, PointValues
+from .sampling import make_sampling
 
 __all__ = [
     "FIT_SCHEMA",
@@ -203,12 +203,10 @@ def load_fit_problem(path):
         raise ConfigError(f"{path}: [[fit.condition]] must be one or more tables")
     conditions, hashes, cond_cfgs = [], {}, []
     options = segregation_options(cfg, str(path))
-    interface = f["delta_definition"] == "interface"
-    sampling = (
-        BinAverages(f["sampling_points"], f["exclusion"])
-        if f["sampling"] == "bins"
-        else PointValues()
-    )
+    rule_cls = DELTA_RULES[f["delta_definition"]]
+    # Read by another rule than the analysis', δ carries the threshold's systematic as error.
+    interface = rule_cls is not DepartureDepth
+    sampling = make_sampling(f["sampling"], f["sampling_points"], f["exclusion"])
     for k, cr in enumerate(conds_raw):
         where = f"{path}: [[fit.condition]] #{k + 1}"
         cc = _validate({"c": cr}, {"c": CONDITION_SCHEMA}, where, ("c",))["c"]
@@ -235,7 +233,7 @@ def load_fit_problem(path):
             raise ConfigError(f"{path}: condition {cc['name']!r}: {exc}") from None
         hashes.update({f"{cc['name']}/{n}": v for n, v in h.items()})
         rule = (
-            InterfaceDepth()
+            rule_cls()
             if interface
             else DepartureDepth(_threshold(path, f["delta_threshold"], recorded, table))
         )
@@ -277,8 +275,8 @@ def run_fit_config(path, progress=None):
     """Load a fit config and fit it (multi-start if asked, then the profile likelihood if
     asked), compiling the solves its outputs need meanwhile. Returns (FitResult, Problem,
     cfg, hashes, profile or None)."""
+    from .diagnostics import precompile_outputs
     from .optimise import fit_multistart, profile_likelihood
-    from .report import precompile_outputs
 
     problem, cfg, hashes = load_fit_problem(path)
     f = cfg["fit"]

@@ -16,11 +16,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from ..model import DrumModel
 from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
-from .observations import KINDS, DepartureDepth, Observations
+from .kinds import KINDS, ObservationContext
+from .observations import DepartureDepth, Observations
 from .parameters import Parametrisation
 from .sampling import DEFAULT_SAMPLING
 
@@ -67,25 +67,6 @@ def _total_sigma(s, tau, kind):
     return jnp.sqrt(jnp.asarray(s) ** 2 + tau[KINDS.index(kind)] ** 2)
 
 
-def concentration_predictions(
-    model: DrumModel,
-    cells,
-    options: SegregationOptions,
-    bins=(),
-    sampling=DEFAULT_SAMPLING,
-    solution=None,
-):
-    """Model C at the concentration rows described by ``cells`` = (s unique, η unique, row
-    index into s, into η) and their ``bins``, as ``sampling`` observes it, and whether the
-    steady solve succeeded; ``solution``, when already solved (batched over conditions),
-    replaces the solve."""
-    from ..segregation import solve_steady
-
-    sol = solve_steady(model, options, throw=False) if solution is None else solution
-    vals = sampling.concentration(sol, model, cells, bins)
-    return vals, sol.result == optx.RESULTS.successful
-
-
 def _batched_solves(models, options: SegregationOptions):
     """The steady solves of several models of one structure on one grid, through one
     ``lax.map`` over the stacked models: the solve is compiled once for all of them (it is
@@ -117,26 +98,16 @@ def condition_predictions(
     delta_rule=ANALYSIS_DELTA,
     sampling=DEFAULT_SAMPLING,
 ):
-    """Model values at every observation of one condition, in the order of ``obs.parts()``, and
+    """Model values at every observation of one condition, one array per kind of ``obs``, and
     whether the steady solve (if any) succeeded. ``solution``, when already solved (batched
     over conditions), replaces the solve. ``delta_rule`` reads the model's δ
     as the data's δ was read; ``sampling`` samples the model in the data's bins.
 
     With a repose-angle offset φ, velocity data are compared with the model velocity at the
     rotated point, projected back onto the analysis' x direction."""
-    flow = model.flow
-    out = []
-    ok = jnp.asarray(True)
-    rows = sampling.flow_rows(model, obs, offset)
-    out += [rows[k] for k in ("velocity", "surface") if k in rows]
-    if obs.delta:
-        out.append(delta_rule(flow, jnp.asarray(obs.delta[0])))
-    if obs.concentration:
-        vals, ok = concentration_predictions(
-            model, obs.concentration_cells, options, obs.concentration_bins, sampling, solution
-        )
-        out.append(vals)
-    return out, ok
+    ctx = ObservationContext(model, obs, options, offset, delta_rule, sampling, solution)
+    out = [rows.predict(ctx) for rows in obs.rows]
+    return out, ctx.solve_ok
 
 
 def condition_residuals(
@@ -150,13 +121,13 @@ def condition_residuals(
     sampling=DEFAULT_SAMPLING,
 ):
     """Weighted residuals (model − data)/σ_tot of one condition, in the order of
-    ``obs.parts()``; ``tau`` (one discrepancy per kind of ``KINDS``, default zero)."""
+    ``obs.rows``; ``tau`` (one discrepancy per kind of ``KINDS``, default zero)."""
     tau = jnp.zeros(len(KINDS)) if tau is None else jnp.asarray(tau)
     pred, ok = condition_predictions(model, obs, options, offset, solution, delta_rule, sampling)
     out = []
-    for (kind, part), p in zip(obs.parts(), pred, strict=True):
-        r = (p - jnp.asarray(part[-2])) / _total_sigma(part[-1], tau, kind)
-        if kind == "concentration":
+    for rows, p in zip(obs.rows, pred, strict=True):
+        r = (p - jnp.asarray(rows.value)) / _total_sigma(rows.sigma, tau, rows.name)
+        if rows.needs_solve:
             r = jnp.where(ok, r, FAILED_SOLVE_RESIDUAL)
         out.append(r)
     return jnp.concatenate(out)
@@ -190,13 +161,13 @@ class Problem(eqx.Module):
         """(condition, kind) for each data residual, in order."""
         out = []
         for c in self.conditions:
-            for kind, part in c.obs.parts():
-                out += [(c.name, kind)] * len(part[0])
+            for rows in c.obs.rows:
+                out += [(c.name, rows.name)] * rows.n
         return out
 
     def kinds(self):
         """The observation kinds present in any condition, in ``KINDS`` order (static)."""
-        have = {k for c in self.conditions for k, _ in c.obs.parts()}
+        have = {k for c in self.conditions for k in c.obs.names()}
         return [k for k in KINDS if k in have]
 
     def sigmas(self):
@@ -280,7 +251,7 @@ def residuals(theta, args: FitArgs):
     # compiled solve.
     groups = {}
     for i, c in enumerate(problem.conditions):
-        if c.obs.concentration:
+        if c.obs.needs_solve():
             groups.setdefault((jax.tree.structure(models[i]), c.options), []).append(i)
     solved = {}
     for (_, options), idx in groups.items():
@@ -337,8 +308,8 @@ def residuals_with_discrepancy(theta_aug, args: FitArgs):
     r = residuals(theta_aug[:p], eqx.tree_at(lambda a: a.tau, args, jnp.abs(signed)))
     rho = []
     for c in problem.conditions:
-        for kind, part in c.obs.parts():
-            z = signed[KINDS.index(kind)] / jnp.asarray(part[-1])
+        for rows in c.obs.rows:
+            z = signed[KINDS.index(rows.name)] / jnp.asarray(rows.sigma)
             q = z**2
             small = q < 1e-12
             safe = jnp.where(small, 1.0, q)

@@ -17,11 +17,15 @@ from pathlib import Path
 import equinox as eqx
 import numpy as np
 
-from ..errors import InputError, read_text, rows, show
+from ..errors import read_text, rows, show
 from ..flow import DELTA_THRESHOLD
+from .kinds import KINDS, ObservationError, ObservationKind
 
 __all__ = [
+    "KINDS",
+    "UNITS",
     "DepartureDepth",
+    "DELTA_RULES",
     "InterfaceDepth",
     "Observations",
     "observations_from_tables",
@@ -30,27 +34,11 @@ __all__ = [
     "ObservationError",
 ]
 
-KINDS = ("velocity", "surface", "delta", "concentration")
-UNITS = {"velocity": "m/s", "surface": "m/s", "delta": "m", "concentration": "1"}
-
-PROFILE_TABLES = {
-    "velocity": "velocity_profiles.csv",
-    "surface": "surface_velocity.csv",
-    "delta": "layer_depths.csv",
-    "concentration": "concentration_profiles.csv",
-}
-# Columns each table must have (errors and counts are optional).
-REQUIRED = {
-    "velocity": ("x_m", "y_m", "u_m_s"),
-    "surface": ("x_m", "us_m_s"),
-    "delta": ("x_m", "delta_m"),
-    "concentration": ("x_over_2L", "y_over_Hw", "concentration"),
-}
+#: Each kind's table file, by kind name (the kinds read from analysis tables).
+PROFILE_TABLES = {k: c.table.file for k, c in KINDS.with_tables().items()}
+#: Each kind's SI unit.
+UNITS = KINDS.units()
 _UNIT_SUFFIX = re.compile(r"_(mm|cm|um|km|in|ft|mm_s|cm_s|m_min|mm_ms|ms|s|deg|pct|percent)$")
-
-
-class ObservationError(InputError):
-    """A profile table is missing, empty, or has the wrong columns or units."""
 
 
 class InterfaceDepth(eqx.Module):
@@ -78,203 +66,78 @@ class DepartureDepth(eqx.Module):
         return f"departure > {self.threshold:g} of the rigid speed"
 
 
+#: How the model's δ is observed, by config name ([fit] delta_definition).
+DELTA_RULES = {"departure": DepartureDepth, "interface": InterfaceDepth}
+
+
 class Observations(eqx.Module):
-    """Measured profiles in the bed frame (SI): each entry is a tuple of equal-length arrays.
+    """Measured profiles of one condition in the bed frame (SI): one :class:`ObservationKind`
+    per kind present, in registry order (the residuals' order).
 
-    The arrays are pytree leaves, so a compiled fit objective takes them as traced arguments: a
-    second data set of the same sizes reuses its compilation. ``concentration_cells`` holds the
-    distinct s and η of the concentration rows and each row's index into them."""
+    The kinds' arrays are pytree leaves, so a compiled fit objective takes them as traced
+    arguments: a second data set of the same sizes reuses its compilation."""
 
-    velocity: tuple = ()  # (x_m, y_m, u_m_s, sigma_m_s)
-    surface: tuple = ()  # (x_m, us_m_s, sigma_m_s)
-    delta: tuple = ()  # (x_m, delta_m, sigma_m)
-    concentration: tuple = ()  # (x_over_2L, y_over_Hw, C, sigma)
-    concentration_cells: tuple = ()  # (s unique, η unique, row index into s, into η)
-    velocity_bins: tuple = ()  # (x_lo_m, x_hi_m, y_lo_m, y_hi_m, small time fraction)
-    surface_bins: tuple = ()  # (x_lo_m, x_hi_m, y_lo_m, y_hi_m, small time fraction)
-    concentration_bins: tuple = ()  # (x_lo/2L, x_hi/2L, y_lo/H_w, y_hi/H_w)
+    rows: tuple
 
-    def __init__(
-        self,
-        velocity=(),
-        surface=(),
-        delta=(),
-        concentration=(),
-        velocity_bins=(),
-        surface_bins=(),
-        concentration_bins=(),
-    ):
-        def arrays(part):
-            return tuple(np.asarray(a, float) for a in part)
+    def __init__(self, *rows):
+        given = [r for r in rows if r is not None]
+        for r in given:
+            if not isinstance(r, ObservationKind):
+                raise TypeError(f"Observations takes ObservationKind rows, not {type(r)!r}")
+            if r.name not in KINDS:
+                raise ObservationError(f"observation kind {r.name!r} is not registered")
+        names = [r.name for r in given]
+        if len(set(names)) != len(names):
+            raise ObservationError(f"one entry per observation kind, got {names}")
+        self.rows = tuple(sorted(given, key=lambda r: KINDS.index(r.name)))
 
-        self.velocity = arrays(velocity)
-        self.surface = arrays(surface)
-        self.delta = arrays(delta)
-        self.concentration = arrays(concentration)
-        self.velocity_bins = arrays(velocity_bins)
-        self.surface_bins = arrays(surface_bins)
-        self.concentration_bins = arrays(concentration_bins)
-        for kind in ("velocity", "surface", "concentration"):
-            b = getattr(self, f"{kind}_bins")
-            n = len(getattr(self, kind)[0]) if getattr(self, kind) else 0
-            if b and any(len(a) != n for a in b):
-                raise ObservationError(f"{kind}: {len(b[0])} bins for {n} rows")
-        if self.concentration:
-            sv, eta = self.concentration[:2]
-            su, eu = np.unique(sv), np.unique(eta)
-            self.concentration_cells = (
-                su,
-                eu,
-                np.searchsorted(su, sv).astype(np.int32),
-                np.searchsorted(eu, eta).astype(np.int32),
-            )
-        else:
-            self.concentration_cells = ()
+    def get(self, name):
+        """The rows of kind ``name``, or None."""
+        return next((r for r in self.rows if r.name == name), None)
 
-    def parts(self):
-        """(kind, tuple) for every kind present, in the residual order."""
-        return [(k, getattr(self, k)) for k in KINDS if getattr(self, k)]
+    def __contains__(self, name):
+        return self.get(name) is not None
+
+    def names(self):
+        """The kinds present, in the residual order."""
+        return [r.name for r in self.rows]
 
     def count(self):
-        return sum(len(p[0]) for _, p in self.parts())
+        return sum(r.n for r in self.rows)
 
     def sigmas(self):
         """The measurement errors of every row, in the residual order (numpy)."""
-        parts = [np.asarray(p[-1]) for _, p in self.parts()]
+        parts = [np.asarray(r.sigma) for r in self.rows]
         return np.concatenate(parts) if parts else np.zeros(0)
 
-
-def _default_sigma(value, err, rel=0.05, floor=1e-4):
-    """Given errors where finite and positive; else rel·|value|, never below ``floor``."""
-    value = np.asarray(value, float)
-    err = np.asarray(err, float) if err is not None else np.full(value.shape, np.nan)
-    out = np.where(np.isfinite(err) & (err > 0), err, rel * np.abs(value))
-    return np.maximum(out, floor)
+    def needs_solve(self):
+        """Whether any kind present is observed through the steady solve."""
+        return any(r.needs_solve for r in self.rows)
 
 
-def _col(table, name, default=None):
-    if name in table:
-        return np.asarray(table[name], float)
-    if default is None:
-        return None
-    return np.full(len(table[next(iter(table))]), default, dtype=float)
-
-
-#: Bin edges of each table, when it gives them (docs/data_formats.md).
-BIN_COLUMNS = {
-    "velocity": ("x_lo_m", "x_hi_m", "y_lo_m", "y_hi_m"),
-    "surface": ("x_lo_m", "x_hi_m", "y_lo_m", "y_hi_m"),
-    "concentration": ("x_lo_over_2L", "x_hi_over_2L", "y_lo_over_Hw", "y_hi_over_Hw"),
-}
-#: A pooled row's share of small-tracer time where the table does not give it.
-SMALL_FRACTION_DEFAULT = 0.5
-
-
-def _bins(table, kind, rows, small=None):
-    """The rows' bin edges (and, for velocities, the small tracers' time fraction), or ()
-    for a table without all of the kind's edge columns."""
-    cols = BIN_COLUMNS[kind]
-    if not all(c in table for c in cols):
-        return ()
-    edges = []
-    for c in cols:
-        try:
-            edges.append(np.asarray(table[c], float)[rows])
-        except (TypeError, ValueError):
-            raise ObservationError(
-                f"{PROFILE_TABLES[kind]}: column {c!r} holds values that are not numbers"
-            ) from None
-    lo, hi = edges[::2], edges[1::2]
-    bad = ~np.all([np.isfinite(a) for a in edges], axis=0)
-    bad |= np.any([h <= a for a, h in zip(lo, hi, strict=True)], axis=0)
-    if bad.any():
-        k = int(np.flatnonzero(bad)[0])
-        line = int(np.flatnonzero(rows)[k]) + 2
-        raise ObservationError(
-            f"{PROFILE_TABLES[kind]}: line {line}: bin edges {', '.join(cols)} = "
-            f"{', '.join(f'{a[k]:g}' for a in edges)}: need finite edges with lo < hi"
-        )
-    if small is None:
-        return tuple(edges)
-    f = np.asarray(small, float)
-    return (*edges, np.where(np.isfinite(f), np.clip(f, 0.0, 1.0), SMALL_FRACTION_DEFAULT))
-
-
-def _small_fraction(table, rows, species):
-    if species == "small":
-        return np.ones(int(np.sum(rows)))
-    if species == "large":
-        return np.zeros(int(np.sum(rows)))
-    return _col(table, "small_fraction", np.nan)[rows]
-
-
-def observations_from_tables(
-    velocity=None, surface=None, depths=None, concentration=None, species="all", delta_sys=True
-) -> Observations:
+def observations_from_tables(tables=None, /, species="all", delta_sys=True, **by_kind):
     """Observations from the `drumjax analyse` tables (dicts or DataFrames of columns, see
-    docs/data_formats.md); missing errors get the documented defaults. Rows with a missing
-    value are dropped. ``delta_sys``: add the table's threshold systematic to δ's error (for
-    a model δ that is not read by the analysis' own threshold rule). Bin edges are read
-    where a table gives them."""
-    out = {}
-    if velocity is not None:
-        sp = np.asarray(velocity["species"]) if "species" in velocity else None
-        u = np.asarray(velocity["u_m_s"], float)
-        m = np.isfinite(u) if sp is None else (sp == species) & np.isfinite(u)
-        err = _col(velocity, "u_err_m_s", np.nan)
-        out["velocity"] = (
-            np.asarray(velocity["x_m"], float)[m],
-            np.asarray(velocity["y_m"], float)[m],
-            u[m],
-            _default_sigma(u[m], err[m]),
-        )
-        out["velocity_bins"] = _bins(velocity, "velocity", m, _small_fraction(velocity, m, species))
-    if surface is not None:
-        us = np.asarray(surface["us_m_s"], float)
-        ok = np.isfinite(us)
-        err = _col(surface, "us_err_m_s", np.nan)
-        out["surface"] = (
-            np.asarray(surface["x_m"], float)[ok],
-            us[ok],
-            _default_sigma(us[ok], err[ok]),
-        )
-        out["surface_bins"] = _bins(surface, "surface", ok, _small_fraction(surface, ok, "all"))
-    if depths is not None:
-        d = np.asarray(depths["delta_m"], float)
-        ok = np.isfinite(d)
-        err = _col(depths, "delta_err_m", np.nan)
-        # Against a model δ of another definition the threshold's systematic is as real as
-        # the statistical error; read by the same rule it is no error at all.
-        sys = np.nan_to_num(_col(depths, "delta_sys_m", 0.0)) if delta_sys else 0.0
-        err = np.hypot(err, sys)
-        out["delta"] = (
-            np.asarray(depths["x_m"], float)[ok],
-            d[ok],
-            _default_sigma(d[ok], err[ok]),
-        )
-    if concentration is not None:
-        c = np.asarray(concentration["concentration"], float)
-        ok = np.isfinite(c)
-        err = _col(concentration, "concentration_err", np.nan)
-        # Two tracer populations: C = C_f0 O_s / (C_f0 O_s + (1 - C_f0) O_L) has the
-        # relative errors of O_s and O_L, each counted in its own visits.
-        n_s = np.maximum(_col(concentration, "visits_small", 0.0), 0.5)
-        n_l = np.maximum(_col(concentration, "visits_large", 0.0), 0.5)
-        counting = np.clip(c * (1 - c), 0.0, None) * np.sqrt(1.0 / n_s + 1.0 / n_l)
-        err = np.where(np.isfinite(err) & (err > 0), err, counting)
-        out["concentration"] = (
-            np.asarray(concentration["x_over_2L"], float)[ok],
-            np.asarray(concentration["y_over_Hw"], float)[ok],
-            c[ok],
-            # A floor of 0.01: the counting error of an empty or all-one-species cell is 0.
-            np.maximum(err[ok], 0.01),
-        )
-        out["concentration_bins"] = _bins(concentration, "concentration", ok)
-    return Observations(**out)
+    docs/data_formats.md), given by kind name (``velocity=``, ``surface=``, ``delta=``,
+    ``concentration=``, or a dict of them); missing errors get each kind's default. Rows with
+    a missing value are dropped. ``delta_sys``: add the table's threshold systematic to δ's
+    error (for a model δ that is not read by the analysis' own threshold rule). Bin edges are
+    read where a table gives them."""
+    given = {**(tables or {}), **by_kind}
+    rows = []
+    for name, table in given.items():
+        if table is None:
+            continue
+        if name not in KINDS:
+            raise ObservationError(
+                f"unknown observation kind {name!r}: must be one of {', '.join(KINDS)}"
+            )
+        rows.append(KINDS[name].from_table(table, species=species, delta_sys=delta_sys))
+    return Observations(*rows)
 
 
 def _check_columns(path: Path, df, kind):
-    for col in REQUIRED[kind]:
+    required = KINDS[kind].table.required
+    for col in required:
         if col in df.columns:
             continue
         stem = col.split("_")[0]
@@ -289,7 +152,7 @@ def _check_columns(path: Path, df, kind):
         )
     import pandas as pd
 
-    for col in REQUIRED[kind]:
+    for col in required:
         if col == "species":
             continue
         raw = df[col]
@@ -342,19 +205,12 @@ def read_profiles(profiles_dir, use, species="all", delta_sys=True):
         tables[kind] = df
         hashes[p.name] = hashlib.sha256(p.read_bytes()).hexdigest()
     try:
-        obs = observations_from_tables(
-            tables.get("velocity"),
-            tables.get("surface"),
-            tables.get("delta"),
-            tables.get("concentration"),
-            species=species,
-            delta_sys=delta_sys,
-        )
+        obs = observations_from_tables(tables, species=species, delta_sys=delta_sys)
     except ObservationError as exc:
         raise ObservationError(f"{d}/{exc}") from None
     for kind in KINDS:
-        part = getattr(obs, kind)
-        if kind in use and (not part or len(part[0]) == 0):
+        part = obs.get(kind)
+        if kind in use and (part is None or part.n == 0):
             what = f" for species {species!r}" if kind == "velocity" else ""
             raise ObservationError(f"{d / PROFILE_TABLES[kind]}: no usable rows{what}")
     return obs, tables, hashes

@@ -326,7 +326,7 @@ class Parametrisation:
         us, floor = flow.surface_velocity, flow.surface_floor
         if self.surface == "law":
             # The law needs no condition: this is what carries a fit to a new drum condition.
-            us, floor = self.law(vals).profile(geo, omega), self.surface_floor
+            us, floor = self.law(vals).surface_velocity(geo, omega), self.surface_floor
             applied += list(LAW_NAMES)
         elif cond is not None and self.surface != "none":
             us, floor = self.us_profile(vals, cond), self.surface_floor

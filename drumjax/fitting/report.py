@@ -1,5 +1,4 @@
-"""What `drumjax fit` writes: params.json, predicted_profiles.csv, report.md and figures;
-and reading a params.json back onto a model (`drumjax predict --params`)."""
+"""What `drumjax fit` writes: params.json, predicted_profiles.csv, report.md and figures."""
 
 from __future__ import annotations
 
@@ -7,89 +6,27 @@ import json
 import os
 from pathlib import Path
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError, read_text
+from .bands import band
+from .diagnostics import (
+    discretisation_check,
+    identified_combinations,
+    sampling_labels,
+    sigma_total,
+)
 from .objective import Problem
-from .observations import UNITS
 from .optimise import FitResult
 
-__all__ = [
-    "fit_record",
-    "predicted_table",
-    "write_fit_outputs",
-    "precompile_outputs",
-    "apply_params",
-    "read_params",
-    "band",
-    "prediction_bands",
-]
-
-
-def _sigma_total(result, sigma):
-    return sigma if result.sigma_total is None else np.asarray(result.sigma_total)
-
-
-def band(problem: Problem, result: FitResult, fn):
-    """(value, standard error) of a vector function of the physical parameters, ``fn(vals)``,
-    by the delta method with the fit's covariance."""
-    v, G = _value_and_jacobian(problem.par, fn, jnp.asarray(result.theta))
-    v = np.asarray(v)
-    G = np.asarray(G).reshape(v.size, -1)
-    var = np.einsum("ij,jk,ik->i", G, result.covariance_theta, G)
-    return v, np.sqrt(np.clip(var, 0.0, None)).reshape(v.shape)
-
-
-@eqx.filter_jit
-def _value_and_jacobian(par, fn, theta):
-    # Compiled: a flow output and its tangents, dispatched op by op, take seconds each.
-    def g(t):
-        return fn(par.values(t))
-
-    return g(theta), jax.jacfwd(g)(theta)
-
-
-def identified_combinations(problem: Problem, result: FitResult, threshold=0.95):
-    """For each pair of positive (log-transformed) free parameters with |correlation| above
-    ``threshold``: the combination the data do pin down, a/b for a positive correlation and
-    a·b for a negative one, with its standard error by the delta method."""
-    par = problem.par
-    names = result.names
-    corr = np.asarray(result.correlation)
-    out = []
-    logs = [i for i, n in enumerate(names) if par.params[par.index(n)].transform == "log"]
-    for ii, i in enumerate(logs):
-        for j in logs[ii + 1 :]:
-            if abs(corr[i, j]) <= threshold:
-                continue
-            a, b = names[i], names[j]
-            sign = -1.0 if corr[i, j] > 0 else 1.0
-
-            def g(v, a=a, b=b, sign=sign):
-                return jnp.stack([v[b] * v[a] ** sign])
-
-            val, se = band(problem, result, g)
-            out.append(
-                {
-                    "a": a,
-                    "b": b,
-                    "correlation": float(corr[i, j]),
-                    "combination": f"{b}/{a}" if sign < 0 else f"{b}*{a}",
-                    "value": float(val[0]),
-                    "stderr": float(se[0]),
-                }
-            )
-    return out
+__all__ = ["FIT_FILES", "fit_record", "predicted_table", "write_fit_outputs"]
 
 
 def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, profile=None):
     """The params.json content: values, errors, correlations, χ², evaluations, wall time, the
     drumjax version, input hashes, the parametrisation and the full config."""
     from .. import __version__
-    from .._io import provenance
+    from ..provenance import provenance
 
     par = problem.par
     base_dir = Path(config_path).resolve().parent
@@ -98,7 +35,7 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         c["profiles_dir"] = os.path.relpath(c["profiles_dir"], base_dir)
     labels = problem.labels()
     sigma = problem.sigmas()
-    s_tot = _sigma_total(result, sigma)
+    s_tot = sigma_total(result, sigma)
     per = {}
     for (cname, kind), r, s0, s1 in zip(
         labels, result.residuals[: len(labels)], sigma, s_tot, strict=True
@@ -150,180 +87,33 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
     }
 
 
-#: A refined-grid change of a fitted observable above this fraction of its data error is
-#: reported as not small.
-DISCRETISATION_TOLERANCE = 0.2
-#: A refined-grid shift of a fitted parameter above this fraction of its standard error is
-#: reported as not small.
-SHIFT_TOLERANCE = 0.5
-
-
-def sampling_labels(problem: Problem) -> dict:
-    """How the model was sampled for each condition's velocity, surface and concentration
-    rows: the sampling's label where the table gave its bins, else point values."""
-    out = {}
-    for c in problem.conditions:
-        kinds = {}
-        for kind, _ in c.obs.parts():
-            if kind == "delta":
-                continue
-            bins = getattr(c.obs, f"{kind}_bins")
-            kinds[kind] = (
-                c.sampling.label if c.sampling.reads(bins) else "point values at the bin centres"
-            )
-        out[c.name] = kinds
-    return out
-
-
-def precompile_outputs(problem: Problem, factor: int = 2):
-    """Start compiling, on a background thread, the steady solves that writing a fit's outputs
-    needs: each concentration condition's grid (the figures) and that grid refined
-    ``factor`` times (:func:`discretisation_check`), once per model structure and grid. They
-    depend on the problem's structure only, so they compile while the fit runs instead of
-    after it. Returns the thread, or None where nothing needs a solve."""
-    from ..compile_cache import compile_in_background
-    from ..segregation import lower_steady
-
-    models = problem.models(jnp.asarray(problem.par.theta0(), float))
-    lowered, seen = [], set()
-    for c in problem.conditions:
-        if not c.obs.concentration:
-            continue
-        m = models[c.name]
-        for opts in (c.options, c.options.refined(factor)):
-            key = (jax.tree.structure(m), opts)
-            if key not in seen:
-                seen.add(key)
-                lowered.append(lower_steady(m, opts))
-    return compile_in_background(lowered) if lowered else None
-
-
-def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
-    """Re-solve each condition with concentration data at the fitted values on the grid
-    refined ``factor`` times in each direction. Returns ``conditions``: per condition, the
-    change of every fitted concentration against the error the fit weighs it with, σ_tot (σ
-    with the fitted discrepancy; max and rms of |ΔC|/σ_tot); and ``parameters``: per fitted
-    parameter, the shift a fit on the refined grid would make, Δθ = −(JᵀJ)⁻¹ JᵀΔr to first
-    order (Δr the residuals' change, J their Jacobian at the optimum, τ held), as the refined
-    estimate (physical units) and the shift over the standard error. Many small changes of
-    one sign can move a parameter by more than its error although none is large itself, so
-    both are checked, with a warning when either is not small. None when no condition fits
-    concentrations."""
-    from ..segregation import solve_steady
-
-    models = problem.models(jnp.asarray(result.theta))
-    labels = problem.labels()
-    r = np.asarray(result.residuals)[: len(labels)]
-    s_tot = _sigma_total(result, problem.sigmas())
-    dr = np.zeros(np.asarray(result.residuals).size)
-    out = {}
-    for c in problem.conditions:
-        if not c.obs.concentration:
-            continue
-        m = models[c.name]
-        mine = np.array([lab == (c.name, "concentration") for lab in labels])
-        # On the fit's own grid the model values are in the residuals, (C - data)/σ.
-        here = np.asarray(c.obs.concentration[2]) + r[mine] * s_tot[mine]
-        sol = solve_steady(m, c.options.refined(factor))
-        there = np.asarray(
-            c.sampling.concentration(sol, m, c.obs.concentration_cells, c.obs.concentration_bins)
-        )
-        dr[: len(labels)][mine] = (there - here) / s_tot[mine]
-        z = np.abs(there - here) / s_tot[mine]
-        out[c.name] = {
-            "options": c.options.label,
-            "refined": c.options.refined(factor).label,
-            "max_change_over_sigma": float(z.max()),
-            "rms_change_over_sigma": float(np.sqrt(np.mean(z**2))),
-            "max_change": float(np.abs(there - here).max()),
-        }
-        if z.max() > DISCRETISATION_TOLERANCE:
-            out[c.name]["warning"] = _warn(
-                result,
-                f"condition {c.name!r}: refining the segregation grid {c.options.label} -> "
-                f"{c.options.refined(factor).label} changes a fitted concentration by "
-                f"{z.max():.2g} sigma (more than {DISCRETISATION_TOLERANCE}); the fitted k_D, "
-                "k_p partly absorb discretisation error: use a finer [segregation] grid",
-            )
-    if not out:
-        return None
-    return {"conditions": out, "parameters": _refined_shift(problem, result, dr, factor)}
-
-
-def _warn(result, msg):
-    if msg not in result.warnings:
-        result.warnings.append(msg)
-    return msg
-
-
-def _refined_shift(problem: Problem, result: FitResult, dr, factor):
-    """First-order shift of the fitted parameters under a change ``dr`` of the residuals
-    (see ``discretisation_check``); empty without the fit's Jacobian."""
-    if result.jacobian is None:
-        return {}
-    J = np.asarray(result.jacobian)
-    dth = -np.linalg.pinv(J.T @ J) @ (J.T @ dr[: J.shape[0]])
-    theta = np.asarray(result.theta)
-    vals = np.asarray(problem.physical(jnp.asarray(theta + dth)))
-    se_theta = np.sqrt(np.clip(np.diag(result.covariance_theta), 0.0, None))
-    out = {}
-    for k, name in enumerate(result.names):
-        z = float(dth[k] / se_theta[k]) if se_theta[k] > 0 else 0.0
-        out[name] = {
-            "value": result.values[name],
-            "refined_estimate": float(vals[k]),
-            "shift_over_stderr": z,
-        }
-        if abs(z) > SHIFT_TOLERANCE:
-            _warn(
-                result,
-                f"{name}: a fit on the {factor}x refined segregation grid would move it by "
-                f"{z:+.2g} standard errors, to about {vals[k]:.4g} (the fitted "
-                f"{result.values[name]:.4g} carries that discretisation bias): use a finer "
-                "[segregation] grid",
-            )
-    return out
-
-
 def predicted_table(problem: Problem, result: FitResult):
     """One row per observation: condition, kind, position, measured, σ, predicted (SI, the
     unit in the ``unit`` column) and the weighted residual."""
     import pandas as pd
 
     models = problem.models(jnp.asarray(result.theta))
-    s_tot = _sigma_total(result, problem.sigmas())
+    s_tot = sigma_total(result, problem.sigmas())
     rows = []
     i = 0
     for c in problem.conditions:
         m = models[c.name]
-        L = float(m.geometry.half_chord)
-        for kind, part in c.obs.parts():
-            n = len(part[0])
+        for part in c.obs.rows:
+            n = part.n
             r = result.residuals[i : i + n]
             st = s_tot[i : i + n]
             i += n
-            if kind == "velocity":
-                x, y, val, s = part
-                s_, eta = x / (2 * L), y / np.asarray(m.geometry.bed_depth(x))
-            elif kind == "concentration":
-                s_, eta, val, s = part
-                x = s_ * 2 * L
-                y = eta * np.asarray(m.geometry.bed_depth(x))
-            else:
-                x, val, s = part
-                s_, y, eta = x / (2 * L), np.full(n, np.nan), np.full(n, np.nan)
+            pos = part.positions(m.geometry)
+            val = np.asarray(part.value)
             rows.append(
                 pd.DataFrame(
                     {
                         "condition": c.name,
-                        "observation": kind,
-                        "unit": UNITS[kind],
-                        "x_m": x,
-                        "y_m": y,
-                        "x_over_2L": s_,
-                        "y_over_Hw": eta,
+                        "observation": part.name,
+                        "unit": part.unit,
+                        **{k: pos[k] for k in ("x_m", "y_m", "x_over_2L", "y_over_Hw")},
                         "measured": val,
-                        "sigma": s,
+                        "sigma": np.asarray(part.sigma),
                         "sigma_total": st,
                         "predicted": val + r * st,
                         "weighted_residual": r,
@@ -547,7 +337,7 @@ def write_fit_outputs(
     tmp, result, problem, cfg, hashes, config_path, profile=None, figure_options=None
 ):
     """Write params.json, predicted_profiles.csv, report.md and the figures into ``tmp``."""
-    from .._io import write_json
+    from ..provenance import write_json
 
     tmp = Path(tmp)
     record = fit_record(result, problem, cfg, hashes, config_path, profile)
@@ -557,139 +347,3 @@ def write_fit_outputs(
     figures = _figures(tmp, problem, result, table, profile, figure_options)
     (tmp / "report.md").write_text(_report_md(config_path, record, figures))
     return ["params.json", "predicted_profiles.csv", "report.md", *figures], record
-
-
-def read_params(path) -> dict:
-    """A params.json written by ``drumjax fit``, checked for the keys ``predict`` needs; its
-    path is kept under ``"_path"``."""
-    path = Path(path)
-    text = read_text(path, "params.json")
-    try:
-        rec = json.loads(text)
-        for key in ("parametrisation", "fixed", "values"):
-            if key not in rec:
-                raise KeyError(key)
-        pz = rec["parametrisation"]
-        for key in (
-            "conditions",
-            "lambda_knots",
-            "lambda_min",
-            "surface_velocity",
-            "us_knots",
-            "share_lambda",
-        ):
-            if key not in pz:
-                raise KeyError(f"parametrisation.{key}")
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON: {exc}") from None
-    except (KeyError, TypeError) as exc:
-        raise InputError(f"{path}: not a drumjax params.json (no key {exc})") from None
-    rec["_path"] = str(path)
-    return rec
-
-
-def apply_params(model, params_path, condition=None):
-    """``model`` with the fitted values of a params.json applied by the fit's own parameter
-    map (:meth:`Parametrisation.apply`): the material-level ones (k_D, k_p, shared Λ) always,
-    the condition-level ones (u_s, Λ, fill) of ``condition`` when given (or of the only
-    condition, unless u_s comes from a law: then ``model``'s own drum condition is predicted).
-    Returns (model, names applied)."""
-    from .parameters import Parametrisation
-
-    rec = read_params(params_path) if not isinstance(params_path, dict) else params_path
-    path = rec["_path"]
-    par = Parametrisation.from_dict(rec["parametrisation"])
-    conds = par.conditions
-    if condition is None and len(conds) == 1 and par.surface != "law":
-        condition = conds[0]
-    if condition is not None and condition not in conds:
-        raise InputError(
-            f"{path}: --condition {condition!r}: no such condition in the fit ({', '.join(conds)})"
-        )
-    vals = {k: jnp.asarray(v) for k, v in {**rec["fixed"], **rec["values"]}.items()}
-    return par.apply(vals, model, condition)
-
-
-def prediction_bands(rec: dict, model, condition=None, options=None, progress=None):
-    """±1σ of a prediction from a params.json ``rec`` applied to ``model`` (the drum condition
-    to predict, fitted or not), by the delta method with the fit's θ covariance: sd² = g Σ_θ gᵀ
-    with g = ∂output/∂θ by forward-mode autodiff (through the implicit steady solve when
-    ``options`` is given). Returns (flow sds: dict of arrays on x/2L = linspace(0, 1, 41) and
-    scalars, segregation sds: dict or None); None when the file has no covariance."""
-    from .parameters import Parametrisation
-
-    if "covariance_theta" not in rec or not rec["parametrisation"].get("params"):
-        return None
-    par = Parametrisation.from_dict(rec["parametrisation"])
-    names = par.names()
-    if names != list(rec["names"]):
-        raise InputError(f"{rec['_path']}: names do not match its parametrisation")
-    # θ itself where recorded: a value at a bound does not survive the round trip through it.
-    theta = jnp.asarray(rec["theta"], float) if "theta" in rec else par.theta_of(rec["values"])
-    cov = np.asarray(rec["covariance_theta"], float)
-    fixed = par.fixed_values()
-
-    def sd(J):
-        G = np.asarray(J).reshape(-1, len(names))
-        return np.sqrt(np.clip(np.einsum("ij,jk,ik->i", G, cov, G), 0.0, None))
-
-    Jf = _flow_jacobian(par, condition, theta, fixed, model)
-    flow = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Jf.items()}
-    seg = None
-    if options is not None:
-        if progress:
-            progress(
-                "propagating the fit's covariance through the steady solve (forward-mode "
-                f"derivatives in {len(names)} directions; the first compiles, 1-3 min) ..."
-            )
-        Js = _segregation_jacobian(par, condition, options, theta, fixed, model)
-        seg = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Js.items()}
-    return flow, seg
-
-
-_BAND_SCALARS = ("delta_mid_m", "alpha_mid_m", "surface_velocity_mid_m_s", "turnover_mono_s")
-_BAND_SEGREGATION = (
-    "peak_concentration",
-    "peak_y_over_Hw_mid",
-    "turnover_small_s",
-    "turnover_large_s",
-    "turnover_ratio",
-    "segregation_index",
-)
-
-
-@eqx.filter_jit
-def _flow_jacobian(par, condition, theta, fixed, model):
-    """∂(flow outputs on x/2L = linspace(0, 1, 41), headline scalars)/∂θ, compiled once per
-    parametrisation and model structure (a new drum condition reuses it)."""
-    from ..model import forward_summary
-
-    s = jnp.linspace(0.0, 1.0, 41)
-
-    def outputs(th):
-        m = par.apply(par.values(th, fixed), model, condition)[0]
-        x = s * 2.0 * m.geometry.half_chord
-        head = forward_summary(m)
-        return {
-            "delta_m": m.flow.delta(x),
-            "alpha_m": m.flow.alpha(x),
-            "delta_observed_m": m.flow.departure_depth(x),
-            "surface_velocity_m_s": m.flow.surface_velocity_at(x),
-            **{k: head[k] for k in _BAND_SCALARS},
-        }
-
-    return jax.jacfwd(outputs)(theta)
-
-
-@eqx.filter_jit
-def _segregation_jacobian(par, condition, options, theta, fixed, model):
-    """∂(C field, headline segregation outputs)/∂θ through the implicit steady solve."""
-    from ..segregation import solve_steady, steady_outputs
-
-    def outputs(th):
-        m = par.apply(par.values(th, fixed), model, condition)[0]
-        sol = solve_steady(m, options)
-        out = steady_outputs(sol, m)
-        return {"concentration": sol.concentration, **{k: out[k] for k in _BAND_SEGREGATION}}
-
-    return jax.jacfwd(outputs)(theta)

@@ -15,7 +15,14 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["PointValues", "BinAverages", "accessible_depth", "DEFAULT_SAMPLING"]
+__all__ = [
+    "PointValues",
+    "BinAverages",
+    "accessible_depth",
+    "DEFAULT_SAMPLING",
+    "SAMPLINGS",
+    "make_sampling",
+]
 
 
 def accessible_depth(geometry, x, diameter):
@@ -74,16 +81,6 @@ class PointValues(eqx.Module):
     def reads(self, bins):
         return False
 
-    def flow_rows(self, model, obs, offset=0.0, kinds=("velocity", "surface")):
-        """{kind: model values} at the velocity and surface rows of ``obs`` (of ``kinds``)."""
-        out = {}
-        if obs.velocity and "velocity" in kinds:
-            x, y = (jnp.asarray(a) for a in obs.velocity[:2])
-            out["velocity"] = self.velocity(model, x, y, (), offset)
-        if obs.surface and "surface" in kinds:
-            out["surface"] = self.surface(model, jnp.asarray(obs.surface[0]), (), offset)
-        return out
-
 
 class BinAverages(eqx.Module):
     """The model averaged over each row's bin with ``n`` Gauss points per direction (a velocity
@@ -109,8 +106,8 @@ class BinAverages(eqx.Module):
             return (zero, zero)
         return (m.d_small, m.d_large)
 
-    def _depth_average(self, model, bins, offset):
-        """Area average of u over each bin (x_lo, x_hi, y_lo, y_hi, small time fraction),
+    def depth_average(self, model, bins, offset):
+        """Area average of u (m/s) over each bin (x_lo, x_hi, y_lo, y_hi, small time fraction),
         species by species over their centres' reach, mixed by the measured time fraction."""
         flow, geo = model.flow, model.geometry
         x_lo, x_hi, y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins)
@@ -136,36 +133,15 @@ class BinAverages(eqx.Module):
         mean = jnp.where(ok, total / jnp.where(ok, length, 1.0), point)
         return f_small * mean[0] + (1.0 - f_small) * mean[1]
 
-    def flow_rows(self, model, obs, offset=0.0):
-        """{kind: model values} at the velocity and surface rows of ``obs``: the binned kinds
-        in one batch of flow evaluations (each batch is a copy of the flow in the compiled
-        objective), the others at their bin centres."""
-        binned = [
-            k
-            for k in ("velocity", "surface")
-            if getattr(obs, k) and self.reads(getattr(obs, f"{k}_bins"))
-        ]
-        rest = [k for k in ("velocity", "surface") if k not in binned]
-        out = PointValues().flow_rows(model, obs, offset, rest)
-        if binned:
-            parts = [getattr(obs, f"{k}_bins") for k in binned]
-            joined = tuple(
-                jnp.concatenate([jnp.asarray(p[i]) for p in parts]) for i in range(len(parts[0]))
-            )
-            vals = self._depth_average(model, joined, offset)
-            n0 = len(parts[0][0])
-            out.update(zip(binned, (vals[:n0], vals[n0:]), strict=False))
-        return out
-
     def velocity(self, model, x, y, bins, offset=0.0):
         if not bins:
             return PointValues().velocity(model, x, y, bins, offset)
-        return self._depth_average(model, bins, offset)
+        return self.depth_average(model, bins, offset)
 
     def surface(self, model, x, bins, offset=0.0):
         if not bins:
             return PointValues().surface(model, x, bins, offset)
-        return self._depth_average(model, bins, offset)
+        return self.depth_average(model, bins, offset)
 
     def concentration(self, sol, model, cells, bins):
         """C_f0 O_s / (C_f0 O_s + (1 − C_f0) O_L) of each bin (s_lo, s_hi, η_lo, η_hi), O the
@@ -206,3 +182,13 @@ class BinAverages(eqx.Module):
 
 #: What a fit uses unless told otherwise.
 DEFAULT_SAMPLING = BinAverages()
+
+#: How the model is sampled in the data's bins, by config name ([fit] sampling).
+SAMPLINGS = {"bins": BinAverages, "points": PointValues}
+
+
+def make_sampling(name: str, points: int = 8, exclusion: bool = False):
+    """The sampling named ``name``, with ``points`` Gauss points a side and the wall
+    ``exclusion`` where it averages over bins."""
+    cls = SAMPLINGS[name]
+    return cls(points, exclusion) if cls is BinAverages else cls()

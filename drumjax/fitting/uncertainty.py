@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ERROR_MODELS", "gauss_newton_covariance", "ml_discrepancy", "weak_directions"]
-
-ERROR_MODELS = ("chi2", "discrepancy")
+__all__ = ["gauss_newton_covariance", "ml_discrepancy", "weak_directions"]
 
 
 def weak_directions(JTJ, names, ratio=1e-10):

@@ -18,8 +18,8 @@ import numpy as np
 
 from ..errors import InputError
 from .config import fit_options, load_fit_problem, subproblem
-from .objective import KINDS, Condition, Problem
-from .observations import UNITS
+from .kinds import KINDS
+from .objective import Condition, Problem
 
 __all__ = ["VALIDATE_FILES", "run_validate", "predict_left_out", "validation_metrics", "TARGETS"]
 
@@ -83,27 +83,15 @@ def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict):
     J = np.asarray(test.jacobian(theta))[:n]
     sigma = test.sigmas()
     cond = test.conditions[0]
-    L = float(cond.base.geometry.half_chord)
     cols = {k: [] for k in ("kind", "x_over_2L", "x_m", "y_m", "y_over_Hw", "observed")}
-    for kind, part in cond.obs.parts():
-        m = len(part[0])
-        cols["kind"] += [kind] * m
-        nan = np.full(m, np.nan)
-        if kind == "concentration":
-            s, eta = part[0], part[1]
-            cols["x_over_2L"].append(s)
-            cols["x_m"].append(s * 2 * L)
-            cols["y_m"].append(nan)
-            cols["y_over_Hw"].append(eta)
-        else:
-            x = part[0]
-            cols["x_over_2L"].append(x / (2 * L))
-            cols["x_m"].append(x)
-            cols["y_m"].append(part[1] if kind == "velocity" else nan)
-            cols["y_over_Hw"].append(nan)
-        cols["observed"].append(part[-2])
+    for part in cond.obs.rows:
+        cols["kind"] += [part.name] * part.n
+        pos = part.positions(cond.base.geometry)
+        for k in ("x_over_2L", "x_m", "y_m", "y_over_Hw"):
+            cols[k].append(pos[k])
+        cols["observed"].append(np.asarray(part.value))
     rows = {k: (np.asarray(v) if k == "kind" else np.concatenate(v)) for k, v in cols.items()}
-    rows["unit"] = np.asarray([UNITS[k] for k in rows["kind"]])
+    rows["unit"] = np.asarray([KINDS[k].unit for k in rows["kind"]])
     rows["predicted"] = rows["observed"] + sigma * r
     Jp = sigma[:, None] * J
     rows["sigma"] = sigma
@@ -112,11 +100,6 @@ def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict):
     rows["sd_predictive"] = np.sqrt(sigma**2 + rows["tau"] ** 2 + rows["sd_param"] ** 2)
     rows["z"] = (rows["predicted"] - rows["observed"]) / rows["sd_predictive"]
     return rows, held, Jp, cov
-
-
-def _centroid(c, eta):
-    w = np.clip(c, 0.0, None)
-    return float(np.sum(w * eta) / np.sum(w)) if np.sum(w) > 0 else np.nan
 
 
 def validation_metrics(rows, Jp, cov):
@@ -134,7 +117,7 @@ def validation_metrics(rows, Jp, cov):
         s, t, sp = rows["sigma"][m], rows["tau"][m], rows["sd_predictive"][m]
         out[k] = {
             "n": int(m.sum()),
-            "unit": UNITS[k],
+            "unit": KINDS[k].unit,
             "rms_error": float(np.sqrt(np.mean(err[m] ** 2))),
             "median_sigma": float(np.median(s)),
             "rms_error_over_median_sigma": float(np.sqrt(np.mean(err[m] ** 2)) / np.median(s)),
@@ -143,38 +126,8 @@ def validation_metrics(rows, Jp, cov):
             "chi2_per_n_predictive": float(np.mean((err[m] / sp) ** 2)),
             "within_2sd": float(np.mean(np.abs(err[m]) <= 2 * sp)),
         }
-    m = (kinds == "delta") & (rows["x_over_2L"] >= 0.1 - 1e-9) & (rows["x_over_2L"] <= 0.9 + 1e-9)
-    if m.any():
-        pct = 100.0 * err[m] / rows["observed"][m]
-        i = int(np.argmax(np.abs(pct)))
-        out["delta"].update(
-            {
-                "delta_error_pct_max": float(np.abs(pct).max()),
-                "delta_error_pct_max_at_x_over_2L": float(rows["x_over_2L"][m][i]),
-                "delta_error_pct_rms": float(np.sqrt(np.mean(pct**2))),
-                "delta_bias_pct": float(np.mean(pct)),
-            }
-        )
-    mid = np.flatnonzero((kinds == "concentration") & (np.abs(rows["x_over_2L"] - 0.5) < 1e-6))
-    if mid.size:
-        eta = rows["y_over_Hw"][mid]
-        co, cp = rows["observed"][mid], rows["predicted"][mid]
-        w = np.clip(cp, 0.0, None)
-        g = (eta - _centroid(cp, eta)) / np.sum(w) if np.sum(w) > 0 else np.zeros_like(eta)
-        gc = g @ Jp[mid]
-        ip = int(np.argmax(cp))
-        out["concentration"].update(
-            {
-                "peak_observed": float(co.max()),
-                "peak_predicted": float(cp[ip]),
-                "peak_predicted_sd_param": float(rows["sd_param"][mid][ip]),
-                "peak_error": float(cp[ip] - co.max()),
-                "centroid_observed_y_over_Hw": _centroid(co, eta),
-                "centroid_predicted_y_over_Hw": _centroid(cp, eta),
-                "centroid_predicted_sd_param": float(np.sqrt(max(gc @ cov @ gc, 0.0))),
-                "centroid_error": _centroid(cp, eta) - _centroid(co, eta),
-            }
-        )
+    for k in out:
+        out[k].update(KINDS[k].metrics(rows, kinds == k, Jp, cov))
     return out
 
 
@@ -392,8 +345,8 @@ def write_validation(res, folder, figures=None) -> list[str]:
 
     import pandas as pd
 
-    from .._io import write_json
     from ..plots import plot_left_out, save_figure
+    from ..provenance import write_json
 
     folder = Path(folder)
     slim = {**res, "folds": [{k: v for k, v in f.items() if k != "rows"} for f in res["folds"]]}

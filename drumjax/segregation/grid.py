@@ -121,7 +121,7 @@ def build_grid(
     flow, geo = model.flow, model.geometry
     L = geo.half_chord
     xv = jnp.linspace(0.0, 2.0 * L, nx + 1)
-    prof = flow.profile(xv)
+    prof = flow.layer(xv)
     d = prof[0]
     Hw = geo.bed_depth(xv)
     fa, fp = stretching.maps(model)

@@ -1,6 +1,6 @@
 """The `drumjax analyse` pipeline, in stages: :func:`prepare` (checks, species, the drum frame,
 the bootstrap units), then one function per output table, each taking the :class:`Bed`;
-:func:`analyse` runs them in order. Files are written by :mod:`drumjax.analysis.outputs`."""
+:func:`analyse` runs them in order. Files are written by :mod:`drumjax.pept.outputs`."""
 
 from __future__ import annotations
 
@@ -16,8 +16,7 @@ from ..errors import InputError
 from ..schema import ANALYSIS_SCHEMA, read_toml, validate_analysis
 from . import checks, dispersion, fields, structure
 from .bootstrap import Resampler, replicate_spread
-from .frame import DrumFrame, estimate_frame, species_bed_weights
-from .io import (
+from .files import (
     DEFAULT_COLUMNS,
     LENGTH_UNITS,
     TIME_UNITS,
@@ -25,6 +24,7 @@ from .io import (
     _validate_frame,
     read_trajectories,
 )
+from .frame import DrumFrame, estimate_frame, species_bed_weights
 from .trajectories import (
     Trajectories,
     TrajectoryError,

@@ -5,22 +5,18 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
+from ..tables import ANALYSIS_TABLES, MSD, PROFILE_TABLES
+from .dispersion import fit_dz, species_msd
 from .pipeline import AnalysisResult
 
 __all__ = ["PROFILE_FILES", "OTHER_FILES", "FIGURE_STEMS", "OUTPUT_FILES", "write_outputs"]
 
-PROFILE_FILES = {
-    "velocity_profiles": "velocity_profiles.csv",
-    "surface_velocity": "surface_velocity.csv",
-    "layer_depths": "layer_depths.csv",
-    "concentration_profiles": "concentration_profiles.csv",
-}
+PROFILE_FILES = {k: t.file for k, t in PROFILE_TABLES.items()}
 OTHER_FILES = {
-    "occupancy_lab": "occupancy_lab.csv",
-    "velocity_field": "velocity_field.csv",
-    "dispersion": "dispersion.csv",
+    k: t.file for k, t in ANALYSIS_TABLES.items() if k not in PROFILE_FILES and t is not MSD
 }
 
 
@@ -47,22 +43,43 @@ FIGURE_STEMS = (
 OUTPUT_FILES = (
     *PROFILE_FILES.values(),
     *OTHER_FILES.values(),
-    "msd.csv",
+    MSD.file,
     "axial_occupancy.csv",
     "summary.json",
     *(f"{s}.png" for s in FIGURE_STEMS),
 )
 
 
+def msd_curves(msd: dict, species_of: dict) -> dict:
+    """Each species' mean MSD over its tracers, its standard error and its fitted line
+    2 D_z τ + b (Eq. 12), for the MSD figure."""
+    out = {}
+    for name in ("small", "large"):
+        ids = [t for t in msd if species_of[t] == name]
+        lag, mean, se = species_msd(msd, ids)
+        dz, b = fit_dz(lag, mean) if np.isfinite(mean).any() else (np.nan, np.nan)
+        out[name] = {
+            "lag_s": lag,
+            "msd_m2": mean,
+            "msd_se_m2": se,
+            "Dz_m2_s": dz,
+            "intercept_m2": b,
+            "tracers": len(ids),
+        }
+    return out
+
+
 def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) -> list:
     """Write tables (CSV), summary.json and figures into folder ``tmp``; return file names."""
 
     from .. import plots
-    from .._io import provenance, write_json
+    from ..provenance import provenance, write_json
 
     written = []
     for key, name in {**PROFILE_FILES, **OTHER_FILES}.items():
-        pd.DataFrame(result.tables[key]).to_csv(tmp / name, index=False)
+        df = pd.DataFrame(result.tables[key])
+        ANALYSIS_TABLES[key].check_written(df.columns)
+        df.to_csv(tmp / name, index=False)
         written.append(name)
     msd_rows = {"tracer_id": [], "lag_s": [], "msd_m2": [], "pairs": []}
     for tid, d in result.arrays["msd"].items():
@@ -70,13 +87,14 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
         msd_rows["lag_s"] += list(d["lags_s"])
         msd_rows["msd_m2"] += list(d["msd_m2"])
         msd_rows["pairs"] += list(d["pairs"])
-    pd.DataFrame(msd_rows).to_csv(tmp / "msd.csv", index=False)
+    MSD.check_written(msd_rows)
+    pd.DataFrame(msd_rows).to_csv(tmp / MSD.file, index=False)
     e = result.arrays["axial_edges_m"]
     ax_rows = {"z_m": 0.5 * (e[1:] + e[:-1])}
     for k, v in result.arrays["axial_occupancy"].items():
         ax_rows[f"occupancy_{k}"] = v
     pd.DataFrame(ax_rows).to_csv(tmp / "axial_occupancy.csv", index=False)
-    written += ["msd.csv", "axial_occupancy.csv"]
+    written += [MSD.file, "axial_occupancy.csv"]
     summary = _nan_to_none(dict(result.summary))
     summary["config"] = {k: v for k, v in cfg.items() if k != "source"}
     files = {f"data[{i}]": f for i, f in enumerate(cfg["data"].get("files", []))}
@@ -84,6 +102,8 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
     write_json(tmp / "summary.json", summary)
     written.append("summary.json")
     R = result.frame.radius
+    disp = result.tables["dispersion"]
+    species_of = dict(zip(disp["tracer_id"], disp["species"], strict=False))
     figs = {
         "velocity_field": plots.plot_velocity_field(result.tables["velocity_field"], R).figure,
         "occupancy": plots.plot_occupancy_maps(
@@ -95,14 +115,7 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
         "surface_velocity": plots.plot_surface_velocity(result.tables["surface_velocity"]).figure,
         "axial_occupancy": plots.plot_axial_occupancy(e, result.arrays["axial_occupancy"]).figure,
         "msd": plots.plot_msd(
-            result.arrays["msd"],
-            dict(
-                zip(
-                    result.tables["dispersion"]["tracer_id"],
-                    result.tables["dispersion"]["species"],
-                    strict=False,
-                )
-            ),
+            result.arrays["msd"], species_of, msd_curves(result.arrays["msd"], species_of)
         ).figure,
     }
     assert tuple(figs) == FIGURE_STEMS

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .io import LoRError, read_adac, read_lors, write_pept_points
+from .files import LoRError, read_adac, read_lors, write_pept_points
 
 __all__ = [
     "write_pept_points",
@@ -340,7 +340,7 @@ def run_locate(
     locate`` computes. Returns (trajectories DataFrame in s and m, summary dict)."""
     import pandas as pd
 
-    from .._io import provenance
+    from ..provenance import provenance
 
     if fopt is None:
         fopt = default_fopt(n_tracers)

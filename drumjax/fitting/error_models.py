@@ -1,0 +1,204 @@
+"""The error models of a fit, as objects: plain χ² (the covariance scaled by the reduced χ²)
+and the model discrepancy (τ per observation kind fitted jointly with θ by maximum
+likelihood, ``residuals_with_discrepancy``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import ClassVar, NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import InputError
+from .kinds import KINDS
+from .objective import jacobian, residuals, residuals_with_discrepancy
+from .optimisers import say
+from .uncertainty import gauss_newton_covariance, ml_discrepancy
+
+__all__ = ["ErrorModel", "Chi2", "Discrepancy", "ERROR_MODELS", "FitRun", "make_error_model"]
+
+
+class FitRun(NamedTuple):
+    """What an error model reads of the fit in progress: the residual function and its args,
+    the kinds with rows, the number of θ parameters and of data rows, and the progress
+    switch and label."""
+
+    fn: Callable
+    args: object
+    kinds: list
+    p: int
+    n_data: int
+    progress: bool = False
+    label: str = "fit"
+
+
+@dataclass(frozen=True)
+class ErrorModel:
+    """What a fit's errors contain, and so which objective it minimises and how its covariance
+    follows from the Jacobian at the optimum."""
+
+    name: ClassVar[str]
+
+    def objective(self):
+        """The residual function r(θ, args) the optimiser minimises."""
+        return residuals
+
+    def start(self, theta0, kinds):
+        """The optimiser's start, from the parameters' θ₀ (``kinds``: those with rows)."""
+        return theta0
+
+    def settle(self, run, out, ctx: FitRun):
+        """The run after any rule at a bound: (run, kinds held at a bound)."""
+        return out, ()
+
+    def unpack(self, out, tau, ctx: FitRun):
+        """(θ, J or None, data and prior residuals, Σ_θ or None, τ per kind of ``KINDS``, τ's
+        standard errors) from the last run; ``tau`` the τ the fit was given."""
+        return out.theta, out.jacobian, out.residuals, None, tau, {}
+
+    def covariance(self, J, chi2, dof, cov_theta):
+        """Σ_θ at the optimum."""
+        return cov_theta
+
+    def warnings(self, tau, kinds, median_sigma):
+        return []
+
+
+@dataclass(frozen=True)
+class Chi2(ErrorModel):
+    """Measurement errors only (a given τ held), with the Gauss-Newton covariance scaled by
+    χ²/dof."""
+
+    name: ClassVar[str] = "chi2"
+
+    def covariance(self, J, chi2, dof, cov_theta):
+        return gauss_newton_covariance(J, chi2 / max(dof, 1))
+
+
+@dataclass(frozen=True)
+class Discrepancy(ErrorModel):
+    """σ_tot² = σ² + τ_k², τ_k fitted by maximum likelihood with θ (τ_k = s_k |sinh t_k|, s_k
+    the kind's median error); the covariance is not rescaled."""
+
+    name: ClassVar[str] = "discrepancy"
+
+    def objective(self):
+        return residuals_with_discrepancy
+
+    def start(self, theta0, kinds):
+        # Joint ML in (θ, t), τ_k = |sinh t_k| × the kind's median error: start at that error.
+        return jnp.concatenate([theta0, jnp.full(len(kinds), np.arcsinh(1.0))])
+
+    def settle(self, run, out, ctx: FitRun):
+        return _bound_rule(run, out, ctx)
+
+    def unpack(self, out, tau, ctx: FitRun):
+        th, J, r = out.theta, out.jacobian, out.residuals
+        args, kinds, p = ctx.args, ctx.kinds, ctx.p
+        if J is None:
+            say(ctx.progress, ctx.label, "the Jacobian at the optimum for the covariance ...")
+            J = jacobian(ctx.fn, jnp.asarray(th), args)
+        J = np.asarray(J)
+        cov_aug = gauss_newton_covariance(J)
+        scale = np.asarray(args.tau_scale)
+        tau = np.zeros(len(KINDS))
+        tau_se = {}
+        for k, kind in enumerate(kinds):
+            s_k = scale[KINDS.index(kind)]
+            tau[KINDS.index(kind)] = abs(np.sinh(th[p + k])) * s_k
+            se_t = np.sqrt(max(cov_aug[p + k, p + k], 0.0))
+            tau_se[kind] = float(s_k * np.cosh(th[p + k]) * se_t)
+        # Data and prior residuals; the log-determinant residuals follow them.
+        r = np.asarray(r)[: r.size - ctx.n_data]
+        return th[:p], J[: r.size, :p], r, cov_aug[:p, :p], tau, tau_se
+
+    def warnings(self, tau, kinds, median_sigma):
+        out = []
+        for k in kinds:
+            t = tau[KINDS.index(k)]
+            if t > median_sigma[k]:
+                out.append(
+                    f"the model cannot follow the {k} data: its fitted discrepancy "
+                    f"tau = {t:.3g} is {t / median_sigma[k]:.1f} times their median "
+                    "measurement error"
+                )
+        return out
+
+
+#: The error models by their config name ([fit] error_model).
+ERROR_MODELS = {c.name: c for c in (Chi2, Discrepancy)}
+
+
+def make_error_model(choice) -> ErrorModel:
+    """An :class:`ErrorModel` from its config name (or ``choice`` itself)."""
+    if isinstance(choice, ErrorModel):
+        return choice
+    if choice not in ERROR_MODELS:
+        raise InputError(f"error_model must be one of {', '.join(ERROR_MODELS)}; got {choice!r}")
+    return ERROR_MODELS[choice]()
+
+
+#: A discrepancy below this fraction of its kind's median error is at its bound, τ = 0.
+BOUND_FRACTION = 1e-2
+
+
+def _bound_rule(run, first, ctx: FitRun):
+    """The joint fit with each discrepancy at its bound held there. Where the likelihood's
+    optimum is τ_k = 0, −2 ln L is flat to fourth order in t_k if the kind's χ²/n is near one,
+    and Levenberg–Marquardt crawls there without meeting its step test. So a τ_k below
+    ``BOUND_FRACTION`` of its unit is set to zero and held, and the fit is rerun from where it
+    stopped; a held τ_k whose one-dimensional ML value at the rerun's θ (``ml_discrepancy``)
+    lies above the bound after all is released and the fit run once more. Returns the last
+    run (steps and evaluations summed over the runs) and the kinds held at zero."""
+    args, kinds, p, progress, label = ctx.args, ctx.kinds, ctx.p, ctx.progress, ctx.label
+    th, steps, evals = first.theta, first.steps, first.evaluations
+    t = np.asarray(th)[p:]
+    held = [k for k, tk in zip(kinds, t, strict=True) if abs(np.sinh(tk)) < BOUND_FRACTION]
+    if not held:
+        return first, ()
+    problem = args.problem
+    n_data = problem.n_data
+    sigma, row_kind = problem.sigmas(), problem.row_kinds()
+    scale = np.asarray(args.tau_scale)
+    for attempt in range(2):
+        mask = np.ones(len(KINDS))
+        theta = np.asarray(th).copy()
+        for k in held:
+            mask[KINDS.index(k)] = 0.0
+            theta[p + kinds.index(k)] = 0.0
+        held_args = eqx.tree_at(lambda a: a.tau_free, args, jnp.asarray(mask))
+        say(
+            progress,
+            label,
+            f"the {', '.join(held)} discrepancy is at its bound tau = 0: held there, and the "
+            "fit rerun from where it stopped ...",
+        )
+        last = run(held_args, jnp.asarray(theta))
+        th, steps, evals = last.theta, steps + last.steps, evals + last.evaluations
+        # Held kinds have τ = 0, so their data residuals are (model − data)/σ.
+        e = np.asarray(last.residuals)[:n_data] * sigma
+        release = {}
+        for k in held:
+            rows = row_kind == k
+            tau_k = ml_discrepancy(e[rows], sigma[rows])
+            if tau_k > BOUND_FRACTION * scale[KINDS.index(k)]:
+                release[k] = tau_k
+        if not release or attempt == 1:
+            break
+        # Its score puts a kind's optimum above the bound: free it again, started there.
+        th = np.asarray(th).copy()
+        for k, tau_k in release.items():
+            th[p + kinds.index(k)] = np.arcsinh(tau_k / scale[KINDS.index(k)])
+        held = [k for k in held if k not in release]
+        if not held:
+            last = run(args, jnp.asarray(th))
+            th, steps, evals = last.theta, steps + last.steps, evals + last.evaluations
+            break
+    why = last.why
+    if held:
+        why += f"; the {', '.join(held)} discrepancy held at its bound tau = 0"
+    say(progress, label, f"{why} after {steps} steps in all")
+    return last._replace(steps=steps, evaluations=evals, why=why), tuple(held)

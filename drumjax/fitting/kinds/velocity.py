@@ -1,0 +1,77 @@
+"""Velocity profiles u(y) at stations along the chord (Fig. 6, 7, 10 of the paper)."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import numpy as np
+
+from ...tables import VELOCITY_PROFILES
+from .base import (
+    DepthBins,
+    ObservationKind,
+    bins_tuple,
+    chord_positions,
+    column,
+    default_sigma,
+    read_bins,
+    small_fraction,
+)
+
+__all__ = ["Velocity"]
+
+
+class Velocity(ObservationKind):
+    """Bed-frame x-velocity u (m/s) at depth y below the surface (m) at chord position x (m),
+    with its error; the default error is 5 % of |u| (the paper's PEPT velocity error)."""
+
+    name: ClassVar[str] = "velocity"
+    unit: ClassVar[str] = "m/s"
+    display: ClassVar[str] = "velocity profiles u(y)"
+    table: ClassVar = VELOCITY_PROFILES
+
+    x: np.ndarray
+    y: np.ndarray
+    value: np.ndarray
+    sigma: np.ndarray
+    bins: DepthBins | None = None
+
+    def __init__(self, x, y, value, sigma, bins=None):
+        self.x, self.y = np.asarray(x, float), np.asarray(y, float)
+        self.value, self.sigma = np.asarray(value, float), np.asarray(sigma, float)
+        self.bins = bins if bins is None or isinstance(bins, DepthBins) else DepthBins(*bins)
+
+    @classmethod
+    def from_table(cls, table, *, species="all", delta_sys=True):
+        t = VELOCITY_PROFILES
+        u = column(table, t, "u_m_s")
+        sp = np.asarray(table[t.col("species")]) if "species" in table else None
+        m = np.isfinite(u) if sp is None else (sp == species) & np.isfinite(u)
+        err = column(table, t, "u_err_m_s", np.nan)
+        edges = ("x_lo_m", "x_hi_m", "y_lo_m", "y_hi_m")
+        bins = read_bins(table, t, edges, m, small_fraction(table, t, m, species))
+        return cls(
+            column(table, t, "x_m")[m],
+            column(table, t, "y_m")[m],
+            u[m],
+            default_sigma(u[m], err[m]),
+            bins or None,
+        )
+
+    def depth_bins(self):
+        return bins_tuple(self.bins)
+
+    def predict(self, ctx):
+        if ctx.sampling.reads(self.depth_bins()):
+            return ctx.depth_average(self)
+        return ctx.sampling.velocity(ctx.model, self.x, self.y, (), ctx.offset)
+
+    def positions(self, geometry):
+        return chord_positions(geometry, self.x, self.y)
+
+    def sampling_label(self, sampling):
+        return sampling.label if sampling.reads(self.depth_bins()) else POINT_LABEL
+
+
+#: How a kind is observed without bins.
+POINT_LABEL = "point values at the bin centres"

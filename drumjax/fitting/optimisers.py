@@ -1,0 +1,321 @@
+"""The optimisers of a fit, as objects: Levenberg-Marquardt (the default), L-BFGS and Adam,
+all through optimistix (``optx.LevenbergMarquardt``, ``optx.minimise`` with ``optx.LBFGS`` and
+``optx.OptaxMinimiser``).
+
+Levenberg-Marquardt is driven step by step from Python, each step one compiled function of
+(θ, solver state, args) whose model Jacobian is materialised once by a vmapped forward pass;
+the minimisers run as one compiled loop of (θ₀, args). Either way a new data set, start point
+or error-model update of the same problem structure reuses the compilation.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+import time
+from dataclasses import dataclass
+from typing import ClassVar, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ..compile_cache import callback_free_checks
+from ..errors import InputError
+from .objective import TRACES
+
+__all__ = [
+    "Optimizer",
+    "LevenbergMarquardt",
+    "LBFGS",
+    "Adam",
+    "OPTIMIZERS",
+    "make_optimizer",
+    "newton_decrement",
+    "say",
+]
+
+
+def say(progress, label, msg):
+    """One progress line on stderr, when ``progress``."""
+    if progress:
+        print(f"  [{label}] {msg}", file=sys.stderr, flush=True)
+
+
+def _print_loss(step, chi2):
+    if step % 50 == 0:
+        print(
+            f"    step {int(step):4d}  chi2 {float(chi2):.6g}  {time.strftime('%H:%M:%S')}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def _verbose_min(**kw):
+    step = kw["num_steps"][1] if "num_steps" in kw else 0
+    jax.debug.callback(_print_loss, step, 2.0 * kw["loss_this_step"][1])
+
+
+def _dense_forward(fn, args):
+    """``fn(·, args)`` whose JVP materialises ∂r/∂θ once, by one vmapped forward pass, and
+    applies it as a matrix: LM's linearisation, its QR solve, its gradient (a transpose) and
+    the final Jacobian then reuse that matrix, instead of each tracing the model's tangent
+    (and, for the gradient, its transpose through the implicit solves) again."""
+
+    @jax.custom_jvp
+    def f(theta):
+        return fn(theta, args)
+
+    @f.defjvp
+    def f_jvp(primals, tangents):
+        (theta,), (dtheta,) = primals, tangents
+
+        def both(t):
+            r = fn(t, args)
+            return r, r
+
+        J, r = jax.jacfwd(both, has_aux=True)(theta)
+        return r, J @ dtheta
+
+    return f
+
+
+class _NoAux(eqx.Module):
+    """``fn(θ, args)`` as optimistix's solvers call it, (residuals, aux = None), with the model's
+    Jacobian materialised once per step (:func:`_dense_forward`)."""
+
+    fn: object = eqx.field(static=True)
+
+    def __call__(self, theta, args):
+        return _dense_forward(self.fn, args)(theta), None
+
+
+_TAGS = frozenset()
+
+
+class _Placeholder(eqx.Module):
+    """Zeros of the residuals' shape, as a function of θ: a stand-in for the model when only
+    the structure of the solver's state is wanted."""
+
+    struct: jax.ShapeDtypeStruct = eqx.field(static=True)
+
+    def __call__(self, theta, args):
+        return jnp.zeros(self.struct.shape, self.struct.dtype) + 0.0 * jnp.sum(theta)
+
+
+def _lm_init_impl(fn, theta0, args, solver):
+    f_struct = jax.eval_shape(fn, theta0, args)
+    # optimistix's init linearises its function only to learn the structure of the state.
+    # Through _dense_forward every linearisation is one (n, p) matrix product, whatever the
+    # model, so a stand-in with the residuals' shape gives the same state without tracing the
+    # model's forward-mode Jacobian once more (4.5 of a cold fit's 25 s).
+    return solver.init(_NoAux(_Placeholder(f_struct)), theta0, args, {}, f_struct, None, _TAGS)
+
+
+def _lm_step_impl(fn, theta, state, args, solver):
+    """One Levenberg-Marquardt step of optimistix's solver, then its termination test on the
+    step's start point (as ``optx.least_squares`` runs them), the accepted point's χ², whether
+    this step was accepted, and the Jacobian and residuals there."""
+    TRACES["lm"] += 1
+    g = _NoAux(fn)
+    new, state, _ = solver.step(g, theta, args, {}, state, _TAGS)
+    done, result = solver.terminate(g, theta, args, {}, state, _TAGS)
+    result = optx.RESULTS.where(jnp.all(jnp.isfinite(theta)), result, optx.RESULTS.nonfinite)
+    f_info = state.f_info
+    chi2 = jnp.sum(f_info.residual**2)
+    accepted = state.num_steps_since_acceptance == 0
+    return new, state, done, result, chi2, accepted, f_info.jac.as_matrix(), f_info.residual
+
+
+_lm_init = eqx.filter_jit(_lm_init_impl)
+_lm_step = eqx.filter_jit(_lm_step_impl)
+
+
+def _lm_run(fn, theta0, args, solver, max_steps, progress):
+    """optimistix's Levenberg-Marquardt driven step by step from Python: each step is one
+    compiled call (without host callbacks, so the compilation cache can store it), and the
+    progress line is printed between them. Returns (θ, result, steps, J, r) at the stop."""
+    with callback_free_checks():
+        state = _lm_init(fn, theta0, args, solver)
+        theta, steps, rejected = theta0, 0, 0
+        result, done = optx.RESULTS.successful, False
+        J = r = None
+        while steps < max_steps:
+            theta, state, done, result, chi2, accepted, J, r = _lm_step(
+                fn, theta, state, args, solver
+            )
+            steps += 1
+            rejected += not bool(accepted)
+            if progress and bool(accepted):
+                print(
+                    f"    step {steps - 1:4d}  chi2 {float(chi2):.6g}  ({rejected} rejected so far)"
+                    f"  {time.strftime('%H:%M:%S')}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            if bool(done) or result != optx.RESULTS.successful:
+                break
+    if result == optx.RESULTS.successful and not bool(done):
+        result = optx.RESULTS.nonlinear_max_steps_reached
+    return theta, result, steps, J, r
+
+
+def _min_impl(fn, theta0, args, solver, max_steps):
+    TRACES["minimise"] += 1
+
+    def loss(theta, args):
+        return 0.5 * jnp.sum(fn(theta, args) ** 2)
+
+    sol = optx.minimise(loss, solver, theta0, args=args, max_steps=max_steps, throw=False)
+    return sol.value, sol.result, sol.stats["num_steps"]
+
+
+def _residuals_impl(fn, theta, args):
+    TRACES["residuals"] += 1
+    return fn(theta, args)
+
+
+_min_solve = eqx.filter_jit(_min_impl)
+_residuals = eqx.filter_jit(_residuals_impl)
+
+
+@functools.lru_cache(maxsize=8)
+def _adam(learning_rate):
+    # One transformation object per learning rate: optax builds closures, and a new closure
+    # would make the compiled minimiser a new function.
+    import optax
+
+    return optax.adam(learning_rate)
+
+
+def _why(result, max_steps, method):
+    if result == optx.RESULTS.successful:
+        return True, f"converged ({method}: optimistix Cauchy test on θ and χ²)"
+    if result == optx.RESULTS.nonlinear_max_steps_reached:
+        return False, f"hit the iteration limit (max_steps = {max_steps})"
+    return False, f"stopped: {optx.RESULTS[result]!s}"
+
+
+#: A Levenberg-Marquardt run that reaches its step limit counts as converged if a full
+#: Gauss-Newton step from there would lower Σ r² by no more than this (θ within about 0.01
+#: standard errors of the optimum along every direction).
+DECREMENT_TOL = 1e-4
+#: A converged fit whose Gauss-Newton decrement is above this gets a warning.
+DECREMENT_WARN = 1.0
+
+
+def newton_decrement(J, r):
+    """rᵀJ (JᵀJ)⁺ Jᵀr: the decrease of Σ r² that a full Gauss-Newton step predicts."""
+    J, r = np.asarray(J), np.asarray(r)
+    g = J.T @ r
+    return float(g @ np.linalg.lstsq(J.T @ J, g, rcond=None)[0])
+
+
+class Run(NamedTuple):
+    """One optimiser run: θ at the stop, steps, model evaluations, whether it converged and
+    why, and (LM only; None and NaN for the minimisers) the Jacobian and residuals of its last
+    linearisation, at θ, with their Gauss-Newton decrement."""
+
+    theta: np.ndarray
+    steps: int
+    evaluations: int
+    converged: bool
+    why: str
+    jacobian: np.ndarray | None
+    residuals: np.ndarray
+    decrement: float = float("nan")
+
+
+@dataclass(frozen=True)
+class Optimizer:
+    """How the fit's least-squares objective is minimised: ``run`` one optimisation of
+    ``fn(θ, args)`` from θ₀ at fixed args, returning a :class:`Run`."""
+
+    name: ClassVar[str]
+    rtol: float = 1e-8
+    atol: float = 1e-10
+
+    def run(self, fn, args, theta0, max_steps, progress) -> Run:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class LevenbergMarquardt(Optimizer):
+    """optimistix's Levenberg-Marquardt; its Jacobian comes from its own last step, so the
+    covariance and the report need no second compiled function."""
+
+    name: ClassVar[str] = "lm"
+
+    def run(self, fn, args, theta0, max_steps, progress):
+        solver = optx.LevenbergMarquardt(rtol=self.rtol, atol=self.atol)
+        th, res, steps, J, r = _lm_run(fn, theta0, args, solver, max_steps, progress)
+        ok, why = _why(res, max_steps, "Levenberg-Marquardt")
+        dec = newton_decrement(J, r)
+        if res == optx.RESULTS.nonlinear_max_steps_reached and dec <= DECREMENT_TOL:
+            # The last steps fell below the objective's round-off (χ² resolves θ to about
+            # 1e-8), where the per-residual Cauchy test cannot pass; the decrement says the
+            # stop is the optimum all the same.
+            ok, why = (
+                True,
+                (
+                    f"converged (Levenberg-Marquardt: Gauss-Newton decrement {dec:.2g} <= "
+                    f"{DECREMENT_TOL:g} at the step limit, where the Cauchy test is below the "
+                    "objective's round-off)"
+                ),
+            )
+        return Run(np.asarray(th), steps, steps + 1, ok, why, np.asarray(J), np.asarray(r), dec)
+
+
+class _Minimiser(Optimizer):
+    """A scalar minimiser of ½ Σ r², run as one compiled optimistix loop."""
+
+    def solver(self, verbose):
+        raise NotImplementedError
+
+    def run(self, fn, args, theta0, max_steps, progress):
+        verbose = _verbose_min if progress else False
+        th, res, steps = _min_solve(fn, theta0, args, self.solver(verbose), max_steps)
+        ok, why = _why(res, max_steps, self.name)
+        r = np.asarray(_residuals(fn, th, args))
+        return Run(np.asarray(th), int(steps), int(steps) + 1, ok, why, None, r)
+
+
+@dataclass(frozen=True)
+class LBFGS(_Minimiser):
+    """optimistix's L-BFGS."""
+
+    name: ClassVar[str] = "lbfgs"
+
+    def solver(self, verbose):
+        return optx.LBFGS(rtol=self.rtol, atol=self.atol, verbose=verbose)
+
+
+@dataclass(frozen=True)
+class Adam(_Minimiser):
+    """Adam (optax) through ``optx.OptaxMinimiser``, at ``learning_rate``."""
+
+    name: ClassVar[str] = "adam"
+    learning_rate: float = 0.02
+
+    def solver(self, verbose):
+        return optx.OptaxMinimiser(
+            _adam(float(self.learning_rate)), self.rtol, self.atol, verbose=verbose
+        )
+
+
+#: The optimisers by their config name ([fit] optimizer).
+OPTIMIZERS = {c.name: c for c in (LevenbergMarquardt, LBFGS, Adam)}
+
+
+def make_optimizer(choice, rtol=1e-8, atol=1e-10, learning_rate=0.02) -> Optimizer:
+    """An :class:`Optimizer` from its config name and tolerances (or ``choice`` itself)."""
+    if isinstance(choice, Optimizer):
+        return choice
+    if choice not in OPTIMIZERS:
+        raise InputError(f"optimizer must be one of {', '.join(OPTIMIZERS)}; got {choice!r}")
+    cls = OPTIMIZERS[choice]
+    if cls is Adam:
+        return Adam(rtol, atol, learning_rate)
+    return cls(rtol, atol)
