@@ -631,3 +631,24 @@ def test_per_condition_creep_names_apply_and_round_trip():
     assert par.apply(vals, base)[0].flow.creep is None
     shared = build_parametrisation([("a", base)], free=("Lambda", "u_s", "creep"))
     assert shared.apply(shared.values(shared.theta0()), base)[0].flow.creep is not None
+
+
+def test_choices_are_objects_and_names_give_the_same_fit(prob):
+    from drumjax.fitting import FitSettings, LevenbergMarquardt
+    from drumjax.fitting.error_models import Discrepancy
+    from drumjax.schema import FIT_SCHEMA
+
+    by_name = fit(prob)
+    by_object = fit(prob, optimizer=LevenbergMarquardt(rtol=1e-8, atol=1e-10))
+    assert by_object.optimizer == by_name.optimizer == "lm"
+    np.testing.assert_array_equal(by_object.theta, by_name.theta)
+    section = {k: key.default for k, key in FIT_SCHEMA.items()}
+    section.update(error_model="discrepancy", optimizer="adam", learning_rate=0.05)
+    st = FitSettings.from_section(section)
+    assert isinstance(st.error_model, Discrepancy) and st.optimizer.learning_rate == 0.05
+    assert st.fit_kwargs()["optimizer"].name == "adam"
+    assert list(FIT_SCHEMA["optimizer"].choices) == ["lm", "lbfgs", "adam"]
+    from drumjax.errors import InputError
+
+    with pytest.raises(InputError, match="optimizer must be one of"):
+        fit(prob, optimizer="newton")

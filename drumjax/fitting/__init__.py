@@ -25,6 +25,8 @@ from .config import (
     run_fit_config,
     subproblem,
 )
+from .error_models import Chi2, Discrepancy, ErrorModel
+from .kinds import KINDS, ObservationKind, register_kind
 from .kinetics import fit_kinetics
 from .objective import Condition, FitArgs, Problem, condition_residuals, residuals
 from .observations import (
@@ -45,6 +47,7 @@ from .optimise import (
     profile_likelihood,
     start_points,
 )
+from .optimisers import LBFGS, Adam, LevenbergMarquardt, Optimizer
 from .parameters import (
     FROUDE_NAMES,
     GROUPS,
@@ -56,6 +59,7 @@ from .parameters import (
 from .params_file import apply_params, read_params
 from .report import FIT_FILES, predicted_table, write_fit_outputs
 from .sampling import BinAverages, PointValues
+from .settings import FitSettings
 from .uncertainty import ml_discrepancy
 from .validate import (
     VALIDATE_FILES,
@@ -66,6 +70,17 @@ from .validate import (
 )
 
 __all__ = [
+    "KINDS",
+    "ObservationKind",
+    "register_kind",
+    "Optimizer",
+    "LevenbergMarquardt",
+    "LBFGS",
+    "Adam",
+    "ErrorModel",
+    "Chi2",
+    "Discrepancy",
+    "FitSettings",
     "DepartureDepth",
     "InterfaceDepth",
     "BinAverages",

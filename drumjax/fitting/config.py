@@ -20,7 +20,6 @@ from ..schema import CONDITION_SCHEMA, FIT_SCHEMA
 from ..schema import validate_sections as _validate
 from .objective import Condition, Problem
 from .observations import (
-    DELTA_RULES,
     PROFILE_TABLES,
     DepartureDepth,
     ObservationError,
@@ -28,7 +27,7 @@ from .observations import (
     table_threshold,
 )
 from .parameters import build_parametrisation
-from .sampling import make_sampling
+from .settings import FitSettings
 
 __all__ = [
     "FIT_SCHEMA",
@@ -143,6 +142,30 @@ def subproblem(problem: Problem, cfg, names, path="<config>") -> Problem:
 def load_fit_problem(path):
     """Validate a fit config and read its profiles; returns (Problem, cfg, input hashes)."""
     path = Path(path)
+    cfg, priors, conds_raw = _read_fit_config(path)
+    f = cfg["fit"]
+    conds_raw = _condition_tables(path, cfg, conds_raw)
+    options = segregation_options(cfg, str(path))
+    st = FitSettings.from_section(f)
+    conditions, hashes, cond_cfgs = [], {}, []
+    for k, cr in enumerate(conds_raw):
+        cond, cc, h = _load_condition(path, k, cr, cfg, (options, st))
+        conditions.append(cond)
+        cond_cfgs.append(cc)
+        hashes.update(h)
+    par = _parametrisation(path, conditions, f, priors)
+    if f["profile_parameter"] is not None and f["profile_parameter"] not in par.names():
+        raise ConfigError(
+            f"{path}: [fit] profile_parameter = {f['profile_parameter']!r}: not a free "
+            f"parameter ({', '.join(par.names())})"
+        )
+    cfg["fit"]["conditions"] = cond_cfgs
+    return Problem(par, tuple(conditions)), cfg, hashes
+
+
+def _read_fit_config(path: Path):
+    """The validated config with its [fit] section and its defaults resolved, the priors, and
+    the raw [[fit.condition]] tables (or None)."""
     raw = read_toml(path)
     fit_raw = raw.pop("fit", None)
     if fit_raw is None:
@@ -156,6 +179,13 @@ def load_fit_problem(path):
     cfg.update(_validate({"fit": fit_raw}, {"fit": FIT_SCHEMA}, str(path), ("fit",)))
     f = cfg["fit"]
     f["priors"] = {k: list(v) for k, v in priors.items()}
+    _check_fit_section(path, f)
+    _fit_flow(cfg)
+    return cfg, priors, conds_raw
+
+
+def _check_fit_section(path, f):
+    """Cross-key rules of [fit]; fills the default free and fixed groups."""
     for u in f["use"]:
         if u not in PROFILE_TABLES:
             raise ConfigError(
@@ -182,6 +212,13 @@ def load_fit_problem(path):
                 f"{path}: [fit] free = {f['free']}: {bad[0]} only acts on concentration "
                 "profiles; add 'concentration' to use"
             )
+
+
+def _fit_flow(cfg):
+    """The [flow] the conditions' start models are built from: the velocity model the fit's
+    surface_velocity implies, and start values of Λ and u_m where [flow] gives none. They are
+    recorded as the config the models were built from, in params.json."""
+    f = cfg["fit"]
     if cfg["flow"]["Lambda"] is None and cfg["flow"]["Lambda_knots"] is None:
         cfg["flow"]["Lambda"] = 0.8  # only the start of Λ; the fit replaces it
     if f["surface_velocity"] != "none":
@@ -190,7 +227,11 @@ def load_fit_problem(path):
             cfg["flow"]["u_m_m_s"] = 0.1
     else:
         cfg["flow"]["profile"] = "low_speed"
-    # Conditions: [[fit.condition]] tables, or the one condition of [drum] and profiles_dir.
+
+
+def _condition_tables(path, cfg, conds_raw):
+    """The [[fit.condition]] tables, or the one condition of [drum] and [fit] profiles_dir."""
+    f = cfg["fit"]
     if conds_raw is None:
         if f["profiles_dir"] is None:
             raise ConfigError(f"{path}: [fit] needs profiles_dir (or [[fit.condition]] tables)")
@@ -201,52 +242,45 @@ def load_fit_problem(path):
         )
     if not isinstance(conds_raw, list) or not conds_raw:
         raise ConfigError(f"{path}: [[fit.condition]] must be one or more tables")
-    conditions, hashes, cond_cfgs = [], {}, []
-    options = segregation_options(cfg, str(path))
-    rule_cls = DELTA_RULES[f["delta_definition"]]
+    return conds_raw
+
+
+def _load_condition(path, k, cr, cfg, how):
+    """Condition ``k`` of the fit: its validated table, its base model, its observations, the
+    δ rule and the sampling (``how`` = (segregation options, FitSettings)). Returns
+    (Condition, its resolved table, input hashes)."""
+    options, st = how
+    rule_cls = st.delta_rule
+    where = f"{path}: [[fit.condition]] #{k + 1}"
+    cc = _validate({"c": cr}, {"c": CONDITION_SCHEMA}, where, ("c",))["c"]
+    if (cc["profiles_dir"] is None) == (cc["analysis"] is None):
+        raise ConfigError(f"{where}: give exactly one of profiles_dir and analysis")
+    hashes = {}
+    if cc["analysis"] is not None:
+        cc["analysis"] = str((path.parent / cc["analysis"]).resolve())
+        measured, h_summary = _from_analysis(Path(cc["analysis"]), where)
+        for key, value in measured.items():
+            if cc.get(key) is None:
+                cc[key] = value
+        cc["profiles_dir"] = cc["analysis"]
+        hashes[f"{cc['name']}/summary.json"] = h_summary
+    cc["profiles_dir"] = str((path.parent / cc["profiles_dir"]).resolve())
+    base = model_from_config(_condition_cfg(cfg, cc), f"{where} ({cc['name']})")
     # Read by another rule than the analysis', δ carries the threshold's systematic as error.
     interface = rule_cls is not DepartureDepth
-    sampling = make_sampling(f["sampling"], f["sampling_points"], f["exclusion"])
-    for k, cr in enumerate(conds_raw):
-        where = f"{path}: [[fit.condition]] #{k + 1}"
-        cc = _validate({"c": cr}, {"c": CONDITION_SCHEMA}, where, ("c",))["c"]
-        if (cc["profiles_dir"] is None) == (cc["analysis"] is None):
-            raise ConfigError(f"{where}: give exactly one of profiles_dir and analysis")
-        if cc["analysis"] is not None:
-            cc["analysis"] = str((path.parent / cc["analysis"]).resolve())
-            measured, h_summary = _from_analysis(Path(cc["analysis"]), where)
-            for key, value in measured.items():
-                if cc.get(key) is None:
-                    cc[key] = value
-            cc["profiles_dir"] = cc["analysis"]
-            hashes[f"{cc['name']}/summary.json"] = h_summary
-        cc["profiles_dir"] = str((path.parent / cc["profiles_dir"]).resolve())
-        c_cfg = _condition_cfg(cfg, cc)
-        base = model_from_config(c_cfg, f"{where} ({cc['name']})")
-        try:
-            obs, tables, h = read_profiles(
-                cc["profiles_dir"], f["use"], f["species"], delta_sys=interface
-            )
-            table = Path(cc["profiles_dir"]) / PROFILE_TABLES["delta"]
-            recorded = table_threshold(table, tables.get("delta"))
-        except ObservationError as exc:
-            raise ConfigError(f"{path}: condition {cc['name']!r}: {exc}") from None
-        hashes.update({f"{cc['name']}/{n}": v for n, v in h.items()})
-        rule = (
-            rule_cls()
-            if interface
-            else DepartureDepth(_threshold(path, f["delta_threshold"], recorded, table))
-        )
-        conditions.append(Condition(cc["name"], base, obs, options, rule, sampling))
-        cond_cfgs.append(cc)
-    par = _parametrisation(path, conditions, f, priors)
-    if f["profile_parameter"] is not None and f["profile_parameter"] not in par.names():
-        raise ConfigError(
-            f"{path}: [fit] profile_parameter = {f['profile_parameter']!r}: not a free "
-            f"parameter ({', '.join(par.names())})"
-        )
-    cfg["fit"]["conditions"] = cond_cfgs
-    return Problem(par, tuple(conditions)), cfg, hashes
+    try:
+        obs, tables, h = read_profiles(cc["profiles_dir"], st.use, st.species, delta_sys=interface)
+        table = Path(cc["profiles_dir"]) / PROFILE_TABLES["delta"]
+        recorded = table_threshold(table, tables.get("delta"))
+    except ObservationError as exc:
+        raise ConfigError(f"{path}: condition {cc['name']!r}: {exc}") from None
+    hashes.update({f"{cc['name']}/{n}": v for n, v in h.items()})
+    rule = (
+        rule_cls()
+        if interface
+        else DepartureDepth(_threshold(path, st.delta_threshold, recorded, table))
+    )
+    return Condition(cc["name"], base, obs, options, rule, st.sampling), cc, hashes
 
 
 def _threshold(path, given, recorded, table):
@@ -266,9 +300,7 @@ def _threshold(path, given, recorded, table):
 
 def fit_options(cfg) -> dict:
     """The keyword arguments of :func:`~drumjax.fitting.fit` that a config's [fit] sets."""
-    f = cfg["fit"]
-    keys = ("optimizer", "rtol", "atol", "max_steps", "learning_rate", "error_model")
-    return {k: f[k] for k in keys}
+    return FitSettings.from_section(cfg["fit"]).fit_kwargs()
 
 
 def run_fit_config(path, progress=None):
@@ -279,20 +311,20 @@ def run_fit_config(path, progress=None):
     from .optimise import fit_multistart, profile_likelihood
 
     problem, cfg, hashes = load_fit_problem(path)
-    f = cfg["fit"]
-    show = f["progress"] if progress is None else progress
-    kw = fit_options(cfg)
+    st = FitSettings.from_section(cfg["fit"])
+    show = st.progress if progress is None else progress
+    kw = st.fit_kwargs()
     # The outputs' solves compile on the second core while the fit compiles and runs.
     precompile_outputs(problem)
-    res = fit_multistart(problem, starts=f["starts"], progress=show, **kw)
+    res = fit_multistart(problem, starts=st.starts, progress=show, **kw)
     prof = None
-    if f["profile_parameter"] is not None:
+    if st.profile_parameter is not None:
         prof = profile_likelihood(
             problem,
             res,
-            f["profile_parameter"],
-            n=f["profile_points"],
-            span=f["profile_span"],
+            st.profile_parameter,
+            n=st.profile_points,
+            span=st.profile_span,
             progress=show,
             **kw,
         )

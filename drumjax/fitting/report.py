@@ -125,11 +125,9 @@ def predicted_table(problem: Problem, result: FitResult):
 
 def _figures(tmp, problem, result, table, profile, options=None):
     from ..plots import (
-        plot_concentration_profiles,
         plot_fit_curves,
         plot_profile_likelihood,
         plot_residuals,
-        plot_velocity_profiles,
         save_figure,
     )
 
@@ -137,47 +135,12 @@ def _figures(tmp, problem, result, table, profile, options=None):
     models = problem.models(jnp.asarray(result.theta))
     multi = len(problem.conditions) > 1
     for c in problem.conditions:
-        m = models[c.name]
-        sfx = f"_{c.name}" if multi else ""
-        L = float(m.geometry.half_chord)
         t = table[(table.condition == c.name)]
-        tv = t[t.observation == "velocity"]
-        if len(tv):
-            pos = sorted({round(float(v), 6) for v in tv.x_over_2L})
-            rows = {
-                "x_over_2L": tv.x_over_2L.round(6).to_numpy(),
-                "y_m": tv.y_m.to_numpy(),
-                "species": np.array(["all"] * len(tv)),
-                "u_m_s": tv.measured.to_numpy(),
-                "u_err_m_s": tv.sigma.to_numpy(),
-            }
-            mp = {}
-            for p in pos:
-                yy = np.linspace(0.0, float(m.geometry.bed_depth(2 * L * p)), 80)
-                mp[p] = (yy, np.asarray(m.flow.u(2 * L * p, yy)))
-            fig = plot_velocity_profiles(rows, pos, model_profiles=mp, data_style="o")
-            fig.suptitle(f"{c.name}: u(y), measured and fitted")
-            written += save_figure(fig, tmp, f"velocity_profiles_fit{sfx}", options)
-        tc = t[t.observation == "concentration"]
-        if len(tc):
-            from ..segregation import column_profiles, solve_steady
-
-            sol = solve_steady(m, c.options)
-            pos = sorted({round(float(v), 6) for v in tc.x_over_2L})
-            eta = np.linspace(0.0, 1.0, 101)
-            prof = np.asarray(column_profiles(sol, m, jnp.asarray(pos), jnp.asarray(eta)))
-            fig = plot_concentration_profiles(
-                {
-                    "x_over_2L": tc.x_over_2L.to_numpy(),
-                    "y_over_Hw": tc.y_over_Hw.to_numpy(),
-                    "concentration": tc.measured.to_numpy(),
-                    "concentration_err": tc.sigma.to_numpy(),
-                },
-                pos,
-                model=(eta, prof),
-            )
-            fig.suptitle(f"{c.name}: fines concentration C(y/H_w), measured and fitted")
-            written += save_figure(fig, tmp, f"concentration_profiles_fit{sfx}", options)
+        for rows in c.obs.rows:
+            made = rows.fit_figure(t[t.observation == rows.name], models[c.name], c)
+            if made is not None:
+                stem, fig = made
+                written += save_figure(fig, tmp, f"{stem}_{c.name}" if multi else stem, options)
     s = np.linspace(0.0, 1.0, 101)
     curves = {}
     par = problem.par
@@ -207,14 +170,36 @@ def _figures(tmp, problem, result, table, profile, options=None):
 
 
 def _report_md(config_path, record, figures):
+    """report.md: the parameters, the fit's summary, discrepancies, χ² per condition and kind,
+    the starts, the profile likelihood, the refined-grid check, correlations and warnings."""
     r = record
     lines = [f"# Fit of `{config_path}`", ""]
-    lines += ["| parameter | value | standard error |", "|---|---|---|"]
+    for section in (
+        _md_parameters,
+        _md_summary,
+        _md_discrepancies,
+        _md_chi2,
+        _md_starts,
+        _md_profile,
+        _md_discretisation,
+        _md_correlations,
+    ):
+        lines += section(r)
+    shown = [f for f in figures if f.endswith((".png", ".svg"))] or figures
+    lines += [""] + [f"![{f}]({f})" for f in shown]
+    return "\n".join(lines) + "\n"
+
+
+def _md_parameters(r):
+    lines = ["| parameter | value | standard error |", "|---|---|---|"]
     lines += [f"| {n} | {r['values'][n]:.5g} | {r['stderr'][n]:.2g} |" for n in r["names"]]
     if r["fixed"]:
         lines += ["", "Fixed: " + ", ".join(f"{k} = {v:.4g}" for k, v in r["fixed"].items()) + "."]
-    lines += [
-        "",
+    return lines
+
+
+def _md_summary(r):
+    text = (
         f"χ² = {r['chi2']:.4g} for {r['dof']} degrees of freedom (reduced χ² "
         f"{r['reduced_chi2']:.3g}); "
         + (
@@ -224,29 +209,36 @@ def _report_md(config_path, record, figures):
             "likelihood; standard errors are not rescaled. "
         )
         + f"Optimiser {r['optimizer']}: {r['steps']} steps, {r['model_evaluations']} model "
-        f"evaluations, {r['wall_s']:.1f} s; {r['stop_reason']}.",
-    ]
+        f"evaluations, {r['wall_s']:.1f} s; {r['stop_reason']}."
+    )
     if np.isfinite(r.get("neg2_log_likelihood") or np.nan):
-        lines[-1] += f" −2 ln L = {r['neg2_log_likelihood']:.2f}."
+        text += f" −2 ln L = {r['neg2_log_likelihood']:.2f}."
     rules = set(r.get("delta_rule", {}).values())
     if rules and any(k == "delta" for kinds in r["chi2_by_condition"].values() for k in kinds):
-        lines[-1] += " The model's δ is read as " + " / ".join(sorted(rules)) + "."
+        text += " The model's δ is read as " + " / ".join(sorted(rules)) + "."
     how = {v for kinds in r.get("sampling", {}).values() for v in kinds.values()}
     if how:
-        lines[-1] += " The model is sampled in the data's bins by " + " / ".join(sorted(how)) + "."
-    if r["error_model"] == "discrepancy":
-        se = r["discrepancy_stderr"]
-        lines += ["", "| observation | discrepancy τ (SI) | standard error |", "|---|---|---|"]
-        lines += [
-            f"| {k} | {t:.3g} | {se.get(k, 0.0):.2g} |"
-            for k, t in r["discrepancy"].items()
-            if t > 0
-        ]
-        lines += [
-            f"| {k} | 0 (at its bound: the data need none) | – |"
-            for k in r.get("discrepancy_at_bound", [])
-        ]
+        text += " The model is sampled in the data's bins by " + " / ".join(sorted(how)) + "."
+    return ["", text]
+
+
+def _md_discrepancies(r):
+    if r["error_model"] != "discrepancy":
+        return []
+    se = r["discrepancy_stderr"]
+    lines = ["", "| observation | discrepancy τ (SI) | standard error |", "|---|---|---|"]
     lines += [
+        f"| {k} | {t:.3g} | {se.get(k, 0.0):.2g} |" for k, t in r["discrepancy"].items() if t > 0
+    ]
+    lines += [
+        f"| {k} | 0 (at its bound: the data need none) | – |"
+        for k in r.get("discrepancy_at_bound", [])
+    ]
+    return lines
+
+
+def _md_chi2(r):
+    lines = [
         "",
         "| condition | observation | n | χ² | χ²/n | χ²/n, measurement errors only |",
         "|---|---|---|---|---|---|",
@@ -257,46 +249,64 @@ def _report_md(config_path, record, figures):
                 f"| {c} | {k} | {d['n']} | {d['chi2']:.4g} | {d['chi2'] / d['n']:.3g} | "
                 f"{d['chi2_measurement_only'] / d['n']:.3g} |"
             )
-    if len(r["starts"]) > 1:
-        lines += ["", "| start | χ² | steps | stop |", "|---|---|---|---|"]
-        for s in r["starts"]:
-            chi = "failed" if s["chi2"] is None else f"{s['chi2']:.6g}"
-            lines.append(f"| {s['start']} | {chi} | {s['steps']} | {s['stop_reason']} |")
+    return lines
+
+
+def _md_starts(r):
+    if len(r["starts"]) <= 1:
+        return []
+    lines = ["", "| start | χ² | steps | stop |", "|---|---|---|---|"]
+    for s in r["starts"]:
+        chi = "failed" if s["chi2"] is None else f"{s['chi2']:.6g}"
+        lines.append(f"| {s['start']} | {chi} | {s['steps']} | {s['stop_reason']} |")
+    return lines
+
+
+def _md_profile(r):
     p = r["profile_likelihood"]
-    if p is not None:
-        iv = p["interval_1sigma"]
-        lines += [
-            "",
-            f"Profile likelihood of {p['parameter']}: "
-            + (
-                f"Δχ²/χ²_red = 1 at [{iv[0]:.5g}, {iv[1]:.5g}]."
-                if iv
-                else "Δχ²/χ²_red stays below 1 over the profiled range."
-            ),
-        ]
+    if p is None:
+        return []
+    iv = p["interval_1sigma"]
+    return [
+        "",
+        f"Profile likelihood of {p['parameter']}: "
+        + (
+            f"Δχ²/χ²_red = 1 at [{iv[0]:.5g}, {iv[1]:.5g}]."
+            if iv
+            else "Δχ²/χ²_red stays below 1 over the profiled range."
+        ),
+    ]
+
+
+def _md_discretisation(r):
     chk = r.get("discretisation_check")
-    if chk:
+    if not chk:
+        return []
+    lines = [
+        "",
+        "Refined-grid check (the fit's grid against one refined 2× each way): "
+        + "; ".join(
+            f"{c} {d['options']} -> {d['refined']}, |ΔC|/σ_tot max "
+            f"{d['max_change_over_sigma']:.2g}, rms {d['rms_change_over_sigma']:.2g}"
+            for c, d in chk["conditions"].items()
+        )
+        + ".",
+    ]
+    if chk["parameters"]:
         lines += [
             "",
-            "Refined-grid check (the fit's grid against one refined 2× each way): "
-            + "; ".join(
-                f"{c} {d['options']} -> {d['refined']}, |ΔC|/σ_tot max "
-                f"{d['max_change_over_sigma']:.2g}, rms {d['rms_change_over_sigma']:.2g}"
-                for c, d in chk["conditions"].items()
-            )
-            + ".",
+            "| parameter | fitted | refined grid (first order) | shift / standard error |",
+            "|---|---|---|---|",
         ]
-        if chk["parameters"]:
-            lines += [
-                "",
-                "| parameter | fitted | refined grid (first order) | shift / standard error |",
-                "|---|---|---|---|",
-            ]
-            lines += [
-                f"| {n} | {d['value']:.5g} | {d['refined_estimate']:.5g} | "
-                f"{d['shift_over_stderr']:+.2f} |"
-                for n, d in chk["parameters"].items()
-            ]
+        lines += [
+            f"| {n} | {d['value']:.5g} | {d['refined_estimate']:.5g} | "
+            f"{d['shift_over_stderr']:+.2f} |"
+            for n, d in chk["parameters"].items()
+        ]
+    return lines
+
+
+def _md_correlations(r):
     names = r["names"]
     corr = np.asarray(r["correlation"])
     big = [
@@ -305,6 +315,7 @@ def _report_md(config_path, record, figures):
         for j in range(i + 1, len(names))
         if abs(corr[i, j]) > 0.8
     ]
+    lines = []
     if big:
         lines += ["", "Strong correlations: " + "; ".join(f"{a}–{b} {c:+.2f}" for a, b, c in big)]
     for c in r.get("identified_combinations", []):
@@ -313,10 +324,7 @@ def _report_md(config_path, record, figures):
             f"{c['correlation']:+.2f}); their {c['combination']} is: {c['value']:.4g} ± "
             f"{c['stderr']:.2g}"
         )
-    lines += [f"- warning: {w}" for w in r["warnings"]]
-    shown = [f for f in figures if f.endswith((".png", ".svg"))] or figures
-    lines += [""] + [f"![{f}]({f})" for f in shown]
-    return "\n".join(lines) + "\n"
+    return lines + [f"- warning: {w}" for w in r["warnings"]]
 
 
 #: The files every ``fit`` writes (figures in the default png format); per-condition figures

@@ -111,6 +111,12 @@ class ObservationKind(eqx.Module):
         u, or () where the kind is not a velocity averaged over bins."""
         return ()
 
+    def fit_figure(self, table, model, condition):
+        """(file stem, figure) of these rows measured and fitted, from the fit's prediction
+        table's rows of this kind (``table``, a DataFrame) and the fitted ``model`` of
+        ``condition``; None where the kind has no figure of its own."""
+        return None
+
     def sampling_label(self, sampling) -> str | None:
         """How ``sampling`` observes the model at these rows, or None where it plays no part."""
         return None

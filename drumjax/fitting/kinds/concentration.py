@@ -103,6 +103,32 @@ class Concentration(ObservationKind):
             "y_over_Hw": self.eta,
         }
 
+    def fit_figure(self, table, model, condition):
+        """C(y/H_w) at each station, measured and fitted (the steady solve on the fit's grid)."""
+        import jax.numpy as jnp
+
+        from ...plots import plot_concentration_profiles
+        from ...segregation import column_profiles, solve_steady
+
+        if not len(table):
+            return None
+        sol = solve_steady(model, condition.options)
+        pos = sorted({round(float(v), 6) for v in table.x_over_2L})
+        eta = np.linspace(0.0, 1.0, 101)
+        prof = np.asarray(column_profiles(sol, model, jnp.asarray(pos), jnp.asarray(eta)))
+        fig = plot_concentration_profiles(
+            {
+                "x_over_2L": table.x_over_2L.to_numpy(),
+                "y_over_Hw": table.y_over_Hw.to_numpy(),
+                "concentration": table.measured.to_numpy(),
+                "concentration_err": table.sigma.to_numpy(),
+            },
+            pos,
+            model=(eta, prof),
+        )
+        fig.suptitle(f"{condition.name}: fines concentration C(y/H_w), measured and fitted")
+        return "concentration_profiles_fit", fig
+
     def sampling_label(self, sampling):
         return sampling.label if sampling.reads(bins_tuple(self.bins)) else POINT_LABEL
 

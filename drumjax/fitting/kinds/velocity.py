@@ -69,6 +69,29 @@ class Velocity(ObservationKind):
     def positions(self, geometry):
         return chord_positions(geometry, self.x, self.y)
 
+    def fit_figure(self, table, model, condition):
+        """u(y) at each station, measured and fitted."""
+        from ...plots import plot_velocity_profiles
+
+        if not len(table):
+            return None
+        L = float(model.geometry.half_chord)
+        pos = sorted({round(float(v), 6) for v in table.x_over_2L})
+        rows = {
+            "x_over_2L": table.x_over_2L.round(6).to_numpy(),
+            "y_m": table.y_m.to_numpy(),
+            "species": np.array(["all"] * len(table)),
+            "u_m_s": table.measured.to_numpy(),
+            "u_err_m_s": table.sigma.to_numpy(),
+        }
+        mp = {}
+        for p in pos:
+            yy = np.linspace(0.0, float(model.geometry.bed_depth(2 * L * p)), 80)
+            mp[p] = (yy, np.asarray(model.flow.u(2 * L * p, yy)))
+        fig = plot_velocity_profiles(rows, pos, model_profiles=mp, data_style="o")
+        fig.suptitle(f"{condition.name}: u(y), measured and fitted")
+        return "velocity_profiles_fit", fig
+
     def sampling_label(self, sampling):
         return sampling.label if sampling.reads(self.depth_bins()) else POINT_LABEL
 
