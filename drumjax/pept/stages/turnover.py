@@ -66,7 +66,7 @@ def _eq17_from_data(bed: Bed, delta_of_x, cf0, band, n_bins=10):
     """(t_br)_S and (t_br)_L of Eq. 15-17 from measured δ(x) and the occupancy-derived
     concentration just below the interface (a ``band`` m thick, passive side) over the first
     half-chord, with the measured geometry and ω (s)."""
-    from ..turnover import influx_density
+    from ...turnover import influx_density
 
     g = bed.geometry
     L, h, area = float(g.half_chord), float(g.h), float(g.bed_area)
