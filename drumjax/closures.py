@@ -32,6 +32,7 @@ __all__ = [
     "ding_diffusion_coefficient",
     "SavageLunPercolation",
     "SchlickPercolation",
+    "Closure",
     "Percolation",
     "Diffusion",
     "PERCOLATIONS",
@@ -189,9 +190,9 @@ def ding_diffusion_coefficient(material: Material):
     return 0.5 * s * lp
 
 
-class Percolation(eqx.Module):
-    """A percolation closure v_p = c γ̇ (m/s): ``coefficient()`` is c = v_p/γ̇ (m), scaled by the
-    dimensionless ``prefactor`` k_p. Subclasses are registered in :data:`PERCOLATIONS`."""
+class Closure(eqx.Module):
+    """A shear-driven closure q = c γ̇: ``coefficient()`` is c, scaled by the dimensionless
+    ``prefactor``, of the ``material``."""
 
     name: ClassVar[str]
     material: eqx.AbstractVar[Material]
@@ -199,26 +200,20 @@ class Percolation(eqx.Module):
 
     @abc.abstractmethod
     def coefficient(self):
-        """v_p / γ̇ (m)."""
+        """q / γ̇ (SI)."""
 
     def __call__(self, shear_rate):
         return self.coefficient() * shear_rate
 
 
-class Diffusion(eqx.Module):
-    """A diffusion closure D = K γ̇ (m²/s): ``coefficient()`` is K (m²), scaled by the
-    dimensionless ``prefactor`` k_D. Subclasses are registered in :data:`DIFFUSIONS`."""
+class Percolation(Closure):
+    """A percolation closure v_p = c γ̇ (m/s), c in m, k_p the prefactor (Eq. 7). Subclasses are
+    registered in :data:`PERCOLATIONS`."""
 
-    name: ClassVar[str]
-    material: eqx.AbstractVar[Material]
-    prefactor: eqx.AbstractVar[jax.Array]
 
-    @abc.abstractmethod
-    def coefficient(self):
-        """D / γ̇ (m²)."""
-
-    def __call__(self, shear_rate):
-        return self.coefficient() * shear_rate
+class Diffusion(Closure):
+    """A diffusion closure D = K γ̇ (m²/s), K in m², k_D the prefactor (Eq. 8). Subclasses are
+    registered in :data:`DIFFUSIONS`."""
 
 
 class SavageLunPercolation(Percolation):

@@ -30,6 +30,10 @@ __all__ = [
 ]
 
 
+#: How a kind is observed without bins.
+POINT_LABEL = "point values at the bin centres"
+
+
 class ObservationError(InputError):
     """A profile table is missing, empty, or has the wrong columns or units."""
 

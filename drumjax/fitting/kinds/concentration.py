@@ -9,13 +9,13 @@ import numpy as np
 
 from ...tables import CONCENTRATION_PROFILES
 from .base import (
+    POINT_LABEL,
     CellBins,
     ObservationKind,
     bins_tuple,
     column,
     read_bins,
 )
-from .velocity import POINT_LABEL
 
 __all__ = ["Concentration"]
 

@@ -9,20 +9,18 @@ import numpy as np
 from ...tables import SURFACE_VELOCITY
 from .base import (
     DepthBins,
-    ObservationKind,
-    bins_tuple,
     chord_positions,
     column,
     default_sigma,
     read_bins,
     small_fraction,
 )
-from .velocity import POINT_LABEL
+from .velocity import DepthAveraged
 
 __all__ = ["SurfaceVelocity"]
 
 
-class SurfaceVelocity(ObservationKind):
+class SurfaceVelocity(DepthAveraged):
     """u_s (m/s) at chord position x (m), with its error (default 5 % of |u_s|)."""
 
     name: ClassVar[str] = "surface"
@@ -52,16 +50,8 @@ class SurfaceVelocity(ObservationKind):
             column(table, t, "x_m")[ok], us[ok], default_sigma(us[ok], err[ok]), bins or None
         )
 
-    def depth_bins(self):
-        return bins_tuple(self.bins)
-
-    def predict(self, ctx):
-        if ctx.sampling.reads(self.depth_bins()):
-            return ctx.depth_average(self)
+    def point_values(self, ctx):
         return ctx.sampling.surface(ctx.model, self.x, (), ctx.offset)
 
     def positions(self, geometry):
         return chord_positions(geometry, self.x)
-
-    def sampling_label(self, sampling):
-        return sampling.label if sampling.reads(self.depth_bins()) else POINT_LABEL

@@ -8,6 +8,7 @@ import numpy as np
 
 from ...tables import VELOCITY_PROFILES
 from .base import (
+    POINT_LABEL,
     DepthBins,
     ObservationKind,
     bins_tuple,
@@ -18,10 +19,30 @@ from .base import (
     small_fraction,
 )
 
-__all__ = ["Velocity"]
+__all__ = ["DepthAveraged", "Velocity"]
 
 
-class Velocity(ObservationKind):
+class DepthAveraged(ObservationKind):
+    """A velocity kind whose rows the sampling may average over their bins (``bins``, a
+    :class:`DepthBins`); those of a condition share one batch of flow evaluations."""
+
+    def depth_bins(self):
+        return bins_tuple(self.bins)
+
+    def point_values(self, ctx):
+        """The model at the rows' bin centres."""
+        raise NotImplementedError
+
+    def predict(self, ctx):
+        if ctx.sampling.reads(self.depth_bins()):
+            return ctx.depth_average(self)
+        return self.point_values(ctx)
+
+    def sampling_label(self, sampling):
+        return sampling.label if sampling.reads(self.depth_bins()) else POINT_LABEL
+
+
+class Velocity(DepthAveraged):
     """Bed-frame x-velocity u (m/s) at depth y below the surface (m) at chord position x (m),
     with its error; the default error is 5 % of |u| (the paper's PEPT velocity error)."""
 
@@ -58,12 +79,7 @@ class Velocity(ObservationKind):
             bins or None,
         )
 
-    def depth_bins(self):
-        return bins_tuple(self.bins)
-
-    def predict(self, ctx):
-        if ctx.sampling.reads(self.depth_bins()):
-            return ctx.depth_average(self)
+    def point_values(self, ctx):
         return ctx.sampling.velocity(ctx.model, self.x, self.y, (), ctx.offset)
 
     def positions(self, geometry):
@@ -91,10 +107,3 @@ class Velocity(ObservationKind):
         fig = plot_velocity_profiles(rows, pos, model_profiles=mp, data_style="o")
         fig.suptitle(f"{condition.name}: u(y), measured and fitted")
         return "velocity_profiles_fit", fig
-
-    def sampling_label(self, sampling):
-        return sampling.label if sampling.reads(self.depth_bins()) else POINT_LABEL
-
-
-#: How a kind is observed without bins.
-POINT_LABEL = "point values at the bin centres"
