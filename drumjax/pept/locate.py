@@ -321,6 +321,7 @@ LOCATE_FILES = ("trajectories.csv", "summary.json", "trajectories_pept.csv")
 
 def run_locate(
     lors_path,
+    *,
     fmt="adac",
     separation=None,
     time_unit="ms",
