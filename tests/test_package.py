@@ -9,6 +9,13 @@ import pytest
 HEAVY = ("optimistix", "lineax", "optax", "pandas", "matplotlib")
 
 
+def _python(code: str) -> str:
+    """What ``code`` prints, run in a fresh interpreter (imports start from nothing)."""
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+
+
 @pytest.mark.parametrize("module", ["drumjax", "drumjax.flow", "drumjax.turnover"])
 def test_importing_the_core_loads_no_optimiser_pandas_or_matplotlib(module):
     code = (
@@ -16,9 +23,7 @@ def test_importing_the_core_loads_no_optimiser_pandas_or_matplotlib(module):
         f"print(','.join(m for m in {HEAVY!r} if m in sys.modules))\n"
         "print(','.join(m for m in sys.modules if m.startswith('drumjax.fitting')))"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout.splitlines()
+    out = _python(code).splitlines()
     assert out == ["", ""], out
 
 
@@ -50,9 +55,7 @@ def test_plots_leave_the_backend_to_the_user():
         "import drumjax.plots\n"
         "print(matplotlib.get_backend())"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout.strip()
+    out = _python(code).strip()
     assert out == "svg"
 
 
@@ -66,7 +69,5 @@ def test_the_old_analysis_name_warns_and_gives_the_pept_modules():
         "import drumjax.pept.pipeline as new, drumjax.pept.files as files\n"
         "print(old is new, io is files, any('drumjax.pept' in str(x.message) for x in w))"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout.split()
+    out = _python(code).split()
     assert out == ["True", "True", "True"]

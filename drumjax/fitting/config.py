@@ -18,9 +18,9 @@ from ..config import (
 from ..flow import DELTA_THRESHOLD
 from ..schema import CONDITION_SCHEMA, FIT_SCHEMA
 from ..schema import validate_sections as _validate
+from .kinds import KINDS, LayerDepth
 from .objective import Condition, Problem
 from .observations import (
-    PROFILE_TABLES,
     DepartureDepth,
     ObservationError,
     read_profiles,
@@ -186,10 +186,11 @@ def _read_fit_config(path: Path):
 
 def _check_fit_section(path, f):
     """Cross-key rules of [fit]; fills the default free and fixed groups."""
+    readable = KINDS.with_tables()
     for u in f["use"]:
-        if u not in PROFILE_TABLES:
+        if u not in readable:
             raise ConfigError(
-                f"{path}: [fit] use entry {u!r}: must be one of {', '.join(PROFILE_TABLES)}"
+                f"{path}: [fit] use entry {u!r}: must be one of {', '.join(readable)}"
             )
     for key in ("lambda_knots", "us_knots"):
         ks = f[key]
@@ -270,7 +271,7 @@ def _load_condition(path, k, cr, cfg, how):
     interface = rule_cls is not DepartureDepth
     try:
         obs, tables, h = read_profiles(cc["profiles_dir"], st.use, st.species, delta_sys=interface)
-        table = Path(cc["profiles_dir"]) / PROFILE_TABLES["delta"]
+        table = Path(cc["profiles_dir"]) / LayerDepth.table.file
         recorded = table_threshold(table, tables.get("delta"))
     except ObservationError as exc:
         raise ConfigError(f"{path}: condition {cc['name']!r}: {exc}") from None

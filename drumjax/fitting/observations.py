@@ -23,21 +23,15 @@ from .kinds import KINDS, ObservationError, ObservationKind
 
 __all__ = [
     "KINDS",
-    "UNITS",
     "DepartureDepth",
     "DELTA_RULES",
     "InterfaceDepth",
     "Observations",
     "observations_from_tables",
     "read_profiles",
-    "PROFILE_TABLES",
     "ObservationError",
 ]
 
-#: Each kind's table file, by kind name (the kinds read from analysis tables).
-PROFILE_TABLES = {k: c.table.file for k, c in KINDS.with_tables().items()}
-#: Each kind's SI unit.
-UNITS = KINDS.units()
 _UNIT_SUFFIX = re.compile(r"_(mm|cm|um|km|in|ft|mm_s|cm_s|m_min|mm_ms|ms|s|deg|pct|percent)$")
 
 
@@ -114,6 +108,22 @@ class Observations(eqx.Module):
         """Whether any kind present is observed through the steady solve."""
         return any(r.needs_solve for r in self.rows)
 
+    def row_columns(self, geometry):
+        """One entry per row, in the residual order, as numpy columns: ``kind``, ``unit``, the
+        positions x_m, y_m, x_over_2L, y_over_Hw in ``geometry`` (NaN where one does not
+        apply), ``value`` and ``sigma``."""
+        pos = [r.positions(geometry) for r in self.rows]
+        out = {
+            "kind": np.asarray([r.name for r in self.rows for _ in range(r.n)], dtype=str),
+            "unit": np.asarray([r.unit for r in self.rows for _ in range(r.n)], dtype=str),
+        }
+        for k in ("x_m", "y_m", "x_over_2L", "y_over_Hw"):
+            out[k] = np.concatenate([p[k] for p in pos]) if pos else np.zeros(0)
+        for k in ("value", "sigma"):
+            parts = [np.asarray(getattr(r, k)) for r in self.rows]
+            out[k] = np.concatenate(parts) if parts else np.zeros(0)
+        return out
+
 
 def observations_from_tables(tables=None, /, species="all", delta_sys=True, **by_kind):
     """Observations from the `drumjax analyse` tables (dicts or DataFrames of columns, see
@@ -176,16 +186,18 @@ def read_profiles(profiles_dir, use, species="all", delta_sys=True):
 
     d = Path(profiles_dir)
     tables, hashes = {}, {}
+    readable = KINDS.with_tables()
     for kind in use:
-        if kind not in PROFILE_TABLES:
+        if kind not in readable:
             raise ObservationError(
-                f"unknown observation kind {kind!r}: must be one of {', '.join(PROFILE_TABLES)}"
+                f"unknown observation kind {kind!r}: must be one of {', '.join(readable)}"
             )
-        p = d / PROFILE_TABLES[kind]
+        name = readable[kind].table.file
+        p = d / name
         if not d.is_dir():
-            raise ObservationError(f"{p}: no {PROFILE_TABLES[kind]} in {d}: no such folder")
+            raise ObservationError(f"{p}: no {name} in {d}: no such folder")
         if not p.exists():
-            raise ObservationError(f"{p}: no {PROFILE_TABLES[kind]} in {d}")
+            raise ObservationError(f"{p}: no {name} in {d}")
         if p.is_dir():
             raise ObservationError(f"{p}: is a folder, expected a CSV table")
         try:
@@ -212,7 +224,7 @@ def read_profiles(profiles_dir, use, species="all", delta_sys=True):
         part = obs.get(kind)
         if kind in use and (part is None or part.n == 0):
             what = f" for species {species!r}" if kind == "velocity" else ""
-            raise ObservationError(f"{d / PROFILE_TABLES[kind]}: no usable rows{what}")
+            raise ObservationError(f"{d / readable[kind].table.file}: no usable rows{what}")
     return obs, tables, hashes
 
 

@@ -94,10 +94,6 @@ class FitResult:
         return self.chi2 / max(self.dof, 1)
 
 
-def _run_at(opt, fn, args, theta0, max_steps, progress):
-    return opt.run(fn, args, theta0, max_steps, progress)
-
-
 def _check_finite(problem, th, fixed, r, why):
     """Raise :class:`FitError` for non-finite residuals, or for a steady solve that failed at
     the optimum (re-run eagerly, so that it raises with its residual history)."""
@@ -166,7 +162,7 @@ def fit(
     kinds = problem.kinds()
     fn = em.objective()
     ctx = FitRun(fn, args, kinds, len(names), n_data, progress, label)
-    run = functools.partial(_run_at, opt, fn, max_steps=max_steps, progress=progress)
+    run = functools.partial(opt.run, fn, max_steps=max_steps, progress=progress)
     out = run(args, em.start(theta0, kinds))
     say(progress, label, f"{out.why} after {out.steps} steps ({time.perf_counter() - t0:.1f} s)")
     out, held = em.settle(run, out, ctx)
@@ -234,13 +230,6 @@ def _result(problem, methods, out, ctx, at: _Optimum):
     )
     sigma = problem.sigmas()
     sigma_total = problem.sigma_total(tau)
-    steps, evals, ok, why, decrement = (
-        out.steps,
-        out.evaluations,
-        out.converged,
-        out.why,
-        out.decrement,
-    )
     n_data = ctx.n_data
     dof = n_data - len(names)
     return FitResult(
@@ -254,10 +243,10 @@ def _result(problem, methods, out, ctx, at: _Optimum):
         chi2=chi2,
         chi2_total=float(np.sum(r**2)),
         dof=dof,
-        steps=steps,
-        evaluations=evals,
-        converged=ok,
-        stop_reason=why,
+        steps=out.steps,
+        evaluations=out.evaluations,
+        converged=out.converged,
+        stop_reason=out.why,
         optimizer=opt.name,
         wall_s=wall,
         warnings=warnings,
@@ -268,7 +257,7 @@ def _result(problem, methods, out, ctx, at: _Optimum):
         tau_stderr=tau_se,
         tau_at_bound=held,
         jacobian=J,
-        decrement=decrement,
+        decrement=out.decrement,
         # −2 ln L up to a constant: χ² plus the discrepancy's log-determinant term, which is
         # what the discrepancy fit maximises and what multi-start compares.
         neg2_log_likelihood=float(np.sum(r**2) + np.sum(np.log(sigma_total**2 / sigma**2))),

@@ -94,33 +94,29 @@ def predicted_table(problem: Problem, result: FitResult):
 
     models = problem.models(jnp.asarray(result.theta))
     s_tot = sigma_total(result, problem.sigmas())
-    rows = []
+    frames = []
     i = 0
     for c in problem.conditions:
-        m = models[c.name]
-        for part in c.obs.rows:
-            n = part.n
-            r = result.residuals[i : i + n]
-            st = s_tot[i : i + n]
-            i += n
-            pos = part.positions(m.geometry)
-            val = np.asarray(part.value)
-            rows.append(
-                pd.DataFrame(
-                    {
-                        "condition": c.name,
-                        "observation": part.name,
-                        "unit": part.unit,
-                        **{k: pos[k] for k in ("x_m", "y_m", "x_over_2L", "y_over_Hw")},
-                        "measured": val,
-                        "sigma": np.asarray(part.sigma),
-                        "sigma_total": st,
-                        "predicted": val + r * st,
-                        "weighted_residual": r,
-                    }
-                )
+        cols = c.obs.row_columns(models[c.name].geometry)
+        n = cols["value"].size
+        r, st = result.residuals[i : i + n], s_tot[i : i + n]
+        i += n
+        frames.append(
+            pd.DataFrame(
+                {
+                    "condition": c.name,
+                    "observation": cols["kind"],
+                    "unit": cols["unit"],
+                    **{k: cols[k] for k in ("x_m", "y_m", "x_over_2L", "y_over_Hw")},
+                    "measured": cols["value"],
+                    "sigma": cols["sigma"],
+                    "sigma_total": st,
+                    "predicted": cols["value"] + r * st,
+                    "weighted_residual": r,
+                }
             )
-    return pd.concat(rows, ignore_index=True)
+        )
+    return pd.concat(frames, ignore_index=True)
 
 
 def _figures(tmp, problem, result, table, profile, options=None):

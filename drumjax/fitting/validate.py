@@ -83,15 +83,10 @@ def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict):
     J = np.asarray(test.jacobian(theta))[:n]
     sigma = test.sigmas()
     cond = test.conditions[0]
-    cols = {k: [] for k in ("kind", "x_over_2L", "x_m", "y_m", "y_over_Hw", "observed")}
-    for part in cond.obs.rows:
-        cols["kind"] += [part.name] * part.n
-        pos = part.positions(cond.base.geometry)
-        for k in ("x_over_2L", "x_m", "y_m", "y_over_Hw"):
-            cols[k].append(pos[k])
-        cols["observed"].append(np.asarray(part.value))
-    rows = {k: (np.asarray(v) if k == "kind" else np.concatenate(v)) for k, v in cols.items()}
-    rows["unit"] = np.asarray([KINDS[k].unit for k in rows["kind"]])
+    cols = cond.obs.row_columns(cond.base.geometry)
+    rows = {k: cols[k] for k in ("kind", "x_over_2L", "x_m", "y_m", "y_over_Hw")}
+    rows["observed"] = cols["value"]
+    rows["unit"] = cols["unit"]
     rows["predicted"] = rows["observed"] + sigma * r
     Jp = sigma[:, None] * J
     rows["sigma"] = sigma

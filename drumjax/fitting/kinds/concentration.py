@@ -86,8 +86,7 @@ class Concentration(ObservationKind):
         )
 
     def predict(self, ctx):
-        sol = ctx.steady()
-        return ctx.sampling.concentration(sol, ctx.model, self.cells, bins_tuple(self.bins))
+        return self.observe(ctx.steady(), ctx.model, ctx.sampling)
 
     def observe(self, sol, model, sampling):
         """The model C at the rows from an already solved state ``sol``."""

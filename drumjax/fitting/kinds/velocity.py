@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import abc
 from typing import ClassVar
 
 import numpy as np
@@ -29,9 +30,9 @@ class DepthAveraged(ObservationKind):
     def depth_bins(self):
         return bins_tuple(self.bins)
 
+    @abc.abstractmethod
     def point_values(self, ctx):
         """The model at the rows' bin centres."""
-        raise NotImplementedError
 
     def predict(self, ctx):
         if ctx.sampling.reads(self.depth_bins()):
