@@ -111,7 +111,7 @@ def _batch(args, say) -> int:
         for k, run in enumerate(runs):
             say(
                 f"run {k + 1}/{len(runs)} ({run.name}): analysing "
-                f"{len(run.cfg['data']['files'])} file(s) ..."
+                f"{sum(len(r['files']) for r in run.cfg['runs'])} file(s) ..."
             )
             try:
                 result = run.analyse()

@@ -357,6 +357,9 @@ def plot_axial_occupancy(edges, occupancy: dict, ax=None):
     return ax
 
 
+_SPECIES_COLOURS = {"small": "C0", "large": "C1", "all": "C2"}
+
+
 def plot_msd(msd: dict, species_of: dict, species_curves: dict, ax=None):
     """Mean-squared axial displacement against lag: each tracer (faint), and each species' mean
     over its tracers with the standard error and its fitted 2 D_z τ + b (Eq. 12), as
@@ -364,9 +367,9 @@ def plot_msd(msd: dict, species_of: dict, species_curves: dict, ax=None):
     if ax is None:
         _, ax = plt.subplots(figsize=(5.6, 4.2), constrained_layout=True)
     for tid, d in msd.items():
-        c = "C0" if species_of[tid] == "small" else "C1"
+        c = _SPECIES_COLOURS.get(species_of[tid], "C2")
         ax.plot(d["lags_s"], 1e6 * np.asarray(d["msd_m2"]), color=c, lw=0.5, alpha=0.25)
-    for name, c in (("small", "C0"), ("large", "C1")):
+    for name, c in _SPECIES_COLOURS.items():
         cur = species_curves.get(name)
         if cur is None or not np.isfinite(cur["msd_m2"]).any():
             continue

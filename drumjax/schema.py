@@ -30,6 +30,7 @@ __all__ = [
     "FIT_SCHEMA",
     "CONDITION_SCHEMA",
     "ANALYSIS_SCHEMA",
+    "RUN_SCHEMA",
     "OPTIMIZERS",
     "Choices",
     "GROUPS",
@@ -489,7 +490,21 @@ CONDITION_SCHEMA = {
 ANALYSIS_SCHEMA = {
     "data": {
         "files": Key(
-            "strings", True, doc="trajectory files (CSV or Parquet), relative to the config"
+            "strings",
+            doc="trajectory files (CSV or Parquet), relative to the config; or give "
+            "[[data.run]] tables, one per record",
+        ),
+        "species": Key(
+            "string",
+            choices=("small", "large"),
+            doc="a record of one species: which it is (without [species] split_diameter_m or "
+            "small_ids); optional",
+        ),
+        "tracer_diameter_m": Key(
+            "number",
+            low=0.0,
+            doc="diameter of every tracer (m), for the wall band and the centre fit; default: "
+            "the diameter column, else inferred from the wall gap",
         ),
         "format": Key(
             "string",
@@ -537,7 +552,15 @@ ANALYSIS_SCHEMA = {
     "species": {
         "split_diameter_m": Key("number", low=0.0, doc="tracers below this diameter are small"),
         "small_ids": Key("numbers", doc="ids of small tracers (instead of a diameter column)"),
-        "fines_fraction": Key("number", True, low=0.0, high=1.0, doc="C_f0 of the bed"),
+        "fines_fraction": Key(
+            "number",
+            low=0.0,
+            high=1.0,
+            doc="C_f0 of the bed; needed with two species (for the concentration)",
+        ),
+        "tracer_diameter_m": Key(
+            "number", low=0.0, doc="as [data] tracer_diameter_m (give it in one place)"
+        ),
     },
     "analysis": {
         "velocity_window": Key("integer", default=7, low=3, high=1001, doc="locations per fit"),
@@ -591,6 +614,18 @@ ANALYSIS_SCHEMA = {
 }
 
 
+#: The keys of one ``[[data.run]]`` table: a record made separately (the paper's protocol,
+#: one tracer size per run). The other ``[data]`` keys apply to every run.
+RUN_SCHEMA = {
+    "files": Key("strings", True, doc="this record's trajectory files, relative to the config"),
+    "species": Key(
+        "string", choices=("small", "large"), doc="the species of this record's tracers"
+    ),
+    "tracer_diameter_m": Key("number", low=0.0, doc="this record's tracer diameter (m)"),
+    "name": Key("string", doc="a label for the record (default run1, run2, ...)"),
+}
+
+
 #: Bound on the lab occupancy grid of ``analyse``: (2R / cell_m)² cells, a few maps per species.
 MAX_LAB_CELLS = 4_000_000
 #: Bound on the depth bins of a profile: R / profile_dy_m.
@@ -600,15 +635,18 @@ MAX_DEPTH_BINS = 100_000
 def validate_analysis(raw: dict, source: str = "<config>") -> dict:
     """Check an ``analyse`` config against :data:`ANALYSIS_SCHEMA` and its cross-key rules
     (one species rule, axis ≠ vertical, grid sizes bounded by memory); fill in defaults."""
-    cfg = validate_sections(raw, ANALYSIS_SCHEMA, source, ("data", "drum", "species"))
+    raw = dict(raw)
+    runs_raw = None
+    if isinstance(raw.get("data"), dict) and "run" in raw["data"]:
+        raw["data"] = dict(raw["data"])
+        runs_raw = raw["data"].pop("run")
+    cfg = validate_sections(raw, ANALYSIS_SCHEMA, source, ("data", "drum"))
     sp, dr, a, d = cfg["species"], cfg["drum"], cfg["analysis"], cfg["data"]
     pept = d["format"] == "pept"
     d["time_unit"] = d["time_unit"] or ("ms" if pept else "s")
     d["length_unit"] = d["length_unit"] or ("mm" if pept else "m")
-    if (sp["split_diameter_m"] is None) == (sp["small_ids"] is None):
-        raise ConfigError(f"{source}: [species] give exactly one of split_diameter_m, small_ids")
-    if sp["split_diameter_m"] is not None and not cfg["data"]["diameter_column"]:
-        raise ConfigError(f"{source}: [species] split_diameter_m needs [data] diameter_column")
+    cfg["runs"] = _analysis_runs(source, d, sp, runs_raw)
+    _check_species_rule(source, cfg)
     c = dr["centre_m"]
     if c is not None and len(c) != 2:
         raise ConfigError(f"{source}: [drum] centre_m = {c!r}: expected two numbers [X, Z]")
@@ -642,6 +680,92 @@ def validate_analysis(raw: dict, source: str = "<config>") -> dict:
             f"bins; at most {MAX_DEPTH_BINS} (profile_dy_m >= {R / MAX_DEPTH_BINS:.3g})"
         )
     return cfg
+
+
+def _analysis_runs(source: str, d: dict, sp: dict, runs_raw) -> list[dict]:
+    """The records of an ``analyse`` config: the ``[[data.run]]`` tables, or one run made of
+    ``[data] files``; each with files, species (or None), tracer_diameter_m (or None), name."""
+    if sp["tracer_diameter_m"] is not None and d["tracer_diameter_m"] is not None:
+        raise ConfigError(
+            f"{source}: tracer_diameter_m is given in both [data] and [species]: give it once"
+        )
+    diameter = d["tracer_diameter_m"] if d["tracer_diameter_m"] is not None else sp[
+        "tracer_diameter_m"
+    ]
+    if runs_raw is None:
+        if d["files"] is None:
+            raise ConfigError(f"{source}: [data] give files, or [[data.run]] tables")
+        return [
+            {"name": "run1", "files": d["files"], "species": d["species"], "tracer_diameter_m": diameter}
+        ]
+    if d["files"] is not None:
+        raise ConfigError(f"{source}: [data] files and [[data.run]] both given: give one")
+    if d["species"] is not None:
+        raise ConfigError(
+            f"{source}: [data] species = {d['species']!r} with [[data.run]]: say each run's "
+            "species in its own table"
+        )
+    if not isinstance(runs_raw, list) or not runs_raw or not all(
+        isinstance(r, dict) for r in runs_raw
+    ):
+        raise ConfigError(f"{source}: [data] run must be one or more [[data.run]] tables")
+    runs = []
+    for i, r in enumerate(runs_raw):
+        where = f"{source}: [[data.run]] {i + 1}"
+        unknown = sorted(set(r) - set(RUN_SCHEMA))
+        if unknown:
+            raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known: {', '.join(RUN_SCHEMA)}")
+        run = {}
+        for key, spec in RUN_SCHEMA.items():
+            if key in r:
+                run[key] = _check_value(where, key, spec, r[key])
+            elif spec.required:
+                raise ConfigError(f"{where}: missing required key {key!r}")
+            else:
+                run[key] = spec.default
+        run["name"] = run["name"] or f"run{i + 1}"
+        if run["tracer_diameter_m"] is None:
+            run["tracer_diameter_m"] = diameter
+        runs.append(run)
+    names = [r["name"] for r in runs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ConfigError(f"{source}: [[data.run]] name {dup[0]!r} is used twice")
+    return runs
+
+
+def _check_species_rule(source: str, cfg: dict) -> None:
+    """One way to tell the species apart: per run, or by [species] ids or diameters; and
+    C_f0 wherever the data hold two species."""
+    sp, d, runs = cfg["species"], cfg["data"], cfg["runs"]
+    split = sp["split_diameter_m"] is not None
+    if split and sp["small_ids"] is not None:
+        raise ConfigError(f"{source}: [species] give one of split_diameter_m, small_ids, not both")
+    said = [r["species"] for r in runs]
+    if split or sp["small_ids"] is not None:
+        if any(s is not None for s in said):
+            which = "[data] species" if len(runs) == 1 and d["species"] else "[[data.run]] species"
+            raise ConfigError(
+                f"{source}: {which} and [species] "
+                f"{'split_diameter_m' if split else 'small_ids'} both tell the species: give one"
+            )
+        if split and not d["diameter_column"]:
+            raise ConfigError(
+                f"{source}: [species] split_diameter_m needs [data] diameter_column"
+            )
+        two = True
+    else:
+        if len(runs) > 1 and any(s is None for s in said):
+            name = next(r["name"] for r in runs if r["species"] is None)
+            raise ConfigError(
+                f"{source}: [[data.run]] {name!r} has no species: with several runs, say "
+                "species = 'small' or 'large' on each"
+            )
+        two = len({s for s in said if s is not None}) == 2
+    if two and sp["fines_fraction"] is None:
+        raise ConfigError(
+            f"{source}: [species] fines_fraction (C_f0) is needed: the data hold two species"
+        )
 
 
 _JSON_TYPES = {
@@ -718,7 +842,16 @@ def json_schema() -> dict:
         "additionalProperties": False,
         "properties": fit,
     }
-    analysis = _json_sections(ANALYSIS_SCHEMA, ("data", "drum", "species"))
+    analysis = _json_sections(ANALYSIS_SCHEMA, ("data", "drum"))
+    analysis["properties"]["data"]["properties"]["run"] = {
+        "type": "array",
+        "items": {
+            "type": "object",
+            "additionalProperties": False,
+            "properties": {n: _json_key(k) for n, k in RUN_SCHEMA.items()},
+            "required": [n for n, k in RUN_SCHEMA.items() if k.required],
+        },
+    }
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "drumjax configuration",

@@ -1,5 +1,6 @@
 """PEPT analysis on synthetic trajectories with known truth, bad files, and the DEM example."""
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -582,7 +583,7 @@ def test_pept_format_key_sets_units_and_label(tmp_path):
     )
     c = load_analysis_config(cfg)
     assert (c["data"]["time_unit"], c["data"]["length_unit"]) == ("ms", "mm")
-    assert pipeline._pept_label(c["data"]) == "label"
+    assert pipeline._pept_label(c["data"], c["data"]["files"]) == "label"
 
 
 def test_whitespace_table_with_a_header_row(tmp_path):
@@ -631,15 +632,19 @@ def test_dataframe_api_without_toml(bed_tracers):
     )
     assert isinstance(res.tables["layer_depths"], pd.DataFrame)
     assert res.summary["omega_rad_s"] == pytest.approx(9.6 * 2 * np.pi / 60, rel=0.02)
-    # The same data as SI Trajectories with the same config give the same answer.
+    # The same data as SI Trajectories with the same config give the same answer; the
+    # DataFrame has no diameter column, so the Trajectories have none either.
     same = dj.pept.analyse(
-        tr,
+        dataclasses.replace(tr, diameter=np.full(len(tr), np.nan)),
         res.summary["config"] if "config" in res.summary else None,
         drum={"radius_m": 0.12, "rpm": 9.6},
         species={"small_ids": list(range(1, 101)), "fines_fraction": 0.2},
         data={"max_gap_s": 0.02},
     )
-    assert same.summary["fill"] == pytest.approx(res.summary["fill"], rel=1e-9)
+    # Rounding in the unit conversion can move which location is a wall bin's outermost,
+    # and so the inferred diameter, by far less than a location's spacing.
+    assert same.summary["fill"] == pytest.approx(res.summary["fill"], rel=1e-4)
+    assert same.summary["omega_rad_s"] == pytest.approx(res.summary["omega_rad_s"], rel=1e-4)
     with pytest.raises(dj.ConfigError, match="radius_m"):
         dj.pept.analyse(df, drum={}, species={"small_ids": [1], "fines_fraction": 0.2})
 

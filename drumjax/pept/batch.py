@@ -66,6 +66,19 @@ def _absolute(files, folder: Path, where: str) -> list[str]:
     return [str((folder / f).resolve()) for f in files]
 
 
+def _absolute_data(data: dict, folder: Path, where: str) -> None:
+    """Make a raw ``[data]`` table's file names absolute: ``files`` and each run's."""
+    if "files" in data:
+        data["files"] = _absolute(data["files"], folder, where)
+    if isinstance(data.get("run"), list):
+        data["run"] = [
+            {**r, "files": _absolute(r["files"], folder, where)}
+            if isinstance(r, dict) and "files" in r
+            else r
+            for r in data["run"]
+        ]
+
+
 def load_manifest(path) -> list[BatchRun]:
     """Read and validate a batch manifest; every run's config is checked here, before any
     run is analysed."""
@@ -82,8 +95,7 @@ def load_manifest(path) -> list[BatchRun]:
         bpath = (path.parent / batch["base"]).resolve()
         base, base_dir = read_toml(bpath), bpath.parent
         base["data"] = dict(base.get("data", {}))
-        if "files" in base["data"]:
-            base["data"]["files"] = _absolute(base["data"]["files"], base_dir, str(bpath))
+        _absolute_data(base["data"], base_dir, str(bpath))
     runs = raw.get("run")
     if not isinstance(runs, list) or not runs:
         raise ConfigError(f"{path}: no [[run]] entries")
@@ -117,10 +129,7 @@ def load_manifest(path) -> list[BatchRun]:
             cpath = (path.parent / run["config"]).resolve()
             cfg_raw = read_toml(cpath)
             cfg_raw["data"] = dict(cfg_raw.get("data", {}))
-            if "files" in cfg_raw["data"]:
-                cfg_raw["data"]["files"] = _absolute(
-                    cfg_raw["data"]["files"], cpath.parent, str(cpath)
-                )
+            _absolute_data(cfg_raw["data"], cpath.parent, str(cpath))
             source = str(cpath)
         else:
             cfg_raw, source = copy.deepcopy(base), str(path)
@@ -134,7 +143,7 @@ def load_manifest(path) -> list[BatchRun]:
         if "files" in run:
             cfg_raw.setdefault("data", {})["files"] = _absolute(run["files"], path.parent, where)
         cfg = validate_analysis(cfg_raw, where)
-        missing = [f for f in cfg["data"]["files"] if not Path(f).is_file()]
+        missing = [f for r in cfg["runs"] for f in r["files"] if not Path(f).is_file()]
         if missing:
             raise ConfigError(f"{where}: no such trajectory file: {', '.join(missing)}")
         cfg["source"] = source

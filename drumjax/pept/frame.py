@@ -5,7 +5,8 @@ lab axis along the drum axis and the vertical lab axis. Everything else is measu
 - a first centre, the sense and ω from a robust (RANSAC, then Tukey-biweight) fit of rigid
   rotation v = Ω ẑ × (r - c) to the velocities, the active layer being the outliers;
 - the centre, refined by fitting a circle of radius R - d/2 through the outermost locations
-  (tracers touch the wall);
+  (tracers touch the wall), d being each location's tracer diameter; where it is unknown, it is
+  inferred per group of tracers from the gap between the wall and their outermost locations;
 - ω and the sense as the time-weighted median angular velocity about that centre of the
   locations in a band along the wall (2 tracer diameters or 0.05 R, whichever is wider);
 - the repose angle ξ from the direction, seen from the centre, of the time-weighted centroid of
@@ -31,6 +32,7 @@ __all__ = [
     "plane_indices",
     "fit_rigid_rotation",
     "wall_centre",
+    "wall_circle",
     "estimate_frame",
 ]
 
@@ -60,6 +62,9 @@ class DrumFrame:
     axial: int
     ix: int
     iz: int
+    #: (group, diameter (m)) inferred from the wall gap where no diameter was given; NaN
+    #: where the group's tracers do not reach the wall often enough to say.
+    inferred_diameters: tuple = ()
 
     @property
     def geometry(self) -> DrumGeometry:
@@ -176,12 +181,15 @@ def estimate_frame(
     n_bins=200,
     tracer_diameter=0.0,
     bed_weight=None,
+    diameter_groups=None,
 ) -> DrumFrame:
     """Measure the drum frame from lab positions (n, 3), velocities (n, 3, NaN allowed) and
     per-location time weights (s). ``radius`` (m) is given; ``centre`` optionally.
-    ``bed_weight`` (per location, default ``time_weight``) weights the locations for the bed
-    geometry (repose angle and fill), so that they sample the bed's volume: see
-    :func:`species_bed_weights`."""
+    ``tracer_diameter`` (m): one value, or one per location with NaN where unknown; unknown
+    diameters are inferred from the wall gap per ``diameter_groups`` label (one group by
+    default) and returned in ``inferred_diameters``. ``bed_weight`` (per location, default
+    ``time_weight``) weights the locations for the bed geometry (repose angle and fill), so
+    that they sample the bed's volume: see :func:`species_bed_weights`."""
     axial, ix, iz = plane_indices(axis, vertical)
     X, Z = pos[:, ix], pos[:, iz]
     ok = np.isfinite(vel[:, ix]) & np.isfinite(vel[:, iz])
@@ -192,19 +200,27 @@ def estimate_frame(
             "longer than the time step?)"
         )
     Om, c, _ = fit_rigid_rotation(X[ok], Z[ok], vel[ok, ix], vel[ok, iz], time_weight[ok], centre)
-    if centre is None:
+    given = np.broadcast_to(np.asarray(tracer_diameter, float), X.shape)
+    groups = np.zeros(X.shape, int) if diameter_groups is None else np.asarray(diameter_groups)
+    d_loc, inferred = np.where(np.isfinite(given), given, 0.0), ()
+    if centre is None or not np.isfinite(given).all():
         # The wall pins the centre better than the (slightly slipping) rigid region does.
-        c = wall_centre(X, Z, radius - 0.5 * tracer_diameter, c)
+        c_wall, found = wall_circle(X, Z, radius, given, c, groups, fit_centre=centre is None)
+        c = c if centre is not None else c_wall
+        inferred = tuple(found.items())
+        for g, dg in inferred:
+            d_loc = np.where(~np.isfinite(given) & (groups == g), np.nan_to_num(dg), d_loc)
     # ω from the band along the wall, which the wall drives: deeper in, a real bed creeps
     # (the DEM's inner passive region turns about 10 % slower than the drum).
     dX, dZ = X[ok] - c[0], Z[ok] - c[1]
     r = np.hypot(dX, dZ)
-    band_w = max(2.0 * tracer_diameter, 0.05 * radius)
+    band_w = np.maximum(2.0 * d_loc[ok], 0.05 * radius)
     band = r > radius - band_w
     if band.sum() < 20:
         raise TrajectoryError(
-            f"only {int(band.sum())} locations lie within {band_w:.3g} m of the wall of radius "
-            f"{radius!r} m, so ω cannot be measured: check [drum] radius_m and [data] length_unit"
+            f"only {int(band.sum())} locations lie within {float(np.max(band_w)):.3g} m of the "
+            f"wall of radius {radius!r} m, so ω cannot be measured: check [drum] radius_m and "
+            "[data] length_unit"
         )
     om = (dX * vel[ok, iz] - dZ * vel[ok, ix])[band] / r[band] ** 2
     Om = _weighted_median(om, time_weight[ok][band])
@@ -236,7 +252,7 @@ def estimate_frame(
         f0, f1 = dens[k - 1], dens[k]
         h = float(mid[k - 1] + (0.5 * bulk - f0) / (f1 - f0) * (mid[k] - mid[k - 1]))
     fill = float(DrumGeometry.from_h(radius, min(max(h, -radius), radius)).fill)
-    return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz)
+    return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz, inferred)
 
 
 def _edge_slope(dX, dZ, xi, sense, radius, q, span, n_bins):
@@ -291,33 +307,91 @@ def species_bed_weights(time_weight, masks: dict, fines_fraction: float):
     return out
 
 
-def wall_centre(X, Z, wall_radius, c0, n_bins=48, q=0.995, n_iter=5):
-    """Centre (m) of the circle of radius ``wall_radius`` (R minus a tracer radius) through the
-    outermost locations: per angular bin about the current centre, the ``q`` quantile of the
-    distance; bins away from the wall (the free surface side) are dropped; Gauss-Newton."""
-    c = np.asarray(c0, float)
-    for _ in range(n_iter):
-        dX, dZ = X - c[0], Z - c[1]
-        r = np.hypot(dX, dZ)
-        ang = np.arctan2(dZ, dX)
-        k = np.clip(((ang + np.pi) / (2 * np.pi) * n_bins).astype(int), 0, n_bins - 1)
-        px, pz = [], []
+def _angular_bins(X, Z, c, n_bins):
+    dX, dZ = X - c[0], Z - c[1]
+    ang = np.arctan2(dZ, dX)
+    return np.hypot(dX, dZ), np.clip(((ang + np.pi) / (2 * np.pi) * n_bins).astype(int), 0, n_bins - 1)
+
+
+def _wall_points(X, Z, c, groups, n_bins, q, min_count):
+    """Per tracer group and angular bin about ``c``, the location at the ``q`` quantile of the
+    distance from ``c``: (location indices, their groups); bins far from the wall (the free
+    surface side) are left out by the caller."""
+    r, k = _angular_bins(X, Z, c, n_bins)
+    idx = []
+    for g in np.unique(groups):
         for b in range(n_bins):
-            m = k == b
-            if m.sum() < 50:
+            m = np.flatnonzero((k == b) & (groups == g))
+            if m.size < min_count:
                 continue
             rq = np.quantile(r[m], q)
-            if rq < 0.9 * wall_radius:
-                continue  # the free surface, not the wall
-            j = np.flatnonzero(m)[np.argmin(np.abs(r[m] - rq))]
-            px.append(X[j])
-            pz.append(Z[j])
-        px, pz = np.asarray(px), np.asarray(pz)
-        if px.size < 5:
-            return tuple(c0)
+            idx.append(m[np.argmin(np.abs(r[m] - rq))])
+    idx = np.asarray(idx, int)
+    return idx, r
+
+
+def wall_circle(X, Z, radius, diameter, c0, groups=None, fit_centre=True, n_bins=48, q=0.995):
+    """Centre (m) of the drum wall through the outermost locations, and the tracer diameter of
+    each group (m): a tracer's centre stays d/2 inside the wall of radius ``radius``.
+    ``diameter``: one value or one per location, NaN where unknown; each group of locations
+    (``groups``, default one) with an unknown diameter gets its own wall radius R − d/2,
+    fitted with the centre (Gauss-Newton over the outermost location per angular bin and
+    group; bins away from the wall are dropped). Returns (centre, {group: d}), d NaN where the
+    group's tracers reach the wall in fewer than 4 bins or the gap exceeds 0.15 R. Location
+    noise carries the outermost locations further out, so noisy data give too small a d."""
+    c = np.asarray(c0, float)
+    d = np.broadcast_to(np.asarray(diameter, float), np.shape(X))
+    groups = np.zeros(np.shape(X), int) if groups is None else np.asarray(groups)
+    unknown = sorted(set(np.unique(groups[~np.isfinite(d)]).tolist()))
+    rad = {g: radius for g in unknown}
+    for _ in range(5):
+        idx, r = _wall_points(X, Z, c, groups, n_bins, q, 50 if fit_centre else 20)
+        idx = idx[r[idx] > 0.85 * radius]
+        gi = groups[idx]
+        free = [g for g in unknown if np.count_nonzero(gi == g) >= 4]
+        for g in unknown:
+            if g not in free:
+                rad[g] = math.nan
+        keep = np.isfinite(d[idx]) | np.isin(gi, free)
+        idx, gi = idx[keep], gi[keep]
+        if idx.size < 5 or (not fit_centre and not free):
+            break
+        use = np.ones(idx.size, bool)
         for _ in range(10):
-            d = np.hypot(px - c[0], pz - c[1])
-            J = -np.stack([(px - c[0]) / d, (pz - c[1]) / d], 1)
-            step, *_ = np.linalg.lstsq(J, -(d - wall_radius), rcond=None)
-            c = c + step
-    return float(c[0]), float(c[1])
+            px, pz, gu, du = X[idx][use], Z[idx][use], gi[use], d[idx][use]
+            wr = np.where(np.isfinite(du), radius - 0.5 * du, 0.0)
+            for g in free:
+                wr = np.where(gu == g, rad[g], wr)
+            dist = np.hypot(px - c[0], pz - c[1])
+            cols = []
+            if fit_centre:
+                cols += [-(px - c[0]) / dist, -(pz - c[1]) / dist]
+            cols += [-(gu == g).astype(float) for g in free]
+            step, *_ = np.linalg.lstsq(np.stack(cols, 1), -(dist - wr), rcond=None)
+            if fit_centre:
+                c = c + step[:2]
+                step = step[2:]
+            for g, sg in zip(free, step, strict=True):
+                rad[g] += sg
+            # Bins where a group's tracers stop short of the wall (the fines keep to the core
+            # over part of the wall) are not wall contacts: drop those well inside the circle.
+            wr_all = np.where(np.isfinite(d[idx]), radius - 0.5 * d[idx], 0.0)
+            for g in free:
+                wr_all = np.where(gi == g, rad[g], wr_all)
+            res = np.hypot(X[idx] - c[0], Z[idx] - c[1]) - wr_all
+            mad = 1.4826 * np.median(np.abs(res[use] - np.median(res[use])))
+            use = res > -max(0.005 * radius, 3.0 * mad)
+            if use.sum() < 5:
+                break
+    out = {}
+    for g in unknown:
+        dg = 2.0 * (radius - rad[g]) if math.isfinite(rad[g]) else math.nan
+        out[g] = math.nan if not math.isfinite(dg) or dg > 0.15 * radius else max(dg, 0.0)
+    return (float(c[0]), float(c[1])), out
+
+
+def wall_centre(X, Z, wall_radius, c0, n_bins=48, q=0.995, n_iter=5):
+    """Centre (m) of the circle of radius ``wall_radius`` (R minus a tracer radius) through the
+    outermost locations: see :func:`wall_circle`, with the diameter known."""
+    c, _ = wall_circle(X, Z, wall_radius, 0.0, c0, n_bins=n_bins, q=q)
+    return c

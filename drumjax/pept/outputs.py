@@ -54,7 +54,7 @@ def msd_curves(msd: dict, species_of: dict) -> dict:
     """Each species' mean MSD over its tracers, its standard error and its fitted line
     2 D_z τ + b (Eq. 12), for the MSD figure."""
     out = {}
-    for name in ("small", "large"):
+    for name in dict.fromkeys(species_of[t] for t in msd):
         ids = [t for t in msd if species_of[t] == name]
         lag, mean, se = species_msd(msd, ids)
         dz, b = fit_dz(lag, mean) if np.isfinite(mean).any() else (np.nan, np.nan)
@@ -77,6 +77,8 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
 
     written = []
     for key, name in {**PROFILE_FILES, **OTHER_FILES}.items():
+        if key not in result.tables:
+            continue  # the concentration of data with one species
         df = pd.DataFrame(result.tables[key])
         ANALYSIS_TABLES[key].check_written(df.columns)
         df.to_csv(tmp / name, index=False)
@@ -97,7 +99,10 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
     written += [MSD.file, "axial_occupancy.csv"]
     summary = _nan_to_none(dict(result.summary))
     summary["config"] = {k: v for k, v in cfg.items() if k != "source"}
-    files = {f"data[{i}]": f for i, f in enumerate(cfg["data"].get("files", []))}
+    files = {
+        f"data[{i}]": f
+        for i, f in enumerate(f for run in cfg.get("runs", []) for f in run["files"])
+    }
     summary["provenance"] = provenance(cfg.get("source"), files)
     write_json(tmp / "summary.json", summary)
     written.append("summary.json")

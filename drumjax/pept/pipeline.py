@@ -56,6 +56,8 @@ __all__ = [
     "analyse",
     "run_config",
     "read_data",
+    "resolve_files",
+    "all_files",
     # The stages, re-exported from drumjax.pept.stages: each is one module there.
     "Bed",
     "prepare",
@@ -84,9 +86,22 @@ def load_analysis_config(path) -> dict:
     """Read and validate an analysis TOML; file paths become absolute."""
     path = Path(path)
     cfg = validate_analysis(read_toml(path), str(path))
-    cfg["data"]["files"] = [str((path.parent / f).resolve()) for f in cfg["data"]["files"]]
+    resolve_files(cfg, path.parent)
     cfg["source"] = str(path)
     return cfg
+
+
+def resolve_files(cfg: dict, folder: Path) -> None:
+    """Make every run's file names absolute, relative to ``folder`` (the config's)."""
+    for run in cfg["runs"]:
+        run["files"] = [str((folder / f).resolve()) for f in run["files"]]
+    if cfg["data"]["files"] is not None:
+        cfg["data"]["files"] = list(cfg["runs"][0]["files"])
+
+
+def all_files(cfg: dict) -> list[str]:
+    """Every trajectory file of a validated config, run after run."""
+    return [f for run in cfg["runs"] for f in run["files"]]
 
 
 @dataclass
@@ -101,14 +116,18 @@ class AnalysisResult:
 
 
 def config_from_dict(
-    drum: dict, species: dict, data: dict | None = None, analysis: dict | None = None
+    drum: dict, species: dict | None, data: dict | None = None, analysis: dict | None = None
 ) -> dict:
     """A validated ``analyse`` config from Python dicts of the TOML sections (the same keys
-    and checks; ``[data] files`` is not needed when the data are given directly)."""
-    raw = {"data": dict(data or {}), "drum": dict(drum), "species": dict(species)}
+    and checks; ``[data] files`` is not needed when the data are given directly).
+    ``species`` may be None for data of one species."""
+    raw = {"data": dict(data or {}), "drum": dict(drum)}
+    if species is not None:
+        raw["species"] = dict(species)
     if analysis:
         raw["analysis"] = dict(analysis)
-    raw["data"].setdefault("files", ["<DataFrame>"])
+    if "run" not in raw["data"]:
+        raw["data"].setdefault("files", ["<DataFrame>"])
     return validate_analysis(raw, "<config>")
 
 
@@ -135,8 +154,8 @@ def analyse(data, cfg: dict | None = None, /, *, drum=None, species=None, units=
     ``data=``/``analysis=`` dicts. Returns an :class:`AnalysisResult` whose tables are
     DataFrames."""
     if cfg is None:
-        if drum is None or species is None:
-            raise InputError("analyse needs a config, or drum= and species= dicts")
+        if drum is None:
+            raise InputError("analyse needs a config, or drum= (and species=) dicts")
         dsec = dict(sections.pop("data", None) or {})
         if units:
             bad = set(units) - {"time", "length"}
@@ -148,8 +167,12 @@ def analyse(data, cfg: dict | None = None, /, *, drum=None, species=None, units=
         if extra:
             raise InputError(f"unknown sections {sorted(extra)!r}: data, analysis")
         cfg = config_from_dict(drum, species, dsec, sections.get("analysis"))
-    if not isinstance(data, Trajectories):
+    if isinstance(data, pd.DataFrame):
         data = _frame_to_trajectories(data, cfg)
+    elif not isinstance(data, Trajectories):
+        data = tuple(
+            t if isinstance(t, Trajectories) else _frame_to_trajectories(t, cfg) for t in data
+        )
     return _analyse(data, cfg)
 
 
@@ -165,8 +188,21 @@ def _curve(depths: pd.DataFrame, col: str) -> dict:
     }
 
 
-def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
-    dr, sp, a = cfg["drum"], cfg["species"], cfg["analysis"]
+def _concentration_note(bed) -> str:
+    if bed.two_species:
+        runs = {r["name"] for r in bed.runs}
+        how = "one record" if len(runs) == 1 else f"the runs {', '.join(sorted(runs))}"
+        return f"from the occupancies of both species ({how})"
+    which = " and ".join(bed.masks) if bed.masks else "one species, not named"
+    return (
+        f"not computed: the data hold {which} tracers only; the concentration needs both "
+        "species, in one record or in [[data.run]] records of each"
+    )
+
+
+def _analyse(tr, cfg: dict) -> AnalysisResult:
+    dr, a = cfg["drum"], cfg["analysis"]
+    sp = cfg.get("species") or {}
     bed = prepare(tr, cfg)
     frame, L = bed.frame, bed.half_chord
     tables, arrays = {}, {}
@@ -177,14 +213,15 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
     arrays.update(occ)
     prof = profile_statistics(bed, a)
     growth = check_block_length(bed, a, prof)
-    tables["velocity_profiles"] = velocity_profile_table(prof, L, a)
+    tables["velocity_profiles"] = velocity_profile_table(prof, L, a, named=bool(bed.masks))
     depths = layer_depth_table(bed, prof, a)
     tables["layer_depths"] = depths
     arrays["pooled_profiles"] = prof["all"]
     tables["surface_velocity"], u_m, u_m_err = surface_velocity_table(bed, a)
-    tables["concentration_profiles"] = concentration_table(bed, a, sp["fines_fraction"])
+    if bed.two_species:
+        tables["concentration_profiles"] = concentration_table(bed, a, sp["fines_fraction"])
     tables["dispersion"], dz, arrays["msd"], tau = dispersion_table(bed, a)
-    turnover = turnover_summary(bed, depths, a, sp["fines_fraction"])
+    turnover = turnover_summary(bed, depths, a, sp.get("fines_fraction"))
     r = bed.resampler
     summary = {
         "omega_rad_s": frame.omega,
@@ -218,37 +255,46 @@ def _analyse(tr: Trajectories, cfg: dict) -> AnalysisResult:
         "tracking_time_s": float(bed.w.sum()),
         "axis": bed.axes[0],
         "vertical": bed.axes[1],
+        "species": sorted(bed.masks) or None,
+        "concentration": _concentration_note(bed),
+        "runs": bed.runs,
         "notes": bed.notes,
         "warnings": bed.warnings,
     }
     return AnalysisResult(frame, summary, tables, arrays)
 
 
-def _pept_label(d: dict) -> str | None:
+def _pept_label(d: dict, files) -> str | None:
     """pept files number their tracers in a ``label`` column, when they have several."""
     if d["format"] != "pept":
         return None
-    heads = [_first_line(Path(f)).lstrip("#").split() for f in d["files"] if Path(f).is_file()]
+    heads = [_first_line(Path(f)).lstrip("#").split() for f in files if Path(f).is_file()]
     return "label" if heads and all("label" in h for h in heads) else None
 
 
-def read_data(cfg: dict) -> Trajectories:
-    """Read the trajectory files of a validated config (``[data]``) into SI trajectories."""
-    d = cfg["data"]
+def _read_run(d: dict, files) -> Trajectories:
     columns = {
         "t": d["t_column"],
         "x": d["x_column"],
         "y": d["y_column"],
         "z": d["z_column"],
-        "id": d["id_column"] or _pept_label(d) or None,
+        "id": d["id_column"] or _pept_label(d, files) or None,
         "diameter": d["diameter_column"] or None,
         "error": d["error_column"] or None,
     }
-    tr = read_trajectories(d["files"], columns, d["time_unit"], d["length_unit"])
+    tr = read_trajectories(files, columns, d["time_unit"], d["length_unit"])
     if columns["id"] == "label":
         # pept labels points it could not cluster -1: they belong to no tracer.
         tr = tr.select(tr.tracer >= 0)
     return tr
+
+
+def read_data(cfg: dict):
+    """Read the trajectory files of a validated config into SI trajectories: one
+    :class:`Trajectories` for a config of one run, else a tuple of them, one per
+    ``[[data.run]]`` (which :func:`analyse` takes as they are)."""
+    trs = tuple(_read_run(cfg["data"], run["files"]) for run in cfg["runs"])
+    return trs[0] if len(trs) == 1 else trs
 
 
 def run_config(path):

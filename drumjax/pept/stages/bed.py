@@ -12,6 +12,7 @@ import numpy as np
 from .. import checks, fields
 from ..bootstrap import Resampler, replicate_spread
 from ..frame import DrumFrame, estimate_frame, species_bed_weights
+from ..records import SPECIES, frame_disagreements, known_diameters, merge_runs, species_masks
 from ..trajectories import (
     Trajectories,
     TrajectoryError,
@@ -22,21 +23,14 @@ from ..trajectories import (
 )
 
 
-def _species_masks(tr: Trajectories, sp: dict):
-    if sp["small_ids"] is not None:
-        small = np.isin(tr.tracer, np.asarray(sp["small_ids"], int))
-    else:
-        small = tr.diameter < sp["split_diameter_m"]
-    return {"small": small, "large": ~small}
-
-
 @dataclass
 class Bed:
     """The trajectories in the drum's bed frame and what every stage shares: species masks
-    (``code`` 0 small, 1 large), gap-free segments, time weights (s), lab velocities (m/s),
-    bed-frame positions x, y, z (m) and velocities u, v (m/s), s = x/2L, the bootstrap
-    resampler (None when off), the warnings so far, the lab (axis, vertical) used and notes
-    on what was inferred."""
+    of the species present (``code`` 0 small, 1 large), gap-free segments, time weights (s),
+    lab velocities (m/s), bed-frame positions x, y, z (m) and velocities u, v (m/s),
+    s = x/2L, the bootstrap resampler (None when off), the warnings so far, the lab (axis,
+    vertical) used, notes on what was inferred, the run index per location and each run's
+    summary (its frame, species and tracer diameter)."""
 
     tr: Trajectories
     frame: DrumFrame
@@ -55,6 +49,8 @@ class Bed:
     warnings: list
     axes: tuple = ("y", "z")
     notes: list = field(default_factory=list)
+    run: np.ndarray | None = None
+    runs: list = field(default_factory=list)
 
     @property
     def geometry(self):
@@ -69,67 +65,199 @@ class Bed:
         """True when the bootstrap units are whole tracer records."""
         return self.resampler is not None and self.resampler.n_units == self.tr.tracer_ids.size
 
+    @property
+    def two_species(self) -> bool:
+        """True when both species are present, so that a concentration can be formed."""
+        return len(self.masks) == 2
 
-def prepare(tr: Trajectories, cfg: dict) -> Bed:
-    """Select the time window, run the sanity checks, split the species, and measure the drum
-    frame (ω, sense, centre, repose angle, fill): everything the table stages need."""
-    d, dr, sp, a = cfg["data"], cfg["drum"], cfg["species"], cfg["analysis"]
+    @property
+    def groups(self) -> dict:
+        """The tracer groups reported on their own: each species present, or "all" when the
+        data hold one species that was not named."""
+        return self.masks if self.masks else {"all": np.ones(len(self.tr), bool)}
+
+
+def _window(tr: Trajectories, d: dict, name: str, several: bool) -> Trajectories:
     if d["t_end_s"] is not None:
         tr = tr.select(tr.t <= d["t_end_s"])
     tr = tr.after(d["t_start_s"])
     if len(tr) < 100:
+        where = f"run {name!r}: " if several else ""
         raise TrajectoryError(
-            f"only {len(tr)} locations remain after [data] t_start_s/t_end_s; need at least 100"
+            f"{where}only {len(tr)} locations remain after [data] t_start_s/t_end_s; need at "
+            "least 100"
         )
-    gap = d["max_gap_s"]
+    return tr
+
+
+def _axes(tr: Trajectories, dr: dict, gap: float):
+    """The lab (axis, vertical), inferred where ``auto``, and the words saying how."""
+    if dr["axis"] != "auto" and dr["vertical"] != "auto":
+        return dr["axis"], dr["vertical"], None
+    axis, vertical, words = checks.infer_axes(tr, gap)
+    if dr["axis"] != "auto" and dr["axis"] != axis:
+        words += f"; [drum] axis = {dr['axis']!r} is kept as given"
+        axis = dr["axis"]
+    if dr["vertical"] != "auto" and dr["vertical"] != vertical:
+        words += f"; [drum] vertical = {dr['vertical']!r} is kept as given"
+        vertical = dr["vertical"]
+    if axis == vertical:
+        raise TrajectoryError(f"{words}: the axis and the vertical coincide; give both")
+    return axis, vertical, words
+
+
+def _diameter_notes(frames, runs, sources, groups, run, named) -> tuple[list, list]:
+    """Per run, its tracer diameter and where it came from; warnings where none was found."""
+    out, warnings = [], []
+    for k, (r, src) in enumerate(zip(runs, sources, strict=True)):
+        mine = set(np.unique(groups[run == k]).tolist())
+        entry = {"source": src}
+        found = [(g, dg) for g, dg in frames[min(k, len(frames) - 1)].inferred_diameters]
+        found = [(g, dg) for g, dg in found if g in mine]
+        if found:
+            entry["inferred_m"] = {}
+            for g, dg in found:
+                label = SPECIES[g % 2] if named else "all"
+                entry["inferred_m"][label] = dg if math.isfinite(dg) else None
+                if not math.isfinite(dg):
+                    warnings.append(
+                        f"run {r['name']!r}: the {label} tracers seldom reach the wall, so "
+                        "their diameter cannot be inferred from the wall gap; the wall band and "
+                        "the centre fit take 0 for it: give tracer_diameter_m"
+                    )
+        out.append(entry)
+    return out, warnings
+
+
+def _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec):
+    """The drum frame of each run, and the frame the stages share: the run's own with one
+    run; with several, ξ, fill and ω measured from all runs together, each run moved onto the
+    first one's centre (the frames are checked against each other first)."""
+    args = (dr["radius_m"], dr["axis"], dr["vertical"], centre)
+    if len(rec.names) == 1:
+        f = estimate_frame(
+            tr.pos, vel, w, *args, tracer_diameter=diam, bed_weight=bed_weight,
+            diameter_groups=groups,
+        )
+        return f, [f], np.zeros(len(tr), int)
+    frames = []
+    for k in range(len(rec.names)):
+        m = rec.run == k
+        frames.append(
+            estimate_frame(
+                tr.pos[m], vel[m], w[m], *args, tracer_diameter=diam[m], diameter_groups=groups[m]
+            )
+        )
+    d_all = np.array(diam)
+    for k, f in enumerate(frames):
+        for g, dg in f.inferred_diameters:
+            d_all[(rec.run == k) & (groups == g)] = dg if math.isfinite(dg) else 0.0
+    pos = np.array(tr.pos)
+    c0 = frames[0].centre
+    for k, f in enumerate(frames):
+        m = rec.run == k
+        pos[m, f.ix] += c0[0] - f.centre[0]
+        pos[m, f.iz] += c0[1] - f.centre[1]
+    pooled = estimate_frame(
+        pos, vel, w, dr["radius_m"], dr["axis"], dr["vertical"], c0, tracer_diameter=d_all,
+        bed_weight=bed_weight,
+    )
+    pooled = dataclasses.replace(
+        pooled, inferred_diameters=tuple(p for f in frames for p in f.inferred_diameters)
+    )
+    return pooled, frames, rec.run
+
+
+def _overrides(frame: DrumFrame, dr: dict) -> DrumFrame:
+    if dr["repose_angle_deg"] is None:
+        checks.check_repose_angle(frame.repose_angle, dr["vertical"])
+    if dr["fill"] is None and dr["repose_angle_deg"] is None:
+        return frame
+    return dataclasses.replace(
+        frame,
+        repose_angle=frame.repose_angle
+        if dr["repose_angle_deg"] is None
+        else math.radians(dr["repose_angle_deg"]),
+        fill=frame.fill if dr["fill"] is None else dr["fill"],
+    )
+
+
+def _run_summary(rec, runs, frames, k, diam_note, masks) -> dict:
+    m = rec.run == k
+    f = frames[k]
+    return {
+        "name": runs[k]["name"],
+        "files": list(runs[k]["files"]),
+        "species": runs[k]["species"]
+        or ("mixed" if len(masks) == 2 else next(iter(masks), None)),
+        "n_locations": int(m.sum()),
+        "n_tracers": int(np.unique(rec.tr.tracer[m]).size),
+        "tracer_id_offset": rec.renamed.get(runs[k]["name"], 0),
+        "omega_rad_s": f.omega,
+        "centre_m": list(f.centre),
+        "repose_angle_deg": math.degrees(f.repose_angle),
+        "fill": f.fill,
+        "tracer_diameter": diam_note,
+    }
+
+
+def _runs_of(cfg: dict) -> list:
+    """The runs of a config; a config dict built by hand without them is one run."""
+    if cfg.get("runs"):
+        return cfg["runs"]
+    d = cfg["data"]
+    return [
+        {
+            "name": "run1",
+            "files": list(d.get("files") or []),
+            "species": d.get("species"),
+            "tracer_diameter_m": d.get("tracer_diameter_m"),
+        }
+    ]
+
+
+def prepare(data, cfg: dict) -> Bed:
+    """Select the time window, run the sanity checks, merge the runs, split the species, and
+    measure the drum frame (ω, sense, centre, repose angle, fill): everything the table
+    stages need. ``data``: :class:`Trajectories`, or one per ``cfg["runs"]``."""
+    d, dr, a = cfg["data"], cfg["drum"], cfg["analysis"]
+    sp = {"small_ids": None, "split_diameter_m": None, "fines_fraction": None}
+    sp.update(cfg.get("species") or {})
+    runs = _runs_of(cfg)
+    trs = [data] if isinstance(data, Trajectories) else list(data)
+    if len(trs) != len(runs):
+        raise TrajectoryError(f"{len(trs)} trajectory sets for {len(runs)} [[data.run]] tables")
+    names = [r["name"] for r in runs]
+    rec = merge_runs(
+        [_window(t, d, n, len(runs) > 1) for t, n in zip(trs, names, strict=True)], names
+    )
+    tr, gap = rec.tr, d["max_gap_s"]
     centre = None if dr["centre_m"] is None else tuple(dr["centre_m"])
     checks.check_time_steps(tr, gap, d.get("time_unit", "s"))
-    words = None
-    if dr["axis"] == "auto" or dr["vertical"] == "auto":
-        axis, vertical, words = checks.infer_axes(tr, gap)
-        if dr["axis"] != "auto" and dr["axis"] != axis:
-            words += f"; [drum] axis = {dr['axis']!r} is kept as given"
-            axis = dr["axis"]
-        if dr["vertical"] != "auto" and dr["vertical"] != vertical:
-            words += f"; [drum] vertical = {dr['vertical']!r} is kept as given"
-            vertical = dr["vertical"]
-        if axis == vertical:
-            raise TrajectoryError(f"{words}: the axis and the vertical coincide; give both")
-        cfg = {**cfg, "drum": {**dr, "axis": axis, "vertical": vertical}}
-        dr = cfg["drum"]
-    checks.check_extent(tr, dr["radius_m"], dr["axis"], dr["vertical"], d.get("length_unit", "m"))
-    checks.check_centre(tr, dr["radius_m"], centre, dr["axis"], dr["vertical"])
-    masks = _species_masks(tr, sp)
-    checks.check_species(masks, sp)
+    axis, vertical, words = _axes(tr, dr, gap)
+    dr = {**dr, "axis": axis, "vertical": vertical}
+    checks.check_extent(tr, dr["radius_m"], axis, vertical, d.get("length_unit", "m"))
+    checks.check_centre(tr, dr["radius_m"], centre, axis, vertical)
+    masks = species_masks(rec, runs, sp)
+    if sp["small_ids"] is not None or sp["split_diameter_m"] is not None:
+        checks.check_species(masks, sp)
+    code = np.where(masks["small"], 0, 1) if "small" in masks else np.ones(len(tr), int)
     ok = steps_ok(tr, gap)
     seg = segments(tr, gap, ok)
     w = time_weights(tr, gap, ok)
     vel = local_polynomial_velocity(tr, a["velocity_window"], gap, a["velocity_degree"])
-    diameter = float(np.nanmedian(tr.diameter)) if np.isfinite(tr.diameter).any() else 0.0
-    frame = estimate_frame(
-        tr.pos,
-        vel,
-        w,
-        dr["radius_m"],
-        dr["axis"],
-        dr["vertical"],
-        centre,
-        tracer_diameter=diameter,
-        bed_weight=species_bed_weights(w, masks, sp["fines_fraction"]),
-    )
-    if dr["repose_angle_deg"] is None:
-        checks.check_repose_angle(frame.repose_angle, dr["vertical"])
-    if dr["fill"] is not None or dr["repose_angle_deg"] is not None:
-        frame = dataclasses.replace(
-            frame,
-            repose_angle=frame.repose_angle
-            if dr["repose_angle_deg"] is None
-            else math.radians(dr["repose_angle_deg"]),
-            fill=frame.fill if dr["fill"] is None else dr["fill"],
-        )
+    diam, sources = known_diameters(rec, runs)
+    groups = rec.run * 2 + code
+    bed_weight = species_bed_weights(w, masks, sp["fines_fraction"]) if len(masks) == 2 else w
+    frame, frames, _ = _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec)
+    frame = _overrides(frame, dr)
+    notes, warnings = ([words] if words else []), []
+    diam_notes, dwarn = _diameter_notes(frames, runs, sources, groups, rec.run, bool(masks))
+    warnings += dwarn
+    if len(runs) > 1:
+        warnings += frame_disagreements(frames, names)
     period = 2.0 * math.pi / frame.omega
-    warnings = checks.long_gaps(tr, period)
-    notes = [words] if words else []
+    warnings += checks.long_gaps(tr, period)
     if dr["rpm"] is not None:
         stated = dr["rpm"] * 2 * math.pi / 60
         rel = abs(frame.omega - stated) / stated
@@ -138,25 +266,17 @@ def prepare(tr: Trajectories, cfg: dict) -> Bed:
                 f"measured ω = {frame.omega:.4f} rad/s differs from the stated "
                 f"{dr['rpm']} rpm ({stated:.4f} rad/s) by {100 * rel:.1f} %"
             )
-    x, y, z = frame.to_bed(tr.pos)
+    x, y, z = np.empty(len(tr)), np.empty(len(tr)), np.empty(len(tr))
+    for k, f in enumerate(frames):
+        m = rec.run == k
+        own = frame if len(frames) == 1 else dataclasses.replace(frame, centre=f.centre)
+        x[m], y[m], z[m] = own.to_bed(tr.pos[m])
     u, v, _ = frame.velocity_to_bed(vel)
-    resampler = None
-    if a["bootstrap_replicates"] > 0:
-        block = bootstrap_block_s(a["bootstrap_block_revolutions"], tr.tracer_ids.size, period)
-        resampler = Resampler.of_blocks(
-            tr.t, tr.tracer, block, a["bootstrap_replicates"], a["bootstrap_seed"]
-        )
-        if resampler.n_units < 2:
-            resampler = None
-            warnings.append(
-                f"one tracer, and its record is one block of {block:.3g} s: no bootstrap, "
-                "so the errors count visits as independent"
-            )
     return Bed(
         tr,
         frame,
         masks,
-        np.where(masks["small"], 0, 1),
+        code,
         seg,
         w,
         vel,
@@ -166,11 +286,29 @@ def prepare(tr: Trajectories, cfg: dict) -> Bed:
         u,
         v,
         x / (2 * float(frame.geometry.half_chord)),
-        resampler,
+        _resampler(tr, a, period, warnings),
         warnings,
-        (dr["axis"], dr["vertical"]),
+        (axis, vertical),
         notes,
+        rec.run,
+        [_run_summary(rec, runs, frames, k, diam_notes[k], masks) for k in range(len(runs))],
     )
+
+
+def _resampler(tr: Trajectories, a: dict, period: float, warnings: list) -> Resampler | None:
+    if a["bootstrap_replicates"] <= 0:
+        return None
+    block = bootstrap_block_s(a["bootstrap_block_revolutions"], tr.tracer_ids.size, period)
+    resampler = Resampler.of_blocks(
+        tr.t, tr.tracer, block, a["bootstrap_replicates"], a["bootstrap_seed"]
+    )
+    if resampler.n_units >= 2:
+        return resampler
+    warnings.append(
+        f"one tracer, and its record is one block of {block:.3g} s: no bootstrap, "
+        "so the errors count visits as independent"
+    )
+    return None
 
 
 #: With this many tracers or more, the bootstrap resamples whole records by default.

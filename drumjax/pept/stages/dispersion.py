@@ -29,7 +29,9 @@ def dispersion_table(bed: Bed, a: dict):
         tau = (tau[0], max(tau[1], 1.5 * tau[0]))
     disp = dispersion.dispersion_per_tracer(tr.t, bed.z, tr.tracer, tau[0], tau[1])
     first = {int(t): i for t, i in zip(*np.unique(tr.tracer, return_index=True), strict=True)}
-    species_of = {t: "small" if bed.code[first[t]] == 0 else "large" for t in disp}
+    species_of = {
+        t: next(name for name, m in bed.groups.items() if m[first[t]]) for t in disp
+    }
     table = pd.DataFrame(
         {
             "tracer_id": list(disp),
@@ -41,7 +43,7 @@ def dispersion_table(bed: Bed, a: dict):
         }
     )
     summary = {}
-    for name in bed.masks:
+    for name in bed.groups:
         ids = [t for t in disp if species_of[t] == name]
         vals = np.asarray([disp[t]["Dz_m2_s"] for t in ids])
         vals = vals[np.isfinite(vals)]

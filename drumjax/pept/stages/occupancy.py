@@ -27,7 +27,7 @@ def occupancy_table(bed: Bed, a: dict, max_gap: float):
     nb = len(edges) - 1
     flat_lab = fields.flat_bins(X, edges, Z, edges)
     occ, vis = {}, {}
-    for name, m in bed.masks.items():
+    for name, m in bed.groups.items():
         f = np.where(m, flat_lab, -1)
         if a["occupancy_mode"] == "point":
             occ[name] = fields.occupancy_of(f, nb, nb, np.where(m, w, 0.0))
@@ -54,7 +54,7 @@ def occupancy_table(bed: Bed, a: dict, max_gap: float):
     z_edges = np.linspace(np.min(zc), np.max(zc), 41)
     axial = {
         k: np.histogram(zc[m], z_edges, weights=w[m])[0] / max(w[m].sum(), 1e-300)
-        for k, m in bed.masks.items()
+        for k, m in bed.groups.items()
     }
     arrays = {
         "lab_edges_m": edges,

@@ -88,12 +88,16 @@ def check_block_length(bed: Bed, a: dict, prof: dict) -> float | None:
     return ratio
 
 
-def velocity_profile_table(prof: dict, L: float, a: dict) -> pd.DataFrame:
-    """The velocity-profile table: bins with at least ``min_visits`` visits, per group."""
+def velocity_profile_table(prof: dict, L: float, a: dict, named: bool = True) -> pd.DataFrame:
+    """The velocity-profile table: bins with at least ``min_visits`` visits, per group.
+    ``named``: False when the data hold one species nobody named (its small-tracer fraction
+    is then unknown, NaN)."""
     pos_s = np.asarray(a["profile_positions"], float)
     hw, dy = a["profile_half_width"], a["profile_dy_m"]
     with np.errstate(invalid="ignore", divide="ignore"):
         small = prof["small"]["time"] / prof["all"]["time"]
+    if not named:
+        small = np.full_like(small, np.nan)
     share = {"small": np.ones_like(small), "large": np.zeros_like(small), "all": small}
     parts = []
     for g, o in prof.items():

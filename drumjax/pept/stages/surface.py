@@ -22,7 +22,7 @@ def surface_velocity_table(bed: Bed, a: dict):
     groups = species_binned(bed, flat, 20, np.stack([bed.u, bed.v], 1))
     st = groups["all"]
     with np.errstate(invalid="ignore", divide="ignore"):
-        small = groups["small"]["time"] / st["time"]
+        small = groups["small"]["time"] / st["time"] if bed.masks else np.full(20, np.nan)
     sc = 0.5 * (s_edges[1:] + s_edges[:-1])
     L = bed.half_chord
     good = st["visits"] >= a["min_visits"]

@@ -27,9 +27,11 @@ def turnover_summary(bed: Bed, depths: pd.DataFrame, a: dict, fines_fraction: fl
     def delta_of_x(xx):
         return np.interp(xx, xs, ds)
 
-    out = {"eq17": _eq17_from_data(bed, delta_of_x, fines_fraction, a["profile_dy_m"])}
+    out = {}
+    if bed.two_species:
+        out["eq17"] = _eq17_from_data(bed, delta_of_x, fines_fraction, a["profile_dy_m"])
     r = bed.resampler
-    for name, m in bed.masks.items():
+    for name, m in bed.groups.items():
         tr = bed.tr
         iv, _, at = structure.active_layer_entries(
             tr.t[m],
