@@ -689,15 +689,14 @@ def _analysis_runs(source: str, d: dict, sp: dict, runs_raw) -> list[dict]:
         raise ConfigError(
             f"{source}: tracer_diameter_m is given in both [data] and [species]: give it once"
         )
-    diameter = d["tracer_diameter_m"] if d["tracer_diameter_m"] is not None else sp[
-        "tracer_diameter_m"
-    ]
+    diameter = (
+        d["tracer_diameter_m"] if d["tracer_diameter_m"] is not None else sp["tracer_diameter_m"]
+    )
     if runs_raw is None:
         if d["files"] is None:
             raise ConfigError(f"{source}: [data] give files, or [[data.run]] tables")
-        return [
-            {"name": "run1", "files": d["files"], "species": d["species"], "tracer_diameter_m": diameter}
-        ]
+        run = {"name": "run1", "files": d["files"], "species": d["species"]}
+        return [{**run, "tracer_diameter_m": diameter}]
     if d["files"] is not None:
         raise ConfigError(f"{source}: [data] files and [[data.run]] both given: give one")
     if d["species"] is not None:
@@ -705,8 +704,10 @@ def _analysis_runs(source: str, d: dict, sp: dict, runs_raw) -> list[dict]:
             f"{source}: [data] species = {d['species']!r} with [[data.run]]: say each run's "
             "species in its own table"
         )
-    if not isinstance(runs_raw, list) or not runs_raw or not all(
-        isinstance(r, dict) for r in runs_raw
+    if (
+        not isinstance(runs_raw, list)
+        or not runs_raw
+        or not all(isinstance(r, dict) for r in runs_raw)
     ):
         raise ConfigError(f"{source}: [data] run must be one or more [[data.run]] tables")
     runs = []
@@ -714,7 +715,9 @@ def _analysis_runs(source: str, d: dict, sp: dict, runs_raw) -> list[dict]:
         where = f"{source}: [[data.run]] {i + 1}"
         unknown = sorted(set(r) - set(RUN_SCHEMA))
         if unknown:
-            raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known: {', '.join(RUN_SCHEMA)}")
+            raise ConfigError(
+                f"{where}: unknown key {unknown[0]!r}; known: {', '.join(RUN_SCHEMA)}"
+            )
         run = {}
         for key, spec in RUN_SCHEMA.items():
             if key in r:
@@ -750,9 +753,7 @@ def _check_species_rule(source: str, cfg: dict) -> None:
                 f"{'split_diameter_m' if split else 'small_ids'} both tell the species: give one"
             )
         if split and not d["diameter_column"]:
-            raise ConfigError(
-                f"{source}: [species] split_diameter_m needs [data] diameter_column"
-            )
+            raise ConfigError(f"{source}: [species] split_diameter_m needs [data] diameter_column")
         two = True
     else:
         if len(runs) > 1 and any(s is None for s in said):

@@ -12,7 +12,14 @@ import json
 import sys
 from pathlib import Path
 
-from drumjax.schema import ANALYSIS_SCHEMA, CONDITION_SCHEMA, CONFIG_SCHEMA, FIT_SCHEMA, json_schema
+from drumjax.schema import (
+    ANALYSIS_SCHEMA,
+    CONDITION_SCHEMA,
+    CONFIG_SCHEMA,
+    FIT_SCHEMA,
+    RUN_SCHEMA,
+    json_schema,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "config_reference.md"
@@ -85,9 +92,19 @@ def build() -> str:
     ]
     out += _table("fit", FIT_SCHEMA)
     out += _table("[fit.condition]", CONDITION_SCHEMA)
-    out += ["## `drumjax analyse`", ""]
+    out += [
+        "## `drumjax analyse`",
+        "",
+        "Required sections: `[data]`, `[drum]`. `[species]` is needed only to split one",
+        "record into two species (`split_diameter_m` or `small_ids`), or for C_f0 when the data",
+        "hold both. Records made separately (one tracer size per run, as in the paper) are",
+        "`[[data.run]]` tables in place of `[data] files`; the other `[data]` keys apply to",
+        "every run.",
+        "",
+    ]
     for section, keys in ANALYSIS_SCHEMA.items():
         out += _table(section, keys)
+    out += _table("[data.run]", RUN_SCHEMA)
     return "\n".join(out).rstrip() + "\n"
 
 

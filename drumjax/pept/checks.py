@@ -22,6 +22,7 @@ __all__ = [
     "check_extent",
     "check_centre",
     "check_species",
+    "one_species_of_split",
     "check_repose_angle",
     "long_gaps",
 ]
@@ -160,6 +161,22 @@ def check_species(masks: dict, sp: dict) -> None:
             raise TrajectoryError(
                 f"{how} leaves no {name} tracers: check the ids or diameters against the data"
             )
+
+
+def one_species_of_split(masks: dict, sp: dict) -> tuple[dict, list[str]]:
+    """A diameter split that leaves one species empty is a record of one species: the masks
+    of the species present, and a warning that says so (the concentration is then absent)."""
+    empty = [name for name in ("small", "large") if not masks[name].any()]
+    if not empty:
+        return masks, []
+    if len(empty) == 2:
+        raise TrajectoryError(f"[species] split_diameter_m = {sp['split_diameter_m']!r}: no data")
+    kept = next(n for n in ("small", "large") if n not in empty)
+    return {kept: masks[kept]}, [
+        f"[species] split_diameter_m = {sp['split_diameter_m']!r} leaves no {empty[0]} "
+        f"tracers: the data are a record of {kept} tracers only, analysed as such (no "
+        "concentration)"
+    ]
 
 
 def check_repose_angle(xi_rad: float, vertical: str) -> None:

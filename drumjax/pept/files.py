@@ -122,6 +122,13 @@ def _validate_frame(df, path, columns, t_scale, l_scale, default_id):
     t = out["t"] * t_scale
     pos = np.stack([out["x"], out["y"], out["z"]], axis=1) * l_scale
     diam = out["diameter"] * l_scale if "diameter" in out else np.full(n, np.nan)
+    if "diameter" in out and np.any(diam <= 0):
+        row = int(np.flatnonzero(diam <= 0)[0])
+        raise TrajectoryError(
+            f"{path}: row {row + 2}, column {columns['diameter']!r}: diameter "
+            f"{show(df[columns['diameter']].iloc[row])} is not positive "
+            f"({n_rows(int(np.sum(diam <= 0)))} like this): tracer diameters must be > 0"
+        )
     err = out["error"] * l_scale if "error" in out else np.full(n, np.nan)
     # Time must increase strictly within each tracer, in file order.
     for tid in np.unique(ids):
@@ -165,6 +172,8 @@ def read_trajectories(
     parts = []
     for k, p in enumerate(paths):
         path = Path(p)
+        if path.is_file() and path.stat().st_size == 0:
+            raise TrajectoryError(f"{path}: the file is empty (0 bytes)")
         df = _read_table(path)
         if len(df) == 0:
             raise TrajectoryError(f"{path}: no rows")
@@ -291,6 +300,21 @@ def read_lors(path, time_unit="ms", length_unit="mm") -> np.ndarray:
     d = _parse_rows(path, lines, start, 7, ("t", "x1", "y1", "z1", "x2", "y2", "z2"))
     d[:, 0] *= ts
     d[:, 1:] *= ls
+    # A line of response needs two distinct ends; a zero-length one has no direction.
+    point = np.all(d[:, 1:4] == d[:, 4:7], axis=1)
+    if point.all():
+        raise LoRError(
+            f"{path}: every one of the {d.shape[0]} LoRs has both ends at the same point, so "
+            "none has a direction: are x2 y2 z2 copies of x1 y1 z1?"
+        )
+    if point.any():
+        k = int(np.flatnonzero(point)[0]) + start + 1
+        warnings.warn(
+            f"{path}: {int(point.sum())} LoRs with both ends at the same point (the first on "
+            f"line {k}) skipped",
+            stacklevel=2,
+        )
+        d = d[~point]
     return _sorted(d)
 
 

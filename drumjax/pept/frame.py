@@ -65,6 +65,10 @@ class DrumFrame:
     #: (group, diameter (m)) inferred from the wall gap where no diameter was given; NaN
     #: where the group's tracers do not reach the wall often enough to say.
     inferred_diameters: tuple = ()
+    #: Robust scale (m) of the outermost locations' distances about the wall circle, bins
+    #: that stop short of the wall left out: how well the record pins the centre (a
+    #: segregated record of fines alone seldom touches the wall, and pins it poorly).
+    wall_scale: float = math.nan
 
     @property
     def geometry(self) -> DrumGeometry:
@@ -252,7 +256,8 @@ def estimate_frame(
         f0, f1 = dens[k - 1], dens[k]
         h = float(mid[k - 1] + (0.5 * bulk - f0) / (f1 - f0) * (mid[k] - mid[k - 1]))
     fill = float(DrumGeometry.from_h(radius, min(max(h, -radius), radius)).fill)
-    return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz, inferred)
+    scale = _wall_scale(X, Z, c, radius - 0.5 * d_loc, radius)
+    return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz, inferred, scale)
 
 
 def _edge_slope(dX, dZ, xi, sense, radius, q, span, n_bins):
@@ -310,7 +315,8 @@ def species_bed_weights(time_weight, masks: dict, fines_fraction: float):
 def _angular_bins(X, Z, c, n_bins):
     dX, dZ = X - c[0], Z - c[1]
     ang = np.arctan2(dZ, dX)
-    return np.hypot(dX, dZ), np.clip(((ang + np.pi) / (2 * np.pi) * n_bins).astype(int), 0, n_bins - 1)
+    k = ((ang + np.pi) / (2 * np.pi) * n_bins).astype(int)
+    return np.hypot(dX, dZ), np.clip(k, 0, n_bins - 1)
 
 
 def _wall_points(X, Z, c, groups, n_bins, q, min_count):
@@ -330,62 +336,98 @@ def _wall_points(X, Z, c, groups, n_bins, q, min_count):
     return idx, r
 
 
+def _circle_gn(px, pz, c, wr, fit_radius, n_iter=10):
+    """Gauss-Newton for a circle through points (px, pz) at radii ``wr`` about ``c``: the
+    centre, and with ``fit_radius`` one common radius too. Points well inside the circle
+    (bins where the tracers stop short of the wall) are dropped as it goes. Returns (centre,
+    radius or None, robust scale of the kept residuals)."""
+    c, r = np.asarray(c, float), float(np.mean(wr)) if fit_radius else None
+    use = np.ones(px.size, bool)
+    scale = np.inf
+    for _ in range(n_iter):
+        dist = np.hypot(px - c[0], pz - c[1])
+        target = np.full(px.size, r) if fit_radius else wr
+        cols = [-(px - c[0]) / dist, -(pz - c[1]) / dist]
+        if fit_radius:
+            cols.append(-np.ones(px.size))
+        A = np.stack(cols, 1)[use]
+        step, *_ = np.linalg.lstsq(A, -(dist - target)[use], rcond=None)
+        c = c + step[:2]
+        if fit_radius:
+            r += step[2]
+        res = np.hypot(px - c[0], pz - c[1]) - (r if fit_radius else wr)
+        scale = 1.4826 * np.median(np.abs(res[use] - np.median(res[use])))
+        # One-sided: a wall contact cannot lie outside the wall, but a bin can stop short.
+        new = res > -max(3.0 * scale, 1e-4 * float(np.mean(wr)))
+        if new.sum() < 5 or np.array_equal(new, use):
+            break
+        use = new
+    return c, r, scale
+
+
+def _wall_scale(X, Z, c, wall_radius, radius, n_bins=48, q=0.995):
+    """Robust scale (m) of the outermost locations' distances from their wall radii about
+    ``c``, one-sided: bins well inside the wall (tracers that stop short of it) are dropped."""
+    idx, r = _wall_points(X, Z, c, np.zeros(np.shape(X), int), n_bins, q, 20)
+    idx = idx[r[idx] > 0.85 * radius]
+    if idx.size < 5:
+        return math.inf
+    res = r[idx] - np.broadcast_to(wall_radius, np.shape(X))[idx]
+    use = np.ones(idx.size, bool)
+    for _ in range(10):
+        scale = 1.4826 * float(np.median(np.abs(res[use] - np.median(res[use]))))
+        new = res > np.median(res[use]) - max(3.0 * scale, 1e-4 * radius)
+        if new.sum() < 5 or np.array_equal(new, use):
+            break
+        use = new
+    return max(scale, float(abs(np.median(res[use]))))
+
+
 def wall_circle(X, Z, radius, diameter, c0, groups=None, fit_centre=True, n_bins=48, q=0.995):
     """Centre (m) of the drum wall through the outermost locations, and the tracer diameter of
     each group (m): a tracer's centre stays d/2 inside the wall of radius ``radius``.
-    ``diameter``: one value or one per location, NaN where unknown; each group of locations
-    (``groups``, default one) with an unknown diameter gets its own wall radius R − d/2,
-    fitted with the centre (Gauss-Newton over the outermost location per angular bin and
-    group; bins away from the wall are dropped). Returns (centre, {group: d}), d NaN where the
-    group's tracers reach the wall in fewer than 4 bins or the gap exceeds 0.15 R. Location
-    noise carries the outermost locations further out, so noisy data give too small a d."""
+    ``diameter``: one value or one per location, NaN where unknown (per ``groups``, default
+    one group). Per angular bin and group, the location at the ``q`` quantile of the distance;
+    bins away from the wall are dropped. The centre comes from the groups of known diameter;
+    with none known, from the group whose outermost locations lie closest to one circle (its
+    radius fitted too). Each unknown group's wall radius is then the 90th percentile of its
+    bins' distances, so that bins where it stops short of the wall (the fines' core) do not
+    count. Returns (centre, {group: d}), d NaN where a group reaches the wall in fewer than 4
+    bins or the gap exceeds 0.15 R. Location noise carries the outermost locations further
+    out, so noisy data give too small a d."""
     c = np.asarray(c0, float)
     d = np.broadcast_to(np.asarray(diameter, float), np.shape(X))
     groups = np.zeros(np.shape(X), int) if groups is None else np.asarray(groups)
     unknown = sorted(set(np.unique(groups[~np.isfinite(d)]).tolist()))
-    rad = {g: radius for g in unknown}
-    for _ in range(5):
+    for _ in range(3 if fit_centre else 1):
         idx, r = _wall_points(X, Z, c, groups, n_bins, q, 50 if fit_centre else 20)
         idx = idx[r[idx] > 0.85 * radius]
         gi = groups[idx]
-        free = [g for g in unknown if np.count_nonzero(gi == g) >= 4]
-        for g in unknown:
-            if g not in free:
-                rad[g] = math.nan
-        keep = np.isfinite(d[idx]) | np.isin(gi, free)
-        idx, gi = idx[keep], gi[keep]
-        if idx.size < 5 or (not fit_centre and not free):
+        if not fit_centre or idx.size < 5:
             break
-        use = np.ones(idx.size, bool)
-        for _ in range(10):
-            px, pz, gu, du = X[idx][use], Z[idx][use], gi[use], d[idx][use]
-            wr = np.where(np.isfinite(du), radius - 0.5 * du, 0.0)
-            for g in free:
-                wr = np.where(gu == g, rad[g], wr)
-            dist = np.hypot(px - c[0], pz - c[1])
-            cols = []
-            if fit_centre:
-                cols += [-(px - c[0]) / dist, -(pz - c[1]) / dist]
-            cols += [-(gu == g).astype(float) for g in free]
-            step, *_ = np.linalg.lstsq(np.stack(cols, 1), -(dist - wr), rcond=None)
-            if fit_centre:
-                c = c + step[:2]
-                step = step[2:]
-            for g, sg in zip(free, step, strict=True):
-                rad[g] += sg
-            # Bins where a group's tracers stop short of the wall (the fines keep to the core
-            # over part of the wall) are not wall contacts: drop those well inside the circle.
-            wr_all = np.where(np.isfinite(d[idx]), radius - 0.5 * d[idx], 0.0)
-            for g in free:
-                wr_all = np.where(gi == g, rad[g], wr_all)
-            res = np.hypot(X[idx] - c[0], Z[idx] - c[1]) - wr_all
-            mad = 1.4826 * np.median(np.abs(res[use] - np.median(res[use])))
-            use = res > -max(0.005 * radius, 3.0 * mad)
-            if use.sum() < 5:
-                break
+        known = np.isfinite(d[idx])
+        if known.sum() >= 5:
+            c, _, _ = _circle_gn(
+                X[idx][known], Z[idx][known], c, radius - 0.5 * d[idx][known], False
+            )
+            continue
+        best = None
+        for g in unknown:
+            m = gi == g
+            if m.sum() < 5:
+                continue
+            cg, _, scale = _circle_gn(X[idx][m], Z[idx][m], c, np.full(m.sum(), radius), True)
+            if best is None or scale < best[1]:
+                best = (cg, scale)
+        if best is None:
+            break
+        c = best[0]
+    idx, r = _wall_points(X, Z, c, groups, n_bins, q, 20)
+    idx = idx[r[idx] > 0.85 * radius]
     out = {}
     for g in unknown:
-        dg = 2.0 * (radius - rad[g]) if math.isfinite(rad[g]) else math.nan
+        rg = r[idx[groups[idx] == g]]
+        dg = 2.0 * (radius - float(np.percentile(rg, 90))) if rg.size >= 4 else math.nan
         out[g] = math.nan if not math.isfinite(dg) or dg > 0.15 * radius else max(dg, 0.0)
     return (float(c[0]), float(c[1])), out
 

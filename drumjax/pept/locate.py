@@ -361,7 +361,10 @@ def run_locate(
         lors = read_lors(lors_path, time_unit, length_unit)
     else:
         raise LoRError(f"--format {fmt!r}: must be 'adac' or '3d'")
-    check_locate_options(lors.shape[0], n_tracers, sample_size, overlap, fopt, removal_radius)
+    try:
+        check_locate_options(lors.shape[0], n_tracers, sample_size, overlap, fopt, removal_radius)
+    except LoRError as exc:
+        raise LoRError(f"{lors_path}: {exc}") from None
     if progress:
         progress(f"locating {n_tracers} tracer(s) in {lors.shape[0]} LoRs ...")
     pts = locate_tracers(lors, n_tracers, sample_size, overlap, fopt, removal_radius)

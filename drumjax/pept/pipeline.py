@@ -213,7 +213,7 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
     arrays.update(occ)
     prof = profile_statistics(bed, a)
     growth = check_block_length(bed, a, prof)
-    tables["velocity_profiles"] = velocity_profile_table(prof, L, a, named=bool(bed.masks))
+    tables["velocity_profiles"] = velocity_profile_table(prof, L, a, tuple(bed.masks))
     depths = layer_depth_table(bed, prof, a)
     tables["layer_depths"] = depths
     arrays["pooled_profiles"] = prof["all"]

@@ -26,7 +26,9 @@ __all__ = [
 SPECIES = ("small", "large")
 
 #: How far two runs' frames may differ before a warning: relative ω, ξ (deg), centre (× R).
-FRAME_TOLERANCE = {"omega": 0.02, "repose_angle_deg": 1.0, "centre_over_R": 0.02}
+#: ξ is loose because a record of one species sees the bed's upper edge through that
+#: species alone (fines-only records of the shared DEM run read ξ 2.6° lower than coarse).
+FRAME_TOLERANCE = {"omega": 0.02, "repose_angle_deg": 3.0, "centre_over_R": 0.02}
 
 
 @dataclass(frozen=True)
@@ -45,15 +47,15 @@ def merge_runs(trs, names) -> Records:
     """One trajectory set from the runs ``trs`` (each sorted by tracer and time): ids that
     clash with an earlier run's are shifted past them, so that no two runs share a tracer."""
     trs = list(trs)
-    parts, runs, renamed, top = [], [], {}, None
+    parts, runs, renamed = [], [], {}
+    used = np.zeros(0, np.int64)
     for k, tr in enumerate(trs):
         ids = tr.tracer
-        if top is not None and ids.size and np.isin(tr.tracer_ids, used).any():
-            shift = int(top - ids.min() + 1)
+        if ids.size and used.size and np.isin(tr.tracer_ids, used).any():
+            shift = int(used.max() - ids.min() + 1)
             ids = ids + shift
             renamed[names[k]] = shift
-        used = ids if top is None else np.union1d(used, np.unique(ids))
-        top = int(ids.max()) if top is None else max(top, int(ids.max()))
+        used = np.union1d(used, np.unique(ids))
         parts.append(Trajectories(tr.t, tr.pos, ids, tr.diameter, tr.error, tr.sources))
         runs.append(np.full(len(tr), k, np.int64))
     if len(parts) == 1:

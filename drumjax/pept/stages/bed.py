@@ -129,6 +129,13 @@ def _diameter_notes(frames, runs, sources, groups, run, named) -> tuple[list, li
     return out, warnings
 
 
+def _poor_wall(best_scale: float, radius: float) -> float:
+    """The wall scale (m) beyond which a run pins the centre too poorly to keep its own: three
+    times the best run's, and at least 0.002 R (records of one drum share its location
+    noise, so only a run that seldom touches the wall goes beyond)."""
+    return max(3.0 * best_scale, 0.002 * radius)
+
+
 def _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec):
     """The drum frame of each run, and the frame the stages share: the run's own with one
     run; with several, ξ, fill and ω measured from all runs together, each run moved onto the
@@ -136,11 +143,16 @@ def _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec):
     args = (dr["radius_m"], dr["axis"], dr["vertical"], centre)
     if len(rec.names) == 1:
         f = estimate_frame(
-            tr.pos, vel, w, *args, tracer_diameter=diam, bed_weight=bed_weight,
+            tr.pos,
+            vel,
+            w,
+            *args,
+            tracer_diameter=diam,
+            bed_weight=bed_weight,
             diameter_groups=groups,
         )
-        return f, [f], np.zeros(len(tr), int)
-    frames = []
+        return f, [f], {}
+    frames, borrowed = [], {}
     for k in range(len(rec.names)):
         m = rec.run == k
         frames.append(
@@ -148,6 +160,24 @@ def _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec):
                 tr.pos[m], vel[m], w[m], *args, tracer_diameter=diam[m], diameter_groups=groups[m]
             )
         )
+    scales = [f.wall_scale for f in frames]
+    best = int(np.argmin(scales))
+    for k, f in enumerate(frames):
+        if centre is None and k != best and f.wall_scale > _poor_wall(scales[best], f.radius):
+            # Too few wall contacts to pin a centre: take the run that pins it best.
+            m = rec.run == k
+            frames[k] = estimate_frame(
+                tr.pos[m],
+                vel[m],
+                w[m],
+                dr["radius_m"],
+                dr["axis"],
+                dr["vertical"],
+                frames[best].centre,
+                tracer_diameter=diam[m],
+                diameter_groups=groups[m],
+            )
+            borrowed[k] = (best, f.wall_scale)
     d_all = np.array(diam)
     for k, f in enumerate(frames):
         for g, dg in f.inferred_diameters:
@@ -159,13 +189,20 @@ def _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec):
         pos[m, f.ix] += c0[0] - f.centre[0]
         pos[m, f.iz] += c0[1] - f.centre[1]
     pooled = estimate_frame(
-        pos, vel, w, dr["radius_m"], dr["axis"], dr["vertical"], c0, tracer_diameter=d_all,
+        pos,
+        vel,
+        w,
+        dr["radius_m"],
+        dr["axis"],
+        dr["vertical"],
+        c0,
+        tracer_diameter=d_all,
         bed_weight=bed_weight,
     )
     pooled = dataclasses.replace(
         pooled, inferred_diameters=tuple(p for f in frames for p in f.inferred_diameters)
     )
-    return pooled, frames, rec.run
+    return pooled, frames, borrowed
 
 
 def _overrides(frame: DrumFrame, dr: dict) -> DrumFrame:
@@ -188,8 +225,7 @@ def _run_summary(rec, runs, frames, k, diam_note, masks) -> dict:
     return {
         "name": runs[k]["name"],
         "files": list(runs[k]["files"]),
-        "species": runs[k]["species"]
-        or ("mixed" if len(masks) == 2 else next(iter(masks), None)),
+        "species": runs[k]["species"] or ("mixed" if len(masks) == 2 else next(iter(masks), None)),
         "n_locations": int(m.sum()),
         "n_tracers": int(np.unique(rec.tr.tracer[m]).size),
         "tracer_id_offset": rec.renamed.get(runs[k]["name"], 0),
@@ -239,8 +275,12 @@ def prepare(data, cfg: dict) -> Bed:
     checks.check_extent(tr, dr["radius_m"], axis, vertical, d.get("length_unit", "m"))
     checks.check_centre(tr, dr["radius_m"], centre, axis, vertical)
     masks = species_masks(rec, runs, sp)
-    if sp["small_ids"] is not None or sp["split_diameter_m"] is not None:
+    notes, warnings = ([words] if words else []), []
+    if sp["small_ids"] is not None:
         checks.check_species(masks, sp)
+    elif sp["split_diameter_m"] is not None:
+        masks, said = checks.one_species_of_split(masks, sp)
+        warnings += said
     code = np.where(masks["small"], 0, 1) if "small" in masks else np.ones(len(tr), int)
     ok = steps_ok(tr, gap)
     seg = segments(tr, gap, ok)
@@ -249,11 +289,16 @@ def prepare(data, cfg: dict) -> Bed:
     diam, sources = known_diameters(rec, runs)
     groups = rec.run * 2 + code
     bed_weight = species_bed_weights(w, masks, sp["fines_fraction"]) if len(masks) == 2 else w
-    frame, frames, _ = _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec)
+    frame, frames, borrowed = _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec)
     frame = _overrides(frame, dr)
-    notes, warnings = ([words] if words else []), []
     diam_notes, dwarn = _diameter_notes(frames, runs, sources, groups, rec.run, bool(masks))
     warnings += dwarn
+    for k, (b, n) in borrowed.items():
+        notes.append(
+            f"run {names[k]!r}: its outermost locations scatter {1e3 * n:.2f} mm about the "
+            f"wall circle (its tracers seldom reach the wall), too much to pin the drum centre; "
+            f"it takes run {names[b]!r}'s"
+        )
     if len(runs) > 1:
         warnings += frame_disagreements(frames, names)
     period = 2.0 * math.pi / frame.omega
@@ -291,7 +336,13 @@ def prepare(data, cfg: dict) -> Bed:
         (axis, vertical),
         notes,
         rec.run,
-        [_run_summary(rec, runs, frames, k, diam_notes[k], masks) for k in range(len(runs))],
+        [
+            {
+                **_run_summary(rec, runs, frames, k, diam_notes[k], masks),
+                "centre_from": names[borrowed[k][0]] if k in borrowed else names[k],
+            }
+            for k in range(len(runs))
+        ],
     )
 
 

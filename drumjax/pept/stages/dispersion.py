@@ -29,9 +29,7 @@ def dispersion_table(bed: Bed, a: dict):
         tau = (tau[0], max(tau[1], 1.5 * tau[0]))
     disp = dispersion.dispersion_per_tracer(tr.t, bed.z, tr.tracer, tau[0], tau[1])
     first = {int(t): i for t, i in zip(*np.unique(tr.tracer, return_index=True), strict=True)}
-    species_of = {
-        t: next(name for name, m in bed.groups.items() if m[first[t]]) for t in disp
-    }
+    species_of = {t: next(name for name, m in bed.groups.items() if m[first[t]]) for t in disp}
     table = pd.DataFrame(
         {
             "tracer_id": list(disp),

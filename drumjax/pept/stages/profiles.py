@@ -88,19 +88,23 @@ def check_block_length(bed: Bed, a: dict, prof: dict) -> float | None:
     return ratio
 
 
-def velocity_profile_table(prof: dict, L: float, a: dict, named: bool = True) -> pd.DataFrame:
-    """The velocity-profile table: bins with at least ``min_visits`` visits, per group.
-    ``named``: False when the data hold one species nobody named (its small-tracer fraction
-    is then unknown, NaN)."""
+def velocity_profile_table(
+    prof: dict, L: float, a: dict, species=("small", "large")
+) -> pd.DataFrame:
+    """The velocity-profile table: bins with at least ``min_visits`` visits, per species
+    present (``species``) and pooled. With no species named, the pooled rows' small-tracer
+    fraction is unknown (NaN)."""
     pos_s = np.asarray(a["profile_positions"], float)
     hw, dy = a["profile_half_width"], a["profile_dy_m"]
     with np.errstate(invalid="ignore", divide="ignore"):
         small = prof["small"]["time"] / prof["all"]["time"]
-    if not named:
+    if not species:
         small = np.full_like(small, np.nan)
     share = {"small": np.ones_like(small), "large": np.zeros_like(small), "all": small}
     parts = []
     for g, o in prof.items():
+        if g != "all" and g not in species:
+            continue
         k, j = np.nonzero(o["visits"] >= a["min_visits"])
         parts.append(
             pd.DataFrame(
