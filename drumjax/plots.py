@@ -357,6 +357,35 @@ def plot_axial_occupancy(edges, occupancy: dict, ax=None):
     return ax
 
 
+def plot_bed_visits(v: dict, ax=None):
+    """Visits per bed-frame cell (x/2L × y/H_w), the cells with fewer than ``min_visits``
+    hatched: where the record is too short to use. Returns ax."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
+    counts = np.asarray(v["visits"], float)
+    m = ax.pcolormesh(v["s_edges"], v["eta_edges"], np.ma.masked_equal(counts, 0).T, cmap="viridis")
+    low = counts < v["min_visits"]
+    s, e = v["s_edges"], v["eta_edges"]
+    for i, j in zip(*np.nonzero(low), strict=True):
+        ax.add_patch(
+            plt.Rectangle(
+                (s[i], e[j]),
+                s[i + 1] - s[i],
+                e[j + 1] - e[j],
+                fill=False,
+                hatch="xx",
+                ec="0.4",
+                lw=0,
+            )
+        )
+    ax.invert_yaxis()
+    ax.set_xlabel("x / 2L")
+    ax.set_ylabel("y / H_w (depth)")
+    ax.set_title(f"visits per cell (hatched: fewer than {v['min_visits']}, not used)")
+    ax.figure.colorbar(m, ax=ax, label="visits")
+    return ax
+
+
 _SPECIES_COLOURS = {"small": "C0", "large": "C1", "all": "C2"}
 
 

@@ -11,9 +11,10 @@ bounds the code enforces.
 
 from __future__ import annotations
 
+import copy
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .closures import DIFFUSIONS, M_OVER_N, PERCOLATIONS
@@ -265,6 +266,10 @@ def _check_value(where: str, key: str, spec: Key, value):
         if spec.high is not None and (value >= spec.high if spec.open_high else value > spec.high):
             fail(f"must be {'<' if spec.open_high else '<='} {spec.high}")
         return value
+    if spec.kind == "number_or_auto":
+        if value == "auto":
+            return value
+        return _check_value(where, key, replace(spec, kind="number"), value)
     if spec.kind == "integer":
         if isinstance(value, bool) or not isinstance(value, int):
             fail("expected an integer")
@@ -526,7 +531,14 @@ ANALYSIS_SCHEMA = {
         "id_column": Key("string", default="", doc="tracer id column ('' = one tracer per file)"),
         "diameter_column": Key("string", default="", doc="tracer diameter column (same unit)"),
         "error_column": Key("string", default="", doc="location error column (same unit)"),
-        "t_start_s": Key("number", default=0.0, low=0.0, open_low=False, doc="discard before"),
+        "t_start_s": Key(
+            "number_or_auto",
+            default=0.0,
+            low=0.0,
+            open_low=False,
+            doc="discard before (s); 'auto': the end of the start-up transient, found from the "
+            "drift of the segregation and the surface flow",
+        ),
         "t_end_s": Key("number", low=0.0, doc="discard after (s); optional"),
         "max_gap_s": Key("number", default=0.05, low=0.0, doc="longer steps are gaps (s)"),
     },
@@ -610,6 +622,19 @@ ANALYSIS_SCHEMA = {
             "records with 8 or more tracers, else blocks of 5 revolutions",
         ),
         "bootstrap_seed": Key("integer", default=0, low=0, open_low=False, doc="random seed"),
+        "stationarity": Key(
+            "bool",
+            default=True,
+            doc="compare the record's halves (summary stationarity) and estimate the record "
+            "length needed (summary precision)",
+        ),
+        "target_rel_error": Key(
+            "number",
+            default=0.05,
+            low=0.0,
+            high=1.0,
+            doc="relative error the precision estimate aims at",
+        ),
     },
 }
 
@@ -771,6 +796,7 @@ def _check_species_rule(source: str, cfg: dict) -> None:
 
 _JSON_TYPES = {
     "number": {"type": "number"},
+    "number_or_auto": {"oneOf": [{"type": "number"}, {"const": "auto"}]},
     "integer": {"type": "integer"},
     "bool": {"type": "boolean"},
     "string": {"type": "string"},
@@ -780,7 +806,7 @@ _JSON_TYPES = {
 
 
 def _json_key(k: Key) -> dict:
-    out = dict(_JSON_TYPES[k.kind])
+    out = copy.deepcopy(_JSON_TYPES[k.kind])
     if k.doc:
         out["description"] = k.doc
     if k.default is not None:
@@ -793,11 +819,12 @@ def _json_key(k: Key) -> dict:
             out["minimum"] = k.low
         if k.high is not None:
             out["maximum"] = k.high
-    elif k.kind == "number":
+    elif k.kind in ("number", "number_or_auto"):
+        num = out if k.kind == "number" else out["oneOf"][0]
         if k.low is not None:
-            out["exclusiveMinimum" if k.open_low else "minimum"] = k.low
+            num["exclusiveMinimum" if k.open_low else "minimum"] = k.low
         if k.high is not None:
-            out["exclusiveMaximum" if k.open_high else "maximum"] = k.high
+            num["exclusiveMaximum" if k.open_high else "maximum"] = k.high
     return out
 
 

@@ -338,3 +338,62 @@ def test_too_few_lors_names_the_file(tmp_path, capsys):
     rc = main(["locate", str(f), "--format", "3d", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and "few.csv: only 100 LoRs, fewer than one sample" in err
+
+
+SHARED_14 = ROOT.parent / "shared" / "data" / "dem_drum_14p87rpm" / "tracers.csv"
+
+
+def _analysed(tmp_path, df, t_start="8.0", extra=""):
+    df.to_csv(tmp_path / "r.csv", index=False)
+    cfg = load_analysis_config(
+        _write(
+            tmp_path / "r.toml",
+            f'[data]\nfiles = ["r.csv"]\nid_column = "tracer_id"\ndiameter_column = "diameter"\n'
+            f"t_start_s = {t_start}\n{extra}{DRUM}[species]\nsplit_diameter_m = 2.25e-3\n"
+            f"fines_fraction = 0.2\n{ANALYSIS}",
+        )
+    )
+    return analyse(read_data(cfg), cfg).summary
+
+
+def test_a_slow_start_is_flagged_and_auto_trims_it(tmp_path, dem):
+    # The drum turns 1.3 times slower until t = 14 s (t' = 16.4 s), then as recorded.
+    df = dem[dem.t >= 6.0].copy()
+    slow = df.t < 14.0
+    df.loc[slow, "t"] = 6.0 + 1.3 * (df.loc[slow, "t"] - 6.0)
+    df.loc[~slow, "t"] += 0.3 * 8.0
+    df = df.sort_values(["tracer_id", "t"])
+    s = _analysed(tmp_path, df, t_start="6.0", extra="max_gap_s = 0.1\n")
+    st = s["stationarity"]
+    assert st["surface_velocity_m_s"]["max_abs_z"] > 3
+    assert any("not steady in surface_velocity_m_s" in w for w in s["warnings"])
+    auto = _analysed(tmp_path, df, t_start='"auto"', extra="max_gap_s = 0.1\n")
+    found = auto["transient"]["t_start_s"]
+    assert 16.4 <= found <= 16.4 + 2 * auto["transient"]["period_s"]
+    assert auto["stationarity"]["surface_velocity_m_s"]["max_abs_z"] < 3
+    assert any("t_start_s = 'auto'" in n for n in auto["notes"])
+
+
+@pytest.mark.skipif(not SHARED_14.exists(), reason="../shared DEM data not present")
+def test_the_segregation_transient_of_the_dem_run_is_found(tmp_path):
+    df = pd.read_csv(SHARED_14)
+    s = _analysed(tmp_path, df, t_start="0.0")
+    assert s["stationarity"]["concentration"]["max_abs_z"] > 3
+    auto = _analysed(tmp_path, df, t_start='"auto"')
+    # Segregation builds over the first revolutions (the run's README: 2, 8 s, is safe).
+    assert 4.0 <= auto["transient"]["t_start_s"] <= 12.0
+    assert auto["stationarity"]["concentration"]["max_abs_z"] < 3
+
+
+def test_the_precision_estimate_predicts_a_shorter_records_error(tmp_path, dem):
+    full = _analysed(tmp_path, dem)
+    quarter = _analysed(tmp_path, dem[dem.t < 8.0 + 34.0 / 4])
+    # δ's error is floored by the depth bins, not by counting: it is left out here.
+    for key in ("surface_velocity_m_s", "concentration"):
+        f, q = full["precision"][key], quarter["precision"][key]
+        predicted = f["rel_err"] * math.sqrt(f["record_now_s"] / q["record_now_s"])
+        assert 0.6 < q["rel_err"] / predicted < 1.6, (key, q["rel_err"], predicted)
+        # The record it asks for gives the target at err ∝ T^-1/2.
+        assert f["rel_err"] * math.sqrt(
+            f["record_now_s"] / f["record_s_for_target"]
+        ) == pytest.approx(f["target_rel_error"])

@@ -203,7 +203,12 @@ def estimate_frame(
             "trajectories long enough for [analysis] velocity_window, and [data] max_gap_s "
             "longer than the time step?)"
         )
-    Om, c, _ = fit_rigid_rotation(X[ok], Z[ok], vel[ok, ix], vel[ok, iz], time_weight[ok], centre)
+    if centre is None:
+        _, c, _ = fit_rigid_rotation(X[ok], Z[ok], vel[ok, ix], vel[ok, iz], time_weight[ok])
+    else:
+        # ω is measured along the wall below; with the centre given, nothing else needs the
+        # (costly, robust) rigid fit.
+        c = tuple(centre)
     given = np.broadcast_to(np.asarray(tracer_diameter, float), X.shape)
     groups = np.zeros(X.shape, int) if diameter_groups is None else np.asarray(diameter_groups)
     d_loc, inferred = np.where(np.isfinite(given), given, 0.0), ()

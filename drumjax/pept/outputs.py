@@ -38,6 +38,7 @@ FIGURE_STEMS = (
     "surface_velocity",
     "axial_occupancy",
     "msd",
+    "visits",
 )
 #: Every file ``analyse`` writes (figures in the default png format).
 OUTPUT_FILES = (
@@ -122,6 +123,7 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
         "msd": plots.plot_msd(
             result.arrays["msd"], species_of, msd_curves(result.arrays["msd"], species_of)
         ).figure,
+        "visits": plots.plot_bed_visits(result.arrays["bed_visits"]).figure,
     }
     assert tuple(figs) == FIGURE_STEMS
     run = Path(cfg["source"]).stem if cfg.get("source") else "analysis"

@@ -35,12 +35,19 @@ from .stages.bed import (
 from .stages.concentration import N_ETA, concentration_table
 from .stages.dispersion import dispersion_table
 from .stages.layer import THRESHOLD_SCAN, layer_depth_table
-from .stages.occupancy import occupancy_table, velocity_field_table
+from .stages.occupancy import bed_visits, occupancy_table, velocity_field_table
 from .stages.profiles import (
     check_block_length,
     depth_edges,
     profile_statistics,
     velocity_profile_table,
+)
+from .stages.stationarity import (
+    frame_headline,
+    headline_of,
+    precision,
+    stationarity,
+    transient_end,
 )
 from .stages.surface import surface_velocity_table
 from .stages.turnover import turnover_summary
@@ -200,10 +207,53 @@ def _concentration_note(bed) -> str:
     )
 
 
+def _prepare(tr, cfg: dict):
+    """The :class:`Bed`, after the start-up transient where ``t_start_s = "auto"`` (found on
+    the whole record, then cut): (bed, what was found or None)."""
+    if cfg["data"]["t_start_s"] != "auto":
+        return prepare(tr, cfg), None
+    whole = {**cfg, "data": {**cfg["data"], "t_start_s": 0.0}}
+    found = transient_end(prepare(tr, whole), cfg["analysis"])
+    cut = {**cfg, "data": {**cfg["data"], "t_start_s": found["t_start_s"]}}
+    bed = prepare(tr, cut)
+    bed.notes.append(
+        f"t_start_s = 'auto': the start-up transient ends after {found['revolution']} "
+        f"revolution(s), at t = {found['t_start_s']:.4g} s; the record is analysed from there"
+    )
+    return bed, found
+
+
+def _record_checks(bed, a: dict, fines, tables: dict, dz: dict) -> dict:
+    """summary["stationarity"] and summary["precision"] (empty with [analysis] stationarity
+    = false), warnings into the bed's."""
+    if not a.get("stationarity", True):
+        return {}
+    full = headline_of(
+        tables["layer_depths"],
+        tables["surface_velocity"],
+        tables.get("concentration_profiles"),
+        dz,
+    )
+    full.update(frame_headline(bed, np.ones(len(bed.tr), bool)))
+    stat, parts, warnings = stationarity(bed, a, fines)
+    bed.warnings.extend(warnings)
+    duration = float(np.mean([np.ptp(bed.tr.t[bed.run == k]) for k in np.unique(bed.run)]))
+    target = a.get("target_rel_error", 0.05)
+    prec = precision(full, parts, duration, target, int(bed.tr.tracer_ids.size))
+    short = [k for k, v in prec.items() if not v["enough"]]
+    if short:
+        bed.warnings.append(
+            f"a relative error of {100 * target:g} % ([analysis] "
+            f"target_rel_error) needs a longer record for {', '.join(short)}: see summary "
+            "precision"
+        )
+    return {"stationarity": stat, "precision": prec}
+
+
 def _analyse(tr, cfg: dict) -> AnalysisResult:
     dr, a = cfg["drum"], cfg["analysis"]
     sp = cfg.get("species") or {}
-    bed = prepare(tr, cfg)
+    bed, transient = _prepare(tr, cfg)
     frame, L = bed.frame, bed.half_chord
     tables, arrays = {}, {}
     tables["occupancy_lab"], occ = occupancy_table(bed, a, cfg["data"]["max_gap_s"])
@@ -222,6 +272,8 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
         tables["concentration_profiles"] = concentration_table(bed, a, sp["fines_fraction"])
     tables["dispersion"], dz, arrays["msd"], tau = dispersion_table(bed, a)
     turnover = turnover_summary(bed, depths, a, sp.get("fines_fraction"))
+    checks = _record_checks(bed, a, sp.get("fines_fraction"), tables, dz)
+    arrays["bed_visits"] = bed_visits(bed, a)
     r = bed.resampler
     summary = {
         "omega_rad_s": frame.omega,
@@ -258,6 +310,8 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
         "species": sorted(bed.masks) or None,
         "concentration": _concentration_note(bed),
         "runs": bed.runs,
+        "transient": transient,
+        **checks,
         "notes": bed.notes,
         "warnings": bed.warnings,
     }

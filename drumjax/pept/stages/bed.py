@@ -51,6 +51,7 @@ class Bed:
     notes: list = field(default_factory=list)
     run: np.ndarray | None = None
     runs: list = field(default_factory=list)
+    diameter: np.ndarray | None = None
 
     @property
     def geometry(self):
@@ -64,6 +65,28 @@ class Bed:
     def records_resampled(self) -> bool:
         """True when the bootstrap units are whole tracer records."""
         return self.resampler is not None and self.resampler.n_units == self.tr.tracer_ids.size
+
+    def subset(self, mask, a: dict) -> Bed:
+        """The bed restricted to the locations ``mask`` (a part of the record, in the same
+        frame), with its own bootstrap units; warnings go to a list of its own."""
+        m = np.asarray(mask, bool)
+        cut = {
+            f.name: getattr(self, f.name)[m]
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), np.ndarray)
+            and getattr(self, f.name).shape[:1] == m.shape
+        }
+        tr = self.tr.select(m)
+        own = []
+        period = 2.0 * math.pi / self.frame.omega
+        return dataclasses.replace(
+            self,
+            **cut,
+            tr=tr,
+            masks={k: v[m] for k, v in self.masks.items()},
+            resampler=_resampler(tr, a, period, own),
+            warnings=own,
+        )
 
     @property
     def two_species(self) -> bool:
@@ -343,7 +366,18 @@ def prepare(data, cfg: dict) -> Bed:
             }
             for k in range(len(runs))
         ],
+        _final_diameters(diam, frames, groups, rec.run),
     )
+
+
+def _final_diameters(diam, frames, groups, run) -> np.ndarray:
+    """Per location, the diameter the frame used: given, or inferred (0 where neither)."""
+    d = np.array(diam, float)
+    for k, f in enumerate(frames):
+        for g, dg in f.inferred_diameters:
+            sel = ~np.isfinite(d) & (run == k) & (groups == g)
+            d[sel] = dg if math.isfinite(dg) else 0.0
+    return np.nan_to_num(d)
 
 
 def _resampler(tr: Trajectories, a: dict, period: float, warnings: list) -> Resampler | None:

@@ -92,3 +92,21 @@ def velocity_field_table(bed: Bed, flat_lab, centres):
             "visits": st["visits"],
         }
     )
+
+
+def bed_visits(bed: Bed, a: dict) -> dict:
+    """Visits per bed-frame cell (20 bins of x/2L × 10 of y/H_w), all tracers, and the count
+    below which a cell is not used (``[analysis] min_visits``): the data-sufficiency map."""
+    L = bed.half_chord
+    Hw = np.maximum(np.asarray(bed.geometry.bed_depth(np.clip(bed.x, 0.0, 2 * L))), 1e-9)
+    s_edges, eta_edges = np.linspace(0.0, 1.0, 21), np.linspace(0.0, 1.0, 11)
+    flat = fields.flat_bins(bed.s, s_edges, bed.y / Hw, eta_edges)
+    new = fields.visits(flat, bed.tr.tracer, bed.seg)
+    ok = new & (flat >= 0)
+    counts = np.bincount(flat[ok], minlength=200).astype(float).reshape(20, 10)
+    return {
+        "s_edges": s_edges,
+        "eta_edges": eta_edges,
+        "visits": counts,
+        "min_visits": a["min_visits"],
+    }
