@@ -311,6 +311,7 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
         "concentration": _concentration_note(bed),
         "runs": bed.runs,
         "transient": transient,
+        "quality": bed.quality,
         **checks,
         "notes": bed.notes,
         "warnings": bed.warnings,

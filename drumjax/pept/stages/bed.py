@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import checks, fields
+from .. import checks, fields, quality
 from ..bootstrap import Resampler, replicate_spread
 from ..frame import DrumFrame, estimate_frame, species_bed_weights
 from ..records import SPECIES, frame_disagreements, known_diameters, merge_runs, species_masks
@@ -52,6 +52,7 @@ class Bed:
     run: np.ndarray | None = None
     runs: list = field(default_factory=list)
     diameter: np.ndarray | None = None
+    quality: dict = field(default_factory=dict)
 
     @property
     def geometry(self):
@@ -290,7 +291,10 @@ def prepare(data, cfg: dict) -> Bed:
     rec = merge_runs(
         [_window(t, d, n, len(runs) > 1) for t, n in zip(trs, names, strict=True)], names
     )
-    tr, gap = rec.tr, d["max_gap_s"]
+    gap = d["max_gap_s"]
+    keep, outliers = quality.drop_outliers(rec.tr, gap)
+    rec = dataclasses.replace(rec, tr=rec.tr.select(keep), run=rec.run[keep])
+    tr = rec.tr
     centre = None if dr["centre_m"] is None else tuple(dr["centre_m"])
     checks.check_time_steps(tr, gap, d.get("time_unit", "s"))
     axis, vertical, words = _axes(tr, dr, gap)
@@ -334,6 +338,7 @@ def prepare(data, cfg: dict) -> Bed:
                 f"measured ω = {frame.omega:.4f} rad/s differs from the stated "
                 f"{dr['rpm']} rpm ({stated:.4f} rad/s) by {100 * rel:.1f} %"
             )
+    flags = _quality(tr, frame, vel, gap, outliers, warnings)
     x, y, z = np.empty(len(tr)), np.empty(len(tr)), np.empty(len(tr))
     for k, f in enumerate(frames):
         m = rec.run == k
@@ -367,7 +372,34 @@ def prepare(data, cfg: dict) -> Bed:
             for k in range(len(runs))
         ],
         _final_diameters(diam, frames, groups, rec.run),
+        flags,
     )
+
+
+def _quality(tr, frame, vel, gap, outliers, warnings) -> dict:
+    """summary["quality"]: the outliers dropped, stuck tracers and swapped labels, each said
+    in a warning too."""
+    X, Z = frame.plane(tr.pos)
+    speed = np.hypot(vel[:, frame.ix], vel[:, frame.iz])
+    stuck = quality.stuck_tracers(tr, X, Z, speed, frame.omega, frame.radius, frame.sense)
+    thr = outliers["threshold_m_s"]
+    swaps = [] if thr is None else quality.swapped_labels(tr, gap, thr)
+    if outliers["dropped"]:
+        warnings.append(
+            f"{outliers['dropped']} location(s) dropped as outliers: the tracer jumped there and "
+            f"back faster than {thr:.3g} m/s ({quality.JUMP_FACTOR:g}× the median step speed)"
+        )
+    for s in stuck[:5]:
+        warnings.append(
+            f"tracer {s['tracer']} {s['what']} for {s['duration_s']:.3g} s from t = "
+            f"{s['t_s']:.4g} s: a stuck tracer? (its locations are kept; see summary quality)"
+        )
+    for s in swaps[:5]:
+        warnings.append(
+            f"tracers {s['tracers'][0]} and {s['tracers'][1]} jump onto each other's track at "
+            f"t = {s['t_s']:.4g} s: labels swapped by the tracker?"
+        )
+    return {"outliers": outliers, "stuck": stuck, "swapped_labels": swaps}
 
 
 def _final_diameters(diam, frames, groups, run) -> np.ndarray:
