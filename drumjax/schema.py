@@ -595,6 +595,12 @@ ANALYSIS_SCHEMA = {
             high=1.0,
             doc="relative departure from rigid rotation",
         ),
+        "delta_at_centre": Key(
+            "bool",
+            default=True,
+            doc="read δ from u(y) at each station's centre (a local linear fit in x across the "
+            "band); false: from the band average, biased deep where δ changes fast",
+        ),
         "surface_layer_m": Key("number", default=0.004, low=0.0, doc="depth of the u_s layer (m)"),
         "dz_tau_min_s": Key(
             "number", low=0.0, doc="shortest MSD lag (s); default one drum revolution"

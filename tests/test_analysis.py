@@ -692,3 +692,36 @@ def test_counting_error_of_a_cell_one_species_never_visited_is_not_zero():
     assert e[1] > 0.2
     # Many large visits and no fines: C = 0 with a small, non-zero error.
     assert 0 < e[2] < 0.01
+
+
+def test_delta_at_the_chord_ends_is_read_at_the_station_not_over_the_band(model):
+    """δ(x) falls steeply to the chord ends; a band's average profile reads it deep there.
+    The local fit in x reads it at the station: checked against the model's δ."""
+    import copy
+
+    p = synth.uniform_bed_points(model, 300, seed=1)
+    t, x, y, z = synth.simulate_bed(
+        model, p[:, 0], p[:, 1], 6.0, 0.002, percolate=False, save_every=5
+    )
+    tr = synth.to_lab(model, t, x, y, z, sense=1, centre=(0.0, 0.0))
+    stations = (0.1, 0.5, 0.9)
+    cfg = copy.deepcopy(SYNTH_CFG)
+    cfg["analysis"].update(
+        profile_positions=list(stations),
+        profile_half_width=0.08,
+        profile_dy_m=0.002,
+        bootstrap_replicates=30,
+        stationarity=False,
+    )
+    L2 = 2 * float(model.geometry.half_chord)
+    truth = np.array([float(model.flow.delta(L2 * s)) for s in stations])
+    bias = {}
+    for centre in (True, False):
+        cfg["analysis"]["delta_at_centre"] = centre
+        d = np.array(pipeline.analyse(tr, cfg).summary["delta_m"]["value"])
+        bias[centre] = d / truth - 1
+    ends = [0, 2]
+    assert np.all(bias[False][ends] > 0.15)  # the band average reads δ 15-30 % deep
+    assert np.all(np.abs(bias[True][ends]) < 0.15)
+    assert np.all(np.abs(bias[True][ends]) < 0.5 * bias[False][ends])
+    assert abs(bias[True][1]) < 0.05

@@ -21,6 +21,8 @@ def layer_depth_table(bed: Bed, prof: dict, a: dict) -> pd.DataFrame:
     systematic of δ and Λ from the threshold choice (half the range of δ over the
     configured threshold × 0.5, 1, 2)."""
     pooled = prof["all"]
+    centre = a.get("delta_at_centre", True)
+    u_of, boot_of = ("u_centre", "u_centre_boot") if centre else ("u", "u_boot")
     pos_s = np.asarray(a["profile_positions"], float)
     L, geo, thr = bed.half_chord, bed.geometry, a["delta_threshold"]
     rows = []
@@ -39,14 +41,14 @@ def layer_depth_table(bed: Bed, prof: dict, a: dict) -> pd.DataFrame:
                 Hw,
             )
 
-        dlt, sd, alp, sa = depths(pooled["u"][k])
+        dlt, sd, alp, sa = depths(pooled[u_of][k])
         lam = alp / dlt
         lam_err = abs(lam) * np.hypot(sa / alp, sd / dlt)
-        scan = np.array([depths(pooled["u"][k], f * thr)[0] for f in THRESHOLD_SCAN])
+        scan = np.array([depths(pooled[u_of][k], f * thr)[0] for f in THRESHOLD_SCAN])
         d_sys = 0.5 * float(np.ptp(scan)) if np.all(np.isfinite(scan)) else np.nan
         l_sys = 0.5 * float(np.ptp(alp / scan)) if np.all(np.isfinite(scan)) else np.nan
         if bed.resampler is not None:
-            reps = np.array([depths(ub)[::2] for ub in pooled["u_boot"][:, k]])
+            reps = np.array([depths(ub)[::2] for ub in pooled[boot_of][:, k]])
             sd_b = replicate_spread(reps[:, 0])
             sa_b = replicate_spread(reps[:, 1])
             sl_b = replicate_spread(reps[:, 1] / reps[:, 0])

@@ -23,27 +23,60 @@ def depth_edges(bed: Bed, a: dict):
     return np.arange(0.0, float(bed.geometry.bed_depth(bed.half_chord)) + dy, dy)
 
 
+def _at_centre(means, half_width):
+    """u at the station's centre from a bin's weighted means of (u, v, dx, dx², u dx, dx³,
+    dx⁴, u dx²), dx the offset in x/2L from the centre: the intercept of a local quadratic fit
+    of u in x. A band average misses it where δ changes fast along x (towards the chord ends
+    the bed thins and δ falls, so the band's far side weighs in deeper). Where the visits span
+    too little of the band for a quadratic, a line; for a line, the band mean."""
+    mu, m1, m2, mu1 = means[..., 0], means[..., 2], means[..., 3], means[..., 4]
+    m3, m4, mu2 = means[..., 5], means[..., 6], means[..., 7]
+    var = m2 - m1 * m1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = (mu1 - mu * m1) / var
+    linear = np.where(np.isfinite(slope) & (var > (0.1 * half_width) ** 2), mu - slope * m1, mu)
+    one = np.ones_like(m1)
+    A = np.stack(
+        [np.stack([one, m1, m2], -1), np.stack([m1, m2, m3], -1), np.stack([m2, m3, m4], -1)],
+        -2,
+    )
+    b = np.stack([mu, mu1, mu2], -1)
+    ok = np.isfinite(A).all((-1, -2)) & np.isfinite(b).all(-1) & (var > (0.2 * half_width) ** 2)
+    A = np.where(ok[..., None, None], A, np.eye(3))
+    ok &= np.abs(np.linalg.det(A)) > 1e-12 * half_width**6
+    A = np.where(ok[..., None, None], A, np.eye(3))
+    coef = np.linalg.solve(A, np.where(ok[..., None], b, 0.0)[..., None])[..., 0]
+    return np.where(ok & np.isfinite(coef[..., 0]), coef[..., 0], linear)
+
+
 def profile_statistics(bed: Bed, a: dict) -> dict:
     """u(y), v(y) per station (Fig. 6, 7, 10), per species and pooled: a dict by group of
     (n_s, n_y) arrays ``u``, ``v``, ``u_err``, ``v_err``, ``u_se_visits``, ``u_std``,
-    ``visits``, ``count``, ``time`` (s), ``units``, and the bootstrap replicates ``u_boot``
+    ``visits``, ``count``, ``time`` (s), ``units``, ``u_centre`` (u at the station's centre,
+    :func:`_at_centre`), and the bootstrap replicates ``u_boot``, ``u_centre_boot``
     (B, n_s, n_y)."""
     pos_s = np.asarray(a["profile_positions"], float)
     y_edges = depth_edges(bed, a)
     n_s, n_y = pos_s.size, len(y_edges) - 1
     B = bed.resampler.replicates if bed.resampler is not None else 0
     keys = ("u", "v", "u_err", "v_err", "u_se_visits", "u_std", "visits", "count", "time", "units")
+    keys += ("u_centre",)
     out = {g: {k: np.full((n_s, n_y), np.nan) for k in keys} for g in ("small", "large", "all")}
     for g in out:
         out[g]["u_boot"] = np.full((B, n_s, n_y), np.nan)
+        out[g]["u_centre_boot"] = np.full((B, n_s, n_y), np.nan)
         out[g]["y"] = 0.5 * (y_edges[1:] + y_edges[:-1])
-    for flat, grp in structure.profile_bins(bed.s, bed.y, pos_s, a["profile_half_width"], y_edges):
-        res = species_binned(bed, flat, n_s * n_y, np.stack([bed.u, bed.v], 1))
+    hw = a["profile_half_width"]
+    for flat, grp in structure.profile_bins(bed.s, bed.y, pos_s, hw, y_edges):
+        dx = np.where(flat >= 0, bed.s - pos_s[np.maximum(flat, 0) // n_y], 0.0)
+        values = np.stack([bed.u, bed.v, dx, dx**2, bed.u * dx, dx**3, dx**4, bed.u * dx**2], 1)
+        res = species_binned(bed, flat, n_s * n_y, values)
         for g, st in res.items():
             o = out[g]
             for k in grp:
                 sl = slice(k * n_y, (k + 1) * n_y)
                 o["u"][k], o["v"][k] = st["mean"][sl, 0], st["mean"][sl, 1]
+                o["u_centre"][k] = _at_centre(st["mean"][sl], hw)
                 o["u_err"][k], o["v_err"][k] = binned_error(st, 0)[sl], binned_error(st, 1)[sl]
                 o["u_se_visits"][k] = st["se"][sl, 0]
                 o["u_std"][k] = st["std"][sl, 0]
@@ -51,6 +84,7 @@ def profile_statistics(bed: Bed, a: dict) -> dict:
                 o["time"][k] = st["time"][sl]
                 if "boot" in st:
                     o["u_boot"][:, k] = st["boot"][:, sl, 0]
+                    o["u_centre_boot"][:, k] = _at_centre(st["boot"][:, sl], hw)
                     o["units"][k] = st["units"][sl]
     return out
 
