@@ -77,12 +77,17 @@ def _predict(args, say) -> int:
 def _analyse(args, say) -> int:
     from .pept.outputs import OUTPUT_FILES, write_outputs
     from .pept.pipeline import run_config
+    from .pept.vtk import VTK_FILE, lab_fields, write_image_data
 
-    with _folder(args, "analyse", OUTPUT_FILES) as folder:
+    with _folder(args, "analyse", [*OUTPUT_FILES, VTK_FILE]) as folder:
         say(f"analysing the trajectories of {args.config} ...")
         result, cfg = run_config(args.config)
         say("writing tables and figures ...")
         written = write_outputs(result, cfg, folder.staging, _figures(args))
+        if "vtk" in args.export:
+            f = lab_fields(result, (cfg.get("species") or {}).get("fines_fraction"))
+            write_image_data(folder.staging / VTK_FILE, f["edges_m"], f["fields"])
+            written.append(VTK_FILE)
     s = result.summary
     print(f"wrote {args.out}/: {', '.join(written)}")
     print(f"  omega = {s['omega_rad_s']:.4f} rad/s ({s['rpm_measured']:.3f} rpm, {s['sense']})")
@@ -362,6 +367,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_predict)
     p = sub.add_parser("analyse", help="turn PEPT trajectories into bed-frame fields and profiles")
     p.add_argument("config", help="TOML analysis config")
+    p.add_argument(
+        "--export",
+        choices=("vtk",),
+        action="append",
+        default=[],
+        help="also write the lab-plane fields for ParaView (vtk: fields.vti)",
+    )
     _common(p)
     p.set_defaults(func=_analyse)
     p = sub.add_parser(
