@@ -6,7 +6,13 @@ layer, 100 Hz), and separately the local-polynomial differentiation. Memory: the
 arrays the stages allocate (tracemalloc, which sees NumPy's buffers, in a second run of the
 stages), and that plus the input against the input (t and pos: 32 bytes per location).
 
-Usage: python benchmarks/bench_analysis.py [--n 10000000] [--out FILE]
+With ``--one-tracer-hour``, instead: the whole ``analyse`` (frame, profiles, δ, u_s, D_z,
+turnover, bootstrap, the stationarity and quality checks) on one tracer followed for an hour
+at 1 kHz, 3.6·10⁶ locations: the shipped DEM tracers' 50 Hz records, interpolated to 1 kHz and
+chained end to end (each join a gap), as one lab's one-tracer record. It is held to the
+10⁷-location run's memory (peak RSS over input) and reported with its wall time.
+
+Usage: python benchmarks/bench_analysis.py [--n 10000000] [--one-tracer-hour] [--out FILE]
 """
 
 from __future__ import annotations
@@ -47,12 +53,75 @@ def synthetic(n, n_tracers=40, seed=0):
     return Trajectories(t, pos, ids, np.full(t.size, np.nan), np.full(t.size, np.nan))
 
 
+def one_tracer_hour(duration_s=3600.0, rate_hz=1000.0):
+    """One large tracer's record of ``duration_s`` at ``rate_hz``: the shipped DEM run's
+    large tracers (t >= 8 s) interpolated to the rate and chained, 0.2 s apart."""
+    import pandas as pd
+
+    dem = pd.read_csv(ROOT / "data" / "dem_14p87rpm" / "tracers_50hz.csv")
+    dem = dem[(dem.t >= 8.0) & (dem.diameter > 2.25e-3)]
+    parts, t0 = [], 0.0
+    while t0 < duration_s:
+        for _, d in dem.groupby("tracer_id"):
+            t = np.arange(d.t.iloc[0], d.t.iloc[-1], 1.0 / rate_hz)
+            pos = np.stack([np.interp(t, d.t, d[c]) for c in "xyz"], 1)
+            parts.append((t - t[0] + t0, pos))
+            t0 += t[-1] - t[0] + 0.2
+            if t0 >= duration_s:
+                break
+    t = np.concatenate([p[0] for p in parts])
+    pos = np.concatenate([p[1] for p in parts])
+    n = t.size
+    return Trajectories(t, pos, np.zeros(n, np.int64), np.full(n, np.nan), np.full(n, np.nan))
+
+
+def run_one_tracer_hour(out):
+    from drumjax.pept.pipeline import analyse, config_from_dict
+
+    tr = one_tracer_hour()
+    input_bytes = tr.t.nbytes + tr.pos.nbytes
+    cfg = config_from_dict(
+        {"radius_m": 0.05, "axis": "y", "vertical": "z", "rpm": 14.87},
+        None,
+        {"species": "large", "max_gap_s": 0.01},
+        {"velocity_window": 41},
+    )
+    t0 = time.perf_counter()
+    res = analyse(tr, cfg)
+    wall = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    s = res.summary
+    emit(
+        {
+            "benchmark": "analysis_one_tracer_hour",
+            "n_points": int(len(tr)),
+            "record_s": float(tr.t[-1] - tr.t[0]),
+            "analyse_s": round(wall, 2),
+            "input_bytes": int(input_bytes),
+            "peak_rss_bytes": int(rss),
+            "peak_rss_over_input": round(rss / input_bytes, 2),
+            "omega_rad_s": s["omega_rad_s"],
+            "delta_mid_m": s["delta_m"]["value"][2],
+            "Dz_large_m2_s": s["Dz_m2_s"].get("large", {}).get("value"),
+            "bootstrap_units": s["errors"]["units"],
+            "warnings": len(s["warnings"]),
+        },
+        out,
+    )
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10_000_000)
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_analysis.json"))
+    ap.add_argument("--one-tracer-hour", action="store_true")
+    ap.add_argument("--out")
     ap.add_argument("--pept-python", help="Python of a side environment with pept installed")
     args = ap.parse_args()
+    results = ROOT / "benchmarks" / "results"
+    if args.one_tracer_hour:
+        run_one_tracer_hour(args.out or str(results / "bench_analysis_one_tracer_hour.json"))
+        return
+    args.out = args.out or str(results / "bench_analysis.json")
     tr = synthetic(args.n)
     input_bytes = tr.t.nbytes + tr.pos.nbytes
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024

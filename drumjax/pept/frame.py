@@ -124,6 +124,10 @@ def _rigid_residual(X, Z, vX, vZ, Om, c):
     return np.hypot(vX + Om * (Z - c[1]), vZ - Om * (X - c[0]))
 
 
+#: Locations the Tukey refinement of the rigid fit uses at most (a random subset beyond).
+MAX_REFINE = 400_000
+
+
 def fit_rigid_rotation(X, Z, vX, vZ, weights=None, centre=None, rel_tol=0.15, n_trials=400, seed=0):
     """Robust fit of v = Ω ẑ × (r - c): returns (Ω (rad/s, + ccw), centre (Xc, Zc), inlier
     weights). With ``centre`` given, only Ω is fitted.
@@ -156,6 +160,11 @@ def fit_rigid_rotation(X, Z, vX, vZ, weights=None, centre=None, rel_tol=0.15, n_
     if best is None:
         raise TrajectoryError("rigid-rotation fit failed: no usable pair of locations")
     Om, c = best
+    full = (X, Z, vX, vZ, w0)
+    if X.size > MAX_REFINE:
+        # Three parameters need no more locations than this; an hour at 1 kHz has 3.6e6.
+        keep = rng.choice(X.size, size=MAX_REFINE, replace=False)
+        X, Z, vX, vZ, w0 = X[keep], Z[keep], vX[keep], vZ[keep], w0[keep]
     r = _rigid_residual(X, Z, vX, vZ, Om, c)
     lim = rel_tol * np.maximum(abs(Om) * np.hypot(X - c[0], Z - c[1]), floor)
     inl = r < lim
@@ -165,6 +174,9 @@ def fit_rigid_rotation(X, Z, vX, vZ, weights=None, centre=None, rel_tol=0.15, n_
         Om, c = _solve_rigid(X, Z, vX, vZ, w, centre)
         u = _rigid_residual(X, Z, vX, vZ, Om, c) / (4.685 * scale)
         w = w0 * np.where(u < 1, (1 - u**2) ** 2, 0.0)
+    X, Z, vX, vZ, w0 = full
+    u = _rigid_residual(X, Z, vX, vZ, Om, c) / (4.685 * scale)
+    w = w0 * np.where(u < 1, (1 - u**2) ** 2, 0.0)
     return float(Om), (float(c[0]), float(c[1])), w
 
 

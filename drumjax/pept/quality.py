@@ -62,50 +62,53 @@ def drop_outliers(tr: Trajectories, max_gap: float) -> tuple[np.ndarray, dict]:
     return ~spike, {"dropped": int(spike.sum()), "threshold_m_s": thr, "jumps": jumps}
 
 
+def _runs(mask):
+    """(start, end) index pairs, end inclusive, of the runs of True in ``mask``."""
+    d = np.diff(np.r_[0, mask.astype(np.int8), 0])
+    return np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+
+
 def stuck_tracers(
     tr: Trajectories, X, Z, speed, omega: float, radius: float, sense: int
 ) -> list[dict]:
     """Tracers that stop (speed below 2 % of the wall's, ωR, for longer than a revolution) or
-    turn with the wall (their angle about the centre advances by a full turn without falling
-    back: a free tracer falls back down the surface every revolution). ``X``, ``Z``: positions
-    about the centre (m); ``speed``: per location (m/s, NaN unknown). Each flag gives the
-    tracer, what, when (s) and for how long (s)."""
+    turn with the wall (their angle about the centre climbs a full turn above its lowest
+    value so far: a free tracer falls back down the surface every revolution, so its angle
+    stays within the passive arc). ``X``, ``Z``: positions about the centre (m); ``speed``:
+    per location (m/s, NaN unknown). Each flag gives the tracer, what, when (s) and for how
+    long (s); at most one of each kind per tracer."""
     period = 2.0 * math.pi / omega
     out = []
-    for tid in tr.tracer_ids:
-        idx = np.flatnonzero(tr.tracer == tid)
-        t = tr.t[idx]
-        slow = np.nan_to_num(speed[idx], nan=np.inf) < 0.02 * omega * radius
-        start = None
-        for j in range(idx.size + 1):
-            if j < idx.size and slow[j]:
-                start = j if start is None else start
-                continue
-            if start is not None and t[j - 1] - t[start] > period:
-                out.append(
-                    {
-                        "tracer": int(tid),
-                        "what": "stopped",
-                        "t_s": float(t[start]),
-                        "duration_s": float(t[j - 1] - t[start]),
-                    }
-                )
-            start = None
-        phi = sense * np.unwrap(np.arctan2(Z[idx], X[idx]))
-        low, j0 = phi[0], 0
-        for j in range(1, idx.size):
-            if phi[j] < phi[j - 1] - 0.5 or phi[j] < low:
-                low, j0 = phi[j], j
-            elif phi[j] - low >= 2.0 * math.pi:
-                out.append(
-                    {
-                        "tracer": int(tid),
-                        "what": "turns with the wall",
-                        "t_s": float(t[j0]),
-                        "duration_s": float(t[j] - t[j0]),
-                    }
-                )
-                low, j0 = phi[j], j
+    starts = np.flatnonzero(np.r_[True, tr.tracer[1:] != tr.tracer[:-1]])
+    for a, b in zip(starts, np.r_[starts[1:], len(tr)], strict=True):
+        t, tid = tr.t[a:b], int(tr.tracer[a])
+        slow = np.nan_to_num(speed[a:b], nan=np.inf) < 0.02 * omega * radius
+        lo, hi = _runs(slow)
+        long = np.flatnonzero(t[hi] - t[lo] > period)
+        if long.size:
+            k = long[np.argmax(t[hi[long]] - t[lo[long]])]
+            out.append(
+                {
+                    "tracer": tid,
+                    "what": "stopped",
+                    "t_s": float(t[lo[k]]),
+                    "duration_s": float(t[hi[k]] - t[lo[k]]),
+                }
+            )
+        phi = sense * np.unwrap(np.arctan2(Z[a:b], X[a:b]))
+        climb = phi - np.minimum.accumulate(phi)
+        over = np.flatnonzero(climb >= 2.0 * math.pi)
+        if over.size:
+            j = int(over[0])
+            j0 = int(np.argmin(phi[: j + 1]))
+            out.append(
+                {
+                    "tracer": tid,
+                    "what": "turns with the wall",
+                    "t_s": float(t[j0]),
+                    "duration_s": float(t[j] - t[j0]),
+                }
+            )
     return out
 
 
