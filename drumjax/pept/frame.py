@@ -353,32 +353,46 @@ def _wall_points(X, Z, c, groups, n_bins, q, min_count):
     return idx, r
 
 
-def _circle_gn(px, pz, c, wr, fit_radius, n_iter=10):
+def _envelope(res, groups, floor):
+    """Which points lie on their group's outer envelope: within max(3σ, ``floor``) of the
+    group's 90th-percentile residual, σ the robust scale of its upper half. Bins where a group
+    stops short of the wall (the fines' core) fall well inside and are left out."""
+    keep = np.zeros(res.size, bool)
+    for g in np.unique(groups):
+        m = groups == g
+        r = res[m]
+        top = r[r >= np.median(r)]
+        sigma = 1.4826 * float(np.median(np.abs(top - np.median(top))))
+        keep[m] = r > np.percentile(r, 90) - max(3.0 * sigma, floor)
+    return keep
+
+
+def _circle_gn(px, pz, c, wr, fit_radius, groups=None, n_iter=10):
     """Gauss-Newton for a circle through points (px, pz) at radii ``wr`` about ``c``: the
-    centre, and with ``fit_radius`` one common radius too. Points well inside the circle
-    (bins where the tracers stop short of the wall) are dropped as it goes. Returns (centre,
-    radius or None, robust scale of the kept residuals)."""
+    centre, and with ``fit_radius`` one common radius too, over the points on their group's
+    outer envelope (:func:`_envelope`, re-selected as the fit moves). Returns (centre, radius
+    or None, robust scale of the kept residuals)."""
     c, r = np.asarray(c, float), float(np.mean(wr)) if fit_radius else None
+    groups = np.zeros(px.size, int) if groups is None else np.asarray(groups)
+    floor = 1e-3 * float(np.mean(wr))
     use = np.ones(px.size, bool)
-    scale = np.inf
     for _ in range(n_iter):
         dist = np.hypot(px - c[0], pz - c[1])
-        target = np.full(px.size, r) if fit_radius else wr
+        res = dist - (r if fit_radius else wr)
+        use = _envelope(res, groups, floor)
+        if use.sum() < 3 + int(fit_radius):
+            break
         cols = [-(px - c[0]) / dist, -(pz - c[1]) / dist]
         if fit_radius:
             cols.append(-np.ones(px.size))
-        A = np.stack(cols, 1)[use]
-        step, *_ = np.linalg.lstsq(A, -(dist - target)[use], rcond=None)
+        step, *_ = np.linalg.lstsq(np.stack(cols, 1)[use], -res[use], rcond=None)
         c = c + step[:2]
         if fit_radius:
             r += step[2]
-        res = np.hypot(px - c[0], pz - c[1]) - (r if fit_radius else wr)
-        scale = 1.4826 * np.median(np.abs(res[use] - np.median(res[use])))
-        # One-sided: a wall contact cannot lie outside the wall, but a bin can stop short.
-        new = res > -max(3.0 * scale, 1e-4 * float(np.mean(wr)))
-        if new.sum() < 5 or np.array_equal(new, use):
+        if np.hypot(*step[:2]) < 1e-9 * floor:
             break
-        use = new
+    res = np.hypot(px - c[0], pz - c[1]) - (r if fit_radius else wr)
+    scale = 1.4826 * float(np.median(np.abs(res[use] - np.median(res[use]))))
     return c, r, scale
 
 
