@@ -397,3 +397,31 @@ def test_the_precision_estimate_predicts_a_shorter_records_error(tmp_path, dem):
         assert f["rel_err"] * math.sqrt(
             f["record_now_s"] / f["record_s_for_target"]
         ) == pytest.approx(f["target_rel_error"])
+
+
+def test_a_run_that_cannot_pin_the_centre_takes_the_best_runs(tmp_path, dem, monkeypatch):
+    from drumjax.pept.stages import bed as bed_stage
+
+    # Every run but the best counts as seldom reaching the wall.
+    monkeypatch.setattr(bed_stage, "_poor_wall", lambda best, radius: -1.0)
+    for sp, ids in (("small", SMALL_IDS), ("large", range(1, 21))):
+        dem[dem.tracer_id.isin(list(ids))].to_csv(tmp_path / f"{sp}.csv", index=False)
+    tables = "".join(
+        f'[[data.run]]\nname = "{n}"\nfiles = ["{n}.csv"]\nspecies = "{n}"\n'
+        for n in ("small", "large")
+    )
+    cfg = load_analysis_config(
+        _write(
+            tmp_path / "two.toml",
+            f'[data]\nid_column = "tracer_id"\ndiameter_column = "diameter"\nt_start_s = 8.0\n'
+            f"{tables}{DRUM}[species]\nfines_fraction = 0.2\n{ANALYSIS}"
+            "stationarity = false\n",
+        )
+    )
+    s = analyse(read_data(cfg), cfg).summary
+    runs = {r["name"]: r for r in s["runs"]}
+    lender = "large" if runs["small"]["centre_from"] == "large" else "small"
+    borrower = "small" if lender == "large" else "large"
+    assert runs[borrower]["centre_from"] == lender
+    assert runs[borrower]["centre_m"] == runs[lender]["centre_m"]
+    assert any(f"run {borrower!r}" in n and f"takes run {lender!r}" in n for n in s["notes"])
