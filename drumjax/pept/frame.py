@@ -221,16 +221,9 @@ def estimate_frame(
         # ω is measured along the wall below; with the centre given, nothing else needs the
         # (costly, robust) rigid fit.
         c = tuple(centre)
-    given = np.broadcast_to(np.asarray(tracer_diameter, float), X.shape)
-    groups = np.zeros(X.shape, int) if diameter_groups is None else np.asarray(diameter_groups)
-    d_loc, inferred = np.where(np.isfinite(given), given, 0.0), ()
-    if centre is None or not np.isfinite(given).all():
-        # The wall pins the centre better than the (slightly slipping) rigid region does.
-        c_wall, found = wall_circle(X, Z, radius, given, c, groups, fit_centre=centre is None)
-        c = c if centre is not None else c_wall
-        inferred = tuple(found.items())
-        for g, dg in inferred:
-            d_loc = np.where(~np.isfinite(given) & (groups == g), np.nan_to_num(dg), d_loc)
+    c, d_loc, inferred = _centre_and_diameters(
+        X, Z, radius, c, tracer_diameter, diameter_groups, centre is None
+    )
     # ω from the band along the wall, which the wall drives: deeper in, a real bed creeps
     # (the DEM's inner passive region turns about 10 % slower than the drum).
     dX, dZ = X[ok] - c[0], Z[ok] - c[1]
@@ -257,24 +250,43 @@ def estimate_frame(
     xi = surface_repose_angle(dX, dZ, xi, sense, radius)
     n_down = np.array([sense * math.sin(xi), -math.cos(xi)])
     # Distance p of each location from the centre along the surface normal (into the bed).
-    p = dX * n_down[0] + dZ * n_down[1]
+    fill = _fill_of(dX * n_down[0] + dZ * n_down[1], bw, radius, n_bins)
+    scale = _wall_scale(X, Z, c, radius - 0.5 * d_loc, radius)
+    return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz, inferred, scale)
+
+
+def _centre_and_diameters(X, Z, radius, c, diameter, groups, fit_centre):
+    """The wall-fitted centre (the given ``c`` kept unless ``fit_centre``), each location's
+    diameter (given, else inferred, else 0) and the inferred (group, d) pairs."""
+    given = np.broadcast_to(np.asarray(diameter, float), X.shape)
+    groups = np.zeros(X.shape, int) if groups is None else np.asarray(groups)
+    d_loc = np.where(np.isfinite(given), given, 0.0)
+    if not fit_centre and np.isfinite(given).all():
+        return c, d_loc, ()
+    # The wall pins the centre better than the (slightly slipping) rigid region does.
+    c_wall, found = wall_circle(X, Z, radius, given, c, groups, fit_centre=fit_centre)
+    for g, dg in found.items():
+        d_loc = np.where(~np.isfinite(given) & (groups == g), np.nan_to_num(dg), d_loc)
+    return (c_wall if fit_centre else c), d_loc, tuple(found.items())
+
+
+def _fill_of(p, weight, radius, n_bins) -> float:
+    """The fill from the distances p (m) of the locations from the centre along the surface
+    normal: where the chord-normalised density of locations falls to half its bulk value."""
     edges = np.linspace(-radius, radius, n_bins + 1)
-    hist, _ = np.histogram(p, bins=edges, weights=bw)
+    hist, _ = np.histogram(p, bins=edges, weights=weight)
     mid = 0.5 * (edges[1:] + edges[:-1])
     chord = 2.0 * np.sqrt(np.clip(radius**2 - mid**2, 0.0, None))
     dens = np.where(chord > 0, hist / np.maximum(chord, 1e-300), 0.0)
     bulk = np.median(dens[dens > 0.2 * dens.max()])
-    above = np.flatnonzero(dens >= 0.5 * bulk)
-    k = int(above[0])
+    k = int(np.flatnonzero(dens >= 0.5 * bulk)[0])
     if k == 0:
         h = float(edges[0])
     else:
         # Linear interpolation of the half-bulk crossing between bins k-1 and k.
         f0, f1 = dens[k - 1], dens[k]
         h = float(mid[k - 1] + (0.5 * bulk - f0) / (f1 - f0) * (mid[k] - mid[k - 1]))
-    fill = float(DrumGeometry.from_h(radius, min(max(h, -radius), radius)).fill)
-    scale = _wall_scale(X, Z, c, radius - 0.5 * d_loc, radius)
-    return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz, inferred, scale)
+    return float(DrumGeometry.from_h(radius, min(max(h, -radius), radius)).fill)
 
 
 def _edge_slope(dX, dZ, xi, sense, radius, q, span, n_bins):

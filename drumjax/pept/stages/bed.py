@@ -160,73 +160,81 @@ def _poor_wall(best_scale: float, radius: float) -> float:
     return max(3.0 * best_scale, 0.002 * radius)
 
 
-def _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec):
-    """The drum frame of each run, and the frame the stages share: the run's own with one
-    run; with several, ξ, fill and ω measured from all runs together, each run moved onto the
-    first one's centre (the frames are checked against each other first)."""
-    args = (dr["radius_m"], dr["axis"], dr["vertical"], centre)
-    if len(rec.names) == 1:
-        f = estimate_frame(
-            tr.pos,
-            vel,
-            w,
-            *args,
-            tracer_diameter=diam,
-            bed_weight=bed_weight,
-            diameter_groups=groups,
+@dataclass(frozen=True)
+class _FrameInputs:
+    """What the frame is measured from, per location: lab positions and velocities, time
+    weights, tracer diameters (NaN unknown), diameter groups (run and species), the volume
+    weights of :func:`species_bed_weights` and the run index."""
+
+    pos: np.ndarray
+    vel: np.ndarray
+    w: np.ndarray
+    diam: np.ndarray
+    groups: np.ndarray
+    bed_weight: np.ndarray
+    run: np.ndarray
+
+    def part(self, m) -> _FrameInputs:
+        return _FrameInputs(*(getattr(self, f.name)[m] for f in dataclasses.fields(self)))
+
+    def frame(self, dr: dict, centre, by_volume: bool = True) -> DrumFrame:
+        return estimate_frame(
+            self.pos,
+            self.vel,
+            self.w,
+            dr["radius_m"],
+            dr["axis"],
+            dr["vertical"],
+            centre,
+            tracer_diameter=self.diam,
+            bed_weight=self.bed_weight if by_volume else None,
+            diameter_groups=self.groups,
         )
-        return f, [f], {}
-    frames, borrowed = [], {}
-    for k in range(len(rec.names)):
-        m = rec.run == k
-        frames.append(
-            estimate_frame(
-                tr.pos[m], vel[m], w[m], *args, tracer_diameter=diam[m], diameter_groups=groups[m]
-            )
-        )
+
+
+def _run_frames(fi: _FrameInputs, dr: dict, centre, n_runs: int):
+    """Each run's own frame; a run that pins the centre too poorly takes the best run's.
+    Returns (frames, {run: (the run lent from, the borrower's wall scale)})."""
+    frames = [fi.part(fi.run == k).frame(dr, centre, by_volume=False) for k in range(n_runs)]
     scales = [f.wall_scale for f in frames]
     best = int(np.argmin(scales))
+    borrowed = {}
     for k, f in enumerate(frames):
         if centre is None and k != best and f.wall_scale > _poor_wall(scales[best], f.radius):
             # Too few wall contacts to pin a centre: take the run that pins it best.
-            m = rec.run == k
-            frames[k] = estimate_frame(
-                tr.pos[m],
-                vel[m],
-                w[m],
-                dr["radius_m"],
-                dr["axis"],
-                dr["vertical"],
-                frames[best].centre,
-                tracer_diameter=diam[m],
-                diameter_groups=groups[m],
-            )
+            frames[k] = fi.part(fi.run == k).frame(dr, frames[best].centre, by_volume=False)
             borrowed[k] = (best, f.wall_scale)
-    d_all = np.array(diam)
-    for k, f in enumerate(frames):
-        for g, dg in f.inferred_diameters:
-            d_all[(rec.run == k) & (groups == g)] = dg if math.isfinite(dg) else 0.0
-    pos = np.array(tr.pos)
+    return frames, borrowed
+
+
+def _pooled_frame(fi: _FrameInputs, dr: dict, frames) -> DrumFrame:
+    """ξ, fill and ω of all runs together, each run moved onto the first one's centre, with
+    the diameters the runs' frames used."""
+    d_all = np.array(fi.diam)
+    pos = np.array(fi.pos)
     c0 = frames[0].centre
     for k, f in enumerate(frames):
-        m = rec.run == k
+        m = fi.run == k
+        for g, dg in f.inferred_diameters:
+            d_all[m & (fi.groups == g)] = dg if math.isfinite(dg) else 0.0
         pos[m, f.ix] += c0[0] - f.centre[0]
         pos[m, f.iz] += c0[1] - f.centre[1]
-    pooled = estimate_frame(
-        pos,
-        vel,
-        w,
-        dr["radius_m"],
-        dr["axis"],
-        dr["vertical"],
-        c0,
-        tracer_diameter=d_all,
-        bed_weight=bed_weight,
-    )
-    pooled = dataclasses.replace(
+    moved = dataclasses.replace(fi, pos=pos, diam=d_all)
+    pooled = dataclasses.replace(moved, groups=np.zeros_like(fi.groups)).frame(dr, c0)
+    return dataclasses.replace(
         pooled, inferred_diameters=tuple(p for f in frames for p in f.inferred_diameters)
     )
-    return pooled, frames, borrowed
+
+
+def _frames(fi: _FrameInputs, dr: dict, centre, n_runs: int):
+    """The drum frame of each run, and the frame the stages share: the run's own with one
+    run; with several, the pooled frame of :func:`_pooled_frame`. Returns (frame, frames,
+    borrowed centres)."""
+    if n_runs == 1:
+        f = fi.frame(dr, centre)
+        return f, [f], {}
+    frames, borrowed = _run_frames(fi, dr, centre, n_runs)
+    return _pooled_frame(fi, dr, frames), frames, borrowed
 
 
 def _overrides(frame: DrumFrame, dr: dict) -> DrumFrame:
@@ -243,7 +251,13 @@ def _overrides(frame: DrumFrame, dr: dict) -> DrumFrame:
     )
 
 
-def _run_summary(rec, runs, frames, k, diam_note, masks) -> dict:
+#: The [species] keys of a config without the section (data of one species).
+_NO_SPECIES = {"small_ids": None, "split_diameter_m": None, "fines_fraction": None}
+
+
+def _run_summary(rec, k, *, runs, frames, diam_note, masks, borrowed) -> dict:
+    """Run k's entry of summary["runs"]: files, species, counts, its own frame, its tracer
+    diameter and whose centre it uses."""
     m = rec.run == k
     f = frames[k]
     return {
@@ -258,6 +272,7 @@ def _run_summary(rec, runs, frames, k, diam_note, masks) -> dict:
         "repose_angle_deg": math.degrees(f.repose_angle),
         "fill": f.fill,
         "tracer_diameter": diam_note,
+        "centre_from": rec.names[borrowed[k][0] if k in borrowed else k],
     }
 
 
@@ -276,14 +291,10 @@ def _runs_of(cfg: dict) -> list:
     ]
 
 
-def prepare(data, cfg: dict) -> Bed:
-    """Select the time window, run the sanity checks, merge the runs, split the species, and
-    measure the drum frame (ω, sense, centre, repose angle, fill): everything the table
-    stages need. ``data``: :class:`Trajectories`, or one per ``cfg["runs"]``."""
-    d, dr, a = cfg["data"], cfg["drum"], cfg["analysis"]
-    sp = {"small_ids": None, "split_diameter_m": None, "fines_fraction": None}
-    sp.update(cfg.get("species") or {})
-    runs = _runs_of(cfg)
+def _records(data, cfg: dict, runs: list):
+    """The runs' trajectories, each cut to the time window, merged, and cleared of location
+    outliers: (Records, what the outlier check found)."""
+    d = cfg["data"]
     trs = [data] if isinstance(data, Trajectories) else list(data)
     if len(trs) != len(runs):
         raise TrajectoryError(f"{len(trs)} trajectory sets for {len(runs)} [[data.run]] tables")
@@ -291,45 +302,45 @@ def prepare(data, cfg: dict) -> Bed:
     rec = merge_runs(
         [_window(t, d, n, len(runs) > 1) for t, n in zip(trs, names, strict=True)], names
     )
-    gap = d["max_gap_s"]
-    keep, outliers = quality.drop_outliers(rec.tr, gap)
-    rec = dataclasses.replace(rec, tr=rec.tr.select(keep), run=rec.run[keep])
-    tr = rec.tr
-    centre = None if dr["centre_m"] is None else tuple(dr["centre_m"])
-    checks.check_time_steps(tr, gap, d.get("time_unit", "s"))
-    axis, vertical, words = _axes(tr, dr, gap)
-    dr = {**dr, "axis": axis, "vertical": vertical}
+    keep, outliers = quality.drop_outliers(rec.tr, d["max_gap_s"])
+    return dataclasses.replace(rec, tr=rec.tr.select(keep), run=rec.run[keep]), outliers
+
+
+def _checked(tr: Trajectories, d: dict, dr: dict, centre):
+    """The sanity checks of the data against the config, with the lab axes settled: (the
+    [drum] table with its axes, the words saying how they were inferred or None)."""
+    checks.check_time_steps(tr, d["max_gap_s"], d.get("time_unit", "s"))
+    axis, vertical, words = _axes(tr, dr, d["max_gap_s"])
     checks.check_extent(tr, dr["radius_m"], axis, vertical, d.get("length_unit", "m"))
     checks.check_centre(tr, dr["radius_m"], centre, axis, vertical)
+    return {**dr, "axis": axis, "vertical": vertical}, words
+
+
+def _species(rec, runs: list, sp: dict, warnings: list):
+    """The species masks present and the code per location (0 small, 1 large)."""
     masks = species_masks(rec, runs, sp)
-    notes, warnings = ([words] if words else []), []
     if sp["small_ids"] is not None:
         checks.check_species(masks, sp)
     elif sp["split_diameter_m"] is not None:
         masks, said = checks.one_species_of_split(masks, sp)
         warnings += said
-    code = np.where(masks["small"], 0, 1) if "small" in masks else np.ones(len(tr), int)
-    ok = steps_ok(tr, gap)
-    seg = segments(tr, gap, ok)
-    w = time_weights(tr, gap, ok)
-    vel = local_polynomial_velocity(tr, a["velocity_window"], gap, a["velocity_degree"])
-    diam, sources = known_diameters(rec, runs)
-    groups = rec.run * 2 + code
-    bed_weight = species_bed_weights(w, masks, sp["fines_fraction"]) if len(masks) == 2 else w
-    frame, frames, borrowed = _frames(tr, vel, w, dr, centre, diam, groups, bed_weight, rec)
-    frame = _overrides(frame, dr)
-    diam_notes, dwarn = _diameter_notes(frames, runs, sources, groups, rec.run, bool(masks))
-    warnings += dwarn
+    code = np.where(masks["small"], 0, 1) if "small" in masks else np.ones(len(rec.tr), int)
+    return masks, code
+
+
+def _frame_messages(frame, frames, borrowed, rec, dr, a) -> tuple[list, list]:
+    """Notes on borrowed centres; warnings on runs that disagree, long gaps and an ω that
+    differs from the stated rpm: (notes, warnings)."""
+    names, notes, warnings = rec.names, [], []
     for k, (b, n) in borrowed.items():
         notes.append(
             f"run {names[k]!r}: its outermost locations scatter {1e3 * n:.2f} mm about the "
             f"wall circle (its tracers seldom reach the wall), too much to pin the drum centre; "
             f"it takes run {names[b]!r}'s"
         )
-    if len(runs) > 1:
-        warnings += frame_disagreements(frames, names)
-    period = 2.0 * math.pi / frame.omega
-    warnings += checks.long_gaps(tr, period)
+    if len(frames) > 1:
+        warnings += frame_disagreements(frames, list(names))
+    warnings += checks.long_gaps(rec.tr, 2.0 * math.pi / frame.omega)
     if dr["rpm"] is not None:
         stated = dr["rpm"] * 2 * math.pi / 60
         rel = abs(frame.omega - stated) / stated
@@ -338,13 +349,62 @@ def prepare(data, cfg: dict) -> Bed:
                 f"measured ω = {frame.omega:.4f} rad/s differs from the stated "
                 f"{dr['rpm']} rpm ({stated:.4f} rad/s) by {100 * rel:.1f} %"
             )
-    flags = _quality(tr, frame, vel, gap, outliers, warnings)
+    return notes, warnings
+
+
+def _bed_coordinates(tr, frame, frames, run):
+    """Bed-frame x, y, z (m) of every location, each run with its own centre."""
     x, y, z = np.empty(len(tr)), np.empty(len(tr)), np.empty(len(tr))
     for k, f in enumerate(frames):
-        m = rec.run == k
+        m = run == k
         own = frame if len(frames) == 1 else dataclasses.replace(frame, centre=f.centre)
         x[m], y[m], z[m] = own.to_bed(tr.pos[m])
+    return x, y, z
+
+
+def prepare(data, cfg: dict) -> Bed:
+    """Select the time window, run the sanity checks, merge the runs, split the species, and
+    measure the drum frame (ω, sense, centre, repose angle, fill): everything the table
+    stages need. ``data``: :class:`Trajectories`, or one per ``cfg["runs"]``."""
+    d, a = cfg["data"], cfg["analysis"]
+    sp = {**_NO_SPECIES, **(cfg.get("species") or {})}
+    runs = _runs_of(cfg)
+    rec, outliers = _records(data, cfg, runs)
+    tr, gap = rec.tr, d["max_gap_s"]
+    centre = None if cfg["drum"]["centre_m"] is None else tuple(cfg["drum"]["centre_m"])
+    dr, words = _checked(tr, d, cfg["drum"], centre)
+    notes, warnings = ([words] if words else []), []
+    masks, code = _species(rec, runs, sp, warnings)
+    ok = steps_ok(tr, gap)
+    seg = segments(tr, gap, ok)
+    w = time_weights(tr, gap, ok)
+    vel = local_polynomial_velocity(tr, a["velocity_window"], gap, a["velocity_degree"])
+    diam, sources = known_diameters(rec, runs)
+    groups = rec.run * 2 + code
+    bed_weight = species_bed_weights(w, masks, sp["fines_fraction"]) if len(masks) == 2 else w
+    fi = _FrameInputs(tr.pos, vel, w, diam, groups, bed_weight, rec.run)
+    frame, frames, borrowed = _frames(fi, dr, centre, len(runs))
+    frame = _overrides(frame, dr)
+    diam_notes, dwarn = _diameter_notes(frames, runs, sources, groups, rec.run, bool(masks))
+    warnings += dwarn
+    more_notes, more_warnings = _frame_messages(frame, frames, borrowed, rec, dr, a)
+    notes += more_notes
+    warnings += more_warnings
+    flags = _quality(tr, frame, vel, gap, outliers, warnings)
+    x, y, z = _bed_coordinates(tr, frame, frames, rec.run)
     u, v, _ = frame.velocity_to_bed(vel)
+    summaries = [
+        _run_summary(
+            rec,
+            k,
+            runs=runs,
+            frames=frames,
+            diam_note=diam_notes[k],
+            masks=masks,
+            borrowed=borrowed,
+        )
+        for k in range(len(runs))
+    ]
     return Bed(
         tr,
         frame,
@@ -359,18 +419,12 @@ def prepare(data, cfg: dict) -> Bed:
         u,
         v,
         x / (2 * float(frame.geometry.half_chord)),
-        _resampler(tr, a, period, warnings),
+        _resampler(tr, a, 2.0 * math.pi / frame.omega, warnings),
         warnings,
-        (axis, vertical),
+        (dr["axis"], dr["vertical"]),
         notes,
         rec.run,
-        [
-            {
-                **_run_summary(rec, runs, frames, k, diam_notes[k], masks),
-                "centre_from": names[borrowed[k][0]] if k in borrowed else names[k],
-            }
-            for k in range(len(runs))
-        ],
+        summaries,
         _final_diameters(diam, frames, groups, rec.run),
         flags,
     )
