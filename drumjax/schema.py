@@ -743,20 +743,9 @@ def _analysis_runs(source: str, d: dict, sp: dict, runs_raw) -> list[dict]:
         raise ConfigError(f"{source}: [data] run must be one or more [[data.run]] tables")
     runs = []
     for i, r in enumerate(runs_raw):
-        where = f"{source}: [[data.run]] {i + 1}"
-        unknown = sorted(set(r) - set(RUN_SCHEMA))
-        if unknown:
-            raise ConfigError(
-                f"{where}: unknown key {unknown[0]!r}; known: {', '.join(RUN_SCHEMA)}"
-            )
-        run = {}
-        for key, spec in RUN_SCHEMA.items():
-            if key in r:
-                run[key] = _check_value(where, key, spec, r[key])
-            elif spec.required:
-                raise ConfigError(f"{where}: missing required key {key!r}")
-            else:
-                run[key] = spec.default
+        # The section name "[data.run]" prints as "[[data.run]]" in validate_sections' messages.
+        sec = "[data.run]"
+        run = validate_sections({sec: r}, {sec: RUN_SCHEMA}, f"{source}: run {i + 1}")[sec]
         run["name"] = run["name"] or f"run{i + 1}"
         if run["tracer_diameter_m"] is None:
             run["tracer_diameter_m"] = diameter
@@ -846,6 +835,19 @@ def _json_sections(schema: dict, required=()) -> dict:
     return {"properties": props, "required": list(required)}
 
 
+def _json_table_array(keys: dict) -> dict:
+    """The JSON Schema of a TOML array of tables (``[[...]]``) with these keys."""
+    return {
+        "type": "array",
+        "items": {
+            "type": "object",
+            "additionalProperties": False,
+            "properties": {n: _json_key(k) for n, k in keys.items()},
+            "required": [n for n, k in keys.items() if k.required],
+        },
+    }
+
+
 def json_schema() -> dict:
     """A JSON Schema (draft 2020-12) of every verb's TOML config, for editors (taplo, VS Code):
     the model config with ``[fit]`` and ``[[fit.condition]]``, and the ``analyse`` config."""
@@ -853,15 +855,7 @@ def json_schema() -> dict:
     model["properties"]["name"] = {"type": "string"}
     model["properties"]["description"] = {"type": "string"}
     fit = {n: _json_key(k) for n, k in FIT_SCHEMA.items()}
-    fit["condition"] = {
-        "type": "array",
-        "items": {
-            "type": "object",
-            "additionalProperties": False,
-            "properties": {n: _json_key(k) for n, k in CONDITION_SCHEMA.items()},
-            "required": [n for n, k in CONDITION_SCHEMA.items() if k.required],
-        },
-    }
+    fit["condition"] = _json_table_array(CONDITION_SCHEMA)
     fit["priors"] = {
         "type": "object",
         "additionalProperties": {
@@ -877,15 +871,7 @@ def json_schema() -> dict:
         "properties": fit,
     }
     analysis = _json_sections(ANALYSIS_SCHEMA, ("data", "drum"))
-    analysis["properties"]["data"]["properties"]["run"] = {
-        "type": "array",
-        "items": {
-            "type": "object",
-            "additionalProperties": False,
-            "properties": {n: _json_key(k) for n, k in RUN_SCHEMA.items()},
-            "required": [n for n, k in RUN_SCHEMA.items() if k.required],
-        },
-    }
+    analysis["properties"]["data"]["properties"]["run"] = _json_table_array(RUN_SCHEMA)
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "drumjax configuration",

@@ -34,6 +34,12 @@ def _write(path, text):
     return path
 
 
+def _analysed_toml(path, text):
+    """The analysis of the config ``text``, written to ``path``."""
+    cfg = load_analysis_config(_write(path, text))
+    return analyse(read_data(cfg), cfg)
+
+
 def _all_tracer_config(tmp_path):
     return _write(
         tmp_path / "all.toml",
@@ -92,14 +98,11 @@ def test_one_tracer_record_is_analysed_fully(tmp_path, dem):
 def test_one_tracer_of_a_species_nobody_named(tmp_path, dem):
     one = dem[dem.tracer_id == 2]
     one[["t", "x", "y", "z", "diameter"]].to_csv(tmp_path / "t.csv", index=False)
-    cfg = load_analysis_config(
-        _write(
-            tmp_path / "a.toml",
-            f'[data]\nfiles = ["t.csv"]\ndiameter_column = "diameter"\nt_start_s = 8.0\n'
-            f"{DRUM}{ANALYSIS}",
-        )
+    res = _analysed_toml(
+        tmp_path / "a.toml",
+        f'[data]\nfiles = ["t.csv"]\ndiameter_column = "diameter"\nt_start_s = 8.0\n'
+        f"{DRUM}{ANALYSIS}",
     )
-    res = analyse(read_data(cfg), cfg)
     assert res.summary["species"] is None
     assert set(res.summary["Dz_m2_s"]) == {"all"}
     rows = res.tables["velocity_profiles"]
@@ -112,14 +115,11 @@ def test_one_tracer_of_a_species_nobody_named(tmp_path, dem):
 def test_a_split_that_leaves_one_species_is_a_one_species_record(tmp_path, dem):
     one = dem[dem.tracer_id == 1]
     one[["t", "x", "y", "z", "diameter"]].to_csv(tmp_path / "t.csv", index=False)
-    cfg = load_analysis_config(
-        _write(
-            tmp_path / "a.toml",
-            f'[data]\nfiles = ["t.csv"]\ndiameter_column = "diameter"\nt_start_s = 8.0\n'
-            f"{DRUM}[species]\nsplit_diameter_m = 2.25e-3\nfines_fraction = 0.2\n{ANALYSIS}",
-        )
+    res = _analysed_toml(
+        tmp_path / "a.toml",
+        f'[data]\nfiles = ["t.csv"]\ndiameter_column = "diameter"\nt_start_s = 8.0\n'
+        f"{DRUM}[species]\nsplit_diameter_m = 2.25e-3\nfines_fraction = 0.2\n{ANALYSIS}",
     )
-    res = analyse(read_data(cfg), cfg)
     assert res.summary["species"] == ["large"]
     assert "concentration_profiles" not in res.tables
     assert any("leaves no small tracers" in w for w in res.summary["warnings"])
@@ -173,14 +173,11 @@ def test_runs_moved_between_records_are_flagged_and_mapped_each_on_its_own_centr
         part.to_csv(tmp_path / f"{sp}.csv", index=False)
         names.append(sp)
     tables = "".join(f'[[data.run]]\nfiles = ["{n}.csv"]\nspecies = "{n}"\n' for n in names)
-    cfg = load_analysis_config(
-        _write(
-            tmp_path / "two.toml",
-            f'[data]\nid_column = "tracer_id"\ndiameter_column = "diameter"\nt_start_s = 8.0\n'
-            f"{tables}{DRUM}[species]\nfines_fraction = 0.2\n{ANALYSIS}",
-        )
+    res = _analysed_toml(
+        tmp_path / "two.toml",
+        f'[data]\nid_column = "tracer_id"\ndiameter_column = "diameter"\nt_start_s = 8.0\n'
+        f"{tables}{DRUM}[species]\nfines_fraction = 0.2\n{ANALYSIS}",
     )
-    res = analyse(read_data(cfg), cfg)
     assert any("centre lies 3.0" in w for w in res.summary["warnings"])
     _same_frame(res.summary, all_tracers.summary)
     a = all_tracers.tables["concentration_profiles"]["concentration"]
@@ -205,15 +202,12 @@ def test_a_pept_file_without_diameters_gives_the_frame_of_si_with_diameters(
         }
     )
     write_pept_points(cam, tmp_path / "points.csv")
-    cfg = load_analysis_config(
-        _write(
-            tmp_path / "p.toml",
-            '[data]\nfiles = ["points.csv"]\nformat = "pept"\nt_start_s = 8.0\n'
-            '[drum]\nradius_m = 0.05\naxis = "z"\nvertical = "x"\nrpm = 14.87\n'
-            f"[species]\nsmall_ids = {SMALL_IDS}\nfines_fraction = 0.2\n{ANALYSIS}",
-        )
+    res = _analysed_toml(
+        tmp_path / "p.toml",
+        '[data]\nfiles = ["points.csv"]\nformat = "pept"\nt_start_s = 8.0\n'
+        '[drum]\nradius_m = 0.05\naxis = "z"\nvertical = "x"\nrpm = 14.87\n'
+        f"[species]\nsmall_ids = {SMALL_IDS}\nfines_fraction = 0.2\n{ANALYSIS}",
     )
-    res = analyse(read_data(cfg), cfg)
     _same_frame(res.summary, all_tracers.summary)
     inferred = res.summary["runs"][0]["tracer_diameter"]["inferred_m"]
     assert inferred["large"] == pytest.approx(3.0e-3, abs=0.3e-3)
@@ -345,15 +339,12 @@ SHARED_14 = ROOT.parent / "shared" / "data" / "dem_drum_14p87rpm" / "tracers.csv
 
 def _analysed(tmp_path, df, t_start="8.0", extra=""):
     df.to_csv(tmp_path / "r.csv", index=False)
-    cfg = load_analysis_config(
-        _write(
-            tmp_path / "r.toml",
-            f'[data]\nfiles = ["r.csv"]\nid_column = "tracer_id"\ndiameter_column = "diameter"\n'
-            f"t_start_s = {t_start}\n{extra}{DRUM}[species]\nsplit_diameter_m = 2.25e-3\n"
-            f"fines_fraction = 0.2\n{ANALYSIS}",
-        )
-    )
-    return analyse(read_data(cfg), cfg).summary
+    return _analysed_toml(
+        tmp_path / "r.toml",
+        f'[data]\nfiles = ["r.csv"]\nid_column = "tracer_id"\ndiameter_column = "diameter"\n'
+        f"t_start_s = {t_start}\n{extra}{DRUM}[species]\nsplit_diameter_m = 2.25e-3\n"
+        f"fines_fraction = 0.2\n{ANALYSIS}",
+    ).summary
 
 
 def test_a_slow_start_is_flagged_and_auto_trims_it(tmp_path, dem):
@@ -410,15 +401,12 @@ def test_a_run_that_cannot_pin_the_centre_takes_the_best_runs(tmp_path, dem, mon
         f'[[data.run]]\nname = "{n}"\nfiles = ["{n}.csv"]\nspecies = "{n}"\n'
         for n in ("small", "large")
     )
-    cfg = load_analysis_config(
-        _write(
-            tmp_path / "two.toml",
-            f'[data]\nid_column = "tracer_id"\ndiameter_column = "diameter"\nt_start_s = 8.0\n'
-            f"{tables}{DRUM}[species]\nfines_fraction = 0.2\n{ANALYSIS}"
-            "stationarity = false\n",
-        )
-    )
-    s = analyse(read_data(cfg), cfg).summary
+    s = _analysed_toml(
+        tmp_path / "two.toml",
+        f'[data]\nid_column = "tracer_id"\ndiameter_column = "diameter"\nt_start_s = 8.0\n'
+        f"{tables}{DRUM}[species]\nfines_fraction = 0.2\n{ANALYSIS}"
+        "stationarity = false\n",
+    ).summary
     runs = {r["name"]: r for r in s["runs"]}
     lender = "large" if runs["small"]["centre_from"] == "large" else "small"
     borrower = "small" if lender == "large" else "large"

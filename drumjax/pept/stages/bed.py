@@ -136,8 +136,7 @@ def _diameter_notes(frames, runs, sources, groups, run, named) -> tuple[list, li
     for k, (r, src) in enumerate(zip(runs, sources, strict=True)):
         mine = set(np.unique(groups[run == k]).tolist())
         entry = {"source": src}
-        found = [(g, dg) for g, dg in frames[min(k, len(frames) - 1)].inferred_diameters]
-        found = [(g, dg) for g, dg in found if g in mine]
+        found = [(g, dg) for g, dg in frames[k].inferred_diameters if g in mine]
         if found:
             entry["inferred_m"] = {}
             for g, dg in found:
