@@ -2,11 +2,18 @@ import os
 import shutil
 import tempfile
 
-import jax
+# The tests check behaviour and accuracy, not speed, and compiling is most of their time: at
+# XLA's backend optimisation level 0 the model's programs compile 30-40 % faster and run about
+# twice as slowly, with the same results. Set before JAX starts its backend.
+os.environ["XLA_FLAGS"] = " ".join(
+    [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]
+).strip()
+
+import jax  # noqa: E402
 import pytest
 
-import drumjax  # noqa: F401  (turns on float64)
-from drumjax.compile_cache import enable_compilation_cache
+import drumjax  # noqa: E402, F401  (turns on float64)
+from drumjax.compile_cache import enable_compilation_cache  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

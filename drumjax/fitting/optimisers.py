@@ -133,21 +133,41 @@ _lm_init = eqx.filter_jit(_lm_init_impl)
 _lm_step = eqx.filter_jit(_lm_step_impl)
 
 
+#: Levenberg-Marquardt stops as converged where Σ r² (χ², or −2 ln L + const) has fallen by
+#: no more than STALL_FALL over the last STALL_STEPS steps while a full Gauss-Newton step
+#: predicts a fall of at most DECREMENT_WARN: the optimum then lies within about 0.1 standard
+#: errors along every direction, and further steps only crawl along the kinks of a piecewise
+#: smooth objective (docs/fitting.md).
+STALL_STEPS = 10
+STALL_FALL = 0.01
+
+
+class _Stop(NamedTuple):
+    """How an LM loop ended: the optimistix result, whether its Cauchy test passed, and the
+    fall of Σ r² over the last STALL_STEPS steps where it stopped as stalled (else None)."""
+
+    result: object
+    done: bool
+    stalled: float | None
+
+
 def _lm_run(fn, theta0, args, solver, max_steps, progress):
     """optimistix's Levenberg-Marquardt driven step by step from Python: each step is one
     compiled call (without host callbacks, so the compilation cache can store it), and the
-    progress line is printed between them. Returns (θ, result, steps, J, r) at the stop."""
+    progress line is printed between them. Returns (θ, steps, J, r, :class:`_Stop`)."""
     with callback_free_checks():
         state = _lm_init(fn, theta0, args, solver)
         theta, steps, rejected = theta0, 0, 0
-        result, done = optx.RESULTS.successful, False
+        result, done, stalled = optx.RESULTS.successful, False, None
         J = r = None
+        history = []
         while steps < max_steps:
             theta, state, done, result, chi2, accepted, J, r = _lm_step(
                 fn, theta, state, args, solver
             )
             steps += 1
             rejected += not bool(accepted)
+            history.append(float(chi2))
             if progress and bool(accepted):
                 print(
                     f"    step {steps - 1:4d}  chi2 {float(chi2):.6g}  ({rejected} rejected so far)"
@@ -157,9 +177,14 @@ def _lm_run(fn, theta0, args, solver, max_steps, progress):
                 )
             if bool(done) or result != optx.RESULTS.successful:
                 break
-    if result == optx.RESULTS.successful and not bool(done):
+            if len(history) > STALL_STEPS:
+                fall = history[-1 - STALL_STEPS] - history[-1]
+                if fall <= STALL_FALL and newton_decrement(J, r) <= DECREMENT_WARN:
+                    stalled = fall
+                    break
+    if result == optx.RESULTS.successful and not bool(done) and stalled is None:
         result = optx.RESULTS.nonlinear_max_steps_reached
-    return theta, result, steps, J, r
+    return theta, steps, J, r, _Stop(result, bool(done), stalled)
 
 
 def _min_impl(fn, theta0, args, solver, max_steps):
@@ -250,9 +275,16 @@ class LevenbergMarquardt(Optimizer):
 
     def run(self, fn, args, theta0, max_steps, progress):
         solver = optx.LevenbergMarquardt(rtol=self.rtol, atol=self.atol)
-        th, res, steps, J, r = _lm_run(fn, theta0, args, solver, max_steps, progress)
+        th, steps, J, r, stop = _lm_run(fn, theta0, args, solver, max_steps, progress)
+        res = stop.result
         ok, why = _why(res, max_steps, "Levenberg-Marquardt")
         dec = newton_decrement(J, r)
+        if stop.stalled is not None:
+            why = (
+                f"converged (Levenberg-Marquardt: chi2 fell by {stop.stalled:.2g} <= "
+                f"{STALL_FALL:g} over the last {STALL_STEPS} steps, Gauss-Newton decrement "
+                f"{dec:.2g} <= {DECREMENT_WARN:g})"
+            )
         if res == optx.RESULTS.nonlinear_max_steps_reached and dec <= DECREMENT_TOL:
             # The last steps fell below the objective's round-off (χ² resolves θ to about
             # 1e-8), where the per-residual Cauchy test cannot pass; the decrement says the

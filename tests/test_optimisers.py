@@ -1,0 +1,69 @@
+"""The fit's optimisers: Levenberg-Marquardt's stopping tests on a smooth and on a piecewise
+smooth least-squares problem (the kind the main job's concentration residuals make)."""
+
+import jax.numpy as jnp
+import numpy as np
+
+from drumjax.fitting import optimisers
+
+X = np.linspace(0.0, 1.0, 50)
+SIGMA = 0.05
+
+
+def _line(theta, args):
+    """A straight line through exact data, in units of the data's error."""
+    x, y = args
+    return (theta[0] + theta[1] * x - y) / SIGMA
+
+
+def _kinked(theta, args):
+    """The line, plus one residual whose square is 2|θ₀ - 1| + 1: a kink at the optimum."""
+    return jnp.concatenate([_line(theta, args), jnp.sqrt(2.0 * jnp.abs(theta[:1] - 1.0) + 1.0)])
+
+
+ARGS = (jnp.asarray(X), jnp.asarray(1.0 + 2.0 * X))
+START = jnp.asarray([3.0, -1.0])
+
+
+def _run(fn, max_steps=200):
+    return optimisers.LevenbergMarquardt().run(fn, ARGS, START, max_steps, False)
+
+
+def test_a_smooth_problem_stops_by_the_cauchy_test_at_the_optimum():
+    out = _run(_line)
+    assert out.converged and "Cauchy" in out.why
+    assert np.allclose(out.theta, [1.0, 2.0], atol=1e-9)
+    assert out.steps < 20
+
+
+def test_a_stall_at_a_kink_stops_as_converged_within_a_tenth_of_an_error(monkeypatch):
+    out = _run(_kinked)
+    assert out.converged and "fell by" in out.why, out.why
+    # θ's standard errors from the line's Jacobian: a stop inside 0.1 of them.
+    J = np.stack([np.ones_like(X), X], 1) / SIGMA
+    se = np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
+    assert np.all(np.abs(out.theta - [1.0, 2.0]) < 0.1 * se)
+    chi2 = float(np.sum(np.asarray(_kinked(out.theta, ARGS)) ** 2))
+    assert chi2 - 1.0 < optimisers.STALL_FALL * optimisers.STALL_STEPS
+    # Without the stall test the same fit takes many more steps to stop.
+    monkeypatch.setattr(optimisers, "STALL_FALL", -1.0)
+    longer = _run(_kinked)
+    assert longer.steps > out.steps + optimisers.STALL_STEPS
+    assert "fell by" not in longer.why
+
+
+def test_a_plateau_far_from_the_optimum_is_not_a_stall(monkeypatch):
+    """Where a full Gauss-Newton step still predicts a fall above DECREMENT_WARN, the stall
+    test does not stop the fit, however little its last steps gained."""
+    monkeypatch.setattr(optimisers, "STALL_FALL", np.inf)
+    monkeypatch.setattr(optimisers, "DECREMENT_WARN", -1.0)
+    out = _run(_kinked, max_steps=40)
+    assert "fell by" not in out.why
+    assert out.steps > optimisers.STALL_STEPS + 1
+
+
+def test_the_stall_test_waits_for_its_window(monkeypatch):
+    """Even where every fall counts as a stall, the fit takes STALL_STEPS steps first."""
+    monkeypatch.setattr(optimisers, "STALL_FALL", np.inf)
+    out = _run(_kinked)
+    assert out.steps == optimisers.STALL_STEPS + 1 and "fell by" in out.why
