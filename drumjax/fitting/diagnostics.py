@@ -4,6 +4,7 @@ discretisation moves the fitted concentrations and parameters."""
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -134,7 +135,7 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
         # On the fit's own grid the model values are in the residuals, (C - data)/σ.
         here = np.asarray(rows.value) + r[mine] * s_tot[mine]
         sol = solve_steady(m, c.options.refined(factor))
-        there = np.asarray(rows.observe(sol, m, c.sampling))
+        there = np.asarray(_observe(rows, sol, m, c.sampling))
         dr[: len(labels)][mine] = (there - here) / s_tot[mine]
         z = np.abs(there - here) / s_tot[mine]
         out[c.name] = {
@@ -155,6 +156,13 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
     if not out:
         return None
     return {"conditions": out, "parameters": _refined_shift(problem, result, dr, factor)}
+
+
+@eqx.filter_jit
+def _observe(rows, sol, model, sampling):
+    # Compiled: dispatched op by op, the bin quadrature runs a few hundred small programs, each
+    # compiled on first use (about 1.6 s a condition).
+    return rows.observe(sol, model, sampling)
 
 
 def _warn(result, msg):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import ClassVar
 
+import equinox as eqx
 import numpy as np
 
 from ...tables import CONCENTRATION_PROFILES
@@ -28,6 +29,14 @@ MID_CHORD = 0.5
 def _centroid(c, eta):
     w = np.clip(c, 0.0, None)
     return float(np.sum(w * eta) / np.sum(w)) if np.sum(w) > 0 else np.nan
+
+
+@eqx.filter_jit
+def _profiles(sol, model, s, eta):
+    # Compiled: dispatched op by op, the interpolation runs a hundred small programs.
+    from ...segregation import column_profiles
+
+    return column_profiles(sol, model, s, eta)
 
 
 class Concentration(ObservationKind):
@@ -107,14 +116,14 @@ class Concentration(ObservationKind):
         import jax.numpy as jnp
 
         from ...plots import plot_concentration_profiles
-        from ...segregation import column_profiles, solve_steady
+        from ...segregation import solve_steady
 
         if not len(table):
             return None
         sol = solve_steady(model, condition.options)
         pos = sorted({round(float(v), 6) for v in table.x_over_2L})
         eta = np.linspace(0.0, 1.0, 101)
-        prof = np.asarray(column_profiles(sol, model, jnp.asarray(pos), jnp.asarray(eta)))
+        prof = np.asarray(_profiles(sol, model, jnp.asarray(pos), jnp.asarray(eta)))
         fig = plot_concentration_profiles(
             {
                 "x_over_2L": table.x_over_2L.to_numpy(),

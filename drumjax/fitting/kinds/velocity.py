@@ -5,6 +5,7 @@ from __future__ import annotations
 import abc
 from typing import ClassVar
 
+import equinox as eqx
 import numpy as np
 
 from ...tables import VELOCITY_PROFILES
@@ -21,6 +22,12 @@ from .base import (
 )
 
 __all__ = ["DepthAveraged", "Velocity"]
+
+
+@eqx.filter_jit
+def _u_at(flow, x, y):
+    # Compiled: op by op, each station's profile dispatches hundreds of small programs.
+    return flow.u(x, y)
 
 
 class DepthAveraged(ObservationKind):
@@ -101,10 +108,10 @@ class Velocity(DepthAveraged):
             "u_m_s": table.measured.to_numpy(),
             "u_err_m_s": table.sigma.to_numpy(),
         }
-        mp = {}
-        for p in pos:
-            yy = np.linspace(0.0, float(model.geometry.bed_depth(2 * L * p)), 80)
-            mp[p] = (yy, np.asarray(model.flow.u(2 * L * p, yy)))
+        x = 2 * L * np.asarray(pos)
+        yy = np.linspace(0.0, 1.0, 80) * np.asarray(model.geometry.bed_depth(x))[:, None]
+        u = np.asarray(_u_at(model.flow, np.broadcast_to(x[:, None], yy.shape), yy))
+        mp = {p: (yy[k], u[k]) for k, p in enumerate(pos)}
         fig = plot_velocity_profiles(rows, pos, model_profiles=mp, data_style="o")
         fig.suptitle(f"{condition.name}: u(y), measured and fitted")
         return "velocity_profiles_fit", fig
