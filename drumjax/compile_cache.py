@@ -21,6 +21,7 @@ from pathlib import Path
 import jax
 
 __all__ = [
+    "cache_in_use",
     "callback_free_checks",
     "compile_in_background",
     "default_cache_dir",
@@ -59,6 +60,11 @@ def enable_compilation_cache(path=None, min_compile_s: float = 1.0) -> Path | No
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_s))
     return where
+
+
+def cache_in_use() -> str | None:
+    """The compilation cache folder this process stores into and loads from, or None."""
+    return jax.config.jax_compilation_cache_dir or None
 
 
 @contextlib.contextmanager

@@ -369,3 +369,27 @@ def test_per_condition_prefactors_apply_per_condition_and_do_not_transfer(tmp_pa
     assert main(["validate", str(cfg), "--out", str(tmp_path / "cv")]) == 2
     err = capsys.readouterr().err
     assert "share_prefactors = false" in err and "Traceback" not in err
+
+
+def test_fold_workers_use_the_parents_compilation_cache(tmp_path):
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from drumjax.compile_cache import cache_in_use
+    from drumjax.fitting import validate
+
+    cache_dir, min_s = str(tmp_path / "jax-cache"), 2.5
+    with ProcessPoolExecutor(
+        1,
+        mp_context=get_context("spawn"),
+        initializer=validate._worker_start,
+        initargs=(cache_dir, min_s),
+    ) as pool:
+        assert pool.submit(cache_in_use).result() == cache_dir
+    with ProcessPoolExecutor(
+        1,
+        mp_context=get_context("spawn"),
+        initializer=validate._worker_start,
+        initargs=(None, min_s),
+    ) as pool:
+        assert pool.submit(cache_in_use).result() is None

@@ -146,6 +146,23 @@ def _renamed(priors, local):
     return out
 
 
+def _cache_settings():
+    import jax
+
+    from ..compile_cache import cache_in_use
+
+    return cache_in_use(), jax.config.jax_persistent_cache_min_compile_time_secs
+
+
+def _worker_start(cache_dir, min_compile_s):
+    """A fold worker uses the parent's compilation cache: a spawned process starts with JAX's
+    defaults, and without this every validate run would compile each fold's fit afresh."""
+    if cache_dir:
+        from ..compile_cache import enable_compilation_cache
+
+        enable_compilation_cache(cache_dir, min_compile_s)
+
+
 def _left_out(config, left, progress):
     """One fold: fit every condition but ``left``, then predict ``left``. Runs in a worker
     process or in this one; returns plain data only (it crosses a process boundary)."""
@@ -239,7 +256,10 @@ def run_validate(config, workers=None, progress=print, verbose=False) -> dict:
     if workers == 1:
         folds = [_left_out(str(config), n, verbose) for n in names]
     else:
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        cache = _cache_settings()
+        with ProcessPoolExecutor(
+            workers, mp_context=get_context("spawn"), initializer=_worker_start, initargs=cache
+        ) as pool:
             futs = [pool.submit(_left_out, str(config), n, verbose) for n in names]
             folds = []
             for n, f in zip(names, futs, strict=True):
