@@ -432,7 +432,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--workers",
         type=_positive_int,
-        help="left-out fits run at once, in separate processes (default: one per CPU)",
+        help="left-out fits run at once, in separate processes (default 1: the folds run one "
+        "after another in this process and share one compiled fit; more pays only on many "
+        "cores, since XLA already uses every core for one fit)",
     )
     p.set_defaults(func=_validate)
     p = sub.add_parser("sensitivity", help="elasticities of the outputs and a C_f0 x rpm sweep")

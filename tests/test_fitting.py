@@ -652,3 +652,55 @@ def test_choices_are_objects_and_names_give_the_same_fit(prob):
 
     with pytest.raises(InputError, match="optimizer must be one of"):
         fit(prob, optimizer="newton")
+
+
+def test_a_condition_of_weight_zero_is_left_out_exactly():
+    """Fitting A and B equals fitting A, B and C with C's weight 0, whatever C's data say:
+    values, errors, τ, χ², dof and −2 ln L (the structure cross-validation's folds share)."""
+    base = _base()
+    speeds = (1.0, 1.5, 0.7)
+    bases = [eqx.tree_at(lambda m: m.flow.omega, base, base.flow.omega * f) for f in speeds]
+    truths = [_truth_model(b, u_m=0.2 * f**0.6) for b, f in zip(bases, speeds, strict=True)]
+    obs = [_obs(t, seed=20 + i) for i, t in enumerate(truths)]
+    wrong = eqx.tree_at(lambda o: o.rows[0].value, obs[2], 3.0 * obs[2].rows[0].value)
+    starts = [_truth_model(b, np.full(5, 0.8), 0.15) for b in bases]
+    names = ("a", "b", "c")
+    kw = {"surface": "law"}
+    par2 = build_parametrisation(list(zip(names[:2], starts[:2], strict=True)), **kw)
+    par3 = build_parametrisation(list(zip(names, starts, strict=True)), **kw)
+    assert par2.names() == par3.names() and all("@" not in n for n in par3.names())
+    two = Problem(
+        par2,
+        tuple(Condition(n, s, o) for n, s, o in zip(names[:2], starts[:2], obs[:2], strict=True)),
+    )
+    three = Problem(
+        par3,
+        tuple(
+            Condition(n, s, o, weight=w)
+            for n, s, o, w in zip(names, starts, [*obs[:2], wrong], (1.0, 1.0, 0.0), strict=True)
+        ),
+    )
+    assert three.n_data == two.n_data + obs[2].count() and three.n_fitted == two.n_data
+    r3 = np.asarray(three.residuals(par3.theta0()))
+    assert np.all(r3[two.n_data : three.n_data] == 0.0)
+    for em in ("chi2", "discrepancy"):
+        a, b = fit(two, error_model=em), fit(three, error_model=em)
+        assert a.converged and b.converged and a.dof == b.dof
+        # The compiled programs differ (three conditions, not two), so the optimiser's path
+        # differs by rounding: with χ² alone the answers agree to 1e-8 of an error; with the
+        # discrepancy, whose likelihood is flat in τ near its optimum, both stop within the
+        # optimiser's tolerance (1e-3 of an error, 1e-3 in −2 ln L, τ to 1e-2 of its error).
+        tol = 1e-8 if em == "chi2" else 1e-3
+        for n in a.names:
+            assert abs(b.values[n] - a.values[n]) < tol * a.stderr[n], (em, n)
+            assert b.stderr[n] == pytest.approx(a.stderr[n], rel=tol), (em, n)
+        assert b.neg2_log_likelihood == pytest.approx(a.neg2_log_likelihood, abs=tol)
+        for k, se in a.tau_stderr.items():
+            assert abs(b.tau[k] - a.tau[k]) < 10 * tol * se, (em, k)
+
+
+def test_residuals_and_jacobian_from_one_program_agree(prob):
+    th = prob.par.theta0() + 0.01
+    r, J = prob.residuals_and_jacobian(th)
+    np.testing.assert_allclose(r, prob.residuals(th), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(J, prob.jacobian(th), rtol=1e-10, atol=1e-12)

@@ -17,7 +17,7 @@ from drumjax import DrumGeometry, make_flow
 from drumjax.cli import main
 from drumjax.fitting import build_parametrisation
 from drumjax.fitting.observations import read_profiles
-from drumjax.fitting.validate import TARGETS, validation_metrics
+from drumjax.fitting.validate import TARGETS, coverage, validation_metrics, wilson_interval
 from drumjax.transfer import FILL_REF, Q_REF_M2_S, SurfaceVelocityLaw
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -135,9 +135,20 @@ def test_validate_with_concentration_on_a_coarse_grid_in_two_processes(tmp_path)
 
 
 def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
+    """The folds (258, 259 and 271 rows) run in one process as one structure: one compiled
+    Levenberg-Marquardt step for all three."""
+    from drumjax.fitting.objective import TRACES
+
+    before = TRACES["lm"]
     res, out = _validate(tmp_path, ["surface", "delta"])
+    assert res["one_structure"] is True and res["workers"] == 1
+    assert TRACES["lm"] - before <= 1
     for f in res["folds"]:
         assert set(f["targets_met"]) == {"delta_error_pct"}
+    n_rows = len((out / "validation_rows.csv").read_text().splitlines()) - 1
+    assert set(res["coverage"]) == {"surface", "delta"}
+    assert sum(c["n"] for c in res["coverage"].values()) == n_rows
+    assert "Coverage of the predictive band" in (out / "report.md").read_text()
     # Each fold fits only the others: its law differs from the other folds'.
     laws = [f["fit"]["u_law"]["u_law_exponent"] for f in res["folds"]]
     assert len({round(v, 6) for v in laws}) == 3
@@ -187,6 +198,60 @@ def test_validation_metrics_of_known_rows():
     assert c["peak_error"] == pytest.approx(-0.2)
     assert c["centroid_observed_y_over_Hw"] == pytest.approx((0.02 + 0.24 + 0.05) / 1.1)
     assert c["centroid_predicted_y_over_Hw"] == pytest.approx((0.03 + 0.18 + 0.05) / 1.0)
+
+
+def test_one_structure_needs_shared_parameters_and_every_kind_everywhere(tmp_path):
+    from drumjax.fitting import load_fit_problem
+    from drumjax.fitting.validate import shares_one_structure
+
+    problem, _, _ = load_fit_problem(_coarse_main_job(tmp_path, ["surface", "delta"]))
+    assert shares_one_structure(problem)
+    c0 = problem.conditions[0]
+    fewer = eqx.tree_at(lambda c: c.obs, c0, type(c0.obs)(c0.obs.rows[0]))
+    assert not shares_one_structure(
+        eqx.tree_at(lambda p: p.conditions, problem, (fewer, *problem.conditions[1:]))
+    )
+
+
+def test_wilson_interval_against_known_values():
+    """Wilson's 95 % interval: 0/10 -> [0, 0.2775], 5/10 -> [0.2366, 0.7634] (Agresti &
+    Coull 1998, Table 1 gives 0.2366 for 5/10), and it narrows as 1/sqrt(n)."""
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.27753), abs=1e-5)
+    assert wilson_interval(5, 10) == pytest.approx((0.23659, 0.76341), abs=1e-5)
+    lo, hi = wilson_interval(683, 1000)
+    assert lo < 0.683 < hi and hi - lo == pytest.approx(
+        2 * 1.96 * np.sqrt(0.683 * 0.317 / 1000), rel=0.01
+    )
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_coverage_pools_the_folds_per_kind():
+    """Standard normal z covers at the nominal rates; z of twice the spread, biased, does not,
+    and the report says so."""
+    rng = np.random.default_rng(3)
+    good, wide = rng.standard_normal(4000), 2.0 * rng.standard_normal(300) - 0.5
+    folds = [
+        {"rows": {"z": good[:2500].tolist(), "kind": ["velocity"] * 2500}},
+        {
+            "rows": {
+                "z": [*good[2500:], *wide],
+                "kind": ["velocity"] * 1500 + ["delta"] * 300,
+            }
+        },
+    ]
+    cov = coverage(folds)
+    assert set(cov) == {"velocity", "delta"} and cov["velocity"]["n"] == 4000
+    v, d = cov["velocity"], cov["delta"]
+    assert v["within_1sd_covers"] and v["within_2sd_covers"] and abs(v["mean_z"]) < 0.05
+    assert v["ci95_1sd"][0] < 0.6827 < v["ci95_1sd"][1]
+    assert v["within_1sd"] == pytest.approx(np.mean(np.abs(good) <= 1))
+    assert not d["within_1sd_covers"] and d["within_1sd"] < 0.5
+    assert d["mean_z"] == pytest.approx(np.mean(wide))
+    from drumjax.fitting.validate import _coverage_md
+
+    text = "\n".join(_coverage_md(cov))
+    assert "- delta: " in text and "too narrow" in text and "biased (under)" in text
+    assert "- velocity" not in text
 
 
 @pytest.fixture(scope="module")

@@ -161,7 +161,7 @@ def _bound_rule(run, first, ctx: FitRun):
         return first, ()
     problem = args.problem
     n_data = problem.n_data
-    sigma, row_kind = problem.sigmas(), problem.row_kinds()
+    sigma, row_kind, fitted = problem.sigmas(), problem.row_kinds(), problem.row_fitted()
     scale = np.asarray(args.tau_scale)
     for attempt in range(2):
         mask = np.ones(len(KINDS))
@@ -182,7 +182,7 @@ def _bound_rule(run, first, ctx: FitRun):
         e = np.asarray(last.residuals)[:n_data] * sigma
         release = {}
         for k in held:
-            rows = row_kind == k
+            rows = (row_kind == k) & fitted
             tau_k = ml_discrepancy(e[rows], sigma[rows])
             if tau_k > BOUND_FRACTION * scale[KINDS.index(k)]:
                 release[k] = tau_k

@@ -32,6 +32,7 @@ __all__ = [
     "residuals",
     "residuals_with_discrepancy",
     "jacobian",
+    "residuals_and_jacobian",
     "FAILED_SOLVE_RESIDUAL",
     "TRACES",
 ]
@@ -53,7 +54,9 @@ class Condition(eqx.Module):
     """One measured condition: its name, base model (geometry, ω, material, closures), its
     observations, the segregation solver options for C(x, y), the rule by which the model's
     δ is observed (:class:`DepartureDepth`, the analysis' own, or :class:`InterfaceDepth`) and
-    how the model is sampled in the data's bins (:class:`BinAverages` or :class:`PointValues`)."""
+    how the model is sampled in the data's bins (:class:`BinAverages` or :class:`PointValues`).
+    ``weight`` 0 keeps the condition in the problem's structure but out of the fit (its
+    residuals are zero): cross-validation's folds then share one compiled fit."""
 
     name: str = eqx.field(static=True)
     base: DrumModel
@@ -61,6 +64,18 @@ class Condition(eqx.Module):
     options: SegregationOptions = DEFAULT_OPTIONS
     delta_rule: eqx.Module = ANALYSIS_DELTA
     sampling: eqx.Module = DEFAULT_SAMPLING
+    weight: jax.Array = eqx.field(default=1.0, converter=lambda w: jnp.asarray(w, float))
+
+    @property
+    def fitted(self) -> bool:
+        """Whether the condition's data enter the fit (its weight is not zero)."""
+        return bool(np.asarray(self.weight) != 0.0)
+
+
+def _weighted(r, weight):
+    # A condition held out of the fit contributes exact zeros, whatever its model gives there
+    # (a failed solve's NaN included); forward-mode tangents of the other branch are zero.
+    return jnp.where(weight != 0.0, weight * r, 0.0)
 
 
 def _total_sigma(s, tau, kind):
@@ -153,9 +168,25 @@ class Problem(eqx.Module):
         """∂r/∂θ at ``theta`` (forward mode, compiled once per problem structure)."""
         return jacobian(residuals, jnp.asarray(theta, float), FitArgs.of(self, fixed, tau))
 
+    def residuals_and_jacobian(self, theta, fixed=None, tau=None):
+        """(:meth:`residuals`, :meth:`jacobian`) at ``theta`` from one compiled function."""
+        args = FitArgs.of(self, fixed, tau)
+        return residuals_and_jacobian(residuals, jnp.asarray(theta, float), args)
+
     @property
     def n_data(self):
+        """Data rows in the residual vector, of every condition (held-out ones included)."""
         return sum(c.obs.count() for c in self.conditions)
+
+    @property
+    def n_fitted(self):
+        """Data rows that enter the fit: those of conditions with a non-zero weight."""
+        return sum(c.obs.count() for c in self.conditions if c.fitted)
+
+    def row_fitted(self):
+        """Whether each data residual, in order, enters the fit (numpy booleans)."""
+        parts = [np.full(c.obs.count(), c.fitted) for c in self.conditions]
+        return np.concatenate(parts) if parts else np.zeros(0, bool)
 
     def labels(self):
         """(condition, kind) for each data residual, in order."""
@@ -235,7 +266,8 @@ class FitArgs(eqx.Module):
 def tau_scales(problem: Problem):
     """The unit of each kind's discrepancy in the joint fit: the median measurement error of
     its rows (1 for kinds without rows)."""
-    sig, kind = problem.sigmas(), problem.row_kinds()
+    fitted = problem.row_fitted()
+    sig, kind = problem.sigmas()[fitted], problem.row_kinds()[fitted]
     return jnp.asarray(
         [float(np.median(sig[kind == k])) if np.any(kind == k) else 1.0 for k in KINDS]
     )
@@ -259,18 +291,17 @@ def residuals(theta, args: FitArgs):
             solved.update(zip(idx, _batched_solves([models[i] for i in idx], options), strict=True))
     out = []
     for i, c in enumerate(problem.conditions):
-        out.append(
-            condition_residuals(
-                models[i],
-                c.obs,
-                c.options,
-                par.repose_offset(vals, c.name),
-                args.tau,
-                solved.get(i),
-                c.delta_rule,
-                c.sampling,
-            )
+        r = condition_residuals(
+            models[i],
+            c.obs,
+            c.options,
+            par.repose_offset(vals, c.name),
+            args.tau,
+            solved.get(i),
+            c.delta_rule,
+            c.sampling,
         )
+        out.append(_weighted(r, c.weight))
     k, _, _ = par.priors()
     if k:
         p = jnp.stack([vals[par.params[i].name] for i in k])
@@ -290,6 +321,20 @@ def jacobian(fn, theta, args):
     function and problem structure."""
     TRACES["jacobian"] += 1
     return jax.jacfwd(fn)(theta, args)
+
+
+@eqx.filter_jit
+def residuals_and_jacobian(fn, theta, args):
+    """(fn(θ, args), ∂fn/∂θ) from one compiled forward-mode pass: one program to compile,
+    where :func:`jacobian` and the residuals alone are two."""
+    TRACES["jacobian"] += 1
+
+    def twice(t):
+        r = fn(t, args)
+        return r, r
+
+    J, r = jax.jacfwd(twice, has_aux=True)(theta)
+    return r, J
 
 
 def residuals_with_discrepancy(theta_aug, args: FitArgs):
@@ -314,5 +359,6 @@ def residuals_with_discrepancy(theta_aug, args: FitArgs):
             small = q < 1e-12
             safe = jnp.where(small, 1.0, q)
             # √(ln(1 + q)/q), smooth through q = 0, where it is 1 - q/4.
-            rho.append(z * jnp.where(small, 1.0 - q / 4.0, jnp.sqrt(jnp.log1p(safe) / safe)))
+            rho_k = z * jnp.where(small, 1.0 - q / 4.0, jnp.sqrt(jnp.log1p(safe) / safe))
+            rho.append(_weighted(rho_k, c.weight))
     return jnp.concatenate([r, *rho])

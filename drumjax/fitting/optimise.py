@@ -145,8 +145,9 @@ def fit(
     par = problem.par
     names = par.names()
     n_data = problem.n_data
-    if n_data <= len(names):
-        raise InputError(f"{n_data} observations cannot pin down {len(names)} parameters")
+    n_fitted = problem.n_fitted
+    if n_fitted <= len(names):
+        raise InputError(f"{n_fitted} observations cannot pin down {len(names)} parameters")
     theta0 = par.theta0() if theta0 is None else jnp.asarray(theta0, float)
     tau = np.zeros(len(KINDS)) if tau is None else np.asarray(tau, float)
     args = FitArgs.of(problem, fixed, tau)
@@ -154,7 +155,7 @@ def fit(
     say(
         progress,
         label,
-        f"{n_data} observations, {len(names)} parameters, {opt.name}, error model "
+        f"{n_fitted} observations, {len(names)} parameters, {opt.name}, error model "
         f"{em.name}; the first fit of a problem structure compiles its optimiser step "
         "(0.5-1.5 min on 2 cores; a later run loads it from the compilation cache) ...",
     )
@@ -174,7 +175,7 @@ def fit(
     J = _finite_jacobian(J, names, out.why)
     wall = time.perf_counter() - t0
     chi2 = float(np.sum(r[:n_data] ** 2))
-    dof = n_data - len(names)
+    dof = n_fitted - len(names)
     cov_theta = em.covariance(J, chi2, dof, cov_theta)
     # The discrepancy's unit per kind is the kind's median measurement error (FitArgs).
     median_sigma = {k: float(args.tau_scale[KINDS.index(k)]) for k in kinds}
@@ -230,8 +231,8 @@ def _result(problem, methods, out, ctx, at: _Optimum):
     )
     sigma = problem.sigmas()
     sigma_total = problem.sigma_total(tau)
-    n_data = ctx.n_data
-    dof = n_data - len(names)
+    fitted = problem.row_fitted()
+    dof = problem.n_fitted - len(names)
     return FitResult(
         theta=np.asarray(th),
         names=names,
@@ -260,7 +261,9 @@ def _result(problem, methods, out, ctx, at: _Optimum):
         decrement=out.decrement,
         # −2 ln L up to a constant: χ² plus the discrepancy's log-determinant term, which is
         # what the discrepancy fit maximises and what multi-start compares.
-        neg2_log_likelihood=float(np.sum(r**2) + np.sum(np.log(sigma_total**2 / sigma**2))),
+        neg2_log_likelihood=float(
+            np.sum(r**2) + np.sum(np.log(sigma_total[fitted] ** 2 / sigma[fitted] ** 2))
+        ),
     )
 
 

@@ -8,12 +8,12 @@ and the parameter uncertainty propagated by the delta method, sd_par² = g Σ_θ
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
+import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
@@ -21,7 +21,15 @@ from .config import fit_options, load_fit_problem, subproblem
 from .kinds import KINDS
 from .objective import Condition, Problem
 
-__all__ = ["VALIDATE_FILES", "run_validate", "predict_left_out", "validation_metrics", "TARGETS"]
+__all__ = [
+    "VALIDATE_FILES",
+    "run_validate",
+    "predict_left_out",
+    "validation_metrics",
+    "coverage",
+    "wilson_interval",
+    "TARGETS",
+]
 
 #: The files ``drumjax validate`` writes besides one figure per condition.
 VALIDATE_FILES = ("validation.json", "validation_metrics.csv", "validation_rows.csv", "report.md")
@@ -78,11 +86,21 @@ def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict):
     if idx:
         i1, i0 = (np.asarray(a) for a in zip(*idx, strict=True))
         cov[np.ix_(i1, i1)] = np.asarray(cov_theta)[np.ix_(i0, i0)]
-    n = test.n_data
-    r = np.asarray(test.residuals(theta))[:n]
-    J = np.asarray(test.jacobian(theta))[:n]
-    sigma = test.sigmas()
-    cond = test.conditions[0]
+    rows, Jp = condition_prediction_rows(test, 0, theta, cov, tau)
+    return rows, held, Jp, cov
+
+
+def condition_prediction_rows(problem: Problem, k: int, theta, cov, tau: dict):
+    """The prediction rows of condition ``k`` of ``problem`` at ``theta`` (Σ_θ ``cov``, τ per
+    kind ``tau``): the rows dict of numpy columns and the predictions' Jacobian ∂p/∂θ. The
+    residuals and Jacobian are those of the whole problem, so that every fold of one
+    structure evaluates one compiled function."""
+    start = sum(c.obs.count() for c in problem.conditions[:k])
+    cond = problem.conditions[k]
+    part = slice(start, start + cond.obs.count())
+    r, J = problem.residuals_and_jacobian(theta)
+    r, J = np.asarray(r)[part], np.asarray(J)[part]
+    sigma = problem.sigmas()[part]
     cols = cond.obs.row_columns(cond.base.geometry)
     rows = {k: cols[k] for k in ("kind", "x_over_2L", "x_m", "y_m", "y_over_Hw")}
     rows["observed"] = cols["value"]
@@ -94,7 +112,7 @@ def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict):
     rows["sd_param"] = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", Jp, cov, Jp), 0.0, None))
     rows["sd_predictive"] = np.sqrt(sigma**2 + rows["tau"] ** 2 + rows["sd_param"] ** 2)
     rows["z"] = (rows["predicted"] - rows["observed"]) / rows["sd_predictive"]
-    return rows, held, Jp, cov
+    return rows, Jp
 
 
 def validation_metrics(rows, Jp, cov):
@@ -123,6 +141,43 @@ def validation_metrics(rows, Jp, cov):
         }
     for k in out:
         out[k].update(KINDS[k].metrics(rows, kinds == k, Jp, cov))
+    return out
+
+
+#: The fraction of a normal variable within ±1 and ±2 standard deviations.
+NOMINAL = {"within_1sd": 0.6826894921370859, "within_2sd": 0.9544997361036416}
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion k/n (95 % for the default z)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = k / n
+    mid = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (float(max(0.0, mid - half)), float(min(1.0, mid + half)))
+
+
+def coverage(folds) -> dict:
+    """Per kind, pooled over the folds' held-out rows: n, the fractions within ±1 and ±2
+    predictive sd, their Wilson 95 % intervals, the mean z (predicted − observed)/sd_pred, and
+    whether each nominal rate (68.3 %, 95.4 %) lies inside its interval."""
+    z = np.concatenate([np.asarray(f["rows"]["z"], float) for f in folds]) if folds else []
+    kinds = np.concatenate([np.asarray(f["rows"]["kind"], str) for f in folds]) if folds else []
+    out = {}
+    for k in KINDS:
+        zk = np.asarray(z)[np.asarray(kinds) == k]
+        if zk.size == 0:
+            continue
+        n = int(zk.size)
+        row = {"n": n, "mean_z": float(np.mean(zk))}
+        for key, width in (("within_1sd", 1.0), ("within_2sd", 2.0)):
+            hits = int(np.sum(np.abs(zk) <= width))
+            lo, hi = wilson_interval(hits, n)
+            row[key] = hits / n
+            row[f"ci95_{key[-3:]}"] = [lo, hi]
+            row[f"{key}_covers"] = bool(lo <= NOMINAL[key] <= hi)
+        out[k] = row
     return out
 
 
@@ -163,17 +218,33 @@ def _worker_start(cache_dir, min_compile_s):
         enable_compilation_cache(cache_dir, min_compile_s)
 
 
-def _left_out(config, left, progress):
-    """One fold: fit every condition but ``left``, then predict ``left``. Runs in a worker
-    process or in this one; returns plain data only (it crosses a process boundary)."""
-    from .optimise import fit_multistart
+def shares_one_structure(problem: Problem) -> bool:
+    """Whether every fold can be the whole ``problem`` with its left-out condition's weight
+    at zero: no free parameter belongs to one condition, and every kind is observed in every
+    condition (so each training fit has the same parameters and discrepancies as the whole).
+    Then all folds are one structure, compiled once."""
+    if any("@" in n for n in problem.par.names()):
+        return False
+    kinds = set(problem.kinds())
+    return all(set(c.obs.names()) == kinds for c in problem.conditions)
 
-    t0 = time.perf_counter()
-    problem, cfg, _ = load_fit_problem(config)
+
+def _fold_problems(problem, cfg, config, left):
+    """(training problem, prediction problem, index of ``left`` in it, names of the training
+    fit's parameters as reported, the config the training fit runs with)."""
     names = [c.name for c in problem.conditions]
-    others = [n for n in names if n != left]
+    if shares_one_structure(problem):
+        train = Problem(
+            problem.par,
+            tuple(
+                Condition(c.name, c.base, c.obs, c.options, c.delta_rule, c.sampling, w)
+                for c, w in zip(problem.conditions, (float(n != left) for n in names), strict=True)
+            ),
+        )
+        return train, problem, names.index(left), (lambda n: n), cfg
     # Fold-local condition names: the training fits of all folds then have one structure, so
     # folds whose data have the same shapes share one compiled fit (in one process).
+    others = [n for n in names if n != left]
     local = {n: f"train{i}" for i, n in enumerate(others)} | {left: "test"}
     problem = Problem(
         problem.par,
@@ -185,28 +256,61 @@ def _left_out(config, left, progress):
     cfg = {**cfg, "fit": {**cfg["fit"], "priors": _renamed(cfg["fit"]["priors"], local)}}
     train = subproblem(problem, cfg, [local[n] for n in others], config)
     test = subproblem(problem, cfg, ["test"], config)
+    back = {f"@{v}": f"@{k}" for k, v in local.items() if k != left}
+
+    def named(k):
+        base, at, c = k.partition("@")
+        return base + back.get(at + c, at + c)
+
+    return train, test, 0, named, cfg
+
+
+def _precompile_predictions(problem: Problem):
+    """Start compiling, on a background thread, the whole problem's residuals and Jacobian
+    that every fold's predictions evaluate (:func:`condition_prediction_rows`), so that it
+    compiles while the first fold fits; returns the thread."""
+    from ..compile_cache import compile_in_background
+    from .objective import FitArgs, residuals, residuals_and_jacobian
+
+    theta = jnp.asarray(problem.par.theta0(), float)
+    lowered = residuals_and_jacobian.lower(residuals, theta, FitArgs.of(problem))
+    return compile_in_background([lowered])
+
+
+def _left_out(config, left, progress, loaded=None):
+    """One fold: fit every condition but ``left``, then predict ``left``. Runs in a worker
+    process or in this one (``loaded``: the config's ``load_fit_problem``, read once for all
+    folds); returns plain data only (it crosses a process boundary)."""
+    from .optimise import fit_multistart
+
+    t0 = time.perf_counter()
+    problem, cfg, _ = load_fit_problem(config) if loaded is None else loaded
+    names = [c.name for c in problem.conditions]
+    others = [n for n in names if n != left]
+    train, test, k, named, cfg = _fold_problems(problem, cfg, config, left)
     if progress:
         print(f"  [without {left}] fitting {', '.join(others)} ...", file=sys.stderr)
     res = fit_multistart(train, starts=cfg["fit"]["starts"], progress=progress, **fit_options(cfg))
-    rows, held, Jp, cov = predict_left_out(
-        test, np.asarray(res.theta)[: len(res.names)], res.names, res.covariance_theta, res.tau
-    )
+    theta = np.asarray(res.theta)[: len(res.names)]
+    if test is problem:
+        held, cov = [], np.asarray(res.covariance_theta)
+        rows, Jp = condition_prediction_rows(test, k, theta, cov, res.tau)
+    else:
+        rows, held, Jp, cov = predict_left_out(
+            test, theta, res.names, res.covariance_theta, res.tau
+        )
     metrics = validation_metrics(rows, Jp, cov)
     if progress:
         print(
             f"  [without {left}] predicted {left} ({time.perf_counter() - t0:.0f} s)",
             file=sys.stderr,
         )
-    cond = test.conditions[0]
+    cond = test.conditions[k]
     geo, flow = cond.base.geometry, cond.base.flow
-    back = {f"@{v}": f"@{k}" for k, v in local.items() if k != left}
 
-    def named(d):
-        out = {}
-        for k, v in d.items():
-            base, at, c = k.partition("@")
-            out[base + back.get(at + c, at + c)] = v
-        return out
+    def of_training(d):
+        renamed = {named(n): v for n, v in d.items()}
+        return {n: v for n, v in renamed.items() if not n.endswith(f"@{left}")}
 
     law_names = [n for n in res.names if n.startswith("u_law")]
     return {
@@ -218,9 +322,9 @@ def _left_out(config, left, progress):
             "radius_m": float(geo.radius),
         },
         "fit": {
-            "values": named(res.values),
-            "stderr": named(res.stderr),
-            "fixed": named(res.fixed),
+            "values": of_training(res.values),
+            "stderr": of_training(res.stderr),
+            "fixed": of_training(res.fixed),
             "tau": res.tau,
             "converged": res.converged,
             "reduced_chi2": res.reduced_chi2,
@@ -239,22 +343,38 @@ def _left_out(config, left, progress):
 
 def run_validate(config, workers=None, progress=print, verbose=False) -> dict:
     """Leave-one-out cross-validation of the fit ``config``: for each condition, fit the
-    others and predict it. ``workers`` processes run the folds in parallel (default: one per
-    fold up to the CPU count; 1 runs them here, one after another)."""
-    problem, cfg, _ = load_fit_problem(config)
+    others and predict it. By default (``workers`` None or 1) the folds run here, one after
+    another, and share one compiled fit where :func:`shares_one_structure`; ``workers`` > 1
+    runs that many worker processes, each compiling its own."""
+    loaded = load_fit_problem(config)
+    problem, cfg, _ = loaded
     _check_transferable(problem, config)
     names = [c.name for c in problem.conditions]
-    n_cpu = os.cpu_count() or 1
-    workers = min(len(names), n_cpu) if workers is None else max(1, min(workers, len(names)))
+    # XLA already compiles and runs one fit on every core: on 2 cores two folds at once took
+    # 2.6 times as long each as one alone, so processes pay only with many cores.
+    workers = 1 if workers is None else max(1, min(workers, len(names)))
+    shared = workers == 1 and shares_one_structure(problem)
     t0 = time.perf_counter()
     if progress:
+        how = (
+            "one after another, sharing one compiled fit (the first fold compiles it: a minute "
+            "or two with concentration)"
+            if shared
+            else f"{workers} at a time (each fold compiles its own fit first: minutes with "
+            "concentration)"
+        )
         progress(
             f"cross-validating {len(names)} conditions ({', '.join(names)}): one fit of the "
-            f"others per condition, {workers} at a time (each fold compiles its own fit "
-            "first: minutes with concentration) ..."
+            f"others per condition, {how} ..."
         )
+    if shared:
+        _precompile_predictions(problem)
     if workers == 1:
-        folds = [_left_out(str(config), n, verbose) for n in names]
+        folds = []
+        for n in names:
+            folds.append(_left_out(str(config), n, verbose, loaded))
+            if progress:
+                progress(f"left out {n}: done")
     else:
         cache = _cache_settings()
         with ProcessPoolExecutor(
@@ -271,7 +391,9 @@ def run_validate(config, workers=None, progress=print, verbose=False) -> dict:
         "conditions": names,
         "targets": TARGETS,
         "folds": folds,
+        "coverage": coverage(folds),
         "workers": workers,
+        "one_structure": shared,
         "wall_s": time.perf_counter() - t0,
         "fit": {k: cfg["fit"][k] for k in ("use", "surface_velocity", "error_model", "free")},
     }
@@ -290,6 +412,41 @@ def metrics_table(res):
 
 def _unit(u):
     return "" if u == "1" else f" {u}"
+
+
+def _coverage_md(cov):
+    """The report's coverage table, pooled over folds, and a line per kind and width where the
+    nominal rate falls outside the binomial 95 % interval or |mean z| exceeds 0.3."""
+    lines = [
+        "",
+        "Coverage of the predictive band sd_pred, pooled over the folds (Wilson 95 % intervals; "
+        "nominal 68.3 % within 1 sd, 95.4 % within 2 sd):",
+        "",
+        "| kind | n | within 1 sd | 95 % interval | within 2 sd | 95 % interval | mean z |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    fails = []
+    for kind, c in cov.items():
+        lo1, hi1 = c["ci95_1sd"]
+        lo2, hi2 = c["ci95_2sd"]
+        lines.append(
+            f"| {kind} | {c['n']} | {c['within_1sd']:.1%} | {lo1:.1%}–{hi1:.1%} | "
+            f"{c['within_2sd']:.1%} | {lo2:.1%}–{hi2:.1%} | {c['mean_z']:+.2f} |"
+        )
+        for key, label in (("within_1sd", "1 sd"), ("within_2sd", "2 sd")):
+            if not c[f"{key}_covers"]:
+                side = "too narrow" if c[key] < NOMINAL[key] else "too wide"
+                fails.append(
+                    f"- {kind}: {c[key]:.1%} within {label}, against {NOMINAL[key]:.1%}: the "
+                    f"band is {side}"
+                )
+        if abs(c["mean_z"]) > 0.3:
+            sign = "over" if c["mean_z"] > 0 else "under"
+            fails.append(
+                f"- {kind}: mean z {c['mean_z']:+.2f}: the predictions are biased ({sign})"
+            )
+    lines += ["", "Where coverage fails:" if fails else "Coverage holds for every kind.", ""]
+    return lines + fails
 
 
 def _report_md(res):
@@ -334,6 +491,7 @@ def _report_md(res):
             f"{num(c, 'centroid_predicted_y_over_Hw')} ± "
             f"{num(c, 'centroid_predicted_sd_param', '.2g')} | {met or '–'} |"
         )
+    lines += _coverage_md(res.get("coverage") or coverage(res["folds"]))
     lines += ["", "Training fits:", ""]
     for f in res["folds"]:
         v = f["fit"]["values"]
