@@ -446,8 +446,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Run one verb; returns the exit status (0, 2 for bad input, 3 for a failed computation)."""
-    from .compile_cache import default_cache_dir, enable_compilation_cache
+    from .compile_cache import default_cache_dir, enable_compilation_cache, use_compile_flags
     from .errors import ComputationError, InputError
+
+    use_compile_flags()
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -26,6 +26,8 @@ __all__ = [
     "compile_in_background",
     "default_cache_dir",
     "enable_compilation_cache",
+    "COMPILE_FLAGS",
+    "use_compile_flags",
 ]
 
 _OFF = {"off", "0", "no", "false", "none"}
@@ -60,6 +62,24 @@ def enable_compilation_cache(path=None, min_compile_s: float = 1.0) -> Path | No
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_s))
     return where
+
+
+#: XLA options the ``drumjax`` command adds to ``XLA_FLAGS`` (unless it names them already):
+#: LLVM's expensive optimisation passes off. The main job's cold run took 133 s with it, 143 s
+#: without, on 2 cores, with bit-identical fitted values.
+COMPILE_FLAGS = ("--xla_llvm_disable_expensive_passes=true",)
+
+
+def use_compile_flags(environ=None) -> str:
+    """Add :data:`COMPILE_FLAGS` to ``XLA_FLAGS`` in ``environ`` (default ``os.environ``)
+    where the user's flags do not set them; returns the new value. It acts only before JAX
+    starts its backend (the first computation), and on processes started after it."""
+    env = os.environ if environ is None else environ
+    have = env.get("XLA_FLAGS", "")
+    named = {f.split("=", 1)[0] for f in have.split()}
+    extra = [f for f in COMPILE_FLAGS if f.split("=", 1)[0] not in named]
+    env["XLA_FLAGS"] = " ".join([have, *extra]).strip()
+    return env["XLA_FLAGS"]
 
 
 def cache_in_use() -> str | None:

@@ -139,3 +139,18 @@ def test_the_command_says_when_its_cache_folder_cannot_be_used(monkeypatch, tmp_
     monkeypatch.setenv("DRUMJAX_CACHE_DIR", "off")
     assert main(["fit", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
     assert "compilation cache" not in capsys.readouterr().err
+
+
+def test_the_command_adds_its_compile_flags_once_and_keeps_the_users():
+    from drumjax.compile_cache import COMPILE_FLAGS, use_compile_flags
+
+    env = {}
+    assert use_compile_flags(env) == " ".join(COMPILE_FLAGS)
+    assert use_compile_flags(env) == " ".join(COMPILE_FLAGS)
+    users = "--xla_llvm_disable_expensive_passes=false --xla_dump_to=/tmp/d"
+    assert use_compile_flags({"XLA_FLAGS": users}) == users
+    other = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    assert use_compile_flags(other).split() == [
+        "--xla_force_host_platform_device_count=4",
+        *COMPILE_FLAGS,
+    ]
