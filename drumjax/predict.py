@@ -141,6 +141,14 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
     if rec is not None:
         from .fitting.bands import prediction_bands
 
+        if options is not None:
+            # The primal solve below is its own program: it compiles on a second thread while
+            # the bands' forward-mode program compiles here.
+            from .compile_cache import compile_in_background
+            from .segregation import lower_steady
+
+            compile_in_background([lower_steady(model, options)])
+
         _say(progress, "propagating the fit's parameter covariance to the flow ...")
         bands = prediction_bands(rec, base, condition or _only(rec), options, progress)
         if bands is None:
