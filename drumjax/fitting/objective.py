@@ -169,9 +169,14 @@ class Problem(eqx.Module):
         return jacobian(residuals, jnp.asarray(theta, float), FitArgs.of(self, fixed, tau))
 
     def residuals_and_jacobian(self, theta, fixed=None, tau=None):
-        """(:meth:`residuals`, :meth:`jacobian`) at ``theta`` from one compiled function."""
+        """(:meth:`residuals`, :meth:`jacobian`) at ``theta`` from one compiled function,
+        traced without host callbacks so that the compilation cache can store it: a failed
+        tangent solve gives non-finite entries instead of raising (check them)."""
+        from ..compile_cache import callback_free_checks
+
         args = FitArgs.of(self, fixed, tau)
-        return residuals_and_jacobian(residuals, jnp.asarray(theta, float), args)
+        with callback_free_checks():
+            return residuals_and_jacobian(residuals, jnp.asarray(theta, float), args)
 
     @property
     def n_data(self):

@@ -16,7 +16,7 @@ from multiprocessing import get_context
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError
+from ..errors import ComputationError, InputError
 from .config import fit_options, load_fit_problem, subproblem
 from .kinds import KINDS
 from .objective import Condition, Problem
@@ -100,6 +100,13 @@ def condition_prediction_rows(problem: Problem, k: int, theta, cov, tau: dict):
     part = slice(start, start + cond.obs.count())
     r, J = problem.residuals_and_jacobian(theta)
     r, J = np.asarray(r)[part], np.asarray(J)[part]
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
+        raise ComputationError(
+            f"the prediction of condition {cond.name!r} is not finite at the training fit's "
+            f"parameters ({int(np.sum(~np.isfinite(r)))} of {r.size} values, "
+            f"{int(np.sum(~np.isfinite(J)))} Jacobian entries): its model or steady solve "
+            "failed there"
+        )
     sigma = problem.sigmas()[part]
     cols = cond.obs.row_columns(cond.base.geometry)
     rows = {k: cols[k] for k in ("kind", "x_over_2L", "x_m", "y_m", "y_over_Hw")}
@@ -269,11 +276,13 @@ def _precompile_predictions(problem: Problem):
     """Start compiling, on a background thread, the whole problem's residuals and Jacobian
     that every fold's predictions evaluate (:func:`condition_prediction_rows`), so that it
     compiles while the first fold fits; returns the thread."""
-    from ..compile_cache import compile_in_background
+    from ..compile_cache import callback_free_checks, compile_in_background
     from .objective import FitArgs, residuals, residuals_and_jacobian
 
     theta = jnp.asarray(problem.par.theta0(), float)
-    lowered = residuals_and_jacobian.lower(residuals, theta, FitArgs.of(problem))
+    # Traced as Problem.residuals_and_jacobian traces it, so that the call finds this program.
+    with callback_free_checks():
+        lowered = residuals_and_jacobian.lower(residuals, theta, FitArgs.of(problem))
     return compile_in_background([lowered])
 
 
