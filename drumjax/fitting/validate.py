@@ -65,8 +65,8 @@ def _check_transferable(problem: Problem, path):
         )
 
 
-def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict):
-    """Predictions at every observation of the one condition of ``test`` from a fit that did not
+def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict, k: int = 0):
+    """Predictions at every observation of condition ``k`` of ``test`` from a fit that did not
     see it: ``theta_train``, ``names`` and ``cov_theta`` (θ and its covariance, in ``names``
     order) of the training fit, ``tau`` its discrepancy per kind. Parameters of ``test`` the
     training fit did not have (condition-level ones) stay at their start values with no
@@ -86,7 +86,7 @@ def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict):
     if idx:
         i1, i0 = (np.asarray(a) for a in zip(*idx, strict=True))
         cov[np.ix_(i1, i1)] = np.asarray(cov_theta)[np.ix_(i0, i0)]
-    rows, Jp = condition_prediction_rows(test, 0, theta, cov, tau)
+    rows, Jp = condition_prediction_rows(test, k, theta, cov, tau)
     return rows, held, Jp, cov
 
 
@@ -237,8 +237,8 @@ def shares_one_structure(problem: Problem) -> bool:
 
 
 def _fold_problems(problem, cfg, config, left):
-    """(training problem, prediction problem, index of ``left`` in it, names of the training
-    fit's parameters as reported, the config the training fit runs with)."""
+    """(training problem, prediction problem, index of ``left`` in it, the function that gives
+    a training parameter's name as reported, the config the training fit runs with)."""
     names = [c.name for c in problem.conditions]
     if shares_one_structure(problem):
         train = Problem(
@@ -301,13 +301,7 @@ def _left_out(config, left, progress, loaded=None):
         print(f"  [without {left}] fitting {', '.join(others)} ...", file=sys.stderr)
     res = fit_multistart(train, starts=cfg["fit"]["starts"], progress=progress, **fit_options(cfg))
     theta = np.asarray(res.theta)[: len(res.names)]
-    if test is problem:
-        held, cov = [], np.asarray(res.covariance_theta)
-        rows, Jp = condition_prediction_rows(test, k, theta, cov, res.tau)
-    else:
-        rows, held, Jp, cov = predict_left_out(
-            test, theta, res.names, res.covariance_theta, res.tau
-        )
+    rows, held, Jp, cov = predict_left_out(test, theta, res.names, res.covariance_theta, res.tau, k)
     metrics = validation_metrics(rows, Jp, cov)
     if progress:
         print(
@@ -500,7 +494,7 @@ def _report_md(res):
             f"{num(c, 'centroid_predicted_y_over_Hw')} ± "
             f"{num(c, 'centroid_predicted_sd_param', '.2g')} | {met or '–'} |"
         )
-    lines += _coverage_md(res.get("coverage") or coverage(res["folds"]))
+    lines += _coverage_md(res["coverage"])
     lines += ["", "Training fits:", ""]
     for f in res["folds"]:
         v = f["fit"]["values"]
