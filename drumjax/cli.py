@@ -211,13 +211,21 @@ def _fit(args, say) -> int:
         f"{res.optimizer}: {res.steps} steps, {res.evaluations} model evaluations; "
         f"{res.stop_reason}; {time.perf_counter() - say.t0:.1f} s"
     )
-    if res.error_model == "discrepancy":
+    from .fitting.error_models import make_error_model
+
+    if make_error_model(res.error_model).fits_discrepancy:
         taus = [
             f"{k} {t:.3g} +- {res.tau_stderr.get(k, 0.0):.2g}" for k, t in res.tau.items() if t > 0
         ]
         print("  model discrepancy tau (SI): " + (", ".join(taus) or "none needed"))
         if res.tau_at_bound:
             print(f"  at its bound tau = 0 (held there): {', '.join(res.tau_at_bound)}")
+        for k, c in res.discrepancy_correlation.items():
+            if c["rho"] is not None:
+                print(
+                    f"  {k} discrepancy correlation rho = {c['rho']:.3f} +- "
+                    f"{c['rho_stderr']:.2g}: {c['n_effective']:.1f} effective of {c['n']} rows"
+                )
     for w in res.warnings:
         print(f"  warning: {w}")
     if not res.converged:
@@ -227,12 +235,19 @@ def _fit(args, say) -> int:
 
 def _validate(args, say) -> int:
     from .fitting import load_fit_problem
-    from .fitting.validate import VALIDATE_FILES, figure_names, run_validate, write_validation
+    from .fitting.validate import (
+        VALIDATE_FILES,
+        figure_names,
+        fold_params_names,
+        run_validate,
+        write_validation,
+    )
 
     problem, _, _ = load_fit_problem(args.config)
     names = [c.name for c in problem.conditions]
     figs = [f"{s}.png" for s in figure_names(names)]
-    with _folder(args, "validate", [*VALIDATE_FILES, *figs]) as folder:
+    files = [*VALIDATE_FILES, *fold_params_names(names), *figs]
+    with _folder(args, "validate", files) as folder:
         res = run_validate(args.config, args.workers, progress=say, verbose=not args.quiet)
         say("writing the tables, the report and figures ...")
         written = write_validation(res, folder.staging, _figures(args))

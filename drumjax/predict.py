@@ -16,7 +16,14 @@ import numpy as np
 
 from .errors import ComputationError, InputError
 
-__all__ = ["Prediction", "run_predict", "write_prediction", "PREDICT_FILES"]
+__all__ = [
+    "Prediction",
+    "run_predict",
+    "write_prediction",
+    "input_errors",
+    "sd_column",
+    "PREDICT_FILES",
+]
 
 #: Every file ``predict`` may write (figures in the default png format).
 PREDICT_FILES = (
@@ -47,13 +54,24 @@ def _say(progress, msg):
         progress(msg)
 
 
-#: The ±1σ columns of flow_profiles.csv, by the column they belong to.
-SD_COLUMNS = {
-    "delta_m": "delta_sd_m",
-    "alpha_m": "alpha_sd_m",
-    "delta_observed_m": "delta_observed_sd_m",
-    "surface_velocity_m_s": "surface_velocity_sd_m_s",
+#: The banded columns of flow_profiles.csv: (stem, unit suffix) of their ±1σ columns.
+BANDED = {
+    "delta_m": ("delta", "_m"),
+    "alpha_m": ("alpha", "_m"),
+    "delta_observed_m": ("delta_observed", "_m"),
+    "surface_velocity_m_s": ("surface_velocity", "_m_s"),
+    "surface_velocity_observed_m_s": ("surface_velocity_observed", "_m_s"),
+    "concentration": ("concentration", ""),
 }
+
+#: The parts of a band written beside its total, as column-name infixes.
+BAND_PARTS = ("parameters", "inputs")
+
+
+def sd_column(col: str, part: str = "total") -> str:
+    """The name of the ±1σ column of ``col`` (its ``part``: total, parameters or inputs)."""
+    stem, unit = BANDED[col]
+    return f"{stem}_sd{'' if part == 'total' else '_' + part}{unit}"
 
 
 def _only(rec):
@@ -65,18 +83,18 @@ def _only(rec):
 
 
 @eqx.filter_jit
-def _flow_columns(model, x):
-    """δ, α, Λ, the departure-rule δ, H_w and u_s at chord positions ``x`` (m), in one compiled
-    call (dispatched op by op, the departure rule's bisection alone takes seconds)."""
-    flow, geo = model.flow, model.geometry
-    return {
-        "delta_m": flow.delta(x),
-        "alpha_m": flow.alpha(x),
-        "Lambda": flow.Lambda_at(x),
-        "delta_observed_m": flow.departure_depth(x),
-        "bed_depth_m": geo.bed_depth(x),
-        "surface_velocity_m_s": flow.surface_velocity_at(x),
-    }
+def _flow_columns(model, x, half_m, layer_m):
+    # Compiled: dispatched op by op, the departure rule's bisection alone takes seconds.
+    from .fitting.bands import flow_columns
+
+    return flow_columns(model, x, half_m, layer_m)
+
+
+def input_errors(cfg: dict, source: str):
+    """The measured inputs' ±1σ of a config's [drum] (rpm_sd, fill_sd, repose_angle_sd_deg)."""
+    from .fitting.bands import InputErrors
+
+    return InputErrors.from_mapping(cfg["drum"], f"{source} [drum]")
 
 
 def run_predict(config, params=None, condition=None, options_from="fit", progress=print):
@@ -124,6 +142,7 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
                 )
                 options = used
     geo = model.geometry
+    inputs = input_errors(cfg, str(config))
     _say(progress, "evaluating the flow and bed turnover ...")
     summary = {k: float(v) for k, v in forward_summary(model).items()}
     bad = [k for k, v in summary.items() if not np.isfinite(v)]
@@ -133,7 +152,11 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
         )
     s = np.linspace(0.0, 1.0, 41)
     x = s * 2.0 * summary["half_chord_m"]
-    cols = {k: np.asarray(v) for k, v in _flow_columns(model, jnp.asarray(x)).items()}
+    layer = cfg["prediction"]["surface_layer_m"]
+    half, layer = jnp.asarray(summary["half_chord_m"] / 40.0), jnp.asarray(layer, float)
+    cols = {k: np.asarray(v) for k, v in _flow_columns(model, jnp.asarray(x), half, layer).items()}
+    order = ("delta_m", "alpha_m", "Lambda", "delta_observed_m", "bed_depth_m")
+    cols = {k: cols[k] for k in (*order, *sorted(set(cols) - set(order)))}
     prof = pd.DataFrame({"x_over_2L": s, "x_m": x, **cols})
     summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
     tables = {"flow_profiles.csv": prof}
@@ -149,22 +172,29 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
 
             compile_in_background([lower_steady(model, options)])
 
-        _say(progress, "propagating the fit's parameter covariance to the flow ...")
-        bands = prediction_bands(rec, base, condition or _only(rec), options, progress)
+        _say(progress, "propagating the fit's covariance and the inputs' errors to the flow ...")
+        bands = prediction_bands(
+            rec, base, condition or _only(rec), options, progress, inputs, s, layer
+        )
         if bands is None:
             notes.append(f"{params} has no covariance (an older drumjax wrote it): no ±1σ bands")
     if bands is not None:
-        fsd, ssd = bands
-        for k, col in SD_COLUMNS.items():
-            prof[col] = fsd[k]
-        summary["stderr"] = {k: float(v) for k, v in fsd.items() if np.ndim(v) == 0}
+        for k, part in bands.flow.items():
+            if np.ndim(part["total"]) == 1:
+                prof[sd_column(k)] = part["total"]
+                for p in BAND_PARTS:
+                    prof[sd_column(k, p)] = part[p]
+        both = {**bands.flow, **(bands.segregation or {})}
+        scalars = {k: v for k, v in both.items() if np.ndim(v["total"]) == 0}
+        summary["stderr"] = {k: float(v["total"]) for k, v in scalars.items()}
+        summary["stderr_parameters"] = {k: float(v["parameters"]) for k, v in scalars.items()}
         summary["delta_m"]["sd"] = prof["delta_sd_m"][::5].tolist()
-        if ssd is not None:
-            summary["stderr"].update({k: float(v) for k, v in ssd.items() if np.ndim(v) == 0})
-        summary["stderr_note"] = (
-            "±1σ from the fit's parameter covariance (delta method); the fit's model "
-            "discrepancy per observation kind is in params.json (discrepancy)"
-        )
+        summary["bands"] = {
+            "contains": {sd_column(k) if k in BANDED else k: v for k, v in bands.contents.items()},
+            "input_errors": inputs.to_dict(),
+            "rule": "sd² = sd_parameters² + sd_inputs² + τ² + se(τ)²; the *_sd_parameters and "
+            "*_sd_inputs columns hold the first two parts alone",
+        }
     sol = None
     if options is not None:
         from .segregation import solve_steady, steady_outputs
@@ -194,10 +224,12 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
                 "concentration": np.asarray(sol.concentration).ravel(),
             }
         )
-        if bands is not None and bands[1] is not None:
-            tables["concentration.csv"]["concentration_sd"] = np.asarray(
-                bands[1]["concentration"]
-            ).ravel()
+        if bands is not None and bands.segregation is not None:
+            part = bands.segregation["concentration"]
+            for p in ("total", *BAND_PARTS):
+                tables["concentration.csv"][sd_column("concentration", p)] = np.asarray(
+                    part[p]
+                ).ravel()
     summary["config"] = cfg
     if applied is not None:
         summary["params_from"] = {"file": str(params), "applied": applied}

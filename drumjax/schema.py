@@ -102,6 +102,14 @@ class Key:
     doc: str = ""
 
 
+#: The ±1σ of the measured drum inputs, which `drumjax predict --params` and validate carry
+#: into their bands (0: known exactly).
+INPUT_SD_DOCS = {
+    "rpm_sd": "±1σ of the measured speed (rev/min)",
+    "fill_sd": "±1σ of the measured fill",
+    "repose_angle_sd_deg": "±1σ of the measured repose angle (degrees)",
+}
+
 #: Every accepted key: section -> key -> Key. Used for validation and the config reference.
 CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
     "drum": {
@@ -112,6 +120,10 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
             "number", True, low=0.0, high=90.0, doc="dynamic repose angle ξ (degrees)"
         ),
         "sense": Key("string", default="ccw", choices=("ccw", "cw"), doc="sense of rotation"),
+        **{
+            k: Key("number", default=0.0, low=0.0, open_low=False, doc=doc)
+            for k, doc in INPUT_SD_DOCS.items()
+        },
     },
     "material": {
         "d_small_m": Key("number", True, low=0.0, doc="small-particle diameter (m)"),
@@ -222,6 +234,15 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
             low=2,
             high=1024,
             doc="cells from δ to H_w",
+        ),
+    },
+    "prediction": {
+        "surface_layer_m": Key(
+            "number",
+            default=0.004,
+            low=0.0,
+            doc="depth (m) of the top layer whose mean u predict writes as "
+            "surface_velocity_observed_m_s: the analysis' [analysis] surface_layer_m",
         ),
     },
     "sensitivity": {
@@ -452,7 +473,9 @@ FIT_SCHEMA = {
         default="chi2",
         choices=Choices("drumjax.fitting.error_models", "ERROR_MODELS"),
         doc="chi2: errors as measured, standard errors scaled by χ²/dof; discrepancy: a model "
-        "discrepancy per observation kind fitted by maximum likelihood, errors not rescaled",
+        "discrepancy per observation kind fitted by maximum likelihood, errors not rescaled; "
+        "correlated: that discrepancy AR(1)-correlated along each profile, its correlation "
+        "fitted too",
     ),
     "max_steps": Key("integer", default=200, low=1, high=1000000, doc="iteration limit"),
     "rtol": Key(
@@ -487,6 +510,10 @@ CONDITION_SCHEMA = {
     "sense": Key("string", choices=("ccw", "cw"), doc="overrides [drum] sense"),
     "fill": Key("number", low=0.0, high=0.5, doc="overrides [drum] fill"),
     "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="overrides [drum] repose angle"),
+    **{
+        k: Key("number", low=0.0, open_low=False, doc=f"{doc}; overrides [drum] and the analysis")
+        for k, doc in INPUT_SD_DOCS.items()
+    },
     "fines_fraction": Key("number", low=0.0, high=1.0, doc="overrides [material] C_f0"),
     "u_m_m_s": Key("number", low=0.0, doc="start value of u_m (overrides [flow])"),
 }

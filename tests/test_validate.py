@@ -104,8 +104,10 @@ def _coarse_main_job(tmp_path, use):
     return cfg
 
 
-def _validate(tmp_path, use, workers="1"):
+def _validate(tmp_path, use, workers="1", edit=None):
     cfg = _coarse_main_job(tmp_path, use)
+    if edit is not None:
+        cfg.write_text(edit(cfg.read_text()))
     out = tmp_path / "cv"
     assert main(["validate", str(cfg), "--out", str(out), "--workers", workers, "--quiet"]) == 0
     res = json.loads((out / "validation.json").read_text())
@@ -140,7 +142,8 @@ def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
     from drumjax.fitting.objective import TRACES
 
     before = TRACES["lm"]
-    res, out = _validate(tmp_path, ["surface", "delta"])
+    # The 7.4 rpm run's speed and fill are given with errors, which its predictions carry.
+    res, out = _validate(tmp_path, ["surface", "delta"], edit=_with_input_errors)
     assert res["one_structure"] is True and res["workers"] == 1
     assert TRACES["lm"] - before <= 1
     for f in res["folds"]:
@@ -159,6 +162,49 @@ def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
         assert (out / f).exists(), f
     text = capsys.readouterr().out
     assert "left out rpm7p4:" in text and "delta error max" in text
+    _predict_matches_validate(tmp_path, out, res, rows)
+
+
+#: The measured-input errors given to the 7.4 rpm run in the cross-validation test.
+INPUT_SD = {"rpm_sd": 0.15, "fill_sd": 0.004}
+
+
+def _with_input_errors(text):
+    head = '[[fit.condition]]\nname = "rpm7p4"\n'
+    assert head in text
+    extra = "".join(f"{k} = {v}\n" for k, v in INPUT_SD.items())
+    return text.replace(head, head + extra)
+
+
+def _predict_matches_validate(tmp_path, out, res, rows):
+    """predict's bands, from a fold's own params.json at the left-out condition, are validate's
+    predictive sd of the same rows less the rows' measurement σ (one rule, predictive_sd)."""
+    from drumjax import load_model
+    from drumjax.fitting import read_params
+    from drumjax.fitting.bands import InputErrors, prediction_bands
+
+    for f in res["folds"]:
+        left = f["left_out"]
+        rec = read_params(out / f"params_without_{left}.json")
+        assert rec["validation_fold"]["left_out"] == left
+        assert f["input_errors"]["rpm_sd"] == INPUT_SD["rpm_sd"] * (left == "rpm7p4")
+        cond = next(c for c in rec["config"]["fit"]["conditions"] if c["name"] == left)
+        text = (tmp_path / "cv.toml").read_text()
+        text = text[: text.index("[fit]")]
+        for key, v in (("rpm", cond["rpm"]), ("fill", cond["fill"])):
+            text = re.sub(rf"^{key} = .*$", f"{key} = {v}", text, count=1, flags=re.M)
+        toml = tmp_path / f"at_{left}.toml"
+        toml.write_text(text + "\n[segregation]\nsolve = false\n")
+        model = load_model(toml)[0]
+        mine = rows[(rows.left_out == left) & (rows.kind == "delta")]
+        inputs = InputErrors.from_mapping(INPUT_SD if left == "rpm7p4" else {}, "test")
+        bands = prediction_bands(rec, model, None, None, inputs=inputs, s=mine.x_over_2L)
+        band = bands.flow["delta_observed_m"]
+        want = np.sqrt(mine.sd_predictive**2 - mine.sigma**2)
+        np.testing.assert_allclose(band["total"], want, rtol=0.01)
+        np.testing.assert_allclose(band["parameters"], mine.sd_param, rtol=0.01)
+        np.testing.assert_allclose(band["inputs"], mine.sd_inputs, rtol=0.01, atol=1e-12)
+        assert (mine.sd_inputs > 0).all() == (left == "rpm7p4")
 
 
 def test_validate_refuses_a_fit_that_cannot_transfer(tmp_path, capsys):
@@ -339,6 +385,178 @@ def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
             np.testing.assert_allclose(np.asarray(rule_fit), td.predicted, rtol=1e-10)
             np.testing.assert_allclose(np.asarray(us_fit), ts.predicted, rtol=1e-10)
             assert summary["stderr"]["delta_mid_m"] > 0
+            # predict's observed u_s (the top layer's mean, as the analysis reads it) is what
+            # the fit compared with the data; its point u_s(x) is not.
+            s = ts.x_over_2L.to_numpy()
+            obs = np.interp(s, prof.x_over_2L, prof.surface_velocity_observed_m_s)
+            point = np.interp(s, prof.x_over_2L, prof.surface_velocity_m_s)
+            err_obs = np.abs(obs - ts.predicted).mean()
+            assert err_obs < 0.3 * np.abs(point - ts.predicted).mean()
+
+
+def _bands(rec, model, s, **inputs):
+    from drumjax.fitting.bands import InputErrors, prediction_bands
+
+    return prediction_bands(rec, model, None, None, inputs=InputErrors(**inputs), s=s).flow
+
+
+def test_each_error_source_widens_the_predictive_band(law_fit):
+    """predict's band holds the parameters' covariance, the fit's discrepancy τ with its own
+    error (observed quantities only) and the measured inputs' errors: each switched on alone
+    gives a band, and all of them add in quadrature."""
+    import copy
+
+    from drumjax import load_model
+    from drumjax.fitting import read_params
+
+    tmp, cfg, fit = law_fit
+    rec = read_params(fit / "params.json")
+    assert rec["error_model"] == "discrepancy"
+    model = load_model(_new_condition(tmp, cfg, "sources", 10.0, 0.22))[0]
+    s = np.linspace(0.1, 0.9, 9)
+    no_tau = {"discrepancy": {}, "discrepancy_stderr": {}}
+    off = {**copy.deepcopy(rec), **no_tau}
+    off["covariance_theta"] = np.zeros_like(np.asarray(rec["covariance_theta"])).tolist()
+    params_only = {**copy.deepcopy(rec), **no_tau}
+    tau_only = {**copy.deepcopy(off), **{k: rec[k] for k in no_tau}}
+    cols = ("delta_observed_m", "surface_velocity_observed_m_s", "delta_m")
+    nothing = _bands(off, model, s)
+    for k in cols:
+        assert np.all(nothing[k]["total"] == 0.0)
+    by = {
+        "parameters": _bands(params_only, model, s),
+        "discrepancy": _bands(tau_only, model, s),
+        "rpm": _bands(off, model, s, rpm=0.3),
+        "fill": _bands(off, model, s, fill=0.01),
+    }
+    tau, se = rec["discrepancy"], rec["discrepancy_stderr"]
+    for k in cols:
+        for source, b in by.items():
+            part = "inputs" if source in ("rpm", "fill") else source
+            # A model quantity (δ itself) carries no discrepancy: no analysis measures it.
+            if source == "discrepancy" and k == "delta_m":
+                assert np.all(b[k]["total"] == 0.0)
+                continue
+            # Where u_s sits on its zero-shear floor (the chord ends), δ = δ(Λ, geometry) does
+            # not move with ω: there the model's δ has no rpm share.
+            assert np.all(b[k]["total"] >= 0.0) and np.mean(b[k]["total"] > 0.0) > 0.6
+            if k != "delta_m":
+                assert np.all(b[k]["total"] > 0.0), (source, k)
+            np.testing.assert_allclose(b[k]["total"], b[k][part], rtol=1e-12)
+    kind = {"delta_observed_m": "delta", "surface_velocity_observed_m_s": "surface"}
+    for k, kd in kind.items():
+        np.testing.assert_allclose(by["discrepancy"][k]["total"], np.hypot(tau[kd], se[kd]))
+    # ξ enters no prediction of this model (Eq. 6 is diagnosed only): its error adds nothing.
+    xi = _bands(off, model, s, repose_angle_deg=2.0)
+    assert all(np.all(xi[k]["total"] == 0.0) for k in cols)
+    every = _bands(rec, model, s, rpm=0.3, fill=0.01)
+    for k in cols:
+        parts = [by[n][k]["total"] for n in by]
+        np.testing.assert_allclose(every[k]["total"], np.sqrt(sum(p**2 for p in parts)))
+        assert np.all(every[k]["total"] >= np.max(parts, axis=0))
+
+
+def test_input_errors_propagate_as_central_differences(law_fit):
+    """The inputs' part of the band is |∂y/∂rpm| rpm_sd and |∂y/∂fill| fill_sd, against
+    central differences of predictions at rpm ± h and fill ± h, at fixed chord positions (m)."""
+    from drumjax import load_model
+    from drumjax.fitting import apply_params, read_params
+    from drumjax.fitting.bands import flow_columns
+
+    tmp, cfg, fit = law_fit
+    rec = read_params(fit / "params.json")
+    rec["discrepancy"] = {}
+    rec["covariance_theta"] = np.zeros_like(np.asarray(rec["covariance_theta"])).tolist()
+    # Off the knots of Λ(s) and of the u_s shape: moving the fill moves s = x/2L across a
+    # knot, where the model has a corner and a central difference averages its two slopes.
+    s = np.asarray([0.15, 0.35, 0.55, 0.75, 0.85])
+    rpm, fill = 10.0, 0.22
+    base = load_model(_new_condition(tmp, cfg, "fd0", rpm, fill))[0]
+    nominal = apply_params(base, rec)[0]
+    two_l = 2.0 * float(nominal.geometry.half_chord)
+    x, half = jnp.asarray(s * two_l), two_l / 80.0
+
+    columns = eqx.filter_jit(flow_columns)
+
+    def at(r, f):
+        m = load_model(_new_condition(tmp, cfg, f"fd_{r:g}_{f:g}", r, f))[0]
+        cols = columns(apply_params(m, rec)[0], x, jnp.asarray(half), jnp.asarray(0.004))
+        return {k: np.asarray(v) for k, v in cols.items()}
+
+    for which, h, sd in (("rpm", 0.01, {"rpm": 1.0}), ("fill", 1e-4, {"fill": 1.0})):
+        up = at(rpm + h, fill) if which == "rpm" else at(rpm, fill + h)
+        dn = at(rpm - h, fill) if which == "rpm" else at(rpm, fill - h)
+        got = _bands(rec, base, s, **sd)
+        for k in ("delta_observed_m", "surface_velocity_observed_m_s", "delta_m"):
+            fd = np.abs(up[k] - dn[k]) / (2 * h)
+            np.testing.assert_allclose(
+                got[k]["inputs"], fd, rtol=2e-4, atol=1e-12, err_msg=f"{which} {k}"
+            )
+
+
+def test_predict_writes_each_part_of_its_bands(law_fit):
+    tmp, cfg, fit = law_fit
+    rec = json.loads((fit / "params.json").read_text())
+    toml = _new_condition(tmp, cfg, "parts", 9.0, 0.24)
+    text = toml.read_text().replace("[drum]\n", "[drum]\nrpm_sd = 0.2\nfill_sd = 0.005\n", 1)
+    toml.write_text(text)
+    summary, prof = _predict(tmp, toml, fit / "params.json")
+    for stem, unit, kind in (
+        ("delta_observed", "_m", "delta"),
+        ("surface_velocity_observed", "_m_s", "surface"),
+        ("delta", "_m", None),
+        ("surface_velocity", "_m_s", None),
+    ):
+        tot, par, inp = (
+            prof[f"{stem}_sd{p}{unit}"].to_numpy() for p in ("", "_parameters", "_inputs")
+        )
+        # (Within a bin of the chord ends the departure rule reads no layer: δ = 0 there.)
+        assert np.mean(par > 1e-12) > 0.8 and np.mean(inp > 1e-12) > 0.5
+        tau = np.hypot(rec["discrepancy"][kind], rec["discrepancy_stderr"][kind]) if kind else 0
+        np.testing.assert_allclose(tot**2, par**2 + inp**2 + tau**2, rtol=1e-10, atol=1e-30)
+    bands = summary["bands"]
+    assert bands["input_errors"] == {
+        "rpm_sd": 0.2,
+        "fill_sd": 0.005,
+        "repose_angle_sd_deg": 0.0,
+        "from": f"{toml} [drum]",
+    }
+    assert "rpm ± 0.2" in bands["contains"]["delta_observed_sd_m"][1]
+    assert "delta τ" in bands["contains"]["delta_observed_sd_m"][2]
+    assert "none" in bands["contains"]["delta_sd_m"][2]
+    st, sp = summary["stderr"], summary["stderr_parameters"]
+    assert st["delta_mid_m"] > sp["delta_mid_m"] > 0
+
+
+@pytest.mark.slow
+def test_concentration_bands_carry_the_inputs_through_the_steady_solve(law_fit):
+    """The C field's band through the implicit steady solve: its inputs' part is the central
+    difference of the solves at fill ± h (coarse grid; the cells move with the chord)."""
+    from drumjax import load_model
+    from drumjax.fitting import apply_params, read_params
+    from drumjax.segregation import SegregationOptions, solve_steady
+
+    tmp, cfg, fit = law_fit
+    rec = read_params(fit / "params.json")
+    opts = SegregationOptions(nx=12, n_active=5, n_passive=5)
+    fill, h = 0.24, 1e-5
+    models = {
+        f: load_model(_new_condition(tmp, cfg, f"c{f:g}", 9.0, f))[0]
+        for f in (fill - h, fill, fill + h)
+    }
+    from drumjax.fitting.bands import InputErrors, prediction_bands
+
+    got = prediction_bands(rec, models[fill], None, opts, inputs=InputErrors(fill=1.0))
+    c = got.segregation["concentration"]
+    # No concentration data in this fit, so no discrepancy of that kind.
+    np.testing.assert_allclose(c["total"] ** 2, c["parameters"] ** 2 + c["inputs"] ** 2)
+    assert c["parameters"].max() > 0
+    up, dn = (
+        np.asarray(solve_steady(apply_params(models[f], rec)[0], opts).concentration)
+        for f in (fill + h, fill - h)
+    )
+    fd = np.abs(up - dn) / (2 * h)
+    np.testing.assert_allclose(c["inputs"], fd, rtol=1e-4, atol=1e-6 * fd.max())
 
 
 def test_prediction_bands_widen_away_from_the_fitted_speeds(law_fit):

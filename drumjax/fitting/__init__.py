@@ -11,12 +11,13 @@
 - :mod:`.kinds`: the observation kinds, one class each, and their registry;
 - :mod:`.config`, :mod:`.report`: `drumjax fit` configs and outputs; :mod:`.diagnostics`:
   identified combinations, sampling and the discretisation check; :mod:`.params_file`:
-  params.json read back onto a model; :mod:`.bands`: ±1σ bands by the delta method;
+  params.json read back onto a model; :mod:`.bands`: ±1σ bands by the delta method and
+  predict's predictive bands; :mod:`.correlated`: the AR(1)-correlated discrepancy;
 - :mod:`.validate`: leave-one-out cross-validation (`drumjax validate`);
 - :mod:`.kinetics`: first- and zeroth-order fits to a segregation index I(t).
 """
 
-from .bands import band, prediction_bands
+from .bands import InputErrors, band, prediction_bands, predictive_sd
 from .config import (
     CONDITION_SCHEMA,
     FIT_SCHEMA,
@@ -25,7 +26,7 @@ from .config import (
     run_fit_config,
     subproblem,
 )
-from .error_models import Chi2, Discrepancy, ErrorModel
+from .error_models import Chi2, CorrelatedDiscrepancy, Discrepancy, ErrorModel
 from .kinds import KINDS, ObservationKind, register_kind
 from .kinetics import fit_kinetics
 from .objective import Condition, FitArgs, Problem, condition_residuals, residuals
@@ -91,6 +92,9 @@ __all__ = [
     "fit_options",
     "predict_left_out",
     "prediction_bands",
+    "predictive_sd",
+    "InputErrors",
+    "CorrelatedDiscrepancy",
     "run_validate",
     "subproblem",
     "validation_metrics",

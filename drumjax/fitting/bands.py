@@ -1,9 +1,14 @@
-"""Uncertainty bands of fitted and predicted quantities by the delta method: a function of the
-fitted parameters, and `drumjax predict --params`'s flow and segregation outputs at any drum
-condition (sd² = g Σ_θ gᵀ, g by forward-mode autodiff, through the implicit steady solve for
-the segregation outputs)."""
+"""Uncertainty bands of fitted and predicted quantities: a function of the fitted parameters by
+the delta method, and the predictive bands of `drumjax predict --params`'s flow and
+segregation outputs at any drum condition: the fit's θ covariance and the measured inputs'
+errors (sd² = g Σ gᵀ, g by forward-mode autodiff, through the implicit steady solve for the
+segregation outputs), and for what an analysis measures the fit's discrepancy τ with its own
+error (:func:`predictive_sd`, the rule validate's rows use too)."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -12,7 +17,18 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["band", "prediction_bands", "BAND_SCALARS", "BAND_SEGREGATION"]
+__all__ = [
+    "band",
+    "prediction_bands",
+    "predictive_sd",
+    "flow_columns",
+    "InputErrors",
+    "PredictionBands",
+    "INPUTS",
+    "OBSERVED_COLUMNS",
+    "BAND_SCALARS",
+    "BAND_SEGREGATION",
+]
 
 
 def band(problem, result, fn):
@@ -34,12 +50,96 @@ def _value_and_jacobian(par, fn, theta):
     return g(theta), jax.jacfwd(g)(theta)
 
 
-def prediction_bands(rec: dict, model, condition=None, options=None, progress=None):
-    """±1σ of a prediction from a params.json ``rec`` applied to ``model`` (the drum condition
-    to predict, fitted or not), by the delta method with the fit's θ covariance: sd² = g Σ_θ gᵀ
-    with g = ∂output/∂θ by forward-mode autodiff (through the implicit steady solve when
-    ``options`` is given). Returns (flow sds: dict of arrays on x/2L = linspace(0, 1, 41) and
-    scalars, segregation sds: dict or None); None when the file has no covariance."""
+#: The measured drum inputs whose errors a prediction carries: rpm (rev/min), fill, ξ (deg).
+INPUTS = ("rpm", "fill", "repose_angle_deg")
+
+
+@dataclass(frozen=True)
+class InputErrors:
+    """±1σ of a condition's measured drum inputs: speed (rev/min), fill (fraction of the
+    cross-section) and dynamic repose angle ξ (degrees), and where they were read."""
+
+    rpm: float = 0.0
+    fill: float = 0.0
+    repose_angle_deg: float = 0.0
+    source: str = "none given"
+
+    #: Config keys ([drum], [[fit.condition]]) and summary.json keys of the three sds.
+    KEYS = ("rpm_sd", "fill_sd", "repose_angle_sd_deg")
+
+    @classmethod
+    def from_mapping(cls, d: dict, source: str) -> InputErrors:
+        """The sds under :attr:`KEYS` in ``d`` (absent or None: 0)."""
+        vals = [float(d.get(k) or 0.0) for k in cls.KEYS]
+        return cls(*vals, source=source if any(vals) else "none given")
+
+    def vector(self) -> np.ndarray:
+        """The sds in the order of :data:`INPUTS`."""
+        return np.asarray([self.rpm, self.fill, self.repose_angle_deg], float)
+
+    def given(self) -> bool:
+        return bool(np.any(self.vector() > 0))
+
+    def to_dict(self) -> dict:
+        return {**dict(zip(self.KEYS, self.vector().tolist(), strict=True)), "from": self.source}
+
+
+def predictive_sd(parameters=0.0, inputs=0.0, tau=0.0, tau_se=0.0, sigma=0.0):
+    """The ±1σ predictive band of a model value: sd² = sd_θ² (fit's covariance) + sd_in²
+    (measured inputs) + τ² + se(τ)² (the kind's discrepancy; E τ² = τ̂² + se² for an uncertain
+    τ) + σ² (a row's measurement error, where it is compared with a datum). The one rule by
+    which predict's bands and validate's rows combine their parts."""
+    parts = (parameters, inputs, tau, tau_se, sigma)
+    return np.sqrt(sum(np.asarray(a, float) ** 2 for a in parts))
+
+
+#: The columns of predict whose values an analysis measures, by observation kind: they carry
+#: the kind's discrepancy. The model's own quantities (δ, α, point u_s) do not.
+OBSERVED_COLUMNS = {
+    "delta_observed_m": "delta",
+    "surface_velocity_observed_m_s": "surface",
+    "concentration": "concentration",
+}
+
+
+class PredictionBands(NamedTuple):
+    """±1σ bands of a prediction: for each output (flow and segregation), its parts
+    ``parameters``, ``inputs``, ``discrepancy`` and their ``total`` (arrays or scalars);
+    ``contents`` says what each output's total holds."""
+
+    flow: dict
+    segregation: dict | None
+    contents: dict
+
+
+def _discrepancy(rec, kind):
+    """(τ, se τ) of observation ``kind`` in a params.json ``rec`` (0 without one: a χ² fit
+    records τ = 0)."""
+    if kind is None:
+        return 0.0, 0.0
+    return float(rec.get("discrepancy", {}).get(kind, 0.0)), float(
+        rec.get("discrepancy_stderr", {}).get(kind, 0.0)
+    )
+
+
+def prediction_bands(
+    rec: dict,
+    model,
+    condition=None,
+    options=None,
+    progress=None,
+    inputs: InputErrors = InputErrors(),
+    s=None,
+    layer_m: float = 0.004,
+):
+    """±1σ predictive bands of a prediction from a params.json ``rec`` applied to ``model``
+    (the drum condition to predict, fitted or not): the fit's θ covariance and the measured
+    ``inputs``' errors by the delta method (derivatives by forward-mode autodiff, through the
+    implicit steady solve when ``options`` is given), and, for what an analysis measures
+    (:data:`OBSERVED_COLUMNS`), the fit's discrepancy τ with its own error. Flow outputs are
+    on x/2L = ``s`` (default linspace(0, 1, 41)); the observed u_s averages the top
+    ``layer_m`` (m). Returns :class:`PredictionBands`, or None when the file has no
+    covariance."""
     from .parameters import Parametrisation
 
     if "covariance_theta" not in rec or not rec["parametrisation"].get("params"):
@@ -51,24 +151,73 @@ def prediction_bands(rec: dict, model, condition=None, options=None, progress=No
     # θ itself where recorded: a value at a bound does not survive the round trip through it.
     theta = jnp.asarray(rec["theta"], float) if "theta" in rec else par.theta_of(rec["values"])
     cov = np.asarray(rec["covariance_theta"], float)
+    sd_in = inputs.vector()
     fixed = par.fixed_values()
+    s = jnp.linspace(0.0, 1.0, 41) if s is None else jnp.asarray(s, float)
 
-    def sd(J):
-        G = np.asarray(J).reshape(-1, len(names))
-        return np.sqrt(np.clip(np.einsum("ij,jk,ik->i", G, cov, G), 0.0, None))
+    def parts(out):
+        res = {}
+        for k, (a, h) in out.items():
+            shape = np.shape(a)[:-1]
+            G = np.asarray(a).reshape(-1, len(names))
+            H = np.asarray(h).reshape(-1, len(INPUTS))
+            p = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", G, cov, G), 0.0, None))
+            q = np.sqrt(np.einsum("ij,j->i", H**2, sd_in**2))
+            tau, se = _discrepancy(rec, OBSERVED_COLUMNS.get(k))
+            disc = np.full(p.shape, np.hypot(tau, se))
+            res[k] = {
+                "parameters": p.reshape(shape),
+                "inputs": q.reshape(shape),
+                "discrepancy": disc.reshape(shape),
+                "total": predictive_sd(p, q, tau, se).reshape(shape),
+            }
+        return res
 
-    Jf = _flow_jacobian(par, condition, theta, fixed, model)
-    flow = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Jf.items()}
+    # Rows stay where they are in the drum (m), as validate's do, when an input moves the
+    # chord: x = s 2L at the inputs as measured.
+    two_l = 2.0 * float(
+        par.apply(par.values(theta, fixed), model, condition)[0].geometry.half_chord
+    )
+    x, half, layer = s * two_l, jnp.asarray(two_l / 80.0), jnp.asarray(layer_m, float)
+    flow = parts(_flow_jacobian(par, condition, theta, fixed, model, x, half, layer))
     seg = None
     if options is not None:
         if progress:
             progress(
-                "propagating the fit's covariance through the steady solve (forward-mode "
-                f"derivatives in {len(names)} directions; the first compiles, 1-3 min) ..."
+                "propagating the fit's covariance and the inputs' errors through the steady "
+                f"solve (forward-mode derivatives in {len(names) + len(INPUTS)} directions; the "
+                "first compiles, 1-3 min) ..."
             )
-        Js = _segregation_jacobian(par, condition, options, theta, fixed, model)
-        seg = {k: sd(v).reshape(np.shape(v)[:-1]) for k, v in Js.items()}
-    return flow, seg
+        seg = parts(_segregation_jacobian(par, condition, options, theta, fixed, model))
+    return PredictionBands(flow, seg, _contents(rec, inputs, [*flow, *(seg or {})]))
+
+
+def _contents(rec, inputs: InputErrors, outputs):
+    """What the total band of each output holds, in words (summary.json ``bands``)."""
+    given = ", ".join(
+        f"{n} ± {v:.3g}" for n, v in zip(INPUTS, inputs.vector(), strict=True) if v > 0
+    )
+    base = ["parameters: the fit's covariance of θ (delta method)"]
+    base.append(
+        f"inputs: {given} (from {inputs.source})"
+        if given
+        else "inputs: none (no rpm_sd, fill_sd or repose_angle_sd_deg given)"
+    )
+    out = {}
+    for k in outputs:
+        kind = OBSERVED_COLUMNS.get(k)
+        tau, se = _discrepancy(rec, kind)
+        if kind is None:
+            extra = "discrepancy: none (a model quantity, which no analysis measures)"
+        elif tau == 0.0:
+            extra = (
+                f"discrepancy: none (the fit's {kind} τ is 0: its error model is "
+                f"{rec.get('error_model')}, or its data need none)"
+            )
+        else:
+            extra = f"discrepancy: the fit's {kind} τ = {tau:.3g} ± {se:.2g} (τ² + se² added)"
+        out[k] = [*base, extra]
+    return out
 
 
 BAND_SCALARS = ("delta_mid_m", "alpha_mid_m", "surface_velocity_mid_m_s", "turnover_mono_s")
@@ -82,38 +231,64 @@ BAND_SEGREGATION = (
 )
 
 
+def _model_at(par, condition, theta, fixed, model, d):
+    vals, base = par.with_inputs(par.values(theta, fixed), model, condition, d)
+    return par.apply(vals, base, condition)[0]
+
+
 @eqx.filter_jit
-def _flow_jacobian(par, condition, theta, fixed, model):
-    """∂(flow outputs on x/2L = linspace(0, 1, 41), headline scalars)/∂θ, compiled once per
-    parametrisation and model structure (a new drum condition reuses it)."""
+def _flow_jacobian(par, condition, theta, fixed, model, x, half_m, layer_m):
+    """(∂/∂θ, ∂/∂inputs) of the flow outputs at chord positions ``x`` (m) and the headline
+    scalars, compiled once per parametrisation and model structure (a new drum condition
+    reuses it)."""
     from ..model import forward_summary
 
-    s = jnp.linspace(0.0, 1.0, 41)
-
-    def outputs(th):
-        m = par.apply(par.values(th, fixed), model, condition)[0]
-        x = s * 2.0 * m.geometry.half_chord
+    def outputs(th, d):
+        m = _model_at(par, condition, th, fixed, model, d)
         head = forward_summary(m)
         return {
-            "delta_m": m.flow.delta(x),
-            "alpha_m": m.flow.alpha(x),
-            "delta_observed_m": m.flow.departure_depth(x),
-            "surface_velocity_m_s": m.flow.surface_velocity_at(x),
+            **flow_columns(m, x, half_m, layer_m, band=True),
             **{k: head[k] for k in BAND_SCALARS},
         }
 
-    return jax.jacfwd(outputs)(theta)
+    return jax.jacfwd(outputs, argnums=(0, 1))(theta, jnp.zeros(len(INPUTS)))
+
+
+def flow_columns(model, x, half_m, layer_m: float = 0.004, band: bool = False) -> dict:
+    """The flow outputs of predict at chord positions ``x`` (m): δ, α, the departure-rule δ
+    (as the analysis reads it), u_s(x) and the observed u_s, the mean u over the top
+    ``layer_m`` (m) by :class:`BinAverages` in chord bins x ± ``half_m`` (as the analysis'
+    surface_velocity table averages it); with ``band`` false also Λ and H_w, which carry no
+    band."""
+    from .sampling import DEFAULT_SAMPLING
+
+    flow, geo = model.flow, model.geometry
+    two_l = 2.0 * geo.half_chord
+    lo, hi = jnp.clip(x - half_m, 0.0, two_l), jnp.clip(x + half_m, 0.0, two_l)
+    bins = (lo, hi, jnp.zeros_like(x), jnp.full_like(x, layer_m), jnp.ones_like(x))
+    out = {
+        "delta_m": flow.delta(x),
+        "alpha_m": flow.alpha(x),
+        "delta_observed_m": flow.departure_depth(x),
+        "surface_velocity_m_s": flow.surface_velocity_at(x),
+        "surface_velocity_observed_m_s": DEFAULT_SAMPLING.depth_average(model, bins, 0.0),
+    }
+    if not band:
+        out["Lambda"] = flow.Lambda_at(x)
+        out["bed_depth_m"] = geo.bed_depth(x)
+    return out
 
 
 @eqx.filter_jit
 def _segregation_jacobian(par, condition, options, theta, fixed, model):
-    """∂(C field, headline segregation outputs)/∂θ through the implicit steady solve."""
+    """(∂/∂θ, ∂/∂inputs) of the C field and the headline segregation outputs through the
+    implicit steady solve."""
     from ..segregation import solve_steady, steady_outputs
 
-    def outputs(th):
-        m = par.apply(par.values(th, fixed), model, condition)[0]
+    def outputs(th, d):
+        m = _model_at(par, condition, th, fixed, model, d)
         sol = solve_steady(m, options)
         out = steady_outputs(sol, m)
         return {"concentration": sol.concentration, **{k: out[k] for k in BAND_SEGREGATION}}
 
-    return jax.jacfwd(outputs)(theta)
+    return jax.jacfwd(outputs, argnums=(0, 1))(theta, jnp.zeros(len(INPUTS)))

@@ -18,6 +18,7 @@ from ..config import (
 from ..flow import DELTA_THRESHOLD
 from ..schema import CONDITION_SCHEMA, FIT_SCHEMA
 from ..schema import validate_sections as _validate
+from .bands import InputErrors
 from .kinds import KINDS, LayerDepth
 from .objective import Condition, Problem
 from .observations import (
@@ -36,6 +37,7 @@ __all__ = [
     "run_fit_config",
     "subproblem",
     "fit_options",
+    "condition_input_errors",
 ]
 
 
@@ -74,6 +76,8 @@ def _from_analysis(folder: Path, where: str):
             "fill": float(s["fill"]),
             "repose_angle_deg": float(s["repose_angle_deg"]),
         }
+        # Their errors, where the analysis estimated them.
+        out.update({k: float(s[k]) for k in InputErrors.KEYS if s.get(k) is not None})
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ConfigError(
             f"{where}: {f}: not the summary.json of `drumjax analyse` ({exc!r})"
@@ -257,15 +261,24 @@ def _load_condition(path, k, cr, cfg, how):
     if (cc["profiles_dir"] is None) == (cc["analysis"] is None):
         raise ConfigError(f"{where}: give exactly one of profiles_dir and analysis")
     hashes = {}
+    sources = {where for k in InputErrors.KEYS if (cc.get(k) or 0.0) > 0.0}
     if cc["analysis"] is not None:
         cc["analysis"] = str((path.parent / cc["analysis"]).resolve())
         measured, h_summary = _from_analysis(Path(cc["analysis"]), where)
         for key, value in measured.items():
             if cc.get(key) is None:
                 cc[key] = value
+                if key in InputErrors.KEYS and value > 0:
+                    sources.add(f"{cc['analysis']}/summary.json")
         cc["profiles_dir"] = cc["analysis"]
         hashes[f"{cc['name']}/summary.json"] = h_summary
     cc["profiles_dir"] = str((path.parent / cc["profiles_dir"]).resolve())
+    for k in InputErrors.KEYS:
+        if cc.get(k) is None:
+            cc[k] = cfg["drum"][k]
+            if cc[k] > 0:
+                sources.add(f"{path} [drum]")
+    cc["input_errors_from"] = ", ".join(sorted(sources)) or "none given"
     base = model_from_config(_condition_cfg(cfg, cc), f"{where} ({cc['name']})")
     # Read by another rule than the analysis', δ carries the threshold's systematic as error.
     interface = rule_cls is not DepartureDepth
@@ -297,6 +310,15 @@ def _threshold(path, given, recorded, table):
         if v is not None:
             return float(v)
     return DELTA_THRESHOLD
+
+
+def condition_input_errors(cfg, name: str) -> InputErrors:
+    """The measured inputs' ±1σ of condition ``name`` of a loaded fit config: its own keys,
+    else its analysis' summary.json, else [drum]."""
+    for cc in cfg["fit"]["conditions"]:
+        if cc["name"] == name:
+            return InputErrors.from_mapping(cc, cc.get("input_errors_from", "none given"))
+    raise ConfigError(f"no condition {name!r} in the fit")
 
 
 def fit_options(cfg) -> dict:

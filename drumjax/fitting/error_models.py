@@ -18,7 +18,15 @@ from .objective import jacobian, residuals, residuals_with_discrepancy
 from .optimisers import say
 from .uncertainty import gauss_newton_covariance, ml_discrepancy
 
-__all__ = ["ErrorModel", "Chi2", "Discrepancy", "ERROR_MODELS", "FitRun", "make_error_model"]
+__all__ = [
+    "ErrorModel",
+    "Chi2",
+    "Discrepancy",
+    "CorrelatedDiscrepancy",
+    "ERROR_MODELS",
+    "FitRun",
+    "make_error_model",
+]
 
 
 class FitRun(NamedTuple):
@@ -41,6 +49,10 @@ class ErrorModel:
     follows from the Jacobian at the optimum."""
 
     name: ClassVar[str]
+    #: Whether it fits a discrepancy τ per kind (whose τ then enters predictive bands).
+    fits_discrepancy: ClassVar[bool] = False
+    #: What the report says the errors contain.
+    summary: ClassVar[str] = ""
 
     def objective(self):
         """The residual function r(θ, args) the optimiser minimises."""
@@ -66,6 +78,15 @@ class ErrorModel:
     def warnings(self, tau, kinds, median_sigma):
         return []
 
+    def prepare(self, args):
+        """The objective's args from the fit's :class:`FitArgs`."""
+        return args
+
+    def details(self, out, tau, ctx: FitRun) -> dict:
+        """What the error model adds to the result (``correlation`` per kind, and where the
+        objective is not Σ r² + Σ ln(σ_tot²/σ²), ``neg2_log_likelihood``)."""
+        return {}
+
 
 @dataclass(frozen=True)
 class Chi2(ErrorModel):
@@ -73,6 +94,7 @@ class Chi2(ErrorModel):
     χ²/dof."""
 
     name: ClassVar[str] = "chi2"
+    summary: ClassVar[str] = "standard errors are scaled by the reduced χ²"
 
     def covariance(self, J, chi2, dof, cov_theta):
         return gauss_newton_covariance(J, chi2 / max(dof, 1))
@@ -84,6 +106,11 @@ class Discrepancy(ErrorModel):
     the kind's median error); the covariance is not rescaled."""
 
     name: ClassVar[str] = "discrepancy"
+    fits_discrepancy: ClassVar[bool] = True
+    summary: ClassVar[str] = (
+        "errors include a model discrepancy per observation kind, fitted by maximum "
+        "likelihood; standard errors are not rescaled"
+    )
 
     def objective(self):
         return residuals_with_discrepancy
@@ -97,23 +124,27 @@ class Discrepancy(ErrorModel):
 
     def unpack(self, out, tau, ctx: FitRun):
         th, J, r = out.theta, out.jacobian, out.residuals
-        args, kinds, p = ctx.args, ctx.kinds, ctx.p
+        args, p = ctx.args, ctx.p
         if J is None:
             say(ctx.progress, ctx.label, "the Jacobian at the optimum for the covariance ...")
             J = jacobian(ctx.fn, jnp.asarray(th), args)
         J = np.asarray(J)
         cov_aug = gauss_newton_covariance(J)
-        scale = np.asarray(args.tau_scale)
-        tau = np.zeros(len(KINDS))
-        tau_se = {}
-        for k, kind in enumerate(kinds):
-            s_k = scale[KINDS.index(kind)]
-            tau[KINDS.index(kind)] = abs(np.sinh(th[p + k])) * s_k
-            se_t = np.sqrt(max(cov_aug[p + k, p + k], 0.0))
-            tau_se[kind] = float(s_k * np.cosh(th[p + k]) * se_t)
+        tau, tau_se = self._tau(th, cov_aug, ctx)
         # Data and prior residuals; the log-determinant residuals follow them.
         r = np.asarray(r)[: r.size - ctx.n_data]
         return th[:p], J[: r.size, :p], r, cov_aug[:p, :p], tau, tau_se
+
+    def _tau(self, th, cov_aug, ctx: FitRun):
+        """τ per kind of :data:`KINDS` and their standard errors from the joint fit."""
+        scale = np.asarray(ctx.args.tau_scale)
+        tau = np.zeros(len(KINDS))
+        tau_se = {}
+        for k, kind in enumerate(ctx.kinds):
+            i, s_k = ctx.p + k, scale[KINDS.index(kind)]
+            tau[KINDS.index(kind)] = abs(np.sinh(th[i])) * s_k
+            tau_se[kind] = float(s_k * np.cosh(th[i]) * np.sqrt(max(cov_aug[i, i], 0.0)))
+        return tau, tau_se
 
     def warnings(self, tau, kinds, median_sigma):
         out = []
@@ -128,8 +159,102 @@ class Discrepancy(ErrorModel):
         return out
 
 
+@dataclass(frozen=True)
+class CorrelatedDiscrepancy(Discrepancy):
+    """The discrepancy of :class:`Discrepancy`, AR(1)-correlated along each profile
+    (:mod:`~drumjax.fitting.correlated`): ρ_k = tanh² a_k per kind, fitted jointly with θ
+    and τ. The covariance of θ grows as the effective sample shrinks. ``correlated`` False holds
+    ρ = 0: the independent discrepancy, through the same block algebra."""
+
+    name: ClassVar[str] = "correlated"
+    summary: ClassVar[str] = (
+        "errors include a model discrepancy per observation kind, AR(1)-correlated along each "
+        "profile, both fitted by maximum likelihood; standard errors are not rescaled"
+    )
+    correlated: bool = True
+
+    def objective(self):
+        from .correlated import (
+            residuals_with_block_discrepancy,
+            residuals_with_correlated_discrepancy,
+        )
+
+        if self.correlated:
+            return residuals_with_correlated_discrepancy
+        return residuals_with_block_discrepancy
+
+    def prepare(self, args):
+        from .correlated import CorrelatedArgs
+
+        return CorrelatedArgs.of_fit(args)
+
+    def start(self, theta0, kinds):
+        base = super().start(theta0, kinds)
+        if not self.correlated:
+            return base
+        from .correlated import RHO_START
+
+        a0 = np.arctanh(np.sqrt(RHO_START))
+        return jnp.concatenate([base, jnp.full(len(kinds), a0)])
+
+    def _rho(self, th, cov_aug, ctx: FitRun):
+        p, kinds = ctx.p, ctx.kinds
+        rho, se = {}, {}
+        if not self.correlated:
+            return rho, se
+        for k, kind in enumerate(kinds):
+            i = p + len(kinds) + k
+            t = np.tanh(th[i])
+            rho[kind] = float(t**2)
+            se[kind] = float(abs(2.0 * t * (1.0 - t**2)) * np.sqrt(max(cov_aug[i, i], 0.0)))
+        return rho, se
+
+    def unpack(self, out, tau, ctx: FitRun):
+        from .correlated import unwhiten
+
+        th, J, r = np.asarray(out.theta), out.jacobian, np.asarray(out.residuals)
+        if J is None:
+            say(ctx.progress, ctx.label, "the Jacobian at the optimum for the covariance ...")
+            J = jacobian(ctx.fn, jnp.asarray(th), ctx.args)
+        J = np.asarray(J)
+        cov_aug = gauss_newton_covariance(J)
+        tau, tau_se = self._tau(th, cov_aug, ctx)
+        rho, _ = self._rho(th, cov_aug, ctx)
+        n, p = ctx.n_data, ctx.p
+        n_r = r.size - n
+        # The report's residuals are per row, (model − data)/σ_tot: the whitened ones undone.
+        tau_d = {k: float(t) for k, t in zip(KINDS, tau, strict=True)}
+        plain = np.concatenate([unwhiten(ctx.args.problem, r[:n], tau_d, rho), r[n:n_r]])
+        return th[:p], J[:n_r, :p], plain, cov_aug[:p, :p], tau, tau_se
+
+    def details(self, out, tau, ctx: FitRun) -> dict:
+        from .correlated import effective_sample_size
+
+        th, r = np.asarray(out.theta), np.asarray(out.residuals)
+        J = out.jacobian
+        if J is None:
+            J = jacobian(ctx.fn, jnp.asarray(th), ctx.args)
+        cov_aug = gauss_newton_covariance(np.asarray(J))
+        rho, se = self._rho(th, cov_aug, ctx)
+        tau_d = {k: float(t) for k, t in zip(KINDS, tau, strict=True)}
+        n_eff = effective_sample_size(ctx.args.problem, tau_d, rho)
+        # A kind without a discrepancy has no correlation to speak of.
+        none = {k for k in ctx.kinds if tau[KINDS.index(k)] == 0.0}
+        corr = {
+            k: {
+                "rho": None if k in none else rho.get(k, 0.0),
+                "rho_stderr": None if k in none else se.get(k, 0.0),
+                "n": n_eff[k][0],
+                "n_effective": n_eff[k][1],
+            }
+            for k in ctx.kinds
+            if k in n_eff
+        }
+        return {"correlation": corr, "neg2_log_likelihood": float(np.sum(r**2))}
+
+
 #: The error models by their config name ([fit] error_model).
-ERROR_MODELS = {c.name: c for c in (Chi2, Discrepancy)}
+ERROR_MODELS = {c.name: c for c in (Chi2, Discrepancy, CorrelatedDiscrepancy)}
 
 
 def make_error_model(choice) -> ErrorModel:
@@ -155,7 +280,7 @@ def _bound_rule(run, first, ctx: FitRun):
     run (steps and evaluations summed over the runs) and the kinds held at zero."""
     args, kinds, p, progress, label = ctx.args, ctx.kinds, ctx.p, ctx.progress, ctx.label
     th, steps, evals = first.theta, first.steps, first.evaluations
-    t = np.asarray(th)[p:]
+    t = np.asarray(th)[p : p + len(kinds)]
     held = [k for k, tk in zip(kinds, t, strict=True) if abs(np.sinh(tk)) < BOUND_FRACTION]
     if not held:
         return first, ()

@@ -178,6 +178,17 @@ class Problem(eqx.Module):
         with callback_free_checks():
             return residuals_and_jacobian(residuals, jnp.asarray(theta, float), args)
 
+    def input_jacobian(self, theta, k: int, fixed=None, tau=None):
+        """∂r/∂(Δrpm, Δfill, Δξ°) of condition ``k``'s measured inputs at ``theta`` (numpy,
+        rows × 3; forward mode, one compiled function for every condition of a structure)."""
+        from ..compile_cache import callback_free_checks
+
+        args = FitArgs.of(self, fixed, tau)
+        which = jnp.zeros(len(self.conditions)).at[k].set(1.0)
+        with callback_free_checks():
+            J = _input_jacobian(jnp.asarray(theta, float), args, which)
+        return np.asarray(J)
+
     @property
     def n_data(self):
         """Data rows in the residual vector, of every condition (held-out ones included)."""
@@ -246,9 +257,10 @@ def _physical_and_jacobian(par, theta, fixed):
 class FitArgs(eqx.Module):
     """What the compiled objective takes besides θ: the problem (its data as leaves), the
     values of the fixed parameters, the discrepancy τ per observation kind (SI units of each
-    kind), the priors' means and sds, and for the joint discrepancy fit each kind's unit
+    kind), the priors' means and sds, for the joint discrepancy fit each kind's unit
     ``tau_scale`` and ``tau_free`` (1, or 0 for a discrepancy held at its bound τ = 0; a
-    traced leaf, so holding one does not recompile)."""
+    traced leaf, so holding one does not recompile), and ``input_offsets`` (zero; one row
+    (Δrpm, Δfill, Δξ°) per condition, whose derivatives carry the measured inputs' errors)."""
 
     problem: Problem
     fixed: jax.Array
@@ -257,6 +269,7 @@ class FitArgs(eqx.Module):
     prior_sd: jax.Array
     tau_scale: jax.Array
     tau_free: jax.Array
+    input_offsets: jax.Array
 
     @classmethod
     def of(cls, problem: Problem, fixed=None, tau=None):
@@ -265,7 +278,8 @@ class FitArgs(eqx.Module):
         tau = jnp.zeros(len(KINDS)) if tau is None else jnp.asarray(tau, float)
         _, mu, sd = par.priors()
         scale, free = tau_scales(problem), jnp.ones(len(KINDS))
-        return cls(problem, fixed, tau, jnp.asarray(mu), jnp.asarray(sd), scale, free)
+        offsets = jnp.zeros((len(problem.conditions), 3))
+        return cls(problem, fixed, tau, jnp.asarray(mu), jnp.asarray(sd), scale, free, offsets)
 
 
 def tau_scales(problem: Problem):
@@ -283,7 +297,10 @@ def residuals(theta, args: FitArgs):
     problem = args.problem
     par = problem.par
     vals = par.values(theta, args.fixed)
-    models = [par.apply(vals, c.base, c.name)[0] for c in problem.conditions]
+    models = [
+        par.apply(*par.with_inputs(vals, c.base, c.name, args.input_offsets[i]), c.name)[0]
+        for i, c in enumerate(problem.conditions)
+    ]
     # Conditions with concentration data, one model structure and one grid share one
     # compiled solve.
     groups = {}
@@ -340,6 +357,15 @@ def residuals_and_jacobian(fn, theta, args):
 
     J, r = jax.jacfwd(twice, has_aux=True)(theta)
     return r, J
+
+
+@eqx.filter_jit
+def _input_jacobian(theta, args, which):
+    def at(d):
+        offsets = which[:, None] * d[None, :]
+        return residuals(theta, eqx.tree_at(lambda a: a.input_offsets, args, offsets))
+
+    return jax.jacfwd(at)(jnp.zeros(3))
 
 
 def residuals_with_discrepancy(theta_aug, args: FitArgs):

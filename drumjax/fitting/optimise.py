@@ -58,8 +58,10 @@ class FitResult:
     discrepancy per observation kind (zero for the plain χ² error model), ``sigma_total``
     the error each data residual is divided by, ``tau_at_bound`` the kinds whose
     discrepancy the likelihood puts at its bound, τ = 0 (held there), ``jacobian``
-    ∂r/∂θ of the data and prior residuals at the optimum, and ``decrement`` the fall of Σ r²
-    a full Gauss-Newton step from there predicts (LM only)."""
+    ∂r/∂θ of the data and prior residuals at the optimum, ``decrement`` the fall of Σ r²
+    a full Gauss-Newton step from there predicts (LM only), and ``discrepancy_correlation``
+    per kind the fitted correlation ρ of a correlated discrepancy with its error and the
+    effective sample size."""
 
     theta: np.ndarray
     names: list
@@ -88,6 +90,7 @@ class FitResult:
     tau_at_bound: tuple = ()
     jacobian: np.ndarray | None = None
     decrement: float = float("nan")
+    discrepancy_correlation: dict = field(default_factory=dict)
 
     @property
     def reduced_chi2(self):
@@ -150,7 +153,7 @@ def fit(
         raise InputError(f"{n_fitted} observations cannot pin down {len(names)} parameters")
     theta0 = par.theta0() if theta0 is None else jnp.asarray(theta0, float)
     tau = np.zeros(len(KINDS)) if tau is None else np.asarray(tau, float)
-    args = FitArgs.of(problem, fixed, tau)
+    args = em.prepare(FitArgs.of(problem, fixed, tau))
     fixed = args.fixed
     say(
         progress,
@@ -168,6 +171,7 @@ def fit(
     say(progress, label, f"{out.why} after {out.steps} steps ({time.perf_counter() - t0:.1f} s)")
     out, held = em.settle(run, out, ctx)
     th, J, r, cov_theta, tau, tau_se = em.unpack(out, tau, ctx)
+    extra = em.details(out, tau, ctx)
     _check_finite(problem, th, fixed, r, out.why)
     if J is None:
         say(progress, label, "the Jacobian at the optimum for the covariance ...")
@@ -181,7 +185,7 @@ def fit(
     median_sigma = {k: float(args.tau_scale[KINDS.index(k)]) for k in kinds}
     warnings = _warnings(J, names, out) + em.warnings(tau, kinds, median_sigma)
     at = _Optimum(th, J, r, cov_theta, tau, tau_se, held, wall, chi2, warnings)
-    return _result(problem, (opt, em), out, ctx, at)
+    return _result(problem, (opt, em), out, ctx, at, extra)
 
 
 def _warnings(J, names, out):
@@ -213,11 +217,12 @@ class _Optimum(NamedTuple):
     warnings: list
 
 
-def _result(problem, methods, out, ctx, at: _Optimum):
+def _result(problem, methods, out, ctx, at: _Optimum, extra=None):
     """The :class:`FitResult`: Σ_θ carried to the physical parameters through the Jacobian of
     θ -> parameters, and −2 ln L with the discrepancy's log-determinant term."""
     opt, em = methods
     th, J, r, cov_theta, tau, tau_se, held, wall, chi2, warnings = at
+    extra = extra or {}
     par = problem.par
     names = par.names()
     fixed = ctx.args.fixed
@@ -261,9 +266,11 @@ def _result(problem, methods, out, ctx, at: _Optimum):
         decrement=out.decrement,
         # −2 ln L up to a constant: χ² plus the discrepancy's log-determinant term, which is
         # what the discrepancy fit maximises and what multi-start compares.
-        neg2_log_likelihood=float(
-            np.sum(r**2) + np.sum(np.log(sigma_total[fitted] ** 2 / sigma[fitted] ** 2))
+        neg2_log_likelihood=extra.get(
+            "neg2_log_likelihood",
+            float(np.sum(r**2) + np.sum(np.log(sigma_total[fitted] ** 2 / sigma[fitted] ** 2))),
         ),
+        discrepancy_correlation=extra.get("correlation", {}),
     )
 
 

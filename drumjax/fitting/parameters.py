@@ -289,6 +289,28 @@ class Parametrisation:
             return LogSpline(self.us_knots, jnp.stack([vals[n] for n in names]))
         return None
 
+    def with_inputs(self, vals: dict, base: DrumModel, cond: str | None, d):
+        """(``vals``, ``base``) with the drum inputs of the condition moved by
+        d = (Δrpm in rev/min, Δfill, Δξ in degrees): what a measured input's error does to a
+        prediction. A condition's fill parameter, where it has one, takes the fill's share."""
+        flow = base.flow
+        base = eqx.tree_at(
+            lambda m: (m.flow.geometry.fill, m.flow.omega, m.repose_angle),
+            base,
+            (
+                flow.geometry.fill + d[1],
+                flow.omega + d[0] * (2.0 * jnp.pi / 60.0),
+                base.repose_angle + jnp.deg2rad(d[2]),
+            ),
+        )
+        vals = dict(vals)
+        if "rpm" in vals:
+            vals["rpm"] = vals["rpm"] + d[0]
+        key = self._key("fill", cond, False) if cond is not None else None
+        if key in vals:
+            vals[key] = vals[key] + d[1]
+        return vals, base
+
     def apply(self, vals: dict, base: DrumModel, cond: str | None = None):
         """``base`` with the physical values ``vals`` applied; returns (model, names applied).
 

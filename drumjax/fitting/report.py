@@ -10,21 +10,27 @@ import jax.numpy as jnp
 import numpy as np
 
 from .bands import band
+from .correlated import lag1_autocorrelation
 from .diagnostics import (
     discretisation_check,
     identified_combinations,
     sampling_labels,
     sigma_total,
 )
+from .error_models import make_error_model
 from .objective import Problem
 from .optimise import FitResult
 
 __all__ = ["FIT_FILES", "fit_record", "predicted_table", "write_fit_outputs"]
 
 
-def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, profile=None):
+def fit_record(
+    result: FitResult, problem: Problem, cfg, hashes, config_path, profile=None, diagnostics=True
+):
     """The params.json content: values, errors, correlations, χ², evaluations, wall time, the
-    drumjax version, input hashes, the parametrisation and the full config."""
+    drumjax version, input hashes, the parametrisation and the full config; without
+    ``diagnostics``, no identified combinations and no refined-grid check (None: they cost
+    solves that a cross-validation fold does not need)."""
     from .. import __version__
     from ..provenance import provenance
 
@@ -74,13 +80,17 @@ def fit_record(result: FitResult, problem: Problem, cfg, hashes, config_path, pr
         "discrepancy": result.tau,
         "discrepancy_stderr": result.tau_stderr,
         "discrepancy_at_bound": list(result.tau_at_bound),
-        "identified_combinations": identified_combinations(problem, result),
+        "discrepancy_correlation": result.discrepancy_correlation,
+        "residual_autocorrelation": lag1_autocorrelation(problem, result.residuals),
+        "identified_combinations": (
+            identified_combinations(problem, result) if diagnostics else None
+        ),
         "neg2_log_likelihood": result.neg2_log_likelihood,
         "parametrisation": par.to_dict(),
         "segregation_options": problem.conditions[0].options.to_dict(),
         "delta_rule": {c.name: c.delta_rule.label for c in problem.conditions},
         "sampling": sampling_labels(problem),
-        "discretisation_check": discretisation_check(problem, result),
+        "discretisation_check": discretisation_check(problem, result) if diagnostics else None,
         "input_sha256": hashes,
         "provenance": provenance(config_path, None, problem.conditions[0].options),
         "config": cfg,
@@ -198,12 +208,7 @@ def _md_summary(r):
     text = (
         f"χ² = {r['chi2']:.4g} for {r['dof']} degrees of freedom (reduced χ² "
         f"{r['reduced_chi2']:.3g}); "
-        + (
-            "standard errors are scaled by the reduced χ². "
-            if r["error_model"] == "chi2"
-            else "errors include a model discrepancy per observation kind, fitted by maximum "
-            "likelihood; standard errors are not rescaled. "
-        )
+        + f"{make_error_model(r['error_model']).summary}. "
         + f"Optimiser {r['optimizer']}: {r['steps']} steps, {r['model_evaluations']} model "
         f"evaluations, {r['wall_s']:.1f} s; {r['stop_reason']}."
     )
@@ -219,7 +224,7 @@ def _md_summary(r):
 
 
 def _md_discrepancies(r):
-    if r["error_model"] != "discrepancy":
+    if not make_error_model(r["error_model"]).fits_discrepancy:
         return []
     se = r["discrepancy_stderr"]
     lines = ["", "| observation | discrepancy τ (SI) | standard error |", "|---|---|---|"]
@@ -230,6 +235,23 @@ def _md_discrepancies(r):
         f"| {k} | 0 (at its bound: the data need none) | – |"
         for k in r.get("discrepancy_at_bound", [])
     ]
+    corr = r.get("discrepancy_correlation") or {}
+    if corr:
+        lines += [
+            "",
+            "| observation | correlation ρ of neighbouring rows | rows | effective rows |",
+            "|---|---|---|---|",
+        ]
+        for k, c in corr.items():
+            rho = "–" if c["rho"] is None else f"{c['rho']:.3f} ± {c['rho_stderr']:.2g}"
+            lines.append(f"| {k} | {rho} | {c['n']} | {c['n_effective']:.1f} |")
+    ac = r.get("residual_autocorrelation") or {}
+    if ac:
+        text = ", ".join(f"{k} {v:.2f}" for k, v in ac.items())
+        lines += [
+            "",
+            f"Lag-1 autocorrelation of the standardised residuals along each profile: {text}.",
+        ]
     return lines
 
 

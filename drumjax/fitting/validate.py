@@ -2,8 +2,11 @@
 
 The left-out condition is predicted with the training fit's shared values (Λ(x), the u_m law,
 k_D, k_p) and its own measured drum condition (rpm, fill, repose angle). Each prediction
-carries three errors: the measurement σ, the training fit's model discrepancy τ of its kind,
-and the parameter uncertainty propagated by the delta method, sd_par² = g Σ_θ gᵀ.
+carries every error it has: the measurement σ, the training fit's model discrepancy τ of its
+kind with τ's own error, the parameter uncertainty propagated by the delta method,
+sd_par² = g Σ_θ gᵀ, and the left-out condition's measured inputs' errors (rpm, fill, ξ) by
+the same method, combined by :func:`~drumjax.fitting.bands.predictive_sd` as predict combines
+its bands.
 """
 
 from __future__ import annotations
@@ -17,9 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ComputationError, InputError
-from .config import fit_options, load_fit_problem, subproblem
+from .bands import predictive_sd
+from .config import condition_input_errors, fit_options, load_fit_problem, subproblem
 from .kinds import KINDS
 from .objective import Condition, Problem
+from .report import fit_record
 
 __all__ = [
     "VALIDATE_FILES",
@@ -28,6 +33,7 @@ __all__ = [
     "validation_metrics",
     "coverage",
     "wilson_interval",
+    "fold_params_names",
     "TARGETS",
 ]
 
@@ -65,12 +71,14 @@ def _check_transferable(problem: Problem, path):
         )
 
 
-def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict, k: int = 0):
+def predict_left_out(
+    test: Problem, theta_train, names, cov_theta, tau: dict, k: int = 0, tau_se=None, inputs=None
+):
     """Predictions at every observation of condition ``k`` of ``test`` from a fit that did not
     see it: ``theta_train``, ``names`` and ``cov_theta`` (θ and its covariance, in ``names``
-    order) of the training fit, ``tau`` its discrepancy per kind. Parameters of ``test`` the
-    training fit did not have (condition-level ones) stay at their start values with no
-    variance.
+    order) of the training fit, ``tau`` its discrepancy per kind and ``tau_se`` their errors,
+    ``inputs`` the condition's :class:`InputErrors`. Parameters of ``test`` the training fit
+    did not have (condition-level ones) stay at their start values with no variance.
 
     Returns (rows dict of numpy columns, held names, Jacobian of the predictions ∂p/∂θ, Σ_θ)."""
     par = test.par
@@ -86,26 +94,32 @@ def predict_left_out(test: Problem, theta_train, names, cov_theta, tau: dict, k:
     if idx:
         i1, i0 = (np.asarray(a) for a in zip(*idx, strict=True))
         cov[np.ix_(i1, i1)] = np.asarray(cov_theta)[np.ix_(i0, i0)]
-    rows, Jp = condition_prediction_rows(test, k, theta, cov, tau)
+    rows, Jp = condition_prediction_rows(test, k, theta, cov, tau, tau_se, inputs)
     return rows, held, Jp, cov
 
 
-def condition_prediction_rows(problem: Problem, k: int, theta, cov, tau: dict):
+def condition_prediction_rows(
+    problem: Problem, k: int, theta, cov, tau: dict, tau_se=None, inputs=None
+):
     """The prediction rows of condition ``k`` of ``problem`` at ``theta`` (Σ_θ ``cov``, τ per
-    kind ``tau``): the rows dict of numpy columns and the predictions' Jacobian ∂p/∂θ. The
-    residuals and Jacobian are those of the whole problem, so that every fold of one
-    structure evaluates one compiled function."""
+    kind ``tau`` with errors ``tau_se``, the condition's measured-input errors ``inputs``): the
+    rows dict of numpy columns and the predictions' Jacobian ∂p/∂θ. The residuals and
+    Jacobian are those of the whole problem, so that every fold of one structure evaluates
+    one compiled function; the band combines its parts by :func:`predictive_sd`, as
+    predict's does."""
     start = sum(c.obs.count() for c in problem.conditions[:k])
     cond = problem.conditions[k]
     part = slice(start, start + cond.obs.count())
     r, J = problem.residuals_and_jacobian(theta)
     r, J = np.asarray(r)[part], np.asarray(J)[part]
-    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
+    sd_in = np.zeros(3) if inputs is None else inputs.vector()
+    Jin = problem.input_jacobian(theta, k)[part] if np.any(sd_in > 0) else np.zeros((r.size, 3))
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J)) and np.all(np.isfinite(Jin))):
         raise ComputationError(
             f"the prediction of condition {cond.name!r} is not finite at the training fit's "
             f"parameters ({int(np.sum(~np.isfinite(r)))} of {r.size} values, "
-            f"{int(np.sum(~np.isfinite(J)))} Jacobian entries): its model or steady solve "
-            "failed there"
+            f"{int(np.sum(~np.isfinite(J)) + np.sum(~np.isfinite(Jin)))} Jacobian entries): "
+            "its model or steady solve failed there"
         )
     sigma = problem.sigmas()[part]
     cols = cond.obs.row_columns(cond.base.geometry)
@@ -116,8 +130,12 @@ def condition_prediction_rows(problem: Problem, k: int, theta, cov, tau: dict):
     Jp = sigma[:, None] * J
     rows["sigma"] = sigma
     rows["tau"] = np.asarray([tau.get(k, 0.0) for k in rows["kind"]])
+    rows["tau_se"] = np.asarray([(tau_se or {}).get(k, 0.0) for k in rows["kind"]])
     rows["sd_param"] = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", Jp, cov, Jp), 0.0, None))
-    rows["sd_predictive"] = np.sqrt(sigma**2 + rows["tau"] ** 2 + rows["sd_param"] ** 2)
+    rows["sd_inputs"] = np.sqrt(np.einsum("ij,j->i", (sigma[:, None] * Jin) ** 2, sd_in**2))
+    rows["sd_predictive"] = predictive_sd(
+        rows["sd_param"], rows["sd_inputs"], rows["tau"], rows["tau_se"], sigma
+    )
     rows["z"] = (rows["predicted"] - rows["observed"]) / rows["sd_predictive"]
     return rows, Jp
 
@@ -293,7 +311,7 @@ def _left_out(config, left, progress, loaded=None):
     from .optimise import fit_multistart
 
     t0 = time.perf_counter()
-    problem, cfg, _ = load_fit_problem(config) if loaded is None else loaded
+    problem, cfg, hashes = load_fit_problem(config) if loaded is None else loaded
     names = [c.name for c in problem.conditions]
     others = [n for n in names if n != left]
     train, test, k, named, cfg = _fold_problems(problem, cfg, config, left)
@@ -301,7 +319,10 @@ def _left_out(config, left, progress, loaded=None):
         print(f"  [without {left}] fitting {', '.join(others)} ...", file=sys.stderr)
     res = fit_multistart(train, starts=cfg["fit"]["starts"], progress=progress, **fit_options(cfg))
     theta = np.asarray(res.theta)[: len(res.names)]
-    rows, held, Jp, cov = predict_left_out(test, theta, res.names, res.covariance_theta, res.tau, k)
+    inputs = condition_input_errors(cfg, left)
+    rows, held, Jp, cov = predict_left_out(
+        test, theta, res.names, res.covariance_theta, res.tau, k, res.tau_stderr, inputs
+    )
     metrics = validation_metrics(rows, Jp, cov)
     if progress:
         print(
@@ -316,6 +337,14 @@ def _left_out(config, left, progress, loaded=None):
         return {n: v for n, v in renamed.items() if not n.endswith(f"@{left}")}
 
     law_names = [n for n in res.names if n.startswith("u_law")]
+    record = fit_record(res, train, cfg, hashes, config, diagnostics=False)
+    record["validation_fold"] = {
+        "left_out": left,
+        "trained_on": others,
+        "note": f"the training fit of `drumjax validate`'s fold that left out {left}: "
+        f"`drumjax predict --params` with it at {left}'s drum condition gives that fold's "
+        "predictive bands",
+    }
     return {
         "left_out": left,
         "trained_on": others,
@@ -329,6 +358,7 @@ def _left_out(config, left, progress, loaded=None):
             "stderr": of_training(res.stderr),
             "fixed": of_training(res.fixed),
             "tau": res.tau,
+            "tau_stderr": res.tau_stderr,
             "converged": res.converged,
             "reduced_chi2": res.reduced_chi2,
             "steps": res.steps,
@@ -337,10 +367,12 @@ def _left_out(config, left, progress, loaded=None):
             "u_law": {n: res.values[n] for n in law_names},
         },
         "held_at_start": held,
+        "input_errors": inputs.to_dict(),
         "metrics": metrics,
         "targets_met": _targets(metrics),
         "rows": {k: v.tolist() for k, v in rows.items()},
         "wall_s": time.perf_counter() - t0,
+        "params": record,
     }
 
 
@@ -457,7 +489,8 @@ def _report_md(res):
         f"# Cross-validation of `{res['config']}`",
         "",
         "Each condition was left out in turn, the others fitted, and the left-out one predicted "
-        "from the shared values and its own drum condition. sd_pred² = σ² + τ² + sd_par².",
+        "from the shared values and its own drum condition. "
+        "sd_pred² = σ² + τ² + se(τ)² + sd_par² + sd_in².",
         "",
         "| left out | rpm | fill | kind | n | RMS error | median σ | χ²/n (σ) | χ²/n (σ, τ) | "
         "χ²/n (pred) | within 2 sd |",
@@ -514,6 +547,11 @@ def figure_names(conditions):
     return [f"validate_{c}" for c in conditions]
 
 
+def fold_params_names(conditions) -> list[str]:
+    """The params.json of each fold's training fit, by left-out condition."""
+    return [f"params_without_{c}.json" for c in conditions]
+
+
 def write_validation(res, folder, figures=None) -> list[str]:
     """Write the cross-validation into ``folder``: validation.json, the metrics and rows
     tables, report.md and one figure per left-out condition; returns the file names."""
@@ -525,8 +563,11 @@ def write_validation(res, folder, figures=None) -> list[str]:
     from ..provenance import write_json
 
     folder = Path(folder)
-    slim = {**res, "folds": [{k: v for k, v in f.items() if k != "rows"} for f in res["folds"]]}
+    drop = ("rows", "params")
+    slim = {**res, "folds": [{k: v for k, v in f.items() if k not in drop} for f in res["folds"]]}
     write_json(folder / "validation.json", slim)
+    for f, name in zip(res["folds"], fold_params_names(res["conditions"]), strict=True):
+        write_json(folder / name, f["params"])
     metrics_table(res).to_csv(folder / "validation_metrics.csv", index=False)
     rows = pd.concat(
         [pd.DataFrame(f["rows"]).assign(left_out=f["left_out"]) for f in res["folds"]],
@@ -534,7 +575,7 @@ def write_validation(res, folder, figures=None) -> list[str]:
     )
     rows.to_csv(folder / "validation_rows.csv", index=False)
     (folder / "report.md").write_text(_report_md(res))
-    written = list(VALIDATE_FILES)
+    written = [*VALIDATE_FILES, *fold_params_names(res["conditions"])]
     for f, stem in zip(res["folds"], figure_names(res["conditions"]), strict=True):
         fig = plot_left_out(f)
         written += save_figure(fig, folder, stem, figures)

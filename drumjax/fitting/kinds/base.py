@@ -82,6 +82,9 @@ class ObservationKind(eqx.Module):
     display: ClassVar[str]  # what the report calls it
     table: ClassVar[Table | None] = None  # the analysis table it is read from
     needs_solve: ClassVar[bool] = False  # observed through the steady segregation solve
+    # The direction in which a correlated discrepancy runs: "depth" (each station's profile,
+    # rows grouped by x/2L and ordered by depth) or "chord" (a condition's rows ordered by x).
+    correlated_along: ClassVar[str] = "chord"
 
     # Every subclass has fields ``value`` and ``sigma`` (its rows' data and errors, SI); they
     # are not declared here, so that a subclass's own field order is its constructor's.

@@ -49,6 +49,7 @@ class Concentration(ObservationKind):
     display: ClassVar[str] = "fines concentration C(y/H_w)"
     table: ClassVar = CONCENTRATION_PROFILES
     needs_solve: ClassVar[bool] = True
+    correlated_along: ClassVar[str] = "depth"
 
     s: np.ndarray
     eta: np.ndarray

@@ -58,6 +58,7 @@ class Velocity(DepthAveraged):
     unit: ClassVar[str] = "m/s"
     display: ClassVar[str] = "velocity profiles u(y)"
     table: ClassVar = VELOCITY_PROFILES
+    correlated_along: ClassVar[str] = "depth"
 
     x: np.ndarray
     y: np.ndarray
