@@ -38,18 +38,18 @@ __all__ = [
 
 
 class Blocks(eqx.Module):
-    """The profiles of a problem's data rows: ``index`` (blocks × m) row numbers in residual
-    order, ``n`` (the number of data rows) where a block is shorter than m; ``kind`` the
-    index in :data:`KINDS` of each block's kind."""
+    """The profiles of a problem's data rows: ``index`` (blocks × m) their row numbers in
+    residual order, padded with ``n_rows`` (the number of data rows) where a block is shorter
+    than m; ``kind`` the index in :data:`KINDS` of each block's kind."""
 
     index: jax.Array
     kind: jax.Array
+    n_rows: int = eqx.field(static=True, default=0)
 
     @property
     def valid(self):
+        """Which entries of ``index`` are rows, not padding."""
         return self.index < self.n_rows
-
-    n_rows: int = eqx.field(static=True, default=0)
 
 
 def profile_blocks(problem: Problem) -> Blocks:
