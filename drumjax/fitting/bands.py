@@ -78,6 +78,7 @@ class InputErrors:
         return np.asarray([self.rpm, self.fill, self.repose_angle_deg], float)
 
     def given(self) -> bool:
+        """Whether any input has an error."""
         return bool(np.any(self.vector() > 0))
 
     def to_dict(self) -> dict:

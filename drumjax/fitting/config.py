@@ -261,7 +261,7 @@ def _load_condition(path, k, cr, cfg, how):
     if (cc["profiles_dir"] is None) == (cc["analysis"] is None):
         raise ConfigError(f"{where}: give exactly one of profiles_dir and analysis")
     hashes = {}
-    sources = {where for k in InputErrors.KEYS if (cc.get(k) or 0.0) > 0.0}
+    sources = {where} if any((cc.get(k) or 0.0) > 0.0 for k in InputErrors.KEYS) else set()
     if cc["analysis"] is not None:
         cc["analysis"] = str((path.parent / cc["analysis"]).resolve())
         measured, h_summary = _from_analysis(Path(cc["analysis"]), where)

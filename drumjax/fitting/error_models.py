@@ -66,6 +66,11 @@ class ErrorModel:
         """The run after any rule at a bound: (run, kinds held at a bound)."""
         return out, ()
 
+    def linearise(self, out, ctx: FitRun):
+        """The run with the Jacobian of the objective at its optimum, where the error model
+        needs it for its covariance and the optimiser gave none."""
+        return out
+
     def unpack(self, out, tau, ctx: FitRun):
         """(θ, J or None, data and prior residuals, Σ_θ or None, τ per kind of ``KINDS``, τ's
         standard errors) from the last run; ``tau`` the τ the fit was given."""
@@ -122,13 +127,15 @@ class Discrepancy(ErrorModel):
     def settle(self, run, out, ctx: FitRun):
         return _bound_rule(run, out, ctx)
 
+    def linearise(self, out, ctx: FitRun):
+        if out.jacobian is not None:
+            return out
+        say(ctx.progress, ctx.label, "the Jacobian at the optimum for the covariance ...")
+        return out._replace(jacobian=jacobian(ctx.fn, jnp.asarray(out.theta), ctx.args))
+
     def unpack(self, out, tau, ctx: FitRun):
-        th, J, r = out.theta, out.jacobian, out.residuals
-        args, p = ctx.args, ctx.p
-        if J is None:
-            say(ctx.progress, ctx.label, "the Jacobian at the optimum for the covariance ...")
-            J = jacobian(ctx.fn, jnp.asarray(th), args)
-        J = np.asarray(J)
+        th, r, p = out.theta, out.residuals, ctx.p
+        J = np.asarray(out.jacobian)
         cov_aug = gauss_newton_covariance(J)
         tau, tau_se = self._tau(th, cov_aug, ctx)
         # Data and prior residuals; the log-determinant residuals follow them.
@@ -212,11 +219,8 @@ class CorrelatedDiscrepancy(Discrepancy):
     def unpack(self, out, tau, ctx: FitRun):
         from .correlated import unwhiten
 
-        th, J, r = np.asarray(out.theta), out.jacobian, np.asarray(out.residuals)
-        if J is None:
-            say(ctx.progress, ctx.label, "the Jacobian at the optimum for the covariance ...")
-            J = jacobian(ctx.fn, jnp.asarray(th), ctx.args)
-        J = np.asarray(J)
+        th, r = np.asarray(out.theta), np.asarray(out.residuals)
+        J = np.asarray(out.jacobian)
         cov_aug = gauss_newton_covariance(J)
         tau, tau_se = self._tau(th, cov_aug, ctx)
         rho, _ = self._rho(th, cov_aug, ctx)
@@ -231,10 +235,8 @@ class CorrelatedDiscrepancy(Discrepancy):
         from .correlated import effective_sample_size
 
         th, r = np.asarray(out.theta), np.asarray(out.residuals)
-        J = out.jacobian
-        if J is None:
-            J = jacobian(ctx.fn, jnp.asarray(th), ctx.args)
-        cov_aug = gauss_newton_covariance(np.asarray(J))
+        # The run is linearised (fit calls linearise first): J is the one unpack used.
+        cov_aug = gauss_newton_covariance(np.asarray(out.jacobian))
         rho, se = self._rho(th, cov_aug, ctx)
         tau_d = {k: float(t) for k, t in zip(KINDS, tau, strict=True)}
         n_eff = effective_sample_size(ctx.args.problem, tau_d, rho)

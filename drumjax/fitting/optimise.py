@@ -170,6 +170,7 @@ def fit(
     out = run(args, em.start(theta0, kinds))
     say(progress, label, f"{out.why} after {out.steps} steps ({time.perf_counter() - t0:.1f} s)")
     out, held = em.settle(run, out, ctx)
+    out = em.linearise(out, ctx)
     th, J, r, cov_theta, tau, tau_se = em.unpack(out, tau, ctx)
     extra = em.details(out, tau, ctx)
     _check_finite(problem, th, fixed, r, out.why)

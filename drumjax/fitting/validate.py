@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ComputationError, InputError
-from .bands import predictive_sd
+from .bands import InputErrors, predictive_sd
 from .config import condition_input_errors, fit_options, load_fit_problem, subproblem
 from .kinds import KINDS
 from .objective import Condition, Problem
@@ -112,8 +112,9 @@ def condition_prediction_rows(
     part = slice(start, start + cond.obs.count())
     r, J = problem.residuals_and_jacobian(theta)
     r, J = np.asarray(r)[part], np.asarray(J)[part]
-    sd_in = np.zeros(3) if inputs is None else inputs.vector()
-    Jin = problem.input_jacobian(theta, k)[part] if np.any(sd_in > 0) else np.zeros((r.size, 3))
+    inputs = InputErrors() if inputs is None else inputs
+    sd_in = inputs.vector()
+    Jin = problem.input_jacobian(theta, k)[part] if inputs.given() else np.zeros((r.size, 3))
     if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J)) and np.all(np.isfinite(Jin))):
         raise ComputationError(
             f"the prediction of condition {cond.name!r} is not finite at the training fit's "
