@@ -39,9 +39,9 @@ from _emit import emit  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "data" / "examples"
 LORS = ROOT.parent / "shared" / "data" / "pept_lors_2p_42rpm" / "sample_2p_42rpm.csv"
-RUNS = ("dem_14p87rpm", "dem_7p4rpm", "dem_f18_10rpm")
+RUNS = ("dem_14p87rpm", "dem_7p4rpm", "dem_f18_10rpm", "dem_r75_10rpm")
 STAGES = ("locate", "analyse", "fit", "validate", "predict")
-FIT = EXAMPLES / "dem_two_rpm_fit.toml"
+FIT = EXAMPLES / "dem_main_fit.toml"
 
 #: The new condition predicted from the fit: the main job's drum and beads at 12 rpm and 30 %
 #: fill, between and beyond the fitted speeds and fills.
@@ -106,7 +106,14 @@ def _fit_config(work: Path, analysed: dict) -> Path:
     for c in tomllib.loads(text)["fit"]["condition"]:
         run = c["profiles_dir"].split("/")[1]
         if run in analysed:
-            c = {"name": c["name"], "analysis": analysed[run].as_posix(), "u_m_m_s": c["u_m_m_s"]}
+            # The analysis measures the speed, fill and ξ; the drum's radius is the config's.
+            keep = {k: c[k] for k in ("radius_m",) if k in c}
+            c = {
+                "name": c["name"],
+                "analysis": analysed[run].as_posix(),
+                "u_m_m_s": c["u_m_m_s"],
+                **keep,
+            }
         else:
             c = {**c, "profiles_dir": (FIT.parent / c["profiles_dir"]).resolve().as_posix()}
         lines = [f"{k} = {v!r}" if isinstance(v, float) else f'{k} = "{v}"' for k, v in c.items()]

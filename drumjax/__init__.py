@@ -8,7 +8,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import closures, flow, geometry, profiles, transfer, turnover  # noqa: E402
+from . import closures, flow, geometry, profiles, rheology, transfer, turnover  # noqa: E402
 from .closures import (  # noqa: E402
     E_MIN,
     DingDiffusion,
@@ -31,6 +31,7 @@ from .geometry import (  # noqa: E402
 )
 from .model import DrumModel, forward_summary  # noqa: E402
 from .profiles import Constant, Function, LogSpline, PaperSurfaceVelocity, Spline  # noqa: E402
+from .rheology import LayerRheology, mixture_diameter  # noqa: E402
 from .transfer import SurfaceVelocityLaw  # noqa: E402
 from .turnover import (  # noqa: E402
     influx_large,
@@ -102,6 +103,9 @@ __all__ = [
     "check_flow",
     "SurfaceVelocityLaw",
     "transfer",
+    "LayerRheology",
+    "mixture_diameter",
+    "rheology",
     "closures",
     "ding_diffusion_coefficient",
     "enable_compilation_cache",

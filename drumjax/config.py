@@ -15,6 +15,7 @@ from .flow import FlowError, check_flow, make_flow
 from .geometry import DrumGeometry, rpm_to_omega
 from .model import DrumModel
 from .profiles import PaperSurfaceVelocity, Spline
+from .rheology import LayerRheology, mixture_diameter
 from .schema import (  # noqa: F401  (re-exported: the schema's home was here)
     CONFIG_SCHEMA,
     ConfigError,
@@ -96,6 +97,17 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
         elif fl["surface_velocity"] == "law":
             law = surface_law(cfg, source)
             us = law.surface_velocity(geometry, omega)
+        elif fl["surface_velocity"] == "rheology":
+            if fl["layer_shear_coefficient"] is None:
+                raise ConfigError(
+                    f"{where}: surface_velocity = 'rheology' needs layer_shear_coefficient"
+                )
+            us = LayerRheology(
+                fl["layer_shear_coefficient"],
+                fl["layer_shear_exponent"],
+                mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"]),
+                math.radians(drum["repose_angle_deg"]),
+            )
         else:
             us = _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
     creep = None

@@ -10,6 +10,8 @@ exactly divergence-free. SI units throughout.
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -18,6 +20,7 @@ import numpy as np
 from .errors import InputError
 from .geometry import G_DEFAULT, DrumGeometry
 from .profiles import Profile, as_profile
+from .rheology import LayerRheology
 
 __all__ = [
     "DELTA_THRESHOLD",
@@ -87,7 +90,8 @@ class FlowModel(eqx.Module):
         geometry: the drum and fill.
         omega: drum angular speed ω (rad/s), a magnitude; the bed frame fixes the sense.
         Lambda: Λ(s) = α/δ, the relative flow-reversal depth, as a profile of s = x/(2L).
-        surface_velocity: u_s(s) (m/s) for Eq. 10b/10c, or None for the low-speed Eq. 10/10a.
+        surface_velocity: u_s(s) (m/s) for Eq. 10b/10c, a :class:`~drumjax.rheology.LayerRheology`
+            that gives u_s(x) from the layer's shear rate, or None for the low-speed Eq. 10/10a.
         surface_floor: when True, u_s is raised smoothly to at least the zero-surface-shear
             value of Eq. 10 (:meth:`zero_shear_surface_velocity`), so the velocity maximum
             stays at the surface; when False, :func:`check_flow` rejects a u_s below it.
@@ -98,7 +102,7 @@ class FlowModel(eqx.Module):
     geometry: DrumGeometry
     omega: jax.Array
     Lambda: Profile
-    surface_velocity: Profile | None = None
+    surface_velocity: Profile | LayerRheology | None = None
     surface_floor: bool = eqx.field(static=True, default=False)
     creep: PassiveCreep | None = None
 
@@ -124,7 +128,10 @@ class FlowModel(eqx.Module):
 
     def given_surface_velocity_at(self, x):
         """u_s(x) (m/s) as the profile gives it, before any floor; None for the low-speed flow."""
-        return None if self.low_speed else self.surface_velocity(self.s(x))
+        if self.low_speed:
+            return None
+        x = jnp.asarray(x, dtype=float)
+        return self.surface_velocity.chord_value(self, x, self.Lambda_at(x))
 
     def zero_shear_surface_velocity(self, x):
         """u_0(x) = Λ² W(h+δ₁₀)/(1-Λ²) (m/s), δ₁₀ from Eq. 10a and W the interface speed
@@ -145,7 +152,10 @@ class FlowModel(eqx.Module):
 
     def _us(self, x, lam):
         """u_s(x) (m/s) after the floor, given Λ(x)."""
-        us = self.surface_velocity(self.s(x))
+        return self._floored(x, lam, self.surface_velocity.chord_value(self, x, lam))
+
+    def _floored(self, x, lam, us):
+        """``us`` (m/s) raised to the zero-shear value where the flow has a surface floor."""
         if not self.surface_floor:
             return us
         u0 = self._zero_shear(x, lam)
@@ -347,7 +357,9 @@ def make_flow(
     """Build a :class:`FlowModel`, turning numbers, (knots, values) pairs and callables into
     profiles. Λ and u_s are functions of s = x/(2L); ``creep`` is a :class:`PassiveCreep`, a
     (slip, depth fraction) pair, or None."""
-    us = None if surface_velocity is None else as_profile(surface_velocity)
+    us = surface_velocity
+    if us is not None and not isinstance(us, LayerRheology):
+        us = as_profile(us)
     if creep is not None and not isinstance(creep, PassiveCreep):
         slip, frac = creep
         creep = PassiveCreep(jnp.asarray(slip, dtype=float), jnp.asarray(frac, dtype=float))
@@ -394,12 +406,26 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
     if bad.any():
         i = int(np.argmax(bad))
         raise FlowError(f"Lambda must lie in (0, 1) everywhere; Lambda(x/2L={s[i]:.3f}) = {lam[i]}")
+    law = flow.surface_velocity
+    if isinstance(law, LayerRheology):
+        c = float(law.coefficient)
+        if not (c > 0.0 and math.isfinite(c)):
+            raise FlowError(
+                f"the layer rheology's shear coefficient c = {c:.4g} must be positive and "
+                f"finite (with a mu(I) law c = I(xi): the repose angle xi = "
+                f"{math.degrees(float(law.slope)):.3f} deg must lie between the law's static "
+                "and dynamic friction angles)"
+            )
     if not flow.low_speed:
-        us = np.asarray(flow.surface_velocity(jnp.asarray(s)))
-        bad = ~(us >= 0.0)
+        us = np.asarray(flow.given_surface_velocity_at(jnp.asarray(x)))
+        # A floor lifts a law's negative u_s at the chord ends; what the flow uses must be >= 0.
+        floored = np.asarray(flow.surface_velocity_at(jnp.asarray(x)))
+        bad = ~(floored >= 0.0)
         if bad.any():
             i = int(np.argmax(bad))
-            raise FlowError(f"surface velocity must be >= 0; u_s(x/2L={s[i]:.3f}) = {us[i]} m/s")
+            raise FlowError(
+                f"surface velocity must be >= 0; u_s(x/2L={s[i]:.3f}) = {floored[i]} m/s"
+            )
         if not flow.surface_floor:
             # The chord ends themselves are excluded: there δ → 0 and the profile has no depth.
             inner = (s > 0.0) & (s < 1.0)

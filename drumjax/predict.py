@@ -77,9 +77,11 @@ def sd_column(col: str, part: str = "total") -> str:
 def _only(rec):
     """The condition whose own values a params.json applies without --condition: its only one,
     unless u_s comes from a law (then the config's drum condition is the one predicted)."""
+    from .fitting.parameters import LAW_SURFACES
+
     pz = rec["parametrisation"]
     conds = pz["conditions"]
-    return conds[0] if len(conds) == 1 and pz["surface_velocity"] != "law" else None
+    return conds[0] if len(conds) == 1 and pz["surface_velocity"] not in LAW_SURFACES else None
 
 
 @eqx.filter_jit

@@ -33,6 +33,10 @@ class Profile(eqx.Module):
     def __call__(self, s):
         raise NotImplementedError
 
+    def chord_value(self, flow, x, lam):
+        """The value at chord position x (m) of ``flow``; Λ(x) is unused by a plain curve."""
+        return self(flow.s(x))
+
 
 class Constant(Profile):
     """f(s) = value everywhere."""

@@ -155,9 +155,20 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         "surface_velocity": Key(
             "string",
             default="paper",
-            choices=("paper", "law", "knots"),
+            choices=("paper", "law", "rheology", "knots"),
             doc="u_s(x): u_m_m_s × the Fig. 9 shape; law: u_m from the u_law_* keys at this "
-            "drum's speed, radius and fill, times that shape; or a spline on us_knots",
+            "drum's speed, radius and fill, times that shape; rheology: from the layer's "
+            "shear-rate law (layer_shear_* keys) and Eq. 5 at this drum, ξ and bead size; or a "
+            "spline on us_knots",
+        ),
+        "layer_shear_coefficient": Key(
+            "number",
+            low=0.0,
+            doc="rheology: c in (u_s + ω(h+δ))/δ · √(d/(g cosξ)) = c (δ/d)^β, d the mixture's "
+            "volume-weighted mean diameter",
+        ),
+        "layer_shear_exponent": Key(
+            "number", default=0.5, doc="rheology: β (1/2 is the μ(I) scaling, 0 a constant rate)"
         ),
         "u_law_ref_m_s": Key(
             "number", low=0.0, doc="law: u_m at q = ωL²/2 = 1e-3 m²/s and fill 0.25 (m/s)"
@@ -416,7 +427,9 @@ FIT_SCHEMA = {
         choices=Choices("drumjax.fitting.parameters", "SURFACES"),
         doc="u_s(x): u_m per condition × the Fig. 9 shape; law: u_m = u_ref (ωL²/2 / 1e-3 "
         "m²/s)^b (fill/0.25)^c shared by all conditions, which carries to new ones (c is "
-        "free only if listed in free); a free positive curve on us_knots; or none (Eq. 10)",
+        "free only if listed in free); rheology: the layer's shear rate (u_s + ω(h+δ))/δ = "
+        "c √(g cosξ/d) (δ/d)^β with c, β shared, which carries to other drums and beads; a "
+        "free positive curve on us_knots; or none (Eq. 10)",
     ),
     "us_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of u_s(x)"),
     "delta_definition": Key(
@@ -507,6 +520,7 @@ CONDITION_SCHEMA = {
         "measured rpm, sense, fill and repose angle (unless given here)",
     ),
     "rpm": Key("number", low=0.0, doc="overrides [drum] rpm"),
+    "radius_m": Key("number", low=0.0, doc="overrides [drum] radius R (m): another drum"),
     "sense": Key("string", choices=("ccw", "cw"), doc="overrides [drum] sense"),
     "fill": Key("number", low=0.0, high=0.5, doc="overrides [drum] fill"),
     "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="overrides [drum] repose angle"),
@@ -515,6 +529,8 @@ CONDITION_SCHEMA = {
         for k, doc in INPUT_SD_DOCS.items()
     },
     "fines_fraction": Key("number", low=0.0, high=1.0, doc="overrides [material] C_f0"),
+    "d_small_m": Key("number", low=0.0, doc="overrides [material] small-particle diameter (m)"),
+    "d_large_m": Key("number", low=0.0, doc="overrides [material] large-particle diameter (m)"),
     "u_m_m_s": Key("number", low=0.0, doc="start value of u_m (overrides [flow])"),
 }
 

@@ -50,9 +50,12 @@ from .optimise import (
 )
 from .optimisers import LBFGS, Adam, LevenbergMarquardt, Optimizer
 from .parameters import (
+    FRICTION_NAMES,
     FROUDE_NAMES,
     GROUPS,
     LAW_NAMES,
+    LAW_SURFACES,
+    RHEOLOGY_NAMES,
     Param,
     Parametrisation,
     build_parametrisation,
@@ -87,6 +90,9 @@ __all__ = [
     "BinAverages",
     "PointValues",
     "LAW_NAMES",
+    "LAW_SURFACES",
+    "RHEOLOGY_NAMES",
+    "FRICTION_NAMES",
     "FROUDE_NAMES",
     "VALIDATE_FILES",
     "fit_options",

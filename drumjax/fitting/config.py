@@ -45,10 +45,13 @@ def _condition_cfg(cfg, cond):
     c = copy.deepcopy(cfg)
     for key, sec in (
         ("rpm", "drum"),
+        ("radius_m", "drum"),
         ("sense", "drum"),
         ("fill", "drum"),
         ("repose_angle_deg", "drum"),
         ("fines_fraction", "material"),
+        ("d_small_m", "material"),
+        ("d_large_m", "material"),
         ("u_m_m_s", "flow"),
     ):
         if cond.get(key) is not None:

@@ -6,7 +6,9 @@ Every parameter has a physical value and an unconstrained coordinate θ:
 - fill: f = f_lo + (f_hi - f_lo) sigmoid(θ) with (f_lo, f_hi) = (0.02, 0.49);
 - the repose-angle offset (deg): θ itself;
 - the creep slip ε: ε = 0.95 sigmoid(θ); its depth fraction λ: exp(θ);
-- the Froude exponents of k_D and k_p: θ itself.
+- the Froude exponents of k_D and k_p: θ itself;
+- the layer rheology's c: exp(θ); its exponent β: θ itself; μ_s, μ_2 of "mu_i": logits
+  within (0, min tan ξ) and (max tan ξ, 2) of the fitted conditions.
 Material-level parameters (with ``share_prefactors``/``share_lambda``/``share_creep``, k_D and
 k_p, the Λ knots and the creep) are shared by all conditions; condition-level ones (u_m or the
 u_s knots, Λ, the creep or the prefactors when not shared, fill, offset) carry ``@condition``
@@ -24,9 +26,10 @@ import numpy as np
 
 from ..errors import InputError
 from ..flow import PassiveCreep, make_flow
-from ..geometry import DrumGeometry
+from ..geometry import G_DEFAULT, DrumGeometry
 from ..model import DrumModel
 from ..profiles import LogSpline, PaperSurfaceVelocity, Spline
+from ..rheology import I_ZERO, FrictionLaw, LayerRheology, mixture_diameter
 from ..schema import GROUPS
 from ..transfer import Q_REF_M2_S, SurfaceVelocityLaw, froude_factor
 
@@ -38,6 +41,9 @@ __all__ = [
     "LAW_NAMES",
     "FROUDE_NAMES",
     "SURFACES",
+    "LAW_SURFACES",
+    "RHEOLOGY_NAMES",
+    "FRICTION_NAMES",
     "build_parametrisation",
 ]
 
@@ -47,13 +53,21 @@ SLIP_MAX = 0.95
 #: The parameters of a creeping passive region: slip ε (-) and decay depth fraction λ (-).
 CREEP_NAMES = ("creep_slip", "creep_depth_fraction")
 #: The surface-velocity parametrisations of a fit.
-SURFACES = ("paper", "law", "knots", "none")
+SURFACES = ("paper", "law", "rheology", "mu_i", "knots", "none")
+#: The surfaces whose u_s needs no condition-level parameter: they carry to a new condition.
+LAW_SURFACES = ("law", "rheology", "mu_i")
 #: The shared parameters of ``surface = "law"``: u_ref (m/s), the flux and the fill exponents.
 LAW_NAMES = ("u_law_ref_m_s", "u_law_exponent", "u_law_fill_exponent")
 #: The shared exponents a_D, a_p of k = k_ref (Fr/Fr_ref)^a for k_D and k_p (group
 #: "prefactor_froude"); present only where ``free`` names them, and then k_D, k_p are the
 #: values at Fr_ref.
 FROUDE_NAMES = ("diffusion_froude_exponent", "percolation_froude_exponent")
+#: The shared dimensionless constants of ``surface = "rheology"``: c and β of the layer's
+#: shear-rate law (:class:`~drumjax.rheology.LayerRheology`).
+RHEOLOGY_NAMES = ("layer_shear_coefficient", "layer_shear_exponent")
+#: The shared constants of ``surface = "mu_i"``: μ_s and μ_2 of the μ(I) law that sets c = I(ξ)
+#: from each drum's repose angle, and β.
+FRICTION_NAMES = ("friction_static", "friction_dynamic", "layer_shear_exponent")
 
 
 @dataclass(frozen=True)
@@ -149,6 +163,54 @@ def _law_params(conditions, exponent=0.75):
     )
 
 
+def rheology_of(vals, base: DrumModel, friction: bool = False):
+    """The layer rheology of ``surface = "rheology"`` (or, with ``friction``, of "mu_i") at the
+    values ``vals`` for the drum and mixture of ``base``: its repose angle and the mixture's
+    volume-weighted mean diameter."""
+    mat = base.material
+    d = mixture_diameter(mat.d_small, mat.d_large, mat.fines_fraction)
+    if friction:
+        law = FrictionLaw(vals[FRICTION_NAMES[0]], vals[FRICTION_NAMES[1]])
+        return LayerRheology.with_friction(law, vals[FRICTION_NAMES[2]], d, base.repose_angle)
+    return LayerRheology(vals[RHEOLOGY_NAMES[0]], vals[RHEOLOGY_NAMES[1]], d, base.repose_angle)
+
+
+def _friction_params(conditions, exponent=0.5):
+    """μ_s and μ_2 of the μ(I) law, bounded by the conditions' tan ξ (every drum must flow:
+    μ_s < tan ξ < μ_2), started from the rheology's start c at mid-range; and β."""
+    c, beta = _rheology_params(conditions, exponent)
+    t = np.tan([float(b.repose_angle) for _, b in conditions])
+    lo, hi = float(t.min()), float(t.max())
+    # With μ_s a quarter of the way below the lowest tan ξ, I(ξ_mean) = c fixes μ_2.
+    mu_s = lo - 0.25 * max(hi - lo, 0.02)
+    tm = float(np.mean(t))
+    mu_2 = tm + I_ZERO * (tm - mu_s) / c.value
+    return (
+        Param(FRICTION_NAMES[0], mu_s, "logit", "u_s", None, 0.0, lo),
+        Param(FRICTION_NAMES[1], min(mu_2, 1.9), "logit", "u_s", None, hi, 2.0),
+        beta,
+    )
+
+
+def _rheology_params(conditions, exponent=0.5):
+    """Shared constants of the layer rheology, c started where the law passes through the base
+    models' mid-chord u_s and δ (their geometric mean) with β = 1/2, the μ(I) scaling."""
+    cs = []
+    for _, base in conditions:
+        flow, mat = base.flow, base.material
+        L = flow.geometry.half_chord
+        d = float(mixture_diameter(mat.d_small, mat.d_large, mat.fines_fraction))
+        delta = float(flow.delta(L))
+        rate = (float(flow.surface_velocity_at(L)) + float(flow.interface_speed(L, delta))) / delta
+        g = G_DEFAULT * float(jnp.cos(base.repose_angle))
+        cs.append(np.log(max(rate * np.sqrt(d / g), 1e-6)) - exponent * np.log(delta / d))
+    c, beta = RHEOLOGY_NAMES
+    return (
+        Param(c, float(np.exp(np.mean(cs))), "log", "u_s", None, 0.0),
+        Param(beta, exponent, "identity", "u_s", None),
+    )
+
+
 def _creep_params(names, base, cond):
     """Creep parameters started from the base model's creep, or (ε, λ) = (0.1, 0.2)."""
     creep = base.flow.creep
@@ -173,7 +235,9 @@ class Parametrisation:
 
     ``surface`` is "paper" (u_m per condition times the Fig. 9 shape), "law" (u_m from one
     :class:`~drumjax.transfer.SurfaceVelocityLaw` shared by all conditions, so it carries to
-    new ones), "knots" (a free positive curve on ``us_knots``) or "none" (the low-speed
+    new ones), "rheology" (u_s(x) from the layer's shear-rate law with two shared
+    dimensionless constants, :class:`~drumjax.rheology.LayerRheology`: it carries to other
+    drums and beads), "knots" (a free positive curve on ``us_knots``) or "none" (the low-speed
     Eq. 10). ``surface_floor`` keeps the velocity maximum at the surface (see ``FlowModel``).
     ``share_creep`` makes one creeping passive region (``PassiveCreep``) for all conditions;
     there is a creep only where the parameters hold :data:`CREEP_NAMES`. ``share_prefactors``
@@ -350,6 +414,11 @@ class Parametrisation:
             # The law needs no condition: this is what carries a fit to a new drum condition.
             us, floor = self.law(vals).surface_velocity(geo, omega), self.surface_floor
             applied += list(LAW_NAMES)
+        elif self.surface in ("rheology", "mu_i"):
+            # Dimensionless constants, the drum's ξ and the beads' d: it carries to any drum.
+            friction = self.surface == "mu_i"
+            us, floor = rheology_of(vals, base, friction), self.surface_floor
+            applied += list(FRICTION_NAMES if friction else RHEOLOGY_NAMES)
         elif cond is not None and self.surface != "none":
             us, floor = self.us_profile(vals, cond), self.surface_floor
             applied += self.us_names(cond)
@@ -518,6 +587,12 @@ def build_parametrisation(
                 add(p)
     if surface == "law":
         for p in _law_params(conditions):
+            add(p)
+    if surface == "rheology":
+        for p in _rheology_params(conditions):
+            add(p)
+    if surface == "mu_i":
+        for p in _friction_params(conditions):
             add(p)
     for cname, base in conditions:
         kd, kp = probe.prefactor_names(cname)

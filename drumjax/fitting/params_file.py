@@ -48,13 +48,13 @@ def apply_params(model, params_path, condition=None):
     the condition-level ones (u_s, Λ, fill) of ``condition`` when given (or of the only
     condition, unless u_s comes from a law: then ``model``'s own drum condition is predicted).
     Returns (model, names applied)."""
-    from .parameters import Parametrisation
+    from .parameters import LAW_SURFACES, Parametrisation
 
     rec = read_params(params_path) if not isinstance(params_path, dict) else params_path
     path = rec["_path"]
     par = Parametrisation.from_dict(rec["parametrisation"])
     conds = par.conditions
-    if condition is None and len(conds) == 1 and par.surface != "law":
+    if condition is None and len(conds) == 1 and par.surface not in LAW_SURFACES:
         condition = conds[0]
     if condition is not None and condition not in conds:
         raise InputError(

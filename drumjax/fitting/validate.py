@@ -52,7 +52,7 @@ def _check_transferable(problem: Problem, path):
     if par.surface in ("paper", "knots"):
         raise InputError(
             f"{path}: [fit] surface_velocity = {par.surface!r} fits u_s per condition, which "
-            "cannot be carried to a left-out one; use 'law' (or 'none')"
+            "cannot be carried to a left-out one; use 'rheology' or 'law' (or 'none')"
         )
     if not par.share_lambda:
         raise InputError(

@@ -1,0 +1,163 @@
+"""The flowing layer's rheology: the surface velocity u_s(x) that a shear-rate law and Eq. 5's
+mass balance give together, from dimensionless constants that carry to any drum and bead size.
+
+The layer shears from u_s at the free surface to the bed's -W = -ω(h+δ) at y = δ (Eq. 9a-9c),
+so its mean shear rate is γ̄ = (u_s + W)/δ. In the inertial number of the μ(I) rheology (Jop,
+Forterre & Pouliquen 2006), I = γ̇ d / √(P/ρ_s) with the lithostatic P = ρ_s φ g cosξ δ at
+the base, a layer at a given I shears at γ̇ ∝ √(g cosξ δ)/d. The law here is
+
+    γ̄ √(d / (g cosξ)) = c (δ/d)^β,
+
+with c and β dimensionless: β = 1/2 is that μ(I) scaling (I constant along the layer), β = 0
+a constant shear rate c √(g cosξ/d). With a μ(I) friction law (:class:`FrictionLaw`), c is
+the I at which μ(I) = tan ξ: Eq. 6 at mid-chord, where the layer neither accelerates nor
+turns, balances gravity by basal friction, so the measured ξ sets the shear rate.
+
+In the groups u/√(gd), δ/d and q/(d√(gd)) the law reads
+u_s/√(gd) = c √cosξ (δ/d)^{β+1} - W/√(gd), so two drums in Froude similarity, (R, d, ω) and
+(λR, λd, ω/√λ), have the same dimensionless layer. With Eq. 5's δ(u_s) (Eq. 10c) it is a
+scalar root in δ at each x, solved by bracketed Newton. d is the mixture's volume-weighted
+mean diameter (:func:`mixture_diameter`). SI units throughout.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .geometry import G_DEFAULT
+
+__all__ = ["LayerRheology", "FrictionLaw", "mixture_diameter", "I_ZERO"]
+
+#: I_0 of the μ(I) law, Jop, Forterre & Pouliquen (2006)'s value for glass beads: only the
+#: ratio I_0/(μ_2 - μ_s) is identified by the layer's shear rate, so I_0 is held.
+I_ZERO = 0.279
+
+
+class FrictionLaw(eqx.Module):
+    """μ(I) = μ_s + (μ_2 - μ_s)/(1 + I_0/I) (Jop, Forterre & Pouliquen 2006): the friction
+    coefficient of the flowing layer at inertial number I. ``static`` μ_s and ``dynamic`` μ_2
+    are tangents of friction angles (-)."""
+
+    static: jax.Array
+    dynamic: jax.Array
+    i_zero: jax.Array
+
+    def __init__(self, static, dynamic, i_zero=I_ZERO):
+        self.static = jnp.asarray(static, dtype=float)
+        self.dynamic = jnp.asarray(dynamic, dtype=float)
+        self.i_zero = jnp.asarray(i_zero, dtype=float)
+
+    def mu(self, inertial_number):
+        """μ(I) (-)."""
+        return self.static + (self.dynamic - self.static) / (1.0 + self.i_zero / inertial_number)
+
+    def inertial_number(self, slope):
+        """I at which μ(I) = tan ξ (-): Eq. 6 at mid-chord, where the layer neither accelerates
+        nor turns (δ' = 0, x = L), balances gravity g sinξ δ by the basal friction μ g cosξ δ.
+        Zero or below where tan ξ <= μ_s (no flow), infinite where tan ξ >= μ_2."""
+        t = jnp.tan(slope)
+        return self.i_zero * (t - self.static) / (self.dynamic - t)
+
+
+def mixture_diameter(d_small, d_large, fines_fraction):
+    """Volume-weighted mean diameter d = C_f d_s + (1 - C_f) d_L (m) of a binary mixture, the
+    d of the layer's shear-rate law (as in Tripathi & Khakhar 2011's μ(I) for mixtures)."""
+    return fines_fraction * d_small + (1.0 - fines_fraction) * d_large
+
+
+class LayerRheology(eqx.Module):
+    """u_s(x) from the layer's mean shear rate (u_s + W)/δ = c √(g cosξ/d) (δ/d)^β and Eq. 5.
+
+    Attributes: ``coefficient`` c (-), ``exponent`` β (-), ``diameter`` d (m), ``slope`` the
+    repose angle ξ (rad), ``gravity`` g (m/s²); ``iterations`` of the root in δ (static).
+    :meth:`with_friction` takes c from a μ(I) law at the drum's ξ instead of a constant.
+    """
+
+    coefficient: jax.Array
+    exponent: jax.Array
+    diameter: jax.Array
+    slope: jax.Array
+    gravity: jax.Array
+    iterations: int = eqx.field(static=True, default=40)
+
+    def __init__(self, coefficient, exponent, diameter, slope, gravity=G_DEFAULT, iterations=40):
+        self.coefficient = jnp.asarray(coefficient, dtype=float)
+        self.exponent = jnp.asarray(exponent, dtype=float)
+        self.diameter = jnp.asarray(diameter, dtype=float)
+        self.slope = jnp.asarray(slope, dtype=float)
+        self.gravity = jnp.asarray(gravity, dtype=float)
+        self.iterations = int(iterations)
+
+    @classmethod
+    def with_friction(cls, friction: FrictionLaw, exponent, diameter, slope, gravity=G_DEFAULT):
+        """The law with c = I(ξ), the inertial number at which μ(I) = tan ξ: the measured repose
+        angle sets how fast the layer shears, through Eq. 6's mid-chord balance."""
+        return cls(friction.inertial_number(slope), exponent, diameter, slope, gravity)
+
+    def velocity_scale(self):
+        """√(g d) (m/s), the velocity unit of the dimensionless layer."""
+        return jnp.sqrt(self.gravity * self.diameter)
+
+    def shear_rate(self, delta):
+        """Mean shear rate γ̄ = c √(g cosξ/d) (δ/d)^β across a layer of depth δ (1/s)."""
+        d = self.diameter
+        ratio = jnp.maximum(delta, 1e-300) / d
+        return (
+            self.coefficient
+            * jnp.sqrt(self.gravity * jnp.cos(self.slope) / d)
+            * ratio**self.exponent
+        )
+
+    def inertial_number(self, delta, shear_rate):
+        """I = γ̇ d / √(g cosξ δ) (-), the inertial number at the layer's base with P/ρ_s φ."""
+        return (
+            shear_rate
+            * self.diameter
+            / jnp.sqrt(self.gravity * jnp.cos(self.slope) * jnp.maximum(delta, 1e-300))
+        )
+
+    def _given(self, flow, delta):
+        return self.shear_rate(delta) * delta
+
+    def chord_value(self, flow, x, lam):
+        """u_s(x) (m/s) before the flow's surface floor: γ̄ δ - W at the δ that solves Eq. 5 with
+        the floored u_s, so that the flow's δ(x) is this law's."""
+        delta = self.depth(flow, x, lam)
+        return self._given(flow, delta) - flow.interface_speed(x, delta)
+
+    def depth(self, flow, x, lam):
+        """δ(x) (m) at which Eq. 5 and the shear-rate law agree: the root of
+        F(δ) = δ - δ₅(floor(γ̄(δ) δ - W(δ))), F increasing on [0, H_w]."""
+        x = jnp.asarray(x, dtype=float)
+        lam = jnp.broadcast_to(lam, x.shape)
+
+        def residual(d):
+            us = self._given(flow, d) - flow.interface_speed(x, d)
+            return d - flow._delta_root(x, lam, flow._floored(x, lam, us))
+
+        # The iterations see constants only, so no derivative is traced through them.
+        law, fl, xs, ls = jax.lax.stop_gradient((self, flow, x, lam))
+        hw = fl.geometry.bed_depth(xs)
+        lo, hi = jnp.zeros_like(hw), hw
+        d0 = fl._delta_root(xs, ls, None)
+
+        def frozen(d):
+            us = law._given(fl, d) - fl.interface_speed(xs, d)
+            return d - fl._delta_root(xs, ls, fl._floored(xs, ls, us))
+
+        def step(_, state):
+            d, lo, hi = state
+            f, df = jax.jvp(frozen, (d,), (jnp.ones_like(d),))
+            lo = jnp.where(f < 0, d, lo)
+            hi = jnp.where(f >= 0, d, hi)
+            newton = d - f / jnp.where(df > 0, df, 1.0)
+            inside = (df > 0) & (newton > lo) & (newton < hi)
+            return jnp.where(inside, newton, 0.5 * (lo + hi)), lo, hi
+
+        d, _, _ = jax.lax.fori_loop(0, self.iterations, step, (jnp.clip(d0, lo, hi), lo, hi))
+        # One Newton step from the gradient-stopped root: the root's value, the implicit
+        # function's derivative.
+        f, df = jax.jvp(residual, (d,), (jnp.ones_like(d),))
+        return jnp.where(hw > 0, d - f / jnp.where(df > 0, df, 1.0), 0.0)
