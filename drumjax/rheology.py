@@ -9,9 +9,11 @@ the base, a layer at a given I shears at γ̇ ∝ √(g cosξ δ)/d. The law her
     γ̄ √(d / (g cosξ)) = c (δ/d)^β,
 
 with c and β dimensionless: β = 1/2 is that μ(I) scaling (I constant along the layer), β = 0
-a constant shear rate c √(g cosξ/d). With a μ(I) friction law (:class:`FrictionLaw`), c is
-the I at which μ(I) = tan ξ: Eq. 6 at mid-chord, where the layer neither accelerates nor
-turns, balances gravity by basal friction, so the measured ξ sets the shear rate.
+a constant shear rate c √(g cosξ/d). With a μ(I) friction law (:class:`FrictionLaw`) the law
+is anchored at mid-chord, γ̄ = I(ξ) √(g cosξ δ_L)/d (δ/δ_L)^β with δ_L = δ(L) and I(ξ) the
+inertial number at which μ(I) = tan ξ: Eq. 6 at mid-chord, where the layer neither
+accelerates nor turns, balances gravity by basal friction, so the measured ξ sets the shear
+rate there, and β how it varies along the chord.
 
 In the groups u/√(gd), δ/d and q/(d√(gd)) the law reads
 u_s/√(gd) = c √cosξ (δ/d)^{β+1} - W/√(gd), so two drums in Froude similarity, (R, d, ω) and
@@ -81,20 +83,47 @@ class LayerRheology(eqx.Module):
     slope: jax.Array
     gravity: jax.Array
     iterations: int = eqx.field(static=True, default=40)
+    anchored: bool = eqx.field(static=True, default=False)
 
-    def __init__(self, coefficient, exponent, diameter, slope, gravity=G_DEFAULT, iterations=40):
+    def __init__(
+        self,
+        coefficient,
+        exponent,
+        diameter,
+        slope,
+        gravity=G_DEFAULT,
+        iterations=40,
+        anchored=False,
+    ):
         self.coefficient = jnp.asarray(coefficient, dtype=float)
         self.exponent = jnp.asarray(exponent, dtype=float)
         self.diameter = jnp.asarray(diameter, dtype=float)
         self.slope = jnp.asarray(slope, dtype=float)
         self.gravity = jnp.asarray(gravity, dtype=float)
         self.iterations = int(iterations)
+        self.anchored = bool(anchored)
 
     @classmethod
     def with_friction(cls, friction: FrictionLaw, exponent, diameter, slope, gravity=G_DEFAULT):
-        """The law with c = I(ξ), the inertial number at which μ(I) = tan ξ: the measured repose
-        angle sets how fast the layer shears, through Eq. 6's mid-chord balance."""
-        return cls(friction.inertial_number(slope), exponent, diameter, slope, gravity)
+        """The law anchored at mid-chord with I(ξ), the inertial number at which μ(I) = tan ξ:
+        γ̄ = I √(g cosξ δ_L)/d (δ/δ_L)^β, δ_L = δ(L), so that the layer's base at mid-chord has
+        exactly that I (Eq. 6 there) and β shapes the shear rate along the chord."""
+        return cls(
+            friction.inertial_number(slope), exponent, diameter, slope, gravity, anchored=True
+        )
+
+    def local(self, flow):
+        """The unanchored law that this one is in ``flow``: for an anchored law, c (δ_L/d)^{1/2-β}
+        with δ_L the mid-chord depth of the law γ̄ = c √(g cosξ δ)/d (β = 1/2 there)."""
+        if not self.anchored:
+            return self
+        L = flow.geometry.half_chord
+        mid = LayerRheology(self.coefficient, 0.5, self.diameter, self.slope, self.gravity)
+        d_mid = mid.depth(flow, L, flow.Lambda_at(L))
+        c = self.coefficient * (d_mid / self.diameter) ** (0.5 - self.exponent)
+        return LayerRheology(
+            c, self.exponent, self.diameter, self.slope, self.gravity, self.iterations
+        )
 
     def velocity_scale(self):
         """√(g d) (m/s), the velocity unit of the dimensionless layer."""
@@ -124,12 +153,15 @@ class LayerRheology(eqx.Module):
     def chord_value(self, flow, x, lam):
         """u_s(x) (m/s) before the flow's surface floor: γ̄ δ - W at the δ that solves Eq. 5 with
         the floored u_s, so that the flow's δ(x) is this law's."""
-        delta = self.depth(flow, x, lam)
-        return self._given(flow, delta) - flow.interface_speed(x, delta)
+        law = self.local(flow)
+        delta = law.depth(flow, x, lam)
+        return law._given(flow, delta) - flow.interface_speed(x, delta)
 
     def depth(self, flow, x, lam):
         """δ(x) (m) at which Eq. 5 and the shear-rate law agree: the root of
         F(δ) = δ - δ₅(floor(γ̄(δ) δ - W(δ))), F increasing on [0, H_w]."""
+        if self.anchored:
+            return self.local(flow).depth(flow, x, lam)
         x = jnp.asarray(x, dtype=float)
         lam = jnp.broadcast_to(lam, x.shape)
 

@@ -428,8 +428,9 @@ FIT_SCHEMA = {
         doc="u_s(x): u_m per condition × the Fig. 9 shape; law: u_m = u_ref (ωL²/2 / 1e-3 "
         "m²/s)^b (fill/0.25)^c shared by all conditions, which carries to new ones (c is "
         "free only if listed in free); rheology: the layer's shear rate (u_s + ω(h+δ))/δ = "
-        "c √(g cosξ/d) (δ/d)^β with c, β shared, which carries to other drums and beads; a "
-        "free positive curve on us_knots; or none (Eq. 10)",
+        "c √(g cosξ/d) (δ/d)^β with c, β shared, which carries to other drums and beads; mu_i: "
+        "the same anchored at mid-chord, I(ξ) √(g cosξ δ_L)/d (δ/δ_L)^β with μ(I) = tan ξ there "
+        "(μ_s, μ_2 and β shared); a free positive curve on us_knots; or none (Eq. 10)",
     ),
     "us_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of u_s(x)"),
     "delta_definition": Key(

@@ -264,3 +264,52 @@ def test_the_friction_law_sets_the_shear_rate_from_the_repose_angle():
     flat = LayerRheology.with_friction(law, 0.5, d, jnp.arctan(0.39))
     with pytest.raises(FlowError, match="static and dynamic friction"):
         check_flow(make_flow(geo, 0.8, LAMBDA, flat, surface_floor=True))
+
+
+def test_eq6_holds_at_mid_chord_with_the_friction_law():
+    """Anchored at mid-chord, the solved layer's base there has the I at which μ(I) = tan ξ
+    (to round-off), and the whole Eq. 6 residual at x = L, with tan β = μ(I), is below 2 % of
+    its gravity term g cosξ δ (the along-chord momentum flux of an asymmetric Λ is the rest)."""
+    from drumjax.rheology import FrictionLaw
+
+    law = FrictionLaw(0.33, 0.77)
+    d = mixture_diameter(D_S, D_L, CF)
+    for beta in (0.0, 0.25, 0.8):
+        rh = LayerRheology.with_friction(law, beta, d, XI)
+        f = make_flow(DrumGeometry(0.05, 0.26), 0.8, LAMBDA, rh, surface_floor=True)
+        L = f.geometry.half_chord
+        dm = f.delta(L)
+        rate = (f.surface_velocity_at(L) + f.interface_speed(L, dm)) / dm
+        inertial = rh.inertial_number(dm, rate)
+        np.testing.assert_allclose(law.mu(inertial), np.tan(XI), rtol=1e-10)
+        res = f.momentum_residual(L, XI, jnp.arctan(law.mu(inertial)))
+        assert abs(float(res)) < 0.02 * float(G_DEFAULT * np.cos(XI) * dm)
+    # Along the chord the shear rate follows (δ/δ_L)^β.
+    x = jnp.asarray([0.3, 0.7]) * 2 * L
+    dx = f.delta(x)
+    rx = (f.surface_velocity_at(x) + f.interface_speed(x, dx)) / dx
+    np.testing.assert_allclose(rx / rate, (dx / dm) ** 0.8, rtol=1e-9)
+
+
+def test_the_anchored_law_differentiates_like_central_differences():
+    from drumjax.rheology import FrictionLaw
+
+    d = mixture_diameter(D_S, D_L, CF)
+    geo = DrumGeometry(0.05, 0.26)
+
+    def out(p):
+        mu_s, mu_2, beta, xi = p
+        rh = LayerRheology.with_friction(FrictionLaw(mu_s, mu_2), beta, d, xi)
+        f = make_flow(geo, 0.8, LAMBDA, rh, surface_floor=True)
+        x = jnp.asarray([0.2, 0.5, 0.8]) * 2 * geo.half_chord
+        return jnp.concatenate([f.delta(x) * 1e2, f.surface_velocity_at(x) * 10])
+
+    p0 = jnp.asarray([0.33, 0.77, 0.25, XI])
+    J = jax.jacfwd(out)(p0)
+    np.testing.assert_allclose(J, jax.jacrev(out)(p0), rtol=1e-9, atol=1e-12)
+    for k in range(p0.size):
+        h = 1e-6
+        e = jnp.zeros_like(p0).at[k].set(h)
+        np.testing.assert_allclose(
+            J[:, k], (out(p0 + e) - out(p0 - e)) / (2 * h), rtol=2e-6, atol=1e-8
+        )

@@ -422,12 +422,11 @@ class Parametrisation:
         elif cond is not None and self.surface != "none":
             us, floor = self.us_profile(vals, cond), self.surface_floor
             applied += self.us_names(cond)
-        m = eqx.tree_at(
-            lambda m: m.flow,
-            base,
-            make_flow(geo, omega, lam, us, floor, creep),
-            is_leaf=lambda x: x is None,
-        )
+        flow = make_flow(geo, omega, lam, us, floor, creep)
+        if isinstance(us, LayerRheology) and us.anchored:
+            # Anchored once per model: each layer evaluation would repeat the mid-chord root.
+            flow = eqx.tree_at(lambda f: f.surface_velocity, flow, us.local(flow))
+        m = eqx.tree_at(lambda m: m.flow, base, flow, is_leaf=lambda x: x is None)
         kd, kp = base.diffusion.prefactor, base.percolation.prefactor
         names = []
         if self.share_prefactors or cond is not None:
