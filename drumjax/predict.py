@@ -74,16 +74,6 @@ def sd_column(col: str, part: str = "total") -> str:
     return f"{stem}_sd{'' if part == 'total' else '_' + part}{unit}"
 
 
-def _only(rec):
-    """The condition whose own values a params.json applies without --condition: its only one,
-    unless u_s comes from a law (then the config's drum condition is the one predicted)."""
-    from .fitting.parameters import LAW_SURFACES
-
-    pz = rec["parametrisation"]
-    conds = pz["conditions"]
-    return conds[0] if len(conds) == 1 and pz["surface_velocity"] not in LAW_SURFACES else None
-
-
 @eqx.filter_jit
 def _flow_columns(model, x, half_m, layer_m):
     # Compiled: dispatched op by op, the departure rule's bisection alone takes seconds.
@@ -118,6 +108,7 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
     options = segregation_options(cfg, str(config)) if cfg["segregation"]["solve"] else None
     if params:
         from .fitting import apply_params, read_params
+        from .fitting.params_file import default_condition
         from .segregation import SegregationOptions
 
         rec = read_params(params)
@@ -176,7 +167,7 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
 
         _say(progress, "propagating the fit's covariance and the inputs' errors to the flow ...")
         bands = prediction_bands(
-            rec, base, condition or _only(rec), options, progress, inputs, s, layer
+            rec, base, condition or default_condition(rec), options, progress, inputs, s, layer
         )
         if bands is None:
             notes.append(f"{params} has no covariance (an older drumjax wrote it): no ±1σ bands")

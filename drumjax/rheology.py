@@ -125,10 +125,6 @@ class LayerRheology(eqx.Module):
             c, self.exponent, self.diameter, self.slope, self.gravity, self.iterations
         )
 
-    def velocity_scale(self):
-        """√(g d) (m/s), the velocity unit of the dimensionless layer."""
-        return jnp.sqrt(self.gravity * self.diameter)
-
     def shear_rate(self, delta):
         """Mean shear rate γ̄ = c √(g cosξ/d) (δ/d)^β across a layer of depth δ (1/s)."""
         d = self.diameter
@@ -147,15 +143,19 @@ class LayerRheology(eqx.Module):
             / jnp.sqrt(self.gravity * jnp.cos(self.slope) * jnp.maximum(delta, 1e-300))
         )
 
-    def _given(self, flow, delta):
-        return self.shear_rate(delta) * delta
+    def _given(self, flow, x, delta):
+        """u_s = γ̄ δ - W (m/s) of a layer of depth δ at x, before the floor."""
+        return self.shear_rate(delta) * delta - flow.interface_speed(x, delta)
+
+    def _excess(self, flow, x, lam, delta):
+        """F(δ) = δ - δ₅(floor(u_s(δ))) (m), zero where Eq. 5 and the law agree."""
+        return delta - flow._delta_root(x, lam, flow._floored(x, lam, self._given(flow, x, delta)))
 
     def chord_value(self, flow, x, lam):
         """u_s(x) (m/s) before the flow's surface floor: γ̄ δ - W at the δ that solves Eq. 5 with
         the floored u_s, so that the flow's δ(x) is this law's."""
         law = self.local(flow)
-        delta = law.depth(flow, x, lam)
-        return law._given(flow, delta) - flow.interface_speed(x, delta)
+        return law._given(flow, x, law.depth(flow, x, lam))
 
     def depth(self, flow, x, lam):
         """δ(x) (m) at which Eq. 5 and the shear-rate law agree: the root of
@@ -165,10 +165,6 @@ class LayerRheology(eqx.Module):
         x = jnp.asarray(x, dtype=float)
         lam = jnp.broadcast_to(lam, x.shape)
 
-        def residual(d):
-            us = self._given(flow, d) - flow.interface_speed(x, d)
-            return d - flow._delta_root(x, lam, flow._floored(x, lam, us))
-
         # The iterations see constants only, so no derivative is traced through them.
         law, fl, xs, ls = jax.lax.stop_gradient((self, flow, x, lam))
         hw = fl.geometry.bed_depth(xs)
@@ -176,8 +172,7 @@ class LayerRheology(eqx.Module):
         d0 = fl._delta_root(xs, ls, None)
 
         def frozen(d):
-            us = law._given(fl, d) - fl.interface_speed(xs, d)
-            return d - fl._delta_root(xs, ls, fl._floored(xs, ls, us))
+            return law._excess(fl, xs, ls, d)
 
         def step(_, state):
             d, lo, hi = state
@@ -191,5 +186,5 @@ class LayerRheology(eqx.Module):
         d, _, _ = jax.lax.fori_loop(0, self.iterations, step, (jnp.clip(d0, lo, hi), lo, hi))
         # One Newton step from the gradient-stopped root: the root's value, the implicit
         # function's derivative.
-        f, df = jax.jvp(residual, (d,), (jnp.ones_like(d),))
+        f, df = jax.jvp(lambda a: self._excess(flow, x, lam, a), (d,), (jnp.ones_like(d),))
         return jnp.where(hw > 0, d - f / jnp.where(df > 0, df, 1.0), 0.0)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from ..errors import InputError, read_text
 
-__all__ = ["read_params", "apply_params"]
+__all__ = ["read_params", "apply_params", "default_condition"]
 
 
 def read_params(path) -> dict:
@@ -42,20 +42,30 @@ def read_params(path) -> dict:
     return rec
 
 
+def default_condition(rec):
+    """The condition whose own values a params.json record applies without one named: its
+    only condition, unless u_s comes from a law (then the model's own drum is predicted)."""
+    from .parameters import LAW_SURFACES
+
+    pz = rec["parametrisation"]
+    conds = pz["conditions"]
+    return conds[0] if len(conds) == 1 and pz["surface_velocity"] not in LAW_SURFACES else None
+
+
 def apply_params(model, params_path, condition=None):
     """``model`` with the fitted values of a params.json applied by the fit's own parameter
     map (:meth:`Parametrisation.apply`): the material-level ones (k_D, k_p, shared Λ) always,
     the condition-level ones (u_s, Λ, fill) of ``condition`` when given (or of the only
     condition, unless u_s comes from a law: then ``model``'s own drum condition is predicted).
     Returns (model, names applied)."""
-    from .parameters import LAW_SURFACES, Parametrisation
+    from .parameters import Parametrisation
 
     rec = read_params(params_path) if not isinstance(params_path, dict) else params_path
     path = rec["_path"]
     par = Parametrisation.from_dict(rec["parametrisation"])
     conds = par.conditions
-    if condition is None and len(conds) == 1 and par.surface not in LAW_SURFACES:
-        condition = conds[0]
+    if condition is None:
+        condition = default_condition(rec)
     if condition is not None and condition not in conds:
         raise InputError(
             f"{path}: --condition {condition!r}: no such condition in the fit ({', '.join(conds)})"
