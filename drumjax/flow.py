@@ -29,6 +29,7 @@ __all__ = [
     "PassiveCreep",
     "make_flow",
     "check_flow",
+    "check_rheology",
 ]
 
 #: `drumjax analyse`'s default departure threshold for δ (a fraction of the rigid speed).
@@ -381,6 +382,22 @@ def _departure_depths(flow, x, threshold, n_scan, n_bisect):
     return jnp.vectorize(lambda a: flow._departure(a, threshold, n_scan, n_bisect))(x)
 
 
+def check_rheology(flow: FlowModel) -> None:
+    """Raise :class:`FlowError` if the flow's layer rheology has no positive, finite shear
+    coefficient (with a μ(I) law: the drum's ξ outside the law's friction angles). Eager."""
+    law = flow.surface_velocity
+    if not isinstance(law, LayerRheology):
+        return
+    c = float(law.coefficient)
+    if not (c > 0.0 and math.isfinite(c)):
+        raise FlowError(
+            f"the layer rheology's shear coefficient c = {c:.4g} must be positive and "
+            f"finite (with a mu(I) law c = I(xi): the repose angle xi = "
+            f"{math.degrees(float(law.slope)):.3f} deg must lie between the law's static "
+            "and dynamic friction angles)"
+        )
+
+
 def check_flow(flow: FlowModel, n: int = 2001) -> None:
     """Raise :class:`FlowError` if Λ leaves (0, 1), u_s < 0, the velocity maximum leaves the
     surface (u_s below the zero-shear value of Eq. 10 without a floor), or δ > H_w anywhere.
@@ -406,16 +423,7 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
     if bad.any():
         i = int(np.argmax(bad))
         raise FlowError(f"Lambda must lie in (0, 1) everywhere; Lambda(x/2L={s[i]:.3f}) = {lam[i]}")
-    law = flow.surface_velocity
-    if isinstance(law, LayerRheology):
-        c = float(law.coefficient)
-        if not (c > 0.0 and math.isfinite(c)):
-            raise FlowError(
-                f"the layer rheology's shear coefficient c = {c:.4g} must be positive and "
-                f"finite (with a mu(I) law c = I(xi): the repose angle xi = "
-                f"{math.degrees(float(law.slope)):.3f} deg must lie between the law's static "
-                "and dynamic friction angles)"
-            )
+    check_rheology(flow)
     if not flow.low_speed:
         us = np.asarray(flow.given_surface_velocity_at(jnp.asarray(x)))
         # A floor lifts a law's negative u_s at the chord ends; what the flow uses must be >= 0.

@@ -313,3 +313,17 @@ def test_the_anchored_law_differentiates_like_central_differences():
         np.testing.assert_allclose(
             J[:, k], (out(p0 + e) - out(p0 - e)) / (2 * h), rtol=2e-6, atol=1e-8
         )
+
+
+@pytest.mark.skipif(not MAIN_PARAMS.exists(), reason="fits/dem_main not shipped")
+def test_predict_refuses_a_drum_outside_the_friction_law(tmp_path, capsys):
+    """A ξ below the main job's static friction angle: exit 2, the file and ξ named, nothing
+    written."""
+    toml = tmp_path / "steep.toml"
+    text = NEW_DRUM.format(radius=0.15, ds=2e-3, dl=4e-3)
+    toml.write_text(text.replace("repose_angle_deg = 27.0", "repose_angle_deg = 15.0"))
+    out = tmp_path / "pred"
+    assert main(["predict", str(toml), "--params", str(MAIN_PARAMS), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "params.json" in err and "xi = 15.000 deg" in err and "Traceback" not in err
+    assert not out.exists()

@@ -9,6 +9,7 @@ from pathlib import Path
 import jax.numpy as jnp
 
 from ..errors import InputError, read_text
+from ..flow import FlowError, check_rheology
 
 __all__ = ["read_params", "apply_params", "default_condition"]
 
@@ -71,4 +72,11 @@ def apply_params(model, params_path, condition=None):
             f"{path}: --condition {condition!r}: no such condition in the fit ({', '.join(conds)})"
         )
     vals = {k: jnp.asarray(v) for k, v in {**rec["fixed"], **rec["values"]}.items()}
-    return par.apply(vals, model, condition)
+    applied, names = par.apply(vals, model, condition)
+    try:
+        # A law carried to a new drum can leave its range there (a ξ outside μ(I)'s).
+        check_rheology(applied.flow)
+    except FlowError as exc:
+        where = f"condition {condition!r}" if condition else "this drum"
+        raise InputError(f"{path}: the fitted values applied to {where}: {exc}") from None
+    return applied, names
