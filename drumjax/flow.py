@@ -313,10 +313,36 @@ class FlowModel(eqx.Module):
         _, dpsi = jax.jvp(lambda a, p: self._psi(a, y, p), (x, prof), (ones, dprof))
         return self._u(x, y, prof), -dpsi
 
+    def column_u(self, x, y, layer=None):
+        """u (m/s) at points y[..., m] below each x (``y``'s shape is x's with a trailing axis,
+        or broadcasts to it), with the layer (``layer``, :meth:`layer` at x, computed when not
+        given) read once per x: :meth:`u` at the broadcast points, at a fraction of its cost
+        where many depths share an x (the layer's rheology root is solved once per x)."""
+        x, y = jnp.asarray(x, float), jnp.asarray(y, float)
+        shape = jnp.broadcast_shapes(x.shape + (1,), y.shape)
+        prof = self.layer(x) if layer is None else layer
+        cols = jax.tree.map(lambda a: jnp.broadcast_to(a[..., None], shape), prof)
+        return self._u(jnp.broadcast_to(x[..., None], shape), jnp.broadcast_to(y, shape), cols)
+
     def shear_rate(self, x, y):
         """Shear-rate magnitude |∂u/∂y| (1/s); below δ, that of the creep (zero when rigid)."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
-        d, (_, b1, b2) = self.layer(x)
+        return self._shear_rate(x, y, self.layer(x))
+
+    def column_shear_rate(self, x, y, layer=None):
+        """:meth:`shear_rate` at points y[..., m] below each x (as :meth:`column_velocity`),
+        with the layer (``layer``, :meth:`layer` at x, computed when not given) read once
+        per x."""
+        x, y = jnp.asarray(x, float), jnp.asarray(y, float)
+        shape = jnp.broadcast_shapes(x.shape + (1,), y.shape)
+        prof = self.layer(x) if layer is None else layer
+        cols = jax.tree.map(lambda a: jnp.broadcast_to(a[..., None], shape), prof)
+        return self._shear_rate(
+            jnp.broadcast_to(x[..., None], shape), jnp.broadcast_to(y, shape), cols
+        )
+
+    def _shear_rate(self, x, y, prof):
+        d, (_, b1, b2) = prof
         sd = _safe(d)
         rate = jnp.abs(b1 + 2.0 * b2 * y / sd) / sd
         below = jnp.zeros_like(rate)

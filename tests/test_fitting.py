@@ -539,6 +539,15 @@ def test_parametrisation_round_trips_and_applies_like_the_fit(prob):
         par.apply(par.values(jnp.asarray(r.theta)), base, "other")
 
 
+def _jacobian_column_matches_differences(prob, f, th, args, name, h=1e-6):
+    """The problem's Jacobian column of ``name`` against central differences of ``f``."""
+    J = np.asarray(prob.jacobian(th))
+    k = prob.par.names().index(name)
+    fd = (np.asarray(f(th.at[k].add(h), args)) - np.asarray(f(th.at[k].add(-h), args))) / (2 * h)
+    assert np.abs(fd).max() > 0.01
+    np.testing.assert_allclose(J[:, k], fd, atol=1e-6 * np.abs(fd).max())
+
+
 @pytest.mark.slow
 def test_conditions_of_one_structure_share_one_batched_solve():
     """Two conditions with concentration data, in tables of different sizes, share one steady
@@ -575,12 +584,78 @@ def test_conditions_of_one_structure_share_one_batched_solve():
         [np.asarray(condition_residuals(models[c.name], c.obs, opts)) for c in prob.conditions]
     )
     np.testing.assert_allclose(r, alone, rtol=1e-10, atol=1e-12)
-    J = np.asarray(prob.jacobian(th))
-    h = 1e-6
-    k = par.names().index("percolation_prefactor")
-    fd = (np.asarray(f(th.at[k].add(h), args)) - np.asarray(f(th.at[k].add(-h), args))) / (2 * h)
-    assert np.abs(fd).max() > 0.01
-    np.testing.assert_allclose(J[:, k], fd, atol=1e-6 * np.abs(fd).max())
+    _jacobian_column_matches_differences(prob, f, th, args, "percolation_prefactor")
+
+
+def _binned(table, half_width=2e-3):
+    """A synthetic velocity or surface table with bin edges around each row."""
+    t = {k: np.asarray(v) for k, v in table.items()}
+    y = t.get("y_m", np.zeros_like(t["x_m"]))
+    t["x_lo_m"], t["x_hi_m"] = t["x_m"] - half_width, t["x_m"] + half_width
+    t["y_lo_m"], t["y_hi_m"] = np.maximum(y - half_width, 0.0), y + half_width
+    return t
+
+
+def test_conditions_of_one_layout_are_observed_as_one_batch():
+    """Conditions whose models and observation layouts match are observed through one vmap
+    over padded tables of different lengths: their residuals and Jacobian equal those of each
+    condition on its own, for bin-averaged velocities and surface velocities and for δ, and
+    the unturned frame (a pinned repose offset) takes the bin averages' shared-column path."""
+    from drumjax.fitting import FitArgs, condition_residuals, residuals
+
+    base = _base()
+    fast = eqx.tree_at(lambda m: m.flow.omega, base, base.flow.omega * 1.5)
+    ms = [_truth_model(base), _truth_model(fast, u_m=0.3)]
+    obs = []
+    for k, m in enumerate(ms):
+        t = synthetic_profiles(m, seed=60 + k)
+        step = 1 + k  # the second condition's tables are shorter
+        tables = {
+            "velocity": {c: np.asarray(v)[::step] for c, v in _binned(t["velocity"]).items()},
+            "surface": _binned(t["surface"]),
+            "delta": {c: np.asarray(v)[: 5 - k] for c, v in t["delta"].items()},
+        }
+        obs.append(observations_from_tables(tables))
+    assert obs[0].get("velocity").bins is not None
+    assert obs[0].count() != obs[1].count()
+    par = build_parametrisation([("slow", ms[0]), ("fast", ms[1])])
+    assert isinstance(par.repose_offset(par.values(par.theta0()), "slow"), float)
+    prob = Problem(par, (Condition("slow", ms[0], obs[0]), Condition("fast", ms[1], obs[1])))
+    th = par.theta0() + 0.05
+    args = FitArgs.of(prob)
+    f = eqx.filter_jit(residuals)
+    r = np.asarray(f(th, args))
+    models = prob.models(th)
+    alone = [np.asarray(condition_residuals(models[c.name], c.obs)) for c in prob.conditions]
+    np.testing.assert_allclose(r, np.concatenate(alone), rtol=1e-10, atol=1e-12)
+    # The turned frame's pointwise path gives the same values at a zero offset.
+    turned = condition_residuals(models["fast"], obs[1], offset=jnp.asarray(0.0))
+    np.testing.assert_allclose(turned, alone[1], rtol=1e-10, atol=1e-12)
+    _jacobian_column_matches_differences(prob, f, th, args, "u_m_m_s@fast")
+
+
+def test_a_repose_offset_not_fitted_is_pinned_and_round_trips():
+    """A repose offset that is not free is pinned (structure, held as the constant 0): its
+    value is compared, a pinned parameter cannot be free, and params.json keeps the pin."""
+    from dataclasses import replace
+
+    from drumjax.fitting.parameters import Param, Parametrisation
+
+    par = build_parametrisation([("c", _truth_model(_base()))])
+    p = par.params[par.index("repose_offset_deg")]
+    assert p.pinned and not p.free and p.pinned_value == 0.0
+    assert replace(p, value=0.5) != p
+    freed = build_parametrisation([("c", _truth_model(_base()))], free=("Lambda", "repose_offset"))
+    q = freed.params[freed.index("repose_offset_deg")]
+    assert q.free and not q.pinned
+    assert not isinstance(freed.repose_offset(freed.values(freed.theta0()), "c"), float)
+    assert Param.from_dict(p.to_dict()) == p
+    # A params.json written before the pin: a fixed repose offset is read as pinned.
+    legacy = {k: v for k, v in p.to_dict().items() if k != "pinned"}
+    assert Param.from_dict(legacy) == p
+    with pytest.raises(ValueError, match="pinned"):
+        replace(p, free=True)
+    assert Parametrisation.from_dict(par.to_dict()) == par
 
 
 def test_a_creeping_bed_is_recovered_and_a_rigid_fit_cannot_follow_it():

@@ -327,3 +327,24 @@ def test_predict_refuses_a_drum_outside_the_friction_law(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "params.json" in err and "xi = 15.000 deg" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_column_evaluations_are_the_pointwise_ones_with_the_root_solved_once_per_x():
+    """FlowModel.column_u and column_shear_rate (the bin averages' and the closures' paths)
+    give u and |∂u/∂y| of FlowModel.u and shear_rate at the broadcast points, for the
+    rheology's root in δ and for a creeping bed, and are jit-compatible."""
+    flow = rheology_flow()
+    creep = make_flow(DrumGeometry(0.05, 0.26), 0.8, LAMBDA, 0.2, True, creep=(0.2, 0.2))
+    for f in (flow, creep):
+        two_l = 2.0 * float(f.geometry.half_chord)
+        x = jnp.linspace(0.08, 0.92, 7) * two_l
+        depth = f.geometry.bed_depth(x)
+        y = jnp.stack([depth * t for t in (0.02, 0.1, 0.3, 0.6, 0.95)], -1)  # (7, 5)
+        y = jnp.stack([y, 0.5 * y])  # (2, 7, 5): leading axes broadcast
+        u = eqx.filter_jit(lambda m, a, b: m.column_u(a, b))(f, x, y)
+        rate = eqx.filter_jit(lambda m, a, b: m.column_shear_rate(a, b, m.layer(a)))(f, x, y)
+        xb = jnp.broadcast_to(x[:, None], y.shape)
+        assert u.shape == rate.shape == y.shape
+        assert float(jnp.max(jnp.abs(u))) > 1e-3 and float(jnp.max(rate)) > 1.0
+        np.testing.assert_allclose(u, f.u(xb, y), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(rate, f.shear_rate(xb, y), rtol=1e-12, atol=1e-12)

@@ -82,13 +82,14 @@ def _total_sigma(s, tau, kind):
     return jnp.sqrt(jnp.asarray(s) ** 2 + tau[KINDS.index(kind)] ** 2)
 
 
-def _batched_solves(models, options: SegregationOptions):
+def _stacked_solves(models, options: SegregationOptions):
     """The steady solves of several models of one structure on one grid, through one
     ``lax.map`` over the stacked models: the solve is compiled once for all of them (it is
-    most of a concentration fit's compile time), whatever each condition's table holds."""
+    most of a concentration fit's compile time), whatever each condition's table holds.
+    Returns (the solutions' arrays, stacked along a leading axis; the rest of a solution)."""
     from ..segregation import solve_steady
 
-    stacked = jax.tree.map(lambda *a: jnp.stack(a), *models)
+    stacked = _stack(models)
     static = []
 
     def one(m):
@@ -98,10 +99,73 @@ def _batched_solves(models, options: SegregationOptions):
         static.append(rest)
         return dynamic
 
-    sols = jax.lax.map(one, stacked)
+    return jax.lax.map(one, stacked), static[0]
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)
+
+
+def _batch_key(model, c: Condition):
+    """What conditions must share for their observations to be evaluated as one batch: the
+    model's and the observations' structure and leaf shapes (rows apart, which are padded),
+    the solver options, the δ rule and the sampling (static)."""
+    leaves, tree = jax.tree.flatten(c.obs)
+    mleaves, mtree = jax.tree.flatten(model)
+    if any(np.ndim(a) == 0 or np.shape(a)[0] == 0 for a in leaves):
+        return None
+    shapes = tuple((np.shape(a)[1:], jnp.result_type(a).str) for a in leaves)
+    mshapes = tuple((np.shape(a), jnp.result_type(a).str) for a in mleaves)
+    return (tree, shapes, mtree, mshapes, c.options, c.delta_rule, c.sampling)
+
+
+def _pad_rows(obs_list):
+    """The observations of several conditions padded to one size per leaf, repeating each
+    leaf's last row (finite, valid coordinates; the padded rows are sliced off after)."""
+    leaves = [jax.tree.flatten(o)[0] for o in obs_list]
+    tree = jax.tree.structure(obs_list[0])
+    longest = [max(np.shape(ls[i])[0] for ls in leaves) for i in range(len(leaves[0]))]
+
+    def pad(a, n):
+        a = jnp.asarray(a)
+        if n == a.shape[0]:
+            return a
+        return jnp.concatenate([a, jnp.repeat(a[-1:], n - a.shape[0], axis=0)])
+
     return [
-        eqx.combine(jax.tree.map(lambda a, k=k: a[k], sols), static[0]) for k in range(len(models))
+        jax.tree.unflatten(tree, [pad(a, n) for a, n in zip(ls, longest, strict=True)])
+        for ls in leaves
     ]
+
+
+def _batched_residuals(models, conds, offsets, tau, solved):
+    """Unweighted residuals of conditions of one batch key (:func:`_batch_key`), from one
+    ``vmap`` of the observation operators over the stacked models and padded observations:
+    one copy of the flow's evaluation in the compiled program, not one per condition.
+    ``solved`` is the stacked steady solution (or None); returns one vector per condition."""
+    padded = _pad_rows([c.obs for c in conds])
+    c0 = conds[0]
+    static_offset = all(isinstance(o, int | float) and o == 0.0 for o in offsets)
+    offset = 0.0 if static_offset else jnp.stack([jnp.asarray(o, float) for o in offsets])
+    dynamic, rest = (None, None) if solved is None else solved
+
+    def one(model, obs, off, sol):
+        sol = None if sol is None else eqx.combine(sol, rest)
+        return condition_residuals(
+            model, obs, c0.options, off, tau, sol, c0.delta_rule, c0.sampling
+        )
+
+    r = jax.vmap(one, in_axes=(0, 0, None if static_offset else 0, None if solved is None else 0))(
+        _stack(models), _stack(padded), offset, dynamic
+    )
+    out = []
+    for j, c in enumerate(conds):
+        parts, start = [], 0
+        for rows, prow in zip(c.obs.rows, padded[0].rows, strict=True):
+            parts.append(r[j, start : start + rows.n])
+            start += prow.n
+        out.append(jnp.concatenate(parts))
+    return out
 
 
 def condition_predictions(
@@ -301,29 +365,60 @@ def residuals(theta, args: FitArgs):
         par.apply(*par.with_inputs(vals, c.base, c.name, args.input_offsets[i]), c.name)[0]
         for i, c in enumerate(problem.conditions)
     ]
+    offsets = [par.repose_offset(vals, c.name) for c in problem.conditions]
     # Conditions with concentration data, one model structure and one grid share one
-    # compiled solve.
-    groups = {}
+    # compiled solve (one lax.map); those that also share their observations' layout are
+    # observed as one batch (one vmap).
+    solves, where = {}, {}
     for i, c in enumerate(problem.conditions):
         if c.obs.needs_solve():
-            groups.setdefault((jax.tree.structure(models[i]), c.options), []).append(i)
-    solved = {}
-    for (_, options), idx in groups.items():
+            solves.setdefault((jax.tree.structure(models[i]), c.options), []).append(i)
+    for idx in solves.values():
         if len(idx) > 1:
-            solved.update(zip(idx, _batched_solves([models[i] for i in idx], options), strict=True))
-    out = []
+            stacked = _stacked_solves([models[i] for i in idx], problem.conditions[idx[0]].options)
+            where.update({i: (stacked, j) for j, i in enumerate(idx)})
+    batches = {}
     for i, c in enumerate(problem.conditions):
-        r = condition_residuals(
-            models[i],
-            c.obs,
-            c.options,
-            par.repose_offset(vals, c.name),
+        key = _batch_key(models[i], c)
+        batches.setdefault(("alone", i) if key is None else key, []).append(i)
+    unweighted = {}
+    for idx in batches.values():
+        c0 = problem.conditions[idx[0]]
+        if len(idx) == 1:
+            i = idx[0]
+            sol = None
+            if i in where:
+                (dyn, rest), j = where[i]
+                sol = eqx.combine(jax.tree.map(lambda a, j=j: a[j], dyn), rest)
+            unweighted[i] = condition_residuals(
+                models[i],
+                c0.obs,
+                c0.options,
+                offsets[i],
+                args.tau,
+                sol,
+                c0.delta_rule,
+                c0.sampling,
+            )
+            continue
+        solved = None
+        if idx[0] in where:
+            (dyn, rest), _ = where[idx[0]]
+            pos = [where[i][1] for i in idx]
+            if pos != list(range(len(jax.tree.leaves(dyn)[0]))):
+                dyn = jax.tree.map(lambda a, pos=pos: a[np.asarray(pos)], dyn)
+            solved = (dyn, rest)
+        elif c0.obs.needs_solve():
+            solved = _stacked_solves([models[i] for i in idx], c0.options)
+        rs = _batched_residuals(
+            [models[i] for i in idx],
+            [problem.conditions[i] for i in idx],
+            [offsets[i] for i in idx],
             args.tau,
-            solved.get(i),
-            c.delta_rule,
-            c.sampling,
+            solved,
         )
-        out.append(_weighted(r, c.weight))
+        unweighted.update(zip(idx, rs, strict=True))
+    out = [_weighted(unweighted[i], c.weight) for i, c in enumerate(problem.conditions)]
     k, _, _ = par.priors()
     if k:
         p = jnp.stack([vals[par.params[i].name] for i in k])

@@ -17,6 +17,7 @@ in their names when there is more than one condition.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import equinox as eqx
@@ -87,10 +88,17 @@ class Param:
     high: float = np.inf
     free: bool = True
     prior: tuple | None = field(default=None, compare=False)
+    # A pinned parameter is fixed as structure: the compiled objective holds its value as a
+    # constant, so its value is compared (a fixed, unpinned one is traced data).
+    pinned: bool = False
     has_prior: bool = field(init=False, default=False)
+    pinned_value: float | None = field(init=False, default=None)
 
     def __post_init__(self):
         object.__setattr__(self, "has_prior", self.prior is not None)
+        if self.pinned and self.free:
+            raise ValueError(f"parameter {self.name}: a pinned parameter cannot be free")
+        object.__setattr__(self, "pinned_value", float(self.value) if self.pinned else None)
 
     def to_dict(self):
         return {
@@ -103,6 +111,7 @@ class Param:
             "high": _finite_or_none(self.high),
             "free": self.free,
             "prior": None if self.prior is None else list(self.prior),
+            "pinned": self.pinned,
         }
 
     @classmethod
@@ -117,6 +126,8 @@ class Param:
             np.inf if d["high"] is None else float(d["high"]),
             bool(d["free"]),
             None if d["prior"] is None else tuple(map(float, d["prior"])),
+            # Files from before the pin: a fixed repose offset was always the constant 0.
+            bool(d.get("pinned", d["group"] == "repose_offset" and not d["free"])),
         )
 
     def to_theta(self, v):
@@ -477,8 +488,14 @@ class Parametrisation:
         )
 
     def repose_offset(self, vals, cond):
-        """Repose-angle offset (rad) of the model's bed frame from the analysed one."""
-        return jnp.deg2rad(vals[self._key("repose_offset_deg", cond, False)])
+        """Repose-angle offset (rad) of the model's bed frame from the analysed one: a Python
+        float where it is pinned (the observation operators then know the frame is unturned),
+        else traced."""
+        key = self._key("repose_offset_deg", cond, False)
+        p = self.params[self.index(key)]
+        if p.pinned:
+            return math.radians(p.value)
+        return jnp.deg2rad(vals[key])
 
 
 def build_parametrisation(
@@ -617,7 +634,9 @@ def build_parametrisation(
     out = []
     for p in ps:
         is_free = any(matches(p, e) for e in free) and not any(matches(p, e) for e in fixed)
-        out.append(replace(p, free=is_free))
+        # Not fitted, the repose offset is the analysed frame's zero for good.
+        pin = p.group == "repose_offset" and not is_free
+        out.append(replace(p, free=is_free, pinned=pin))
     priors = dict(priors or {})
     for name, (mu, sd) in priors.items():
         if name not in all_names:

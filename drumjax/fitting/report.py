@@ -148,19 +148,27 @@ def _figures(tmp, problem, result, table, profile, options=None):
                 stem, fig = made
                 written += save_figure(fig, tmp, f"{stem}_{c.name}" if multi else stem, options)
     s = np.linspace(0.0, 1.0, 101)
-    curves = {}
     par = problem.par
-    for c in problem.conditions:
-        lam, lam_se = band(problem, result, lambda v, c=c: par.lambda_profile(v, c.name)(s))
-        entry = {"Lambda": (lam, lam_se)}
-        if par.surface != "none":
-            # The u_s the model uses (after any law and floor), on its own chord.
-            def us_of(v, c=c):
-                flow = par.apply(v, c.base, c.name)[0].flow
-                return flow.surface_velocity_at(s * 2.0 * flow.geometry.half_chord)
+    with_us = par.surface != "none"
 
-            us, us_se = band(problem, result, us_of)
-            entry["u_s"] = (us, us_se)
+    def every_curve(v):
+        # Every condition's curves from one function: one compiled band, not one per curve.
+        out = []
+        for c in problem.conditions:
+            out.append(par.lambda_profile(v, c.name)(s))
+            if with_us:
+                # The u_s the model uses (after any law and floor), on its own chord.
+                flow = par.apply(v, c.base, c.name)[0].flow
+                out.append(flow.surface_velocity_at(s * 2.0 * flow.geometry.half_chord))
+        return jnp.stack(out)
+
+    values, errors = band(problem, result, every_curve)
+    curves = {}
+    per = 2 if with_us else 1
+    for k, c in enumerate(problem.conditions):
+        entry = {"Lambda": (values[per * k], errors[per * k])}
+        if with_us:
+            entry["u_s"] = (values[per * k + 1], errors[per * k + 1])
         t = table[table.condition == c.name]
         su = t[t.observation == "surface"]
         entry["u_s_data"] = (su.x_over_2L.to_numpy(), su.measured.to_numpy(), su.sigma.to_numpy())

@@ -12,6 +12,7 @@ surface the centres already start at y = 0 of the measured frame."""
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -44,6 +45,11 @@ def _nodes(lo, hi, n):
     z, w = _gauss(n)
     half = 0.5 * (hi - lo)[..., None]
     return 0.5 * (hi + lo)[..., None] + half * z, half * w
+
+
+def _is_zero(offset) -> bool:
+    """Whether a repose-angle offset is the static zero of an unturned frame (not traced)."""
+    return isinstance(offset, int | float) and offset == 0.0
 
 
 def _point_velocity(flow, geometry, x, y, offset):
@@ -112,7 +118,18 @@ class BinAverages(eqx.Module):
         flow, geo = model.flow, model.geometry
         x_lo, x_hi, y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins)
         xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
-        kink = flow.delta(xq)
+        xc, yc = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
+        unturned = _is_zero(offset)
+        if unturned:
+            # Unturned, every depth of a Gauss column shares its x: the layer (the rheology's
+            # root in δ, where there is one) is read once per column and once per bin centre,
+            # not once per point.
+            both = flow.layer(jnp.concatenate([xq.ravel(), xc]))
+            at_q = jax.tree.map(lambda a: a[: xq.size].reshape(xq.shape), both)
+            at_c = jax.tree.map(lambda a: a[xq.size :], both)
+            kink = at_q[0]
+        else:
+            kink = flow.delta(xq)
         d = jnp.stack(self._diameters(model))[:, None, None]  # (species, 1, 1)
         lo = jnp.broadcast_to(y_lo[:, None], (2, *xq.shape))
         hi = jnp.maximum(jnp.minimum(y_hi[:, None], accessible_depth(geo, xq, d)), lo)
@@ -120,13 +137,20 @@ class BinAverages(eqx.Module):
         # (part above δ and below, species, rows, n_x, n_y): one batch of u evaluations.
         a, b = jnp.stack([lo, mid]), jnp.stack([mid, hi])
         yq, wy = _nodes(a, b, self.n)
-        xx = jnp.broadcast_to(xq[..., None], yq.shape)
-        xc, yc = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
-        u = _point_velocity(
-            flow, geo, jnp.concatenate([xx.ravel(), xc]), jnp.concatenate([yq.ravel(), yc]), offset
-        )
-        point = u[xx.size :]
-        u = u[: xx.size].reshape(yq.shape)
+        if unturned:
+            u = flow.column_u(xq, yq, at_q)
+            point = flow.column_u(xc, yc[:, None], at_c)[:, 0]
+        else:
+            xx = jnp.broadcast_to(xq[..., None], yq.shape)
+            u = _point_velocity(
+                flow,
+                geo,
+                jnp.concatenate([xx.ravel(), xc]),
+                jnp.concatenate([yq.ravel(), yc]),
+                offset,
+            )
+            point = u[xx.size :]
+            u = u[: xx.size].reshape(yq.shape)
         total = jnp.sum(wx * jnp.sum(wy * u, -1), (0, -1))  # (species, rows)
         length = jnp.sum(wx * (b - a), (0, -1))
         ok = length > 0

@@ -36,12 +36,15 @@ def closure_fields(model: DrumModel, grid) -> Closures:
     # Percolation + diffusion where the bed shears: strictly inside the active layer, or with a
     # creep on every interior face (D and v_p then fade with the creep's shear below δ).
     yc = grid.yc
+    # The cells of a column share their x: the layer (and any rheology root) is read once
+    # per column.
+    layer = model.flow.layer(grid.xc[:, 0])
     if model.flow.creep is not None:
         # Near the chord ends a passive cell's centre can lie above δ at its own x (the
         # interface is straight between vertices): it takes the creep's shear at δ there.
         active = jnp.arange(yc.shape[1]) < grid.n_active
-        yc = jnp.where(active[None, :], yc, jnp.maximum(yc, model.flow.delta(grid.xc)))
-    dc = model.diffusion(model.flow.shear_rate(grid.xc, yc))
+        yc = jnp.where(active[None, :], yc, jnp.maximum(yc, layer[0][:, None]))
+    dc = model.diffusion(model.flow.column_shear_rate(grid.xc[:, 0], yc, layer))
     dsum = dc[:, 1:] + dc[:, :-1]
     pos = dsum > 0
     # Double where: the passive region has D = 0, and 0/0 there must not reach gradients.
