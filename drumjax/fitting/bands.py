@@ -267,11 +267,14 @@ def flow_columns(model, x, half_m, layer_m: float = 0.004, band: bool = False) -
     two_l = 2.0 * geo.half_chord
     lo, hi = jnp.clip(x - half_m, 0.0, two_l), jnp.clip(x + half_m, 0.0, two_l)
     bins = (lo, hi, jnp.zeros_like(x), jnp.full_like(x, layer_m), jnp.ones_like(x))
+    # δ, α and u_s from one reading of the layer: each reading is a copy of the rheology's
+    # root in the compiled program, and of its tangents in the bands'.
+    d, (us, _, _) = flow.layer(x)
     out = {
-        "delta_m": flow.delta(x),
-        "alpha_m": flow.alpha(x),
+        "delta_m": d,
+        "alpha_m": flow.Lambda_at(x) * d,
         "delta_observed_m": flow.departure_depth(x),
-        "surface_velocity_m_s": flow.surface_velocity_at(x),
+        "surface_velocity_m_s": us,
         "surface_velocity_observed_m_s": DEFAULT_SAMPLING.depth_average(model, bins, 0.0),
     }
     if not band:
