@@ -288,13 +288,19 @@ class FlowModel(eqx.Module):
             passive = passive - self.creep.slip * self.omega * (g.h + d) * integral
         return jnp.where(y < d, active, passive)
 
+    def _columns(self, x, y, layer):
+        """(x, y, the layer) broadcast to the points y[..., m] below each x, the layer
+        (:meth:`layer` at x; computed when None) read once per x."""
+        x, y = jnp.asarray(x, float), jnp.asarray(y, float)
+        shape = jnp.broadcast_shapes(x.shape + (1,), y.shape)
+        prof = self.layer(x) if layer is None else layer
+        cols = jax.tree.map(lambda a: jnp.broadcast_to(a[..., None], shape), prof)
+        return jnp.broadcast_to(x[..., None], shape), jnp.broadcast_to(y, shape), cols
+
     def column_psi(self, x, y, layer=None):
         """ψ(x_i, y_ij) (m²/s) on columns: ``x`` of shape (n,), ``y`` (n, m), with the layer
         coefficients at x (:meth:`layer`; computed when not given) read once per column."""
-        x, y = jnp.asarray(x, float), jnp.asarray(y, float)
-        prof = self.layer(x) if layer is None else layer
-        cols = jax.tree.map(lambda a: jnp.broadcast_to(a[:, None], y.shape), prof)
-        return self._psi(jnp.broadcast_to(x[:, None], y.shape), y, cols)
+        return self._psi(*self._columns(x, y, layer))
 
     def v(self, x, y):
         """y-wise velocity v = -∂ψ/∂x (m/s), from continuity (Eq. 2) by autodiff."""
@@ -318,11 +324,7 @@ class FlowModel(eqx.Module):
         or broadcasts to it), with the layer (``layer``, :meth:`layer` at x, computed when not
         given) read once per x: :meth:`u` at the broadcast points, at a fraction of its cost
         where many depths share an x (the layer's rheology root is solved once per x)."""
-        x, y = jnp.asarray(x, float), jnp.asarray(y, float)
-        shape = jnp.broadcast_shapes(x.shape + (1,), y.shape)
-        prof = self.layer(x) if layer is None else layer
-        cols = jax.tree.map(lambda a: jnp.broadcast_to(a[..., None], shape), prof)
-        return self._u(jnp.broadcast_to(x[..., None], shape), jnp.broadcast_to(y, shape), cols)
+        return self._u(*self._columns(x, y, layer))
 
     def shear_rate(self, x, y):
         """Shear-rate magnitude |∂u/∂y| (1/s); below δ, that of the creep (zero when rigid)."""
@@ -330,16 +332,9 @@ class FlowModel(eqx.Module):
         return self._shear_rate(x, y, self.layer(x))
 
     def column_shear_rate(self, x, y, layer=None):
-        """:meth:`shear_rate` at points y[..., m] below each x (as :meth:`column_velocity`),
-        with the layer (``layer``, :meth:`layer` at x, computed when not given) read once
-        per x."""
-        x, y = jnp.asarray(x, float), jnp.asarray(y, float)
-        shape = jnp.broadcast_shapes(x.shape + (1,), y.shape)
-        prof = self.layer(x) if layer is None else layer
-        cols = jax.tree.map(lambda a: jnp.broadcast_to(a[..., None], shape), prof)
-        return self._shear_rate(
-            jnp.broadcast_to(x[..., None], shape), jnp.broadcast_to(y, shape), cols
-        )
+        """:meth:`shear_rate` at points y[..., m] below each x (as :meth:`column_u`), with the
+        layer (``layer``, :meth:`layer` at x, computed when not given) read once per x."""
+        return self._shear_rate(*self._columns(x, y, layer))
 
     def _shear_rate(self, x, y, prof):
         d, (_, b1, b2) = prof

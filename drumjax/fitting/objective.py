@@ -22,7 +22,7 @@ from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
 from .kinds import KINDS, ObservationContext
 from .observations import DepartureDepth, Observations
 from .parameters import Parametrisation
-from .sampling import DEFAULT_SAMPLING
+from .sampling import DEFAULT_SAMPLING, is_unturned
 
 __all__ = [
     "Condition",
@@ -145,7 +145,7 @@ def _batched_residuals(models, conds, offsets, tau, solved):
     ``solved`` is the stacked steady solution (or None); returns one vector per condition."""
     padded = _pad_rows([c.obs for c in conds])
     c0 = conds[0]
-    static_offset = all(isinstance(o, int | float) and o == 0.0 for o in offsets)
+    static_offset = all(is_unturned(o) for o in offsets)
     offset = 0.0 if static_offset else jnp.stack([jnp.asarray(o, float) for o in offsets])
     dynamic, rest = (None, None) if solved is None else solved
 
@@ -401,6 +401,8 @@ def residuals(theta, args: FitArgs):
                 c0.sampling,
             )
             continue
+        # A batch shares its model structure and grid, so where its conditions have a solve
+        # they are all in one solve group of two or more.
         solved = None
         if idx[0] in where:
             (dyn, rest), _ = where[idx[0]]
@@ -408,8 +410,6 @@ def residuals(theta, args: FitArgs):
             if pos != list(range(len(jax.tree.leaves(dyn)[0]))):
                 dyn = jax.tree.map(lambda a, pos=pos: a[np.asarray(pos)], dyn)
             solved = (dyn, rest)
-        elif c0.obs.needs_solve():
-            solved = _stacked_solves([models[i] for i in idx], c0.options)
         rs = _batched_residuals(
             [models[i] for i in idx],
             [problem.conditions[i] for i in idx],

@@ -47,7 +47,7 @@ def _nodes(lo, hi, n):
     return 0.5 * (hi + lo)[..., None] + half * z, half * w
 
 
-def _is_zero(offset) -> bool:
+def is_unturned(offset) -> bool:
     """Whether a repose-angle offset is the static zero of an unturned frame (not traced)."""
     return isinstance(offset, int | float) and offset == 0.0
 
@@ -119,7 +119,7 @@ class BinAverages(eqx.Module):
         x_lo, x_hi, y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins)
         xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
         xc, yc = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
-        unturned = _is_zero(offset)
+        unturned = is_unturned(offset)
         if unturned:
             # Unturned, every depth of a Gauss column shares its x: the layer (the rheology's
             # root in δ, where there is one) is read once per column and once per bin centre,
