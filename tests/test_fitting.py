@@ -658,6 +658,24 @@ def test_a_repose_offset_not_fitted_is_pinned_and_round_trips():
     assert Parametrisation.from_dict(par.to_dict()) == par
 
 
+def test_a_params_json_with_a_free_pinned_parameter_is_refused(tmp_path):
+    """A params.json whose pinned repose offset is marked free is bad input: read_params
+    names the file and the parameter."""
+    import json
+
+    from drumjax.errors import InputError
+    from drumjax.fitting import read_params
+
+    rec = json.loads((ROOT / "fits" / "dem_main" / "params.json").read_text())
+    for q in rec["parametrisation"]["params"]:
+        if q["group"] == "repose_offset":
+            q["free"], q["pinned"] = True, True
+    bad = tmp_path / "params.json"
+    bad.write_text(json.dumps(rec))
+    with pytest.raises(InputError, match=r"params\.json: parametrisation: parameter repose_offset"):
+        read_params(bad)
+
+
 def test_a_creeping_bed_is_recovered_and_a_rigid_fit_cannot_follow_it():
     base = _base()
     truth = _truth_model(base)

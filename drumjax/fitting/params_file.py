@@ -39,6 +39,13 @@ def read_params(path) -> dict:
         raise InputError(f"{path}: not valid JSON: {exc}") from None
     except (KeyError, TypeError) as exc:
         raise InputError(f"{path}: not a drumjax params.json (no key {exc})") from None
+    from .parameters import Parametrisation
+
+    try:
+        # Its parameters must make a parametrisation (a pinned one cannot be free, say).
+        Parametrisation.from_dict(pz)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{path}: parametrisation: {exc}") from None
     rec["_path"] = str(path)
     return rec
 
