@@ -57,7 +57,12 @@ def _predict(args, say) -> int:
 
     with _folder(args, "predict", PREDICT_FILES) as folder:
         pred = run_predict(
-            args.config, args.params, args.condition, args.segregation_options, progress=say
+            args.config,
+            args.params,
+            args.condition,
+            args.segregation_options,
+            progress=say,
+            extrapolation=args.extrapolation,
         )
         say("writing the results ...")
         written = write_prediction(pred, folder.staging, _figures(args))
@@ -237,6 +242,7 @@ def _validate(args, say) -> int:
     from .fitting import load_fit_problem
     from .fitting.validate import (
         VALIDATE_FILES,
+        concentration_metrics,
         figure_names,
         fold_params_names,
         run_validate,
@@ -257,7 +263,7 @@ def _validate(args, say) -> int:
         for kind, m in f["metrics"].items():
             parts.append(f"{kind} chi2/n {m['chi2_per_n_predictive']:.2g}")
         d = f["metrics"].get("delta", {})
-        c = f["metrics"].get("concentration", {})
+        c = concentration_metrics(f["metrics"])
         if "delta_error_pct_max" in d:
             parts.append(f"delta error max {d['delta_error_pct_max']:.0f} %")
         if "peak_error" in c:
@@ -378,6 +384,11 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("fit", "config"),
         default="fit",
         help="with --params: solve on the fit's grid and scheme (default) or on the config's",
+    )
+    p.add_argument(
+        "--extrapolation",
+        help="with --params: the extrapolation.json of `drumjax validate` on that fit's config; "
+        "widens the bands by how far this condition lies from the fitted ones",
     )
     p.set_defaults(func=_predict)
     p = sub.add_parser("analyse", help="turn PEPT trajectories into bed-frame fields and profiles")

@@ -646,14 +646,27 @@ def plot_left_out(fold: dict):
         axes[2].set_title(f"velocity at x/2L = {s[mid][0]:.2f}", fontsize=9)
     axes[2].set_xlabel("u (m/s)")
     axes[2].set_ylabel("depth y (mm)")
-    m = (kinds == "concentration") & (np.abs(rows["x_over_2L"] - 0.5) < 1e-6)
+    mid = np.abs(rows["x_over_2L"] - 0.5) < 1e-6
+    m = (kinds == "concentration") & mid
+    # A log-odds fit's rows are drawn as C: the points and band carried back through 1/(1+e^-z).
+    lg = (kinds == "concentration_logit") & mid
+    back = (lambda z: 1.0 / (1.0 + np.exp(-z))) if lg.any() else (lambda c: c)
+    m = m | lg
     if m.any():
         eta = rows["y_over_Hw"][m]
-        axes[3].errorbar(rows["observed"][m], eta, xerr=rows["sigma"][m], fmt="o", ms=3, color="k")
         o = np.argsort(eta)
+        z, s = rows["observed"][m], rows["sigma"][m]
+        axes[3].errorbar(
+            back(z),
+            eta,
+            xerr=[back(z) - back(z - s), back(z + s) - back(z)],
+            fmt="o",
+            ms=3,
+            color="k",
+        )
         p, sd = rows["predicted"][m][o], rows["sd_predictive"][m][o]
-        axes[3].plot(p, eta[o], "-", **pred_style)
-        axes[3].fill_betweenx(eta[o], p - sd, p + sd, alpha=0.25, lw=0, **pred_style)
+        axes[3].plot(back(p), eta[o], "-", **pred_style)
+        axes[3].fill_betweenx(eta[o], back(p - sd), back(p + sd), alpha=0.25, lw=0, **pred_style)
         axes[3].invert_yaxis()
         axes[3].set_title("fines at mid-chord", fontsize=9)
     axes[3].set_xlabel("C (-)")

@@ -65,11 +65,12 @@ BANDED = {
 }
 
 #: The parts of a band written beside its total, as column-name infixes.
-BAND_PARTS = ("parameters", "inputs")
+BAND_PARTS = ("parameters", "inputs", "extrapolation")
 
 
 def sd_column(col: str, part: str = "total") -> str:
-    """The name of the ±1σ column of ``col`` (its ``part``: total, parameters or inputs)."""
+    """The name of the ±1σ column of ``col`` (its ``part``: total, parameters, inputs or
+    extrapolation)."""
     stem, unit = BANDED[col]
     return f"{stem}_sd{'' if part == 'total' else '_' + part}{unit}"
 
@@ -89,10 +90,47 @@ def input_errors(cfg: dict, source: str):
     return InputErrors.from_mapping(cfg["drum"], f"{source} [drum]")
 
 
-def run_predict(config, params=None, condition=None, options_from="fit", progress=print):
+def _extrapolation(path, rec, model, notes):
+    """(calibration, v, record) of an extrapolation.json at ``model``'s condition, given the
+    conditions the params.json ``rec`` was fitted on."""
+    from .fitting.extrapolation import (
+        GROUPS,
+        fitted_coordinates,
+        model_coordinates,
+        read_extrapolation,
+    )
+
+    cal = read_extrapolation(path)
+    names, fitted = fitted_coordinates(rec)
+    point = model_coordinates(model)
+    v = cal.variance(point, fitted)
+    near = names[int(np.argmin(np.linalg.norm(fitted - point, axis=1)))]
+    notes.append(
+        f"bands widened for extrapolation by {path}: v = {v:.3g} at this condition "
+        f"(0 at a fitted one, 1 far from all; nearest fitted condition {near})"
+    )
+    record = {
+        "file": str(path),
+        "v": v,
+        "length": cal.length,
+        "amplitude": cal.amplitude,
+        "point": dict(zip(GROUPS, point.tolist(), strict=True)),
+        "fitted": {
+            n: dict(zip(GROUPS, p.tolist(), strict=True))
+            for n, p in zip(names, fitted, strict=True)
+        },
+    }
+    return cal, v, record
+
+
+def run_predict(
+    config, params=None, condition=None, options_from="fit", progress=print, extrapolation=None
+):
     """Evaluate the model of ``config`` (a TOML path), with a fit's ``params`` (params.json path)
     applied to ``condition`` when given. ``options_from`` ("fit" or "config") picks whose
-    segregation options solve it when the two differ. ``progress`` gets one-line messages."""
+    segregation options solve it when the two differ. ``extrapolation`` (an extrapolation.json
+    of ``drumjax validate``) widens the bands by how far the condition lies from the fitted
+    ones. ``progress`` gets one-line messages."""
     import pandas as pd
 
     from .config import load_model, segregation_options
@@ -101,6 +139,8 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
 
     if condition and not params:
         raise InputError("--condition needs --params")
+    if extrapolation and not params:
+        raise InputError("--extrapolation needs --params")
     if options_from not in ("fit", "config"):
         raise InputError(f"--segregation-options {options_from!r}: must be 'fit' or 'config'")
     model, cfg = load_model(config)
@@ -166,8 +206,17 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
             compile_in_background([lower_steady(model, options)])
 
         _say(progress, "propagating the fit's covariance and the inputs' errors to the flow ...")
+        ext = _extrapolation(extrapolation, rec, model, notes) if extrapolation else None
         bands = prediction_bands(
-            rec, base, condition or default_condition(rec), options, progress, inputs, s, layer
+            rec,
+            base,
+            condition or default_condition(rec),
+            options,
+            progress,
+            inputs,
+            s,
+            layer,
+            ext[:2] if ext else None,
         )
         if bands is None:
             notes.append(f"{params} has no covariance (an older drumjax wrote it): no ±1σ bands")
@@ -185,9 +234,12 @@ def run_predict(config, params=None, condition=None, options_from="fit", progres
         summary["bands"] = {
             "contains": {sd_column(k) if k in BANDED else k: v for k, v in bands.contents.items()},
             "input_errors": inputs.to_dict(),
-            "rule": "sd² = sd_parameters² + sd_inputs² + τ² + se(τ)²; the *_sd_parameters and "
-            "*_sd_inputs columns hold the first two parts alone",
+            "rule": "sd² = (sd_parameters² + sd_inputs² + τ² + se(τ)²)(1 + a² v); the "
+            "*_sd_parameters and *_sd_inputs columns hold the first two parts alone, "
+            "*_sd_extrapolation the widening (0 without --extrapolation)",
         }
+        if ext is not None:
+            summary["bands"]["extrapolation"] = ext[2]
     sol = None
     if options is not None:
         from .segregation import solve_steady, steady_outputs

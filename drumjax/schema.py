@@ -402,7 +402,8 @@ FIT_SCHEMA = {
     "use": Key(
         "strings",
         default=["velocity", "surface", "delta"],
-        doc="observations: velocity, surface, delta, concentration",
+        doc="observations: velocity, surface, delta, concentration (or concentration_logit, "
+        "the same table fitted as log-odds)",
     ),
     "lambda_knots": Key("numbers", default=[0.1, 0.3, 0.5, 0.7, 0.9], doc="x/2L knots of Λ(x)"),
     "lambda_min": Key("number", default=0.34, low=0.0, high=1.0, doc="lower bound of Λ"),

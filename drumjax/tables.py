@@ -17,6 +17,7 @@ __all__ = [
     "SURFACE_VELOCITY",
     "LAYER_DEPTHS",
     "CONCENTRATION_PROFILES",
+    "regularised_concentration",
     "OCCUPANCY_LAB",
     "VELOCITY_FIELD",
     "DISPERSION",
@@ -142,6 +143,23 @@ CONCENTRATION_PROFILES = Table(
     ),
     required=("x_over_2L", "y_over_Hw", "concentration"),
 )
+
+
+def regularised_concentration(occ_small, occ_large, odds, visits_small, visits_large):
+    """(C', n_s', n_L') of concentration cells: C' = w O_s' / (w O_s' + O_L') with
+    w = C_f0/(1 − C_f0), and each species given half a visit, n' = n + ½ and O' = O + ½ ō (ō
+    its mean occupancy per visit over all the cells given). This is the C the table's counting
+    error C'(1 − C')√(1/n_s' + 1/n_L') is taken at, so that error is the binomial error of
+    logit C'. NaN-free: C' is in (0, 1) wherever both species visited some cell."""
+    import numpy as np
+
+    o_s, o_l = np.asarray(occ_small, float), np.asarray(occ_large, float)
+    n_s, n_l = np.asarray(visits_small, float), np.asarray(visits_large, float)
+    per_s = np.sum(o_s) / max(float(np.sum(n_s)), 1.0)
+    per_l = np.sum(o_l) / max(float(np.sum(n_l)), 1.0)
+    num = odds * (o_s + 0.5 * per_s)
+    return num / (num + o_l + 0.5 * per_l), n_s + 0.5, n_l + 0.5
+
 
 OCCUPANCY_LAB = Table(
     "occupancy_lab",

@@ -16,6 +16,7 @@ from helpers import paper_model
 from drumjax import DrumGeometry, make_flow
 from drumjax.cli import main
 from drumjax.fitting import build_parametrisation
+from drumjax.fitting.extrapolation import calibrate, fitted_coordinates, model_coordinates
 from drumjax.fitting.observations import read_profiles
 from drumjax.fitting.validate import TARGETS, coverage, validation_metrics, wilson_interval
 from drumjax.transfer import FILL_REF, Q_REF_M2_S, SurfaceVelocityLaw
@@ -152,6 +153,11 @@ def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
     assert set(res["coverage"]) == {"surface", "delta"}
     assert sum(c["n"] for c in res["coverage"].values()) == n_rows
     assert "Coverage of the predictive band" in (out / "report.md").read_text()
+    assert "Widened for extrapolation" in (out / "report.md").read_text()
+    assert set(res["coverage_extrapolating"]) == {"surface", "delta"}
+    ext = json.loads((out / "extrapolation.json").read_text())
+    assert ext["validation"] == res["config"] and set(ext["points"]) == set(res["conditions"])
+    assert all(0.0 < e["v"] <= 1.0 for e in ext["evidence"])
     # Each fold fits only the others: its law differs from the other folds'.
     laws = [f["fit"]["u_law"]["u_law_exponent"] for f in res["folds"]]
     assert len({round(v, 6) for v in laws}) == 3
@@ -205,6 +211,35 @@ def _predict_matches_validate(tmp_path, out, res, rows):
         np.testing.assert_allclose(band["parameters"], mine.sd_param, rtol=0.01)
         np.testing.assert_allclose(band["inputs"], mine.sd_inputs, rtol=0.01, atol=1e-12)
         assert (mine.sd_inputs > 0).all() == (left == "rpm7p4")
+        # Widened by the calibration on the other folds alone, predict's band is validate's
+        # widened band less σ, and v at the left-out condition is the fold's own.
+        others = [_evidence_of(res, rows, g) for g in res["folds"] if g["left_out"] != left]
+        cal = calibrate(others)
+        names, fitted = fitted_coordinates(rec)
+        assert left not in names and len(names) == len(f["trained_on"])
+        v = cal.variance(model_coordinates(model), fitted)
+        assert v == pytest.approx(cal.variance(f["groups"]["point"], f["groups"]["training"]))
+        bands = prediction_bands(
+            rec, model, None, None, inputs=inputs, s=mine.x_over_2L, extrapolation=(cal, v)
+        )
+        band = bands.flow["delta_observed_m"]
+        np.testing.assert_allclose(band["extrapolation"], mine.sd_extrapolation, rtol=0.01)
+        want = np.sqrt(mine.sd_predictive_extrapolating**2 - mine.sigma**2)
+        np.testing.assert_allclose(band["total"], want, rtol=0.01)
+
+
+def _evidence_of(res, rows, f):
+    """A fold's held-out rows as the extrapolation's calibration reads them."""
+    mine = rows[rows.left_out == f["left_out"]]
+    return {
+        "name": f["left_out"],
+        "point": np.asarray(f["groups"]["point"]),
+        "training": np.asarray(f["groups"]["training"]),
+        "kind": mine.kind.to_numpy(str),
+        "residual": (mine.predicted - mine.observed).to_numpy(),
+        "sigma": mine.sigma.to_numpy(),
+        "sd_model": mine.sd_model.to_numpy(),
+    }
 
 
 def test_validate_refuses_a_fit_that_cannot_transfer(tmp_path, capsys):
@@ -557,6 +592,28 @@ def test_concentration_bands_carry_the_inputs_through_the_steady_solve(law_fit):
     )
     fd = np.abs(up - dn) / (2 * h)
     np.testing.assert_allclose(c["inputs"], fd, rtol=1e-4, atol=1e-6 * fd.max())
+    # A log-odds fit's τ is in logit C: in C, its band is τ C(1 − C) (the delta method).
+    logit_rec = {
+        **rec,
+        "config": {
+            **rec["config"],
+            "fit": {**rec["config"]["fit"], "use": ["surface", "delta", "concentration_logit"]},
+        },
+        "discrepancy": {**rec["discrepancy"], "concentration_logit": 0.4},
+        "discrepancy_stderr": {**rec["discrepancy_stderr"], "concentration_logit": 0.1},
+    }
+    got = prediction_bands(logit_rec, models[fill], None, opts, inputs=InputErrors(fill=1.0))
+    c2 = got.segregation["concentration"]
+    conc = np.clip(
+        np.asarray(solve_steady(apply_params(models[fill], rec)[0], opts).concentration), 0, 1
+    )
+    np.testing.assert_allclose(
+        c2["discrepancy"], np.hypot(0.4, 0.1) * conc * (1 - conc), rtol=1e-8, atol=1e-14
+    )
+    np.testing.assert_allclose(
+        c2["total"] ** 2, c["parameters"] ** 2 + c["inputs"] ** 2 + c2["discrepancy"] ** 2
+    )
+    assert "logit" in got.contents["concentration"][-1]
 
 
 def test_prediction_bands_widen_away_from_the_fitted_speeds(law_fit):
@@ -572,6 +629,42 @@ def test_prediction_bands_widen_away_from_the_fitted_speeds(law_fit):
     # is smallest between them and grows outside.
     assert rel[3.0] > rel[7.24] and rel[30.0] > rel[14.51]
     assert rel[10.0] < max(rel[7.24], rel[14.51])
+
+
+def test_an_extrapolation_calibration_widens_the_bands_with_distance(law_fit):
+    """With an extrapolation.json, the observed columns' bands widen by √(1 + a² v): not at
+    a fitted condition, a little between the fitted speeds, more the further beyond them;
+    the model's own columns are not widened."""
+    tmp, cfg, fit = law_fit
+    cal = {
+        "groups": ["ln_froude", "fill_over_0p1", "ln_radius_over_d", "ln_size_ratio"],
+        "fill_scale": 0.1,
+        "length": 0.5,
+        "amplitude": {"surface": 2.0, "delta": 1.0},
+    }
+    path = tmp / "extrapolation.json"
+    path.write_text(json.dumps(cal))
+    factor, vs = {}, {}
+    for rpm in (7.24, 10.0, 20.0, 40.0):
+        toml = _new_condition(tmp, cfg, f"x{rpm:g}", rpm, 0.26, repose=25.2)
+        s, prof = _predict(tmp, toml, fit / "params.json", "--extrapolation", str(path))
+        v = s["bands"]["extrapolation"]["v"]
+        tot = prof.surface_velocity_observed_sd_m_s.to_numpy()
+        ext = prof.surface_velocity_observed_sd_extrapolation_m_s.to_numpy()
+        model = np.sqrt(tot**2 - ext**2)
+        np.testing.assert_allclose(ext, 2.0 * np.sqrt(v) * model, rtol=1e-10, atol=1e-30)
+        d_ext = prof.delta_observed_sd_extrapolation_m.to_numpy()
+        d_tot = prof.delta_observed_sd_m.to_numpy()
+        np.testing.assert_allclose(
+            d_ext, np.sqrt(v) * np.sqrt(d_tot**2 - d_ext**2), rtol=1e-10, atol=1e-30
+        )
+        assert (prof.delta_sd_extrapolation_m == 0).all()
+        assert "extrapolation" in s["bands"]["contains"]["surface_velocity_observed_sd_m_s"][-1]
+        factor[rpm], vs[rpm] = float(np.median(tot / model)), v
+    # 7.24 rpm at 26 % fill is (nearly) a fitted condition; 10 rpm lies between the two fitted
+    # speeds (7.24 and 14.51); 20 and 40 rpm lie beyond them.
+    assert vs[7.24] < 0.02 and vs[10.0] < vs[20.0] < vs[40.0]
+    assert factor[7.24] < factor[10.0] < factor[20.0] < factor[40.0] < np.sqrt(5.0) + 1e-9
 
 
 def test_froude_laws_scale_the_prefactors_at_every_condition():

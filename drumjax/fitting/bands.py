@@ -101,6 +101,20 @@ OBSERVED_COLUMNS = {
     "surface_velocity_observed_m_s": "surface",
     "concentration": "concentration",
 }
+#: Kinds that observe a column through a link: (column, the kind, dy/dz at the value y).
+#: A log-odds fit's τ is in logit C, so its band in C is τ C(1 − C) (the delta method).
+LINKED_KINDS = {"concentration": ("concentration_logit", lambda c: c * (1.0 - c))}
+
+
+def observed_kind(rec, col):
+    """(kind, link slope or None) whose discrepancy column ``col`` of predict carries, for the
+    fit of params.json ``rec``; (None, None) for the model's own quantities."""
+    kind = OBSERVED_COLUMNS.get(col)
+    linked = LINKED_KINDS.get(col)
+    used = (rec.get("config") or {}).get("fit", {}).get("use") or []
+    if linked is not None and linked[0] in used:
+        return linked[0], linked[1]
+    return kind, None
 
 
 class PredictionBands(NamedTuple):
@@ -132,6 +146,7 @@ def prediction_bands(
     inputs: InputErrors = InputErrors(),
     s=None,
     layer_m: float = 0.004,
+    extrapolation=None,
 ):
     """±1σ predictive bands of a prediction from a params.json ``rec`` applied to ``model``
     (the drum condition to predict, fitted or not): the fit's θ covariance and the measured
@@ -139,7 +154,9 @@ def prediction_bands(
     implicit steady solve when ``options`` is given), and, for what an analysis measures
     (:data:`OBSERVED_COLUMNS`), the fit's discrepancy τ with its own error. Flow outputs are
     on x/2L = ``s`` (default linspace(0, 1, 41)); the observed u_s averages the top
-    ``layer_m`` (m). Returns :class:`PredictionBands`, or None when the file has no
+    ``layer_m`` (m). ``extrapolation``, a pair (:class:`~drumjax.fitting.extrapolation.
+    ExtrapolationDiscrepancy`, v at this condition), widens the model part of what an analysis
+    measures by √(1 + a_k² v). Returns :class:`PredictionBands`, or None when the file has no
     covariance."""
     from .parameters import Parametrisation
 
@@ -156,7 +173,7 @@ def prediction_bands(
     fixed = par.fixed_values()
     s = jnp.linspace(0.0, 1.0, 41) if s is None else jnp.asarray(s, float)
 
-    def parts(out):
+    def parts(out, values=None):
         res = {}
         for k, (a, h) in out.items():
             shape = np.shape(a)[:-1]
@@ -164,13 +181,22 @@ def prediction_bands(
             H = np.asarray(h).reshape(-1, len(INPUTS))
             p = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", G, cov, G), 0.0, None))
             q = np.sqrt(np.einsum("ij,j->i", H**2, sd_in**2))
-            tau, se = _discrepancy(rec, OBSERVED_COLUMNS.get(k))
-            disc = np.full(p.shape, np.hypot(tau, se))
+            kind, slope = observed_kind(rec, k)
+            tau, se = _discrepancy(rec, kind)
+            if slope is not None:
+                y = np.clip(np.asarray(values[k], float).reshape(-1), 0.0, 1.0)
+                tau, se = tau * slope(y), se * slope(y)
+            disc = np.full(p.shape, 1.0) * np.hypot(tau, se)
+            model_sd = predictive_sd(p, q, tau, se)
+            ext = np.zeros(p.shape)
+            if extrapolation is not None and kind is not None:
+                ext = extrapolation[0].sd(kind, extrapolation[1], model_sd)
             res[k] = {
                 "parameters": p.reshape(shape),
                 "inputs": q.reshape(shape),
                 "discrepancy": disc.reshape(shape),
-                "total": predictive_sd(p, q, tau, se).reshape(shape),
+                "extrapolation": ext.reshape(shape),
+                "total": predictive_sd(model_sd, ext).reshape(shape),
             }
         return res
 
@@ -189,11 +215,12 @@ def prediction_bands(
                 f"solve (forward-mode derivatives in {len(names) + len(INPUTS)} directions; the "
                 "first compiles, 1-3 min) ..."
             )
-        seg = parts(_segregation_jacobian(par, condition, options, theta, fixed, model))
-    return PredictionBands(flow, seg, _contents(rec, inputs, [*flow, *(seg or {})]))
+        seg = parts(*_segregation_jacobian(par, condition, options, theta, fixed, model))
+    contents = _contents(rec, inputs, [*flow, *(seg or {})], extrapolation)
+    return PredictionBands(flow, seg, contents)
 
 
-def _contents(rec, inputs: InputErrors, outputs):
+def _contents(rec, inputs: InputErrors, outputs, extrapolation=None):
     """What the total band of each output holds, in words (summary.json ``bands``)."""
     given = ", ".join(
         f"{n} ± {v:.3g}" for n, v in zip(INPUTS, inputs.vector(), strict=True) if v > 0
@@ -206,7 +233,7 @@ def _contents(rec, inputs: InputErrors, outputs):
     )
     out = {}
     for k in outputs:
-        kind = OBSERVED_COLUMNS.get(k)
+        kind, slope = observed_kind(rec, k)
         tau, se = _discrepancy(rec, kind)
         if kind is None:
             extra = "discrepancy: none (a model quantity, which no analysis measures)"
@@ -217,7 +244,17 @@ def _contents(rec, inputs: InputErrors, outputs):
             )
         else:
             extra = f"discrepancy: the fit's {kind} τ = {tau:.3g} ± {se:.2g} (τ² + se² added)"
+            if slope is not None:
+                extra += ", in logit C: times C(1 − C) in C"
         out[k] = [*base, extra]
+        if kind is not None and extrapolation is not None:
+            cal, v = extrapolation
+            a = float(cal.amplitude.get(kind, 0.0))
+            out[k].append(
+                f"extrapolation: the parts above widened by √(1 + a² v) = "
+                f"{np.sqrt(1.0 + a * a * v):.3g} (a = {a:.3g} for {kind}, v = {v:.3g} at this "
+                "condition, from the cross-validation's calibration)"
+            )
     return out
 
 
@@ -286,13 +323,14 @@ def flow_columns(model, x, half_m, layer_m: float = 0.004, band: bool = False) -
 @eqx.filter_jit
 def _segregation_jacobian(par, condition, options, theta, fixed, model):
     """(∂/∂θ, ∂/∂inputs) of the C field and the headline segregation outputs through the
-    implicit steady solve."""
+    implicit steady solve, and their values."""
     from ..segregation import solve_steady, steady_outputs
 
     def outputs(th, d):
         m = _model_at(par, condition, th, fixed, model, d)
         sol = solve_steady(m, options)
         out = steady_outputs(sol, m)
-        return {"concentration": sol.concentration, **{k: out[k] for k in BAND_SEGREGATION}}
+        out = {"concentration": sol.concentration, **{k: out[k] for k in BAND_SEGREGATION}}
+        return out, out
 
-    return jax.jacfwd(outputs, argnums=(0, 1))(theta, jnp.zeros(len(INPUTS)))
+    return jax.jacfwd(outputs, argnums=(0, 1), has_aux=True)(theta, jnp.zeros(len(INPUTS)))

@@ -205,7 +205,12 @@ def _check_fit_section(path, f):
             raise ConfigError(
                 f"{path}: [fit] {key} = {ks}: need two or more increasing values in [0, 1]"
             )
-    conc = "concentration" in f["use"]
+    if {"concentration", "concentration_logit"} <= set(f["use"]):
+        raise ConfigError(
+            f"{path}: [fit] use = {f['use']}: 'concentration' and 'concentration_logit' read "
+            "the same table; fit it once, as fractions or as log-odds"
+        )
+    conc = any(KINDS[u].needs_solve for u in f["use"])
     if f["free"] is None:
         f["free"] = ["Lambda"] + (["u_s"] if f["surface_velocity"] != "none" else [])
         if conc:
@@ -218,7 +223,7 @@ def _check_fit_section(path, f):
         if bad:
             raise ConfigError(
                 f"{path}: [fit] free = {f['free']}: {bad[0]} only acts on concentration "
-                "profiles; add 'concentration' to use"
+                "profiles; add 'concentration' (or 'concentration_logit') to use"
             )
 
 

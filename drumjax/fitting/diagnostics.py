@@ -126,10 +126,8 @@ def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):
     s_tot = sigma_total(result, problem.sigmas())
     dr = np.zeros(np.asarray(result.residuals).size)
     out = {}
-    for c in problem.conditions:
-        rows = c.obs.get("concentration")
-        if rows is None:
-            continue
+    solved = [(c, k) for c in problem.conditions for k in c.obs.rows if k.needs_solve]
+    for c, rows in solved:
         m = models[c.name]
         mine = np.array([lab == (c.name, rows.name) for lab in labels])
         # On the fit's own grid the model values are in the residuals, (C - data)/σ.

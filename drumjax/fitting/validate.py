@@ -22,6 +22,7 @@ import numpy as np
 from ..errors import ComputationError, InputError
 from .bands import InputErrors, predictive_sd
 from .config import condition_input_errors, fit_options, load_fit_problem, subproblem
+from .extrapolation import GROUPS, calibrate, model_coordinates, nested_sd
 from .kinds import KINDS
 from .objective import Condition, Problem
 from .report import fit_record
@@ -38,7 +39,13 @@ __all__ = [
 ]
 
 #: The files ``drumjax validate`` writes besides one figure per condition.
-VALIDATE_FILES = ("validation.json", "validation_metrics.csv", "validation_rows.csv", "report.md")
+VALIDATE_FILES = (
+    "validation.json",
+    "validation_metrics.csv",
+    "validation_rows.csv",
+    "extrapolation.json",
+    "report.md",
+)
 
 #: What a transferable calibration should reach on a left-out condition: δ(x) within 10 % at
 #: x/2L = 0.1-0.9, the fines centroid at mid-chord within 0.05 H_w, its peak C within 0.05.
@@ -134,9 +141,10 @@ def condition_prediction_rows(
     rows["tau_se"] = np.asarray([(tau_se or {}).get(k, 0.0) for k in rows["kind"]])
     rows["sd_param"] = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", Jp, cov, Jp), 0.0, None))
     rows["sd_inputs"] = np.sqrt(np.einsum("ij,j->i", (sigma[:, None] * Jin) ** 2, sd_in**2))
-    rows["sd_predictive"] = predictive_sd(
-        rows["sd_param"], rows["sd_inputs"], rows["tau"], rows["tau_se"], sigma
+    rows["sd_model"] = predictive_sd(
+        rows["sd_param"], rows["sd_inputs"], rows["tau"], rows["tau_se"]
     )
+    rows["sd_predictive"] = predictive_sd(rows["sd_model"], sigma=sigma)
     rows["z"] = (rows["predicted"] - rows["observed"]) / rows["sd_predictive"]
     return rows, Jp
 
@@ -184,11 +192,12 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
     return (float(max(0.0, mid - half)), float(min(1.0, mid + half)))
 
 
-def coverage(folds) -> dict:
+def coverage(folds, z_key: str = "z") -> dict:
     """Per kind, pooled over the folds' held-out rows: n, the fractions within ±1 and ±2
-    predictive sd, their Wilson 95 % intervals, the mean z (predicted − observed)/sd_pred, and
-    whether each nominal rate (68.3 %, 95.4 %) lies inside its interval."""
-    z = np.concatenate([np.asarray(f["rows"]["z"], float) for f in folds]) if folds else []
+    predictive sd, their Wilson 95 % intervals, the mean z (predicted − observed)/sd_pred (the
+    rows' column ``z_key``), and whether each nominal rate (68.3 %, 95.4 %) lies inside its
+    interval."""
+    z = np.concatenate([np.asarray(f["rows"][z_key], float) for f in folds]) if folds else []
     kinds = np.concatenate([np.asarray(f["rows"]["kind"], str) for f in folds]) if folds else []
     out = {}
     for k in KINDS:
@@ -207,12 +216,18 @@ def coverage(folds) -> dict:
     return out
 
 
+def concentration_metrics(metrics) -> dict:
+    """A fold's mid-chord peak and centroid metrics, from whichever kind of concentration it
+    fitted ({} for none)."""
+    return next((m for m in metrics.values() if "centroid_error" in m), {})
+
+
 def _targets(metrics):
     got = {}
     d = metrics.get("delta", {})
     if "delta_error_pct_max" in d:
         got["delta_error_pct"] = d["delta_error_pct_max"] <= TARGETS["delta_error_pct"]
-    c = metrics.get("concentration", {})
+    c = concentration_metrics(metrics)
     if "centroid_error" in c:
         got["centroid_error"] = abs(c["centroid_error"]) <= TARGETS["centroid_error"]
         got["peak_error"] = abs(c["peak_error"]) <= TARGETS["peak_error"]
@@ -349,6 +364,12 @@ def _left_out(config, left, progress, loaded=None):
     return {
         "left_out": left,
         "trained_on": others,
+        "groups": {
+            "point": model_coordinates(cond.base).tolist(),
+            "training": [
+                model_coordinates(c.base).tolist() for c in train.conditions if float(c.weight) > 0
+            ],
+        },
         "drum": {
             "rpm": float(flow.omega) * 60.0 / (2.0 * np.pi),
             "fill": float(geo.fill),
@@ -422,17 +443,54 @@ def run_validate(config, workers=None, progress=print, verbose=False) -> dict:
                 folds.append(f.result())
                 if progress:
                     progress(f"left out {n}: done")
+    extrapolation = extrapolate(folds)
     return {
         "config": str(config),
         "conditions": names,
         "targets": TARGETS,
         "folds": folds,
         "coverage": coverage(folds),
+        "coverage_extrapolating": coverage(folds, "z_extrapolating"),
+        "extrapolation": extrapolation,
         "workers": workers,
         "one_structure": shared,
         "wall_s": time.perf_counter() - t0,
         "fit": {k: cfg["fit"][k] for k in ("use", "surface_velocity", "error_model", "free")},
     }
+
+
+def _evidence(f) -> dict:
+    rows = f["rows"]
+    return {
+        "name": f["left_out"],
+        "point": np.asarray(f["groups"]["point"], float),
+        "training": np.asarray(f["groups"]["training"], float),
+        "kind": np.asarray(rows["kind"]).astype(str),
+        "residual": np.asarray(rows["predicted"], float) - np.asarray(rows["observed"], float),
+        "sigma": np.asarray(rows["sigma"], float),
+        "sd_model": np.asarray(rows["sd_model"], float),
+    }
+
+
+def extrapolate(folds) -> dict:
+    """Fit the extrapolation discrepancy (:mod:`~drumjax.fitting.extrapolation`) to all folds'
+    held-out rows, for predict; and give each fold's rows the band it widens to by a
+    calibration on the other folds alone (columns ``sd_extrapolation``,
+    ``sd_predictive_extrapolating``, ``z_extrapolating``), whose coverage is then measured on
+    rows no part of its band was fitted to. Returns the calibration's dict."""
+    evidence = [_evidence(f) for f in folds]
+    for f, ext in zip(folds, nested_sd(evidence), strict=True):
+        rows = f["rows"]
+        sd = predictive_sd(rows["sd_predictive"], ext)
+        err = np.asarray(rows["predicted"]) - np.asarray(rows["observed"])
+        rows["sd_extrapolation"] = ext.tolist()
+        rows["sd_predictive_extrapolating"] = sd.tolist()
+        rows["z_extrapolating"] = (err / sd).tolist()
+    cal = calibrate(evidence).to_dict()
+    cal["points"] = {
+        f["left_out"]: dict(zip(GROUPS, f["groups"]["point"], strict=True)) for f in folds
+    }
+    return cal
 
 
 def metrics_table(res):
@@ -450,12 +508,12 @@ def _unit(u):
     return "" if u == "1" else f" {u}"
 
 
-def _coverage_md(cov):
+def _coverage_md(cov, band="sd_pred"):
     """The report's coverage table, pooled over folds, and a line per kind and width where the
     nominal rate falls outside the binomial 95 % interval or |mean z| exceeds 0.3."""
     lines = [
         "",
-        "Coverage of the predictive band sd_pred, pooled over the folds (Wilson 95 % intervals; "
+        f"Coverage of the predictive band {band}, pooled over the folds (Wilson 95 % intervals; "
         "nominal 68.3 % within 1 sd, 95.4 % within 2 sd):",
         "",
         "| kind | n | within 1 sd | 95 % interval | within 2 sd | 95 % interval | mean z |",
@@ -483,6 +541,26 @@ def _coverage_md(cov):
             )
     lines += ["", "Where coverage fails:" if fails else "Coverage holds for every kind.", ""]
     return lines + fails
+
+
+def _extrapolation_md(res):
+    ext = res["extrapolation"]
+    amp = ", ".join(f"{k} {v:.3g}" for k, v in ext["amplitude"].items())
+    vs = ", ".join(f"{e['left_out']} {e['v']:.3g}" for e in ext["evidence"])
+    bound = ", at the end of the range tried" if ext["length_at_bound"] else ""
+    lines = [
+        "",
+        "## Widened for extrapolation",
+        "",
+        "Each left-out condition lies away from the ones its fold was fitted on, in the groups "
+        f"{', '.join(ext['groups'])}. A Gaussian process over these groups (length "
+        f"ℓ = {ext['length']:.3g}{bound}) gives each fold a variance v ({vs}) that widens the "
+        f"band's model part to sd_model √(1 + a² v); fitted to all folds, a = {amp}. "
+        "extrapolation.json holds this calibration for `drumjax predict --extrapolation`.",
+        "",
+        "The coverage below uses, for each fold, a and ℓ fitted to the other folds alone.",
+    ]
+    return lines + _coverage_md(res["coverage_extrapolating"], "widened for extrapolation")
 
 
 def _report_md(res):
@@ -513,7 +591,7 @@ def _report_md(res):
     ]
     for f in res["folds"]:
         d = f["metrics"].get("delta", {})
-        c = f["metrics"].get("concentration", {})
+        c = concentration_metrics(f["metrics"])
 
         def num(dct, k, fmt=".3g"):
             return format(dct[k], fmt) if k in dct else "–"
@@ -529,6 +607,7 @@ def _report_md(res):
             f"{num(c, 'centroid_predicted_sd_param', '.2g')} | {met or '–'} |"
         )
     lines += _coverage_md(res["coverage"])
+    lines += _extrapolation_md(res)
     lines += ["", "Training fits:", ""]
     for f in res["folds"]:
         v = f["fit"]["values"]
@@ -575,6 +654,7 @@ def write_validation(res, folder, figures=None) -> list[str]:
         ignore_index=True,
     )
     rows.to_csv(folder / "validation_rows.csv", index=False)
+    write_json(folder / "extrapolation.json", {"validation": res["config"], **res["extrapolation"]})
     (folder / "report.md").write_text(_report_md(res))
     written = [*VALIDATE_FILES, *fold_params_names(res["conditions"])]
     for f, stem in zip(res["folds"], figure_names(res["conditions"]), strict=True):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..tables import regularised_concentration
 from .blocks import BLOCK, CHUNK, map_blocks
 
 __all__ = [
@@ -283,11 +284,10 @@ def concentration_from_occupancy(
         c = np.where(den > 0, num / den, np.nan)
         if visits_small is None or visits_large is None:
             return c, None
-        vs, vl = np.asarray(visits_small, float), np.asarray(visits_large, float)
-        per_s = np.sum(occ_small) / max(np.sum(vs), 1.0)
-        per_l = np.sum(occ_large) / max(np.sum(vl), 1.0)
-        num_r = fines_fraction * (occ_small + 0.5 * per_s)
-        c_r = num_r / (num_r + (1.0 - fines_fraction) * (occ_large + 0.5 * per_l))
-        err = c_r * (1 - c_r) * np.sqrt(1.0 / (vs + 0.5) + 1.0 / (vl + 0.5))
+        odds = fines_fraction / (1.0 - fines_fraction)
+        c_r, n_s, n_l = regularised_concentration(
+            occ_small, occ_large, odds, visits_small, visits_large
+        )
+        err = c_r * (1 - c_r) * np.sqrt(1.0 / n_s + 1.0 / n_l)
         err = np.where(den > 0, err, np.nan)
     return c, err

@@ -16,13 +16,14 @@ from .base import (
     register_kind,
 )
 from .concentration import Concentration
+from .concentration_logit import ConcentrationLogit
 from .layer_depth import LayerDepth
 from .surface import SurfaceVelocity
 from .velocity import Velocity
 
 #: The built-in kinds, in the residuals' and τ's order (kept: params.json and fitted τ
 #: vectors are read by it).
-BUILTIN = (Velocity, SurfaceVelocity, LayerDepth, Concentration)
+BUILTIN = (Velocity, SurfaceVelocity, LayerDepth, Concentration, ConcentrationLogit)
 for _kind in BUILTIN:
     register_kind(_kind)
 
@@ -31,6 +32,7 @@ __all__ = [
     "KINDS",
     "CellBins",
     "Concentration",
+    "ConcentrationLogit",
     "DepthBins",
     "KindRegistry",
     "LayerDepth",
