@@ -1,4 +1,5 @@
-"""Command line: ``drumjax predict|analyse|locate|fit|validate|sensitivity ... --out DIR``.
+"""Command line: ``drumjax predict|analyse|locate|fit|validate|bootstrap|sensitivity ... --out
+DIR``.
 
 Every verb follows one contract. An existing non-empty ``--out`` is refused unless ``--force``,
 and then only the files drumjax wrote there are replaced. Results appear only when the run
@@ -275,6 +276,31 @@ def _validate(args, say) -> int:
     return 0
 
 
+def _bootstrap(args, say) -> int:
+    from .fitting.bootstrap import BOOTSTRAP_FILES, run_bootstrap, write_bootstrap
+
+    with _folder(args, "bootstrap", BOOTSTRAP_FILES) as folder:
+        res = run_bootstrap(
+            args.config,
+            args.replicates,
+            args.workers,
+            args.seed,
+            progress=say,
+            verbose=not args.quiet,
+        )
+        say("writing the tables and the report ...")
+        written = write_bootstrap(res, folder.staging)
+    print(f"wrote {args.out}/: {', '.join(written)}")
+    for name, st in res["summary"]["parameters"].items():
+        print(
+            f"  {name}: {st['value']:.5g} ± {st['stderr']:.3g} (delta method), bootstrap sd "
+            f"{st['bootstrap_sd']:.3g} ({st['sd_over_stderr']:.2f} x)"
+        )
+    if res["failed"]:
+        print(f"  {len(res['failed'])} of {res['replicates']} replicates failed; see report.md")
+    return 0
+
+
 def _sensitivity(args, say) -> int:
     from .sensitivity import SENSITIVITY_FILES, run_sensitivity, write_sensitivity
 
@@ -463,6 +489,25 @@ def build_parser() -> argparse.ArgumentParser:
         "cores, since XLA already uses every core for one fit)",
     )
     p.set_defaults(func=_validate)
+    p = sub.add_parser(
+        "bootstrap",
+        help="whole-fit bootstrap: resample each run's tracers, re-analyse, refit, compare the "
+        "spread with the fit's errors",
+    )
+    p.add_argument(
+        "config",
+        help="TOML fit config whose [[fit.condition]] tables name their analyse_config",
+    )
+    _common(p)
+    p.add_argument("--replicates", type=_int_at_least(2), default=20, help="resamples (default 20)")
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of the resampling")
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        help="replicates run at once, in separate processes (default 1: one after another, "
+        "sharing one compiled fit)",
+    )
+    p.set_defaults(func=_bootstrap)
     p = sub.add_parser("sensitivity", help="elasticities of the outputs and a C_f0 x rpm sweep")
     p.add_argument("config", help="TOML config of the drum condition (predict sections)")
     _common(p)

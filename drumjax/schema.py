@@ -521,6 +521,11 @@ CONDITION_SCHEMA = {
         doc="a `drumjax analyse` output folder, instead of profiles_dir: its tables, and the "
         "measured rpm, sense, fill and repose angle (unless given here)",
     ),
+    "analyse_config": Key(
+        "string",
+        doc="the `drumjax analyse` TOML that made this condition's tables (relative to this "
+        "config): `drumjax bootstrap` resamples its tracers and re-analyses it",
+    ),
     "rpm": Key("number", low=0.0, doc="overrides [drum] rpm"),
     "radius_m": Key("number", low=0.0, doc="overrides [drum] radius R (m): another drum"),
     "sense": Key("string", choices=("ccw", "cw"), doc="overrides [drum] sense"),

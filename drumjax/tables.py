@@ -39,12 +39,17 @@ class Column:
 @dataclass(frozen=True)
 class Table:
     """One table: its key, its file name, its columns in the order written, and which of them
-    the fit requires (the others are optional there: errors, counts, bin edges)."""
+    the fit requires (the others are optional there: errors, counts, bin edges). A profile
+    table also names its ``row_key`` (the columns that name a row whatever the data: the
+    config's stations and bins) and its ``value`` and ``error`` columns."""
 
     key: str
     file: str
     columns: tuple[Column, ...]
     required: tuple[str, ...] = ()
+    row_key: tuple[str, ...] = ()
+    value: str | None = None
+    error: str | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -96,6 +101,9 @@ VELOCITY_PROFILES = Table(
         *_c("visits, count, units", "1", "visits, locations and bootstrap units in the bin"),
     ),
     required=("x_m", "y_m", "u_m_s"),
+    row_key=("x_over_2L", "y_m", "species"),
+    value="u_m_s",
+    error="u_err_m_s",
 )
 
 SURFACE_VELOCITY = Table(
@@ -112,6 +120,9 @@ SURFACE_VELOCITY = Table(
         *_c("visits", "1", "independent visits"),
     ),
     required=("x_m", "us_m_s"),
+    row_key=("x_over_2L",),
+    value="us_m_s",
+    error="us_err_m_s",
 )
 
 LAYER_DEPTHS = Table(
@@ -128,6 +139,9 @@ LAYER_DEPTHS = Table(
         *_c("bed_depth_m", "m", "H_w(x) of the measured geometry"),
     ),
     required=("x_m", "delta_m"),
+    row_key=("x_over_2L",),
+    value="delta_m",
+    error="delta_err_m",
 )
 
 CONCENTRATION_PROFILES = Table(
@@ -142,6 +156,9 @@ CONCENTRATION_PROFILES = Table(
         *_c("concentration, concentration_err", "1", "fines concentration C_f and its error"),
     ),
     required=("x_over_2L", "y_over_Hw", "concentration"),
+    row_key=("x_over_2L", "y_over_Hw"),
+    value="concentration",
+    error="concentration_err",
 )
 
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Resampler", "resampling_units", "replicate_spread"]
+__all__ = ["Resampler", "resampling_units", "replicate_spread", "resample_records"]
 
 
 def resampling_units(t, tracer, block_s: float) -> np.ndarray:
@@ -108,3 +108,23 @@ def replicate_spread(reps, axis=0, min_finite=0.8):
         dev = np.where(fin, reps - np.expand_dims(mean, axis), 0.0)
         sd = np.sqrt((dev**2).sum(axis=axis) / (n - 1))
     return np.where(n >= max(2, min_finite * reps.shape[axis]), sd, np.nan)
+
+
+def resample_records(tr, block_s: float, seed) -> object:
+    """A bootstrap copy of a record (:class:`~drumjax.pept.trajectories.Trajectories`, sorted
+    by tracer and time): as many units (each tracer's record, cut into blocks of ``block_s`` s;
+    inf: whole records) drawn with replacement as it has, each drawn copy a tracer of its own,
+    for a whole re-analysis (the frame, the tables, their errors) of resampled data. ``seed``
+    is anything :func:`numpy.random.default_rng` takes."""
+    from .trajectories import Trajectories
+
+    unit = resampling_units(tr.t, tr.tracer, block_s)
+    n = int(unit.max()) + 1 if unit.size else 0
+    if n == 0:
+        return tr
+    starts = np.flatnonzero(np.r_[True, unit[1:] != unit[:-1]])
+    lengths = np.diff(np.r_[starts, unit.size])
+    drawn = np.random.default_rng(seed).integers(0, n, n)
+    idx = np.concatenate([np.arange(starts[u], starts[u] + lengths[u]) for u in drawn])
+    tracer = np.repeat(np.arange(n), lengths[drawn])
+    return Trajectories(tr.t[idx], tr.pos[idx], tracer, tr.diameter[idx], tr.error[idx], tr.sources)
