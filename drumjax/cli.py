@@ -294,7 +294,8 @@ def _bootstrap(args, say) -> int:
     for name, st in res["summary"]["parameters"].items():
         print(
             f"  {name}: {st['value']:.5g} ± {st['stderr']:.3g} (delta method), bootstrap sd "
-            f"{st['bootstrap_sd']:.3g} ({st['sd_over_stderr']:.2f} x)"
+            f"{st['bootstrap_sd']:.3g}"
+            + (f" ({st['sd_over_stderr']:.2f} x)" if st["sd_over_stderr"] is not None else "")
         )
     if res["failed"]:
         print(f"  {len(res['failed'])} of {res['replicates']} replicates failed; see report.md")

@@ -649,6 +649,22 @@ def test_dataframe_api_without_toml(bed_tracers):
         dj.pept.analyse(df, drum={}, species={"small_ids": [1], "fines_fraction": 0.2})
 
 
+def test_an_analysis_of_data_in_memory_is_written_with_its_provenance(bed_tracers, tmp_path):
+    import json
+
+    from drumjax.pept.outputs import write_outputs
+    from drumjax.pept.pipeline import config_from_dict
+
+    cfg = config_from_dict({"radius_m": 0.12, "rpm": 9.6}, None, {"species": "large"})
+    res = dj.pept.analyse(bed_tracers, cfg)
+    written = write_outputs(res, cfg, tmp_path)
+    assert "summary.json" in written and "velocity_profiles.csv" in written
+    prov = json.loads((tmp_path / "summary.json").read_text())["provenance"]
+    # No file to hash: the record says the data came in memory, and names no input file.
+    assert prov["data_in_memory"] is True
+    assert not any(k.startswith("data[") for k in prov["input_sha256"])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("run", ["dem_7p4rpm", "dem_f18_10rpm"])
 def test_other_dem_runs_bed_geometry_against_snapshot_truth(tmp_path, run):

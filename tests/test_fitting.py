@@ -425,6 +425,8 @@ def test_progress_lines_do_not_change_the_compiled_step(prob, capsys):
     assert TRACES["lm"] == before
     err = capsys.readouterr().err
     assert "step    0" in err and "chi2" in err
+    # It says the step it reuses is compiled, not that a compile of minutes is coming.
+    assert "compiled already in this process" in err and "compiles its" not in err
     np.testing.assert_allclose(loud.theta, quiet.theta, rtol=0, atol=1e-12)
     J = np.asarray(prob.jacobian(quiet.theta))
     np.testing.assert_allclose(quiet.jacobian[: J.shape[0]], J, rtol=1e-9, atol=1e-12)

@@ -83,6 +83,44 @@ def test_a_replicates_table_is_laid_on_the_full_rows():
         align_table(full, rep, VELOCITY_PROFILES)
 
 
+def test_the_summary_of_a_discrepancy_at_its_bound_has_no_ratio():
+    from types import SimpleNamespace
+
+    from drumjax.fitting.bootstrap import _report_md, summarise
+
+    full = SimpleNamespace(
+        names=["a"],
+        values={"a": 1.0},
+        stderr={"a": 0.1},
+        tau={"velocity": 0.02, "concentration": 0.0},
+        tau_stderr={"velocity": 0.004, "concentration": 0.0},
+    )
+    reps = [
+        {"ok": True, "values": {"a": a}, "tau": {"velocity": t, "concentration": c}}
+        for a, t, c in ((0.9, 0.018, 0.0), (1.1, 0.022, 0.01), (1.0, 0.02, 0.0))
+    ]
+    reps.append({"ok": False, "error": "no"})
+    s = summarise(full, reps)
+    a = s["parameters"]["a"]
+    assert a["bootstrap_sd"] == pytest.approx(0.1) and a["sd_over_stderr"] == pytest.approx(1.0)
+    assert a["percentiles"]["p50"] == pytest.approx(1.0)
+    assert s["discrepancy"]["velocity"]["sd_over_stderr"] == pytest.approx(0.5)
+    # τ held at its bound has se 0: no ratio, which JSON holds as null, never NaN.
+    assert s["discrepancy"]["concentration"]["sd_over_stderr"] is None
+    res = {
+        "config": "job.toml",
+        "replicates": 4,
+        "seed": 0,
+        "refitted": 3,
+        "resampled": [{"tracers": 40, "analysis": "a.toml", "unit": "record"}],
+        "summary": s,
+        "failed": [{"replicate": 3, "error": "no"}],
+        "not_converged": [],
+    }
+    text = _report_md(res)
+    assert "τ concentration" in text and "se 0: at its bound" in text and "- 3: no" in text
+
+
 def _two_run_job(tmp_path, replicates_in_analysis=20):
     """The main job's 14.87 and 7.4 rpm runs, fitted to u_s and δ, their analyses with fewer
     bootstrap replicates of their own (the errors, not the tables' values, change)."""

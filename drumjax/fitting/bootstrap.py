@@ -180,7 +180,7 @@ def _one(runs: _Runs, b: int, seed: int, theta0, verbose: bool) -> dict:
             problem,
             np.asarray(theta0),
             progress=verbose,
-            label=f"replicate {b}",
+            label=f"replicate {b + 1}",
             **fit_options(runs.cfg),
         )
     except (FitError, ComputationError, InputError) as exc:
@@ -223,12 +223,14 @@ def summarise(full, reps: list[dict]) -> dict:
     def stats(vals, value, se):
         v = np.asarray(vals, float)
         sd = float(np.std(v, ddof=1)) if v.size > 1 else math.nan
+        # A discrepancy held at its bound has no delta-method error: the ratio is undefined.
+        ratio = sd / float(se) if se and np.isfinite(sd) else None
         return {
             "value": float(value),
             "stderr": float(se),
             "bootstrap_mean": float(np.mean(v)) if v.size else math.nan,
             "bootstrap_sd": sd,
-            "sd_over_stderr": sd / float(se) if se and np.isfinite(sd) else math.nan,
+            "sd_over_stderr": ratio,
             "percentiles": dict(
                 zip(
                     [f"p{p:g}" for p in PERCENTILES],
@@ -356,6 +358,10 @@ def _report(progress, r, n):
     )
 
 
+def _ratio(r) -> str:
+    return "— (se 0: at its bound)" if r is None else f"{r:.2f}"
+
+
 def _report_md(res) -> str:
     s = res["summary"]
     b = res["refitted"]
@@ -382,7 +388,7 @@ def _report_md(res) -> str:
             label = name if part == "parameters" else f"τ {name}"
             lines.append(
                 f"| {label} | {st['value']:.5g} | {st['stderr']:.3g} | "
-                f"{st['bootstrap_sd']:.3g} | {st['sd_over_stderr']:.2f} | "
+                f"{st['bootstrap_sd']:.3g} | {_ratio(st['sd_over_stderr'])} | "
                 f"{p['p16']:.5g}–{p['p84']:.5g} | {p['p2.5']:.5g}–{p['p97.5']:.5g} |"
             )
     if res["failed"]:

@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -122,6 +123,23 @@ def _finite_jacobian(J, names, why):
     return J
 
 
+_STRUCTURES: set = set()
+
+
+def _seen_structure(how, args) -> bool:
+    """Whether a fit of this structure (``how`` and the pytree and leaf shapes of ``args``) ran
+    before in this process, so its compiled step is reused; records it."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    try:
+        key = (how, tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
+        hash(key)
+    except TypeError:
+        return False
+    seen = key in _STRUCTURES
+    _STRUCTURES.add(key)
+    return seen
+
+
 def fit(
     problem: Problem,
     theta0=None,
@@ -155,12 +173,18 @@ def fit(
     tau = np.zeros(len(KINDS)) if tau is None else np.asarray(tau, float)
     args = em.prepare(FitArgs.of(problem, fixed, tau))
     fixed = args.fixed
+    compiled = _seen_structure((opt.name, em.name, max_steps), args)
     say(
         progress,
         label,
         f"{n_fitted} observations, {len(names)} parameters, {opt.name}, error model "
-        f"{em.name}; the first fit of a problem structure compiles its optimiser step "
-        "(0.5-1.5 min on 2 cores; a later run loads it from the compilation cache) ...",
+        f"{em.name}; "
+        + (
+            "its optimiser step is compiled already in this process ..."
+            if compiled
+            else "the first fit of a problem structure compiles its optimiser step "
+            "(0.5-1.5 min on 2 cores; a later run loads it from the compilation cache) ..."
+        ),
     )
     t0 = time.perf_counter()
     kinds = problem.kinds()

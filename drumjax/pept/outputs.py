@@ -10,7 +10,7 @@ import pandas as pd
 
 from ..tables import ANALYSIS_TABLES, MSD, PROFILE_TABLES
 from .dispersion import fit_dz, species_msd
-from .pipeline import AnalysisResult
+from .pipeline import IN_MEMORY, AnalysisResult
 
 __all__ = ["PROFILE_FILES", "OTHER_FILES", "FIGURE_STEMS", "OUTPUT_FILES", "write_outputs"]
 
@@ -100,11 +100,12 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
     written += [MSD.file, "axial_occupancy.csv"]
     summary = _nan_to_none(dict(result.summary))
     summary["config"] = {k: v for k, v in cfg.items() if k != "source"}
-    files = {
-        f"data[{i}]": f
-        for i, f in enumerate(f for run in cfg.get("runs", []) for f in run["files"])
-    }
+    given = [f for run in cfg.get("runs", []) for f in run["files"]]
+    # Data handed over in memory have no file to hash: the record says so instead.
+    files = {f"data[{i}]": f for i, f in enumerate(given) if f != IN_MEMORY}
     summary["provenance"] = provenance(cfg.get("source"), files)
+    if IN_MEMORY in given:
+        summary["provenance"]["data_in_memory"] = True
     write_json(tmp / "summary.json", summary)
     written.append("summary.json")
     R = result.frame.radius

@@ -86,7 +86,12 @@ __all__ = [
     "concentration_table",
     "dispersion_table",
     "turnover_summary",
+    "IN_MEMORY",
 ]
+
+#: The [data] files entry of a config whose data are handed over in memory (a DataFrame or
+#: Trajectories): written outputs record it as data_in_memory, with no file to hash.
+IN_MEMORY = "<DataFrame>"
 
 
 def load_analysis_config(path) -> dict:
@@ -134,7 +139,7 @@ def config_from_dict(
     if analysis:
         raw["analysis"] = dict(analysis)
     if "run" not in raw["data"]:
-        raw["data"].setdefault("files", ["<DataFrame>"])
+        raw["data"].setdefault("files", [IN_MEMORY])
     return validate_analysis(raw, "<config>")
 
 
@@ -147,7 +152,7 @@ def _frame_to_trajectories(df, cfg) -> Trajectories:
         if d[v]:
             cols[k] = d[v]
     t, pos, ids, diam, err = _validate_frame(
-        df, "<DataFrame>", cols, TIME_UNITS[d["time_unit"]], LENGTH_UNITS[d["length_unit"]], 0
+        df, IN_MEMORY, cols, TIME_UNITS[d["time_unit"]], LENGTH_UNITS[d["length_unit"]], 0
     )
     order = np.lexsort((t, ids))
     return Trajectories(t[order], pos[order], ids[order], diam[order], err[order])
