@@ -18,8 +18,10 @@ diffusion across streamlines (Eq. 8's D), drop-outs, and heavy-tailed location n
 analysed as `drumjax analyse` would (frame, rpm, fill and ξ measured, bootstrap errors), and
 the fit is `drumjax validate`'s leave-one-out over the three: fitted to velocity, u_s and δ
 with the μ(I) law, a discrepancy per kind by maximum likelihood and priors on μ_s and μ_2 that
-are not the truth (0.40 ± 0.05, 0.75 ± 0.10), and the main job's input errors (rpm 0.05,
-fill 0.002, ξ 0.2°).
+are not the truth (0.40 ± 0.05, 0.75 ± 0.10), and as input errors the analysis' own RMS
+errors of rpm, fill and ξ on other seeds (:data:`INPUT_SD`). The tracers carry no diameter
+(the analysis infers it from the wall gap) and 200 tracers are followed for 20 s per
+condition, 2-4 revolutions.
 
 Coverage is pooled over seeds and folds per kind. Rows of one fold share its fit's errors, so
 the pooled binomial interval is too narrow; the interval given is over seeds (each seed's
@@ -57,9 +59,9 @@ fill = 0.26
 rpm = 9.6
 repose_angle_deg = 27.0
 sense = "ccw"
-rpm_sd = 0.05
-fill_sd = 0.002
-repose_angle_sd_deg = 0.2
+rpm_sd = {rpm_sd}
+fill_sd = {fill_sd}
+repose_angle_sd_deg = {xi_sd}
 
 [material]
 d_small_m = 1.5e-3
@@ -75,7 +77,7 @@ Lambda = 0.8
 
 [fit]
 use = ["velocity", "surface", "delta"]
-error_model = "discrepancy"
+error_model = "{error_model}"
 lambda_knots = [0.1, 0.3, 0.5, 0.7, 0.9]
 share_lambda = true
 surface_velocity = "mu_i"
@@ -151,7 +153,7 @@ def analysis_config(rpm: float, replicates: int):
     return config_from_dict(
         {"radius_m": 0.12, "rpm": rpm, "axis": "y", "vertical": "z"},
         None,
-        {"species": "large", "tracer_diameter_m": 3.0e-3},
+        {"species": "large"},
         {
             "profile_positions": [0.2, 0.35, 0.5, 0.65, 0.8],
             "profile_dy_m": 0.003,
@@ -162,7 +164,24 @@ def analysis_config(rpm: float, replicates: int):
     )
 
 
-def one_seed(seed: int, folder: Path, n_tracers=200, duration_s=20.0, replicates=40, say=None):
+#: The input errors the fit is given (rpm, fill, ξ in degrees): the analysis' RMS errors of the
+#: measured rpm, fill and ξ against the truth on seeds 100-104 of these simulations (not the
+#: seeds scored), which a lab would take from such a calibration of its analysis. The main
+#: job's, (0.05, 0.002, 0.2), come from noise-free DEM and understate the rpm and fill errors
+#: of noisy records by 7 and 6 times.
+INPUT_SD = (0.35, 0.0124, 0.034)
+
+
+def one_seed(
+    seed: int,
+    folder: Path,
+    n_tracers=200,
+    duration_s=20.0,
+    replicates=40,
+    error_model="discrepancy",
+    input_sd=INPUT_SD,
+    say=None,
+):
     """Simulate, analyse and cross-validate one seed's three conditions; returns its folds'
     held-out rows (kind, z, sd parts) and the wall times."""
     from drumjax.fitting.validate import run_validate
@@ -170,12 +189,23 @@ def one_seed(seed: int, folder: Path, n_tracers=200, duration_s=20.0, replicates
     from drumjax.pept.pipeline import analyse
 
     t0 = time.perf_counter()
-    text = FIT_TOML
+    text = FIT_TOML.format(
+        error_model=error_model, rpm_sd=input_sd[0], fill_sd=input_sd[1], xi_sd=input_sd[2]
+    )
+    measured = []
     for k, (name, rpm, xi) in enumerate(CONDITIONS):
         model = truth_model(rpm, xi)
         tr = simulate(model, 1000 * seed + k, n_tracers, duration_s)
         cfg = analysis_config(rpm, replicates)
         res = analyse(tr, cfg)
+        sm = res.summary
+        measured.append(
+            {
+                "rpm_error": sm["rpm_measured"] - rpm,
+                "fill_error": sm["fill"] - float(model.geometry.fill),
+                "repose_angle_error_deg": sm["repose_angle_deg"] - xi,
+            }
+        )
         out = folder / name
         out.mkdir(parents=True, exist_ok=True)
         write_outputs(res, cfg, out)
@@ -206,6 +236,7 @@ def one_seed(seed: int, folder: Path, n_tracers=200, duration_s=20.0, replicates
         "seed": seed,
         "rows": rows,
         "tau": [f["fit"]["tau"] for f in val["folds"]],
+        "measured_input_errors": measured,
         "converged": [f["fit"]["converged"] for f in val["folds"]],
         "analyse_s": t1 - t0,
         "validate_s": time.perf_counter() - t1,
@@ -244,6 +275,8 @@ def summarise(seeds: list[dict], z_key: str = "z") -> dict:
 
 def run(n_seeds=20, first_seed=0, say=print, **kw) -> dict:
     """The coverage of ``n_seeds`` seeds (see the module docstring)."""
+    import jax
+
     t0 = time.perf_counter()
     seeds = []
     with tempfile.TemporaryDirectory(prefix="drumjax_coverage_") as tmp:
@@ -251,6 +284,9 @@ def run(n_seeds=20, first_seed=0, say=print, **kw) -> dict:
             if say:
                 say(f"seed {s}: simulating, analysing and cross-validating 3 conditions ...")
             seeds.append(one_seed(s, Path(tmp) / f"seed{s}", say=say, **kw))
+            # Each seed's tables have their own shapes, so its fits compile their own
+            # programs: dropped, or a process of many seeds runs out of mapped memory.
+            jax.clear_caches()
     return {
         "truth": {
             "conditions": [{"name": n, "rpm": r, "repose_angle_deg": x} for n, r, x in CONDITIONS],
@@ -283,6 +319,12 @@ def run(n_seeds=20, first_seed=0, say=print, **kw) -> dict:
         },
         "fold_tau": [s["tau"] for s in seeds],
         "not_converged": sum(not c for s in seeds for c in s["converged"]),
+        "analysis_input_errors_rms": {
+            k: float(
+                np.sqrt(np.mean([m[k] ** 2 for s in seeds for m in s["measured_input_errors"]]))
+            )
+            for k in ("rpm_error", "fill_error", "repose_angle_error_deg")
+        },
         "wall_s": time.perf_counter() - t0,
         "per_seed_s": [s["analyse_s"] + s["validate_s"] for s in seeds],
     }
@@ -293,11 +335,26 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--json", default=str(ROOT / "benchmarks/results/synthetic_coverage.json"))
+    ap.add_argument("--error-model", default="discrepancy", help="[fit] error_model")
+    ap.add_argument(
+        "--input-sd",
+        type=float,
+        nargs=3,
+        default=INPUT_SD,
+        metavar=("RPM", "FILL", "XI_DEG"),
+        help="the input errors the fit is given (default the main job's)",
+    )
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from _emit import emit
 
-    res = run(args.seeds, args.first_seed, say=lambda m: print(m, file=sys.stderr, flush=True))
+    res = run(
+        args.seeds,
+        args.first_seed,
+        say=lambda m: print(m, file=sys.stderr, flush=True),
+        error_model=args.error_model,
+        input_sd=tuple(args.input_sd),
+    )
     emit(res, args.json)
     return 0
 

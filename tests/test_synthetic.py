@@ -40,6 +40,21 @@ def test_active_layer_tracers_move_downhill(model):
     assert (x[-1, 0] - x[0, 0]) / (t[-1] - t[0]) == pytest.approx(u_s, rel=0.05)
 
 
+def test_simulations_of_other_drums_share_one_compiled_program(model):
+    import equinox as eqx
+
+    p = synth.uniform_bed_points(model, 4)
+    synth.simulate_bed(model, p[:, 0], p[:, 1], 0.05, 1e-3, percolate=False)
+    before = synth.TRACES["simulate_bed"]
+    faster = eqx.tree_at(lambda m: m.flow.omega, model, 2.0 * model.flow.omega)
+    t, x, _, _ = synth.simulate_bed(faster, p[:, 0], p[:, 1], 0.05, 1e-3, percolate=False, seed=3)
+    assert synth.TRACES["simulate_bed"] == before
+    assert x.shape == (50, 4) and np.all(np.isfinite(x))
+    # Another structure (percolation on) is its own program.
+    synth.simulate_bed(model, p[:, 0], p[:, 1], 0.05, 1e-3)
+    assert synth.TRACES["simulate_bed"] == before + 1
+
+
 def test_pept_effects(model):
     p = synth.uniform_bed_points(model, 5)
     t, x, y, z = synth.simulate_bed(model, p[:, 0], p[:, 1], 2.0, 1e-3, save_every=1)

@@ -769,3 +769,50 @@ def test_fold_workers_use_the_parents_compilation_cache(tmp_path):
         initargs=(None, min_s),
     ) as pool:
         assert pool.submit(cache_in_use).result() is None
+
+
+# --- end to end from simulated tracers, no inverse crime ---------------------------------------
+
+
+@pytest.fixture(scope="module")
+def synthetic_coverage():
+    """scripts/synthetic_coverage.py over 20 seeds (about 14 min on 2 cores): tracers of a
+    truth richer than the fitted model (creeping bed, skewed u_s, heavy-tailed noise), each
+    seed's three conditions analysed and cross-validated."""
+    import importlib.util
+
+    from helpers import ROOT
+
+    spec = importlib.util.spec_from_file_location(
+        "synthetic_coverage", ROOT / "scripts" / "synthetic_coverage.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.run(20, say=None)
+
+
+@pytest.mark.slow
+def test_simulated_tracers_run_through_analyse_fit_and_validate(synthetic_coverage):
+    res = synthetic_coverage
+    assert res["not_converged"] == 0
+    for kind in ("velocity", "surface", "delta"):
+        c = res["coverage"][kind]
+        assert c["seeds"] == 20 and c["n"] >= 20 * 3 * 3, kind
+        # Loose: the band is of the right size to within a factor; the nominal test is below.
+        assert 0.5 < c["within_1sd"] < 0.95 and c["within_2sd"] > 0.85, (kind, c)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="not met (docs/fitting.md, 'End to end from simulated tracers'): one independent "
+    "Gaussian discrepancy per kind does not describe the creeping bed's misfit (velocity "
+    "over-covers at 1 sd and under-covers at 2 sd, mean z +0.44); the stated input errors do "
+    "not match the analysis' own on noisy records",
+)
+def test_bands_cover_at_their_nominal_rates_on_simulated_tracers(synthetic_coverage):
+    """Over 20 seeds, per kind: the nominal 68.3 % and 95.4 % inside the seeds' 95 %
+    interval of the fraction within 1 and 2 predictive sd, and |mean z| <= 0.3."""
+    for kind, c in synthetic_coverage["coverage"].items():
+        assert c["within_1sd_covers"] and c["within_2sd_covers"], (kind, c)
+        assert abs(c["mean_z"]) <= 0.3, (kind, c)

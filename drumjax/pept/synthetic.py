@@ -12,6 +12,9 @@ PEPT effects are added: Gaussian location noise, a sampling interval, and drop-o
 
 from __future__ import annotations
 
+from collections import Counter
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -61,10 +64,37 @@ def simulate_bed(
     ``percolate`` adds the Savage-Lun drift (small tracers); ``diffuse`` the shear diffusion.
     The axial walk uses ``axial_diffusivity``: None for the local D_y, or a number (m²/s).
     """
-    flow, geo = model.flow, model.geometry
-    L = geo.half_chord
     n_steps = int(round(duration / dt))
     n_save = n_steps // save_every
+    x0 = jnp.asarray(x0, float)
+    y0 = jnp.asarray(y0, float)
+    dz = jnp.asarray(0.0 if axial_diffusivity is None else axial_diffusivity, float)
+    xs, ys, zs = _paths(
+        model,
+        x0,
+        y0,
+        jax.random.PRNGKey(seed),
+        jnp.asarray(dt, float),
+        dz,
+        (n_save, save_every, bool(percolate), bool(diffuse), axial_diffusivity is None),
+    )
+    t = dt * save_every * np.arange(1, n_save + 1)
+    return t, np.asarray(xs).T, np.asarray(ys).T, np.asarray(zs).T
+
+
+#: Traces of the compiled simulation, by name (a test counts them).
+TRACES: Counter = Counter()
+
+
+@eqx.filter_jit
+def _paths(model, x0, y0, key, dt, axial_diffusivity, how):
+    # The model, the starts and the step are arguments, so that every simulation of one
+    # structure and size shares one compiled program (a process simulating many drums would
+    # otherwise compile, and keep, one per call).
+    TRACES["simulate_bed"] += 1
+    n_save, save_every, percolate, diffuse, local_axial = how
+    flow, geo = model.flow, model.geometry
+    L = geo.half_chord
 
     def D(x, y):
         return model.diffusivity(x, y) if diffuse else jnp.zeros_like(y)
@@ -96,7 +126,7 @@ def simulate_bed(
         dl = flow.delta(x_new)
         y_new = jnp.where((y_adv < dl) & (y_new > dl), 2.0 * dl - y_new, y_new)
         x_new, y_new = reflect(x_new, y_new)
-        dz_coef = d if axial_diffusivity is None else axial_diffusivity
+        dz_coef = d if local_axial else axial_diffusivity
         z_new = z + jnp.sqrt(2.0 * dz_coef * dt) * jax.random.normal(k2)
         return (x_new, y_new, z_new), None
 
@@ -105,20 +135,12 @@ def simulate_bed(
         state, _ = jax.lax.scan(one_step, state, keys)
         return state, state
 
-    @jax.jit
-    def run(x0, y0, key):
-        def single(x, y, k):
-            _, path = jax.lax.scan(block, (x, y, jnp.zeros_like(x)), jax.random.split(k, n_save))
-            return path
+    def single(x, y, k):
+        _, path = jax.lax.scan(block, (x, y, jnp.zeros_like(x)), jax.random.split(k, n_save))
+        return path
 
-        keys = jax.random.split(key, x0.shape[0])
-        return jax.vmap(single)(x0, y0, keys)
-
-    x0 = jnp.asarray(x0, float)
-    y0 = jnp.asarray(y0, float)
-    xs, ys, zs = run(x0, y0, jax.random.PRNGKey(seed))
-    t = dt * save_every * np.arange(1, n_save + 1)
-    return t, np.asarray(xs).T, np.asarray(ys).T, np.asarray(zs).T
+    keys = jax.random.split(key, x0.shape[0])
+    return jax.vmap(single)(x0, y0, keys)
 
 
 def to_lab(
