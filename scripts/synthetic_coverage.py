@@ -81,6 +81,7 @@ error_model = "{error_model}"
 lambda_knots = [0.1, 0.3, 0.5, 0.7, 0.9]
 share_lambda = true
 surface_velocity = "mu_i"
+{free}
 
 [fit.priors]
 friction_static = [0.40, 0.05]
@@ -180,6 +181,7 @@ def one_seed(
     replicates=40,
     error_model="discrepancy",
     input_sd=INPUT_SD,
+    fit_creep=False,
     say=None,
 ):
     """Simulate, analyse and cross-validate one seed's three conditions; returns its folds'
@@ -190,7 +192,11 @@ def one_seed(
 
     t0 = time.perf_counter()
     text = FIT_TOML.format(
-        error_model=error_model, rpm_sd=input_sd[0], fill_sd=input_sd[1], xi_sd=input_sd[2]
+        error_model=error_model,
+        rpm_sd=input_sd[0],
+        fill_sd=input_sd[1],
+        xi_sd=input_sd[2],
+        free='free = ["Lambda", "u_s", "creep"]' if fit_creep else "",
     )
     measured = []
     for k, (name, rpm, xi) in enumerate(CONDITIONS):
@@ -344,6 +350,9 @@ def main(argv=None) -> int:
         metavar=("RPM", "FILL", "XI_DEG"),
         help="the input errors the fit is given (default the main job's)",
     )
+    ap.add_argument(
+        "--fit-creep", action="store_true", help="fit a shared creep (slip and depth) too"
+    )
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from _emit import emit
@@ -354,6 +363,7 @@ def main(argv=None) -> int:
         say=lambda m: print(m, file=sys.stderr, flush=True),
         error_model=args.error_model,
         input_sd=tuple(args.input_sd),
+        fit_creep=args.fit_creep,
     )
     emit(res, args.json)
     return 0

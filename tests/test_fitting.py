@@ -11,6 +11,7 @@ import pytest
 from helpers import paper_model
 
 import drumjax as dj
+from drumjax.errors import InputError
 from drumjax.fitting import (
     Condition,
     Observations,
@@ -22,7 +23,7 @@ from drumjax.fitting import (
     profile_likelihood,
     start_points,
 )
-from drumjax.fitting.kinds import SurfaceVelocity
+from drumjax.fitting.kinds import KINDS, SurfaceVelocity
 from drumjax.pept.synthetic import synthetic_profiles
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -511,7 +512,14 @@ def test_a_discrepancy_at_its_bound_converges_to_zero():
     # A plain fit with τ = 0 started there stays there: it is the likelihood's optimum. (This
     # χ² has two local minima, 25.81 and 26.85: which one a path from the default start ends
     # in depends on the error model and its parametrisation.)
-    ref = fit(prob, theta0=r.theta, tau=np.zeros(4))
+    ref = fit(prob, theta0=r.theta, tau=np.zeros(len(KINDS)))
+    # τ given by kind is the same; a vector of the wrong length is refused, naming the kinds.
+    same = fit(prob, theta0=r.theta, tau={"velocity": 0.0})
+    np.testing.assert_allclose(same.theta, ref.theta, rtol=0, atol=1e-12)
+    with pytest.raises(InputError, match="give one per kind"):
+        fit(prob, theta0=r.theta, tau=np.zeros(len(KINDS) - 1))
+    with pytest.raises(InputError, match="no kind 'speed'"):
+        fit(prob, theta0=r.theta, tau={"speed": 0.0})
     for n in r.names:
         assert abs(r.values[n] - ref.values[n]) < 0.01 * r.stderr[n]
     assert r.neg2_log_likelihood == pytest.approx(ref.chi2, rel=1e-6)
@@ -665,7 +673,6 @@ def test_a_params_json_with_a_free_pinned_parameter_is_refused(tmp_path):
     names the file and the parameter."""
     import json
 
-    from drumjax.errors import InputError
     from drumjax.fitting import read_params
 
     rec = json.loads((ROOT / "fits" / "dem_main" / "params.json").read_text())

@@ -50,7 +50,21 @@ def test_fit_reads_back_every_row_analyse_wrote(analysed):
         if k == "velocity":
             df = df[df.species == "all"]
         want = df[value_col].to_numpy(float)
-        np.testing.assert_array_equal(rows.value, want[np.isfinite(want)])
+        fin = np.isfinite(want)
+        if k == "concentration_logit":
+            from drumjax.fitting.kinds.concentration_logit import expit
+
+            # The same cells, read as logit C' (half a visit added to each species): inside
+            # (0, 1) even where C is 0 or 1, and back in C close to it where visits are many.
+            np.testing.assert_array_equal(rows.s, df.x_over_2L.to_numpy(float)[fin])
+            np.testing.assert_array_equal(rows.eta, df.y_over_Hw.to_numpy(float)[fin])
+            n = (df.visits_small + df.visits_large).to_numpy(float)[fin]
+            c = expit(np.asarray(rows.value))
+            assert np.all((c > 0.0) & (c < 1.0)) and np.isin(want[fin], [0.0, 1.0]).any()
+            many = n >= 100
+            assert many.sum() > 10 and np.all(np.abs(c - want[fin])[many] < 0.02)
+            continue
+        np.testing.assert_array_equal(rows.value, want[fin])
     # Bins come through where the analysis wrote them.
     assert obs.get("velocity").bins is not None and obs.get("concentration").bins is not None
 

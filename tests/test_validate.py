@@ -806,9 +806,9 @@ def test_simulated_tracers_run_through_analyse_fit_and_validate(synthetic_covera
 @pytest.mark.xfail(
     strict=True,
     reason="not met (docs/fitting.md, 'End to end from simulated tracers'): one independent "
-    "Gaussian discrepancy per kind does not describe the creeping bed's misfit (velocity "
-    "over-covers at 1 sd and under-covers at 2 sd, mean z +0.44); the stated input errors do "
-    "not match the analysis' own on noisy records",
+    "Gaussian discrepancy per kind does not describe the creeping bed's misfit (velocity 83 % "
+    "within 1 sd, mean z -0.32), delta is biased shallow (mean z -0.46), and the analysis' "
+    "omega and fill are biased on noisy records",
 )
 def test_bands_cover_at_their_nominal_rates_on_simulated_tracers(synthetic_coverage):
     """Over 20 seeds, per kind: the nominal 68.3 % and 95.4 % inside the seeds' 95 %

@@ -126,6 +126,25 @@ def _finite_jacobian(J, names, why):
 _STRUCTURES: set = set()
 
 
+def _tau_vector(tau) -> np.ndarray:
+    """τ per kind as the vector in KINDS order: from None (all 0), a mapping of kind names, or
+    a sequence of one value per kind."""
+    if tau is None:
+        return np.zeros(len(KINDS))
+    if isinstance(tau, dict):
+        unknown = sorted(set(tau) - set(KINDS))
+        if unknown:
+            raise InputError(f"tau: no kind {unknown[0]!r}; the kinds are {', '.join(KINDS)}")
+        return np.asarray([float(tau.get(k, 0.0)) for k in KINDS])
+    out = np.asarray(tau, float)
+    if out.shape != (len(KINDS),):
+        raise InputError(
+            f"tau: {out.size} values; give one per kind ({', '.join(KINDS)}) or a mapping "
+            "of kind names"
+        )
+    return out
+
+
 def _seen_structure(how, args) -> bool:
     """Whether a fit of this structure (``how`` and the pytree and leaf shapes of ``args``) ran
     before in this process, so its compiled step is reused; records it."""
@@ -158,7 +177,8 @@ def fit(
     the Gauss-Newton covariance at the optimum, carried to the physical parameters through the
     Jacobian of θ -> parameters. ``optimizer`` is an :class:`Optimizer` or its name (then
     built with ``rtol``, ``atol``, ``learning_rate``); ``error_model`` an :class:`ErrorModel`
-    or its name: "chi2" scales the covariance by χ²/dof (with a given ``tau``, the
+    or its name; ``tau`` (per kind: a mapping of kind names or one value per kind in KINDS
+    order) the discrepancy: "chi2" scales the covariance by χ²/dof (with a given ``tau``, the
     discrepancy is held there); "discrepancy" fits τ per observation kind jointly with θ and
     does not rescale."""
     opt = make_optimizer(optimizer, rtol, atol, learning_rate)
@@ -170,7 +190,7 @@ def fit(
     if n_fitted <= len(names):
         raise InputError(f"{n_fitted} observations cannot pin down {len(names)} parameters")
     theta0 = par.theta0() if theta0 is None else jnp.asarray(theta0, float)
-    tau = np.zeros(len(KINDS)) if tau is None else np.asarray(tau, float)
+    tau = _tau_vector(tau)
     args = em.prepare(FitArgs.of(problem, fixed, tau))
     fixed = args.fixed
     compiled = _seen_structure((opt.name, em.name, max_steps), args)
