@@ -424,7 +424,17 @@ def plot_msd(msd: dict, species_of: dict, species_curves: dict, ax=None):
             )
     ax.set_xlabel(r"lag $\tau$ (s)")
     ax.set_ylabel(r"$\langle\Delta z^2\rangle$ (mm$^2$)")
-    ax.legend(frameon=False, fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(frameon=False, fontsize=7)
+    else:
+        ax.text(
+            0.5,
+            0.5,
+            "no species mean: the record has too few lags for D_z",
+            transform=ax.transAxes,
+            ha="center",
+            fontsize=8,
+        )
     ax.set_title("axial mean-squared displacement (Eq. 12)", fontsize=9)
     return ax
 

@@ -657,7 +657,12 @@ def test_an_analysis_of_data_in_memory_is_written_with_its_provenance(bed_tracer
 
     cfg = config_from_dict({"radius_m": 0.12, "rpm": 9.6}, None, {"species": "large"})
     res = dj.pept.analyse(bed_tracers, cfg)
-    written = write_outputs(res, cfg, tmp_path)
+    import warnings
+
+    with warnings.catch_warnings():
+        # A record too short for D_z lags draws its MSD figure without an empty legend.
+        warnings.simplefilter("error", UserWarning)
+        written = write_outputs(res, cfg, tmp_path)
     assert "summary.json" in written and "velocity_profiles.csv" in written
     prov = json.loads((tmp_path / "summary.json").read_text())["provenance"]
     # No file to hash: the record says the data came in memory, and names no input file.
