@@ -71,6 +71,8 @@ class Choices:
 
 #: Optimisers of ``drumjax fit``.
 OPTIMIZERS = Choices("drumjax.fitting.optimisers", "OPTIMIZERS")
+#: Where along the wall `drumjax analyse` measures ω.
+OMEGA_BANDS = Choices("drumjax.pept.frame", "OMEGA_BANDS")
 #: Parameter groups that ``[fit] free`` and ``fixed`` accept.
 GROUPS = (
     "Lambda",
@@ -610,6 +612,13 @@ ANALYSIS_SCHEMA = {
         "centre_m": Key("numbers", doc="drum centre (X, Z) in the transverse plane (m); optional"),
         "fill": Key("number", low=0.0, high=0.5, doc="fill; measured when absent"),
         "repose_angle_deg": Key("number", low=0.0, high=90.0, doc="ξ (deg); measured when absent"),
+        "omega_band": Key(
+            "string",
+            default="whole",
+            choices=OMEGA_BANDS,
+            doc="where along the wall ω is measured: 'whole' band, or its 'middle' (within 45° "
+            "of the bed's centroid direction), which location noise does not bias",
+        ),
     },
     "species": {
         "split_diameter_m": Key("number", low=0.0, doc="tracers below this diameter are small"),

@@ -216,6 +216,43 @@ def test_known_active_layer_gives_delta_alpha_and_frame_back(model):
         assert s["alpha_m"]["value"][k] == pytest.approx(float(model.flow.alpha(L * sk)), rel=0.08)
 
 
+def test_the_middle_of_the_wall_band_measures_omega_through_location_noise(model):
+    """A creeping bed with 1 mm of location noise and no diameter column, its centre given: the
+    whole wall band's median ω falls with the noise (its chord ends mix in the slower layer
+    and creep); the band's middle keeps ω within 0.5 % of the noise-free value."""
+    import equinox as eqx
+
+    from drumjax.pept.pipeline import config_from_dict
+    from drumjax.pept.stages.bed import prepare
+
+    creeping = eqx.tree_at(
+        lambda m: m.flow.creep,
+        model,
+        dj.PassiveCreep(np.float64(0.15), np.float64(0.25)),
+        is_leaf=lambda x: x is None,
+    )
+    p = synth.uniform_bed_points(creeping, 150, seed=4)
+    t, x, y, z = synth.simulate_bed(
+        creeping, p[:, 0], p[:, 1], 10.0, 2e-3, seed=4, percolate=False, save_every=5
+    )
+    clean = synth.to_lab(creeping, t, x, y, z, sense=1)
+    noisy = synth.add_pept_effects(clean, noise=1e-3, seed=5)
+
+    def rpm(tr, band):
+        drum = {"radius_m": 0.12, "rpm": 9.6, "centre_m": [0.0, 0.0], "omega_band": band}
+        cfg = config_from_dict(drum, None, {"species": "large"}, {"bootstrap_replicates": 0})
+        return prepare(tr, cfg).frame.omega * 60.0 / (2.0 * np.pi)
+
+    whole, middle = rpm(noisy, "whole"), rpm(noisy, "middle")
+    ref = rpm(clean, "middle")
+    assert ref == pytest.approx(9.6, rel=0.005)
+    # Measured: whole -2.3 %, middle -0.3 % of the noise-free middle.
+    assert whole < ref * 0.985
+    assert middle == pytest.approx(ref, rel=0.005)
+    with pytest.raises(dj.ConfigError, match="omega_band"):
+        config_from_dict({"radius_m": 0.12, "omega_band": "edge"}, None, {"species": "large"})
+
+
 def test_random_walk_gives_dz_back():
     rng = np.random.default_rng(4)
     D, dt, n = 3e-6, 0.01, 4000

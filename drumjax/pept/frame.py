@@ -26,6 +26,9 @@ from ..geometry import DrumGeometry
 from .trajectories import TrajectoryError
 
 __all__ = [
+    "OMEGA_BANDS",
+    "WholeBand",
+    "MiddleBand",
     "surface_repose_angle",
     "species_bed_weights",
     "DrumFrame",
@@ -37,6 +40,36 @@ __all__ = [
 ]
 
 AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class WholeBand:
+    """ω from the whole band along the wall."""
+
+    def select(self, band, dX, dZ, r, down):
+        return band
+
+
+@dataclass(frozen=True)
+class MiddleBand:
+    """ω from the band's middle, within ``half_angle_deg`` of the bed's centroid direction.
+    Towards the chord ends the band meets the flowing layer and the creep under it: their
+    slower points are a shoulder beside the band's peak of angular velocities, and once
+    location noise blurs the peak into it the whole band's median falls (by 3.9 % at 1 mm of
+    noise on a simulated creeping bed; the middle's by 0.2 %)."""
+
+    half_angle_deg: float = 45.0
+    min_locations: int = 20
+
+    def select(self, band, dX, dZ, r, down):
+        middle = band & (
+            dX * down[0] + dZ * down[1] > math.cos(math.radians(self.half_angle_deg)) * r
+        )
+        return middle if middle.sum() >= self.min_locations else band
+
+
+#: Where along the wall ω is measured ([drum] omega_band).
+OMEGA_BANDS = {"whole": WholeBand, "middle": MiddleBand}
 
 
 def plane_indices(axis: str, vertical: str = "z"):
@@ -198,6 +231,7 @@ def estimate_frame(
     tracer_diameter=0.0,
     bed_weight=None,
     diameter_groups=None,
+    omega_band=None,
 ) -> DrumFrame:
     """Measure the drum frame from lab positions (n, 3), velocities (n, 3, NaN allowed) and
     per-location time weights (s). ``radius`` (m) is given; ``centre`` optionally.
@@ -205,7 +239,9 @@ def estimate_frame(
     diameters are inferred from the wall gap per ``diameter_groups`` label (one group by
     default) and returned in ``inferred_diameters``. ``bed_weight`` (per location, default
     ``time_weight``) weights the locations for the bed geometry (repose angle and fill), so
-    that they sample the bed's volume: see :func:`species_bed_weights`."""
+    that they sample the bed's volume: see :func:`species_bed_weights`. ``omega_band`` (an
+    :data:`OMEGA_BANDS` object, default :class:`WholeBand`) says where along the wall ω is
+    measured."""
     axial, ix, iz = plane_indices(axis, vertical)
     X, Z = pos[:, ix], pos[:, iz]
     ok = np.isfinite(vel[:, ix]) & np.isfinite(vel[:, iz])
@@ -236,6 +272,9 @@ def estimate_frame(
             f"wall of radius {radius!r} m, so ω cannot be measured: check [drum] radius_m and "
             "[data] length_unit"
         )
+    bw0 = (time_weight if bed_weight is None else np.asarray(bed_weight, float))[ok]
+    down = np.array([np.sum(bw0 * dX), np.sum(bw0 * dZ)])
+    band = (omega_band or WholeBand()).select(band, dX, dZ, r, down / np.hypot(*down))
     om = (dX * vel[ok, iz] - dZ * vel[ok, ix])[band] / r[band] ** 2
     Om = _weighted_median(om, time_weight[ok][band])
     sense = 1 if Om > 0 else -1

@@ -11,7 +11,7 @@ import numpy as np
 
 from .. import checks, fields, quality
 from ..bootstrap import Resampler, replicate_spread
-from ..frame import DrumFrame, estimate_frame, species_bed_weights
+from ..frame import OMEGA_BANDS, DrumFrame, estimate_frame, species_bed_weights
 from ..records import SPECIES, frame_disagreements, known_diameters, merge_runs, species_masks
 from ..trajectories import (
     Trajectories,
@@ -188,6 +188,7 @@ class _FrameInputs:
             tracer_diameter=self.diam,
             bed_weight=self.bed_weight if by_volume else None,
             diameter_groups=self.groups,
+            omega_band=OMEGA_BANDS[dr.get("omega_band") or "whole"](),
         )
 
 
