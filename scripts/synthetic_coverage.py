@@ -146,13 +146,13 @@ def simulate(model, seed, n_tracers, duration_s):
     return heavy_tailed(tr, NOISE_M, (seed, 7))
 
 
-def analysis_config(rpm: float, replicates: int):
+def analysis_config(rpm: float, replicates: int, omega_band: str = "whole"):
     """The `drumjax analyse` config of a simulated condition (its rpm as the lab states it;
     the frame, fill and ξ measured)."""
     from drumjax.pept.pipeline import config_from_dict
 
     return config_from_dict(
-        {"radius_m": 0.12, "rpm": rpm, "axis": "y", "vertical": "z"},
+        {"radius_m": 0.12, "rpm": rpm, "axis": "y", "vertical": "z", "omega_band": omega_band},
         None,
         {"species": "large"},
         {
@@ -182,6 +182,7 @@ def one_seed(
     error_model="discrepancy",
     input_sd=INPUT_SD,
     fit_creep=False,
+    omega_band="whole",
     say=None,
 ):
     """Simulate, analyse and cross-validate one seed's three conditions; returns its folds'
@@ -202,7 +203,7 @@ def one_seed(
     for k, (name, rpm, xi) in enumerate(CONDITIONS):
         model = truth_model(rpm, xi)
         tr = simulate(model, 1000 * seed + k, n_tracers, duration_s)
-        cfg = analysis_config(rpm, replicates)
+        cfg = analysis_config(rpm, replicates, omega_band)
         res = analyse(tr, cfg)
         sm = res.summary
         measured.append(
@@ -353,6 +354,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--fit-creep", action="store_true", help="fit a shared creep (slip and depth) too"
     )
+    ap.add_argument("--omega-band", default="whole", help="[drum] omega_band of the analyses")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from _emit import emit
@@ -364,6 +366,7 @@ def main(argv=None) -> int:
         error_model=args.error_model,
         input_sd=tuple(args.input_sd),
         fit_creep=args.fit_creep,
+        omega_band=args.omega_band,
     )
     emit(res, args.json)
     return 0
