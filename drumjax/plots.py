@@ -656,11 +656,13 @@ def plot_left_out(fold: dict):
         axes[2].set_title(f"velocity at x/2L = {s[mid][0]:.2f}", fontsize=9)
     axes[2].set_xlabel("u (m/s)")
     axes[2].set_ylabel("depth y (mm)")
+    from .fitting.kinds.concentration_logit import expit
+
     mid = np.abs(rows["x_over_2L"] - 0.5) < 1e-6
     m = (kinds == "concentration") & mid
     # A log-odds fit's rows are drawn as C: the points and band carried back through 1/(1+e^-z).
     lg = (kinds == "concentration_logit") & mid
-    back = (lambda z: 1.0 / (1.0 + np.exp(-z))) if lg.any() else (lambda c: c)
+    back = expit if lg.any() else (lambda c: c)
     m = m | lg
     if m.any():
         eta = rows["y_over_Hw"][m]

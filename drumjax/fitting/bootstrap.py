@@ -98,6 +98,11 @@ def _analyse_configs(cfg, path) -> list[dict]:
     return out
 
 
+def _runs_of(rec) -> tuple:
+    """The records of one condition's data (`read_data` gives one, or a tuple per run)."""
+    return rec if isinstance(rec, tuple) else (rec,)
+
+
 class _Runs:
     """What every replicate reads: the problem and config, each condition's analysis config,
     its trajectories and its full-data tables (by kind)."""
@@ -109,8 +114,22 @@ class _Runs:
 
         self.config = str(config)
         self.problem, self.cfg, self.hashes = load_fit_problem(config) if loaded is None else loaded
+        from ..pept.stages.bed import bootstrap_block_s
+
         self.analysis = _analyse_configs(self.cfg, config)
         self.records = [read_data(a) for a in self.analysis]
+        # Per condition, each record's resampling unit (s; inf: whole tracer records).
+        self.blocks = [
+            tuple(
+                bootstrap_block_s(
+                    a["analysis"]["bootstrap_block_revolutions"],
+                    r.tracer_ids.size,
+                    60.0 / float(a["drum"]["rpm"]),
+                )
+                for r in _runs_of(rec)
+            )
+            for a, rec in zip(self.analysis, self.records, strict=True)
+        ]
         f = self.cfg["fit"]
         self.use, self.species = f["use"], f["species"]
         self.delta_sys = f["delta_definition"] != "departure"
@@ -126,23 +145,14 @@ class _Runs:
 
         from ..pept.bootstrap import resample_records
         from ..pept.pipeline import analyse
-        from ..pept.stages.bed import bootstrap_block_s
         from .observations import observations_from_tables
 
         problem, absent = self.problem, {}
         for k, (acfg, rec) in enumerate(zip(self.analysis, self.records, strict=True)):
             name = problem.conditions[k].name
-            period = 60.0 / float(acfg["drum"]["rpm"])
-            runs = rec if isinstance(rec, tuple) else (rec,)
             drawn = tuple(
-                resample_records(
-                    r,
-                    bootstrap_block_s(
-                        acfg["analysis"]["bootstrap_block_revolutions"], r.tracer_ids.size, period
-                    ),
-                    (seed, b, k, i),
-                )
-                for i, r in enumerate(runs)
+                resample_records(r, blk, (seed, b, k, i))
+                for i, (r, blk) in enumerate(zip(_runs_of(rec), self.blocks[k], strict=True))
             )
             res = analyse(drawn if isinstance(rec, tuple) else drawn[0], acfg)
             tables, absent[name] = {}, {}
@@ -304,23 +314,15 @@ def run_bootstrap(
     if len(good) < 2:
         why = "; ".join(r["error"] for r in reps if not r["ok"])[:2000]
         raise ComputationError(f"{config}: fewer than 2 of {replicates} replicates refitted: {why}")
-    units = []
-    for acfg, rec in zip(runs.analysis, runs.records, strict=True):
-        from ..pept.stages.bed import bootstrap_block_s
-
-        for r in rec if isinstance(rec, tuple) else (rec,):
-            blk = bootstrap_block_s(
-                acfg["analysis"]["bootstrap_block_revolutions"],
-                r.tracer_ids.size,
-                60.0 / float(acfg["drum"]["rpm"]),
-            )
-            units.append(
-                {
-                    "analysis": acfg["source"],
-                    "tracers": int(r.tracer_ids.size),
-                    "unit": "record" if math.isinf(blk) else f"blocks of {blk:.4g} s",
-                }
-            )
+    units = [
+        {
+            "analysis": acfg["source"],
+            "tracers": int(r.tracer_ids.size),
+            "unit": "record" if math.isinf(blk) else f"blocks of {blk:.4g} s",
+        }
+        for acfg, rec, blocks in zip(runs.analysis, runs.records, runs.blocks, strict=True)
+        for r, blk in zip(_runs_of(rec), blocks, strict=True)
+    ]
     return {
         "config": str(config),
         "conditions": names,
@@ -407,7 +409,7 @@ def write_bootstrap(res, folder) -> list[str]:
     from ..provenance import write_json
 
     folder = Path(folder)
-    write_json(folder / "bootstrap.json", {k: v for k, v in res.items()})
+    write_json(folder / "bootstrap.json", res)
     rows = []
     for r in res["replicate_fits"]:
         row = {"replicate": r["replicate"], "ok": r["ok"]}

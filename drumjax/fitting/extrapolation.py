@@ -236,11 +236,9 @@ def calibrate(evidence, lengths=LENGTHS) -> ExtrapolationDiscrepancy:
         v = [float(posterior_variance(f["point"], f["training"], length)[0]) for f in evidence]
         total, amp = 0.0, {}
         for kind in kinds:
-            parts = [
-                (*_rows(f, kind), np.full(len(_rows(f, kind)[0]), vf))
-                for f, vf in zip(evidence, v, strict=True)
-            ]
-            r, sig, m, vv = (np.concatenate(c) for c in zip(*parts, strict=True))
+            rows = [_rows(f, kind) for f in evidence]
+            r, sig, m = (np.concatenate(c) for c in zip(*rows, strict=True))
+            vv = np.concatenate([np.full(rk[0].size, vf) for rk, vf in zip(rows, v, strict=True)])
             u, ll = _best_amplitude2(r**2, sig**2, m**2, vv)
             amp[kind] = float(np.sqrt(u))
             total += ll

@@ -272,17 +272,15 @@ def estimate_frame(
             f"wall of radius {radius!r} m, so ω cannot be measured: check [drum] radius_m and "
             "[data] length_unit"
         )
-    bw0 = (time_weight if bed_weight is None else np.asarray(bed_weight, float))[ok]
-    down = np.array([np.sum(bw0 * dX), np.sum(bw0 * dZ)])
-    band = (omega_band or WholeBand()).select(band, dX, dZ, r, down / np.hypot(*down))
+    # The bed's centroid direction from the centre: where the band's middle is, and ξ's start.
+    bw = time_weight if bed_weight is None else np.asarray(bed_weight, float)
+    n_down = np.array([np.sum(bw * (X - c[0])), np.sum(bw * (Z - c[1]))])
+    n_down /= np.hypot(*n_down)
+    band = (omega_band or WholeBand()).select(band, dX, dZ, r, n_down)
     om = (dX * vel[ok, iz] - dZ * vel[ok, ix])[band] / r[band] ** 2
     Om = _weighted_median(om, time_weight[ok][band])
     sense = 1 if Om > 0 else -1
     dX, dZ = X - c[0], Z - c[1]
-    bw = time_weight if bed_weight is None else np.asarray(bed_weight, float)
-    W = bw.sum()
-    n_down = np.array([np.sum(bw * dX), np.sum(bw * dZ)]) / W
-    n_down /= np.hypot(*n_down)
     xi = math.atan2(sense * n_down[0], -n_down[1])
     # The centroid direction assumes a flat surface; the real one is S-shaped, which tilts the
     # centroid (by 1-2.5° on the shared DEM runs). Flatten the bed's upper edge instead.
