@@ -73,6 +73,7 @@ class Choices:
 OPTIMIZERS = Choices("drumjax.fitting.optimisers", "OPTIMIZERS")
 #: Where along the wall `drumjax analyse` measures ω.
 OMEGA_BANDS = Choices("drumjax.pept.frame", "OMEGA_BANDS")
+CENTRE_METHODS = Choices("drumjax.pept.frame", "CENTRE_METHODS")
 #: Parameter groups that ``[fit] free`` and ``fixed`` accept.
 GROUPS = (
     "Lambda",
@@ -618,6 +619,15 @@ ANALYSIS_SCHEMA = {
             choices=OMEGA_BANDS,
             doc="where along the wall ω is measured: 'whole' band, or its 'middle' (within 45° "
             "of the bed's centroid direction), which location noise does not bias",
+        ),
+        "centre_method": Key(
+            "string",
+            default="auto",
+            choices=CENTRE_METHODS,
+            doc="how the centre is found when centre_m is absent: the 'wall' circle through the "
+            "outermost locations, the centre the bed next to the wall turns about "
+            "('rotation', which location noise does not bias), or 'auto': the wall's unless "
+            "the location noise exceeds 0.002 R",
         ),
     },
     "species": {

@@ -253,6 +253,99 @@ def test_the_middle_of_the_wall_band_measures_omega_through_location_noise(model
         config_from_dict({"radius_m": 0.12, "omega_band": "edge"}, None, {"species": "large"})
 
 
+@pytest.fixture(scope="module")
+def creeping_records(model):
+    """A creeping bed of the paper's drum (150 tracers, 10 s), noise-free and with 1 mm of
+    Gaussian location noise; no diameter is given."""
+    import equinox as eqx
+
+    creeping = eqx.tree_at(
+        lambda m: m.flow.creep,
+        model,
+        dj.PassiveCreep(np.float64(0.15), np.float64(0.25)),
+        is_leaf=lambda x: x is None,
+    )
+    p = synth.uniform_bed_points(creeping, 150, seed=6)
+    t, x, y, z = synth.simulate_bed(
+        creeping, p[:, 0], p[:, 1], 10.0, 2e-3, seed=6, percolate=False, save_every=5
+    )
+    clean = synth.to_lab(creeping, t, x, y, z, sense=1)
+    return creeping, clean, synth.add_pept_effects(clean, noise=1e-3, seed=7)
+
+
+def _noisy_frame(tr, method=None, band="middle"):
+    from drumjax.pept.pipeline import config_from_dict
+    from drumjax.pept.stages.bed import prepare
+
+    drum = {"radius_m": 0.12, "rpm": 9.6, "omega_band": band}
+    if method:
+        drum["centre_method"] = method
+    cfg = config_from_dict(drum, None, {"species": "large"}, {"bootstrap_replicates": 0})
+    bed = prepare(tr, cfg)
+    return bed.frame, bed.warnings
+
+
+def test_location_noise_is_measured_from_third_differences(creeping_records):
+    from drumjax.pept.trajectories import location_noise
+
+    _, clean, noisy = creeping_records
+    assert location_noise(noisy, 0.05) == pytest.approx(1e-3, rel=0.05)
+    # The motion's own third differences (jerk times dt³) are far below any lab's noise.
+    assert location_noise(clean, 0.05) < 5e-5
+    short = noisy.select(np.arange(len(noisy)) < 20)
+    assert math.isnan(location_noise(short, 0.05))
+
+
+def test_a_noisy_records_centre_comes_from_the_bed_turning_not_the_wall(creeping_records):
+    model, clean, noisy = creeping_records
+    fill = float(model.geometry.fill)
+    wall, said = _noisy_frame(noisy, "wall")
+    assert any('centre_method = "rotation"' in w for w in said)
+    auto, warnings = _noisy_frame(noisy)
+    assert auto.centre_method == "rotation" and wall.centre_method == "wall"
+    assert auto.location_noise == pytest.approx(1e-3, rel=0.05)
+    # Noise carries the outermost locations outwards and moves the wall circle (measured
+    # 3.0 mm off, fill 0.018 low); the bed turns about the true centre (measured 0.37 mm off,
+    # the scatter of this short record; fill 0.001 low).
+    assert np.hypot(*wall.centre) > 1.5e-3
+    assert np.hypot(*auto.centre) < 0.6e-3
+    assert abs(wall.fill - fill) > 0.008
+    assert auto.fill == pytest.approx(fill, abs=0.004)
+    assert auto.omega * 30.0 / np.pi == pytest.approx(9.6, rel=0.01)
+    assert not any("noise" in w for w in warnings)
+    # The noise-free record keeps the wall, which is right there.
+    calm, _ = _noisy_frame(clean)
+    assert calm.centre_method == "wall" and np.hypot(*calm.centre) < 1e-3
+    # The whole band read through noise is low, and the analysis says so.
+    whole, warnings = _noisy_frame(noisy, band="whole")
+    assert whole.omega < 0.985 * auto.omega
+    assert any('omega_band = "middle"' in w for w in warnings)
+    from drumjax.pept.pipeline import config_from_dict
+
+    with pytest.raises(dj.ConfigError, match="centre_method"):
+        config_from_dict({"radius_m": 0.12, "centre_method": "fit"}, None, {"species": "large"})
+
+
+def test_rotation_centre_follows_a_creeping_bed_and_needs_enough_wall_locations():
+    from drumjax.pept.frame import rotation_centre
+
+    rng = np.random.default_rng(3)
+    R, c = 0.1, np.array([0.004, -0.002])
+    # The bottom of the drum, turning faster at the wall than inside it.
+    ang = rng.uniform(-0.75 * np.pi, -0.25 * np.pi, 20000)
+    rho = R * rng.uniform(0.6, 1.0, ang.size)
+    om = 1.2 + 0.8 * (rho / R - 1.0)
+    X, Z = c[0] + rho * np.cos(ang), c[1] + rho * np.sin(ang)
+    # Velocity noise of 2.5 % of the wall speed: the centre scatters by about 0.07 mm.
+    vX = -om * (Z - c[1]) + 0.003 * rng.standard_normal(ang.size)
+    vZ = om * (X - c[0]) + 0.003 * rng.standard_normal(ang.size)
+    w = np.ones(ang.size)
+    got, om_wall = rotation_centre(X, Z, vX, vZ, w, (0.0, 0.0), R)
+    assert got == pytest.approx(tuple(c), abs=3e-4)
+    assert om_wall == pytest.approx(1.2, rel=0.01)
+    assert rotation_centre(X[:50], Z[:50], vX[:50], vZ[:50], w[:50], (0.0, 0.0), R) is None
+
+
 def test_random_walk_gives_dz_back():
     rng = np.random.default_rng(4)
     D, dt, n = 3e-6, 0.01, 4000

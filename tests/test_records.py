@@ -214,6 +214,44 @@ def test_a_pept_file_without_diameters_gives_the_frame_of_si_with_diameters(
     assert inferred["small"] == pytest.approx(1.5e-3, abs=0.3e-3)
 
 
+def test_a_noisy_pept_file_without_diameters_keeps_the_fill_and_repose_angle(
+    tmp_path, dem, all_tracers
+):
+    rng = np.random.default_rng(5)
+    noisy = pd.DataFrame(
+        {
+            "t_s": dem["t"],
+            "x_m": dem["x"] + 5e-4 * rng.standard_normal(len(dem)),
+            "y_m": dem["y"],
+            "z_m": dem["z"] + 5e-4 * rng.standard_normal(len(dem)),
+            "error_m": 5e-4,
+            "tracer_id": dem["tracer_id"],
+        }
+    )
+    write_pept_points(noisy, tmp_path / "points.csv")
+
+    def summary(method):
+        return _analysed_toml(
+            tmp_path / f"{method}.toml",
+            '[data]\nfiles = ["points.csv"]\nformat = "pept"\nt_start_s = 8.0\n'
+            f'{DRUM}centre_method = "{method}"\n[species]\nsmall_ids = {SMALL_IDS}\n'
+            "fines_fraction = 0.2\n[analysis]\nvelocity_window = 5\nbootstrap_replicates = 0\n",
+        ).summary
+
+    s, wall, ref = summary("auto"), summary("wall"), all_tracers.summary
+    assert s["location_noise_m"] == pytest.approx(5e-4, rel=0.1)
+    assert s["centre_method"] == "rotation" and wall["centre_method"] == "wall"
+    # Noise carries the outermost locations outwards: the circle through them, its radius
+    # fitted with no diameter known, moves 2.2 mm and the fill 0.026 (measured). The bed
+    # turns about the drum's centre (0.12 mm off; fill 0.001 high).
+    assert np.hypot(*wall["centre_m"]) > 1.5e-3
+    assert wall["fill"] < ref["fill"] - 0.015
+    assert np.hypot(*s["centre_m"]) < 0.4e-3
+    assert s["fill"] == pytest.approx(ref["fill"], abs=0.004)
+    assert s["repose_angle_deg"] == pytest.approx(ref["repose_angle_deg"], abs=0.3)
+    assert any('omega_band = "middle"' in w for w in s["warnings"])
+
+
 def test_wall_circle_recovers_the_centre_and_each_groups_diameter():
     rng = np.random.default_rng(0)
     R, c = 0.05, np.array([1.2e-3, -0.7e-3])

@@ -6,7 +6,10 @@ lab axis along the drum axis and the vertical lab axis. Everything else is measu
   rotation v = Ω ẑ × (r - c) to the velocities, the active layer being the outliers;
 - the centre, refined by fitting a circle of radius R - d/2 through the outermost locations
   (tracers touch the wall), d being each location's tracer diameter; where it is unknown, it is
-  inferred per group of tracers from the gap between the wall and their outermost locations;
+  inferred per group of tracers from the gap between the wall and their outermost locations.
+  Location noise carries the outermost locations outwards, which moves that circle; on a
+  noisy record the centre is instead the one the bed next to the wall turns about
+  (:func:`rotation_centre`), which noise leaves alone (:data:`CENTRE_METHODS`);
 - ω and the sense as the time-weighted median angular velocity about that centre of the
   locations in a band along the wall (2 tracer diameters or 0.05 R, whichever is wider);
 - the repose angle ξ from the direction, seen from the centre, of the time-weighted centroid of
@@ -29,6 +32,11 @@ __all__ = [
     "OMEGA_BANDS",
     "WholeBand",
     "MiddleBand",
+    "CENTRE_METHODS",
+    "AutoCentre",
+    "WallCentre",
+    "RotationCentre",
+    "rotation_centre",
     "surface_repose_angle",
     "species_bed_weights",
     "DrumFrame",
@@ -72,6 +80,42 @@ class MiddleBand:
 OMEGA_BANDS = {"whole": WholeBand, "middle": MiddleBand}
 
 
+@dataclass(frozen=True)
+class WallCentre:
+    """The centre of the wall circle through the outermost locations (:func:`wall_circle`):
+    on noise-free records it is right to 0.01 mm, but location noise moves it (by about 2σ
+    towards the bed with the diameters known, and by 1-4 mm away from it without)."""
+
+    def use_wall(self, noise: float, radius: float) -> bool:
+        return True
+
+
+@dataclass(frozen=True)
+class RotationCentre:
+    """The centre the bed next to the wall turns about (:func:`rotation_centre`), from
+    velocities, which location noise does not bias (within 0.1 mm at 0-2 mm of noise on a
+    simulated bed; 0.4-0.5 mm off on the DEM beds, whose wall layer is not quite rigid)."""
+
+    def use_wall(self, noise: float, radius: float) -> bool:
+        return False
+
+
+@dataclass(frozen=True)
+class AutoCentre:
+    """The wall's centre while the location noise is below ``max_noise_fraction`` R, the
+    rotation's above: there the wall's error (about 2σ with diameters, more without) passes
+    the rotation centre's (0.007-0.008 R on the DEM beds)."""
+
+    max_noise_fraction: float = 0.002
+
+    def use_wall(self, noise: float, radius: float) -> bool:
+        return not noise > self.max_noise_fraction * radius
+
+
+#: How the drum centre is found when it is not given ([drum] centre_method).
+CENTRE_METHODS = {"auto": AutoCentre, "wall": WallCentre, "rotation": RotationCentre}
+
+
 def plane_indices(axis: str, vertical: str = "z"):
     """(axial, X, Z) lab indices for a drum axis and a vertical (up) lab axis."""
     if axis not in AXES or vertical not in AXES or axis == vertical:
@@ -102,6 +146,10 @@ class DrumFrame:
     #: that stop short of the wall left out: how well the record pins the centre (a
     #: segregated record of fines alone seldom touches the wall, and pins it poorly).
     wall_scale: float = math.nan
+    #: How the centre was found: "given", "wall" or "rotation".
+    centre_method: str = "given"
+    #: Location noise (m) the centre method was chosen by (NaN: not measured).
+    location_noise: float = math.nan
 
     @property
     def geometry(self) -> DrumGeometry:
@@ -213,6 +261,89 @@ def fit_rigid_rotation(X, Z, vX, vZ, weights=None, centre=None, rel_tol=0.15, n_
     return float(Om), (float(c[0]), float(c[1])), w
 
 
+def _rotation_gn(X, Z, vX, vZ, w, c, radius, n_iter=10):
+    """Weighted Gauss-Newton for v = ω(ρ) ẑ × (r - c), ω = a0 + a1 (ρ/R - 1), ρ = |r - c|:
+    returns (c, (a0, a1))."""
+    c = np.asarray(c, float)
+    a = None
+    sw = np.sqrt(np.concatenate([w, w]))
+    for _ in range(n_iter):
+        dX, dZ = X - c[0], Z - c[1]
+        rho = np.hypot(dX, dZ)
+        s = rho / radius - 1.0
+        if a is None:
+            a = np.array([_weighted_median((dX * vZ - dZ * vX) / rho**2, w), 0.0])
+        om = a[0] + a[1] * s
+        # dω/dc = a1/R dρ/dc = -a1 (r - c) / (R ρ)
+        gx, gz = -a[1] * dX / (radius * rho), -a[1] * dZ / (radius * rho)
+        ex, ez = vX + om * dZ, vZ - om * dX
+        jac = np.vstack(
+            [
+                np.column_stack([gx * dZ, gz * dZ - om, dZ, s * dZ]),
+                np.column_stack([om - gx * dX, -gz * dX, -dX, -s * dX]),
+            ]
+        )
+        step, *_ = np.linalg.lstsq(jac * sw[:, None], -np.concatenate([ex, ez]) * sw, rcond=None)
+        c, a = c + step[:2], a + step[2:]
+        if np.hypot(*step[:2]) < 1e-9 * radius:
+            break
+    return c, a
+
+
+def rotation_centre(
+    X,
+    Z,
+    vX,
+    vZ,
+    w,
+    c0,
+    radius,
+    bed_weight=None,
+    band_fraction=0.1,
+    arc_fraction=0.45,
+    min_locations=100,
+    n_iter=10,
+):
+    """Centre (m) the bed next to the wall turns about: a least-squares fit of
+    v = ω(ρ) ẑ × (r - c), ω linear in ρ (the bed creeps inwards), to the locations within
+    ``band_fraction`` R of the wall and, about the bed's centroid direction, within
+    ``arc_fraction`` of the angle over which the bed touches the wall; re-selected as the
+    centre moves, from a band of 0.25 R down to ``band_fraction`` R so that a start a few mm
+    off still finds the wall. The middle of the arc keeps the flowing layer and the creep
+    under it out, which reach the wall towards the chord ends (with 45° instead, the 18 %
+    fill DEM bed put the centre 1.4 mm off); velocities of a symmetric window do not depend
+    on the noise of the location they belong to, so noise adds scatter, not bias. Returns
+    (centre, ω at the wall (rad/s)), or None with fewer than ``min_locations``."""
+    X, Z, vX, vZ, w = (np.asarray(a, float) for a in (X, Z, vX, vZ, w))
+    bw = w if bed_weight is None else np.asarray(bed_weight, float)
+    ok = np.isfinite(vX) & np.isfinite(vZ) & (w > 0)
+    c = np.asarray(c0, float)
+    a = (math.nan, 0.0)
+    for k in range(n_iter):
+        band = max(band_fraction, 0.25 * 0.6**k)
+        dX, dZ = X - c[0], Z - c[1]
+        down = np.array([np.sum(bw * dX), np.sum(bw * dZ)])
+        down /= np.hypot(*down)
+        r = np.hypot(dX, dZ)
+        near = ok & (r > (1.0 - band) * radius)
+        if near.sum() < min_locations:
+            return None
+        ang = np.arccos(np.clip((dX * down[0] + dZ * down[1]) / r, -1.0, 1.0))
+        # The arc over which the bed touches the wall, from the band's own angles.
+        order = np.argsort(ang[near])
+        cw = np.cumsum(w[near][order])
+        arc = ang[near][order][np.searchsorted(cw, 0.98 * cw[-1])]
+        m = near & (ang < arc_fraction * arc)
+        if m.sum() < min_locations:
+            return None
+        c_new, a = _rotation_gn(X[m], Z[m], vX[m], vZ[m], w[m], c, radius)
+        moved = float(np.hypot(*(c_new - c)))
+        c = c_new
+        if moved < 1e-6 * radius and band == band_fraction:
+            break
+    return (float(c[0]), float(c[1])), float(abs(a[0]))
+
+
 def _weighted_median(v, w):
     order = np.argsort(v)
     cw = np.cumsum(w[order])
@@ -232,6 +363,8 @@ def estimate_frame(
     bed_weight=None,
     diameter_groups=None,
     omega_band=None,
+    centre_method=None,
+    location_noise=math.nan,
 ) -> DrumFrame:
     """Measure the drum frame from lab positions (n, 3), velocities (n, 3, NaN allowed) and
     per-location time weights (s). ``radius`` (m) is given; ``centre`` optionally.
@@ -241,7 +374,9 @@ def estimate_frame(
     ``time_weight``) weights the locations for the bed geometry (repose angle and fill), so
     that they sample the bed's volume: see :func:`species_bed_weights`. ``omega_band`` (an
     :data:`OMEGA_BANDS` object, default :class:`WholeBand`) says where along the wall ω is
-    measured."""
+    measured; ``centre_method`` (a :data:`CENTRE_METHODS` object, default
+    :class:`AutoCentre`) how the centre is found when not given, by the ``location_noise``
+    (m) of :func:`~drumjax.pept.trajectories.location_noise`."""
     axial, ix, iz = plane_indices(axis, vertical)
     X, Z = pos[:, ix], pos[:, iz]
     ok = np.isfinite(vel[:, ix]) & np.isfinite(vel[:, iz])
@@ -251,14 +386,23 @@ def estimate_frame(
             "trajectories long enough for [analysis] velocity_window, and [data] max_gap_s "
             "longer than the time step?)"
         )
+    bw = time_weight if bed_weight is None else np.asarray(bed_weight, float)
+    how = "given"
     if centre is None:
         _, c, _ = fit_rigid_rotation(X[ok], Z[ok], vel[ok, ix], vel[ok, iz], time_weight[ok])
+        how = "wall"
+        if not (centre_method or AutoCentre()).use_wall(location_noise, radius):
+            found = rotation_centre(
+                X, Z, vel[:, ix], vel[:, iz], time_weight, c, radius, bed_weight=bw
+            )
+            if found is not None:
+                c, how = found[0], "rotation"
     else:
         # ω is measured along the wall below; with the centre given, nothing else needs the
         # (costly, robust) rigid fit.
         c = tuple(centre)
     c, d_loc, inferred = _centre_and_diameters(
-        X, Z, radius, c, tracer_diameter, diameter_groups, centre is None
+        X, Z, radius, c, tracer_diameter, diameter_groups, how == "wall"
     )
     # ω from the band along the wall, which the wall drives: deeper in, a real bed creeps
     # (the DEM's inner passive region turns about 10 % slower than the drum).
@@ -273,7 +417,6 @@ def estimate_frame(
             "[data] length_unit"
         )
     # The bed's centroid direction from the centre: where the band's middle is, and ξ's start.
-    bw = time_weight if bed_weight is None else np.asarray(bed_weight, float)
     n_down = np.array([np.sum(bw * (X - c[0])), np.sum(bw * (Z - c[1]))])
     n_down /= np.hypot(*n_down)
     band = (omega_band or WholeBand()).select(band, dX, dZ, r, n_down)
@@ -289,7 +432,9 @@ def estimate_frame(
     # Distance p of each location from the centre along the surface normal (into the bed).
     fill = _fill_of(dX * n_down[0] + dZ * n_down[1], bw, radius, n_bins)
     scale = _wall_scale(X, Z, c, radius - 0.5 * d_loc, radius)
-    return DrumFrame(radius, c, abs(Om), sense, xi, fill, axial, ix, iz, inferred, scale)
+    return DrumFrame(
+        radius, c, abs(Om), sense, xi, fill, axial, ix, iz, inferred, scale, how, location_noise
+    )
 
 
 def _centre_and_diameters(X, Z, radius, c, diameter, groups, fit_centre):

@@ -286,6 +286,8 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
         "rpm_stated": dr["rpm"],
         "sense": "ccw" if frame.sense > 0 else "cw",
         "centre_m": list(frame.centre),
+        "centre_method": frame.centre_method,
+        "location_noise_m": _finite_or_none(frame.location_noise),
         "repose_angle_deg": math.degrees(frame.repose_angle),
         "fill": frame.fill,
         "h_m": float(bed.geometry.h),

@@ -20,6 +20,7 @@ __all__ = [
     "steps_ok",
     "time_weights",
     "local_polynomial_velocity",
+    "location_noise",
 ]
 
 
@@ -162,3 +163,32 @@ def local_polynomial_velocity(
             slope = (r0[:, None] * b[0] + r1[:, None] * b[1] + r2[:, None] * b[2]) / det[:, None]
         vel[a + k : e + k][keep] = (slope * inv[:, None])[keep]
     return vel
+
+
+#: Fewest third differences :func:`location_noise` needs to say anything.
+MIN_NOISE_SAMPLES = 50
+
+
+def location_noise(tr: Trajectories, max_gap: float, axes=(0, 2)) -> float:
+    """Location noise (m, one standard deviation per axis) of the lab ``axes``: the robust
+    scale of third differences of each tracer's locations over equal time steps, /√20 (a
+    third difference of independent noise has variance 20σ²; smooth motion contributes its
+    jerk times dt³, which is negligible). NaN with too few equal steps."""
+    ok = steps_ok(tr, max_gap)
+    if ok.size < 3:
+        return float("nan")
+    dt = np.diff(tr.t)
+    # Three consecutive steps of one segment, equal to 1 %: the motion's part stays O(dt³).
+    run = ok[2:] & ok[1:-1] & ok[:-2]
+    even = (np.abs(dt[1:-1] - dt[:-2]) < 0.01 * dt[1:-1]) & (
+        np.abs(dt[2:] - dt[1:-1]) < 0.01 * dt[1:-1]
+    )
+    use = np.flatnonzero(run & even)
+    if use.size < MIN_NOISE_SAMPLES:
+        return float("nan")
+    scales = []
+    for ax in axes:
+        x = tr.pos[:, ax]
+        d3 = x[use + 3] - 3.0 * x[use + 2] + 3.0 * x[use + 1] - x[use]
+        scales.append(1.4826 * float(np.median(np.abs(d3 - np.median(d3)))) / np.sqrt(20.0))
+    return float(np.mean(scales))

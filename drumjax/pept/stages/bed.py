@@ -11,12 +11,20 @@ import numpy as np
 
 from .. import checks, fields, quality
 from ..bootstrap import Resampler, replicate_spread
-from ..frame import OMEGA_BANDS, DrumFrame, estimate_frame, species_bed_weights
+from ..frame import (
+    CENTRE_METHODS,
+    OMEGA_BANDS,
+    DrumFrame,
+    estimate_frame,
+    plane_indices,
+    species_bed_weights,
+)
 from ..records import SPECIES, frame_disagreements, known_diameters, merge_runs, species_masks
 from ..trajectories import (
     Trajectories,
     TrajectoryError,
     local_polynomial_velocity,
+    location_noise,
     segments,
     steps_ok,
     time_weights,
@@ -53,6 +61,8 @@ class Bed:
     runs: list = field(default_factory=list)
     diameter: np.ndarray | None = None
     quality: dict = field(default_factory=dict)
+    #: The :data:`OMEGA_BANDS` object ω was measured with (so a part's frame reads it alike).
+    omega_band: object = None
 
     @property
     def geometry(self):
@@ -163,7 +173,8 @@ def _poor_wall(best_scale: float, radius: float) -> float:
 class _FrameInputs:
     """What the frame is measured from, per location: lab positions and velocities, time
     weights, tracer diameters (NaN unknown), diameter groups (run and species), the volume
-    weights of :func:`species_bed_weights` and the run index."""
+    weights of :func:`species_bed_weights` and the run index; and the record's location
+    noise (m), which chooses how the centre is found."""
 
     pos: np.ndarray
     vel: np.ndarray
@@ -172,9 +183,15 @@ class _FrameInputs:
     groups: np.ndarray
     bed_weight: np.ndarray
     run: np.ndarray
+    noise: float = math.nan
 
     def part(self, m) -> _FrameInputs:
-        return _FrameInputs(*(getattr(self, f.name)[m] for f in dataclasses.fields(self)))
+        cut = {
+            f.name: getattr(self, f.name)[m]
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), np.ndarray)
+        }
+        return dataclasses.replace(self, **cut)
 
     def frame(self, dr: dict, centre, by_volume: bool = True) -> DrumFrame:
         return estimate_frame(
@@ -189,6 +206,8 @@ class _FrameInputs:
             bed_weight=self.bed_weight if by_volume else None,
             diameter_groups=self.groups,
             omega_band=OMEGA_BANDS[dr.get("omega_band") or "whole"](),
+            centre_method=CENTRE_METHODS[dr.get("centre_method") or "auto"](),
+            location_noise=self.noise,
         )
 
 
@@ -222,7 +241,9 @@ def _pooled_frame(fi: _FrameInputs, dr: dict, frames) -> DrumFrame:
     moved = dataclasses.replace(fi, pos=pos, diam=d_all)
     pooled = dataclasses.replace(moved, groups=np.zeros_like(fi.groups)).frame(dr, c0)
     return dataclasses.replace(
-        pooled, inferred_diameters=tuple(p for f in frames for p in f.inferred_diameters)
+        pooled,
+        inferred_diameters=tuple(p for f in frames for p in f.inferred_diameters),
+        centre_method=frames[0].centre_method,
     )
 
 
@@ -273,6 +294,7 @@ def _run_summary(rec, k, *, runs, frames, diam_note, masks, borrowed) -> dict:
         "fill": f.fill,
         "tracer_diameter": diam_note,
         "centre_from": rec.names[borrowed[k][0] if k in borrowed else k],
+        "centre_method": f.centre_method,
     }
 
 
@@ -341,6 +363,7 @@ def _frame_messages(frame, frames, borrowed, rec, dr, a) -> tuple[list, list]:
     if len(frames) > 1:
         warnings += frame_disagreements(frames, list(names))
     warnings += checks.long_gaps(rec.tr, 2.0 * math.pi / frame.omega)
+    warnings += checks.noisy_wall_band(frame, dr.get("omega_band") or "whole")
     if dr["rpm"] is not None:
         stated = dr["rpm"] * 2 * math.pi / 60
         rel = abs(frame.omega - stated) / stated
@@ -382,7 +405,9 @@ def prepare(data, cfg: dict) -> Bed:
     diam, sources = known_diameters(rec, runs)
     groups = rec.run * 2 + code
     bed_weight = species_bed_weights(w, masks, sp["fines_fraction"]) if len(masks) == 2 else w
-    fi = _FrameInputs(tr.pos, vel, w, diam, groups, bed_weight, rec.run)
+    _, ix, iz = plane_indices(dr["axis"], dr["vertical"])
+    noise = location_noise(tr, gap, (ix, iz))
+    fi = _FrameInputs(tr.pos, vel, w, diam, groups, bed_weight, rec.run, noise)
     frame, frames, borrowed = _frames(fi, dr, centre, len(runs))
     frame = _overrides(frame, dr)
     diam_notes, dwarn = _diameter_notes(frames, runs, sources, groups, rec.run, bool(masks))
@@ -427,6 +452,7 @@ def prepare(data, cfg: dict) -> Bed:
         summaries,
         _final_diameters(diam, frames, groups, rec.run),
         flags,
+        OMEGA_BANDS[dr.get("omega_band") or "whole"](),
     )
 
 

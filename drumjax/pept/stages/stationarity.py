@@ -60,6 +60,7 @@ def _frame_values(bed: Bed, mask) -> dict:
         vertical,
         f0.centre,
         tracer_diameter=bed.diameter[mask] if bed.diameter is not None else 0.0,
+        omega_band=bed.omega_band,
     )
     return {
         "omega_rad_s": f.omega,
