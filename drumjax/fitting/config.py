@@ -166,7 +166,7 @@ def load_fit_problem(path):
             f"{path}: [fit] profile_parameter = {f['profile_parameter']!r}: not a free "
             f"parameter ({', '.join(par.names())})"
         )
-    cfg["fit"]["conditions"] = cond_cfgs
+    cfg = {**cfg, "fit": {**f, "conditions": cond_cfgs}}
     return Problem(par, tuple(conditions)), cfg, hashes
 
 
@@ -183,16 +183,26 @@ def _read_fit_config(path: Path):
     priors = _read_priors(path, fit_raw.pop("priors", None))
     conds_raw = fit_raw.pop("condition", None)
     cfg = validate_config(raw, str(path))
-    cfg.update(_validate({"fit": fit_raw}, {"fit": FIT_SCHEMA}, str(path), ("fit",)))
-    f = cfg["fit"]
-    f["priors"] = {k: list(v) for k, v in priors.items()}
+    f = _validate({"fit": fit_raw}, {"fit": FIT_SCHEMA}, str(path), ("fit",))["fit"]
+    f = {**f, **_groups(f), "priors": {k: list(v) for k, v in priors.items()}}
     _check_fit_section(path, f)
-    _fit_flow(cfg)
-    return cfg, priors, conds_raw
+    return {**cfg, "fit": f, "flow": _fit_flow(cfg["flow"], f)}, priors, conds_raw
+
+
+def _groups(f) -> dict:
+    """[fit] free and fixed, the defaults where the config gives none: Λ, u_s where a
+    surface velocity is fitted, and the two closure prefactors where a kind needs the
+    concentration solve."""
+    free, fixed = f["free"], f["fixed"]
+    if free is None:
+        free = ["Lambda"] + (["u_s"] if f["surface_velocity"] != "none" else [])
+        if any(KINDS[u].needs_solve for u in f["use"] if u in KINDS):
+            free += ["diffusion_prefactor", "percolation_prefactor"]
+    return {"free": list(free), "fixed": [] if fixed is None else list(fixed)}
 
 
 def _check_fit_section(path, f):
-    """Cross-key rules of [fit]; fills the default free and fixed groups."""
+    """Cross-key rules of [fit], with its free and fixed groups resolved."""
     readable = KINDS.with_tables()
     for u in f["use"]:
         if u not in readable:
@@ -210,14 +220,7 @@ def _check_fit_section(path, f):
             f"{path}: [fit] use = {f['use']}: 'concentration' and 'concentration_logit' read "
             "the same table; fit it once, as fractions or as log-odds"
         )
-    conc = any(KINDS[u].needs_solve for u in f["use"])
-    if f["free"] is None:
-        f["free"] = ["Lambda"] + (["u_s"] if f["surface_velocity"] != "none" else [])
-        if conc:
-            f["free"] += ["diffusion_prefactor", "percolation_prefactor"]
-    if f["fixed"] is None:
-        f["fixed"] = []
-    if not conc:
+    if not any(KINDS[u].needs_solve for u in f["use"]):
         acting = ("diffusion_prefactor", "percolation_prefactor", "prefactor_froude")
         bad = [e for e in f["free"] if e in acting]
         if bad:
@@ -227,19 +230,20 @@ def _check_fit_section(path, f):
             )
 
 
-def _fit_flow(cfg):
-    """The [flow] the conditions' start models are built from: the velocity model the fit's
-    surface_velocity implies, and start values of Λ and u_m where [flow] gives none. They are
-    recorded as the config the models were built from, in params.json."""
-    f = cfg["fit"]
-    if cfg["flow"]["Lambda"] is None and cfg["flow"]["Lambda_knots"] is None:
-        cfg["flow"]["Lambda"] = 0.8  # only the start of Λ; the fit replaces it
+def _fit_flow(flow: dict, f: dict) -> dict:
+    """The [flow] the conditions' start models are built from, as a new table: the velocity
+    model the fit's surface_velocity implies, and start values of Λ and u_m where ``flow``
+    gives none. It is recorded as the config the models were built from, in params.json."""
+    out = dict(flow)
+    if out["Lambda"] is None and out["Lambda_knots"] is None:
+        out["Lambda"] = 0.8  # only the start of Λ; the fit replaces it
     if f["surface_velocity"] != "none":
-        cfg["flow"]["profile"] = "surface_velocity"
-        if cfg["flow"]["u_m_m_s"] is None and cfg["flow"]["surface_velocity"] == "paper":
-            cfg["flow"]["u_m_m_s"] = 0.1
+        out["profile"] = "surface_velocity"
+        if out["u_m_m_s"] is None and out["surface_velocity"] == "paper":
+            out["u_m_m_s"] = 0.1
     else:
-        cfg["flow"]["profile"] = "low_speed"
+        out["profile"] = "low_speed"
+    return out
 
 
 def _condition_tables(path, cfg, conds_raw):
