@@ -542,6 +542,13 @@ CONDITION_SCHEMA = {
     "d_small_m": Key("number", low=0.0, doc="overrides [material] small-particle diameter (m)"),
     "d_large_m": Key("number", low=0.0, doc="overrides [material] large-particle diameter (m)"),
     "u_m_m_s": Key("number", low=0.0, doc="start value of u_m (overrides [flow])"),
+    "location_noise_m": Key(
+        "number",
+        low=0.0,
+        open_low=False,
+        doc="the record's location noise (m, one sd), through which the fit observes the "
+        "model's bin averages; default: the analysis' location_noise_m, none without it",
+    ),
 }
 
 

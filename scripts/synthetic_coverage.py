@@ -19,7 +19,8 @@ analysed as `drumjax analyse` would (frame, rpm, fill and ξ measured, bootstrap
 the fit is `drumjax validate`'s leave-one-out over the three: fitted to velocity, u_s and δ
 with the μ(I) law, a discrepancy per kind by maximum likelihood and priors on μ_s and μ_2 that
 are not the truth (0.40 ± 0.05, 0.75 ± 0.10), and as input errors the analysis' own RMS
-errors of rpm, fill and ξ on other seeds (:data:`INPUT_SD`). The tracers carry no diameter
+errors of rpm, fill and ξ on other seeds (:data:`INPUT_SD`), ω read over the wall band's
+middle (:data:`OMEGA_BAND`). The tracers carry no diameter
 (the analysis infers it from the wall gap) and 200 tracers are followed for 20 s per
 condition, 2-4 revolutions.
 
@@ -146,7 +147,7 @@ def simulate(model, seed, n_tracers, duration_s):
     return heavy_tailed(tr, NOISE_M, (seed, 7))
 
 
-def analysis_config(rpm: float, replicates: int, omega_band: str = "whole"):
+def analysis_config(rpm: float, replicates: int, omega_band: str = "middle"):
     """The `drumjax analyse` config of a simulated condition (its rpm as the lab states it;
     the frame, fill and ξ measured)."""
     from drumjax.pept.pipeline import config_from_dict
@@ -167,10 +168,14 @@ def analysis_config(rpm: float, replicates: int, omega_band: str = "whole"):
 
 #: The input errors the fit is given (rpm, fill, ξ in degrees): the analysis' RMS errors of the
 #: measured rpm, fill and ξ against the truth on seeds 100-104 of these simulations (not the
-#: seeds scored), which a lab would take from such a calibration of its analysis. The main
-#: job's, (0.05, 0.002, 0.2), come from noise-free DEM and understate the rpm and fill errors
-#: of noisy records by 7 and 6 times.
-INPUT_SD = (0.35, 0.0124, 0.034)
+#: seeds scored), with ω from the wall band's middle, which a lab would take from such a
+#: calibration of its analysis. (Over the whole band they are 0.19 rpm, 0.0011 and 0.033°;
+#: before the frame took a noisy record's centre from the bed's rotation, 0.35 rpm, 0.0124
+#: and 0.034°.)
+INPUT_SD = (0.030, 0.0011, 0.033)
+
+#: Where the analyses read ω: the middle of the wall band, which location noise leaves alone.
+OMEGA_BAND = "middle"
 
 
 def one_seed(
@@ -182,7 +187,7 @@ def one_seed(
     error_model="discrepancy",
     input_sd=INPUT_SD,
     fit_creep=False,
-    omega_band="whole",
+    omega_band=OMEGA_BAND,
     say=None,
 ):
     """Simulate, analyse and cross-validate one seed's three conditions; returns its folds'
@@ -354,7 +359,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--fit-creep", action="store_true", help="fit a shared creep (slip and depth) too"
     )
-    ap.add_argument("--omega-band", default="whole", help="[drum] omega_band of the analyses")
+    ap.add_argument("--omega-band", default=OMEGA_BAND, help="[drum] omega_band of the analyses")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from _emit import emit

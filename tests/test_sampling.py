@@ -276,3 +276,90 @@ def test_a_table_without_bins_gets_point_values_and_says_so():
     prob = load_fit_problem(EXAMPLES / "dem_two_rpm_fit.toml")[0]
     for kinds in sampling_labels(prob).values():
         assert all(v.startswith("bin averages") for v in kinds.values())
+
+
+def test_location_noise_blurs_the_bin_averages_as_a_dense_quadrature_does(paper_model, dem):
+    """A record with location noise σ holds, in a depth bin, the locations whose noisy depth
+    falls in it: checked against a dense grid over x and the true depth, independently of the
+    Gauss rule; σ → 0 gives the plain average, and the gradient is the central difference."""
+    from scipy.stats import norm
+
+    m = paper_model
+    L = float(m.geometry.half_chord)
+    x = np.array([0.1, 0.5, 0.8]) * 2 * L
+    top = (x - 0.01, x + 0.01, np.zeros(3), np.full(3, 0.004), np.zeros(3))
+    deep = (x - 0.01, x + 0.01, np.full(3, 0.02), np.full(3, 0.024), np.zeros(3))
+    sm = BinAverages()
+    for bins in (top, deep):
+        plain = np.asarray(sm.depth_average(m, bins, 0.0))
+        assert np.allclose(sm.depth_average(m, bins, 0.0, 1e-12), plain, rtol=1e-8)
+        blurred = np.asarray(sm.depth_average(m, bins, 0.0, 1e-3))
+        for i in range(3):
+            X, Y = np.meshgrid(
+                np.linspace(bins[0][i], bins[1][i], 201), np.linspace(0.0, 0.04, 8001)
+            )
+            p = norm.cdf((bins[3][i] - Y) / 1e-3) - norm.cdf((bins[2][i] - Y) / 1e-3)
+            p *= Y <= np.asarray(m.geometry.bed_depth(jnp.asarray(X)))  # inside the bed
+            u = np.asarray(m.flow.u(jnp.asarray(X), jnp.asarray(Y)))
+            w = np.ones(X.shape)
+            w[[0, -1], :] *= 0.5  # the trapezoid rule
+            w[:, [0, -1]] *= 0.5
+            dense = (w * u * p).sum() / (w * p).sum()
+            # 8 Gauss points a side: within 1e-4 where the bed's bottom cuts the blurred bin.
+            assert blurred[i] == pytest.approx(dense, rel=1.5e-4)
+            if bins is top:  # the noise-free average misses it by 0.14-0.28 %
+                assert abs(plain[i] / dense - 1.0) > 1e-3
+    # A top layer takes in slower locations from below and reads slow.
+    assert np.all(
+        np.asarray(sm.depth_average(m, top, 0.0, 1e-3)) < np.asarray(sm.depth_average(m, top, 0.0))
+    )
+
+    m = dem[0]
+    x = np.array([0.1, 0.5, 0.8]) * 2 * float(m.geometry.half_chord)
+    top = (x - 0.005, x + 0.005, np.zeros(3), np.full(3, 0.002), np.zeros(3))
+
+    def f(u_m):
+        mm = eqx.tree_at(lambda q: q.flow.surface_velocity.u_m, m, u_m)
+        return sm.depth_average(mm, top, 0.01, 5e-4)
+
+    u0, h = float(m.flow.surface_velocity.u_m), 1e-7
+    fd = (jax.jit(f)(u0 + h) - jax.jit(f)(u0 - h)) / (2 * h)
+    assert np.allclose(jax.jit(jax.jacfwd(f))(u0), fd, rtol=1e-6, atol=1e-9)
+
+
+def test_a_conditions_location_noise_comes_from_its_analysis(tmp_path):
+    """The analysis' location_noise_m reaches the fit's observations; [[fit.condition]]
+    location_noise_m overrides it; a summary without it leaves the bin averages unblurred."""
+    import json
+    import shutil
+
+    from drumjax.fitting.config import load_fit_problem
+
+    folder = tmp_path / "ana"
+    shutil.copytree(ROOT / "data" / "dem_14p87rpm" / "profiles", folder)
+    summary = {
+        "rpm_measured": 14.5,
+        "sense": "ccw",
+        "fill": 0.26,
+        "repose_angle_deg": 27.0,
+        "location_noise_m": 4e-4,
+    }
+    (folder / "summary.json").write_text(json.dumps(summary))
+    text = (
+        "[drum]\nradius_m = 0.05\nfill = 0.26\nrpm = 14.5\nrepose_angle_deg = 27.0\n"
+        "[material]\nd_small_m = 1.5e-3\nd_large_m = 3e-3\n"
+        'fines_fraction = 0.2\n[fit]\nuse = ["velocity", "surface"]\n'
+        '[[fit.condition]]\nname = "a"\nanalysis = "ana"\n{extra}'
+    )
+    cfg = tmp_path / "fit.toml"
+    cfg.write_text(text.format(extra=""))
+    problem, _, _ = load_fit_problem(cfg)
+    assert float(problem.conditions[0].obs.location_noise) == pytest.approx(4e-4)
+    cfg.write_text(text.format(extra="location_noise_m = 1e-3\n"))
+    problem, _, _ = load_fit_problem(cfg)
+    assert float(problem.conditions[0].obs.location_noise) == pytest.approx(1e-3)
+    del summary["location_noise_m"]
+    (folder / "summary.json").write_text(json.dumps(summary))
+    cfg.write_text(text.format(extra=""))
+    problem, _, _ = load_fit_problem(cfg)
+    assert problem.conditions[0].obs.location_noise is None

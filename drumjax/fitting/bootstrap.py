@@ -145,7 +145,7 @@ class _Runs:
 
         from ..pept.bootstrap import resample_records
         from ..pept.pipeline import analyse
-        from .observations import observations_from_tables
+        from .observations import Observations, observations_from_tables
 
         problem, absent = self.problem, {}
         for k, (acfg, rec) in enumerate(zip(self.analysis, self.records, strict=True)):
@@ -167,6 +167,8 @@ class _Runs:
                 )
             obs = observations_from_tables(tables, species=self.species, delta_sys=self.delta_sys)
             old = problem.conditions[k].obs
+            # The record's location noise is the instrument's: the full data's stands.
+            obs = Observations(*obs.rows, location_noise=old.location_noise)
             if [r.n for r in obs.rows] != [r.n for r in old.rows]:
                 raise ComputationError(
                     f"replicate {b}: {name}'s rows ({[r.n for r in obs.rows]}) do not match the "

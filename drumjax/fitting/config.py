@@ -24,6 +24,7 @@ from .objective import Condition, Problem
 from .observations import (
     DepartureDepth,
     ObservationError,
+    Observations,
     read_profiles,
     table_threshold,
 )
@@ -81,6 +82,8 @@ def _from_analysis(folder: Path, where: str):
         }
         # Their errors, where the analysis estimated them.
         out.update({k: float(s[k]) for k in InputErrors.KEYS if s.get(k) is not None})
+        if s.get("location_noise_m") is not None:
+            out["location_noise_m"] = float(s["location_noise_m"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ConfigError(
             f"{where}: {f}: not the summary.json of `drumjax analyse` ({exc!r})"
@@ -301,6 +304,8 @@ def _load_condition(path, k, cr, cfg, how):
     except ObservationError as exc:
         raise ConfigError(f"{path}: condition {cc['name']!r}: {exc}") from None
     hashes.update({f"{cc['name']}/{n}": v for n, v in h.items()})
+    if cc.get("location_noise_m") is not None:
+        obs = Observations(*obs.rows, location_noise=cc["location_noise_m"])
     rule = (
         rule_cls()
         if interface

@@ -72,12 +72,16 @@ SHIFT_TOLERANCE = 0.5
 
 def sampling_labels(problem: Problem) -> dict:
     """How the model was sampled for each condition's velocity, surface and concentration
-    rows: the sampling's label where the table gave its bins, else point values."""
+    rows: the sampling's label where the table gave its bins (with the record's location
+    noise, where the depth averages are blurred by it), else point values."""
     out = {}
     for c in problem.conditions:
         kinds = {}
         for rows in c.obs.rows:
             label = rows.sampling_label(c.sampling)
+            noise = c.obs.location_noise
+            if label is not None and noise is not None and c.sampling.reads(rows.depth_bins()):
+                label += f", through {1e3 * float(noise):.3g} mm of location noise"
             if label is not None:
                 kinds[rows.name] = label
         out[c.name] = kinds

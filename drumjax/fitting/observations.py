@@ -15,6 +15,8 @@ import re
 from pathlib import Path
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..errors import read_text, rows, show
@@ -69,11 +71,17 @@ class Observations(eqx.Module):
     per kind present, in registry order (the residuals' order).
 
     The kinds' arrays are pytree leaves, so a compiled fit objective takes them as traced
-    arguments: a second data set of the same sizes reuses its compilation."""
+    arguments: a second data set of the same sizes reuses its compilation. ``location_noise``
+    (m, one sd, a leaf; None where not known) is the record's location noise, through which
+    the sampling observes the model's bin averages (:meth:`BinAverages.blurred_average`)."""
 
     rows: tuple
+    location_noise: jax.Array | None = None
 
-    def __init__(self, *rows):
+    def __init__(self, *rows, location_noise=None):
+        self.location_noise = (
+            None if location_noise is None else jnp.asarray(location_noise, dtype=float)
+        )
         given = [r for r in rows if r is not None]
         for r in given:
             if not isinstance(r, ObservationKind):

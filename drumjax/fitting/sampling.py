@@ -112,9 +112,13 @@ class BinAverages(eqx.Module):
             return (zero, zero)
         return (m.d_small, m.d_large)
 
-    def depth_average(self, model, bins, offset):
+    def depth_average(self, model, bins, offset, noise=None):
         """Area average of u (m/s) over each bin (x_lo, x_hi, y_lo, y_hi, small time fraction),
-        species by species over their centres' reach, mixed by the measured time fraction."""
+        species by species over their centres' reach, mixed by the measured time fraction.
+        With a location ``noise`` (m, one sd; None: none), over the locations whose noisy
+        depth falls in the bin (:meth:`blurred_average`)."""
+        if noise is not None:
+            return self.blurred_average(model, bins, offset, noise)
         flow, geo = model.flow, model.geometry
         x_lo, x_hi, y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins)
         xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
@@ -155,6 +159,56 @@ class BinAverages(eqx.Module):
         length = jnp.sum(wx * (b - a), (0, -1))
         ok = length > 0
         mean = jnp.where(ok, total / jnp.where(ok, length, 1.0), point)
+        return f_small * mean[0] + (1.0 - f_small) * mean[1]
+
+    def blurred_average(self, model, bins, offset, noise):
+        """The bin average of u (m/s) a record with Gaussian location noise of sd ``noise``
+        (m) measures: a location at true depth y' lands in the bin [y_lo, y_hi] with chance
+        p(y') = Φ((y_hi − y')/σ) − Φ((y_lo − y')/σ), so the bin holds ∫ u p dA / ∫ p dA over
+        the centres' reach, whose true depths start at the free surface (y' = 0). Noise
+        spreads the bin by about 4σ each way: near the surface it brings slower locations in
+        from below, and a top layer reads slow (by 1 % mid-chord and up to 9 % at the chord
+        ends at 1 mm of noise on a simulated bed). The noise along x is left out: the bins
+        there are 10-20 times wider than it."""
+        flow, geo = model.flow, model.geometry
+        x_lo, x_hi, y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins)
+        sigma = jnp.maximum(jnp.asarray(noise, float), 1e-9)
+        xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
+        xc, yc = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
+        kink = flow.delta(xq)
+        d = jnp.stack(self._diameters(model))[:, None, None]  # (species, 1, 1)
+        reach = jnp.maximum(accessible_depth(geo, xq, d), 0.0)
+        shape = (2, *xq.shape)
+        top = jnp.clip(jnp.broadcast_to(y_lo[:, None] - 4.0 * sigma, shape), 0.0, reach)
+        bottom = jnp.clip(jnp.broadcast_to(y_hi[:, None] + 4.0 * sigma, shape), top, reach)
+        # Break the true depths where p's shoulders start and where u has its kink.
+        cuts = jnp.sort(
+            jnp.stack(
+                [
+                    top,
+                    jnp.clip(y_lo[:, None], top, bottom),
+                    jnp.clip(kink, top, bottom),
+                    jnp.clip(y_hi[:, None], top, bottom),
+                    bottom,
+                ]
+            ),
+            axis=0,
+        )
+        yq, wy = _nodes(cuts[:-1], cuts[1:], self.n)  # (4, species, rows, n_x, n_y)
+        ylo, yhi = y_lo[:, None, None], y_hi[:, None, None]
+        p = jax.scipy.stats.norm.cdf((yhi - yq) / sigma) - jax.scipy.stats.norm.cdf(
+            (ylo - yq) / sigma
+        )
+        xx = jnp.broadcast_to(xq[..., None], yq.shape)
+        u = _point_velocity(
+            flow, geo, jnp.concatenate([xx.ravel(), xc]), jnp.concatenate([yq.ravel(), yc]), offset
+        )
+        point = u[xx.size :]
+        u = u[: xx.size].reshape(yq.shape)
+        total = jnp.sum(wx * jnp.sum(wy * p * u, -1), (0, -1))  # (species, rows)
+        weight = jnp.sum(wx * jnp.sum(wy * p, -1), (0, -1))
+        ok = weight > 0
+        mean = jnp.where(ok, total / jnp.where(ok, weight, 1.0), point)
         return f_small * mean[0] + (1.0 - f_small) * mean[1]
 
     def velocity(self, model, x, y, bins, offset=0.0):
