@@ -175,7 +175,15 @@ class BinAverages(eqx.Module):
         sigma = jnp.maximum(jnp.asarray(noise, float), 1e-9)
         xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
         xc, yc = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
-        kink = flow.delta(xq)
+        unturned = is_unturned(offset)
+        if unturned:
+            # As in depth_average: the layer is read once per Gauss column and bin centre.
+            both = flow.layer(jnp.concatenate([xq.ravel(), xc]))
+            at_q = jax.tree.map(lambda a: a[: xq.size].reshape(xq.shape), both)
+            at_c = jax.tree.map(lambda a: a[xq.size :], both)
+            kink = at_q[0]
+        else:
+            kink = flow.delta(xq)
         d = jnp.stack(self._diameters(model))[:, None, None]  # (species, 1, 1)
         reach = jnp.maximum(accessible_depth(geo, xq, d), 0.0)
         shape = (2, *xq.shape)
@@ -199,12 +207,20 @@ class BinAverages(eqx.Module):
         p = jax.scipy.stats.norm.cdf((yhi - yq) / sigma) - jax.scipy.stats.norm.cdf(
             (ylo - yq) / sigma
         )
-        xx = jnp.broadcast_to(xq[..., None], yq.shape)
-        u = _point_velocity(
-            flow, geo, jnp.concatenate([xx.ravel(), xc]), jnp.concatenate([yq.ravel(), yc]), offset
-        )
-        point = u[xx.size :]
-        u = u[: xx.size].reshape(yq.shape)
+        if unturned:
+            u = flow.column_u(xq, yq, at_q)
+            point = flow.column_u(xc, yc[:, None], at_c)[:, 0]
+        else:
+            xx = jnp.broadcast_to(xq[..., None], yq.shape)
+            u = _point_velocity(
+                flow,
+                geo,
+                jnp.concatenate([xx.ravel(), xc]),
+                jnp.concatenate([yq.ravel(), yc]),
+                offset,
+            )
+            point = u[xx.size :]
+            u = u[: xx.size].reshape(yq.shape)
         total = jnp.sum(wx * jnp.sum(wy * p * u, -1), (0, -1))  # (species, rows)
         weight = jnp.sum(wx * jnp.sum(wy * p, -1), (0, -1))
         ok = weight > 0
