@@ -289,13 +289,21 @@ def run(n_seeds=20, first_seed=0, say=print, **kw) -> dict:
     """The coverage of ``n_seeds`` seeds (see the module docstring)."""
     import jax
 
+    from drumjax.fitting.optimise import FitError
+
     t0 = time.perf_counter()
-    seeds = []
+    seeds, failed = [], []
     with tempfile.TemporaryDirectory(prefix="drumjax_coverage_") as tmp:
         for s in range(first_seed, first_seed + n_seeds):
             if say:
                 say(f"seed {s}: simulating, analysing and cross-validating 3 conditions ...")
-            seeds.append(one_seed(s, Path(tmp) / f"seed{s}", say=say, **kw))
+            try:
+                seeds.append(one_seed(s, Path(tmp) / f"seed{s}", say=say, **kw))
+            except FitError as exc:
+                # A fold whose fit fails is a finding, not a reason to lose the other seeds.
+                failed.append({"seed": s, "error": str(exc)})
+                if say:
+                    say(f"seed {s}: a fold's fit failed: {exc}")
             # Each seed's tables have their own shapes, so its fits compile their own
             # programs: dropped, or a process of many seeds runs out of mapped memory.
             jax.clear_caches()
@@ -331,6 +339,7 @@ def run(n_seeds=20, first_seed=0, say=print, **kw) -> dict:
         },
         "fold_tau": [s["tau"] for s in seeds],
         "not_converged": sum(not c for s in seeds for c in s["converged"]),
+        "failed_seeds": failed,
         "analysis_input_errors_rms": {
             k: float(
                 np.sqrt(np.mean([m[k] ** 2 for s in seeds for m in s["measured_input_errors"]]))

@@ -215,6 +215,8 @@ def fit(
     say(progress, label, f"{out.why} after {out.steps} steps ({time.perf_counter() - t0:.1f} s)")
     out, held = em.settle(run, out, ctx)
     out = em.linearise(out, ctx)
+    if out.jacobian is not None and not np.all(np.isfinite(np.asarray(out.jacobian))):
+        raise FitError(f"no covariance at the stop: {out.why}")
     th, J, r, cov_theta, tau, tau_se = em.unpack(out, tau, ctx)
     extra = em.details(out, tau, ctx)
     _check_finite(problem, th, fixed, r, out.why)

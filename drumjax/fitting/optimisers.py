@@ -11,6 +11,7 @@ or error-model update of the same problem structure reuses the compilation.
 from __future__ import annotations
 
 import functools
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -232,8 +233,11 @@ DECREMENT_WARN = 1.0
 
 
 def newton_decrement(J, r):
-    """rᵀJ (JᵀJ)⁺ Jᵀr: the decrease of Σ r² that a full Gauss-Newton step predicts."""
+    """rᵀJ (JᵀJ)⁺ Jᵀr: the decrease of Σ r² that a full Gauss-Newton step predicts; inf where
+    the Jacobian or the residuals are not finite (no step can be predicted there)."""
     J, r = np.asarray(J), np.asarray(r)
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(r))):
+        return math.inf
     g = J.T @ r
     return float(g @ np.linalg.lstsq(J.T @ J, g, rcond=None)[0])
 
@@ -279,6 +283,16 @@ class LevenbergMarquardt(Optimizer):
         res = stop.result
         ok, why = _why(res, max_steps, "Levenberg-Marquardt")
         dec = newton_decrement(J, r)
+        bad = ~np.all(np.isfinite(np.asarray(J)), axis=1) | ~np.isfinite(np.asarray(r))
+        if bad.any():
+            # The model is singular there (a layer that vanishes with an unbounded u_s at a
+            # chord end has been seen): no answer, whatever the stopping test said.
+            ok = False
+            why = (
+                f"stopped after {steps} steps at θ = {np.round(np.asarray(th), 4).tolist()}, where "
+                f"{int(bad.sum())} residual row(s) {np.flatnonzero(bad)[:8].tolist()} have a "
+                "non-finite value or gradient: the model is singular there"
+            )
         if stop.stalled is not None:
             why = (
                 f"converged (Levenberg-Marquardt: chi2 fell by {stop.stalled:.2g} <= "
