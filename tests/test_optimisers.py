@@ -67,3 +67,18 @@ def test_the_stall_test_waits_for_its_window(monkeypatch):
     monkeypatch.setattr(optimisers, "STALL_FALL", np.inf)
     out = _run(_kinked)
     assert out.steps == optimisers.STALL_STEPS + 1 and "fell by" in out.why
+
+
+def _singular(theta, args):
+    """The line, plus one residual that is zero but whose gradient is 0/0 at the optimum
+    (√|θ₀ - 1| × 0): a model singular where the fit stops."""
+    return jnp.concatenate([_line(theta, args), 0.0 * jnp.sqrt(jnp.abs(theta[:1] - 1.0))])
+
+
+def test_a_stop_where_the_gradient_is_not_finite_is_no_answer():
+    run = _run(_singular)
+    assert not np.all(np.isfinite(run.jacobian))
+    assert not run.converged
+    assert "non-finite value or gradient" in run.why and "[50]" in run.why
+    assert run.decrement == np.inf
+    assert optimisers.newton_decrement(run.jacobian, run.residuals) == np.inf
