@@ -241,6 +241,8 @@ def test_a_noisy_pept_file_without_diameters_keeps_the_fill_and_repose_angle(
     s, wall, ref = summary("auto"), summary("wall"), all_tracers.summary
     assert s["location_noise_m"] == pytest.approx(5e-4, rel=0.1)
     assert s["centre_method"] == "rotation" and wall["centre_method"] == "wall"
+    assert any("turns about" in n for n in s["notes"])
+    assert not any("turns about" in n for n in wall["notes"] + ref["notes"])
     # Noise carries the outermost locations outwards: the circle through them, its radius
     # fitted with no diameter known, moves 2.2 mm and the fill 0.026 (measured). The bed
     # turns about the drum's centre (0.12 mm off; fill 0.001 high).

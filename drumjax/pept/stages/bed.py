@@ -14,6 +14,7 @@ from ..bootstrap import Resampler, replicate_spread
 from ..frame import (
     CENTRE_METHODS,
     OMEGA_BANDS,
+    AutoCentre,
     DrumFrame,
     estimate_frame,
     plane_indices,
@@ -359,6 +360,13 @@ def _frame_messages(frame, frames, borrowed, rec, dr, a) -> tuple[list, list]:
             f"run {names[k]!r}: its outermost locations scatter {1e3 * n:.2f} mm about the "
             f"wall circle (its tracers seldom reach the wall), too much to pin the drum centre; "
             f"it takes run {names[b]!r}'s"
+        )
+    if frame.centre_method == "rotation":
+        notes.append(
+            f"the locations carry {1e3 * frame.location_noise:.2g} mm of noise (above "
+            f"{1e3 * AutoCentre().max_noise_fraction * frame.radius:.2g} mm), which moves a "
+            "circle fitted to the outermost locations: the centre is the one the bed next to "
+            "the wall turns about ([drum] centre_method)"
         )
     if len(frames) > 1:
         warnings += frame_disagreements(frames, list(names))
