@@ -112,6 +112,50 @@ class BinAverages(eqx.Module):
             return (zero, zero)
         return (m.d_small, m.d_large)
 
+    def _columns(self, model, bins, offset):
+        """The bins' Gauss columns: x nodes and weights (rows, n), the bin centres (x, y), δ at
+        the nodes, and the layer read at the nodes and centres (None where the frame is
+        turned, so that u is evaluated point by point)."""
+        flow = model.flow
+        x_lo, x_hi, y_lo, y_hi = (jnp.asarray(b) for b in bins[:4])
+        xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
+        xc, yc = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
+        if not is_unturned(offset):
+            return xq, wx, xc, yc, flow.delta(xq), None
+        # Unturned, every depth of a Gauss column shares its x: the layer (the rheology's
+        # root in δ, where there is one) is read once per column and once per bin centre,
+        # not once per point.
+        both = flow.layer(jnp.concatenate([xq.ravel(), xc]))
+        at_q = jax.tree.map(lambda a: a[: xq.size].reshape(xq.shape), both)
+        at_c = jax.tree.map(lambda a: a[xq.size :], both)
+        return xq, wx, xc, yc, at_q[0], (at_q, at_c)
+
+    @staticmethod
+    def _u(model, xq, yq, xc, yc, offset, layers):
+        """u (m/s) at the depths yq (…, rows, n_x, n_y) of the Gauss columns xq, and at the
+        bin centres; from the columns' layers where :meth:`_columns` read them."""
+        flow = model.flow
+        if layers is not None:
+            at_q, at_c = layers
+            return flow.column_u(xq, yq, at_q), flow.column_u(xc, yc[:, None], at_c)[:, 0]
+        xx = jnp.broadcast_to(xq[..., None], yq.shape)
+        u = _point_velocity(
+            flow,
+            model.geometry,
+            jnp.concatenate([xx.ravel(), xc]),
+            jnp.concatenate([yq.ravel(), yc]),
+            offset,
+        )
+        return u[: xx.size].reshape(yq.shape), u[xx.size :]
+
+    @staticmethod
+    def _mixed(total, weight, point, f_small):
+        """Each species' average total/weight (the bin-centre value where it has no weight),
+        mixed by the small tracers' time fraction."""
+        ok = weight > 0
+        mean = jnp.where(ok, total / jnp.where(ok, weight, 1.0), point)
+        return f_small * mean[0] + (1.0 - f_small) * mean[1]
+
     def depth_average(self, model, bins, offset, noise=None):
         """Area average of u (m/s) over each bin (x_lo, x_hi, y_lo, y_hi, small time fraction),
         species by species over their centres' reach, mixed by the measured time fraction.
@@ -119,47 +163,18 @@ class BinAverages(eqx.Module):
         depth falls in the bin (:meth:`blurred_average`)."""
         if noise is not None:
             return self.blurred_average(model, bins, offset, noise)
-        flow, geo = model.flow, model.geometry
-        x_lo, x_hi, y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins)
-        xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
-        xc, yc = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
-        unturned = is_unturned(offset)
-        if unturned:
-            # Unturned, every depth of a Gauss column shares its x: the layer (the rheology's
-            # root in δ, where there is one) is read once per column and once per bin centre,
-            # not once per point.
-            both = flow.layer(jnp.concatenate([xq.ravel(), xc]))
-            at_q = jax.tree.map(lambda a: a[: xq.size].reshape(xq.shape), both)
-            at_c = jax.tree.map(lambda a: a[xq.size :], both)
-            kink = at_q[0]
-        else:
-            kink = flow.delta(xq)
+        y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins[2:])
+        xq, wx, xc, yc, kink, layers = self._columns(model, bins, offset)
         d = jnp.stack(self._diameters(model))[:, None, None]  # (species, 1, 1)
         lo = jnp.broadcast_to(y_lo[:, None], (2, *xq.shape))
-        hi = jnp.maximum(jnp.minimum(y_hi[:, None], accessible_depth(geo, xq, d)), lo)
+        hi = jnp.maximum(jnp.minimum(y_hi[:, None], accessible_depth(model.geometry, xq, d)), lo)
         mid = jnp.clip(kink, lo, hi)
         # (part above δ and below, species, rows, n_x, n_y): one batch of u evaluations.
         a, b = jnp.stack([lo, mid]), jnp.stack([mid, hi])
         yq, wy = _nodes(a, b, self.n)
-        if unturned:
-            u = flow.column_u(xq, yq, at_q)
-            point = flow.column_u(xc, yc[:, None], at_c)[:, 0]
-        else:
-            xx = jnp.broadcast_to(xq[..., None], yq.shape)
-            u = _point_velocity(
-                flow,
-                geo,
-                jnp.concatenate([xx.ravel(), xc]),
-                jnp.concatenate([yq.ravel(), yc]),
-                offset,
-            )
-            point = u[xx.size :]
-            u = u[: xx.size].reshape(yq.shape)
+        u, point = self._u(model, xq, yq, xc, yc, offset, layers)
         total = jnp.sum(wx * jnp.sum(wy * u, -1), (0, -1))  # (species, rows)
-        length = jnp.sum(wx * (b - a), (0, -1))
-        ok = length > 0
-        mean = jnp.where(ok, total / jnp.where(ok, length, 1.0), point)
-        return f_small * mean[0] + (1.0 - f_small) * mean[1]
+        return self._mixed(total, jnp.sum(wx * (b - a), (0, -1)), point, f_small)
 
     def blurred_average(self, model, bins, offset, noise):
         """The bin average of u (m/s) a record with Gaussian location noise of sd ``noise``
@@ -170,22 +185,11 @@ class BinAverages(eqx.Module):
         from below, and a top layer reads slow (by 1 % mid-chord and up to 9 % at the chord
         ends at 1 mm of noise on a simulated bed). The noise along x is left out: the bins
         there are 10-20 times wider than it."""
-        flow, geo = model.flow, model.geometry
-        x_lo, x_hi, y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins)
+        y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins[2:])
         sigma = jnp.maximum(jnp.asarray(noise, float), 1e-9)
-        xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
-        xc, yc = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
-        unturned = is_unturned(offset)
-        if unturned:
-            # As in depth_average: the layer is read once per Gauss column and bin centre.
-            both = flow.layer(jnp.concatenate([xq.ravel(), xc]))
-            at_q = jax.tree.map(lambda a: a[: xq.size].reshape(xq.shape), both)
-            at_c = jax.tree.map(lambda a: a[xq.size :], both)
-            kink = at_q[0]
-        else:
-            kink = flow.delta(xq)
+        xq, wx, xc, yc, kink, layers = self._columns(model, bins, offset)
         d = jnp.stack(self._diameters(model))[:, None, None]  # (species, 1, 1)
-        reach = jnp.maximum(accessible_depth(geo, xq, d), 0.0)
+        reach = jnp.maximum(accessible_depth(model.geometry, xq, d), 0.0)
         shape = (2, *xq.shape)
         top = jnp.clip(jnp.broadcast_to(y_lo[:, None] - 4.0 * sigma, shape), 0.0, reach)
         bottom = jnp.clip(jnp.broadcast_to(y_hi[:, None] + 4.0 * sigma, shape), top, reach)
@@ -207,25 +211,10 @@ class BinAverages(eqx.Module):
         p = jax.scipy.stats.norm.cdf((yhi - yq) / sigma) - jax.scipy.stats.norm.cdf(
             (ylo - yq) / sigma
         )
-        if unturned:
-            u = flow.column_u(xq, yq, at_q)
-            point = flow.column_u(xc, yc[:, None], at_c)[:, 0]
-        else:
-            xx = jnp.broadcast_to(xq[..., None], yq.shape)
-            u = _point_velocity(
-                flow,
-                geo,
-                jnp.concatenate([xx.ravel(), xc]),
-                jnp.concatenate([yq.ravel(), yc]),
-                offset,
-            )
-            point = u[xx.size :]
-            u = u[: xx.size].reshape(yq.shape)
+        u, point = self._u(model, xq, yq, xc, yc, offset, layers)
         total = jnp.sum(wx * jnp.sum(wy * p * u, -1), (0, -1))  # (species, rows)
         weight = jnp.sum(wx * jnp.sum(wy * p, -1), (0, -1))
-        ok = weight > 0
-        mean = jnp.where(ok, total / jnp.where(ok, weight, 1.0), point)
-        return f_small * mean[0] + (1.0 - f_small) * mean[1]
+        return self._mixed(total, weight, point, f_small)
 
     def velocity(self, model, x, y, bins, offset=0.0):
         if not bins:

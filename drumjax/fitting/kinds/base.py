@@ -168,11 +168,8 @@ class ObservationContext:
             joined = tuple(
                 jnp.concatenate([jnp.asarray(p[i]) for p in parts]) for i in range(len(parts[0]))
             )
-            noise = getattr(self.obs, "location_noise", None)
-            vals = (
-                self.sampling.depth_average(self.model, joined, self.offset)
-                if noise is None
-                else self.sampling.depth_average(self.model, joined, self.offset, noise)
+            vals = self.sampling.depth_average(
+                self.model, joined, self.offset, self.obs.location_noise
             )
             stops = np.cumsum([r.n for r in members])[:-1]
             self._binned = dict(zip([r.name for r in members], jnp.split(vals, stops), strict=True))
