@@ -216,14 +216,10 @@ def test_known_active_layer_gives_delta_alpha_and_frame_back(model):
         assert s["alpha_m"]["value"][k] == pytest.approx(float(model.flow.alpha(L * sk)), rel=0.08)
 
 
-def test_the_middle_of_the_wall_band_measures_omega_through_location_noise(model):
-    """A creeping bed with 1 mm of location noise and no diameter column, its centre given: the
-    whole wall band's median ω falls with the noise (its chord ends mix in the slower layer
-    and creep); the band's middle keeps ω within 0.5 % of the noise-free value."""
+def _creeping_bed(model, seed):
+    """(the model with a creeping bed, its lab-frame tracers (150, 10 s, seed ``seed``), the
+    same with 1 mm of Gaussian location noise (seed ``seed`` + 1)); no diameter is given."""
     import equinox as eqx
-
-    from drumjax.pept.pipeline import config_from_dict
-    from drumjax.pept.stages.bed import prepare
 
     creeping = eqx.tree_at(
         lambda m: m.flow.creep,
@@ -231,12 +227,22 @@ def test_the_middle_of_the_wall_band_measures_omega_through_location_noise(model
         dj.PassiveCreep(np.float64(0.15), np.float64(0.25)),
         is_leaf=lambda x: x is None,
     )
-    p = synth.uniform_bed_points(creeping, 150, seed=4)
+    p = synth.uniform_bed_points(creeping, 150, seed=seed)
     t, x, y, z = synth.simulate_bed(
-        creeping, p[:, 0], p[:, 1], 10.0, 2e-3, seed=4, percolate=False, save_every=5
+        creeping, p[:, 0], p[:, 1], 10.0, 2e-3, seed=seed, percolate=False, save_every=5
     )
     clean = synth.to_lab(creeping, t, x, y, z, sense=1)
-    noisy = synth.add_pept_effects(clean, noise=1e-3, seed=5)
+    return creeping, clean, synth.add_pept_effects(clean, noise=1e-3, seed=seed + 1)
+
+
+def test_the_middle_of_the_wall_band_measures_omega_through_location_noise(model):
+    """A creeping bed with 1 mm of location noise and no diameter column, its centre given: the
+    whole wall band's median ω falls with the noise (its chord ends mix in the slower layer
+    and creep); the band's middle keeps ω within 0.5 % of the noise-free value."""
+    from drumjax.pept.pipeline import config_from_dict
+    from drumjax.pept.stages.bed import prepare
+
+    _, clean, noisy = _creeping_bed(model, 4)
 
     def rpm(tr, band):
         drum = {"radius_m": 0.12, "rpm": 9.6, "centre_m": [0.0, 0.0], "omega_band": band}
@@ -257,20 +263,7 @@ def test_the_middle_of_the_wall_band_measures_omega_through_location_noise(model
 def creeping_records(model):
     """A creeping bed of the paper's drum (150 tracers, 10 s), noise-free and with 1 mm of
     Gaussian location noise; no diameter is given."""
-    import equinox as eqx
-
-    creeping = eqx.tree_at(
-        lambda m: m.flow.creep,
-        model,
-        dj.PassiveCreep(np.float64(0.15), np.float64(0.25)),
-        is_leaf=lambda x: x is None,
-    )
-    p = synth.uniform_bed_points(creeping, 150, seed=6)
-    t, x, y, z = synth.simulate_bed(
-        creeping, p[:, 0], p[:, 1], 10.0, 2e-3, seed=6, percolate=False, save_every=5
-    )
-    clean = synth.to_lab(creeping, t, x, y, z, sense=1)
-    return creeping, clean, synth.add_pept_effects(clean, noise=1e-3, seed=7)
+    return _creeping_bed(model, 6)
 
 
 def _noisy_frame(tr, method=None, band="middle"):

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from .frame import AutoCentre, plane_indices
+from .frame import AutoCentre, WholeBand, plane_indices
 from .trajectories import Trajectories, TrajectoryError
 
 __all__ = [
@@ -206,11 +206,12 @@ def long_gaps(tr: Trajectories, period_s: float, factor: float = 5.0) -> list[st
     return out
 
 
-def noisy_wall_band(frame, omega_band: str) -> list[str]:
+def noisy_wall_band(frame, omega_band) -> list[str]:
     """Warnings when the location noise passes :class:`AutoCentre`'s limit and the frame
     still uses what noise biases: a centre fitted to the wall (asked for, or the rotation
-    centre found too few locations), or ω read from the whole wall band."""
-    noise, limit = frame.location_noise, AutoCentre().max_noise_fraction * frame.radius
+    centre found too few locations), or ω read from the whole wall band (``omega_band``, an
+    :data:`~drumjax.pept.frame.OMEGA_BANDS` object)."""
+    noise, limit = frame.location_noise, AutoCentre().limit(frame.radius)
     if not noise > limit:
         return []
     said = f"the locations carry {1e3 * noise:.2g} mm of noise (more than {1e3 * limit:.2g} mm)"
@@ -221,7 +222,7 @@ def noisy_wall_band(frame, omega_band: str) -> list[str]:
             "the centre was fitted to (by 2-3 mm at 1 mm of noise): the fill and ω follow it; "
             '[drum] centre_method = "rotation" (or centre_m) avoids it'
         )
-    if omega_band == "whole":
+    if isinstance(omega_band, WholeBand):
         out.append(
             f"{said}, which blurs the wall band into the slower flowing layer and creep beside "
             "it: ω from the whole band reads low (3.9 % at 1 mm on a simulated bed); "

@@ -108,8 +108,12 @@ class AutoCentre:
 
     max_noise_fraction: float = 0.002
 
+    def limit(self, radius: float) -> float:
+        """The noise (m) above which the rotation's centre is taken."""
+        return self.max_noise_fraction * radius
+
     def use_wall(self, noise: float, radius: float) -> bool:
-        return not noise > self.max_noise_fraction * radius
+        return not noise > self.limit(radius)
 
 
 #: How the drum centre is found when it is not given ([drum] centre_method).

@@ -169,12 +169,15 @@ def local_polynomial_velocity(
 MIN_NOISE_SAMPLES = 50
 
 
-def location_noise(tr: Trajectories, max_gap: float, axes=(0, 2)) -> float:
+def location_noise(
+    tr: Trajectories, max_gap: float, axes=(0, 2), ok: np.ndarray | None = None
+) -> float:
     """Location noise (m, one standard deviation per axis) of the lab ``axes``: the robust
     scale of third differences of each tracer's locations over equal time steps, /√20 (a
     third difference of independent noise has variance 20σ²; smooth motion contributes its
-    jerk times dt³, which is negligible). NaN with too few equal steps."""
-    ok = steps_ok(tr, max_gap)
+    jerk times dt³, which is negligible). NaN with too few equal steps. ``ok``:
+    :func:`steps_ok`, when already computed."""
+    ok = steps_ok(tr, max_gap) if ok is None else ok
     if ok.size < 3:
         return float("nan")
     dt = np.diff(tr.t)

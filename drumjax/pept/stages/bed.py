@@ -206,10 +206,15 @@ class _FrameInputs:
             tracer_diameter=self.diam,
             bed_weight=self.bed_weight if by_volume else None,
             diameter_groups=self.groups,
-            omega_band=OMEGA_BANDS[dr.get("omega_band") or "whole"](),
+            omega_band=_omega_band(dr),
             centre_method=CENTRE_METHODS[dr.get("centre_method") or "auto"](),
             location_noise=self.noise,
         )
+
+
+def _omega_band(dr: dict):
+    """The [drum] omega_band object (whole when a hand-built table gives none)."""
+    return OMEGA_BANDS[dr.get("omega_band") or "whole"]()
 
 
 def _run_frames(fi: _FrameInputs, dr: dict, centre, n_runs: int):
@@ -364,14 +369,14 @@ def _frame_messages(frame, frames, borrowed, rec, dr, a) -> tuple[list, list]:
     if frame.centre_method == "rotation":
         notes.append(
             f"the locations carry {1e3 * frame.location_noise:.2g} mm of noise (above "
-            f"{1e3 * AutoCentre().max_noise_fraction * frame.radius:.2g} mm), which moves a "
+            f"{1e3 * AutoCentre().limit(frame.radius):.2g} mm), which moves a "
             "circle fitted to the outermost locations: the centre is the one the bed next to "
             "the wall turns about ([drum] centre_method)"
         )
     if len(frames) > 1:
         warnings += frame_disagreements(frames, list(names))
     warnings += checks.long_gaps(rec.tr, 2.0 * math.pi / frame.omega)
-    warnings += checks.noisy_wall_band(frame, dr.get("omega_band") or "whole")
+    warnings += checks.noisy_wall_band(frame, _omega_band(dr))
     if dr["rpm"] is not None:
         stated = dr["rpm"] * 2 * math.pi / 60
         rel = abs(frame.omega - stated) / stated
@@ -414,7 +419,7 @@ def prepare(data, cfg: dict) -> Bed:
     groups = rec.run * 2 + code
     bed_weight = species_bed_weights(w, masks, sp["fines_fraction"]) if len(masks) == 2 else w
     _, ix, iz = plane_indices(dr["axis"], dr["vertical"])
-    noise = location_noise(tr, gap, (ix, iz))
+    noise = location_noise(tr, gap, (ix, iz), ok)
     fi = _FrameInputs(tr.pos, vel, w, diam, groups, bed_weight, rec.run, noise)
     frame, frames, borrowed = _frames(fi, dr, centre, len(runs))
     frame = _overrides(frame, dr)
@@ -460,7 +465,7 @@ def prepare(data, cfg: dict) -> Bed:
         summaries,
         _final_diameters(diam, frames, groups, rec.run),
         flags,
-        OMEGA_BANDS[dr.get("omega_band") or "whole"](),
+        _omega_band(dr),
     )
 
 
