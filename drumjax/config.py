@@ -11,7 +11,7 @@ import math
 import jax.numpy as jnp
 
 from .closures import DIFFUSIONS, PERCOLATIONS, Material, PackingConstants
-from .flow import FlowError, check_flow, make_flow
+from .flow import FlowError, PassiveCreep, check_flow, make_flow
 from .geometry import DrumGeometry, rpm_to_omega
 from .model import DrumModel
 from .profiles import PaperSurfaceVelocity, Spline
@@ -112,11 +112,16 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
             us = _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
     creep = None
     if fl["creep_slip"] > 0.0:
-        if fl["creep_depth_fraction"] is None:
+        frac, n = fl["creep_depth_fraction"], fl["creep_decay_diameters"]
+        if (frac is None) == (n is None):
             raise ConfigError(
-                f"{where}: creep_slip = {fl['creep_slip']} needs creep_depth_fraction"
+                f"{where}: creep_slip = {fl['creep_slip']} needs one of creep_depth_fraction "
+                f"and creep_decay_diameters (got {frac} and {n})"
             )
-        creep = (fl["creep_slip"], fl["creep_depth_fraction"])
+        d = mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"])
+        creep = PassiveCreep(
+            fl["creep_slip"], depth_fraction=frac, decay_length=None if n is None else n * d
+        )
     flow = make_flow(
         geometry, omega, lam, us, surface_floor=us is not None and fl["surface_floor"], creep=creep
     )

@@ -57,23 +57,54 @@ class PassiveCreep(eqx.Module):
     """A creeping layer under the interface: the passive region lags the rigid rotation by
     u_c = ε ω(h+δ) g(t), t = (y-δ)/(H_w-δ), with g = (e^{-t/λ} - e^{-1/λ})/(1 - e^{-1/λ}): the
     lag is ε ω(h+δ) at y = δ, decays over λ(H_w - δ) and vanishes on the wall. ``slip`` ε (-)
-    is the interface's lag as a fraction of its rigid speed, ``depth_fraction`` λ (-) the decay
-    length as a fraction of the passive depth. ε = 0 is the paper's rigid passive region.
+    is the interface's lag as a fraction of its rigid speed. The decay is either
+    ``depth_fraction`` λ (-), a fraction of the passive depth, or ``decay_length`` ℓ (m), a
+    length (then λ = ℓ/(H_w - δ) varies along the chord; in bead diameters it carries to
+    another drum). ε = 0 is the paper's rigid passive region.
     """
 
     slip: jax.Array
-    depth_fraction: jax.Array
+    depth_fraction: jax.Array | None = None
+    decay_length: jax.Array | None = None
+
+    def __init__(self, slip, depth_fraction=None, decay_length=None):
+        if (depth_fraction is None) == (decay_length is None):
+            raise ValueError("PassiveCreep takes one of depth_fraction and decay_length")
+        self.slip = jnp.asarray(slip, dtype=float)
+        self.depth_fraction = None if depth_fraction is None else jnp.asarray(depth_fraction, float)
+        self.decay_length = None if decay_length is None else jnp.asarray(decay_length, float)
+
+    @property
+    def fixed_fraction(self) -> bool:
+        """True where λ is one number: Eq. 5 with the creep is then a quadratic in δ."""
+        return self.decay_length is None
+
+    def fraction(self, span):
+        """λ (-) of a passive depth ``span`` = H_w - δ (m)."""
+        if self.fixed_fraction:
+            return self.depth_fraction
+        return self.decay_length / jnp.where(span > 0, span, 1.0)
 
     def flux_factor(self):
-        """k = ∫₀¹ g dt = λ[1 - e^{-1/λ}(1 + 1/λ)]/(1 - e^{-1/λ}) (-): the creep carries
-        ε ω(h+δ) k (H_w - δ) of the return flux, so Eq. 5 stays a quadratic in δ."""
+        """k = ∫₀¹ g dt = λ[1 - e^{-1/λ}(1 + 1/λ)]/(1 - e^{-1/λ}) (-) of a fixed λ: the creep
+        carries ε ω(h+δ) k (H_w - δ) of the return flux, so Eq. 5 stays a quadratic in δ."""
         lam = self.depth_fraction
         return lam * _phi(1.0 / lam) / -jnp.expm1(-1.0 / lam)
 
+    def return_flux(self, span):
+        """K = ∫_δ^{H_w} g dy (m) over a passive depth ``span``: the creep carries ε ω(h+δ) K of
+        the return flux. With a decay length, ℓ φ(s/ℓ)/(1 - e^{-s/ℓ}), s/2 as s → 0."""
+        if self.fixed_fraction:
+            return self.flux_factor() * span
+        ell = self.decay_length
+        b = jnp.maximum(span, 0.0) / ell
+        sb = jnp.where(b > 0, b, 1.0)
+        return jnp.where(b > 0, ell * _phi(sb) / -jnp.expm1(-sb), 0.0)
+
     def shape(self, y, d, Hw):
         """(g, ∫_y^{H_w} g dy' (m), -dg/dy (1/m)) for δ <= y <= H_w."""
-        lam = self.depth_fraction
         span = jnp.maximum(Hw - d, 0.0)
+        lam = self.fraction(span)
         safe = jnp.where(span > 0, span, 1.0)
         t = jnp.clip((y - d) / safe, 0.0, 1.0)
         a, b = t / lam, (1.0 - t) / lam
@@ -183,14 +214,34 @@ class FlowModel(eqx.Module):
             q = ks * (3.0 * lam - 2.0) / (1.0 - lam)
             a, b = q + 3.0, (3.0 * lam - 1.0) / lam * us / w + (q + 6.0) * h
         c = 3.0 * self._chord(x)
-        if self.creep is not None:
+        if self.creep is None:
+            return _quadratic_root(a, b, c)
+        Hw = self.geometry.bed_depth(x)
+        e6 = 6.0 * self.creep.slip
+        if self.creep.fixed_fraction:
             # The creep returns ε ω(h+δ) k (H_w-δ), quadratic in δ: Eq. 5 keeps its form.
-            ek = 6.0 * self.creep.slip * self.creep.flux_factor()
-            Hw = self.geometry.bed_depth(x)
-            a, b, c = a - ek, b + ek * (Hw - h), c - ek * h * Hw
-        # Eq. 5 is a δ² + b δ - c = 0; its root in [0, H_w] is written as 2c/(b + sqrt(b² + 4ac))
-        # to avoid cancellation near the chord ends where δ → 0.
-        return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
+            ek = e6 * self.creep.flux_factor()
+            return _quadratic_root(a - ek, b + ek * (Hw - h), c - ek * h * Hw)
+        return self._creep_length_root(a, b, c, h, Hw, e6)
+
+    def _creep_length_root(self, a, b, c, h, Hw, e6, passes: int = 6):
+        """δ (m) of Eq. 5 with a creep of fixed decay length, F(δ) = aδ² + bδ - c +
+        6ε(h+δ)K(H_w-δ) = 0: K frozen at the last δ leaves a quadratic, whose root is iterated,
+        then one Newton step from the gradient-stopped iterate gives the implicit derivative."""
+        creep = self.creep
+
+        def frozen(d):
+            K = creep.return_flux(Hw - d)
+            return _quadratic_root(a, b + e6 * K, c - e6 * h * K)
+
+        def excess(d):
+            return a * d**2 + b * d - c + e6 * (h + d) * creep.return_flux(Hw - d)
+
+        d = jax.lax.stop_gradient(_quadratic_root(a, b, c))
+        for _ in range(passes):
+            d = jax.lax.stop_gradient(frozen(d))
+        f, df = jax.jvp(excess, (d,), (jnp.ones_like(d),))
+        return d - f / jnp.where(df > 0, df, 1.0)
 
     def delta(self, x):
         """Active-layer depth δ(x) (m): Eq. 10a (low speed) or Eq. 10c (with u_s); with a creep,
@@ -373,6 +424,12 @@ class FlowModel(eqx.Module):
         return dI - inertia - gravity * d
 
 
+def _quadratic_root(a, b, c):
+    """The root in [0, H_w] of a δ² + b δ - c = 0 (Eq. 5), written 2c/(b + sqrt(b² + 4ac)) to
+    avoid cancellation near the chord ends where δ → 0."""
+    return 2.0 * c / (b + jnp.sqrt(b**2 + 4.0 * a * c))
+
+
 def make_flow(
     geometry: DrumGeometry, omega, Lambda, surface_velocity=None, surface_floor=False, creep=None
 ) -> FlowModel:
@@ -404,11 +461,19 @@ def _departure_depths(flow, x, threshold, n_scan, n_bisect):
 
 
 def check_rheology(flow: FlowModel) -> None:
-    """Raise :class:`FlowError` if the flow's layer rheology has no positive, finite shear
-    coefficient (with a μ(I) law: the drum's ξ outside the law's friction angles). Eager."""
+    """Raise :class:`FlowError` if the flow's layer rheology has a shear exponent β <= -1, or no
+    positive, finite shear coefficient (with a μ(I) law: the drum's ξ outside the law's
+    friction angles). Eager."""
     law = flow.surface_velocity
     if not isinstance(law, LayerRheology):
         return
+    beta = float(law.exponent)
+    if not beta > -1.0:
+        raise FlowError(
+            f"the layer rheology's shear exponent beta = {beta:.4g} must exceed -1: at "
+            "beta <= -1 the shear-rate law makes a thinner layer move faster, and Eq. 5 then "
+            "has a root delta -> 0 with u_s -> infinity at the chord ends"
+        )
     c = float(law.coefficient)
     if not (c > 0.0 and math.isfinite(c)):
         raise FlowError(
@@ -432,11 +497,17 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
     if not float(flow.omega) > 0.0:
         raise FlowError(f"omega must be positive (rad/s), got {float(flow.omega)}")
     if flow.creep is not None:
-        slip, frac = float(flow.creep.slip), float(flow.creep.depth_fraction)
+        slip = float(flow.creep.slip)
         if not 0.0 <= slip < 1.0:
             raise FlowError(f"creep slip must lie in [0, 1) (a fraction of ω(h+δ)), got {slip}")
-        if not frac > 0.0:
-            raise FlowError(f"creep depth fraction must be positive, got {frac}")
+        if flow.creep.fixed_fraction:
+            frac = float(flow.creep.depth_fraction)
+            if not frac > 0.0:
+                raise FlowError(f"creep depth fraction must be positive, got {frac}")
+        else:
+            ell = float(flow.creep.decay_length)
+            if not ell > 0.0:
+                raise FlowError(f"creep decay length must be positive (m), got {ell}")
     s = np.linspace(0.0, 1.0, n)
     x = s * 2.0 * float(geo.half_chord)
     lam = np.asarray(flow.Lambda(jnp.asarray(s)))

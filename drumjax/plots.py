@@ -47,6 +47,7 @@ DISPLAY_NAMES = {
     "u_law_fill_exponent": "c, fill exponent of the u_m law (-)",
     "creep_slip": "ε, creep lag under δ as a fraction of ω(h+δ) (-)",
     "creep_depth_fraction": "λ, creep decay length / passive depth (-)",
+    "creep_decay_diameters": "n, creep decay length / mean bead diameter (-)",
     "diffusion_prefactor": "k_D, diffusion prefactor (-)",
     "percolation_prefactor": "k_p, percolation prefactor (-)",
     "m_over_n": "M/N, packing constant (-)",

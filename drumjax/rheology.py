@@ -159,7 +159,8 @@ class LayerRheology(eqx.Module):
 
     def depth(self, flow, x, lam):
         """δ(x) (m) at which Eq. 5 and the shear-rate law agree: the root of
-        F(δ) = δ - δ₅(floor(γ̄(δ) δ - W(δ))), F increasing on [0, H_w]."""
+        F(δ) = δ - δ₅(floor(γ̄(δ) δ - W(δ))), F increasing on [0, H_w] for β > -1 (u_s then
+        grows with δ, so δ₅ falls)."""
         if self.anchored:
             return self.local(flow).depth(flow, x, lam)
         x = jnp.asarray(x, dtype=float)

@@ -74,6 +74,7 @@ OPTIMIZERS = Choices("drumjax.fitting.optimisers", "OPTIMIZERS")
 #: Where along the wall `drumjax analyse` measures ω.
 OMEGA_BANDS = Choices("drumjax.pept.frame", "OMEGA_BANDS")
 CENTRE_METHODS = Choices("drumjax.pept.frame", "CENTRE_METHODS")
+CREEP_DECAYS = Choices("drumjax.fitting.parameters", "CREEP_DECAYS")
 #: Parameter groups that ``[fit] free`` and ``fixed`` accept.
 GROUPS = (
     "Lambda",
@@ -189,13 +190,20 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
             open_low=False,
             doc="creeping passive region: lag ε of the bed under δ as a fraction of its rigid "
             "speed ω(h+δ), decaying with depth over creep_depth_fraction of the passive depth "
-            "H_w - δ and zero on the wall; 0 is the rigid bed",
+            "H_w - δ or over creep_decay_diameters bead diameters, and zero on the wall; 0 is "
+            "the rigid bed",
         ),
         "creep_depth_fraction": Key(
             "number",
             low=0.0,
             doc="decay length of the creep as a fraction λ of the passive depth H_w - δ; needs "
-            "creep_slip > 0",
+            "creep_slip > 0 (or give creep_decay_diameters)",
+        ),
+        "creep_decay_diameters": Key(
+            "number",
+            low=0.0,
+            doc="decay length of the creep in the mixture's mean bead diameters, ℓ = n d; "
+            "needs creep_slip > 0 (or give creep_depth_fraction)",
         ),
         "surface_floor": Key(
             "bool",
@@ -418,6 +426,14 @@ FIT_SCHEMA = {
         default=True,
         doc="one creep (ε, ℓ) for all conditions (else one per condition); a creep is fitted "
         "when [flow] has one or free names 'creep'",
+    ),
+    "creep_decay": Key(
+        "string",
+        default="diameters",
+        choices=CREEP_DECAYS,
+        doc="how a fitted creep's decay length is parametrised: 'diameters', a length in "
+        "mean bead diameters shared across drums (creep_decay_diameters), or "
+        "'passive_depth', a fraction of the passive depth H_w - δ (creep_depth_fraction)",
     ),
     "share_prefactors": Key(
         "bool",

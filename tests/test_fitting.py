@@ -695,7 +695,7 @@ def test_a_creeping_bed_is_recovered_and_a_rigid_fit_cannot_follow_it():
         is_leaf=lambda x: x is None,
     )
     obs = _obs(truth, seed=3)
-    r = fit(_problem(obs, free=("Lambda", "u_s", "creep")))
+    r = fit(_problem(obs, free=("Lambda", "u_s", "creep"), creep_decay="passive_depth"))
     assert r.converged
     assert 0.6 < r.reduced_chi2 < 1.5
     for name, value in (("creep_slip", 0.3), ("creep_depth_fraction", 0.25)):
@@ -709,26 +709,67 @@ def test_a_creeping_bed_is_recovered_and_a_rigid_fit_cannot_follow_it():
     assert rigid.neg2_log_likelihood - r.neg2_log_likelihood > 25.0
 
 
+def test_a_creep_decaying_over_bead_diameters_is_recovered():
+    """The default creep decays over n mean bead diameters: a truth with ℓ = 3.3 d gives n back,
+    and the model that carries it has that length in metres."""
+    base = _base()
+    mat = base.material
+    d = float(mat.fines_fraction * mat.d_small + (1 - mat.fines_fraction) * mat.d_large)
+    truth = eqx.tree_at(
+        lambda m: m.flow.creep,
+        _truth_model(base),
+        dj.PassiveCreep(0.3, decay_length=3.3 * d),
+        is_leaf=lambda x: x is None,
+    )
+    prob = _problem(_obs(truth, seed=3), free=("Lambda", "u_s", "creep"))
+    assert "creep_decay_diameters" in prob.par.names()
+    r = fit(prob)
+    assert r.converged and 0.6 < r.reduced_chi2 < 1.5
+    for name, value in (("creep_slip", 0.3), ("creep_decay_diameters", 3.3)):
+        assert abs(r.values[name] - value) < 3 * r.stderr[name], name
+        assert r.stderr[name] < 0.4 * value, name
+    m, _ = prob.par.apply({**r.fixed, **r.values}, base, prob.par.conditions[0])
+    assert float(m.flow.creep.decay_length) == pytest.approx(r.values["creep_decay_diameters"] * d)
+
+
 def test_per_condition_creep_names_apply_and_round_trip():
     from drumjax.fitting import Parametrisation
 
     base = _base()
+    mat = base.material
+    d = float(mat.fines_fraction * mat.d_small + (1 - mat.fines_fraction) * mat.d_large)
     par = build_parametrisation(
         [("a", base), ("b", base)], free=("Lambda", "u_s", "creep"), share_creep=False
     )
     names = par.names()
     assert {
         "creep_slip@a",
-        "creep_depth_fraction@a",
+        "creep_decay_diameters@a",
         "creep_slip@b",
-        "creep_depth_fraction@b",
+        "creep_decay_diameters@b",
     } <= set(names)
     assert Parametrisation.from_dict(par.to_dict()) == par
     vals = par.values(par.theta0())
     vals["creep_slip@b"] = jnp.asarray(0.4)
     m, applied = par.apply(vals, base, "b")
     assert float(m.flow.creep.slip) == pytest.approx(0.4) and "creep_slip@b" in applied
-    assert float(m.flow.creep.depth_fraction) == pytest.approx(0.2)
+    # Started where λ = 0.2 at mid-chord.
+    flow = m.flow
+    L = flow.geometry.half_chord
+    span = float(flow.geometry.bed_depth(L) - _base().flow.delta(L))
+    assert float(vals["creep_decay_diameters@b"]) == pytest.approx(0.2 * span / d, rel=1e-9)
+    assert float(m.flow.creep.decay_length) == pytest.approx(0.2 * span, rel=1e-9)
+    # A params.json written before the choice has a creep over a fraction of the depth.
+    old = par.to_dict()
+    del old["creep_decay"]
+    assert Parametrisation.from_dict(old).creep_decay == "passive_depth"
+    frac = build_parametrisation(
+        [("a", base)], free=("Lambda", "u_s", "creep"), creep_decay="passive_depth"
+    )
+    assert "creep_depth_fraction" in frac.names()
+    assert float(frac.apply(frac.values(frac.theta0()), base)[0].flow.creep.depth_fraction) == 0.2
+    with pytest.raises(InputError, match="creep_decay must be one of diameters, passive_depth"):
+        build_parametrisation([("a", base)], creep_decay="metres")
     # Without a condition a per-condition creep cannot be applied: the base's (none) stays.
     assert par.apply(vals, base)[0].flow.creep is None
     shared = build_parametrisation([("a", base)], free=("Lambda", "u_s", "creep"))

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from drumjax import DrumGeometry, FlowError, check_flow, make_flow, rpm_to_omega
+from drumjax import DrumGeometry, FlowError, PassiveCreep, check_flow, make_flow, rpm_to_omega
 from drumjax.profiles import Function, PaperSurfaceVelocity, Spline
 
 GL_X, GL_W = np.polynomial.legendre.leggauss(40)
@@ -389,6 +389,74 @@ def test_creep_gradients_match_central_differences(paper_geometry, paper_omega):
     assert np.all(np.isfinite(np.asarray(jax.jit(jax.vmap(out))(jnp.stack([p0, p0 * 0.5])))))
 
 
+def length_creeping(geometry, omega, slip=0.2, ell=4e-3, us=0.2):
+    profile = None if us is None else PaperSurfaceVelocity(us)
+    creep = PassiveCreep(slip, decay_length=ell)
+    return make_flow(geometry, omega, 0.8, profile, True, creep=creep)
+
+
+@pytest.mark.parametrize("us", [None, 0.2])
+def test_a_creep_of_fixed_decay_length_solves_eq5_and_matches_the_fraction_where_they_agree(
+    paper_geometry, paper_omega, us
+):
+    """With ℓ fixed, λ = ℓ/(H_w - δ) varies along the chord and Eq. 5 is no longer a quadratic:
+    ψ is still continuous at δ, the lag still decays as the exponential over ℓ, and at the x
+    where ℓ = λ(H_w - δ) the layer is the fixed-fraction creep's."""
+    g = paper_geometry
+    slip, ell = 0.3, 4e-3
+    flow = length_creeping(g, paper_omega, slip, ell, us)
+    check_flow(flow)
+    x = jnp.asarray(X_TEST)
+    d, Hw = flow.delta(x), g.bed_depth(x)
+    np.testing.assert_allclose(
+        np.asarray(flow.active_flux(x)), np.asarray(flow.psi(x, d * (1 + 1e-12))), atol=1e-14
+    )
+    np.testing.assert_allclose(np.asarray(flow.psi(x, Hw)), 0.0, atol=1e-14)
+    L = g.half_chord
+    dL = flow.delta(L)
+    span = float(g.bed_depth(L) - dL)
+    end = float(np.exp(-span / ell))
+    lag = flow.u(L, dL + ell) + paper_omega * (g.h + dL + ell)
+    want = float(slip * paper_omega * (g.h + dL)) * (np.exp(-1.0) - end) / (1 - end)
+    assert float(lag) == pytest.approx(want, rel=1e-9)
+    for x0 in (0.4 * L, L, 1.6 * L):
+        d0 = length_creeping(g, paper_omega, slip, ell, us).delta(x0)
+        frac = ell / float(g.bed_depth(x0) - d0)
+        same = creeping(g, paper_omega, slip, frac, us)
+        assert float(same.delta(x0)) == pytest.approx(float(d0), rel=1e-12)
+        for y in (0.5 * float(d0), float(d0) + 0.5 * ell, float(d0) + 2 * ell):
+            assert float(same.u(x0, y)) == pytest.approx(float(flow.u(x0, y)), rel=1e-10)
+    # One length in a drum 1.5x larger is a smaller share of its passive depth than λ, so the
+    # drum turns more nearly rigid under the layer: the decay does not grow with the bed.
+    big = DrumGeometry(1.5 * float(g.radius), float(g.fill))
+    Lb = big.half_chord
+    same_len = length_creeping(big, paper_omega, slip, ell, us)
+    db = same_len.delta(Lb)
+    assert float(ell / (big.bed_depth(Lb) - db)) < 0.8 * ell / span
+
+
+def test_fixed_length_creep_gradients_match_central_differences(paper_geometry, paper_omega):
+    L = paper_geometry.half_chord
+    x = jnp.asarray([0.05, 0.3, 1.0, 1.7, 1.97]) * L
+
+    def out(p):
+        flow = length_creeping(paper_geometry, p[2], p[0], p[1])
+        d = flow.delta(x)
+        return jnp.concatenate([d, flow.u(x, d + 0.003), flow.psi(x, d + 0.002)])
+
+    p0 = jnp.asarray([0.25, 4e-3, paper_omega])
+    jac = np.asarray(jax.jacrev(out)(p0))
+    for i, h in enumerate((1e-6, 1e-8, 1e-6)):
+        e = jnp.zeros(3).at[i].set(h)
+        fd = (np.asarray(out(p0 + e)) - np.asarray(out(p0 - e))) / (2 * h)
+        np.testing.assert_allclose(jac[:, i], fd, rtol=1e-5, atol=1e-9)
+    assert np.all(np.isfinite(np.asarray(jax.jit(jax.vmap(out))(jnp.stack([p0, p0 * 0.5])))))
+    with pytest.raises(FlowError, match="decay length must be positive"):
+        check_flow(length_creeping(paper_geometry, paper_omega, 0.2, 0.0))
+    with pytest.raises(ValueError, match="one of depth_fraction and decay_length"):
+        PassiveCreep(0.2, 0.2, 1e-3)
+
+
 @pytest.mark.parametrize(
     "slip,frac,match", [(1.0, 0.2, "slip must lie"), (0.2, 0.0, "fraction must be positive")]
 )
@@ -405,7 +473,9 @@ def test_a_creep_in_the_config(tmp_path):
     text = (Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml").read_text()
     p = tmp_path / "creep.toml"
     p.write_text(text.replace('profile = "low_speed"', 'profile = "low_speed"\ncreep_slip = 0.2'))
-    with pytest.raises(dj.ConfigError, match="creep_slip = 0.2 needs creep_depth_fraction"):
+    with pytest.raises(
+        dj.ConfigError, match="creep_slip = 0.2 needs one of creep_depth_fraction and creep_decay"
+    ):
         dj.load_model(p)
     p.write_text(text.replace('profile = "low_speed"', 'profile = "low_speed"\ncreep_slip = 1.5'))
     with pytest.raises(dj.ConfigError, match="creep_slip"):
@@ -418,6 +488,27 @@ def test_a_creep_in_the_config(tmp_path):
     )
     model, _ = dj.load_model(p)
     assert float(model.flow.creep.slip) == 0.2 and float(model.flow.creep.depth_fraction) == 0.3
+    # A decay length in bead diameters: ℓ = n d with the mixture's mean d.
+    p.write_text(
+        text.replace(
+            'profile = "low_speed"',
+            'profile = "low_speed"\ncreep_slip = 0.2\ncreep_decay_diameters = 2.5',
+        )
+    )
+    model, _ = dj.load_model(p)
+    mat = model.material
+    d = mat.fines_fraction * mat.d_small + (1 - mat.fines_fraction) * mat.d_large
+    assert model.flow.creep.depth_fraction is None
+    assert float(model.flow.creep.decay_length) == pytest.approx(2.5 * float(d), rel=1e-12)
+    p.write_text(
+        text.replace(
+            'profile = "low_speed"',
+            'profile = "low_speed"\ncreep_slip = 0.2\ncreep_decay_diameters = 2.5\n'
+            "creep_depth_fraction = 0.3",
+        )
+    )
+    with pytest.raises(dj.ConfigError, match=r"needs one of .* \(got 0\.3 and 2\.5\)"):
+        dj.load_model(p)
     rigid, _ = dj.load_model(
         Path(__file__).resolve().parents[1] / "data/examples/ding2002_9p6rpm.toml"
     )

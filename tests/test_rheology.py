@@ -13,7 +13,8 @@ import pytest
 import drumjax as dj
 from drumjax.cli import main
 from drumjax.closures import DingDiffusion, Material, SavageLunPercolation
-from drumjax.flow import check_flow, make_flow
+from drumjax.fitting.parameters import build_parametrisation
+from drumjax.flow import FlowError, check_flow, make_flow
 from drumjax.geometry import G_DEFAULT, DrumGeometry
 from drumjax.model import DrumModel
 from drumjax.rheology import LayerRheology, mixture_diameter
@@ -65,6 +66,32 @@ def test_the_root_satisfies_the_shear_law_and_eq5():
     np.testing.assert_allclose(np.asarray(rate0)[free], want, rtol=1e-10)
     # Below, the floor lifts u_s, and the shear rate exceeds the law's.
     assert np.all(np.asarray(rate0)[~free] >= want * (1 - 1e-12))
+
+
+def test_a_shear_exponent_at_or_below_minus_one_is_refused_and_out_of_the_fits_reach():
+    # At β = -2 a thinner layer moves faster: near the chord end the root leaves Eq. 5's
+    # branch for δ -> 0 with u_s above the mid-chord value.
+    wild = rheology_flow(beta=-2.0)
+    L = float(wild.geometry.half_chord)
+    end = jnp.asarray([0.005 * L])
+    assert float(wild.surface_velocity_at(end)[0]) > 5.0 * float(wild.surface_velocity_at(L))
+    with pytest.raises(FlowError, match="beta = -2 must exceed -1"):
+        check_flow(wild)
+    tame = rheology_flow(beta=-0.9)
+    check_flow(tame)
+    assert float(tame.surface_velocity_at(end)[0]) < float(tame.surface_velocity_at(L))
+    # The fit's β is -1 + e^θ: no θ reaches the bound, and a start at it is refused.
+    problem_par = build_parametrisation(
+        [("a", model_of(rheology_flow()))], surface="rheology", lambda_knots=(0.1, 0.5, 0.9)
+    )
+    beta = problem_par.params[problem_par.index("layer_shear_exponent")]
+    assert (beta.transform, beta.low) == ("shifted_log", -1.0)
+    for t in (-20.0, -3.0, 0.0, 2.0):
+        v = float(beta.from_theta(t))
+        assert v > -1.0
+        np.testing.assert_allclose(beta.to_theta(v), t, rtol=1e-6)
+    assert "must exceed -1" in beta.check_value(-1.0)
+    assert beta.check_value(-0.5) is None
 
 
 def test_a_faster_drum_has_a_deeper_faster_layer():

@@ -122,6 +122,7 @@ def _parametrisation(path, conditions, f, priors):
             share_lambda=f["share_lambda"],
             share_creep=f["share_creep"],
             share_prefactors=f["share_prefactors"],
+            creep_decay=f["creep_decay"],
             free=tuple(f["free"]),
             fixed=tuple(f["fixed"]),
             priors=priors,

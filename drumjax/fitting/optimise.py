@@ -390,6 +390,8 @@ def profile_likelihood(
     grid = v0 + se * np.linspace(-span, span, n)
     if p.transform == "log":
         grid = v0 * np.exp((se / v0) * np.linspace(-span, span, n))
+    if p.transform == "shifted_log":
+        grid = p.low + (v0 - p.low) * np.exp((se / (v0 - p.low)) * np.linspace(-span, span, n))
     if p.transform == "logit":
         grid = np.clip(grid, p.low + 1e-6 * (p.high - p.low), p.high - 1e-6 * (p.high - p.low))
     # The discrepancy stays at its fitted value along the profile.

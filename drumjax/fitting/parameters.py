@@ -39,6 +39,7 @@ __all__ = [
     "Parametrisation",
     "GROUPS",
     "CREEP_NAMES",
+    "CREEP_DECAYS",
     "LAW_NAMES",
     "FROUDE_NAMES",
     "SURFACES",
@@ -51,8 +52,9 @@ __all__ = [
 FILL_BOUNDS = (0.02, 0.49)
 #: The creep's slip ε lies in (0, SLIP_MAX).
 SLIP_MAX = 0.95
-#: The parameters of a creeping passive region: slip ε (-) and decay depth fraction λ (-).
-CREEP_NAMES = ("creep_slip", "creep_depth_fraction")
+#: The parameters of a creeping passive region: slip ε (-) and decay depth fraction λ (-)
+#: (``creep_decay = "passive_depth"``) or decay length ℓ/d in bead diameters ("diameters").
+CREEP_NAMES = ("creep_slip", "creep_depth_fraction", "creep_decay_diameters")
 #: The surface-velocity parametrisations of a fit.
 SURFACES = ("paper", "law", "rheology", "mu_i", "knots", "none")
 #: The surfaces whose u_s needs no condition-level parameter: they carry to a new condition.
@@ -66,6 +68,9 @@ FROUDE_NAMES = ("diffusion_froude_exponent", "percolation_froude_exponent")
 #: The shared dimensionless constants of ``surface = "rheology"``: c and β of the layer's
 #: shear-rate law (:class:`~drumjax.rheology.LayerRheology`).
 RHEOLOGY_NAMES = ("layer_shear_coefficient", "layer_shear_exponent")
+#: The lower bound of β: at β <= -1 a thinner layer would move faster, and Eq. 5 with the law
+#: gains a root δ -> 0 with u_s -> ∞ at the chord ends.
+EXPONENT_MIN = -1.0
 #: The shared constants of ``surface = "mu_i"``: μ_s and μ_2 of the μ(I) law that sets c = I(ξ)
 #: from each drum's repose angle, and β.
 FRICTION_NAMES = ("friction_static", "friction_dynamic", "layer_shear_exponent")
@@ -81,7 +86,7 @@ class Param:
 
     name: str
     value: float = field(compare=False)
-    transform: str  # "logit", "log" or "identity"
+    transform: str  # "logit", "log", "shifted_log" (low + e^θ) or "identity"
     group: str
     condition: str | None = None
     low: float = -np.inf
@@ -134,6 +139,8 @@ class Param:
         v = np.asarray(v, float)
         if self.transform == "log":
             return np.log(v)
+        if self.transform == "shifted_log":
+            return np.log(v - self.low)
         if self.transform == "logit":
             z = (v - self.low) / (self.high - self.low)
             return np.log(z / (1.0 - z))
@@ -142,6 +149,8 @@ class Param:
     def from_theta(self, t):
         if self.transform == "log":
             return jnp.exp(t)
+        if self.transform == "shifted_log":
+            return self.low + jnp.exp(t)
         if self.transform == "logit":
             return self.low + (self.high - self.low) * jax.nn.sigmoid(t)
         return t
@@ -152,6 +161,8 @@ class Param:
             return f"{self.name} = {v}: not finite"
         if self.transform == "log" and not v > 0:
             return f"{self.name} = {v}: must be positive"
+        if self.transform == "shifted_log" and not v > self.low:
+            return f"{self.name} = {v}: must exceed {self.low:g}"
         if self.transform == "logit" and not self.low < v < self.high:
             return f"{self.name} = {v}: must lie in ({self.low:g}, {self.high:g})"
         return None
@@ -205,7 +216,8 @@ def _friction_params(conditions, exponent=0.5):
 
 def _rheology_params(conditions, exponent=0.5):
     """Shared constants of the layer rheology, c started where the law passes through the base
-    models' mid-chord u_s and δ (their geometric mean) with β = 1/2, the μ(I) scaling."""
+    models' mid-chord u_s and δ (their geometric mean) with β = 1/2, the μ(I) scaling; β is
+    kept above -1, where u_s + W ∝ δ^{1+β} no longer vanishes with the layer."""
     cs = []
     for _, base in conditions:
         flow, mat = base.flow, base.material
@@ -218,21 +230,72 @@ def _rheology_params(conditions, exponent=0.5):
     c, beta = RHEOLOGY_NAMES
     return (
         Param(c, float(np.exp(np.mean(cs))), "log", "u_s", None, 0.0),
-        Param(beta, exponent, "identity", "u_s", None),
+        Param(beta, exponent, "shifted_log", "u_s", None, EXPONENT_MIN),
     )
 
 
-def _creep_params(names, base, cond):
-    """Creep parameters started from the base model's creep, or (ε, λ) = (0.1, 0.2)."""
+def _mid_passive_depth(base):
+    """H_w - δ at mid-chord (m) of a base model: where a creep's λ and ℓ are compared."""
+    flow = base.flow
+    L = flow.geometry.half_chord
+    return float(flow.geometry.bed_depth(L) - flow.delta(L))
+
+
+class DepthFractionDecay:
+    """The creep decays over a fraction λ of each column's passive depth H_w - δ: λ carries
+    to another drum only as a shape, the decay length growing with the bed."""
+
+    key = "passive_depth"
+    name = CREEP_NAMES[1]
+
+    def creep(self, slip, value, material):
+        return PassiveCreep(slip, depth_fraction=value)
+
+    def start(self, base):
+        """λ (-) of the base model's creep, converted at mid-chord, or 0.2."""
+        creep = base.flow.creep
+        if creep is None:
+            return 0.2
+        if creep.fixed_fraction:
+            return float(creep.depth_fraction)
+        return float(creep.decay_length) / _mid_passive_depth(base)
+
+
+class DiameterDecay:
+    """The creep decays over ℓ = n d, n bead diameters of the mixture's mean diameter d
+    (:func:`~drumjax.rheology.mixture_diameter`): a granular length, the same in any drum."""
+
+    key = "diameters"
+    name = CREEP_NAMES[2]
+
+    def creep(self, slip, value, material):
+        d = mixture_diameter(material.d_small, material.d_large, material.fines_fraction)
+        return PassiveCreep(slip, decay_length=value * d)
+
+    def start(self, base):
+        """n (-) of the base model's creep, or that of λ = 0.2 at mid-chord."""
+        mat = base.material
+        d = float(mixture_diameter(mat.d_small, mat.d_large, mat.fines_fraction))
+        creep = base.flow.creep
+        if creep is not None and not creep.fixed_fraction:
+            return float(creep.decay_length) / d
+        lam = 0.2 if creep is None else float(creep.depth_fraction)
+        return lam * _mid_passive_depth(base) / d
+
+
+#: How a fitted creep's decay length is parametrised ([fit] creep_decay).
+CREEP_DECAYS = {"diameters": DiameterDecay, "passive_depth": DepthFractionDecay}
+
+
+def _creep_params(names, base, cond, decay):
+    """Creep parameters (ε, then ``decay``'s length) started from the base model's creep, or
+    ε = 0.1 and λ = 0.2."""
     creep = base.flow.creep
-    if creep is None:
-        slip, frac = 0.1, 0.2
-    else:
-        slip, frac = float(creep.slip), float(creep.depth_fraction)
+    slip = 0.1 if creep is None else float(creep.slip)
     slip = min(max(slip, 1e-3), SLIP_MAX - 1e-3)
     return (
         Param(names[0], slip, "logit", "creep", cond, 0.0, SLIP_MAX),
-        Param(names[1], frac, "log", "creep", cond, 0.0),
+        Param(names[1], decay.start(base), "log", "creep", cond, 0.0),
     )
 
 
@@ -265,6 +328,7 @@ class Parametrisation:
     surface_floor: bool = True
     share_creep: bool = True
     share_prefactors: bool = True
+    creep_decay: str = "passive_depth"
 
     @property
     def free(self):
@@ -333,7 +397,9 @@ class Parametrisation:
         return [self._key(f"Lambda[{k:g}]", cond, self.share_lambda) for k in self.lambda_knots]
 
     def creep_names(self, cond):
-        return [self._key(n, cond, self.share_creep) for n in CREEP_NAMES]
+        """Names of (ε, the decay length's parameter) for condition ``cond``."""
+        decay = CREEP_DECAYS[self.creep_decay]
+        return [self._key(n, cond, self.share_creep) for n in (CREEP_NAMES[0], decay.name)]
 
     def prefactor_names(self, cond):
         """Names of (k_D, k_p) for condition ``cond``."""
@@ -418,7 +484,8 @@ class Parametrisation:
         if self.share_creep or cond is not None:
             names = self.creep_names(cond or self.conditions[0])
             if names[0] in vals:
-                creep = PassiveCreep(vals[names[0]], vals[names[1]])
+                decay = CREEP_DECAYS[self.creep_decay]()
+                creep = decay.creep(vals[names[0]], vals[names[1]], base.material)
                 applied += names
         us, floor = flow.surface_velocity, flow.surface_floor
         if self.surface == "law":
@@ -464,6 +531,7 @@ class Parametrisation:
             "surface_floor": self.surface_floor,
             "share_creep": self.share_creep,
             "share_prefactors": self.share_prefactors,
+            "creep_decay": self.creep_decay,
             "groups": {p.name: p.group for p in self.params},
             "condition_of": {p.name: p.condition for p in self.params},
             "params": [p.to_dict() for p in self.params],
@@ -485,6 +553,8 @@ class Parametrisation:
             bool(d.get("surface_floor", False)),
             bool(d.get("share_creep", True)),
             bool(d.get("share_prefactors", True)),
+            # Files from before the choice: the creep decayed over a fraction of the depth.
+            d.get("creep_decay", "passive_depth"),
         )
 
     def repose_offset(self, vals, cond):
@@ -511,15 +581,21 @@ def build_parametrisation(
     surface_floor=None,
     share_creep=True,
     share_prefactors=True,
+    creep_decay="diameters",
 ) -> Parametrisation:
     """Parameters for ``conditions`` (a sequence of (name, base DrumModel)). Start values come
     from the base models; ``surface_floor`` (None: as the base models have it) keeps the
     velocity maximum at the surface. A creep (see ``CREEP_NAMES``) is fitted where a base
     model has one or ``free`` names the group "creep". ``free`` and ``fixed`` list groups
-    (see ``GROUPS``) or parameter names; ``priors`` maps names to (mean, sd). Raises
-    ValueError for unknown names."""
+    (see ``GROUPS``) or parameter names; ``priors`` maps names to (mean, sd).
+    ``creep_decay`` (a key of :data:`CREEP_DECAYS`) says how the creep's decay length is
+    fitted. Raises ValueError for unknown names."""
     if surface not in SURFACES:
         raise InputError(f"surface must be one of {', '.join(SURFACES)}; got {surface!r}")
+    if creep_decay not in CREEP_DECAYS:
+        raise InputError(
+            f"creep_decay must be one of {', '.join(CREEP_DECAYS)}; got {creep_decay!r}"
+        )
     names = tuple(c for c, _ in conditions)
     if len(set(names)) != len(names):
         raise InputError(f"condition names must be distinct: {list(names)}")
@@ -539,6 +615,7 @@ def build_parametrisation(
         floor,
         bool(share_creep),
         bool(share_prefactors),
+        str(creep_decay),
     )
     with_creep = (
         "creep" in free
@@ -599,7 +676,9 @@ def build_parametrisation(
             )
         )
         if with_creep:
-            for p in _creep_params(probe.creep_names(cname), base, None if share_creep else cname):
+            cond = None if share_creep else cname
+            decay = CREEP_DECAYS[creep_decay]()
+            for p in _creep_params(probe.creep_names(cname), base, cond, decay):
                 add(p)
     if surface == "law":
         for p in _law_params(conditions):

@@ -528,27 +528,40 @@ def species_bed_weights(time_weight, masks: dict, fines_fraction: float):
 
 
 def _angular_bins(X, Z, c, n_bins):
+    """(distance from ``c`` (m), angular bin of n_bins) of each location; in place where it
+    can be, since an hour's record holds millions."""
     dX, dZ = X - c[0], Z - c[1]
     ang = np.arctan2(dZ, dX)
-    k = ((ang + np.pi) / (2 * np.pi) * n_bins).astype(int)
-    return np.hypot(dX, dZ), np.clip(k, 0, n_bins - 1)
+    ang += np.pi
+    ang /= 2 * np.pi
+    ang *= n_bins
+    k = np.clip(ang.astype(np.int32), 0, n_bins - 1)
+    del ang
+    return np.hypot(dX, dZ, out=dX), k
 
 
 def _wall_points(X, Z, c, groups, n_bins, q, min_count):
-    """Per tracer group and angular bin about ``c``, the location at the ``q`` quantile of the
-    distance from ``c``: (location indices, their groups); bins far from the wall (the free
-    surface side) are left out by the caller."""
-    r, k = _angular_bins(X, Z, c, n_bins)
+    """Per tracer group (None: one group) and angular bin about ``c``, the location at the
+    ``q`` quantile of the distance from ``c``: (location indices, their distances); bins far
+    from the wall (the free surface side) are left out by the caller."""
+    r, key = _angular_bins(X, Z, c, n_bins)
+    n_groups = 1
+    if groups is not None:
+        labels, inverse = np.unique(groups, return_inverse=True)
+        n_groups = labels.size
+        key = inverse.reshape(-1) * n_bins + key
+    # One stable sort, not a pass over every location per bin: each (group, bin) block keeps
+    # its locations in record order.
+    order = np.argsort(key, kind="stable")
+    ends = np.cumsum(np.bincount(key, minlength=n_groups * n_bins))
     idx = []
-    for g in np.unique(groups):
-        for b in range(n_bins):
-            m = np.flatnonzero((k == b) & (groups == g))
-            if m.size < min_count:
-                continue
-            rq = np.quantile(r[m], q)
-            idx.append(m[np.argmin(np.abs(r[m] - rq))])
-    idx = np.asarray(idx, int)
-    return idx, r
+    for lo, hi in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True):
+        if hi - lo < min_count:
+            continue
+        m = order[lo:hi]
+        rq = np.quantile(r[m], q)
+        idx.append(m[np.argmin(np.abs(r[m] - rq))])
+    return np.asarray(idx, int), r
 
 
 def _envelope(res, groups, floor):
@@ -597,7 +610,7 @@ def _circle_gn(px, pz, c, wr, fit_radius, groups=None, n_iter=10):
 def _wall_scale(X, Z, c, wall_radius, radius, n_bins=48, q=0.995):
     """Robust scale (m) of the outermost locations' distances from their wall radii about
     ``c``, one-sided: bins well inside the wall (tracers that stop short of it) are dropped."""
-    idx, r = _wall_points(X, Z, c, np.zeros(np.shape(X), int), n_bins, q, 20)
+    idx, r = _wall_points(X, Z, c, None, n_bins, q, 20)
     idx = idx[r[idx] > 0.85 * radius]
     if idx.size < 5:
         return math.inf

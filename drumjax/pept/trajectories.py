@@ -48,7 +48,11 @@ class Trajectories:
         return np.unique(self.tracer)
 
     def select(self, mask) -> Trajectories:
+        """The locations ``mask``; the same set (no copy of an hour's arrays) where it keeps
+        them all, as nothing changes a trajectory set's arrays in place."""
         m = np.asarray(mask, bool)
+        if m.shape == self.t.shape and m.all():
+            return self
         return Trajectories(
             self.t[m], self.pos[m], self.tracer[m], self.diameter[m], self.error[m], self.sources
         )

@@ -539,14 +539,18 @@ def bootstrap_block_s(revolutions, n_tracers: int, period: float) -> float:
 
 
 def species_binned(bed: Bed, flat, n_bins, values) -> dict:
-    """Binned statistics of ``values`` (n, k) over ``flat`` bins per species ("small",
-    "large") and pooled ("all"): :func:`fields.stats_from_sums` plus, with the bootstrap on,
-    the replicate means ``boot`` (B, n_bins, k), their spread ``boot_se`` and the number of
-    resampling units per bin ``units``."""
-    values = np.asarray(values, float).reshape(len(bed.w), -1)
+    """Binned statistics of ``values`` ((n, k), or a list of k columns) over ``flat`` bins per
+    species ("small", "large") and pooled ("all"): :func:`fields.stats_from_sums` plus, with
+    the bootstrap on, the replicate means ``boot`` (B, n_bins, k), their spread ``boot_se``
+    and the number of resampling units per bin ``units``."""
+    if isinstance(values, list | tuple):
+        cols = [np.asarray(c, float) for c in values]
+    else:
+        vals = np.asarray(values, float).reshape(len(bed.w), -1)
+        cols = [vals[:, j] for j in range(vals.shape[1])]
     f2 = np.where(flat >= 0, bed.code * n_bins + flat, -1)
     sums = fields.binned_sums(
-        f2, 2 * n_bins, values, bed.w, fields.visits(f2, bed.tr.tracer, bed.seg)
+        f2, 2 * n_bins, cols, bed.w, fields.visits(f2, bed.tr.tracer, bed.seg)
     )
     split = {k: v.reshape((2, n_bins) + v.shape[1:]) for k, v in sums.items()}
     out = {
@@ -557,12 +561,15 @@ def species_binned(bed: Bed, flat, n_bins, values) -> dict:
     r = bed.resampler
     if r is None:
         return out
-    ok = np.all(np.isfinite(values), axis=1) & (bed.w > 0)
-    vals = np.where(ok[:, None], values, 0.0)
-    per = r.unit_sums(
-        np.where(ok, f2, -1), 2 * n_bins, np.column_stack([bed.w, bed.w[:, None] * vals])
-    )
-    per = per.reshape(r.n_units, 2, n_bins, -1)
+    ok = bed.w > 0
+    for c in cols:
+        ok &= np.isfinite(c)
+    f2[~ok] = -1
+    # One weighted column at a time: an (n, k) stack of 10^7 rows would be gigabytes.
+    per = [r.unit_sums(f2, 2 * n_bins, bed.w)]
+    for c in cols:
+        per.append(r.unit_sums(f2, 2 * n_bins, np.where(ok, bed.w * c, 0.0)))
+    per = np.stack(per, -1).reshape(r.n_units, 2, n_bins, -1)
     for name, sel in (("small", per[:, 0]), ("large", per[:, 1]), ("all", per.sum(1))):
         rep = r.replicate(sel)
         with np.errstate(invalid="ignore", divide="ignore"):

@@ -69,7 +69,9 @@ def profile_statistics(bed: Bed, a: dict) -> dict:
     hw = a["profile_half_width"]
     for flat, grp in structure.profile_bins(bed.s, bed.y, pos_s, hw, y_edges):
         dx = np.where(flat >= 0, bed.s - pos_s[np.maximum(flat, 0) // n_y], 0.0)
-        values = np.stack([bed.u, bed.v, dx, dx**2, bed.u * dx, dx**3, dx**4, bed.u * dx**2], 1)
+        dx2 = dx * dx
+        # Columns, not an (n, 8) stack: the sums read them one at a time.
+        values = [bed.u, bed.v, dx, dx2, bed.u * dx, dx2 * dx, dx2 * dx2, bed.u * dx2]
         res = species_binned(bed, flat, n_s * n_y, values)
         for g, st in res.items():
             o = out[g]

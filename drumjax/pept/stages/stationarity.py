@@ -51,15 +51,21 @@ def _frame_values(bed: Bed, mask) -> dict:
     """ω (rad/s), ξ (deg) and fill of the locations ``mask``, in the record's centre."""
     f0 = bed.frame
     axis, vertical = bed.axes
+
+    def cut(a):
+        # The whole record as it is: a masked copy of every column would double the bed.
+        return a if whole else a[mask]
+
+    whole = bool(np.all(mask))
     f = estimate_frame(
-        bed.tr.pos[mask],
-        bed.vel[mask],
-        bed.w[mask],
+        cut(bed.tr.pos),
+        cut(bed.vel),
+        cut(bed.w),
         f0.radius,
         axis,
         vertical,
         f0.centre,
-        tracer_diameter=bed.diameter[mask] if bed.diameter is not None else 0.0,
+        tracer_diameter=cut(bed.diameter) if bed.diameter is not None else 0.0,
         omega_band=bed.omega_band,
     )
     return {
@@ -138,8 +144,9 @@ def stationarity(bed: Bed, a: dict, fines_fraction) -> tuple[dict, dict, list]:
     m1, m2 = halves(bed)
     parts = []
     for m in (m1, m2):
-        sub = bed.subset(m, a)
-        h = headline(sub, a, fines_fraction)
+        # The half's copy lives only while its tables are made: two halves held at once
+        # would cost as much as the whole bed again.
+        h = headline(bed.subset(m, a), a, fines_fraction)
         h.update(frame_headline(bed, m))
         parts.append(h)
     out, warnings = {}, []

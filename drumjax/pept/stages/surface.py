@@ -19,7 +19,7 @@ def surface_velocity_table(bed: Bed, a: dict):
     mid-chord with its bootstrap error (m/s)."""
     s_edges = np.linspace(0.0, 1.0, 21)
     flat = np.where(bed.y < a["surface_layer_m"], fields.bin_index(bed.s, s_edges), -1)
-    groups = species_binned(bed, flat, 20, np.stack([bed.u, bed.v], 1))
+    groups = species_binned(bed, flat, 20, [bed.u, bed.v])
     st = groups["all"]
     with np.errstate(invalid="ignore", divide="ignore"):
         small = groups["small"]["time"] / st["time"] if bed.masks else np.full(20, np.nan)
