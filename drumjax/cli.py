@@ -159,27 +159,26 @@ def _batch(args, say) -> int:
 
 
 def _locate(args, say) -> int:
-    from .pept.locate import LOCATE_FILES, run_locate, write_pept_points
+    from .pept.locate import LOCATE_FILES, LocateSettings, run_locate, write_pept_points
     from .provenance import write_json
 
+    settings = LocateSettings(
+        fmt=args.format,
+        separation=args.separation,
+        time_unit=args.time_unit,
+        length_unit=args.length_unit,
+        n_tracers=args.tracers,
+        sample_size=args.sample_size,
+        overlap=args.overlap,
+        fopt=args.fopt,
+        removal_radius=args.removal_radius_mm * 1e-3,
+        max_speed=args.max_speed,
+        max_gap=args.max_gap,
+        max_error_factor=args.max_error_factor,
+        min_points=args.min_points,
+    )
     with _folder(args, "locate", LOCATE_FILES) as folder:
-        traj, summary = run_locate(
-            args.lors,
-            fmt=args.format,
-            separation=args.separation,
-            time_unit=args.time_unit,
-            length_unit=args.length_unit,
-            n_tracers=args.tracers,
-            sample_size=args.sample_size,
-            overlap=args.overlap,
-            fopt=args.fopt,
-            removal_radius=args.removal_radius_mm * 1e-3,
-            max_speed=args.max_speed,
-            max_gap=args.max_gap,
-            max_error_factor=args.max_error_factor,
-            min_points=args.min_points,
-            progress=say,
-        )
+        traj, summary = run_locate(args.lors, settings, progress=say)
         traj.to_csv(folder.staging / "trajectories.csv", index=False)
         written = ["trajectories.csv", "summary.json"]
         if args.pept_output:
@@ -388,19 +387,8 @@ def _common(p, figures=True):
         )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
-
-    parser = argparse.ArgumentParser(
-        prog="drumjax",
-        description=__doc__.splitlines()[0],
-        epilog=(
-            "Compiled fits are cached in ~/.cache/drumjax/jax ($XDG_CACHE_HOME respected); "
-            "DRUMJAX_CACHE_DIR=PATH moves the cache, DRUMJAX_CACHE_DIR=off turns it off."
-        ),
-    )
-    parser.add_argument("--version", action="version", version=f"drumjax {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
+def _predict_parser(sub) -> None:
+    """The ``predict`` verb and its arguments."""
     p = sub.add_parser("predict", help="run the forward model of one drum condition")
     p.add_argument("config", help="TOML config of the drum condition")
     _common(p)
@@ -418,6 +406,10 @@ def build_parser() -> argparse.ArgumentParser:
         "widens the bands by how far this condition lies from the fitted ones",
     )
     p.set_defaults(func=_predict)
+
+
+def _analyse_parser(sub) -> None:
+    """The ``analyse`` verb and its arguments."""
     p = sub.add_parser("analyse", help="turn PEPT trajectories into bed-frame fields and profiles")
     p.add_argument("config", help="TOML analysis config")
     p.add_argument(
@@ -429,12 +421,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _common(p)
     p.set_defaults(func=_analyse)
+
+
+def _batch_parser(sub) -> None:
+    """The ``batch`` verb and its arguments."""
     p = sub.add_parser(
         "batch", help="analyse many PEPT runs from a manifest, with a table across them"
     )
     p.add_argument("manifest", help="TOML manifest: [batch] base and [[run]] entries")
     _common(p)
     p.set_defaults(func=_batch)
+
+
+def _locate_parser(sub) -> None:
+    """The ``locate`` verb and its arguments."""
     p = sub.add_parser("locate", help="locate tracers from PEPT lines of response")
     p.add_argument("lors", help="LoR file: ADAC 't x1 y1 x2 y2' (ms, mm) or 't x1 y1 z1 x2 y2 z2'")
     _common(p, figures=False)
@@ -473,10 +473,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write trajectories_pept.csv in pept's PointData layout (ms, mm, label)",
     )
     p.set_defaults(func=_locate)
+
+
+def _fit_parser(sub) -> None:
+    """The ``fit`` verb and its arguments."""
     p = sub.add_parser("fit", help="fit the model to measured profiles (one or more conditions)")
     p.add_argument("config", help="TOML: the drum sections of predict plus [fit]")
     _common(p)
     p.set_defaults(func=_fit)
+
+
+def _validate_parser(sub) -> None:
+    """The ``validate`` verb and its arguments."""
     p = sub.add_parser(
         "validate", help="cross-validate a fit: leave each condition out, fit the rest, predict it"
     )
@@ -490,6 +498,10 @@ def build_parser() -> argparse.ArgumentParser:
         "cores, since XLA already uses every core for one fit)",
     )
     p.set_defaults(func=_validate)
+
+
+def _bootstrap_parser(sub) -> None:
+    """The ``bootstrap`` verb and its arguments."""
     p = sub.add_parser(
         "bootstrap",
         help="whole-fit bootstrap: resample each run's tracers, re-analyse, refit, compare the "
@@ -509,10 +521,37 @@ def build_parser() -> argparse.ArgumentParser:
         "sharing one compiled fit)",
     )
     p.set_defaults(func=_bootstrap)
+
+
+def _sensitivity_parser(sub) -> None:
+    """The ``sensitivity`` verb and its arguments."""
     p = sub.add_parser("sensitivity", help="elasticities of the outputs and a C_f0 x rpm sweep")
     p.add_argument("config", help="TOML config of the drum condition (predict sections)")
     _common(p)
     p.set_defaults(func=_sensitivity)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="drumjax",
+        description=__doc__.splitlines()[0],
+        epilog=(
+            "Compiled fits are cached in ~/.cache/drumjax/jax ($XDG_CACHE_HOME respected); "
+            "DRUMJAX_CACHE_DIR=PATH moves the cache, DRUMJAX_CACHE_DIR=off turns it off."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"drumjax {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _predict_parser(sub)
+    _analyse_parser(sub)
+    _batch_parser(sub)
+    _locate_parser(sub)
+    _fit_parser(sub)
+    _validate_parser(sub)
+    _bootstrap_parser(sub)
+    _sensitivity_parser(sub)
     return parser
 
 

@@ -74,63 +74,62 @@ def surface_law(cfg: dict, source: str = "<config>"):
     return SurfaceVelocityLaw(fl["u_law_ref_m_s"], fl["u_law_exponent"], fl["u_law_fill_exponent"])
 
 
-def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
-    """Assemble and check a :class:`DrumModel` from a validated config dict."""
-    drum, mat, fl, clo, pk = (cfg[k] for k in ("drum", "material", "flow", "closures", "packing"))
-    where = f"{source}: [flow]"
-    geometry = DrumGeometry(drum["radius_m"], drum["fill"])
-    omega = rpm_to_omega(drum["rpm"])
+def _lambda_of(fl: dict, where: str):
+    """Λ of a [flow] section: one number, or a spline through Lambda_knots/Lambda_values."""
     if fl["Lambda"] is not None and fl["Lambda_knots"] is not None:
         raise ConfigError(f"{where}: give either Lambda or Lambda_knots/Lambda_values, not both")
     if fl["Lambda"] is not None:
-        lam = fl["Lambda"]
-    elif fl["Lambda_knots"] is not None or fl["Lambda_values"] is not None:
-        lam = _knot_profile(where, fl, "Lambda_knots", "Lambda_values", 0.0, 1.0)
-    else:
-        raise ConfigError(f"{where}: missing Lambda (or Lambda_knots and Lambda_values)")
-    us = None
-    if fl["profile"] == "surface_velocity":
-        if fl["surface_velocity"] == "paper":
-            if fl["u_m_m_s"] is None:
-                raise ConfigError(f"{where}: profile = 'surface_velocity' needs u_m_m_s")
-            us = PaperSurfaceVelocity(fl["u_m_m_s"])
-        elif fl["surface_velocity"] == "law":
-            law = surface_law(cfg, source)
-            us = law.surface_velocity(geometry, omega)
-        elif fl["surface_velocity"] == "rheology":
-            if fl["layer_shear_coefficient"] is None:
-                raise ConfigError(
-                    f"{where}: surface_velocity = 'rheology' needs layer_shear_coefficient"
-                )
-            us = LayerRheology(
-                fl["layer_shear_coefficient"],
-                fl["layer_shear_exponent"],
-                mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"]),
-                math.radians(drum["repose_angle_deg"]),
-            )
-        else:
-            us = _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
-    creep = None
-    if fl["creep_slip"] > 0.0:
-        frac, n = fl["creep_depth_fraction"], fl["creep_decay_diameters"]
-        if (frac is None) == (n is None):
+        return fl["Lambda"]
+    if fl["Lambda_knots"] is not None or fl["Lambda_values"] is not None:
+        return _knot_profile(where, fl, "Lambda_knots", "Lambda_values", 0.0, 1.0)
+    raise ConfigError(f"{where}: missing Lambda (or Lambda_knots and Lambda_values)")
+
+
+def _surface_of(cfg: dict, geometry, omega, where: str, source: str):
+    """u_s(x) of a [flow] section (None for the low-speed profile): the paper's shape, the
+    u_m law, the layer rheology or a spline."""
+    drum, mat, fl = cfg["drum"], cfg["material"], cfg["flow"]
+    if fl["profile"] != "surface_velocity":
+        return None
+    if fl["surface_velocity"] == "paper":
+        if fl["u_m_m_s"] is None:
+            raise ConfigError(f"{where}: profile = 'surface_velocity' needs u_m_m_s")
+        return PaperSurfaceVelocity(fl["u_m_m_s"])
+    if fl["surface_velocity"] == "law":
+        return surface_law(cfg, source).surface_velocity(geometry, omega)
+    if fl["surface_velocity"] == "rheology":
+        if fl["layer_shear_coefficient"] is None:
             raise ConfigError(
-                f"{where}: creep_slip = {fl['creep_slip']} needs one of creep_depth_fraction "
-                f"and creep_decay_diameters (got {frac} and {n})"
+                f"{where}: surface_velocity = 'rheology' needs layer_shear_coefficient"
             )
-        d = mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"])
-        creep = PassiveCreep(
-            fl["creep_slip"], depth_fraction=frac, decay_length=None if n is None else n * d
+        return LayerRheology(
+            fl["layer_shear_coefficient"],
+            fl["layer_shear_exponent"],
+            mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"]),
+            math.radians(drum["repose_angle_deg"]),
         )
-    flow = make_flow(
-        geometry, omega, lam, us, surface_floor=us is not None and fl["surface_floor"], creep=creep
+    return _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
+
+
+def _creep_of(fl: dict, mat: dict, where: str):
+    """The [flow] section's creeping passive region, or None for the rigid bed."""
+    if not fl["creep_slip"] > 0.0:
+        return None
+    frac, n = fl["creep_depth_fraction"], fl["creep_decay_diameters"]
+    if (frac is None) == (n is None):
+        raise ConfigError(
+            f"{where}: creep_slip = {fl['creep_slip']} needs one of creep_depth_fraction "
+            f"and creep_decay_diameters (got {frac} and {n})"
+        )
+    d = mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"])
+    return PassiveCreep(
+        fl["creep_slip"], depth_fraction=frac, decay_length=None if n is None else n * d
     )
-    try:
-        check_flow(flow)
-    except FlowError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
-    packing = PackingConstants(pk["m_over_n"], pk["k_av"], pk["k_lt"], pk["e_bar"])
-    material = Material(
+
+
+def _material_of(mat: dict, pk: dict) -> Material:
+    """The [material] and [packing] sections as a :class:`Material` (SI)."""
+    return Material(
         d_small=mat["d_small_m"],
         d_large=mat["d_large_m"],
         fines_fraction=mat["fines_fraction"],
@@ -139,8 +138,27 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
         friction=mat["friction"],
         drag_coefficient=mat["drag_coefficient"],
         fluid_density=mat["fluid_density_kg_m3"],
-        packing=packing,
+        packing=PackingConstants(pk["m_over_n"], pk["k_av"], pk["k_lt"], pk["e_bar"]),
     )
+
+
+def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
+    """Assemble and check a :class:`DrumModel` from a validated config dict."""
+    drum, mat, fl, clo, pk = (cfg[k] for k in ("drum", "material", "flow", "closures", "packing"))
+    where = f"{source}: [flow]"
+    geometry = DrumGeometry(drum["radius_m"], drum["fill"])
+    omega = rpm_to_omega(drum["rpm"])
+    lam = _lambda_of(fl, where)
+    us = _surface_of(cfg, geometry, omega, where, source)
+    creep = _creep_of(fl, mat, where)
+    flow = make_flow(
+        geometry, omega, lam, us, surface_floor=us is not None and fl["surface_floor"], creep=creep
+    )
+    try:
+        check_flow(flow)
+    except FlowError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    material = _material_of(mat, pk)
     percolation = PERCOLATIONS[clo["percolation"]](material, clo["percolation_prefactor"])
     diffusion = DIFFUSIONS[clo["diffusion"]](material, clo["diffusion_prefactor"])
     k = float(diffusion.coefficient())

@@ -123,6 +123,103 @@ def _extrapolation(path, rec, model, notes):
     return cal, v, record
 
 
+def _with_params(model, params, condition, options, options_from, notes):
+    """The model with a fit's ``params`` applied at ``condition``, and whose segregation options
+    solve it: (model, the config's model, names applied, the params record, options)."""
+    from .fitting import apply_params, read_params
+    from .segregation import SegregationOptions
+
+    rec = read_params(params)
+    fill_config = float(model.geometry.fill)
+    base = model
+    model, applied = apply_params(model, rec, condition)
+    if abs(float(model.geometry.fill) - fill_config) > 1e-12:
+        notes.append(
+            f"the fill of the fitted condition, {float(model.geometry.fill):.4g}, replaces "
+            f"the config's {fill_config:.4g} (a condition's fitted values define it)"
+        )
+    d = rec.get("segregation_options")
+    if options is not None and d is not None:
+        try:
+            fitted = SegregationOptions.from_dict(d)
+        except (ValueError, TypeError) as exc:
+            raise InputError(f"{params}: segregation_options = {d!r}: {exc}") from None
+        if fitted != options:
+            used = fitted if options_from == "fit" else options
+            notes.append(
+                f"the fit used segregation options {fitted.label}; the config gives "
+                f"{options.label}; solving on {used.label} "
+                f"(--segregation-options {options_from})"
+            )
+            options = used
+    return model, base, applied, rec, options
+
+
+def _flow_table(model, summary, layer_m):
+    """flow_profiles.csv at 41 points x/2L = 0…1: δ, α, Λ, δ as the analysis reads it, the
+    bed depth and the rest of :func:`_flow_columns`; u_s observed over the top ``layer_m``."""
+    import pandas as pd
+
+    s = np.linspace(0.0, 1.0, 41)
+    x = s * 2.0 * summary["half_chord_m"]
+    half, layer = jnp.asarray(summary["half_chord_m"] / 40.0), jnp.asarray(layer_m, float)
+    cols = {k: np.asarray(v) for k, v in _flow_columns(model, jnp.asarray(x), half, layer).items()}
+    order = ("delta_m", "alpha_m", "Lambda", "delta_observed_m", "bed_depth_m")
+    cols = {k: cols[k] for k in (*order, *sorted(set(cols) - set(order)))}
+    return pd.DataFrame({"x_over_2L": s, "x_m": x, **cols})
+
+
+def _add_bands(bands, prof, summary, inputs, ext) -> None:
+    """The ±1σ columns of each banded flow profile (total and parts), the scalars' errors
+    and what the bands contain, into ``prof`` and ``summary``."""
+    for k, part in bands.flow.items():
+        if np.ndim(part["total"]) == 1:
+            prof[sd_column(k)] = part["total"]
+            for p in BAND_PARTS:
+                prof[sd_column(k, p)] = part[p]
+    both = {**bands.flow, **(bands.segregation or {})}
+    scalars = {k: v for k, v in both.items() if np.ndim(v["total"]) == 0}
+    summary["stderr"] = {k: float(v["total"]) for k, v in scalars.items()}
+    summary["stderr_parameters"] = {k: float(v["parameters"]) for k, v in scalars.items()}
+    summary["delta_m"]["sd"] = prof["delta_sd_m"][::5].tolist()
+    summary["bands"] = {
+        "contains": {sd_column(k) if k in BANDED else k: v for k, v in bands.contents.items()},
+        "input_errors": inputs.to_dict(),
+        "rule": "sd² = (sd_parameters² + sd_inputs² + τ² + se(τ)²)(1 + a² v); the "
+        "*_sd_parameters and *_sd_inputs columns hold the first two parts alone, "
+        "*_sd_extrapolation the widening (0 without --extrapolation)",
+    }
+    if ext is not None:
+        summary["bands"]["extrapolation"] = ext[2]
+
+
+def _concentration_table(sol, geo, half_chord_m, bands):
+    """concentration.csv: the steady C per cell with its position, area and layer, and its
+    ±1σ (total and parts) where there are bands."""
+    import pandas as pd
+
+    g = sol.grid
+    nx, ny = g.xc.shape
+    table = pd.DataFrame(
+        {
+            "column": np.repeat(np.arange(nx), ny),
+            "row": np.tile(np.arange(ny), nx),
+            "x_m": np.asarray(g.xc).ravel(),
+            "y_m": np.asarray(g.yc).ravel(),
+            "x_over_2L": np.asarray(g.xc).ravel() / (2.0 * half_chord_m),
+            "y_over_Hw": np.asarray(g.yc / geo.bed_depth(g.xc)).ravel(),
+            "area_m2": np.asarray(g.area).ravel(),
+            "active": np.tile(np.arange(ny) < g.n_active, nx),
+            "concentration": np.asarray(sol.concentration).ravel(),
+        }
+    )
+    if bands is not None and bands.segregation is not None:
+        part = bands.segregation["concentration"]
+        for p in ("total", *BAND_PARTS):
+            table[sd_column("concentration", p)] = np.asarray(part[p]).ravel()
+    return table
+
+
 def run_predict(
     config, params=None, condition=None, options_from="fit", progress=print, extrapolation=None
 ):
@@ -131,8 +228,6 @@ def run_predict(
     segregation options solve it when the two differ. ``extrapolation`` (an extrapolation.json
     of ``drumjax validate``) widens the bands by how far the condition lies from the fitted
     ones. ``progress`` gets one-line messages."""
-    import pandas as pd
-
     from .config import load_model, segregation_options
     from .model import forward_summary
     from .provenance import provenance
@@ -147,33 +242,9 @@ def run_predict(
     applied, notes, rec = None, [], None
     options = segregation_options(cfg, str(config)) if cfg["segregation"]["solve"] else None
     if params:
-        from .fitting import apply_params, read_params
-        from .fitting.params_file import default_condition
-        from .segregation import SegregationOptions
-
-        rec = read_params(params)
-        fill_config = float(model.geometry.fill)
-        base = model
-        model, applied = apply_params(model, rec, condition)
-        if abs(float(model.geometry.fill) - fill_config) > 1e-12:
-            notes.append(
-                f"the fill of the fitted condition, {float(model.geometry.fill):.4g}, replaces "
-                f"the config's {fill_config:.4g} (a condition's fitted values define it)"
-            )
-        d = rec.get("segregation_options")
-        if options is not None and d is not None:
-            try:
-                fitted = SegregationOptions.from_dict(d)
-            except (ValueError, TypeError) as exc:
-                raise InputError(f"{params}: segregation_options = {d!r}: {exc}") from None
-            if fitted != options:
-                used = fitted if options_from == "fit" else options
-                notes.append(
-                    f"the fit used segregation options {fitted.label}; the config gives "
-                    f"{options.label}; solving on {used.label} "
-                    f"(--segregation-options {options_from})"
-                )
-                options = used
+        model, base, applied, rec, options = _with_params(
+            model, params, condition, options, options_from, notes
+        )
     geo = model.geometry
     inputs = input_errors(cfg, str(config))
     _say(progress, "evaluating the flow and bed turnover ...")
@@ -183,19 +254,15 @@ def run_predict(
         raise ComputationError(
             f"{config}: the model gives non-finite {', '.join(bad)}; check [drum] and [flow]"
         )
-    s = np.linspace(0.0, 1.0, 41)
-    x = s * 2.0 * summary["half_chord_m"]
     layer = cfg["prediction"]["surface_layer_m"]
-    half, layer = jnp.asarray(summary["half_chord_m"] / 40.0), jnp.asarray(layer, float)
-    cols = {k: np.asarray(v) for k, v in _flow_columns(model, jnp.asarray(x), half, layer).items()}
-    order = ("delta_m", "alpha_m", "Lambda", "delta_observed_m", "bed_depth_m")
-    cols = {k: cols[k] for k in (*order, *sorted(set(cols) - set(order)))}
-    prof = pd.DataFrame({"x_over_2L": s, "x_m": x, **cols})
+    prof = _flow_table(model, summary, layer)
+    s = prof["x_over_2L"].to_numpy()
     summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
     tables = {"flow_profiles.csv": prof}
     bands = None
     if rec is not None:
         from .fitting.bands import prediction_bands
+        from .fitting.params_file import default_condition
 
         if options is not None:
             # The primal solve below is its own program: it compiles on a second thread while
@@ -215,31 +282,13 @@ def run_predict(
             progress,
             inputs,
             s,
-            layer,
+            jnp.asarray(layer, float),
             ext[:2] if ext else None,
         )
         if bands is None:
             notes.append(f"{params} has no covariance (an older drumjax wrote it): no ±1σ bands")
-    if bands is not None:
-        for k, part in bands.flow.items():
-            if np.ndim(part["total"]) == 1:
-                prof[sd_column(k)] = part["total"]
-                for p in BAND_PARTS:
-                    prof[sd_column(k, p)] = part[p]
-        both = {**bands.flow, **(bands.segregation or {})}
-        scalars = {k: v for k, v in both.items() if np.ndim(v["total"]) == 0}
-        summary["stderr"] = {k: float(v["total"]) for k, v in scalars.items()}
-        summary["stderr_parameters"] = {k: float(v["parameters"]) for k, v in scalars.items()}
-        summary["delta_m"]["sd"] = prof["delta_sd_m"][::5].tolist()
-        summary["bands"] = {
-            "contains": {sd_column(k) if k in BANDED else k: v for k, v in bands.contents.items()},
-            "input_errors": inputs.to_dict(),
-            "rule": "sd² = (sd_parameters² + sd_inputs² + τ² + se(τ)²)(1 + a² v); the "
-            "*_sd_parameters and *_sd_inputs columns hold the first two parts alone, "
-            "*_sd_extrapolation the widening (0 without --extrapolation)",
-        }
-        if ext is not None:
-            summary["bands"]["extrapolation"] = ext[2]
+        else:
+            _add_bands(bands, prof, summary, inputs, ext)
     sol = None
     if options is not None:
         from .segregation import solve_steady, steady_outputs
@@ -254,27 +303,7 @@ def run_predict(
         seg["solver_iterations"] = int(seg["solver_iterations"])
         summary.update(seg)
         summary["segregation_options"] = options.to_dict()
-        g = sol.grid
-        nx, ny = g.xc.shape
-        tables["concentration.csv"] = pd.DataFrame(
-            {
-                "column": np.repeat(np.arange(nx), ny),
-                "row": np.tile(np.arange(ny), nx),
-                "x_m": np.asarray(g.xc).ravel(),
-                "y_m": np.asarray(g.yc).ravel(),
-                "x_over_2L": np.asarray(g.xc).ravel() / (2.0 * summary["half_chord_m"]),
-                "y_over_Hw": np.asarray(g.yc / geo.bed_depth(g.xc)).ravel(),
-                "area_m2": np.asarray(g.area).ravel(),
-                "active": np.tile(np.arange(ny) < g.n_active, nx),
-                "concentration": np.asarray(sol.concentration).ravel(),
-            }
-        )
-        if bands is not None and bands.segregation is not None:
-            part = bands.segregation["concentration"]
-            for p in ("total", *BAND_PARTS):
-                tables["concentration.csv"][sd_column("concentration", p)] = np.asarray(
-                    part[p]
-                ).ravel()
+        tables["concentration.csv"] = _concentration_table(sol, geo, summary["half_chord_m"], bands)
     summary["config"] = cfg
     if applied is not None:
         summary["params_from"] = {"file": str(params), "applied": applied}

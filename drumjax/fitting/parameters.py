@@ -568,6 +568,104 @@ class Parametrisation:
         return jnp.deg2rad(vals[key])
 
 
+def _condition_params(probe: Parametrisation, cname, base: DrumModel, with_creep):
+    """One condition's parameters, started from its base model: the Λ knots, its u_s (a u_m
+    or knots), the repose offset, the fill and, ``with_creep``, the creep (shared names where
+    ``probe`` shares them, so that later conditions repeat them)."""
+    flow = base.flow
+    lam_cond = None if probe.share_lambda else cname
+    lam0 = np.clip(
+        np.asarray(flow.Lambda(jnp.asarray(probe.lambda_knots))),
+        probe.lambda_min + 1e-3,
+        1 - 1e-3,
+    )
+    for n, v in zip(probe.lambda_names(cname), lam0, strict=True):
+        yield Param(n, float(v), "logit", "Lambda", lam_cond, probe.lambda_min, 1.0)
+    if probe.surface in ("paper", "knots"):
+        s = jnp.asarray([0.5] if probe.surface == "paper" else probe.us_knots)
+        if flow.surface_velocity is not None:
+            us0 = np.asarray(flow.surface_velocity(s))
+        else:
+            us0 = np.asarray(flow.surface_velocity_at(s * 2.0 * float(base.geometry.half_chord)))
+        for n, v in zip(probe.us_names(cname), np.maximum(us0, 1e-4), strict=True):
+            yield Param(n, float(v), "log", "u_s", cname, 0.0)
+    yield Param(
+        probe._key("repose_offset_deg", cname, False), 0.0, "identity", "repose_offset", cname
+    )
+    fill = float(base.geometry.fill)
+    yield Param(probe._key("fill", cname, False), fill, "logit", "fill", cname, *FILL_BOUNDS)
+    if with_creep:
+        decay = CREEP_DECAYS[probe.creep_decay]()
+        cond = None if probe.share_creep else cname
+        yield from _creep_params(probe.creep_names(cname), base, cond, decay)
+
+
+#: The shared parameters of the surfaces that carry to a new condition.
+_SURFACE_PARAMS = {"law": _law_params, "rheology": _rheology_params, "mu_i": _friction_params}
+
+
+def _prefactor_params(probe: Parametrisation, conditions, free):
+    """k_D and k_p (shared or per condition, started from each base model) and, where
+    ``free`` names them, the Froude exponents of their laws."""
+    cond_of = (lambda c: None) if probe.share_prefactors else (lambda c: c)
+    for cname, base in conditions:
+        kd, kp = probe.prefactor_names(cname)
+        yield Param(
+            kd, float(base.diffusion.prefactor), "log", "diffusion_prefactor", cond_of(cname), 0.0
+        )
+        yield Param(
+            kp,
+            float(base.percolation.prefactor),
+            "log",
+            "percolation_prefactor",
+            cond_of(cname),
+            0.0,
+        )
+    if "prefactor_froude" in free or any(n in free for n in FROUDE_NAMES):
+        for n in FROUDE_NAMES:
+            yield Param(n, 0.0, "identity", "prefactor_froude", None)
+
+
+def _freed(ps, free, fixed):
+    """``ps`` with ``free`` set from the groups or names in ``free`` less those in ``fixed``;
+    a repose offset that is not fitted is pinned at the analysed frame's zero."""
+    names = {p.name for p in ps}
+    for entry in (*free, *fixed):
+        if entry not in GROUPS and entry not in names:
+            raise InputError(
+                f"unknown parameter {entry!r}: use a group ({', '.join(GROUPS)}) or a name "
+                f"({', '.join(sorted(names))})"
+            )
+
+    def named(p, entries):
+        return any(e == p.group or e == p.name for e in entries)
+
+    out = []
+    for p in ps:
+        is_free = named(p, free) and not named(p, fixed)
+        out.append(replace(p, free=is_free, pinned=p.group == "repose_offset" and not is_free))
+    return out
+
+
+def _with_priors(ps, priors):
+    """``ps`` with their Gaussian priors (name -> (mean, sd)); every start value checked."""
+    priors = dict(priors or {})
+    names = {p.name for p in ps}
+    for name, (mu, sd) in priors.items():
+        if name not in names:
+            raise InputError(f"prior on unknown parameter {name!r}")
+        if not (np.isfinite(mu) and np.isfinite(sd) and sd > 0):
+            raise InputError(f"prior on {name}: need a finite mean and sd > 0, got {mu}, {sd}")
+    out = [
+        replace(p, prior=tuple(map(float, priors[p.name]))) if p.name in priors else p for p in ps
+    ]
+    for p in out:
+        err = p.check_value(p.value)
+        if err:
+            raise InputError(f"start value {err}")
+    return out
+
+
 def build_parametrisation(
     conditions,
     lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9),
@@ -622,113 +720,15 @@ def build_parametrisation(
         or any(n in free for n in CREEP_NAMES)
         or any(b.flow.creep is not None for _, b in conditions)
     )
-    ps = []
-    seen = set()
-
-    def add(p):
-        if p.name not in seen:
-            seen.add(p.name)
-            ps.append(p)
-
+    found = {}
     for cname, base in conditions:
-        flow = base.flow
-        lam0 = np.clip(
-            np.asarray(flow.Lambda(jnp.asarray(lambda_knots))), lambda_min + 1e-3, 1 - 1e-3
-        )
-        for n, v in zip(probe.lambda_names(cname), lam0, strict=True):
-            add(
-                Param(
-                    n, float(v), "logit", "Lambda", None if share_lambda else cname, lambda_min, 1.0
-                )
-            )
-        if surface in ("paper", "knots"):
-            if flow.surface_velocity is not None:
-                us0 = np.asarray(
-                    flow.surface_velocity(jnp.asarray([0.5] if surface == "paper" else us_knots))
-                )
-            else:
-                us0 = np.asarray(
-                    flow.surface_velocity_at(
-                        jnp.asarray([0.5] if surface == "paper" else us_knots)
-                        * 2.0
-                        * float(base.geometry.half_chord)
-                    )
-                )
-            for n, v in zip(probe.us_names(cname), np.maximum(us0, 1e-4), strict=True):
-                add(Param(n, float(v), "log", "u_s", cname, 0.0))
-        add(
-            Param(
-                probe._key("repose_offset_deg", cname, False),
-                0.0,
-                "identity",
-                "repose_offset",
-                cname,
-            )
-        )
-        add(
-            Param(
-                probe._key("fill", cname, False),
-                float(base.geometry.fill),
-                "logit",
-                "fill",
-                cname,
-                *FILL_BOUNDS,
-            )
-        )
-        if with_creep:
-            cond = None if share_creep else cname
-            decay = CREEP_DECAYS[creep_decay]()
-            for p in _creep_params(probe.creep_names(cname), base, cond, decay):
-                add(p)
-    if surface == "law":
-        for p in _law_params(conditions):
-            add(p)
-    if surface == "rheology":
-        for p in _rheology_params(conditions):
-            add(p)
-    if surface == "mu_i":
-        for p in _friction_params(conditions):
-            add(p)
-    for cname, base in conditions:
-        kd, kp = probe.prefactor_names(cname)
-        cond = None if share_prefactors else cname
-        start = (float(base.diffusion.prefactor), float(base.percolation.prefactor))
-        add(Param(kd, start[0], "log", "diffusion_prefactor", cond, 0.0))
-        add(Param(kp, start[1], "log", "percolation_prefactor", cond, 0.0))
-    if "prefactor_froude" in free or any(n in free for n in FROUDE_NAMES):
-        for n in FROUDE_NAMES:
-            add(Param(n, 0.0, "identity", "prefactor_froude", None))
-
-    all_names = {p.name for p in ps}
-
-    def matches(p, entry):
-        return entry == p.group or entry == p.name
-
-    for entry in (*free, *fixed):
-        if entry not in GROUPS and entry not in all_names:
-            raise InputError(
-                f"unknown parameter {entry!r}: use a group ({', '.join(GROUPS)}) or a name "
-                f"({', '.join(sorted(all_names))})"
-            )
-    out = []
-    for p in ps:
-        is_free = any(matches(p, e) for e in free) and not any(matches(p, e) for e in fixed)
-        # Not fitted, the repose offset is the analysed frame's zero for good.
-        pin = p.group == "repose_offset" and not is_free
-        out.append(replace(p, free=is_free, pinned=pin))
-    priors = dict(priors or {})
-    for name, (mu, sd) in priors.items():
-        if name not in all_names:
-            raise InputError(f"prior on unknown parameter {name!r}")
-        if not (np.isfinite(mu) and np.isfinite(sd) and sd > 0):
-            raise InputError(f"prior on {name}: need a finite mean and sd > 0, got {mu}, {sd}")
-    out = [
-        replace(p, prior=tuple(map(float, priors[p.name]))) if p.name in priors else p for p in out
-    ]
-    for p in out:
-        err = p.check_value(p.value)
-        if err:
-            raise InputError(f"start value {err}")
+        for p in _condition_params(probe, cname, base, with_creep):
+            found.setdefault(p.name, p)
+    for p in _SURFACE_PARAMS.get(surface, lambda _: ())(conditions):
+        found.setdefault(p.name, p)
+    for p in _prefactor_params(probe, conditions, free):
+        found.setdefault(p.name, p)
+    out = _with_priors(_freed(list(found.values()), free, fixed), priors)
     par = replace(probe, params=tuple(out))
     if not par.free:
         raise InputError("all parameters are fixed: free at least one (see [fit] free)")

@@ -26,6 +26,7 @@ from .files import LoRError, read_adac, read_lors, write_pept_points
 __all__ = [
     "write_pept_points",
     "run_locate",
+    "LocateSettings",
     "LoRError",
     "read_adac",
     "read_lors",
@@ -319,74 +320,84 @@ def fit_circle(t, pos) -> Circle:
 LOCATE_FILES = ("trajectories.csv", "summary.json", "trajectories_pept.csv")
 
 
-def run_locate(
-    lors_path,
-    *,
-    fmt="adac",
-    separation=None,
-    time_unit="ms",
-    length_unit="mm",
-    n_tracers=1,
-    sample_size=DEFAULT_SAMPLE_SIZE,
-    overlap=0,
-    fopt=None,
-    removal_radius=0.01,
-    max_speed=2.0,
-    max_gap=0.1,
-    max_error_factor=2.0,
-    min_points=10,
-    progress=print,
-):
-    """Read a LoR file, locate its tracers and link them into trajectories: what ``drumjax
-    locate`` computes. Returns (trajectories DataFrame in s and m, summary dict)."""
+@dataclass(frozen=True)
+class LocateSettings:
+    """What ``drumjax locate`` is asked to do: the LoR file's ``fmt`` ("adac" or "3d"), the
+    ADAC screen ``separation`` (mm, None: from the header), the 3-D file's ``time_unit`` and
+    ``length_unit``; ``n_tracers`` located per sample of ``sample_size`` LoRs (``overlap``
+    shared by successive samples, ``fopt`` kept, None: :func:`default_fopt`), LoRs within
+    ``removal_radius`` (m) of a located tracer removed before the next; linking by
+    ``max_speed`` (m/s) and ``max_gap`` (s), locations with an error above
+    ``max_error_factor`` times the median dropped, tracks shorter than ``min_points`` too."""
+
+    fmt: str = "adac"
+    separation: float | None = None
+    time_unit: str = "ms"
+    length_unit: str = "mm"
+    n_tracers: int = 1
+    sample_size: int = DEFAULT_SAMPLE_SIZE
+    overlap: int = 0
+    fopt: float | None = None
+    removal_radius: float = 0.01
+    max_speed: float = 2.0
+    max_gap: float = 0.1
+    max_error_factor: float = 2.0
+    min_points: int = 10
+
+    @property
+    def kept_fraction(self) -> float:
+        return default_fopt(self.n_tracers) if self.fopt is None else self.fopt
+
+    def check(self) -> None:
+        """Raise :class:`LoRError` naming the option that is out of range."""
+        st = self
+        check_locate_options(
+            st.sample_size,
+            st.n_tracers,
+            st.sample_size,
+            st.overlap,
+            st.kept_fraction,
+            st.removal_radius,
+        )
+        for name, v in (
+            ("--max-speed", st.max_speed),
+            ("--max-gap", st.max_gap),
+            ("--max-error-factor", st.max_error_factor),
+        ):
+            if not (np.isfinite(v) and v > 0.0):
+                raise LoRError(f"{name} {v!r}: must be a positive number")
+        if not (isinstance(st.min_points, int) and st.min_points >= 1):
+            raise LoRError(f"--min-points {st.min_points!r}: must be a whole number >= 1")
+        if st.fmt not in ("adac", "3d"):
+            raise LoRError(f"--format {st.fmt!r}: must be 'adac' or '3d'")
+
+    def read(self, lors_path) -> np.ndarray:
+        """The LoRs of ``lors_path`` (s, m), checked against the sampling."""
+        if self.fmt == "adac":
+            lors = read_adac(lors_path, self.separation)
+        else:
+            lors = read_lors(lors_path, self.time_unit, self.length_unit)
+        try:
+            check_locate_options(
+                lors.shape[0],
+                self.n_tracers,
+                self.sample_size,
+                self.overlap,
+                self.kept_fraction,
+                self.removal_radius,
+            )
+        except LoRError as exc:
+            raise LoRError(f"{lors_path}: {exc}") from None
+        return lors
+
+
+def _tracks(pts, ids, min_points):
+    """Trajectories (s, m) of the linked locations ``pts`` (t, x, y, z, error) with track
+    ``ids``, numbered by size from 0, tracks shorter than ``min_points`` dropped; and a summary
+    per track. Returns (DataFrame, {id: summary}, kept mask)."""
     import pandas as pd
 
-    from ..provenance import provenance
-
-    if fopt is None:
-        fopt = default_fopt(n_tracers)
-    check_locate_options(sample_size, n_tracers, sample_size, overlap, fopt, removal_radius)
-    for name, v, low in (
-        ("--max-speed", max_speed, 0.0),
-        ("--max-gap", max_gap, 0.0),
-        ("--max-error-factor", max_error_factor, 0.0),
-    ):
-        if not (np.isfinite(v) and v > low):
-            raise LoRError(f"{name} {v!r}: must be a positive number")
-    if not (isinstance(min_points, int) and min_points >= 1):
-        raise LoRError(f"--min-points {min_points!r}: must be a whole number >= 1")
-    if fmt == "adac":
-        lors = read_adac(lors_path, separation)
-    elif fmt == "3d":
-        lors = read_lors(lors_path, time_unit, length_unit)
-    else:
-        raise LoRError(f"--format {fmt!r}: must be 'adac' or '3d'")
-    try:
-        check_locate_options(lors.shape[0], n_tracers, sample_size, overlap, fopt, removal_radius)
-    except LoRError as exc:
-        raise LoRError(f"{lors_path}: {exc}") from None
-    if progress:
-        progress(f"locating {n_tracers} tracer(s) in {lors.shape[0]} LoRs ...")
-    pts = locate_tracers(lors, n_tracers, sample_size, overlap, fopt, removal_radius)
-    found = np.all(np.isfinite(pts[:, 1:5]), axis=1)
-    warnings_ = []
-    if not found.all():
-        warnings_.append(
-            f"{int((~found).sum())} of {found.size} samples had (nearly) parallel lines of "
-            "response, which fix no point along them: no location for those samples"
-        )
-    pts = pts[found]
-    if pts.shape[0] == 0:
-        raise LoRError(
-            f"{lors_path}: no sample could be located (all lines of response nearly parallel)"
-        )
-    med = float(np.median(pts[:, 4]))
-    max_err = max_error_factor * med
-    if progress:
-        progress(f"linking {pts.shape[0]} locations into trajectories ...")
-    ids = link_trajectories(pts, max_speed, max_gap, max_err)
     keep = ids >= 0
-    # Renumber tracks by size, dropping fragments shorter than min_points.
     uniq, counts = np.unique(ids[keep], return_counts=True)
     order = [u for _, u in sorted(zip(counts, uniq, strict=True), reverse=True)]
     sizes = dict(zip(uniq, counts, strict=True))
@@ -403,27 +414,62 @@ def run_locate(
             "tracer_id": tid[m],
         }
     ).sort_values(["tracer_id", "t_s"], kind="stable")
-    tracks = {}
-    for k, g in traj.groupby("tracer_id"):
-        tracks[str(k)] = {
+    tracks = {
+        str(k): {
             "points": len(g),
             "t_start_s": float(g.t_s.min()),
             "t_end_s": float(g.t_s.max()),
             "median_error_m": float(g.error_m.median()),
         }
+        for k, g in traj.groupby("tracer_id")
+    }
+    return traj, tracks, m
+
+
+def run_locate(lors_path, settings: LocateSettings | None = None, progress=print):
+    """Read a LoR file, locate its tracers and link them into trajectories, as ``settings``
+    say: what ``drumjax locate`` computes. Returns (trajectories DataFrame in s and m,
+    summary dict)."""
+    from ..provenance import provenance
+
+    st = LocateSettings() if settings is None else settings
+    st.check()
+    lors = st.read(lors_path)
+    if progress:
+        progress(f"locating {st.n_tracers} tracer(s) in {lors.shape[0]} LoRs ...")
+    fopt = st.kept_fraction
+    pts = locate_tracers(lors, st.n_tracers, st.sample_size, st.overlap, fopt, st.removal_radius)
+    found = np.all(np.isfinite(pts[:, 1:5]), axis=1)
+    warnings_ = []
+    if not found.all():
+        warnings_.append(
+            f"{int((~found).sum())} of {found.size} samples had (nearly) parallel lines of "
+            "response, which fix no point along them: no location for those samples"
+        )
+    pts = pts[found]
+    if pts.shape[0] == 0:
+        raise LoRError(
+            f"{lors_path}: no sample could be located (all lines of response nearly parallel)"
+        )
+    med = float(np.median(pts[:, 4]))
+    max_err = st.max_error_factor * med
+    if progress:
+        progress(f"linking {pts.shape[0]} locations into trajectories ...")
+    ids = link_trajectories(pts, st.max_speed, st.max_gap, max_err)
+    traj, tracks, kept = _tracks(pts, ids, st.min_points)
     if not tracks:
         warnings_.append(
-            f"no trajectory has --min-points {min_points} points; trajectories.csv is empty"
+            f"no trajectory has --min-points {st.min_points} points; trajectories.csv is empty"
         )
     summary = {
         "lors": int(lors.shape[0]),
         "duration_s": float(lors[-1, 0] - lors[0, 0]),
-        "sample_size": sample_size,
-        "overlap": overlap,
+        "sample_size": st.sample_size,
+        "overlap": st.overlap,
         "fopt": float(fopt),
-        "tracers_per_sample": n_tracers,
+        "tracers_per_sample": st.n_tracers,
         "located": int(pts.shape[0]),
-        "kept": int(m.sum()),
+        "kept": int(kept.sum()),
         "median_error_m": med,
         "max_error_m": max_err,
         "trajectories": tracks,
