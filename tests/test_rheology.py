@@ -267,6 +267,47 @@ def test_predict_carries_the_main_job_to_another_drum_and_beads(tmp_path):
     )
 
 
+CREEP_PARAMS = ROOT / "fits" / "dem_main_creep" / "params.json"
+
+
+@pytest.mark.skipif(not CREEP_PARAMS.exists(), reason="fits/dem_main_creep not shipped")
+def test_the_creep_in_bead_diameters_carries_to_other_beads_and_keeps_similarity(tmp_path):
+    """The creeping main job at a new drum and beads: its decay length is n of the new beads'
+    mean diameters, and a Froude-similar pair of drums has the same dimensionless velocity
+    profile, creep included, where a fixed length in metres would break it."""
+    from drumjax.fitting.params_file import apply_params, read_params
+
+    rec = read_params(CREEP_PARAMS)
+    n = rec["values"]["creep_decay_diameters"]
+    flows, ds = {}, {}
+    for tag, radius, scale in (("a", 0.15, 1.0), ("b", 0.3, 2.0)):
+        toml = tmp_path / f"{tag}.toml"
+        text = NEW_DRUM.format(radius=radius, ds=2e-3 * scale, dl=4e-3 * scale)
+        if tag == "b":
+            text = text.replace("rpm = 6.0", f"rpm = {float(6.0 / np.sqrt(2.0))!r}")
+        toml.write_text(text)
+        model, applied = apply_params(dj.load_model(toml)[0], rec)
+        assert "creep_decay_diameters" in applied
+        ds[tag] = 0.25 * 2e-3 * scale + 0.75 * 4e-3 * scale
+        creep = model.flow.creep
+        assert float(creep.decay_length) == pytest.approx(n * ds[tag], rel=1e-12)
+        flows[tag] = model.flow
+    s = np.array([0.2, 0.5, 0.8])
+    fa, fb = flows["a"], flows["b"]
+    xa, xb = s * 2 * float(fa.geometry.half_chord), s * 2 * float(fb.geometry.half_chord)
+    da = np.asarray(fa.delta(jnp.asarray(xa)))
+    # Depths from the surface through the layer and 3 decay lengths into the creep.
+    eta = np.array([0.3, 0.9, 1.1, 1.5, 2.5])
+    ya = da[:, None] * eta[None, :] + np.array([0, 0, 1, 2, 3])[None, :] * n * ds["a"]
+    ua = np.asarray(fa.u(jnp.asarray(xa)[:, None], jnp.asarray(ya)))
+    ub = np.asarray(fb.u(jnp.asarray(xb)[:, None], jnp.asarray(2.0 * ya)))
+    np.testing.assert_allclose(ub / np.sqrt(2.0), ua, rtol=1e-9, atol=1e-12)
+    # The same decay length in metres in both drums is not similar.
+    metres = eqx.tree_at(lambda f: f.creep.decay_length, fb, fa.creep.decay_length)
+    um = np.asarray(metres.u(jnp.asarray(xb)[:, None], jnp.asarray(2.0 * ya)))
+    assert np.max(np.abs(um / np.sqrt(2.0) - ua)) > 1e-3 * np.max(np.abs(ua))
+
+
 def test_the_friction_law_sets_the_shear_rate_from_the_repose_angle():
     """c = I(ξ) inverts μ(I) = tan ξ; a steeper bed shears faster; a bed at or below the static
     friction angle does not flow, and check_flow says so."""
