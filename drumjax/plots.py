@@ -77,7 +77,9 @@ def display_name(code: str) -> str:
     per-condition name ``name@cond`` keeps its condition in brackets."""
     import re
 
-    base, _, cond = code.partition("@")
+    from .fitting.parameters import split_name
+
+    base, cond = split_name(code)
     tail = f" [{cond}]" if cond else ""
     m = re.fullmatch(r"Lambda\[([0-9.]+)\]", base)
     if m:

@@ -28,7 +28,7 @@ from .observations import (
     read_profiles,
     table_threshold,
 )
-from .parameters import build_parametrisation
+from .parameters import build_parametrisation, split_name
 from .settings import FitSettings
 
 __all__ = [
@@ -141,8 +141,8 @@ def subproblem(problem: Problem, cfg, names, path="<config>") -> Problem:
         raise ConfigError(f"{path}: no condition {missing[0]!r} in the fit")
     priors = {}
     for name, v in cfg["fit"]["priors"].items():
-        base, _, cond = name.partition("@")
-        if not cond:
+        base, cond = split_name(name)
+        if cond is None:
             priors[name] = v
         elif cond in names:
             priors[name if len(conds) > 1 else base] = v

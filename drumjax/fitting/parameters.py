@@ -40,6 +40,8 @@ __all__ = [
     "GROUPS",
     "CREEP_NAMES",
     "CREEP_DECAYS",
+    "parameter_name",
+    "split_name",
     "LAW_NAMES",
     "FROUDE_NAMES",
     "SURFACES",
@@ -74,6 +76,18 @@ EXPONENT_MIN = -1.0
 #: The shared constants of ``surface = "mu_i"``: μ_s and μ_2 of the μ(I) law that sets c = I(ξ)
 #: from each drum's repose angle, and β.
 FRICTION_NAMES = ("friction_static", "friction_dynamic", "layer_shear_exponent")
+
+
+def parameter_name(base: str, condition: str | None) -> str:
+    """The name a parameter is reported by: ``base``, or ``base@condition`` for one of a
+    condition's own (the inverse of :func:`split_name`)."""
+    return base if condition is None else f"{base}@{condition}"
+
+
+def split_name(name: str) -> tuple[str, str | None]:
+    """(base name, condition or None) of a reported parameter name."""
+    base, _, cond = name.partition("@")
+    return base, (cond or None)
 
 
 @dataclass(frozen=True)
@@ -391,7 +405,7 @@ class Parametrisation:
         return replace(self, params=ps)
 
     def _key(self, base, cond, shared):
-        return base if shared or len(self.conditions) == 1 else f"{base}@{cond}"
+        return parameter_name(base, None if shared or len(self.conditions) == 1 else cond)
 
     def lambda_names(self, cond):
         return [self._key(f"Lambda[{k:g}]", cond, self.share_lambda) for k in self.lambda_knots]

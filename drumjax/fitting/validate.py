@@ -25,6 +25,7 @@ from .config import condition_input_errors, fit_options, load_fit_problem, subpr
 from .extrapolation import GROUPS, calibrate, model_coordinates, nested_sd
 from .kinds import KINDS
 from .objective import Condition, Problem
+from .parameters import parameter_name, split_name
 from .report import fit_record
 
 __all__ = [
@@ -237,8 +238,8 @@ def _targets(metrics):
 def _renamed(priors, local):
     out = {}
     for name, v in priors.items():
-        base, _, cond = name.partition("@")
-        out[f"{base}@{local[cond]}" if cond in local else name] = v
+        base, cond = split_name(name)
+        out[parameter_name(base, local[cond]) if cond in local else name] = v
     return out
 
 
@@ -264,7 +265,7 @@ def shares_one_structure(problem: Problem) -> bool:
     at zero: no free parameter belongs to one condition, and every kind is observed in every
     condition (so each training fit has the same parameters and discrepancies as the whole).
     Then all folds are one structure, compiled once."""
-    if any("@" in n for n in problem.par.names()):
+    if any(split_name(n)[1] is not None for n in problem.par.names()):
         return False
     kinds = set(problem.kinds())
     return all(set(c.obs.names()) == kinds for c in problem.conditions)
@@ -297,11 +298,11 @@ def _fold_problems(problem, cfg, config, left):
     cfg = {**cfg, "fit": {**cfg["fit"], "priors": _renamed(cfg["fit"]["priors"], local)}}
     train = subproblem(problem, cfg, [local[n] for n in others], config)
     test = subproblem(problem, cfg, ["test"], config)
-    back = {f"@{v}": f"@{k}" for k, v in local.items() if k != left}
+    back = {v: k for k, v in local.items() if k != left}
 
     def named(k):
-        base, at, c = k.partition("@")
-        return base + back.get(at + c, at + c)
+        base, cond = split_name(k)
+        return parameter_name(base, back.get(cond, cond))
 
     return train, test, 0, named, cfg
 
@@ -350,7 +351,7 @@ def _left_out(config, left, progress, loaded=None):
 
     def of_training(d):
         renamed = {named(n): v for n, v in d.items()}
-        return {n: v for n, v in renamed.items() if not n.endswith(f"@{left}")}
+        return {n: v for n, v in renamed.items() if split_name(n)[1] != left}
 
     law_names = [n for n in res.names if n.startswith("u_law")]
     record = fit_record(res, train, cfg, hashes, config, diagnostics=False)
