@@ -391,41 +391,19 @@ def estimate_frame(
             "longer than the time step?)"
         )
     bw = time_weight if bed_weight is None else np.asarray(bed_weight, float)
-    how = "given"
-    if centre is None:
-        _, c, _ = fit_rigid_rotation(X[ok], Z[ok], vel[ok, ix], vel[ok, iz], time_weight[ok])
-        how = "wall"
-        if not (centre_method or AutoCentre()).use_wall(location_noise, radius):
-            found = rotation_centre(
-                X, Z, vel[:, ix], vel[:, iz], time_weight, c, radius, bed_weight=bw
-            )
-            if found is not None:
-                c, how = found[0], "rotation"
-    else:
-        # ω is measured along the wall below; with the centre given, nothing else needs the
-        # (costly, robust) rigid fit.
-        c = tuple(centre)
+    vx, vz = vel[:, ix], vel[:, iz]
+    c, how = _centre(
+        X, Z, vx, vz, ok, time_weight, bw, radius, centre, centre_method, location_noise
+    )
     c, d_loc, inferred = _centre_and_diameters(
         X, Z, radius, c, tracer_diameter, diameter_groups, how == "wall"
     )
-    # ω from the band along the wall, which the wall drives: deeper in, a real bed creeps
-    # (the DEM's inner passive region turns about 10 % slower than the drum).
-    dX, dZ = X[ok] - c[0], Z[ok] - c[1]
-    r = np.hypot(dX, dZ)
-    band_w = np.maximum(2.0 * d_loc[ok], 0.05 * radius)
-    band = r > radius - band_w
-    if band.sum() < 20:
-        raise TrajectoryError(
-            f"only {int(band.sum())} locations lie within {float(np.max(band_w)):.3g} m of the "
-            f"wall of radius {radius!r} m, so ω cannot be measured: check [drum] radius_m and "
-            "[data] length_unit"
-        )
     # The bed's centroid direction from the centre: where the band's middle is, and ξ's start.
     n_down = np.array([np.sum(bw * (X - c[0])), np.sum(bw * (Z - c[1]))])
     n_down /= np.hypot(*n_down)
-    band = (omega_band or WholeBand()).select(band, dX, dZ, r, n_down)
-    om = (dX * vel[ok, iz] - dZ * vel[ok, ix])[band] / r[band] ** 2
-    Om = _weighted_median(om, time_weight[ok][band])
+    Om = _wall_omega(
+        X[ok], Z[ok], vx[ok], vz[ok], time_weight[ok], c, d_loc[ok], radius, n_down, omega_band
+    )
     sense = 1 if Om > 0 else -1
     dX, dZ = X - c[0], Z - c[1]
     xi = math.atan2(sense * n_down[0], -n_down[1])
@@ -439,6 +417,42 @@ def estimate_frame(
     return DrumFrame(
         radius, c, abs(Om), sense, xi, fill, axial, ix, iz, inferred, scale, how, location_noise
     )
+
+
+def _centre(X, Z, vx, vz, ok, w, bw, radius, centre, method, noise):
+    """The drum centre (m) and how it was found: ``centre`` as given; else the rigid fit's,
+    refined to the wall's circle by the caller ("wall"), or, for a record noisier than
+    ``method`` allows, the centre the bed next to the wall turns about ("rotation")."""
+    if centre is not None:
+        # ω is measured along the wall; with the centre given, nothing else needs the
+        # (costly, robust) rigid fit.
+        return tuple(centre), "given"
+    _, c, _ = fit_rigid_rotation(X[ok], Z[ok], vx[ok], vz[ok], w[ok])
+    if not (method or AutoCentre()).use_wall(noise, radius):
+        found = rotation_centre(X, Z, vx, vz, w, c, radius, bed_weight=bw)
+        if found is not None:
+            return found[0], "rotation"
+    return c, "wall"
+
+
+def _wall_omega(X, Z, vx, vz, w, c, d_loc, radius, n_down, omega_band):
+    """Signed ω (rad/s): the weighted median angular velocity about ``c`` of the locations in
+    the band along the wall (within two tracer diameters or 0.05 R), where ``omega_band``
+    says. The wall drives that band: deeper in, a real bed creeps (the DEM's inner passive
+    region turns about 10 % slower than the drum)."""
+    dX, dZ = X - c[0], Z - c[1]
+    r = np.hypot(dX, dZ)
+    band_w = np.maximum(2.0 * d_loc, 0.05 * radius)
+    band = r > radius - band_w
+    if band.sum() < 20:
+        raise TrajectoryError(
+            f"only {int(band.sum())} locations lie within {float(np.max(band_w)):.3g} m of the "
+            f"wall of radius {radius!r} m, so ω cannot be measured: check [drum] radius_m and "
+            "[data] length_unit"
+        )
+    band = (omega_band or WholeBand()).select(band, dX, dZ, r, n_down)
+    om = (dX * vz - dZ * vx)[band] / r[band] ** 2
+    return _weighted_median(om, w[band])
 
 
 def _centre_and_diameters(X, Z, radius, c, diameter, groups, fit_centre):
