@@ -342,15 +342,51 @@ SENSITIVITY_FILES = (
 )
 
 
+def _requested(sc: dict, x: dict, rpm0: float, where: str):
+    """The [sensitivity] section's inputs (names of ``x``), sweep speeds (rpm; default
+    0.5, 1 and 1.5 times the config's ``rpm0``) and fines fractions, checked."""
+    from .config import ConfigError
+
+    names = sc["inputs"] or list(x)
+    bad = [n for n in names if n not in x]
+    if bad:
+        raise ConfigError(f"{where} inputs entry {bad[0]!r}: must be one of {', '.join(x)}")
+    rpms = sc["sweep_rpm"] or [0.5 * rpm0, rpm0, 1.5 * rpm0]
+    r = np.asarray(rpms, float)
+    if not np.all(np.isfinite(r) & (r > 0)):
+        raise ConfigError(f"{where} sweep_rpm = {list(rpms)!r}: values must be positive")
+    cf = np.asarray(sc["sweep_fines_fraction"], float)
+    if cf.size == 0 or np.any(~((cf > 0) & (cf < 1))):
+        raise ConfigError(f"{where} sweep_fines_fraction = {cf.tolist()!r}: need values in (0, 1)")
+    return names, rpms, cf
+
+
+def _sweep_table(R, C, y):
+    """The sweep's table (one row per rpm and C_f0, every output and the Eq. 22a turnover
+    ratio), the turnover ratio and the Eq. 22a one on the (rpm, C_f0) grid."""
+    import pandas as pd
+
+    from .turnover import turnover_ratio_eq22a
+
+    o = list(OUTPUTS)
+    ratio = y[:, o.index("turnover_ratio")].reshape(R.shape)
+    peak = y[:, o.index("peak_concentration")].reshape(R.shape)
+    r22a = np.asarray(turnover_ratio_eq22a(C, peak))
+    table = pd.DataFrame({"rpm": R.ravel(), "fines_fraction": C.ravel()})
+    for k in o:
+        table[k] = y[:, o.index(k)]
+    table["turnover_ratio_eq22a"] = r22a.ravel()
+    return table, ratio, r22a
+
+
 def run_sensitivity(config, progress=print) -> dict:
     """Elasticities at the configured point and the C_f0 × rpm sweep of ``config``: what
     ``drumjax sensitivity`` computes. Returns a dict of tables (DataFrames), arrays for the
     figures and the JSON summary."""
     import pandas as pd
 
-    from .config import ConfigError, load_model, segregation_options, surface_law
+    from .config import load_model, segregation_options, surface_law
     from .provenance import provenance
-    from .turnover import turnover_ratio_eq22a
 
     model, cfg = load_model(config)
     sc = cfg["sensitivity"]
@@ -359,18 +395,9 @@ def run_sensitivity(config, progress=print) -> dict:
     knots = tuple(sc["lambda_knots"])
     law = surface_law(cfg, str(config))
     x = base_inputs(model, knots, law)
-    names = sc["inputs"] or list(x)
-    bad = [n for n in names if n not in x]
-    if bad:
-        raise ConfigError(f"{where} inputs entry {bad[0]!r}: must be one of {', '.join(x)}")
-    rpm0 = cfg["drum"]["rpm"]
-    rpms = sc["sweep_rpm"] or [0.5 * rpm0, rpm0, 1.5 * rpm0]
+    names, rpms, cf = _requested(sc, x, cfg["drum"]["rpm"], where)
     r = np.asarray(rpms, float)
-    if not np.all(np.isfinite(r) & (r > 0)):
-        raise ConfigError(f"{where} sweep_rpm = {list(rpms)!r}: values must be positive")
-    cf = np.asarray(sc["sweep_fines_fraction"], float)
-    if cf.size == 0 or np.any(~((cf > 0) & (cf < 1))):
-        raise ConfigError(f"{where} sweep_fines_fraction = {cf.tolist()!r}: need values in (0, 1)")
+    rpm0 = cfg["drum"]["rpm"]
     if progress:
         progress(
             f"elasticities of {len(OUTPUTS)} outputs to {len(names)} inputs on {options.label} "
@@ -391,15 +418,7 @@ def run_sensitivity(config, progress=print) -> dict:
         gradients=False,
         inputs=x,
     )
-    y = sw["y"]
-    o = list(OUTPUTS)
-    ratio = y[:, o.index("turnover_ratio")].reshape(R.shape)
-    peak = y[:, o.index("peak_concentration")].reshape(R.shape)
-    r22a = np.asarray(turnover_ratio_eq22a(C, peak))
-    sweep_df = pd.DataFrame({"rpm": R.ravel(), "fines_fraction": C.ravel()})
-    for k in o:
-        sweep_df[k] = y[:, o.index(k)]
-    sweep_df["turnover_ratio_eq22a"] = r22a.ravel()
+    sweep_df, ratio, r22a = _sweep_table(R, C, sw["y"])
     spread = {
         f"{v:g}": float((ratio[i].max() - ratio[i].min()) / ratio[i].mean())
         for i, v in enumerate(rpms)
