@@ -137,6 +137,38 @@ def _discrepancy(rec, kind):
     )
 
 
+def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None):
+    """Each output's band and its parts (parameters, inputs, discrepancy, extrapolation,
+    total), from its θ and input Jacobians ``out`` (name -> (∂y/∂θ, ∂y/∂inputs)), the θ
+    covariance ``cov``, the inputs' sd ``sd_in`` and the fit's discrepancy in ``rec``
+    (scaled by the predicted ``values`` for a kind whose τ grows with its value)."""
+    res = {}
+    for k, (a, h) in out.items():
+        shape = np.shape(a)[:-1]
+        G = np.asarray(a).reshape(-1, cov.shape[0])
+        H = np.asarray(h).reshape(-1, len(INPUTS))
+        p = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", G, cov, G), 0.0, None))
+        q = np.sqrt(np.einsum("ij,j->i", H**2, sd_in**2))
+        kind, slope = observed_kind(rec, k)
+        tau, se = _discrepancy(rec, kind)
+        if slope is not None:
+            y = np.clip(np.asarray(values[k], float).reshape(-1), 0.0, 1.0)
+            tau, se = tau * slope(y), se * slope(y)
+        disc = np.full(p.shape, 1.0) * np.hypot(tau, se)
+        model_sd = predictive_sd(p, q, tau, se)
+        ext = np.zeros(p.shape)
+        if extrapolation is not None and kind is not None:
+            ext = extrapolation[0].sd(kind, extrapolation[1], model_sd)
+        res[k] = {
+            "parameters": p.reshape(shape),
+            "inputs": q.reshape(shape),
+            "discrepancy": disc.reshape(shape),
+            "extrapolation": ext.reshape(shape),
+            "total": predictive_sd(model_sd, ext).reshape(shape),
+        }
+    return res
+
+
 def prediction_bands(
     rec: dict,
     model,
@@ -174,31 +206,7 @@ def prediction_bands(
     s = jnp.linspace(0.0, 1.0, 41) if s is None else jnp.asarray(s, float)
 
     def parts(out, values=None):
-        res = {}
-        for k, (a, h) in out.items():
-            shape = np.shape(a)[:-1]
-            G = np.asarray(a).reshape(-1, len(names))
-            H = np.asarray(h).reshape(-1, len(INPUTS))
-            p = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", G, cov, G), 0.0, None))
-            q = np.sqrt(np.einsum("ij,j->i", H**2, sd_in**2))
-            kind, slope = observed_kind(rec, k)
-            tau, se = _discrepancy(rec, kind)
-            if slope is not None:
-                y = np.clip(np.asarray(values[k], float).reshape(-1), 0.0, 1.0)
-                tau, se = tau * slope(y), se * slope(y)
-            disc = np.full(p.shape, 1.0) * np.hypot(tau, se)
-            model_sd = predictive_sd(p, q, tau, se)
-            ext = np.zeros(p.shape)
-            if extrapolation is not None and kind is not None:
-                ext = extrapolation[0].sd(kind, extrapolation[1], model_sd)
-            res[k] = {
-                "parameters": p.reshape(shape),
-                "inputs": q.reshape(shape),
-                "discrepancy": disc.reshape(shape),
-                "extrapolation": ext.reshape(shape),
-                "total": predictive_sd(model_sd, ext).reshape(shape),
-            }
-        return res
+        return _band_parts(out, rec, cov, sd_in, extrapolation, values)
 
     # Rows stay where they are in the drum (m), as validate's do, when an input moves the
     # chord: x = s 2L at the inputs as measured.
