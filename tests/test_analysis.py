@@ -236,9 +236,10 @@ def _creeping_bed(model, seed):
 
 
 def test_the_middle_of_the_wall_band_measures_omega_through_location_noise(model):
-    """A creeping bed with 1 mm of location noise and no diameter column, its centre given: the
-    whole wall band's median ω falls with the noise (its chord ends mix in the slower layer
-    and creep); the band's middle keeps ω within 0.5 % of the noise-free value."""
+    """A creeping bed with 1 mm of location noise and no diameter column, its centre given: ω
+    read from each track's angle (the record is noisy) stays within 0.1 % of the noise-free
+    value in the band's middle; the whole band still reads low (its chord ends mix in the
+    slower layer and creep), by 0.5 %, where velocities through noisy locations made it 2.3 %."""
     from drumjax.pept.pipeline import config_from_dict
     from drumjax.pept.stages.bed import prepare
 
@@ -252,9 +253,9 @@ def test_the_middle_of_the_wall_band_measures_omega_through_location_noise(model
     whole, middle = rpm(noisy, "whole"), rpm(noisy, "middle")
     ref = rpm(clean, "middle")
     assert ref == pytest.approx(9.6, rel=0.005)
-    # Measured: whole -2.3 %, middle -0.3 % of the noise-free middle.
-    assert whole < ref * 0.985
-    assert middle == pytest.approx(ref, rel=0.005)
+    # Measured: whole -0.49 %, middle -0.02 % of the noise-free middle.
+    assert ref * 0.99 < whole < ref * 0.998
+    assert middle == pytest.approx(ref, rel=0.001)
     with pytest.raises(dj.ConfigError, match="omega_band"):
         config_from_dict({"radius_m": 0.12, "omega_band": "edge"}, None, {"species": "large"})
 
@@ -309,9 +310,10 @@ def test_a_noisy_records_centre_comes_from_the_bed_turning_not_the_wall(creeping
     # The noise-free record keeps the wall, which is right there.
     calm, _ = _noisy_frame(clean)
     assert calm.centre_method == "wall" and np.hypot(*calm.centre) < 1e-3
-    # The whole band read through noise is low, and the analysis says so.
+    # The whole band read through noise is low (measured 0.46 % below the middle), and the
+    # analysis says so.
     whole, warnings = _noisy_frame(noisy, band="whole")
-    assert whole.omega < 0.985 * auto.omega
+    assert 0.99 * auto.omega < whole.omega < 0.998 * auto.omega
     assert any('omega_band = "middle"' in w for w in warnings)
     from drumjax.pept.pipeline import config_from_dict
 

@@ -225,7 +225,7 @@ def noisy_wall_band(frame, omega_band) -> list[str]:
     if isinstance(omega_band, WholeBand):
         out.append(
             f"{said}, which blurs the wall band into the slower flowing layer and creep beside "
-            "it: ω from the whole band reads low (3.9 % at 1 mm on a simulated bed); "
+            "it: ω from the whole band reads low (by 0.6-2.7 % at 1 mm on the DEM beds); "
             '[drum] omega_band = "middle" reads it where noise does not bias it'
         )
     return out

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import DrumGeometry
-from .trajectories import TrajectoryError
+from .trajectories import Trajectories, TrajectoryError, local_polynomial_velocity
 
 __all__ = [
     "OMEGA_BANDS",
@@ -63,8 +63,8 @@ class MiddleBand:
     """ω from the band's middle, within ``half_angle_deg`` of the bed's centroid direction.
     Towards the chord ends the band meets the flowing layer and the creep under it: their
     slower points are a shoulder beside the band's peak of angular velocities, and once
-    location noise blurs the peak into it the whole band's median falls (by 3.9 % at 1 mm of
-    noise on a simulated creeping bed; the middle's by 0.2 %)."""
+    location noise blurs the peak into it the whole band's median falls (at 1 mm of noise,
+    by 0.6-2.7 % on the DEM beds with ω from each track's angle; the middle's by 0.4-1.5 %)."""
 
     half_angle_deg: float = 45.0
     min_locations: int = 20
@@ -369,6 +369,7 @@ def estimate_frame(
     omega_band=None,
     centre_method=None,
     location_noise=math.nan,
+    tracks=None,
 ) -> DrumFrame:
     """Measure the drum frame from lab positions (n, 3), velocities (n, 3, NaN allowed) and
     per-location time weights (s). ``radius`` (m) is given; ``centre`` optionally.
@@ -380,7 +381,10 @@ def estimate_frame(
     :data:`OMEGA_BANDS` object, default :class:`WholeBand`) says where along the wall ω is
     measured; ``centre_method`` (a :data:`CENTRE_METHODS` object, default
     :class:`AutoCentre`) how the centre is found when not given, by the ``location_noise``
-    (m) of :func:`~drumjax.pept.trajectories.location_noise`."""
+    (m) of :func:`~drumjax.pept.trajectories.location_noise`. ``tracks`` (times (s) and
+    gap-free segment labels per location) lets a record noisier than
+    :class:`AutoCentre`'s limit take ω from the angle's rate along each track
+    (:func:`wall_angular_rate`)."""
     axial, ix, iz = plane_indices(axis, vertical)
     X, Z = pos[:, ix], pos[:, iz]
     ok = np.isfinite(vel[:, ix]) & np.isfinite(vel[:, iz])
@@ -404,6 +408,12 @@ def estimate_frame(
     Om = _wall_omega(
         X[ok], Z[ok], vx[ok], vz[ok], time_weight[ok], c, d_loc[ok], radius, n_down, omega_band
     )
+    # Only about a centre that noise does not move: about the wall's, which a noisy record
+    # puts millimetres off, each track's angle turns unevenly.
+    if tracks is not None and how != "wall" and location_noise > AutoCentre().limit(radius):
+        Om = wall_angular_rate(
+            X, Z, *tracks, time_weight, c, d_loc, radius, n_down, omega_band, abs(Om)
+        )
     sense = 1 if Om > 0 else -1
     dX, dZ = X - c[0], Z - c[1]
     xi = math.atan2(sense * n_down[0], -n_down[1])
@@ -453,6 +463,39 @@ def _wall_omega(X, Z, vx, vz, w, c, d_loc, radius, n_down, omega_band):
     band = (omega_band or WholeBand()).select(band, dX, dZ, r, n_down)
     om = (dX * vz - dZ * vx)[band] / r[band] ** 2
     return _weighted_median(om, w[band])
+
+
+#: The window of :func:`wall_angular_rate`, a fraction of a revolution.
+RATE_WINDOW_REVOLUTIONS = 0.05
+
+
+def wall_angular_rate(X, Z, t, seg, w, c, d_loc, radius, n_down, omega_band, omega0):
+    """Signed ω (rad/s) of a noisy record: the weighted median, over the wall band, of each
+    location's dθ/dt about ``c``, the slope of a straight line through the unwrapped angle
+    over :data:`RATE_WINDOW_REVOLUTIONS` of a revolution (at ``omega0``) of its gap-free
+    segment ``seg``, with the band chosen by the distance from ``c`` averaged over the same
+    window. A rigid rotation's angle is a straight line at any window, where a velocity's
+    line through positions bends with the circle, so the window can be long enough to
+    average location noise away: noise in the velocities spreads the band's angular
+    velocities into the slower shoulder beside its peak, and lowers their median."""
+    dX, dZ = X - c[0], Z - c[1]
+    n = dX.size
+    dt = float(np.median(np.diff(t))) if n > 1 else math.nan
+    steps = RATE_WINDOW_REVOLUTIONS * 2.0 * math.pi / omega0 / dt if dt > 0 else 0.0
+    window = max(5, int(round(steps)) | 1) if math.isfinite(steps) else 5
+    theta = np.unwrap(np.arctan2(dZ, dX))
+    lines = Trajectories(t, np.column_stack([theta, np.zeros(n), np.zeros(n)]), seg, None, None)
+    rate = local_polynomial_velocity(lines, window, math.inf, 1)[:, 0]
+    ok = np.isfinite(rate)
+    r = np.convolve(np.hypot(dX, dZ), np.ones(window) / window, mode="same")
+    band = ok & (r > radius - np.maximum(2.0 * d_loc, 0.05 * radius))
+    if band.sum() < 20:
+        raise TrajectoryError(
+            f"only {int(band.sum())} locations near the wall have tracks of {window} locations "
+            "or more, so ω cannot be measured from the angle's rate"
+        )
+    band = (omega_band or WholeBand()).select(band, dX, dZ, np.where(ok, r, 0.0), n_down)
+    return _weighted_median(rate[band], w[band])
 
 
 def _centre_and_diameters(X, Z, radius, c, diameter, groups, fit_centre):

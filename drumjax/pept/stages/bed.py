@@ -174,8 +174,9 @@ def _poor_wall(best_scale: float, radius: float) -> float:
 class _FrameInputs:
     """What the frame is measured from, per location: lab positions and velocities, time
     weights, tracer diameters (NaN unknown), diameter groups (run and species), the volume
-    weights of :func:`species_bed_weights` and the run index; and the record's location
-    noise (m), which chooses how the centre is found."""
+    weights of :func:`species_bed_weights` and the run index; the record's location noise
+    (m), which chooses how the centre and ω are found; and the times (s) and gap-free segments
+    that a noisy record's ω is read along."""
 
     pos: np.ndarray
     vel: np.ndarray
@@ -185,6 +186,8 @@ class _FrameInputs:
     bed_weight: np.ndarray
     run: np.ndarray
     noise: float = math.nan
+    t: np.ndarray | None = None
+    seg: np.ndarray | None = None
 
     def part(self, m) -> _FrameInputs:
         cut = {
@@ -209,6 +212,7 @@ class _FrameInputs:
             omega_band=_omega_band(dr),
             centre_method=CENTRE_METHODS[dr.get("centre_method") or "auto"](),
             location_noise=self.noise,
+            tracks=None if self.t is None else (self.t, self.seg),
         )
 
 
@@ -420,7 +424,7 @@ def prepare(data, cfg: dict) -> Bed:
     bed_weight = species_bed_weights(w, masks, sp["fines_fraction"]) if len(masks) == 2 else w
     _, ix, iz = plane_indices(dr["axis"], dr["vertical"])
     noise = location_noise(tr, gap, (ix, iz), ok)
-    fi = _FrameInputs(tr.pos, vel, w, diam, groups, bed_weight, rec.run, noise)
+    fi = _FrameInputs(tr.pos, vel, w, diam, groups, bed_weight, rec.run, noise, tr.t, seg)
     frame, frames, borrowed = _frames(fi, dr, centre, len(runs))
     frame = _overrides(frame, dr)
     diam_notes, dwarn = _diameter_notes(frames, runs, sources, groups, rec.run, bool(masks))

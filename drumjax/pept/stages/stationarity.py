@@ -67,6 +67,8 @@ def _frame_values(bed: Bed, mask) -> dict:
         f0.centre,
         tracer_diameter=cut(bed.diameter) if bed.diameter is not None else 0.0,
         omega_band=bed.omega_band,
+        location_noise=f0.location_noise,
+        tracks=(cut(bed.tr.t), cut(bed.seg)),
     )
     return {
         "omega_rad_s": f.omega,
