@@ -609,14 +609,9 @@ def _band(ax, x, y, sd, color, label):
     ax.fill_between(x[o], (y - sd)[o], (y + sd)[o], color=color, alpha=0.25, lw=0)
 
 
-def plot_left_out(fold: dict):
-    """A left-out condition of ``drumjax validate``: measured δ(x), u_s(x), the mid-chord
-    velocity profile and C(y/H_w) against the prediction from the other conditions, with the
-    ±1 sd predictive band (σ, τ and the parameters) shaded."""
-    rows = {k: np.asarray(v) for k, v in fold["rows"].items()}
+def _left_out_along_chord(axes, rows, color):
+    """δ(x) and u_s(x) of a left-out condition: measured ± σ, predicted ± sd."""
     kinds = rows["kind"]
-    fig, axes = plt.subplots(1, 4, figsize=(15, 3.8))
-    pred_style = dict(color="C3")
     for ax, kind, scale, ylab in (
         (axes[0], "delta", 1e3, "δ (mm)"),
         (axes[1], "surface", 1.0, "u_s (m/s)"),
@@ -638,29 +633,38 @@ def plot_left_out(fold: dict):
                 x,
                 rows["predicted"][m] * scale,
                 rows["sd_predictive"][m] * scale,
-                pred_style["color"],
+                color,
                 "predicted ± sd",
             )
         ax.set_xlabel("x/2L")
         ax.set_ylabel(ylab)
-    m = kinds == "velocity"
+
+
+def _left_out_velocity(ax, rows, color):
+    """The velocity profile at the station nearest mid-chord: measured ± σ, predicted ± sd."""
+    m = rows["kind"] == "velocity"
     if m.any():
         s = rows["x_over_2L"][m]
         mid = np.abs(s - s[np.argmin(np.abs(s - 0.5))]) < 1e-9
         y = rows["y_m"][m][mid] * 1e3
-        axes[2].errorbar(
+        ax.errorbar(
             rows["observed"][m][mid], y, xerr=rows["sigma"][m][mid], fmt="o", ms=3, color="k"
         )
         o = np.argsort(y)
         p, sd = rows["predicted"][m][mid][o], rows["sd_predictive"][m][mid][o]
-        axes[2].plot(p, y[o], "-", **pred_style)
-        axes[2].fill_betweenx(y[o], p - sd, p + sd, alpha=0.25, lw=0, **pred_style)
-        axes[2].invert_yaxis()
-        axes[2].set_title(f"velocity at x/2L = {s[mid][0]:.2f}", fontsize=9)
-    axes[2].set_xlabel("u (m/s)")
-    axes[2].set_ylabel("depth y (mm)")
+        ax.plot(p, y[o], "-", color=color)
+        ax.fill_betweenx(y[o], p - sd, p + sd, alpha=0.25, lw=0, color=color)
+        ax.invert_yaxis()
+        ax.set_title(f"velocity at x/2L = {s[mid][0]:.2f}", fontsize=9)
+    ax.set_xlabel("u (m/s)")
+    ax.set_ylabel("depth y (mm)")
+
+
+def _left_out_fines(ax, rows, color):
+    """C(y/H_w) at mid-chord: measured ± σ, predicted ± sd (a log-odds fit's rows drawn as C)."""
     from .fitting.kinds.concentration_logit import expit
 
+    kinds = rows["kind"]
     mid = np.abs(rows["x_over_2L"] - 0.5) < 1e-6
     m = (kinds == "concentration") & mid
     # A log-odds fit's rows are drawn as C: the points and band carried back through 1/(1+e^-z).
@@ -671,7 +675,7 @@ def plot_left_out(fold: dict):
         eta = rows["y_over_Hw"][m]
         o = np.argsort(eta)
         z, s = rows["observed"][m], rows["sigma"][m]
-        axes[3].errorbar(
+        ax.errorbar(
             back(z),
             eta,
             xerr=[back(z) - back(z - s), back(z + s) - back(z)],
@@ -680,12 +684,23 @@ def plot_left_out(fold: dict):
             color="k",
         )
         p, sd = rows["predicted"][m][o], rows["sd_predictive"][m][o]
-        axes[3].plot(back(p), eta[o], "-", **pred_style)
-        axes[3].fill_betweenx(eta[o], back(p - sd), back(p + sd), alpha=0.25, lw=0, **pred_style)
-        axes[3].invert_yaxis()
-        axes[3].set_title("fines at mid-chord", fontsize=9)
-    axes[3].set_xlabel("C (-)")
-    axes[3].set_ylabel("y/H_w")
+        ax.plot(back(p), eta[o], "-", color=color)
+        ax.fill_betweenx(eta[o], back(p - sd), back(p + sd), alpha=0.25, lw=0, color=color)
+        ax.invert_yaxis()
+        ax.set_title("fines at mid-chord", fontsize=9)
+    ax.set_xlabel("C (-)")
+    ax.set_ylabel("y/H_w")
+
+
+def plot_left_out(fold: dict):
+    """A left-out condition of ``drumjax validate``: measured δ(x), u_s(x), the mid-chord
+    velocity profile and C(y/H_w) against the prediction from the other conditions, with the
+    ±1 sd predictive band (σ, τ and the parameters) shaded."""
+    rows = {k: np.asarray(v) for k, v in fold["rows"].items()}
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.8))
+    _left_out_along_chord(axes, rows, "C3")
+    _left_out_velocity(axes[2], rows, "C3")
+    _left_out_fines(axes[3], rows, "C3")
     axes[0].legend(fontsize=8)
     d = fold["drum"]
     fig.suptitle(
