@@ -341,6 +341,43 @@ def test_rotation_centre_follows_a_creeping_bed_and_needs_enough_wall_locations(
     assert rotation_centre(X[:50], Z[:50], vX[:50], vZ[:50], w[:50], (0.0, 0.0), R) is None
 
 
+def test_a_tracks_angle_gives_omega_through_noise_where_a_long_velocity_window_cannot():
+    """Tracers riding the wall of a drum that turns rigidly, with 1 mm of location noise: the
+    angle's rate over 0.05 revolution gives ω to 0.2 %; a quadratic through positions over a
+    half-window T under-reads the speed by about (ωT)²/10, which is why the angle is used."""
+    from drumjax.pept.frame import WholeBand, wall_angular_rate
+    from drumjax.pept.trajectories import local_polynomial_velocity
+
+    rng = np.random.default_rng(5)
+    R, om, dt, n = 0.05, 1.5, 0.01, 3000
+    rows, ids = [], []
+    for k in range(8):
+        phase = rng.uniform(0, 2 * np.pi)
+        rho = R - 0.001 - 0.002 * rng.uniform()
+        th = phase + om * dt * np.arange(n)
+        rows.append(np.stack([rho * np.cos(th), np.zeros(n), rho * np.sin(th)], 1))
+        ids.append(np.full(n, k))
+    pos = np.concatenate(rows)
+    noisy = pos + rng.normal(0, 1e-3, pos.shape)
+    t = np.tile(dt * np.arange(n), 8)
+    seg = np.concatenate(ids)
+    X, Z = noisy[:, 0], noisy[:, 2]
+    w = np.full(t.size, dt)
+    got = wall_angular_rate(
+        X, Z, t, seg, w, (0.0, 0.0), np.zeros(t.size), R, np.array([0.0, -1.0]), WholeBand(), om
+    )
+    assert got == pytest.approx(om, rel=0.002)
+    # Noise-free, a quadratic through 2k + 1 positions is slow by the circle's cubic term,
+    # (ω dt)² (3k² + 3k - 1)/30, which is (ωT)²/10 for a long half-window T = k dt.
+    clean = make_traj(t, pos, seg)
+    for window in (21, 61):
+        v = local_polynomial_velocity(clean, window, 0.05, 2)
+        speed = np.nanmedian(np.hypot(v[:, 0], v[:, 2]) / np.hypot(pos[:, 0], pos[:, 2]))
+        k = window // 2
+        bias = -((om * dt) ** 2) * (3 * k * k + 3 * k - 1) / 30
+        assert speed / om - 1 == pytest.approx(bias, rel=0.02)
+
+
 def test_random_walk_gives_dz_back():
     rng = np.random.default_rng(4)
     D, dt, n = 3e-6, 0.01, 4000
