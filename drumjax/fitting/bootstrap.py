@@ -266,6 +266,43 @@ def summarise(full, reps: list[dict]) -> dict:
     return out
 
 
+def _replicates(config, runs, replicates, seed, theta0, workers, progress, verbose) -> list:
+    """Each replicate resampled, re-analysed and refitted from ``theta0``: in this process,
+    sharing one compiled fit, or in ``workers`` spawned processes."""
+    reps = []
+    if workers == 1:
+        for b in range(replicates):
+            reps.append(_one(runs, b, seed, theta0, verbose))
+            _report(progress, reps[-1], replicates)
+        return reps
+    from .validate import _cache_settings
+
+    with ProcessPoolExecutor(
+        workers,
+        mp_context=get_context("spawn"),
+        initializer=_worker_start,
+        initargs=(str(config), _cache_settings()),
+    ) as pool:
+        futs = [pool.submit(_in_worker, b, seed, theta0, verbose) for b in range(replicates)]
+        for f in futs:
+            reps.append(f.result())
+            _report(progress, reps[-1], replicates)
+    return reps
+
+
+def _resampled(runs) -> list:
+    """What each run's resampling unit is: whole tracer records, or blocks of a length."""
+    return [
+        {
+            "analysis": acfg["source"],
+            "tracers": int(r.tracer_ids.size),
+            "unit": "record" if math.isinf(blk) else f"blocks of {blk:.4g} s",
+        }
+        for acfg, rec, blocks in zip(runs.analysis, runs.records, runs.blocks, strict=True)
+        for r, blk in zip(_runs_of(rec), blocks, strict=True)
+    ]
+
+
 def run_bootstrap(
     config, replicates: int, workers=None, seed: int = 0, progress=print, verbose=False
 ) -> dict:
@@ -294,44 +331,18 @@ def run_bootstrap(
             f"{replicates} replicates: each resamples the tracers of every run, re-analyses the "
             f"{len(names)} runs and refits ({how}) ..."
         )
-    reps = []
-    if workers == 1:
-        for b in range(replicates):
-            reps.append(_one(runs, b, seed, theta0, verbose))
-            _report(progress, reps[-1], replicates)
-    else:
-        from .validate import _cache_settings
-
-        with ProcessPoolExecutor(
-            workers,
-            mp_context=get_context("spawn"),
-            initializer=_worker_start,
-            initargs=(str(config), _cache_settings()),
-        ) as pool:
-            futs = [pool.submit(_in_worker, b, seed, theta0, verbose) for b in range(replicates)]
-            for f in futs:
-                reps.append(f.result())
-                _report(progress, reps[-1], replicates)
+    reps = _replicates(config, runs, replicates, seed, theta0, workers, progress, verbose)
     good = [r for r in reps if r["ok"]]
     if len(good) < 2:
         why = "; ".join(r["error"] for r in reps if not r["ok"])[:2000]
         raise ComputationError(f"{config}: fewer than 2 of {replicates} replicates refitted: {why}")
-    units = [
-        {
-            "analysis": acfg["source"],
-            "tracers": int(r.tracer_ids.size),
-            "unit": "record" if math.isinf(blk) else f"blocks of {blk:.4g} s",
-        }
-        for acfg, rec, blocks in zip(runs.analysis, runs.records, runs.blocks, strict=True)
-        for r, blk in zip(_runs_of(rec), blocks, strict=True)
-    ]
     return {
         "config": str(config),
         "conditions": names,
         "replicates": replicates,
         "seed": seed,
         "workers": workers,
-        "resampled": units,
+        "resampled": _resampled(runs),
         "refitted": len(good),
         "failed": [{"replicate": r["replicate"], "error": r["error"]} for r in reps if not r["ok"]],
         "not_converged": [r["replicate"] for r in good if not r["converged"]],
