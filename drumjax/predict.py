@@ -220,6 +220,34 @@ def _concentration_table(sol, geo, half_chord_m, bands):
     return table
 
 
+def _bands(rec, base, model, condition, options, inputs, s, layer_m, ext, progress):
+    """The predictive bands of ``model`` (``base`` with the fit applied at ``condition``) on
+    x/2L = ``s``, widened by the extrapolation ``ext`` where given; None without a covariance."""
+    from .fitting.bands import prediction_bands
+    from .fitting.params_file import default_condition
+
+    if options is not None:
+        # The primal solve after the bands is its own program: it compiles on a second thread
+        # while the bands' forward-mode program compiles here.
+        from .compile_cache import compile_in_background
+        from .segregation import lower_steady
+
+        compile_in_background([lower_steady(model, options)])
+
+    _say(progress, "propagating the fit's covariance and the inputs' errors to the flow ...")
+    return prediction_bands(
+        rec,
+        base,
+        condition or default_condition(rec),
+        options,
+        progress,
+        inputs,
+        s,
+        jnp.asarray(layer_m, float),
+        ext[:2] if ext else None,
+    )
+
+
 def run_predict(
     config, params=None, condition=None, options_from="fit", progress=print, extrapolation=None
 ):
@@ -261,30 +289,8 @@ def run_predict(
     tables = {"flow_profiles.csv": prof}
     bands = None
     if rec is not None:
-        from .fitting.bands import prediction_bands
-        from .fitting.params_file import default_condition
-
-        if options is not None:
-            # The primal solve below is its own program: it compiles on a second thread while
-            # the bands' forward-mode program compiles here.
-            from .compile_cache import compile_in_background
-            from .segregation import lower_steady
-
-            compile_in_background([lower_steady(model, options)])
-
-        _say(progress, "propagating the fit's covariance and the inputs' errors to the flow ...")
         ext = _extrapolation(extrapolation, rec, model, notes) if extrapolation else None
-        bands = prediction_bands(
-            rec,
-            base,
-            condition or default_condition(rec),
-            options,
-            progress,
-            inputs,
-            s,
-            jnp.asarray(layer, float),
-            ext[:2] if ext else None,
-        )
+        bands = _bands(rec, base, model, condition, options, inputs, s, layer, ext, progress)
         if bands is None:
             notes.append(f"{params} has no covariance (an older drumjax wrote it): no ±1σ bands")
         else:
