@@ -811,9 +811,8 @@ def test_simulated_tracers_run_through_analyse_fit_and_validate(synthetic_covera
 @pytest.mark.xfail(
     strict=True,
     reason="not met (docs/fitting.md, 'End to end from simulated tracers'): with honest input "
-    "errors u_s's band covers 38 % / 64 % (mean z -0.66; widened 70 % / 95 %), delta is "
-    "biased (mean z -0.52) and velocity's 2 sd holds 91 %; one fold of seed 11 stops where "
-    "the mu(I) layer is singular at a chord end",
+    "errors u_s's band covers 38 % / 64 % (mean z -0.69; widened 71 % / 96 %), delta is "
+    "biased (mean z -0.55) and velocity's 1 sd holds 74 % and its 2 sd 91 %",
 )
 def test_bands_cover_at_their_nominal_rates_on_simulated_tracers(synthetic_coverage):
     """Over 20 seeds, per kind: the nominal 68.3 % and 95.4 % inside the seeds' 95 %
