@@ -199,12 +199,18 @@ def _law_params(conditions, exponent=0.75):
     )
 
 
+def _mean_diameter(material):
+    """The mixture's volume-weighted mean diameter d (m) of a :class:`~drumjax.closures.
+    Material`: the d of the layer's shear-rate law and of a creep in bead diameters."""
+    return mixture_diameter(material.d_small, material.d_large, material.fines_fraction)
+
+
 def rheology_of(vals, base: DrumModel, friction: bool = False):
     """The layer rheology of ``surface = "rheology"`` (or, with ``friction``, of "mu_i") at the
     values ``vals`` for the drum and mixture of ``base``: its repose angle and the mixture's
     volume-weighted mean diameter."""
     mat = base.material
-    d = mixture_diameter(mat.d_small, mat.d_large, mat.fines_fraction)
+    d = _mean_diameter(mat)
     if friction:
         law = FrictionLaw(vals[FRICTION_NAMES[0]], vals[FRICTION_NAMES[1]])
         return LayerRheology.with_friction(law, vals[FRICTION_NAMES[2]], d, base.repose_angle)
@@ -236,7 +242,7 @@ def _rheology_params(conditions, exponent=0.5):
     for _, base in conditions:
         flow, mat = base.flow, base.material
         L = flow.geometry.half_chord
-        d = float(mixture_diameter(mat.d_small, mat.d_large, mat.fines_fraction))
+        d = float(_mean_diameter(mat))
         delta = float(flow.delta(L))
         rate = (float(flow.surface_velocity_at(L)) + float(flow.interface_speed(L, delta))) / delta
         g = G_DEFAULT * float(jnp.cos(base.repose_angle))
@@ -259,7 +265,6 @@ class DepthFractionDecay:
     """The creep decays over a fraction λ of each column's passive depth H_w - δ: λ carries
     to another drum only as a shape, the decay length growing with the bed."""
 
-    key = "passive_depth"
     name = CREEP_NAMES[1]
 
     def creep(self, slip, value, material):
@@ -279,17 +284,16 @@ class DiameterDecay:
     """The creep decays over ℓ = n d, n bead diameters of the mixture's mean diameter d
     (:func:`~drumjax.rheology.mixture_diameter`): a granular length, the same in any drum."""
 
-    key = "diameters"
     name = CREEP_NAMES[2]
 
     def creep(self, slip, value, material):
-        d = mixture_diameter(material.d_small, material.d_large, material.fines_fraction)
+        d = _mean_diameter(material)
         return PassiveCreep(slip, decay_length=value * d)
 
     def start(self, base):
         """n (-) of the base model's creep, or that of λ = 0.2 at mid-chord."""
         mat = base.material
-        d = float(mixture_diameter(mat.d_small, mat.d_large, mat.fines_fraction))
+        d = float(_mean_diameter(mat))
         creep = base.flow.creep
         if creep is not None and not creep.fixed_fraction:
             return float(creep.decay_length) / d
@@ -621,19 +625,12 @@ _SURFACE_PARAMS = {"law": _law_params, "rheology": _rheology_params, "mu_i": _fr
 def _prefactor_params(probe: Parametrisation, conditions, free):
     """k_D and k_p (shared or per condition, started from each base model) and, where
     ``free`` names them, the Froude exponents of their laws."""
-    cond_of = (lambda c: None) if probe.share_prefactors else (lambda c: c)
     for cname, base in conditions:
         kd, kp = probe.prefactor_names(cname)
+        cond = None if probe.share_prefactors else cname
+        yield Param(kd, float(base.diffusion.prefactor), "log", "diffusion_prefactor", cond, 0.0)
         yield Param(
-            kd, float(base.diffusion.prefactor), "log", "diffusion_prefactor", cond_of(cname), 0.0
-        )
-        yield Param(
-            kp,
-            float(base.percolation.prefactor),
-            "log",
-            "percolation_prefactor",
-            cond_of(cname),
-            0.0,
+            kp, float(base.percolation.prefactor), "log", "percolation_prefactor", cond, 0.0
         )
     if "prefactor_froude" in free or any(n in free for n in FROUDE_NAMES):
         for n in FROUDE_NAMES:

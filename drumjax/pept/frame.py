@@ -445,24 +445,36 @@ def _centre(X, Z, vx, vz, ok, w, bw, radius, centre, method, noise):
     return c, "wall"
 
 
+def _band_median(rate, usable, r, dX, dZ, w, d_loc, radius, n_down, omega_band, too_few):
+    """The weighted median of ``rate`` (rad/s) over the ``usable`` locations in the band along
+    the wall (distance ``r`` from the centre within two tracer diameters or 0.05 R of it),
+    where ``omega_band`` says; a :class:`TrajectoryError` of ``too_few(count, band width)``
+    with fewer than 20 there."""
+    band_w = np.maximum(2.0 * d_loc, 0.05 * radius)
+    band = usable & (r > radius - band_w)
+    if band.sum() < 20:
+        raise TrajectoryError(too_few(int(band.sum()), float(np.max(band_w))))
+    band = (omega_band or WholeBand()).select(band, dX, dZ, r, n_down)
+    return _weighted_median(rate[band], w[band])
+
+
 def _wall_omega(X, Z, vx, vz, w, c, d_loc, radius, n_down, omega_band):
     """Signed ω (rad/s): the weighted median angular velocity about ``c`` of the locations in
-    the band along the wall (within two tracer diameters or 0.05 R), where ``omega_band``
-    says. The wall drives that band: deeper in, a real bed creeps (the DEM's inner passive
-    region turns about 10 % slower than the drum)."""
+    the band along the wall (:func:`_band_median`). The wall drives that band: deeper in, a
+    real bed creeps (the DEM's inner passive region turns about 10 % slower than the drum)."""
     dX, dZ = X - c[0], Z - c[1]
     r = np.hypot(dX, dZ)
-    band_w = np.maximum(2.0 * d_loc, 0.05 * radius)
-    band = r > radius - band_w
-    if band.sum() < 20:
-        raise TrajectoryError(
-            f"only {int(band.sum())} locations lie within {float(np.max(band_w)):.3g} m of the "
-            f"wall of radius {radius!r} m, so ω cannot be measured: check [drum] radius_m and "
-            "[data] length_unit"
+    with np.errstate(invalid="ignore", divide="ignore"):
+        om = (dX * vz - dZ * vx) / r**2
+
+    def too_few(n, width):
+        return (
+            f"only {n} locations lie within {width:.3g} m of the wall of radius {radius!r} m, "
+            "so ω cannot be measured: check [drum] radius_m and [data] length_unit"
         )
-    band = (omega_band or WholeBand()).select(band, dX, dZ, r, n_down)
-    om = (dX * vz - dZ * vx)[band] / r[band] ** 2
-    return _weighted_median(om, w[band])
+
+    usable = np.isfinite(om)
+    return _band_median(om, usable, r, dX, dZ, w, d_loc, radius, n_down, omega_band, too_few)
 
 
 #: The window of :func:`wall_angular_rate`, a fraction of a revolution.
@@ -486,16 +498,16 @@ def wall_angular_rate(X, Z, t, seg, w, c, d_loc, radius, n_down, omega_band, ome
     theta = np.unwrap(np.arctan2(dZ, dX))
     lines = Trajectories(t, np.column_stack([theta, np.zeros(n), np.zeros(n)]), seg, None, None)
     rate = local_polynomial_velocity(lines, window, math.inf, 1)[:, 0]
-    ok = np.isfinite(rate)
     r = np.convolve(np.hypot(dX, dZ), np.ones(window) / window, mode="same")
-    band = ok & (r > radius - np.maximum(2.0 * d_loc, 0.05 * radius))
-    if band.sum() < 20:
-        raise TrajectoryError(
-            f"only {int(band.sum())} locations near the wall have tracks of {window} locations "
-            "or more, so ω cannot be measured from the angle's rate"
+
+    def too_few(n, _width):
+        return (
+            f"only {n} locations near the wall have tracks of {window} locations or more, "
+            "so ω cannot be measured from the angle's rate"
         )
-    band = (omega_band or WholeBand()).select(band, dX, dZ, np.where(ok, r, 0.0), n_down)
-    return _weighted_median(rate[band], w[band])
+
+    usable = np.isfinite(rate)
+    return _band_median(rate, usable, r, dX, dZ, w, d_loc, radius, n_down, omega_band, too_few)
 
 
 def _centre_and_diameters(X, Z, radius, c, diameter, groups, fit_centre):

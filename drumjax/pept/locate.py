@@ -346,30 +346,33 @@ class LocateSettings:
 
     @property
     def kept_fraction(self) -> float:
+        """fopt, or the default for the tracer count."""
         return default_fopt(self.n_tracers) if self.fopt is None else self.fopt
 
     def check(self) -> None:
         """Raise :class:`LoRError` naming the option that is out of range."""
-        st = self
-        check_locate_options(
-            st.sample_size,
-            st.n_tracers,
-            st.sample_size,
-            st.overlap,
-            st.kept_fraction,
-            st.removal_radius,
-        )
+        self._check_sampling(self.sample_size)
         for name, v in (
-            ("--max-speed", st.max_speed),
-            ("--max-gap", st.max_gap),
-            ("--max-error-factor", st.max_error_factor),
+            ("--max-speed", self.max_speed),
+            ("--max-gap", self.max_gap),
+            ("--max-error-factor", self.max_error_factor),
         ):
             if not (np.isfinite(v) and v > 0.0):
                 raise LoRError(f"{name} {v!r}: must be a positive number")
-        if not (isinstance(st.min_points, int) and st.min_points >= 1):
-            raise LoRError(f"--min-points {st.min_points!r}: must be a whole number >= 1")
-        if st.fmt not in ("adac", "3d"):
-            raise LoRError(f"--format {st.fmt!r}: must be 'adac' or '3d'")
+        if not (isinstance(self.min_points, int) and self.min_points >= 1):
+            raise LoRError(f"--min-points {self.min_points!r}: must be a whole number >= 1")
+        if self.fmt not in ("adac", "3d"):
+            raise LoRError(f"--format {self.fmt!r}: must be 'adac' or '3d'")
+
+    def _check_sampling(self, n_lors) -> None:
+        check_locate_options(
+            n_lors,
+            self.n_tracers,
+            self.sample_size,
+            self.overlap,
+            self.kept_fraction,
+            self.removal_radius,
+        )
 
     def read(self, lors_path) -> np.ndarray:
         """The LoRs of ``lors_path`` (s, m), checked against the sampling."""
@@ -378,14 +381,7 @@ class LocateSettings:
         else:
             lors = read_lors(lors_path, self.time_unit, self.length_unit)
         try:
-            check_locate_options(
-                lors.shape[0],
-                self.n_tracers,
-                self.sample_size,
-                self.overlap,
-                self.kept_fraction,
-                self.removal_radius,
-            )
+            self._check_sampling(lors.shape[0])
         except LoRError as exc:
             raise LoRError(f"{lors_path}: {exc}") from None
         return lors

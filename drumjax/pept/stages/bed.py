@@ -185,9 +185,9 @@ class _FrameInputs:
     groups: np.ndarray
     bed_weight: np.ndarray
     run: np.ndarray
-    noise: float = math.nan
-    t: np.ndarray | None = None
-    seg: np.ndarray | None = None
+    noise: float
+    t: np.ndarray
+    seg: np.ndarray
 
     def part(self, m) -> _FrameInputs:
         cut = {
@@ -212,7 +212,7 @@ class _FrameInputs:
             omega_band=_omega_band(dr),
             centre_method=CENTRE_METHODS[dr.get("centre_method") or "auto"](),
             location_noise=self.noise,
-            tracks=None if self.t is None else (self.t, self.seg),
+            tracks=(self.t, self.seg),
         )
 
 
