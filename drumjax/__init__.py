@@ -31,7 +31,7 @@ from .geometry import (  # noqa: E402
 )
 from .model import DrumModel, forward_summary  # noqa: E402
 from .profiles import Constant, Function, LogSpline, PaperSurfaceVelocity, Spline  # noqa: E402
-from .rheology import LayerRheology, mixture_diameter  # noqa: E402
+from .rheology import LayerRheology, ReposeAngleLaw, mixture_diameter, rotation_number  # noqa: E402
 from .transfer import SurfaceVelocityLaw  # noqa: E402
 from .turnover import (  # noqa: E402
     influx_large,
@@ -104,6 +104,8 @@ __all__ = [
     "SurfaceVelocityLaw",
     "transfer",
     "LayerRheology",
+    "ReposeAngleLaw",
+    "rotation_number",
     "mixture_diameter",
     "rheology",
     "closures",

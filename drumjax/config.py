@@ -88,7 +88,7 @@ def _lambda_of(fl: dict, where: str):
 def _surface_of(cfg: dict, geometry, omega, where: str, source: str):
     """u_s(x) of a [flow] section (None for the low-speed profile): the paper's shape, the
     u_m law, the layer rheology or a spline."""
-    drum, mat, fl = cfg["drum"], cfg["material"], cfg["flow"]
+    mat, fl = cfg["material"], cfg["flow"]
     if fl["profile"] != "surface_velocity":
         return None
     if fl["surface_velocity"] == "paper":
@@ -106,7 +106,7 @@ def _surface_of(cfg: dict, geometry, omega, where: str, source: str):
             fl["layer_shear_coefficient"],
             fl["layer_shear_exponent"],
             mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"]),
-            math.radians(drum["repose_angle_deg"]),
+            math.radians(repose_angle_deg(cfg, source)),
         )
     return _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
 
@@ -142,6 +142,17 @@ def _material_of(mat: dict, pk: dict) -> Material:
     )
 
 
+def repose_angle_deg(cfg: dict, source: str = "<config>") -> float:
+    """The config's [drum] repose angle ξ (degrees), which every model needs."""
+    xi = cfg["drum"]["repose_angle_deg"]
+    if xi is None:
+        raise ConfigError(
+            f"{source}: [drum] repose_angle_deg is missing: give the measured dynamic repose "
+            "angle (degrees), or predict it with `drumjax predict --params` of a μ(I) fit"
+        )
+    return xi
+
+
 def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
     """Assemble and check a :class:`DrumModel` from a validated config dict."""
     drum, mat, fl, clo, pk = (cfg[k] for k in ("drum", "material", "flow", "closures", "packing"))
@@ -173,7 +184,7 @@ def model_from_config(cfg: dict, source: str = "<config>") -> DrumModel:
         material=material,
         percolation=percolation,
         diffusion=diffusion,
-        repose_angle=jnp.deg2rad(drum["repose_angle_deg"]),
+        repose_angle=jnp.deg2rad(repose_angle_deg(cfg, source)),
         friction_angle=None if beta is None else jnp.deg2rad(beta),
     )
 

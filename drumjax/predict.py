@@ -7,7 +7,7 @@ flow, the bed turnover and, when asked, the steady segregation solve (Eq. 1).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import equinox as eqx
@@ -121,6 +121,48 @@ def _extrapolation(path, rec, model, notes):
         },
     }
     return cal, v, record
+
+
+def _repose_angle(cfg: dict, config, params, notes):
+    """(the config with a repose angle, the record of where it came from): [drum]'s measured
+    ξ, or where it is omitted, ξ predicted from the μ(I) fit ``params`` at this drum's
+    ω√(d/g) (:func:`~drumjax.fitting.repose.predict_repose_angle`), its ±1σ as the input error."""
+    import copy
+
+    from .config import repose_angle_deg
+    from .geometry import rpm_to_omega
+    from .rheology import mixture_diameter
+
+    drum, mat = cfg["drum"], cfg["material"]
+    if drum["repose_angle_deg"] is not None:
+        return cfg, {
+            "value_deg": drum["repose_angle_deg"],
+            "sd_deg": drum["repose_angle_sd_deg"],
+            "source": f"measured: {config} [drum]",
+        }
+    if not params:
+        repose_angle_deg(cfg, str(config))
+    if drum["repose_angle_sd_deg"] > 0:
+        raise InputError(
+            f"{config}: [drum] repose_angle_sd_deg = {drum['repose_angle_sd_deg']} without "
+            "repose_angle_deg: a predicted ξ carries its own error; give both or neither"
+        )
+    from .fitting import read_params
+    from .fitting.repose import predict_repose_angle
+
+    d = mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"])
+    pred = predict_repose_angle(read_params(params), rpm_to_omega(drum["rpm"]), d)
+    out = copy.deepcopy(cfg)
+    out["drum"]["repose_angle_deg"] = pred.value_deg
+    out["drum"]["repose_angle_sd_deg"] = pred.sd_deg
+    rec = pred.record
+    notes.append(
+        f"[drum] gives no repose angle: ξ = {pred.value_deg:.2f} ± {pred.sd_deg:.2f}° is "
+        f"predicted from {params}'s μ(I) law at ω√(d/g) = {rec['rotation_number']:.4g} "
+        f"(I = {rec['inertial_number']:.3g}), and its ±1σ is carried into the bands"
+        + ("" if rec["within_fitted_range"] else "; this ω√(d/g) lies outside the fitted range")
+    )
+    return out, rec
 
 
 def _with_params(model, params, condition, options, options_from, notes):
@@ -256,7 +298,7 @@ def run_predict(
     segregation options solve it when the two differ. ``extrapolation`` (an extrapolation.json
     of ``drumjax validate``) widens the bands by how far the condition lies from the fitted
     ones. ``progress`` gets one-line messages."""
-    from .config import load_model, segregation_options
+    from .config import load_config, model_from_config, segregation_options
     from .model import forward_summary
     from .provenance import provenance
 
@@ -266,8 +308,10 @@ def run_predict(
         raise InputError("--extrapolation needs --params")
     if options_from not in ("fit", "config"):
         raise InputError(f"--segregation-options {options_from!r}: must be 'fit' or 'config'")
-    model, cfg = load_model(config)
     applied, notes, rec = None, [], None
+    given = load_config(config)
+    cfg, repose = _repose_angle(given, config, params, notes)
+    model = model_from_config(cfg, str(config))
     options = segregation_options(cfg, str(config)) if cfg["segregation"]["solve"] else None
     if params:
         model, base, applied, rec, options = _with_params(
@@ -275,6 +319,8 @@ def run_predict(
         )
     geo = model.geometry
     inputs = input_errors(cfg, str(config))
+    if cfg is not given:
+        inputs = replace(inputs, source=f"{inputs.source}, ξ's from its prediction by {params}")
     _say(progress, "evaluating the flow and bed turnover ...")
     summary = {k: float(v) for k, v in forward_summary(model).items()}
     bad = [k for k, v in summary.items() if not np.isfinite(v)]
@@ -310,7 +356,8 @@ def run_predict(
         summary.update(seg)
         summary["segregation_options"] = options.to_dict()
         tables["concentration.csv"] = _concentration_table(sol, geo, summary["half_chord_m"], bands)
-    summary["config"] = cfg
+    summary["repose_angle"] = repose
+    summary["config"] = given
     if applied is not None:
         summary["params_from"] = {"file": str(params), "applied": applied}
     summary["provenance"] = provenance(config, {"params": params}, options)

@@ -30,7 +30,14 @@ import jax.numpy as jnp
 
 from .geometry import G_DEFAULT
 
-__all__ = ["LayerRheology", "FrictionLaw", "mixture_diameter", "I_ZERO"]
+__all__ = [
+    "LayerRheology",
+    "FrictionLaw",
+    "ReposeAngleLaw",
+    "mixture_diameter",
+    "rotation_number",
+    "I_ZERO",
+]
 
 #: I_0 of the μ(I) law, Jop, Forterre & Pouliquen (2006)'s value for glass beads: only the
 #: ratio I_0/(μ_2 - μ_s) is identified by the layer's shear rate, so I_0 is held.
@@ -67,6 +74,40 @@ def mixture_diameter(d_small, d_large, fines_fraction):
     """Volume-weighted mean diameter d = C_f d_s + (1 - C_f) d_L (m) of a binary mixture, the
     d of the layer's shear-rate law (as in Tripathi & Khakhar 2011's μ(I) for mixtures)."""
     return fines_fraction * d_small + (1.0 - fines_fraction) * d_large
+
+
+def rotation_number(omega, diameter, gravity=G_DEFAULT):
+    """ω √(d/g) (-): the drum's rotation rate in the grains' time √(d/g), the same for two drums
+    in Froude similarity, (R, d, ω) and (λR, λd, ω/√λ)."""
+    return omega * jnp.sqrt(diameter / gravity)
+
+
+class ReposeAngleLaw(eqx.Module):
+    """ξ where it is not measured: the mid-chord layer's inertial number as a power of the
+    rotation number, I = exp(``log_coefficient``) (ω√(d/g))^``exponent``, and ξ = atan μ(I)
+    (Eq. 6 at mid-chord, with the μ(I) ``friction`` law)."""
+
+    friction: FrictionLaw
+    log_coefficient: jax.Array
+    exponent: jax.Array
+
+    @classmethod
+    def fit(cls, friction: FrictionLaw, rotation_numbers, slopes):
+        """The law through conditions of measured ξ (rad) at ``rotation_numbers``: least squares
+        in ln I against ln ω√(d/g), each I = I(ξ) (:meth:`FrictionLaw.inertial_number`)."""
+        x = jnp.log(jnp.asarray(rotation_numbers, dtype=float))
+        y = jnp.log(friction.inertial_number(jnp.asarray(slopes, dtype=float)))
+        design = jnp.stack([jnp.ones_like(x), x], axis=1)
+        coef = jnp.linalg.solve(design.T @ design, design.T @ y)
+        return cls(friction, coef[0], coef[1])
+
+    def inertial_number(self, rotation_number):
+        """I of the mid-chord layer's base at ω√(d/g) (-)."""
+        return jnp.exp(self.log_coefficient + self.exponent * jnp.log(rotation_number))
+
+    def slope(self, rotation_number):
+        """The dynamic repose angle ξ = atan μ(I) (rad) at ω√(d/g)."""
+        return jnp.arctan(self.friction.mu(self.inertial_number(rotation_number)))
 
 
 class LayerRheology(eqx.Module):

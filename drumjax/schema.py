@@ -121,7 +121,11 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         "fill": Key("number", True, low=0.0, high=0.5, doc="volumetric fill f, in (0, 0.5)"),
         "rpm": Key("number", True, low=0.0, doc="rotational speed (rev/min)"),
         "repose_angle_deg": Key(
-            "number", True, low=0.0, high=90.0, doc="dynamic repose angle ξ (degrees)"
+            "number",
+            low=0.0,
+            high=90.0,
+            doc="dynamic repose angle ξ (degrees); required, except by `predict --params` of a "
+            "μ(I) fit, which predicts it where it is omitted",
         ),
         "sense": Key("string", default="ccw", choices=("ccw", "cw"), doc="sense of rotation"),
         **{

@@ -185,14 +185,14 @@ def test_jit_and_vmap_over_the_constants():
 
 
 MAIN_PARAMS = ROOT / "fits" / "dem_main" / "params.json"
+XI_LINE = "repose_angle_deg = 27.0\n"
 
 NEW_DRUM = """
 [drum]
 radius_m = {radius}
 fill = 0.30
 rpm = 6.0
-repose_angle_deg = 27.0
-sense = "cw"
+{repose}sense = "cw"
 rpm_sd = 0.05
 fill_sd = 0.01
 
@@ -214,9 +214,9 @@ solve = false
 
 @pytest.mark.skipif(not MAIN_PARAMS.exists(), reason="fits/dem_main not shipped")
 def test_predict_carries_the_main_job_to_another_drum_and_beads(tmp_path):
-    """The main job's params.json predicts a drum three times larger with coarser beads: the
-    rheology's constants apply, every band is positive, and a Froude-similar pair of new
-    drums gives the same dimensionless layer."""
+    """The main job's params.json predicts a drum three times larger with coarser beads, its
+    repose angle not given: ξ is predicted, the rheology's constants apply, every band is
+    positive, and a Froude-similar pair of new drums gives the same ξ and dimensionless layer."""
     rec = json.loads(MAIN_PARAMS.read_text())
     from drumjax.fitting import FRICTION_NAMES, RHEOLOGY_NAMES
 
@@ -226,7 +226,7 @@ def test_predict_carries_the_main_job_to_another_drum_and_beads(tmp_path):
     out = {}
     for tag, radius, scale in (("a", 0.15, 1.0), ("b", 0.3, 2.0)):
         toml = tmp_path / f"{tag}.toml"
-        toml.write_text(NEW_DRUM.format(radius=radius, ds=2e-3 * scale, dl=4e-3 * scale))
+        toml.write_text(NEW_DRUM.format(radius=radius, ds=2e-3 * scale, dl=4e-3 * scale, repose=""))
         if tag == "b":
             # (λR, λd, ω/√λ) with λ = 2.
             text = toml.read_text().replace("rpm = 6.0", f"rpm = {float(6.0 / np.sqrt(2.0))!r}")
@@ -250,6 +250,10 @@ def test_predict_carries_the_main_job_to_another_drum_and_beads(tmp_path):
         prof = pd.read_csv(folder / "flow_profiles.csv")
         assert set(summary["params_from"]["applied"]) >= constants
         out[tag] = (summary, prof)
+    xi = {t: out[t][0]["repose_angle"] for t in out}
+    assert xi["a"]["source"].startswith("predicted") and xi["a"]["sd_deg"] > 0
+    assert xi["b"]["value_deg"] == pytest.approx(xi["a"]["value_deg"], rel=1e-12)
+    assert out["a"][0]["bands"]["input_errors"]["repose_angle_sd_deg"] == xi["a"]["sd_deg"]
     summary, prof = out["a"]
     inner = prof[(prof.x_over_2L > 0.05) & (prof.x_over_2L < 0.95)]
     for col in ("delta_sd_m", "delta_observed_sd_m", "surface_velocity_observed_sd_m_s"):
@@ -282,7 +286,7 @@ def test_the_creep_in_bead_diameters_carries_to_other_beads_and_keeps_similarity
     flows, ds = {}, {}
     for tag, radius, scale in (("a", 0.15, 1.0), ("b", 0.3, 2.0)):
         toml = tmp_path / f"{tag}.toml"
-        text = NEW_DRUM.format(radius=radius, ds=2e-3 * scale, dl=4e-3 * scale)
+        text = NEW_DRUM.format(radius=radius, ds=2e-3 * scale, dl=4e-3 * scale, repose=XI_LINE)
         if tag == "b":
             text = text.replace("rpm = 6.0", f"rpm = {float(6.0 / np.sqrt(2.0))!r}")
         toml.write_text(text)
@@ -388,8 +392,9 @@ def test_predict_refuses_a_drum_outside_the_friction_law(tmp_path, capsys):
     """A ξ below the main job's static friction angle: exit 2, the file and ξ named, nothing
     written."""
     toml = tmp_path / "steep.toml"
-    text = NEW_DRUM.format(radius=0.15, ds=2e-3, dl=4e-3)
-    toml.write_text(text.replace("repose_angle_deg = 27.0", "repose_angle_deg = 15.0"))
+    toml.write_text(
+        NEW_DRUM.format(radius=0.15, ds=2e-3, dl=4e-3, repose="repose_angle_deg = 15.0\n")
+    )
     out = tmp_path / "pred"
     assert main(["predict", str(toml), "--params", str(MAIN_PARAMS), "--out", str(out)]) == 2
     err = capsys.readouterr().err

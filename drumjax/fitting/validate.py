@@ -321,6 +321,53 @@ def _precompile_predictions(problem: Problem):
     return compile_in_background([lowered])
 
 
+def _repose_fold(record: dict, left: str, base) -> dict:
+    """The left-out condition's ξ as the fold's μ(I) law predicts it (degrees, ±1σ), against
+    its measured ξ; or why the fold cannot predict it."""
+    from ..rheology import mixture_diameter
+    from .repose import predict_repose_angle
+
+    m = base.material
+    measured = float(np.degrees(base.repose_angle))
+    try:
+        pred = predict_repose_angle(
+            {**record, "_path": f"the fold without {left}"},
+            float(base.flow.omega),
+            float(mixture_diameter(m.d_small, m.d_large, m.fines_fraction)),
+        )
+    except InputError as exc:
+        return {"measured_deg": measured, "not_predicted": str(exc)}
+    return {
+        "measured_deg": measured,
+        "predicted_deg": pred.value_deg,
+        "sd_deg": pred.sd_deg,
+        "half_width_95_deg": pred.record["half_width_95_deg"],
+        "z": (measured - pred.value_deg) / pred.sd_deg,
+    }
+
+
+def _repose_md(res) -> list[str]:
+    """report.md's table of each fold's predicted ξ, where its fit has a μ(I) law."""
+    folds = [f for f in res["folds"] if "predicted_deg" in f.get("repose_angle", {})]
+    if not folds:
+        return []
+    lines = [
+        "",
+        "The repose angle ξ each fold's μ(I) law predicts for the condition it left out "
+        "(`drumjax predict --params` where NEW.toml omits it), against the measured ξ:",
+        "",
+        "| left out | measured ξ (°) | predicted (°) | ±1σ | 95 % half-width | z |",
+        "|---|---|---|---|---|---|",
+    ]
+    for f in folds:
+        r = f["repose_angle"]
+        lines.append(
+            f"| {f['left_out']} | {r['measured_deg']:.2f} | {r['predicted_deg']:.2f} | "
+            f"{r['sd_deg']:.2f} | {r['half_width_95_deg']:.2f} | {r['z']:+.2f} |"
+        )
+    return lines
+
+
 def _left_out(config, left, progress, loaded=None):
     """One fold: fit every condition but ``left``, then predict ``left``. Runs in a worker
     process or in this one (``loaded``: the config's ``load_fit_problem``, read once for all
@@ -391,6 +438,7 @@ def _left_out(config, left, progress, loaded=None):
         },
         "held_at_start": held,
         "input_errors": inputs.to_dict(),
+        "repose_angle": _repose_fold(record, left, cond.base),
         "metrics": metrics,
         "targets_met": _targets(metrics),
         "rows": {k: v.tolist() for k, v in rows.items()},
@@ -609,6 +657,7 @@ def _report_md(res):
         )
     lines += _coverage_md(res["coverage"])
     lines += _extrapolation_md(res)
+    lines += _repose_md(res)
     lines += ["", "Training fits:", ""]
     for f in res["folds"]:
         v = f["fit"]["values"]
