@@ -21,16 +21,17 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "data" / "examples" / "dem_main_fit.toml"
 
 #: (label, rpm, fill, repose angle in degrees, radius in m, d_small, d_large in m). The repose
-#: angles of the fitted runs are theirs; between them, interpolated in rpm; beyond, 27°.
+#: angles of the fitted runs are theirs; elsewhere None: predict takes ξ from the fit's μ(I)
+#: and carries its ±1σ into the bands.
 CONDITIONS = (
     ("7.24 rpm (fitted)", 7.24, 0.2595, 25.21, 0.05, 1.5e-3, 3.0e-3),
-    ("10 rpm", 10.0, 0.26, 25.85, 0.05, 1.5e-3, 3.0e-3),
+    ("10 rpm", 10.0, 0.26, None, 0.05, 1.5e-3, 3.0e-3),
     ("14.51 rpm (fitted)", 14.509, 0.2631, 26.91, 0.05, 1.5e-3, 3.0e-3),
-    ("20 rpm", 20.0, 0.26, 27.0, 0.05, 1.5e-3, 3.0e-3),
-    ("30 rpm", 30.0, 0.26, 27.0, 0.05, 1.5e-3, 3.0e-3),
-    ("9.25 rpm, 18 % fill (fitted)", 9.253, 0.1852, 25.64, 0.05, 1.5e-3, 3.0e-3),
-    ("9.25 rpm, 22 % fill", 9.253, 0.22, 25.64, 0.05, 1.5e-3, 3.0e-3),
-    ("R = 150 mm, 6 rpm, 2/4 mm beads", 6.0, 0.30, 27.0, 0.15, 2e-3, 4e-3),
+    ("20 rpm", 20.0, 0.26, None, 0.05, 1.5e-3, 3.0e-3),
+    ("30 rpm", 30.0, 0.26, None, 0.05, 1.5e-3, 3.0e-3),
+    ("9.25 rpm, 18 % fill (fitted)", 9.253, 0.1852, 26.13, 0.05, 1.5e-3, 3.0e-3),
+    ("9.25 rpm, 22 % fill", 9.253, 0.22, None, 0.05, 1.5e-3, 3.0e-3),
+    ("R = 150 mm, 6 rpm, 2/4 mm beads", 6.0, 0.30, None, 0.15, 2e-3, 4e-3),
 )
 
 
@@ -39,7 +40,12 @@ def _toml(base: str, rpm, fill, xi, radius, ds, dl) -> str:
 
     text = base[: base.index("[fit]")]
     for key, v in (("rpm", rpm), ("fill", fill), ("repose_angle_deg", xi), ("radius_m", radius)):
-        text = re.sub(rf"^{key} = [^\n#]*", f"{key} = {v!r}", text, count=1, flags=re.M)
+        line = "" if v is None else f"{key} = {v!r}"
+        text = re.sub(
+            rf"^{key} = [^\n#]*(#[^\n]*)?\n", line and line + "\n", text, count=1, flags=re.M
+        )
+    if xi is None:
+        text = re.sub(r"^repose_angle_sd_deg = [^\n]*\n", "", text, count=1, flags=re.M)
     for key, v in (("d_small_m", ds), ("d_large_m", dl)):
         text = re.sub(rf"^{key} = [^\n#]*", f"{key} = {v!r}", text, count=1, flags=re.M)
     return text + "\n[segregation]\nsolve = false\n"
@@ -69,6 +75,9 @@ def main(argv=None) -> int:
                 {
                     "condition": label,
                     "v": pred.summary["bands"]["extrapolation"]["v"],
+                    "repose_angle_deg": pred.summary["repose_angle"]["value_deg"],
+                    "repose_angle_sd_deg": pred.summary["repose_angle"]["sd_deg"],
+                    "repose_angle_predicted": cond[2] is None,
                     "surface_velocity_observed_m_s": float(mid.surface_velocity_observed_m_s),
                     "surface_sd_m_s": float(mid.surface_velocity_observed_sd_m_s),
                     "surface_sd_extrapolation_m_s": float(
@@ -80,13 +89,16 @@ def main(argv=None) -> int:
                 }
             )
     print(
-        "| condition | v | u_s observed (m/s) | ± total | of which widening | δ observed (mm) "
-        "| ± total | of which widening |"
+        "| condition | ξ (°) | v | u_s observed (m/s) | ± total | of which widening "
+        "| δ observed (mm) | ± total | of which widening |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in out:
+        xi = f"{r['repose_angle_deg']:.2f}" + (
+            f" ± {r['repose_angle_sd_deg']:.2f} (predicted)" if r["repose_angle_predicted"] else ""
+        )
         print(
-            f"| {r['condition']} | {r['v']:.3f} | {r['surface_velocity_observed_m_s']:.4f} | "
+            f"| {r['condition']} | {xi} | {r['v']:.3f} | {r['surface_velocity_observed_m_s']:.4f} | "
             f"{r['surface_sd_m_s']:.4f} | {r['surface_sd_extrapolation_m_s']:.4f} | "
             f"{1e3 * r['delta_observed_m']:.2f} | {1e3 * r['delta_sd_m']:.2f} | "
             f"{1e3 * r['delta_sd_extrapolation_m']:.2f} |"

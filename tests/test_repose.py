@@ -204,3 +204,31 @@ def test_a_missing_repose_angle_is_refused_by_name(tmp_path, capsys, extra, para
     assert not out.exists()
     with pytest.raises(ConfigError, match="repose_angle_deg is missing"):
         load_model(toml)
+
+
+@pytest.mark.skipif(len(FOLDS) != 4, reason="fits/dem_main_cv not shipped")
+def test_validate_reports_the_left_out_xi_with_the_rows_sign(tmp_path):
+    """A fold's ξ record: predicted from the fold's own fit, z negative where it is low (as the
+    rows' z), and report.md's table; a fit without μ(I) says why it has none."""
+    from drumjax.fitting.validate import _repose_fold, _repose_md
+
+    toml = tmp_path / "r75.toml"
+    toml.write_text(
+        DRUM.format(extra="repose_angle_deg = 25.33")
+        .replace("radius_m = 0.1", "radius_m = 0.075")
+        .replace("rpm = 8.0", "rpm = 9.909")
+        .replace("fill = 0.3", "fill = 0.2621")
+    )
+    base = load_model(toml)[0]
+    rec = read_params(FOLDS[[p.name for p in FOLDS].index("params_without_r75rpm9p91.json")])
+    r = _repose_fold(rec, "r75rpm9p91", base)
+    pred = predict_repose_angle(rec, rpm_to_omega(9.909), D_MIX)
+    assert r["predicted_deg"] == pytest.approx(pred.value_deg, rel=1e-12)
+    assert r["measured_deg"] == pytest.approx(25.33, rel=1e-12)
+    assert r["z"] == pytest.approx((pred.value_deg - 25.33) / pred.sd_deg, rel=1e-12) and r["z"] > 0
+    md = "\n".join(_repose_md({"folds": [{"left_out": "r75rpm9p91", "repose_angle": r}]}))
+    assert "| r75rpm9p91 | 25.33 |" in md
+    if KINEMATIC.exists():
+        none = _repose_fold(read_params(KINEMATIC), "rpm7p4", base)
+        assert "no μ(I) law" in none["not_predicted"] and "predicted_deg" not in none
+        assert _repose_md({"folds": [{"left_out": "rpm7p4", "repose_angle": none}]}) == []

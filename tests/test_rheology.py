@@ -271,17 +271,14 @@ def test_predict_carries_the_main_job_to_another_drum_and_beads(tmp_path):
     )
 
 
-CREEP_PARAMS = ROOT / "fits" / "dem_main_creep" / "params.json"
-
-
-@pytest.mark.skipif(not CREEP_PARAMS.exists(), reason="fits/dem_main_creep not shipped")
+@pytest.mark.skipif(not MAIN_PARAMS.exists(), reason="fits/dem_main not shipped")
 def test_the_creep_in_bead_diameters_carries_to_other_beads_and_keeps_similarity(tmp_path):
-    """The creeping main job at a new drum and beads: its decay length is n of the new beads'
+    """The main job, creeping, at a new drum and beads: its decay length is n of the new beads'
     mean diameters, and a Froude-similar pair of drums has the same dimensionless velocity
     profile, creep included, where a fixed length in metres would break it."""
     from drumjax.fitting.params_file import apply_params, read_params
 
-    rec = read_params(CREEP_PARAMS)
+    rec = read_params(MAIN_PARAMS)
     n = rec["values"]["creep_decay_diameters"]
     flows, ds = {}, {}
     for tag, radius, scale in (("a", 0.15, 1.0), ("b", 0.3, 2.0)):

@@ -122,9 +122,9 @@ def test_the_summary_of_a_discrepancy_at_its_bound_has_no_ratio():
 
 
 def _two_run_job(tmp_path, replicates_in_analysis=20):
-    """The main job's 14.87 and 7.4 rpm runs, fitted to u_s and δ, their analyses with fewer
-    bootstrap replicates of their own (the errors, not the tables' values, change)."""
-    text = (EXAMPLES / "dem_main_fit.toml").read_text()
+    """The rigid main job's 14.87 and 7.4 rpm runs, fitted to u_s and δ, their analyses with
+    fewer bootstrap replicates of their own (the errors, not the tables' values, change)."""
+    text = (EXAMPLES / "dem_main_rigid_fit.toml").read_text()
     text = re.sub(r"^use = .*$", 'use = ["surface", "delta"]', text, flags=re.M)
     text = text[: text.index('[[fit.condition]]\nname = "f18rpm9p25"')]
     for name in ("dem_14p87rpm", "dem_7p4rpm"):

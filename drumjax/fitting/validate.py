@@ -342,7 +342,8 @@ def _repose_fold(record: dict, left: str, base) -> dict:
         "predicted_deg": pred.value_deg,
         "sd_deg": pred.sd_deg,
         "half_width_95_deg": pred.record["half_width_95_deg"],
-        "z": (measured - pred.value_deg) / pred.sd_deg,
+        # As the rows' z: negative where the prediction is low.
+        "z": (pred.value_deg - measured) / pred.sd_deg,
     }
 
 
