@@ -154,10 +154,10 @@ def main():
             vel[:, 2],
             w,
             tr.tracer,
-            seg,
-            [0.1, 0.3, 0.5, 0.7, 0.9],
-            0.05,
-            np.arange(0, 0.05, 0.002),
+            segment=seg,
+            s_positions=[0.1, 0.3, 0.5, 0.7, 0.9],
+            half_width=0.05,
+            y_edges=np.arange(0, 0.05, 0.002),
         )
         timings["profiles_s"] = time.perf_counter() - t1
         timings["total_s"] = time.perf_counter() - t0

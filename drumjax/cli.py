@@ -206,7 +206,14 @@ def _fit(args, say) -> int:
         )
         say("writing params.json, the report and figures ...")
         written, _ = write_fit_outputs(
-            folder.staging, res, problem, cfg, hashes, args.config, prof, _figures(args)
+            folder.staging,
+            res,
+            problem,
+            cfg,
+            hashes,
+            args.config,
+            profile=prof,
+            figure_options=_figures(args),
         )
     print(f"wrote {args.out}/: {', '.join(written)}")
     for n in res.names:

@@ -161,7 +161,7 @@ def mean_free_path(nu_s, d_av):
     return ((jnp.pi / (3.0 * nu_s)) ** (1.0 / 3.0) - 1.0) * d_av
 
 
-def fluctuation_length(d_av, s, restitution, friction, drag_coefficient, fluid_density, rho_p):
+def fluctuation_length(d_av, s, restitution, friction, drag_coefficient, fluid_density, *, rho_p):
     """Shen-Ackermann length l_p (m, Eq. 8e) with v' = l_p |du/dy| (Eq. 8d)."""
     e, mu = restitution, friction
     num = (1.0 + e) * (0.05 + 0.08 * mu) * d_av**2 * (1.0 + s / d_av)
@@ -185,7 +185,7 @@ def ding_diffusion_coefficient(material: Material):
         material.friction,
         material.drag_coefficient,
         material.fluid_density,
-        material.particle_density,
+        rho_p=material.particle_density,
     )
     return 0.5 * s * lp
 

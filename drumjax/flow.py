@@ -224,7 +224,7 @@ class FlowModel(eqx.Module):
             return _quadratic_root(a - ek, b + ek * (Hw - h), c - ek * h * Hw)
         return self._creep_length_root(a, b, c, h, Hw, e6)
 
-    def _creep_length_root(self, a, b, c, h, Hw, e6, passes: int = 6):
+    def _creep_length_root(self, a, b, c, h, Hw, e6, *, passes: int = 6):
         """δ (m) of Eq. 5 with a creep of fixed decay length, F(δ) = aδ² + bδ - c +
         6ε(h+δ)K(H_w-δ) = 0: K frozen at the last δ leaves a quadratic, whose root is iterated,
         then one Newton step from the gradient-stopped iterate gives the implicit derivative."""

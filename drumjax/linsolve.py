@@ -211,7 +211,7 @@ def _thomas_solve_transposed(lower, Dinvs, Gs, b):
     return xs
 
 
-def gmres(matvec, precond, b, x0, rtol, atol, restart, max_restarts):
+def gmres(matvec, precond, b, x0, rtol, atol, *, restart, max_restarts):
     """Right-preconditioned restarted GMRES(m) for ``matvec(x) = b`` on flat arrays.
 
     Each cycle stops as soon as its Givens estimate of the residual meets atol + rtol |b|;
@@ -382,8 +382,8 @@ class BorderedBlockBanded(lx.AbstractLinearSolver):
             jnp.zeros_like(b),
             self.rtol,
             self.atol,
-            self.restart,
-            self.max_restarts,
+            restart=self.restart,
+            max_restarts=self.max_restarts,
         )
         # A non-finite right-hand side (optimistix evaluates some branches on placeholder
         # values) gives a non-finite answer, as a direct solve would: that is not a GMRES failure.

@@ -128,7 +128,7 @@ def _drum_wall(ax, radius, **style):
     ax.plot(1e3 * radius * np.cos(t), 1e3 * radius * np.sin(t), color="0.3", **style)
 
 
-def _speed_quiver(ax, X, Z, U, W, arrow_mm, shrink):
+def _speed_quiver(ax, X, Z, U, W, arrow_mm, *, shrink):
     """Velocity arrows at (X, Z) (m) coloured by speed, the fastest ``arrow_mm`` long, with a
     speed colour bar; returns the quiver."""
     speed = np.hypot(U, W)

@@ -262,7 +262,7 @@ def _concentration_table(sol, geo, half_chord_m, bands):
     return table
 
 
-def _bands(rec, base, model, condition, options, inputs, s, layer_m, ext, progress):
+def _bands(rec, base, model, condition, options, inputs, *, s, layer_m, ext, progress):
     """The predictive bands of ``model`` (``base`` with the fit applied at ``condition``) on
     x/2L = ``s``, widened by the extrapolation ``ext`` where given; None without a covariance."""
     from .fitting.bands import prediction_bands
@@ -280,14 +280,45 @@ def _bands(rec, base, model, condition, options, inputs, s, layer_m, ext, progre
     return prediction_bands(
         rec,
         base,
-        condition or default_condition(rec),
-        options,
-        progress,
-        inputs,
-        s,
-        jnp.asarray(layer_m, float),
-        ext[:2] if ext else None,
+        condition=condition or default_condition(rec),
+        options=options,
+        progress=progress,
+        inputs=inputs,
+        s=s,
+        layer_m=jnp.asarray(layer_m, float),
+        extrapolation=ext[:2] if ext else None,
     )
+
+
+def _check_arguments(params, condition, options_from, extrapolation) -> None:
+    """Refuse predict's option combinations that cannot work, by name."""
+    if condition and not params:
+        raise InputError("--condition needs --params")
+    if extrapolation and not params:
+        raise InputError("--extrapolation needs --params")
+    if options_from not in ("fit", "config"):
+        raise InputError(f"--segregation-options {options_from!r}: must be 'fit' or 'config'")
+
+
+def _segregation(model, options, summary, tables, bands, progress):
+    """The steady segregation solve (Eq. 1) of ``model``: its outputs into ``summary``, its
+    concentration.csv (with ``bands``' columns) into ``tables``; returns the solution."""
+    from .segregation import solve_steady, steady_outputs
+
+    _say(
+        progress,
+        f"solving the steady segregation balance on {options.label} "
+        "(the first solve compiles, 20-60 s) ...",
+    )
+    sol = solve_steady(model, options)
+    seg = {k: float(v) for k, v in steady_outputs(sol, model).items()}
+    seg["solver_iterations"] = int(seg["solver_iterations"])
+    summary.update(seg)
+    summary["segregation_options"] = options.to_dict()
+    tables["concentration.csv"] = _concentration_table(
+        sol, model.geometry, summary["half_chord_m"], bands
+    )
+    return sol
 
 
 def run_predict(
@@ -302,12 +333,7 @@ def run_predict(
     from .model import forward_summary
     from .provenance import provenance
 
-    if condition and not params:
-        raise InputError("--condition needs --params")
-    if extrapolation and not params:
-        raise InputError("--extrapolation needs --params")
-    if options_from not in ("fit", "config"):
-        raise InputError(f"--segregation-options {options_from!r}: must be 'fit' or 'config'")
+    _check_arguments(params, condition, options_from, extrapolation)
     applied, notes, rec = None, [], None
     given = load_config(config)
     cfg, repose = _repose_angle(given, config, params, notes)
@@ -336,26 +362,25 @@ def run_predict(
     bands = None
     if rec is not None:
         ext = _extrapolation(extrapolation, rec, model, notes) if extrapolation else None
-        bands = _bands(rec, base, model, condition, options, inputs, s, layer, ext, progress)
+        bands = _bands(
+            rec,
+            base,
+            model,
+            condition,
+            options,
+            inputs,
+            s=s,
+            layer_m=layer,
+            ext=ext,
+            progress=progress,
+        )
         if bands is None:
             notes.append(f"{params} has no covariance (an older drumjax wrote it): no ±1σ bands")
         else:
             _add_bands(bands, prof, summary, inputs, ext)
     sol = None
     if options is not None:
-        from .segregation import solve_steady, steady_outputs
-
-        _say(
-            progress,
-            f"solving the steady segregation balance on {options.label} "
-            "(the first solve compiles, 20-60 s) ...",
-        )
-        sol = solve_steady(model, options)
-        seg = {k: float(v) for k, v in steady_outputs(sol, model).items()}
-        seg["solver_iterations"] = int(seg["solver_iterations"])
-        summary.update(seg)
-        summary["segregation_options"] = options.to_dict()
-        tables["concentration.csv"] = _concentration_table(sol, geo, summary["half_chord_m"], bands)
+        sol = _segregation(model, options, summary, tables, bands, progress)
     summary["repose_angle"] = repose
     summary["config"] = given
     if applied is not None:

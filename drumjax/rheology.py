@@ -133,6 +133,7 @@ class LayerRheology(eqx.Module):
         diameter,
         slope,
         gravity=G_DEFAULT,
+        *,
         iterations=40,
         anchored=False,
     ):
@@ -163,7 +164,7 @@ class LayerRheology(eqx.Module):
         d_mid = mid.depth(flow, L, flow.Lambda_at(L))
         c = self.coefficient * (d_mid / self.diameter) ** (0.5 - self.exponent)
         return LayerRheology(
-            c, self.exponent, self.diameter, self.slope, self.gravity, self.iterations
+            c, self.exponent, self.diameter, self.slope, self.gravity, iterations=self.iterations
         )
 
     def shear_rate(self, delta):

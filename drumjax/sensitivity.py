@@ -145,7 +145,7 @@ def make_output_fn(base: DrumModel, names, lambda_knots, options):
     return f
 
 
-def _outputs_and_jacobian(base, v, rest, names, lambda_knots, options, gradients):
+def _outputs_and_jacobian(base, v, rest, names, lambda_knots, options, *, gradients):
     f = make_output_fn(base, names, lambda_knots, options)
     if not gradients:
         y = f(v, rest)
@@ -171,7 +171,9 @@ _evaluate = eqx.filter_jit(_outputs_and_jacobian)
 @eqx.filter_jit
 def _evaluate_batch(base, V, names, lambda_knots, options, gradients):
     return jax.vmap(
-        lambda v: _outputs_and_jacobian(base, v, {}, names, lambda_knots, options, gradients)
+        lambda v: _outputs_and_jacobian(
+            base, v, {}, names, lambda_knots, options, gradients=gradients
+        )
     )(V)
 
 
@@ -189,7 +191,7 @@ def sensitivities(
         raise InputError(f"unknown inputs {unknown}; known: {', '.join(x)}")
     rest = {k: jnp.asarray(v, float) for k, v in x.items() if k not in names}
     v = jnp.asarray([x[n] for n in names], float)
-    y, J = _evaluate(base, v, rest, names, tuple(lambda_knots), as_options(options), True)
+    y, J = _evaluate(base, v, rest, names, tuple(lambda_knots), as_options(options), gradients=True)
     y, J = np.asarray(y), np.asarray(J)[:-1]
     if y[-1] != 1.0:
         raise ComputationError(f"steady segregation solve failed at inputs {x}")
@@ -259,6 +261,7 @@ def fit_influence(problem, result):
 def sweep(
     base: DrumModel,
     conditions: dict,
+    *,
     lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9),
     options=None,
     gradients=True,
@@ -413,8 +416,8 @@ def run_sensitivity(config, progress=print) -> dict:
     sw = sweep(
         model,
         {"rpm": R.ravel(), "fines_fraction": C.ravel()},
-        knots,
-        options,
+        lambda_knots=knots,
+        options=options,
         gradients=False,
         inputs=x,
     )

@@ -181,10 +181,25 @@ def test_rigid_rotation_gives_omega_centre_and_no_active_layer():
     w = time_weights(tr, 0.05)
     edges = np.arange(0.0, 0.04, 0.003)
     pr = velocity_profiles(
-        x / (2 * L), y, u, vv, w, tr.tracer, segments(tr, 0.05), [0.5], 0.1, edges
+        x / (2 * L),
+        y,
+        u,
+        vv,
+        w,
+        tr.tracer,
+        segment=segments(tr, 0.05),
+        s_positions=[0.5],
+        half_width=0.1,
+        y_edges=edges,
     )
     d, _, a, _ = layer_depths(
-        pr["y"], pr["u"][0], pr["u_se"][0], frame.rigid_u, 0.1, 5, pr["visits"][0]
+        pr["y"],
+        pr["u"][0],
+        pr["u_se"][0],
+        frame.rigid_u,
+        threshold=0.1,
+        min_visits=5,
+        visits_=pr["visits"][0],
     )
     assert np.isnan(d) and np.isnan(a)
 
@@ -335,10 +350,10 @@ def test_rotation_centre_follows_a_creeping_bed_and_needs_enough_wall_locations(
     vX = -om * (Z - c[1]) + 0.003 * rng.standard_normal(ang.size)
     vZ = om * (X - c[0]) + 0.003 * rng.standard_normal(ang.size)
     w = np.ones(ang.size)
-    got, om_wall = rotation_centre(X, Z, vX, vZ, w, (0.0, 0.0), R)
+    got, om_wall = rotation_centre(X, Z, vX, vZ, w, (0.0, 0.0), radius=R)
     assert got == pytest.approx(tuple(c), abs=3e-4)
     assert om_wall == pytest.approx(1.2, rel=0.01)
-    assert rotation_centre(X[:50], Z[:50], vX[:50], vZ[:50], w[:50], (0.0, 0.0), R) is None
+    assert rotation_centre(X[:50], Z[:50], vX[:50], vZ[:50], w[:50], (0.0, 0.0), radius=R) is None
 
 
 def test_a_tracks_angle_gives_omega_through_noise_where_a_long_velocity_window_cannot():
@@ -364,7 +379,17 @@ def test_a_tracks_angle_gives_omega_through_noise_where_a_long_velocity_window_c
     X, Z = noisy[:, 0], noisy[:, 2]
     w = np.full(t.size, dt)
     got = wall_angular_rate(
-        X, Z, t, seg, w, (0.0, 0.0), np.zeros(t.size), R, np.array([0.0, -1.0]), WholeBand(), om
+        X,
+        Z,
+        t,
+        seg,
+        w,
+        (0.0, 0.0),
+        d_loc=np.zeros(t.size),
+        radius=R,
+        n_down=np.array([0.0, -1.0]),
+        omega_band=WholeBand(),
+        omega0=om,
     )
     assert got == pytest.approx(om, rel=0.002)
     # Noise-free, a quadratic through 2k + 1 positions is slow by the circle's cubic term,

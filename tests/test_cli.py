@@ -299,7 +299,7 @@ def test_parallel_lors_give_no_invented_location(tmp_path, capsys):
     a = rng.uniform(-0.1, 0.1, (n, 3))
     d = np.tile([0.0, 0.0, 1.0], (n, 1))  # every line along z
     lors = np.c_[np.arange(n) * 1e-3, a, a + 0.5 * d]
-    pts = lc.locate_tracers(lors, 1, 250)
+    pts = lc.locate_tracers(lors, n_tracers=1, sample_size=250)
     assert np.isnan(pts[:, 3]).all()  # no depth along the lines
 
 

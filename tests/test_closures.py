@@ -77,7 +77,9 @@ def test_ding_diffusion_hand_value(mix):
         - mu**2 * (1 + e) ** 2 / 8
     )
     lp = np.sqrt(num / den)
-    assert float(fluctuation_length(dav, s, e, mu, cd, rf, rp)) == pytest.approx(lp, rel=1e-12)
+    assert float(fluctuation_length(dav, s, e, mu, cd, rf, rho_p=rp)) == pytest.approx(
+        lp, rel=1e-12
+    )
     assert float(ding_diffusion_coefficient(mix)) == pytest.approx(0.5 * s * lp, rel=1e-12)
     D = DingDiffusion(mix, 2.0)
     assert float(D(10.0)) == pytest.approx(2.0 * 10.0 * 0.5 * s * lp, rel=1e-12)

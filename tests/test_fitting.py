@@ -591,7 +591,10 @@ def test_conditions_of_one_structure_share_one_batched_solve():
     r = np.asarray(f(th, args))
     models = prob.models(th)
     alone = np.concatenate(
-        [np.asarray(condition_residuals(models[c.name], c.obs, opts)) for c in prob.conditions]
+        [
+            np.asarray(condition_residuals(models[c.name], c.obs, options=opts))
+            for c in prob.conditions
+        ]
     )
     np.testing.assert_allclose(r, alone, rtol=1e-10, atol=1e-12)
     _jacobian_column_matches_differences(prob, f, th, args, "percolation_prefactor")

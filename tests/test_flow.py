@@ -536,7 +536,7 @@ def test_the_departure_depth_is_the_analysis_rule_on_the_model_profile(
         y = np.arange(0.5 * dy, Hw, dy)
         u = np.asarray(flow.u(x, jnp.asarray(y)))
         rigid = lambda yy: -paper_omega * (g.h + yy)  # noqa: E731
-        got = layer_depths(y, u, np.full(y.size, 1e-12), rigid, 0.1, bed_depth=Hw)[0]
+        got = layer_depths(y, u, np.full(y.size, 1e-12), rigid, threshold=0.1, bed_depth=Hw)[0]
         dep = float(flow.departure_depth(x, 0.1))
         assert dep == pytest.approx(got, abs=2 * dy)
         d = float(flow.delta(x))

@@ -87,9 +87,13 @@ def test_probe_band_reads_entries():
 def test_gmres_reports_nonconvergence():
     A = jnp.asarray(np.random.default_rng(0).normal(size=(40, 40)))
     b = jnp.ones(40)
-    x, rn, nmv, ok = gmres(lambda v: A @ v, lambda v: v, b, jnp.zeros(40), 1e-12, 0.0, 3, 2)
+    x, rn, nmv, ok = gmres(
+        lambda v: A @ v, lambda v: v, b, jnp.zeros(40), 1e-12, 0.0, restart=3, max_restarts=2
+    )
     assert not bool(ok) and float(rn) > 1e-6
-    x, rn, nmv, ok = gmres(lambda v: A @ v, lambda v: v, b, jnp.zeros(40), 1e-12, 0.0, 40, 3)
+    x, rn, nmv, ok = gmres(
+        lambda v: A @ v, lambda v: v, b, jnp.zeros(40), 1e-12, 0.0, restart=40, max_restarts=3
+    )
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(A @ x), np.ones(40), atol=1e-9)
 

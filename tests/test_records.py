@@ -268,12 +268,14 @@ def test_wall_circle_recovers_the_centre_and_each_groups_diameter():
         groups.append(np.full(ang.size, g))
         diam.append(np.full(ang.size, d))
     P, g, d = np.concatenate(parts), np.concatenate(groups), np.concatenate(diam)
-    centre, found = F.wall_circle(P[:, 0], P[:, 1], R, np.full(len(P), np.nan), (0.0, 0.0), g)
+    centre, found = F.wall_circle(
+        P[:, 0], P[:, 1], R, np.full(len(P), np.nan), (0.0, 0.0), groups=g
+    )
     assert np.hypot(*(np.asarray(centre) - c)) < 0.05e-3
     assert found[0] == pytest.approx(3e-3, abs=0.1e-3)
     assert found[1] == pytest.approx(1.5e-3, abs=0.1e-3)
     # Known diameters: only the centre is fitted, and it is the same.
-    known, none = F.wall_circle(P[:, 0], P[:, 1], R, d, (0.0, 0.0), g)
+    known, none = F.wall_circle(P[:, 0], P[:, 1], R, d, (0.0, 0.0), groups=g)
     assert none == {} and np.hypot(*(np.asarray(known) - c)) < 0.05e-3
     # Tracers that never reach the wall give no diameter, not a wrong one.
     core = c + 0.8 * (P - c)

@@ -204,7 +204,9 @@ def _predict_matches_validate(tmp_path, out, res, rows):
         model = load_model(toml)[0]
         mine = rows[(rows.left_out == left) & (rows.kind == "delta")]
         inputs = InputErrors.from_mapping(INPUT_SD if left == "rpm7p4" else {}, "test")
-        bands = prediction_bands(rec, model, None, None, inputs=inputs, s=mine.x_over_2L)
+        bands = prediction_bands(
+            rec, model, condition=None, options=None, inputs=inputs, s=mine.x_over_2L
+        )
         band = bands.flow["delta_observed_m"]
         want = np.sqrt(mine.sd_predictive**2 - mine.sigma**2)
         np.testing.assert_allclose(band["total"], want, rtol=0.01)
@@ -220,7 +222,13 @@ def _predict_matches_validate(tmp_path, out, res, rows):
         v = cal.variance(model_coordinates(model), fitted)
         assert v == pytest.approx(cal.variance(f["groups"]["point"], f["groups"]["training"]))
         bands = prediction_bands(
-            rec, model, None, None, inputs=inputs, s=mine.x_over_2L, extrapolation=(cal, v)
+            rec,
+            model,
+            condition=None,
+            options=None,
+            inputs=inputs,
+            s=mine.x_over_2L,
+            extrapolation=(cal, v),
         )
         band = bands.flow["delta_observed_m"]
         np.testing.assert_allclose(band["extrapolation"], mine.sd_extrapolation, rtol=0.01)
@@ -432,7 +440,9 @@ def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
 def _bands(rec, model, s, **inputs):
     from drumjax.fitting.bands import InputErrors, prediction_bands
 
-    return prediction_bands(rec, model, None, None, inputs=InputErrors(**inputs), s=s).flow
+    return prediction_bands(
+        rec, model, condition=None, options=None, inputs=InputErrors(**inputs), s=s
+    ).flow
 
 
 def test_each_error_source_widens_the_predictive_band(law_fit):
@@ -581,7 +591,9 @@ def test_concentration_bands_carry_the_inputs_through_the_steady_solve(law_fit):
     }
     from drumjax.fitting.bands import InputErrors, prediction_bands
 
-    got = prediction_bands(rec, models[fill], None, opts, inputs=InputErrors(fill=1.0))
+    got = prediction_bands(
+        rec, models[fill], condition=None, options=opts, inputs=InputErrors(fill=1.0)
+    )
     c = got.segregation["concentration"]
     # No concentration data in this fit, so no discrepancy of that kind.
     np.testing.assert_allclose(c["total"] ** 2, c["parameters"] ** 2 + c["inputs"] ** 2)
@@ -602,7 +614,9 @@ def test_concentration_bands_carry_the_inputs_through_the_steady_solve(law_fit):
         "discrepancy": {**rec["discrepancy"], "concentration_logit": 0.4},
         "discrepancy_stderr": {**rec["discrepancy_stderr"], "concentration_logit": 0.1},
     }
-    got = prediction_bands(logit_rec, models[fill], None, opts, inputs=InputErrors(fill=1.0))
+    got = prediction_bands(
+        logit_rec, models[fill], condition=None, options=opts, inputs=InputErrors(fill=1.0)
+    )
     c2 = got.segregation["concentration"]
     conc = np.clip(
         np.asarray(solve_steady(apply_params(models[fill], rec)[0], opts).concentration), 0, 1

@@ -172,6 +172,7 @@ def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None):
 def prediction_bands(
     rec: dict,
     model,
+    *,
     condition=None,
     options=None,
     progress=None,
@@ -214,7 +215,7 @@ def prediction_bands(
         par.apply(par.values(theta, fixed), model, condition)[0].geometry.half_chord
     )
     x, half, layer = s * two_l, jnp.asarray(two_l / 80.0), jnp.asarray(layer_m, float)
-    flow = parts(_flow_jacobian(par, condition, theta, fixed, model, x, half, layer))
+    flow = parts(_flow_jacobian(par, condition, theta, fixed, model, x, half_m=half, layer_m=layer))
     seg = None
     if options is not None:
         if progress:
@@ -283,7 +284,7 @@ def _model_at(par, condition, theta, fixed, model, d):
 
 
 @eqx.filter_jit
-def _flow_jacobian(par, condition, theta, fixed, model, x, half_m, layer_m):
+def _flow_jacobian(par, condition, theta, fixed, model, x, *, half_m, layer_m):
     """(∂/∂θ, ∂/∂inputs) of the flow outputs at chord positions ``x`` (m) and the headline
     scalars, compiled once per parametrisation and model structure (a new drum condition
     reuses it)."""

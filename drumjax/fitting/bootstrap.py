@@ -266,7 +266,7 @@ def summarise(full, reps: list[dict]) -> dict:
     return out
 
 
-def _replicates(config, runs, replicates, seed, theta0, workers, progress, verbose) -> list:
+def _replicates(config, runs, replicates, seed, theta0, workers, *, progress, verbose) -> list:
     """Each replicate resampled, re-analysed and refitted from ``theta0``: in this process,
     sharing one compiled fit, or in ``workers`` spawned processes."""
     reps = []
@@ -331,7 +331,9 @@ def run_bootstrap(
             f"{replicates} replicates: each resamples the tracers of every run, re-analyses the "
             f"{len(names)} runs and refits ({how}) ..."
         )
-    reps = _replicates(config, runs, replicates, seed, theta0, workers, progress, verbose)
+    reps = _replicates(
+        config, runs, replicates, seed, theta0, workers, progress=progress, verbose=verbose
+    )
     good = [r for r in reps if r["ok"]]
     if len(good) < 2:
         why = "; ".join(r["error"] for r in reps if not r["ok"])[:2000]

@@ -152,7 +152,14 @@ def _batched_residuals(models, conds, offsets, tau, solved):
     def one(model, obs, off, sol):
         sol = None if sol is None else eqx.combine(sol, rest)
         return condition_residuals(
-            model, obs, c0.options, off, tau, sol, c0.delta_rule, c0.sampling
+            model,
+            obs,
+            options=c0.options,
+            offset=off,
+            tau=tau,
+            solution=sol,
+            delta_rule=c0.delta_rule,
+            sampling=c0.sampling,
         )
 
     r = jax.vmap(one, in_axes=(0, 0, None if static_offset else 0, None if solved is None else 0))(
@@ -171,6 +178,7 @@ def _batched_residuals(models, conds, offsets, tau, solved):
 def condition_predictions(
     model: DrumModel,
     obs: Observations,
+    *,
     options: SegregationOptions = DEFAULT_OPTIONS,
     offset=0.0,
     solution=None,
@@ -192,6 +200,7 @@ def condition_predictions(
 def condition_residuals(
     model: DrumModel,
     obs: Observations,
+    *,
     options: SegregationOptions = DEFAULT_OPTIONS,
     offset=0.0,
     tau=None,
@@ -202,7 +211,15 @@ def condition_residuals(
     """Weighted residuals (model − data)/σ_tot of one condition, in the order of
     ``obs.rows``; ``tau`` (one discrepancy per kind of ``KINDS``, default zero)."""
     tau = jnp.zeros(len(KINDS)) if tau is None else jnp.asarray(tau)
-    pred, ok = condition_predictions(model, obs, options, offset, solution, delta_rule, sampling)
+    pred, ok = condition_predictions(
+        model,
+        obs,
+        options=options,
+        offset=offset,
+        solution=solution,
+        delta_rule=delta_rule,
+        sampling=sampling,
+    )
     out = []
     for rows, p in zip(obs.rows, pred, strict=True):
         r = (p - jnp.asarray(rows.value)) / _total_sigma(rows.sigma, tau, rows.name)
@@ -393,12 +410,12 @@ def residuals(theta, args: FitArgs):
             unweighted[i] = condition_residuals(
                 models[i],
                 c0.obs,
-                c0.options,
-                offsets[i],
-                args.tau,
-                sol,
-                c0.delta_rule,
-                c0.sampling,
+                options=c0.options,
+                offset=offsets[i],
+                tau=args.tau,
+                solution=sol,
+                delta_rule=c0.delta_rule,
+                sampling=c0.sampling,
             )
             continue
         # A batch shares its model structure and grid, so where its conditions have a solve

@@ -162,6 +162,7 @@ def _seen_structure(how, args) -> bool:
 def fit(
     problem: Problem,
     theta0=None,
+    *,
     optimizer="lm",
     rtol=1e-8,
     atol=1e-10,

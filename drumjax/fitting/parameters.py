@@ -679,6 +679,7 @@ def _with_priors(ps, priors):
 
 def build_parametrisation(
     conditions,
+    *,
     lambda_knots=(0.1, 0.3, 0.5, 0.7, 0.9),
     lambda_min=0.34,
     surface="paper",

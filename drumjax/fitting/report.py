@@ -25,7 +25,7 @@ __all__ = ["FIT_FILES", "fit_record", "predicted_table", "write_fit_outputs"]
 
 
 def fit_record(
-    result: FitResult, problem: Problem, cfg, hashes, config_path, profile=None, diagnostics=True
+    result: FitResult, problem: Problem, cfg, hashes, config_path, *, profile=None, diagnostics=True
 ):
     """The params.json content: values, errors, correlations, χ², evaluations, wall time, the
     drumjax version, input hashes, the parametrisation and the full config; without
@@ -368,13 +368,13 @@ FIT_FILES = (
 
 
 def write_fit_outputs(
-    tmp, result, problem, cfg, hashes, config_path, profile=None, figure_options=None
+    tmp, result, problem, cfg, hashes, config_path, *, profile=None, figure_options=None
 ):
     """Write params.json, predicted_profiles.csv, report.md and the figures into ``tmp``."""
     from ..provenance import write_json
 
     tmp = Path(tmp)
-    record = fit_record(result, problem, cfg, hashes, config_path, profile)
+    record = fit_record(result, problem, cfg, hashes, config_path, profile=profile)
     table = predicted_table(problem, result)
     write_json(tmp / "params.json", record)
     table.to_csv(tmp / "predicted_profiles.csv", index=False)

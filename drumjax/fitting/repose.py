@@ -84,10 +84,22 @@ def _friction_covariance(rec: dict) -> np.ndarray:
     return cov
 
 
-def predict_repose_angle(rec: dict, omega: float, diameter: float, gravity: float = G_DEFAULT):
-    """ξ (degrees, ±1σ) of a drum turning at ``omega`` (rad/s) with beads of mean diameter
-    ``diameter`` (m), from the μ(I) fit of the params.json record ``rec``."""
-    where = rec.get("_path", "params.json")
+def _law_spread(law: ReposeAngleLaw, x, slope, x_new: float):
+    """(s, s √(1 + h), degrees of freedom): the scatter s of the conditions' ln I about the law
+    and its spread at ``x_new`` for a new condition, h that point's leverage."""
+    lx = np.log(x)
+    ly = np.log(np.asarray(law.friction.inertial_number(jnp.asarray(slope))))
+    design = np.stack([np.ones_like(lx), lx], axis=1)
+    fitted = design @ np.asarray([law.log_coefficient, law.exponent])
+    dof = len(lx) - 2
+    scatter = float(np.sqrt(np.sum((ly - fitted) ** 2) / dof))
+    row = np.asarray([1.0, math.log(x_new)])
+    leverage = float(row @ np.linalg.solve(design.T @ design, row))
+    return scatter, scatter * math.sqrt(1.0 + leverage), dof
+
+
+def _refuse_unless_predictable(rec: dict, where: str, names, x) -> None:
+    """Refuse, by name, a fit that has no μ(I) law or too few conditions to fit the law."""
     surface = rec["parametrisation"]["surface_velocity"]
     if surface != "mu_i":
         raise InputError(
@@ -95,14 +107,21 @@ def predict_repose_angle(rec: dict, omega: float, diameter: float, gravity: floa
             f"surface_velocity = {surface!r} has no μ(I) law (only 'mu_i' has); give "
             "repose_angle_deg"
         )
-    names, om, diam, slope = _conditions(rec, where)
-    x = rotation_number(om, diam, gravity)
     if len(names) < MIN_CONDITIONS or np.ptp(np.log(x)) < 1e-6:
         raise InputError(
             f"{where}: [drum] repose_angle_deg is missing, and predicting it needs a μ(I) fit of "
             f"at least {MIN_CONDITIONS} conditions at different ω√(d/g) (this fit has "
             f"{len(names)}: {', '.join(names)}); give repose_angle_deg"
         )
+
+
+def predict_repose_angle(rec: dict, omega: float, diameter: float, gravity: float = G_DEFAULT):
+    """ξ (degrees, ±1σ) of a drum turning at ``omega`` (rad/s) with beads of mean diameter
+    ``diameter`` (m), from the μ(I) fit of the params.json record ``rec``."""
+    where = rec.get("_path", "params.json")
+    names, om, diam, slope = _conditions(rec, where)
+    x = rotation_number(om, diam, gravity)
+    _refuse_unless_predictable(rec, where, names, x)
     vals = {**rec["fixed"], **rec["values"]}
     mu = jnp.asarray([vals[k] for k in FRICTION], float)
     x_new = float(rotation_number(omega, diameter, gravity))
@@ -112,16 +131,9 @@ def predict_repose_angle(rec: dict, omega: float, diameter: float, gravity: floa
         return law.slope(x_new), law
 
     (xi, law), grad = jax.value_and_grad(xi_new, has_aux=True)(mu)
-    lx, ly = np.log(x), np.log(np.asarray(law.friction.inertial_number(jnp.asarray(slope))))
-    design = np.stack([np.ones_like(lx), lx], axis=1)
-    fitted = design @ np.asarray([law.log_coefficient, law.exponent])
-    dof = len(names) - 2
-    scatter = float(np.sqrt(np.sum((ly - fitted) ** 2) / dof))
-    row = np.asarray([1.0, math.log(x_new)])
-    leverage = float(row @ np.linalg.solve(design.T @ design, row))
+    scatter, spread, dof = _law_spread(law, x, slope, x_new)
     t = t_quantile(0.5 + 0.5 * math.erf(1 / math.sqrt(2)), dof)
     t95 = t_quantile(0.975, dof)
-    spread = scatter * math.sqrt(1.0 + leverage)
     log_i = jnp.log(law.inertial_number(x_new))
     dxi_dlog_i = float(jax.grad(lambda li: jnp.arctan(law.friction.mu(jnp.exp(li))))(log_i))
     g = np.asarray(grad)
@@ -134,7 +146,6 @@ def predict_repose_angle(rec: dict, omega: float, diameter: float, gravity: floa
             f"{where}: the predicted repose angle is not finite (ξ = {value}, sd {sd}) at "
             f"ω√(d/g) = {x_new:.4g}; give repose_angle_deg"
         )
-    inside = bool(x.min() <= x_new <= x.max())
     record = {
         "value_deg": value,
         "sd_deg": sd,
@@ -148,7 +159,7 @@ def predict_repose_angle(rec: dict, omega: float, diameter: float, gravity: floa
         "scatter_log_I": scatter,
         "t_quantiles": {"68.3 %": t, "95 %": t95},
         "dof": dof,
-        "within_fitted_range": inside,
+        "within_fitted_range": bool(x.min() <= x_new <= x.max()),
         "fitted": {
             n: {"rotation_number": float(xi_), "repose_angle_deg": math.degrees(float(s))}
             for n, xi_, s in zip(names, x, slope, strict=True)

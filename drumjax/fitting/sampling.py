@@ -131,7 +131,7 @@ class BinAverages(eqx.Module):
         return xq, wx, xc, yc, at_q[0], (at_q, at_c)
 
     @staticmethod
-    def _u(model, xq, yq, xc, yc, offset, layers):
+    def _u(model, xq, yq, xc, yc, offset, *, layers):
         """u (m/s) at the depths yq (…, rows, n_x, n_y) of the Gauss columns xq, and at the
         bin centres; from the columns' layers where :meth:`_columns` read them."""
         flow = model.flow
@@ -172,7 +172,7 @@ class BinAverages(eqx.Module):
         # (part above δ and below, species, rows, n_x, n_y): one batch of u evaluations.
         a, b = jnp.stack([lo, mid]), jnp.stack([mid, hi])
         yq, wy = _nodes(a, b, self.n)
-        u, point = self._u(model, xq, yq, xc, yc, offset, layers)
+        u, point = self._u(model, xq, yq, xc, yc, offset, layers=layers)
         total = jnp.sum(wx * jnp.sum(wy * u, -1), (0, -1))  # (species, rows)
         return self._mixed(total, jnp.sum(wx * (b - a), (0, -1)), point, f_small)
 
@@ -211,7 +211,7 @@ class BinAverages(eqx.Module):
         p = jax.scipy.stats.norm.cdf((yhi - yq) / sigma) - jax.scipy.stats.norm.cdf(
             (ylo - yq) / sigma
         )
-        u, point = self._u(model, xq, yq, xc, yc, offset, layers)
+        u, point = self._u(model, xq, yq, xc, yc, offset, layers=layers)
         total = jnp.sum(wx * jnp.sum(wy * p * u, -1), (0, -1))  # (species, rows)
         weight = jnp.sum(wx * jnp.sum(wy * p, -1), (0, -1))
         return self._mixed(total, weight, point, f_small)

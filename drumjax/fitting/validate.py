@@ -80,7 +80,7 @@ def _check_transferable(problem: Problem, path):
 
 
 def predict_left_out(
-    test: Problem, theta_train, names, cov_theta, tau: dict, k: int = 0, tau_se=None, inputs=None
+    test: Problem, theta_train, names, cov_theta, tau: dict, *, k: int = 0, tau_se=None, inputs=None
 ):
     """Predictions at every observation of condition ``k`` of ``test`` from a fit that did not
     see it: ``theta_train``, ``names`` and ``cov_theta`` (θ and its covariance, in ``names``
@@ -102,12 +102,12 @@ def predict_left_out(
     if idx:
         i1, i0 = (np.asarray(a) for a in zip(*idx, strict=True))
         cov[np.ix_(i1, i1)] = np.asarray(cov_theta)[np.ix_(i0, i0)]
-    rows, Jp = condition_prediction_rows(test, k, theta, cov, tau, tau_se, inputs)
+    rows, Jp = condition_prediction_rows(test, k, theta, cov, tau, tau_se=tau_se, inputs=inputs)
     return rows, held, Jp, cov
 
 
 def condition_prediction_rows(
-    problem: Problem, k: int, theta, cov, tau: dict, tau_se=None, inputs=None
+    problem: Problem, k: int, theta, cov, tau: dict, *, tau_se=None, inputs=None
 ):
     """The prediction rows of condition ``k`` of ``problem`` at ``theta`` (Σ_θ ``cov``, τ per
     kind ``tau`` with errors ``tau_se``, the condition's measured-input errors ``inputs``): the
@@ -369,6 +369,24 @@ def _repose_md(res) -> list[str]:
     return lines
 
 
+def _fold_fit(res, of_training) -> dict:
+    """A fold's training fit in validation.json: its values and errors (``of_training`` keeps
+    the training conditions' names), τ, convergence and its u_m law, if any."""
+    return {
+        "values": of_training(res.values),
+        "stderr": of_training(res.stderr),
+        "fixed": of_training(res.fixed),
+        "tau": res.tau,
+        "tau_stderr": res.tau_stderr,
+        "converged": res.converged,
+        "reduced_chi2": res.reduced_chi2,
+        "steps": res.steps,
+        "wall_s": res.wall_s,
+        "warnings": res.warnings,
+        "u_law": {n: v for n, v in res.values.items() if n.startswith("u_law")},
+    }
+
+
 def _left_out(config, left, progress, loaded=None):
     """One fold: fit every condition but ``left``, then predict ``left``. Runs in a worker
     process or in this one (``loaded``: the config's ``load_fit_problem``, read once for all
@@ -386,7 +404,14 @@ def _left_out(config, left, progress, loaded=None):
     theta = np.asarray(res.theta)[: len(res.names)]
     inputs = condition_input_errors(cfg, left)
     rows, held, Jp, cov = predict_left_out(
-        test, theta, res.names, res.covariance_theta, res.tau, k, res.tau_stderr, inputs
+        test,
+        theta,
+        res.names,
+        res.covariance_theta,
+        res.tau,
+        k=k,
+        tau_se=res.tau_stderr,
+        inputs=inputs,
     )
     metrics = validation_metrics(rows, Jp, cov)
     if progress:
@@ -401,7 +426,6 @@ def _left_out(config, left, progress, loaded=None):
         renamed = {named(n): v for n, v in d.items()}
         return {n: v for n, v in renamed.items() if split_name(n)[1] != left}
 
-    law_names = [n for n in res.names if n.startswith("u_law")]
     record = fit_record(res, train, cfg, hashes, config, diagnostics=False)
     record["validation_fold"] = {
         "left_out": left,
@@ -424,19 +448,7 @@ def _left_out(config, left, progress, loaded=None):
             "fill": float(geo.fill),
             "radius_m": float(geo.radius),
         },
-        "fit": {
-            "values": of_training(res.values),
-            "stderr": of_training(res.stderr),
-            "fixed": of_training(res.fixed),
-            "tau": res.tau,
-            "tau_stderr": res.tau_stderr,
-            "converged": res.converged,
-            "reduced_chi2": res.reduced_chi2,
-            "steps": res.steps,
-            "wall_s": res.wall_s,
-            "warnings": res.warnings,
-            "u_law": {n: res.values[n] for n in law_names},
-        },
+        "fit": _fold_fit(res, of_training),
         "held_at_start": held,
         "input_errors": inputs.to_dict(),
         "repose_angle": _repose_fold(record, left, cond.base),

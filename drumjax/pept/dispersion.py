@@ -67,7 +67,7 @@ def lag_window(period_s, duration_s, tau_min=None, tau_max=None):
     return float(lo), float(hi)
 
 
-def dispersion_per_tracer(t, z, tracer, tau_min, tau_max, n_lags=20, n_blocks=4):
+def dispersion_per_tracer(t, z, tracer, tau_min, tau_max, *, n_lags=20, n_blocks=4):
     """Per tracer: D_z, its block standard error, the lags, the MSD curve and pair counts (a
     dict by tracer id)."""
     lags = np.linspace(tau_min, tau_max, n_lags)

@@ -237,7 +237,7 @@ def _sunflower(n):
     return r * np.cos(th), r * np.sin(th)
 
 
-def path_occupancy(a, b, step_ok, dt, edges_a, edges_b, radius=0.0, n_disc=16, max_sub=64):
+def path_occupancy(a, b, step_ok, dt, edges_a, edges_b, *, radius=0.0, n_disc=16, max_sub=64):
     """Occupancy that shares each step's time between the cells its path crosses.
 
     Step i runs from location i to i+1 over ``dt[i]`` s (only where ``step_ok[i]``); it is cut

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -213,7 +214,9 @@ def _rigid_residual(X, Z, vX, vZ, Om, c):
 MAX_REFINE = 400_000
 
 
-def fit_rigid_rotation(X, Z, vX, vZ, weights=None, centre=None, rel_tol=0.15, n_trials=400, seed=0):
+def fit_rigid_rotation(
+    X, Z, vX, vZ, *, weights=None, centre=None, rel_tol=0.15, n_trials=400, seed=0
+):
     """Robust fit of v = Ω ẑ × (r - c): returns (Ω (rad/s, + ccw), centre (Xc, Zc), inlier
     weights). With ``centre`` given, only Ω is fitted.
 
@@ -265,7 +268,7 @@ def fit_rigid_rotation(X, Z, vX, vZ, weights=None, centre=None, rel_tol=0.15, n_
     return float(Om), (float(c[0]), float(c[1])), w
 
 
-def _rotation_gn(X, Z, vX, vZ, w, c, radius, n_iter=10):
+def _rotation_gn(X, Z, vX, vZ, w, c, *, radius, n_iter=10):
     """Weighted Gauss-Newton for v = ω(ρ) ẑ × (r - c), ω = a0 + a1 (ρ/R - 1), ρ = |r - c|:
     returns (c, (a0, a1))."""
     c = np.asarray(c, float)
@@ -301,6 +304,7 @@ def rotation_centre(
     vZ,
     w,
     c0,
+    *,
     radius,
     bed_weight=None,
     band_fraction=0.1,
@@ -340,7 +344,7 @@ def rotation_centre(
         m = near & (ang < arc_fraction * arc)
         if m.sum() < min_locations:
             return None
-        c_new, a = _rotation_gn(X[m], Z[m], vX[m], vZ[m], w[m], c, radius)
+        c_new, a = _rotation_gn(X[m], Z[m], vX[m], vZ[m], w[m], c, radius=radius)
         moved = float(np.hypot(*(c_new - c)))
         c = c_new
         if moved < 1e-6 * radius and band == band_fraction:
@@ -359,6 +363,7 @@ def estimate_frame(
     vel,
     time_weight,
     radius,
+    *,
     axis="y",
     vertical="z",
     centre=None,
@@ -397,39 +402,94 @@ def estimate_frame(
     bw = time_weight if bed_weight is None else np.asarray(bed_weight, float)
     vx, vz = vel[:, ix], vel[:, iz]
     c, how = _centre(
-        X, Z, vx, vz, ok, time_weight, bw, radius, centre, centre_method, location_noise
+        X,
+        Z,
+        vx,
+        vz,
+        ok,
+        time_weight,
+        bw=bw,
+        radius=radius,
+        centre=centre,
+        method=centre_method,
+        noise=location_noise,
     )
     c, d_loc, inferred = _centre_and_diameters(
-        X, Z, radius, c, tracer_diameter, diameter_groups, how == "wall"
+        X, Z, radius, c, tracer_diameter, diameter_groups, fit_centre=how == "wall"
     )
     # The bed's centroid direction from the centre: where the band's middle is, and ξ's start.
     n_down = np.array([np.sum(bw * (X - c[0])), np.sum(bw * (Z - c[1]))])
     n_down /= np.hypot(*n_down)
-    Om = _wall_omega(
-        X[ok], Z[ok], vx[ok], vz[ok], time_weight[ok], c, d_loc[ok], radius, n_down, omega_band
+    # A noisy record's ω from each track's angle, but only about a centre that noise does not
+    # move: about the wall's, which a noisy record puts millimetres off, the angle turns
+    # unevenly.
+    noisy = how != "wall" and location_noise > AutoCentre().limit(radius)
+    Om = _signed_omega(
+        X,
+        Z,
+        vx,
+        vz,
+        ok,
+        time_weight,
+        c=c,
+        d_loc=d_loc,
+        radius=radius,
+        n_down=n_down,
+        omega_band=omega_band,
+        tracks=tracks if noisy else None,
     )
-    # Only about a centre that noise does not move: about the wall's, which a noisy record
-    # puts millimetres off, each track's angle turns unevenly.
-    if tracks is not None and how != "wall" and location_noise > AutoCentre().limit(radius):
-        Om = wall_angular_rate(
-            X, Z, *tracks, time_weight, c, d_loc, radius, n_down, omega_band, abs(Om)
-        )
     sense = 1 if Om > 0 else -1
-    dX, dZ = X - c[0], Z - c[1]
-    xi = math.atan2(sense * n_down[0], -n_down[1])
-    # The centroid direction assumes a flat surface; the real one is S-shaped, which tilts the
-    # centroid (by 1-2.5° on the shared DEM runs). Flatten the bed's upper edge instead.
-    xi = surface_repose_angle(dX, dZ, xi, sense, radius)
-    n_down = np.array([sense * math.sin(xi), -math.cos(xi)])
-    # Distance p of each location from the centre along the surface normal (into the bed).
-    fill = _fill_of(dX * n_down[0] + dZ * n_down[1], bw, radius, n_bins)
+    xi, fill = _bed_geometry(X - c[0], Z - c[1], bw, n_down, sense, radius, n_bins)
     scale = _wall_scale(X, Z, c, radius - 0.5 * d_loc, radius)
     return DrumFrame(
         radius, c, abs(Om), sense, xi, fill, axial, ix, iz, inferred, scale, how, location_noise
     )
 
 
-def _centre(X, Z, vx, vz, ok, w, bw, radius, centre, method, noise):
+def _signed_omega(X, Z, vx, vz, ok, w, *, c, d_loc, radius, n_down, omega_band, tracks):
+    """Signed ω (rad/s) about ``c``: the wall band's rigid rotation, or with ``tracks`` (a
+    noisy record's times and segments) each track's angle's rate there."""
+    Om = _wall_omega(
+        X[ok],
+        Z[ok],
+        vx[ok],
+        vz[ok],
+        w[ok],
+        c,
+        d_loc=d_loc[ok],
+        radius=radius,
+        n_down=n_down,
+        omega_band=omega_band,
+    )
+    if tracks is None:
+        return Om
+    return wall_angular_rate(
+        X,
+        Z,
+        *tracks,
+        w,
+        c,
+        d_loc=d_loc,
+        radius=radius,
+        n_down=n_down,
+        omega_band=omega_band,
+        omega0=abs(Om),
+    )
+
+
+def _bed_geometry(dX, dZ, bw, n_down, sense, radius, n_bins):
+    """(ξ (rad), fill) of the bed whose locations lie at ``dX, dZ`` (m) from the centre,
+    weighted by ``bw``, with ``n_down`` its centroid's direction."""
+    xi = math.atan2(sense * n_down[0], -n_down[1])
+    # The centroid direction assumes a flat surface; the real one is S-shaped, which tilts the
+    # centroid (by 1-2.5° on the shared DEM runs). Flatten the bed's upper edge instead.
+    xi = surface_repose_angle(dX, dZ, xi, sense, radius)
+    normal = np.array([sense * math.sin(xi), -math.cos(xi)])
+    # Distance p of each location from the centre along the surface normal (into the bed).
+    return xi, _fill_of(dX * normal[0] + dZ * normal[1], bw, radius, n_bins)
+
+
+def _centre(X, Z, vx, vz, ok, w, *, bw, radius, centre, method, noise):
     """The drum centre (m) and how it was found: ``centre`` as given; else the rigid fit's,
     refined to the wall's circle by the caller ("wall"), or, for a record noisier than
     ``method`` allows, the centre the bed next to the wall turns about ("rotation")."""
@@ -437,28 +497,38 @@ def _centre(X, Z, vx, vz, ok, w, bw, radius, centre, method, noise):
         # ω is measured along the wall; with the centre given, nothing else needs the
         # (costly, robust) rigid fit.
         return tuple(centre), "given"
-    _, c, _ = fit_rigid_rotation(X[ok], Z[ok], vx[ok], vz[ok], w[ok])
+    _, c, _ = fit_rigid_rotation(X[ok], Z[ok], vx[ok], vz[ok], weights=w[ok])
     if not (method or AutoCentre()).use_wall(noise, radius):
-        found = rotation_centre(X, Z, vx, vz, w, c, radius, bed_weight=bw)
+        found = rotation_centre(X, Z, vx, vz, w, c, radius=radius, bed_weight=bw)
         if found is not None:
             return found[0], "rotation"
     return c, "wall"
 
 
-def _band_median(rate, usable, r, dX, dZ, w, d_loc, radius, n_down, omega_band, too_few):
-    """The weighted median of ``rate`` (rad/s) over the ``usable`` locations in the band along
+class _WallBand(NamedTuple):
+    """Where along the wall ω is read: each location's tracer diameter ``d_loc`` (m), the
+    radius (m), the bed's centroid direction ``n_down`` and the :data:`OMEGA_BANDS` choice."""
+
+    d_loc: np.ndarray
+    radius: float
+    n_down: np.ndarray
+    omega_band: object
+
+
+def _band_median(rate, r, dX, dZ, w, wall: _WallBand, too_few):
+    """The weighted median of ``rate`` (rad/s) over its finite locations in the band along
     the wall (distance ``r`` from the centre within two tracer diameters or 0.05 R of it),
-    where ``omega_band`` says; a :class:`TrajectoryError` of ``too_few(count, band width)``
-    with fewer than 20 there."""
-    band_w = np.maximum(2.0 * d_loc, 0.05 * radius)
-    band = usable & (r > radius - band_w)
+    where ``wall.omega_band`` says; a :class:`TrajectoryError` of ``too_few(count, band
+    width)`` with fewer than 20 there."""
+    band_w = np.maximum(2.0 * wall.d_loc, 0.05 * wall.radius)
+    band = np.isfinite(rate) & (r > wall.radius - band_w)
     if band.sum() < 20:
         raise TrajectoryError(too_few(int(band.sum()), float(np.max(band_w))))
-    band = (omega_band or WholeBand()).select(band, dX, dZ, r, n_down)
+    band = (wall.omega_band or WholeBand()).select(band, dX, dZ, r, wall.n_down)
     return _weighted_median(rate[band], w[band])
 
 
-def _wall_omega(X, Z, vx, vz, w, c, d_loc, radius, n_down, omega_band):
+def _wall_omega(X, Z, vx, vz, w, c, *, d_loc, radius, n_down, omega_band):
     """Signed ω (rad/s): the weighted median angular velocity about ``c`` of the locations in
     the band along the wall (:func:`_band_median`). The wall drives that band: deeper in, a
     real bed creeps (the DEM's inner passive region turns about 10 % slower than the drum)."""
@@ -473,15 +543,15 @@ def _wall_omega(X, Z, vx, vz, w, c, d_loc, radius, n_down, omega_band):
             "so ω cannot be measured: check [drum] radius_m and [data] length_unit"
         )
 
-    usable = np.isfinite(om)
-    return _band_median(om, usable, r, dX, dZ, w, d_loc, radius, n_down, omega_band, too_few)
+    wall = _WallBand(d_loc, radius, n_down, omega_band)
+    return _band_median(om, r, dX, dZ, w, wall, too_few)
 
 
 #: The window of :func:`wall_angular_rate`, a fraction of a revolution.
 RATE_WINDOW_REVOLUTIONS = 0.05
 
 
-def wall_angular_rate(X, Z, t, seg, w, c, d_loc, radius, n_down, omega_band, omega0):
+def wall_angular_rate(X, Z, t, seg, w, c, *, d_loc, radius, n_down, omega_band, omega0):
     """Signed ω (rad/s) of a noisy record: the weighted median, over the wall band, of each
     location's dθ/dt about ``c``, the slope of a straight line through the unwrapped angle
     over :data:`RATE_WINDOW_REVOLUTIONS` of a revolution (at ``omega0``) of its gap-free
@@ -506,11 +576,11 @@ def wall_angular_rate(X, Z, t, seg, w, c, d_loc, radius, n_down, omega_band, ome
             "so ω cannot be measured from the angle's rate"
         )
 
-    usable = np.isfinite(rate)
-    return _band_median(rate, usable, r, dX, dZ, w, d_loc, radius, n_down, omega_band, too_few)
+    wall = _WallBand(d_loc, radius, n_down, omega_band)
+    return _band_median(rate, r, dX, dZ, w, wall, too_few)
 
 
-def _centre_and_diameters(X, Z, radius, c, diameter, groups, fit_centre):
+def _centre_and_diameters(X, Z, radius, c, diameter, groups, *, fit_centre):
     """The wall-fitted centre (the given ``c`` kept unless ``fit_centre``), each location's
     diameter (given, else inferred, else 0) and the inferred (group, d) pairs."""
     given = np.broadcast_to(np.asarray(diameter, float), X.shape)
@@ -519,7 +589,7 @@ def _centre_and_diameters(X, Z, radius, c, diameter, groups, fit_centre):
     if not fit_centre and np.isfinite(given).all():
         return c, d_loc, ()
     # The wall pins the centre better than the (slightly slipping) rigid region does.
-    c_wall, found = wall_circle(X, Z, radius, given, c, groups, fit_centre=fit_centre)
+    c_wall, found = wall_circle(X, Z, radius, given, c, groups=groups, fit_centre=fit_centre)
     for g, dg in found.items():
         d_loc = np.where(~np.isfinite(given) & (groups == g), np.nan_to_num(dg), d_loc)
     return (c_wall if fit_centre else c), d_loc, tuple(found.items())
@@ -544,7 +614,7 @@ def _fill_of(p, weight, radius, n_bins) -> float:
     return float(DrumGeometry.from_h(radius, min(max(h, -radius), radius)).fill)
 
 
-def _edge_slope(dX, dZ, xi, sense, radius, q, span, n_bins):
+def _edge_slope(dX, dZ, xi, sense, radius, q, *, span, n_bins):
     n = np.array([sense * math.sin(xi), -math.cos(xi)])  # into the bed
     t = np.array([n[1], -n[0]])
     p = dX * n[0] + dZ * n[1]
@@ -564,15 +634,15 @@ def _edge_slope(dX, dZ, xi, sense, radius, q, span, n_bins):
     return float(np.polyfit(uc, top, 1)[0])
 
 
-def surface_repose_angle(dX, dZ, xi0, sense, radius, q=0.98, span=0.7, n_bins=20):
+def surface_repose_angle(dX, dZ, xi0, sense, radius, *, q=0.98, span=0.7, n_bins=20):
     """Dynamic repose angle ξ (rad) of the middle of the free surface: the angle at which the
     bed's upper edge (the ``1 - q`` quantile of the depth of locations, per bin along the
     surface over the middle ``span`` of the chord) has no slope. Locations (dX, dZ) are from
     the centre; ``xi0`` is the start. Returns ``xi0`` when too few bins are filled."""
     xi, d = xi0, 1e-3
     for _ in range(12):
-        b = _edge_slope(dX, dZ, xi, sense, radius, q, span, n_bins)
-        b2 = _edge_slope(dX, dZ, xi + d, sense, radius, q, span, n_bins)
+        b = _edge_slope(dX, dZ, xi, sense, radius, q, span=span, n_bins=n_bins)
+        b2 = _edge_slope(dX, dZ, xi + d, sense, radius, q, span=span, n_bins=n_bins)
         if not (np.isfinite(b) and np.isfinite(b2)) or b2 == b:
             return xi0
         step = -b * d / (b2 - b)
@@ -609,7 +679,7 @@ def _angular_bins(X, Z, c, n_bins):
     return np.hypot(dX, dZ, out=dX), k
 
 
-def _wall_points(X, Z, c, groups, n_bins, q, min_count):
+def _wall_points(X, Z, c, groups, n_bins, q, *, min_count):
     """Per tracer group (None: one group) and angular bin about ``c``, the location at the
     ``q`` quantile of the distance from ``c``: (location indices, their distances); bins far
     from the wall (the free surface side) are left out by the caller."""
@@ -647,7 +717,7 @@ def _envelope(res, groups, floor):
     return keep
 
 
-def _circle_gn(px, pz, c, wr, fit_radius, groups=None, n_iter=10):
+def _circle_gn(px, pz, c, wr, fit_radius, *, groups=None, n_iter=10):
     """Gauss-Newton for a circle through points (px, pz) at radii ``wr`` about ``c``: the
     centre, and with ``fit_radius`` one common radius too, over the points on their group's
     outer envelope (:func:`_envelope`, re-selected as the fit moves). Returns (centre, radius
@@ -676,10 +746,10 @@ def _circle_gn(px, pz, c, wr, fit_radius, groups=None, n_iter=10):
     return c, r, scale
 
 
-def _wall_scale(X, Z, c, wall_radius, radius, n_bins=48, q=0.995):
+def _wall_scale(X, Z, c, wall_radius, radius, *, n_bins=48, q=0.995):
     """Robust scale (m) of the outermost locations' distances from their wall radii about
     ``c``, one-sided: bins well inside the wall (tracers that stop short of it) are dropped."""
-    idx, r = _wall_points(X, Z, c, None, n_bins, q, 20)
+    idx, r = _wall_points(X, Z, c, None, n_bins, q, min_count=20)
     idx = idx[r[idx] > 0.85 * radius]
     if idx.size < 5:
         return math.inf
@@ -694,7 +764,7 @@ def _wall_scale(X, Z, c, wall_radius, radius, n_bins=48, q=0.995):
     return max(scale, float(abs(np.median(res[use]))))
 
 
-def wall_circle(X, Z, radius, diameter, c0, groups=None, fit_centre=True, n_bins=48, q=0.995):
+def wall_circle(X, Z, radius, diameter, c0, *, groups=None, fit_centre=True, n_bins=48, q=0.995):
     """Centre (m) of the drum wall through the outermost locations, and the tracer diameter of
     each group (m): a tracer's centre stays d/2 inside the wall of radius ``radius``.
     ``diameter``: one value or one per location, NaN where unknown (per ``groups``, default
@@ -711,7 +781,7 @@ def wall_circle(X, Z, radius, diameter, c0, groups=None, fit_centre=True, n_bins
     groups = np.zeros(np.shape(X), int) if groups is None else np.asarray(groups)
     unknown = sorted(set(np.unique(groups[~np.isfinite(d)]).tolist()))
     for _ in range(3 if fit_centre else 1):
-        idx, r = _wall_points(X, Z, c, groups, n_bins, q, 50 if fit_centre else 20)
+        idx, r = _wall_points(X, Z, c, groups, n_bins, q, min_count=50 if fit_centre else 20)
         idx = idx[r[idx] > 0.85 * radius]
         gi = groups[idx]
         if not fit_centre or idx.size < 5:
@@ -733,7 +803,7 @@ def wall_circle(X, Z, radius, diameter, c0, groups=None, fit_centre=True, n_bins
         if best is None:
             break
         c = best[0]
-    idx, r = _wall_points(X, Z, c, groups, n_bins, q, 20)
+    idx, r = _wall_points(X, Z, c, groups, n_bins, q, min_count=20)
     idx = idx[r[idx] > 0.85 * radius]
     out = {}
     for g in unknown:
@@ -743,7 +813,7 @@ def wall_circle(X, Z, radius, diameter, c0, groups=None, fit_centre=True, n_bins
     return (float(c[0]), float(c[1])), out
 
 
-def wall_centre(X, Z, wall_radius, c0, n_bins=48, q=0.995, n_iter=5):
+def wall_centre(X, Z, wall_radius, c0, *, n_bins=48, q=0.995, n_iter=5):
     """Centre (m) of the circle of radius ``wall_radius`` (R minus a tracer radius) through the
     outermost locations: see :func:`wall_circle`, with the diameter known."""
     c, _ = wall_circle(X, Z, wall_radius, 0.0, c0, n_bins=n_bins, q=q)

@@ -228,6 +228,7 @@ def birmingham(
 
 def locate_tracers(
     lors,
+    *,
     n_tracers=1,
     sample_size=DEFAULT_SAMPLE_SIZE,
     overlap=0,
@@ -434,7 +435,14 @@ def run_locate(lors_path, settings: LocateSettings | None = None, progress=print
     if progress:
         progress(f"locating {st.n_tracers} tracer(s) in {lors.shape[0]} LoRs ...")
     fopt = st.kept_fraction
-    pts = locate_tracers(lors, st.n_tracers, st.sample_size, st.overlap, fopt, st.removal_radius)
+    pts = locate_tracers(
+        lors,
+        n_tracers=st.n_tracers,
+        sample_size=st.sample_size,
+        overlap=st.overlap,
+        fopt=fopt,
+        removal_radius=st.removal_radius,
+    )
     found = np.all(np.isfinite(pts[:, 1:5]), axis=1)
     warnings_ = []
     if not found.all():

@@ -69,7 +69,7 @@ def _runs(mask):
 
 
 def stuck_tracers(
-    tr: Trajectories, X, Z, speed, omega: float, radius: float, sense: int
+    tr: Trajectories, X, Z, speed, omega: float, radius: float, *, sense: int
 ) -> list[dict]:
     """Tracers that stop (speed below 2 % of the wall's, ωR, for longer than a revolution) or
     turn with the wall (their angle about the centre climbs a full turn above its lowest

@@ -63,7 +63,7 @@ def profile_bins(s, y, s_positions, half_width, y_edges):
     return out
 
 
-def velocity_profiles(s, y, u, v, w, tracer, segment, s_positions, half_width, y_edges):
+def velocity_profiles(s, y, u, v, w, tracer, *, segment, s_positions, half_width, y_edges):
     """u(y) and v(y) statistics in bands |x/2L - s_k| < half_width: a dict of (n_s, n_y) arrays
     (mean/se/std/visits for u and v, and y centres)."""
     n_y = len(y_edges) - 1
@@ -99,7 +99,9 @@ def _crossing(y, f, k):
     return y[k] + f0 / (f0 - f1) * (y[k + 1] - y[k])
 
 
-def layer_depths(y, u, u_se, rigid_u, threshold=0.1, min_visits=None, visits_=None, bed_depth=None):
+def layer_depths(
+    y, u, u_se, rigid_u, *, threshold=0.1, min_visits=None, visits_=None, bed_depth=None
+):
     """(δ, σ_δ, α, σ_α) of one u(y) profile (m); NaN where no crossing is found."""
     y = np.asarray(y)
     good = np.isfinite(u)
@@ -133,7 +135,7 @@ def layer_depths(y, u, u_se, rigid_u, threshold=0.1, min_visits=None, visits_=No
     return delta, sig_d, alpha, sig_a
 
 
-def surface_velocity(s, y, u, v, w, tracer, segment, s_edges, layer):
+def surface_velocity(s, y, u, v, w, tracer, *, segment, s_edges, layer):
     """Mean u and v of locations shallower than ``layer`` (m) per x/2L bin: the surface
     velocity u_s(x) and the surface y-velocity (dict of arrays, SI)."""
     n = len(s_edges) - 1
@@ -149,7 +151,7 @@ def surface_velocity(s, y, u, v, w, tracer, segment, s_edges, layer):
     }
 
 
-def active_layer_entries(t, x, y, tracer, segment, delta_of_x, min_dwell=0.1):
+def active_layer_entries(t, x, y, tracer, segment, delta_of_x, *, min_dwell=0.1):
     """Times between successive entries into the active layer (y < δ(x)), per location
     stream: an entry counts after at least ``min_dwell`` s in the passive region. Returns
     (intervals (s), tracer of each interval, index of the location that ends each interval)."""

@@ -53,6 +53,7 @@ def simulate_bed(
     y0,
     duration,
     dt,
+    *,
     seed=0,
     percolate=True,
     diffuse=True,
@@ -76,7 +77,7 @@ def simulate_bed(
         jax.random.PRNGKey(seed),
         jnp.asarray(dt, float),
         dz,
-        (n_save, save_every, bool(percolate), bool(diffuse), axial_diffusivity is None),
+        how=(n_save, save_every, bool(percolate), bool(diffuse), axial_diffusivity is None),
     )
     t = dt * save_every * np.arange(1, n_save + 1)
     return t, np.asarray(xs).T, np.asarray(ys).T, np.asarray(zs).T
@@ -87,7 +88,7 @@ TRACES: Counter = Counter()
 
 
 @eqx.filter_jit
-def _paths(model, x0, y0, key, dt, axial_diffusivity, how):
+def _paths(model, x0, y0, key, dt, axial_diffusivity, *, how):
     # The model, the starts and the step are arguments, so that every simulation of one
     # structure and size shares one compiled program (a process simulating many drums would
     # otherwise compile, and keep, one per call).
@@ -149,6 +150,7 @@ def to_lab(
     x,
     y,
     z,
+    *,
     sense=1,
     centre=(0.0, 0.0),
     axis="y",
@@ -194,6 +196,7 @@ def add_pept_effects(
 
 def synthetic_profiles(
     model: DrumModel,
+    *,
     seed=0,
     positions=(0.1, 0.3, 0.5, 0.7, 0.9),
     n_depth=15,

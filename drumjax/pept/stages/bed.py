@@ -203,9 +203,9 @@ class _FrameInputs:
             self.vel,
             self.w,
             dr["radius_m"],
-            dr["axis"],
-            dr["vertical"],
-            centre,
+            axis=dr["axis"],
+            vertical=dr["vertical"],
+            centre=centre,
             tracer_diameter=self.diam,
             bed_weight=self.bed_weight if by_volume else None,
             diameter_groups=self.groups,
@@ -478,7 +478,7 @@ def _quality(tr, frame, vel, gap, outliers, warnings) -> dict:
     in a warning too."""
     X, Z = frame.plane(tr.pos)
     speed = np.hypot(vel[:, frame.ix], vel[:, frame.iz])
-    stuck = quality.stuck_tracers(tr, X, Z, speed, frame.omega, frame.radius, frame.sense)
+    stuck = quality.stuck_tracers(tr, X, Z, speed, frame.omega, frame.radius, sense=frame.sense)
     thr = outliers["threshold_m_s"]
     swaps = [] if thr is None else quality.swapped_labels(tr, gap, thr)
     if outliers["dropped"]:

@@ -35,10 +35,10 @@ def layer_depth_table(bed: Bed, prof: dict, a: dict) -> pd.DataFrame:
                 u,
                 pooled["u_err"][k],
                 bed.frame.rigid_u,
-                threshold,
-                a["min_visits"],
-                pooled["visits"][k],
-                Hw,
+                threshold=threshold,
+                min_visits=a["min_visits"],
+                visits_=pooled["visits"][k],
+                bed_depth=Hw,
             )
 
         dlt, sd, alp, sa = depths(pooled[u_of][k])

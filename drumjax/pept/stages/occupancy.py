@@ -34,7 +34,7 @@ def occupancy_table(bed: Bed, a: dict, max_gap: float):
         else:
             keep = m[:-1] & m[1:] & steps_ok(tr, max_gap)
             occ[name] = fields.path_occupancy(
-                X, Z, keep, np.diff(tr.t), edges, edges, a["tracer_radius_m"]
+                X, Z, keep, np.diff(tr.t), edges, edges, radius=a["tracer_radius_m"]
             )
         new = fields.visits(f, tr.tracer, bed.seg)
         vis[name] = np.bincount(f[new], minlength=nb * nb).astype(float).reshape(nb, nb)

@@ -40,7 +40,7 @@ def turnover_summary(bed: Bed, depths: pd.DataFrame, a: dict, fines_fraction: fl
             tr.tracer[m],
             bed.seg[m],
             delta_of_x,
-            a["turnover_min_dwell_s"],
+            min_dwell=a["turnover_min_dwell_s"],
         )
         if not iv.size:
             continue
