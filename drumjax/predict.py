@@ -123,10 +123,11 @@ def _extrapolation(path, rec, model, notes):
     return cal, v, record
 
 
-def _repose_angle(cfg: dict, config, params, notes):
+def _repose_angle(cfg: dict, config, params, rec, notes):
     """(the config with a repose angle, the record of where it came from): [drum]'s measured
     ξ, or where it is omitted, ξ predicted from the μ(I) fit ``params`` at this drum's
-    ω√(d/g) (:func:`~drumjax.fitting.repose.predict_repose_angle`), its ±1σ as the input error."""
+    ω√(d/g) (:func:`~drumjax.fitting.repose.predict_repose_angle`), its ±1σ as the input error;
+    ``rec`` is that params.json as read."""
     import copy
 
     from .config import repose_angle_deg
@@ -147,11 +148,10 @@ def _repose_angle(cfg: dict, config, params, notes):
             f"{config}: [drum] repose_angle_sd_deg = {drum['repose_angle_sd_deg']} without "
             "repose_angle_deg: a predicted ξ carries its own error; give both or neither"
         )
-    from .fitting import read_params
     from .fitting.repose import predict_repose_angle
 
     d = mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"])
-    pred = predict_repose_angle(read_params(params), rpm_to_omega(drum["rpm"]), d)
+    pred = predict_repose_angle(rec, rpm_to_omega(drum["rpm"]), d)
     out = copy.deepcopy(cfg)
     out["drum"]["repose_angle_deg"] = pred.value_deg
     out["drum"]["repose_angle_sd_deg"] = pred.sd_deg
@@ -165,13 +165,13 @@ def _repose_angle(cfg: dict, config, params, notes):
     return out, rec
 
 
-def _with_params(model, params, condition, options, options_from, notes):
-    """The model with a fit's ``params`` applied at ``condition``, and whose segregation options
-    solve it: (model, the config's model, names applied, the params record, options)."""
-    from .fitting import apply_params, read_params
+def _with_params(model, params, rec, condition, options, options_from, notes):
+    """The model with a fit's ``params`` (its record ``rec`` as read) applied at ``condition``,
+    and whose segregation options solve it: (model, the config's model, names applied,
+    options)."""
+    from .fitting import apply_params
     from .segregation import SegregationOptions
 
-    rec = read_params(params)
     fill_config = float(model.geometry.fill)
     base = model
     model, applied = apply_params(model, rec, condition)
@@ -194,7 +194,7 @@ def _with_params(model, params, condition, options, options_from, notes):
                 f"(--segregation-options {options_from})"
             )
             options = used
-    return model, base, applied, rec, options
+    return model, base, applied, options
 
 
 def _flow_table(model, summary, layer_m):
@@ -330,18 +330,20 @@ def run_predict(
     of ``drumjax validate``) widens the bands by how far the condition lies from the fitted
     ones. ``progress`` gets one-line messages."""
     from .config import load_config, model_from_config, segregation_options
+    from .fitting import read_params
     from .model import forward_summary
     from .provenance import provenance
 
     _check_arguments(params, condition, options_from, extrapolation)
-    applied, notes, rec = None, [], None
+    applied, notes = None, []
     given = load_config(config)
-    cfg, repose = _repose_angle(given, config, params, notes)
+    rec = read_params(params) if params else None
+    cfg, repose = _repose_angle(given, config, params, rec, notes)
     model = model_from_config(cfg, str(config))
     options = segregation_options(cfg, str(config)) if cfg["segregation"]["solve"] else None
     if params:
-        model, base, applied, rec, options = _with_params(
-            model, params, condition, options, options_from, notes
+        model, base, applied, options = _with_params(
+            model, params, rec, condition, options, options_from, notes
         )
     geo = model.geometry
     inputs = input_errors(cfg, str(config))

@@ -48,22 +48,20 @@ class ReposePrediction:
 
 def _conditions(rec: dict, where: str):
     """(names, ω (rad/s), d (m), ξ (rad)) of a params.json's fitted conditions."""
+    from .config import _condition_cfg
+
     cfg = rec["config"]
-    mat = cfg["material"]
     vals = {**rec["fixed"], **rec["values"]}
     # A validate fold's parametrisation and config still list the condition it left out.
     fold = rec.get("validation_fold") or {}
     fitted = set(fold.get("trained_on", rec["parametrisation"]["conditions"]))
     names, omega, diam, slope = [], [], [], []
     for c in (c for c in cfg["fit"]["conditions"] if c["name"] in fitted):
-        own = {
-            k: c[k] if c.get(k) is not None else mat[k]
-            for k in ("d_small_m", "d_large_m", "fines_fraction")
-        }
+        mat = _condition_cfg(cfg, c)["material"]
         xi = c["repose_angle_deg"] + float(vals.get(f"repose_offset_deg@{c['name']}", 0.0))
         names.append(c["name"])
         omega.append(rpm_to_omega(c["rpm"]))
-        diam.append(mixture_diameter(own["d_small_m"], own["d_large_m"], own["fines_fraction"]))
+        diam.append(mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"]))
         slope.append(math.radians(xi))
         if not c["rpm"] > 0:
             raise InputError(f"{where}: condition {c['name']!r} has rpm = {c['rpm']}")

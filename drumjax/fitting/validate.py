@@ -324,16 +324,15 @@ def _precompile_predictions(problem: Problem):
 def _repose_fold(record: dict, left: str, base) -> dict:
     """The left-out condition's ξ as the fold's μ(I) law predicts it (degrees, ±1σ), against
     its measured ξ; or why the fold cannot predict it."""
-    from ..rheology import mixture_diameter
+    from .parameters import _mean_diameter
     from .repose import predict_repose_angle
 
-    m = base.material
     measured = float(np.degrees(base.repose_angle))
     try:
         pred = predict_repose_angle(
             {**record, "_path": f"the fold without {left}"},
             float(base.flow.omega),
-            float(mixture_diameter(m.d_small, m.d_large, m.fines_fraction)),
+            float(_mean_diameter(base.material)),
         )
     except InputError as exc:
         return {"measured_deg": measured, "not_predicted": str(exc)}
