@@ -230,16 +230,19 @@ class FlowModel(eqx.Module):
         then one Newton step from the gradient-stopped iterate gives the implicit derivative."""
         creep = self.creep
 
-        def frozen(d):
-            K = creep.return_flux(Hw - d)
-            return _quadratic_root(a, b + e6 * K, c - e6 * h * K)
-
         def excess(d):
             return a * d**2 + b * d - c + e6 * (h + d) * creep.return_flux(Hw - d)
 
-        d = jax.lax.stop_gradient(_quadratic_root(a, b, c))
-        for _ in range(passes):
-            d = jax.lax.stop_gradient(frozen(d))
+        # The passes see constants only; one traced loop body keeps the program small where
+        # δ is read many times (the bands' forward-mode program traces each reading).
+        a0, b0, c0, h0, hw0, e0, fixed = jax.lax.stop_gradient((a, b, c, h, Hw, e6, creep))
+
+        def frozen(_, d):
+            K = fixed.return_flux(hw0 - d)
+            return _quadratic_root(a0, b0 + e0 * K, c0 - e0 * h0 * K)
+
+        d0 = jnp.broadcast_arrays(_quadratic_root(a0, b0, c0), hw0)[0]
+        d = jax.lax.fori_loop(0, passes, frozen, d0)
         f, df = jax.jvp(excess, (d,), (jnp.ones_like(d),))
         return d - f / jnp.where(df > 0, df, 1.0)
 

@@ -380,8 +380,10 @@ def test_creep_gradients_match_central_differences(paper_geometry, paper_omega):
         d = flow.delta(x)
         return jnp.concatenate([d, flow.u(x, d + 0.003), flow.psi(x, d + 0.002)])
 
+    # Compiled: op by op, each evaluation dispatches the creep's root step by step.
+    out = jax.jit(out)
     p0 = jnp.asarray([0.2, 0.2])
-    jac = np.asarray(jax.jacrev(out)(p0))
+    jac = np.asarray(jax.jit(jax.jacrev(out))(p0))
     for i, h in enumerate((1e-6, 1e-6)):
         e = jnp.zeros(2).at[i].set(h)
         fd = (np.asarray(out(p0 + e)) - np.asarray(out(p0 - e))) / (2 * h)
@@ -444,8 +446,9 @@ def test_fixed_length_creep_gradients_match_central_differences(paper_geometry, 
         d = flow.delta(x)
         return jnp.concatenate([d, flow.u(x, d + 0.003), flow.psi(x, d + 0.002)])
 
+    out = jax.jit(out)
     p0 = jnp.asarray([0.25, 4e-3, paper_omega])
-    jac = np.asarray(jax.jacrev(out)(p0))
+    jac = np.asarray(jax.jit(jax.jacrev(out))(p0))
     for i, h in enumerate((1e-6, 1e-8, 1e-6)):
         e = jnp.zeros(3).at[i].set(h)
         fd = (np.asarray(out(p0 + e)) - np.asarray(out(p0 - e))) / (2 * h)

@@ -159,9 +159,11 @@ def test_derivatives_match_central_differences():
         x = jnp.asarray([0.1, 0.3, 0.5, 0.8]) * 2 * L
         return jnp.concatenate([f.delta(x) * 1e2, f.surface_velocity_at(x) * 10])
 
+    # Compiled: run op by op, the root's loop dispatches each step separately.
+    out = jax.jit(out)
     p0 = jnp.asarray([0.07, 0.5, 0.8, XI, mixture_diameter(D_S, D_L, CF)])
-    J = jax.jacfwd(out)(p0)
-    Jr = jax.jacrev(out)(p0)
+    J = jax.jit(jax.jacfwd(out))(p0)
+    Jr = jax.jit(jax.jacrev(out))(p0)
     np.testing.assert_allclose(J, Jr, rtol=1e-9, atol=1e-12)
     for k in range(p0.size):
         h = 1e-6 * float(abs(p0[k]))
@@ -296,16 +298,18 @@ def test_the_creep_in_bead_diameters_carries_to_other_beads_and_keeps_similarity
     s = np.array([0.2, 0.5, 0.8])
     fa, fb = flows["a"], flows["b"]
     xa, xb = s * 2 * float(fa.geometry.half_chord), s * 2 * float(fb.geometry.half_chord)
-    da = np.asarray(fa.delta(jnp.asarray(xa)))
+    # Compiled: op by op, each reading of u dispatches the layer's root step by step.
+    u = eqx.filter_jit(lambda f, x, y: f.u(x, y))
+    da = np.asarray(eqx.filter_jit(lambda f, x: f.delta(x))(fa, jnp.asarray(xa)))
     # Depths from the surface through the layer and 3 decay lengths into the creep.
     eta = np.array([0.3, 0.9, 1.1, 1.5, 2.5])
     ya = da[:, None] * eta[None, :] + np.array([0, 0, 1, 2, 3])[None, :] * n * ds["a"]
-    ua = np.asarray(fa.u(jnp.asarray(xa)[:, None], jnp.asarray(ya)))
-    ub = np.asarray(fb.u(jnp.asarray(xb)[:, None], jnp.asarray(2.0 * ya)))
+    ua = np.asarray(u(fa, jnp.asarray(xa)[:, None], jnp.asarray(ya)))
+    ub = np.asarray(u(fb, jnp.asarray(xb)[:, None], jnp.asarray(2.0 * ya)))
     np.testing.assert_allclose(ub / np.sqrt(2.0), ua, rtol=1e-9, atol=1e-12)
     # The same decay length in metres in both drums is not similar.
     metres = eqx.tree_at(lambda f: f.creep.decay_length, fb, fa.creep.decay_length)
-    um = np.asarray(metres.u(jnp.asarray(xb)[:, None], jnp.asarray(2.0 * ya)))
+    um = np.asarray(u(metres, jnp.asarray(xb)[:, None], jnp.asarray(2.0 * ya)))
     assert np.max(np.abs(um / np.sqrt(2.0) - ua)) > 1e-3 * np.max(np.abs(ua))
 
 
@@ -343,21 +347,28 @@ def test_eq6_holds_at_mid_chord_with_the_friction_law():
 
     law = FrictionLaw(0.33, 0.77)
     d = mixture_diameter(D_S, D_L, CF)
-    for beta in (0.0, 0.25, 0.8):
+
+    # Compiled once for every β: op by op, each reading dispatches the root step by step.
+    @jax.jit
+    def layer(beta):
         rh = LayerRheology.with_friction(law, beta, d, XI)
         f = make_flow(DrumGeometry(0.05, 0.26), 0.8, LAMBDA, rh, surface_floor=True)
         L = f.geometry.half_chord
         dm = f.delta(L)
         rate = (f.surface_velocity_at(L) + f.interface_speed(L, dm)) / dm
         inertial = rh.inertial_number(dm, rate)
-        np.testing.assert_allclose(law.mu(inertial), np.tan(XI), rtol=1e-10)
         res = f.momentum_residual(L, XI, jnp.arctan(law.mu(inertial)))
+        x = jnp.asarray([0.3, 0.7]) * 2 * L
+        dx = f.delta(x)
+        rx = (f.surface_velocity_at(x) + f.interface_speed(x, dx)) / dx
+        return dm, rate, law.mu(inertial), res, dx, rx
+
+    for beta in (0.0, 0.25, 0.8):
+        dm, rate, mu, res, dx, rx = layer(jnp.asarray(beta))
+        np.testing.assert_allclose(mu, np.tan(XI), rtol=1e-10)
         assert abs(float(res)) < 0.02 * float(G_DEFAULT * np.cos(XI) * dm)
-    # Along the chord the shear rate follows (δ/δ_L)^β.
-    x = jnp.asarray([0.3, 0.7]) * 2 * L
-    dx = f.delta(x)
-    rx = (f.surface_velocity_at(x) + f.interface_speed(x, dx)) / dx
-    np.testing.assert_allclose(rx / rate, (dx / dm) ** 0.8, rtol=1e-9)
+        # Along the chord the shear rate follows (δ/δ_L)^β.
+        np.testing.assert_allclose(rx / rate, (dx / dm) ** beta, rtol=1e-9)
 
 
 def test_the_anchored_law_differentiates_like_central_differences():
@@ -373,9 +384,10 @@ def test_the_anchored_law_differentiates_like_central_differences():
         x = jnp.asarray([0.2, 0.5, 0.8]) * 2 * geo.half_chord
         return jnp.concatenate([f.delta(x) * 1e2, f.surface_velocity_at(x) * 10])
 
+    out = jax.jit(out)
     p0 = jnp.asarray([0.33, 0.77, 0.25, XI])
-    J = jax.jacfwd(out)(p0)
-    np.testing.assert_allclose(J, jax.jacrev(out)(p0), rtol=1e-9, atol=1e-12)
+    J = jax.jit(jax.jacfwd(out))(p0)
+    np.testing.assert_allclose(J, jax.jit(jax.jacrev(out))(p0), rtol=1e-9, atol=1e-12)
     for k in range(p0.size):
         h = 1e-6
         e = jnp.zeros_like(p0).at[k].set(h)

@@ -11,8 +11,10 @@ half-width, not 2σ, is in the record: with few conditions the t's tails are hea
 
 from __future__ import annotations
 
+import functools
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -28,6 +30,7 @@ MIN_CONDITIONS = 3
 FRICTION = ("friction_static", "friction_dynamic")
 
 
+@functools.cache
 def t_quantile(p: float, dof: int) -> float:
     """The p-quantile (p > 1/2) of Student's t with ``dof`` degrees of freedom, by bisection of
     its CDF 1 - I_{ν/(ν+t²)}(ν/2, 1/2)/2."""
@@ -113,6 +116,18 @@ def _refuse_unless_predictable(rec: dict, where: str, names, x) -> None:
         )
 
 
+@eqx.filter_jit
+def _xi_and_gradient(mu, x, slope, x_new):
+    """((ξ at ``x_new`` (rad), the law), ∂ξ/∂(μ_s, μ_2)) of the law through (``x``, ``slope``);
+    compiled, as op by op it costs more than compiling once per number of conditions."""
+
+    def xi_new(mu):
+        law = ReposeAngleLaw.fit(FrictionLaw(mu[0], mu[1], I_ZERO), x, slope)
+        return law.slope(x_new), law
+
+    return jax.value_and_grad(xi_new, has_aux=True)(mu)
+
+
 def predict_repose_angle(rec: dict, omega: float, diameter: float, gravity: float = G_DEFAULT):
     """ξ (degrees, ±1σ) of a drum turning at ``omega`` (rad/s) with beads of mean diameter
     ``diameter`` (m), from the μ(I) fit of the params.json record ``rec``."""
@@ -124,11 +139,7 @@ def predict_repose_angle(rec: dict, omega: float, diameter: float, gravity: floa
     mu = jnp.asarray([vals[k] for k in FRICTION], float)
     x_new = float(rotation_number(omega, diameter, gravity))
 
-    def xi_new(mu):
-        law = ReposeAngleLaw.fit(FrictionLaw(mu[0], mu[1], I_ZERO), x, slope)
-        return law.slope(x_new), law
-
-    (xi, law), grad = jax.value_and_grad(xi_new, has_aux=True)(mu)
+    (xi, law), grad = _xi_and_gradient(mu, jnp.asarray(x), jnp.asarray(slope), jnp.asarray(x_new))
     scatter, spread, dof = _law_spread(law, x, slope, x_new)
     t = t_quantile(0.5 + 0.5 * math.erf(1 / math.sqrt(2)), dof)
     t95 = t_quantile(0.975, dof)
