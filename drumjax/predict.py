@@ -197,15 +197,22 @@ def _with_params(model, params, rec, condition, options, options_from, notes):
     return model, base, applied, options
 
 
-def _flow_table(model, summary, layer_m):
-    """flow_profiles.csv at 41 points x/2L = 0…1: δ, α, Λ, δ as the analysis reads it, the
-    bed depth and the rest of :func:`_flow_columns`; u_s observed over the top ``layer_m``."""
+#: The chord positions x/2L of flow_profiles.csv.
+PROFILE_S = np.linspace(0.0, 1.0, 41)
+
+
+def _flow_table(model, summary, layer_m, cols=None):
+    """flow_profiles.csv at x/2L = :data:`PROFILE_S`: δ, α, Λ, δ as the analysis reads it, the
+    bed depth and the rest of :func:`_flow_columns` (``cols`` where already evaluated); u_s
+    observed over the top ``layer_m``."""
     import pandas as pd
 
-    s = np.linspace(0.0, 1.0, 41)
+    s = PROFILE_S
     x = s * 2.0 * summary["half_chord_m"]
     half, layer = jnp.asarray(summary["half_chord_m"] / 40.0), jnp.asarray(layer_m, float)
-    cols = {k: np.asarray(v) for k, v in _flow_columns(model, jnp.asarray(x), half, layer).items()}
+    if cols is None:
+        cols = _flow_columns(model, jnp.asarray(x), half, layer)
+    cols = {k: np.asarray(v) for k, v in cols.items()}
     order = ("delta_m", "alpha_m", "Lambda", "delta_observed_m", "bed_depth_m")
     cols = {k: cols[k] for k in (*order, *sorted(set(cols) - set(order)))}
     return pd.DataFrame({"x_over_2L": s, "x_m": x, **cols})
@@ -262,7 +269,7 @@ def _concentration_table(sol, geo, half_chord_m, bands):
     return table
 
 
-def _bands(rec, base, model, condition, options, inputs, *, s, layer_m, ext, progress):
+def _bands(rec, base, model, condition, options, inputs, *, s, layer_m, ext, progress, check):
     """The predictive bands of ``model`` (``base`` with the fit applied at ``condition``) on
     x/2L = ``s``, widened by the extrapolation ``ext`` where given; None without a covariance."""
     from .fitting.bands import prediction_bands
@@ -276,7 +283,11 @@ def _bands(rec, base, model, condition, options, inputs, *, s, layer_m, ext, pro
 
         compile_in_background([lower_steady(model, options)])
 
-    _say(progress, "propagating the fit's covariance and the inputs' errors to the flow ...")
+    _say(
+        progress,
+        "evaluating the flow and bed turnover, with the fit's covariance and the inputs' errors "
+        "propagated to them (one program; the first compiles, 20-60 s) ...",
+    )
     return prediction_bands(
         rec,
         base,
@@ -287,6 +298,7 @@ def _bands(rec, base, model, condition, options, inputs, *, s, layer_m, ext, pro
         s=s,
         layer_m=jnp.asarray(layer_m, float),
         extrapolation=ext[:2] if ext else None,
+        check=check,
     )
 
 
@@ -349,18 +361,15 @@ def run_predict(
     inputs = input_errors(cfg, str(config))
     if cfg is not given:
         inputs = replace(inputs, source=f"{inputs.source}, ξ's from its prediction by {params}")
-    _say(progress, "evaluating the flow and bed turnover ...")
-    summary = {k: float(v) for k, v in forward_summary(model).items()}
-    bad = [k for k, v in summary.items() if not np.isfinite(v)]
-    if bad:
-        raise ComputationError(
-            f"{config}: the model gives non-finite {', '.join(bad)}; check [drum] and [flow]"
-        )
+
+    def check(summary):
+        bad = [k for k, v in summary.items() if not np.isfinite(v)]
+        if bad:
+            raise ComputationError(
+                f"{config}: the model gives non-finite {', '.join(bad)}; check [drum] and [flow]"
+            )
+
     layer = cfg["prediction"]["surface_layer_m"]
-    prof = _flow_table(model, summary, layer)
-    s = prof["x_over_2L"].to_numpy()
-    summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
-    tables = {"flow_profiles.csv": prof}
     bands = None
     if rec is not None:
         ext = _extrapolation(extrapolation, rec, model, notes) if extrapolation else None
@@ -371,15 +380,27 @@ def run_predict(
             condition,
             options,
             inputs,
-            s=s,
+            s=PROFILE_S,
             layer_m=layer,
             ext=ext,
             progress=progress,
+            check=check,
         )
         if bands is None:
             notes.append(f"{params} has no covariance (an older drumjax wrote it): no ±1σ bands")
-        else:
-            _add_bands(bands, prof, summary, inputs, ext)
+    if bands is None:
+        _say(progress, "evaluating the flow and bed turnover ...")
+        summary = {k: float(v) for k, v in forward_summary(model).items()}
+        check(summary)
+        prof = _flow_table(model, summary, layer)
+    else:
+        summary = {k: float(v) for k, v in bands.values["summary"].items()}
+        prof = _flow_table(model, summary, layer, bands.values["columns"])
+    s = PROFILE_S
+    summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
+    if bands is not None:
+        _add_bands(bands, prof, summary, inputs, ext)
+    tables = {"flow_profiles.csv": prof}
     sol = None
     if options is not None:
         sol = _segregation(model, options, summary, tables, bands, progress)

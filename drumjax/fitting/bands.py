@@ -120,11 +120,14 @@ def observed_kind(rec, col):
 class PredictionBands(NamedTuple):
     """±1σ bands of a prediction: for each output (flow and segregation), its parts
     ``parameters``, ``inputs``, ``discrepancy`` and their ``total`` (arrays or scalars);
-    ``contents`` says what each output's total holds."""
+    ``contents`` says what each output's total holds; ``values`` the prediction itself, from
+    the same compiled program: ``"columns"`` (:func:`flow_columns` at the band's x) and
+    ``"summary"`` (:func:`~drumjax.model.forward_summary`)."""
 
     flow: dict
     segregation: dict | None
     contents: dict
+    values: dict | None = None
 
 
 def _discrepancy(rec, kind):
@@ -180,6 +183,7 @@ def prediction_bands(
     s=None,
     layer_m: float = 0.004,
     extrapolation=None,
+    check=None,
 ):
     """±1σ predictive bands of a prediction from a params.json ``rec`` applied to ``model``
     (the drum condition to predict, fitted or not): the fit's θ covariance and the measured
@@ -189,8 +193,9 @@ def prediction_bands(
     on x/2L = ``s`` (default linspace(0, 1, 41)); the observed u_s averages the top
     ``layer_m`` (m). ``extrapolation``, a pair (:class:`~drumjax.fitting.extrapolation.
     ExtrapolationDiscrepancy`, v at this condition), widens the model part of what an analysis
-    measures by √(1 + a_k² v). Returns :class:`PredictionBands`, or None when the file has no
-    covariance."""
+    measures by √(1 + a_k² v). ``check``, where given, sees the predicted flow values (a dict
+    of floats) before the steady solve's bands, and raises to stop there. Returns
+    :class:`PredictionBands`, or None when the file has no covariance."""
     from .parameters import Parametrisation
 
     if "covariance_theta" not in rec or not rec["parametrisation"].get("params"):
@@ -215,7 +220,11 @@ def prediction_bands(
         par.apply(par.values(theta, fixed), model, condition)[0].geometry.half_chord
     )
     x, half, layer = s * two_l, jnp.asarray(two_l / 80.0), jnp.asarray(layer_m, float)
-    flow = parts(_flow_jacobian(par, condition, theta, fixed, model, x, half_m=half, layer_m=layer))
+    jac, values = _flow_jacobian(par, condition, theta, fixed, model, x, half_m=half, layer_m=layer)
+    values = jax.tree_util.tree_map(np.asarray, values)
+    if check is not None:
+        check({k: float(v) for k, v in values["summary"].items()})
+    flow = parts(jac)
     seg = None
     if options is not None:
         if progress:
@@ -226,7 +235,7 @@ def prediction_bands(
             )
         seg = parts(*_segregation_jacobian(par, condition, options, theta, fixed, model))
     contents = _contents(rec, inputs, [*flow, *(seg or {})], extrapolation)
-    return PredictionBands(flow, seg, contents)
+    return PredictionBands(flow, seg, contents, values)
 
 
 def _contents(rec, inputs: InputErrors, outputs, extrapolation=None):
@@ -286,19 +295,23 @@ def _model_at(par, condition, theta, fixed, model, d):
 @eqx.filter_jit
 def _flow_jacobian(par, condition, theta, fixed, model, x, *, half_m, layer_m):
     """(∂/∂θ, ∂/∂inputs) of the flow outputs at chord positions ``x`` (m) and the headline
-    scalars, compiled once per parametrisation and model structure (a new drum condition
-    reuses it)."""
+    scalars, and the values of every flow column and headline scalar at θ: one program,
+    compiled once per parametrisation and model structure (a new drum condition reuses it),
+    so that predict compiles no second program for the values."""
     from ..model import forward_summary
 
     def outputs(th, d):
         m = _model_at(par, condition, th, fixed, model, d)
         head = forward_summary(m)
-        return {
-            **flow_columns(m, x, half_m, layer_m, band=True),
-            **{k: head[k] for k in BAND_SCALARS},
-        }
+        cols = flow_columns(m, x, half_m, layer_m)
+        banded = {k: v for k, v in cols.items() if k not in UNBANDED_COLUMNS}
+        return {**banded, **{k: head[k] for k in BAND_SCALARS}}, {"columns": cols, "summary": head}
 
-    return jax.jacfwd(outputs, argnums=(0, 1))(theta, jnp.zeros(len(INPUTS)))
+    return jax.jacfwd(outputs, argnums=(0, 1), has_aux=True)(theta, jnp.zeros(len(INPUTS)))
+
+
+#: The columns of :func:`flow_columns` that predict writes without a band.
+UNBANDED_COLUMNS = ("Lambda", "bed_depth_m")
 
 
 def flow_columns(model, x, half_m, layer_m: float = 0.004, band: bool = False) -> dict:
@@ -324,8 +337,8 @@ def flow_columns(model, x, half_m, layer_m: float = 0.004, band: bool = False) -
         "surface_velocity_observed_m_s": DEFAULT_SAMPLING.depth_average(model, bins, 0.0),
     }
     if not band:
-        out["Lambda"] = flow.Lambda_at(x)
-        out["bed_depth_m"] = geo.bed_depth(x)
+        out[UNBANDED_COLUMNS[0]] = flow.Lambda_at(x)
+        out[UNBANDED_COLUMNS[1]] = geo.bed_depth(x)
     return out
 
 
