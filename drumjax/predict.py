@@ -333,34 +333,8 @@ def _segregation(model, options, summary, tables, bands, progress):
     return sol
 
 
-def run_predict(
-    config, params=None, condition=None, options_from="fit", progress=print, extrapolation=None
-):
-    """Evaluate the model of ``config`` (a TOML path), with a fit's ``params`` (params.json path)
-    applied to ``condition`` when given. ``options_from`` ("fit" or "config") picks whose
-    segregation options solve it when the two differ. ``extrapolation`` (an extrapolation.json
-    of ``drumjax validate``) widens the bands by how far the condition lies from the fitted
-    ones. ``progress`` gets one-line messages."""
-    from .config import load_config, model_from_config, segregation_options
-    from .fitting import read_params
-    from .model import forward_summary
-    from .provenance import provenance
-
-    _check_arguments(params, condition, options_from, extrapolation)
-    applied, notes = None, []
-    given = load_config(config)
-    rec = read_params(params) if params else None
-    cfg, repose = _repose_angle(given, config, params, rec, notes)
-    model = model_from_config(cfg, str(config))
-    options = segregation_options(cfg, str(config)) if cfg["segregation"]["solve"] else None
-    if params:
-        model, base, applied, options = _with_params(
-            model, params, rec, condition, options, options_from, notes
-        )
-    geo = model.geometry
-    inputs = input_errors(cfg, str(config))
-    if cfg is not given:
-        inputs = replace(inputs, source=f"{inputs.source}, ξ's from its prediction by {params}")
+def _nonfinite_check(config):
+    """A check that refuses, naming ``config``, a summary with a non-finite value."""
 
     def check(summary):
         bad = [k for k, v in summary.items() if not np.isfinite(v)]
@@ -369,8 +343,31 @@ def run_predict(
                 f"{config}: the model gives non-finite {', '.join(bad)}; check [drum] and [flow]"
             )
 
+    return check
+
+
+def _flow_outputs(
+    model,
+    cfg,
+    rec,
+    *,
+    base,
+    condition,
+    options,
+    inputs,
+    config,
+    params,
+    extrapolation,
+    notes,
+    progress,
+):
+    """(summary.json's flow scalars, flow_profiles.csv, the bands or None) of ``model``; with a
+    fit's ``rec`` the values and their bands come from one compiled program."""
+    from .model import forward_summary
+
+    check = _nonfinite_check(config)
     layer = cfg["prediction"]["surface_layer_m"]
-    bands = None
+    bands = ext = None
     if rec is not None:
         ext = _extrapolation(extrapolation, rec, model, notes) if extrapolation else None
         bands = _bands(
@@ -400,6 +397,51 @@ def run_predict(
     summary["delta_m"] = {"x_over_2L": s[::5].tolist(), "value": prof["delta_m"][::5].tolist()}
     if bands is not None:
         _add_bands(bands, prof, summary, inputs, ext)
+    return summary, prof, bands
+
+
+def run_predict(
+    config, params=None, condition=None, options_from="fit", progress=print, extrapolation=None
+):
+    """Evaluate the model of ``config`` (a TOML path), with a fit's ``params`` (params.json path)
+    applied to ``condition`` when given. ``options_from`` ("fit" or "config") picks whose
+    segregation options solve it when the two differ. ``extrapolation`` (an extrapolation.json
+    of ``drumjax validate``) widens the bands by how far the condition lies from the fitted
+    ones. ``progress`` gets one-line messages."""
+    from .config import load_config, model_from_config, segregation_options
+    from .fitting import read_params
+    from .provenance import provenance
+
+    _check_arguments(params, condition, options_from, extrapolation)
+    applied, base, notes = None, None, []
+    given = load_config(config)
+    rec = read_params(params) if params else None
+    cfg, repose = _repose_angle(given, config, params, rec, notes)
+    model = model_from_config(cfg, str(config))
+    options = segregation_options(cfg, str(config)) if cfg["segregation"]["solve"] else None
+    if params:
+        model, base, applied, options = _with_params(
+            model, params, rec, condition, options, options_from, notes
+        )
+    geo = model.geometry
+    inputs = input_errors(cfg, str(config))
+    if cfg is not given:
+        inputs = replace(inputs, source=f"{inputs.source}, ξ's from its prediction by {params}")
+
+    summary, prof, bands = _flow_outputs(
+        model,
+        cfg,
+        rec,
+        base=base,
+        condition=condition,
+        options=options,
+        inputs=inputs,
+        config=config,
+        params=params,
+        extrapolation=extrapolation,
+        notes=notes,
+        progress=progress,
+    )
     tables = {"flow_profiles.csv": prof}
     sol = None
     if options is not None:
