@@ -209,8 +209,8 @@ def _flow_table(model, summary, layer_m, cols=None):
 
     s = PROFILE_S
     x = s * 2.0 * summary["half_chord_m"]
-    half, layer = jnp.asarray(summary["half_chord_m"] / 40.0), jnp.asarray(layer_m, float)
     if cols is None:
+        half, layer = jnp.asarray(summary["half_chord_m"] / 40.0), jnp.asarray(layer_m, float)
         cols = _flow_columns(model, jnp.asarray(x), half, layer)
     cols = {k: np.asarray(v) for k, v in cols.items()}
     order = ("delta_m", "alpha_m", "Lambda", "delta_observed_m", "bed_depth_m")

@@ -314,12 +314,11 @@ def _flow_jacobian(par, condition, theta, fixed, model, x, *, half_m, layer_m):
 UNBANDED_COLUMNS = ("Lambda", "bed_depth_m")
 
 
-def flow_columns(model, x, half_m, layer_m: float = 0.004, band: bool = False) -> dict:
+def flow_columns(model, x, half_m, layer_m: float = 0.004) -> dict:
     """The flow outputs of predict at chord positions ``x`` (m): δ, α, the departure-rule δ
     (as the analysis reads it), u_s(x) and the observed u_s, the mean u over the top
     ``layer_m`` (m) by :class:`BinAverages` in chord bins x ± ``half_m`` (as the analysis'
-    surface_velocity table averages it); with ``band`` false also Λ and H_w, which carry no
-    band."""
+    surface_velocity table averages it), and Λ and H_w (:data:`UNBANDED_COLUMNS`)."""
     from .sampling import DEFAULT_SAMPLING
 
     flow, geo = model.flow, model.geometry
@@ -329,17 +328,16 @@ def flow_columns(model, x, half_m, layer_m: float = 0.004, band: bool = False) -
     # δ, α and u_s from one reading of the layer: each reading is a copy of the rheology's
     # root in the compiled program, and of its tangents in the bands'.
     d, (us, _, _) = flow.layer(x)
-    out = {
+    lam = flow.Lambda_at(x)
+    return {
         "delta_m": d,
-        "alpha_m": flow.Lambda_at(x) * d,
+        "alpha_m": lam * d,
         "delta_observed_m": flow.departure_depth(x),
         "surface_velocity_m_s": us,
         "surface_velocity_observed_m_s": DEFAULT_SAMPLING.depth_average(model, bins, 0.0),
+        "Lambda": lam,
+        "bed_depth_m": geo.bed_depth(x),
     }
-    if not band:
-        out[UNBANDED_COLUMNS[0]] = flow.Lambda_at(x)
-        out[UNBANDED_COLUMNS[1]] = geo.bed_depth(x)
-    return out
 
 
 @eqx.filter_jit
