@@ -29,6 +29,7 @@ from .transfer import SurfaceVelocityLaw
 
 __all__ = [
     "surface_law",
+    "CONFIG_SURFACES",
     "ConfigError",
     "load_config",
     "model_from_config",
@@ -85,19 +86,44 @@ def _lambda_of(fl: dict, where: str):
     raise ConfigError(f"{where}: missing Lambda (or Lambda_knots and Lambda_values)")
 
 
-def _surface_of(cfg: dict, geometry, omega, where: str, source: str):
-    """u_s(x) of a [flow] section (None for the low-speed profile): the paper's shape, the
-    u_m law, the layer rheology or a spline."""
-    mat, fl = cfg["material"], cfg["flow"]
-    if fl["profile"] != "surface_velocity":
-        return None
-    if fl["surface_velocity"] == "paper":
-        if fl["u_m_m_s"] is None:
+class ConfigSurface:
+    """A [flow] surface_velocity choice: the u_s(x) it builds from the config, with the
+    keys it needs checked here, where the choice is."""
+
+    name: str
+
+    def build(self, cfg: dict, geometry, omega, where: str, source: str):
+        raise NotImplementedError
+
+
+class _PaperShape(ConfigSurface):
+    """u_m_m_s times the paper's Fig. 9 shape."""
+
+    name = "paper"
+
+    def build(self, cfg, geometry, omega, where, source):
+        u_m = cfg["flow"]["u_m_m_s"]
+        if u_m is None:
             raise ConfigError(f"{where}: profile = 'surface_velocity' needs u_m_m_s")
-        return PaperSurfaceVelocity(fl["u_m_m_s"])
-    if fl["surface_velocity"] == "law":
+        return PaperSurfaceVelocity(u_m)
+
+
+class _LawShape(ConfigSurface):
+    """u_m from the u_law_* keys at this drum's speed, radius and fill, times that shape."""
+
+    name = "law"
+
+    def build(self, cfg, geometry, omega, where, source):
         return surface_law(cfg, source).surface_velocity(geometry, omega)
-    if fl["surface_velocity"] == "rheology":
+
+
+class _LayerRheology(ConfigSurface):
+    """u_s(x) from the layer's shear-rate law and Eq. 5 at this drum, ξ and bead size."""
+
+    name = "rheology"
+
+    def build(self, cfg, geometry, omega, where, source):
+        mat, fl = cfg["material"], cfg["flow"]
         if fl["layer_shear_coefficient"] is None:
             raise ConfigError(
                 f"{where}: surface_velocity = 'rheology' needs layer_shear_coefficient"
@@ -108,7 +134,27 @@ def _surface_of(cfg: dict, geometry, omega, where: str, source: str):
             mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"]),
             math.radians(repose_angle_deg(cfg, source)),
         )
-    return _knot_profile(where, fl, "us_knots", "us_values_m_s", low=None)
+
+
+class _KnotCurve(ConfigSurface):
+    """A spline through us_values_m_s on us_knots."""
+
+    name = "knots"
+
+    def build(self, cfg, geometry, omega, where, source):
+        return _knot_profile(where, cfg["flow"], "us_knots", "us_values_m_s", low=None)
+
+
+#: The [flow] surface_velocity choices, by name.
+CONFIG_SURFACES = {c.name: c() for c in (_PaperShape, _LawShape, _LayerRheology, _KnotCurve)}
+
+
+def _surface_of(cfg: dict, geometry, omega, where: str, source: str):
+    """u_s(x) of a [flow] section, or None for the low-speed profile."""
+    fl = cfg["flow"]
+    if fl["profile"] != "surface_velocity":
+        return None
+    return CONFIG_SURFACES[fl["surface_velocity"]].build(cfg, geometry, omega, where, source)
 
 
 def _creep_of(fl: dict, mat: dict, where: str):

@@ -163,7 +163,7 @@ CONFIG_SCHEMA: dict[str, dict[str, Key]] = {
         "surface_velocity": Key(
             "string",
             default="paper",
-            choices=("paper", "law", "rheology", "knots"),
+            choices=Choices("drumjax.config", "CONFIG_SURFACES"),
             doc="u_s(x): u_m_m_s × the Fig. 9 shape; law: u_m from the u_law_* keys at this "
             "drum's speed, radius and fill, times that shape; rheology: from the layer's "
             "shear-rate law (layer_shear_* keys) and Eq. 5 at this drum, ξ and bead size; or a "

@@ -765,7 +765,7 @@ def test_per_condition_creep_names_apply_and_round_trip():
     # A params.json written before the choice has a creep over a fraction of the depth.
     old = par.to_dict()
     del old["creep_decay"]
-    assert Parametrisation.from_dict(old).creep_decay == "passive_depth"
+    assert Parametrisation.from_dict(old).creep_decay.name == "passive_depth"
     frac = build_parametrisation(
         [("a", base)], free=("Lambda", "u_s", "creep"), creep_decay="passive_depth"
     )

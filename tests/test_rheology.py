@@ -85,7 +85,7 @@ def test_a_shear_exponent_at_or_below_minus_one_is_refused_and_out_of_the_fits_r
         [("a", model_of(rheology_flow()))], surface="rheology", lambda_knots=(0.1, 0.5, 0.9)
     )
     beta = problem_par.params[problem_par.index("layer_shear_exponent")]
-    assert (beta.transform, beta.low) == ("shifted_log", -1.0)
+    assert (beta.transform.name, beta.low) == ("shifted_log", -1.0)
     for t in (-20.0, -3.0, 0.0, 2.0):
         v = float(beta.from_theta(t))
         assert v > -1.0

@@ -65,7 +65,7 @@ def test_a_law_parametrisation_carries_u_m_to_any_condition():
     # With no condition (a new drum condition), the law applies at that model's ω and fill.
     new = eqx.tree_at(lambda m: m.flow, model, make_flow(DrumGeometry(0.05, 0.2), 3.0, 0.8, 0.1))
     m, applied = par.apply(vals, new, None)
-    law = par.law(vals)
+    law = par.surface.law(vals)
     assert "u_law_exponent" in applied
     assert float(m.flow.surface_velocity_at(m.geometry.half_chord)) == pytest.approx(
         float(law.u_m(m.geometry, 3.0)), rel=1e-12

@@ -30,6 +30,7 @@ from .observations import (
 )
 from .parameters import build_parametrisation, split_name
 from .settings import FitSettings
+from .surfaces import make_surface
 
 __all__ = [
     "FIT_SCHEMA",
@@ -199,7 +200,7 @@ def _groups(f) -> dict:
     concentration solve."""
     free, fixed = f["free"], f["fixed"]
     if free is None:
-        free = ["Lambda"] + (["u_s"] if f["surface_velocity"] != "none" else [])
+        free = ["Lambda"] + (["u_s"] if make_surface(f["surface_velocity"]).fitted else [])
         if any(KINDS[u].needs_solve for u in f["use"] if u in KINDS):
             free += ["diffusion_prefactor", "percolation_prefactor"]
     return {"free": list(free), "fixed": [] if fixed is None else list(fixed)}
@@ -238,15 +239,9 @@ def _fit_flow(flow: dict, f: dict) -> dict:
     """The [flow] the conditions' start models are built from, as a new table: the velocity
     model the fit's surface_velocity implies, and start values of Λ and u_m where ``flow``
     gives none. It is recorded as the config the models were built from, in params.json."""
-    out = dict(flow)
+    out = make_surface(f["surface_velocity"]).start_flow(flow)
     if out["Lambda"] is None and out["Lambda_knots"] is None:
         out["Lambda"] = 0.8  # only the start of Λ; the fit replaces it
-    if f["surface_velocity"] != "none":
-        out["profile"] = "surface_velocity"
-        if out["u_m_m_s"] is None and out["surface_velocity"] == "paper":
-            out["u_m_m_s"] = 0.1
-    else:
-        out["profile"] = "low_speed"
     return out
 
 

@@ -37,7 +37,7 @@ def identified_combinations(problem: Problem, result: FitResult, threshold=0.95)
     names = result.names
     corr = np.asarray(result.correlation)
     out = []
-    logs = [i for i, n in enumerate(names) if par.params[par.index(n)].transform == "log"]
+    logs = [i for i, n in enumerate(names) if par.params[par.index(n)].transform.positive]
     for ii, i in enumerate(logs):
         for j in logs[ii + 1 :]:
             if abs(corr[i, j]) <= threshold:

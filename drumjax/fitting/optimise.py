@@ -388,13 +388,7 @@ def profile_likelihood(
         raise InputError(f"profile parameter {name!r} is not a free parameter: {result.names}")
     p = par.params[par.index(name)]
     v0, se = result.values[name], result.stderr[name]
-    grid = v0 + se * np.linspace(-span, span, n)
-    if p.transform == "log":
-        grid = v0 * np.exp((se / v0) * np.linspace(-span, span, n))
-    if p.transform == "shifted_log":
-        grid = p.low + (v0 - p.low) * np.exp((se / (v0 - p.low)) * np.linspace(-span, span, n))
-    if p.transform == "logit":
-        grid = np.clip(grid, p.low + 1e-6 * (p.high - p.low), p.high - 1e-6 * (p.high - p.low))
+    grid = p.transform.profile_grid(v0, se, np.linspace(-span, span, n), p.low, p.high)
     # The discrepancy stays at its fitted value along the profile.
     kw = {**kw, "error_model": "chi2", "tau": [result.tau.get(k, 0.0) for k in KINDS]}
     sub = Problem(par.with_values(result.values).with_fixed(name, v0), problem.conditions)

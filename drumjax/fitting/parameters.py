@@ -18,21 +18,32 @@ in their names when there is more than one condition.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
+from typing import ClassVar
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
 from ..flow import PassiveCreep, make_flow
-from ..geometry import G_DEFAULT, DrumGeometry
+from ..geometry import DrumGeometry
 from ..model import DrumModel
-from ..profiles import LogSpline, PaperSurfaceVelocity, Spline
-from ..rheology import I_ZERO, FrictionLaw, LayerRheology, mixture_diameter
+from ..profiles import Spline
+from ..rheology import LayerRheology
 from ..schema import GROUPS
-from ..transfer import Q_REF_M2_S, SurfaceVelocityLaw, froude_factor
+from ..transfer import froude_factor
+from .param import Param, parameter_name, split_name
+from .surfaces import (
+    FRICTION_NAMES,
+    LAW_NAMES,
+    LAW_SURFACES,
+    RHEOLOGY_NAMES,
+    SURFACES,
+    FitSurface,
+    make_surface,
+    mean_diameter,
+)
 
 __all__ = [
     "Param",
@@ -57,201 +68,10 @@ SLIP_MAX = 0.95
 #: The parameters of a creeping passive region: slip ε (-) and decay depth fraction λ (-)
 #: (``creep_decay = "passive_depth"``) or decay length ℓ/d in bead diameters ("diameters").
 CREEP_NAMES = ("creep_slip", "creep_depth_fraction", "creep_decay_diameters")
-#: The surface-velocity parametrisations of a fit.
-SURFACES = ("paper", "law", "rheology", "mu_i", "knots", "none")
-#: The surfaces whose u_s needs no condition-level parameter: they carry to a new condition.
-LAW_SURFACES = ("law", "rheology", "mu_i")
-#: The shared parameters of ``surface = "law"``: u_ref (m/s), the flux and the fill exponents.
-LAW_NAMES = ("u_law_ref_m_s", "u_law_exponent", "u_law_fill_exponent")
 #: The shared exponents a_D, a_p of k = k_ref (Fr/Fr_ref)^a for k_D and k_p (group
 #: "prefactor_froude"); present only where ``free`` names them, and then k_D, k_p are the
 #: values at Fr_ref.
 FROUDE_NAMES = ("diffusion_froude_exponent", "percolation_froude_exponent")
-#: The shared dimensionless constants of ``surface = "rheology"``: c and β of the layer's
-#: shear-rate law (:class:`~drumjax.rheology.LayerRheology`).
-RHEOLOGY_NAMES = ("layer_shear_coefficient", "layer_shear_exponent")
-#: The lower bound of β: at β <= -1 a thinner layer would move faster, and Eq. 5 with the law
-#: gains a root δ -> 0 with u_s -> ∞ at the chord ends.
-EXPONENT_MIN = -1.0
-#: The shared constants of ``surface = "mu_i"``: μ_s and μ_2 of the μ(I) law that sets c = I(ξ)
-#: from each drum's repose angle, and β.
-FRICTION_NAMES = ("friction_static", "friction_dynamic", "layer_shear_exponent")
-
-
-def parameter_name(base: str, condition: str | None) -> str:
-    """The name a parameter is reported by: ``base``, or ``base@condition`` for one of a
-    condition's own (the inverse of :func:`split_name`)."""
-    return base if condition is None else f"{base}@{condition}"
-
-
-def split_name(name: str) -> tuple[str, str | None]:
-    """(base name, condition or None) of a reported parameter name."""
-    base, _, cond = name.partition("@")
-    return base, (cond or None)
-
-
-@dataclass(frozen=True)
-class Param:
-    """One parameter: its physical start value, transform, bounds, group, condition (None for
-    shared), whether it is free, and an optional Gaussian prior (mean, sd) in physical units.
-
-    The value and the prior are data, not structure: they are left out of equality and hashing,
-    so two fits that differ only in them share one compiled objective (both reach it traced)."""
-
-    name: str
-    value: float = field(compare=False)
-    transform: str  # "logit", "log", "shifted_log" (low + e^θ) or "identity"
-    group: str
-    condition: str | None = None
-    low: float = -np.inf
-    high: float = np.inf
-    free: bool = True
-    prior: tuple | None = field(default=None, compare=False)
-    # A pinned parameter is fixed as structure: the compiled objective holds its value as a
-    # constant, so its value is compared (a fixed, unpinned one is traced data).
-    pinned: bool = False
-    has_prior: bool = field(init=False, default=False)
-    pinned_value: float | None = field(init=False, default=None)
-
-    def __post_init__(self):
-        object.__setattr__(self, "has_prior", self.prior is not None)
-        if self.pinned and self.free:
-            raise ValueError(f"parameter {self.name}: a pinned parameter cannot be free")
-        object.__setattr__(self, "pinned_value", float(self.value) if self.pinned else None)
-
-    def to_dict(self):
-        return {
-            "name": self.name,
-            "value": float(self.value),
-            "transform": self.transform,
-            "group": self.group,
-            "condition": self.condition,
-            "low": _finite_or_none(self.low),
-            "high": _finite_or_none(self.high),
-            "free": self.free,
-            "prior": None if self.prior is None else list(self.prior),
-            "pinned": self.pinned,
-        }
-
-    @classmethod
-    def from_dict(cls, d):
-        return cls(
-            d["name"],
-            float(d["value"]),
-            d["transform"],
-            d["group"],
-            d["condition"],
-            -np.inf if d["low"] is None else float(d["low"]),
-            np.inf if d["high"] is None else float(d["high"]),
-            bool(d["free"]),
-            None if d["prior"] is None else tuple(map(float, d["prior"])),
-            # Files from before the pin: a fixed repose offset was always the constant 0.
-            bool(d.get("pinned", d["group"] == "repose_offset" and not d["free"])),
-        )
-
-    def to_theta(self, v):
-        v = np.asarray(v, float)
-        if self.transform == "log":
-            return np.log(v)
-        if self.transform == "shifted_log":
-            return np.log(v - self.low)
-        if self.transform == "logit":
-            z = (v - self.low) / (self.high - self.low)
-            return np.log(z / (1.0 - z))
-        return v
-
-    def from_theta(self, t):
-        if self.transform == "log":
-            return jnp.exp(t)
-        if self.transform == "shifted_log":
-            return self.low + jnp.exp(t)
-        if self.transform == "logit":
-            return self.low + (self.high - self.low) * jax.nn.sigmoid(t)
-        return t
-
-    def check_value(self, v):
-        """Error text if ``v`` is outside the parameter's open range, else None."""
-        if not np.isfinite(v):
-            return f"{self.name} = {v}: not finite"
-        if self.transform == "log" and not v > 0:
-            return f"{self.name} = {v}: must be positive"
-        if self.transform == "shifted_log" and not v > self.low:
-            return f"{self.name} = {v}: must exceed {self.low:g}"
-        if self.transform == "logit" and not self.low < v < self.high:
-            return f"{self.name} = {v}: must lie in ({self.low:g}, {self.high:g})"
-        return None
-
-
-def _law_params(conditions, exponent=0.75):
-    """Shared parameters of the u_m law, started where it passes through the base models'
-    mid-chord u_s (their geometric mean) with a flux exponent of 0.75."""
-    refs = []
-    for _, base in conditions:
-        flow = base.flow
-        um = float(flow.surface_velocity_at(flow.geometry.half_chord))
-        q = float(SurfaceVelocityLaw.flux(flow.geometry, flow.omega))
-        refs.append(np.log(max(um, 1e-4)) - exponent * np.log(q / Q_REF_M2_S))
-    u_ref, b, c = LAW_NAMES
-    return (
-        Param(u_ref, float(np.exp(np.mean(refs))), "log", "u_s", None, 0.0),
-        Param(b, exponent, "identity", "u_s", None),
-        Param(c, 0.0, "identity", "u_law_fill", None),
-    )
-
-
-def _mean_diameter(material):
-    """The mixture's volume-weighted mean diameter d (m) of a :class:`~drumjax.closures.
-    Material`: the d of the layer's shear-rate law and of a creep in bead diameters."""
-    return mixture_diameter(material.d_small, material.d_large, material.fines_fraction)
-
-
-def rheology_of(vals, base: DrumModel, friction: bool = False):
-    """The layer rheology of ``surface = "rheology"`` (or, with ``friction``, of "mu_i") at the
-    values ``vals`` for the drum and mixture of ``base``: its repose angle and the mixture's
-    volume-weighted mean diameter."""
-    mat = base.material
-    d = _mean_diameter(mat)
-    if friction:
-        law = FrictionLaw(vals[FRICTION_NAMES[0]], vals[FRICTION_NAMES[1]])
-        return LayerRheology.with_friction(law, vals[FRICTION_NAMES[2]], d, base.repose_angle)
-    return LayerRheology(vals[RHEOLOGY_NAMES[0]], vals[RHEOLOGY_NAMES[1]], d, base.repose_angle)
-
-
-def _friction_params(conditions, exponent=0.5):
-    """μ_s and μ_2 of the μ(I) law, bounded by the conditions' tan ξ (every drum must flow:
-    μ_s < tan ξ < μ_2), started from the rheology's start c at mid-range; and β."""
-    c, beta = _rheology_params(conditions, exponent)
-    t = np.tan([float(b.repose_angle) for _, b in conditions])
-    lo, hi = float(t.min()), float(t.max())
-    # With μ_s a quarter of the way below the lowest tan ξ, I(ξ_mean) = c fixes μ_2.
-    mu_s = lo - 0.25 * max(hi - lo, 0.02)
-    tm = float(np.mean(t))
-    mu_2 = tm + I_ZERO * (tm - mu_s) / c.value
-    return (
-        Param(FRICTION_NAMES[0], mu_s, "logit", "u_s", None, 0.0, lo),
-        Param(FRICTION_NAMES[1], min(mu_2, 1.9), "logit", "u_s", None, hi, 2.0),
-        beta,
-    )
-
-
-def _rheology_params(conditions, exponent=0.5):
-    """Shared constants of the layer rheology, c started where the law passes through the base
-    models' mid-chord u_s and δ (their geometric mean) with β = 1/2, the μ(I) scaling; β is
-    kept above -1, where u_s + W ∝ δ^{1+β} no longer vanishes with the layer."""
-    cs = []
-    for _, base in conditions:
-        flow, mat = base.flow, base.material
-        L = flow.geometry.half_chord
-        d = float(_mean_diameter(mat))
-        delta = float(flow.delta(L))
-        rate = (float(flow.surface_velocity_at(L)) + float(flow.interface_speed(L, delta))) / delta
-        g = G_DEFAULT * float(jnp.cos(base.repose_angle))
-        cs.append(np.log(max(rate * np.sqrt(d / g), 1e-6)) - exponent * np.log(delta / d))
-    c, beta = RHEOLOGY_NAMES
-    return (
-        Param(c, float(np.exp(np.mean(cs))), "log", "u_s", None, 0.0),
-        Param(beta, exponent, "shifted_log", "u_s", None, EXPONENT_MIN),
-    )
 
 
 def _mid_passive_depth(base):
@@ -261,11 +81,29 @@ def _mid_passive_depth(base):
     return float(flow.geometry.bed_depth(L) - flow.delta(L))
 
 
-class DepthFractionDecay:
+@dataclass(frozen=True)
+class CreepDecay:
+    """How a fitted creep's decay length is parametrised. ``name`` is its [fit] creep_decay
+    and params.json key, ``parameter`` the name of its fitted length."""
+
+    name: ClassVar[str]
+    parameter: ClassVar[str]
+
+    def creep(self, slip, value, material) -> PassiveCreep:
+        """The creep of slip ε = ``slip`` and decay length parameter ``value``."""
+        raise NotImplementedError
+
+    def start(self, base) -> float:
+        """The decay length parameter of the base model's creep (or a default)."""
+        raise NotImplementedError
+
+
+class DepthFractionDecay(CreepDecay):
     """The creep decays over a fraction λ of each column's passive depth H_w - δ: λ carries
     to another drum only as a shape, the decay length growing with the bed."""
 
-    name = CREEP_NAMES[1]
+    name = "passive_depth"
+    parameter = CREEP_NAMES[1]
 
     def creep(self, slip, value, material):
         return PassiveCreep(slip, depth_fraction=value)
@@ -280,20 +118,21 @@ class DepthFractionDecay:
         return float(creep.decay_length) / _mid_passive_depth(base)
 
 
-class DiameterDecay:
+class DiameterDecay(CreepDecay):
     """The creep decays over ℓ = n d, n bead diameters of the mixture's mean diameter d
     (:func:`~drumjax.rheology.mixture_diameter`): a granular length, the same in any drum."""
 
-    name = CREEP_NAMES[2]
+    name = "diameters"
+    parameter = CREEP_NAMES[2]
 
     def creep(self, slip, value, material):
-        d = _mean_diameter(material)
+        d = mean_diameter(material)
         return PassiveCreep(slip, decay_length=value * d)
 
     def start(self, base):
         """n (-) of the base model's creep, or that of λ = 0.2 at mid-chord."""
         mat = base.material
-        d = float(_mean_diameter(mat))
+        d = float(mean_diameter(mat))
         creep = base.flow.creep
         if creep is not None and not creep.fixed_fraction:
             return float(creep.decay_length) / d
@@ -302,7 +141,18 @@ class DiameterDecay:
 
 
 #: How a fitted creep's decay length is parametrised ([fit] creep_decay).
-CREEP_DECAYS = {"diameters": DiameterDecay, "passive_depth": DepthFractionDecay}
+CREEP_DECAYS = {c.name: c() for c in (DiameterDecay, DepthFractionDecay)}
+
+
+def _make_creep_decay(spec) -> CreepDecay:
+    if isinstance(spec, CreepDecay):
+        return spec
+    try:
+        return CREEP_DECAYS[spec]
+    except KeyError:
+        raise InputError(
+            f"creep_decay must be one of {', '.join(CREEP_DECAYS)}; got {spec!r}"
+        ) from None
 
 
 def _creep_params(names, base, cond, decay):
@@ -317,15 +167,12 @@ def _creep_params(names, base, cond, decay):
     )
 
 
-def _finite_or_none(v):
-    return float(v) if np.isfinite(v) else None
-
-
 @dataclass(frozen=True)
 class Parametrisation:
     """All parameters of a fit and how they map onto the models of the conditions.
 
-    ``surface`` is "paper" (u_m per condition times the Fig. 9 shape), "law" (u_m from one
+    ``surface`` (a :class:`~drumjax.fitting.surfaces.FitSurface`, or its name, converted on
+    construction) is "paper" (u_m per condition times the Fig. 9 shape), "law" (u_m from one
     :class:`~drumjax.transfer.SurfaceVelocityLaw` shared by all conditions, so it carries to
     new ones), "rheology" (u_s(x) from the layer's shear-rate law with two shared
     dimensionless constants, :class:`~drumjax.rheology.LayerRheology`: it carries to other
@@ -340,13 +187,17 @@ class Parametrisation:
     conditions: tuple
     lambda_knots: tuple
     lambda_min: float
-    surface: str
+    surface: FitSurface
     us_knots: tuple
     share_lambda: bool
     surface_floor: bool = True
     share_creep: bool = True
     share_prefactors: bool = True
-    creep_decay: str = "passive_depth"
+    creep_decay: CreepDecay = "passive_depth"
+
+    def __post_init__(self):
+        object.__setattr__(self, "surface", make_surface(self.surface))
+        object.__setattr__(self, "creep_decay", _make_creep_decay(self.creep_decay))
 
     @property
     def free(self):
@@ -416,8 +267,8 @@ class Parametrisation:
 
     def creep_names(self, cond):
         """Names of (ε, the decay length's parameter) for condition ``cond``."""
-        decay = CREEP_DECAYS[self.creep_decay]
-        return [self._key(n, cond, self.share_creep) for n in (CREEP_NAMES[0], decay.name)]
+        names = (CREEP_NAMES[0], self.creep_decay.parameter)
+        return [self._key(n, cond, self.share_creep) for n in names]
 
     def prefactor_names(self, cond):
         """Names of (k_D, k_p) for condition ``cond``."""
@@ -427,26 +278,11 @@ class Parametrisation:
         ]
 
     def us_names(self, cond):
-        if self.surface == "paper":
-            return [self._key("u_m_m_s", cond, False)]
-        if self.surface == "knots":
-            return [self._key(f"u_s_m_s[{k:g}]", cond, False) for k in self.us_knots]
-        return []
-
-    def law(self, vals):
-        """The shared u_m law of ``surface = "law"`` at the values ``vals``."""
-        return SurfaceVelocityLaw(*(vals[n] for n in LAW_NAMES))
+        """Names of condition ``cond``'s own u_s parameters (none for a carried surface)."""
+        return self.surface.condition_names(self, cond)
 
     def lambda_profile(self, vals, cond):
         return Spline(self.lambda_knots, jnp.stack([vals[n] for n in self.lambda_names(cond)]))
-
-    def us_profile(self, vals, cond):
-        names = self.us_names(cond)
-        if self.surface == "paper":
-            return PaperSurfaceVelocity(vals[names[0]])
-        if self.surface == "knots":
-            return LogSpline(self.us_knots, jnp.stack([vals[n] for n in names]))
-        return None
 
     def with_inputs(self, vals: dict, base: DrumModel, cond: str | None, d):
         """(``vals``, ``base``) with the drum inputs of the condition moved by
@@ -502,22 +338,13 @@ class Parametrisation:
         if self.share_creep or cond is not None:
             names = self.creep_names(cond or self.conditions[0])
             if names[0] in vals:
-                decay = CREEP_DECAYS[self.creep_decay]()
-                creep = decay.creep(vals[names[0]], vals[names[1]], base.material)
+                creep = self.creep_decay.creep(vals[names[0]], vals[names[1]], base.material)
                 applied += names
         us, floor = flow.surface_velocity, flow.surface_floor
-        if self.surface == "law":
-            # The law needs no condition: this is what carries a fit to a new drum condition.
-            us, floor = self.law(vals).surface_velocity(geo, omega), self.surface_floor
-            applied += list(LAW_NAMES)
-        elif self.surface in ("rheology", "mu_i"):
-            # Dimensionless constants, the drum's ξ and the beads' d: it carries to any drum.
-            friction = self.surface == "mu_i"
-            us, floor = rheology_of(vals, base, friction), self.surface_floor
-            applied += list(FRICTION_NAMES if friction else RHEOLOGY_NAMES)
-        elif cond is not None and self.surface != "none":
-            us, floor = self.us_profile(vals, cond), self.surface_floor
-            applied += self.us_names(cond)
+        made = self.surface.surface_velocity(self, vals, base, geo, omega, cond)
+        if made is not None:
+            us, floor = made[0], self.surface_floor
+            applied += made[1]
         flow = make_flow(geo, omega, lam, us, floor, creep)
         if isinstance(us, LayerRheology) and us.anchored:
             # Anchored once per model: each layer evaluation would repeat the mid-chord root.
@@ -543,13 +370,13 @@ class Parametrisation:
             "conditions": list(self.conditions),
             "lambda_knots": list(self.lambda_knots),
             "lambda_min": self.lambda_min,
-            "surface_velocity": self.surface,
+            "surface_velocity": self.surface.name,
             "us_knots": list(self.us_knots),
             "share_lambda": self.share_lambda,
             "surface_floor": self.surface_floor,
             "share_creep": self.share_creep,
             "share_prefactors": self.share_prefactors,
-            "creep_decay": self.creep_decay,
+            "creep_decay": self.creep_decay.name,
             "groups": {p.name: p.group for p in self.params},
             "condition_of": {p.name: p.condition for p in self.params},
             "params": [p.to_dict() for p in self.params],
@@ -599,27 +426,15 @@ def _condition_params(probe: Parametrisation, cname, base: DrumModel, with_creep
     )
     for n, v in zip(probe.lambda_names(cname), lam0, strict=True):
         yield Param(n, float(v), "logit", "Lambda", lam_cond, probe.lambda_min, 1.0)
-    if probe.surface in ("paper", "knots"):
-        s = jnp.asarray([0.5] if probe.surface == "paper" else probe.us_knots)
-        if flow.surface_velocity is not None:
-            us0 = np.asarray(flow.surface_velocity(s))
-        else:
-            us0 = np.asarray(flow.surface_velocity_at(s * 2.0 * float(base.geometry.half_chord)))
-        for n, v in zip(probe.us_names(cname), np.maximum(us0, 1e-4), strict=True):
-            yield Param(n, float(v), "log", "u_s", cname, 0.0)
+    yield from probe.surface.condition_params(probe, cname, base)
     yield Param(
         probe._key("repose_offset_deg", cname, False), 0.0, "identity", "repose_offset", cname
     )
     fill = float(base.geometry.fill)
     yield Param(probe._key("fill", cname, False), fill, "logit", "fill", cname, *FILL_BOUNDS)
     if with_creep:
-        decay = CREEP_DECAYS[probe.creep_decay]()
         cond = None if probe.share_creep else cname
-        yield from _creep_params(probe.creep_names(cname), base, cond, decay)
-
-
-#: The shared parameters of the surfaces that carry to a new condition.
-_SURFACE_PARAMS = {"law": _law_params, "rheology": _rheology_params, "mu_i": _friction_params}
+        yield from _creep_params(probe.creep_names(cname), base, cond, probe.creep_decay)
 
 
 def _prefactor_params(probe: Parametrisation, conditions, free):
@@ -700,12 +515,11 @@ def build_parametrisation(
     (see ``GROUPS``) or parameter names; ``priors`` maps names to (mean, sd).
     ``creep_decay`` (a key of :data:`CREEP_DECAYS`) says how the creep's decay length is
     fitted. Raises ValueError for unknown names."""
-    if surface not in SURFACES:
-        raise InputError(f"surface must be one of {', '.join(SURFACES)}; got {surface!r}")
-    if creep_decay not in CREEP_DECAYS:
-        raise InputError(
-            f"creep_decay must be one of {', '.join(CREEP_DECAYS)}; got {creep_decay!r}"
-        )
+    try:
+        surface = make_surface(surface)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    creep_decay = _make_creep_decay(creep_decay)
     names = tuple(c for c, _ in conditions)
     if len(set(names)) != len(names):
         raise InputError(f"condition names must be distinct: {list(names)}")
@@ -725,7 +539,7 @@ def build_parametrisation(
         floor,
         bool(share_creep),
         bool(share_prefactors),
-        str(creep_decay),
+        creep_decay,
     )
     with_creep = (
         "creep" in free
@@ -736,7 +550,7 @@ def build_parametrisation(
     for cname, base in conditions:
         for p in _condition_params(probe, cname, base, with_creep):
             found.setdefault(p.name, p)
-    for p in _SURFACE_PARAMS.get(surface, lambda _: ())(conditions):
+    for p in surface.shared_params(conditions):
         found.setdefault(p.name, p)
     for p in _prefactor_params(probe, conditions, free):
         found.setdefault(p.name, p)

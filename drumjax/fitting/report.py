@@ -149,7 +149,7 @@ def _figures(tmp, problem, result, table, profile, options=None):
                 written += save_figure(fig, tmp, f"{stem}_{c.name}" if multi else stem, options)
     s = np.linspace(0.0, 1.0, 101)
     par = problem.par
-    with_us = par.surface != "none"
+    with_us = par.surface.fitted
 
     def every_curve(v):
         # Every condition's curves from one function: one compiled band, not one per curve.

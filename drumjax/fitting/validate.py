@@ -57,9 +57,9 @@ def _check_transferable(problem: Problem, path):
     par = problem.par
     if len(problem.conditions) < 2:
         raise InputError(f"{path}: validate needs two or more [[fit.condition]] tables")
-    if par.surface in ("paper", "knots"):
+    if par.surface.fitted and not par.surface.carries:
         raise InputError(
-            f"{path}: [fit] surface_velocity = {par.surface!r} fits u_s per condition, which "
+            f"{path}: [fit] surface_velocity = {par.surface.name!r} fits u_s per condition, which "
             "cannot be carried to a left-out one; use 'rheology' or 'law' (or 'none')"
         )
     if not par.share_lambda:
@@ -324,7 +324,7 @@ def _precompile_predictions(problem: Problem):
 def _repose_fold(record: dict, left: str, base) -> dict:
     """The left-out condition's ξ as the fold's μ(I) law predicts it (degrees, ±1σ), against
     its measured ξ; or why the fold cannot predict it."""
-    from .parameters import _mean_diameter
+    from .surfaces import mean_diameter
     from .repose import predict_repose_angle
 
     measured = float(np.degrees(base.repose_angle))
@@ -332,7 +332,7 @@ def _repose_fold(record: dict, left: str, base) -> dict:
         pred = predict_repose_angle(
             {**record, "_path": f"the fold without {left}"},
             float(base.flow.omega),
-            float(_mean_diameter(base.material)),
+            float(mean_diameter(base.material)),
         )
     except InputError as exc:
         return {"measured_deg": measured, "not_predicted": str(exc)}
