@@ -165,8 +165,8 @@ def _repose_angle(cfg: dict, config, params, rec, notes):
     return out, rec
 
 
-def _with_params(model, params, rec, condition, options, options_from, notes):
-    """The model with a fit's ``params`` (its record ``rec`` as read) applied at ``condition``,
+def _with_params(model, rec, condition, options, options_from, notes):
+    """The model with a fit's params.json (its record ``rec`` as read) applied at ``condition``,
     and whose segregation options solve it: (model, the config's model, names applied,
     options)."""
     from .fitting import apply_params
@@ -185,7 +185,7 @@ def _with_params(model, params, rec, condition, options, options_from, notes):
         try:
             fitted = SegregationOptions.from_dict(d)
         except (ValueError, TypeError) as exc:
-            raise InputError(f"{params}: segregation_options = {d!r}: {exc}") from None
+            raise InputError(f"{rec['_path']}: segregation_options = {d!r}: {exc}") from None
         if fitted != options:
             used = fitted if options_from == "fit" else options
             notes.append(
@@ -421,7 +421,7 @@ def run_predict(
     options = segregation_options(cfg, str(config)) if cfg["segregation"]["solve"] else None
     if params:
         model, base, applied, options = _with_params(
-            model, params, rec, condition, options, options_from, notes
+            model, rec, condition, options, options_from, notes
         )
     geo = model.geometry
     inputs = input_errors(cfg, str(config))

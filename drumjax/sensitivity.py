@@ -258,6 +258,49 @@ def fit_influence(problem, result):
     }
 
 
+def _sweep_cases(x: dict, conditions: dict):
+    """(the swept columns, the (n, n_in) input matrix) of a sweep from the inputs ``x``."""
+    names = tuple(x)
+    cols = {k: np.asarray(v, float).ravel() for k, v in conditions.items()}
+    bad = [k for k in cols if k not in x]
+    if bad:
+        raise InputError(f"unknown sweep inputs {bad}; known: {', '.join(names)}")
+    sizes = {v.size for v in cols.values()}
+    if len(sizes) != 1:
+        raise InputError(f"sweep arrays must have equal lengths, got {sorted(sizes)}")
+    V = np.tile(np.asarray([x[k] for k in names], float), (sizes.pop(), 1))
+    for k, v in cols.items():
+        V[:, names.index(k)] = v
+    return cols, V
+
+
+def _place_batch(V, base: DrumModel, devices: list):
+    """(the input matrix padded to a multiple of the device count and sharded along its
+    batch axis, the model replicated) over ``devices``."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    nd = len(devices)
+    if nd == 0:
+        raise InputError("sweep needs at least one device; got devices=[]")
+    pad = (-V.shape[0]) % nd
+    host = np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V
+    if nd == 1:
+        return jax.device_put(host, devices[0]), base
+    # Computation follows data: the batch axis of the inputs is sharded across the mesh and
+    # the model replicated, so XLA's SPMD partitioner splits the vmapped solve along the
+    # batch and each device computes its own cases (shard_map is not used: optimistix's
+    # closure conversion does not accept its varying-axis types).
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    # Built from a callback, so that under jax.distributed each process places only the
+    # rows of its own devices (every process holds the same full input).
+    Vp = jax.make_array_from_callback(
+        host.shape, NamedSharding(mesh, PartitionSpec("batch")), lambda idx: host[idx]
+    )
+    arrays, static = eqx.partition(base, eqx.is_array)
+    arrays = jax.device_put(arrays, NamedSharding(mesh, PartitionSpec()))
+    return Vp, eqx.combine(arrays, static)
+
+
 def sweep(
     base: DrumModel,
     conditions: dict,
@@ -274,43 +317,11 @@ def sweep(
     ``devices`` (default: all; with ``jax.distributed`` that spans hosts) and padded to a
     multiple of the device count. Returns {"y": (n, n_out), "jacobian":
     (n, n_out, n_in), "inputs", "outputs", "conditions"}; raises if any solve failed."""
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
     x = base_inputs(base, lambda_knots) if inputs is None else dict(inputs)
     names = tuple(x)
-    cols = {k: np.asarray(v, float).ravel() for k, v in conditions.items()}
-    bad = [k for k in cols if k not in x]
-    if bad:
-        raise InputError(f"unknown sweep inputs {bad}; known: {', '.join(names)}")
-    sizes = {v.size for v in cols.values()}
-    if len(sizes) != 1:
-        raise InputError(f"sweep arrays must have equal lengths, got {sorted(sizes)}")
-    n = sizes.pop()
-    V = np.tile(np.asarray([x[k] for k in names], float), (n, 1))
-    for k, v in cols.items():
-        V[:, names.index(k)] = v
-    devices = jax.devices() if devices is None else list(devices)
-    nd = len(devices)
-    if nd == 0:
-        raise InputError("sweep needs at least one device; got devices=[]")
-    pad = (-n) % nd
-    host = np.concatenate([V, np.repeat(V[-1:], pad, axis=0)]) if pad else V
-    if nd == 1:
-        Vp = jax.device_put(host, devices[0])
-    else:
-        # Computation follows data: the batch axis of the inputs is sharded across the mesh and
-        # the model replicated, so XLA's SPMD partitioner splits the vmapped solve along the
-        # batch and each device computes its own cases (shard_map is not used: optimistix's
-        # closure conversion does not accept its varying-axis types).
-        mesh = Mesh(np.asarray(devices), ("batch",))
-        # Built from a callback, so that under jax.distributed each process places only the
-        # rows of its own devices (every process holds the same full input).
-        Vp = jax.make_array_from_callback(
-            host.shape, NamedSharding(mesh, PartitionSpec("batch")), lambda idx: host[idx]
-        )
-        arrays, static = eqx.partition(base, eqx.is_array)
-        arrays = jax.device_put(arrays, NamedSharding(mesh, PartitionSpec()))
-        base = eqx.combine(arrays, static)
+    cols, V = _sweep_cases(x, conditions)
+    n = V.shape[0]
+    Vp, base = _place_batch(V, base, jax.devices() if devices is None else list(devices))
     y, jac = _evaluate_batch(
         base, Vp, names, tuple(lambda_knots), as_options(options), bool(gradients)
     )
@@ -382,6 +393,34 @@ def _sweep_table(R, C, y):
     return table, ratio, r22a
 
 
+def _sensitivity_summary(s: dict, names, ratio, rpms, how) -> dict:
+    """summary.json of ``drumjax sensitivity``: the outputs and inputs at the point, the
+    turnover ratio's spread over C_f0 at each rpm and what u_m does across the sweep (``how``
+    = (config dict, its u_m law or None, config path, segregation options))."""
+    from .provenance import provenance
+
+    cfg, law, config, options = how
+    spread = {
+        f"{v:g}": float((ratio[i].max() - ratio[i].min()) / ratio[i].mean())
+        for i, v in enumerate(rpms)
+    }
+    if law is not None:
+        u_m = "from the [flow] u_m law at each rpm"
+    elif cfg["flow"]["profile"] == "surface_velocity":
+        u_m = "held at the config's value (give [flow] surface_velocity = 'law' to carry it)"
+    else:
+        u_m = "none: the low-speed profile (Eq. 10)"
+    return {
+        "outputs": dict(zip(s["outputs"], s["y"].tolist(), strict=True)),
+        "inputs": dict(zip(names, s["values"].tolist(), strict=True)),
+        "turnover_ratio_relative_spread_over_fines_fraction": spread,
+        "segregation_options": options.to_dict(),
+        "u_m_across_the_sweep": u_m,
+        "config": cfg,
+        "provenance": provenance(config, None, options),
+    }
+
+
 def run_sensitivity(config, progress=print) -> dict:
     """Elasticities at the configured point and the C_f0 × rpm sweep of ``config``: what
     ``drumjax sensitivity`` computes. Returns a dict of tables (DataFrames), arrays for the
@@ -389,7 +428,6 @@ def run_sensitivity(config, progress=print) -> dict:
     import pandas as pd
 
     from .config import load_model, segregation_options, surface_law
-    from .provenance import provenance
 
     model, cfg = load_model(config)
     sc = cfg["sensitivity"]
@@ -422,25 +460,7 @@ def run_sensitivity(config, progress=print) -> dict:
         inputs=x,
     )
     sweep_df, ratio, r22a = _sweep_table(R, C, sw["y"])
-    spread = {
-        f"{v:g}": float((ratio[i].max() - ratio[i].min()) / ratio[i].mean())
-        for i, v in enumerate(rpms)
-    }
-    summary = {
-        "outputs": dict(zip(s["outputs"], s["y"].tolist(), strict=True)),
-        "inputs": dict(zip(names, s["values"].tolist(), strict=True)),
-        "turnover_ratio_relative_spread_over_fines_fraction": spread,
-        "segregation_options": options.to_dict(),
-        "u_m_across_the_sweep": (
-            "from the [flow] u_m law at each rpm"
-            if law is not None
-            else "held at the config's value (give [flow] surface_velocity = 'law' to carry it)"
-            if cfg["flow"]["profile"] == "surface_velocity"
-            else "none: the low-speed profile (Eq. 10)"
-        ),
-        "config": cfg,
-        "provenance": provenance(config, None, options),
-    }
+    summary = _sensitivity_summary(s, names, ratio, rpms, (cfg, law, config, options))
     return {
         "elasticities": rows,
         "sweep": sweep_df,

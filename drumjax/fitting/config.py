@@ -29,7 +29,7 @@ from .observations import (
     table_threshold,
 )
 from .parameters import build_parametrisation, split_name
-from .settings import FitSettings
+from .settings import FitSettings, default_groups
 from .surfaces import make_surface
 
 __all__ = [
@@ -112,21 +112,10 @@ def _read_priors(path, raw):
     return out
 
 
-def _parametrisation(path, conditions, f, priors):
+def _parametrisation(path, conditions, st: FitSettings, priors):
     try:
         return build_parametrisation(
-            [(c.name, c.base) for c in conditions],
-            lambda_knots=tuple(f["lambda_knots"]),
-            lambda_min=f["lambda_min"],
-            surface=f["surface_velocity"],
-            us_knots=tuple(f["us_knots"]),
-            share_lambda=f["share_lambda"],
-            share_creep=f["share_creep"],
-            share_prefactors=f["share_prefactors"],
-            creep_decay=f["creep_decay"],
-            free=tuple(f["free"]),
-            fixed=tuple(f["fixed"]),
-            priors=priors,
+            [(c.name, c.base) for c in conditions], priors=priors, **st.parametrisation_kwargs()
         )
     except ValueError as exc:
         raise ConfigError(f"{path}: [fit] {exc}") from None
@@ -147,7 +136,7 @@ def subproblem(problem: Problem, cfg, names, path="<config>") -> Problem:
             priors[name] = v
         elif cond in names:
             priors[name if len(conds) > 1 else base] = v
-    par = _parametrisation(path, conds, cfg["fit"], priors)
+    par = _parametrisation(path, conds, FitSettings.from_section(cfg["fit"]), priors)
     return Problem(par, conds)
 
 
@@ -165,7 +154,7 @@ def load_fit_problem(path):
         conditions.append(cond)
         cond_cfgs.append(cc)
         hashes.update(h)
-    par = _parametrisation(path, conditions, f, priors)
+    par = _parametrisation(path, conditions, st, priors)
     if f["profile_parameter"] is not None and f["profile_parameter"] not in par.names():
         raise ConfigError(
             f"{path}: [fit] profile_parameter = {f['profile_parameter']!r}: not a free "
@@ -189,21 +178,9 @@ def _read_fit_config(path: Path):
     conds_raw = fit_raw.pop("condition", None)
     cfg = validate_config(raw, str(path))
     f = _validate({"fit": fit_raw}, {"fit": FIT_SCHEMA}, str(path), ("fit",))["fit"]
-    f = {**f, **_groups(f), "priors": {k: list(v) for k, v in priors.items()}}
+    f = {**f, **default_groups(f), "priors": {k: list(v) for k, v in priors.items()}}
     _check_fit_section(path, f)
     return {**cfg, "fit": f, "flow": _fit_flow(cfg["flow"], f)}, priors, conds_raw
-
-
-def _groups(f) -> dict:
-    """[fit] free and fixed, the defaults where the config gives none: Λ, u_s where a
-    surface velocity is fitted, and the two closure prefactors where a kind needs the
-    concentration solve."""
-    free, fixed = f["free"], f["fixed"]
-    if free is None:
-        free = ["Lambda"] + (["u_s"] if make_surface(f["surface_velocity"]).fitted else [])
-        if any(KINDS[u].needs_solve for u in f["use"] if u in KINDS):
-            free += ["diffusion_prefactor", "percolation_prefactor"]
-    return {"free": list(free), "fixed": [] if fixed is None else list(fixed)}
 
 
 def _check_fit_section(path, f):

@@ -373,6 +373,35 @@ def tau_scales(problem: Problem):
     )
 
 
+def _shared_solves(models, conditions) -> dict:
+    """{condition index: ((stacked solution leaves, the rest), its place in the stack)} for
+    the conditions whose concentration solves share one model structure and one grid, two or
+    more of them, solved as one ``lax.map``."""
+    solves, where = {}, {}
+    for i, c in enumerate(conditions):
+        if c.obs.needs_solve():
+            solves.setdefault((jax.tree.structure(models[i]), c.options), []).append(i)
+    for idx in solves.values():
+        if len(idx) > 1:
+            stacked = _stacked_solves([models[i] for i in idx], conditions[idx[0]].options)
+            where.update({i: (stacked, j) for j, i in enumerate(idx)})
+    return where
+
+
+def _batch_solution(idx, where):
+    """The stacked solutions of a batch's conditions ``idx``, in their order, or None where
+    the batch has no solve."""
+    # A batch shares its model structure and grid, so where its conditions have a solve
+    # they are all in one solve group of two or more.
+    if idx[0] not in where:
+        return None
+    (dyn, rest), _ = where[idx[0]]
+    pos = [where[i][1] for i in idx]
+    if pos != list(range(len(jax.tree.leaves(dyn)[0]))):
+        dyn = jax.tree.map(lambda a, pos=pos: a[np.asarray(pos)], dyn)
+    return dyn, rest
+
+
 def residuals(theta, args: FitArgs):
     """The objective's residual vector r(θ; args): data, then priors (dimensionless)."""
     problem = args.problem
@@ -386,53 +415,37 @@ def residuals(theta, args: FitArgs):
     # Conditions with concentration data, one model structure and one grid share one
     # compiled solve (one lax.map); those that also share their observations' layout are
     # observed as one batch (one vmap).
-    solves, where = {}, {}
-    for i, c in enumerate(problem.conditions):
-        if c.obs.needs_solve():
-            solves.setdefault((jax.tree.structure(models[i]), c.options), []).append(i)
-    for idx in solves.values():
-        if len(idx) > 1:
-            stacked = _stacked_solves([models[i] for i in idx], problem.conditions[idx[0]].options)
-            where.update({i: (stacked, j) for j, i in enumerate(idx)})
+    where = _shared_solves(models, problem.conditions)
     batches = {}
     for i, c in enumerate(problem.conditions):
         key = _batch_key(models[i], c)
         batches.setdefault(("alone", i) if key is None else key, []).append(i)
     unweighted = {}
     for idx in batches.values():
-        c0 = problem.conditions[idx[0]]
         if len(idx) == 1:
             i = idx[0]
+            c = problem.conditions[i]
             sol = None
             if i in where:
                 (dyn, rest), j = where[i]
                 sol = eqx.combine(jax.tree.map(lambda a, j=j: a[j], dyn), rest)
             unweighted[i] = condition_residuals(
                 models[i],
-                c0.obs,
-                options=c0.options,
+                c.obs,
+                options=c.options,
                 offset=offsets[i],
                 tau=args.tau,
                 solution=sol,
-                delta_rule=c0.delta_rule,
-                sampling=c0.sampling,
+                delta_rule=c.delta_rule,
+                sampling=c.sampling,
             )
             continue
-        # A batch shares its model structure and grid, so where its conditions have a solve
-        # they are all in one solve group of two or more.
-        solved = None
-        if idx[0] in where:
-            (dyn, rest), _ = where[idx[0]]
-            pos = [where[i][1] for i in idx]
-            if pos != list(range(len(jax.tree.leaves(dyn)[0]))):
-                dyn = jax.tree.map(lambda a, pos=pos: a[np.asarray(pos)], dyn)
-            solved = (dyn, rest)
         rs = _batched_residuals(
             [models[i] for i in idx],
             [problem.conditions[i] for i in idx],
             [offsets[i] for i in idx],
             args.tau,
-            solved,
+            _batch_solution(idx, where),
         )
         unweighted.update(zip(idx, rs, strict=True))
     out = [_weighted(unweighted[i], c.weight) for i, c in enumerate(problem.conditions)]

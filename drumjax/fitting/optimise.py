@@ -159,6 +159,42 @@ def _seen_structure(how, args) -> bool:
     return seen
 
 
+def _start_message(n_fitted, n_params, opt, em, compiled: bool) -> str:
+    """What a fit says as it starts: its size, its choices, and whether it compiles."""
+    head = f"{n_fitted} observations, {n_params} parameters, {opt.name}, error model {em.name}; "
+    if compiled:
+        return head + "its optimiser step is compiled already in this process ..."
+    return head + (
+        "the first fit of a problem structure compiles its optimiser step "
+        "(0.5-1.5 min on 2 cores; a later run loads it from the compilation cache) ..."
+    )
+
+
+def _at_optimum(problem: Problem, em, out, ctx: FitRun, how):
+    """The fit's :class:`_Optimum` at the optimiser's stop ``out`` (with ``how`` = (the τ
+    given, the kinds whose τ was held, the start time)) and the error model's details;
+    refused where the residuals or the Jacobian are not finite."""
+    tau, held, t0 = how
+    names, fixed = problem.par.names(), ctx.args.fixed
+    if out.jacobian is not None and not np.all(np.isfinite(np.asarray(out.jacobian))):
+        raise FitError(f"no covariance at the stop: {out.why}")
+    th, J, r, cov_theta, tau, tau_se = em.unpack(out, tau, ctx)
+    extra = em.details(out, tau, ctx)
+    _check_finite(problem, th, fixed, r, out.why)
+    if J is None:
+        say(ctx.progress, ctx.label, "the Jacobian at the optimum for the covariance ...")
+        J = problem.jacobian(th, fixed, tau)
+    J = _finite_jacobian(J, names, out.why)
+    wall = time.perf_counter() - t0
+    chi2 = float(np.sum(r[: ctx.n_data] ** 2))
+    dof = problem.n_fitted - len(names)
+    cov_theta = em.covariance(J, chi2, dof, cov_theta)
+    # The discrepancy's unit per kind is the kind's median measurement error (FitArgs).
+    median_sigma = {k: float(ctx.args.tau_scale[KINDS.index(k)]) for k in ctx.kinds}
+    warnings = _warnings(J, names, out) + em.warnings(tau, ctx.kinds, median_sigma)
+    return _Optimum(th, J, r, cov_theta, tau, tau_se, held, wall, chi2, warnings), extra
+
+
 def fit(
     problem: Problem,
     theta0=None,
@@ -193,20 +229,8 @@ def fit(
     theta0 = par.theta0() if theta0 is None else jnp.asarray(theta0, float)
     tau = _tau_vector(tau)
     args = em.prepare(FitArgs.of(problem, fixed, tau))
-    fixed = args.fixed
     compiled = _seen_structure((opt.name, em.name, max_steps), args)
-    say(
-        progress,
-        label,
-        f"{n_fitted} observations, {len(names)} parameters, {opt.name}, error model "
-        f"{em.name}; "
-        + (
-            "its optimiser step is compiled already in this process ..."
-            if compiled
-            else "the first fit of a problem structure compiles its optimiser step "
-            "(0.5-1.5 min on 2 cores; a later run loads it from the compilation cache) ..."
-        ),
-    )
+    say(progress, label, _start_message(n_fitted, len(names), opt, em, compiled))
     t0 = time.perf_counter()
     kinds = problem.kinds()
     fn = em.objective()
@@ -216,23 +240,7 @@ def fit(
     say(progress, label, f"{out.why} after {out.steps} steps ({time.perf_counter() - t0:.1f} s)")
     out, held = em.settle(run, out, ctx)
     out = em.linearise(out, ctx)
-    if out.jacobian is not None and not np.all(np.isfinite(np.asarray(out.jacobian))):
-        raise FitError(f"no covariance at the stop: {out.why}")
-    th, J, r, cov_theta, tau, tau_se = em.unpack(out, tau, ctx)
-    extra = em.details(out, tau, ctx)
-    _check_finite(problem, th, fixed, r, out.why)
-    if J is None:
-        say(progress, label, "the Jacobian at the optimum for the covariance ...")
-        J = problem.jacobian(th, fixed, tau)
-    J = _finite_jacobian(J, names, out.why)
-    wall = time.perf_counter() - t0
-    chi2 = float(np.sum(r[:n_data] ** 2))
-    dof = n_fitted - len(names)
-    cov_theta = em.covariance(J, chi2, dof, cov_theta)
-    # The discrepancy's unit per kind is the kind's median measurement error (FitArgs).
-    median_sigma = {k: float(args.tau_scale[KINDS.index(k)]) for k in kinds}
-    warnings = _warnings(J, names, out) + em.warnings(tau, kinds, median_sigma)
-    at = _Optimum(th, J, r, cov_theta, tau, tau_se, held, wall, chi2, warnings)
+    at, extra = _at_optimum(problem, em, out, ctx, (tau, held, t0))
     return _result(problem, (opt, em), out, ctx, at, extra)
 
 

@@ -523,11 +523,8 @@ def build_parametrisation(
     names = tuple(c for c, _ in conditions)
     if len(set(names)) != len(names):
         raise InputError(f"condition names must be distinct: {list(names)}")
-    floor = (
-        all(b.flow.surface_floor for _, b in conditions)
-        if surface_floor is None
-        else bool(surface_floor)
-    )
+    floor = all(b.flow.surface_floor for _, b in conditions)
+    floor = floor if surface_floor is None else bool(surface_floor)
     probe = Parametrisation(
         (),
         names,
@@ -541,10 +538,9 @@ def build_parametrisation(
         bool(share_prefactors),
         creep_decay,
     )
-    with_creep = (
-        "creep" in free
-        or any(n in free for n in CREEP_NAMES)
-        or any(b.flow.creep is not None for _, b in conditions)
+    # A creep is fitted where a base model has one or ``free`` asks for it.
+    with_creep = any(n in free for n in ("creep", *CREEP_NAMES)) or any(
+        b.flow.creep is not None for _, b in conditions
     )
     found = {}
     for cname, base in conditions:

@@ -24,6 +24,32 @@ from .optimise import FitResult
 __all__ = ["FIT_FILES", "fit_record", "predicted_table", "write_fit_outputs"]
 
 
+def _portable_config(cfg: dict, config_path) -> dict:
+    """The config as JSON data, its conditions' profiles_dir relative to the config's folder."""
+    base_dir = Path(config_path).resolve().parent
+    cfg = json.loads(json.dumps(cfg, default=str))
+    for c in cfg["fit"].get("conditions", []):
+        c["profiles_dir"] = os.path.relpath(c["profiles_dir"], base_dir)
+    return cfg
+
+
+def _chi2_by_condition(result: FitResult, problem: Problem) -> dict:
+    """{condition: {kind: {n, χ² with the discrepancy, χ² of the measurement errors only}}}."""
+    labels = problem.labels()
+    sigma = problem.sigmas()
+    s_tot = sigma_total(result, sigma)
+    per = {}
+    rows = zip(labels, result.residuals[: len(labels)], sigma, s_tot, strict=True)
+    for (cname, kind), r, s0, s1 in rows:
+        d = per.setdefault(cname, {}).setdefault(
+            kind, {"n": 0, "chi2": 0.0, "chi2_measurement_only": 0.0}
+        )
+        d["n"] += 1
+        d["chi2"] += float(r**2)
+        d["chi2_measurement_only"] += float((r * s1 / s0) ** 2)
+    return per
+
+
 def fit_record(
     result: FitResult, problem: Problem, cfg, hashes, config_path, *, profile=None, diagnostics=True
 ):
@@ -35,23 +61,8 @@ def fit_record(
     from ..provenance import provenance
 
     par = problem.par
-    base_dir = Path(config_path).resolve().parent
-    cfg = json.loads(json.dumps(cfg, default=str))
-    for c in cfg["fit"].get("conditions", []):
-        c["profiles_dir"] = os.path.relpath(c["profiles_dir"], base_dir)
-    labels = problem.labels()
-    sigma = problem.sigmas()
-    s_tot = sigma_total(result, sigma)
-    per = {}
-    for (cname, kind), r, s0, s1 in zip(
-        labels, result.residuals[: len(labels)], sigma, s_tot, strict=True
-    ):
-        d = per.setdefault(cname, {}).setdefault(
-            kind, {"n": 0, "chi2": 0.0, "chi2_measurement_only": 0.0}
-        )
-        d["n"] += 1
-        d["chi2"] += float(r**2)
-        d["chi2_measurement_only"] += float((r * s1 / s0) ** 2)
+    cfg = _portable_config(cfg, config_path)
+    per = _chi2_by_condition(result, problem)
     return {
         "drumjax_version": __version__,
         "names": result.names,

@@ -9,9 +9,25 @@ from dataclasses import dataclass
 from .error_models import ErrorModel, make_error_model
 from .observations import DELTA_RULES
 from .optimisers import Optimizer, make_optimizer
+from .parameters import CreepDecay, _make_creep_decay
 from .sampling import make_sampling
+from .surfaces import FitSurface, make_surface
 
-__all__ = ["FitSettings"]
+__all__ = ["FitSettings", "default_groups"]
+
+
+def default_groups(f: dict) -> dict:
+    """[fit] free and fixed, the defaults where the config gives none: Λ, u_s where a
+    surface velocity is fitted, and the two closure prefactors where a kind needs the
+    concentration solve."""
+    from .kinds import KINDS
+
+    free, fixed = f["free"], f["fixed"]
+    if free is None:
+        free = ["Lambda"] + (["u_s"] if make_surface(f["surface_velocity"]).fitted else [])
+        if any(KINDS[u].needs_solve for u in f["use"] if u in KINDS):
+            free += ["diffusion_prefactor", "percolation_prefactor"]
+    return {"free": list(free), "fixed": [] if fixed is None else list(fixed)}
 
 
 @dataclass(frozen=True)
@@ -20,7 +36,8 @@ class FitSettings:
     (``sampling``, ``delta_rule``: a class from ``DELTA_RULES``), how it is minimised
     (``optimizer``, ``error_model``, ``max_steps``, multi-start ``starts``), and the optional
     profile likelihood (``profile_parameter`` over ``profile_points`` within ±``profile_span``
-    standard errors)."""
+    standard errors); and what the parametrisation is: the surface velocity's and the creep
+    decay's objects, Λ's and u_s's knots, what is shared, free and fixed."""
 
     use: tuple
     species: str
@@ -35,10 +52,20 @@ class FitSettings:
     profile_parameter: str | None
     profile_points: int
     profile_span: float
+    surface: FitSurface
+    creep_decay: CreepDecay
+    lambda_knots: tuple
+    lambda_min: float
+    us_knots: tuple
+    shares: tuple  # (Λ, creep, prefactors)
+    free: tuple
+    fixed: tuple
 
     @classmethod
     def from_section(cls, f: dict) -> FitSettings:
-        """From a validated [fit] section (``drumjax.schema.FIT_SCHEMA``)."""
+        """From a validated [fit] section (``drumjax.schema.FIT_SCHEMA``); free and fixed
+        default as :func:`default_groups` says."""
+        groups = default_groups(f)
         return cls(
             use=tuple(f["use"]),
             species=f["species"],
@@ -53,7 +80,31 @@ class FitSettings:
             profile_parameter=f["profile_parameter"],
             profile_points=int(f["profile_points"]),
             profile_span=float(f["profile_span"]),
+            surface=make_surface(f["surface_velocity"]),
+            creep_decay=_make_creep_decay(f["creep_decay"]),
+            lambda_knots=tuple(f["lambda_knots"]),
+            lambda_min=float(f["lambda_min"]),
+            us_knots=tuple(f["us_knots"]),
+            shares=(bool(f["share_lambda"]), bool(f["share_creep"]), bool(f["share_prefactors"])),
+            free=tuple(groups["free"]),
+            fixed=tuple(groups["fixed"]),
         )
+
+    def parametrisation_kwargs(self) -> dict:
+        """The keyword arguments of :func:`~drumjax.fitting.build_parametrisation` these
+        settings give (all but the priors)."""
+        return {
+            "lambda_knots": self.lambda_knots,
+            "lambda_min": self.lambda_min,
+            "surface": self.surface,
+            "us_knots": self.us_knots,
+            "share_lambda": self.shares[0],
+            "share_creep": self.shares[1],
+            "share_prefactors": self.shares[2],
+            "creep_decay": self.creep_decay,
+            "free": self.free,
+            "fixed": self.fixed,
+        }
 
     def fit_kwargs(self) -> dict:
         """The keyword arguments of :func:`~drumjax.fitting.fit` these settings give."""

@@ -324,8 +324,8 @@ def _precompile_predictions(problem: Problem):
 def _repose_fold(record: dict, left: str, base) -> dict:
     """The left-out condition's ξ as the fold's μ(I) law predicts it (degrees, ±1σ), against
     its measured ξ; or why the fold cannot predict it."""
-    from .surfaces import mean_diameter
     from .repose import predict_repose_angle
+    from .surfaces import mean_diameter
 
     measured = float(np.degrees(base.repose_angle))
     try:
@@ -386,6 +386,21 @@ def _fold_fit(res, of_training) -> dict:
     }
 
 
+def _fold_place(base, train) -> dict:
+    """Where a fold's left-out drum lies: its model coordinates against the training
+    conditions' (the extrapolation check's groups) and its rpm, fill and radius."""
+    geo, flow = base.geometry, base.flow
+    training = [model_coordinates(c.base).tolist() for c in train.conditions if float(c.weight) > 0]
+    return {
+        "groups": {"point": model_coordinates(base).tolist(), "training": training},
+        "drum": {
+            "rpm": float(flow.omega) * 60.0 / (2.0 * np.pi),
+            "fill": float(geo.fill),
+            "radius_m": float(geo.radius),
+        },
+    }
+
+
 def _left_out(config, left, progress, loaded=None):
     """One fold: fit every condition but ``left``, then predict ``left``. Runs in a worker
     process or in this one (``loaded``: the config's ``load_fit_problem``, read once for all
@@ -419,7 +434,6 @@ def _left_out(config, left, progress, loaded=None):
             file=sys.stderr,
         )
     cond = test.conditions[k]
-    geo, flow = cond.base.geometry, cond.base.flow
 
     def of_training(d):
         renamed = {named(n): v for n, v in d.items()}
@@ -436,17 +450,7 @@ def _left_out(config, left, progress, loaded=None):
     return {
         "left_out": left,
         "trained_on": others,
-        "groups": {
-            "point": model_coordinates(cond.base).tolist(),
-            "training": [
-                model_coordinates(c.base).tolist() for c in train.conditions if float(c.weight) > 0
-            ],
-        },
-        "drum": {
-            "rpm": float(flow.omega) * 60.0 / (2.0 * np.pi),
-            "fill": float(geo.fill),
-            "radius_m": float(geo.radius),
-        },
+        **_fold_place(cond.base, train),
         "fit": _fold_fit(res, of_training),
         "held_at_start": held,
         "input_errors": inputs.to_dict(),

@@ -79,6 +79,61 @@ def _absolute_data(data: dict, folder: Path, where: str) -> None:
         ]
 
 
+def _run_name(path, k: int, run, seen: set):
+    """(the name of [[run]] number ``k``, where it is in the manifest), checked: a table whose
+    name is a folder name not used before (added to ``seen``)."""
+    where = f"{path}: run {k + 1}"
+    if not isinstance(run, dict):
+        raise ConfigError(f"{where}: expected a table")
+    name = run.get("name")
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise ConfigError(
+            f"{where}: name = {name!r}: needs a folder name of letters, digits, '.', '_' and '-'"
+        )
+    if name in seen:
+        raise ConfigError(f"{where}: name {name!r} is used twice")
+    seen.add(name)
+    return name, f"{path}: run {name!r}"
+
+
+def _run_config(path: Path, where: str, run: dict, base) -> dict:
+    """A run's validated analyse config: its own config or the [batch] ``base``, completed by
+    the run's files and sections; every trajectory file must exist."""
+    bad = set(run) - {"name", "config", "files", *_SECTIONS}
+    if bad:
+        raise ConfigError(
+            f"{where}: unknown keys {sorted(bad)!r}; a run takes name, config or files, "
+            f"and the sections {', '.join(_SECTIONS)}"
+        )
+    if "config" not in run and base is None:
+        raise ConfigError(
+            f"{where}: give config = an analyse config, or a [batch] base config that the "
+            "run's files and sections complete"
+        )
+    if "config" in run:
+        cpath = (path.parent / run["config"]).resolve()
+        cfg_raw = read_toml(cpath)
+        cfg_raw["data"] = dict(cfg_raw.get("data", {}))
+        _absolute_data(cfg_raw["data"], cpath.parent, str(cpath))
+        source = str(cpath)
+    else:
+        cfg_raw, source = copy.deepcopy(base), str(path)
+    over = {s: run[s] for s in _SECTIONS if s in run}
+    for sec, keys in over.items():
+        if not isinstance(keys, dict):
+            raise ConfigError(f"{where}: {sec} must be a table of keys")
+    cfg_raw = _merge(cfg_raw, over)
+    if "files" in over.get("data", {}):
+        cfg_raw["data"]["files"] = _absolute(over["data"]["files"], path.parent, where)
+    if "files" in run:
+        cfg_raw.setdefault("data", {})["files"] = _absolute(run["files"], path.parent, where)
+    cfg = validate_analysis(cfg_raw, where)
+    missing = [f for r in cfg["runs"] for f in r["files"] if not Path(f).is_file()]
+    if missing:
+        raise ConfigError(f"{where}: no such trajectory file: {', '.join(missing)}")
+    return {**cfg, "source": source}
+
+
 def load_manifest(path) -> list[BatchRun]:
     """Read and validate a batch manifest; every run's config is checked here, before any
     run is analysed."""
@@ -101,53 +156,8 @@ def load_manifest(path) -> list[BatchRun]:
         raise ConfigError(f"{path}: no [[run]] entries")
     out, seen = [], set()
     for k, run in enumerate(runs):
-        where = f"{path}: run {k + 1}"
-        if not isinstance(run, dict):
-            raise ConfigError(f"{where}: expected a table")
-        name = run.get("name")
-        if not isinstance(name, str) or not _NAME.match(name):
-            raise ConfigError(
-                f"{where}: name = {name!r}: needs a folder name of letters, digits, '.', '_' "
-                "and '-'"
-            )
-        if name in seen:
-            raise ConfigError(f"{where}: name {name!r} is used twice")
-        seen.add(name)
-        where = f"{path}: run {name!r}"
-        bad = set(run) - {"name", "config", "files", *_SECTIONS}
-        if bad:
-            raise ConfigError(
-                f"{where}: unknown keys {sorted(bad)!r}; a run takes name, config or files, "
-                f"and the sections {', '.join(_SECTIONS)}"
-            )
-        if "config" not in run and base is None:
-            raise ConfigError(
-                f"{where}: give config = an analyse config, or a [batch] base config that the "
-                "run's files and sections complete"
-            )
-        if "config" in run:
-            cpath = (path.parent / run["config"]).resolve()
-            cfg_raw = read_toml(cpath)
-            cfg_raw["data"] = dict(cfg_raw.get("data", {}))
-            _absolute_data(cfg_raw["data"], cpath.parent, str(cpath))
-            source = str(cpath)
-        else:
-            cfg_raw, source = copy.deepcopy(base), str(path)
-        over = {s: run[s] for s in _SECTIONS if s in run}
-        for sec, keys in over.items():
-            if not isinstance(keys, dict):
-                raise ConfigError(f"{where}: {sec} must be a table of keys")
-        cfg_raw = _merge(cfg_raw, over)
-        if "files" in over.get("data", {}):
-            cfg_raw["data"]["files"] = _absolute(over["data"]["files"], path.parent, where)
-        if "files" in run:
-            cfg_raw.setdefault("data", {})["files"] = _absolute(run["files"], path.parent, where)
-        cfg = validate_analysis(cfg_raw, where)
-        missing = [f for r in cfg["runs"] for f in r["files"] if not Path(f).is_file()]
-        if missing:
-            raise ConfigError(f"{where}: no such trajectory file: {', '.join(missing)}")
-        cfg["source"] = source
-        out.append(BatchRun(name, cfg))
+        name, where = _run_name(path, k, run, seen)
+        out.append(BatchRun(name, _run_config(path, where, run, base)))
     return out
 
 

@@ -391,29 +391,12 @@ def estimate_frame(
     :class:`AutoCentre`'s limit take ω from the angle's rate along each track
     (:func:`wall_angular_rate`)."""
     axial, ix, iz = plane_indices(axis, vertical)
-    X, Z = pos[:, ix], pos[:, iz]
-    ok = np.isfinite(vel[:, ix]) & np.isfinite(vel[:, iz])
-    if ok.sum() < 50:
-        raise TrajectoryError(
-            f"only {int(ok.sum())} locations have velocities; need at least 50 (are the "
-            "trajectories long enough for [analysis] velocity_window, and [data] max_gap_s "
-            "longer than the time step?)"
-        )
+    pl = _plane(pos, vel, time_weight, ix, iz)
     bw = time_weight if bed_weight is None else np.asarray(bed_weight, float)
-    vx, vz = vel[:, ix], vel[:, iz]
     c, how = _centre(
-        X,
-        Z,
-        vx,
-        vz,
-        ok,
-        time_weight,
-        bw=bw,
-        radius=radius,
-        centre=centre,
-        method=centre_method,
-        noise=location_noise,
+        pl, bw, radius=radius, centre=centre, method=centre_method, noise=location_noise
     )
+    X, Z = pl.X, pl.Z
     c, d_loc, inferred = _centre_and_diameters(
         X, Z, radius, c, tracer_diameter, diameter_groups, fit_centre=how == "wall"
     )
@@ -424,20 +407,8 @@ def estimate_frame(
     # move: about the wall's, which a noisy record puts millimetres off, the angle turns
     # unevenly.
     noisy = how != "wall" and location_noise > AutoCentre().limit(radius)
-    Om = _signed_omega(
-        X,
-        Z,
-        vx,
-        vz,
-        ok,
-        time_weight,
-        c=c,
-        d_loc=d_loc,
-        radius=radius,
-        n_down=n_down,
-        omega_band=omega_band,
-        tracks=tracks if noisy else None,
-    )
+    band = _WallBand(d_loc, radius, n_down, omega_band)
+    Om = _signed_omega(pl, c, band, tracks if noisy else None)
     sense = 1 if Om > 0 else -1
     xi, fill = _bed_geometry(X - c[0], Z - c[1], bw, n_down, sense, radius, n_bins)
     scale = _wall_scale(X, Z, c, radius - 0.5 * d_loc, radius)
@@ -446,34 +417,43 @@ def estimate_frame(
     )
 
 
-def _signed_omega(X, Z, vx, vz, ok, w, *, c, d_loc, radius, n_down, omega_band, tracks):
-    """Signed ω (rad/s) about ``c``: the wall band's rigid rotation, or with ``tracks`` (a
+class _Plane(NamedTuple):
+    """The locations in the drum's cross-section: positions X, Z (m), velocities vx, vz
+    (m/s), where both velocities are known (``ok``), and the time weights w (s)."""
+
+    X: np.ndarray
+    Z: np.ndarray
+    vx: np.ndarray
+    vz: np.ndarray
+    ok: np.ndarray
+    w: np.ndarray
+
+
+def _plane(pos, vel, time_weight, ix, iz) -> _Plane:
+    """The cross-section's locations of ``pos`` and ``vel`` (n, 3); refused with fewer than
+    50 velocities."""
+    ok = np.isfinite(vel[:, ix]) & np.isfinite(vel[:, iz])
+    if ok.sum() < 50:
+        raise TrajectoryError(
+            f"only {int(ok.sum())} locations have velocities; need at least 50 (are the "
+            "trajectories long enough for [analysis] velocity_window, and [data] max_gap_s "
+            "longer than the time step?)"
+        )
+    return _Plane(pos[:, ix], pos[:, iz], vel[:, ix], vel[:, iz], ok, time_weight)
+
+
+def _signed_omega(pl: _Plane, c, band, tracks):
+    """Signed ω (rad/s) about ``c``: the wall ``band``'s rigid rotation, or with ``tracks`` (a
     noisy record's times and segments) each track's angle's rate there."""
+    ok = pl.ok
+    where = {"radius": band.radius, "n_down": band.n_down, "omega_band": band.omega_band}
     Om = _wall_omega(
-        X[ok],
-        Z[ok],
-        vx[ok],
-        vz[ok],
-        w[ok],
-        c,
-        d_loc=d_loc[ok],
-        radius=radius,
-        n_down=n_down,
-        omega_band=omega_band,
+        pl.X[ok], pl.Z[ok], pl.vx[ok], pl.vz[ok], pl.w[ok], c, d_loc=band.d_loc[ok], **where
     )
     if tracks is None:
         return Om
     return wall_angular_rate(
-        X,
-        Z,
-        *tracks,
-        w,
-        c,
-        d_loc=d_loc,
-        radius=radius,
-        n_down=n_down,
-        omega_band=omega_band,
-        omega0=abs(Om),
+        pl.X, pl.Z, *tracks, pl.w, c, d_loc=band.d_loc, omega0=abs(Om), **where
     )
 
 
@@ -489,7 +469,7 @@ def _bed_geometry(dX, dZ, bw, n_down, sense, radius, n_bins):
     return xi, _fill_of(dX * normal[0] + dZ * normal[1], bw, radius, n_bins)
 
 
-def _centre(X, Z, vx, vz, ok, w, *, bw, radius, centre, method, noise):
+def _centre(pl: _Plane, bw, *, radius, centre, method, noise):
     """The drum centre (m) and how it was found: ``centre`` as given; else the rigid fit's,
     refined to the wall's circle by the caller ("wall"), or, for a record noisier than
     ``method`` allows, the centre the bed next to the wall turns about ("rotation")."""
@@ -497,6 +477,7 @@ def _centre(X, Z, vx, vz, ok, w, *, bw, radius, centre, method, noise):
         # ω is measured along the wall; with the centre given, nothing else needs the
         # (costly, robust) rigid fit.
         return tuple(centre), "given"
+    X, Z, vx, vz, ok, w = pl
     _, c, _ = fit_rigid_rotation(X[ok], Z[ok], vx[ok], vz[ok], weights=w[ok])
     if not (method or AutoCentre()).use_wall(noise, radius):
         found = rotation_centre(X, Z, vx, vz, w, c, radius=radius, bed_weight=bw)

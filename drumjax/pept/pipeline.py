@@ -255,6 +255,21 @@ def _record_checks(bed, a: dict, fines, tables: dict, dz: dict) -> dict:
     return {"stationarity": stat, "precision": prec}
 
 
+def _errors_note(bed, growth, delta_threshold) -> dict:
+    """summary.json's "errors": how the tables' errors were estimated (the bootstrap's
+    replicates and blocks, or the visits), the block-doubling check and the δ threshold scan."""
+    r = bed.resampler
+    return {
+        "method": "bootstrap" if r is not None else "visits",
+        "replicates": 0 if r is None else r.replicates,
+        "block_s": None if r is None else _finite_or_none(r.block_s),
+        "unit": None if r is None else "record" if bed.records_resampled else "block",
+        "units": 0 if r is None else r.n_units,
+        "u_err_growth_when_blocks_double": growth,
+        "delta_threshold_scan": [f * delta_threshold for f in THRESHOLD_SCAN],
+    }
+
+
 def _analyse(tr, cfg: dict) -> AnalysisResult:
     dr, a = cfg["drum"], cfg["analysis"]
     sp = cfg.get("species") or {}
@@ -279,7 +294,6 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
     turnover = turnover_summary(bed, depths, a, sp.get("fines_fraction"))
     checks = _record_checks(bed, a, sp.get("fines_fraction"), tables, dz)
     arrays["bed_visits"] = bed_visits(bed, a)
-    r = bed.resampler
     summary = {
         "omega_rad_s": frame.omega,
         "rpm_measured": frame.omega * 60 / (2 * math.pi),
@@ -300,15 +314,7 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
         "Dz_m2_s": dz,
         "Dz_lag_window_s": list(tau),
         "turnover_s": turnover,
-        "errors": {
-            "method": "bootstrap" if r is not None else "visits",
-            "replicates": 0 if r is None else r.replicates,
-            "block_s": None if r is None else _finite_or_none(r.block_s),
-            "unit": None if r is None else "record" if bed.records_resampled else "block",
-            "units": 0 if r is None else r.n_units,
-            "u_err_growth_when_blocks_double": growth,
-            "delta_threshold_scan": [f * a["delta_threshold"] for f in THRESHOLD_SCAN],
-        },
+        "errors": _errors_note(bed, growth, a["delta_threshold"]),
         "n_locations": int(len(bed.tr)),
         "n_tracers": int(bed.tr.tracer_ids.size),
         "tracking_time_s": float(bed.w.sum()),

@@ -214,55 +214,80 @@ def synthetic_profiles(
     (segregation solver options, or a dict of changes to the default), the fines concentration
     C(x/2L, y/H_w) of the steady solve of Eq. 1."""
     rng = np.random.default_rng(seed)
-    flow, geo = model.flow, model.geometry
-    L = float(geo.half_chord)
+    flow = model.flow
     pos = np.asarray(positions, float)
+    noise = (rel_noise, abs_noise)
+    # One generator, drawn in this order, so that a seed gives the same tables.
+    out = {
+        "velocity": _velocity_table(flow, pos, n_depth, noise, rng),
+        "surface": _surface_table(flow, noise, rng),
+        "delta": _delta_table(flow, pos, delta_threshold, rel_noise, rng),
+    }
+    if concentration_options is not None:
+        out["concentration"] = _concentration_table(
+            model, pos, concentration_options, concentration_noise, rng
+        )
+    return out
+
+
+def _velocity_table(flow, pos, n_depth, noise, rng) -> dict:
+    """u(x, y) at x/2L = ``pos`` over 0.05-1.5 δ with σ = rel |u| + abs (``noise``)."""
+    L = float(flow.geometry.half_chord)
     xs = np.repeat(2 * L * pos, n_depth)
     d = np.asarray(flow.delta(jnp.asarray(xs)))
     ys = np.tile(np.linspace(0.05, 1.5, n_depth), pos.size) * d
     u = np.asarray(flow.u(jnp.asarray(xs), jnp.asarray(ys)))
-    su = rel_noise * np.abs(u) + abs_noise
+    su = noise[0] * np.abs(u) + noise[1]
+    return {
+        "x_over_2L": xs / (2 * L),
+        "x_m": xs,
+        "y_m": ys,
+        "species": np.array(["all"] * xs.size),
+        "u_m_s": u + rng.normal(0.0, su),
+        "u_err_m_s": su,
+    }
+
+
+def _surface_table(flow, noise, rng) -> dict:
+    """u_s at 19 points along the chord with σ = rel u_s + abs (``noise``)."""
+    L = float(flow.geometry.half_chord)
     xu = 2 * L * np.linspace(0.05, 0.95, 19)
     us = np.asarray(flow.surface_velocity_at(jnp.asarray(xu)))
-    sus = rel_noise * us + abs_noise
-    xd = 2 * L * pos
-    dd = np.asarray(flow.departure_depth(jnp.asarray(xd), delta_threshold))
-    sd = rel_noise * dd
-    out = {
-        "velocity": {
-            "x_over_2L": xs / (2 * L),
-            "x_m": xs,
-            "y_m": ys,
-            "species": np.array(["all"] * xs.size),
-            "u_m_s": u + rng.normal(0.0, su),
-            "u_err_m_s": su,
-        },
-        "surface": {
-            "x_over_2L": xu / (2 * L),
-            "x_m": xu,
-            "us_m_s": us + rng.normal(0.0, sus),
-            "us_err_m_s": sus,
-        },
-        "delta": {
-            "x_over_2L": pos,
-            "x_m": xd,
-            "delta_m": dd + rng.normal(0.0, sd),
-            "delta_err_m": sd,
-            "delta_threshold": np.full(pos.size, float(delta_threshold)),
-        },
+    sus = noise[0] * us + noise[1]
+    return {
+        "x_over_2L": xu / (2 * L),
+        "x_m": xu,
+        "us_m_s": us + rng.normal(0.0, sus),
+        "us_err_m_s": sus,
     }
-    if concentration_options is not None:
-        from ..segregation import as_options, column_profiles, solve_steady
 
-        sol = solve_steady(model, as_options(concentration_options))
-        eta = np.linspace(0.05, 0.95, 10)
-        c = np.asarray(column_profiles(sol, model, jnp.asarray(pos), jnp.asarray(eta)))
-        S, E = np.meshgrid(pos, eta, indexing="ij")
-        sc = np.full(S.size, concentration_noise)
-        out["concentration"] = {
-            "x_over_2L": S.ravel(),
-            "y_over_Hw": E.ravel(),
-            "concentration": c.ravel() + rng.normal(0.0, sc),
-            "concentration_err": sc,
-        }
-    return out
+
+def _delta_table(flow, pos, threshold, rel_noise, rng) -> dict:
+    """δ at x/2L = ``pos`` as the analysis reads it (departure by ``threshold``), σ = rel δ."""
+    xd = 2 * float(flow.geometry.half_chord) * pos
+    dd = np.asarray(flow.departure_depth(jnp.asarray(xd), threshold))
+    sd = rel_noise * dd
+    return {
+        "x_over_2L": pos,
+        "x_m": xd,
+        "delta_m": dd + rng.normal(0.0, sd),
+        "delta_err_m": sd,
+        "delta_threshold": np.full(pos.size, float(threshold)),
+    }
+
+
+def _concentration_table(model, pos, options, noise, rng) -> dict:
+    """The steady solve's C(x/2L, y/H_w) at ``pos`` and 10 depths, with σ = ``noise``."""
+    from ..segregation import as_options, column_profiles, solve_steady
+
+    sol = solve_steady(model, as_options(options))
+    eta = np.linspace(0.05, 0.95, 10)
+    c = np.asarray(column_profiles(sol, model, jnp.asarray(pos), jnp.asarray(eta)))
+    S, E = np.meshgrid(pos, eta, indexing="ij")
+    sc = np.full(S.size, noise)
+    return {
+        "x_over_2L": S.ravel(),
+        "y_over_Hw": E.ravel(),
+        "concentration": c.ravel() + rng.normal(0.0, sc),
+        "concentration_err": sc,
+    }

@@ -437,15 +437,9 @@ def prepare(data, cfg: dict) -> Bed:
     u, v, _ = frame.velocity_to_bed(vel)
     summaries = [
         _run_summary(
-            rec,
-            k,
-            runs=runs,
-            frames=frames,
-            diam_note=diam_notes[k],
-            masks=masks,
-            borrowed=borrowed,
+            rec, k, runs=runs, frames=frames, diam_note=note, masks=masks, borrowed=borrowed
         )
-        for k in range(len(runs))
+        for k, note in enumerate(diam_notes)
     ]
     return Bed(
         tr,
