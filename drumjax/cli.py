@@ -83,6 +83,7 @@ def _predict(args, say) -> int:
 def _analyse(args, say) -> int:
     from .pept.outputs import OUTPUT_FILES, write_outputs
     from .pept.pipeline import run_config
+    from .pept.settings import AnalysisConfig
     from .pept.vtk import VTK_FILE, lab_fields, write_image_data
 
     with _folder(args, "analyse", [*OUTPUT_FILES, VTK_FILE]) as folder:
@@ -91,7 +92,7 @@ def _analyse(args, say) -> int:
         say("writing tables and figures ...")
         written = write_outputs(result, cfg, folder.staging, _figures(args))
         if "vtk" in args.export:
-            f = lab_fields(result, (cfg.get("species") or {}).get("fines_fraction"))
+            f = lab_fields(result, AnalysisConfig.of(cfg).species.fines_fraction)
             write_image_data(folder.staging / VTK_FILE, f["edges_m"], f["fields"])
             written.append(VTK_FILE)
     s = result.summary
@@ -113,6 +114,7 @@ def _batch(args, say) -> int:
     from .outdir import write_manifest
     from .pept.batch import RUN_ERRORS, SUMMARY_COLUMNS, load_manifest, summary_row
     from .pept.outputs import write_outputs
+    from .pept.settings import AnalysisConfig
     from .provenance import provenance, write_json
 
     runs = load_manifest(args.manifest)
@@ -122,7 +124,7 @@ def _batch(args, say) -> int:
         for k, run in enumerate(runs):
             say(
                 f"run {k + 1}/{len(runs)} ({run.name}): analysing "
-                f"{sum(len(r['files']) for r in run.cfg['runs'])} file(s) ..."
+                f"{sum(len(r.files) for r in AnalysisConfig.of(run.cfg).runs)} file(s) ..."
             )
             try:
                 result = run.analyse()

@@ -761,6 +761,7 @@ def test_pept_point_data_round_trip(tmp_path):
 
 def test_pept_format_key_sets_units_and_label(tmp_path):
     from drumjax.pept.pipeline import load_analysis_config
+    from drumjax.pept.settings import DataSettings
 
     (tmp_path / "p.csv").write_text("# t x y z error label\n0 1 2 3 0.5 0\n1 1 2 3 0.5 0\n")
     cfg = tmp_path / "a.toml"
@@ -770,7 +771,7 @@ def test_pept_format_key_sets_units_and_label(tmp_path):
     )
     c = load_analysis_config(cfg)
     assert (c["data"]["time_unit"], c["data"]["length_unit"]) == ("ms", "mm")
-    assert pipeline._pept_label(c["data"], c["data"]["files"]) == "label"
+    assert pipeline._pept_label(DataSettings.of(c["data"]), c["data"]["files"]) == "label"
 
 
 def test_whitespace_table_with_a_header_row(tmp_path):

@@ -18,6 +18,7 @@ from drumjax.fitting.observations import ObservationError, read_profiles
 from drumjax.fitting.sampling import accessible_depth
 from drumjax.pept import pipeline
 from drumjax.pept import synthetic as synth
+from drumjax.pept.settings import AnalysisSettings
 from drumjax.segregation import column_profiles, column_values, solve_steady
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,7 +102,9 @@ def _bed(model, X, Y, code):
     )
 
 
-STATIONS = {"profile_positions": [0.1, 0.3, 0.5, 0.7, 0.9], "profile_half_width": 0.05}
+STATIONS = AnalysisSettings.of(
+    {"profile_positions": [0.1, 0.3, 0.5, 0.7, 0.9], "profile_half_width": 0.05}
+)
 
 
 def test_concentration_bin_averages_give_the_analysis_answer(dem):

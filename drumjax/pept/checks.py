@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from .frame import AutoCentre, WholeBand, plane_indices
+from .settings import SpeciesSettings
 from .trajectories import Trajectories, TrajectoryError
 
 __all__ = [
@@ -150,12 +151,12 @@ def check_centre(tr: Trajectories, radius: float, centre, axis: str, vertical: s
         )
 
 
-def check_species(masks: dict, sp: dict) -> None:
+def check_species(masks: dict, sp: SpeciesSettings) -> None:
     """Raise when the species split leaves either species without locations."""
     how = (
-        f"[species] small_ids = {sp['small_ids']!r}"
-        if sp["small_ids"] is not None
-        else f"[species] split_diameter_m = {sp['split_diameter_m']!r}"
+        f"[species] small_ids = {sp.small_ids!r}"
+        if sp.small_ids is not None
+        else f"[species] split_diameter_m = {sp.split_diameter_m!r}"
     )
     for name in ("small", "large"):
         if not masks[name].any():
@@ -164,17 +165,17 @@ def check_species(masks: dict, sp: dict) -> None:
             )
 
 
-def one_species_of_split(masks: dict, sp: dict) -> tuple[dict, list[str]]:
+def one_species_of_split(masks: dict, sp: SpeciesSettings) -> tuple[dict, list[str]]:
     """A diameter split that leaves one species empty is a record of one species: the masks
     of the species present, and a warning that says so (the concentration is then absent)."""
     empty = [name for name in ("small", "large") if not masks[name].any()]
     if not empty:
         return masks, []
     if len(empty) == 2:
-        raise TrajectoryError(f"[species] split_diameter_m = {sp['split_diameter_m']!r}: no data")
+        raise TrajectoryError(f"[species] split_diameter_m = {sp.split_diameter_m!r}: no data")
     kept = next(n for n in ("small", "large") if n not in empty)
     return {kept: masks[kept]}, [
-        f"[species] split_diameter_m = {sp['split_diameter_m']!r} leaves no {empty[0]} "
+        f"[species] split_diameter_m = {sp.split_diameter_m!r} leaves no {empty[0]} "
         f"tracers: the data are a record of {kept} tracers only, analysed as such (no "
         "concentration)"
     ]

@@ -11,6 +11,7 @@ import pandas as pd
 from ..tables import ANALYSIS_TABLES, MSD, PROFILE_TABLES
 from .dispersion import fit_dz, species_msd
 from .pipeline import IN_MEMORY, AnalysisResult
+from .settings import AnalysisConfig
 
 __all__ = ["PROFILE_FILES", "OTHER_FILES", "FIGURE_STEMS", "OUTPUT_FILES", "write_outputs"]
 
@@ -70,11 +71,14 @@ def msd_curves(msd: dict, species_of: dict) -> dict:
     return out
 
 
-def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) -> list:
-    """Write tables (CSV), summary.json and figures into folder ``tmp``; return file names."""
+def write_outputs(result: AnalysisResult, cfg, tmp: Path, figures=None) -> list:
+    """Write tables (CSV), summary.json and figures into folder ``tmp``; return file names.
+    ``cfg``: the :class:`~drumjax.pept.settings.AnalysisConfig` analysed, or its table."""
 
     from .. import plots
     from ..provenance import provenance, write_json
+
+    cfg = AnalysisConfig.of(cfg)
 
     written = []
     for key, name in {**PROFILE_FILES, **OTHER_FILES}.items():
@@ -99,11 +103,11 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
     pd.DataFrame(ax_rows).to_csv(tmp / "axial_occupancy.csv", index=False)
     written += [MSD.file, "axial_occupancy.csv"]
     summary = _nan_to_none(dict(result.summary))
-    summary["config"] = {k: v for k, v in cfg.items() if k != "source"}
-    given = [f for run in cfg.get("runs", []) for f in run["files"]]
+    summary["config"] = cfg.to_dict()
+    given = [f for run in cfg.runs for f in run.files]
     # Data handed over in memory have no file to hash: the record says so instead.
     files = {f"data[{i}]": f for i, f in enumerate(given) if f != IN_MEMORY}
-    summary["provenance"] = provenance(cfg.get("source"), files)
+    summary["provenance"] = provenance(cfg.source, files)
     if IN_MEMORY in given:
         summary["provenance"]["data_in_memory"] = True
     write_json(tmp / "summary.json", summary)
@@ -117,7 +121,7 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
             result.arrays["lab_edges_m"], result.arrays["occupancy"], R
         ),
         "velocity_profiles": plots.plot_velocity_profiles(
-            result.tables["velocity_profiles"], cfg["analysis"]["profile_positions"]
+            result.tables["velocity_profiles"], cfg.analysis.profile_positions
         ),
         "surface_velocity": plots.plot_surface_velocity(result.tables["surface_velocity"]).figure,
         "axial_occupancy": plots.plot_axial_occupancy(e, result.arrays["axial_occupancy"]).figure,
@@ -127,7 +131,7 @@ def write_outputs(result: AnalysisResult, cfg: dict, tmp: Path, figures=None) ->
         "visits": plots.plot_bed_visits(result.arrays["bed_visits"]).figure,
     }
     assert tuple(figs) == FIGURE_STEMS
-    run = Path(cfg["source"]).stem if cfg.get("source") else "analysis"
+    run = Path(cfg.source).stem if cfg.source else "analysis"
     title = f"{run}: {result.summary['rpm_measured']:.2f} rpm measured"
     for stem, fig in figs.items():
         fig.suptitle(title, fontsize=10)

@@ -23,6 +23,7 @@ from .files import (
     read_trajectories,
 )
 from .frame import DrumFrame
+from .settings import AnalysisConfig, AnalysisSettings, DataSettings
 from .stages.bed import (
     DEFAULT_BLOCK_REVOLUTIONS,
     MIN_TRACERS_FOR_RECORDS,
@@ -143,16 +144,15 @@ def config_from_dict(
     return validate_analysis(raw, "<config>")
 
 
-def _frame_to_trajectories(df, cfg) -> Trajectories:
-    d = cfg["data"]
+def _frame_to_trajectories(df, cfg: AnalysisConfig) -> Trajectories:
+    d = cfg.data
     cols = dict(DEFAULT_COLUMNS)
-    names = {"t": "t_column", "x": "x_column", "y": "y_column", "z": "z_column"}
-    cols.update({k: d[v] for k, v in names.items()})
-    for k, v in (("id", "id_column"), ("diameter", "diameter_column"), ("error", "error_column")):
-        if d[v]:
-            cols[k] = d[v]
+    cols.update(t=d.t_column, x=d.x_column, y=d.y_column, z=d.z_column)
+    for k, v in (("id", d.id_column), ("diameter", d.diameter_column), ("error", d.error_column)):
+        if v:
+            cols[k] = v
     t, pos, ids, diam, err = _validate_frame(
-        df, IN_MEMORY, cols, TIME_UNITS[d["time_unit"]], LENGTH_UNITS[d["length_unit"]], 0
+        df, IN_MEMORY, cols, TIME_UNITS[d.time_unit], LENGTH_UNITS[d.length_unit], 0
     )
     order = np.lexsort((t, ids))
     return Trajectories(t[order], pos[order], ids[order], diam[order], err[order])
@@ -179,6 +179,7 @@ def analyse(data, cfg: dict | None = None, /, *, drum=None, species=None, units=
         if extra:
             raise InputError(f"unknown sections {sorted(extra)!r}: data, analysis")
         cfg = config_from_dict(drum, species, dsec, sections.get("analysis"))
+    cfg = AnalysisConfig.of(cfg)
     if isinstance(data, pd.DataFrame):
         data = _frame_to_trajectories(data, cfg)
     elif not isinstance(data, Trajectories):
@@ -212,14 +213,14 @@ def _concentration_note(bed) -> str:
     )
 
 
-def _prepare(tr, cfg: dict):
+def _prepare(tr, cfg: AnalysisConfig):
     """The :class:`Bed`, after the start-up transient where ``t_start_s = "auto"`` (found on
     the whole record, then cut): (bed, what was found or None)."""
-    if cfg["data"]["t_start_s"] != "auto":
+    if cfg.data.t_start_s != "auto":
         return prepare(tr, cfg), None
-    whole = {**cfg, "data": {**cfg["data"], "t_start_s": 0.0}}
-    found = transient_end(prepare(tr, whole), cfg["analysis"])
-    cut = {**cfg, "data": {**cfg["data"], "t_start_s": found["t_start_s"]}}
+    whole = cfg.replace(data=cfg.data.replace(t_start_s=0.0))
+    found = transient_end(prepare(tr, whole), cfg.analysis)
+    cut = cfg.replace(data=cfg.data.replace(t_start_s=found["t_start_s"]))
     bed = prepare(tr, cut)
     bed.notes.append(
         f"t_start_s = 'auto': the start-up transient ends after {found['revolution']} "
@@ -228,10 +229,10 @@ def _prepare(tr, cfg: dict):
     return bed, found
 
 
-def _record_checks(bed, a: dict, fines, tables: dict, dz: dict) -> dict:
+def _record_checks(bed, a: AnalysisSettings, fines, tables: dict, dz: dict) -> dict:
     """summary["stationarity"] and summary["precision"] (empty with [analysis] stationarity
     = false), warnings into the bed's."""
-    if not a.get("stationarity", True):
+    if not a.stationarity:
         return {}
     full = headline_of(
         tables["layer_depths"],
@@ -243,7 +244,7 @@ def _record_checks(bed, a: dict, fines, tables: dict, dz: dict) -> dict:
     stat, parts, warnings = stationarity(bed, a, fines)
     bed.warnings.extend(warnings)
     duration = float(np.mean([np.ptp(bed.tr.t[bed.run == k]) for k in np.unique(bed.run)]))
-    target = a.get("target_rel_error", 0.05)
+    target = a.target_rel_error
     prec = precision(full, parts, duration, target, int(bed.tr.tracer_ids.size))
     short = [k for k, v in prec.items() if not v["enough"]]
     if short:
@@ -270,13 +271,12 @@ def _errors_note(bed, growth, delta_threshold) -> dict:
     }
 
 
-def _analyse(tr, cfg: dict) -> AnalysisResult:
-    dr, a = cfg["drum"], cfg["analysis"]
-    sp = cfg.get("species") or {}
+def _analyse(tr, cfg: AnalysisConfig) -> AnalysisResult:
+    dr, a, fines = cfg.drum, cfg.analysis, cfg.species.fines_fraction
     bed, transient = _prepare(tr, cfg)
     frame, L = bed.frame, bed.half_chord
     tables, arrays = {}, {}
-    tables["occupancy_lab"], occ = occupancy_table(bed, a, cfg["data"]["max_gap_s"])
+    tables["occupancy_lab"], occ = occupancy_table(bed, a, cfg.data.max_gap_s)
     tables["velocity_field"] = velocity_field_table(
         bed, occ.pop("_flat_lab"), occ.pop("_cell_centres")
     )
@@ -289,15 +289,15 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
     arrays["pooled_profiles"] = prof["all"]
     tables["surface_velocity"], u_m, u_m_err = surface_velocity_table(bed, a)
     if bed.two_species:
-        tables["concentration_profiles"] = concentration_table(bed, a, sp["fines_fraction"])
+        tables["concentration_profiles"] = concentration_table(bed, a, fines)
     tables["dispersion"], dz, arrays["msd"], tau = dispersion_table(bed, a)
-    turnover = turnover_summary(bed, depths, a, sp.get("fines_fraction"))
-    checks = _record_checks(bed, a, sp.get("fines_fraction"), tables, dz)
+    turnover = turnover_summary(bed, depths, a, fines)
+    checks = _record_checks(bed, a, fines, tables, dz)
     arrays["bed_visits"] = bed_visits(bed, a)
     summary = {
         "omega_rad_s": frame.omega,
         "rpm_measured": frame.omega * 60 / (2 * math.pi),
-        "rpm_stated": dr["rpm"],
+        "rpm_stated": dr.rpm,
         "sense": "ccw" if frame.sense > 0 else "cw",
         "centre_m": list(frame.centre),
         "centre_method": frame.centre_method,
@@ -314,7 +314,7 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
         "Dz_m2_s": dz,
         "Dz_lag_window_s": list(tau),
         "turnover_s": turnover,
-        "errors": _errors_note(bed, growth, a["delta_threshold"]),
+        "errors": _errors_note(bed, growth, a.delta_threshold),
         "n_locations": int(len(bed.tr)),
         "n_tracers": int(bed.tr.tracer_ids.size),
         "tracking_time_s": float(bed.w.sum()),
@@ -332,36 +332,37 @@ def _analyse(tr, cfg: dict) -> AnalysisResult:
     return AnalysisResult(frame, summary, tables, arrays)
 
 
-def _pept_label(d: dict, files) -> str | None:
+def _pept_label(d: DataSettings, files) -> str | None:
     """pept files number their tracers in a ``label`` column, when they have several."""
-    if d["format"] != "pept":
+    if d.format != "pept":
         return None
     heads = [_first_line(Path(f)).lstrip("#").split() for f in files if Path(f).is_file()]
     return "label" if heads and all("label" in h for h in heads) else None
 
 
-def _read_run(d: dict, files) -> Trajectories:
+def _read_run(d: DataSettings, files) -> Trajectories:
     columns = {
-        "t": d["t_column"],
-        "x": d["x_column"],
-        "y": d["y_column"],
-        "z": d["z_column"],
-        "id": d["id_column"] or _pept_label(d, files) or None,
-        "diameter": d["diameter_column"] or None,
-        "error": d["error_column"] or None,
+        "t": d.t_column,
+        "x": d.x_column,
+        "y": d.y_column,
+        "z": d.z_column,
+        "id": d.id_column or _pept_label(d, files) or None,
+        "diameter": d.diameter_column or None,
+        "error": d.error_column or None,
     }
-    tr = read_trajectories(files, columns, d["time_unit"], d["length_unit"])
+    tr = read_trajectories(files, columns, d.time_unit, d.length_unit)
     if columns["id"] == "label":
         # pept labels points it could not cluster -1: they belong to no tracer.
         tr = tr.select(tr.tracer >= 0)
     return tr
 
 
-def read_data(cfg: dict):
+def read_data(cfg):
     """Read the trajectory files of a validated config into SI trajectories: one
     :class:`Trajectories` for a config of one run, else a tuple of them, one per
     ``[[data.run]]`` (which :func:`analyse` takes as they are)."""
-    trs = tuple(_read_run(cfg["data"], run["files"]) for run in cfg["runs"])
+    cfg = AnalysisConfig.of(cfg)
+    trs = tuple(_read_run(cfg.data, run.files) for run in cfg.runs)
     return trs[0] if len(trs) == 1 else trs
 
 

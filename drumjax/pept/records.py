@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .settings import SpeciesSettings
 from .trajectories import Trajectories
 
 __all__ = [
@@ -74,20 +75,20 @@ def merge_runs(trs, names) -> Records:
     return Records(merged, np.concatenate(runs)[order], tuple(names), renamed)
 
 
-def species_masks(rec: Records, runs: list, sp: dict) -> dict:
+def species_masks(rec: Records, runs: list, sp: SpeciesSettings) -> dict:
     """The species present, name -> location mask: from each run's ``species``, else from
     ``[species] small_ids`` or ``split_diameter_m``. Empty when the data hold one species
     that nobody named."""
     tr = rec.tr
-    if sp["small_ids"] is not None:
-        small = np.isin(tr.tracer, np.asarray(sp["small_ids"], int))
+    if sp.small_ids is not None:
+        small = np.isin(tr.tracer, np.asarray(sp.small_ids, int))
         return {"small": small, "large": ~small}
-    if sp["split_diameter_m"] is not None:
-        small = tr.diameter < sp["split_diameter_m"]
+    if sp.split_diameter_m is not None:
+        small = tr.diameter < sp.split_diameter_m
         return {"small": small, "large": ~small}
     out = {}
     for name in SPECIES:
-        m = np.isin(rec.run, [k for k, r in enumerate(runs) if r["species"] == name])
+        m = np.isin(rec.run, [k for k, r in enumerate(runs) if r.species == name])
         if m.any():
             out[name] = m
     return out
@@ -100,8 +101,8 @@ def known_diameters(rec: Records, runs: list) -> tuple[np.ndarray, list]:
     source = []
     for k, r in enumerate(runs):
         m = rec.run == k
-        if r["tracer_diameter_m"] is not None:
-            d[m] = r["tracer_diameter_m"]
+        if r.tracer_diameter_m is not None:
+            d[m] = r.tracer_diameter_m
             source.append("config")
         elif np.isfinite(d[m]).all():
             source.append("column")

@@ -21,6 +21,7 @@ from ..frame import (
     species_bed_weights,
 )
 from ..records import SPECIES, frame_disagreements, known_diameters, merge_runs, species_masks
+from ..settings import AnalysisConfig, AnalysisSettings, DataSettings, DrumSettings, SpeciesSettings
 from ..trajectories import (
     Trajectories,
     TrajectoryError,
@@ -78,7 +79,7 @@ class Bed:
         """True when the bootstrap units are whole tracer records."""
         return self.resampler is not None and self.resampler.n_units == self.tr.tracer_ids.size
 
-    def subset(self, mask, a: dict) -> Bed:
+    def subset(self, mask, a: AnalysisSettings) -> Bed:
         """The bed restricted to the locations ``mask`` (a part of the record, in the same
         frame), with its own bootstrap units; warnings go to a list of its own."""
         m = np.asarray(mask, bool)
@@ -112,10 +113,10 @@ class Bed:
         return self.masks if self.masks else {"all": np.ones(len(self.tr), bool)}
 
 
-def _window(tr: Trajectories, d: dict, name: str, several: bool) -> Trajectories:
-    if d["t_end_s"] is not None:
-        tr = tr.select(tr.t <= d["t_end_s"])
-    tr = tr.after(d["t_start_s"])
+def _window(tr: Trajectories, d: DataSettings, name: str, several: bool) -> Trajectories:
+    if d.t_end_s is not None:
+        tr = tr.select(tr.t <= d.t_end_s)
+    tr = tr.after(d.t_start_s)
     if len(tr) < 100:
         where = f"run {name!r}: " if several else ""
         raise TrajectoryError(
@@ -125,17 +126,17 @@ def _window(tr: Trajectories, d: dict, name: str, several: bool) -> Trajectories
     return tr
 
 
-def _axes(tr: Trajectories, dr: dict, gap: float):
+def _axes(tr: Trajectories, dr: DrumSettings, gap: float):
     """The lab (axis, vertical), inferred where ``auto``, and the words saying how."""
-    if dr["axis"] != "auto" and dr["vertical"] != "auto":
-        return dr["axis"], dr["vertical"], None
+    if dr.axis != "auto" and dr.vertical != "auto":
+        return dr.axis, dr.vertical, None
     axis, vertical, words = checks.infer_axes(tr, gap)
-    if dr["axis"] != "auto" and dr["axis"] != axis:
-        words += f"; [drum] axis = {dr['axis']!r} is kept as given"
-        axis = dr["axis"]
-    if dr["vertical"] != "auto" and dr["vertical"] != vertical:
-        words += f"; [drum] vertical = {dr['vertical']!r} is kept as given"
-        vertical = dr["vertical"]
+    if dr.axis != "auto" and dr.axis != axis:
+        words += f"; [drum] axis = {dr.axis!r} is kept as given"
+        axis = dr.axis
+    if dr.vertical != "auto" and dr.vertical != vertical:
+        words += f"; [drum] vertical = {dr.vertical!r} is kept as given"
+        vertical = dr.vertical
     if axis == vertical:
         raise TrajectoryError(f"{words}: the axis and the vertical coincide; give both")
     return axis, vertical, words
@@ -155,7 +156,7 @@ def _diameter_notes(frames, runs, sources, groups, run, named) -> tuple[list, li
                 entry["inferred_m"][label] = dg if math.isfinite(dg) else None
                 if not math.isfinite(dg):
                     warnings.append(
-                        f"run {r['name']!r}: the {label} tracers seldom reach the wall, so "
+                        f"run {r.name!r}: the {label} tracers seldom reach the wall, so "
                         "their diameter cannot be inferred from the wall gap; the wall band and "
                         "the centre fit take 0 for it: give tracer_diameter_m"
                     )
@@ -197,31 +198,31 @@ class _FrameInputs:
         }
         return dataclasses.replace(self, **cut)
 
-    def frame(self, dr: dict, centre, by_volume: bool = True) -> DrumFrame:
+    def frame(self, dr: DrumSettings, centre, by_volume: bool = True) -> DrumFrame:
         return estimate_frame(
             self.pos,
             self.vel,
             self.w,
-            dr["radius_m"],
-            axis=dr["axis"],
-            vertical=dr["vertical"],
+            dr.radius_m,
+            axis=dr.axis,
+            vertical=dr.vertical,
             centre=centre,
             tracer_diameter=self.diam,
             bed_weight=self.bed_weight if by_volume else None,
             diameter_groups=self.groups,
             omega_band=_omega_band(dr),
-            centre_method=CENTRE_METHODS[dr.get("centre_method") or "auto"](),
+            centre_method=CENTRE_METHODS[dr.centre_method](),
             location_noise=self.noise,
             tracks=(self.t, self.seg),
         )
 
 
-def _omega_band(dr: dict):
-    """The [drum] omega_band object (whole when a hand-built table gives none)."""
-    return OMEGA_BANDS[dr.get("omega_band") or "whole"]()
+def _omega_band(dr: DrumSettings):
+    """The [drum] omega_band object."""
+    return OMEGA_BANDS[dr.omega_band]()
 
 
-def _run_frames(fi: _FrameInputs, dr: dict, centre, n_runs: int):
+def _run_frames(fi: _FrameInputs, dr: DrumSettings, centre, n_runs: int):
     """Each run's own frame; a run that pins the centre too poorly takes the best run's.
     Returns (frames, {run: (the run lent from, the borrower's wall scale)})."""
     frames = [fi.part(fi.run == k).frame(dr, centre, by_volume=False) for k in range(n_runs)]
@@ -236,7 +237,7 @@ def _run_frames(fi: _FrameInputs, dr: dict, centre, n_runs: int):
     return frames, borrowed
 
 
-def _pooled_frame(fi: _FrameInputs, dr: dict, frames) -> DrumFrame:
+def _pooled_frame(fi: _FrameInputs, dr: DrumSettings, frames) -> DrumFrame:
     """ξ, fill and ω of all runs together, each run moved onto the first one's centre, with
     the diameters the runs' frames used."""
     d_all = np.array(fi.diam)
@@ -257,7 +258,7 @@ def _pooled_frame(fi: _FrameInputs, dr: dict, frames) -> DrumFrame:
     )
 
 
-def _frames(fi: _FrameInputs, dr: dict, centre, n_runs: int):
+def _frames(fi: _FrameInputs, dr: DrumSettings, centre, n_runs: int):
     """The drum frame of each run, and the frame the stages share: the run's own with one
     run; with several, the pooled frame of :func:`_pooled_frame`. Returns (frame, frames,
     borrowed centres)."""
@@ -268,36 +269,33 @@ def _frames(fi: _FrameInputs, dr: dict, centre, n_runs: int):
     return _pooled_frame(fi, dr, frames), frames, borrowed
 
 
-def _overrides(frame: DrumFrame, dr: dict) -> DrumFrame:
-    if dr["repose_angle_deg"] is None:
-        checks.check_repose_angle(frame.repose_angle, dr["vertical"])
-    if dr["fill"] is None and dr["repose_angle_deg"] is None:
+def _overrides(frame: DrumFrame, dr: DrumSettings) -> DrumFrame:
+    if dr.repose_angle_deg is None:
+        checks.check_repose_angle(frame.repose_angle, dr.vertical)
+    if dr.fill is None and dr.repose_angle_deg is None:
         return frame
     return dataclasses.replace(
         frame,
         repose_angle=frame.repose_angle
-        if dr["repose_angle_deg"] is None
-        else math.radians(dr["repose_angle_deg"]),
-        fill=frame.fill if dr["fill"] is None else dr["fill"],
+        if dr.repose_angle_deg is None
+        else math.radians(dr.repose_angle_deg),
+        fill=frame.fill if dr.fill is None else dr.fill,
     )
 
 
 #: The [species] keys of a config without the section (data of one species).
-_NO_SPECIES = {"small_ids": None, "split_diameter_m": None, "fines_fraction": None}
-
-
 def _run_summary(rec, k, *, runs, frames, diam_note, masks, borrowed) -> dict:
     """Run k's entry of summary["runs"]: files, species, counts, its own frame, its tracer
     diameter and whose centre it uses."""
     m = rec.run == k
     f = frames[k]
     return {
-        "name": runs[k]["name"],
-        "files": list(runs[k]["files"]),
-        "species": runs[k]["species"] or ("mixed" if len(masks) == 2 else next(iter(masks), None)),
+        "name": runs[k].name,
+        "files": list(runs[k].files),
+        "species": runs[k].species or ("mixed" if len(masks) == 2 else next(iter(masks), None)),
         "n_locations": int(m.sum()),
         "n_tracers": int(np.unique(rec.tr.tracer[m]).size),
-        "tracer_id_offset": rec.renamed.get(runs[k]["name"], 0),
+        "tracer_id_offset": rec.renamed.get(runs[k].name, 0),
         "omega_rad_s": f.omega,
         "centre_m": list(f.centre),
         "repose_angle_deg": math.degrees(f.repose_angle),
@@ -308,52 +306,37 @@ def _run_summary(rec, k, *, runs, frames, diam_note, masks, borrowed) -> dict:
     }
 
 
-def _runs_of(cfg: dict) -> list:
-    """The runs of a config; a config dict built by hand without them is one run."""
-    if cfg.get("runs"):
-        return cfg["runs"]
-    d = cfg["data"]
-    return [
-        {
-            "name": "run1",
-            "files": list(d.get("files") or []),
-            "species": d.get("species"),
-            "tracer_diameter_m": d.get("tracer_diameter_m"),
-        }
-    ]
-
-
-def _records(data, cfg: dict, runs: list):
+def _records(data, cfg: AnalysisConfig, runs: list):
     """The runs' trajectories, each cut to the time window, merged, and cleared of location
     outliers: (Records, what the outlier check found)."""
-    d = cfg["data"]
+    d = cfg.data
     trs = [data] if isinstance(data, Trajectories) else list(data)
     if len(trs) != len(runs):
         raise TrajectoryError(f"{len(trs)} trajectory sets for {len(runs)} [[data.run]] tables")
-    names = [r["name"] for r in runs]
+    names = [r.name for r in runs]
     rec = merge_runs(
         [_window(t, d, n, len(runs) > 1) for t, n in zip(trs, names, strict=True)], names
     )
-    keep, outliers = quality.drop_outliers(rec.tr, d["max_gap_s"])
+    keep, outliers = quality.drop_outliers(rec.tr, d.max_gap_s)
     return dataclasses.replace(rec, tr=rec.tr.select(keep), run=rec.run[keep]), outliers
 
 
-def _checked(tr: Trajectories, d: dict, dr: dict, centre):
+def _checked(tr: Trajectories, d: DataSettings, dr: DrumSettings, centre):
     """The sanity checks of the data against the config, with the lab axes settled: (the
     [drum] table with its axes, the words saying how they were inferred or None)."""
-    checks.check_time_steps(tr, d["max_gap_s"], d.get("time_unit", "s"))
-    axis, vertical, words = _axes(tr, dr, d["max_gap_s"])
-    checks.check_extent(tr, dr["radius_m"], axis, vertical, d.get("length_unit", "m"))
-    checks.check_centre(tr, dr["radius_m"], centre, axis, vertical)
-    return {**dr, "axis": axis, "vertical": vertical}, words
+    checks.check_time_steps(tr, d.max_gap_s, d.time_unit)
+    axis, vertical, words = _axes(tr, dr, d.max_gap_s)
+    checks.check_extent(tr, dr.radius_m, axis, vertical, d.length_unit)
+    checks.check_centre(tr, dr.radius_m, centre, axis, vertical)
+    return dr.replace(axis=axis, vertical=vertical), words
 
 
-def _species(rec, runs: list, sp: dict, warnings: list):
+def _species(rec, runs: list, sp: SpeciesSettings, warnings: list):
     """The species masks present and the code per location (0 small, 1 large)."""
     masks = species_masks(rec, runs, sp)
-    if sp["small_ids"] is not None:
+    if sp.small_ids is not None:
         checks.check_species(masks, sp)
-    elif sp["split_diameter_m"] is not None:
+    elif sp.split_diameter_m is not None:
         masks, said = checks.one_species_of_split(masks, sp)
         warnings += said
     code = np.where(masks["small"], 0, 1) if "small" in masks else np.ones(len(rec.tr), int)
@@ -381,13 +364,13 @@ def _frame_messages(frame, frames, borrowed, rec, dr, a) -> tuple[list, list]:
         warnings += frame_disagreements(frames, list(names))
     warnings += checks.long_gaps(rec.tr, 2.0 * math.pi / frame.omega)
     warnings += checks.noisy_wall_band(frame, _omega_band(dr))
-    if dr["rpm"] is not None:
-        stated = dr["rpm"] * 2 * math.pi / 60
+    if dr.rpm is not None:
+        stated = dr.rpm * 2 * math.pi / 60
         rel = abs(frame.omega - stated) / stated
-        if rel > a["rpm_tolerance"]:
+        if rel > a.rpm_tolerance:
             warnings.append(
                 f"measured ω = {frame.omega:.4f} rad/s differs from the stated "
-                f"{dr['rpm']} rpm ({stated:.4f} rad/s) by {100 * rel:.1f} %"
+                f"{dr.rpm} rpm ({stated:.4f} rad/s) by {100 * rel:.1f} %"
             )
     return notes, warnings
 
@@ -402,27 +385,27 @@ def _bed_coordinates(tr, frame, frames, run):
     return x, y, z
 
 
-def prepare(data, cfg: dict) -> Bed:
+def prepare(data, cfg) -> Bed:
     """Select the time window, run the sanity checks, merge the runs, split the species, and
     measure the drum frame (ω, sense, centre, repose angle, fill): everything the table
-    stages need. ``data``: :class:`Trajectories`, or one per ``cfg["runs"]``."""
-    d, a = cfg["data"], cfg["analysis"]
-    sp = {**_NO_SPECIES, **(cfg.get("species") or {})}
-    runs = _runs_of(cfg)
+    stages need. ``data``: :class:`Trajectories`, or one per ``cfg.runs``; ``cfg``: an
+    :class:`~drumjax.pept.settings.AnalysisConfig` or a validated config table."""
+    cfg = AnalysisConfig.of(cfg)
+    d, a, sp, runs = cfg.data, cfg.analysis, cfg.species, list(cfg.runs)
     rec, outliers = _records(data, cfg, runs)
-    tr, gap = rec.tr, d["max_gap_s"]
-    centre = None if cfg["drum"]["centre_m"] is None else tuple(cfg["drum"]["centre_m"])
-    dr, words = _checked(tr, d, cfg["drum"], centre)
+    tr, gap = rec.tr, d.max_gap_s
+    centre = None if cfg.drum.centre_m is None else tuple(cfg.drum.centre_m)
+    dr, words = _checked(tr, d, cfg.drum, centre)
     notes, warnings = ([words] if words else []), []
     masks, code = _species(rec, runs, sp, warnings)
     ok = steps_ok(tr, gap)
     seg = segments(tr, gap, ok)
     w = time_weights(tr, gap, ok)
-    vel = local_polynomial_velocity(tr, a["velocity_window"], gap, a["velocity_degree"])
+    vel = local_polynomial_velocity(tr, a.velocity_window, gap, a.velocity_degree)
     diam, sources = known_diameters(rec, runs)
     groups = rec.run * 2 + code
-    bed_weight = species_bed_weights(w, masks, sp["fines_fraction"]) if len(masks) == 2 else w
-    _, ix, iz = plane_indices(dr["axis"], dr["vertical"])
+    bed_weight = species_bed_weights(w, masks, sp.fines_fraction) if len(masks) == 2 else w
+    _, ix, iz = plane_indices(dr.axis, dr.vertical)
     noise = location_noise(tr, gap, (ix, iz), ok)
     fi = _FrameInputs(tr.pos, vel, w, diam, groups, bed_weight, rec.run, noise, tr.t, seg)
     frame, frames, borrowed = _frames(fi, dr, centre, len(runs))
@@ -457,7 +440,7 @@ def prepare(data, cfg: dict) -> Bed:
         x / (2 * float(frame.geometry.half_chord)),
         _resampler(tr, a, 2.0 * math.pi / frame.omega, warnings),
         warnings,
-        (dr["axis"], dr["vertical"]),
+        (dr.axis, dr.vertical),
         notes,
         rec.run,
         summaries,
@@ -503,12 +486,14 @@ def _final_diameters(diam, frames, groups, run) -> np.ndarray:
     return np.nan_to_num(d)
 
 
-def _resampler(tr: Trajectories, a: dict, period: float, warnings: list) -> Resampler | None:
-    if a["bootstrap_replicates"] <= 0:
+def _resampler(
+    tr: Trajectories, a: AnalysisSettings, period: float, warnings: list
+) -> Resampler | None:
+    if a.bootstrap_replicates <= 0:
         return None
-    block = bootstrap_block_s(a["bootstrap_block_revolutions"], tr.tracer_ids.size, period)
+    block = bootstrap_block_s(a.bootstrap_block_revolutions, tr.tracer_ids.size, period)
     resampler = Resampler.of_blocks(
-        tr.t, tr.tracer, block, a["bootstrap_replicates"], a["bootstrap_seed"]
+        tr.t, tr.tracer, block, a.bootstrap_replicates, a.bootstrap_seed
     )
     if resampler.n_units >= 2:
         return resampler

@@ -7,6 +7,7 @@ import pandas as pd
 
 from .. import fields, structure
 from ..bootstrap import replicate_spread
+from ..settings import AnalysisSettings
 from .bed import (
     Bed,
 )
@@ -15,13 +16,13 @@ from .bed import (
 N_ETA = 10
 
 
-def concentration_table(bed: Bed, a: dict, fines_fraction: float) -> pd.DataFrame:
+def concentration_table(bed: Bed, a: AnalysisSettings, fines_fraction: float) -> pd.DataFrame:
     """Concentration C_f (Section 3, from the two species' occupancies) against y/H_w per
     station (Fig. 14, 15), with bootstrap errors (floored by the counting error)."""
     L = bed.half_chord
     eta = bed.y / np.maximum(np.asarray(bed.geometry.bed_depth(np.clip(bed.x, 0.0, 2 * L))), 1e-9)
     eta_edges = np.linspace(0.0, 1.0, N_ETA + 1)
-    pos_s = np.asarray(a["profile_positions"], float)
+    pos_s = np.asarray(a.profile_positions, float)
     n_s = pos_s.size
     occ = np.zeros((2, n_s, N_ETA))
     vis = np.zeros((2, n_s, N_ETA))
@@ -31,7 +32,7 @@ def concentration_table(bed: Bed, a: dict, fines_fraction: float) -> pd.DataFram
         occ_b = np.zeros((r.replicates, 2, n_s, N_ETA))
         tot_u = np.bincount(r.unit * 2 + bed.code, bed.w, 2 * r.n_units).reshape(-1, 2)
         tot_b = r.replicate(tot_u)
-    for flat, grp in structure.profile_bins(bed.s, eta, pos_s, a["profile_half_width"], eta_edges):
+    for flat, grp in structure.profile_bins(bed.s, eta, pos_s, a.profile_half_width, eta_edges):
         nb = n_s * N_ETA
         f2 = np.where(flat >= 0, bed.code * nb + flat, -1)
         ok = f2 >= 0
@@ -53,7 +54,7 @@ def concentration_table(bed: Bed, a: dict, fines_fraction: float) -> pd.DataFram
         e = np.fmax(replicate_spread(cb), e)
     k, j = np.meshgrid(np.arange(n_s), np.arange(N_ETA), indexing="ij")
     k, j = k.ravel(), j.ravel()
-    hw = a["profile_half_width"]
+    hw = a.profile_half_width
     return pd.DataFrame(
         {
             "x_over_2L": pos_s[k],

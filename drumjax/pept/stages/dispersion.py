@@ -8,18 +8,19 @@ import numpy as np
 import pandas as pd
 
 from .. import dispersion
+from ..settings import AnalysisSettings
 from .bed import (
     Bed,
 )
 
 
-def dispersion_table(bed: Bed, a: dict):
+def dispersion_table(bed: Bed, a: AnalysisSettings):
     """Axial dispersion D_z (Eq. 12) per tracer from the MSD over a lag window of one to five
     revolutions: the table, the per-species summary and the MSD curves."""
     tr, warnings = bed.tr, bed.warnings
     period = 2.0 * math.pi / bed.frame.omega
     longest = max(float(np.ptp(tr.t[tr.tracer == k])) for k in tr.tracer_ids)
-    tau = dispersion.lag_window(period, longest, a["dz_tau_min_s"], a["dz_tau_max_s"])
+    tau = dispersion.lag_window(period, longest, a.dz_tau_min_s, a.dz_tau_max_s)
     if tau[1] <= 1.5 * tau[0]:
         warnings.append(
             f"the longest record ({longest:.3g} s) is too short for an MSD lag window of one to "

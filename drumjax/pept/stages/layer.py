@@ -8,6 +8,7 @@ import pandas as pd
 
 from .. import structure
 from ..bootstrap import replicate_spread
+from ..settings import AnalysisSettings
 from .bed import (
     Bed,
 )
@@ -16,15 +17,15 @@ from .bed import (
 THRESHOLD_SCAN = (0.5, 1.0, 2.0)
 
 
-def layer_depth_table(bed: Bed, prof: dict, a: dict) -> pd.DataFrame:
+def layer_depth_table(bed: Bed, prof: dict, a: AnalysisSettings) -> pd.DataFrame:
     """δ, α and Λ = α/δ per station from the pooled u(y) (m): bootstrap errors, and the
     systematic of δ and Λ from the threshold choice (half the range of δ over the
     configured threshold × 0.5, 1, 2)."""
     pooled = prof["all"]
-    centre = a.get("delta_at_centre", True)
+    centre = a.delta_at_centre
     u_of, boot_of = ("u_centre", "u_centre_boot") if centre else ("u", "u_boot")
-    pos_s = np.asarray(a["profile_positions"], float)
-    L, geo, thr = bed.half_chord, bed.geometry, a["delta_threshold"]
+    pos_s = np.asarray(a.profile_positions, float)
+    L, geo, thr = bed.half_chord, bed.geometry, a.delta_threshold
     rows = []
     for k, sk in enumerate(pos_s):
         Hw = float(geo.bed_depth(2 * L * sk))
@@ -36,7 +37,7 @@ def layer_depth_table(bed: Bed, prof: dict, a: dict) -> pd.DataFrame:
                 pooled["u_err"][k],
                 bed.frame.rigid_u,
                 threshold=threshold,
-                min_visits=a["min_visits"],
+                min_visits=a.min_visits,
                 visits_=pooled["visits"][k],
                 bed_depth=Hw,
             )

@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 
 from .. import fields
+from ..settings import AnalysisSettings
 from ..trajectories import (
     steps_ok,
 )
@@ -16,11 +17,11 @@ from .bed import (
 )
 
 
-def occupancy_table(bed: Bed, a: dict, max_gap: float):
+def occupancy_table(bed: Bed, a: AnalysisSettings, max_gap: float):
     """Occupancy in the lab transverse plane (Fig. 11) per species: the table and the maps,
     plus the axial occupancy (Fig. 12)."""
     tr, frame, w = bed.tr, bed.frame, bed.w
-    R, cell = frame.radius, a["cell_m"]
+    R, cell = frame.radius, a.cell_m
     n = int(math.ceil(R / cell))
     edges = np.linspace(-n * cell, n * cell, 2 * n + 1)
     X, Z = frame.plane(tr.pos)
@@ -29,12 +30,12 @@ def occupancy_table(bed: Bed, a: dict, max_gap: float):
     occ, vis = {}, {}
     for name, m in bed.groups.items():
         f = np.where(m, flat_lab, -1)
-        if a["occupancy_mode"] == "point":
+        if a.occupancy_mode == "point":
             occ[name] = fields.occupancy_of(f, nb, nb, np.where(m, w, 0.0))
         else:
             keep = m[:-1] & m[1:] & steps_ok(tr, max_gap)
             occ[name] = fields.path_occupancy(
-                X, Z, keep, np.diff(tr.t), edges, edges, radius=a["tracer_radius_m"]
+                X, Z, keep, np.diff(tr.t), edges, edges, radius=a.tracer_radius_m
             )
         new = fields.visits(f, tr.tracer, bed.seg)
         vis[name] = np.bincount(f[new], minlength=nb * nb).astype(float).reshape(nb, nb)
@@ -94,7 +95,7 @@ def velocity_field_table(bed: Bed, flat_lab, centres):
     )
 
 
-def bed_visits(bed: Bed, a: dict) -> dict:
+def bed_visits(bed: Bed, a: AnalysisSettings) -> dict:
     """Visits per bed-frame cell (20 bins of x/2L × 10 of y/H_w), all tracers, and the count
     below which a cell is not used (``[analysis] min_visits``): the data-sufficiency map."""
     L = bed.half_chord
@@ -108,5 +109,5 @@ def bed_visits(bed: Bed, a: dict) -> dict:
         "s_edges": s_edges,
         "eta_edges": eta_edges,
         "visits": counts,
-        "min_visits": a["min_visits"],
+        "min_visits": a.min_visits,
     }

@@ -10,6 +10,7 @@ import pandas as pd
 
 from .. import structure
 from ..bootstrap import Resampler, replicate_spread
+from ..settings import AnalysisSettings
 from .bed import (
     Bed,
     binned_error,
@@ -17,9 +18,9 @@ from .bed import (
 )
 
 
-def depth_edges(bed: Bed, a: dict):
+def depth_edges(bed: Bed, a: AnalysisSettings):
     """Depth bin edges (m) from the surface to the deepest point of the bed."""
-    dy = a["profile_dy_m"]
+    dy = a.profile_dy_m
     return np.arange(0.0, float(bed.geometry.bed_depth(bed.half_chord)) + dy, dy)
 
 
@@ -49,13 +50,13 @@ def _at_centre(means, half_width):
     return np.where(ok & np.isfinite(coef[..., 0]), coef[..., 0], linear)
 
 
-def profile_statistics(bed: Bed, a: dict) -> dict:
+def profile_statistics(bed: Bed, a: AnalysisSettings) -> dict:
     """u(y), v(y) per station (Fig. 6, 7, 10), per species and pooled: a dict by group of
     (n_s, n_y) arrays ``u``, ``v``, ``u_err``, ``v_err``, ``u_se_visits``, ``u_std``,
     ``visits``, ``count``, ``time`` (s), ``units``, ``u_centre`` (u at the station's centre,
     :func:`_at_centre`), and the bootstrap replicates ``u_boot``, ``u_centre_boot``
     (B, n_s, n_y)."""
-    pos_s = np.asarray(a["profile_positions"], float)
+    pos_s = np.asarray(a.profile_positions, float)
     y_edges = depth_edges(bed, a)
     n_s, n_y = pos_s.size, len(y_edges) - 1
     B = bed.resampler.replicates if bed.resampler is not None else 0
@@ -66,7 +67,7 @@ def profile_statistics(bed: Bed, a: dict) -> dict:
         out[g]["u_boot"] = np.full((B, n_s, n_y), np.nan)
         out[g]["u_centre_boot"] = np.full((B, n_s, n_y), np.nan)
         out[g]["y"] = 0.5 * (y_edges[1:] + y_edges[:-1])
-    hw = a["profile_half_width"]
+    hw = a.profile_half_width
     for flat, grp in structure.profile_bins(bed.s, bed.y, pos_s, hw, y_edges):
         dx = np.where(flat >= 0, bed.s - pos_s[np.maximum(flat, 0) // n_y], 0.0)
         dx2 = dx * dx
@@ -91,7 +92,7 @@ def profile_statistics(bed: Bed, a: dict) -> dict:
     return out
 
 
-def check_block_length(bed: Bed, a: dict, prof: dict) -> float | None:
+def check_block_length(bed: Bed, a: AnalysisSettings, prof: dict) -> float | None:
     """With blocks shorter than whole records, redo the u(y) bootstrap with blocks twice as
     long: errors that grow mean that streamlines persist longer than a block, so that the
     errors are still too small. Warns, and returns the median ratio (None when not run)."""
@@ -100,7 +101,7 @@ def check_block_length(bed: Bed, a: dict, prof: dict) -> float | None:
         return None
     block = r.block_s
     longer = Resampler.of_blocks(
-        bed.tr.t, bed.tr.tracer, 2.0 * block, r.replicates, a["bootstrap_seed"] + 1
+        bed.tr.t, bed.tr.tracer, 2.0 * block, r.replicates, a.bootstrap_seed + 1
     )
     if longer.n_units < 8:
         return None
@@ -108,9 +109,7 @@ def check_block_length(bed: Bed, a: dict, prof: dict) -> float | None:
     long = profile_statistics(twice, a)["all"]
     one = replicate_spread(prof["all"]["u_boot"])
     two = replicate_spread(long["u_boot"])
-    ok = (
-        np.isfinite(one) & np.isfinite(two) & (one > 0) & (prof["all"]["visits"] >= a["min_visits"])
-    )
+    ok = np.isfinite(one) & np.isfinite(two) & (one > 0) & (prof["all"]["visits"] >= a.min_visits)
     if ok.sum() < 5:
         return None
     ratio = float(np.median(two[ok] / one[ok]))
@@ -125,13 +124,13 @@ def check_block_length(bed: Bed, a: dict, prof: dict) -> float | None:
 
 
 def velocity_profile_table(
-    prof: dict, L: float, a: dict, species=("small", "large")
+    prof: dict, L: float, a: AnalysisSettings, species=("small", "large")
 ) -> pd.DataFrame:
     """The velocity-profile table: bins with at least ``min_visits`` visits, per species
     present (``species``) and pooled. With no species named, the pooled rows' small-tracer
     fraction is unknown (NaN)."""
-    pos_s = np.asarray(a["profile_positions"], float)
-    hw, dy = a["profile_half_width"], a["profile_dy_m"]
+    pos_s = np.asarray(a.profile_positions, float)
+    hw, dy = a.profile_half_width, a.profile_dy_m
     with np.errstate(invalid="ignore", divide="ignore"):
         small = prof["small"]["time"] / prof["all"]["time"]
     if not species:
@@ -141,7 +140,7 @@ def velocity_profile_table(
     for g, o in prof.items():
         if g != "all" and g not in species:
             continue
-        k, j = np.nonzero(o["visits"] >= a["min_visits"])
+        k, j = np.nonzero(o["visits"] >= a.min_visits)
         parts.append(
             pd.DataFrame(
                 {

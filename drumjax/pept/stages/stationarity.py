@@ -10,6 +10,7 @@ import math
 import numpy as np
 
 from ..frame import estimate_frame
+from ..settings import AnalysisSettings
 from ..trajectories import TrajectoryError
 from .bed import Bed
 from .concentration import concentration_table
@@ -116,7 +117,7 @@ def headline_of(depths, surface, concentration, dz) -> dict:
     return out
 
 
-def headline(bed: Bed, a: dict, fines_fraction) -> dict:
+def headline(bed: Bed, a: AnalysisSettings, fines_fraction) -> dict:
     """:func:`headline_of` the tables of ``bed``, computed afresh."""
     depths = layer_depth_table(bed, profile_statistics(bed, a), a)
     surface, _, _ = surface_velocity_table(bed, a)
@@ -139,7 +140,7 @@ def _listed(v):
     return out[0] if v.size == 1 else out
 
 
-def stationarity(bed: Bed, a: dict, fines_fraction) -> tuple[dict, dict, list]:
+def stationarity(bed: Bed, a: AnalysisSettings, fines_fraction) -> tuple[dict, dict, list]:
     """Every headline quantity of the first half against the second: ({quantity: {first,
     second, z, max_abs_z}}, the halves' headline dicts, warnings where |z| >
     :data:`Z_WARN`). Profiles give one z per station or cell."""
@@ -214,7 +215,7 @@ def precision(full: dict, parts, duration_s: float, target: float, n_tracers: in
     return out
 
 
-def _block_series(bed: Bed, period: float, a: dict) -> dict:
+def _block_series(bed: Bed, period: float, a: AnalysisSettings) -> dict:
     """Per revolution from the start: the small and large tracers' mean depth y/H_w
     (segregation moves the fines into the core) and the mean u in the surface layer."""
     L = bed.half_chord
@@ -226,7 +227,7 @@ def _block_series(bed: Bed, period: float, a: dict) -> dict:
     n = int(block.max()) + 1
     series = {}
     groups = {f"depth_{k}_over_Hw": m for k, m in bed.masks.items()}
-    surface = (bed.y < a["surface_layer_m"]) & (bed.y >= 0) & (bed.s > 0.2) & (bed.s < 0.8)
+    surface = (bed.y < a.surface_layer_m) & (bed.y >= 0) & (bed.s > 0.2) & (bed.s < 0.8)
     for name, sel, val in [
         *[(k, m & inbed, eta) for k, m in groups.items()],
         ("surface_u_m_s", surface, bed.u),
@@ -238,7 +239,7 @@ def _block_series(bed: Bed, period: float, a: dict) -> dict:
     return series
 
 
-def transient_end(bed: Bed, a: dict) -> dict:
+def transient_end(bed: Bed, a: AnalysisSettings) -> dict:
     """The end of the start-up transient: the start of the second revolution after the last
     one (in the first half of the record) whose segregation or surface-flow measure lies
     more than :data:`Z_WARN` block-to-block standard deviations from the last half's mean.

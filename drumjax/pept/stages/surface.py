@@ -7,6 +7,7 @@ import pandas as pd
 
 from .. import fields
 from ..bootstrap import replicate_spread
+from ..settings import AnalysisSettings
 from .bed import (
     Bed,
     binned_error,
@@ -14,18 +15,18 @@ from .bed import (
 )
 
 
-def surface_velocity_table(bed: Bed, a: dict):
+def surface_velocity_table(bed: Bed, a: AnalysisSettings):
     """Surface velocity u_s(x) and v_s(x) in 20 bins of x/2L (Fig. 8, 9), and u_m = u_s at
     mid-chord with its bootstrap error (m/s)."""
     s_edges = np.linspace(0.0, 1.0, 21)
-    flat = np.where(bed.y < a["surface_layer_m"], fields.bin_index(bed.s, s_edges), -1)
+    flat = np.where(bed.y < a.surface_layer_m, fields.bin_index(bed.s, s_edges), -1)
     groups = species_binned(bed, flat, 20, [bed.u, bed.v])
     st = groups["all"]
     with np.errstate(invalid="ignore", divide="ignore"):
         small = groups["small"]["time"] / st["time"] if bed.masks else np.full(20, np.nan)
     sc = 0.5 * (s_edges[1:] + s_edges[:-1])
     L = bed.half_chord
-    good = st["visits"] >= a["min_visits"]
+    good = st["visits"] >= a.min_visits
     mid = np.flatnonzero(good)
 
     def at_mid(us):
@@ -44,7 +45,7 @@ def surface_velocity_table(bed: Bed, a: dict):
             "x_lo_m": 2 * L * s_edges[:-1][good],
             "x_hi_m": 2 * L * s_edges[1:][good],
             "y_lo_m": 0.0,
-            "y_hi_m": a["surface_layer_m"],
+            "y_hi_m": a.surface_layer_m,
             "small_fraction": small[good],
             "us_m_s": st["mean"][good, 0],
             "us_err_m_s": binned_error(st, 0)[good],

@@ -7,12 +7,15 @@ import pandas as pd
 
 from .. import fields, structure
 from ..bootstrap import replicate_spread
+from ..settings import AnalysisSettings
 from .bed import (
     Bed,
 )
 
 
-def turnover_summary(bed: Bed, depths: pd.DataFrame, a: dict, fines_fraction: float) -> dict:
+def turnover_summary(
+    bed: Bed, depths: pd.DataFrame, a: AnalysisSettings, fines_fraction: float
+) -> dict:
     """Measured turnover: the mean time between entries into the active layer per species,
     with a bootstrap error, and Eq. 15-17 evaluated with the measured δ(x) and interface
     concentration (s)."""
@@ -29,7 +32,7 @@ def turnover_summary(bed: Bed, depths: pd.DataFrame, a: dict, fines_fraction: fl
 
     out = {}
     if bed.two_species:
-        out["eq17"] = _eq17_from_data(bed, delta_of_x, fines_fraction, a["profile_dy_m"])
+        out["eq17"] = _eq17_from_data(bed, delta_of_x, fines_fraction, a.profile_dy_m)
     r = bed.resampler
     for name, m in bed.groups.items():
         tr = bed.tr
@@ -40,7 +43,7 @@ def turnover_summary(bed: Bed, depths: pd.DataFrame, a: dict, fines_fraction: fl
             tr.tracer[m],
             bed.seg[m],
             delta_of_x,
-            min_dwell=a["turnover_min_dwell_s"],
+            min_dwell=a.turnover_min_dwell_s,
         )
         if not iv.size:
             continue

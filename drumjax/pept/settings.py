@@ -1,0 +1,173 @@
+"""An ``analyse`` config as typed, frozen settings: one object per section, with one attribute
+per key of :data:`~drumjax.schema.ANALYSIS_SCHEMA` (SI, as the keys' names say), built once
+from the validated config. Nothing changes it after: a changed copy comes from ``replace``."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from ..schema import ANALYSIS_SCHEMA, RUN_SCHEMA
+
+__all__ = [
+    "Section",
+    "DataSettings",
+    "DrumSettings",
+    "SpeciesSettings",
+    "AnalysisSettings",
+    "RunSettings",
+    "AnalysisConfig",
+]
+
+
+class Section(Mapping):
+    """A validated config section, frozen. Read its keys as attributes; it reads as a mapping
+    too (``section["key"]``, ``dict(section)``), so code written for the TOML's tables keeps
+    working, but it cannot be written to."""
+
+    def __getitem__(self, key):
+        if key not in self._keys():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return iter(self._keys())
+
+    def __len__(self):
+        return len(self._keys())
+
+    @classmethod
+    def _keys(cls) -> tuple:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def of(cls, section):
+        """``section`` itself, or the section of a validated table of its keys. A key the
+        table lacks (one built by hand) takes the schema's default; a required one is an
+        error."""
+        if isinstance(section, cls):
+            return section
+        section = section or {}
+        unknown = sorted(set(section) - set(cls._keys()))
+        if unknown:
+            raise KeyError(f"{cls.__name__}: unknown keys {unknown}")
+        values = {}
+        for k, key in cls._schema.items():
+            if k not in section and key.required:
+                raise KeyError(f"{cls.__name__}: the table lacks the required key {k}")
+            values[k] = section.get(k, copy.deepcopy(key.default))
+        return cls(**values)
+
+    def replace(self, **changes):
+        """A copy with ``changes`` (key = value)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """The section as a plain table, in the schema's key order."""
+        return {k: getattr(self, k) for k in self._keys()}
+
+
+def _section(name: str, keys: dict, doc: str) -> type:
+    cls = dataclasses.make_dataclass(
+        name, [(k, object) for k in keys], bases=(Section,), frozen=True, eq=True
+    )
+    cls.__doc__ = doc
+    cls.__module__ = __name__
+    cls._schema = keys
+    # A section holds lists (files, knots): equal by value, but not a dict key.
+    cls.__hash__ = None
+    return cls
+
+
+DataSettings = _section(
+    "DataSettings", ANALYSIS_SCHEMA["data"], "[data]: the files, their format, columns and units."
+)
+DrumSettings = _section(
+    "DrumSettings", ANALYSIS_SCHEMA["drum"], "[drum]: the drum's radius, axes, speed and frame."
+)
+SpeciesSettings = _section(
+    "SpeciesSettings", ANALYSIS_SCHEMA["species"], "[species]: how the species are told apart."
+)
+AnalysisSettings = _section(
+    "AnalysisSettings",
+    ANALYSIS_SCHEMA["analysis"],
+    "[analysis]: the bins, windows, thresholds and the bootstrap of the tables.",
+)
+RunSettings = _section(
+    "RunSettings", RUN_SCHEMA, "One record ([[data.run]]): its files, species and tracer size."
+)
+
+
+@dataclass(frozen=True, eq=True)
+class AnalysisConfig(Mapping):
+    """A validated ``analyse`` config: its sections, its records (``runs``, one per
+    [[data.run]] or one made of [data] files) and the file it was read from (None when built
+    in memory)."""
+
+    data: DataSettings
+    drum: DrumSettings
+    species: SpeciesSettings
+    analysis: AnalysisSettings
+    runs: tuple
+    source: str | None = None
+
+    __hash__ = None
+
+    @classmethod
+    def of(cls, cfg) -> AnalysisConfig:
+        """``cfg`` itself, or the settings of a validated config table
+        (:func:`~drumjax.schema.validate_analysis`; one built by hand takes the schema's
+        defaults, and its [data] files are its one record)."""
+        if isinstance(cfg, cls):
+            return cfg
+        data = DataSettings.of(cfg["data"])
+        if data.time_unit is None or data.length_unit is None:
+            # As validate_analysis reads them: pept's files are in ms and mm.
+            pept = data.format == "pept"
+            data = data.replace(
+                time_unit=data.time_unit or ("ms" if pept else "s"),
+                length_unit=data.length_unit or ("mm" if pept else "m"),
+            )
+        runs = cfg.get("runs") or [
+            {
+                "files": list(data.files or []),
+                "species": data.species,
+                "tracer_diameter_m": data.tracer_diameter_m,
+                "name": "run1",
+            }
+        ]
+        return cls(
+            data,
+            DrumSettings.of(cfg["drum"]),
+            SpeciesSettings.of(cfg.get("species")),
+            AnalysisSettings.of(cfg.get("analysis")),
+            tuple(RunSettings.of(r) for r in runs),
+            cfg.get("source"),
+        )
+
+    def __getitem__(self, key):
+        if key not in self._keys():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return iter(k for k in self._keys() if k != "source" or self.source is not None)
+
+    def __len__(self):
+        return sum(1 for _ in self)
+
+    @staticmethod
+    def _keys() -> tuple:
+        return ("data", "drum", "species", "analysis", "runs", "source")
+
+    def replace(self, **changes) -> AnalysisConfig:
+        """A copy with ``changes`` (section = Section, or runs, or source)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """The config as plain tables (what summary.json records), without the source."""
+        out = {k: getattr(self, k).to_dict() for k in ("data", "drum", "species", "analysis")}
+        out["runs"] = [r.to_dict() for r in self.runs]
+        return out
