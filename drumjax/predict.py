@@ -83,11 +83,12 @@ def _flow_columns(model, x, half_m, layer_m):
     return flow_columns(model, x, half_m, layer_m)
 
 
-def input_errors(cfg: dict, source: str):
+def input_errors(cfg, source: str):
     """The measured inputs' ±1σ of a config's [drum] (rpm_sd, fill_sd, repose_angle_sd_deg)."""
+    from .config import ModelConfig
     from .fitting.bands import InputErrors
 
-    return InputErrors.from_mapping(cfg["drum"], f"{source} [drum]")
+    return InputErrors.from_mapping(ModelConfig.of(cfg).drum, f"{source} [drum]")
 
 
 def _extrapolation(path, rec, model, notes):
@@ -123,38 +124,35 @@ def _extrapolation(path, rec, model, notes):
     return cal, v, record
 
 
-def _repose_angle(cfg: dict, config, params, rec, notes):
+def _repose_angle(cfg, config, params, rec, notes):
     """(the config with a repose angle, the record of where it came from): [drum]'s measured
     ξ, or where it is omitted, ξ predicted from the μ(I) fit ``params`` at this drum's
     ω√(d/g) (:func:`~drumjax.fitting.repose.predict_repose_angle`), its ±1σ as the input error;
     ``rec`` is that params.json as read."""
-    import copy
-
     from .config import repose_angle_deg
     from .geometry import rpm_to_omega
     from .rheology import mixture_diameter
 
-    drum, mat = cfg["drum"], cfg["material"]
-    if drum["repose_angle_deg"] is not None:
+    drum, mat = cfg.drum, cfg.material
+    if drum.repose_angle_deg is not None:
         return cfg, {
-            "value_deg": drum["repose_angle_deg"],
-            "sd_deg": drum["repose_angle_sd_deg"],
+            "value_deg": drum.repose_angle_deg,
+            "sd_deg": drum.repose_angle_sd_deg,
             "source": f"measured: {config} [drum]",
         }
     if not params:
         repose_angle_deg(cfg, str(config))
-    if drum["repose_angle_sd_deg"] > 0:
+    if drum.repose_angle_sd_deg > 0:
         raise InputError(
-            f"{config}: [drum] repose_angle_sd_deg = {drum['repose_angle_sd_deg']} without "
+            f"{config}: [drum] repose_angle_sd_deg = {drum.repose_angle_sd_deg} without "
             "repose_angle_deg: a predicted ξ carries its own error; give both or neither"
         )
     from .fitting.repose import predict_repose_angle
 
-    d = mixture_diameter(mat["d_small_m"], mat["d_large_m"], mat["fines_fraction"])
-    pred = predict_repose_angle(rec, rpm_to_omega(drum["rpm"]), d)
-    out = copy.deepcopy(cfg)
-    out["drum"]["repose_angle_deg"] = pred.value_deg
-    out["drum"]["repose_angle_sd_deg"] = pred.sd_deg
+    d = mixture_diameter(mat.d_small_m, mat.d_large_m, mat.fines_fraction)
+    pred = predict_repose_angle(rec, rpm_to_omega(drum.rpm), d)
+    predicted = drum.replace(repose_angle_deg=pred.value_deg, repose_angle_sd_deg=pred.sd_deg)
+    out = cfg.replace(drum=predicted)
     rec = pred.record
     notes.append(
         f"[drum] gives no repose angle: ξ = {pred.value_deg:.2f} ± {pred.sd_deg:.2f}° is "
@@ -366,7 +364,7 @@ def _flow_outputs(
     from .model import forward_summary
 
     check = _nonfinite_check(config)
-    layer = cfg["prediction"]["surface_layer_m"]
+    layer = cfg.prediction.surface_layer_m
     bands = ext = None
     if rec is not None:
         ext = _extrapolation(extrapolation, rec, model, notes) if extrapolation else None
@@ -408,17 +406,17 @@ def run_predict(
     segregation options solve it when the two differ. ``extrapolation`` (an extrapolation.json
     of ``drumjax validate``) widens the bands by how far the condition lies from the fitted
     ones. ``progress`` gets one-line messages."""
-    from .config import load_config, model_from_config, segregation_options
+    from .config import ModelConfig, load_config, model_from_config, segregation_options
     from .fitting import read_params
     from .provenance import provenance
 
     _check_arguments(params, condition, options_from, extrapolation)
     applied, base, notes = None, None, []
-    given = load_config(config)
+    given = ModelConfig.of(load_config(config))
     rec = read_params(params) if params else None
     cfg, repose = _repose_angle(given, config, params, rec, notes)
     model = model_from_config(cfg, str(config))
-    options = segregation_options(cfg, str(config)) if cfg["segregation"]["solve"] else None
+    options = segregation_options(cfg, str(config)) if cfg.segregation.solve else None
     if params:
         model, base, applied, options = _with_params(
             model, rec, condition, options, options_from, notes
@@ -447,13 +445,13 @@ def run_predict(
     if options is not None:
         sol = _segregation(model, options, summary, tables, bands, progress)
     summary["repose_angle"] = repose
-    summary["config"] = given
+    summary["config"] = given.to_dict()
     if applied is not None:
         summary["params_from"] = {"file": str(params), "applied": applied}
     summary["provenance"] = provenance(config, {"params": params}, options)
     summary["notes"] = notes
-    sense = 1 if cfg["drum"]["sense"] == "ccw" else -1
-    title = f"{Path(config).stem}: {cfg['drum']['rpm']:g} rpm, fill {float(geo.fill):.2f}"
+    sense = 1 if cfg.drum.sense == "ccw" else -1
+    title = f"{Path(config).stem}: {cfg.drum.rpm:g} rpm, fill {float(geo.fill):.2f}"
     return Prediction(summary, tables, model, sol, title, sense, notes)
 
 

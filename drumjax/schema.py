@@ -12,8 +12,10 @@ bounds the code enforces.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -67,6 +69,67 @@ class Choices:
 
     def __repr__(self):
         return f"Choices({self._names()!r})"
+
+
+class Section(Mapping):
+    """A validated config section, frozen. Read its keys as attributes; it reads as a mapping
+    too (``section["key"]``, ``dict(section)``), so code written for the TOML's tables keeps
+    working, but it cannot be written to."""
+
+    def __getitem__(self, key):
+        if key not in self._keys():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return iter(self._keys())
+
+    def __len__(self):
+        return len(self._keys())
+
+    @classmethod
+    def _keys(cls) -> tuple:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def of(cls, section):
+        """``section`` itself, or the section of a validated table of its keys. A key the
+        table lacks (one built by hand) takes the schema's default; a required one is an
+        error."""
+        if isinstance(section, cls):
+            return section
+        section = section or {}
+        unknown = sorted(set(section) - set(cls._keys()))
+        if unknown:
+            raise KeyError(f"{cls.__name__}: unknown keys {unknown}")
+        values = {}
+        for k, key in cls._schema.items():
+            if k not in section and key.required:
+                raise KeyError(f"{cls.__name__}: the table lacks the required key {k}")
+            values[k] = section.get(k, copy.deepcopy(key.default))
+        return cls(**values)
+
+    def replace(self, **changes):
+        """A copy with ``changes`` (key = value)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """The section as a plain table, in the schema's key order."""
+        return {k: getattr(self, k) for k in self._keys()}
+
+
+def section_class(name: str, keys: dict, doc: str, module: str = __name__) -> type:
+    """A frozen :class:`Section` class with one attribute per key of ``keys`` (a schema
+    section), in the schema's order."""
+    cls = dataclasses.make_dataclass(
+        name, [(k, object) for k in keys], bases=(Section,), frozen=True, eq=True
+    )
+    cls.__doc__ = doc
+    cls.__module__ = module
+    cls._schema = keys
+    # A section holds lists (files, knots): equal by value, but not a dict key.
+    cls.__hash__ = None
+    return cls
 
 
 #: Optimisers of ``drumjax fit``.

@@ -361,15 +361,15 @@ def _requested(sc: dict, x: dict, rpm0: float, where: str):
     0.5, 1 and 1.5 times the config's ``rpm0``) and fines fractions, checked."""
     from .config import ConfigError
 
-    names = sc["inputs"] or list(x)
+    names = sc.inputs or list(x)
     bad = [n for n in names if n not in x]
     if bad:
         raise ConfigError(f"{where} inputs entry {bad[0]!r}: must be one of {', '.join(x)}")
-    rpms = sc["sweep_rpm"] or [0.5 * rpm0, rpm0, 1.5 * rpm0]
+    rpms = sc.sweep_rpm or [0.5 * rpm0, rpm0, 1.5 * rpm0]
     r = np.asarray(rpms, float)
     if not np.all(np.isfinite(r) & (r > 0)):
         raise ConfigError(f"{where} sweep_rpm = {list(rpms)!r}: values must be positive")
-    cf = np.asarray(sc["sweep_fines_fraction"], float)
+    cf = np.asarray(sc.sweep_fines_fraction, float)
     if cf.size == 0 or np.any(~((cf > 0) & (cf < 1))):
         raise ConfigError(f"{where} sweep_fines_fraction = {cf.tolist()!r}: need values in (0, 1)")
     return names, rpms, cf
@@ -406,7 +406,7 @@ def _sensitivity_summary(s: dict, names, ratio, rpms, how) -> dict:
     }
     if law is not None:
         u_m = "from the [flow] u_m law at each rpm"
-    elif cfg["flow"]["profile"] == "surface_velocity":
+    elif cfg.flow.profile == "surface_velocity":
         u_m = "held at the config's value (give [flow] surface_velocity = 'law' to carry it)"
     else:
         u_m = "none: the low-speed profile (Eq. 10)"
@@ -416,7 +416,7 @@ def _sensitivity_summary(s: dict, names, ratio, rpms, how) -> dict:
         "turnover_ratio_relative_spread_over_fines_fraction": spread,
         "segregation_options": options.to_dict(),
         "u_m_across_the_sweep": u_m,
-        "config": cfg,
+        "config": cfg.to_dict(),
         "provenance": provenance(config, None, options),
     }
 
@@ -427,18 +427,19 @@ def run_sensitivity(config, progress=print) -> dict:
     figures and the JSON summary."""
     import pandas as pd
 
-    from .config import load_model, segregation_options, surface_law
+    from .config import ModelConfig, load_model, segregation_options, surface_law
 
-    model, cfg = load_model(config)
-    sc = cfg["sensitivity"]
+    model, given = load_model(config)
+    cfg = ModelConfig.of(given)
+    sc = cfg.sensitivity
     where = f"{config}: [sensitivity]"
     options = segregation_options(cfg, str(config))
-    knots = tuple(sc["lambda_knots"])
+    knots = tuple(sc.lambda_knots)
     law = surface_law(cfg, str(config))
     x = base_inputs(model, knots, law)
-    names, rpms, cf = _requested(sc, x, cfg["drum"]["rpm"], where)
+    names, rpms, cf = _requested(sc, x, cfg.drum.rpm, where)
     r = np.asarray(rpms, float)
-    rpm0 = cfg["drum"]["rpm"]
+    rpm0 = cfg.drum.rpm
     if progress:
         progress(
             f"elasticities of {len(OUTPUTS)} outputs to {len(names)} inputs on {options.label} "

@@ -81,3 +81,24 @@ def test_fit_settings_hold_the_parametrisation_choices_as_objects():
     assert isinstance(conc.surface, NoSurface)
     assert conc.free == ("Lambda", "diffusion_prefactor", "percolation_prefactor")
     assert section == before
+
+
+def test_a_model_config_is_frozen_sections_and_builds_the_same_model():
+    import numpy as np
+
+    from drumjax.config import MODEL_SECTIONS, ModelConfig, load_config, model_from_config
+    from drumjax.schema import CONFIG_SCHEMA
+
+    for name, cls in MODEL_SECTIONS.items():
+        assert tuple(f.name for f in dataclasses.fields(cls)) == tuple(CONFIG_SCHEMA[name])
+    doc = load_config(EXAMPLES / "ding2002_9p6rpm.toml")
+    cfg = ModelConfig.of(doc)
+    assert cfg.drum.rpm == doc["drum"]["rpm"] and cfg.flow.profile == doc["flow"]["profile"]
+    assert cfg.to_dict() == doc
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.drum.rpm = 3.0
+    faster = cfg.replace(drum=cfg.drum.replace(rpm=19.2))
+    a, b = model_from_config(doc), model_from_config(faster)
+    assert float(b.flow.omega) == pytest.approx(2 * float(a.flow.omega), rel=1e-12)
+    x = np.linspace(0.1, 0.9, 5) * float(a.geometry.half_chord) * 2
+    np.testing.assert_array_equal(a.flow.delta(x), model_from_config(cfg).flow.delta(x))

@@ -3,13 +3,13 @@
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import numpy as np
 
 from ..config import (
     ConfigError,
+    ModelConfig,
     model_from_config,
     read_toml,
     segregation_options,
@@ -43,8 +43,11 @@ __all__ = [
 ]
 
 
-def _condition_cfg(cfg, cond):
-    c = copy.deepcopy(cfg)
+def _condition_cfg(cfg, cond) -> ModelConfig:
+    """The model config of one condition: the file's, with the drum, material and u_m the
+    condition's table gives (a new config; the file's is unchanged)."""
+    base = ModelConfig.of(cfg)
+    changes = {}
     for key, sec in (
         ("rpm", "drum"),
         ("radius_m", "drum"),
@@ -57,8 +60,8 @@ def _condition_cfg(cfg, cond):
         ("u_m_m_s", "flow"),
     ):
         if cond.get(key) is not None:
-            c[sec][key] = cond[key]
-    return c
+            changes.setdefault(sec, {})[key] = cond[key]
+    return base.replace(**{sec: base[sec].replace(**kv) for sec, kv in changes.items()})
 
 
 def _from_analysis(folder: Path, where: str):

@@ -4,15 +4,13 @@ from the validated config. Nothing changes it after: a changed copy comes from `
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from ..schema import ANALYSIS_SCHEMA, RUN_SCHEMA
+from ..schema import ANALYSIS_SCHEMA, RUN_SCHEMA, section_class
 
 __all__ = [
-    "Section",
     "DataSettings",
     "DrumSettings",
     "SpeciesSettings",
@@ -22,81 +20,35 @@ __all__ = [
 ]
 
 
-class Section(Mapping):
-    """A validated config section, frozen. Read its keys as attributes; it reads as a mapping
-    too (``section["key"]``, ``dict(section)``), so code written for the TOML's tables keeps
-    working, but it cannot be written to."""
-
-    def __getitem__(self, key):
-        if key not in self._keys():
-            raise KeyError(key)
-        return getattr(self, key)
-
-    def __iter__(self):
-        return iter(self._keys())
-
-    def __len__(self):
-        return len(self._keys())
-
-    @classmethod
-    def _keys(cls) -> tuple:
-        return tuple(f.name for f in dataclasses.fields(cls))
-
-    @classmethod
-    def of(cls, section):
-        """``section`` itself, or the section of a validated table of its keys. A key the
-        table lacks (one built by hand) takes the schema's default; a required one is an
-        error."""
-        if isinstance(section, cls):
-            return section
-        section = section or {}
-        unknown = sorted(set(section) - set(cls._keys()))
-        if unknown:
-            raise KeyError(f"{cls.__name__}: unknown keys {unknown}")
-        values = {}
-        for k, key in cls._schema.items():
-            if k not in section and key.required:
-                raise KeyError(f"{cls.__name__}: the table lacks the required key {k}")
-            values[k] = section.get(k, copy.deepcopy(key.default))
-        return cls(**values)
-
-    def replace(self, **changes):
-        """A copy with ``changes`` (key = value)."""
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        """The section as a plain table, in the schema's key order."""
-        return {k: getattr(self, k) for k in self._keys()}
-
-
-def _section(name: str, keys: dict, doc: str) -> type:
-    cls = dataclasses.make_dataclass(
-        name, [(k, object) for k in keys], bases=(Section,), frozen=True, eq=True
-    )
-    cls.__doc__ = doc
-    cls.__module__ = __name__
-    cls._schema = keys
-    # A section holds lists (files, knots): equal by value, but not a dict key.
-    cls.__hash__ = None
-    return cls
-
-
-DataSettings = _section(
-    "DataSettings", ANALYSIS_SCHEMA["data"], "[data]: the files, their format, columns and units."
+DataSettings = section_class(
+    "DataSettings",
+    ANALYSIS_SCHEMA["data"],
+    "[data]: the files, their format, columns and units.",
+    __name__,
 )
-DrumSettings = _section(
-    "DrumSettings", ANALYSIS_SCHEMA["drum"], "[drum]: the drum's radius, axes, speed and frame."
+DrumSettings = section_class(
+    "DrumSettings",
+    ANALYSIS_SCHEMA["drum"],
+    "[drum]: the drum's radius, axes, speed and frame.",
+    __name__,
 )
-SpeciesSettings = _section(
-    "SpeciesSettings", ANALYSIS_SCHEMA["species"], "[species]: how the species are told apart."
+SpeciesSettings = section_class(
+    "SpeciesSettings",
+    ANALYSIS_SCHEMA["species"],
+    "[species]: how the species are told apart.",
+    __name__,
 )
-AnalysisSettings = _section(
+AnalysisSettings = section_class(
     "AnalysisSettings",
     ANALYSIS_SCHEMA["analysis"],
     "[analysis]: the bins, windows, thresholds and the bootstrap of the tables.",
+    __name__,
 )
-RunSettings = _section(
-    "RunSettings", RUN_SCHEMA, "One record ([[data.run]]): its files, species and tracer size."
+RunSettings = section_class(
+    "RunSettings",
+    RUN_SCHEMA,
+    "One record ([[data.run]]): its files, species and tracer size.",
+    __name__,
 )
 
 
