@@ -56,6 +56,7 @@ _LAZY = {
     "load_config": "config",
     "load_model": "config",
     "model_from_config": "config",
+    "ModelConfig": "config",
     "enable_compilation_cache": "compile_cache",
 }
 _LAZY_MODULES = ("segregation", "fitting", "config", "compile_cache")
@@ -124,6 +125,7 @@ __all__ = [
     "make_flow",
     "PassiveCreep",
     "model_from_config",
+    "ModelConfig",
     "peak_concentration_for_ratio",
     "profiles",
     "rpm_to_omega",

@@ -3,7 +3,8 @@
 - :mod:`.observations`: the profile tables of `drumjax analyse` (or digitised by hand), with
   default uncertainties;
 - :mod:`.parameters`: Λ knots, u_m or u_s knots, k_D, k_p, fill and a repose-angle offset,
-  bounded by smooth transforms, fixed or free, shared or per condition, with Gaussian priors;
+  bounded by smooth transforms (:mod:`.transforms`), fixed or free, shared or per condition,
+  with Gaussian priors; :mod:`.surfaces`: the surface velocity's parametrisations;
 - :mod:`.objective`: the weighted residuals as a pure function of (θ, args), the data traced;
 - :mod:`.optimise`: Levenberg-Marquardt, L-BFGS or Adam through optimistix, multi-start, the
   discrepancy error model and profile likelihoods;
@@ -64,6 +65,8 @@ from .params_file import apply_params, read_params
 from .report import FIT_FILES, predicted_table, write_fit_outputs
 from .sampling import BinAverages, PointValues
 from .settings import FitSettings
+from .surfaces import FIT_SURFACES, FitSurface
+from .transforms import TRANSFORMS, Transform
 from .uncertainty import ml_discrepancy
 from .validate import (
     VALIDATE_FILES,
@@ -85,6 +88,10 @@ __all__ = [
     "Chi2",
     "Discrepancy",
     "FitSettings",
+    "FitSurface",
+    "FIT_SURFACES",
+    "Transform",
+    "TRANSFORMS",
     "DepartureDepth",
     "InterfaceDepth",
     "BinAverages",

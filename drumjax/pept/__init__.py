@@ -25,6 +25,7 @@ from .pipeline import (
     prepare,
     run_config,
 )
+from .settings import AnalysisConfig
 from .structure import active_layer_entries, layer_depths, surface_velocity, velocity_profiles
 from .trajectories import (
     Trajectories,
@@ -35,6 +36,7 @@ from .trajectories import (
 )
 
 __all__ = [
+    "AnalysisConfig",
     "AnalysisResult",
     "Bed",
     "Resampler",

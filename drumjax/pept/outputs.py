@@ -71,23 +71,8 @@ def msd_curves(msd: dict, species_of: dict) -> dict:
     return out
 
 
-def write_outputs(result: AnalysisResult, cfg, tmp: Path, figures=None) -> list:
-    """Write tables (CSV), summary.json and figures into folder ``tmp``; return file names.
-    ``cfg``: the :class:`~drumjax.pept.settings.AnalysisConfig` analysed, or its table."""
-
-    from .. import plots
-    from ..provenance import provenance, write_json
-
-    cfg = AnalysisConfig.of(cfg)
-
-    written = []
-    for key, name in {**PROFILE_FILES, **OTHER_FILES}.items():
-        if key not in result.tables:
-            continue  # the concentration of data with one species
-        df = pd.DataFrame(result.tables[key])
-        ANALYSIS_TABLES[key].check_written(df.columns)
-        df.to_csv(tmp / name, index=False)
-        written.append(name)
+def _write_msd_and_axial(result: AnalysisResult, tmp: Path) -> list:
+    """msd.csv (each tracer's MSD against lag) and axial_occupancy.csv into ``tmp``."""
     msd_rows = {"tracer_id": [], "lag_s": [], "msd_m2": [], "pairs": []}
     for tid, d in result.arrays["msd"].items():
         msd_rows["tracer_id"] += [tid] * len(d["lags_s"])
@@ -101,7 +86,26 @@ def write_outputs(result: AnalysisResult, cfg, tmp: Path, figures=None) -> list:
     for k, v in result.arrays["axial_occupancy"].items():
         ax_rows[f"occupancy_{k}"] = v
     pd.DataFrame(ax_rows).to_csv(tmp / "axial_occupancy.csv", index=False)
-    written += [MSD.file, "axial_occupancy.csv"]
+    return [MSD.file, "axial_occupancy.csv"]
+
+
+def write_outputs(result: AnalysisResult, cfg, tmp: Path, figures=None) -> list:
+    """Write tables (CSV), summary.json and figures into folder ``tmp``; return file names.
+    ``cfg``: the :class:`~drumjax.pept.settings.AnalysisConfig` analysed, or its table."""
+
+    from .. import plots
+    from ..provenance import provenance, write_json
+
+    cfg = AnalysisConfig.of(cfg)
+    written = []
+    for key, name in {**PROFILE_FILES, **OTHER_FILES}.items():
+        if key not in result.tables:
+            continue  # the concentration of data with one species
+        df = pd.DataFrame(result.tables[key])
+        ANALYSIS_TABLES[key].check_written(df.columns)
+        df.to_csv(tmp / name, index=False)
+        written.append(name)
+    written += _write_msd_and_axial(result, tmp)
     summary = _nan_to_none(dict(result.summary))
     summary["config"] = cfg.to_dict()
     given = [f for run in cfg.runs for f in run.files]
@@ -124,7 +128,9 @@ def write_outputs(result: AnalysisResult, cfg, tmp: Path, figures=None) -> list:
             result.tables["velocity_profiles"], cfg.analysis.profile_positions
         ),
         "surface_velocity": plots.plot_surface_velocity(result.tables["surface_velocity"]).figure,
-        "axial_occupancy": plots.plot_axial_occupancy(e, result.arrays["axial_occupancy"]).figure,
+        "axial_occupancy": plots.plot_axial_occupancy(
+            result.arrays["axial_edges_m"], result.arrays["axial_occupancy"]
+        ).figure,
         "msd": plots.plot_msd(
             result.arrays["msd"], species_of, msd_curves(result.arrays["msd"], species_of)
         ).figure,
