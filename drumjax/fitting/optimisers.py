@@ -106,7 +106,8 @@ class _Placeholder(eqx.Module):
         return jnp.zeros(self.struct.shape, self.struct.dtype) + 0.0 * jnp.sum(theta)
 
 
-def _lm_init_impl(fn, theta0, args, solver):
+@eqx.filter_jit
+def _lm_init(fn, theta0, args, solver):
     f_struct = jax.eval_shape(fn, theta0, args)
     # optimistix's init linearises its function only to learn the structure of the state.
     # Through _dense_forward every linearisation is one (n, p) matrix product, whatever the
@@ -115,7 +116,8 @@ def _lm_init_impl(fn, theta0, args, solver):
     return solver.init(_NoAux(_Placeholder(f_struct)), theta0, args, {}, f_struct, None, _TAGS)
 
 
-def _lm_step_impl(fn, theta, state, args, solver):
+@eqx.filter_jit
+def _lm_step(fn, theta, state, args, solver):
     """One Levenberg-Marquardt step of optimistix's solver, then its termination test on the
     step's start point (as ``optx.least_squares`` runs them), the accepted point's χ², whether
     this step was accepted, and the Jacobian and residuals there."""
@@ -128,10 +130,6 @@ def _lm_step_impl(fn, theta, state, args, solver):
     chi2 = jnp.sum(f_info.residual**2)
     accepted = state.num_steps_since_acceptance == 0
     return new, state, done, result, chi2, accepted, f_info.jac.as_matrix(), f_info.residual
-
-
-_lm_init = eqx.filter_jit(_lm_init_impl)
-_lm_step = eqx.filter_jit(_lm_step_impl)
 
 
 #: Levenberg-Marquardt stops as converged where Σ r² (χ², or −2 ln L + const) has fallen by
@@ -188,7 +186,8 @@ def _lm_run(fn, theta0, args, solver, max_steps, progress):
     return theta, steps, J, r, _Stop(result, bool(done), stalled)
 
 
-def _min_impl(fn, theta0, args, solver, max_steps):
+@eqx.filter_jit
+def _min_solve(fn, theta0, args, solver, max_steps):
     TRACES["minimise"] += 1
 
     def loss(theta, args):
@@ -198,13 +197,10 @@ def _min_impl(fn, theta0, args, solver, max_steps):
     return sol.value, sol.result, sol.stats["num_steps"]
 
 
-def _residuals_impl(fn, theta, args):
+@eqx.filter_jit
+def _residuals(fn, theta, args):
     TRACES["residuals"] += 1
     return fn(theta, args)
-
-
-_min_solve = eqx.filter_jit(_min_impl)
-_residuals = eqx.filter_jit(_residuals_impl)
 
 
 @functools.lru_cache(maxsize=8)
