@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
 
 import jax.numpy as jnp
 
@@ -22,6 +21,7 @@ from .schema import (  # noqa: F401  (re-exported: the schema's home was here)
     CONFIG_SCHEMA,
     ConfigError,
     Key,
+    SectionsConfig,
     read_toml,
     section_class,
     validate_config,
@@ -61,7 +61,7 @@ MODEL_SECTIONS = {
 
 
 @dataclasses.dataclass(frozen=True, eq=True)
-class ModelConfig(Mapping):
+class ModelConfig(SectionsConfig):
     """A validated model config as typed, frozen sections (one attribute per schema key, in
     the keys' units), and its optional name and description. It reads as a mapping too."""
 
@@ -86,25 +86,6 @@ class ModelConfig(Mapping):
             return cfg
         sections = {k: MODEL_SECTIONS[k].of(cfg.get(k)) for k in CONFIG_SCHEMA}
         return cls(**sections, name=cfg.get("name"), description=cfg.get("description"))
-
-    def __getitem__(self, key):
-        if key not in self._keys() or getattr(self, key) is None:
-            raise KeyError(key)
-        return getattr(self, key)
-
-    def __iter__(self):
-        return iter(k for k in self._keys() if getattr(self, k) is not None)
-
-    def __len__(self):
-        return sum(1 for _ in self)
-
-    @staticmethod
-    def _keys() -> tuple:
-        return (*CONFIG_SCHEMA, "name", "description")
-
-    def replace(self, **changes) -> ModelConfig:
-        """A copy with ``changes`` (section = a section object)."""
-        return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
         """The config as plain tables."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["ComputationError", "InputError", "read_text", "show", "rows"]
+__all__ = ["ComputationError", "InputError", "choice", "read_text", "show", "rows"]
 
 
 class InputError(ValueError):
@@ -20,6 +20,15 @@ class InputError(ValueError):
 
 class ComputationError(RuntimeError):
     """A solve or fit on valid input did not converge; the message carries the diagnostics."""
+
+
+def choice(registry: dict, name, key: str):
+    """The entry ``name`` of a registry of choices, or an :class:`InputError` that names the
+    ``key``, lists the choices and quotes ``name``."""
+    try:
+        return registry[name]
+    except (KeyError, TypeError):
+        raise InputError(f"{key} must be one of {', '.join(registry)}; got {name!r}") from None
 
 
 def read_text(path, what: str = "file") -> str:

@@ -36,6 +36,11 @@ __all__ = [
     "RUN_SCHEMA",
     "OPTIMIZERS",
     "Choices",
+    "Section",
+    "SectionsConfig",
+    "section_class",
+    "file_units",
+    "single_run",
     "GROUPS",
     "read_toml",
     "validate_sections",
@@ -89,7 +94,7 @@ class Section(Mapping):
 
     @classmethod
     def _keys(cls) -> tuple:
-        return tuple(f.name for f in dataclasses.fields(cls))
+        return tuple(cls._schema)
 
     @classmethod
     def of(cls, section):
@@ -116,6 +121,48 @@ class Section(Mapping):
     def to_dict(self) -> dict:
         """The section as a plain table, in the schema's key order."""
         return {k: getattr(self, k) for k in self._keys()}
+
+
+class SectionsConfig(Mapping):
+    """The base of a frozen config dataclass whose fields are its sections (and optional
+    values such as its source): it reads as a mapping of the fields that are not None, and a
+    changed copy comes from ``replace``."""
+
+    def __getitem__(self, key):
+        if key not in self._fields() or getattr(self, key) is None:
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return (k for k in self._fields() if getattr(self, k) is not None)
+
+    def __len__(self):
+        return sum(1 for _ in self)
+
+    @classmethod
+    def _fields(cls) -> tuple:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    def replace(self, **changes):
+        """A copy with ``changes`` (field = value)."""
+        return dataclasses.replace(self, **changes)
+
+
+def file_units(fmt: str, time_unit, length_unit) -> tuple[str, str]:
+    """The [data] (time, length) units, where not given: ms and mm for pept's files, else s
+    and m."""
+    pept = fmt == "pept"
+    return time_unit or ("ms" if pept else "s"), length_unit or ("mm" if pept else "m")
+
+
+def single_run(files, species, tracer_diameter_m) -> dict:
+    """The one record of a config that gives its [data] files rather than [[data.run]]."""
+    return {
+        "files": files,
+        "species": species,
+        "tracer_diameter_m": tracer_diameter_m,
+        "name": "run1",
+    }
 
 
 def section_class(name: str, keys: dict, doc: str, module: str = __name__) -> type:
@@ -832,9 +879,7 @@ def validate_analysis(raw: dict, source: str = "<config>") -> dict:
         runs_raw = raw["data"].pop("run")
     cfg = validate_sections(raw, ANALYSIS_SCHEMA, source, ("data", "drum"))
     sp, dr, a, d = cfg["species"], cfg["drum"], cfg["analysis"], cfg["data"]
-    pept = d["format"] == "pept"
-    d["time_unit"] = d["time_unit"] or ("ms" if pept else "s")
-    d["length_unit"] = d["length_unit"] or ("mm" if pept else "m")
+    d["time_unit"], d["length_unit"] = file_units(d["format"], d["time_unit"], d["length_unit"])
     cfg["runs"] = _analysis_runs(source, d, sp, runs_raw)
     _check_species_rule(source, cfg)
     c = dr["centre_m"]
@@ -885,8 +930,7 @@ def _analysis_runs(source: str, d: dict, sp: dict, runs_raw) -> list[dict]:
     if runs_raw is None:
         if d["files"] is None:
             raise ConfigError(f"{source}: [data] give files, or [[data.run]] tables")
-        run = {"name": "run1", "files": d["files"], "species": d["species"]}
-        return [{**run, "tracer_diameter_m": diameter}]
+        return [single_run(d["files"], d["species"], diameter)]
     if d["files"] is not None:
         raise ConfigError(f"{source}: [data] files and [[data.run]] both given: give one")
     if d["species"] is not None:

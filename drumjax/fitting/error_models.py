@@ -12,7 +12,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError
+from ..errors import choice as registry_choice
 from .kinds import KINDS
 from .objective import jacobian, residuals, residuals_with_discrepancy
 from .optimisers import say
@@ -263,9 +263,7 @@ def make_error_model(choice) -> ErrorModel:
     """An :class:`ErrorModel` from its config name (or ``choice`` itself)."""
     if isinstance(choice, ErrorModel):
         return choice
-    if choice not in ERROR_MODELS:
-        raise InputError(f"error_model must be one of {', '.join(ERROR_MODELS)}; got {choice!r}")
-    return ERROR_MODELS[choice]()
+    return registry_choice(ERROR_MODELS, choice, "error_model")()
 
 
 #: A discrepancy below this fraction of its kind's median error is at its bound, τ = 0.

@@ -24,7 +24,7 @@ import numpy as np
 import optimistix as optx
 
 from ..compile_cache import callback_free_checks
-from ..errors import InputError
+from ..errors import choice as registry_choice
 from .objective import TRACES
 
 __all__ = [
@@ -355,9 +355,7 @@ def make_optimizer(choice, rtol=1e-8, atol=1e-10, learning_rate=0.02) -> Optimiz
     """An :class:`Optimizer` from its config name and tolerances (or ``choice`` itself)."""
     if isinstance(choice, Optimizer):
         return choice
-    if choice not in OPTIMIZERS:
-        raise InputError(f"optimizer must be one of {', '.join(OPTIMIZERS)}; got {choice!r}")
-    cls = OPTIMIZERS[choice]
+    cls = registry_choice(OPTIMIZERS, choice, "optimizer")
     if cls is Adam:
         return Adam(rtol, atol, learning_rate)
     return cls(rtol, atol)

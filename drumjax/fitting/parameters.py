@@ -25,7 +25,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, choice
 from ..flow import PassiveCreep, make_flow
 from ..geometry import DrumGeometry
 from ..model import DrumModel
@@ -144,15 +144,9 @@ class DiameterDecay(CreepDecay):
 CREEP_DECAYS = {c.name: c() for c in (DiameterDecay, DepthFractionDecay)}
 
 
-def _make_creep_decay(spec) -> CreepDecay:
-    if isinstance(spec, CreepDecay):
-        return spec
-    try:
-        return CREEP_DECAYS[spec]
-    except KeyError:
-        raise InputError(
-            f"creep_decay must be one of {', '.join(CREEP_DECAYS)}; got {spec!r}"
-        ) from None
+def make_creep_decay(spec) -> CreepDecay:
+    """The creep decay ``spec`` names (a key of :data:`CREEP_DECAYS`), or ``spec`` itself."""
+    return spec if isinstance(spec, CreepDecay) else choice(CREEP_DECAYS, spec, "creep_decay")
 
 
 def _creep_params(names, base, cond, decay):
@@ -197,7 +191,7 @@ class Parametrisation:
 
     def __post_init__(self):
         object.__setattr__(self, "surface", make_surface(self.surface))
-        object.__setattr__(self, "creep_decay", _make_creep_decay(self.creep_decay))
+        object.__setattr__(self, "creep_decay", make_creep_decay(self.creep_decay))
 
     @property
     def free(self):
@@ -515,11 +509,8 @@ def build_parametrisation(
     (see ``GROUPS``) or parameter names; ``priors`` maps names to (mean, sd).
     ``creep_decay`` (a key of :data:`CREEP_DECAYS`) says how the creep's decay length is
     fitted. Raises ValueError for unknown names."""
-    try:
-        surface = make_surface(surface)
-    except ValueError as exc:
-        raise InputError(str(exc)) from None
-    creep_decay = _make_creep_decay(creep_decay)
+    surface = make_surface(surface)
+    creep_decay = make_creep_decay(creep_decay)
     names = tuple(c for c, _ in conditions)
     if len(set(names)) != len(names):
         raise InputError(f"condition names must be distinct: {list(names)}")

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from .error_models import ErrorModel, make_error_model
 from .observations import DELTA_RULES
 from .optimisers import Optimizer, make_optimizer
-from .parameters import CreepDecay, _make_creep_decay
+from .parameters import CreepDecay, make_creep_decay
 from .sampling import make_sampling
 from .surfaces import FitSurface, make_surface
 
@@ -28,6 +28,21 @@ def default_groups(f: dict) -> dict:
         if any(KINDS[u].needs_solve for u in f["use"] if u in KINDS):
             free += ["diffusion_prefactor", "percolation_prefactor"]
     return {"free": list(free), "fixed": [] if fixed is None else list(fixed)}
+
+
+#: The settings that are keyword arguments of ``build_parametrisation``, by the same names.
+_PARAMETRISATION_KEYS = (
+    "lambda_knots",
+    "lambda_min",
+    "surface",
+    "us_knots",
+    "share_lambda",
+    "share_creep",
+    "share_prefactors",
+    "creep_decay",
+    "free",
+    "fixed",
+)
 
 
 @dataclass(frozen=True)
@@ -57,7 +72,9 @@ class FitSettings:
     lambda_knots: tuple
     lambda_min: float
     us_knots: tuple
-    shares: tuple  # (Λ, creep, prefactors)
+    share_lambda: bool
+    share_creep: bool
+    share_prefactors: bool
     free: tuple
     fixed: tuple
 
@@ -81,11 +98,13 @@ class FitSettings:
             profile_points=int(f["profile_points"]),
             profile_span=float(f["profile_span"]),
             surface=make_surface(f["surface_velocity"]),
-            creep_decay=_make_creep_decay(f["creep_decay"]),
+            creep_decay=make_creep_decay(f["creep_decay"]),
             lambda_knots=tuple(f["lambda_knots"]),
             lambda_min=float(f["lambda_min"]),
             us_knots=tuple(f["us_knots"]),
-            shares=(bool(f["share_lambda"]), bool(f["share_creep"]), bool(f["share_prefactors"])),
+            share_lambda=bool(f["share_lambda"]),
+            share_creep=bool(f["share_creep"]),
+            share_prefactors=bool(f["share_prefactors"]),
             free=tuple(groups["free"]),
             fixed=tuple(groups["fixed"]),
         )
@@ -93,18 +112,7 @@ class FitSettings:
     def parametrisation_kwargs(self) -> dict:
         """The keyword arguments of :func:`~drumjax.fitting.build_parametrisation` these
         settings give (all but the priors)."""
-        return {
-            "lambda_knots": self.lambda_knots,
-            "lambda_min": self.lambda_min,
-            "surface": self.surface,
-            "us_knots": self.us_knots,
-            "share_lambda": self.shares[0],
-            "share_creep": self.shares[1],
-            "share_prefactors": self.shares[2],
-            "creep_decay": self.creep_decay,
-            "free": self.free,
-            "fixed": self.fixed,
-        }
+        return {k: getattr(self, k) for k in _PARAMETRISATION_KEYS}
 
     def fit_kwargs(self) -> dict:
         """The keyword arguments of :func:`~drumjax.fitting.fit` these settings give."""

@@ -10,6 +10,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import choice
 from ..geometry import G_DEFAULT
 from ..model import DrumModel
 from ..profiles import LogSpline, PaperSurfaceVelocity
@@ -292,9 +293,4 @@ LAW_SURFACES = tuple(n for n, s in FIT_SURFACES.items() if s.carries)
 
 def make_surface(spec) -> FitSurface:
     """The surface ``spec`` names (a key of :data:`FIT_SURFACES`), or ``spec`` itself."""
-    if isinstance(spec, FitSurface):
-        return spec
-    try:
-        return FIT_SURFACES[spec]
-    except KeyError:
-        raise ValueError(f"surface must be one of {', '.join(SURFACES)}; got {spec!r}") from None
+    return spec if isinstance(spec, FitSurface) else choice(FIT_SURFACES, spec, "surface")

@@ -10,6 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import choice
+
 __all__ = ["Transform", "Identity", "Log", "ShiftedLog", "Logit", "TRANSFORMS", "make_transform"]
 
 
@@ -114,11 +116,4 @@ TRANSFORMS = {c.name: c() for c in (Identity, Log, ShiftedLog, Logit)}
 
 def make_transform(spec) -> Transform:
     """The transform ``spec`` names (a key of :data:`TRANSFORMS`), or ``spec`` itself."""
-    if isinstance(spec, Transform):
-        return spec
-    try:
-        return TRANSFORMS[spec]
-    except KeyError:
-        raise ValueError(
-            f"transform must be one of {', '.join(TRANSFORMS)}; got {spec!r}"
-        ) from None
+    return spec if isinstance(spec, Transform) else choice(TRANSFORMS, spec, "transform")

@@ -4,11 +4,16 @@ from the validated config. Nothing changes it after: a changed copy comes from `
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Mapping
 from dataclasses import dataclass
 
-from ..schema import ANALYSIS_SCHEMA, RUN_SCHEMA, section_class
+from ..schema import (
+    ANALYSIS_SCHEMA,
+    RUN_SCHEMA,
+    SectionsConfig,
+    file_units,
+    section_class,
+    single_run,
+)
 
 __all__ = [
     "DataSettings",
@@ -53,7 +58,7 @@ RunSettings = section_class(
 
 
 @dataclass(frozen=True, eq=True)
-class AnalysisConfig(Mapping):
+class AnalysisConfig(SectionsConfig):
     """A validated ``analyse`` config: its sections, its records (``runs``, one per
     [[data.run]] or one made of [data] files) and the file it was read from (None when built
     in memory)."""
@@ -75,21 +80,10 @@ class AnalysisConfig(Mapping):
         if isinstance(cfg, cls):
             return cfg
         data = DataSettings.of(cfg["data"])
-        if data.time_unit is None or data.length_unit is None:
-            # As validate_analysis reads them: pept's files are in ms and mm.
-            pept = data.format == "pept"
-            data = data.replace(
-                time_unit=data.time_unit or ("ms" if pept else "s"),
-                length_unit=data.length_unit or ("mm" if pept else "m"),
-            )
-        runs = cfg.get("runs") or [
-            {
-                "files": list(data.files or []),
-                "species": data.species,
-                "tracer_diameter_m": data.tracer_diameter_m,
-                "name": "run1",
-            }
-        ]
+        units = file_units(data.format, data.time_unit, data.length_unit)
+        data = data.replace(time_unit=units[0], length_unit=units[1])
+        files = list(data.files or [])
+        runs = cfg.get("runs") or [single_run(files, data.species, data.tracer_diameter_m)]
         return cls(
             data,
             DrumSettings.of(cfg["drum"]),
@@ -98,25 +92,6 @@ class AnalysisConfig(Mapping):
             tuple(RunSettings.of(r) for r in runs),
             cfg.get("source"),
         )
-
-    def __getitem__(self, key):
-        if key not in self._keys():
-            raise KeyError(key)
-        return getattr(self, key)
-
-    def __iter__(self):
-        return iter(k for k in self._keys() if k != "source" or self.source is not None)
-
-    def __len__(self):
-        return sum(1 for _ in self)
-
-    @staticmethod
-    def _keys() -> tuple:
-        return ("data", "drum", "species", "analysis", "runs", "source")
-
-    def replace(self, **changes) -> AnalysisConfig:
-        """A copy with ``changes`` (section = Section, or runs, or source)."""
-        return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
         """The config as plain tables (what summary.json records), without the source."""
