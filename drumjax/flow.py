@@ -186,11 +186,12 @@ class FlowModel(eqx.Module):
         """u_s(x) (m/s) after the floor, given Λ(x)."""
         return self._floored(x, lam, self.surface_velocity.chord_value(self, x, lam))
 
-    def _floored(self, x, lam, us):
-        """``us`` (m/s) raised to the zero-shear value where the flow has a surface floor."""
+    def _floored(self, x, lam, us, u0=None):
+        """``us`` (m/s) raised to the zero-shear value ``u0`` (default :meth:`_zero_shear`)
+        where the flow has a surface floor."""
         if not self.surface_floor:
             return us
-        u0 = self._zero_shear(x, lam)
+        u0 = self._zero_shear(x, lam) if u0 is None else u0
         # A C¹ max: exactly u_s where u_s ≥ 1.05 u_0, exactly u_0 below 0.95 u_0, a quadratic
         # blend between. A hard max would put a kink into δ(x) and a jump into v.
         w = 0.05 * u0
@@ -202,18 +203,34 @@ class FlowModel(eqx.Module):
         L = self.geometry.half_chord
         return jnp.clip(2.0 * L * x - x**2, 0.0, None)
 
-    def _delta_root(self, x, lam, us):
-        """δ(x) (m) of Eq. 5 for the low-speed profile (``us`` None) or Eq. 10b with ``us``."""
+    def _eq5(self, x, lam, us):
+        """(a, b, c) of Eq. 5 times 6/ω without the creep's share, aδ² + bδ - c = 0, for the
+        low-speed profile (``us`` None) or Eq. 10b with ``us`` (m/s)."""
         h, w = self.geometry.h, self.omega
         ks = 1.0 if self.creep is None else 1.0 - self.creep.slip
-        # Eq. 5 times 6/ω, with the interface speed (1 - ε) ω(h+δ) (paper_notes.md §13).
+        # The interface speed is (1 - ε) ω(h+δ) (paper_notes.md §13).
         if us is None:
             q = 2.0 * ks * (3.0 * lam**2 - 1.0) / (1.0 - lam**2)
             a, b = q + 3.0, (q + 6.0) * h
         else:
             q = ks * (3.0 * lam - 2.0) / (1.0 - lam)
             a, b = q + 3.0, (3.0 * lam - 1.0) / lam * us / w + (q + 6.0) * h
-        c = 3.0 * self._chord(x)
+        return a, b, 3.0 * self._chord(x)
+
+    def _eq5_excess(self, x, lam, us, d):
+        """Eq. 5's residual times 6/ω (m²) at a layer depth ``d`` (m): aδ² + bδ - c plus the
+        creep's share of the return flux, 6ε(h+δ)K(H_w-δ); increasing in δ at its root."""
+        a, b, c = self._eq5(x, lam, us)
+        f = a * d**2 + b * d - c
+        if self.creep is None:
+            return f
+        span = self.geometry.bed_depth(x) - d
+        return f + 6.0 * self.creep.slip * (self.geometry.h + d) * self.creep.return_flux(span)
+
+    def _delta_root(self, x, lam, us):
+        """δ(x) (m) of Eq. 5 for the low-speed profile (``us`` None) or Eq. 10b with ``us``."""
+        h = self.geometry.h
+        a, b, c = self._eq5(x, lam, us)
         if self.creep is None:
             return _quadratic_root(a, b, c)
         Hw = self.geometry.bed_depth(x)
@@ -301,8 +318,10 @@ class FlowModel(eqx.Module):
         shear of the layer derives from them; reading them again per quantity multiplied the
         compiled program."""
         lam = self.Lambda_at(x)
-        us = None if self.low_speed else self._us(x, lam)
-        d = self._delta_root(x, lam, us)
+        if self.low_speed:
+            us, d = None, self._delta_root(x, lam, None)
+        else:
+            us, d = self.surface_velocity.surface_and_depth(self, x, lam)
         W = self.interface_speed(x, d)
         if self.low_speed:
             b0 = W * lam**2 / (1.0 - lam**2)

@@ -37,6 +37,11 @@ class Profile(eqx.Module):
         """The value at chord position x (m) of ``flow``; Λ(x) is unused by a plain curve."""
         return self(flow.s(x))
 
+    def surface_and_depth(self, flow, x, lam):
+        """(u_s (m/s) after the flow's floor, δ (m) of Eq. 10c with it) at chord position x."""
+        us = flow._floored(x, lam, self.chord_value(flow, x, lam))
+        return us, flow._delta_root(x, lam, us)
+
 
 class Constant(Profile):
     """f(s) = value everywhere."""

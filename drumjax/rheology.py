@@ -189,9 +189,11 @@ class LayerRheology(eqx.Module):
         """u_s = γ̄ δ - W (m/s) of a layer of depth δ at x, before the floor."""
         return self.shear_rate(delta) * delta - flow.interface_speed(x, delta)
 
-    def _excess(self, flow, x, lam, delta):
-        """F(δ) = δ - δ₅(floor(u_s(δ))) (m), zero where Eq. 5 and the law agree."""
-        return delta - flow._delta_root(x, lam, flow._floored(x, lam, self._given(flow, x, delta)))
+    def _excess(self, flow, x, lam, delta, u0):
+        """G(δ) (m²): Eq. 5's residual times 6/ω with u_s = floor(γ̄(δ) δ - W(δ)), the floor at
+        ``u0`` (m/s); zero where Eq. 5 and the law agree."""
+        us = flow._floored(x, lam, self._given(flow, x, delta), u0)
+        return flow._eq5_excess(x, lam, us, delta)
 
     def chord_value(self, flow, x, lam):
         """u_s(x) (m/s) before the flow's surface floor: γ̄ δ - W at the δ that solves Eq. 5 with
@@ -199,23 +201,35 @@ class LayerRheology(eqx.Module):
         law = self.local(flow)
         return law._given(flow, x, law.depth(flow, x, lam))
 
-    def depth(self, flow, x, lam):
-        """δ(x) (m) at which Eq. 5 and the shear-rate law agree: the root of
-        F(δ) = δ - δ₅(floor(γ̄(δ) δ - W(δ))), F increasing on [0, H_w] for β > -1 (u_s then
-        grows with δ, so δ₅ falls)."""
+    def surface_and_depth(self, flow, x, lam):
+        """(u_s (m/s) after the flow's floor, δ (m)) at x: the law's root δ and its u_s, read
+        once, where solving Eq. 10c again with that u_s would give the same δ."""
+        law = self.local(flow)
+        u0 = flow._zero_shear(x, lam) if flow.surface_floor else None
+        d = law.depth(flow, x, lam, u0)
+        return flow._floored(x, lam, law._given(flow, x, d), u0), d
+
+    def depth(self, flow, x, lam, u0=None):
+        """δ(x) (m) at which Eq. 5 and the shear-rate law agree: the root in [0, H_w] of
+        G(δ) = Eq. 5's residual at u_s = floor(γ̄(δ) δ - W(δ)), increasing in δ for β > -1 and
+        Λ > 1/3 (u_s then grows with δ, and Eq. 5's flux with u_s). ``u0``: the floor's
+        zero-shear u_s (m/s), :meth:`FlowModel.zero_shear_surface_velocity`, if known."""
         if self.anchored:
-            return self.local(flow).depth(flow, x, lam)
+            return self.local(flow).depth(flow, x, lam, u0)
         x = jnp.asarray(x, dtype=float)
         lam = jnp.broadcast_to(lam, x.shape)
+        if flow.surface_floor and u0 is None:
+            u0 = flow._zero_shear(x, lam)
 
-        # The iterations see constants only, so no derivative is traced through them.
-        law, fl, xs, ls = jax.lax.stop_gradient((self, flow, x, lam))
+        # The iterations see constants only, so no derivative is traced through them; G is
+        # Eq. 5 itself, not δ less Eq. 5's root, so no root is nested in the iteration.
+        law, fl, xs, ls, us0 = jax.lax.stop_gradient((self, flow, x, lam, u0))
         hw = fl.geometry.bed_depth(xs)
         lo, hi = jnp.zeros_like(hw), hw
         d0 = fl._delta_root(xs, ls, None)
 
         def frozen(d):
-            return law._excess(fl, xs, ls, d)
+            return law._excess(fl, xs, ls, d, us0)
 
         def step(_, state):
             d, lo, hi = state
@@ -229,5 +243,5 @@ class LayerRheology(eqx.Module):
         d, _, _ = jax.lax.fori_loop(0, self.iterations, step, (jnp.clip(d0, lo, hi), lo, hi))
         # One Newton step from the gradient-stopped root: the root's value, the implicit
         # function's derivative.
-        f, df = jax.jvp(lambda a: self._excess(flow, x, lam, a), (d,), (jnp.ones_like(d),))
+        f, df = jax.jvp(lambda a: self._excess(flow, x, lam, a, u0), (d,), (jnp.ones_like(d),))
         return jnp.where(hw > 0, d - f / jnp.where(df > 0, df, 1.0), 0.0)

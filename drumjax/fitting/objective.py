@@ -21,7 +21,7 @@ from ..model import DrumModel
 from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
 from .kinds import KINDS, ObservationContext
 from .observations import DepartureDepth, Observations
-from .parameters import Parametrisation
+from .parameters import Parametrisation, anchor_layers, stack_trees
 from .sampling import DEFAULT_SAMPLING, is_unturned
 
 __all__ = [
@@ -89,7 +89,7 @@ def _stacked_solves(models, options: SegregationOptions):
     Returns (the solutions' arrays, stacked along a leading axis; the rest of a solution)."""
     from ..segregation import solve_steady
 
-    stacked = _stack(models)
+    stacked = stack_trees(models)
     static = []
 
     def one(m):
@@ -100,10 +100,6 @@ def _stacked_solves(models, options: SegregationOptions):
         return dynamic
 
     return jax.lax.map(one, stacked), static[0]
-
-
-def _stack(trees):
-    return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)
 
 
 def _batch_key(model, c: Condition):
@@ -163,7 +159,7 @@ def _batched_residuals(models, conds, offsets, tau, solved):
         )
 
     r = jax.vmap(one, in_axes=(0, 0, None if static_offset else 0, None if solved is None else 0))(
-        _stack(models), _stack(padded), offset, dynamic
+        stack_trees(models), stack_trees(padded), offset, dynamic
     )
     out = []
     for j, c in enumerate(conds):
@@ -407,10 +403,14 @@ def residuals(theta, args: FitArgs):
     problem = args.problem
     par = problem.par
     vals = par.values(theta, args.fixed)
-    models = [
-        par.apply(*par.with_inputs(vals, c.base, c.name, args.input_offsets[i]), c.name)[0]
-        for i, c in enumerate(problem.conditions)
-    ]
+    models = anchor_layers(
+        [
+            par.apply(
+                *par.with_inputs(vals, c.base, c.name, args.input_offsets[i]), c.name, anchor=False
+            )[0]
+            for i, c in enumerate(problem.conditions)
+        ]
+    )
     offsets = [par.repose_offset(vals, c.name) for c in problem.conditions]
     # Conditions with concentration data, one model structure and one grid share one
     # compiled solve (one lax.map); those that also share their observations' layout are

@@ -22,6 +22,7 @@ from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -300,7 +301,7 @@ class Parametrisation:
             vals[key] = vals[key] + d[1]
         return vals, base
 
-    def apply(self, vals: dict, base: DrumModel, cond: str | None = None):
+    def apply(self, vals: dict, base: DrumModel, cond: str | None = None, *, anchor=True):
         """``base`` with the physical values ``vals`` applied; returns (model, names applied).
 
         The one map from fitted values to a model, used by fit, predict and sensitivity. The
@@ -308,7 +309,8 @@ class Parametrisation:
         condition of this parametrisation) its own values apply too, fixed or free: Λ, the
         creep or the prefactors when not shared, u_m or the u_s knots, and the fill. An
         ``rpm`` entry in ``vals`` sets ω. With the Froude exponents (:data:`FROUDE_NAMES`)
-        k_D and k_p are scaled to the model's Fr."""
+        k_D and k_p are scaled to the model's Fr. ``anchor`` False leaves an anchored layer
+        rheology unresolved, for :func:`anchor_layers` to resolve many models at once."""
         if cond is not None and cond not in self.conditions:
             raise InputError(
                 f"condition {cond!r}: no such condition in the fit ({', '.join(self.conditions)})"
@@ -340,9 +342,9 @@ class Parametrisation:
             us, floor = made[0], self.surface_floor
             applied += made[1]
         flow = make_flow(geo, omega, lam, us, floor, creep)
-        if isinstance(us, LayerRheology) and us.anchored:
+        if anchor and _anchored(flow):
             # Anchored once per model: each layer evaluation would repeat the mid-chord root.
-            flow = eqx.tree_at(lambda f: f.surface_velocity, flow, us.local(flow))
+            flow = _resolve_anchor(flow)
         m = eqx.tree_at(lambda m: m.flow, base, flow, is_leaf=lambda x: x is None)
         kd, kp = base.diffusion.prefactor, base.percolation.prefactor
         names = []
@@ -546,3 +548,39 @@ def build_parametrisation(
     if not par.free:
         raise InputError("all parameters are fixed: free at least one (see [fit] free)")
     return par
+
+
+def stack_trees(trees):
+    """Pytrees of one structure stacked leaf by leaf along a new leading axis."""
+    return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)
+
+
+def _anchored(flow) -> bool:
+    us = flow.surface_velocity
+    return isinstance(us, LayerRheology) and us.anchored
+
+
+def _resolve_anchor(flow):
+    return eqx.tree_at(lambda f: f.surface_velocity, flow, flow.surface_velocity.local(flow))
+
+
+def anchor_layers(models):
+    """``models`` with each anchored layer rheology resolved to its local law (the mid-chord
+    root of :meth:`~drumjax.rheology.LayerRheology.local`), through one ``vmap`` over the
+    models whose flows share a structure: one copy of that root in a compiled program, not
+    one per condition."""
+    groups = {}
+    for i, m in enumerate(models):
+        if _anchored(m.flow):
+            leaves, tree = jax.tree.flatten(m.flow)
+            groups.setdefault((tree, tuple(np.shape(a) for a in leaves)), []).append(i)
+    out = list(models)
+    for idx in groups.values():
+        if len(idx) == 1:
+            flows = [_resolve_anchor(models[idx[0]].flow)]
+        else:
+            done = jax.vmap(_resolve_anchor)(stack_trees([models[i].flow for i in idx]))
+            flows = [jax.tree.map(lambda a, j=j: a[j], done) for j in range(len(idx))]
+        for i, f in zip(idx, flows, strict=True):
+            out[i] = eqx.tree_at(lambda m: m.flow, models[i], f)
+    return out

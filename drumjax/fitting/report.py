@@ -6,6 +6,7 @@ import json
 import os
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -20,6 +21,7 @@ from .diagnostics import (
 from .error_models import make_error_model
 from .objective import Problem
 from .optimise import FitResult
+from .parameters import stack_trees
 
 __all__ = ["FIT_FILES", "fit_record", "predicted_table", "write_fit_outputs"]
 
@@ -164,14 +166,13 @@ def _figures(tmp, problem, result, table, profile, options=None):
 
     def every_curve(v):
         # Every condition's curves from one function: one compiled band, not one per curve.
-        out = []
-        for c in problem.conditions:
-            out.append(par.lambda_profile(v, c.name)(s))
-            if with_us:
-                # The u_s the model uses (after any law and floor), on its own chord.
-                flow = par.apply(v, c.base, c.name)[0].flow
-                out.append(flow.surface_velocity_at(s * 2.0 * flow.geometry.half_chord))
-        return jnp.stack(out)
+        lams = [par.lambda_profile(v, c.name)(s) for c in problem.conditions]
+        if not with_us:
+            return jnp.stack(lams)
+        # The u_s the model uses (after any law and floor), on its own chord.
+        flows = [par.apply(v, c.base, c.name)[0].flow for c in problem.conditions]
+        us = surface_curves(flows, s)
+        return jnp.stack([a for pair in zip(lams, us, strict=True) for a in pair])
 
     values, errors = band(problem, result, every_curve)
     curves = {}
@@ -192,6 +193,24 @@ def _figures(tmp, problem, result, table, profile, options=None):
         fig = plot_profile_likelihood(profile)
         written += save_figure(fig, tmp, "profile_likelihood", options)
     return written
+
+
+def surface_curves(flows, s):
+    """u_s(x) (m/s) of each flow at x = 2L s on its own chord: one ``vmap`` over the flows
+    where they share a structure (one copy of the layer's root in the compiled program, not
+    one per condition), else one by one."""
+
+    def one(flow):
+        return flow.surface_velocity_at(s * 2.0 * flow.geometry.half_chord)
+
+    leaves = [jax.tree.flatten(f) for f in flows]
+    same = all(
+        t == leaves[0][1] and [np.shape(a) for a in ls] == [np.shape(a) for a in leaves[0][0]]
+        for ls, t in leaves
+    )
+    if len(flows) < 2 or not same:
+        return [one(f) for f in flows]
+    return list(jax.vmap(one)(stack_trees(flows)))
 
 
 def _report_md(config_path, record, figures):
