@@ -65,9 +65,15 @@ def enable_compilation_cache(path=None, min_compile_s: float = 1.0) -> Path | No
 
 
 #: XLA options the ``drumjax`` command adds to ``XLA_FLAGS`` (unless it names them already):
-#: LLVM's expensive optimisation passes off. The main job's cold run took 133 s with it, 143 s
-#: without, on 2 cores, with bit-identical fitted values.
-COMPILE_FLAGS = ("--xla_llvm_disable_expensive_passes=true",)
+#: LLVM's expensive optimisation passes off (the main job's cold run 143 -> 133 s, with
+#: bit-identical fitted values), and XLA's CPU fusion emitters off, which compile the model's
+#: many small fusions more slowly than the classic elemental emitter: the main job's LM
+#: Jacobian compiled in 27.6 s instead of 32.5 s (three runs each, 2 cores) and ran in 0.38 s
+#: instead of 0.48 s, its fitted values equal to 1e-9 (docs/fitting.md).
+COMPILE_FLAGS = (
+    "--xla_llvm_disable_expensive_passes=true",
+    "--xla_cpu_use_fusion_emitters=false",
+)
 
 
 def use_compile_flags(environ=None) -> str:

@@ -184,7 +184,7 @@ class FlowModel(eqx.Module):
 
     def _us(self, x, lam):
         """u_s(x) (m/s) after the floor, given Λ(x)."""
-        return self._floored(x, lam, self.surface_velocity.chord_value(self, x, lam))
+        return self.surface_velocity.surface_and_depth(self, x, lam)[0]
 
     def _floored(self, x, lam, us, u0=None):
         """``us`` (m/s) raised to the zero-shear value ``u0`` (default :meth:`_zero_shear`)

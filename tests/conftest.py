@@ -4,9 +4,14 @@ import tempfile
 
 # The tests check behaviour and accuracy, not speed, and compiling is most of their time: at
 # XLA's backend optimisation level 0 the model's programs compile 30-40 % faster and run about
-# twice as slowly, with the same results. Set before JAX starts its backend.
+# twice as slowly, with the same results; without XLA's CPU fusion emitters they compile
+# another 30 % faster (the main job's Jacobian 24 -> 16 s). Set before JAX starts its backend.
 os.environ["XLA_FLAGS"] = " ".join(
-    [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]
+    [
+        os.environ.get("XLA_FLAGS", ""),
+        "--xla_backend_optimization_level=0",
+        "--xla_cpu_use_fusion_emitters=false",
+    ]
 ).strip()
 
 import jax  # noqa: E402

@@ -148,7 +148,10 @@ def test_the_command_adds_its_compile_flags_once_and_keeps_the_users():
     assert use_compile_flags(env) == " ".join(COMPILE_FLAGS)
     assert use_compile_flags(env) == " ".join(COMPILE_FLAGS)
     users = "--xla_llvm_disable_expensive_passes=false --xla_dump_to=/tmp/d"
-    assert use_compile_flags({"XLA_FLAGS": users}) == users
+    # A flag the user names keeps the user's value; the others are added.
+    assert use_compile_flags({"XLA_FLAGS": users}).split() == [*users.split(), *COMPILE_FLAGS[1:]]
+    every = " ".join(f.replace("true", "false") for f in COMPILE_FLAGS)
+    assert use_compile_flags({"XLA_FLAGS": every}) == every
     other = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     assert use_compile_flags(other).split() == [
         "--xla_force_host_platform_device_count=4",

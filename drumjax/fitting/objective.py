@@ -233,8 +233,8 @@ class Problem(eqx.Module):
     conditions: tuple
 
     def models(self, theta, fixed=None):
-        vals = self.par.values(theta, fixed)
-        return {c.name: self.par.apply(vals, c.base, c.name)[0] for c in self.conditions}
+        """{condition name: its model at ``theta``}, compiled once per problem structure."""
+        return _models(self, jnp.asarray(theta, float), fixed)
 
     def residuals(self, theta, fixed=None, tau=None):
         """All weighted residuals: each condition's data, then one per prior (compiled once
@@ -317,6 +317,16 @@ class Problem(eqx.Module):
         fixed = self.par.fixed_values() if fixed is None else jnp.asarray(fixed, float)
         vals, G = _physical_and_jacobian(self.par, jnp.asarray(theta, float), fixed)
         return np.asarray(vals), np.asarray(G)
+
+
+@eqx.filter_jit
+def _models(problem, theta, fixed):
+    # Dispatched op by op, the layer rheology's mid-chord roots took 1.5 s a call.
+    vals = problem.par.values(theta, fixed)
+    models = anchor_layers(
+        [problem.par.apply(vals, c.base, c.name, anchor=False)[0] for c in problem.conditions]
+    )
+    return {c.name: m for c, m in zip(problem.conditions, models, strict=True)}
 
 
 def _physical(par, theta, fixed):

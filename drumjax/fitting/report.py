@@ -170,7 +170,7 @@ def _figures(tmp, problem, result, table, profile, options=None):
         if not with_us:
             return jnp.stack(lams)
         # The u_s the model uses (after any law and floor), on its own chord.
-        flows = [par.apply(v, c.base, c.name)[0].flow for c in problem.conditions]
+        flows = [par.apply(v, c.base, c.name, anchor=False)[0].flow for c in problem.conditions]
         us = surface_curves(flows, s)
         return jnp.stack([a for pair in zip(lams, us, strict=True) for a in pair])
 
