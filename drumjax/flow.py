@@ -309,8 +309,10 @@ class FlowModel(eqx.Module):
         lo, hi = jax.lax.fori_loop(0, n_bisect, bisect, (lo, hi))
         y0 = jax.lax.stop_gradient(0.5 * (lo + hi))
         r, slope = jax.jvp(excess, (y0,), (jnp.ones_like(y0),))
-        # No bed at the chord ends: no layer either.
-        return jnp.where(Hw > 0, y0 - r / jnp.where(slope < 0, slope, -1.0), 0.0)
+        # No bed at the chord ends: no layer either. Where H_w is round-off, so is the
+        # bracket, and the Newton step can leave the bed: held to [0, H_w].
+        y = jnp.clip(y0 - r / jnp.where(slope < 0, slope, -1.0), 0.0, Hw)
+        return jnp.where(Hw > 0, y, 0.0)
 
     def layer(self, x):
         """(δ, (b0, b1, b2)) at x: the layer depth (m) and u = b0 + b1 (y/δ) + b2 (y/δ)² in the

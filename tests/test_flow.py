@@ -1,3 +1,4 @@
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -555,6 +556,20 @@ def test_the_departure_depth_is_the_analysis_rule_on_the_model_profile(
 
             assert dep == pytest.approx(brentq(lag, d, Hw, xtol=1e-14), rel=1e-10)
             assert dep > d
+
+
+@pytest.mark.parametrize("slip", [0.0, 0.3])
+def test_the_departure_depth_stays_in_the_bed_at_the_chord_ends(paper_geometry, paper_omega, slip):
+    """At and next to the chord ends, where H_w is round-off or a few ulps, the departure rule
+    reads a depth in [0, H_w], not the Newton step's overshoot (it gave -h at x = 0)."""
+    flow = creeping(paper_geometry, paper_omega, slip=slip, frac=0.25, us=0.2)
+    two_l = 2.0 * float(paper_geometry.half_chord)
+    x = jnp.asarray([0.0, 1e-15, 1e-9, 1e-6, two_l - 1e-6, two_l - 1e-9, two_l])
+    dep = np.asarray(eqx.filter_jit(lambda f, xx: f.departure_depth(xx))(flow, x))
+    hw = np.asarray(paper_geometry.bed_depth(x))
+    assert np.all(np.isfinite(dep))
+    assert np.all(dep >= 0.0)
+    assert np.all(dep <= hw + 1e-15)
 
 
 def test_departure_depth_gradients_match_central_differences(paper_geometry, paper_omega):

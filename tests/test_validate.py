@@ -423,8 +423,11 @@ def test_predict_at_a_fitted_condition_reproduces_the_fit(law_fit):
             d, rule, rule_fit, us_fit = _model_reads(
                 model, xp, td.x_m.to_numpy(), ts.x_m.to_numpy(), bins
             )
-            np.testing.assert_allclose(prof.delta_m, np.asarray(d))
-            np.testing.assert_allclose(prof.delta_observed_m, np.asarray(rule))
+            # At the chord ends δ is zero to round-off (1e-17 m), which no relative test holds.
+            np.testing.assert_allclose(prof.delta_m, np.asarray(d), atol=1e-12)
+            np.testing.assert_allclose(prof.delta_observed_m, np.asarray(rule), atol=1e-12)
+            # The rule's Newton step once left the bed at the chord ends (-h there).
+            assert (prof.delta_observed_m >= 0).all()
             np.testing.assert_allclose(np.asarray(rule_fit), td.predicted, rtol=1e-10)
             np.testing.assert_allclose(np.asarray(us_fit), ts.predicted, rtol=1e-10)
             assert summary["stderr"]["delta_mid_m"] > 0
