@@ -4,9 +4,10 @@ gradient-free baseline (scipy Nelder-Mead) on the same objective.
 The problem is data/examples/synthetic_fit.toml: 8 parameters (5 Λ knots, u_m, k_D, k_p) fitted
 to synthetic velocity, surface-velocity, depth and concentration profiles (the concentration
 residuals need a steady segregation solve per evaluation). Both start from the same θ and use
-the same jitted χ². ``wall_s`` includes compilation (a fresh process); ``wall_warm_s``
-repeats the fit with the compiled code (for Nelder-Mead: without its first, compiling
-evaluation). ``evaluations`` counts model runs (for LM, each comes with its Jacobian).
+the same jitted χ², compiled with the XLA options of the ``drumjax`` command
+(``compile_cache.COMPILE_FLAGS``). ``wall_s`` includes compilation (a fresh process);
+``wall_warm_s`` repeats the fit with the compiled code (for Nelder-Mead: without its first,
+compiling evaluation). ``evaluations`` counts model runs (for LM, each comes with its Jacobian).
 Prints one JSON object {"ours": ..., "baseline": ...} and saves it to
 benchmarks/results/bench_fit.json. Usage: python benchmarks/bench_fit.py [--maxfev N]
 """
@@ -25,7 +26,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _emit import emit  # noqa: E402
 
+from drumjax.compile_cache import use_compile_flags  # noqa: E402
 from drumjax.fitting import fit, load_fit_problem  # noqa: E402
+
+# As `drumjax fit` runs: its XLA options, set before JAX starts its backend.
+use_compile_flags()
 
 ROOT = Path(__file__).resolve().parents[1]
 

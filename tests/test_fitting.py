@@ -833,10 +833,11 @@ def test_a_condition_of_weight_zero_is_left_out_exactly():
         a, b = fit(two, error_model=em), fit(three, error_model=em)
         assert a.converged and b.converged and a.dof == b.dof
         # The compiled programs differ (three conditions, not two), so the optimiser's path
-        # differs by rounding: with χ² alone the answers agree to 1e-8 of an error; with the
-        # discrepancy, whose likelihood is flat in τ near its optimum, both stop within the
-        # optimiser's tolerance (1e-3 of an error, 1e-3 in −2 ln L, τ to 1e-2 of its error).
-        tol = 1e-8 if em == "chi2" else 1e-3
+        # differs by rounding: with χ² alone both stop within the optimiser's rtol of 1e-8 in
+        # θ, about 1e-6 of an error here (1e-7 of one was seen); with the discrepancy, whose
+        # likelihood is flat in τ near its optimum, within 1e-3 of an error, 1e-3 in −2 ln L
+        # and τ to 1e-2 of its error.
+        tol = 1e-5 if em == "chi2" else 1e-3
         for n in a.names:
             assert abs(b.values[n] - a.values[n]) < tol * a.stderr[n], (em, n)
             assert b.stderr[n] == pytest.approx(a.stderr[n], rel=tol), (em, n)
