@@ -173,8 +173,12 @@ class FlowModel(eqx.Module):
         return self._zero_shear(x, self.Lambda_at(x))
 
     def _zero_shear(self, x, lam):
+        return self._zero_flow(x, lam)[1]
+
+    def _zero_flow(self, x, lam):
+        """(δ₁₀ (m), u_0 (m/s)): Eq. 10a's depth and the zero-shear surface velocity at it."""
         d0 = self._delta_root(x, lam, None)
-        return lam**2 * self.interface_speed(x, d0) / (1.0 - lam**2)
+        return d0, lam**2 * self.interface_speed(x, d0) / (1.0 - lam**2)
 
     def interface_speed(self, x, d):
         """Speed W (m/s) of the bed at the interface y = d, moving up the slope: ω(h+d), less

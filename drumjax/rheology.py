@@ -205,28 +205,26 @@ class LayerRheology(eqx.Module):
         """(u_s (m/s) after the flow's floor, δ (m)) at x: the law's root δ and its u_s, read
         once, where solving Eq. 10c again with that u_s would give the same δ."""
         law = self.local(flow)
-        u0 = flow._zero_shear(x, lam) if flow.surface_floor else None
-        d = law.depth(flow, x, lam, u0)
-        return flow._floored(x, lam, law._given(flow, x, d), u0), d
+        zero = flow._zero_flow(x, lam)
+        d = law.depth(flow, x, lam, zero)
+        return flow._floored(x, lam, law._given(flow, x, d), zero[1]), d
 
-    def depth(self, flow, x, lam, u0=None):
+    def depth(self, flow, x, lam, zero=None):
         """δ(x) (m) at which Eq. 5 and the shear-rate law agree: the root in [0, H_w] of
         G(δ) = Eq. 5's residual at u_s = floor(γ̄(δ) δ - W(δ)), increasing in δ for β > -1 and
-        Λ > 1/3 (u_s then grows with δ, and Eq. 5's flux with u_s). ``u0``: the floor's
-        zero-shear u_s (m/s), :meth:`FlowModel.zero_shear_surface_velocity`, if known."""
+        Λ > 1/3 (u_s then grows with δ, and Eq. 5's flux with u_s). ``zero``: Eq. 10a's depth
+        (m), the start, and the floor's zero-shear u_s (m/s), ``flow._zero_flow``, if known."""
         if self.anchored:
-            return self.local(flow).depth(flow, x, lam, u0)
+            return self.local(flow).depth(flow, x, lam, zero)
         x = jnp.asarray(x, dtype=float)
         lam = jnp.broadcast_to(lam, x.shape)
-        if flow.surface_floor and u0 is None:
-            u0 = flow._zero_shear(x, lam)
+        d0, u0 = flow._zero_flow(x, lam) if zero is None else zero
 
         # The iterations see constants only, so no derivative is traced through them; G is
         # Eq. 5 itself, not δ less Eq. 5's root, so no root is nested in the iteration.
-        law, fl, xs, ls, us0 = jax.lax.stop_gradient((self, flow, x, lam, u0))
+        law, fl, xs, ls, us0, d0 = jax.lax.stop_gradient((self, flow, x, lam, u0, d0))
         hw = fl.geometry.bed_depth(xs)
         lo, hi = jnp.zeros_like(hw), hw
-        d0 = fl._delta_root(xs, ls, None)
 
         def frozen(d):
             return law._excess(fl, xs, ls, d, us0)

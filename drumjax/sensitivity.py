@@ -356,7 +356,7 @@ SENSITIVITY_FILES = (
 )
 
 
-def _requested(sc: dict, x: dict, rpm0: float, where: str):
+def _requested(sc, x: dict, rpm0: float, where: str):
     """The [sensitivity] section's inputs (names of ``x``), sweep speeds (rpm; default
     0.5, 1 and 1.5 times the config's ``rpm0``) and fines fractions, checked."""
     from .config import ConfigError

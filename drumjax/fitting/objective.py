@@ -319,13 +319,22 @@ class Problem(eqx.Module):
         return np.asarray(vals), np.asarray(G)
 
 
+def _condition_models(par, vals, conditions, input_offsets=None):
+    """Each condition's model at the physical values ``vals`` (its measured inputs moved by
+    its row of ``input_offsets``, where given), the anchored layers resolved by one vmap."""
+    made = []
+    for i, c in enumerate(conditions):
+        v, base = vals, c.base
+        if input_offsets is not None:
+            v, base = par.with_inputs(vals, c.base, c.name, input_offsets[i])
+        made.append(par.apply(v, base, c.name, anchor=False)[0])
+    return anchor_layers(made)
+
+
 @eqx.filter_jit
 def _models(problem, theta, fixed):
     # Dispatched op by op, the layer rheology's mid-chord roots took 1.5 s a call.
-    vals = problem.par.values(theta, fixed)
-    models = anchor_layers(
-        [problem.par.apply(vals, c.base, c.name, anchor=False)[0] for c in problem.conditions]
-    )
+    models = _condition_models(problem.par, problem.par.values(theta, fixed), problem.conditions)
     return {c.name: m for c, m in zip(problem.conditions, models, strict=True)}
 
 
@@ -413,14 +422,7 @@ def residuals(theta, args: FitArgs):
     problem = args.problem
     par = problem.par
     vals = par.values(theta, args.fixed)
-    models = anchor_layers(
-        [
-            par.apply(
-                *par.with_inputs(vals, c.base, c.name, args.input_offsets[i]), c.name, anchor=False
-            )[0]
-            for i, c in enumerate(problem.conditions)
-        ]
-    )
+    models = _condition_models(par, vals, problem.conditions, args.input_offsets)
     offsets = [par.repose_offset(vals, c.name) for c in problem.conditions]
     # Conditions with concentration data, one model structure and one grid share one
     # compiled solve (one lax.map); those that also share their observations' layout are

@@ -555,6 +555,12 @@ def stack_trees(trees):
     return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)
 
 
+def structure_key(tree):
+    """What pytrees must share for :func:`stack_trees`: their structure and leaf shapes."""
+    leaves, treedef = jax.tree.flatten(tree)
+    return treedef, tuple(np.shape(a) for a in leaves)
+
+
 def _anchored(flow) -> bool:
     us = flow.surface_velocity
     return isinstance(us, LayerRheology) and us.anchored
@@ -572,8 +578,7 @@ def anchor_layers(models):
     groups = {}
     for i, m in enumerate(models):
         if _anchored(m.flow):
-            leaves, tree = jax.tree.flatten(m.flow)
-            groups.setdefault((tree, tuple(np.shape(a) for a in leaves)), []).append(i)
+            groups.setdefault(structure_key(m.flow), []).append(i)
     out = list(models)
     for idx in groups.values():
         if len(idx) == 1:

@@ -21,7 +21,7 @@ from .diagnostics import (
 from .error_models import make_error_model
 from .objective import Problem
 from .optimise import FitResult
-from .parameters import stack_trees
+from .parameters import stack_trees, structure_key
 
 __all__ = ["FIT_FILES", "fit_record", "predicted_table", "write_fit_outputs"]
 
@@ -203,12 +203,7 @@ def surface_curves(flows, s):
     def one(flow):
         return flow.surface_velocity_at(s * 2.0 * flow.geometry.half_chord)
 
-    leaves = [jax.tree.flatten(f) for f in flows]
-    same = all(
-        t == leaves[0][1] and [np.shape(a) for a in ls] == [np.shape(a) for a in leaves[0][0]]
-        for ls, t in leaves
-    )
-    if len(flows) < 2 or not same:
+    if len(flows) < 2 or len({structure_key(f) for f in flows}) > 1:
         return [one(f) for f in flows]
     return list(jax.vmap(one)(stack_trees(flows)))
 
