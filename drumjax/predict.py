@@ -22,6 +22,7 @@ __all__ = [
     "write_prediction",
     "input_errors",
     "sd_column",
+    "expected_column",
     "PREDICT_FILES",
 ]
 
@@ -65,14 +66,21 @@ BANDED = {
 }
 
 #: The parts of a band written beside its total, as column-name infixes.
-BAND_PARTS = ("parameters", "inputs", "extrapolation")
+BAND_PARTS = ("parameters", "inputs", "shared", "extrapolation")
 
 
 def sd_column(col: str, part: str = "total") -> str:
-    """The name of the ±1σ column of ``col`` (its ``part``: total, parameters, inputs or
-    extrapolation)."""
+    """The name of the ±1σ column of ``col`` (its ``part``: total, parameters, inputs, shared
+    or extrapolation)."""
     stem, unit = BANDED[col]
     return f"{stem}_sd{'' if part == 'total' else '_' + part}{unit}"
+
+
+def expected_column(col: str) -> str:
+    """The name of the column that holds what an analysis is expected to measure of ``col``:
+    the model less the fit's shared misfit, where its band is centred."""
+    stem, unit = BANDED[col]
+    return f"{stem}_expected{unit}"
 
 
 @eqx.filter_jit
@@ -219,8 +227,12 @@ def _flow_table(model, summary, layer_m, cols=None):
 def _add_bands(bands, prof, summary, inputs, ext) -> None:
     """The ±1σ columns of each banded flow profile (total and parts), the scalars' errors
     and what the bands contain, into ``prof`` and ``summary``."""
+    from .fitting.bands import OBSERVED_COLUMNS
+
     for k, part in bands.flow.items():
         if np.ndim(part["total"]) == 1:
+            if k in OBSERVED_COLUMNS:
+                prof[expected_column(k)] = prof[k] - part["shared_mean"]
             prof[sd_column(k)] = part["total"]
             for p in BAND_PARTS:
                 prof[sd_column(k, p)] = part[p]
@@ -232,9 +244,11 @@ def _add_bands(bands, prof, summary, inputs, ext) -> None:
     summary["bands"] = {
         "contains": {sd_column(k) if k in BANDED else k: v for k, v in bands.contents.items()},
         "input_errors": inputs.to_dict(),
-        "rule": "sd² = (sd_parameters² + sd_inputs² + τ² + se(τ)²)(1 + a² v); the "
-        "*_sd_parameters and *_sd_inputs columns hold the first two parts alone, "
-        "*_sd_extrapolation the widening (0 without --extrapolation)",
+        "rule": "sd² = (sd_parameters² + sd_inputs² + τ² + se(τ)² + sd_shared²)(1 + a² v); "
+        "the *_sd_parameters, *_sd_inputs and *_sd_shared columns hold those parts alone, "
+        "*_sd_extrapolation the widening (0 without --extrapolation); for what an analysis "
+        "measures the band is centred on the *_expected column, the model less the misfit "
+        "the fitted conditions share",
     }
     if ext is not None:
         summary["bands"]["extrapolation"] = ext[2]
@@ -262,6 +276,9 @@ def _concentration_table(sol, geo, half_chord_m, bands):
     )
     if bands is not None and bands.segregation is not None:
         part = bands.segregation["concentration"]
+        table[expected_column("concentration")] = (
+            table["concentration"] - np.asarray(part["shared_mean"]).ravel()
+        )
         for p in ("total", *BAND_PARTS):
             table[sd_column("concentration", p)] = np.asarray(part[p]).ravel()
     return table

@@ -625,6 +625,13 @@ FIT_SCHEMA = {
         "correlated: that discrepancy AR(1)-correlated along each profile, its correlation "
         "fitted too",
     ),
+    "shared_discrepancy": Key(
+        "bool",
+        default=True,
+        doc="fit the misfit every fitted condition shares, as a Gaussian process over the bed "
+        "coordinates x/2L, y/H_w, to the fit's residuals; predict and validate take it off "
+        "a prediction and add its posterior sd to the band",
+    ),
     "max_steps": Key("integer", default=200, low=1, high=1000000, doc="iteration limit"),
     "rtol": Key(
         "number",

@@ -450,8 +450,8 @@ def _bands(rec, model, s, **inputs):
 
 def test_each_error_source_widens_the_predictive_band(law_fit):
     """predict's band holds the parameters' covariance, the fit's discrepancy τ with its own
-    error (observed quantities only) and the measured inputs' errors: each switched on alone
-    gives a band, and all of them add in quadrature."""
+    error and its shared misfit (observed quantities only) and the measured inputs' errors:
+    each switched on alone gives a band, and all of them add in quadrature."""
     import copy
 
     from drumjax import load_model
@@ -462,11 +462,13 @@ def test_each_error_source_widens_the_predictive_band(law_fit):
     assert rec["error_model"] == "discrepancy"
     model = load_model(_new_condition(tmp, cfg, "sources", 10.0, 0.22))[0]
     s = np.linspace(0.1, 0.9, 9)
-    no_tau = {"discrepancy": {}, "discrepancy_stderr": {}}
+    no_tau = {"discrepancy": {}, "discrepancy_stderr": {}, "shared_discrepancy": None}
     off = {**copy.deepcopy(rec), **no_tau}
     off["covariance_theta"] = np.zeros_like(np.asarray(rec["covariance_theta"])).tolist()
     params_only = {**copy.deepcopy(rec), **no_tau}
-    tau_only = {**copy.deepcopy(off), **{k: rec[k] for k in no_tau}}
+    tau_only = {**copy.deepcopy(off), "discrepancy": rec["discrepancy"]}
+    tau_only["discrepancy_stderr"] = rec["discrepancy_stderr"]
+    shared_only = {**copy.deepcopy(off), "shared_discrepancy": rec["shared_discrepancy"]}
     cols = ("delta_observed_m", "surface_velocity_observed_m_s", "delta_m")
     nothing = _bands(off, model, s)
     for k in cols:
@@ -474,6 +476,7 @@ def test_each_error_source_widens_the_predictive_band(law_fit):
     by = {
         "parameters": _bands(params_only, model, s),
         "discrepancy": _bands(tau_only, model, s),
+        "shared": _bands(shared_only, model, s),
         "rpm": _bands(off, model, s, rpm=0.3),
         "fill": _bands(off, model, s, fill=0.01),
     }
@@ -482,7 +485,7 @@ def test_each_error_source_widens_the_predictive_band(law_fit):
         for source, b in by.items():
             part = "inputs" if source in ("rpm", "fill") else source
             # A model quantity (δ itself) carries no discrepancy: no analysis measures it.
-            if source == "discrepancy" and k == "delta_m":
+            if source in ("discrepancy", "shared") and k == "delta_m":
                 assert np.all(b[k]["total"] == 0.0)
                 continue
             # Where u_s sits on its zero-shear floor (the chord ends), δ = δ(Λ, geometry) does
@@ -555,13 +558,18 @@ def test_predict_writes_each_part_of_its_bands(law_fit):
         ("delta", "_m", None),
         ("surface_velocity", "_m_s", None),
     ):
-        tot, par, inp = (
-            prof[f"{stem}_sd{p}{unit}"].to_numpy() for p in ("", "_parameters", "_inputs")
+        tot, par, inp, sh = (
+            prof[f"{stem}_sd{p}{unit}"].to_numpy()
+            for p in ("", "_parameters", "_inputs", "_shared")
         )
         # (Within a bin of the chord ends the departure rule reads no layer: δ = 0 there.)
         assert np.mean(par > 1e-12) > 0.8 and np.mean(inp > 1e-12) > 0.5
         tau = np.hypot(rec["discrepancy"][kind], rec["discrepancy_stderr"][kind]) if kind else 0
-        np.testing.assert_allclose(tot**2, par**2 + inp**2 + tau**2, rtol=1e-10, atol=1e-30)
+        want = par**2 + inp**2 + tau**2 + sh**2
+        np.testing.assert_allclose(tot**2, want, rtol=1e-10, atol=1e-30)
+        # What an analysis measures is centred on the model less the shared misfit's mean;
+        # the model's own quantities have no shared part and no expected column.
+        assert (np.all(sh > 0) and f"{stem}_expected{unit}" in prof) == (kind is not None)
     bands = summary["bands"]
     assert bands["input_errors"] == {
         "rpm_sd": 0.2,

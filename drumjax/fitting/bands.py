@@ -85,12 +85,13 @@ class InputErrors:
         return {**dict(zip(self.KEYS, self.vector().tolist(), strict=True)), "from": self.source}
 
 
-def predictive_sd(parameters=0.0, inputs=0.0, tau=0.0, tau_se=0.0, sigma=0.0):
+def predictive_sd(parameters=0.0, inputs=0.0, tau=0.0, tau_se=0.0, sigma=0.0, shared=0.0):
     """The ±1σ predictive band of a model value: sd² = sd_θ² (fit's covariance) + sd_in²
     (measured inputs) + τ² + se(τ)² (the kind's discrepancy; E τ² = τ̂² + se² for an uncertain
-    τ) + σ² (a row's measurement error, where it is compared with a datum). The one rule by
-    which predict's bands and validate's rows combine their parts."""
-    parts = (parameters, inputs, tau, tau_se, sigma)
+    τ) + sd_shared² (the posterior sd of the misfit the fitted conditions share, at this
+    position) + σ² (a row's measurement error, where it is compared with a datum). The one rule
+    by which predict's bands and validate's rows combine their parts."""
+    parts = (parameters, inputs, tau, tau_se, sigma, shared)
     return np.sqrt(sum(np.asarray(a, float) ** 2 for a in parts))
 
 
@@ -140,11 +141,17 @@ def _discrepancy(rec, kind):
     )
 
 
-def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None):
-    """Each output's band and its parts (parameters, inputs, discrepancy, extrapolation,
-    total), from its θ and input Jacobians ``out`` (name -> (∂y/∂θ, ∂y/∂inputs)), the θ
-    covariance ``cov``, the inputs' sd ``sd_in`` and the fit's discrepancy in ``rec``
-    (scaled by the predicted ``values`` for a kind whose τ grows with its value)."""
+def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None, positions=None):
+    """Each output's band and its parts (parameters, inputs, discrepancy, shared,
+    extrapolation, total), from its θ and input Jacobians ``out`` (name -> (∂y/∂θ,
+    ∂y/∂inputs)), the θ covariance ``cov``, the inputs' sd ``sd_in`` and the fit's discrepancy
+    in ``rec`` (scaled by the predicted ``values`` for a kind whose τ grows with its value);
+    for what an analysis measures, the fit's shared misfit at the outputs' ``positions``
+    (bed coordinates by name): its sd as the part ``shared`` and its mean as ``shared_mean``,
+    which the expected measurement is the model less."""
+    from .shared_discrepancy import read_shared
+
+    shared = read_shared(rec)
     res = {}
     for k, (a, h) in out.items():
         shape = np.shape(a)[:-1]
@@ -154,11 +161,14 @@ def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None):
         q = np.sqrt(np.einsum("ij,j->i", H**2, sd_in**2))
         kind, slope = observed_kind(rec, k)
         tau, se = _discrepancy(rec, kind)
+        mu, sh = np.zeros(p.shape), np.zeros(p.shape)
+        if shared is not None and kind is not None and positions is not None:
+            mu, sh = shared.at(kind, {c: np.ravel(v) for c, v in positions.items()})
         if slope is not None:
             y = np.clip(np.asarray(values[k], float).reshape(-1), 0.0, 1.0)
-            tau, se = tau * slope(y), se * slope(y)
+            tau, se, mu, sh = (v * slope(y) for v in (tau, se, mu, sh))
         disc = np.full(p.shape, 1.0) * np.hypot(tau, se)
-        model_sd = predictive_sd(p, q, tau, se)
+        model_sd = predictive_sd(p, q, tau, se, shared=sh)
         ext = np.zeros(p.shape)
         if extrapolation is not None and kind is not None:
             ext = extrapolation[0].sd(kind, extrapolation[1], model_sd)
@@ -166,6 +176,8 @@ def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None):
             "parameters": p.reshape(shape),
             "inputs": q.reshape(shape),
             "discrepancy": disc.reshape(shape),
+            "shared": sh.reshape(shape),
+            "shared_mean": mu.reshape(shape),
             "extrapolation": ext.reshape(shape),
             "total": predictive_sd(model_sd, ext).reshape(shape),
         }
@@ -211,8 +223,8 @@ def prediction_bands(
     fixed = par.fixed_values()
     s = jnp.linspace(0.0, 1.0, 41) if s is None else jnp.asarray(s, float)
 
-    def parts(out, values=None):
-        return _band_parts(out, rec, cov, sd_in, extrapolation, values)
+    def parts(out, values=None, positions=None):
+        return _band_parts(out, rec, cov, sd_in, extrapolation, values, positions)
 
     # Rows stay where they are in the drum (m), as validate's do, when an input moves the
     # chord: x = s 2L at the inputs as measured.
@@ -224,7 +236,7 @@ def prediction_bands(
     values = jax.tree_util.tree_map(np.asarray, values)
     if check is not None:
         check({k: float(v) for k, v in values["summary"].items()})
-    flow = parts(jac)
+    flow = parts(jac, positions={"x_over_2L": np.asarray(s)})
     seg = None
     if options is not None:
         if progress:
@@ -233,13 +245,17 @@ def prediction_bands(
                 f"solve (forward-mode derivatives in {len(names) + len(INPUTS)} directions; the "
                 "first compiles, 1-3 min) ..."
             )
-        seg = parts(*_segregation_jacobian(par, condition, options, theta, fixed, model))
+        jac, values = _segregation_jacobian(par, condition, options, theta, fixed, model)
+        seg = parts(jac, values, values.pop("positions"))
     contents = _contents(rec, inputs, [*flow, *(seg or {})], extrapolation)
     return PredictionBands(flow, seg, contents, values)
 
 
 def _contents(rec, inputs: InputErrors, outputs, extrapolation=None):
     """What the total band of each output holds, in words (summary.json ``bands``)."""
+    from .shared_discrepancy import read_shared
+
+    shared = read_shared(rec)
     given = ", ".join(
         f"{n} ± {v:.3g}" for n, v in zip(INPUTS, inputs.vector(), strict=True) if v > 0
     )
@@ -265,6 +281,14 @@ def _contents(rec, inputs: InputErrors, outputs, extrapolation=None):
             if slope is not None:
                 extra += ", in logit C: times C(1 − C) in C"
         out[k] = [*base, extra]
+        misfit = None if shared is None or kind is None else shared.kinds.get(kind)
+        if misfit is not None and misfit.amplitude > 0:
+            out[k].append(
+                f"shared misfit: the fitted conditions' common {kind} misfit, a Gaussian "
+                f"process over {', '.join(misfit.coordinates)} (length {misfit.length:.3g}, "
+                f"amplitude {misfit.amplitude:.3g}): its posterior sd added, its mean taken "
+                "off the model in the *_expected column, which the band is centred on"
+            )
         if kind is not None and extrapolation is not None:
             cal, v = extrapolation
             a = float(cal.amplitude.get(kind, 0.0))
@@ -351,6 +375,9 @@ def _segregation_jacobian(par, condition, options, theta, fixed, model):
         sol = solve_steady(m, options)
         out = steady_outputs(sol, m)
         out = {"concentration": sol.concentration, **{k: out[k] for k in BAND_SEGREGATION}}
-        return out, out
+        g, geo = sol.grid, m.geometry
+        # Where each cell lies in the bed, as the concentration rows of a fit are placed.
+        pos = {"x_over_2L": g.xc / (2.0 * geo.half_chord), "y_over_Hw": g.yc / geo.bed_depth(g.xc)}
+        return out, {**out, "positions": pos}
 
     return jax.jacfwd(outputs, argnums=(0, 1), has_aux=True)(theta, jnp.zeros(len(INPUTS)))

@@ -99,6 +99,7 @@ def fit_record(
             identified_combinations(problem, result) if diagnostics else None
         ),
         "neg2_log_likelihood": result.neg2_log_likelihood,
+        "shared_discrepancy": _shared(problem, result, cfg),
         "parametrisation": par.to_dict(),
         "segregation_options": problem.conditions[0].options.to_dict(),
         "delta_rule": {c.name: c.delta_rule.label for c in problem.conditions},
@@ -108,6 +109,16 @@ def fit_record(
         "provenance": provenance(config_path, None, problem.conditions[0].options),
         "config": cfg,
     }
+
+
+def _shared(problem: Problem, result: FitResult, cfg):
+    """The fit's shared misfit (:mod:`~drumjax.fitting.shared_discrepancy`), or None where the
+    config turns it off."""
+    from .shared_discrepancy import SharedDiscrepancy, residual_rows
+
+    if not cfg["fit"].get("shared_discrepancy", True):
+        return None
+    return SharedDiscrepancy.fit(residual_rows(problem, result)).to_dict()
 
 
 def predicted_table(problem: Problem, result: FitResult):

@@ -27,6 +27,7 @@ from .kinds import KINDS
 from .objective import Condition, Problem
 from .parameters import parameter_name, split_name
 from .report import fit_record
+from .shared_discrepancy import read_shared
 
 __all__ = [
     "VALIDATE_FILES",
@@ -80,13 +81,24 @@ def _check_transferable(problem: Problem, path):
 
 
 def predict_left_out(
-    test: Problem, theta_train, names, cov_theta, tau: dict, *, k: int = 0, tau_se=None, inputs=None
+    test: Problem,
+    theta_train,
+    names,
+    cov_theta,
+    tau: dict,
+    *,
+    k: int = 0,
+    tau_se=None,
+    inputs=None,
+    shared=None,
 ):
     """Predictions at every observation of condition ``k`` of ``test`` from a fit that did not
     see it: ``theta_train``, ``names`` and ``cov_theta`` (θ and its covariance, in ``names``
     order) of the training fit, ``tau`` its discrepancy per kind and ``tau_se`` their errors,
-    ``inputs`` the condition's :class:`InputErrors`. Parameters of ``test`` the training fit
-    did not have (condition-level ones) stay at their start values with no variance.
+    ``inputs`` the condition's :class:`InputErrors`, ``shared`` the training fit's shared
+    misfit (:class:`~drumjax.fitting.shared_discrepancy.SharedDiscrepancy`). Parameters of
+    ``test`` the training fit did not have (condition-level ones) stay at their start values
+    with no variance.
 
     Returns (rows dict of numpy columns, held names, Jacobian of the predictions ∂p/∂θ, Σ_θ)."""
     par = test.par
@@ -102,19 +114,23 @@ def predict_left_out(
     if idx:
         i1, i0 = (np.asarray(a) for a in zip(*idx, strict=True))
         cov[np.ix_(i1, i1)] = np.asarray(cov_theta)[np.ix_(i0, i0)]
-    rows, Jp = condition_prediction_rows(test, k, theta, cov, tau, tau_se=tau_se, inputs=inputs)
+    rows, Jp = condition_prediction_rows(
+        test, k, theta, cov, tau, tau_se=tau_se, inputs=inputs, shared=shared
+    )
     return rows, held, Jp, cov
 
 
 def condition_prediction_rows(
-    problem: Problem, k: int, theta, cov, tau: dict, *, tau_se=None, inputs=None
+    problem: Problem, k: int, theta, cov, tau: dict, *, tau_se=None, inputs=None, shared=None
 ):
     """The prediction rows of condition ``k`` of ``problem`` at ``theta`` (Σ_θ ``cov``, τ per
-    kind ``tau`` with errors ``tau_se``, the condition's measured-input errors ``inputs``): the
-    rows dict of numpy columns and the predictions' Jacobian ∂p/∂θ. The residuals and
-    Jacobian are those of the whole problem, so that every fold of one structure evaluates
-    one compiled function; the band combines its parts by :func:`predictive_sd`, as
-    predict's does."""
+    kind ``tau`` with errors ``tau_se``, the condition's measured-input errors ``inputs``, the
+    training fit's shared misfit ``shared``): the rows dict of numpy columns and the
+    predictions' Jacobian ∂p/∂θ. ``predicted`` is the model less the shared misfit's mean
+    (``predicted_model`` the model alone), and its sd is in the band (``sd_shared``). The
+    residuals and Jacobian are those of the whole problem, so that every fold of one
+    structure evaluates one compiled function; the band combines its parts by
+    :func:`predictive_sd`, as predict's does."""
     start = sum(c.obs.count() for c in problem.conditions[:k])
     cond = problem.conditions[k]
     part = slice(start, start + cond.obs.count())
@@ -135,19 +151,41 @@ def condition_prediction_rows(
     rows = {k: cols[k] for k in ("kind", "x_over_2L", "x_m", "y_m", "y_over_Hw")}
     rows["observed"] = cols["value"]
     rows["unit"] = cols["unit"]
-    rows["predicted"] = rows["observed"] + sigma * r
+    rows["predicted_model"] = rows["observed"] + sigma * r
+    mu, sd_shared = _shared_at(shared, rows)
+    rows["shared_discrepancy"] = mu
+    rows["predicted"] = rows["predicted_model"] - mu
     Jp = sigma[:, None] * J
     rows["sigma"] = sigma
     rows["tau"] = np.asarray([tau.get(k, 0.0) for k in rows["kind"]])
     rows["tau_se"] = np.asarray([(tau_se or {}).get(k, 0.0) for k in rows["kind"]])
     rows["sd_param"] = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", Jp, cov, Jp), 0.0, None))
     rows["sd_inputs"] = np.sqrt(np.einsum("ij,j->i", (sigma[:, None] * Jin) ** 2, sd_in**2))
+    rows["sd_shared"] = sd_shared
     rows["sd_model"] = predictive_sd(
-        rows["sd_param"], rows["sd_inputs"], rows["tau"], rows["tau_se"]
+        rows["sd_param"], rows["sd_inputs"], rows["tau"], rows["tau_se"], shared=sd_shared
     )
     rows["sd_predictive"] = predictive_sd(rows["sd_model"], sigma=sigma)
     rows["z"] = (rows["predicted"] - rows["observed"]) / rows["sd_predictive"]
+    # The band and its z without the shared misfit, for the coverage it had before.
+    plain = predictive_sd(
+        rows["sd_param"], rows["sd_inputs"], rows["tau"], rows["tau_se"], sigma=sigma
+    )
+    rows["z_without_shared"] = (rows["predicted_model"] - rows["observed"]) / plain
     return rows, Jp
+
+
+def _shared_at(shared, rows):
+    """(μ, sd) of the shared misfit at each row, by kind (zeros without one)."""
+    n = len(rows["kind"])
+    mu, sd = np.zeros(n), np.zeros(n)
+    if shared is None:
+        return mu, sd
+    kinds = np.asarray(rows["kind"]).astype(str)
+    for kind in set(kinds.tolist()):
+        m = kinds == kind
+        mu[m], sd[m] = shared.at(kind, rows, m)
+    return mu, sd
 
 
 def validation_metrics(rows, Jp, cov):
@@ -417,6 +455,7 @@ def _left_out(config, left, progress, loaded=None):
     res = fit_multistart(train, starts=cfg["fit"]["starts"], progress=progress, **fit_options(cfg))
     theta = np.asarray(res.theta)[: len(res.names)]
     inputs = condition_input_errors(cfg, left)
+    record = fit_record(res, train, cfg, hashes, config, diagnostics=False)
     rows, held, Jp, cov = predict_left_out(
         test,
         theta,
@@ -426,6 +465,7 @@ def _left_out(config, left, progress, loaded=None):
         k=k,
         tau_se=res.tau_stderr,
         inputs=inputs,
+        shared=read_shared(record),
     )
     metrics = validation_metrics(rows, Jp, cov)
     if progress:
@@ -439,7 +479,6 @@ def _left_out(config, left, progress, loaded=None):
         renamed = {named(n): v for n, v in d.items()}
         return {n: v for n, v in renamed.items() if split_name(n)[1] != left}
 
-    record = fit_record(res, train, cfg, hashes, config, diagnostics=False)
     record["validation_fold"] = {
         "left_out": left,
         "trained_on": others,
@@ -515,6 +554,7 @@ def run_validate(config, workers=None, progress=print, verbose=False) -> dict:
         "targets": TARGETS,
         "folds": folds,
         "coverage": coverage(folds),
+        "coverage_without_shared": coverage(folds, "z_without_shared"),
         "coverage_extrapolating": coverage(folds, "z_extrapolating"),
         "extrapolation": extrapolation,
         "workers": workers,
@@ -634,7 +674,9 @@ def _report_md(res):
         "",
         "Each condition was left out in turn, the others fitted, and the left-out one predicted "
         "from the shared values and its own drum condition. "
-        "sd_pred² = σ² + τ² + se(τ)² + sd_par² + sd_in².",
+        "sd_pred² = σ² + τ² + se(τ)² + sd_par² + sd_in² + sd_shared², and the prediction is the "
+        "model less the misfit the training conditions share at the row's place in the bed "
+        "(its posterior sd is sd_shared).",
         "",
         "| left out | rpm | fill | kind | n | RMS error | median σ | χ²/n (σ) | χ²/n (σ, τ) | "
         "χ²/n (pred) | within 2 sd |",
@@ -672,6 +714,9 @@ def _report_md(res):
             f"{num(c, 'centroid_predicted_sd_param', '.2g')} | {met or '–'} |"
         )
     lines += _coverage_md(res["coverage"])
+    if "coverage_without_shared" in res:
+        lines += ["", "Without the shared misfit (the model itself, its band without sd_shared):"]
+        lines += _coverage_md(res["coverage_without_shared"], "without the shared misfit")
     lines += _extrapolation_md(res)
     lines += _repose_md(res)
     lines += ["", "Training fits:", ""]
