@@ -164,6 +164,19 @@ def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
     rows = pd.read_csv(out / "validation_rows.csv")
     assert set(rows.left_out) == set(res["conditions"])
     assert (rows.sd_predictive >= rows.sigma).all() and (rows.sd_param > 0).any()
+    # The prediction is the model less the training fit's shared misfit, whose sd is a part
+    # of the band; the band without it is the one the coverage "without" is measured on.
+    assert (rows.sd_shared > 0).any() and (rows.shared_discrepancy != 0).any()
+    np.testing.assert_allclose(
+        rows.predicted, rows.predicted_model - rows.shared_discrepancy, rtol=1e-12, atol=1e-15
+    )
+    parts = ("sd_param", "sd_inputs", "tau", "tau_se", "sd_shared")
+    np.testing.assert_allclose(rows.sd_model**2, sum(rows[p] ** 2 for p in parts), rtol=1e-10)
+    plain = np.sqrt(rows.sd_predictive**2 - rows.sd_shared**2)
+    np.testing.assert_allclose(
+        rows.z_without_shared, (rows.predicted_model - rows.observed) / plain, rtol=1e-8
+    )
+    assert set(res["coverage_without_shared"]) == {"surface", "delta"}
     for f in ("report.md", "validation_metrics.csv", "validate_rpm7p4.png"):
         assert (out / f).exists(), f
     text = capsys.readouterr().out
@@ -446,6 +459,22 @@ def _bands(rec, model, s, **inputs):
     return prediction_bands(
         rec, model, condition=None, options=None, inputs=InputErrors(**inputs), s=s
     ).flow
+
+
+def test_the_fit_records_its_residuals_for_the_shared_misfit(law_fit):
+    """params.json's shared misfit holds the fitted rows' model − data and σ_tot, as
+    predicted_profiles.csv gives them, per kind, at their places in the bed."""
+    tmp, cfg, fit = law_fit
+    rec = json.loads((fit / "params.json").read_text())
+    table = pd.read_csv(fit / "predicted_profiles.csv")
+    kinds = rec["shared_discrepancy"]["kinds"]
+    assert set(kinds) == {"surface", "delta"}
+    for kind, k in kinds.items():
+        t = table[table.observation == kind]
+        assert k["coordinates"] == ["x_over_2L"]
+        np.testing.assert_allclose(k["rows"]["residual"], t.predicted - t.measured, atol=1e-12)
+        np.testing.assert_allclose(k["rows"]["sigma_total"], t.sigma_total, rtol=1e-12)
+        np.testing.assert_allclose(k["rows"]["x_over_2L"], t.x_over_2L, atol=1e-9)
 
 
 def test_each_error_source_widens_the_predictive_band(law_fit):
