@@ -232,6 +232,8 @@ def one_seed(
             "kind",
             "z",
             "z_extrapolating",
+            "z_without_shared",
+            "sd_shared",
             "sigma",
             "tau",
             "sd_param",
@@ -321,6 +323,7 @@ def run(n_seeds=20, first_seed=0, say=print, **kw) -> dict:
         "settings": kw,
         "coverage": summarise(seeds),
         "coverage_extrapolating": summarise(seeds, "z_extrapolating"),
+        "coverage_without_shared": summarise(seeds, "z_without_shared"),
         "sd_parts_median": {
             kind: {
                 part: float(
@@ -333,7 +336,7 @@ def run(n_seeds=20, first_seed=0, say=print, **kw) -> dict:
                         )
                     )
                 )
-                for part in ("sigma", "tau", "sd_param", "sd_inputs", "sd_predictive")
+                for part in ("sigma", "tau", "sd_param", "sd_inputs", "sd_shared", "sd_predictive")
             }
             for kind in KINDS
         },

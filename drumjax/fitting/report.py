@@ -22,6 +22,7 @@ from .error_models import make_error_model
 from .objective import Problem
 from .optimise import FitResult
 from .parameters import stack_trees, structure_key
+from .shared_discrepancy import SharedDiscrepancy, residual_rows
 
 __all__ = ["FIT_FILES", "fit_record", "predicted_table", "write_fit_outputs"]
 
@@ -114,8 +115,6 @@ def fit_record(
 def _shared(problem: Problem, result: FitResult, cfg):
     """The fit's shared misfit (:mod:`~drumjax.fitting.shared_discrepancy`), or None where the
     config turns it off."""
-    from .shared_discrepancy import SharedDiscrepancy, residual_rows
-
     if not cfg["fit"].get("shared_discrepancy", True):
         return None
     return SharedDiscrepancy.fit(residual_rows(problem, result)).to_dict()
@@ -228,6 +227,7 @@ def _report_md(config_path, record, figures):
         _md_parameters,
         _md_summary,
         _md_discrepancies,
+        _md_shared,
         _md_chi2,
         _md_starts,
         _md_profile,
@@ -265,6 +265,32 @@ def _md_summary(r):
     if how:
         text += " The model is sampled in the data's bins by " + " / ".join(sorted(how)) + "."
     return ["", text]
+
+
+def _md_shared(r):
+    shared = r.get("shared_discrepancy")
+    if not shared:
+        return []
+    lines = [
+        "",
+        "The misfit the fitted conditions share, per kind (a Gaussian process over the bed "
+        "coordinates, fitted to the residuals; predict and validate take its mean off a "
+        "prediction and add its sd to the band):",
+        "",
+        "| observation | coordinates | length | amplitude (SI) | RMS of its mean at the rows |",
+        "|---|---|---|---|---|",
+    ]
+    for k, m in shared["kinds"].items():
+        if m["amplitude"] == 0.0:
+            lines.append(f"| {k} | {', '.join(m['coordinates'])} | – | 0 (none) | 0 |")
+            continue
+        misfit = SharedDiscrepancy.from_dict({"kinds": {k: m}}).kinds[k]
+        mu, _ = misfit.mean_sd(misfit.points)
+        lines.append(
+            f"| {k} | {', '.join(m['coordinates'])} | {m['length']:.3g} | "
+            f"{m['amplitude']:.3g} | {np.sqrt(np.mean(mu**2)):.3g} |"
+        )
+    return lines
 
 
 def _md_discrepancies(r):
