@@ -356,6 +356,22 @@ def test_coverage_pools_the_folds_per_kind():
     assert "- velocity" not in text
 
 
+def test_the_mean_z_interval_is_over_folds():
+    """Rows of one fold share its fit's errors: the mean z's interval is Student t's over the
+    folds' own means (t_0.975 with 3 dof is 3.182), not the rows' binomial one."""
+    means = [0.5, -0.1, 0.3, 0.9]
+    folds = [
+        {"left_out": f"c{i}", "rows": {"z": [m - 1.0, m + 1.0] * 50, "kind": ["surface"] * 100}}
+        for i, m in enumerate(means)
+    ]
+    c = coverage(folds)["surface"]
+    assert c["mean_z_by_fold"] == pytest.approx(dict(zip(["c0", "c1", "c2", "c3"], means)))
+    half = 3.1824463 * np.std(means, ddof=1) / 2.0
+    assert c["mean_z_fold_ci95"] == pytest.approx([0.4 - half, 0.4 + half], rel=1e-5)
+    # One fold gives no interval over folds.
+    assert "mean_z_fold_ci95" not in coverage(folds[:1])["surface"]
+
+
 @pytest.fixture(scope="module")
 def law_fit(tmp_path_factory):
     """A two-speed law fit (26 % fill, 14.5 and 7.2 rpm) to surface velocity and δ."""

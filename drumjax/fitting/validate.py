@@ -235,7 +235,10 @@ def coverage(folds, z_key: str = "z") -> dict:
     """Per kind, pooled over the folds' held-out rows: n, the fractions within ±1 and ±2
     predictive sd, their Wilson 95 % intervals, the mean z (predicted − observed)/sd_pred (the
     rows' column ``z_key``), and whether each nominal rate (68.3 %, 95.4 %) lies inside its
-    interval."""
+    interval; and, since a fold's rows share its fit's errors, each fold's mean z and a
+    Student-t 95 % interval of their mean over the folds (``mean_z_fold_ci95``)."""
+    from .repose import t_quantile
+
     z = np.concatenate([np.asarray(f["rows"][z_key], float) for f in folds]) if folds else []
     kinds = np.concatenate([np.asarray(f["rows"]["kind"], str) for f in folds]) if folds else []
     out = {}
@@ -251,6 +254,16 @@ def coverage(folds, z_key: str = "z") -> dict:
             row[key] = hits / n
             row[f"ci95_{key[-3:]}"] = [lo, hi]
             row[f"{key}_covers"] = bool(lo <= NOMINAL[key] <= hi)
+        per = {}
+        for i, f in enumerate(folds):
+            zf = np.asarray(f["rows"][z_key], float)[np.asarray(f["rows"]["kind"], str) == k]
+            if zf.size:
+                per[str(f.get("left_out", i))] = float(np.mean(zf))
+        row["mean_z_by_fold"] = per
+        if len(per) > 1:
+            m = np.asarray(list(per.values()))
+            half = t_quantile(0.975, m.size - 1) * float(np.std(m, ddof=1)) / np.sqrt(m.size)
+            row["mean_z_fold_ci95"] = [float(m.mean() - half), float(m.mean() + half)]
         out[k] = row
     return out
 
@@ -621,8 +634,9 @@ def _coverage_md(cov, band="sd_pred"):
         f"Coverage of the predictive band {band}, pooled over the folds (Wilson 95 % intervals; "
         "nominal 68.3 % within 1 sd, 95.4 % within 2 sd):",
         "",
-        "| kind | n | within 1 sd | 95 % interval | within 2 sd | 95 % interval | mean z |",
-        "|---|---|---|---|---|---|---|",
+        "| kind | n | within 1 sd | 95 % interval | within 2 sd | 95 % interval | mean z | "
+        "mean of the folds' mean z (t 95 %) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     fails = []
     for kind, c in cov.items():
@@ -630,7 +644,7 @@ def _coverage_md(cov, band="sd_pred"):
         lo2, hi2 = c["ci95_2sd"]
         lines.append(
             f"| {kind} | {c['n']} | {c['within_1sd']:.1%} | {lo1:.1%}–{hi1:.1%} | "
-            f"{c['within_2sd']:.1%} | {lo2:.1%}–{hi2:.1%} | {c['mean_z']:+.2f} |"
+            f"{c['within_2sd']:.1%} | {lo2:.1%}–{hi2:.1%} | {c['mean_z']:+.2f} | {_fold_ci(c)} |"
         )
         for key, label in (("within_1sd", "1 sd"), ("within_2sd", "2 sd")):
             if not c[f"{key}_covers"]:
@@ -641,11 +655,23 @@ def _coverage_md(cov, band="sd_pred"):
                 )
         if abs(c["mean_z"]) > 0.3:
             sign = "over" if c["mean_z"] > 0 else "under"
+            ci = c.get("mean_z_fold_ci95")
+            within = (
+                ""
+                if ci is None
+                else f"; over the folds' own means, t 95 % ({ci[0]:+.2f}, {ci[1]:+.2f}), which "
+                + ("holds 0" if ci[0] <= 0.0 <= ci[1] else "excludes 0")
+            )
             fails.append(
-                f"- {kind}: mean z {c['mean_z']:+.2f}: the predictions are biased ({sign})"
+                f"- {kind}: mean z {c['mean_z']:+.2f}: the predictions are biased ({sign})" + within
             )
     lines += ["", "Where coverage fails:" if fails else "Coverage holds for every kind.", ""]
     return lines + fails
+
+
+def _fold_ci(c) -> str:
+    ci = c.get("mean_z_fold_ci95")
+    return "–" if ci is None else f"{np.mean(ci):+.2f} ({ci[0]:+.2f}, {ci[1]:+.2f})"
 
 
 def _extrapolation_md(res):
