@@ -79,29 +79,38 @@ def main(argv=None) -> int:
                     "repose_angle_sd_deg": pred.summary["repose_angle"]["sd_deg"],
                     "repose_angle_predicted": cond[2] is None,
                     "surface_velocity_observed_m_s": float(mid.surface_velocity_observed_m_s),
+                    "surface_velocity_expected_m_s": float(
+                        mid.surface_velocity_observed_expected_m_s
+                    ),
                     "surface_sd_m_s": float(mid.surface_velocity_observed_sd_m_s),
+                    "surface_sd_shared_m_s": float(mid.surface_velocity_observed_sd_shared_m_s),
                     "surface_sd_extrapolation_m_s": float(
                         mid.surface_velocity_observed_sd_extrapolation_m_s
                     ),
                     "delta_observed_m": float(mid.delta_observed_m),
+                    "delta_expected_m": float(mid.delta_observed_expected_m),
                     "delta_sd_m": float(mid.delta_observed_sd_m),
+                    "delta_sd_shared_m": float(mid.delta_observed_sd_shared_m),
                     "delta_sd_extrapolation_m": float(mid.delta_observed_sd_extrapolation_m),
                 }
             )
     print(
-        "| condition | ξ (°) | v | u_s observed (m/s) | ± total | of which widening "
-        "| δ observed (mm) | ± total | of which widening |"
+        "| condition | ξ (°) | v | u_s expected (model) (m/s) | ± total | of which shared "
+        "| of which widening | δ expected (model) (mm) | ± total | of which shared "
+        "| of which widening |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in out:
         xi = f"{r['repose_angle_deg']:.2f}" + (
             f" ± {r['repose_angle_sd_deg']:.2f} (predicted)" if r["repose_angle_predicted"] else ""
         )
         print(
-            f"| {r['condition']} | {xi} | {r['v']:.3f} | {r['surface_velocity_observed_m_s']:.4f} | "
-            f"{r['surface_sd_m_s']:.4f} | {r['surface_sd_extrapolation_m_s']:.4f} | "
-            f"{1e3 * r['delta_observed_m']:.2f} | {1e3 * r['delta_sd_m']:.2f} | "
-            f"{1e3 * r['delta_sd_extrapolation_m']:.2f} |"
+            f"| {r['condition']} | {xi} | {r['v']:.3f} | "
+            f"{r['surface_velocity_expected_m_s']:.4f} ({r['surface_velocity_observed_m_s']:.4f}) "
+            f"| {r['surface_sd_m_s']:.4f} | {r['surface_sd_shared_m_s']:.4f} | "
+            f"{r['surface_sd_extrapolation_m_s']:.4f} | {1e3 * r['delta_expected_m']:.2f} "
+            f"({1e3 * r['delta_observed_m']:.2f}) | {1e3 * r['delta_sd_m']:.2f} | "
+            f"{1e3 * r['delta_sd_shared_m']:.2f} | {1e3 * r['delta_sd_extrapolation_m']:.2f} |"
         )
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)

@@ -91,24 +91,36 @@ class KindMisfit:
         }
 
 
-def _log_likelihood(points, e, noise, length, amplitude):
-    K = amplitude**2 * _kernel(points, points, length)
-    K[np.diag_indices_from(K)] += noise**2 + JITTER * amplitude**2
-    L = np.linalg.cholesky(K)
-    a = np.linalg.solve(L, e)
-    return -0.5 * float(a @ a) - float(np.sum(np.log(np.diag(L))))
+def _log_likelihoods(base, e, noise, amplitudes):
+    """The marginal log-likelihood of residuals ``e`` for each amplitude A of ``amplitudes``,
+    covariance A² ``base`` + diag(noise²) (up to a constant). One batched Cholesky factor of
+    the bordered matrix [[K, e], [eᵀ, c]] per A gives both terms: its last row is (L⁻¹e)ᵀ
+    and √(c − eᵀK⁻¹e), with c above Σ e²/noise² ≥ eᵀK⁻¹e, so it stays positive definite."""
+    n = e.size
+    c = float(np.sum((e / noise) ** 2)) * (1.0 + 1e-6) + 1.0
+    a2 = np.asarray(amplitudes, float) ** 2
+    M = np.empty((a2.size, n + 1, n + 1))
+    M[:, :n, :n] = a2[:, None, None] * base[None]
+    idx = np.arange(n)
+    M[:, idx, idx] += noise**2 + JITTER * a2[:, None]
+    M[:, :n, n] = M[:, n, :n] = e
+    M[:, n, n] = c
+    L = np.linalg.cholesky(M)
+    quad = c - L[:, n, n] ** 2
+    logdet = np.sum(np.log(L[:, idx, idx]), axis=1)
+    return -0.5 * quad - logdet
 
 
 def _fit_kind(points, e, noise, coordinates) -> KindMisfit:
     """ℓ and A of one kind by maximum marginal likelihood over :data:`LENGTHS` ×
     :data:`AMPLITUDES` (the latter times the kind's median σ_tot)."""
-    unit = float(np.median(noise))
-    best = (_log_likelihood(points, e, noise, LENGTHS[0], 0.0), LENGTHS[0], 0.0)
+    amps = np.asarray(AMPLITUDES) * float(np.median(noise))
+    best = (-np.inf, LENGTHS[0], 0.0)
     for length in LENGTHS:
-        for ratio in AMPLITUDES[1:]:
-            ll = _log_likelihood(points, e, noise, length, ratio * unit)
-            if ll > best[0]:
-                best = (ll, length, ratio * unit)
+        ll = _log_likelihoods(_kernel(points, points, length), e, noise, amps)
+        i = int(np.argmax(ll))
+        if ll[i] > best[0]:
+            best = (float(ll[i]), length, float(amps[i]))
     ll, length, amp = best
     return KindMisfit(tuple(coordinates), points, e, noise, float(length), float(amp), ll)
 
