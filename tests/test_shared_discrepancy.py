@@ -95,3 +95,37 @@ def test_the_config_can_turn_it_off():
     from drumjax.fitting.report import _shared
 
     assert _shared(None, None, {"fit": {"shared_discrepancy": False}}) is None
+
+
+def test_many_rows_choose_the_kernel_on_a_subset_and_condition_on_all():
+    from drumjax.fitting import shared_discrepancy as sdm
+
+    rows = _rows(_field, conditions=20, seed=4)
+    n = int(np.sum(rows["kind"] == "velocity"))
+    assert n > 2 * sdm.GRID_ROWS
+    sd = SharedDiscrepancy.fit(rows)
+    k = sd.kinds["velocity"]
+    assert k.points.shape[0] == n
+    at = _between()
+    mu, s1 = sd.at("velocity", at)
+    truth = _field(at["x_over_2L"], at["y_over_Hw"])
+    # Twenty drums' rows pin the field better than three do.
+    assert np.sqrt(np.mean((mu - truth) ** 2)) < 0.2 * SIGMA and np.all(s1 < 0.3 * SIGMA)
+
+
+def test_a_kind_placed_nowhere_shares_one_offset():
+    rng = np.random.default_rng(5)
+    e = 0.01 + SIGMA * rng.standard_normal(60)
+    rows = {
+        "kind": np.asarray(["delta"] * 60),
+        "x_over_2L": np.full(60, np.nan),
+        "residual": e,
+        "sigma_total": np.full(60, SIGMA),
+    }
+    sd = SharedDiscrepancy.fit(rows)
+    assert sd.kinds["delta"].coordinates == ()
+    mu, s1 = sd.at("delta", {"x_over_2L": np.full(3, np.nan)})
+    np.testing.assert_allclose(mu, np.mean(e), atol=2.0 * SIGMA / np.sqrt(60))
+    assert np.all(s1 < SIGMA)
+    back = SharedDiscrepancy.from_dict(json.loads(json.dumps(sd.to_dict())))
+    np.testing.assert_allclose(back.at("delta", {"x_over_2L": np.zeros(3)})[0], mu)

@@ -38,6 +38,9 @@ LENGTHS = tuple(np.geomspace(0.05, 2.0, 14).tolist())
 AMPLITUDES = (0.0, *np.geomspace(0.03, 10.0, 24).tolist())
 #: Relative jitter on the kernel's diagonal, for rows at one position.
 JITTER = 1e-9
+#: Rows of one kind beyond which ℓ and A are chosen on an evenly spaced subset of this many
+#: (the grid costs a factor of the rows' covariance per point); the posterior uses every row.
+GRID_ROWS = 400
 
 
 def _kernel(a, b, length):
@@ -113,11 +116,14 @@ def _log_likelihoods(base, e, noise, amplitudes):
 
 def _fit_kind(points, e, noise, coordinates) -> KindMisfit:
     """ℓ and A of one kind by maximum marginal likelihood over :data:`LENGTHS` ×
-    :data:`AMPLITUDES` (the latter times the kind's median σ_tot)."""
+    :data:`AMPLITUDES` (the latter times the kind's median σ_tot), on at most
+    :data:`GRID_ROWS` of its rows."""
     amps = np.asarray(AMPLITUDES) * float(np.median(noise))
+    sub = np.unique(np.linspace(0, e.size - 1, min(e.size, GRID_ROWS)).round().astype(int))
     best = (-np.inf, LENGTHS[0], 0.0)
     for length in LENGTHS:
-        ll = _log_likelihoods(_kernel(points, points, length), e, noise, amps)
+        base = _kernel(points[sub], points[sub], length)
+        ll = _log_likelihoods(base, e[sub], noise[sub], amps)
         i = int(np.argmax(ll))
         if ll[i] > best[0]:
             best = (float(ll[i]), length, float(amps[i]))
@@ -128,8 +134,9 @@ def _fit_kind(points, e, noise, coordinates) -> KindMisfit:
 def _positions(rows, mask):
     """The coordinates of :data:`COORDINATES` that the masked rows all give, and the points."""
     names = [c for c in COORDINATES if c in rows and np.all(np.isfinite(np.asarray(rows[c])[mask]))]
-    pts = np.stack([np.asarray(rows[c], float)[mask] for c in names], axis=1)
-    return names, pts
+    # A kind placed nowhere in the bed shares one offset: a process with no coordinates.
+    cols = [np.asarray(rows[c], float)[mask] for c in names]
+    return names, np.stack(cols, axis=1) if cols else np.zeros((int(np.sum(mask)), 0))
 
 
 @dataclass(frozen=True)
@@ -159,7 +166,8 @@ class SharedDiscrepancy:
         k = self.kinds.get(kind)
         if k is None:
             return np.zeros(int(mask.sum())), np.zeros(int(mask.sum()))
-        pts = np.stack([np.asarray(rows[c], float)[mask] for c in k.coordinates], axis=1)
+        cols = [np.asarray(rows[c], float)[mask] for c in k.coordinates]
+        pts = np.stack(cols, axis=1) if cols else np.zeros((int(mask.sum()), 0))
         return k.mean_sd(pts)
 
     def to_dict(self) -> dict:
@@ -179,8 +187,9 @@ class SharedDiscrepancy:
             for kind, k in d["kinds"].items():
                 coords = tuple(str(c) for c in k["coordinates"])
                 rows = k["rows"]
-                pts = np.stack([np.asarray(rows[c], float) for c in coords], axis=1)
                 e = np.asarray(rows["residual"], float)
+                cols = [np.asarray(rows[c], float) for c in coords]
+                pts = np.stack(cols, axis=1) if cols else np.zeros((e.size, 0))
                 noise = np.asarray(rows["sigma_total"], float)
                 length, amp = float(k["length"]), float(k["amplitude"])
                 if not (pts.shape[0] == e.size == noise.size):
