@@ -365,7 +365,8 @@ def test_the_mean_z_interval_is_over_folds():
         for i, m in enumerate(means)
     ]
     c = coverage(folds)["surface"]
-    assert c["mean_z_by_fold"] == pytest.approx(dict(zip(["c0", "c1", "c2", "c3"], means)))
+    want = {f"c{i}": m for i, m in enumerate(means)}
+    assert c["mean_z_by_fold"] == pytest.approx(want)
     half = 3.1824463 * np.std(means, ddof=1) / 2.0
     assert c["mean_z_fold_ci95"] == pytest.approx([0.4 - half, 0.4 + half], rel=1e-5)
     # One fold gives no interval over folds.
