@@ -685,6 +685,38 @@ def test_concentration_bands_carry_the_inputs_through_the_steady_solve(law_fit):
         c2["total"] ** 2, c["parameters"] ** 2 + c["inputs"] ** 2 + c2["discrepancy"] ** 2
     )
     assert "logit" in got.contents["concentration"][-1]
+    # A shared concentration misfit is read at each cell's x/2L and y/H_w: its mean is taken
+    # off in the expected C, its sd is a part of the band; the flow's values are kept.
+    from drumjax.fitting.shared_discrepancy import SharedDiscrepancy
+
+    s_, eta_ = (a.ravel() for a in np.meshgrid(np.linspace(0.1, 0.9, 5), np.linspace(0.1, 0.9, 5)))
+    rows = {
+        "kind": np.asarray(["concentration"] * s_.size),
+        "x_over_2L": s_,
+        "y_over_Hw": eta_,
+        "residual": 0.05 * np.sin(np.pi * s_) * eta_,
+        "sigma_total": np.full(s_.size, 0.01),
+    }
+    shared = SharedDiscrepancy.fit(rows)
+    sh_rec = {**rec, "shared_discrepancy": shared.to_dict()}
+    got = prediction_bands(
+        sh_rec, models[fill], condition=None, options=opts, inputs=InputErrors(fill=1.0)
+    )
+    assert "summary" in got.values and "columns" in got.values
+    c3 = got.segregation["concentration"]
+    sol = solve_steady(apply_params(models[fill], rec)[0], opts)
+    geo = models[fill].geometry
+    at = {
+        "x_over_2L": np.asarray(sol.grid.xc).ravel() / (2.0 * float(geo.half_chord)),
+        "y_over_Hw": np.asarray(sol.grid.yc / geo.bed_depth(sol.grid.xc)).ravel(),
+    }
+    mu, sd = shared.at("concentration", at)
+    np.testing.assert_allclose(c3["shared_mean"].ravel(), mu, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(c3["shared"].ravel(), sd, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(
+        c3["total"] ** 2, c["parameters"] ** 2 + c["inputs"] ** 2 + c3["shared"] ** 2
+    )
+    assert np.max(np.abs(mu)) > 0.01
 
 
 def test_prediction_bands_widen_away_from_the_fitted_speeds(law_fit):

@@ -245,8 +245,8 @@ def prediction_bands(
                 f"solve (forward-mode derivatives in {len(names) + len(INPUTS)} directions; the "
                 "first compiles, 1-3 min) ..."
             )
-        jac, values = _segregation_jacobian(par, condition, options, theta, fixed, model)
-        seg = parts(jac, values, values.pop("positions"))
+        seg_jac, seg_values = _segregation_jacobian(par, condition, options, theta, fixed, model)
+        seg = parts(seg_jac, seg_values, seg_values.pop("positions"))
     contents = _contents(rec, inputs, [*flow, *(seg or {})], extrapolation)
     return PredictionBands(flow, seg, contents, values)
 
