@@ -228,11 +228,13 @@ def _add_bands(bands, prof, summary, inputs, ext) -> None:
     """The ±1σ columns of each banded flow profile (total and parts), the scalars' errors
     and what the bands contain, into ``prof`` and ``summary``."""
     from .fitting.bands import OBSERVED_COLUMNS
+    from .fitting.validate import within_range
 
     for k, part in bands.flow.items():
         if np.ndim(part["total"]) == 1:
             if k in OBSERVED_COLUMNS:
-                prof[expected_column(k)] = prof[k] - part["shared_mean"]
+                kinds = np.full(len(prof), OBSERVED_COLUMNS[k])
+                prof[expected_column(k)] = within_range(kinds, prof[k] - part["shared_mean"])
             prof[sd_column(k)] = part["total"]
             for p in BAND_PARTS:
                 prof[sd_column(k, p)] = part[p]
@@ -276,9 +278,8 @@ def _concentration_table(sol, geo, half_chord_m, bands):
     )
     if bands is not None and bands.segregation is not None:
         part = bands.segregation["concentration"]
-        table[expected_column("concentration")] = (
-            table["concentration"] - np.asarray(part["shared_mean"]).ravel()
-        )
+        expected = table["concentration"] - np.asarray(part["shared_mean"]).ravel()
+        table[expected_column("concentration")] = np.clip(expected, 0.0, 1.0)
         for p in ("total", *BAND_PARTS):
             table[sd_column("concentration", p)] = np.asarray(part[p]).ravel()
     return table

@@ -154,7 +154,7 @@ def condition_prediction_rows(
     rows["predicted_model"] = rows["observed"] + sigma * r
     mu, sd_shared = _shared_at(shared, rows)
     rows["shared_discrepancy"] = mu
-    rows["predicted"] = rows["predicted_model"] - mu
+    rows["predicted"] = within_range(rows["kind"], rows["predicted_model"] - mu)
     Jp = sigma[:, None] * J
     rows["sigma"] = sigma
     rows["tau"] = np.asarray([tau.get(k, 0.0) for k in rows["kind"]])
@@ -173,6 +173,19 @@ def condition_prediction_rows(
     )
     rows["z_without_shared"] = (rows["predicted_model"] - rows["observed"]) / plain
     return rows, Jp
+
+
+def within_range(kinds, values):
+    """``values`` held to the range each row's kind's measurement lies in (a fraction in
+    [0, 1], a depth ≥ 0)."""
+    out = np.asarray(values, float).copy()
+    kinds = np.asarray(kinds).astype(str)
+    for kind in set(kinds.tolist()):
+        rng = KINDS[kind].value_range if kind in KINDS else None
+        if rng is not None:
+            m = kinds == kind
+            out[m] = np.clip(out[m], *rng)
+    return out
 
 
 def _shared_at(shared, rows):

@@ -85,6 +85,9 @@ class ObservationKind(eqx.Module):
     # The direction in which a correlated discrepancy runs: "depth" (each station's profile,
     # rows grouped by x/2L and ordered by depth) or "chord" (a condition's rows ordered by x).
     correlated_along: ClassVar[str] = "chord"
+    # The range a measured value lies in (a fraction, a depth), where an expected value that a
+    # shared misfit moved is held; None: unbounded.
+    value_range: ClassVar[tuple | None] = None
 
     # Every subclass has fields ``value`` and ``sigma`` (its rows' data and errors, SI); they
     # are not declared here, so that a subclass's own field order is its constructor's.

@@ -50,6 +50,7 @@ class Concentration(ObservationKind):
     table: ClassVar = CONCENTRATION_PROFILES
     needs_solve: ClassVar[bool] = True
     correlated_along: ClassVar[str] = "depth"
+    value_range: ClassVar[tuple] = (0.0, 1.0)
 
     s: np.ndarray
     eta: np.ndarray

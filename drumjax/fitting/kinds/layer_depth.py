@@ -21,6 +21,7 @@ class LayerDepth(ObservationKind):
     model's δ is not read by the analysis' rule, the threshold systematic in quadrature."""
 
     name: ClassVar[str] = "delta"
+    value_range: ClassVar[tuple] = (0.0, np.inf)
     unit: ClassVar[str] = "m"
     display: ClassVar[str] = "active-layer depth δ(x)"
     table: ClassVar = LAYER_DEPTHS
