@@ -913,9 +913,9 @@ def test_simulated_tracers_run_through_analyse_fit_and_validate(synthetic_covera
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="not met (docs/fitting.md, 'End to end from simulated tracers'): with honest input "
-    "errors u_s's band covers 38 % / 64 % (mean z -0.69; widened 71 % / 96 %), delta is "
-    "biased (mean z -0.55) and velocity's 1 sd holds 74 % and its 2 sd 91 %",
+    reason="not met (docs/fitting.md, 'End to end from simulated tracers'): with the shared "
+    "misfit taken off, velocity's 1 sd holds 86 % and delta's 94 % (the kept tau counts the "
+    "shared variance twice), u_s's unwidened band 44 % / 71 % (mean z -0.61)",
 )
 def test_bands_cover_at_their_nominal_rates_on_simulated_tracers(synthetic_coverage):
     """Over 20 seeds, per kind: the nominal 68.3 % and 95.4 % inside the seeds' 95 %
