@@ -225,6 +225,10 @@ def _predict_matches_validate(tmp_path, out, res, rows):
         np.testing.assert_allclose(band["total"], want, rtol=0.01)
         np.testing.assert_allclose(band["parameters"], mine.sd_param, rtol=0.01)
         np.testing.assert_allclose(band["inputs"], mine.sd_inputs, rtol=0.01, atol=1e-12)
+        np.testing.assert_allclose(band["shared"], mine.sd_shared, rtol=0.01, atol=1e-12)
+        np.testing.assert_allclose(
+            band["shared_mean"], mine.shared_discrepancy, rtol=0.01, atol=1e-12
+        )
         assert (mine.sd_inputs > 0).all() == (left == "rpm7p4")
         # Widened by the calibration on the other folds alone, predict's band is validate's
         # widened band less σ, and v at the left-out condition is the fold's own.
