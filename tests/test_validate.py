@@ -496,6 +496,20 @@ def test_the_fit_records_its_residuals_for_the_shared_misfit(law_fit):
         np.testing.assert_allclose(k["rows"]["residual"], t.predicted - t.measured, atol=1e-12)
         np.testing.assert_allclose(k["rows"]["sigma_total"], t.sigma_total, rtol=1e-12)
         np.testing.assert_allclose(k["rows"]["x_over_2L"], t.x_over_2L, atol=1e-9)
+    # The effective rows of an AR(1) with the residuals' lag-1 autocorrelation, before and
+    # after the shared misfit's mean is taken off.
+    eff = rec["effective_rows"]
+    assert set(eff) == set(rec["residual_autocorrelation"])
+    for kind, e in eff.items():
+        rho = rec["residual_autocorrelation"][kind]
+        assert e["lag1"] == pytest.approx(rho) and e["rows"] == int(
+            (table.observation == kind).sum()
+        )
+        assert e["n_effective"] == pytest.approx(e["rows"] * (1 - rho) / (1 + rho))
+        r2 = e["lag1_less_shared"]
+        assert -1 < r2 < 1 and e["n_effective_less_shared"] == pytest.approx(
+            e["rows"] * (1 - r2) / (1 + r2)
+        )
 
 
 def test_each_error_source_widens_the_predictive_band(law_fit):

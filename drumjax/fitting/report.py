@@ -66,6 +66,7 @@ def fit_record(
     par = problem.par
     cfg = _portable_config(cfg, config_path)
     per = _chi2_by_condition(result, problem)
+    shared = _shared(problem, result, cfg)
     return {
         "drumjax_version": __version__,
         "names": result.names,
@@ -100,7 +101,8 @@ def fit_record(
             identified_combinations(problem, result) if diagnostics else None
         ),
         "neg2_log_likelihood": result.neg2_log_likelihood,
-        "shared_discrepancy": _shared(problem, result, cfg),
+        "shared_discrepancy": None if shared is None else shared.to_dict(),
+        "effective_rows": effective_rows(problem, result, shared),
         "parametrisation": par.to_dict(),
         "segregation_options": problem.conditions[0].options.to_dict(),
         "delta_rule": {c.name: c.delta_rule.label for c in problem.conditions},
@@ -117,7 +119,40 @@ def _shared(problem: Problem, result: FitResult, cfg):
     config turns it off."""
     if not cfg["fit"].get("shared_discrepancy", True):
         return None
-    return SharedDiscrepancy.fit(residual_rows(problem, result)).to_dict()
+    return SharedDiscrepancy.fit(residual_rows(problem, result))
+
+
+def effective_rows(problem: Problem, result: FitResult, shared=None) -> dict:
+    """Per kind: the fitted rows n, the lag-1 autocorrelation ρ of their standardised
+    residuals along each profile and the effective rows n(1 − ρ)/(1 + ρ) of an AR(1) with it;
+    with a shared misfit, the same for the residuals less its mean at the rows
+    (``*_less_shared``)."""
+    kinds = problem.row_kinds()
+    fitted = problem.row_fitted()
+    z = np.asarray(result.residuals, float)[: kinds.size]
+    rho = lag1_autocorrelation(problem, z)
+    after = {}
+    if shared is not None:
+        rows = residual_rows(problem, result)
+        less = np.zeros(kinds.size)
+        mu = np.zeros(rows["residual"].size)
+        for kind in set(rows["kind"].tolist()):
+            m = rows["kind"] == kind
+            mu[m] = shared.at(kind, rows, m)[0]
+        less[fitted] = (rows["residual"] - mu) / rows["sigma_total"]
+        after = lag1_autocorrelation(problem, less)
+
+    def n_eff(n, r):
+        return float(n * (1.0 - r) / (1.0 + r)) if -1.0 < r < 1.0 else None
+
+    out = {}
+    for kind, r in rho.items():
+        n = int(np.sum((kinds == kind) & fitted))
+        out[kind] = {"rows": n, "lag1": r, "n_effective": n_eff(n, r)}
+        if kind in after:
+            out[kind]["lag1_less_shared"] = after[kind]
+            out[kind]["n_effective_less_shared"] = n_eff(n, after[kind])
+    return out
 
 
 def predicted_table(problem: Problem, result: FitResult):
@@ -321,6 +356,20 @@ def _md_discrepancies(r):
         lines += [
             "",
             f"Lag-1 autocorrelation of the standardised residuals along each profile: {text}.",
+        ]
+    eff = r.get("effective_rows") or {}
+    if eff:
+
+        def one(k, e):
+            text = f"{k} {e['n_effective']:.0f} of {e['rows']}"
+            if e.get("n_effective_less_shared") is not None:
+                text += f" ({e['n_effective_less_shared']:.0f} less the shared misfit)"
+            return text
+
+        shown = [one(k, e) for k, e in eff.items() if e["n_effective"] is not None]
+        lines += [
+            "",
+            "Effective rows n(1 − ρ)/(1 + ρ) of an AR(1) with that ρ: " + ", ".join(shown) + ".",
         ]
     return lines
 
