@@ -69,6 +69,11 @@ def test_far_from_every_row_the_shared_misfit_is_its_prior():
     k = sd.kinds["velocity"]
     mu, s1 = sd.at("velocity", {"x_over_2L": np.array([40.0]), "y_over_Hw": np.array([40.0])})
     assert abs(mu[0]) < 1e-12 * SIGMA and s1[0] == pytest.approx(k.amplitude, rel=1e-9)
+    # Asked where a coordinate it depends on is missing, it says so rather than give NaN.
+    with pytest.raises(InputError, match="velocity misfit depends on x_over_2L, y_over_Hw"):
+        sd.at("velocity", {"x_over_2L": np.array([0.5])})
+    with pytest.raises(InputError, match="lack y_over_Hw"):
+        sd.at("velocity", {"x_over_2L": np.array([0.5]), "y_over_Hw": np.array([np.nan])})
     # A kind the fit has no rows of has no shared misfit.
     mu, s1 = sd.at("delta", {"x_over_2L": np.array([0.5, 0.6])})
     assert np.all(mu == 0.0) and np.all(s1 == 0.0)

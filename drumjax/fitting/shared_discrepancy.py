@@ -166,7 +166,15 @@ class SharedDiscrepancy:
         k = self.kinds.get(kind)
         if k is None:
             return np.zeros(int(mask.sum())), np.zeros(int(mask.sum()))
-        cols = [np.asarray(rows[c], float)[mask] for c in k.coordinates]
+        missing = [c for c in k.coordinates if c not in rows]
+        present = [c for c in k.coordinates if c in rows]
+        cols = [np.asarray(rows[c], float)[mask] for c in present]
+        bad = [c for c, v in zip(present, cols, strict=True) if not np.all(np.isfinite(v))]
+        if missing or bad:
+            raise InputError(
+                f"the shared {kind} misfit depends on {', '.join(k.coordinates)}, but the "
+                f"positions it is asked at lack {', '.join(missing + bad)} (or it is not finite)"
+            )
         pts = np.stack(cols, axis=1) if cols else np.zeros((int(mask.sum()), 0))
         return k.mean_sd(pts)
 
