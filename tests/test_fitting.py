@@ -525,6 +525,33 @@ def test_a_discrepancy_at_its_bound_converges_to_zero():
     assert r.neg2_log_likelihood == pytest.approx(ref.chi2, rel=1e-6)
 
 
+def test_a_discrepancy_heading_to_its_bound_is_held_early_at_the_same_optimum(monkeypatch):
+    """Where a kind's one-dimensional ML τ at the current θ is already at the bound, the first
+    run ends there and the kind is held (where without the watch LM crawls t_k to zero by a
+    constant factor a step): the same optimum, in fewer steps."""
+    from drumjax.fitting import error_models, optimisers
+
+    m = _truth_model(_base())
+    t = synthetic_profiles(m, seed=8)
+    tables = dict(t)
+    d = dict(t["velocity"])
+    d["u_err_m_s"] = 2.0 * np.asarray(d["u_err_m_s"])
+    tables["velocity"] = d
+    prob = _problem(observations_from_tables(tables))
+    early = fit(prob, error_model="discrepancy", max_steps=200)
+    monkeypatch.setattr(error_models.Discrepancy, "watch", lambda self, ctx: None)
+    crawl = fit(prob, error_model="discrepancy", max_steps=200)
+    assert early.converged and crawl.converged
+    assert "velocity" in early.tau_at_bound and early.tau_at_bound == crawl.tau_at_bound
+    assert early.steps < crawl.steps
+    # Both reruns end by the stall test on this χ²'s kinks, which promises 0.1 of an error.
+    for n in early.names:
+        assert abs(early.values[n] - crawl.values[n]) < 0.01 * crawl.stderr[n]
+    assert early.neg2_log_likelihood == pytest.approx(
+        crawl.neg2_log_likelihood, abs=optimisers.STALL_FALL
+    )
+
+
 def test_parametrisation_round_trips_and_applies_like_the_fit(prob):
     from drumjax.fitting import Parametrisation, apply_params
 

@@ -29,11 +29,35 @@ def _run(fn, max_steps=200):
     return optimisers.LevenbergMarquardt().run(fn, ARGS, START, max_steps, False)
 
 
-def test_a_smooth_problem_stops_by_the_cauchy_test_at_the_optimum():
+def test_a_smooth_problem_stops_at_the_optimum_by_round_off_or_the_cauchy_test(monkeypatch):
     out = _run(_line)
-    assert out.converged and "Cauchy" in out.why
+    assert out.converged and "round-off" in out.why, out.why
+    assert out.decrement <= optimisers.DECREMENT_ROUNDOFF
     assert np.allclose(out.theta, [1.0, 2.0], atol=1e-9)
-    assert out.steps < 20
+    # Without the round-off stop the Cauchy test ends it, later, at the same θ.
+    monkeypatch.setattr(optimisers, "DECREMENT_ROUNDOFF", -1.0)
+    cauchy = _run(_line)
+    assert cauchy.converged and "Cauchy" in cauchy.why
+    assert out.steps < cauchy.steps < 20
+    assert np.allclose(cauchy.theta, out.theta, atol=1e-9)
+
+
+def test_a_watch_is_asked_only_near_the_optimum_and_ends_the_run_unconverged():
+    asked = []
+
+    def watch(theta, r):
+        asked.append(np.asarray(theta))
+        return True
+
+    out = optimisers.LevenbergMarquardt().run(_kinked, ARGS, START, 200, False, watch=watch)
+    assert len(asked) == 1 and np.array_equal(asked[0], out.theta)
+    # Asked at the run's last point, which a full Gauss-Newton step leaves within
+    # DECREMENT_WARN of the optimum; the start was far outside.
+    assert out.decrement <= optimisers.DECREMENT_WARN
+    start = np.asarray(_kinked(START, ARGS))
+    assert float(start @ start) - 1.0 > 100 * optimisers.DECREMENT_WARN
+    assert not out.converged and "watch" in out.why
+    assert out.steps < _run(_kinked).steps
 
 
 def test_a_stall_at_a_kink_stops_as_converged_within_a_tenth_of_an_error(monkeypatch):
@@ -75,7 +99,9 @@ def _singular(theta, args):
     return jnp.concatenate([_line(theta, args), 0.0 * jnp.sqrt(jnp.abs(theta[:1] - 1.0))])
 
 
-def test_a_stop_where_the_gradient_is_not_finite_is_no_answer():
+def test_a_stop_where_the_gradient_is_not_finite_is_no_answer(monkeypatch):
+    # Without the round-off stop, LM reaches the singular optimum exactly.
+    monkeypatch.setattr(optimisers, "DECREMENT_ROUNDOFF", -1.0)
     run = _run(_singular)
     assert not np.all(np.isfinite(run.jacobian))
     assert not run.converged

@@ -66,6 +66,11 @@ class ErrorModel:
         """The run after any rule at a bound: (run, kinds held at a bound)."""
         return out, ()
 
+    def watch(self, ctx: FitRun):
+        """A test ``(θ, r) -> bool`` that may end the first run early (see ``settle``), or
+        None."""
+        return None
+
     def linearise(self, out, ctx: FitRun):
         """The run with the Jacobian of the objective at its optimum, where the error model
         needs it for its covariance and the optimiser gave none."""
@@ -125,7 +130,13 @@ class Discrepancy(ErrorModel):
         return jnp.concatenate([theta0, jnp.full(len(kinds), np.arcsinh(1.0))])
 
     def settle(self, run, out, ctx: FitRun):
-        return _bound_rule(run, out, ctx)
+        return _bound_rule(run, out, ctx, heading=self.watch(ctx) is not None)
+
+    def watch(self, ctx: FitRun):
+        # A kind heading to τ = 0 crawls there (by about 0.8 a step on the main job) while
+        # the other parameters have long settled: the first run ends as soon as its
+        # one-dimensional ML value is at the bound, and settle holds it there.
+        return lambda theta, r: bool(_heading_to_bound(theta, r, ctx))
 
     def linearise(self, out, ctx: FitRun):
         if out.jacobian is not None:
@@ -189,6 +200,12 @@ class CorrelatedDiscrepancy(Discrepancy):
         if self.correlated:
             return residuals_with_correlated_discrepancy
         return residuals_with_block_discrepancy
+
+    def watch(self, ctx: FitRun):
+        # Correlated, its residuals are whitened along each profile, so a kind's misfit is not
+        # r σ_tot: the first run goes on until τ itself is below the bound. With ρ held at 0
+        # they are the independent discrepancy's, and so is the rule.
+        return None if self.correlated else super().watch(ctx)
 
     def prepare(self, args):
         from .correlated import CorrelatedArgs
@@ -268,20 +285,53 @@ def make_error_model(choice) -> ErrorModel:
 
 #: A discrepancy below this fraction of its kind's median error is at its bound, τ = 0.
 BOUND_FRACTION = 1e-2
+#: A discrepancy below this fraction of its unit whose one-dimensional ML value at the current
+#: θ is at the bound is heading there (``_heading_to_bound``).
+HEADING_FRACTION = 0.25
 
 
-def _bound_rule(run, first, ctx: FitRun):
+def _heading_to_bound(theta, r, ctx: FitRun):
+    """The kinds whose τ_k (from ``theta``) is below HEADING_FRACTION of its unit and whose
+    one-dimensional ML value (``ml_discrepancy``) on the misfit e = r σ_tot of its fitted rows
+    at ``theta`` lies at the bound (below BOUND_FRACTION of the unit), with the other
+    parameters as they are: the independent discrepancy's residuals ``r``."""
+    args, kinds, p, n = ctx.args, ctx.kinds, ctx.p, ctx.n_data
+    problem = args.problem
+    scale, free = np.asarray(args.tau_scale), np.asarray(args.tau_free)
+    t = np.asarray(theta)[p : p + len(kinds)]
+    tau = {k: abs(np.sinh(tk)) * scale[KINDS.index(k)] for k, tk in zip(kinds, t, strict=True)}
+    sigma, row_kind, fitted = problem.sigmas(), problem.row_kinds(), problem.row_fitted()
+    out = []
+    for k in kinds:
+        s_k = scale[KINDS.index(k)]
+        if free[KINDS.index(k)] == 0.0 or tau[k] >= HEADING_FRACTION * s_k:
+            continue
+        rows = (row_kind == k) & fitted
+        e = np.asarray(r)[:n][rows] * np.sqrt(sigma[rows] ** 2 + tau[k] ** 2)
+        if ml_discrepancy(e, sigma[rows]) <= BOUND_FRACTION * s_k:
+            out.append(k)
+    return out
+
+
+def _bound_rule(run, first, ctx: FitRun, heading=False):
     """The joint fit with each discrepancy at its bound held there. Where the likelihood's
     optimum is τ_k = 0, −2 ln L is flat to fourth order in t_k if the kind's χ²/n is near one,
     and Levenberg–Marquardt crawls there without meeting its step test. So a τ_k below
     ``BOUND_FRACTION`` of its unit is set to zero and held, and the fit is rerun from where it
-    stopped; a held τ_k whose one-dimensional ML value at the rerun's θ (``ml_discrepancy``)
-    lies above the bound after all is released and the fit run once more. Returns the last
-    run (steps and evaluations summed over the runs) and the kinds held at zero."""
+    stopped; with ``heading``, so is a kind heading to its bound (``_heading_to_bound``), where
+    the first run may have stopped for it. A held τ_k whose one-dimensional ML value at the
+    rerun's θ (``ml_discrepancy``) lies above the bound after all is released and the fit run
+    once more. Returns the last run (steps and evaluations summed over the runs) and the
+    kinds held at zero."""
     args, kinds, p, progress, label = ctx.args, ctx.kinds, ctx.p, ctx.progress, ctx.label
     th, steps, evals = first.theta, first.steps, first.evaluations
     t = np.asarray(th)[p : p + len(kinds)]
-    held = [k for k, tk in zip(kinds, t, strict=True) if abs(np.sinh(tk)) < BOUND_FRACTION]
+    heading = _heading_to_bound(th, first.residuals, ctx) if heading else []
+    held = [
+        k
+        for k, tk in zip(kinds, t, strict=True)
+        if abs(np.sinh(tk)) < BOUND_FRACTION or k in heading
+    ]
     if not held:
         return first, ()
     problem = args.problem

@@ -141,23 +141,35 @@ STALL_STEPS = 10
 STALL_FALL = 0.01
 
 
+#: An accepted Levenberg-Marquardt point whose Gauss-Newton decrement is at most this is the
+#: optimum: a full Gauss-Newton step would lower Σ r² by less than the objective resolves (θ
+#: within about 1e-5 standard errors), so the steps after it only trade round-off, which the
+#: Cauchy test on θ (rtol 1e-8) can take many steps to see.
+DECREMENT_ROUNDOFF = 1e-10
+
+
 class _Stop(NamedTuple):
-    """How an LM loop ended: the optimistix result, whether its Cauchy test passed, and the
-    fall of Σ r² over the last STALL_STEPS steps where it stopped as stalled (else None)."""
+    """How an LM loop ended: the optimistix result, whether its Cauchy test passed, the fall
+    of Σ r² over the last STALL_STEPS steps where it stopped as stalled (else None), the
+    decrement where it stopped at round-off (else None), and whether ``watch`` ended it."""
 
     result: object
     done: bool
     stalled: float | None
+    roundoff: float | None = None
+    watched: bool = False
 
 
-def _lm_run(fn, theta0, args, solver, max_steps, progress):
+def _lm_run(fn, theta0, args, solver, max_steps, progress, watch=None):
     """optimistix's Levenberg-Marquardt driven step by step from Python: each step is one
     compiled call (without host callbacks, so the compilation cache can store it), and the
-    progress line is printed between them. Returns (θ, steps, J, r, :class:`_Stop`)."""
+    progress line is printed between them. ``watch(θ, r)``, asked at each accepted point
+    within a Gauss-Newton decrement of DECREMENT_WARN, ends the run where it returns True.
+    Returns (θ, steps, J, r, :class:`_Stop`)."""
     with callback_free_checks():
         state = _lm_init(fn, theta0, args, solver)
         theta, steps, rejected = theta0, 0, 0
-        result, done, stalled = optx.RESULTS.successful, False, None
+        result, done, stalled, roundoff, watched = optx.RESULTS.successful, False, None, None, False
         J = r = None
         history = []
         while steps < max_steps:
@@ -176,14 +188,31 @@ def _lm_run(fn, theta0, args, solver, max_steps, progress):
                 )
             if bool(done) or result != optx.RESULTS.successful:
                 break
+            if not bool(accepted):
+                continue
+            # J and r are those of the accepted point the next step would start from, which
+            # is the θ that the solver returns once its search has settled; asked of them.
+            dec = newton_decrement(J, r)
+            if dec <= DECREMENT_ROUNDOFF:
+                roundoff = dec
+                break
+            if watch is not None and dec <= DECREMENT_WARN and watch(theta, r):
+                watched = True
+                break
             if len(history) > STALL_STEPS:
                 fall = history[-1 - STALL_STEPS] - history[-1]
-                if fall <= STALL_FALL and newton_decrement(J, r) <= DECREMENT_WARN:
+                if fall <= STALL_FALL and dec <= DECREMENT_WARN:
                     stalled = fall
                     break
-    if result == optx.RESULTS.successful and not bool(done) and stalled is None:
+    if (
+        result == optx.RESULTS.successful
+        and not bool(done)
+        and stalled is None
+        and roundoff is None
+        and not watched
+    ):
         result = optx.RESULTS.nonlinear_max_steps_reached
-    return theta, steps, J, r, _Stop(result, bool(done), stalled)
+    return theta, steps, J, r, _Stop(result, bool(done), stalled, roundoff, watched)
 
 
 @eqx.filter_jit
@@ -262,7 +291,9 @@ class Optimizer:
     rtol: float = 1e-8
     atol: float = 1e-10
 
-    def run(self, fn, args, theta0, max_steps, progress) -> Run:
+    def run(self, fn, args, theta0, max_steps, progress, watch=None) -> Run:
+        """``watch(θ, r)``, where the optimiser supports it, may end the run early at an
+        accepted point near the optimum (:func:`_lm_run`); the run is then not converged."""
         raise NotImplementedError
 
 
@@ -273,9 +304,9 @@ class LevenbergMarquardt(Optimizer):
 
     name: ClassVar[str] = "lm"
 
-    def run(self, fn, args, theta0, max_steps, progress):
+    def run(self, fn, args, theta0, max_steps, progress, watch=None):
         solver = optx.LevenbergMarquardt(rtol=self.rtol, atol=self.atol)
-        th, steps, J, r, stop = _lm_run(fn, theta0, args, solver, max_steps, progress)
+        th, steps, J, r, stop = _lm_run(fn, theta0, args, solver, max_steps, progress, watch)
         res = stop.result
         ok, why = _why(res, max_steps, "Levenberg-Marquardt")
         dec = newton_decrement(J, r)
@@ -295,6 +326,13 @@ class LevenbergMarquardt(Optimizer):
                 f"{STALL_FALL:g} over the last {STALL_STEPS} steps, Gauss-Newton decrement "
                 f"{dec:.2g} <= {DECREMENT_WARN:g})"
             )
+        if stop.roundoff is not None:
+            why = (
+                f"converged (Levenberg-Marquardt: Gauss-Newton decrement {dec:.2g} <= "
+                f"{DECREMENT_ROUNDOFF:g}, the objective's round-off)"
+            )
+        if stop.watched:
+            ok, why = False, "stopped by its watch near the optimum"
         if res == optx.RESULTS.nonlinear_max_steps_reached and dec <= DECREMENT_TOL:
             # The last steps fell below the objective's round-off (χ² resolves θ to about
             # 1e-8), where the per-residual Cauchy test cannot pass; the decrement says the
@@ -316,7 +354,7 @@ class _Minimiser(Optimizer):
     def solver(self, verbose):
         raise NotImplementedError
 
-    def run(self, fn, args, theta0, max_steps, progress):
+    def run(self, fn, args, theta0, max_steps, progress, watch=None):
         verbose = _verbose_min if progress else False
         th, res, steps = _min_solve(fn, theta0, args, self.solver(verbose), max_steps)
         ok, why = _why(res, max_steps, self.name)
