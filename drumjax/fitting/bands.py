@@ -41,6 +41,13 @@ def band(problem, result, fn):
     return v, np.sqrt(np.clip(var, 0.0, None)).reshape(v.shape)
 
 
+def lower_band(problem, fn):
+    """:func:`band`'s compiled program for ``fn`` lowered at the parametrisation's start θ₀
+    (same shapes as the fit's θ): compile it, and a later ``band`` with an equal ``fn`` runs
+    it without compiling."""
+    return _value_and_jacobian.lower(problem.par, fn, jnp.asarray(problem.par.theta0(), float))
+
+
 @eqx.filter_jit
 def _value_and_jacobian(par, fn, theta):
     # Compiled: a flow output and its tangents, dispatched op by op, take seconds each.

@@ -93,12 +93,14 @@ def precompile_outputs(problem: Problem, factor: int = 2):
     needs: each concentration condition's grid (the figures) and that grid refined
     ``factor`` times (:func:`discretisation_check`), once per model structure and grid. They
     depend on the problem's structure only, so they compile while the fit runs instead of
-    after it. Returns the thread, or None where nothing needs a solve."""
+    after it; so does the fit figure's band program. Returns the thread."""
     from ..compile_cache import compile_in_background
     from ..segregation import lower_steady
+    from .report import lower_fit_curves_band
 
     models = problem.models(jnp.asarray(problem.par.theta0(), float))
-    lowered, seen = [], set()
+    # The fit figure's Λ and u_s bands: traced here (about 2 s), compiled meanwhile (4 s).
+    lowered, seen = [lower_fit_curves_band(problem)], set()
     for c in problem.conditions:
         if not c.obs.needs_solve():
             continue
@@ -108,7 +110,7 @@ def precompile_outputs(problem: Problem, factor: int = 2):
             if key not in seen:
                 seen.add(key)
                 lowered.append(lower_steady(m, opts))
-    return compile_in_background(lowered) if lowered else None
+    return compile_in_background(lowered)
 
 
 def discretisation_check(problem: Problem, result: FitResult, factor: int = 2):

@@ -6,6 +6,7 @@ import json
 import os
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -205,21 +206,9 @@ def _figures(tmp, problem, result, table, profile, options=None):
             if made is not None:
                 stem, fig = made
                 written += save_figure(fig, tmp, f"{stem}_{c.name}" if multi else stem, options)
-    s = np.linspace(0.0, 1.0, 101)
-    par = problem.par
-    with_us = par.surface.fitted
-
-    def every_curve(v):
-        # Every condition's curves from one function: one compiled band, not one per curve.
-        lams = [par.lambda_profile(v, c.name)(s) for c in problem.conditions]
-        if not with_us:
-            return jnp.stack(lams)
-        # The u_s the model uses (after any law and floor), on its own chord.
-        flows = [par.apply(v, c.base, c.name, anchor=False)[0].flow for c in problem.conditions]
-        us = surface_curves(flows, s)
-        return jnp.stack([a for pair in zip(lams, us, strict=True) for a in pair])
-
-    values, errors = band(problem, result, every_curve)
+    curves_fn = FitCurves.of(problem)
+    s, with_us = np.asarray(curves_fn.s), curves_fn.with_us
+    values, errors = band(problem, result, curves_fn)
     curves = {}
     per = 2 if with_us else 1
     for k, c in enumerate(problem.conditions):
@@ -238,6 +227,38 @@ def _figures(tmp, problem, result, table, profile, options=None):
         fig = plot_profile_likelihood(profile)
         written += save_figure(fig, tmp, "profile_likelihood", options)
     return written
+
+
+class FitCurves(eqx.Module):
+    """Every condition's Λ(s) and, where u_s is fitted, u_s(s) (m/s, the u_s the model uses,
+    on its own chord) at s = x/2L, stacked as one vector function of the physical values: the
+    fit figure's bands from one compiled program, which :func:`lower_fit_curves_band` can
+    start compiling before the fit ends."""
+
+    problem: Problem
+    s: jax.Array
+    with_us: bool = eqx.field(static=True)
+
+    @classmethod
+    def of(cls, problem: Problem, n: int = 101) -> FitCurves:
+        return cls(problem, jnp.linspace(0.0, 1.0, n), problem.par.surface.fitted)
+
+    def __call__(self, v):
+        problem, par, s = self.problem, self.problem.par, self.s
+        lams = [par.lambda_profile(v, c.name)(s) for c in problem.conditions]
+        if not self.with_us:
+            return jnp.stack(lams)
+        flows = [par.apply(v, c.base, c.name, anchor=False)[0].flow for c in problem.conditions]
+        us = surface_curves(flows, s)
+        return jnp.stack([a for pair in zip(lams, us, strict=True) for a in pair])
+
+
+def lower_fit_curves_band(problem: Problem):
+    """The fit figure's band program (:class:`FitCurves` and its Jacobian) lowered at the
+    parametrisation's start, for a background compile while the fit runs."""
+    from .bands import lower_band
+
+    return lower_band(problem, FitCurves.of(problem))
 
 
 def surface_curves(flows, s):
