@@ -942,3 +942,30 @@ def test_bands_cover_at_their_nominal_rates_on_simulated_tracers(synthetic_cover
     for kind, c in synthetic_coverage["coverage"].items():
         assert c["within_1sd_covers"] and c["within_2sd_covers"], (kind, c)
         assert abs(c["mean_z"]) <= 0.3, (kind, c)
+
+
+def test_predict_traces_its_band_programs_without_host_callbacks(law_fit, monkeypatch):
+    """A program with a host callback is never stored by the compilation cache: predict's
+    forward-mode band program is traced with equinox's checks as NaN (so a warm predict loads
+    it), and a non-finite output or derivative is an error that names it."""
+    from equinox import _errors
+
+    from drumjax import load_model
+    from drumjax.errors import ComputationError
+    from drumjax.fitting import bands, read_params
+
+    tmp, cfg, fit = law_fit
+    rec = read_params(fit / "params.json")
+    model = load_model(_new_condition(tmp, cfg, "callback_free", 10.0, 0.22))[0]
+    seen = []
+    original = bands._flow_jacobian
+
+    def spy(*a, **k):
+        seen.append(_errors.EQX_ON_ERROR)
+        return original(*a, **k)
+
+    monkeypatch.setattr(bands, "_flow_jacobian", spy)
+    _bands(rec, model, np.linspace(0.1, 0.9, 5))
+    assert seen == ["nan"] and _errors.EQX_ON_ERROR != "nan"
+    with pytest.raises(ComputationError, match=r"not finite in 1 output.*\['delta_m'\]"):
+        bands._finite("flow", {"delta_m": np.array([1.0, np.nan])}, {"u": 1.0}, "c")

@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError
+from ..compile_cache import callback_free_checks
+from ..errors import ComputationError, InputError
 
 __all__ = [
     "band",
@@ -239,8 +240,14 @@ def prediction_bands(
         par.apply(par.values(theta, fixed), model, condition)[0].geometry.half_chord
     )
     x, half, layer = s * two_l, jnp.asarray(two_l / 80.0), jnp.asarray(layer_m, float)
-    jac, values = _flow_jacobian(par, condition, theta, fixed, model, x, half_m=half, layer_m=layer)
-    values = jax.tree_util.tree_map(np.asarray, values)
+    # Traced without host callbacks, so that the compilation cache can store the programs (a
+    # warm predict then compiles nothing); a failed root or tangent solve gives NaN, and
+    # _finite names it.
+    with callback_free_checks():
+        jac, values = _flow_jacobian(
+            par, condition, theta, fixed, model, x, half_m=half, layer_m=layer
+        )
+    jac, values = _finite("flow", jac, jax.tree_util.tree_map(np.asarray, values), condition)
     if check is not None:
         check({k: float(v) for k, v in values["summary"].items()})
     flow = parts(jac, positions={"x_over_2L": np.asarray(s)})
@@ -252,10 +259,36 @@ def prediction_bands(
                 f"solve (forward-mode derivatives in {len(names) + len(INPUTS)} directions; the "
                 "first compiles, 1-3 min) ..."
             )
-        seg_jac, seg_values = _segregation_jacobian(par, condition, options, theta, fixed, model)
+        with callback_free_checks():
+            seg_jac, seg_values = _segregation_jacobian(
+                par, condition, options, theta, fixed, model
+            )
+        seg_jac, seg_values = _finite("segregation", seg_jac, seg_values, condition)
         seg = parts(seg_jac, seg_values, seg_values.pop("positions"))
     contents = _contents(rec, inputs, [*flow, *(seg or {})], extrapolation)
     return PredictionBands(flow, seg, contents, values)
+
+
+def _finite(what, jac, values, condition):
+    """``jac`` and ``values`` as numpy, or a ComputationError naming the outputs whose value or
+    derivative is not finite (a root or tangent solve that failed at this condition)."""
+    jac = jax.tree_util.tree_map(np.asarray, jac)
+    values = jax.tree_util.tree_map(np.asarray, values)
+    bad = sorted(
+        {
+            jax.tree_util.keystr(path)
+            for tree in (jac, values)
+            for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
+            if not np.all(np.isfinite(leaf))
+        }
+    )
+    if bad:
+        raise ComputationError(
+            f"the {what} prediction at the condition of the fit's {condition!r} parameters is "
+            f"not finite in {len(bad)} output(s) or their derivatives ({', '.join(bad[:6])}): "
+            "a root or tangent solve of the model failed there"
+        )
+    return jac, values
 
 
 def _contents(rec, inputs: InputErrors, outputs, extrapolation=None):

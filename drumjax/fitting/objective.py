@@ -33,6 +33,7 @@ __all__ = [
     "residuals_with_discrepancy",
     "jacobian",
     "residuals_and_jacobian",
+    "residuals_and_jacobians",
     "FAILED_SOLVE_RESIDUAL",
     "TRACES",
 ]
@@ -255,16 +256,22 @@ class Problem(eqx.Module):
         with callback_free_checks():
             return residuals_and_jacobian(residuals, jnp.asarray(theta, float), args)
 
-    def input_jacobian(self, theta, k: int, fixed=None, tau=None):
-        """∂r/∂(Δrpm, Δfill, Δξ°) of condition ``k``'s measured inputs at ``theta`` (numpy,
-        rows × 3; forward mode, one compiled function for every condition of a structure)."""
+    def prediction_jacobians(self, theta, k: int, fixed=None, tau=None):
+        """(:meth:`residuals`, :meth:`jacobian`, and ∂r/∂(Δrpm, Δfill, Δξ°) of condition
+        ``k``'s measured inputs) at ``theta``, numpy, from one compiled function for every
+        condition of a structure, traced without host callbacks (so the compilation cache can
+        store it; a failed tangent solve gives non-finite entries: check them)."""
         from ..compile_cache import callback_free_checks
 
         args = FitArgs.of(self, fixed, tau)
-        which = jnp.zeros(len(self.conditions)).at[k].set(1.0)
         with callback_free_checks():
-            J = _input_jacobian(jnp.asarray(theta, float), args, which)
-        return np.asarray(J)
+            out = residuals_and_jacobians(
+                residuals, jnp.asarray(theta, float), args, self._which(k)
+            )
+        return tuple(np.asarray(a) for a in out)
+
+    def _which(self, k: int):
+        return jnp.zeros(len(self.conditions)).at[k].set(1.0)
 
     @property
     def n_data(self):
@@ -497,12 +504,20 @@ def residuals_and_jacobian(fn, theta, args):
 
 
 @eqx.filter_jit
-def _input_jacobian(theta, args, which):
-    def at(d):
-        offsets = which[:, None] * d[None, :]
-        return residuals(theta, eqx.tree_at(lambda a: a.input_offsets, args, offsets))
+def residuals_and_jacobians(fn, theta, args, which):
+    """(fn(θ, args), ∂fn/∂θ, ∂fn/∂(Δrpm, Δfill, Δξ°) of the conditions that ``which`` marks)
+    from one compiled forward-mode pass over p + 3 tangents: one program, where
+    :func:`residuals_and_jacobian` and the input Jacobian are two of about the same size."""
+    TRACES["jacobian"] += 1
+    p = theta.size
 
-    return jax.jacfwd(at)(jnp.zeros(3))
+    def twice(z):
+        offsets = which[:, None] * z[None, p:]
+        r = fn(z[:p], eqx.tree_at(lambda a: a.input_offsets, args, offsets))
+        return r, r
+
+    J, r = jax.jacfwd(twice, has_aux=True)(jnp.concatenate([theta, jnp.zeros(3, theta.dtype)]))
+    return r, J[:, :p], J[:, p:]
 
 
 def residuals_with_discrepancy(theta_aug, args: FitArgs):

@@ -134,11 +134,9 @@ def condition_prediction_rows(
     start = sum(c.obs.count() for c in problem.conditions[:k])
     cond = problem.conditions[k]
     part = slice(start, start + cond.obs.count())
-    r, J = problem.residuals_and_jacobian(theta)
-    r, J = np.asarray(r)[part], np.asarray(J)[part]
+    r, J, Jin = (a[part] for a in problem.prediction_jacobians(theta, k))
     inputs = InputErrors() if inputs is None else inputs
     sd_in = inputs.vector()
-    Jin = problem.input_jacobian(theta, k)[part] if inputs.given() else np.zeros((r.size, 3))
     if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J)) and np.all(np.isfinite(Jin))):
         raise ComputationError(
             f"the prediction of condition {cond.name!r} is not finite at the training fit's "
@@ -372,16 +370,19 @@ def _fold_problems(problem, cfg, config, left):
 
 
 def _precompile_predictions(problem: Problem):
-    """Start compiling, on a background thread, the whole problem's residuals and Jacobian
-    that every fold's predictions evaluate (:func:`condition_prediction_rows`), so that it
-    compiles while the first fold fits; returns the thread."""
+    """Start compiling, on a background thread, the whole problem's residuals and Jacobians
+    (in θ and in the measured inputs) that every fold's predictions evaluate
+    (:func:`condition_prediction_rows`), so that it compiles while the first fold fits;
+    returns the thread."""
     from ..compile_cache import callback_free_checks, compile_in_background
-    from .objective import FitArgs, residuals, residuals_and_jacobian
+    from .objective import FitArgs, residuals, residuals_and_jacobians
 
     theta = jnp.asarray(problem.par.theta0(), float)
-    # Traced as Problem.residuals_and_jacobian traces it, so that the call finds this program.
+    # Traced as Problem.prediction_jacobians traces it, so that the call finds this program.
     with callback_free_checks():
-        lowered = residuals_and_jacobian.lower(residuals, theta, FitArgs.of(problem))
+        lowered = residuals_and_jacobians.lower(
+            residuals, theta, FitArgs.of(problem), problem._which(0)
+        )
     return compile_in_background([lowered])
 
 
