@@ -642,6 +642,7 @@ def test_conditions_of_one_layout_are_observed_as_one_batch():
     condition on its own, for bin-averaged velocities and surface velocities and for δ, and
     the unturned frame (a pinned repose offset) takes the bin averages' shared-column path."""
     from drumjax.fitting import FitArgs, condition_residuals, residuals
+    from drumjax.fitting.objective import _batch_key
 
     base = _base()
     fast = eqx.tree_at(lambda m: m.flow.omega, base, base.flow.omega * 1.5)
@@ -655,7 +656,10 @@ def test_conditions_of_one_layout_are_observed_as_one_batch():
             "surface": _binned(t["surface"]),
             "delta": {c: np.asarray(v)[: 5 - k] for c, v in t["delta"].items()},
         }
-        obs.append(observations_from_tables(tables))
+        # Each with its analysis' location noise (a scalar leaf), which the bin averages read.
+        o = observations_from_tables(tables)
+        noise = jnp.asarray((2e-4, 8e-4)[k])
+        obs.append(eqx.tree_at(lambda o: o.location_noise, o, noise, is_leaf=lambda v: v is None))
     assert obs[0].get("velocity").bins is not None
     assert obs[0].count() != obs[1].count()
     par = build_parametrisation([("slow", ms[0]), ("fast", ms[1])])
@@ -666,7 +670,12 @@ def test_conditions_of_one_layout_are_observed_as_one_batch():
     f = eqx.filter_jit(residuals)
     r = np.asarray(f(th, args))
     models = prob.models(th)
+    keys = [_batch_key(models[c.name], c) for c in prob.conditions]
+    assert keys[0] is not None and keys[0] == keys[1]
     alone = [np.asarray(condition_residuals(models[c.name], c.obs)) for c in prob.conditions]
+    # The noise enters: without it the first condition's velocity rows move.
+    quiet = eqx.tree_at(lambda o: o.location_noise, obs[0], None)
+    assert np.abs(np.asarray(condition_residuals(models["slow"], quiet)) - alone[0]).max() > 1e-6
     np.testing.assert_allclose(r, np.concatenate(alone), rtol=1e-10, atol=1e-12)
     # The turned frame's pointwise path gives the same values at a zero offset.
     turned = condition_residuals(models["fast"], obs[1], offset=jnp.asarray(0.0))

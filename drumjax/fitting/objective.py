@@ -109,23 +109,29 @@ def _batch_key(model, c: Condition):
     the solver options, the δ rule and the sampling (static)."""
     leaves, tree = jax.tree.flatten(c.obs)
     mleaves, mtree = jax.tree.flatten(model)
-    if any(np.ndim(a) == 0 or np.shape(a)[0] == 0 for a in leaves):
+    if any(np.ndim(a) > 0 and np.shape(a)[0] == 0 for a in leaves):
         return None
-    shapes = tuple((np.shape(a)[1:], jnp.result_type(a).str) for a in leaves)
+    # A scalar leaf (an analysis' location noise) is stacked, not padded.
+    shapes = tuple((np.ndim(a), np.shape(a)[1:], jnp.result_type(a).str) for a in leaves)
     mshapes = tuple((np.shape(a), jnp.result_type(a).str) for a in mleaves)
     return (tree, shapes, mtree, mshapes, c.options, c.delta_rule, c.sampling)
 
 
+def _rows(a) -> int:
+    return np.shape(a)[0] if np.ndim(a) else 0
+
+
 def _pad_rows(obs_list):
     """The observations of several conditions padded to one size per leaf, repeating each
-    leaf's last row (finite, valid coordinates; the padded rows are sliced off after)."""
+    leaf's last row (finite, valid coordinates; the padded rows are sliced off after);
+    scalar leaves as they are."""
     leaves = [jax.tree.flatten(o)[0] for o in obs_list]
     tree = jax.tree.structure(obs_list[0])
-    longest = [max(np.shape(ls[i])[0] for ls in leaves) for i in range(len(leaves[0]))]
+    longest = [max(_rows(ls[i]) for ls in leaves) for i in range(len(leaves[0]))]
 
     def pad(a, n):
         a = jnp.asarray(a)
-        if n == a.shape[0]:
+        if a.ndim == 0 or n == a.shape[0]:
             return a
         return jnp.concatenate([a, jnp.repeat(a[-1:], n - a.shape[0], axis=0)])
 
