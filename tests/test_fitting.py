@@ -910,3 +910,22 @@ def test_prediction_jacobians_agree_with_the_residuals_and_central_differences(p
     for j, h in enumerate((1e-3, 1e-5, 1e-3)):
         fd = (at(j, h) - at(j, -h)) / (2 * h)
         np.testing.assert_allclose(Jin[:, j], fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+
+
+def test_each_error_model_knows_its_residual_count_or_leaves_it_to_tracing():
+    """The LM's init takes the residual vector's length from the error model instead of
+    tracing the model for it: that length is the traced one, priors and the discrepancy's
+    log-determinant rows included; the correlated model's is left to tracing."""
+    from drumjax.fitting import FitArgs
+    from drumjax.fitting.error_models import make_error_model
+
+    prob = _problem(_obs(_truth_model(_base()), seed=0), priors={"u_m_m_s": (0.25, 0.01)})
+    for name in ("chi2", "discrepancy", "correlated"):
+        em = make_error_model(name)
+        args = em.prepare(FitArgs.of(prob))
+        theta = em.start(jnp.asarray(prob.par.theta0(), float), prob.kinds())
+        traced = jax.eval_shape(em.objective(), theta, args).shape[0]
+        n = em.residual_count(args)
+        assert (n is None) == (name == "correlated")
+        if n is not None:
+            assert n == traced, name

@@ -71,6 +71,11 @@ class ErrorModel:
         None."""
         return None
 
+    def residual_count(self, args) -> int | None:
+        """The length of the objective's residual vector for ``args``, or None where only
+        tracing it tells."""
+        return None
+
     def linearise(self, out, ctx: FitRun):
         """The run with the Jacobian of the objective at its optimum, where the error model
         needs it for its covariance and the optimiser gave none."""
@@ -109,6 +114,10 @@ class Chi2(ErrorModel):
     def covariance(self, J, chi2, dof, cov_theta):
         return gauss_newton_covariance(J, chi2 / max(dof, 1))
 
+    def residual_count(self, args):
+        # Data, then one per prior.
+        return args.problem.n_data + int(np.size(args.prior_mean))
+
 
 @dataclass(frozen=True)
 class Discrepancy(ErrorModel):
@@ -131,6 +140,10 @@ class Discrepancy(ErrorModel):
 
     def settle(self, run, out, ctx: FitRun):
         return _bound_rule(run, out, ctx, heading=self.watch(ctx) is not None)
+
+    def residual_count(self, args):
+        # Data and priors, then one log-determinant residual per datum.
+        return 2 * args.problem.n_data + int(np.size(args.prior_mean))
 
     def watch(self, ctx: FitRun):
         # A kind heading to τ = 0 crawls there (by about 0.8 a step on the main job) while
@@ -200,6 +213,9 @@ class CorrelatedDiscrepancy(Discrepancy):
         if self.correlated:
             return residuals_with_correlated_discrepancy
         return residuals_with_block_discrepancy
+
+    def residual_count(self, args):
+        return None
 
     def watch(self, ctx: FitRun):
         # Correlated, its residuals are whitened along each profile, so a kind's misfit is not

@@ -235,7 +235,9 @@ def fit(
     kinds = problem.kinds()
     fn = em.objective()
     ctx = FitRun(fn, args, kinds, len(names), n_data, progress, label)
-    run = functools.partial(opt.run, fn, max_steps=max_steps, progress=progress)
+    run = functools.partial(
+        opt.run, fn, max_steps=max_steps, progress=progress, size=em.residual_count(args)
+    )
     out = run(args, em.start(theta0, kinds), watch=em.watch(ctx))
     say(progress, label, f"{out.why} after {out.steps} steps ({time.perf_counter() - t0:.1f} s)")
     out, held = em.settle(run, out, ctx)

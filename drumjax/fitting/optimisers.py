@@ -107,8 +107,13 @@ class _Placeholder(eqx.Module):
 
 
 @eqx.filter_jit
-def _lm_init(fn, theta0, args, solver):
-    f_struct = jax.eval_shape(fn, theta0, args)
+def _lm_init(fn, theta0, args, solver, size=None):
+    # ``size``, the residual vector's length where the error model knows it, spares tracing
+    # the whole model once more for its shape (3 s of the main job, cold or warm).
+    if size is None:
+        f_struct = jax.eval_shape(fn, theta0, args)
+    else:
+        f_struct = jax.ShapeDtypeStruct((size,), jnp.result_type(theta0))
     # optimistix's init linearises its function only to learn the structure of the state.
     # Through _dense_forward every linearisation is one (n, p) matrix product, whatever the
     # model, so a stand-in with the residuals' shape gives the same state without tracing the
@@ -160,14 +165,14 @@ class _Stop(NamedTuple):
     watched: bool = False
 
 
-def _lm_run(fn, theta0, args, solver, max_steps, progress, watch=None):
+def _lm_run(fn, theta0, args, solver, max_steps, progress, watch=None, size=None):
     """optimistix's Levenberg-Marquardt driven step by step from Python: each step is one
     compiled call (without host callbacks, so the compilation cache can store it), and the
     progress line is printed between them. ``watch(θ, r)``, asked at each accepted point
     within a Gauss-Newton decrement of DECREMENT_WARN, ends the run where it returns True.
     Returns (θ, steps, J, r, :class:`_Stop`)."""
     with callback_free_checks():
-        state = _lm_init(fn, theta0, args, solver)
+        state = _lm_init(fn, theta0, args, solver, size)
         theta, steps, rejected = theta0, 0, 0
         result, done, stalled, roundoff, watched = optx.RESULTS.successful, False, None, None, False
         J = r = None
@@ -291,9 +296,10 @@ class Optimizer:
     rtol: float = 1e-8
     atol: float = 1e-10
 
-    def run(self, fn, args, theta0, max_steps, progress, watch=None) -> Run:
+    def run(self, fn, args, theta0, max_steps, progress, watch=None, size=None) -> Run:
         """``watch(θ, r)``, where the optimiser supports it, may end the run early at an
-        accepted point near the optimum (:func:`_lm_run`); the run is then not converged."""
+        accepted point near the optimum (:func:`_lm_run`); the run is then not converged.
+        ``size``: the length of ``fn``'s residual vector, where known (else it is traced)."""
         raise NotImplementedError
 
 
@@ -304,9 +310,9 @@ class LevenbergMarquardt(Optimizer):
 
     name: ClassVar[str] = "lm"
 
-    def run(self, fn, args, theta0, max_steps, progress, watch=None):
+    def run(self, fn, args, theta0, max_steps, progress, watch=None, size=None):
         solver = optx.LevenbergMarquardt(rtol=self.rtol, atol=self.atol)
-        th, steps, J, r, stop = _lm_run(fn, theta0, args, solver, max_steps, progress, watch)
+        th, steps, J, r, stop = _lm_run(fn, theta0, args, solver, max_steps, progress, watch, size)
         res = stop.result
         ok, why = _why(res, max_steps, "Levenberg-Marquardt")
         dec = newton_decrement(J, r)
@@ -354,7 +360,7 @@ class _Minimiser(Optimizer):
     def solver(self, verbose):
         raise NotImplementedError
 
-    def run(self, fn, args, theta0, max_steps, progress, watch=None):
+    def run(self, fn, args, theta0, max_steps, progress, watch=None, size=None):
         verbose = _verbose_min if progress else False
         th, res, steps = _min_solve(fn, theta0, args, self.solver(verbose), max_steps)
         ok, why = _why(res, max_steps, self.name)
