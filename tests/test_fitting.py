@@ -882,23 +882,16 @@ def test_a_condition_of_weight_zero_is_left_out_exactly():
             assert abs(b.tau[k] - a.tau[k]) < 10 * tol * se, (em, k)
 
 
-def test_residuals_and_jacobian_from_one_program_agree(prob):
-    th = prob.par.theta0() + 0.01
-    r, J = prob.residuals_and_jacobian(th)
-    np.testing.assert_allclose(r, prob.residuals(th), rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(J, prob.jacobian(th), rtol=1e-10, atol=1e-12)
-
-
 def test_prediction_jacobians_agree_with_the_residuals_and_central_differences(prob):
-    """One program gives r, ∂r/∂θ and ∂r/∂(Δrpm, Δfill, Δξ°): the first two as
-    residuals_and_jacobian gives them, the last as central differences in each input."""
+    """One program gives r, ∂r/∂θ and ∂r/∂(Δrpm, Δfill, Δξ°): the first two as the residuals
+    and the Jacobian compiled apart give them, the last as central differences in each
+    input."""
     from drumjax.fitting.objective import FitArgs, residuals
 
     th = prob.par.theta0() + 0.01
     r, J, Jin = prob.prediction_jacobians(th, 0)
-    r0, J0 = prob.residuals_and_jacobian(th)
-    np.testing.assert_allclose(r, r0, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(J, J0, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(r, prob.residuals(th), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(J, prob.jacobian(th), rtol=1e-10, atol=1e-12)
     assert Jin.shape == (r.size, 3) and np.abs(Jin).max() > 0
     args = FitArgs.of(prob)
 

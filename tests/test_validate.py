@@ -969,3 +969,5 @@ def test_predict_traces_its_band_programs_without_host_callbacks(law_fit, monkey
     assert seen == ["nan"] and _errors.EQX_ON_ERROR != "nan"
     with pytest.raises(ComputationError, match=r"not finite in 1 output.*\['delta_m'\]"):
         bands._finite("flow", {"delta_m": np.array([1.0, np.nan])}, {"u": 1.0}, "c")
+    with pytest.raises(ComputationError, match=r"^the segregation prediction is not finite"):
+        bands._finite("segregation", {"C": np.ones(2)}, {"u": np.inf}, None)

@@ -247,7 +247,7 @@ def prediction_bands(
         jac, values = _flow_jacobian(
             par, condition, theta, fixed, model, x, half_m=half, layer_m=layer
         )
-    jac, values = _finite("flow", jac, jax.tree_util.tree_map(np.asarray, values), condition)
+    jac, values = _finite("flow", jac, values, condition)
     if check is not None:
         check({k: float(v) for k, v in values["summary"].items()})
     flow = parts(jac, positions={"x_over_2L": np.asarray(s)})
@@ -283,10 +283,11 @@ def _finite(what, jac, values, condition):
         }
     )
     if bad:
+        which = "" if condition is None else f" (with condition {condition!r}'s parameters)"
         raise ComputationError(
-            f"the {what} prediction at the condition of the fit's {condition!r} parameters is "
-            f"not finite in {len(bad)} output(s) or their derivatives ({', '.join(bad[:6])}): "
-            "a root or tangent solve of the model failed there"
+            f"the {what} prediction{which} is not finite in {len(bad)} output(s) or their "
+            f"derivatives ({', '.join(bad[:6])}): a root or tangent solve of the model failed "
+            "there"
         )
     return jac, values
 

@@ -32,7 +32,6 @@ __all__ = [
     "residuals",
     "residuals_with_discrepancy",
     "jacobian",
-    "residuals_and_jacobian",
     "residuals_and_jacobians",
     "FAILED_SOLVE_RESIDUAL",
     "TRACES",
@@ -251,16 +250,6 @@ class Problem(eqx.Module):
     def jacobian(self, theta, fixed=None, tau=None):
         """∂r/∂θ at ``theta`` (forward mode, compiled once per problem structure)."""
         return jacobian(residuals, jnp.asarray(theta, float), FitArgs.of(self, fixed, tau))
-
-    def residuals_and_jacobian(self, theta, fixed=None, tau=None):
-        """(:meth:`residuals`, :meth:`jacobian`) at ``theta`` from one compiled function,
-        traced without host callbacks so that the compilation cache can store it: a failed
-        tangent solve gives non-finite entries instead of raising (check them)."""
-        from ..compile_cache import callback_free_checks
-
-        args = FitArgs.of(self, fixed, tau)
-        with callback_free_checks():
-            return residuals_and_jacobian(residuals, jnp.asarray(theta, float), args)
 
     def prediction_jacobians(self, theta, k: int, fixed=None, tau=None):
         """(:meth:`residuals`, :meth:`jacobian`, and ∂r/∂(Δrpm, Δfill, Δξ°) of condition
@@ -496,24 +485,10 @@ def jacobian(fn, theta, args):
 
 
 @eqx.filter_jit
-def residuals_and_jacobian(fn, theta, args):
-    """(fn(θ, args), ∂fn/∂θ) from one compiled forward-mode pass: one program to compile,
-    where :func:`jacobian` and the residuals alone are two."""
-    TRACES["jacobian"] += 1
-
-    def twice(t):
-        r = fn(t, args)
-        return r, r
-
-    J, r = jax.jacfwd(twice, has_aux=True)(theta)
-    return r, J
-
-
-@eqx.filter_jit
 def residuals_and_jacobians(fn, theta, args, which):
     """(fn(θ, args), ∂fn/∂θ, ∂fn/∂(Δrpm, Δfill, Δξ°) of the conditions that ``which`` marks)
-    from one compiled forward-mode pass over p + 3 tangents: one program, where
-    :func:`residuals_and_jacobian` and the input Jacobian are two of about the same size."""
+    from one compiled forward-mode pass over p + 3 tangents: one program, where the θ and the
+    input Jacobians apart are two of about the same size."""
     TRACES["jacobian"] += 1
     p = theta.size
 
