@@ -14,11 +14,18 @@ Where: ``DRUMJAX_CACHE_DIR`` when set (``off`` disables it), else
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import os
+import re
+import sys
 import threading
+import types
+from importlib import metadata
 from pathlib import Path
 
 import jax
+import numpy as np
 
 __all__ = [
     "cache_in_use",
@@ -27,6 +34,8 @@ __all__ = [
     "default_cache_dir",
     "enable_compilation_cache",
     "COMPILE_FLAGS",
+    "StoredProgram",
+    "stored_programs_dir",
     "use_compile_flags",
 ]
 
@@ -138,3 +147,241 @@ def compile_in_background(lowered) -> threading.Thread:
     t = threading.Thread(target=work, name="drumjax-precompile", daemon=True)
     t.start()
     return t
+
+
+#: Set to ``off`` to keep :class:`StoredProgram` from storing or loading traced programs (the
+#: compilation cache still serves the compiled executables).
+STORED_PROGRAMS_ENV = "DRUMJAX_STORED_PROGRAMS"
+_STORE_FOLDER = "drumjax-programs"
+
+
+def stored_programs_dir() -> Path | None:
+    """Where :class:`StoredProgram` keeps its traced programs: a folder inside the compilation
+    cache in use, or None where that cache is off or ``DRUMJAX_STORED_PROGRAMS`` is off."""
+    if os.environ.get(STORED_PROGRAMS_ENV, "").strip().lower() in _OFF - {""}:
+        return None
+    where = cache_in_use()
+    return None if where is None else Path(where) / _STORE_FOLDER
+
+
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+_PACKAGES = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy")
+
+
+@functools.lru_cache(maxsize=1)
+def _code_version() -> str:
+    """The versions of everything a trace depends on: the packages, and drumjax's own source."""
+    h = hashlib.sha256()
+    for name in _PACKAGES:
+        try:
+            h.update(f"{name}={metadata.version(name)};".encode())
+        except metadata.PackageNotFoundError:  # pragma: no cover - jaxlib always comes with jax
+            h.update(f"{name}=?;".encode())
+    root = Path(__file__).resolve().parent
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _code_digest(code: types.CodeType) -> str:
+    """A digest of a code object's bytecode, names and constants (nested code included)."""
+    h = hashlib.sha256(code.co_code)
+    h.update(repr(code.co_names).encode())
+    for c in code.co_consts:
+        h.update((_code_digest(c) if isinstance(c, types.CodeType) else repr(c)).encode())
+    return h.hexdigest()[:16]
+
+
+def _describe(leaf, depth: int = 0) -> str | None:
+    """A text that names a static leaf exactly, or None where none can be trusted to (a
+    closure, a lambda, an object whose repr shows only its address, a summarised array)."""
+    if leaf is None or isinstance(leaf, (bool, int, float, complex, str, bytes)):
+        return f"{type(leaf).__name__}:{leaf!r}"
+    if isinstance(leaf, type):
+        return f"type:{leaf.__module__}.{leaf.__qualname__}"
+    if isinstance(leaf, types.FunctionType):
+        if depth > 4:
+            return None
+        code = leaf.__code__
+        inner = [_describe(c.cell_contents, depth + 1) for c in leaf.__closure__ or ()]
+        inner += [_describe(d, depth + 1) for d in leaf.__defaults__ or ()]
+        if any(p is None for p in inner):
+            return None
+        # The code object tells two lambdas (or local functions) of one name apart; the
+        # closure's cells and the defaults, what a decorator or a factory bound into them.
+        body = _code_digest(code)
+        return f"function:{leaf.__module__}.{leaf.__qualname__}:{body}({','.join(inner)})"
+    text = repr(leaf)
+    if _ADDRESS.search(text) or "..." in text:
+        return None
+    return f"{type(leaf).__module__}.{type(leaf).__qualname__}:{text}"
+
+
+def _structure_key(name: str, static, dynamic) -> str | None:
+    """A digest of everything a trace of ``name`` on these arguments depends on: the static
+    part (the tree and each static leaf, printed in full), the dynamic leaves' shapes, dtypes
+    and weak types, the package versions and drumjax's source, the backend and the modes that
+    change a trace. None where a static part cannot be named exactly."""
+    from equinox import _errors
+
+    with np.printoptions(precision=17, floatmode="unique", threshold=sys.maxsize):
+        tree = str(jax.tree.structure(static))
+        parts = [_describe(leaf) for leaf in jax.tree.leaves(static)]
+    if any(p is None for p in parts) or _ADDRESS.search(tree) or "..." in tree:
+        return None
+    avals = [
+        (tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)))
+        for x in jax.tree.leaves(dynamic)
+    ]
+    h = hashlib.sha256()
+    for piece in (
+        name,
+        _code_version(),
+        jax.default_backend(),
+        str(jax.config.jax_enable_x64),
+        str(getattr(_errors, "EQX_ON_ERROR", "")),
+        tree,
+        *parts,
+        str(jax.tree.structure(dynamic)),
+        repr(avals),
+    ):
+        h.update(piece.encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+class _Mismatch(Exception):
+    """An output's structure is not the one its template promised: the program cannot be
+    stored, and the call goes the ordinary way."""
+
+
+class StoredProgram:
+    """``fun(*args)`` jitted as ``equinox.filter_jit`` would, and also stored, once traced, as a
+    serialised ``jax.export`` program under :func:`stored_programs_dir`, keyed by everything
+    the trace depends on (:func:`_structure_key`). A later process with the same structure then
+    loads it instead of tracing it again (the main job's LM step: 9 s of tracing), and the
+    compilation cache serves its executable as before.
+
+    ``fun`` returns a tuple; ``outputs`` gives, per element, what rebuilds it from the flat
+    arrays a stored program returns: None for one array, an int ``i`` for a pytree shaped as
+    the ``i``-th argument, or a pytree whose structure (static leaves included) it has. A
+    structure that cannot be named exactly, an output that breaks its template, or a program
+    that cannot be exported runs as a plain ``filter_jit`` call, as without the store."""
+
+    def __init__(self, fun, name: str, outputs: tuple):
+        import equinox as eqx
+
+        self.fun, self.name, self.outputs = fun, name, tuple(outputs)
+        self._jit = eqx.filter_jit(fun)
+        self._memo: dict = {}
+        self._unstorable: set = set()
+        self.counts = {"traced": 0, "loaded": 0, "plain": 0}
+
+    def _templates(self, args):
+        return [None if o is None else (args[o] if isinstance(o, int) else o) for o in self.outputs]
+
+    def __call__(self, *args):
+        import equinox as eqx
+
+        where = stored_programs_dir()
+        dyn, static = eqx.partition(args, eqx.is_array)
+        leaves, tree = jax.tree.flatten(dyn)
+        # Inside another trace the call is part of that program: nothing to store.
+        if where is None or any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return self._plain(args)
+        key = _structure_key(self.name, (self.fun, static), dyn)
+        if key is None or key in self._unstorable:
+            return self._plain(args)
+        call = self._memo.get(key)
+        if call is None:
+            path = where / f"{key}.jaxexport"
+            exp = self._load(path)
+            if exp is None:
+                exp = self._trace(path, static, tree, leaves, args)
+            if exp is None:
+                self._unstorable.add(key)
+                return self._plain(args)
+            # Compiled once from the shapes alone: called on the arrays themselves, jit would
+            # compile again when their placement changes (the first step's inputs against the
+            # later steps' own outputs), 30 s for the main job's step.
+            specs = [
+                jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False))
+                for x in leaves
+            ]
+            call = self._memo[key] = jax.jit(exp.call).lower(*specs).compile()
+        return self._rebuild(call(*leaves), args)
+
+    def _plain(self, args):
+        self.counts["plain"] += 1
+        return self._jit(*args)
+
+    def _load(self, path: Path):
+        from jax import export
+
+        try:
+            exp = export.deserialize(bytearray(path.read_bytes()))
+        except Exception:  # absent, unreadable or written by another jax: trace instead
+            return None
+        self.counts["loaded"] += 1
+        return exp
+
+    def _trace(self, path: Path, static, tree, leaves, args):
+        import equinox as eqx
+        from jax import export
+
+        templates = self._templates(args)
+
+        def flat(*ls):
+            out = self.fun(*eqx.combine(jax.tree.unflatten(tree, ls), static))
+            if not isinstance(out, tuple) or len(out) != len(templates):
+                raise _Mismatch
+            flat_out = []
+            for o, t in zip(out, templates, strict=True):
+                if t is None:
+                    if not eqx.is_array(o):
+                        raise _Mismatch
+                    flat_out.append([o])
+                    continue
+                od, os_ = eqx.partition(o, eqx.is_array)
+                td, ts = eqx.partition(t, eqx.is_array)
+                if jax.tree.structure(od) != jax.tree.structure(td) or _structure_key(
+                    "", os_, ()
+                ) != _structure_key("", ts, ()):
+                    raise _Mismatch
+                flat_out.append(jax.tree.leaves(od))
+            return flat_out
+
+        try:
+            # The programs may hold LAPACK calls, whose layout jax does not promise across
+            # versions; the key holds the versions, so a stored program never meets another.
+            exp = export.export(
+                jax.jit(flat), disabled_checks=[export.DisabledSafetyCheck.custom_call("ALL")]
+            )(*leaves)
+            blob = exp.serialize()
+        except _Mismatch:
+            return None
+        except Exception:  # not exportable (a host callback, say): the ordinary way
+            return None
+        self.counts["traced"] += 1
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_bytes(blob)
+            os.replace(tmp, path)
+        except OSError:  # a full or read-only disk: this process keeps its program in memory
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+        return exp
+
+    def _rebuild(self, flat_out, args):
+        import equinox as eqx
+
+        out = []
+        for leaves, t in zip(flat_out, self._templates(args), strict=True):
+            if t is None:
+                out.append(leaves[0])
+                continue
+            td, ts = eqx.partition(t, eqx.is_array)
+            out.append(eqx.combine(jax.tree.unflatten(jax.tree.structure(td), leaves), ts))
+        return tuple(out)

@@ -36,6 +36,9 @@ def pytest_configure(config):
         os.environ[_TEST_CACHE] = where
         config._drumjax_cache_owner = where
     os.environ["DRUMJAX_CACHE_DIR"] = where
+    # Tests count traces; a program another worker stored would spare some of them. The
+    # store's own tests turn it on.
+    os.environ.setdefault("DRUMJAX_STORED_PROGRAMS", "off")
     enable_compilation_cache(where)
 
 

@@ -108,3 +108,30 @@ def test_a_stop_where_the_gradient_is_not_finite_is_no_answer(monkeypatch):
     assert "non-finite value or gradient" in run.why and "[50]" in run.why
     assert run.decrement == np.inf
     assert optimisers.newton_decrement(run.jacobian, run.residuals) == np.inf
+
+
+def test_a_stored_lm_step_is_loaded_by_a_later_fit_and_gives_the_same_answer(monkeypatch, tmp_path):
+    """With the program store on, the first fit traces its step once and stores it; a fit in
+    a fresh process (here: the store's memory cleared) loads it without tracing, to the same
+    bits."""
+    from drumjax import compile_cache
+    from drumjax.fitting.objective import TRACES
+
+    monkeypatch.setattr(compile_cache, "stored_programs_dir", lambda: tmp_path)
+    step = optimisers._lm_step
+    monkeypatch.setattr(step, "_memo", {})
+    monkeypatch.setattr(step, "counts", {"traced": 0, "loaded": 0, "plain": 0})
+    first = _run(_kinked)
+    assert step.counts["traced"] == 1 and step.counts["plain"] == 0
+    assert len(list(tmp_path.glob("*.jaxexport"))) == 1
+    step._memo.clear()
+    before = TRACES["lm"]
+    again = _run(_kinked)
+    assert TRACES["lm"] == before and step.counts["loaded"] == 1
+    assert again.steps == first.steps and again.why == first.why
+    assert np.array_equal(again.theta, first.theta)
+    assert np.array_equal(again.jacobian, first.jacobian)
+    # The same program as the one jit traces without the store.
+    monkeypatch.setattr(compile_cache, "stored_programs_dir", lambda: None)
+    plain = _run(_kinked)
+    assert np.array_equal(plain.theta, first.theta) and plain.steps == first.steps

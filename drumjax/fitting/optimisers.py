@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ..compile_cache import callback_free_checks
+from ..compile_cache import StoredProgram, callback_free_checks
 from ..errors import choice as registry_choice
 from .objective import TRACES
 
@@ -118,11 +118,13 @@ def _lm_init(fn, theta0, args, solver, size=None):
     # Through _dense_forward every linearisation is one (n, p) matrix product, whatever the
     # model, so a stand-in with the residuals' shape gives the same state without tracing the
     # model's forward-mode Jacobian once more (4.5 of a cold fit's 25 s).
-    return solver.init(_NoAux(_Placeholder(f_struct)), theta0, args, {}, f_struct, None, _TAGS)
+    state = solver.init(_NoAux(_Placeholder(f_struct)), theta0, args, {}, f_struct, None, _TAGS)
+    # The steps return their state with strong types; so does the init, so that the first
+    # step and the rest share one stored program (StoredProgram keys on weak types).
+    return jax.tree.map(lambda x: x.astype(x.dtype) if eqx.is_array(x) else x, state)
 
 
-@eqx.filter_jit
-def _lm_step(fn, theta, state, args, solver):
+def _lm_step_traced(fn, theta, state, args, solver):
     """One Levenberg-Marquardt step of optimistix's solver, then its termination test on the
     step's start point (as ``optx.least_squares`` runs them), the accepted point's χ², whether
     this step was accepted, and the Jacobian and residuals there."""
@@ -135,6 +137,15 @@ def _lm_step(fn, theta, state, args, solver):
     chi2 = jnp.sum(f_info.residual**2)
     accepted = state.num_steps_since_acceptance == 0
     return new, state, done, result, chi2, accepted, f_info.jac.as_matrix(), f_info.residual
+
+
+# Stored once traced: a later process with the same structure loads the step instead of
+# tracing the model's Jacobian through the implicit solves again (the main job: 9 s).
+_lm_step = StoredProgram(
+    _lm_step_traced,
+    "lm_step",
+    outputs=(1, 2, None, optx.RESULTS.successful, None, None, None, None),
+)
 
 
 #: Levenberg-Marquardt stops as converged where Σ r² (χ², or −2 ln L + const) has fallen by
