@@ -218,7 +218,7 @@ def _describe(leaf, depth: int = 0) -> str | None:
     return f"{type(leaf).__module__}.{type(leaf).__qualname__}:{text}"
 
 
-def _structure_key(name: str, static, dynamic) -> str | None:
+def _structure_key(name: str, static, dynamic, checks: str | None = None) -> str | None:
     """A digest of everything a trace of ``name`` on these arguments depends on: the static
     part (the tree and each static leaf, printed in full), the dynamic leaves' shapes, dtypes
     and weak types, the package versions and drumjax's source, the backend and the modes that
@@ -240,7 +240,7 @@ def _structure_key(name: str, static, dynamic) -> str | None:
         _code_version(),
         jax.default_backend(),
         str(jax.config.jax_enable_x64),
-        str(getattr(_errors, "EQX_ON_ERROR", "")),
+        str(getattr(_errors, "EQX_ON_ERROR", "")) if checks is None else checks,
         tree,
         *parts,
         str(jax.tree.structure(dynamic)),
@@ -267,12 +267,15 @@ class StoredProgram:
     arrays a stored program returns: None for one array, an int ``i`` for a pytree shaped as
     the ``i``-th argument, or a pytree whose structure (static leaves included) it has. A
     structure that cannot be named exactly, an output that breaks its template, or a program
-    that cannot be exported runs as a plain ``filter_jit`` call, as without the store."""
+    that cannot be exported runs as a plain ``filter_jit`` call, as without the store. With
+    ``callback_free``, the program is traced under :func:`callback_free_checks` wherever it is
+    called from."""
 
-    def __init__(self, fun, name: str, outputs: tuple):
+    def __init__(self, fun, name: str, outputs: tuple, callback_free: bool = False):
         import equinox as eqx
 
         self.fun, self.name, self.outputs = fun, name, tuple(outputs)
+        self.callback_free = callback_free
         self._jit = eqx.filter_jit(fun)
         self._memo: dict = {}
         self._unstorable: set = set()
@@ -290,7 +293,8 @@ class StoredProgram:
         # Inside another trace the call is part of that program: nothing to store.
         if where is None or any(isinstance(x, jax.core.Tracer) for x in leaves):
             return self._plain(args)
-        key = _structure_key(self.name, (self.fun, static), dyn)
+        checks = "callback-free" if self.callback_free else None
+        key = _structure_key(self.name, (self.fun, static), dyn, checks)
         if key is None or key in self._unstorable:
             return self._plain(args)
         call = self._memo.get(key)
@@ -314,7 +318,8 @@ class StoredProgram:
 
     def _plain(self, args):
         self.counts["plain"] += 1
-        return self._jit(*args)
+        with callback_free_checks() if self.callback_free else contextlib.nullcontext():
+            return self._jit(*args)
 
     def _load(self, path: Path):
         from jax import export
@@ -355,9 +360,10 @@ class StoredProgram:
         try:
             # The programs may hold LAPACK calls, whose layout jax does not promise across
             # versions; the key holds the versions, so a stored program never meets another.
-            exp = export.export(
-                jax.jit(flat), disabled_checks=[export.DisabledSafetyCheck.custom_call("ALL")]
-            )(*leaves)
+            with callback_free_checks() if self.callback_free else contextlib.nullcontext():
+                exp = export.export(
+                    jax.jit(flat), disabled_checks=[export.DisabledSafetyCheck.custom_call("ALL")]
+                )(*leaves)
             blob = exp.serialize()
         except _Mismatch:
             return None

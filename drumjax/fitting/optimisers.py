@@ -145,6 +145,7 @@ _lm_step = StoredProgram(
     _lm_step_traced,
     "lm_step",
     outputs=(1, 2, None, optx.RESULTS.successful, None, None, None, None),
+    callback_free=True,
 )
 
 
@@ -184,42 +185,41 @@ def _lm_run(fn, theta0, args, solver, max_steps, progress, watch=None, size=None
     Returns (θ, steps, J, r, :class:`_Stop`)."""
     with callback_free_checks():
         state = _lm_init(fn, theta0, args, solver, size)
-        theta, steps, rejected = theta0, 0, 0
-        result, done, stalled, roundoff, watched = optx.RESULTS.successful, False, None, None, False
-        J = r = None
-        history = []
-        while steps < max_steps:
-            theta, state, done, result, chi2, accepted, J, r = _lm_step(
-                fn, theta, state, args, solver
+    theta, steps, rejected = theta0, 0, 0
+    result, done, stalled, roundoff, watched = optx.RESULTS.successful, False, None, None, False
+    J = r = None
+    history = []
+    while steps < max_steps:
+        # Traced (once) callback-free, whichever call traces it.
+        theta, state, done, result, chi2, accepted, J, r = _lm_step(fn, theta, state, args, solver)
+        steps += 1
+        rejected += not bool(accepted)
+        history.append(float(chi2))
+        if progress and bool(accepted):
+            print(
+                f"    step {steps - 1:4d}  chi2 {float(chi2):.6g}  ({rejected} rejected so far)"
+                f"  {time.strftime('%H:%M:%S')}",
+                file=sys.stderr,
+                flush=True,
             )
-            steps += 1
-            rejected += not bool(accepted)
-            history.append(float(chi2))
-            if progress and bool(accepted):
-                print(
-                    f"    step {steps - 1:4d}  chi2 {float(chi2):.6g}  ({rejected} rejected so far)"
-                    f"  {time.strftime('%H:%M:%S')}",
-                    file=sys.stderr,
-                    flush=True,
-                )
-            if bool(done) or result != optx.RESULTS.successful:
+        if bool(done) or result != optx.RESULTS.successful:
+            break
+        if not bool(accepted):
+            continue
+        # J and r are those of the accepted point the next step would start from, which
+        # is the θ that the solver returns once its search has settled; asked of them.
+        dec = newton_decrement(J, r)
+        if dec <= DECREMENT_ROUNDOFF:
+            roundoff = dec
+            break
+        if watch is not None and dec <= DECREMENT_WARN and watch(theta, r):
+            watched = True
+            break
+        if len(history) > STALL_STEPS:
+            fall = history[-1 - STALL_STEPS] - history[-1]
+            if fall <= STALL_FALL and dec <= DECREMENT_WARN:
+                stalled = fall
                 break
-            if not bool(accepted):
-                continue
-            # J and r are those of the accepted point the next step would start from, which
-            # is the θ that the solver returns once its search has settled; asked of them.
-            dec = newton_decrement(J, r)
-            if dec <= DECREMENT_ROUNDOFF:
-                roundoff = dec
-                break
-            if watch is not None and dec <= DECREMENT_WARN and watch(theta, r):
-                watched = True
-                break
-            if len(history) > STALL_STEPS:
-                fall = history[-1 - STALL_STEPS] - history[-1]
-                if fall <= STALL_FALL and dec <= DECREMENT_WARN:
-                    stalled = fall
-                    break
     if (
         result == optx.RESULTS.successful
         and not bool(done)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import equinox as eqx
@@ -506,10 +507,17 @@ def write_fit_outputs(
     from ..provenance import write_json
 
     tmp = Path(tmp)
-    record = fit_record(result, problem, cfg, hashes, config_path, profile=profile)
-    table = predicted_table(problem, result)
+    # The record's refined-grid solves and shared-misfit fit run in XLA, mostly without the
+    # GIL, on a second thread while matplotlib draws the figures on this one (3 s of the main
+    # job's 10 s of outputs).
+    with ThreadPoolExecutor(1, thread_name_prefix="drumjax-record") as pool:
+        pending = pool.submit(
+            fit_record, result, problem, cfg, hashes, config_path, profile=profile
+        )
+        table = predicted_table(problem, result)
+        table.to_csv(tmp / "predicted_profiles.csv", index=False)
+        figures = _figures(tmp, problem, result, table, profile, figure_options)
+        record = pending.result()
     write_json(tmp / "params.json", record)
-    table.to_csv(tmp / "predicted_profiles.csv", index=False)
-    figures = _figures(tmp, problem, result, table, profile, figure_options)
     (tmp / "report.md").write_text(_report_md(config_path, record, figures))
     return ["params.json", "predicted_profiles.csv", "report.md", *figures], record
