@@ -256,25 +256,52 @@ class _Mismatch(Exception):
     stored, and the call goes the ordinary way."""
 
 
+_MAGIC = b"drumjax-program-1\n"
+
+
+class _Pending:
+    """A stored program lowered for its arguments; ``compile()`` keeps it for the calls."""
+
+    def __init__(self, memo, key, lowered, out_tree):
+        self._memo, self._key, self._lowered, self._tree = memo, key, lowered, out_tree
+
+    def compile(self):
+        compiled = self._lowered.compile()
+        self._memo.setdefault(self._key, (compiled, self._tree))
+        return compiled
+
+
+class _Compiled:
+    """A stored program already compiled in this process."""
+
+    def __init__(self, compiled):
+        self._compiled = compiled
+
+    def compile(self):
+        return self._compiled
+
+
 class StoredProgram:
-    """``fun(*args)`` jitted as ``equinox.filter_jit`` would, and also stored, once traced, as a
-    serialised ``jax.export`` program under :func:`stored_programs_dir`, keyed by everything
-    the trace depends on (:func:`_structure_key`). A later process with the same structure then
-    loads it instead of tracing it again (the main job's LM step: 9 s of tracing), and the
-    compilation cache serves its executable as before.
+    """``fun(*args, **kwargs)`` jitted as ``equinox.filter_jit`` would, and also stored, once
+    traced, as a serialised ``jax.export`` program under :func:`stored_programs_dir`, keyed by
+    everything the trace depends on (:func:`_structure_key`). A later process with the same
+    structure then loads it instead of tracing it again (the main job's LM step: 9 s of
+    tracing), and the compilation cache serves its executable as before.
 
-    ``fun`` returns a tuple; ``outputs`` gives, per element, what rebuilds it from the flat
-    arrays a stored program returns: None for one array, an int ``i`` for a pytree shaped as
-    the ``i``-th argument, or a pytree whose structure (static leaves included) it has. A
-    structure that cannot be named exactly, an output that breaks its template, or a program
-    that cannot be exported runs as a plain ``filter_jit`` call, as without the store. With
-    ``callback_free``, the program is traced under :func:`callback_free_checks` wherever it is
-    called from."""
+    ``outputs`` says how the result is rebuilt from the flat arrays a stored program returns:
+    None where it is arrays in tuples, lists and dicts (its structure is stored with it); else
+    ``fun`` returns a tuple and ``outputs`` gives, per element, None for one array, an int
+    ``i`` for a pytree shaped as the ``i``-th positional argument, or a pytree whose structure
+    (static leaves included) it has. A structure that cannot be named exactly, an output that
+    breaks its template, or a program that cannot be exported runs as a plain ``filter_jit``
+    call, as without the store. With ``callback_free``, the program is traced under
+    :func:`callback_free_checks` wherever it is called from."""
 
-    def __init__(self, fun, name: str, outputs: tuple, callback_free: bool = False):
+    def __init__(self, fun, name: str, outputs: tuple | None = None, callback_free: bool = False):
         import equinox as eqx
 
-        self.fun, self.name, self.outputs = fun, name, tuple(outputs)
+        self.fun, self.name = fun, name
+        self.outputs = None if outputs is None else tuple(outputs)
         self.callback_free = callback_free
         self._jit = eqx.filter_jit(fun)
         self._memo: dict = {}
@@ -284,61 +311,116 @@ class StoredProgram:
     def _templates(self, args):
         return [None if o is None else (args[o] if isinstance(o, int) else o) for o in self.outputs]
 
-    def __call__(self, *args):
+    def _find(self, args, kwargs):
+        """(key, leaves, the stored program and its output structure) for these arguments,
+        loaded or traced and stored; None where they go the plain way."""
         import equinox as eqx
 
         where = stored_programs_dir()
-        dyn, static = eqx.partition(args, eqx.is_array)
+        dyn, static = eqx.partition((args, kwargs), eqx.is_array)
         leaves, tree = jax.tree.flatten(dyn)
         # Inside another trace the call is part of that program: nothing to store.
         if where is None or any(isinstance(x, jax.core.Tracer) for x in leaves):
-            return self._plain(args)
+            return None
         checks = "callback-free" if self.callback_free else None
-        key = _structure_key(self.name, (self.fun, static), dyn, checks)
+        key = _structure_key(self.name, (self.fun, self.outputs, static), dyn, checks)
         if key is None or key in self._unstorable:
-            return self._plain(args)
-        call = self._memo.get(key)
-        if call is None:
-            path = where / f"{key}.jaxexport"
-            exp = self._load(path)
-            if exp is None:
-                exp = self._trace(path, static, tree, leaves, args)
-            if exp is None:
-                self._unstorable.add(key)
-                return self._plain(args)
-            # Compiled once from the shapes alone: called on the arrays themselves, jit would
-            # compile again when their placement changes (the first step's inputs against the
-            # later steps' own outputs), 30 s for the main job's step.
-            specs = [
-                jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False))
-                for x in leaves
-            ]
-            call = self._memo[key] = jax.jit(exp.call).lower(*specs).compile()
-        return self._rebuild(call(*leaves), args)
+            return None
+        if key in self._memo:
+            return key, leaves, None
+        path = where / f"{key}.jaxexport"
+        got = self._load(path)
+        if got is None:
+            got = self._trace(path, static, tree, leaves, args)
+        if got is None:
+            self._unstorable.add(key)
+            return None
+        return key, leaves, got
 
-    def _plain(self, args):
+    @staticmethod
+    def _lower(exp, leaves):
+        # Lowered from the shapes alone: called on the arrays themselves, jit would compile
+        # again when their placement changes (the first step's inputs against the later
+        # steps' own outputs), 30 s for the main job's step.
+        specs = [
+            jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False))
+            for x in leaves
+        ]
+        return jax.jit(exp.call).lower(*specs)
+
+    def __call__(self, *args, **kwargs):
+        found = self._find(args, kwargs)
+        if found is None:
+            return self._plain(args, kwargs)
+        key, leaves, got = found
+        if got is not None:
+            exp, out_tree = got
+            self._memo[key] = (self._lower(exp, leaves).compile(), out_tree)
+        call, out_tree = self._memo[key]
+        flat_out = call(*leaves)
+        if out_tree is not None:
+            return jax.tree.unflatten(out_tree, flat_out)
+        return self._rebuild(flat_out, args)
+
+    def lower(self, *args, **kwargs):
+        """The program for these arguments, loaded or traced (and stored), lowered but not
+        compiled: its ``.compile()`` (on another thread, say) keeps the executable for the
+        later calls. Where the arguments go the plain way, ``filter_jit``'s own lowering."""
+        found = self._find(args, kwargs)
+        if found is None:
+            with callback_free_checks() if self.callback_free else contextlib.nullcontext():
+                return self._jit.lower(*args, **kwargs)
+        key, leaves, got = found
+        if got is None:
+            return _Compiled(self._memo[key][0])
+        return _Pending(self._memo, key, self._lower(got[0], leaves), got[1])
+
+    def _plain(self, args, kwargs):
         self.counts["plain"] += 1
         with callback_free_checks() if self.callback_free else contextlib.nullcontext():
-            return self._jit(*args)
+            return self._jit(*args, **kwargs)
 
     def _load(self, path: Path):
         from jax import export
 
         try:
-            exp = export.deserialize(bytearray(path.read_bytes()))
+            blob = path.read_bytes()
+            if not blob.startswith(_MAGIC):
+                return None
+            at = len(_MAGIC)
+            n = int.from_bytes(blob[at : at + 8], "little")
+            tree_bytes, body = blob[at + 8 : at + 8 + n], blob[at + 8 + n :]
+            out_tree = None
+            if self.outputs is None:
+                out_tree = jax.tree_util.PyTreeDef.deserialize_using_proto(
+                    jax.tree_util.default_registry, tree_bytes
+                )
+            exp = export.deserialize(bytearray(body))
         except Exception:  # absent, unreadable or written by another jax: trace instead
             return None
         self.counts["loaded"] += 1
-        return exp
+        return exp, out_tree
 
     def _trace(self, path: Path, static, tree, leaves, args):
         import equinox as eqx
         from jax import export
 
-        templates = self._templates(args)
+        templates = None if self.outputs is None else self._templates(args)
+        out_tree = []
 
         def flat(*ls):
-            out = self.fun(*eqx.combine(jax.tree.unflatten(tree, ls), static))
+            a, kw = eqx.combine(jax.tree.unflatten(tree, ls), static)
+            out = self.fun(*a, **kw)
+            if templates is None:
+                arrays, structure = jax.tree.flatten(out)
+                if not all(eqx.is_array(x) for x in arrays):
+                    raise _Mismatch
+                try:
+                    structure.serialize_using_proto()
+                except ValueError:  # a node of its own type: no stored structure for it
+                    raise _Mismatch from None
+                out_tree.append(structure)
+                return arrays
             if not isinstance(out, tuple) or len(out) != len(templates):
                 raise _Mismatch
             flat_out = []
@@ -364,7 +446,9 @@ class StoredProgram:
                 exp = export.export(
                     jax.jit(flat), disabled_checks=[export.DisabledSafetyCheck.custom_call("ALL")]
                 )(*leaves)
-            blob = exp.serialize()
+            structure = out_tree[0] if out_tree else None
+            tree_bytes = b"" if structure is None else structure.serialize_using_proto()
+            blob = _MAGIC + len(tree_bytes).to_bytes(8, "little") + tree_bytes + exp.serialize()
         except _Mismatch:
             return None
         except Exception:  # not exportable (a host callback, say): the ordinary way
@@ -378,7 +462,7 @@ class StoredProgram:
         except OSError:  # a full or read-only disk: this process keeps its program in memory
             with contextlib.suppress(OSError):
                 tmp.unlink(missing_ok=True)
-        return exp
+        return exp, structure
 
     def _rebuild(self, flat_out, args):
         import equinox as eqx

@@ -10,12 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..compile_cache import callback_free_checks
+from ..compile_cache import StoredProgram, callback_free_checks
 from ..errors import ComputationError, InputError
 
 __all__ = [
@@ -49,13 +48,16 @@ def lower_band(problem, fn):
     return _value_and_jacobian.lower(problem.par, fn, jnp.asarray(problem.par.theta0(), float))
 
 
-@eqx.filter_jit
-def _value_and_jacobian(par, fn, theta):
+def _value_and_jacobian_traced(par, fn, theta):
     # Compiled: a flow output and its tangents, dispatched op by op, take seconds each.
     def g(t):
         return fn(par.values(t))
 
     return g(theta), jax.jacfwd(g)(theta)
+
+
+# Stored once traced (compile_cache.StoredProgram): a later run loads it instead of tracing.
+_value_and_jacobian = StoredProgram(_value_and_jacobian_traced, "value_and_jacobian")
 
 
 #: The measured drum inputs whose errors a prediction carries: rpm (rev/min), fill, ξ (deg).
@@ -357,8 +359,7 @@ def _model_at(par, condition, theta, fixed, model, d):
     return par.apply(vals, base, condition)[0]
 
 
-@eqx.filter_jit
-def _flow_jacobian(par, condition, theta, fixed, model, x, *, half_m, layer_m):
+def _flow_jacobian_traced(par, condition, theta, fixed, model, x, *, half_m, layer_m):
     """(∂/∂θ, ∂/∂inputs) of the flow outputs at chord positions ``x`` (m) and the headline
     scalars, and the values of every flow column and headline scalar at θ: one program,
     compiled once per parametrisation and model structure (a new drum condition reuses it),
@@ -405,8 +406,7 @@ def flow_columns(model, x, half_m, layer_m: float = 0.004) -> dict:
     }
 
 
-@eqx.filter_jit
-def _segregation_jacobian(par, condition, options, theta, fixed, model):
+def _segregation_jacobian_traced(par, condition, options, theta, fixed, model):
     """(∂/∂θ, ∂/∂inputs) of the C field and the headline segregation outputs through the
     implicit steady solve, and their values."""
     from ..segregation import solve_steady, steady_outputs
@@ -422,3 +422,11 @@ def _segregation_jacobian(par, condition, options, theta, fixed, model):
         return out, {**out, "positions": pos}
 
     return jax.jacfwd(outputs, argnums=(0, 1), has_aux=True)(theta, jnp.zeros(len(INPUTS)))
+
+
+# Traced callback-free (predict checks their outputs with _finite) and stored once traced, so
+# that a later predict of the same structure loads them instead of tracing them again.
+_flow_jacobian = StoredProgram(_flow_jacobian_traced, "flow_jacobian", callback_free=True)
+_segregation_jacobian = StoredProgram(
+    _segregation_jacobian_traced, "segregation_jacobian", callback_free=True
+)

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..compile_cache import StoredProgram
 from ..model import DrumModel
 from ..segregation.options import DEFAULT_OPTIONS, SegregationOptions
 from .kinds import KINDS, ObservationContext
@@ -484,8 +485,7 @@ def jacobian(fn, theta, args):
     return jax.jacfwd(fn)(theta, args)
 
 
-@eqx.filter_jit
-def residuals_and_jacobians(fn, theta, args, which):
+def _residuals_and_jacobians(fn, theta, args, which):
     """(fn(θ, args), ∂fn/∂θ, ∂fn/∂(Δrpm, Δfill, Δξ°) of the conditions that ``which`` marks)
     from one compiled forward-mode pass over p + 3 tangents: one program, where the θ and the
     input Jacobians apart are two of about the same size."""
@@ -499,6 +499,13 @@ def residuals_and_jacobians(fn, theta, args, which):
 
     J, r = jax.jacfwd(twice, has_aux=True)(jnp.concatenate([theta, jnp.zeros(3, theta.dtype)]))
     return r, J[:, :p], J[:, p:]
+
+
+# Traced callback-free (its callers check for non-finite entries) and stored once traced, so
+# that a later validate of the same structure loads it instead of tracing it again.
+residuals_and_jacobians = StoredProgram(
+    _residuals_and_jacobians, "residuals_and_jacobians", callback_free=True
+)
 
 
 def residuals_with_discrepancy(theta_aug, args: FitArgs):
