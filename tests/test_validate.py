@@ -971,3 +971,33 @@ def test_predict_traces_its_band_programs_without_host_callbacks(law_fit, monkey
         bands._finite("flow", {"delta_m": np.array([1.0, np.nan])}, {"u": 1.0}, "c")
     with pytest.raises(ComputationError, match=r"^the segregation prediction is not finite"):
         bands._finite("segregation", {"C": np.ones(2)}, {"u": np.inf}, None)
+
+
+def test_predicts_band_program_is_stored_once_and_loaded_after(law_fit, monkeypatch, tmp_path):
+    """With the program store on, predict's flow band program is traced and stored once; a
+    fresh process (here: the store's memory cleared) loads it and gives the same bits, and
+    both give the bands of the program traced without the store, to round-off (XLA fuses the
+    exported program apart from the rest)."""
+    from drumjax import compile_cache, load_model
+    from drumjax.fitting import bands, read_params
+
+    tmp, cfg, fit = law_fit
+    rec = read_params(fit / "params.json")
+    model = load_model(_new_condition(tmp, cfg, "stored", 10.0, 0.22))[0]
+    s = np.linspace(0.1, 0.9, 5)
+    plain = _bands(rec, model, s, rpm=0.1)
+    program = bands._flow_jacobian
+    monkeypatch.setattr(compile_cache, "stored_programs_dir", lambda: tmp_path)
+    monkeypatch.setattr(program, "_memo", {})
+    monkeypatch.setattr(program, "counts", {"traced": 0, "loaded": 0, "plain": 0})
+    first = _bands(rec, model, s, rpm=0.1)
+    assert program.counts == {"traced": 1, "loaded": 0, "plain": 0}
+    program._memo.clear()
+    again = _bands(rec, model, s, rpm=0.1)
+    assert program.counts == {"traced": 1, "loaded": 1, "plain": 0}
+    assert first.keys() == again.keys() == plain.keys()
+    for k in plain:
+        for part in plain[k]:
+            np.testing.assert_array_equal(again[k][part], first[k][part])
+            scale = np.abs(plain[k][part]).max()
+            np.testing.assert_allclose(first[k][part], plain[k][part], atol=1e-12 * scale)
