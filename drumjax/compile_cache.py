@@ -292,30 +292,23 @@ class StoredProgram:
     None where it is arrays in tuples, lists and dicts (its structure is stored with it); else
     ``fun`` returns a tuple and ``outputs`` gives, per element, None for one array, an int
     ``i`` for a pytree shaped as the ``i``-th positional argument, or a pytree whose structure
-    (static leaves included) it has; or a function of the arguments that returns a pytree of
-    the output's structure (its arrays placeholders). A structure that cannot be named
-    exactly, an output that breaks its template, or a program that cannot be exported runs as
-    a plain ``filter_jit`` call, as without the store. With ``callback_free``, the program
-    is traced under :func:`callback_free_checks` wherever it is called from."""
+    (static leaves included) it has. A structure that cannot be named exactly, an output that
+    breaks its template, or a program that cannot be exported runs as a plain ``filter_jit``
+    call, as without the store. With ``callback_free``, the program is traced under
+    :func:`callback_free_checks` wherever it is called from."""
 
-    def __init__(self, fun, name: str, outputs=None, callback_free: bool = False):
+    def __init__(self, fun, name: str, outputs: tuple | None = None, callback_free: bool = False):
         import equinox as eqx
 
         self.fun, self.name = fun, name
-        self._like = callable(outputs)
-        self.outputs = None if outputs is None or self._like else tuple(outputs)
-        if self._like:
-            self.outputs = outputs
+        self.outputs = None if outputs is None else tuple(outputs)
         self.callback_free = callback_free
         self._jit = eqx.filter_jit(fun)
         self._memo: dict = {}
         self._unstorable: set = set()
-        self._rebuilders: dict = {}
         self.counts = {"traced": 0, "loaded": 0, "plain": 0}
 
-    def _templates(self, args, kwargs):
-        if self._like:
-            return [self.outputs(*args, **kwargs)]
+    def _templates(self, args):
         return [None if o is None else (args[o] if isinstance(o, int) else o) for o in self.outputs]
 
     def _find(self, args, kwargs):
@@ -338,7 +331,7 @@ class StoredProgram:
         path = where / f"{key}.jaxexport"
         got = self._load(path)
         if got is None:
-            got = self._trace(path, static, tree, leaves, args, kwargs)
+            got = self._trace(path, static, tree, leaves, args)
         if got is None:
             self._unstorable.add(key)
             return None
@@ -367,11 +360,7 @@ class StoredProgram:
         flat_out = call(*leaves)
         if out_tree is not None:
             return jax.tree.unflatten(out_tree, flat_out)
-        # The templates depend on the static part alone, which the key holds: made once.
-        templates = self._rebuilders.get(key)
-        if templates is None:
-            templates = self._rebuilders[key] = self._templates(args, kwargs)
-        return self._rebuild(flat_out, templates)
+        return self._rebuild(flat_out, args)
 
     def lower(self, *args, **kwargs):
         """The program for these arguments, loaded or traced (and stored), lowered but not
@@ -412,18 +401,16 @@ class StoredProgram:
         self.counts["loaded"] += 1
         return exp, out_tree
 
-    def _trace(self, path: Path, static, tree, leaves, args, kwargs):
+    def _trace(self, path: Path, static, tree, leaves, args):
         import equinox as eqx
         from jax import export
 
-        templates = None if self.outputs is None else self._templates(args, kwargs)
+        templates = None if self.outputs is None else self._templates(args)
         out_tree = []
 
         def flat(*ls):
             a, kw = eqx.combine(jax.tree.unflatten(tree, ls), static)
             out = self.fun(*a, **kw)
-            if self._like:
-                out = (out,)
             if templates is None:
                 arrays, structure = jax.tree.flatten(out)
                 if not all(eqx.is_array(x) for x in arrays):
@@ -477,14 +464,14 @@ class StoredProgram:
                 tmp.unlink(missing_ok=True)
         return exp, structure
 
-    def _rebuild(self, flat_out, templates):
+    def _rebuild(self, flat_out, args):
         import equinox as eqx
 
         out = []
-        for leaves, t in zip(flat_out, templates, strict=True):
+        for leaves, t in zip(flat_out, self._templates(args), strict=True):
             if t is None:
                 out.append(leaves[0])
                 continue
             td, ts = eqx.partition(t, eqx.is_array)
             out.append(eqx.combine(jax.tree.unflatten(jax.tree.structure(td), leaves), ts))
-        return out[0] if self._like else tuple(out)
+        return tuple(out)

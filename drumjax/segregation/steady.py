@@ -9,7 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ..compile_cache import StoredProgram
 from ..errors import ComputationError, InputError
 from ..linsolve import BorderedBlockBanded
 from ..model import DrumModel
@@ -111,7 +110,8 @@ def _continued(model, options: SegregationOptions):
     return c, ok & (k == fracs.shape[0]), steps
 
 
-def _solve_traced(model, y0, options: SegregationOptions):
+@eqx.filter_jit
+def _solve(model, y0, options: SegregationOptions):
     """Newton from ``y0``; if it fails, continuation in k_p, then a last Newton solve from the
     continued field that carries the implicit gradient. One algorithm, eager or traced."""
     grid = _grid(model, options)
@@ -139,20 +139,6 @@ def _solve_traced(model, y0, options: SegregationOptions):
     mass_err = (jnp.sum(grid.area * c) - total) / total
     result = optx.RESULTS.where(ok, optx.RESULTS.successful, optx.RESULTS.nonlinear_divergence)
     return SegregationSolution(c, grid, steps, result, jnp.max(jnp.abs(r)), mass_err, options)
-
-
-def _solution_like(model, y0, options: SegregationOptions):
-    """A solution of the structure :func:`_solve` returns, its arrays placeholders."""
-    z = jnp.zeros(())
-    return SegregationSolution(
-        jnp.zeros(options.shape), _grid(model, options), z, optx.RESULTS.successful, z, z, options
-    )
-
-
-# Traced callback-free (a failed solve is a non-finite or unsuccessful solution, which
-# solve_steady checks) and stored once traced: a later process loads the program instead of
-# tracing the Newton solve again, and the compilation cache can store its executable.
-_solve = StoredProgram(_solve_traced, "steady_solve", outputs=_solution_like, callback_free=True)
 
 
 def _well_mixed(model, options: SegregationOptions):
