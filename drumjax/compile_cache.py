@@ -308,6 +308,10 @@ class StoredProgram:
         self._unstorable: set = set()
         self.counts = {"traced": 0, "loaded": 0, "plain": 0}
 
+    def _checks(self):
+        """The checks this program is traced with, wherever it is called from."""
+        return callback_free_checks() if self.callback_free else contextlib.nullcontext()
+
     def _templates(self, args):
         return [None if o is None else (args[o] if isinstance(o, int) else o) for o in self.outputs]
 
@@ -368,7 +372,7 @@ class StoredProgram:
         later calls. Where the arguments go the plain way, ``filter_jit``'s own lowering."""
         found = self._find(args, kwargs)
         if found is None:
-            with callback_free_checks() if self.callback_free else contextlib.nullcontext():
+            with self._checks():
                 return self._jit.lower(*args, **kwargs)
         key, leaves, got = found
         if got is None:
@@ -377,7 +381,7 @@ class StoredProgram:
 
     def _plain(self, args, kwargs):
         self.counts["plain"] += 1
-        with callback_free_checks() if self.callback_free else contextlib.nullcontext():
+        with self._checks():
             return self._jit(*args, **kwargs)
 
     def _load(self, path: Path):
@@ -442,7 +446,7 @@ class StoredProgram:
         try:
             # The programs may hold LAPACK calls, whose layout jax does not promise across
             # versions; the key holds the versions, so a stored program never meets another.
-            with callback_free_checks() if self.callback_free else contextlib.nullcontext():
+            with self._checks():
                 exp = export.export(
                     jax.jit(flat), disabled_checks=[export.DisabledSafetyCheck.custom_call("ALL")]
                 )(*leaves)

@@ -508,8 +508,8 @@ def write_fit_outputs(
 
     tmp = Path(tmp)
     # The record's refined-grid solves and shared-misfit fit run in XLA, mostly without the
-    # GIL, on a second thread while matplotlib draws the figures on this one (3 s of the main
-    # job's 10 s of outputs).
+    # GIL, on a second thread while matplotlib draws the figures on this one (the main job's
+    # outputs: 7.3-8.4 s against 8.7-10.2 s one after the other).
     with ThreadPoolExecutor(1, thread_name_prefix="drumjax-record") as pool:
         pending = pool.submit(
             fit_record, result, problem, cfg, hashes, config_path, profile=profile
