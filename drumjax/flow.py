@@ -282,16 +282,23 @@ class FlowModel(eqx.Module):
         """Flow-reversal depth α(x) = Λ δ (m), where u = 0 (Eq. 9b)."""
         return self.Lambda_at(x) * self.delta(x)
 
-    def departure_depth(self, x, threshold=DELTA_THRESHOLD, n_scan: int = 64, n_bisect: int = 52):
+    def departure_depth(
+        self, x, threshold=DELTA_THRESHOLD, n_scan: int = 64, n_bisect: int = 52, layer=None
+    ):
         """δ as the analysis reads it from u(y) (m): the deepest y where |u - u_r| exceeds
         ``threshold`` |u_r|, u_r = -ω(h+y) the rigid rotation. Shallower than δ(x) for a rigid
-        passive region, deeper where a creep's lag exceeds the threshold (paper_notes.md §14)."""
-        return _departure_depths(self, jnp.asarray(x, dtype=float), threshold, n_scan, n_bisect)
+        passive region, deeper where a creep's lag exceeds the threshold (paper_notes.md §14).
+        ``layer``: :meth:`layer` at x, where the caller read it with other positions."""
+        x = jnp.asarray(x, dtype=float)
+        if layer is None:
+            return _departure_depths(self, x, threshold, n_scan, n_bisect)
+        d, (b0, b1, b2) = jax.tree.map(lambda a: jnp.broadcast_to(a, x.shape), layer)
+        return _departure_depths(self, x, threshold, n_scan, n_bisect, (d, b0, b1, b2))
 
-    def _departure(self, x, threshold, n_scan, n_bisect):
+    def _departure(self, x, threshold, n_scan, n_bisect, prof=None):
         g = self.geometry
         Hw = g.bed_depth(x)
-        prof = self.layer(x)
+        prof = self.layer(x) if prof is None else prof
 
         def excess(y):
             ur = self.omega * (g.h + y)
@@ -481,11 +488,17 @@ def make_flow(
 
 
 @eqx.filter_jit
-def _departure_depths(flow, x, threshold, n_scan, n_bisect):
+def _departure_depths(flow, x, threshold, n_scan, n_bisect, layer=None):
     # Compiled: the scan and bisection are hundreds of small operations per point, which an
     # eager call (predict's tables, the report) would dispatch one by one; under an outer
     # transformation it is inlined.
-    return jnp.vectorize(lambda a: flow._departure(a, threshold, n_scan, n_bisect))(x)
+    if layer is None:
+        return jnp.vectorize(lambda a: flow._departure(a, threshold, n_scan, n_bisect))(x)
+
+    def one(a, d, b0, b1, b2):
+        return flow._departure(a, threshold, n_scan, n_bisect, (d, (b0, b1, b2)))
+
+    return jnp.vectorize(one)(x, *layer)
 
 
 def check_rheology(flow: FlowModel) -> None:

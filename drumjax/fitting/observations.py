@@ -40,8 +40,9 @@ _UNIT_SUFFIX = re.compile(r"_(mm|cm|um|km|in|ft|mm_s|cm_s|m_min|mm_ms|ms|s|deg|p
 class InterfaceDepth(eqx.Module):
     """The model's δ observed as its interface y = δ(x) of Eq. 5 (m)."""
 
-    def __call__(self, flow, x):
-        return flow.delta(x)
+    def __call__(self, flow, x, layer=None):
+        """δ(x) (m); ``layer``: the flow's layer at x, if already read."""
+        return flow.delta(x) if layer is None else layer[0]
 
     @property
     def label(self):
@@ -54,8 +55,9 @@ class DepartureDepth(eqx.Module):
 
     threshold: float = eqx.field(static=True, default=DELTA_THRESHOLD)
 
-    def __call__(self, flow, x):
-        return flow.departure_depth(x, self.threshold)
+    def __call__(self, flow, x, layer=None):
+        """δ read by the rule at x (m); ``layer``: the flow's layer at x, if already read."""
+        return flow.departure_depth(x, self.threshold, layer=layer)
 
     @property
     def label(self):

@@ -112,10 +112,18 @@ class BinAverages(eqx.Module):
             return (zero, zero)
         return (m.d_small, m.d_large)
 
-    def _columns(self, model, bins, offset):
+    def layer_positions(self, bins):
+        """The chord positions (m) at which :meth:`depth_average` reads the flow's layer in an
+        unturned frame: the bins' Gauss columns, then their centres."""
+        x_lo, x_hi = (jnp.asarray(b) for b in bins[:2])
+        xq, _ = _nodes(x_lo, x_hi, self.n)
+        return jnp.concatenate([xq.ravel(), 0.5 * (x_lo + x_hi)])
+
+    def _columns(self, model, bins, offset, layer=None):
         """The bins' Gauss columns: x nodes and weights (rows, n), the bin centres (x, y), δ at
         the nodes, and the layer read at the nodes and centres (None where the frame is
-        turned, so that u is evaluated point by point)."""
+        turned, so that u is evaluated point by point). ``layer``: the flow's layer at
+        :meth:`layer_positions`, where the caller read it with other positions."""
         flow = model.flow
         x_lo, x_hi, y_lo, y_hi = (jnp.asarray(b) for b in bins[:4])
         xq, wx = _nodes(x_lo, x_hi, self.n)  # (rows, n)
@@ -125,7 +133,7 @@ class BinAverages(eqx.Module):
         # Unturned, every depth of a Gauss column shares its x: the layer (the rheology's
         # root in δ, where there is one) is read once per column and once per bin centre,
         # not once per point.
-        both = flow.layer(jnp.concatenate([xq.ravel(), xc]))
+        both = flow.layer(self.layer_positions(bins)) if layer is None else layer
         at_q = jax.tree.map(lambda a: a[: xq.size].reshape(xq.shape), both)
         at_c = jax.tree.map(lambda a: a[xq.size :], both)
         return xq, wx, xc, yc, at_q[0], (at_q, at_c)
@@ -156,15 +164,16 @@ class BinAverages(eqx.Module):
         mean = jnp.where(ok, total / jnp.where(ok, weight, 1.0), point)
         return f_small * mean[0] + (1.0 - f_small) * mean[1]
 
-    def depth_average(self, model, bins, offset, noise=None):
+    def depth_average(self, model, bins, offset, noise=None, layer=None):
         """Area average of u (m/s) over each bin (x_lo, x_hi, y_lo, y_hi, small time fraction),
         species by species over their centres' reach, mixed by the measured time fraction.
         With a location ``noise`` (m, one sd; None: none), over the locations whose noisy
-        depth falls in the bin (:meth:`blurred_average`)."""
+        depth falls in the bin (:meth:`blurred_average`). ``layer``: the flow's layer at
+        :meth:`layer_positions`, if already read."""
         if noise is not None:
-            return self.blurred_average(model, bins, offset, noise)
+            return self.blurred_average(model, bins, offset, noise, layer)
         y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins[2:])
-        xq, wx, xc, yc, kink, layers = self._columns(model, bins, offset)
+        xq, wx, xc, yc, kink, layers = self._columns(model, bins, offset, layer)
         d = jnp.stack(self._diameters(model))[:, None, None]  # (species, 1, 1)
         lo = jnp.broadcast_to(y_lo[:, None], (2, *xq.shape))
         hi = jnp.maximum(jnp.minimum(y_hi[:, None], accessible_depth(model.geometry, xq, d)), lo)
@@ -176,7 +185,7 @@ class BinAverages(eqx.Module):
         total = jnp.sum(wx * jnp.sum(wy * u, -1), (0, -1))  # (species, rows)
         return self._mixed(total, jnp.sum(wx * (b - a), (0, -1)), point, f_small)
 
-    def blurred_average(self, model, bins, offset, noise):
+    def blurred_average(self, model, bins, offset, noise, layer=None):
         """The bin average of u (m/s) a record with Gaussian location noise of sd ``noise``
         (m) measures: a location at true depth y' lands in the bin [y_lo, y_hi] with chance
         p(y') = Φ((y_hi − y')/σ) − Φ((y_lo − y')/σ), so the bin holds ∫ u p dA / ∫ p dA over
@@ -187,7 +196,7 @@ class BinAverages(eqx.Module):
         there are 10-20 times wider than it."""
         y_lo, y_hi, f_small = (jnp.asarray(b) for b in bins[2:])
         sigma = jnp.maximum(jnp.asarray(noise, float), 1e-9)
-        xq, wx, xc, yc, kink, layers = self._columns(model, bins, offset)
+        xq, wx, xc, yc, kink, layers = self._columns(model, bins, offset, layer)
         d = jnp.stack(self._diameters(model))[:, None, None]  # (species, 1, 1)
         reach = jnp.maximum(accessible_depth(model.geometry, xq, d), 0.0)
         shape = (2, *xq.shape)

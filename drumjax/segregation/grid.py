@@ -29,7 +29,9 @@ __all__ = [
 
 
 class BedGrid(NamedTuple):
-    """Vertices (xv: (nx+1,), yv: (nx+1, ny+1)), ψ at vertices, cell centres and areas (SI)."""
+    """Vertices (xv: (nx+1,), yv: (nx+1, ny+1)), ψ at vertices, cell centres and areas (SI),
+    and the flow's layer (``FlowModel.layer``) at the columns' centres, where it was read with
+    the vertices' (None: read it when needed)."""
 
     xv: jax.Array
     yv: jax.Array
@@ -38,6 +40,7 @@ class BedGrid(NamedTuple):
     yc: jax.Array
     area: jax.Array
     n_active: int
+    centre_layer: tuple | None = None
 
 
 def layer_length(model: DrumModel):
@@ -53,7 +56,7 @@ def clustering_parameter(length_ratio):
     return 0.5 * jnp.log1p(jnp.maximum(length_ratio, 0.0))
 
 
-def _mapped_rows(model, xv, d, Hw, tp):
+def _mapped_rows(model, xv, d, Hw, tp, d_mid=None):
     """Passive rows at fractions ``tp`` of the depth between δ(x) and H_w(x) (m)."""
     return d[:, None] + (Hw - d)[:, None] * tp[None, :]
 
@@ -61,10 +64,10 @@ def _mapped_rows(model, xv, d, Hw, tp):
 class Uniform(eqx.Module):
     """Equal cells across each region."""
 
-    def passive_rows(self, model, xv, d, Hw, tp):
+    def passive_rows(self, model, xv, d, Hw, tp, d_mid=None):
         return _mapped_rows(model, xv, d, Hw, tp)
 
-    def maps(self, model: DrumModel):
+    def maps(self, model: DrumModel, d_mid=None):
         """(active map, passive map): functions t -> η in [0, 1], both the identity here."""
         return (lambda t: t), (lambda t: t)
 
@@ -83,10 +86,10 @@ class InterfaceClustering(eqx.Module):
 
     factor: float = eqx.field(static=True, default=2.0)
 
-    def strengths(self, model: DrumModel):
-        """(β_active, β_passive) of the two tanh maps."""
+    def strengths(self, model: DrumModel, d_mid=None):
+        """(β_active, β_passive) of the two tanh maps; ``d_mid`` δ(L) (m), if already read."""
         L = model.geometry.half_chord
-        d = model.flow.delta(L)
+        d = model.flow.delta(L) if d_mid is None else d_mid
         hp = model.geometry.bed_depth(L) - d
         ell = layer_length(model)
         return (
@@ -94,11 +97,11 @@ class InterfaceClustering(eqx.Module):
             clustering_parameter(self.factor * hp / ell),
         )
 
-    def passive_rows(self, model, xv, d, Hw, tp):
+    def passive_rows(self, model, xv, d, Hw, tp, d_mid=None):
         return _mapped_rows(model, xv, d, Hw, tp)
 
-    def maps(self, model: DrumModel):
-        ba, bp = self.strengths(model)
+    def maps(self, model: DrumModel, d_mid=None):
+        ba, bp = self.strengths(model, d_mid)
         ba, bp = jnp.maximum(ba, 1e-6), jnp.maximum(bp, 1e-6)
 
         def active(t):  # fine at t = 1 (the interface)
@@ -121,24 +124,30 @@ def build_grid(
     flow, geo = model.flow, model.geometry
     L = geo.half_chord
     xv = jnp.linspace(0.0, 2.0 * L, nx + 1)
-    prof = flow.layer(xv)
+    xc = 0.5 * (xv[1:] + xv[:-1])
+    # One read of the layer (each read copies the rheology's roots into the program) at the
+    # vertices, the columns' centres (for the closures) and mid-chord (for the maps).
+    both = flow.layer(jnp.concatenate([xv, xc, jnp.reshape(L, (1,))]))
+    prof = jax.tree.map(lambda a: a[: nx + 1], both)
+    centre = jax.tree.map(lambda a: a[nx + 1 : 2 * nx + 1], both)
+    d_mid = both[0][-1]
     d = prof[0]
     Hw = geo.bed_depth(xv)
-    fa, fp = stretching.maps(model)
+    fa, fp = stretching.maps(model, d_mid)
     ta = fa(jnp.linspace(0.0, 1.0, n_active + 1)).at[0].set(0.0).at[-1].set(1.0)
     tp = fp(jnp.linspace(0.0, 1.0, n_passive + 1)).at[0].set(0.0).at[-1].set(1.0)[1:]
     ya = d[:, None] * ta[None, :]
-    yp = stretching.passive_rows(model, xv, d, Hw, tp)
+    yp = stretching.passive_rows(model, xv, d, Hw, tp, d_mid)
     yv = jnp.concatenate([ya, yp], axis=1)
     psi = flow.column_psi(xv, yv, prof)
     # The surface and the wall are streamlines: make ψ = 0 there exactly, not to round-off.
     psi = psi.at[:, 0].set(0.0).at[:, -1].set(0.0).at[0, :].set(0.0).at[-1, :].set(0.0)
-    xc = 0.5 * (xv[1:] + xv[:-1])
     yc = 0.25 * (yv[1:, 1:] + yv[1:, :-1] + yv[:-1, 1:] + yv[:-1, :-1])
     dx = (xv[1:] - xv[:-1])[:, None]
     # Shoelace area of the quadrilateral (x_i, x_{i+1}) x (y lines j, j+1): a trapezoid in x.
     area = 0.5 * dx * ((yv[:-1, 1:] - yv[:-1, :-1]) + (yv[1:, 1:] - yv[1:, :-1]))
-    return BedGrid(xv, yv, psi, jnp.broadcast_to(xc[:, None], yc.shape), yc, area, n_active)
+    xcb = jnp.broadcast_to(xc[:, None], yc.shape)
+    return BedGrid(xv, yv, psi, xcb, yc, area, n_active, centre)
 
 
 class StreamlineClustering(InterfaceClustering):
@@ -152,11 +161,11 @@ class StreamlineClustering(InterfaceClustering):
     band: float = eqx.field(static=True, default=0.1)
     smoothing: float = eqx.field(static=True, default=0.02)
 
-    def passive_rows(self, model, xv, d, Hw, tp):
+    def passive_rows(self, model, xv, d, Hw, tp, d_mid=None):
         geo = model.geometry
         L, h = geo.half_chord, geo.h
         # Radius of each row's circle: through its mapped depth at mid-chord.
-        dL = model.flow.delta(L)
+        dL = model.flow.delta(L) if d_mid is None else d_mid
         r = h + dL + (geo.bed_depth(L) - dL) * tp
         depth = jnp.sqrt(jnp.clip(r[None, :] ** 2 - (xv[:, None] - L) ** 2, h**2, None)) - h
         span = Hw - d

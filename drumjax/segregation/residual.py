@@ -37,8 +37,10 @@ def closure_fields(model: DrumModel, grid) -> Closures:
     # creep on every interior face (D and v_p then fade with the creep's shear below δ).
     yc = grid.yc
     # The cells of a column share their x: the layer (and any rheology root) is read once
-    # per column.
-    layer = model.flow.layer(grid.xc[:, 0])
+    # per column, with the grid's vertices where the grid kept it.
+    layer = grid.centre_layer
+    if layer is None:
+        layer = model.flow.layer(grid.xc[:, 0])
     if model.flow.creep is not None:
         # Near the chord ends a passive cell's centre can lie above δ at its own x (the
         # interface is straight between vertices): it takes the creep's shear at δ there.

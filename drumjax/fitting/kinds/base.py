@@ -10,11 +10,13 @@ from contextlib import contextmanager
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ...errors import InputError
 from ...tables import Table
+from ..sampling import is_unturned
 
 __all__ = [
     "ObservationKind",
@@ -121,6 +123,11 @@ class ObservationKind(eqx.Module):
         u, or () where the kind is not a velocity averaged over bins."""
         return ()
 
+    def layer_positions(self):
+        """The chord positions (m) at which :meth:`predict` reads the flow's layer
+        (``FlowModel.layer``) through :meth:`ObservationContext.layer_at`, or None."""
+        return None
+
     def fit_figure(self, table, model, condition):
         """(file stem, figure) of these rows measured and fitted, from the fit's prediction
         table's rows of this kind (``table``, a DataFrame) and the fitted ``model`` of
@@ -148,7 +155,47 @@ class ObservationContext:
         self.offset, self.delta_rule, self.sampling = offset, delta_rule, sampling
         self._solution = solution
         self._binned = None
+        self._layers = None
         self.solve_ok = jnp.asarray(True)
+
+    def _binned_members(self):
+        return [r for r in self.obs.rows if self.sampling.reads(r.depth_bins())]
+
+    def _joined_bins(self):
+        parts = [r.depth_bins() for r in self._binned_members()]
+        if not parts:
+            return None
+        return tuple(
+            jnp.concatenate([jnp.asarray(p[i]) for p in parts]) for i in range(len(parts[0]))
+        )
+
+    def layer_at(self, key):
+        """The flow's layer read for ``key`` (a kind's name, or ``"bins"`` for the bin
+        averages), from one read at every position the condition's kinds ask for: each read
+        copies the rheology's roots into the compiled program. None where ``key`` asked for
+        none."""
+        if self._layers is None:
+            wanted = {}
+            joined = self._joined_bins()
+            if (
+                joined is not None
+                and is_unturned(self.offset)
+                and hasattr(self.sampling, "layer_positions")
+            ):
+                wanted["bins"] = self.sampling.layer_positions(joined)
+            for r in self.obs.rows:
+                x = r.layer_positions()
+                if x is not None:
+                    wanted[r.name] = jnp.ravel(jnp.asarray(x, float))
+            self._layers = {}
+            if wanted:
+                both = self.model.flow.layer(jnp.concatenate(list(wanted.values())))
+                start = 0
+                for name, x in wanted.items():
+                    stop = start + x.shape[0]
+                    self._layers[name] = jax.tree.map(lambda a, i=start, j=stop: a[i:j], both)
+                    start = stop
+        return self._layers.get(key)
 
     def steady(self):
         """The steady solve of Eq. 1 for the condition's model (solved on first use)."""
@@ -166,13 +213,13 @@ class ObservationContext:
         of the condition that the sampling averages over bins (each batch is a copy of the flow
         in the compiled objective)."""
         if self._binned is None:
-            members = [r for r in self.obs.rows if self.sampling.reads(r.depth_bins())]
-            parts = [r.depth_bins() for r in members]
-            joined = tuple(
-                jnp.concatenate([jnp.asarray(p[i]) for p in parts]) for i in range(len(parts[0]))
-            )
+            members = self._binned_members()
             vals = self.sampling.depth_average(
-                self.model, joined, self.offset, self.obs.location_noise
+                self.model,
+                self._joined_bins(),
+                self.offset,
+                self.obs.location_noise,
+                layer=self.layer_at("bins"),
             )
             stops = np.cumsum([r.n for r in members])[:-1]
             self._binned = dict(zip([r.name for r in members], jnp.split(vals, stops), strict=True))

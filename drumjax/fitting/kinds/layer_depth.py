@@ -46,8 +46,11 @@ class LayerDepth(ObservationKind):
         err = np.hypot(err, sys)
         return cls(column(table, t, "x_m")[ok], d[ok], default_sigma(d[ok], err[ok]))
 
+    def layer_positions(self):
+        return self.x
+
     def predict(self, ctx):
-        return ctx.delta_rule(ctx.model.flow, jnp.asarray(self.x))
+        return ctx.delta_rule(ctx.model.flow, jnp.asarray(self.x), layer=ctx.layer_at(self.name))
 
     def positions(self, geometry):
         return chord_positions(geometry, self.x)
