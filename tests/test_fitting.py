@@ -922,3 +922,74 @@ def test_each_error_model_knows_its_residual_count_or_leaves_it_to_tracing():
         assert (n is None) == (name == "correlated")
         if n is not None:
             assert n == traced, name
+
+
+@pytest.fixture(scope="module")
+def main_job():
+    """The README's main job (four DEM runs, the μ(I) layer with a creep in bead diameters)
+    and its models at the start values."""
+    from drumjax.fitting import load_fit_problem
+
+    problem, _, _ = load_fit_problem(ROOT / "data" / "examples" / "dem_main_fit.toml")
+    return problem, problem.models(problem.par.theta0())
+
+
+def test_the_objective_reads_each_layer_once(main_job, monkeypatch):
+    # Each read of FlowModel.layer copies the rheology's roots into the compiled program; the
+    # main job's conditions form one batch, so its objective reads one layer for the
+    # observations (bin averages and δ together) and one for the steady solve's grid.
+    from drumjax.fitting.objective import FitArgs, residuals
+    from drumjax.flow import FlowModel
+
+    problem, _ = main_job
+    calls = []
+    layer = FlowModel.layer
+
+    def counted(self, x):
+        calls.append(jnp.shape(x))
+        return layer(self, x)
+
+    monkeypatch.setattr(FlowModel, "layer", counted)
+    jax.eval_shape(residuals, problem.par.theta0(), FitArgs.of(problem))
+    nx = problem.conditions[0].options.nx
+    assert len(calls) == 2
+    assert (2 * nx + 2,) in calls  # the grid: vertices, column centres, mid-chord
+
+
+def test_one_layer_read_gives_what_separate_reads_give(main_job):
+    from drumjax.fitting import BinAverages, DepartureDepth
+    from drumjax.fitting.kinds import ObservationContext
+    from drumjax.segregation.grid import build_grid
+    from drumjax.segregation.residual import closure_fields
+
+    problem, models = main_job
+    c = problem.conditions[0]
+    m = models[c.name]
+    sampling = BinAverages()
+
+    @jax.jit
+    def shared(m):
+        ctx = ObservationContext(m, c.obs, c.options, 0.0, DepartureDepth(), sampling)
+        return ctx.depth_average(c.obs.get("velocity")), c.obs.get("delta").predict(ctx)
+
+    @jax.jit
+    def apart(m):
+        vel = c.obs.get("velocity")
+        return (
+            sampling.depth_average(m, vel.depth_bins(), 0.0),
+            DepartureDepth()(m.flow, jnp.asarray(c.obs.get("delta").x)),
+        )
+
+    for a, b in zip(shared(m), apart(m), strict=True):
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-15)
+
+    o = c.options
+
+    @jax.jit
+    def closures(m):
+        g = build_grid(m, o.nx, o.n_active, o.n_passive, o.stretching)
+        return closure_fields(m, g), closure_fields(m, g._replace(centre_layer=None))
+
+    kept, read_again = closures(m)
+    for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(read_again), strict=True):
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-18)
