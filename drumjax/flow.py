@@ -151,10 +151,11 @@ class FlowModel(eqx.Module):
         """Λ(x) = α/δ (dimensionless)."""
         return self.Lambda(self.s(x))
 
-    def surface_velocity_at(self, x):
-        """Surface velocity u_s(x) (m/s); for the low-speed profile, the value Eq. 10 implies."""
+    def surface_velocity_at(self, x, layer=None):
+        """Surface velocity u_s(x) (m/s); for the low-speed profile, the value Eq. 10 implies.
+        ``layer``: :meth:`layer` at x, where the caller read it with other quantities."""
         if self.low_speed:
-            _, (b0, _, _) = self.layer(x)
+            _, (b0, _, _) = self.layer(x) if layer is None else layer
             return b0
         return self._us(x, self.Lambda_at(x))
 
@@ -275,12 +276,19 @@ class FlowModel(eqx.Module):
 
     def delta_slope(self, x):
         """dδ/dx (dimensionless), by autodiff of :meth:`delta`."""
-        x = jnp.asarray(x, dtype=float)
-        return jnp.vectorize(jax.grad(lambda a: self.delta(a)))(x)
+        return self.delta_and_slope(x)[1]
 
-    def alpha(self, x):
-        """Flow-reversal depth α(x) = Λ δ (m), where u = 0 (Eq. 9b)."""
-        return self.Lambda_at(x) * self.delta(x)
+    def delta_and_slope(self, x):
+        """(δ (m), dδ/dx) at x from one reading of the layer: δ is pointwise in x, so one
+        forward derivative with unit tangents is the slope at every point."""
+        x = jnp.asarray(x, dtype=float)
+        return jax.jvp(self.delta, (x,), (jnp.ones_like(x),))
+
+    def alpha(self, x, layer=None):
+        """Flow-reversal depth α(x) = Λ δ (m), where u = 0 (Eq. 9b); ``layer``: :meth:`layer`
+        at x, where already read."""
+        d = self.delta(x) if layer is None else layer[0]
+        return self.Lambda_at(x) * d
 
     def departure_depth(
         self, x, threshold=DELTA_THRESHOLD, n_scan: int = 64, n_bisect: int = 52, layer=None
@@ -422,24 +430,33 @@ class FlowModel(eqx.Module):
         layer (``layer``, :meth:`layer` at x, computed when not given) read once per x."""
         return self._shear_rate(*self._columns(x, y, layer))
 
-    def _shear_rate(self, x, y, prof):
-        d, (_, b1, b2) = prof
+    def layer_shear_rate(self, x, eta, layer=None):
+        """|∂u/∂y| of the active layer's profile (Eq. 10/10b) at η = y/δ below each x (1/s),
+        η = 1 included: the layer's own shear, where :meth:`shear_rate` at y = δ is the
+        creep's. ``layer``: :meth:`layer` at x, where already read."""
+        d, (_, b1, b2) = self.layer(x) if layer is None else layer
         sd = _safe(d)
-        rate = jnp.abs(b1 + 2.0 * b2 * y / sd) / sd
+        return jnp.abs(b1 + 2.0 * b2 * eta) / sd
+
+    def _shear_rate(self, x, y, prof):
+        d = prof[0]
+        rate = self.layer_shear_rate(x, y / _safe(d), prof)
         below = jnp.zeros_like(rate)
         if self.creep is not None:
             _, _, slope = self.creep.shape(y, d, self.geometry.bed_depth(x))
             below = self.creep.slip * self.omega * (self.geometry.h + d) * slope
         return jnp.where(y < d, rate, below)
 
-    def active_flux(self, x):
-        """Volume flux down the slope in the active layer, ∫₀^δ u dy = ψ(x, δ) (m²/s, Eq. 5)."""
-        d, (b0, b1, b2) = self.layer(x)
+    def active_flux(self, x, layer=None):
+        """Volume flux down the slope in the active layer, ∫₀^δ u dy = ψ(x, δ) (m²/s, Eq. 5);
+        ``layer``: :meth:`layer` at x, where already read."""
+        d, (b0, b1, b2) = self.layer(x) if layer is None else layer
         return d * (b0 + b1 / 2.0 + b2 / 3.0)
 
-    def momentum_flux(self, x):
-        """∫₀^δ u² dy (m³/s²), the left-hand side of Eq. 6 before d/dx."""
-        d, (b0, b1, b2) = self.layer(x)
+    def momentum_flux(self, x, layer=None):
+        """∫₀^δ u² dy (m³/s²), the left-hand side of Eq. 6 before d/dx; ``layer``: :meth:`layer`
+        at x, where already read."""
+        d, (b0, b1, b2) = self.layer(x) if layer is None else layer
         return d * (b0**2 + b0 * b1 + (b1**2 + 2 * b0 * b2) / 3.0 + b1 * b2 / 2.0 + b2**2 / 5.0)
 
     def momentum_residual(self, x, repose_angle, friction_angle, g=G_DEFAULT):
@@ -450,9 +467,14 @@ class FlowModel(eqx.Module):
         """
         x = jnp.asarray(x, dtype=float)
         geo = self.geometry
-        dI = jnp.vectorize(jax.grad(lambda a: self.momentum_flux(a)))(x)
-        d = self.delta(x)
-        dd = self.delta_slope(x)
+
+        def depth_and_flux(a):
+            prof = self.layer(a)
+            return prof[0], self.momentum_flux(a, layer=prof)
+
+        # Both are pointwise in x: one forward derivative with unit tangents gives their slopes
+        # from one reading of the layer.
+        (d, _), (dd, dI) = jax.jvp(depth_and_flux, (x,), (jnp.ones_like(x),))
         hd = geo.h + d
         inertia = self.omega**2 * hd * (hd * dd - (geo.half_chord - x))
         gravity = g * jnp.cos(repose_angle) * (jnp.tan(repose_angle) - jnp.tan(friction_angle))

@@ -52,9 +52,13 @@ def forward_summary(model: DrumModel, n_profile: int = 101) -> dict:
     as its few dozen flow evaluations dispatched op by op take longer than compiling them."""
     flow, geo = model.flow, model.geometry
     L = geo.half_chord
-    dm = flow.delta(L)
-    y = jnp.linspace(0.0, dm, n_profile)
-    shear = flow.shear_rate(jnp.full_like(y, L), y)
+    # The mid-chord quantities from one reading of the layer: each reading is a copy of the
+    # rheology's roots in the compiled program (and of their tangents in predict's bands).
+    mid = flow.layer(L)
+    dm = mid[0]
+    # The layer's own shear at every depth, y = δ included: where y = δ fell below δ or not by
+    # round-off, a creep's shear entered the mean there or not (0.5 % of the mean).
+    shear = flow.layer_shear_rate(L, jnp.linspace(0.0, 1.0, n_profile), layer=mid)
     out = {
         "radius_m": geo.radius,
         "fill": geo.fill,
@@ -68,12 +72,12 @@ def forward_summary(model: DrumModel, n_profile: int = 101) -> dict:
         "solids_fraction": model.material.solids_fraction,
         "froude": geo.froude(flow.omega),
         "delta_mid_m": dm,
-        "alpha_mid_m": flow.alpha(L),
+        "alpha_mid_m": flow.alpha(L, layer=mid),
         "Lambda_mid": flow.Lambda_at(L),
-        "surface_velocity_mid_m_s": flow.surface_velocity_at(L),
-        "active_flux_mid_m2_s": flow.active_flux(L),
+        "surface_velocity_mid_m_s": flow.surface_velocity_at(L, layer=mid),
+        "active_flux_mid_m2_s": flow.active_flux(L, layer=mid),
         "bed_depth_mid_m": geo.bed_depth(L),
-        "turnover_mono_s": turnover.turnover_mono(flow),
+        "turnover_mono_s": turnover.turnover_mono(flow, layer_mid=mid),
         "shear_rate_mid_mean_1_s": jnp.mean(shear),
         "percolation_coefficient_m": model.percolation.coefficient(),
         "diffusion_coefficient_m2": model.diffusion.coefficient(),

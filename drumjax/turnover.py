@@ -21,6 +21,7 @@ __all__ = [
     "turnover_small",
     "turnover_large",
     "turnover_mono",
+    "turnover_times",
     "midchord_fluxes",
     "turnover_ratio_eq22",
     "turnover_ratio_eq22a",
@@ -43,14 +44,19 @@ def interface_influx_density(flow: FlowModel, x):
     g = flow.geometry
     if flow.creep is not None:
         # The creep carries part of the return flux, so the interface no longer moves rigidly.
-        return jnp.vectorize(jax.grad(lambda a: flow.active_flux(a)))(x)
-    return influx_density(flow.omega, g.half_chord, g.h, x, flow.delta(x), flow.delta_slope(x))
+        # Q is pointwise in x: one forward derivative with unit tangents is dQ/dx everywhere.
+        return jax.jvp(flow.active_flux, (x,), (jnp.ones_like(x),))[1]
+    d, slope = flow.delta_and_slope(x)
+    return influx_density(flow.omega, g.half_chord, g.h, x, d, slope)
+
+
+def _gauss_half_chord(flow: FlowModel):
+    L = flow.geometry.half_chord
+    return 0.5 * L * (jnp.asarray(_GL_NODES) + 1.0), 0.5 * L * jnp.asarray(_GL_WEIGHTS)
 
 
 def _first_half_integral(flow: FlowModel, weight):
-    L = flow.geometry.half_chord
-    x = 0.5 * L * (jnp.asarray(_GL_NODES) + 1.0)
-    w = 0.5 * L * jnp.asarray(_GL_WEIGHTS)
+    x, w = _gauss_half_chord(flow)
     return jnp.sum(w * interface_influx_density(flow, x) * weight(x))
 
 
@@ -91,14 +97,29 @@ def turnover_large(flow: FlowModel, fines_fraction, interface_concentration):
     return area * (1.0 - fines_fraction) / influx_large(flow, interface_concentration)
 
 
-def turnover_mono(flow: FlowModel):
+def turnover_times(flow: FlowModel, fines_fraction, interface_concentration):
+    """((t_br)_S, (t_br)_L) (s, Eq. 17 and 17a), from one evaluation of the interface influx
+    over the first half-chord (each evaluation reads the layer)."""
+    x, w = _gauss_half_chord(flow)
+    q = w * interface_influx_density(flow, x)
+    c = _as_function(interface_concentration)(x)
+    area = flow.geometry.bed_area
+    return (
+        area * fines_fraction / jnp.sum(q * c),
+        area * (1.0 - fines_fraction) / jnp.sum(q * (1.0 - c)),
+    )
+
+
+def turnover_mono(flow: FlowModel, layer_mid=None):
     """Mono-sized turnover time 2[R² arcsin(L/R) - Lh] / [ω(L² - 2hδ_m - δ_m²)] (s, Eq. 18);
-    with a creep, the bed area over the layer's mid-chord flux."""
+    with a creep, the bed area over the layer's mid-chord flux. ``layer_mid``: the flow's
+    layer at x = L, where already read."""
     g = flow.geometry
     L, h = g.half_chord, g.h
-    dm = flow.delta(L)
+    layer_mid = flow.layer(L) if layer_mid is None else layer_mid
+    dm = layer_mid[0]
     if flow.creep is not None:
-        return g.bed_area / flow.active_flux(L)
+        return g.bed_area / flow.active_flux(L, layer=layer_mid)
     return 2.0 * g.bed_area / (flow.omega * (L**2 - 2.0 * h * dm - dm**2))
 
 

@@ -624,3 +624,34 @@ def test_velocity_in_one_pass_is_u_and_v(creep, surface):
     np.testing.assert_allclose(u, flow.u(x, y), rtol=0, atol=1e-14)
     np.testing.assert_allclose(v, flow.v(x, y), rtol=0, atol=1e-15)
     assert float(jnp.max(jnp.abs(v))) > 1e-4
+
+
+@pytest.mark.parametrize("us", [None, 0.2])
+def test_the_layer_shear_rate_is_the_active_profile_down_to_delta(paper_geometry, paper_omega, us):
+    """|∂u/∂y| of Eq. 10/10b at η = y/δ: shear_rate's value inside the layer, central
+    differences of u there, and the layer's own value at η = 1, where shear_rate gives the
+    creep's; forward_summary's mid-chord mean is its mean over η."""
+    from drumjax import forward_summary
+
+    flow = creeping(paper_geometry, paper_omega, us=us)
+    x = jnp.asarray(X_TEST)
+    d = flow.delta(x)
+    eta = jnp.asarray([0.0, 0.3, 0.7, 0.999])
+    got = flow.layer_shear_rate(
+        x[:, None], eta[None, :], layer=jax.tree.map(lambda a: a[:, None], flow.layer(x))
+    )
+    np.testing.assert_allclose(got, flow.shear_rate(x[:, None], eta * d[:, None]), rtol=1e-12)
+    y, eps = 0.5 * d, 1e-7
+    fd = (flow.u(x, y + eps) - flow.u(x, y - eps)) / (2 * eps)
+    np.testing.assert_allclose(flow.layer_shear_rate(x, 0.5), np.abs(fd), rtol=1e-6)
+    # At η = 1 the layer's shear is the limit from inside, not the creep's below δ.
+    inside = flow.shear_rate(x, d * (1 - 1e-9))
+    np.testing.assert_allclose(flow.layer_shear_rate(x, 1.0), inside, rtol=1e-6)
+    assert np.all(np.abs(flow.shear_rate(x, d) - inside) > 1e-3 * inside)
+    from helpers import paper_model
+
+    model = eqx.tree_at(lambda m: m.flow, paper_model(), flow)
+    L = model.geometry.half_chord
+    mean = jnp.mean(flow.layer_shear_rate(L, jnp.linspace(0.0, 1.0, 101)))
+    got = forward_summary(model)["shear_rate_mid_mean_1_s"]
+    assert float(got) == pytest.approx(float(mean), rel=1e-13)

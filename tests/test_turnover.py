@@ -86,3 +86,29 @@ def test_turnover_scales_inversely_with_speed_and_grad(paper_geometry):
     g = float(jax.grad(f)(0.26))
     fd = (float(f(0.26 + 1e-6)) - float(f(0.26 - 1e-6))) / 2e-6
     assert g == pytest.approx(fd, rel=1e-6)
+
+
+def test_turnover_times_are_eq17_and_17a_from_one_influx(flow):
+    L = flow.geometry.half_chord
+    c = lambda x: 0.1 + 0.3 * jnp.sin(jnp.pi * x / (2 * L)) ** 2  # noqa: E731
+    ts, tl = tv.turnover_times(flow, 0.2, c)
+    assert float(ts) == pytest.approx(float(tv.turnover_small(flow, 0.2, c)), rel=1e-13)
+    assert float(tl) == pytest.approx(float(tv.turnover_large(flow, 0.2, c)), rel=1e-13)
+    mid = flow.layer(L)
+    assert float(tv.turnover_mono(flow, layer_mid=mid)) == float(tv.turnover_mono(flow))
+
+
+def test_interface_influx_density_against_central_differences(flow):
+    # ω[(L - x) - (h + δ)δ'] (rigid) or dQ/dx (creep), from one forward derivative of the layer.
+    g = flow.geometry
+    x = jnp.linspace(0.1, 1.9, 7) * g.half_chord
+    eps = 1e-6 * g.half_chord
+    if flow.creep is None:
+        slope = (flow.delta(x + eps) - flow.delta(x - eps)) / (2 * eps)
+        ref = flow.omega * ((g.half_chord - x) - (g.h + flow.delta(x)) * slope)
+        d, s = flow.delta_and_slope(x)
+        np.testing.assert_allclose(d, flow.delta(x), rtol=1e-14)
+        np.testing.assert_allclose(s, slope, rtol=1e-6, atol=1e-7)
+    else:
+        ref = (flow.active_flux(x + eps) - flow.active_flux(x - eps)) / (2 * eps)
+    np.testing.assert_allclose(tv.interface_influx_density(flow, x), ref, rtol=1e-6, atol=1e-8)

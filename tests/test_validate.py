@@ -1001,3 +1001,37 @@ def test_predicts_band_program_is_stored_once_and_loaded_after(law_fit, monkeypa
             np.testing.assert_array_equal(again[k][part], first[k][part])
             scale = np.abs(plain[k][part]).max()
             np.testing.assert_allclose(first[k][part], plain[k][part], atol=1e-12 * scale)
+
+
+def test_predicts_flow_outputs_read_the_layer_once_per_function(monkeypatch):
+    # Each read of FlowModel.layer copies the rheology's roots (and their tangents) into
+    # predict's band program: its columns read it once, at x and at the bin averages' columns
+    # together; the headline scalars once at mid-chord; the turnover times once, at the
+    # interface influx's nodes.
+    from helpers import paper_model
+
+    from drumjax import forward_summary
+    from drumjax import turnover as tv
+    from drumjax.fitting.bands import flow_columns
+    from drumjax.flow import FlowModel
+
+    model = paper_model()
+    calls = []
+    layer = FlowModel.layer
+
+    def counted(self, x):
+        calls.append(jnp.shape(x))
+        return layer(self, x)
+
+    monkeypatch.setattr(FlowModel, "layer", counted)
+    x = jnp.linspace(0.1, 0.9, 5) * 2.0 * model.geometry.half_chord
+    cols = jax.eval_shape(lambda m: flow_columns(m, x, 0.002), model)
+    assert len(calls) == 1 and calls[0][0] > x.shape[0]
+    assert set(cols) >= {"delta_m", "delta_observed_m", "surface_velocity_observed_m_s"}
+    calls.clear()
+    # A static profile length no other test uses, so that the compiled summary is traced here.
+    jax.eval_shape(lambda m: forward_summary(m, 37), model)
+    assert calls == [()]
+    calls.clear()
+    jax.eval_shape(lambda m: tv.turnover_times(m.flow, 0.2, 0.3), model)
+    assert len(calls) == 1

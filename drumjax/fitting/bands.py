@@ -391,16 +391,23 @@ def flow_columns(model, x, half_m, layer_m: float = 0.004) -> dict:
     two_l = 2.0 * geo.half_chord
     lo, hi = jnp.clip(x - half_m, 0.0, two_l), jnp.clip(x + half_m, 0.0, two_l)
     bins = (lo, hi, jnp.zeros_like(x), jnp.full_like(x, layer_m), jnp.ones_like(x))
-    # δ, α and u_s from one reading of the layer: each reading is a copy of the rheology's
-    # root in the compiled program, and of its tangents in the bands'.
-    d, (us, _, _) = flow.layer(x)
+    # Every column from one reading of the layer, at x and at the bin averages' columns: each
+    # reading is a copy of the rheology's root in the compiled program, and of its tangents in
+    # the bands'.
+    n = x.shape[0]
+    both = flow.layer(jnp.concatenate([x, DEFAULT_SAMPLING.layer_positions(bins)]))
+    at_x = jax.tree.map(lambda a: a[:n], both)
+    d, (us, _, _) = at_x
     lam = flow.Lambda_at(x)
+    observed = DEFAULT_SAMPLING.depth_average(
+        model, bins, 0.0, layer=jax.tree.map(lambda a: a[n:], both)
+    )
     return {
         "delta_m": d,
         "alpha_m": lam * d,
-        "delta_observed_m": flow.departure_depth(x),
+        "delta_observed_m": flow.departure_depth(x, layer=at_x),
         "surface_velocity_m_s": us,
-        "surface_velocity_observed_m_s": DEFAULT_SAMPLING.depth_average(model, bins, 0.0),
+        "surface_velocity_observed_m_s": observed,
         "Lambda": lam,
         "bed_depth_m": geo.bed_depth(x),
     }

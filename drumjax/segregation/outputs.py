@@ -141,8 +141,7 @@ def steady_outputs(sol: SegregationSolution, model: DrumModel, s=(0.1, 0.3, 0.5,
     def c_interface(x):
         return jnp.interp(x, xc, ci)
 
-    t_s = turnover.turnover_small(flow, c0, c_interface)
-    t_l = turnover.turnover_large(flow, c0, c_interface)
+    t_s, t_l = turnover.turnover_times(flow, c0, c_interface)
     out = {
         "peak_concentration": peak,
         "peak_y_over_Hw_mid": eta_peak,
