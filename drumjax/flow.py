@@ -413,6 +413,17 @@ class FlowModel(eqx.Module):
         _, dpsi = jax.jvp(lambda a, p: self._psi(a, y, p), (x, prof), (ones, dprof))
         return self._u(x, y, prof), -dpsi
 
+    def column_velocity(self, x, y, layer=None):
+        """(u, v) (m/s) at points y[..., m] below each x (as :meth:`column_u`), from the layer and
+        its x-derivative read once per x (``layer``: that pair, where the caller read it with
+        other positions); v = -∂ψ/∂x by continuity (Eq. 2)."""
+        x = jnp.asarray(x, float)
+        prof, slope = jax.jvp(self.layer, (x,), (jnp.ones_like(x),)) if layer is None else layer
+        X, Y, P = self._columns(x, y, prof)
+        dP = self._columns(x, y, slope)[2]
+        _, dpsi = jax.jvp(lambda a, p: self._psi(a, Y, p), (X, P), (jnp.ones_like(X), dP))
+        return self._u(X, Y, P), -dpsi
+
     def column_u(self, x, y, layer=None):
         """u (m/s) at points y[..., m] below each x (``y``'s shape is x's with a trailing axis,
         or broadcasts to it), with the layer (``layer``, :meth:`layer` at x, computed when not

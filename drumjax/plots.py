@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
@@ -154,9 +155,22 @@ def _bed_fields(model, x, xq, frac):
     compiled call (op by op, the flow's evaluations take longer than compiling them)."""
     flow = model.flow
     YQ = model.geometry.bed_depth(xq)[:, None] * frac[None, :]
-    XQ = jnp.broadcast_to(xq[:, None], YQ.shape)
-    u, v = flow.velocity(XQ, YQ)
-    return flow.delta(x), flow.alpha(x), YQ, u, v
+    # One reading of the layer, with its x-derivative for v, at x and the quiver columns: each
+    # reading is a copy of the rheology's roots in the compiled program.
+    both = jnp.concatenate([x, xq])
+    prof, slope = jax.jvp(flow.layer, (both,), (jnp.ones_like(both),))
+    at_x = jax.tree.map(lambda a: a[: x.shape[0]], prof)
+    at_q = jax.tree.map(lambda a: a[x.shape[0] :], (prof, slope))
+    u, v = flow.column_velocity(xq, YQ, layer=at_q)
+    return at_x[0], flow.alpha(x, layer=at_x), YQ, u, v
+
+
+@eqx.filter_jit
+def _map_profiles(sol, model, s, eta):
+    """:func:`~drumjax.segregation.column_profiles` compiled (op by op it takes seconds)."""
+    from .segregation import column_profiles
+
+    return column_profiles(sol, model, s, eta)
 
 
 def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int] = (24, 14)):
@@ -197,8 +211,6 @@ def plot_bed(model: DrumModel, sense: int = 1, ax=None, n_quiver: tuple[int, int
 def plot_concentration_map(sol, model: DrumModel, s=(0.1, 0.3, 0.5, 0.7, 0.9), ax=None):
     """Bed-frame map of the steady fines concentration with δ(x), beside the profiles
     C(y/H_w) at chord positions ``s`` (the paper's Fig. 13). Returns the map's axes."""
-    from .segregation import column_profiles
-
     g = sol.grid
     if ax is None:
         fig, (ax, ax2) = plt.subplots(
@@ -214,7 +226,8 @@ def plot_concentration_map(sol, model: DrumModel, s=(0.1, 0.3, 0.5, 0.7, 0.9), a
     )
     ax.plot(
         1e3 * xv,
-        1e3 * np.asarray(model.flow.delta(xv)),
+        # The interface is a grid line: δ at the vertices, without reading the layer again.
+        1e3 * np.asarray(g.yv[:, g.n_active]),
         color="C1",
         lw=1.0,
         ls="--",
@@ -228,7 +241,7 @@ def plot_concentration_map(sol, model: DrumModel, s=(0.1, 0.3, 0.5, 0.7, 0.9), a
     cb.set_label(r"fines concentration $C_f$")
     if ax2 is not None:
         eta = np.linspace(0.0, 1.0, 201)
-        prof = np.asarray(column_profiles(sol, model, np.asarray(s), eta))
+        prof = np.asarray(_map_profiles(sol, model, jnp.asarray(s, float), jnp.asarray(eta)))
         for k, si in enumerate(s):
             ax2.plot(prof[k], eta, label=f"x/2L = {si:.1f}")
         ax2.axvline(

@@ -655,3 +655,19 @@ def test_the_layer_shear_rate_is_the_active_profile_down_to_delta(paper_geometry
     mean = jnp.mean(flow.layer_shear_rate(L, jnp.linspace(0.0, 1.0, 101)))
     got = forward_summary(model)["shear_rate_mid_mean_1_s"]
     assert float(got) == pytest.approx(float(mean), rel=1e-13)
+
+
+@pytest.mark.parametrize("us", [None, 0.2])
+def test_column_velocity_is_the_velocity_at_the_columns_points(paper_geometry, paper_omega, us):
+    # (u, v) from one reading of the layer and its x-derivative per column, as velocity gives
+    # them point by point; with the pair passed in, the same.
+    flow = creeping(paper_geometry, paper_omega, us=us)
+    x = jnp.asarray(X_TEST)
+    y = jnp.linspace(0.02, 0.98, 9)[None, :] * paper_geometry.bed_depth(x)[:, None]
+    ref = flow.velocity(jnp.broadcast_to(x[:, None], y.shape), y)
+    got = flow.column_velocity(x, y)
+    pair = jax.jvp(flow.layer, (x,), (jnp.ones_like(x),))
+    given = flow.column_velocity(x, y, layer=pair)
+    for r, g, h in zip(ref, got, given, strict=True):
+        np.testing.assert_allclose(g, r, rtol=1e-12, atol=1e-15)
+        np.testing.assert_array_equal(h, g)

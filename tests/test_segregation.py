@@ -302,6 +302,8 @@ def test_streamline_rows_follow_the_rigid_body_circles(model):
     d = np.asarray(model.flow.delta(g.xv))
     hw = np.asarray(geo.bed_depth(g.xv))
     na = opts.n_active
+    # The interface is the grid line n_active (the concentration map draws δ from it).
+    np.testing.assert_allclose(g.yv[:, na], d, rtol=1e-13, atol=1e-16)
     free = 0
     for k in range(na + 1, na + opts.n_passive):
         frac = (np.asarray(g.yv[:, k]) - d) / np.where(hw > d, hw - d, 1.0)

@@ -238,8 +238,10 @@ def prediction_bands(
 
     # Rows stay where they are in the drum (m), as validate's do, when an input moves the
     # chord: x = s 2L at the inputs as measured.
+    # The geometry does not depend on the layer rheology's anchor, whose root, dispatched op by
+    # op, took a second here.
     two_l = 2.0 * float(
-        par.apply(par.values(theta, fixed), model, condition)[0].geometry.half_chord
+        par.apply(par.values(theta, fixed), model, condition, anchor=False)[0].geometry.half_chord
     )
     x, half, layer = s * two_l, jnp.asarray(two_l / 80.0), jnp.asarray(layer_m, float)
     # Traced without host callbacks, so that the compilation cache can store the programs (a
