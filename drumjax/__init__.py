@@ -42,6 +42,7 @@ from .turnover import (  # noqa: E402
     turnover_ratio_eq22,
     turnover_ratio_eq22a,
     turnover_small,
+    turnover_times,
 )
 
 # Names whose modules load the solver (optimistix, lineax), the config schema or the fit: they
@@ -142,5 +143,6 @@ __all__ = [
     "turnover_ratio_eq22",
     "turnover_ratio_eq22a",
     "turnover_small",
+    "turnover_times",
     "__version__",
 ]

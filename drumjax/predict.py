@@ -291,14 +291,6 @@ def _bands(rec, base, model, condition, options, inputs, *, s, layer_m, ext, pro
     from .fitting.bands import prediction_bands
     from .fitting.params_file import default_condition
 
-    if options is not None:
-        # The primal solve after the bands is its own program: it compiles on a second thread
-        # while the bands' forward-mode program compiles here.
-        from .compile_cache import compile_in_background
-        from .segregation import lower_steady
-
-        compile_in_background([lower_steady(model, options)])
-
     _say(
         progress,
         "evaluating the flow and bed turnover, with the fit's covariance and the inputs' errors "
@@ -330,16 +322,23 @@ def _check_arguments(params, condition, options_from, extrapolation) -> None:
 
 def _segregation(model, options, summary, tables, bands, progress):
     """The steady segregation solve (Eq. 1) of ``model``: its outputs into ``summary``, its
-    concentration.csv (with ``bands``' columns) into ``tables``; returns the solution."""
+    concentration.csv (with ``bands``' columns) into ``tables``; returns the solution. With
+    bands, the solve is the one their program made."""
+    from .fitting.bands import band_solution
     from .segregation import solve_steady, steady_outputs
 
-    _say(
-        progress,
-        f"solving the steady segregation balance on {options.label} "
-        "(the first solve compiles, 20-60 s) ...",
-    )
-    sol = solve_steady(model, options)
-    seg = {k: float(v) for k, v in steady_outputs(sol, model).items()}
+    sol = band_solution(bands.values, options) if bands is not None else None
+    if sol is not None:
+        out = bands.values["steady"]
+    else:
+        _say(
+            progress,
+            f"solving the steady segregation balance on {options.label} "
+            "(the first solve compiles, 20-60 s) ...",
+        )
+        sol = solve_steady(model, options)
+        out = steady_outputs(sol, model)
+    seg = {k: float(v) for k, v in out.items()}
     seg["solver_iterations"] = int(seg["solver_iterations"])
     summary.update(seg)
     summary["segregation_options"] = options.to_dict()

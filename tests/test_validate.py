@@ -1035,3 +1035,38 @@ def test_predicts_flow_outputs_read_the_layer_once_per_function(monkeypatch):
     calls.clear()
     jax.eval_shape(lambda m: tv.turnover_times(m.flow, 0.2, 0.3), model)
     assert len(calls) == 1
+
+
+def test_the_bands_steady_solution_is_the_primal_solve(law_fit, monkeypatch):
+    """predict takes the steady solution and every steady output from the segregation bands'
+    program, which solved it on the way: the same field, grid and outputs as a solve of the
+    fitted model, and no second solve."""
+    from drumjax import load_model
+    from drumjax import predict as pr
+    from drumjax.fitting import apply_params, read_params
+    from drumjax.fitting.bands import InputErrors, band_solution, prediction_bands
+    from drumjax.segregation import SegregationOptions, solve_steady, steady_outputs
+
+    tmp, cfg, fit = law_fit
+    rec = read_params(fit / "params.json")
+    opts = SegregationOptions(nx=12, n_active=5, n_passive=5)
+    model = load_model(_new_condition(tmp, cfg, "primal", 9.0, 0.24))[0]
+    got = prediction_bands(rec, model, condition=None, options=opts, inputs=InputErrors())
+    sol = band_solution(got.values, opts)
+    ref = solve_steady(apply_params(model, rec)[0], opts)
+    np.testing.assert_allclose(sol.concentration, ref.concentration, rtol=1e-12, atol=1e-14)
+    for a, b in zip(sol.grid[:6], ref.grid[:6], strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-16)
+    assert sol.grid.n_active == ref.grid.n_active
+    assert int(sol.steps) == int(ref.steps) and sol.result == ref.result
+    want = steady_outputs(ref, apply_params(model, rec)[0])
+    assert set(got.values["steady"]) == set(want)
+    for k, v in want.items():
+        assert float(got.values["steady"][k]) == pytest.approx(float(v), rel=1e-10, abs=1e-15), k
+    assert band_solution({"columns": {}}, opts) is None
+    # predict's segregation step then solves nothing.
+    monkeypatch.setattr("drumjax.segregation.solve_steady", None)
+    summary, tables = {"half_chord_m": float(model.geometry.half_chord)}, {}
+    out = pr._segregation(model, opts, summary, tables, got, None)
+    np.testing.assert_array_equal(out.concentration, sol.concentration)
+    assert summary["peak_concentration"] == float(got.values["steady"]["peak_concentration"])

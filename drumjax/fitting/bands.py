@@ -267,8 +267,13 @@ def prediction_bands(
             seg_jac, seg_values = _segregation_jacobian(
                 par, condition, options, theta, fixed, model
             )
+        # The whole solve's outputs and its solution come from the same program: predict
+        # needs no second, primal solve (its own trace and compile).
+        steady = jax.tree.map(np.asarray, seg_values.pop("steady"))
+        solution = jax.tree.map(np.asarray, seg_values.pop("solution"))
         seg_jac, seg_values = _finite("segregation", seg_jac, seg_values, condition)
         seg = parts(seg_jac, seg_values, seg_values.pop("positions"))
+        values = {**values, "steady": steady, "solution": solution}
     contents = _contents(rec, inputs, [*flow, *(seg or {})], extrapolation)
     return PredictionBands(flow, seg, contents, values)
 
@@ -417,20 +422,63 @@ def flow_columns(model, x, half_m, layer_m: float = 0.004) -> dict:
 
 def _segregation_jacobian_traced(par, condition, options, theta, fixed, model):
     """(∂/∂θ, ∂/∂inputs) of the C field and the headline segregation outputs through the
-    implicit steady solve, and their values."""
+    implicit steady solve, and their values, with every steady output and the solution."""
+    import optimistix as optx
+
     from ..segregation import solve_steady, steady_outputs
 
     def outputs(th, d):
         m = _model_at(par, condition, th, fixed, model, d)
         sol = solve_steady(m, options)
-        out = steady_outputs(sol, m)
-        out = {"concentration": sol.concentration, **{k: out[k] for k in BAND_SEGREGATION}}
+        steady = steady_outputs(sol, m)
+        out = {"concentration": sol.concentration, **{k: steady[k] for k in BAND_SEGREGATION}}
         g, geo = sol.grid, m.geometry
         # Where each cell lies in the bed, as the concentration rows of a fit are placed.
         pos = {"x_over_2L": g.xc / (2.0 * geo.half_chord), "y_over_Hw": g.yc / geo.bed_depth(g.xc)}
-        return out, {**out, "positions": pos}
+        solution = {
+            "concentration": sol.concentration,
+            "grid": {k: getattr(g, k) for k in _GRID_ARRAYS},
+            "steps": sol.steps,
+            "solved": sol.result == optx.RESULTS.successful,
+            "residual_norm": sol.residual_norm,
+            "mass_error": sol.mass_error,
+        }
+        return out, {**out, "positions": pos, "steady": steady, "solution": solution}
 
     return jax.jacfwd(outputs, argnums=(0, 1), has_aux=True)(theta, jnp.zeros(len(INPUTS)))
+
+
+#: The arrays of a :class:`~drumjax.segregation.grid.BedGrid` that the bands return.
+_GRID_ARRAYS = ("xv", "yv", "psi", "xc", "yc", "area")
+
+
+def band_solution(values: dict, options):
+    """The steady solution (:class:`~drumjax.segregation.SegregationSolution`) that the
+    segregation bands' program solved on the way, from :attr:`PredictionBands.values`; None
+    where the bands had no steady solve."""
+    import optimistix as optx
+
+    from ..segregation import SegregationSolution
+    from ..segregation.grid import BedGrid
+
+    got = (values or {}).get("solution")
+    if got is None:
+        return None
+    grid = BedGrid(
+        **{k: jnp.asarray(got["grid"][k]) for k in _GRID_ARRAYS}, n_active=options.n_active
+    )
+    result = optx.RESULTS.where(
+        jnp.asarray(got["solved"]), optx.RESULTS.successful, optx.RESULTS.nonlinear_divergence
+    )
+    return SegregationSolution(
+        jnp.asarray(got["concentration"]),
+        grid,
+        jnp.asarray(got["steps"]),
+        result,
+        jnp.asarray(got["residual_norm"]),
+        jnp.asarray(got["mass_error"]),
+        options,
+    )
 
 
 # Traced callback-free (predict checks their outputs with _finite) and stored once traced, so
