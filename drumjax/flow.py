@@ -558,6 +558,24 @@ def check_rheology(flow: FlowModel) -> None:
         )
 
 
+@eqx.filter_jit
+def _check_fields(flow: FlowModel, s):
+    """What :func:`check_flow` tests at x/2L = ``s``, in one compiled call: dispatched op by op,
+    the flow's evaluations took 0.5-1.8 s per config read."""
+    x = s * 2.0 * flow.geometry.half_chord
+    out = {
+        "Lambda": flow.Lambda(s),
+        "delta": flow.delta(x),
+        "bed_depth": flow.geometry.bed_depth(x),
+    }
+    if not flow.low_speed:
+        out["given"] = flow.given_surface_velocity_at(x)
+        out["floored"] = flow.surface_velocity_at(x)
+        if not flow.surface_floor:
+            out["zero_shear"] = flow.zero_shear_surface_velocity(x)
+    return out
+
+
 def check_flow(flow: FlowModel, n: int = 2001) -> None:
     """Raise :class:`FlowError` if Λ leaves (0, 1), u_s < 0, the velocity maximum leaves the
     surface (u_s below the zero-shear value of Eq. 10 without a floor), or δ > H_w anywhere.
@@ -583,17 +601,17 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
             if not ell > 0.0:
                 raise FlowError(f"creep decay length must be positive (m), got {ell}")
     s = np.linspace(0.0, 1.0, n)
-    x = s * 2.0 * float(geo.half_chord)
-    lam = np.asarray(flow.Lambda(jnp.asarray(s)))
+    fields = {k: np.asarray(v) for k, v in _check_fields(flow, jnp.asarray(s)).items()}
+    lam = fields["Lambda"]
     bad = ~((lam > 0.0) & (lam < 1.0))
     if bad.any():
         i = int(np.argmax(bad))
         raise FlowError(f"Lambda must lie in (0, 1) everywhere; Lambda(x/2L={s[i]:.3f}) = {lam[i]}")
     check_rheology(flow)
     if not flow.low_speed:
-        us = np.asarray(flow.given_surface_velocity_at(jnp.asarray(x)))
+        us = fields["given"]
         # A floor lifts a law's negative u_s at the chord ends; what the flow uses must be >= 0.
-        floored = np.asarray(flow.surface_velocity_at(jnp.asarray(x)))
+        floored = fields["floored"]
         bad = ~(floored >= 0.0)
         if bad.any():
             i = int(np.argmax(bad))
@@ -603,7 +621,7 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
         if not flow.surface_floor:
             # The chord ends themselves are excluded: there δ → 0 and the profile has no depth.
             inner = (s > 0.0) & (s < 1.0)
-            u0 = np.asarray(flow.zero_shear_surface_velocity(jnp.asarray(x)))
+            u0 = fields["zero_shear"]
             bad = inner & (us < u0 * (1.0 - 1e-9))
             if bad.any():
                 i, j = int(np.argmax(bad)), int(len(bad) - 1 - np.argmax(bad[::-1]))
@@ -614,8 +632,7 @@ def check_flow(flow: FlowModel, n: int = 2001) -> None:
                     f"(1 - Lambda^2)), last at x/2L = {s[j]:.4f}; raise u_s there, or set [flow] "
                     "surface_floor = true to lift it to that floor"
                 )
-    d = np.asarray(flow.delta(jnp.asarray(x)))
-    Hw = np.asarray(geo.bed_depth(jnp.asarray(x)))
+    d, Hw = fields["delta"], fields["bed_depth"]
     bad = ~np.isfinite(d) | (d > Hw * (1.0 + 1e-9) + 1e-15)
     if bad.any():
         i = int(np.argmax(bad))

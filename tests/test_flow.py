@@ -671,3 +671,28 @@ def test_column_velocity_is_the_velocity_at_the_columns_points(paper_geometry, p
     for r, g, h in zip(ref, got, given, strict=True):
         np.testing.assert_allclose(g, r, rtol=1e-12, atol=1e-15)
         np.testing.assert_array_equal(h, g)
+
+
+@pytest.mark.parametrize("us, floor", [(None, False), (0.2, False), (0.2, True)])
+def test_check_flows_compiled_fields_are_the_flows_own(paper_geometry, paper_omega, us, floor):
+    # check_flow tests its fields from one compiled call: they are what the flow gives eagerly.
+    from drumjax.flow import _check_fields
+
+    profile = None if us is None else PaperSurfaceVelocity(us)
+    flow = make_flow(paper_geometry, paper_omega, 0.8, profile, floor, creep=(0.2, 0.2))
+    s = jnp.linspace(0.0, 1.0, 41)
+    x = s * 2.0 * paper_geometry.half_chord
+    got = _check_fields(flow, s)
+    want = {
+        "Lambda": flow.Lambda(s),
+        "delta": flow.delta(x),
+        "bed_depth": paper_geometry.bed_depth(x),
+    }
+    if us is not None:
+        want["given"] = flow.given_surface_velocity_at(x)
+        want["floored"] = flow.surface_velocity_at(x)
+        if not floor:
+            want["zero_shear"] = flow.zero_shear_surface_velocity(x)
+    assert set(got) == set(want)
+    for k, v in want.items():
+        np.testing.assert_allclose(got[k], v, rtol=1e-12, atol=1e-15, err_msg=k)
