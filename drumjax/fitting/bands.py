@@ -133,7 +133,9 @@ class PredictionBands(NamedTuple):
     ``parameters``, ``inputs``, ``discrepancy`` and their ``total`` (arrays or scalars);
     ``contents`` says what each output's total holds; ``values`` the prediction itself, from
     the same compiled program: ``"columns"`` (:func:`flow_columns` at the band's x) and
-    ``"summary"`` (:func:`~drumjax.model.forward_summary`)."""
+    ``"summary"`` (:func:`~drumjax.model.forward_summary`); with a steady solve, also
+    ``"steady"`` (every :func:`~drumjax.segregation.steady_outputs`) and ``"solution"`` (for
+    :func:`band_solution`)."""
 
     flow: dict
     segregation: dict | None
