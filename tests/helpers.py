@@ -63,3 +63,21 @@ def paper_model():
     import drumjax as dj
 
     return dj.load_model(PAPER_TOML)[0]
+
+
+def count_layer_reads(monkeypatch) -> list:
+    """The shapes of the positions at which ``FlowModel.layer`` is read from now on (each read
+    copies the rheology's roots into a compiled program), appended as they happen."""
+    import jax.numpy as jnp
+
+    from drumjax.flow import FlowModel
+
+    calls = []
+    layer = FlowModel.layer
+
+    def counted(self, x):
+        calls.append(jnp.shape(x))
+        return layer(self, x)
+
+    monkeypatch.setattr(FlowModel, "layer", counted)
+    return calls

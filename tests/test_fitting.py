@@ -938,18 +938,12 @@ def test_the_objective_reads_each_layer_once(main_job, monkeypatch):
     # Each read of FlowModel.layer copies the rheology's roots into the compiled program; the
     # main job's conditions form one batch, so its objective reads one layer for the
     # observations (bin averages and δ together) and one for the steady solve's grid.
+    from helpers import count_layer_reads
+
     from drumjax.fitting.objective import FitArgs, residuals
-    from drumjax.flow import FlowModel
 
     problem, _ = main_job
-    calls = []
-    layer = FlowModel.layer
-
-    def counted(self, x):
-        calls.append(jnp.shape(x))
-        return layer(self, x)
-
-    monkeypatch.setattr(FlowModel, "layer", counted)
+    calls = count_layer_reads(monkeypatch)
     jax.eval_shape(residuals, problem.par.theta0(), FitArgs.of(problem))
     nx = problem.conditions[0].options.nx
     assert len(calls) == 2

@@ -1008,22 +1008,14 @@ def test_predicts_flow_outputs_read_the_layer_once_per_function(monkeypatch):
     # predict's band program: its columns read it once, at x and at the bin averages' columns
     # together; the headline scalars once at mid-chord; the turnover times once, at the
     # interface influx's nodes.
-    from helpers import paper_model
+    from helpers import count_layer_reads, paper_model
 
     from drumjax import forward_summary
     from drumjax import turnover as tv
     from drumjax.fitting.bands import flow_columns
-    from drumjax.flow import FlowModel
 
     model = paper_model()
-    calls = []
-    layer = FlowModel.layer
-
-    def counted(self, x):
-        calls.append(jnp.shape(x))
-        return layer(self, x)
-
-    monkeypatch.setattr(FlowModel, "layer", counted)
+    calls = count_layer_reads(monkeypatch)
     x = jnp.linspace(0.1, 0.9, 5) * 2.0 * model.geometry.half_chord
     cols = jax.eval_shape(lambda m: flow_columns(m, x, 0.002), model)
     assert len(calls) == 1 and calls[0][0] > x.shape[0]
