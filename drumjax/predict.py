@@ -76,6 +76,17 @@ def sd_column(col: str, part: str = "total") -> str:
     return f"{stem}_sd{'' if part == 'total' else '_' + part}{unit}"
 
 
+#: The central intervals a band claims, by the level in their column names (%).
+INTERVALS = ("68", "95")
+
+
+def interval_column(col: str, level: str) -> str:
+    """The name of the column of the half-width of ``col``'s central 68.27 % (``level`` "68")
+    or 95.45 % ("95") predictive interval."""
+    stem, unit = BANDED[col]
+    return f"{stem}_half_width_{level}{unit}"
+
+
 def expected_column(col: str) -> str:
     """The name of the column that holds what an analysis is expected to measure of ``col``:
     the model less the fit's shared misfit, where its band is centred."""
@@ -123,6 +134,7 @@ def _extrapolation(path, rec, model, notes):
         "v": v,
         "length": cal.length,
         "amplitude": cal.amplitude,
+        "tails": cal.tails,
         "point": dict(zip(GROUPS, point.tolist(), strict=True)),
         "fitted": {
             n: dict(zip(GROUPS, p.tolist(), strict=True))
@@ -238,6 +250,8 @@ def _add_bands(bands, prof, summary, inputs, ext) -> None:
             prof[sd_column(k)] = part["total"]
             for p in BAND_PARTS:
                 prof[sd_column(k, p)] = part[p]
+            for lev in INTERVALS:
+                prof[interval_column(k, lev)] = part[f"half_width_{lev}"]
     both = {**bands.flow, **(bands.segregation or {})}
     scalars = {k: v for k, v in both.items() if np.ndim(v["total"]) == 0}
     summary["stderr"] = {k: float(v["total"]) for k, v in scalars.items()}
@@ -248,7 +262,9 @@ def _add_bands(bands, prof, summary, inputs, ext) -> None:
         "input_errors": inputs.to_dict(),
         "rule": "sd² = (sd_parameters² + sd_inputs² + τ² + se(τ)² + sd_shared²)(1 + a² v); "
         "the *_sd_parameters, *_sd_inputs and *_sd_shared columns hold those parts alone, "
-        "*_sd_extrapolation the widening (0 without --extrapolation); for what an analysis "
+        "*_sd_extrapolation the widening (0 without --extrapolation); *_half_width_68 and "
+        "*_half_width_95 are the half-widths of the central 68.27 % and 95.45 % intervals "
+        "(sd and 2 sd, or the calibration's tails with --extrapolation); for what an analysis "
         "measures the band is centred on the *_expected column, the model less the misfit "
         "the fitted conditions share",
     }
@@ -282,6 +298,9 @@ def _concentration_table(sol, geo, half_chord_m, bands):
         table[expected_column("concentration")] = np.clip(expected, 0.0, 1.0)
         for p in ("total", *BAND_PARTS):
             table[sd_column("concentration", p)] = np.asarray(part[p]).ravel()
+        for lev in INTERVALS:
+            col = interval_column("concentration", lev)
+            table[col] = np.asarray(part[f"half_width_{lev}"]).ravel()
     return table
 
 

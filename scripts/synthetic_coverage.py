@@ -226,6 +226,12 @@ def one_seed(
     config = folder / "fit.toml"
     config.write_text(text)
     val = run_validate(config, progress=None)
+    for f in val["folds"]:
+        r = f["rows"]
+        err = np.abs(np.asarray(r["predicted"]) - np.asarray(r["observed"]))
+        # |error| over each interval's half-width, as "z" whose 1 and 2 are the claims.
+        r["interval_68"] = err / np.asarray(r["half_width_68_extrapolating"])
+        r["interval_95"] = 2.0 * err / np.asarray(r["half_width_95_extrapolating"])
     rows = {
         k: np.concatenate([np.asarray(f["rows"][k]) for f in val["folds"]])
         for k in (
@@ -233,6 +239,8 @@ def one_seed(
             "z",
             "z_extrapolating",
             "z_without_shared",
+            "interval_68",
+            "interval_95",
             "sd_shared",
             "sigma",
             "tau",
@@ -257,20 +265,29 @@ def one_seed(
     }
 
 
-def summarise(seeds: list[dict], z_key: str = "z") -> dict:
+def summarise(seeds: list[dict], z_key: str = "z", intervals=None) -> dict:
     """Per kind: pooled n, within 1 and 2 sd with the pooled Wilson interval, and over seeds
     the mean fraction with its 95 % interval (1.96 standard errors of the seeds' fractions);
-    the mean z, and whether each nominal rate falls inside the seed interval."""
+    the mean z, and whether each nominal rate falls inside the seed interval. With
+    ``intervals`` (two row keys, scaled so that 1 and 2 are the 68.27 % and 95.45 % intervals'
+    edges), "within" counts those instead of |z|."""
     from drumjax.fitting.validate import NOMINAL, wilson_interval
+
+    def of(key, s, kind):
+        return np.asarray(s["rows"][key])[np.asarray(s["rows"]["kind"]) == kind]
 
     out = {}
     for kind in KINDS:
-        per = [np.asarray(s["rows"][z_key])[np.asarray(s["rows"]["kind"]) == kind] for s in seeds]
+        per = [of(z_key, s, kind) for s in seeds]
         z = np.concatenate(per)
         row = {"n": int(z.size), "seeds": len(per), "mean_z": float(np.mean(z))}
-        for key, w in (("within_1sd", 1.0), ("within_2sd", 2.0)):
-            frac = np.array([np.mean(np.abs(p) <= w) for p in per if p.size])
-            hits = int(np.sum(np.abs(z) <= w))
+        for i, (key, w) in enumerate((("within_1sd", 1.0), ("within_2sd", 2.0))):
+            if intervals is not None:
+                per_w = [of(intervals[i], s, kind) for s in seeds]
+            else:
+                per_w = per
+            frac = np.array([np.mean(np.abs(p) <= w) for p in per_w if p.size])
+            hits = int(np.sum(np.abs(np.concatenate(per_w)) <= w))
             se = float(np.std(frac, ddof=1) / np.sqrt(frac.size)) if frac.size > 1 else math.nan
             lo, hi = float(frac.mean() - 1.96 * se), float(frac.mean() + 1.96 * se)
             row[key] = hits / z.size
@@ -324,6 +341,7 @@ def run(n_seeds=20, first_seed=0, say=print, **kw) -> dict:
         "coverage": summarise(seeds),
         "coverage_extrapolating": summarise(seeds, "z_extrapolating"),
         "coverage_without_shared": summarise(seeds, "z_without_shared"),
+        "coverage_intervals": summarise(seeds, "z_extrapolating", ("interval_68", "interval_95")),
         "sd_parts_median": {
             kind: {
                 part: float(

@@ -9,8 +9,11 @@ import pytest
 from drumjax.errors import InputError
 from drumjax.fitting.extrapolation import (
     GROUPS,
+    MIN_TAIL_ROWS,
+    PROBABILITIES,
     ExtrapolationDiscrepancy,
     calibrate,
+    fit_tails,
     group_coordinates,
     nested_sd,
     posterior_variance,
@@ -50,20 +53,21 @@ def test_a_condition_between_fitted_ones_gets_less_than_one_beyond_them():
     assert between < 0.7 * beyond
 
 
-def _folds(rng, amplitude, vs, n=400, sigma=0.01, model=0.02):
+def _folds(rng, amplitude, vs, n=400, sigma=0.01, model=0.02, draw=None):
     """Held-out rows of folds at distances giving variances ``vs`` (one fitted point at 0),
-    misfit drawn from N(0, σ² + m²(1 + a² v))."""
+    misfit drawn from N(0, σ² + m²(1 + a² v)), or from that sd times ``draw(n)``."""
     out = []
     for i, v in enumerate(vs):
         r = np.sqrt(-np.log(1 - v))
         sd = np.sqrt(sigma**2 + model**2 * (1 + amplitude**2 * v))
+        noise = rng.normal(0.0, sd, n) if draw is None else sd * draw(n)
         out.append(
             {
                 "name": f"f{i}",
                 "point": np.array([r, 0, 0, 0]),
                 "training": np.zeros((1, 4)),
                 "kind": np.array(["surface"] * n),
-                "residual": rng.normal(0.0, sd, n),
+                "residual": noise,
                 "sigma": np.full(n, sigma),
                 "sd_model": np.full(n, model),
             }
@@ -124,3 +128,77 @@ def test_the_calibration_round_trips_and_bad_files_are_named(tmp_path):
     bad.write_text("[1, 2]")
     with pytest.raises(InputError, match="not an extrapolation"):
         read_extrapolation(bad)
+
+
+def test_the_t_quantiles_are_scipys():
+    stats = pytest.importorskip("scipy.stats")
+    from drumjax.fitting.extrapolation import _quantile
+
+    for dof in (1.0, 2.7, 7.7, 80.0):
+        for p in PROBABILITIES.values():
+            assert _quantile(p, dof) == pytest.approx(stats.t.ppf(p, dof), rel=1e-9)
+    assert _quantile(PROBABILITIES["68"], None) == 1.0
+    assert _quantile(PROBABILITIES["95"], None) == 2.0
+
+
+def test_the_tails_of_a_known_law_are_recovered_and_its_intervals_cover():
+    rng = np.random.default_rng(11)
+    z = 0.6 * rng.standard_t(3.0, 6000)
+    t = fit_tails(z)
+    assert 2.3 < t["dof"] < 4.0 and t["scale"] == pytest.approx(0.6, rel=0.08)
+    assert t["n"] == 6000 and t["log_likelihood_gain"] > 100
+    cal = ExtrapolationDiscrepancy(1.0, {"velocity": 0.0}, tails={"velocity": t})
+    # Fresh draws of the same law fall inside the intervals at their nominal rates.
+    fresh = 0.6 * rng.standard_t(3.0, 20000)
+    h68, h95 = cal.half_widths("velocity", np.ones(fresh.size))
+    assert np.mean(np.abs(fresh) <= h68) == pytest.approx(0.6827, abs=0.012)
+    assert np.mean(np.abs(fresh) <= h95) == pytest.approx(0.9545, abs=0.006)
+    # Read as a Gaussian of the same variance, the 1 sd band would hold far more than 68 %.
+    assert np.mean(np.abs(fresh) <= np.std(fresh)) > 0.75
+
+
+def test_gaussian_misfit_gives_gaussian_intervals():
+    rng = np.random.default_rng(12)
+    t = fit_tails(rng.normal(0.0, 1.0, 4000))
+    assert t["dof"] is None or t["dof"] > 30
+    assert t["scale"] == pytest.approx(1.0, rel=0.05)
+    cal = ExtrapolationDiscrepancy(1.0, {}, tails={"surface": t})
+    h68, h95 = cal.half_widths("surface", 2.0)
+    assert h68 == pytest.approx(2.0, rel=0.06) and h95 == pytest.approx(4.0, rel=0.08)
+    # A kind with no tails, and one with too few rows, keep sd and 2 sd exactly.
+    few = fit_tails(rng.standard_t(2.0, MIN_TAIL_ROWS - 1))
+    assert few == {"scale": 1.0, "dof": None, "n": MIN_TAIL_ROWS - 1, "log_likelihood_gain": 0.0}
+    cal = ExtrapolationDiscrepancy(1.0, {}, tails={"delta": few})
+    for kind in ("delta", "velocity"):
+        h68, h95 = cal.half_widths(kind, np.array([1.0, 3.0]))
+        np.testing.assert_array_equal(h68, [1.0, 3.0])
+        np.testing.assert_array_equal(h95, [2.0, 6.0])
+
+
+def test_calibration_fits_the_tails_of_the_standardised_misfit(tmp_path):
+    rng = np.random.default_rng(13)
+    folds = _folds(rng, 1.0, [0.3, 0.6, 0.9], n=1500, draw=lambda n: rng.standard_t(3.0, n))
+    cal = calibrate(folds)
+    t = cal.tails["surface"]
+    assert 2.2 < t["dof"] < 4.5
+    # The amplitude is fitted by a Gaussian likelihood; t₃'s variance is 3 times its scale²,
+    # so the standardised misfit has scale about 1/√3 of its sd.
+    assert 0.45 < t["scale"] < 0.75
+    p = tmp_path / "extrapolation.json"
+    p.write_text(json.dumps(cal.to_dict()))
+    back = read_extrapolation(p)
+    assert back.tails == cal.tails
+    # A file written before the tails existed reads as Gaussian.
+    d = cal.to_dict()
+    del d["tails"]
+    p.write_text(json.dumps(d))
+    assert read_extrapolation(p).half_widths("surface", 1.0) == (1.0, 2.0)
+    for edit, words in (
+        ({"scale": 0.0}, "tails.surface.scale"),
+        ({"dof": 0.5}, "tails.surface.dof"),
+    ):
+        d["tails"] = {"surface": {**t, **edit}}
+        p.write_text(json.dumps(d))
+        with pytest.raises(InputError, match=words) as e:
+            read_extrapolation(p)
+        assert str(p) in str(e.value)

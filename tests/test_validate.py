@@ -155,6 +155,8 @@ def test_validate_runs_end_to_end_on_a_coarse_grid(tmp_path, capsys):
     assert "Coverage of the predictive band" in (out / "report.md").read_text()
     assert "Widened for extrapolation" in (out / "report.md").read_text()
     assert set(res["coverage_extrapolating"]) == {"surface", "delta"}
+    assert set(res["coverage_intervals"]) == {"surface", "delta"}
+    assert "Intervals with the held-out misfit's tails" in (out / "report.md").read_text()
     ext = json.loads((out / "extrapolation.json").read_text())
     assert ext["validation"] == res["config"] and set(ext["points"]) == set(res["conditions"])
     assert all(0.0 < e["v"] <= 1.0 for e in ext["evidence"])
@@ -251,6 +253,13 @@ def _predict_matches_validate(tmp_path, out, res, rows):
         np.testing.assert_allclose(band["extrapolation"], mine.sd_extrapolation, rtol=0.01)
         want = np.sqrt(mine.sd_predictive_extrapolating**2 - mine.sigma**2)
         np.testing.assert_allclose(band["total"], want, rtol=0.01)
+        # The intervals: the same tails scale predict's band and validate's.
+        for lev, col in (
+            ("68", "half_width_68_extrapolating"),
+            ("95", "half_width_95_extrapolating"),
+        ):
+            ratio = mine[col] / mine.sd_predictive_extrapolating
+            np.testing.assert_allclose(band[f"half_width_{lev}"], ratio * want, rtol=0.01)
 
 
 def _evidence_of(res, rows, f):
@@ -358,6 +367,30 @@ def test_coverage_pools_the_folds_per_kind():
     text = "\n".join(_coverage_md(cov))
     assert "- delta: " in text and "too narrow" in text and "biased (under)" in text
     assert "- velocity" not in text
+
+
+def test_coverage_of_intervals_counts_errors_within_their_half_widths():
+    """With half-width columns, "within 1 sd" and "within 2 sd" are within the 68.27 % and
+    95.45 % intervals: t₃ misfit holds 68 % and 95 % of its draws inside its own quantiles,
+    while read as ±1 and ±2 of its sd it holds about 80 % and 94 %."""
+    stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(8)
+    err = rng.standard_t(3.0, 5000)
+    sd = np.full(err.size, np.sqrt(3.0))
+    rows = {
+        "kind": ["velocity"] * err.size,
+        "predicted": err.tolist(),
+        "observed": [0.0] * err.size,
+        "z": (err / sd).tolist(),
+        "h68": [stats.t.ppf(0.8413447460685429, 3.0)] * err.size,
+        "h95": [stats.t.ppf(0.9772498680518208, 3.0)] * err.size,
+    }
+    plain = coverage([{"rows": rows}])["velocity"]
+    assert not plain["within_1sd_covers"] and plain["within_1sd"] > 0.77
+    got = coverage([{"rows": rows}], "z", ("h68", "h95"))["velocity"]
+    assert got["within_1sd_covers"] and got["within_2sd_covers"]
+    assert got["within_1sd"] == pytest.approx(np.mean(np.abs(err) <= rows["h68"][0]))
+    assert got["mean_z"] == plain["mean_z"]
 
 
 def test_the_mean_z_interval_is_over_folds():
@@ -762,6 +795,7 @@ def test_an_extrapolation_calibration_widens_the_bands_with_distance(law_fit):
         "fill_scale": 0.1,
         "length": 0.5,
         "amplitude": {"surface": 2.0, "delta": 1.0},
+        "tails": {"surface": {"scale": 0.6, "dof": 3.0}},
     }
     path = tmp / "extrapolation.json"
     path.write_text(json.dumps(cal))
@@ -780,7 +814,15 @@ def test_an_extrapolation_calibration_widens_the_bands_with_distance(law_fit):
             d_ext, np.sqrt(v) * np.sqrt(d_tot**2 - d_ext**2), rtol=1e-10, atol=1e-30
         )
         assert (prof.delta_sd_extrapolation_m == 0).all()
-        assert "extrapolation" in s["bands"]["contains"]["surface_velocity_observed_sd_m_s"][-1]
+        assert "extrapolation" in s["bands"]["contains"]["surface_velocity_observed_sd_m_s"][-2]
+        # u_s's intervals are 0.6 t₃'s quantiles times its sd (t₃⁻¹(Φ(1)) = 1.1969 and
+        # t₃⁻¹(Φ(2)) = 3.3068, scipy); δ, without tails, keeps 1 and 2 sd.
+        for lev, q in (("68", 1.19688), ("95", 3.30682)):
+            got = prof[f"surface_velocity_observed_half_width_{lev}_m_s"].to_numpy()
+            np.testing.assert_allclose(got, 0.6 * q * tot, rtol=2e-5)
+        np.testing.assert_array_equal(prof.delta_observed_half_width_68_m, d_tot)
+        np.testing.assert_array_equal(prof.delta_observed_half_width_95_m, 2.0 * d_tot)
+        assert "t_ν" in s["bands"]["contains"]["surface_velocity_observed_sd_m_s"][-1]
         factor[rpm], vs[rpm] = float(np.median(tot / model)), v
     # 7.24 rpm at 26 % fill is (nearly) a fitted condition; 10 rpm lies between the two fitted
     # speeds (7.24 and 14.51); 20 and 40 rpm lie beyond them.

@@ -155,12 +155,13 @@ def _discrepancy(rec, kind):
 
 def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None, positions=None):
     """Each output's band and its parts (parameters, inputs, discrepancy, shared,
-    extrapolation, total), from its θ and input Jacobians ``out`` (name -> (∂y/∂θ,
-    ∂y/∂inputs)), the θ covariance ``cov``, the inputs' sd ``sd_in`` and the fit's discrepancy
-    in ``rec`` (scaled by the predicted ``values`` for a kind whose τ grows with its value);
-    for what an analysis measures, the fit's shared misfit at the outputs' ``positions``
-    (bed coordinates by name): its sd as the part ``shared`` and its mean as ``shared_mean``,
-    which the expected measurement is the model less."""
+    extrapolation, total) and the half-widths of its central 68.27 % and 95.45 % intervals
+    (the calibration's tails; 1 and 2 total without one), from its θ and input Jacobians
+    ``out`` (name -> (∂y/∂θ, ∂y/∂inputs)), the θ covariance ``cov``, the inputs' sd ``sd_in``
+    and the fit's discrepancy in ``rec`` (scaled by the predicted ``values`` for a kind whose
+    τ grows with its value); for what an analysis measures, the fit's shared misfit at the
+    outputs' ``positions`` (bed coordinates by name): its sd as the part ``shared`` and its
+    mean as ``shared_mean``, which the expected measurement is the model less."""
     from .shared_discrepancy import read_shared
 
     shared = read_shared(rec)
@@ -182,8 +183,12 @@ def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None, positions
         disc = np.full(p.shape, 1.0) * np.hypot(tau, se)
         model_sd = predictive_sd(p, q, tau, se, shared=sh)
         ext = np.zeros(p.shape)
+        total = predictive_sd(model_sd, ext)
+        h68, h95 = total, 2.0 * total
         if extrapolation is not None and kind is not None:
             ext = extrapolation[0].sd(kind, extrapolation[1], model_sd)
+            total = predictive_sd(model_sd, ext)
+            h68, h95 = extrapolation[0].half_widths(kind, total)
         res[k] = {
             "parameters": p.reshape(shape),
             "inputs": q.reshape(shape),
@@ -191,7 +196,9 @@ def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None, positions
             "shared": sh.reshape(shape),
             "shared_mean": mu.reshape(shape),
             "extrapolation": ext.reshape(shape),
-            "total": predictive_sd(model_sd, ext).reshape(shape),
+            "total": total.reshape(shape),
+            "half_width_68": h68.reshape(shape),
+            "half_width_95": h95.reshape(shape),
         }
     return res
 
@@ -349,6 +356,16 @@ def _contents(rec, inputs: InputErrors, outputs, extrapolation=None):
                 f"{np.sqrt(1.0 + a * a * v):.3g} (a = {a:.3g} for {kind}, v = {v:.3g} at this "
                 "condition, from the cross-validation's calibration)"
             )
+            t = cal.tails.get(kind)
+            if t is not None and (t["dof"] is not None or t["scale"] != 1.0):
+                h68, h95 = cal.half_widths(kind, 1.0)
+                nu = "∞" if t["dof"] is None else f"{t['dof']:.3g}"
+                out[k].append(
+                    f"intervals: the held-out {kind} misfit is c·t_ν (c = {t['scale']:.3g}, "
+                    f"ν = {nu}, fitted on the cross-validation's rows): the central 68.27 % and "
+                    f"95.45 % intervals are ±{h68:.3g} and ±{h95:.3g} times the total sd "
+                    "(the *_half_width_68 and *_half_width_95 columns)"
+                )
     return out
 
 

@@ -11,12 +11,21 @@ them, 1 far from all. It widens the model part of a band (parameters, inputs, τ
 (concentration's floor cells, with their small bands, are not missed by more). The amplitude
 a_k of each observation kind and the shared ℓ are fitted by maximum likelihood to
 cross-validation's held-out rows, each fold's v taken from its own training conditions: the
-left-out folds are the evidence. Plain numpy: nothing here is differentiated.
+left-out folds are the evidence.
+
+The held-out misfit is heavier-tailed than a Gaussian of that sd: rows are missed by a scale
+that differs from fold to fold and down the bed, a scale mixture. So each kind with enough rows
+also gets tails: its rows standardised by the widened sd, r/s, are fitted by maximum likelihood
+with c·t_ν (Student's t of ν degrees of freedom, scale c; ν = ∞ and c = 1 is the Gaussian), and
+the band's claims are the central 68.27 % and 95.45 % intervals of that law, ±s c t_ν⁻¹(Φ(1))
+and ±s c t_ν⁻¹(Φ(2)), the "1 sd" and "2 sd" a reader takes an error bar for. Plain numpy:
+nothing here is differentiated.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +43,9 @@ __all__ = [
     "fitted_coordinates",
     "posterior_variance",
     "calibrate",
+    "nested_calibrations",
     "nested_sd",
+    "fit_tails",
     "read_extrapolation",
 ]
 
@@ -45,6 +56,13 @@ FILL_SCALE = 0.1
 #: The kernel lengths the likelihood is profiled over (in the units above). Beyond about 4 the
 #: fitted conditions all lie within a small fraction of ℓ, and only a_k²/ℓ² is identified.
 LENGTHS = tuple(np.geomspace(0.2, 4.0, 27).tolist())
+#: Held-out rows a kind needs before its tails are fitted; with fewer its band stays Gaussian.
+MIN_TAIL_ROWS = 40
+#: The degrees of freedom the tails are profiled over; past 300 a t is a Gaussian to < 0.3 %.
+DOFS = tuple(np.geomspace(1.0, 300.0, 57).tolist())
+#: The probability below +1 and +2 standard deviations of a normal variable, Φ(1) and Φ(2):
+#: the central intervals the bands claim are 68.27 % and 95.45 %.
+PROBABILITIES = {"68": 0.8413447460685429, "95": 0.9772498680518208}
 #: Relative nugget of K: keeps the solve well posed for close conditions (v ≥ about 1e-6).
 NUGGET = 1e-6
 
@@ -144,18 +162,80 @@ def _best_amplitude2(r2, sig2, m2, v):
     return (u, ll(u)) if ll(u) >= vals[i] else (float(grid[i]), float(vals[i]))
 
 
+def _t_logpdf(z, dof):
+    """ln of Student's t density of ``dof`` degrees of freedom (None: the standard normal)."""
+    z = np.asarray(z, float)
+    if dof is None:
+        return -0.5 * z**2 - 0.5 * math.log(2.0 * math.pi)
+    c = math.lgamma(0.5 * (dof + 1.0)) - math.lgamma(0.5 * dof) - 0.5 * math.log(dof * math.pi)
+    return c - 0.5 * (dof + 1.0) * np.log1p(z**2 / dof)
+
+
+def _best_log_scale(z, dof):
+    """The ln c that maximises Σ ln[t_ν(z/c)/c], by golden section on [−4, 4], and that
+    maximum."""
+
+    def ll(lc):
+        return float(np.sum(_t_logpdf(z * math.exp(-lc), dof)) - z.size * lc)
+
+    a, b = -4.0, 4.0
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(80):
+        c, d = b - g * (b - a), a + g * (b - a)
+        if ll(c) >= ll(d):
+            b = d
+        else:
+            a = c
+    u = 0.5 * (a + b)
+    return u, ll(u)
+
+
+def fit_tails(z, min_rows: int = MIN_TAIL_ROWS) -> dict:
+    """The scale c and degrees of freedom ν (None: Gaussian) of c·t_ν fitted by maximum
+    likelihood to standardised held-out misfits ``z`` (-), ν profiled over :data:`DOFS` and ∞,
+    rows taken as independent; the Gaussian (c = 1) where there are fewer than ``min_rows``."""
+    z = np.asarray(z, float)
+    z = z[np.isfinite(z)]
+    gauss = float(np.sum(_t_logpdf(z, None)))
+    if z.size < min_rows:
+        return {"scale": 1.0, "dof": None, "n": int(z.size), "log_likelihood_gain": 0.0}
+    best = (None, *_best_log_scale(z, None))
+    for dof in DOFS:
+        lc, ll = _best_log_scale(z, dof)
+        if ll > best[2]:
+            best = (dof, lc, ll)
+    dof, lc, ll = best
+    return {
+        "scale": math.exp(lc),
+        "dof": dof,
+        "n": int(z.size),
+        "log_likelihood_gain": ll - gauss,
+    }
+
+
+def _quantile(p: float, dof) -> float:
+    """The p-quantile (p > 1/2) of Student's t with ``dof`` degrees of freedom (None: normal)."""
+    if dof is None:
+        return {PROBABILITIES["68"]: 1.0, PROBABILITIES["95"]: 2.0}[p]
+    from .repose import t_quantile
+
+    return t_quantile(p, float(dof))
+
+
 @dataclass(frozen=True)
 class ExtrapolationDiscrepancy:
     """The widening of a prediction's model band at condition c: sd_model² (1 + a_k² v(c)).
     ``length`` is the kernel's ℓ (units of :data:`GROUPS`), ``amplitude`` each kind's a_k (-),
     and ``evidence`` the folds it was fitted on (left-out condition, v, each kind's mean excess
-    of r² over its band)."""
+    of r² over its band). ``tails`` holds each kind's law of r/sd (:func:`fit_tails`); a kind
+    without one is Gaussian."""
 
     length: float
     amplitude: dict
     log_likelihood: float = 0.0
     profile: dict = field(default_factory=dict)
     evidence: list = field(default_factory=list)
+    tails: dict = field(default_factory=dict)
 
     def variance(self, point, fitted) -> float:
         """v(c) (-) of the point ``point`` given the fitted conditions' points ``fitted``."""
@@ -166,6 +246,15 @@ class ExtrapolationDiscrepancy:
         variance is ``v`` and the band's model part (parameters, inputs, τ) is ``sd_model``."""
         a = float(self.amplitude.get(kind, 0.0))
         return a * np.sqrt(np.clip(v, 0.0, None)) * np.asarray(sd_model, float)
+
+    def half_widths(self, kind: str, sd):
+        """The half-widths (h68, h95) of the central 68.27 % and 95.45 % predictive intervals of
+        ``kind`` whose widened band is ``sd`` (same units): sd c t_ν⁻¹(Φ(1)) and
+        sd c t_ν⁻¹(Φ(2)); sd and 2 sd for a Gaussian kind."""
+        sd = np.asarray(sd, float)
+        t = self.tails.get(kind) or {"scale": 1.0, "dof": None}
+        c, dof = float(t["scale"]), t["dof"]
+        return tuple(c * _quantile(PROBABILITIES[k], dof) * sd for k in ("68", "95"))
 
     @property
     def length_at_bound(self) -> bool:
@@ -184,9 +273,13 @@ class ExtrapolationDiscrepancy:
             "log_likelihood": self.log_likelihood,
             "profile": self.profile,
             "evidence": self.evidence,
+            "tails": self.tails,
             "rule": "sd_model_extrapolating = sd_model * sqrt(1 + amplitude[kind]^2 v), "
             "v = 1 - k*' K^-1 k* at the predicted condition given the fitted ones; sd_model "
             "holds the parameters, the inputs and the fit's tau, not a datum's sigma",
+            "tails_rule": "(predicted - observed)/sd ~ scale * t(dof) per kind (dof null: "
+            "normal); the 68.27 % and 95.45 % intervals are +-sd * scale * t_dof^-1(0.8413) "
+            "and +-sd * scale * t_dof^-1(0.9772)",
         }
 
     @classmethod
@@ -199,6 +292,14 @@ class ExtrapolationDiscrepancy:
                 )
             length = float(d["length"])
             amp = {str(k): float(v) for k, v in d["amplitude"].items()}
+            tails = {
+                str(k): {
+                    **t,
+                    "scale": float(t["scale"]),
+                    "dof": None if t["dof"] is None else float(t["dof"]),
+                }
+                for k, t in (d.get("tails") or {}).items()
+            }
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise InputError(f"{source}: not an extrapolation calibration ({exc!r})") from None
         if not (np.isfinite(length) and length > 0):
@@ -206,12 +307,18 @@ class ExtrapolationDiscrepancy:
         bad = {k: v for k, v in amp.items() if not (np.isfinite(v) and v >= 0)}
         if bad:
             raise InputError(f"{source}: amplitude {bad}: must be finite and ≥ 0")
+        for k, t in tails.items():
+            if not (np.isfinite(t["scale"]) and t["scale"] > 0):
+                raise InputError(f"{source}: tails.{k}.scale = {t['scale']!r}: must be > 0")
+            if t["dof"] is not None and not (np.isfinite(t["dof"]) and t["dof"] >= 1.0):
+                raise InputError(f"{source}: tails.{k}.dof = {t['dof']!r}: must be ≥ 1 or null")
         return cls(
             length,
             amp,
             float(d.get("log_likelihood", 0.0)),
             d.get("profile", {}),
             d.get("evidence", []),
+            tails,
         )
 
 
@@ -227,7 +334,8 @@ def calibrate(evidence, lengths=LENGTHS) -> ExtrapolationDiscrepancy:
     (the points it was fitted on), and its rows' ``kind``, ``residual`` (predicted − observed),
     ``sigma`` (measurement sd) and ``sd_model`` (the band's other parts). Rows are taken as
     independent given their sds, r ~ N(0, σ² + sd_model² (1 + a_k² v)); a_k is profiled out
-    for each ℓ on ``lengths``, and ℓ is picked by the profile summed over kinds."""
+    for each ℓ on ``lengths``, and ℓ is picked by the profile summed over kinds. Then each
+    kind's rows standardised by that sd give its tails (:func:`fit_tails`)."""
     if not evidence:
         raise ValueError("calibrate needs one or more folds of held-out rows")
     kinds = sorted({str(k) for f in evidence for k in f["kind"]})
@@ -255,21 +363,39 @@ def calibrate(evidence, lengths=LENGTHS) -> ExtrapolationDiscrepancy:
             if r.size:
                 excess[k] = float(np.mean(r**2 - sig**2 - m**2) / np.mean(m**2))
         ev.append({"left_out": f.get("name"), "v": vf, "mean_excess_over_model_variance": excess})
+    tails = {}
+    for k in kinds:
+        z = []
+        for f, vf in zip(evidence, v, strict=True):
+            r, sig, m = _rows(f, k)
+            z.append(r / np.sqrt(sig**2 + m**2 * (1.0 + amp[k] ** 2 * vf)))
+        tails[k] = fit_tails(np.concatenate(z))
     profile = {"length": list(lengths), "log_likelihood": [s[0] for s in scores]}
-    return ExtrapolationDiscrepancy(float(lengths[i]), amp, float(total), profile, ev)
+    return ExtrapolationDiscrepancy(float(lengths[i]), amp, float(total), profile, ev, tails)
 
 
-def nested_sd(evidence, lengths=LENGTHS) -> list[np.ndarray]:
+def nested_calibrations(evidence, lengths=LENGTHS) -> list:
+    """Per fold, the calibration on the other folds alone (None where there is no other
+    fold), so that a fold's coverage is measured on rows its calibration did not see."""
+    return [
+        calibrate([g for j, g in enumerate(evidence) if j != i], lengths)
+        if len(evidence) > 1
+        else None
+        for i in range(len(evidence))
+    ]
+
+
+def nested_sd(evidence, lengths=LENGTHS, calibrations=None) -> list[np.ndarray]:
     """Per fold, its rows' extrapolation part a_k √v sd_model from a calibration on the other
-    folds alone, so that a fold's coverage is measured on rows its calibration did not see
-    (zeros where there is no other fold)."""
+    folds alone (``calibrations``, from :func:`nested_calibrations` when not given; zeros
+    where there is no other fold)."""
+    if calibrations is None:
+        calibrations = nested_calibrations(evidence, lengths)
     out = []
-    for i, f in enumerate(evidence):
-        others = [g for j, g in enumerate(evidence) if j != i]
-        if not others:
+    for f, cal in zip(evidence, calibrations, strict=True):
+        if cal is None:
             out.append(np.zeros(len(f["kind"])))
             continue
-        cal = calibrate(others, lengths)
         v = cal.variance(f["point"], f["training"])
         kinds = np.asarray(f["kind"]).astype(str)
         m = np.asarray(f["sd_model"], float)

@@ -22,7 +22,14 @@ import numpy as np
 from ..errors import ComputationError, InputError
 from .bands import InputErrors, predictive_sd
 from .config import condition_input_errors, fit_options, load_fit_problem, subproblem
-from .extrapolation import GROUPS, calibrate, model_coordinates, nested_sd
+from .extrapolation import (
+    GROUPS,
+    MIN_TAIL_ROWS,
+    calibrate,
+    model_coordinates,
+    nested_calibrations,
+    nested_sd,
+)
 from .kinds import KINDS
 from .objective import Condition, Problem
 from .parameters import parameter_name, split_name
@@ -242,25 +249,40 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
     return (float(max(0.0, mid - half)), float(min(1.0, mid + half)))
 
 
-def coverage(folds, z_key: str = "z") -> dict:
+def coverage(folds, z_key: str = "z", intervals=None) -> dict:
     """Per kind, pooled over the folds' held-out rows: n, the fractions within ±1 and ±2
     predictive sd, their Wilson 95 % intervals, the mean z (predicted − observed)/sd_pred (the
     rows' column ``z_key``), and whether each nominal rate (68.3 %, 95.4 %) lies inside its
     interval; and, since a fold's rows share its fit's errors, each fold's mean z and a
-    Student-t 95 % interval of their mean over the folds (``mean_z_fold_ci95``)."""
+    Student-t 95 % interval of their mean over the folds (``mean_z_fold_ci95``). With
+    ``intervals``, a pair of the rows' columns, "within 1 sd" and "within 2 sd" mean within
+    those half-widths of the central 68.27 % and 95.45 % intervals instead."""
     from .repose import t_quantile
 
-    z = np.concatenate([np.asarray(f["rows"][z_key], float) for f in folds]) if folds else []
+    def pooled(key):
+        return np.concatenate([np.asarray(f["rows"][key], float) for f in folds])
+
+    z = pooled(z_key) if folds else []
     kinds = np.concatenate([np.asarray(f["rows"]["kind"], str) for f in folds]) if folds else []
+    # |error| / half-width for each claim: ≤ 1 is inside it.
+    if intervals is None:
+        ratio = {"within_1sd": np.abs(z), "within_2sd": np.abs(z) / 2.0}
+    else:
+        err = pooled("predicted") - pooled("observed")
+        ratio = {
+            "within_1sd": np.abs(err) / pooled(intervals[0]),
+            "within_2sd": np.abs(err) / pooled(intervals[1]),
+        }
     out = {}
     for k in KINDS:
-        zk = np.asarray(z)[np.asarray(kinds) == k]
+        mk = np.asarray(kinds) == k
+        zk = np.asarray(z)[mk]
         if zk.size == 0:
             continue
         n = int(zk.size)
         row = {"n": n, "mean_z": float(np.mean(zk))}
-        for key, width in (("within_1sd", 1.0), ("within_2sd", 2.0)):
-            hits = int(np.sum(np.abs(zk) <= width))
+        for key in ("within_1sd", "within_2sd"):
+            hits = int(np.sum(ratio[key][mk] <= 1.0))
             lo, hi = wilson_interval(hits, n)
             row[key] = hits / n
             row[f"ci95_{key[-3:]}"] = [lo, hi]
@@ -583,6 +605,11 @@ def run_validate(config, workers=None, progress=print, verbose=False) -> dict:
         "coverage": coverage(folds),
         "coverage_without_shared": coverage(folds, "z_without_shared"),
         "coverage_extrapolating": coverage(folds, "z_extrapolating"),
+        "coverage_intervals": coverage(
+            folds,
+            "z_extrapolating",
+            ("half_width_68_extrapolating", "half_width_95_extrapolating"),
+        ),
         "extrapolation": extrapolation,
         "workers": workers,
         "one_structure": shared,
@@ -611,13 +638,22 @@ def extrapolate(folds) -> dict:
     ``sd_predictive_extrapolating``, ``z_extrapolating``), whose coverage is then measured on
     rows no part of its band was fitted to. Returns the calibration's dict."""
     evidence = [_evidence(f) for f in folds]
-    for f, ext in zip(folds, nested_sd(evidence), strict=True):
+    cals = nested_calibrations(evidence)
+    for f, ext, cal in zip(folds, nested_sd(evidence, calibrations=cals), cals, strict=True):
         rows = f["rows"]
         sd = predictive_sd(rows["sd_predictive"], ext)
         err = np.asarray(rows["predicted"]) - np.asarray(rows["observed"])
         rows["sd_extrapolation"] = ext.tolist()
         rows["sd_predictive_extrapolating"] = sd.tolist()
         rows["z_extrapolating"] = (err / sd).tolist()
+        kinds = np.asarray(rows["kind"]).astype(str)
+        h68, h95 = np.asarray(sd, float).copy(), 2.0 * np.asarray(sd, float)
+        if cal is not None:
+            for k in set(kinds.tolist()):
+                m = kinds == k
+                h68[m], h95[m] = cal.half_widths(k, np.asarray(sd, float)[m])
+        rows["half_width_68_extrapolating"] = h68.tolist()
+        rows["half_width_95_extrapolating"] = h95.tolist()
     cal = calibrate(evidence).to_dict()
     cal["points"] = {
         f["left_out"]: dict(zip(GROUPS, f["groups"]["point"], strict=True)) for f in folds
@@ -705,7 +741,24 @@ def _extrapolation_md(res):
         "",
         "The coverage below uses, for each fold, a and ℓ fitted to the other folds alone.",
     ]
-    return lines + _coverage_md(res["coverage_extrapolating"], "widened for extrapolation")
+    lines += _coverage_md(res["coverage_extrapolating"], "widened for extrapolation")
+    if "coverage_intervals" not in res:
+        return lines
+    tails = ", ".join(
+        f"{k} c = {t['scale']:.3g}, ν = " + ("∞" if t["dof"] is None else f"{t['dof']:.3g}")
+        for k, t in ext.get("tails", {}).items()
+    )
+    lines += [
+        "",
+        "## Intervals with the held-out misfit's tails",
+        "",
+        "The held-out misfit, standardised by the widened band, is fitted per kind by c·t_ν "
+        f"(on all folds: {tails}; Gaussian for a kind with fewer than {MIN_TAIL_ROWS} rows). "
+        "The bands' claims are its central 68.27 % and 95.45 % intervals, predict's "
+        "*_half_width_68 and *_half_width_95 columns. Below, each fold's tails are fitted to "
+        'the other folds alone; "within 1 sd" and "within 2 sd" mean within those intervals.',
+    ]
+    return lines + _coverage_md(res["coverage_intervals"], "as 68.27 % and 95.45 % intervals")
 
 
 def _report_md(res):
