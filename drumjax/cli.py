@@ -412,7 +412,8 @@ def _predict_parser(sub) -> None:
     p.add_argument(
         "--extrapolation",
         help="with --params: the extrapolation.json of `drumjax validate` on that fit's config; "
-        "widens the bands by how far this condition lies from the fitted ones",
+        "widens the bands by how far this condition lies from the fitted ones, and gives "
+        "their 68.27 %% and 95.45 %% intervals the held-out misfit's tails",
     )
     p.set_defaults(func=_predict)
 
