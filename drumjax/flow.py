@@ -30,10 +30,21 @@ __all__ = [
     "make_flow",
     "check_flow",
     "check_rheology",
+    "split_layer",
 ]
 
 #: `drumjax analyse`'s default departure threshold for δ (a fraction of the rigid speed).
 DELTA_THRESHOLD = 0.1
+
+
+def split_layer(layer, sizes):
+    """A layer read at concatenated positions (any pytree of arrays whose first axis runs over
+    them) split back into one per block of ``sizes`` positions: a tuple."""
+    out, start = [], 0
+    for n in sizes:
+        out.append(jax.tree.map(lambda a, i=start, j=start + n: a[i:j], layer))
+        start += n
+    return tuple(out)
 
 
 class FlowError(InputError):
@@ -350,6 +361,12 @@ class FlowModel(eqx.Module):
         b1 = -((1.0 + lam) / lam * us - lam / (1.0 - lam) * W)
         b2 = us / lam - W / (1.0 - lam)
         return d, (us, b1, b2)
+
+    def layers(self, *positions):
+        """The layer (δ, (b0, b1, b2)) of :meth:`layer` at each of several 1-D arrays of chord
+        positions (m), read once at them all: a tuple, one layer per array."""
+        xs = [jnp.atleast_1d(jnp.asarray(p, float)) for p in positions]
+        return split_layer(self.layer(jnp.concatenate(xs)), [x.shape[0] for x in xs])
 
     def u(self, x, y):
         """x-wise velocity u(x, y) (m/s): Eq. 10/10b in the active layer, -ω(y + h) below."""

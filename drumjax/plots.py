@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from .errors import InputError
+from .flow import split_layer
 from .geometry import bed_basis, bed_to_lab
 from .model import DrumModel
 
@@ -159,8 +160,7 @@ def _bed_fields(model, x, xq, frac):
     # reading is a copy of the rheology's roots in the compiled program.
     both = jnp.concatenate([x, xq])
     prof, slope = jax.jvp(flow.layer, (both,), (jnp.ones_like(both),))
-    at_x = jax.tree.map(lambda a: a[: x.shape[0]], prof)
-    at_q = jax.tree.map(lambda a: a[x.shape[0] :], (prof, slope))
+    (at_x, _), at_q = split_layer((prof, slope), [x.shape[0], xq.shape[0]])
     u, v = flow.column_velocity(xq, YQ, layer=at_q)
     return at_x[0], flow.alpha(x, layer=at_x), YQ, u, v
 

@@ -696,3 +696,21 @@ def test_check_flows_compiled_fields_are_the_flows_own(paper_geometry, paper_ome
     assert set(got) == set(want)
     for k, v in want.items():
         np.testing.assert_allclose(got[k], v, rtol=1e-12, atol=1e-15, err_msg=k)
+
+
+@pytest.mark.parametrize("us", [False, True])
+def test_layers_reads_the_layer_once_and_splits_it(paper_geometry, paper_omega, us, monkeypatch):
+    # Three blocks of positions (one a scalar) give what three separate reads give, from one
+    # read at them all.
+    from helpers import count_layer_reads
+
+    flow = creeping(paper_geometry, paper_omega, us=us)
+    a, b, c = jnp.asarray(X_TEST[:3]), jnp.asarray(X_TEST[3:]), paper_geometry.half_chord
+    want = [flow.layer(jnp.atleast_1d(p)) for p in (a, b, c)]
+    reads = count_layer_reads(monkeypatch)
+    got = flow.layers(a, b, c)
+    assert reads == [(8,)] and len(got) == 3
+    for g, w in zip(got, want, strict=True):
+        for gl, wl in zip(jax.tree.leaves(g), jax.tree.leaves(w), strict=True):
+            assert gl.shape == wl.shape
+            np.testing.assert_allclose(gl, wl, rtol=1e-12, atol=1e-15)

@@ -420,14 +420,10 @@ def flow_columns(model, x, half_m, layer_m: float = 0.004) -> dict:
     # Every column from one reading of the layer, at x and at the bin averages' columns: each
     # reading is a copy of the rheology's root in the compiled program, and of its tangents in
     # the bands'.
-    n = x.shape[0]
-    both = flow.layer(jnp.concatenate([x, DEFAULT_SAMPLING.layer_positions(bins)]))
-    at_x = jax.tree.map(lambda a: a[:n], both)
+    at_x, at_bins = flow.layers(x, DEFAULT_SAMPLING.layer_positions(bins))
     d, (us, _, _) = at_x
     lam = flow.Lambda_at(x)
-    observed = DEFAULT_SAMPLING.depth_average(
-        model, bins, 0.0, layer=jax.tree.map(lambda a: a[n:], both)
-    )
+    observed = DEFAULT_SAMPLING.depth_average(model, bins, 0.0, layer=at_bins)
     return {
         "delta_m": d,
         "alpha_m": lam * d,

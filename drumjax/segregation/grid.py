@@ -127,10 +127,8 @@ def build_grid(
     xc = 0.5 * (xv[1:] + xv[:-1])
     # One read of the layer (each read copies the rheology's roots into the program) at the
     # vertices, the columns' centres (for the closures) and mid-chord (for the maps).
-    both = flow.layer(jnp.concatenate([xv, xc, jnp.reshape(L, (1,))]))
-    prof = jax.tree.map(lambda a: a[: nx + 1], both)
-    centre = jax.tree.map(lambda a: a[nx + 1 : 2 * nx + 1], both)
-    d_mid = both[0][-1]
+    prof, centre, mid = flow.layers(xv, xc, L)
+    d_mid = mid[0][0]
     d = prof[0]
     Hw = geo.bed_depth(xv)
     fa, fp = stretching.maps(model, d_mid)

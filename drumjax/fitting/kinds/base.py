@@ -10,7 +10,6 @@ from contextlib import contextmanager
 from typing import ClassVar
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -189,12 +188,8 @@ class ObservationContext:
                     wanted[r.name] = jnp.ravel(jnp.asarray(x, float))
             self._layers = {}
             if wanted:
-                both = self.model.flow.layer(jnp.concatenate(list(wanted.values())))
-                start = 0
-                for name, x in wanted.items():
-                    stop = start + x.shape[0]
-                    self._layers[name] = jax.tree.map(lambda a, i=start, j=stop: a[i:j], both)
-                    start = stop
+                read = self.model.flow.layers(*wanted.values())
+                self._layers = dict(zip(wanted, read, strict=True))
         return self._layers.get(key)
 
     def steady(self):
