@@ -27,6 +27,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import numpy as np
 
@@ -216,7 +217,9 @@ def fit_tails(z, min_rows: int = MIN_TAIL_ROWS) -> dict:
 def _quantile(p: float, dof) -> float:
     """The p-quantile (p > 1/2) of Student's t with ``dof`` degrees of freedom (None: normal)."""
     if dof is None:
-        return {PROBABILITIES["68"]: 1.0, PROBABILITIES["95"]: 2.0}[p]
+        # Exact for the two claims, so that a Gaussian kind's intervals are sd and 2 sd.
+        exact = {PROBABILITIES["68"]: 1.0, PROBABILITIES["95"]: 2.0}
+        return exact[p] if p in exact else NormalDist().inv_cdf(p)
     from .repose import t_quantile
 
     return t_quantile(p, float(dof))
