@@ -965,23 +965,27 @@ def test_simulated_tracers_run_through_analyse_fit_and_validate(synthetic_covera
     for kind in ("velocity", "surface", "delta"):
         c = res["coverage_extrapolating"][kind]
         assert c["seeds"] == ran and c["n"] >= ran * 3 * 3, kind
-        # Loose: the widened band (predict --extrapolation's) is of the right size to within
-        # a factor; the nominal test is below.
+        # Loose: the widened band (predict --extrapolation's) and its intervals are of the
+        # right size to within a factor; the nominal test is below.
+        assert 0.5 < c["within_1sd"] < 0.95 and c["within_2sd"] > 0.85, (kind, c)
+        c = res["coverage_intervals"][kind]
         assert 0.5 < c["within_1sd"] < 0.95 and c["within_2sd"] > 0.85, (kind, c)
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="not met (docs/fitting.md, 'End to end from simulated tracers'): with the shared "
-    "misfit taken off, velocity's 1 sd holds 86 % and delta's 94 % (the kept tau counts the "
-    "shared variance twice), u_s's unwidened band 44 % / 71 % (mean z -0.61)",
+    reason="not met (docs/fitting.md, 'End to end from simulated tracers'): predict's "
+    "68.27 % / 95.45 % intervals hold velocity's held-out rows 65.3 % / 93.3 % (seed "
+    "interval +-0.8 and +-1.0 points) and delta's 93 % / 100 % (too few rows for tails; the "
+    "kept tau counts the shared variance twice); u_s covers",
 )
 def test_bands_cover_at_their_nominal_rates_on_simulated_tracers(synthetic_coverage):
     """Over 20 seeds, per kind: the nominal 68.3 % and 95.4 % inside the seeds' 95 %
-    interval of the fraction within 1 and 2 predictive sd, and |mean z| <= 0.3."""
+    interval of the fraction within the 68.27 % and 95.45 % intervals predict gives with
+    validate's extrapolation.json, and |mean z| <= 0.3."""
     assert not synthetic_coverage["failed_seeds"]
-    for kind, c in synthetic_coverage["coverage"].items():
+    for kind, c in synthetic_coverage["coverage_intervals"].items():
         assert c["within_1sd_covers"] and c["within_2sd_covers"], (kind, c)
         assert abs(c["mean_z"]) <= 0.3, (kind, c)
 
