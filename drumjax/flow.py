@@ -425,9 +425,12 @@ class FlowModel(eqx.Module):
         """(u, v) (m/s) at bed-frame points."""
         x, y = jnp.broadcast_arrays(jnp.asarray(x, float), jnp.asarray(y, float))
         # One pass over the profiles, with their x-derivative, gives u and ∂ψ/∂x together.
-        ones = jnp.ones_like(x)
-        prof, dprof = jax.jvp(self.layer, (x,), (ones,))
-        _, dpsi = jax.jvp(lambda a, p: self._psi(a, y, p), (x, prof), (ones, dprof))
+        prof, dprof = jax.jvp(self.layer, (x,), (jnp.ones_like(x),))
+        return self._uv(x, y, prof, dprof)
+
+    def _uv(self, x, y, prof, dprof):
+        # (u, v) at points from the layer and its x-derivative already broadcast to them.
+        _, dpsi = jax.jvp(lambda a, p: self._psi(a, y, p), (x, prof), (jnp.ones_like(x), dprof))
         return self._u(x, y, prof), -dpsi
 
     def column_velocity(self, x, y, layer=None):
@@ -437,9 +440,7 @@ class FlowModel(eqx.Module):
         x = jnp.asarray(x, float)
         prof, slope = jax.jvp(self.layer, (x,), (jnp.ones_like(x),)) if layer is None else layer
         X, Y, P = self._columns(x, y, prof)
-        dP = self._columns(x, y, slope)[2]
-        _, dpsi = jax.jvp(lambda a, p: self._psi(a, Y, p), (X, P), (jnp.ones_like(X), dP))
-        return self._u(X, Y, P), -dpsi
+        return self._uv(X, Y, P, self._columns(x, y, slope)[2])
 
     def column_u(self, x, y, layer=None):
         """u (m/s) at points y[..., m] below each x (``y``'s shape is x's with a trailing axis,

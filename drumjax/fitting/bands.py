@@ -162,6 +162,7 @@ def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None, positions
     τ grows with its value); for what an analysis measures, the fit's shared misfit at the
     outputs' ``positions`` (bed coordinates by name): its sd as the part ``shared`` and its
     mean as ``shared_mean``, which the expected measurement is the model less."""
+    from .extrapolation import interval_half_widths
     from .shared_discrepancy import read_shared
 
     shared = read_shared(rec)
@@ -182,13 +183,12 @@ def _band_parts(out, rec, cov, sd_in, extrapolation=None, values=None, positions
             tau, se, mu, sh = (v * slope(y) for v in (tau, se, mu, sh))
         disc = np.full(p.shape, 1.0) * np.hypot(tau, se)
         model_sd = predictive_sd(p, q, tau, se, shared=sh)
-        ext = np.zeros(p.shape)
-        total = predictive_sd(model_sd, ext)
-        h68, h95 = total, 2.0 * total
+        ext, cal = np.zeros(p.shape), None
         if extrapolation is not None and kind is not None:
-            ext = extrapolation[0].sd(kind, extrapolation[1], model_sd)
-            total = predictive_sd(model_sd, ext)
-            h68, h95 = extrapolation[0].half_widths(kind, total)
+            cal = extrapolation[0]
+            ext = cal.sd(kind, extrapolation[1], model_sd)
+        total = predictive_sd(model_sd, ext)
+        h68, h95 = interval_half_widths(cal, kind, total)
         res[k] = {
             "parameters": p.reshape(shape),
             "inputs": q.reshape(shape),

@@ -47,6 +47,7 @@ __all__ = [
     "nested_calibrations",
     "nested_sd",
     "fit_tails",
+    "interval_half_widths",
     "read_extrapolation",
 ]
 
@@ -137,6 +138,19 @@ def posterior_variance(points, fitted, length: float) -> np.ndarray:
     return np.clip(1.0 - np.sum(w**2, axis=0), 0.0, 1.0)
 
 
+def _golden_max(f, a, b, iterations):
+    """The midpoint of the bracket [a, b] after ``iterations`` golden-section steps towards a
+    maximum of the unimodal ``f``."""
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(iterations):
+        c, d = b - g * (b - a), a + g * (b - a)
+        if f(c) >= f(d):
+            b = d
+        else:
+            a = c
+    return 0.5 * (a + b)
+
+
 def _best_amplitude2(r2, sig2, m2, v):
     """The a² ≥ 0 that maximises Σ −½[ln s² + r²/s²], s² = σ² + m²(1 + a²v), and that
     maximum."""
@@ -150,16 +164,8 @@ def _best_amplitude2(r2, sig2, m2, v):
     sg = sig2[None, :] + m2[None, :] * (1.0 + grid[:, None] * v[None, :])
     vals = -0.5 * np.sum(np.log(sg) + r2[None, :] / sg, axis=1)
     i = int(np.argmax(vals))
-    a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
     # Golden-section refinement inside the bracket the grid found.
-    g = (np.sqrt(5.0) - 1.0) / 2.0
-    for _ in range(40):
-        c, d = b - g * (b - a), a + g * (b - a)
-        if ll(c) >= ll(d):
-            b = d
-        else:
-            a = c
-    u = 0.5 * (a + b)
+    u = _golden_max(ll, grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)], 40)
     return (u, ll(u)) if ll(u) >= vals[i] else (float(grid[i]), float(vals[i]))
 
 
@@ -179,15 +185,7 @@ def _best_log_scale(z, dof):
     def ll(lc):
         return float(np.sum(_t_logpdf(z * math.exp(-lc), dof)) - z.size * lc)
 
-    a, b = -4.0, 4.0
-    g = (math.sqrt(5.0) - 1.0) / 2.0
-    for _ in range(80):
-        c, d = b - g * (b - a), a + g * (b - a)
-        if ll(c) >= ll(d):
-            b = d
-        else:
-            a = c
-    u = 0.5 * (a + b)
+    u = _golden_max(ll, -4.0, 4.0, 80)
     return u, ll(u)
 
 
@@ -323,6 +321,15 @@ class ExtrapolationDiscrepancy:
             d.get("evidence", []),
             tails,
         )
+
+
+def interval_half_widths(cal, kind: str | None, sd):
+    """(h68, h95) of a band ``sd``: :meth:`ExtrapolationDiscrepancy.half_widths` of the
+    calibration ``cal``, or sd and 2 sd without one."""
+    if cal is None:
+        sd = np.asarray(sd, float)
+        return sd, 2.0 * sd
+    return cal.half_widths(kind, sd)
 
 
 def _rows(f, kind):

@@ -26,6 +26,7 @@ from .extrapolation import (
     GROUPS,
     MIN_TAIL_ROWS,
     calibrate,
+    interval_half_widths,
     model_coordinates,
     nested_calibrations,
     nested_sd,
@@ -635,8 +636,9 @@ def extrapolate(folds) -> dict:
     """Fit the extrapolation discrepancy (:mod:`~drumjax.fitting.extrapolation`) to all folds'
     held-out rows, for predict; and give each fold's rows the band it widens to by a
     calibration on the other folds alone (columns ``sd_extrapolation``,
-    ``sd_predictive_extrapolating``, ``z_extrapolating``), whose coverage is then measured on
-    rows no part of its band was fitted to. Returns the calibration's dict."""
+    ``sd_predictive_extrapolating``, ``z_extrapolating`` and its intervals'
+    ``half_width_68_extrapolating``, ``half_width_95_extrapolating``), whose coverage is then
+    measured on rows no part of its band was fitted to. Returns the calibration's dict."""
     evidence = [_evidence(f) for f in folds]
     cals = nested_calibrations(evidence)
     for f, ext, cal in zip(folds, nested_sd(evidence, calibrations=cals), cals, strict=True):
@@ -647,11 +649,10 @@ def extrapolate(folds) -> dict:
         rows["sd_predictive_extrapolating"] = sd.tolist()
         rows["z_extrapolating"] = (err / sd).tolist()
         kinds = np.asarray(rows["kind"]).astype(str)
-        h68, h95 = np.asarray(sd, float).copy(), 2.0 * np.asarray(sd, float)
-        if cal is not None:
-            for k in set(kinds.tolist()):
-                m = kinds == k
-                h68[m], h95[m] = cal.half_widths(k, np.asarray(sd, float)[m])
+        h68, h95 = np.empty_like(sd), np.empty_like(sd)
+        for k in set(kinds.tolist()):
+            m = kinds == k
+            h68[m], h95[m] = interval_half_widths(cal, k, sd[m])
         rows["half_width_68_extrapolating"] = h68.tolist()
         rows["half_width_95_extrapolating"] = h95.tolist()
     cal = calibrate(evidence).to_dict()
